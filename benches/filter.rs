@@ -1,0 +1,73 @@
+//! Cost of one sample interval of the filter (paper Eqs. 16–17 integrated over Δτ = 0.001,
+//! i.e. a 0.1 s sample period), for n = 2 (c, T) and n = 3 (c, T, k: the paper's nine
+//! equations), with RK4 (one step) and adaptive Kutta–Merson.
+//!
+//! Run: `cargo bench --bench filter`.
+
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use cstrctl::filter::{Filter, FilterForm, FilterSettings};
+use cstrctl::integrate::IntegratorConfig;
+use cstrctl::model::Model;
+use cstrctl::model::augmented::Augmented;
+use cstrctl::model::cstr::{CstrPhysical, param};
+use nalgebra::{SMatrix, SVector, Vector1, Vector2};
+
+fn settings<const N: usize>(integrator: IntegratorConfig) -> FilterSettings<N, 1> {
+    FilterSettings {
+        form: FilterForm::Continuous,
+        m: SMatrix::<f64, 1, 1>::new(20.0),
+        r: SMatrix::<f64, 1, 1>::new(50.0),
+        process_noise: SMatrix::zeros(),
+        integrator,
+        sample_period: 0.001,
+        max_step: 0.01,
+        max_gap: 1e9,
+        p_floor: 1e-12,
+    }
+}
+
+fn interval<Mdl: Model<N, 1, 1>, const N: usize>(
+    c: &mut Criterion,
+    name: &str,
+    model: Mdl,
+    x0: SVector<f64, N>,
+    p0: SMatrix<f64, N, N>,
+    integrator: IntegratorConfig,
+) {
+    let mut f = Filter::new(model, settings::<N>(integrator), 0.0, x0, p0);
+    let u = Vector1::new(1.0);
+    let mut k = 0u64;
+    c.bench_function(name, |b| {
+        b.iter(|| {
+            k += 1;
+            // A deterministic pseudo-noise around the steady state, ±0.1 (±35 K).
+            let y = 0.1 * (((k.wrapping_mul(2654435761) >> 8) % 2001) as f64 / 1000.0 - 1.0);
+            let r = f.handle_sample(k as f64 * 0.001, &u, &Vector1::new(black_box(y)));
+            if r.is_err() {
+                f.reinitialize(k as f64 * 0.001, x0, p0);
+            }
+            black_box(f.state().x[0])
+        })
+    });
+}
+
+fn filter_interval(c: &mut Criterion) {
+    let m = CstrPhysical::default().groups();
+    let rk4 = IntegratorConfig::Rk4 { substeps: 1 };
+    let merson = IntegratorConfig::Merson { atol: 1e-8, rtol: 1e-6, max_steps: 1000 };
+    let x0 = Vector2::new(0.030668, -0.057143);
+    let a = Augmented::<_, 2, 3>::new(m, &[param::K]).unwrap();
+    let mut z0 = a.augment(&x0);
+    z0[2] = 0.3;
+    // The paper's table, k̂(0) = 0.3.
+    let p3 = SMatrix::<f64, 3, 3>::new(1.0, -1.0, -1.0, -1.0, 12.0, -2.0, -1.0, -2.0, 25.0);
+    interval(c, "filter interval n=2 rk4", m, Vector2::zeros(), SMatrix::repeat(2.0), rk4);
+    interval(c, "filter interval n=2 merson", m, Vector2::zeros(), SMatrix::repeat(2.0), merson);
+    interval(c, "filter interval n=3 rk4", a, z0, p3, rk4);
+    interval(c, "filter interval n=3 merson", a, z0, p3, merson);
+}
+
+criterion_group!(benches, filter_interval);
+criterion_main!(benches);

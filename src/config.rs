@@ -1,0 +1,502 @@
+//! Configuration shared by `sim`, the plant and the controller: raw serde structs with
+//! `deny_unknown_fields` and units in the field names, validated once into runtime objects,
+//! with errors that name the file, the field, the value and what is allowed.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::filter::FilterForm;
+use crate::integrate::IntegratorConfig;
+use crate::model::cstr::CstrPhysical;
+
+/// One invalid field.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldError {
+    /// Dotted path of the field, e.g. `filter.m`.
+    pub field: String,
+    /// The value found.
+    pub value: String,
+    /// What is allowed.
+    pub allowed: String,
+}
+
+impl fmt::Display for FieldError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "field `{}` = {}: allowed: {}", self.field, self.value, self.allowed)
+    }
+}
+
+/// A configuration file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Io {
+        /// The file.
+        file: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is not valid JSON of the expected shape (syntax, type, unknown field).
+    #[error("{file}: {path}: {message}")]
+    Parse {
+        /// The file.
+        file: String,
+        /// Path of the offending field (`.` for the top level).
+        path: String,
+        /// serde's message (names the unknown field and the expected ones).
+        message: String,
+    },
+    /// Fields with values outside their allowed range.
+    #[error("{file}: {}", .errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))]
+    Invalid {
+        /// The file.
+        file: String,
+        /// Every invalid field.
+        errors: Vec<FieldError>,
+    },
+}
+
+/// Collects field errors during validation.
+#[derive(Debug, Default)]
+pub struct Validator {
+    prefix: String,
+    /// Errors found so far.
+    pub errors: Vec<FieldError>,
+}
+
+impl Validator {
+    /// A validator whose field names start with `prefix` (e.g. `cases[2].`).
+    pub fn with_prefix(prefix: impl Into<String>) -> Self {
+        Validator { prefix: prefix.into(), errors: Vec::new() }
+    }
+
+    /// Record an error.
+    pub fn fail(&mut self, field: &str, value: impl fmt::Display, allowed: impl Into<String>) {
+        self.errors.push(FieldError {
+            field: format!("{}{}", self.prefix, field),
+            value: value.to_string(),
+            allowed: allowed.into(),
+        });
+    }
+
+    /// Require lo ≤ v ≤ hi (and finite).
+    pub fn range(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v >= lo && v <= hi) {
+            self.fail(field, v, format!("a number in [{lo}, {hi}]"));
+        }
+    }
+
+    /// Require lo < v ≤ hi (and finite).
+    pub fn range_open_low(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v > lo && v <= hi) {
+            self.fail(field, v, format!("a number in ({lo}, {hi}]"));
+        }
+    }
+
+    /// Require an integer in lo..=hi.
+    pub fn int_range(&mut self, field: &str, v: u64, lo: u64, hi: u64) {
+        if !(lo..=hi).contains(&v) {
+            self.fail(field, v, format!("an integer in [{lo}, {hi}]"));
+        }
+    }
+
+    /// Finish: Ok, or every error at once.
+    pub fn finish(self, file: &str) -> Result<(), ConfigError> {
+        if self.errors.is_empty() {
+            Ok(())
+        } else {
+            Err(ConfigError::Invalid { file: file.to_string(), errors: self.errors })
+        }
+    }
+}
+
+/// Parse JSON text into `T`, naming the field path on error.
+pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, ConfigError> {
+    let de = &mut serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(de).map_err(|e| ConfigError::Parse {
+        file: file.to_string(),
+        path: e.path().to_string(),
+        message: e.into_inner().to_string(),
+    })
+}
+
+/// Parse an already-read JSON value into `T`, naming the field path on error.
+pub fn parse_value<T: DeserializeOwned>(
+    file: &str,
+    prefix: &str,
+    v: serde_json::Value,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(v).map_err(|e| ConfigError::Parse {
+        file: file.to_string(),
+        path: format!("{prefix}{}", e.path()),
+        message: e.into_inner().to_string(),
+    })
+}
+
+/// Read a file to a string, naming it on error.
+pub fn read_file(path: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path)
+        .map_err(|source| ConfigError::Io { file: path.display().to_string(), source })
+}
+
+/// The plant: physical parameters and initial state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantSpec {
+    /// Physical parameters (CGS).
+    pub physical: CstrPhysical,
+    /// c(0).
+    pub initial_concentration_mol_cm3: f64,
+    /// T(0).
+    pub initial_temperature_k: f64,
+    /// RK4 steps per sample interval for the true plant, 1..=10000.
+    pub substeps: u32,
+}
+
+impl Default for PlantSpec {
+    fn default() -> Self {
+        PlantSpec {
+            physical: CstrPhysical::default(),
+            initial_concentration_mol_cm3: 3.531e-7,
+            initial_temperature_k: 440.91,
+            substeps: 4,
+        }
+    }
+}
+
+impl PlantSpec {
+    /// Check every field.
+    pub fn validate(&self, v: &mut Validator, prefix: &str) {
+        for (name, value) in self.physical.positive_fields() {
+            if !(value.is_finite() && value > 0.0) {
+                v.fail(&format!("{prefix}physical.{name}"), value, "a finite number > 0");
+            }
+        }
+        let c0 = self.physical.feed_concentration_mol_cm3;
+        v.range(
+            &format!("{prefix}initial_concentration_mol_cm3"),
+            self.initial_concentration_mol_cm3,
+            0.0,
+            c0.max(0.0),
+        );
+        v.range(
+            &format!("{prefix}initial_temperature_k"),
+            self.initial_temperature_k,
+            200.0,
+            1000.0,
+        );
+        v.int_range(&format!("{prefix}substeps"), u64::from(self.substeps), 1, 10_000);
+    }
+}
+
+/// The control law's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlSpec {
+    /// Diagonal of Q, one weight ≥ 0 per state (x1, x2).
+    pub q: [f64; 2],
+    /// U_*, the lower bound of U.
+    pub u_lower_cal_cm2_s_k: f64,
+    /// U*, the upper bound of U.
+    pub u_upper_cal_cm2_s_k: f64,
+    /// ε of the singular-interval rule: |β| ≤ ε gives U = U^d.
+    pub singular_epsilon: f64,
+    /// U held in open-loop mode.
+    pub open_loop_u_cal_cm2_s_k: f64,
+}
+
+impl Default for ControlSpec {
+    /// u between 0 and 3 (CSTR-PARAMETERS.md, "Control").
+    fn default() -> Self {
+        ControlSpec {
+            q: [1.0, 1.0],
+            u_lower_cal_cm2_s_k: 0.0,
+            u_upper_cal_cm2_s_k: 1.5e-3,
+            singular_epsilon: 0.0,
+            open_loop_u_cal_cm2_s_k: 5e-4,
+        }
+    }
+}
+
+/// Largest U accepted anywhere (20 × the design value of the paper).
+pub const U_MAX_CAL_CM2_S_K: f64 = 1e-2;
+
+impl ControlSpec {
+    /// Check every field.
+    pub fn validate(&self, v: &mut Validator, prefix: &str) {
+        for (i, q) in self.q.iter().enumerate() {
+            v.range(&format!("{prefix}q[{i}]"), *q, 0.0, 1e6);
+        }
+        v.range(
+            &format!("{prefix}u_lower_cal_cm2_s_k"),
+            self.u_lower_cal_cm2_s_k,
+            0.0,
+            U_MAX_CAL_CM2_S_K,
+        );
+        v.range(
+            &format!("{prefix}u_upper_cal_cm2_s_k"),
+            self.u_upper_cal_cm2_s_k,
+            0.0,
+            U_MAX_CAL_CM2_S_K,
+        );
+        if self.u_upper_cal_cm2_s_k < self.u_lower_cal_cm2_s_k {
+            v.fail(
+                &format!("{prefix}u_upper_cal_cm2_s_k"),
+                self.u_upper_cal_cm2_s_k,
+                format!("≥ u_lower_cal_cm2_s_k ({})", self.u_lower_cal_cm2_s_k),
+            );
+        }
+        v.range(&format!("{prefix}singular_epsilon"), self.singular_epsilon, 0.0, 1e3);
+        v.range(
+            &format!("{prefix}open_loop_u_cal_cm2_s_k"),
+            self.open_loop_u_cal_cm2_s_k,
+            0.0,
+            U_MAX_CAL_CM2_S_K,
+        );
+    }
+}
+
+/// Where the filter starts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum InitialEstimate {
+    /// `"desired"` (x̂ = 0, as the paper's Figs. 3–4 and 6–7) or `"true"` (simulation only:
+    /// the plant's initial state, as the paper's parameter study).
+    Named(String),
+    /// An explicit physical state.
+    State {
+        /// ĉ(0).
+        concentration_mol_cm3: f64,
+        /// T̂(0).
+        temperature_k: f64,
+    },
+}
+
+/// P(0): one number for every element, or the whole symmetric matrix.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum P0Spec {
+    /// Every element equal (the paper's P(0) = 2).
+    All(f64),
+    /// Row-major, n×n, symmetric.
+    Matrix(Vec<Vec<f64>>),
+}
+
+/// The filter's settings (all dimensionless but the times).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterSpec {
+    /// `continuous` (paper Eqs. 16–17) or `continuous-discrete` (EKF, Joseph update).
+    pub form: FilterForm,
+    /// Parameters estimated by state augmentation (Eqs. 18–19): any of k, theta, e0, l.
+    pub estimate: Vec<String>,
+    /// x̂(0).
+    pub initial_state: InitialEstimate,
+    /// Initial guesses of the estimated parameters, by name (default: the model's value).
+    pub initial_parameters: BTreeMap<String, f64>,
+    /// P(0), dimensionless.
+    pub p0: P0Spec,
+    /// M, the residual weight of Eq. (16), dimensionless (per unit of τ).
+    pub m: f64,
+    /// R, the measurement variance of the discrete update (dimensionless); default 1/(M Δτ).
+    pub r: Option<f64>,
+    /// Diagonal of the fictitious process noise added to P' (one per element of z); empty: off.
+    pub process_noise: Vec<f64>,
+    /// The integrator of the filter equations.
+    pub integrator: IntegratorConfig,
+    /// Longest single integration interval, plant seconds (longer gaps are split).
+    pub max_step_s: f64,
+    /// Longest gap between samples the filter bridges; beyond, it is re-initialised.
+    pub max_gap_s: f64,
+    /// Floor of P's diagonal against round-off (see `filter`'s module doc), ≥ 0; 0: off.
+    pub p_floor: f64,
+}
+
+impl Default for FilterSpec {
+    /// The paper's state-only settings: x̂(0) = desired, P(0) = 2, M = 20.
+    fn default() -> Self {
+        FilterSpec {
+            form: FilterForm::Continuous,
+            estimate: Vec::new(),
+            initial_state: InitialEstimate::Named("desired".into()),
+            initial_parameters: BTreeMap::new(),
+            p0: P0Spec::All(2.0),
+            m: 20.0,
+            r: None,
+            process_noise: Vec::new(),
+            integrator: IntegratorConfig::Rk4 { substeps: 1 },
+            max_step_s: 1.0,
+            max_gap_s: 60.0,
+            p_floor: 1e-12,
+        }
+    }
+}
+
+impl FilterSpec {
+    /// The augmented dimension n = 2 + the number of estimated parameters.
+    pub fn dimension(&self) -> usize {
+        2 + self.estimate.len()
+    }
+
+    /// Check every field (`simulation` allows `initial_state: "true"`).
+    pub fn validate(&self, v: &mut Validator, prefix: &str, simulation: bool) {
+        use crate::model::cstr::param::NAMES;
+        let n = self.dimension();
+        if self.estimate.len() > 3 {
+            v.fail(
+                &format!("{prefix}estimate"),
+                format!("{:?}", self.estimate),
+                "at most 3 parameters",
+            );
+        }
+        for (i, name) in self.estimate.iter().enumerate() {
+            if !NAMES.contains(&name.as_str()) || self.estimate[..i].contains(name) {
+                v.fail(
+                    &format!("{prefix}estimate[{i}]"),
+                    format!("{name:?}"),
+                    format!("one of {NAMES:?}, each at most once"),
+                );
+            }
+        }
+        for (name, value) in &self.initial_parameters {
+            if !self.estimate.contains(name) {
+                v.fail(
+                    &format!("{prefix}initial_parameters.{name}"),
+                    value,
+                    format!("only the estimated parameters {:?}", self.estimate),
+                );
+            } else if !value.is_finite() {
+                v.fail(&format!("{prefix}initial_parameters.{name}"), value, "a finite number");
+            }
+        }
+        match &self.initial_state {
+            InitialEstimate::Named(s) if s == "desired" => {}
+            InitialEstimate::Named(s) if s == "true" && simulation => {}
+            InitialEstimate::Named(s) => v.fail(
+                &format!("{prefix}initial_state"),
+                format!("{s:?}"),
+                if simulation {
+                    "\"desired\", \"true\" or {concentration_mol_cm3, temperature_k}"
+                } else {
+                    "\"desired\" or {concentration_mol_cm3, temperature_k}"
+                },
+            ),
+            InitialEstimate::State { concentration_mol_cm3, temperature_k } => {
+                v.range(
+                    &format!("{prefix}initial_state.concentration_mol_cm3"),
+                    *concentration_mol_cm3,
+                    0.0,
+                    1.0,
+                );
+                v.range(
+                    &format!("{prefix}initial_state.temperature_k"),
+                    *temperature_k,
+                    200.0,
+                    1000.0,
+                );
+            }
+        }
+        match &self.p0 {
+            P0Spec::All(x) => v.range_open_low(&format!("{prefix}p0"), *x, 0.0, 1e6),
+            P0Spec::Matrix(rows) => {
+                let square = rows.len() == n && rows.iter().all(|r| r.len() == n);
+                if !square {
+                    v.fail(
+                        &format!("{prefix}p0"),
+                        format!("{rows:?}"),
+                        format!("a {n}×{n} matrix (n = 2 + estimated parameters)"),
+                    );
+                } else {
+                    for (i, row) in rows.iter().enumerate() {
+                        for (j, &x) in row.iter().enumerate() {
+                            if !x.is_finite() || (rows[j][i] - x).abs() > 1e-12 * x.abs().max(1.0) {
+                                v.fail(
+                                    &format!("{prefix}p0[{i}][{j}]"),
+                                    x,
+                                    "finite and equal to p0[j][i] (symmetric)",
+                                );
+                            } else if i == j && x <= 0.0 {
+                                v.fail(
+                                    &format!("{prefix}p0[{i}][{i}]"),
+                                    x,
+                                    "a diagonal element > 0",
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        v.range_open_low(&format!("{prefix}m"), self.m, 0.0, 1e9);
+        if let Some(r) = self.r {
+            v.range_open_low(&format!("{prefix}r"), r, 0.0, 1e12);
+        }
+        if !self.process_noise.is_empty() && self.process_noise.len() != n {
+            v.fail(
+                &format!("{prefix}process_noise"),
+                format!("{:?}", self.process_noise),
+                format!("empty or {n} numbers ≥ 0"),
+            );
+        }
+        for (i, q) in self.process_noise.iter().enumerate() {
+            v.range(&format!("{prefix}process_noise[{i}]"), *q, 0.0, 1e6);
+        }
+        match self.integrator {
+            IntegratorConfig::Rk4 { substeps } => {
+                v.int_range(&format!("{prefix}integrator.substeps"), u64::from(substeps), 1, 10_000)
+            }
+            IntegratorConfig::Merson { atol, rtol, max_steps } => {
+                v.range_open_low(&format!("{prefix}integrator.atol"), atol, 0.0, 1.0);
+                v.range(&format!("{prefix}integrator.rtol"), rtol, 0.0, 1.0);
+                v.int_range(
+                    &format!("{prefix}integrator.max_steps"),
+                    u64::from(max_steps),
+                    1,
+                    1_000_000,
+                );
+            }
+        }
+        v.range_open_low(&format!("{prefix}max_step_s"), self.max_step_s, 0.0, 100.0);
+        v.range_open_low(&format!("{prefix}max_gap_s"), self.max_gap_s, 0.0, 1e5);
+        v.range(&format!("{prefix}p_floor"), self.p_floor, 0.0, 1e-3);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_fields_are_named() {
+        let e = parse_json::<FilterSpec>("f.json", r#"{"m": 20, "mm": 3}"#).unwrap_err();
+        let s = e.to_string();
+        assert!(s.contains("f.json") && s.contains("unknown field `mm`"), "{s}");
+    }
+
+    #[test]
+    fn out_of_range_fields_are_named_with_value_and_range() {
+        let spec: FilterSpec =
+            parse_json("f.json", r#"{"m": -1, "estimate": ["k", "zz"], "p0": [[1, 2], [3, 4]]}"#)
+                .unwrap();
+        let mut v = Validator::default();
+        spec.validate(&mut v, "filter.", true);
+        let s = v.finish("f.json").unwrap_err().to_string();
+        assert!(s.contains("field `filter.m` = -1: allowed: a number in (0, 1000000000]"), "{s}");
+        assert!(s.contains("filter.estimate[1]"), "{s}");
+        assert!(s.contains("filter.p0") && s.contains("4×4"), "{s}");
+    }
+
+    #[test]
+    fn the_defaults_are_valid() {
+        let mut v = Validator::default();
+        FilterSpec::default().validate(&mut v, "", false);
+        ControlSpec::default().validate(&mut v, "");
+        PlantSpec::default().validate(&mut v, "");
+        assert!(v.errors.is_empty(), "{:?}", v.errors);
+    }
+}

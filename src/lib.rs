@@ -1,0 +1,33 @@
+//! `cstrctl`: a soft real-time controller for the nonlinear stochastic control scheme of
+//! Seinfeld, "Optimal Stochastic Control of Nonlinear Systems": a nonlinear Kalman filter
+//! estimates the unmeasured states and unknown parameters of a CSTR from noisy temperature
+//! samples, and a bang-bang law on the switching function β picks the heat-transfer
+//! coefficient that makes the estimated distance from the desired state fall fastest.
+//!
+//! # Layout
+//! - [`model`]: the process model trait; the CSTR of Eqs. (27)–(31); state augmentation for
+//!   parameter estimation, Eqs. (18)–(19).
+//! - [`integrate`]: allocation-free RK4 and Kutta–Merson integrators.
+//! - [`filter`]: the nonlinear filter, Eqs. (16)–(17), and the continuous-discrete EKF.
+//! - [`control`]: the instantaneous-optimal law, Eqs. (25)–(26).
+//! - [`estimator`]: the CSTR filter at the dimension a configuration picks.
+//! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
+//! - [`config`]: configuration structs and their validation.
+//! - [`scenario`], [`sim`], [`metrics`], [`plot`]: offline simulation of the paper's studies
+//!   in simulated time, its figures of merit and plots.
+
+pub mod config;
+pub mod control;
+pub mod deadline;
+pub mod estimator;
+pub mod filter;
+pub mod integrate;
+pub mod metrics;
+pub mod model;
+pub mod noise;
+pub mod plot;
+pub mod protocol;
+pub mod report;
+pub mod rt;
+pub mod scenario;
+pub mod sim;

@@ -1,0 +1,109 @@
+//! Figures of merit of a run, from its time series: the same code for `sim` and `hil`.
+
+use serde::Serialize;
+
+/// One sample of a closed-loop run, as the metrics need it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Point {
+    /// Plant time, s.
+    pub t_s: f64,
+    /// True dimensionless state x1, x2.
+    pub x: [f64; 2],
+    /// True temperature, K.
+    pub temperature_k: f64,
+    /// Applied U, cal/(cm² s K).
+    pub u: f64,
+}
+
+/// The control figures of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ControlFigures {
+    /// ∫ (x1² + x2²) dτ of the true state, dimensionless (τ = t q/V).
+    pub ise: f64,
+    /// Mean |T − T^d| over the last 100 s of plant time (the whole run if shorter), K.
+    pub final_mean_abs_temperature_error_k: f64,
+    /// Plant time after which |T − T^d| stays below 1 K; None if it never does.
+    pub settling_time_s: Option<f64>,
+    /// Number of changes of U.
+    pub switches: u64,
+}
+
+/// Settling band of `settling_time_s`, K.
+pub const SETTLING_BAND_K: f64 = 1.0;
+/// Final window of `final_mean_abs_temperature_error_k`, s.
+pub const FINAL_WINDOW_S: f64 = 100.0;
+
+/// Compute the control figures; `tau_s` is the residence time (seconds per unit τ),
+/// `t_desired_k` is T^d.
+pub fn control_figures(points: &[Point], tau_s: f64, t_desired_k: f64) -> ControlFigures {
+    let mut ise = 0.0;
+    for w in points.windows(2) {
+        let e = |p: &Point| p.x[0] * p.x[0] + p.x[1] * p.x[1];
+        ise += 0.5 * (e(&w[0]) + e(&w[1])) * (w[1].t_s - w[0].t_s) / tau_s;
+    }
+    let t_end = points.last().map_or(0.0, |p| p.t_s);
+    let final_errs: Vec<f64> = points
+        .iter()
+        .filter(|p| p.t_s >= t_end - FINAL_WINDOW_S)
+        .map(|p| (p.temperature_k - t_desired_k).abs())
+        .collect();
+    let final_mean = mean(&final_errs);
+    let settling_time_s =
+        match points.iter().rposition(|p| (p.temperature_k - t_desired_k).abs() >= SETTLING_BAND_K)
+        {
+            None => points.first().map(|p| p.t_s),
+            Some(i) if i + 1 < points.len() => Some(points[i + 1].t_s),
+            Some(_) => None,
+        };
+    let switches = points.windows(2).filter(|w| w[0].u != w[1].u).count() as u64;
+    ControlFigures {
+        ise,
+        final_mean_abs_temperature_error_k: final_mean,
+        settling_time_s,
+        switches,
+    }
+}
+
+/// Arithmetic mean; NaN for no values.
+pub fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+}
+
+/// Sample standard deviation; NaN for fewer than two values.
+pub fn std_dev(v: &[f64]) -> f64 {
+    if v.len() < 2 {
+        return f64::NAN;
+    }
+    let m = mean(v);
+    (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pt(t_s: f64, x2: f64, u: f64) -> Point {
+        Point { t_s, x: [0.0, x2], temperature_k: 460.0 + 350.0 * x2, u }
+    }
+
+    #[test]
+    fn ise_of_a_constant_error_is_error_squared_times_duration_in_tau() {
+        let pts: Vec<Point> = (0..=100).map(|i| pt(i as f64, 0.1, 1.0)).collect();
+        let f = control_figures(&pts, 100.0, 460.0);
+        assert!((f.ise - 0.01 * 1.0).abs() < 1e-12, "{}", f.ise);
+        assert_eq!(f.switches, 0);
+        assert_eq!(f.settling_time_s, None);
+        assert!((f.final_mean_abs_temperature_error_k - 35.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn settling_time_is_the_first_sample_after_the_last_excursion() {
+        let mut pts: Vec<Point> = (0..10).map(|i| pt(i as f64, 0.0, (i % 2) as f64)).collect();
+        pts[3].temperature_k = 462.0;
+        let f = control_figures(&pts, 100.0, 460.0);
+        assert_eq!(f.settling_time_s, Some(4.0));
+        assert_eq!(f.switches, 9);
+        pts[3].temperature_k = 460.0;
+        assert_eq!(control_figures(&pts, 100.0, 460.0).settling_time_s, Some(0.0));
+    }
+}

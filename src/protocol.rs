@@ -1,0 +1,1292 @@
+//! Wire protocol between the controller and the plant simulator.
+//!
+//! One UDP datagram carries one message. Every multi-byte field is little-endian and every `f64`
+//! is IEEE-754 binary64. A datagram is a fixed 40-byte body, optionally followed by a 32-byte
+//! HMAC-SHA256 tag over the body (flag bit 0 says the tag is there):
+//!
+//! ```text
+//! 0..4   magic "CSTR"      4 version = 1     5 kind: 1 = sample, 2 = command
+//! 6..8   flags (u16, bit 0 = tag follows)    8..16 seq (u64)
+//! sample : 16..24 plant_time_s (f64)  24..32 temperature_k (f64)  32..40 sent_unix_ns (u64)
+//! command: 16..24 reply_to (u64)      24..32 u_cal_cm2_s_k (f64)  32 mode (u8)  33..40 zero
+//! 40..72 HMAC-SHA256(key, bytes 0..40), only when flag bit 0 is set
+//! ```
+//!
+//! The full specification, written for someone implementing a peer in another language, is in
+//! `docs/PROTOCOL.md`.
+//!
+//! Everything here is pure code on byte slices: no sockets, no allocation, and no panics on any
+//! input, because [`decode`] sits directly behind `recv_from` and sees whatever the network sends.
+//! [`decode`] only answers "is this a well-formed, authentic datagram?"; the session-level checks
+//! (source address, plausibility, replay, staleness, the filter's innovation gate) belong to the
+//! caller, which gets [`check_sample_plausible`], [`check_command`] and [`ReplayWindow`] from here
+//! and counts every rejection in one [`RejectCounts`] table.
+
+#![forbid(unsafe_code)]
+
+use hmac::{Hmac, Mac};
+use sha2::Sha256;
+
+/// Length of a datagram without a tag.
+pub const DATAGRAM_LEN: usize = 40;
+/// Length of a datagram with the HMAC-SHA256 tag appended.
+pub const TAGGED_LEN: usize = 72;
+/// The largest datagram the protocol defines; receive buffers need one more byte to detect
+/// oversize datagrams (a datagram longer than the buffer is silently truncated by the OS).
+pub const MAX_DATAGRAM: usize = 72;
+/// Length of the HMAC-SHA256 tag.
+pub const TAG_LEN: usize = TAGGED_LEN - DATAGRAM_LEN;
+
+/// Bytes 0..4 of every datagram.
+pub const MAGIC: [u8; 4] = *b"CSTR";
+/// The only protocol version this module speaks.
+pub const VERSION: u8 = 1;
+/// `kind` byte of a sample (plant → controller).
+pub const KIND_SAMPLE: u8 = 1;
+/// `kind` byte of a command (controller → plant).
+pub const KIND_COMMAND: u8 = 2;
+/// Flag bit 0: a 32-byte HMAC-SHA256 tag over bytes 0..40 follows the body.
+pub const FLAG_TAG: u16 = 1;
+
+/// The shortest key [`Key::new`] accepts is one byte; the longest is this many bytes. HMAC itself
+/// allows any length, the cap only keeps [`Key::from_file_contents`] allocation-free and stops a
+/// misconfigured path (say, a log file) from silently becoming a key.
+pub const MAX_KEY_LEN: usize = 256;
+
+const MODE_NORMAL: u8 = 0;
+const MODE_FAIL_SAFE: u8 = 1;
+
+type HmacSha256 = Hmac<Sha256>;
+
+/// A temperature measurement from the plant (kind 1).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// The plant's sequence number, +1 per datagram it sends; restarts at 0 with the plant.
+    pub seq: u64,
+    /// Plant (simulation) time of the measurement, seconds; finite and not negative.
+    pub plant_time_s: f64,
+    /// Measured (noisy) reactor temperature, K; finite.
+    pub temperature_k: f64,
+    /// The plant's wall clock at send, ns since the Unix epoch; informational (latency only).
+    pub sent_unix_ns: u64,
+}
+
+/// What the controller asks the plant to do with the command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Mode {
+    /// Normal closed-loop control: apply `u_cal_cm2_s_k`.
+    Normal,
+    /// The controller has lost confidence in its estimate and commands its fail-safe U.
+    FailSafe,
+}
+
+/// A heat-transfer-coefficient command from the controller (kind 2).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Command {
+    /// The controller's sequence number, +1 per datagram it sends.
+    pub seq: u64,
+    /// `seq` of the newest sample this command is based on.
+    pub reply_to: u64,
+    /// Heat-transfer coefficient U, cal/(cm² s K); finite and not negative.
+    pub u_cal_cm2_s_k: f64,
+    /// Normal or fail-safe.
+    pub mode: Mode,
+}
+
+/// Any decoded message.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Message {
+    /// A measurement from the plant.
+    Sample(Sample),
+    /// A command from the controller.
+    Command(Command),
+}
+
+/// Why a datagram was not acted on.
+///
+/// The first block is returned by [`decode`]; the rest are for the caller's own checks, so that
+/// every drop is counted in the same [`RejectCounts`] table under one set of names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
+pub enum Reject {
+    /// Not 40 or 72 bytes long, or the length disagrees with flag bit 0.
+    #[error("datagram length is not 40 or 72 bytes or disagrees with the tag flag")]
+    Length,
+    /// Bytes 0..4 are not `CSTR`.
+    #[error("bad magic")]
+    Magic,
+    /// Unsupported protocol version.
+    #[error("unsupported protocol version")]
+    Version,
+    /// The kind byte is neither 1 (sample) nor 2 (command).
+    #[error("unknown message kind")]
+    Kind,
+    /// A flag bit other than bit 0 is set.
+    #[error("unknown flag bits set")]
+    Flags,
+    /// A reserved byte of a command is not zero.
+    #[error("reserved bytes are not zero")]
+    Reserved,
+    /// The command's mode byte is neither 0 nor 1.
+    #[error("unknown command mode")]
+    Mode,
+    /// A floating-point field is NaN or infinite.
+    #[error("non-finite value")]
+    NonFinite,
+    /// A negative plant time or a negative U (basic sanity, not plausibility).
+    #[error("value out of range")]
+    OutOfRange,
+    /// A key is configured but the datagram carries no tag.
+    #[error("authentication tag missing")]
+    TagMissing,
+    /// The datagram carries a tag but no key is configured.
+    #[error("unexpected authentication tag")]
+    TagUnexpected,
+    /// The tag does not verify with the configured key.
+    #[error("authentication tag invalid")]
+    TagInvalid,
+    /// A valid message of the kind this receiver does not accept.
+    #[error("wrong message kind for this receiver")]
+    WrongKind,
+    /// The datagram came from an address other than the configured peer.
+    #[error("datagram from an unexpected source address")]
+    Source,
+    /// A value outside the configured plausibility range.
+    #[error("implausible value")]
+    Implausible,
+    /// The measurement failed the filter's innovation gate.
+    #[error("innovation gate failed")]
+    Innovation,
+    /// The sequence number is a duplicate or older than the anti-replay window.
+    #[error("replayed or too old sequence number")]
+    Replay,
+    /// Older than the newest message already applied.
+    #[error("stale message")]
+    Stale,
+}
+
+impl Reject {
+    /// Number of variants.
+    pub const COUNT: usize = 18;
+
+    /// Every variant, in declaration order, so that `ALL[r.index()] == r`.
+    pub const ALL: [Reject; Reject::COUNT] = [
+        Reject::Length,
+        Reject::Magic,
+        Reject::Version,
+        Reject::Kind,
+        Reject::Flags,
+        Reject::Reserved,
+        Reject::Mode,
+        Reject::NonFinite,
+        Reject::OutOfRange,
+        Reject::TagMissing,
+        Reject::TagUnexpected,
+        Reject::TagInvalid,
+        Reject::WrongKind,
+        Reject::Source,
+        Reject::Implausible,
+        Reject::Innovation,
+        Reject::Replay,
+        Reject::Stale,
+    ];
+
+    /// Position in [`Reject::ALL`], for table lookups.
+    pub const fn index(self) -> usize {
+        // A fieldless enum's discriminants are its declaration order; a test checks ALL matches.
+        self as usize
+    }
+
+    /// Stable snake_case name, used as a JSON key and log field; never change an existing one.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Reject::Length => "length",
+            Reject::Magic => "magic",
+            Reject::Version => "version",
+            Reject::Kind => "kind",
+            Reject::Flags => "flags",
+            Reject::Reserved => "reserved",
+            Reject::Mode => "mode",
+            Reject::NonFinite => "non_finite",
+            Reject::OutOfRange => "out_of_range",
+            Reject::TagMissing => "tag_missing",
+            Reject::TagUnexpected => "tag_unexpected",
+            Reject::TagInvalid => "tag_invalid",
+            Reject::WrongKind => "wrong_kind",
+            Reject::Source => "source",
+            Reject::Implausible => "implausible",
+            Reject::Innovation => "innovation",
+            Reject::Replay => "replay",
+            Reject::Stale => "stale",
+        }
+    }
+}
+
+/// One counter per [`Reject`] reason.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct RejectCounts([u64; Reject::COUNT]);
+
+impl RejectCounts {
+    /// All counters at zero.
+    pub const fn new() -> Self {
+        Self([0; Reject::COUNT])
+    }
+
+    /// Counts one rejection. Saturates rather than wrapping or panicking: a counter that has
+    /// reached `u64::MAX` is already telling the operator everything it can.
+    pub fn record(&mut self, reason: Reject) {
+        let c = &mut self.0[reason.index()];
+        *c = c.saturating_add(1);
+    }
+
+    /// The count for one reason.
+    pub fn get(&self, reason: Reject) -> u64 {
+        self.0[reason.index()]
+    }
+
+    /// Sum over all reasons (saturating).
+    pub fn total(&self) -> u64 {
+        self.0.iter().fold(0u64, |acc, &c| acc.saturating_add(c))
+    }
+
+    /// `(name, count)` for every reason in [`Reject::ALL`] order, zeros included, so that a
+    /// serialised table always has the same keys.
+    pub fn iter(&self) -> impl Iterator<Item = (&'static str, u64)> + use<> {
+        let counts = self.0;
+        Reject::ALL.into_iter().map(move |r| (r.as_str(), counts[r.index()]))
+    }
+}
+
+/// Why a key could not be built.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
+pub enum KeyError {
+    /// The key (or the key file, after trimming whitespace) is empty.
+    #[error("HMAC key is empty")]
+    Empty,
+    /// The key is longer than [`MAX_KEY_LEN`] bytes.
+    #[error("HMAC key is {len} bytes, at most {MAX_KEY_LEN} are allowed")]
+    TooLong {
+        /// Length of the rejected key in bytes.
+        len: usize,
+    },
+}
+
+/// A shared HMAC-SHA256 key.
+///
+/// Only the keyed HMAC state (the hashed inner and outer pads) is kept, not the raw bytes: it is
+/// all that signing and verifying need, it saves re-keying for every datagram, and it leaves one
+/// copy of secret material fewer in memory. `Debug` prints only the key length.
+#[derive(Clone)]
+pub struct Key {
+    mac: HmacSha256,
+    len: usize,
+}
+
+impl Key {
+    /// Builds a key from raw bytes: 1 to [`MAX_KEY_LEN`] bytes.
+    pub fn new(bytes: &[u8]) -> Result<Self, KeyError> {
+        if bytes.is_empty() {
+            return Err(KeyError::Empty);
+        }
+        if bytes.len() > MAX_KEY_LEN {
+            return Err(KeyError::TooLong { len: bytes.len() });
+        }
+        // HMAC accepts keys of any length, so this cannot fail; map it anyway rather than unwrap.
+        let mac = <HmacSha256 as Mac>::new_from_slice(bytes)
+            .map_err(|_| KeyError::TooLong { len: bytes.len() })?;
+        Ok(Self { mac, len: bytes.len() })
+    }
+
+    /// Builds a key from the contents of a key file, which may be hex or raw bytes.
+    ///
+    /// * Leading and trailing ASCII whitespace is trimmed. If what remains is only hex digits
+    ///   (either case), of even length and at least 32 digits (16 bytes), it is decoded as hex.
+    ///   This is the recommended format (e.g. `openssl rand -hex 32 > key`): it survives editors
+    ///   and a trailing newline.
+    /// * Otherwise the **untrimmed** contents are the key, byte for byte, so a binary key file
+    ///   (`head -c 32 /dev/urandom > key`) is used exactly as the peer reads it even if it happens
+    ///   to start or end with a whitespace byte. Note that a text passphrase written with
+    ///   `echo` therefore includes its trailing newline.
+    /// * A file that is empty or only whitespace is [`KeyError::Empty`]; a key longer than
+    ///   [`MAX_KEY_LEN`] bytes (after hex decoding) is [`KeyError::TooLong`].
+    ///
+    /// A short hex-looking string (under 32 digits) or an odd number of digits is deliberately not
+    /// decoded: such a string is more likely a passphrase than a key, and guessing wrong would
+    /// silently produce a different key from the peer's.
+    pub fn from_file_contents(contents: &[u8]) -> Result<Self, KeyError> {
+        let trimmed = contents.trim_ascii();
+        if trimmed.is_empty() {
+            return Err(KeyError::Empty);
+        }
+        let pairs = trimmed.chunks_exact(2);
+        let is_hex = trimmed.len() >= 32
+            && pairs.remainder().is_empty()
+            && trimmed.iter().all(|b| b.is_ascii_hexdigit());
+        if !is_hex {
+            return Self::new(contents);
+        }
+        let len = trimmed.len() / 2;
+        if len > MAX_KEY_LEN {
+            return Err(KeyError::TooLong { len });
+        }
+        let mut buf = [0u8; MAX_KEY_LEN];
+        for (dst, pair) in buf.iter_mut().zip(pairs) {
+            if let [hi, lo] = *pair {
+                *dst = (hex_val(hi) << 4) | hex_val(lo);
+            }
+        }
+        let key = buf.get(..len).map_or(Err(KeyError::TooLong { len }), Self::new);
+        // Best effort: don't leave the decoded key on the stack longer than needed.
+        buf.fill(0);
+        key
+    }
+
+    /// Length of the key in bytes.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Always false: an empty key cannot be built. Present for API symmetry with `len`.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    fn tag(&self, body: &[u8; DATAGRAM_LEN]) -> [u8; TAG_LEN] {
+        let mut mac = self.mac.clone();
+        mac.update(body);
+        mac.finalize().into_bytes().into()
+    }
+
+    fn verify(&self, body: &[u8; DATAGRAM_LEN], tag: &[u8]) -> Result<(), Reject> {
+        let mut mac = self.mac.clone();
+        mac.update(body);
+        // Constant-time comparison, so the tag cannot be guessed byte by byte from timing.
+        mac.verify_slice(tag).map_err(|_| Reject::TagInvalid)
+    }
+}
+
+impl std::fmt::Debug for Key {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Key").field("len", &self.len).finish_non_exhaustive()
+    }
+}
+
+/// Value of one ASCII hex digit; only called on bytes already checked with `is_ascii_hexdigit`.
+fn hex_val(b: u8) -> u8 {
+    match b {
+        b'0'..=b'9' => b - b'0',
+        b'a'..=b'f' => b - b'a' + 10,
+        b'A'..=b'F' => b - b'A' + 10,
+        _ => 0,
+    }
+}
+
+fn header(kind: u8, seq: u64) -> [u8; DATAGRAM_LEN] {
+    let mut body = [0u8; DATAGRAM_LEN];
+    body[0..4].copy_from_slice(&MAGIC);
+    body[4] = VERSION;
+    body[5] = kind;
+    // Flags stay 0 here; `seal` sets the tag bit, because the tag covers the flags too.
+    body[8..16].copy_from_slice(&seq.to_le_bytes());
+    body
+}
+
+/// Writes `body` (plus flag and tag when keyed) into `out` and returns the datagram length.
+fn seal(mut body: [u8; DATAGRAM_LEN], key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
+    // Zero the tail so that a caller who sends the whole buffer by mistake leaks nothing stale.
+    out.fill(0);
+    match key {
+        None => {
+            out[..DATAGRAM_LEN].copy_from_slice(&body);
+            DATAGRAM_LEN
+        }
+        Some(key) => {
+            body[6..8].copy_from_slice(&FLAG_TAG.to_le_bytes());
+            out[..DATAGRAM_LEN].copy_from_slice(&body);
+            out[DATAGRAM_LEN..TAGGED_LEN].copy_from_slice(&key.tag(&body));
+            TAGGED_LEN
+        }
+    }
+}
+
+/// Encodes a sample into `out`, tagged when `key` is given; returns the datagram length (40 or 72).
+///
+/// The encoder does not validate: a non-finite or negative value is written as given and the
+/// receiver will reject it. Validate with [`decode`]'s rules (or the caller's limits) before
+/// sending if that matters.
+pub fn encode_sample(s: &Sample, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
+    let mut body = header(KIND_SAMPLE, s.seq);
+    body[16..24].copy_from_slice(&s.plant_time_s.to_le_bytes());
+    body[24..32].copy_from_slice(&s.temperature_k.to_le_bytes());
+    body[32..40].copy_from_slice(&s.sent_unix_ns.to_le_bytes());
+    seal(body, key, out)
+}
+
+/// Encodes a command into `out`, tagged when `key` is given; returns the datagram length (40 or
+/// 72). Like [`encode_sample`], it does not validate; use [`check_command`] before sending.
+pub fn encode_command(c: &Command, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
+    let mut body = header(KIND_COMMAND, c.seq);
+    body[16..24].copy_from_slice(&c.reply_to.to_le_bytes());
+    body[24..32].copy_from_slice(&c.u_cal_cm2_s_k.to_le_bytes());
+    body[32] = match c.mode {
+        Mode::Normal => MODE_NORMAL,
+        Mode::FailSafe => MODE_FAIL_SAFE,
+    };
+    // Bytes 33..40 are reserved and stay zero.
+    seal(body, key, out)
+}
+
+/// Encodes either kind of message; see [`encode_sample`] and [`encode_command`].
+pub fn encode(m: &Message, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
+    match m {
+        Message::Sample(s) => encode_sample(s, key, out),
+        Message::Command(c) => encode_command(c, key, out),
+    }
+}
+
+fn u64_at(body: &[u8; DATAGRAM_LEN], at: usize) -> u64 {
+    let mut b = [0u8; 8];
+    // Only called with constant offsets ≤ 32, so the range is always inside the 40-byte body.
+    b.copy_from_slice(&body[at..at + 8]);
+    u64::from_le_bytes(b)
+}
+
+fn f64_at(body: &[u8; DATAGRAM_LEN], at: usize) -> f64 {
+    f64::from_bits(u64_at(body, at))
+}
+
+/// Decodes and validates one datagram.
+///
+/// Checks run in this order, and the first failure is the reason returned, so that the reason is
+/// the most specific one available:
+///
+/// 1. length is 40 or 72, else [`Reject::Length`];
+/// 2. magic, version, kind ([`Reject::Magic`], [`Reject::Version`], [`Reject::Kind`]);
+/// 3. no flag bit other than bit 0 ([`Reject::Flags`]);
+/// 4. flag bit 0 agrees with the length, else [`Reject::Length`] — a 72-byte datagram without the
+///    flag, or a 40-byte one with it, is the wrong length for the header it carries (a truncated
+///    tag or trailing junk), so it is a length error, not an unknown flag;
+/// 5. the tag: with a key, untagged is [`Reject::TagMissing`] and a tag that fails constant-time
+///    verification is [`Reject::TagInvalid`]; without a key, tagged is [`Reject::TagUnexpected`].
+///    The tag is checked before any field so that nothing from an unauthenticated datagram is
+///    interpreted (and a forged datagram cannot probe the field checks);
+/// 6. fields: for a command the reserved bytes ([`Reject::Reserved`]) and the mode
+///    ([`Reject::Mode`]); then for both kinds finiteness ([`Reject::NonFinite`]) and sign
+///    ([`Reject::OutOfRange`]: negative plant time or negative U; `-0.0` is not negative).
+///
+/// `key` says what this receiver requires: `Some` means only correctly tagged datagrams are
+/// accepted, `None` means only untagged ones are.
+pub fn decode(buf: &[u8], key: Option<&Key>) -> Result<Message, Reject> {
+    if buf.len() != DATAGRAM_LEN && buf.len() != TAGGED_LEN {
+        return Err(Reject::Length);
+    }
+    let Some((body, tag)) = buf.split_first_chunk::<DATAGRAM_LEN>() else {
+        return Err(Reject::Length);
+    };
+    if body[0..4] != MAGIC {
+        return Err(Reject::Magic);
+    }
+    if body[4] != VERSION {
+        return Err(Reject::Version);
+    }
+    let kind = body[5];
+    if kind != KIND_SAMPLE && kind != KIND_COMMAND {
+        return Err(Reject::Kind);
+    }
+    let flags = u16::from_le_bytes([body[6], body[7]]);
+    if flags & !FLAG_TAG != 0 {
+        return Err(Reject::Flags);
+    }
+    let tagged = flags & FLAG_TAG != 0;
+    if tagged != (tag.len() == TAG_LEN) {
+        return Err(Reject::Length);
+    }
+    match (key, tagged) {
+        (Some(_), false) => return Err(Reject::TagMissing),
+        (None, true) => return Err(Reject::TagUnexpected),
+        (Some(key), true) => key.verify(body, tag)?,
+        (None, false) => {}
+    }
+
+    let seq = u64_at(body, 8);
+    if kind == KIND_SAMPLE {
+        let plant_time_s = f64_at(body, 16);
+        let temperature_k = f64_at(body, 24);
+        if !plant_time_s.is_finite() || !temperature_k.is_finite() {
+            return Err(Reject::NonFinite);
+        }
+        if plant_time_s < 0.0 {
+            return Err(Reject::OutOfRange);
+        }
+        Ok(Message::Sample(Sample {
+            seq,
+            plant_time_s,
+            temperature_k,
+            sent_unix_ns: u64_at(body, 32),
+        }))
+    } else {
+        if body[33..40].iter().any(|&b| b != 0) {
+            return Err(Reject::Reserved);
+        }
+        let mode = match body[32] {
+            MODE_NORMAL => Mode::Normal,
+            MODE_FAIL_SAFE => Mode::FailSafe,
+            _ => return Err(Reject::Mode),
+        };
+        let u_cal_cm2_s_k = f64_at(body, 24);
+        if !u_cal_cm2_s_k.is_finite() {
+            return Err(Reject::NonFinite);
+        }
+        if u_cal_cm2_s_k < 0.0 {
+            return Err(Reject::OutOfRange);
+        }
+        Ok(Message::Command(Command { seq, reply_to: u64_at(body, 16), u_cal_cm2_s_k, mode }))
+    }
+}
+
+/// [`decode`] for a receiver of samples (the controller): a valid command is
+/// [`Reject::WrongKind`]; an invalid one gets its own, more specific, reason.
+pub fn decode_sample(buf: &[u8], key: Option<&Key>) -> Result<Sample, Reject> {
+    match decode(buf, key)? {
+        Message::Sample(s) => Ok(s),
+        Message::Command(_) => Err(Reject::WrongKind),
+    }
+}
+
+/// [`decode`] for a receiver of commands (the plant): a valid sample is [`Reject::WrongKind`].
+pub fn decode_command(buf: &[u8], key: Option<&Key>) -> Result<Command, Reject> {
+    match decode(buf, key)? {
+        Message::Command(c) => Ok(c),
+        Message::Sample(_) => Err(Reject::WrongKind),
+    }
+}
+
+/// The range of temperatures a receiver is prepared to believe, K (inclusive at both ends).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plausibility {
+    /// Lowest plausible temperature, K.
+    pub temperature_min_k: f64,
+    /// Highest plausible temperature, K.
+    pub temperature_max_k: f64,
+}
+
+/// [`Reject::Implausible`] unless `temperature_min_k <= temperature_k <= temperature_max_k`.
+///
+/// Written as a positive test so that a NaN anywhere (value or bounds) is rejected, never passed.
+pub fn check_sample_plausible(s: &Sample, p: &Plausibility) -> Result<(), Reject> {
+    if s.temperature_k >= p.temperature_min_k && s.temperature_k <= p.temperature_max_k {
+        Ok(())
+    } else {
+        Err(Reject::Implausible)
+    }
+}
+
+/// The range of U a plant is prepared to apply, cal/(cm² s K) (inclusive at both ends).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandLimits {
+    /// Smallest acceptable U.
+    pub u_min: f64,
+    /// Largest acceptable U.
+    pub u_max: f64,
+}
+
+/// [`Reject::Implausible`] unless `u_min <= u_cal_cm2_s_k <= u_max`, for either mode (NaN-safe
+/// like [`check_sample_plausible`]). The controller can run it before sending, too.
+pub fn check_command(c: &Command, limits: &CommandLimits) -> Result<(), Reject> {
+    if c.u_cal_cm2_s_k >= limits.u_min && c.u_cal_cm2_s_k <= limits.u_max {
+        Ok(())
+    } else {
+        Err(Reject::Implausible)
+    }
+}
+
+/// Sliding anti-replay window over one peer's sequence numbers, as in IPsec/DTLS.
+///
+/// It remembers the highest sequence number accepted and a 64-bit bitmap of the 64 numbers
+/// below it (bit `i` set = `highest - 1 - i` was accepted). A number above the highest is
+/// accepted and slides the window; one inside the window is accepted once; a duplicate, or
+/// anything more than 64 below the highest, is [`Reject::Replay`]. So up to 64 datagrams of
+/// reordering are tolerated while every datagram is accepted at most once.
+///
+/// Call it only after [`decode`] has verified the tag: otherwise a forged datagram with a huge
+/// `seq` would slide the window and lock the real peer out. Whether an accepted but older-than-
+/// newest message is still used is the caller's staleness policy ([`Reject::Stale`]), and
+/// deciding that the peer restarted (a new session) and calling [`ReplayWindow::reset`] is the
+/// caller's session policy; see `docs/PROTOCOL.md`.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct ReplayWindow {
+    highest: Option<u64>,
+    bitmap: u64,
+}
+
+impl ReplayWindow {
+    /// Width of the window below the highest sequence number.
+    pub const WIDTH: u64 = 64;
+
+    /// An empty window: the first sequence number seen is accepted, whatever it is.
+    pub const fn new() -> Self {
+        Self { highest: None, bitmap: 0 }
+    }
+
+    /// Forgets everything, for a new session (e.g. after the peer restarted at seq 0).
+    pub fn reset(&mut self) {
+        *self = Self::new();
+    }
+
+    /// The highest sequence number accepted since the last reset.
+    pub fn highest(&self) -> Option<u64> {
+        self.highest
+    }
+
+    /// Accepts and records `seq` if it is new, or returns [`Reject::Replay`] without changing
+    /// anything if it is a duplicate or older than the window.
+    pub fn check_and_update(&mut self, seq: u64) -> Result<(), Reject> {
+        let Some(highest) = self.highest else {
+            self.highest = Some(seq);
+            self.bitmap = 0;
+            return Ok(());
+        };
+        if seq > highest {
+            let shift = seq - highest;
+            // The old highest moves to bit `shift - 1`; everything shifted past bit 63 falls out.
+            // `checked_shl` because a shift of 64 or more is an overflow for `<<` on u64.
+            let shift32 = u32::try_from(shift).unwrap_or(u32::MAX);
+            let moved = self.bitmap.checked_shl(shift32).unwrap_or(0);
+            let old_highest = 1u64.checked_shl(shift32 - 1).unwrap_or(0);
+            self.bitmap = moved | old_highest;
+            self.highest = Some(seq);
+            return Ok(());
+        }
+        let back = highest - seq;
+        if back == 0 || back > Self::WIDTH {
+            return Err(Reject::Replay);
+        }
+        let bit = 1u64 << (back - 1);
+        if self.bitmap & bit != 0 {
+            return Err(Reject::Replay);
+        }
+        self.bitmap |= bit;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The key used by the test vectors and by the worked examples in docs/PROTOCOL.md.
+    const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
+
+    fn key() -> Key {
+        Key::from_file_contents(KEY_HEX.as_bytes()).expect("test key")
+    }
+
+    fn other_key() -> Key {
+        Key::new(b"a different key entirely").expect("test key")
+    }
+
+    fn hex(s: &str) -> Vec<u8> {
+        assert!(s.len() % 2 == 0);
+        (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+    }
+
+    fn sample() -> Sample {
+        Sample {
+            seq: 42,
+            plant_time_s: 12.5,
+            temperature_k: 350.25,
+            sent_unix_ns: 1_700_000_000_123_456_789,
+        }
+    }
+
+    fn command() -> Command {
+        Command { seq: 7, reply_to: 42, u_cal_cm2_s_k: 0.0125, mode: Mode::Normal }
+    }
+
+    fn enc(m: &Message, key: Option<&Key>) -> Vec<u8> {
+        let mut out = [0u8; MAX_DATAGRAM];
+        let n = encode(m, key, &mut out);
+        out[..n].to_vec()
+    }
+
+    /// Tags an arbitrary (possibly invalid) 40-byte body, setting flag bit 0, so that field
+    /// checks behind the tag check can be reached with a key configured. Uses the hmac crate
+    /// directly rather than `Key`, so it does not share code with the implementation under test.
+    fn seal_raw(body: &[u8], raw_key: &[u8]) -> Vec<u8> {
+        let mut b = body[..DATAGRAM_LEN].to_vec();
+        b[6] |= 1;
+        let mut mac = <HmacSha256 as Mac>::new_from_slice(raw_key).unwrap();
+        mac.update(&b);
+        b.extend_from_slice(&mac.finalize().into_bytes());
+        b
+    }
+
+    fn raw_key() -> Vec<u8> {
+        hex(KEY_HEX)
+    }
+
+    // Independent test vectors, computed with Python 3's struct and hmac modules, not with this
+    // code:
+    //   import struct, hmac, hashlib
+    //   key = bytes(range(32))
+    //   s = struct.pack('<4sBBHQddQ', b'CSTR', 1, 1, 0, 42, 12.5, 350.25, 1700000000123456789)
+    //   st = struct.pack('<4sBBHQddQ', b'CSTR', 1, 1, 1, 42, 12.5, 350.25, 1700000000123456789)
+    //   st += hmac.new(key, st, hashlib.sha256).digest()
+    //   c = struct.pack('<4sBBHQQdB7s', b'CSTR', 1, 2, 1, 7, 42, 0.0125, 0, bytes(7))
+    //   c += hmac.new(key, c, hashlib.sha256).digest()
+    //   print(s.hex(), st.hex(), c.hex())
+    const SAMPLE_UNTAGGED_HEX: &str = "43535452010100002a0000000000000000000000000029400000000000e4\
+                                       754015cd853dfe9c9717";
+    const SAMPLE_TAGGED_HEX: &str = "43535452010101002a0000000000000000000000000029400000000000e475\
+                                     4015cd853dfe9c9717bc03fce8b8774a37e725320f76e99e4b32202e063a02\
+                                     ed5d86a3aec82ee33be8";
+    const COMMAND_TAGGED_HEX: &str = "435354520102010007000000000000002a000000000000009a9999999999\
+                                      893f000000000000000065654e19975963c360d5b5dc967463ce1d9500c3\
+                                      f3c989dda60d8e9d4724e6e6";
+
+    #[test]
+    fn test_vectors_match_python() {
+        let k = key();
+        assert_eq!(enc(&Message::Sample(sample()), None), hex(SAMPLE_UNTAGGED_HEX));
+        assert_eq!(enc(&Message::Sample(sample()), Some(&k)), hex(SAMPLE_TAGGED_HEX));
+        assert_eq!(enc(&Message::Command(command()), Some(&k)), hex(COMMAND_TAGGED_HEX));
+        assert_eq!(decode(&hex(SAMPLE_UNTAGGED_HEX), None), Ok(Message::Sample(sample())));
+        assert_eq!(decode(&hex(SAMPLE_TAGGED_HEX), Some(&k)), Ok(Message::Sample(sample())));
+        assert_eq!(decode(&hex(COMMAND_TAGGED_HEX), Some(&k)), Ok(Message::Command(command())));
+    }
+
+    #[test]
+    fn round_trip_with_and_without_key() {
+        let k = key();
+        let fs = Command { mode: Mode::FailSafe, u_cal_cm2_s_k: 0.0, ..command() };
+        for m in [Message::Sample(sample()), Message::Command(command()), Message::Command(fs)] {
+            let plain = enc(&m, None);
+            assert_eq!(plain.len(), DATAGRAM_LEN);
+            assert_eq!(decode(&plain, None), Ok(m));
+            let tagged = enc(&m, Some(&k));
+            assert_eq!(tagged.len(), TAGGED_LEN);
+            assert_eq!(decode(&tagged, Some(&k)), Ok(m));
+            // Same body apart from the flag bit.
+            assert_eq!(tagged[..6], plain[..6]);
+            assert_eq!(tagged[6], 1);
+            assert_eq!(tagged[8..40], plain[8..40]);
+        }
+    }
+
+    #[test]
+    fn encode_zeroes_unused_tail() {
+        let mut out = [0xAAu8; MAX_DATAGRAM];
+        let n = encode_sample(&sample(), None, &mut out);
+        assert_eq!(n, DATAGRAM_LEN);
+        assert!(out[DATAGRAM_LEN..].iter().all(|&b| b == 0));
+    }
+
+    #[test]
+    fn reject_length() {
+        let good = enc(&Message::Sample(sample()), None);
+        for n in [0, 1, 39, 41, 71, 73, 200] {
+            let mut b = good.clone();
+            b.resize(n, 0);
+            assert_eq!(decode(&b, None), Err(Reject::Length), "len {n}");
+            assert_eq!(decode(&b, Some(&key())), Err(Reject::Length), "len {n} keyed");
+        }
+        // 72 bytes but flag bit 0 clear: trailing junk, a length error.
+        let mut b = good.clone();
+        b.resize(TAGGED_LEN, 0);
+        assert_eq!(decode(&b, None), Err(Reject::Length));
+        assert_eq!(decode(&b, Some(&key())), Err(Reject::Length));
+        // 40 bytes but flag bit 0 set: the tag was cut off.
+        let tagged = enc(&Message::Sample(sample()), Some(&key()));
+        assert_eq!(decode(&tagged[..DATAGRAM_LEN], Some(&key())), Err(Reject::Length));
+        assert_eq!(decode(&tagged[..DATAGRAM_LEN], None), Err(Reject::Length));
+    }
+
+    #[test]
+    fn reject_magic_version_kind_flags() {
+        let good = enc(&Message::Command(command()), None);
+        let cases: [(usize, u8, Reject); 8] = [
+            (0, b'X', Reject::Magic),
+            (3, b'r', Reject::Magic),
+            (4, 0, Reject::Version),
+            (4, 2, Reject::Version),
+            (5, 0, Reject::Kind),
+            (5, 3, Reject::Kind),
+            (6, 0b10, Reject::Flags),
+            (7, 0x80, Reject::Flags),
+        ];
+        for (at, v, want) in cases {
+            let mut b = good.clone();
+            b[at] = v;
+            assert_eq!(decode(&b, None), Err(want), "byte {at} = {v}");
+        }
+    }
+
+    #[test]
+    fn header_checks_come_in_order() {
+        let mut b = enc(&Message::Sample(sample()), None);
+        b[0] = 0;
+        b[4] = 9;
+        b[5] = 9;
+        b[6] = 0xFF;
+        assert_eq!(decode(&b, None), Err(Reject::Magic));
+        b[0] = b'C';
+        assert_eq!(decode(&b, None), Err(Reject::Version));
+        b[4] = VERSION;
+        assert_eq!(decode(&b, None), Err(Reject::Kind));
+        b[5] = KIND_SAMPLE;
+        assert_eq!(decode(&b, Some(&key())), Err(Reject::Flags), "flags before tag");
+        b[6] = 0;
+        assert_eq!(decode(&b, Some(&key())), Err(Reject::TagMissing));
+    }
+
+    #[test]
+    fn reject_reserved_and_mode() {
+        let good = enc(&Message::Command(command()), None);
+        for at in 33..40 {
+            let mut b = good.clone();
+            b[at] = 1;
+            assert_eq!(decode(&b, None), Err(Reject::Reserved), "byte {at}");
+        }
+        for v in [2u8, 3, 0x80, 0xFF] {
+            let mut b = good.clone();
+            b[32] = v;
+            assert_eq!(decode(&b, None), Err(Reject::Mode), "mode {v}");
+        }
+        // Reserved is checked before mode.
+        let mut b = good.clone();
+        b[32] = 7;
+        b[39] = 7;
+        assert_eq!(decode(&b, None), Err(Reject::Reserved));
+    }
+
+    #[test]
+    fn reject_non_finite() {
+        for v in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -f64::NAN] {
+            let s = Message::Sample(Sample { plant_time_s: v, ..sample() });
+            assert_eq!(decode(&enc(&s, None), None), Err(Reject::NonFinite), "time {v}");
+            let s = Message::Sample(Sample { temperature_k: v, ..sample() });
+            assert_eq!(decode(&enc(&s, None), None), Err(Reject::NonFinite), "temp {v}");
+            let c = Message::Command(Command { u_cal_cm2_s_k: v, ..command() });
+            assert_eq!(decode(&enc(&c, None), None), Err(Reject::NonFinite), "u {v}");
+        }
+    }
+
+    #[test]
+    fn reject_out_of_range() {
+        for v in [-1.0, -f64::MIN_POSITIVE, -5e-324, f64::MIN] {
+            let s = Message::Sample(Sample { plant_time_s: v, ..sample() });
+            assert_eq!(decode(&enc(&s, None), None), Err(Reject::OutOfRange), "time {v}");
+            let c = Message::Command(Command { u_cal_cm2_s_k: v, ..command() });
+            assert_eq!(decode(&enc(&c, None), None), Err(Reject::OutOfRange), "u {v}");
+        }
+        // Zero (of either sign) is not negative; the temperature's sign is plausibility's job.
+        let s = Sample { plant_time_s: -0.0, temperature_k: -3.0, ..sample() };
+        assert_eq!(decode(&enc(&Message::Sample(s), None), None), Ok(Message::Sample(s)));
+        let c = Command { u_cal_cm2_s_k: -0.0, ..command() };
+        assert_eq!(decode(&enc(&Message::Command(c), None), None), Ok(Message::Command(c)));
+    }
+
+    #[test]
+    fn reject_tag_missing_unexpected_invalid() {
+        let k = key();
+        let m = Message::Sample(sample());
+        assert_eq!(decode(&enc(&m, None), Some(&k)), Err(Reject::TagMissing));
+        assert_eq!(decode(&enc(&m, Some(&k)), None), Err(Reject::TagUnexpected));
+        assert_eq!(decode(&enc(&m, Some(&other_key())), Some(&k)), Err(Reject::TagInvalid));
+        assert_eq!(decode(&enc(&m, Some(&k)), Some(&other_key())), Err(Reject::TagInvalid));
+        let mut b = enc(&m, Some(&k));
+        b[40..].fill(0);
+        assert_eq!(decode(&b, Some(&k)), Err(Reject::TagInvalid));
+    }
+
+    #[test]
+    fn tag_is_checked_before_fields() {
+        let rk = raw_key();
+        let k = key();
+        // A validly tagged command with a bad mode: the field reason is reached.
+        let mut body = enc(&Message::Command(command()), None);
+        body[32] = 9;
+        let sealed = seal_raw(&body, &rk);
+        assert_eq!(decode(&sealed, Some(&k)), Err(Reject::Mode));
+        // The same with a wrong key: the tag fails first and the field is never looked at.
+        let sealed = seal_raw(&body, b"wrong");
+        assert_eq!(decode(&sealed, Some(&k)), Err(Reject::TagInvalid));
+        // Validly tagged NaN and reserved byte likewise reach their field checks.
+        let mut body = enc(&Message::Sample(sample()), None);
+        body[24..32].copy_from_slice(&f64::NAN.to_le_bytes());
+        assert_eq!(decode(&seal_raw(&body, &rk), Some(&k)), Err(Reject::NonFinite));
+        let mut body = enc(&Message::Command(command()), None);
+        body[35] = 1;
+        assert_eq!(decode(&seal_raw(&body, &rk), Some(&k)), Err(Reject::Reserved));
+    }
+
+    #[test]
+    fn wrong_kind() {
+        let k = key();
+        let s = enc(&Message::Sample(sample()), Some(&k));
+        let c = enc(&Message::Command(command()), Some(&k));
+        assert_eq!(decode_sample(&s, Some(&k)), Ok(sample()));
+        assert_eq!(decode_command(&c, Some(&k)), Ok(command()));
+        assert_eq!(decode_sample(&c, Some(&k)), Err(Reject::WrongKind));
+        assert_eq!(decode_command(&s, Some(&k)), Err(Reject::WrongKind));
+        // An invalid datagram of the other kind keeps its more specific reason.
+        assert_eq!(decode_sample(&c, None), Err(Reject::TagUnexpected));
+    }
+
+    #[test]
+    fn every_single_bit_flip_of_a_tagged_datagram_is_rejected() {
+        let k = key();
+        for m in [Message::Sample(sample()), Message::Command(command())] {
+            let good = enc(&m, Some(&k));
+            assert_eq!(decode(&good, Some(&k)), Ok(m));
+            for byte in 0..TAGGED_LEN {
+                for bit in 0..8 {
+                    let mut b = good.clone();
+                    b[byte] ^= 1 << bit;
+                    let got = decode(&b, Some(&k));
+                    let want = match byte {
+                        0..4 => Reject::Magic,
+                        4 => Reject::Version,
+                        // 1 and 2 differ in two bits, so one flip never turns a sample into a
+                        // command or back: it always gives an unknown kind (0, 3, or ≥ 4).
+                        5 => Reject::Kind,
+                        6 if bit == 0 => Reject::Length,
+                        6 | 7 => Reject::Flags,
+                        // Everything else is covered by the tag or is the tag.
+                        _ => Reject::TagInvalid,
+                    };
+                    assert_eq!(got, Err(want), "byte {byte} bit {bit}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn reject_names_and_indices() {
+        let mut seen = std::collections::HashSet::new();
+        for (i, r) in Reject::ALL.into_iter().enumerate() {
+            assert_eq!(r.index(), i);
+            let name = r.as_str();
+            assert!(seen.insert(name), "duplicate name {name}");
+            assert!(!name.is_empty());
+            assert!(name.bytes().all(|b| b.is_ascii_lowercase() || b == b'_'), "{name}");
+            assert!(!r.to_string().is_empty());
+        }
+        assert_eq!(Reject::TagInvalid.as_str(), "tag_invalid");
+        assert_eq!(Reject::NonFinite.as_str(), "non_finite");
+    }
+
+    #[test]
+    fn reject_counts() {
+        let mut c = RejectCounts::new();
+        assert_eq!(c, RejectCounts::default());
+        assert_eq!(c.total(), 0);
+        c.record(Reject::Replay);
+        c.record(Reject::Replay);
+        c.record(Reject::Length);
+        assert_eq!(c.get(Reject::Replay), 2);
+        assert_eq!(c.get(Reject::Length), 1);
+        assert_eq!(c.get(Reject::Stale), 0);
+        assert_eq!(c.total(), 3);
+        let items: Vec<_> = c.iter().collect();
+        assert_eq!(items.len(), Reject::COUNT);
+        assert_eq!(items[0], ("length", 1));
+        assert!(items.contains(&("replay", 2)));
+        assert_eq!(items.iter().map(|(_, n)| n).sum::<u64>(), 3);
+        // Saturation instead of overflow.
+        let mut full = RejectCounts([u64::MAX; Reject::COUNT]);
+        full.record(Reject::Magic);
+        assert_eq!(full.get(Reject::Magic), u64::MAX);
+        assert_eq!(full.total(), u64::MAX);
+    }
+
+    #[test]
+    fn key_construction() {
+        assert_eq!(Key::new(b"").err(), Some(KeyError::Empty));
+        assert!(Key::new(&[7u8; MAX_KEY_LEN]).is_ok());
+        assert_eq!(Key::new(&[7u8; MAX_KEY_LEN + 1]).err(), Some(KeyError::TooLong { len: 257 }));
+        assert_eq!(Key::from_file_contents(b"").err(), Some(KeyError::Empty));
+        assert_eq!(Key::from_file_contents(b" \n\t ").err(), Some(KeyError::Empty));
+        assert_eq!(key().len(), 32);
+        assert!(!key().is_empty());
+        let long_hex = "ab".repeat(MAX_KEY_LEN + 1);
+        assert_eq!(
+            Key::from_file_contents(long_hex.as_bytes()).err(),
+            Some(KeyError::TooLong { len: 257 })
+        );
+        assert_eq!(
+            Key::from_file_contents("ab".repeat(MAX_KEY_LEN).as_bytes()).unwrap().len(),
+            256
+        );
+    }
+
+    /// Two keys are the same iff they tag the same datagram identically.
+    fn same_key(a: &Key, b: &Key) -> bool {
+        let m = Message::Sample(sample());
+        enc(&m, Some(a)) == enc(&m, Some(b))
+    }
+
+    #[test]
+    fn key_file_formats() {
+        let raw = Key::new(&raw_key()).unwrap();
+        let upper = KEY_HEX.to_uppercase();
+        for contents in [
+            KEY_HEX.to_string(),
+            format!("{KEY_HEX}\n"),
+            format!("  \t{KEY_HEX}\r\n"),
+            upper.clone(),
+            format!("{}{}", &KEY_HEX[..20], &upper[20..]),
+        ] {
+            let k = Key::from_file_contents(contents.as_bytes()).unwrap();
+            assert!(same_key(&k, &raw), "{contents:?} should decode as hex");
+        }
+        // Short, odd-length or non-hex contents are raw bytes, used untrimmed.
+        for contents in
+            ["0123456789abcdef0123456789abcde", "0123456789abcdef0123456789abcdef0", "sec ret\n"]
+        {
+            let k = Key::from_file_contents(contents.as_bytes()).unwrap();
+            assert!(same_key(&k, &Key::new(contents.as_bytes()).unwrap()), "{contents:?}");
+            assert_eq!(k.len(), contents.len());
+        }
+        let with_nl = Key::from_file_contents(b"secret\n").unwrap();
+        assert!(!same_key(&with_nl, &Key::new(b"secret").unwrap()));
+        // Hex of the 16-byte minimum is decoded.
+        let k16 = Key::from_file_contents(b"00112233445566778899aabbccddeeff").unwrap();
+        assert_eq!(k16.len(), 16);
+        assert!(same_key(&k16, &Key::new(&hex("00112233445566778899aabbccddeeff")).unwrap()));
+    }
+
+    #[test]
+    fn key_debug_hides_the_key() {
+        let k = Key::new(b"hunter2-hunter2-hunter2").unwrap();
+        let dbg = format!("{k:?}");
+        assert!(!dbg.contains("hunter2"), "{dbg}");
+        assert!(!dbg.contains("68756e74"), "{dbg}"); // "hunt" in hex
+        assert!(dbg.contains("len: 23"), "{dbg}");
+        let dbg = format!("{:?}", key());
+        assert!(!dbg.contains("0102"), "{dbg}");
+        assert!(!dbg.contains("1, 2, 3"), "{dbg}");
+    }
+
+    #[test]
+    fn plausibility_and_limits() {
+        let p = Plausibility { temperature_min_k: 250.0, temperature_max_k: 500.0 };
+        for (t, ok) in [(250.0, true), (500.0, true), (350.0, true), (249.9, false), (500.1, false)]
+        {
+            let s = Sample { temperature_k: t, ..sample() };
+            assert_eq!(check_sample_plausible(&s, &p).is_ok(), ok, "{t}");
+        }
+        let s = Sample { temperature_k: f64::NAN, ..sample() };
+        assert_eq!(check_sample_plausible(&s, &p), Err(Reject::Implausible));
+        let nan_bounds = Plausibility { temperature_min_k: f64::NAN, temperature_max_k: 500.0 };
+        assert_eq!(check_sample_plausible(&sample(), &nan_bounds), Err(Reject::Implausible));
+
+        let l = CommandLimits { u_min: 0.0, u_max: 0.02 };
+        for (u, ok) in [(0.0, true), (0.02, true), (0.0125, true), (0.0201, false), (-1e-9, false)]
+        {
+            let c = Command { u_cal_cm2_s_k: u, ..command() };
+            assert_eq!(check_command(&c, &l).is_ok(), ok, "{u}");
+        }
+        let c = Command { u_cal_cm2_s_k: f64::NAN, ..command() };
+        assert_eq!(check_command(&c, &l), Err(Reject::Implausible));
+    }
+
+    #[test]
+    fn replay_in_order_and_duplicates() {
+        let mut w = ReplayWindow::new();
+        assert_eq!(w.highest(), None);
+        for s in 0..200 {
+            assert_eq!(w.check_and_update(s), Ok(()), "{s}");
+            assert_eq!(w.check_and_update(s), Err(Reject::Replay), "dup {s}");
+        }
+        assert_eq!(w.highest(), Some(199));
+        for s in 135..200 {
+            assert_eq!(w.check_and_update(s), Err(Reject::Replay), "old dup {s}");
+        }
+        assert_eq!(w.check_and_update(0), Err(Reject::Replay));
+    }
+
+    #[test]
+    fn replay_reordering_within_window() {
+        let mut w = ReplayWindow::new();
+        assert_eq!(w.check_and_update(100), Ok(()));
+        for s in [105, 101, 104, 102, 103] {
+            assert_eq!(w.check_and_update(s), Ok(()), "{s}");
+        }
+        assert_eq!(w.highest(), Some(105));
+        for s in 100..=105 {
+            assert_eq!(w.check_and_update(s), Err(Reject::Replay), "dup {s}");
+        }
+        // Never-seen numbers below the first one but inside the window are accepted once.
+        assert_eq!(w.check_and_update(41), Ok(()), "105 - 64");
+        assert_eq!(w.check_and_update(41), Err(Reject::Replay));
+        assert_eq!(w.check_and_update(40), Err(Reject::Replay), "105 - 65 is outside");
+        assert_eq!(w.check_and_update(99), Ok(()));
+    }
+
+    #[test]
+    fn replay_far_old_and_large_jump() {
+        let mut w = ReplayWindow::new();
+        assert_eq!(w.check_and_update(0), Ok(()));
+        // Jump of exactly 64: 0 is now at the edge of the window and must still be remembered.
+        assert_eq!(w.check_and_update(64), Ok(()));
+        assert_eq!(w.check_and_update(0), Err(Reject::Replay));
+        assert_eq!(w.check_and_update(1), Ok(()), "1 was never seen");
+        // Jump of 65: everything before falls out; 65 below is too old, 64 below is unseen.
+        assert_eq!(w.check_and_update(129), Ok(()));
+        assert_eq!(w.check_and_update(64), Err(Reject::Replay), "129 - 65");
+        assert_eq!(w.check_and_update(65), Ok(()), "129 - 64, never seen");
+        // Huge jump, bigger than any shift width.
+        assert_eq!(w.check_and_update(1_000_000_000_000), Ok(()));
+        assert_eq!(w.check_and_update(129), Err(Reject::Replay));
+        assert_eq!(w.check_and_update(999_999_999_999), Ok(()));
+        assert_eq!(w.check_and_update(u64::MAX), Ok(()));
+        assert_eq!(w.check_and_update(u64::MAX), Err(Reject::Replay));
+        assert_eq!(w.check_and_update(u64::MAX - 64), Ok(()));
+        assert_eq!(w.check_and_update(u64::MAX - 65), Err(Reject::Replay));
+        assert_eq!(w.check_and_update(0), Err(Reject::Replay));
+        // A new session starts from scratch.
+        w.reset();
+        assert_eq!(w.highest(), None);
+        assert_eq!(w.check_and_update(0), Ok(()));
+        assert_eq!(w.highest(), Some(0));
+    }
+
+    fn finite() -> impl Strategy<Value = f64> {
+        any::<f64>().prop_filter("finite", |v| v.is_finite())
+    }
+
+    fn valid_message() -> impl Strategy<Value = Message> {
+        let sample =
+            (any::<u64>(), finite(), finite(), any::<u64>()).prop_map(|(seq, t, temp, ns)| {
+                Message::Sample(Sample {
+                    seq,
+                    plant_time_s: t.abs(),
+                    temperature_k: temp,
+                    sent_unix_ns: ns,
+                })
+            });
+        let command = (any::<u64>(), any::<u64>(), finite(), any::<bool>()).prop_map(
+            |(seq, reply_to, u, fs)| {
+                Message::Command(Command {
+                    seq,
+                    reply_to,
+                    u_cal_cm2_s_k: u.abs(),
+                    mode: if fs { Mode::FailSafe } else { Mode::Normal },
+                })
+            },
+        );
+        prop_oneof![sample, command]
+    }
+
+    fn key_bytes() -> impl Strategy<Value = Vec<u8>> {
+        proptest::collection::vec(any::<u8>(), 1..=MAX_KEY_LEN)
+    }
+
+    fn well_formed(m: &Message) -> bool {
+        match m {
+            Message::Sample(s) => {
+                s.plant_time_s.is_finite() && s.plant_time_s >= 0.0 && s.temperature_k.is_finite()
+            }
+            Message::Command(c) => c.u_cal_cm2_s_k.is_finite() && c.u_cal_cm2_s_k >= 0.0,
+        }
+    }
+
+    /// Bit-exact float comparison, so a sign or payload lost in encoding cannot hide behind
+    /// `0.0 == -0.0`.
+    fn bits(m: &Message) -> [u64; 4] {
+        match m {
+            Message::Sample(s) => {
+                [s.seq, s.plant_time_s.to_bits(), s.temperature_k.to_bits(), s.sent_unix_ns]
+            }
+            Message::Command(c) => {
+                [c.seq, c.reply_to, c.u_cal_cm2_s_k.to_bits(), u64::from(c.mode == Mode::FailSafe)]
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn prop_round_trip(m in valid_message(), kb in key_bytes()) {
+            let k = Key::new(&kb).unwrap();
+            for key in [None, Some(&k)] {
+                let d = decode(&enc(&m, key), key);
+                prop_assert_eq!(d, Ok(m));
+                prop_assert_eq!(bits(&d.unwrap()), bits(&m));
+            }
+        }
+
+        #[test]
+        fn prop_arbitrary_bytes_never_panic(
+            buf in proptest::collection::vec(any::<u8>(), 0..200),
+            kb in key_bytes(),
+        ) {
+            let k = Key::new(&kb).unwrap();
+            for key in [None, Some(&k)] {
+                if let Ok(m) = decode(&buf, key) {
+                    prop_assert!(well_formed(&m));
+                    // Anything accepted re-encodes to exactly the bytes received.
+                    prop_assert_eq!(enc(&m, key), buf.clone());
+                }
+                let _ = decode_sample(&buf, key);
+                let _ = decode_command(&buf, key);
+            }
+        }
+
+        #[test]
+        fn prop_mutated_datagram(
+            m in valid_message(),
+            keyed in any::<bool>(),
+            mutations in proptest::collection::vec((any::<usize>(), any::<u8>()), 1..8),
+            new_len in prop_oneof![Just(None), (0usize..100).prop_map(Some)],
+        ) {
+            let k = key();
+            let key = keyed.then_some(&k);
+            let original = enc(&m, key);
+            let mut b = original.clone();
+            if let Some(n) = new_len {
+                b.resize(n, 0x5A);
+            }
+            for (at, v) in mutations {
+                if !b.is_empty() {
+                    let i = at % b.len();
+                    b[i] = v;
+                }
+            }
+            match decode(&b, key) {
+                Ok(d) => {
+                    prop_assert!(well_formed(&d));
+                    // With a key, no change at all may get through.
+                    if keyed {
+                        prop_assert_eq!(&b, &original);
+                        prop_assert_eq!(d, m);
+                    }
+                }
+                Err(_) => prop_assert!(b != original, "the unmodified datagram must decode"),
+            }
+        }
+
+        /// The window against a simple model: a seq is accepted iff it was never accepted
+        /// before and is at most 64 below the highest accepted so far.
+        #[test]
+        fn prop_replay_window_matches_model(
+            start in any::<u64>(),
+            steps in proptest::collection::vec(0u64..200, 1..300),
+        ) {
+            let mut w = ReplayWindow::new();
+            let mut accepted = std::collections::HashSet::new();
+            let mut highest: Option<u64> = None;
+            for s in steps {
+                let seq = start.wrapping_add(s);
+                let expect = !accepted.contains(&seq)
+                    && highest.is_none_or(|h| seq > h || h - seq <= 64);
+                prop_assert_eq!(w.check_and_update(seq).is_ok(), expect, "seq {}", seq);
+                if expect {
+                    accepted.insert(seq);
+                    highest = Some(highest.map_or(seq, |h| h.max(seq)));
+                }
+                prop_assert_eq!(w.highest(), highest);
+            }
+        }
+    }
+}

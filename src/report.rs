@@ -1,0 +1,224 @@
+//! Writing a run's outputs: `summary.json`, one `trajectory-CASE.csv` per case, SVG figures in
+//! the style of the paper's, and the terminal table.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use serde::Serialize;
+
+use crate::plot::{Panel, Series, write_svg};
+use crate::sim::{CaseRun, CaseSummary};
+
+#[derive(Serialize)]
+struct Summary<'a> {
+    scenario: &'a str,
+    description: &'a str,
+    cases: Vec<&'a CaseSummary>,
+}
+
+/// Write every output of a simulated scenario into `dir` (created if needed).
+pub fn write_sim_outputs(
+    dir: &Path,
+    scenario: &str,
+    description: &str,
+    runs: &[CaseRun],
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let summary =
+        Summary { scenario, description, cases: runs.iter().map(|r| &r.summary).collect() };
+    let path = dir.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    for run in runs {
+        write_csv(&dir.join(format!("trajectory-{}.csv", run.spec.name)), run)?;
+        write_svg(
+            &dir.join(format!("{}.svg", run.spec.name)),
+            "plant time (s)",
+            &case_panels(run),
+        )?;
+    }
+    if runs.len() > 1 {
+        write_svg(&dir.join("comparison.svg"), "plant time (s)", &comparison_panels(runs))?;
+    }
+    Ok(())
+}
+
+fn write_csv(path: &Path, run: &CaseRun) -> Result<()> {
+    let m = &run.model;
+    let file =
+        std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    let n = 2 + run.spec.filter.estimate.len();
+    let mut header = String::from(
+        "t_s,c_mol_cm3,temperature_k,measured_temperature_k,c_hat_mol_cm3,temperature_hat_k",
+    );
+    for p in &run.spec.filter.estimate {
+        write!(header, ",{p}_hat")?;
+    }
+    for i in 0..n {
+        write!(header, ",p{i}{i}")?;
+    }
+    header.push_str(",beta,u_cal_cm2_s_k,filter_failed\n");
+    w.write_all(header.as_bytes())?;
+    for r in &run.records {
+        let e = &r.estimate;
+        let mut line = format!(
+            "{},{:e},{},{},{:e},{}",
+            r.t_s,
+            m.concentration(r.x[0]),
+            m.temperature(r.x[1]),
+            r.y_k,
+            m.concentration(e.x[0]),
+            m.temperature(e.x[1])
+        );
+        for j in 0..e.n_params {
+            write!(line, ",{}", e.params[j])?;
+        }
+        for j in 0..n {
+            write!(line, ",{:e}", e.p_diag[j])?;
+        }
+        writeln!(line, ",{:e},{:e},{}", r.beta, r.u, u8::from(r.filter_failed))?;
+        w.write_all(line.as_bytes())?;
+    }
+    w.flush().with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
+
+fn series(name: &str, run: &CaseRun, f: impl Fn(&crate::sim::Record) -> f64) -> Series {
+    Series {
+        name: name.into(),
+        points: run.records.iter().map(|r| (r.t_s, f(r))).collect(),
+        faint: false,
+    }
+}
+
+fn case_panels(run: &CaseRun) -> Vec<Panel> {
+    let m = run.model;
+    let mut meas = series("measured y", run, |r| r.y_k);
+    meas.faint = true;
+    let mut panels = vec![
+        Panel {
+            title: format!(
+                "{}: temperature ({} mode, noise {})",
+                run.spec.name, run.summary.mode, run.summary.noise
+            ),
+            y_label: "T (K)".into(),
+            series: vec![
+                meas,
+                series("true T", run, |r| m.temperature(r.x[1])),
+                series("estimated T", run, |r| m.temperature(r.estimate.x[1])),
+            ],
+            y_range: None,
+        },
+        Panel {
+            title: "concentration".into(),
+            y_label: "c (mol/cm³)".into(),
+            series: vec![
+                series("true c", run, |r| m.concentration(r.x[0])),
+                series("estimated c", run, |r| m.concentration(r.estimate.x[0])),
+            ],
+            y_range: None,
+        },
+        Panel {
+            title: "heat-transfer coefficient".into(),
+            y_label: "U (cal/cm² s K)".into(),
+            series: vec![series("U", run, |r| r.u)],
+            y_range: None,
+        },
+    ];
+    for (j, name) in run.spec.filter.estimate.iter().enumerate() {
+        let truth = run.summary.estimation.parameters.get(name).map_or(f64::NAN, |p| p.true_value);
+        panels.push(Panel {
+            title: format!("parameter {name}"),
+            y_label: name.clone(),
+            series: vec![
+                series(&format!("{name} true"), run, |_| truth),
+                series(&format!("{name} estimated"), run, |r| r.estimate.params[j]),
+            ],
+            y_range: None,
+        });
+    }
+    panels
+}
+
+fn comparison_panels(runs: &[CaseRun]) -> Vec<Panel> {
+    let m = runs[0].model;
+    let mut t = Vec::new();
+    let mut c = Vec::new();
+    for run in runs {
+        t.push(series(&format!("{} true", run.spec.name), run, |r| m.temperature(r.x[1])));
+        c.push(series(&format!("{} true", run.spec.name), run, |r| m.concentration(r.x[0])));
+        if run.spec.mode != crate::control::ControlMode::Deterministic {
+            t.push(series(&format!("{} estimated", run.spec.name), run, |r| {
+                m.temperature(r.estimate.x[1])
+            }));
+            c.push(series(&format!("{} estimated", run.spec.name), run, |r| {
+                m.concentration(r.estimate.x[0])
+            }));
+        }
+    }
+    let mut panels = vec![
+        Panel {
+            title: "temperature (cf. paper Figs. 4, 7)".into(),
+            y_label: "T (K)".into(),
+            series: t,
+            y_range: None,
+        },
+        Panel {
+            title: "concentration (cf. paper Figs. 3, 6)".into(),
+            y_label: "c (mol/cm³)".into(),
+            series: c,
+            y_range: None,
+        },
+    ];
+    let mut k = Vec::new();
+    for run in runs {
+        for (j, name) in run.spec.filter.estimate.iter().enumerate() {
+            k.push(series(&format!("{} {name}", run.spec.name), run, |r| r.estimate.params[j]));
+        }
+    }
+    if !k.is_empty() {
+        panels.push(Panel {
+            title: "parameter estimates (cf. paper Fig. 5)".into(),
+            y_label: "estimate".into(),
+            series: k,
+            y_range: None,
+        });
+    }
+    panels
+}
+
+/// The terminal table of a run's summaries.
+pub fn table(summaries: &[&CaseSummary]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<22} {:<13} {:>5} {:>10} {:>12} {:>11} {:>8} {:>10} {:>10}",
+        "case", "mode", "noise", "ISE", "final |ΔT| K", "settle s", "switches", "|T̂−T| K", "params"
+    );
+    for c in summaries {
+        let settle = c.control.settling_time_s.map_or("never".to_string(), |t| format!("{t:.1}"));
+        let params: Vec<String> = c
+            .estimation
+            .parameters
+            .iter()
+            .map(|(n, p)| format!("{n}={:.3}", p.final_estimate))
+            .collect();
+        let _ = writeln!(
+            s,
+            "{:<22} {:<13} {:>5} {:>10.6} {:>12.3} {:>11} {:>8} {:>10.3} {:>10}",
+            c.name,
+            c.mode,
+            c.noise,
+            c.control.ise,
+            c.control.final_mean_abs_temperature_error_k,
+            settle,
+            c.control.switches,
+            c.estimation.final_temperature_error_k,
+            if params.is_empty() { "-".to_string() } else { params.join(" ") }
+        );
+    }
+    s
+}
