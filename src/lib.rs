@@ -18,13 +18,17 @@
 
 pub mod config;
 pub mod control;
+pub mod controller;
 pub mod deadline;
 pub mod estimator;
 pub mod filter;
+pub mod hil;
 pub mod integrate;
 pub mod metrics;
 pub mod model;
+pub mod net;
 pub mod noise;
+pub mod plant;
 pub mod plot;
 pub mod protocol;
 pub mod report;

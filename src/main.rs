@@ -2,13 +2,16 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cstrctl::report;
+use cstrctl::controller::ControllerConfig;
+use cstrctl::plant::PlantConfig;
 use cstrctl::scenario::Scenario;
-use cstrctl::sim;
+use cstrctl::{hil, net, report, sim};
 
 #[derive(Parser)]
 #[command(
@@ -35,6 +38,37 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Run the plant simulator (the true CSTR behind a UDP socket).
+    Plant {
+        /// Plant configuration (JSON; see docs/CONFIG.md).
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Run the controller daemon (filter + control law on a real-time loop).
+    Controller {
+        /// Controller configuration (JSON; see docs/CONFIG.md).
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Hardware-in-the-loop: plant and controller as two processes on 127.0.0.1. With no
+    /// arguments, paper-control's filtered case.
+    Hil {
+        /// A built-in scenario or a file (default: paper-control, case filtered).
+        #[arg(long)]
+        scenario: Option<String>,
+        /// Run only these cases (repeatable; default: all, or "filtered" without --scenario).
+        #[arg(long = "case")]
+        cases: Vec<String>,
+        /// Output directory.
+        #[arg(long, default_value = "out/hil")]
+        out: PathBuf,
+        /// Override every case's time scale (plant seconds per wall second).
+        #[arg(long)]
+        time_scale: Option<f64>,
+        /// Run the controller loop under SCHED_FIFO at this priority.
+        #[arg(long)]
+        fifo_priority: Option<i32>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -44,6 +78,7 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
@@ -66,6 +101,77 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("writing outputs of {}", s.name))?;
             print!("{}", report::table(&runs.iter().map(|r| &r.summary).collect::<Vec<_>>()));
             println!("outputs in {}", out.display());
+            Ok(())
+        }
+        Command::Plant { config } => {
+            let cfg = PlantConfig::load(&config)?;
+            let socket = net::open_udp(cfg.listen, 1 << 20)?;
+            let stop = Arc::new(AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+                signal_hook::flag::register(sig, stop.clone())
+                    .context("installing signal handlers")?;
+            }
+            cstrctl::plant::run(&cfg, socket, stop)?;
+            Ok(())
+        }
+        Command::Controller { config } => {
+            let cfg = ControllerConfig::load(&config)?;
+            let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("cannot start the tokio runtime")?;
+            runtime.block_on(async move {
+                let mut term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                        .context("installing the SIGTERM handler")?;
+                let shutdown = async move {
+                    tokio::select! {
+                        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+                        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
+                    }
+                };
+                cstrctl::controller::run(cfg, socket, shutdown).await.map(|_| ())
+            })
+        }
+        Command::Hil { scenario, mut cases, out, time_scale, fifo_priority } => {
+            let name = scenario.unwrap_or_else(|| {
+                if cases.is_empty() {
+                    cases.push("filtered".into());
+                }
+                "paper-control".into()
+            });
+            let s = Scenario::load(&name)?;
+            for c in &cases {
+                if !s.cases.iter().any(|x| &x.name == c) {
+                    anyhow::bail!("scenario {} has no case {c:?}", s.name);
+                }
+            }
+            let exe = std::env::current_exe().context("cannot find this executable")?;
+            let mut results = Vec::new();
+            for mut case in
+                s.cases.into_iter().filter(|c| cases.is_empty() || cases.contains(&c.name))
+            {
+                if let Some(ts) = time_scale {
+                    case.hil.time_scale = ts;
+                }
+                if let Some(p) = fifo_priority {
+                    case.hil.controller.insert(
+                        "rt".into(),
+                        serde_json::json!({ "fifo_priority": p, "timer_slack_ns": 1 }),
+                    );
+                }
+                eprintln!(
+                    "hil: case {} ({} s of plant time at ×{})",
+                    case.name, case.duration_s, case.hil.time_scale
+                );
+                let r = hil::run_case(&exe, &case, &out.join(&case.name))
+                    .with_context(|| format!("case {}", case.name))?;
+                results.push(r);
+            }
+            let path = hil::write_summary(&out, &s.name, &s.description, &results)?;
+            print!("{}", hil::table(&results));
+            println!("summary in {}", path.display());
             Ok(())
         }
     }

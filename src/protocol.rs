@@ -222,7 +222,7 @@ impl Reject {
 }
 
 /// One counter per [`Reject`] reason.
-#[derive(Debug, Default, Clone, Copy, PartialEq)]
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct RejectCounts([u64; Reject::COUNT]);
 
 impl RejectCounts {

@@ -49,6 +49,8 @@ pub struct CaseSpec {
     pub control: ControlSpec,
     /// The filter.
     pub filter: FilterSpec,
+    /// Settings of a hardware-in-the-loop run of this case (`cstrctl hil`; ignored by `sim`).
+    pub hil: crate::hil::HilSpec,
 }
 
 impl Default for CaseSpec {
@@ -64,6 +66,7 @@ impl Default for CaseSpec {
             plant: PlantSpec::default(),
             control: ControlSpec::default(),
             filter: FilterSpec::default(),
+            hil: crate::hil::HilSpec::default(),
         }
     }
 }
@@ -98,6 +101,7 @@ impl CaseSpec {
         self.plant.validate(v, &format!("{prefix}plant."));
         self.control.validate(v, &format!("{prefix}control."));
         self.filter.validate(v, &format!("{prefix}filter."), true);
+        self.hil.validate(v, &format!("{prefix}hil."));
     }
 }
 

@@ -1,0 +1,494 @@
+//! The controller's pure core: datagrams and ticks in, commands and records out. No socket,
+//! no clock, no log, no allocation: time comes in as arguments (monotonic ns for health,
+//! plant seconds from the samples for the filter), so it is tested in simulated time.
+
+use std::net::SocketAddr;
+
+use nalgebra::{Vector1, Vector2};
+
+use crate::control::{BangBang, ControlMode};
+use crate::estimator::{Estimate, Estimator};
+use crate::model::Model;
+use crate::model::cstr::Cstr;
+use crate::protocol::{
+    self, Command, Key, Mode, Plausibility, Reject, RejectCounts, ReplayWindow, Sample,
+};
+
+/// Why the controller is in fail-safe mode (bit set; empty: normal).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FailSafeReasons(pub u8);
+
+impl FailSafeReasons {
+    /// No valid sample yet, or none for `sample_timeout`.
+    pub const NO_SAMPLES: u8 = 1;
+    /// Too many consecutive deadline misses.
+    pub const DEADLINE_MISSES: u8 = 2;
+    /// The filter failed and is recovering.
+    pub const FILTER: u8 = 4;
+
+    /// No reason: normal operation.
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    fn set(&mut self, bit: u8, on: bool) {
+        if on {
+            self.0 |= bit;
+        } else {
+            self.0 &= !bit;
+        }
+    }
+
+    /// Names of the reasons, for logs ("no_samples+filter").
+    pub fn describe(self) -> String {
+        let mut v = Vec::new();
+        for (bit, name) in [
+            (Self::NO_SAMPLES, "no_samples"),
+            (Self::DEADLINE_MISSES, "deadline_misses"),
+            (Self::FILTER, "filter_failure"),
+        ] {
+            if self.0 & bit != 0 {
+                v.push(name);
+            }
+        }
+        if v.is_empty() { "none".into() } else { v.join("+") }
+    }
+}
+
+/// Settings of the core, validated (see `controller::ControllerConfig`).
+#[derive(Debug, Clone)]
+pub struct CoreSettings {
+    /// Where β comes from: `Filtered`, `Unfiltered` or `OpenLoop` (never `Deterministic`).
+    pub mode: ControlMode,
+    /// The only source accepted.
+    pub plant: SocketAddr,
+    /// HMAC key; None: unauthenticated.
+    pub key: Option<Key>,
+    /// Plausible temperatures.
+    pub plausibility: Plausibility,
+    /// No valid sample for this long (monotonic ns): fail-safe.
+    pub sample_timeout_ns: u64,
+    /// This many consecutive deadline misses: fail-safe.
+    pub max_consecutive_misses: u64,
+    /// Valid samples after a filter failure before leaving fail-safe.
+    pub filter_recovery_samples: u32,
+    /// U commanded in fail-safe mode, cal/(cm² s K).
+    pub fail_safe_u_cal_cm2_s_k: f64,
+    /// U held in open-loop mode, cal/(cm² s K).
+    pub open_loop_u_cal_cm2_s_k: f64,
+}
+
+/// Counters of the core (all monotonic over the process lifetime).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CoreCounters {
+    /// Samples accepted and fed to the filter.
+    pub samples_ok: u64,
+    /// Datagrams rejected, by reason.
+    pub rejected: RejectCounts,
+    /// Filter failures (each followed by a re-initialisation).
+    pub filter_failures: u64,
+    /// Times P's diagonal was raised to its floor.
+    pub filter_floor_repairs: u64,
+    /// New plant sessions detected (sequence numbers started over).
+    pub sessions: u64,
+    /// Changes between normal and fail-safe mode.
+    pub mode_changes: u64,
+    /// Commands produced.
+    pub commands: u64,
+}
+
+/// The state after the last accepted sample, for telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LastSample {
+    /// Its sequence number.
+    pub seq: u64,
+    /// Its plant time, s.
+    pub plant_time_s: f64,
+    /// Its temperature, K.
+    pub temperature_k: f64,
+    /// The innovation y − h(x̂), K.
+    pub innovation_k: f64,
+}
+
+/// The controller core.
+#[derive(Debug, Clone)]
+pub struct ControllerCore {
+    s: CoreSettings,
+    est: Estimator,
+    law: BangBang<2, 1>,
+    model: Cstr,
+    window: ReplayWindow,
+    started: bool,
+    last: Option<LastSample>,
+    last_valid_ns: Option<u64>,
+    start_ns: u64,
+    recovering: u32,
+    reasons: FailSafeReasons,
+    u: f64,
+    beta: f64,
+    cmd_seq: u64,
+    counters: CoreCounters,
+}
+
+/// Sequence numbers below this, after a highest of at least [`SESSION_MIN_HIGHEST`], mean the
+/// sender started over (docs/PROTOCOL.md, "Sessions").
+pub const SESSION_RESTART_BELOW: u64 = 16;
+/// See [`SESSION_RESTART_BELOW`].
+pub const SESSION_MIN_HIGHEST: u64 = 64;
+
+impl ControllerCore {
+    /// A core started at monotonic time `now_ns`, in fail-safe until the first valid sample.
+    pub fn new(
+        s: CoreSettings,
+        est: Estimator,
+        law: BangBang<2, 1>,
+        model: Cstr,
+        now_ns: u64,
+    ) -> Self {
+        let u = match s.mode {
+            ControlMode::OpenLoop => model.u_of(s.open_loop_u_cal_cm2_s_k),
+            _ => law.u_desired[0],
+        };
+        ControllerCore {
+            s,
+            est,
+            law,
+            model,
+            window: ReplayWindow::new(),
+            started: false,
+            last: None,
+            last_valid_ns: None,
+            start_ns: now_ns,
+            recovering: 0,
+            reasons: FailSafeReasons(FailSafeReasons::NO_SAMPLES),
+            u,
+            beta: f64::NAN,
+            cmd_seq: 0,
+            counters: CoreCounters::default(),
+        }
+    }
+
+    /// Handle one received datagram. Rejections are counted here; the reason is returned too.
+    pub fn handle_datagram(
+        &mut self,
+        buf: &[u8],
+        src: SocketAddr,
+        now_ns: u64,
+    ) -> Result<(), Reject> {
+        let r = self.accept(buf, src, now_ns);
+        if let Err(reason) = r {
+            self.counters.rejected.record(reason);
+        }
+        r
+    }
+
+    fn accept(&mut self, buf: &[u8], src: SocketAddr, now_ns: u64) -> Result<(), Reject> {
+        if src != self.s.plant {
+            return Err(Reject::Source);
+        }
+        let sample = protocol::decode_sample(buf, self.s.key.as_ref())?;
+        protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
+        self.sequence(&sample)?;
+        self.use_sample(&sample, now_ns);
+        Ok(())
+    }
+
+    /// Duplicates, replays and late samples are refused; a sender that started over is a new
+    /// session: the window and the filter start afresh.
+    fn sequence(&mut self, sample: &Sample) -> Result<(), Reject> {
+        if let Some(h) = self.window.highest() {
+            if sample.seq < SESSION_RESTART_BELOW && h >= SESSION_MIN_HIGHEST {
+                self.window.reset();
+                self.started = false;
+                self.last = None;
+            }
+        }
+        if let Some(last) = self.last {
+            if sample.seq < last.seq || sample.plant_time_s < last.plant_time_s {
+                // Older than one already applied: the filter cannot go back in time. Recorded
+                // in the window, so a second copy is a replay, not stale again.
+                return self.window.check_and_update(sample.seq).and(Err(Reject::Stale));
+            }
+        }
+        self.window.check_and_update(sample.seq)
+    }
+
+    fn use_sample(&mut self, sample: &Sample, now_ns: u64) {
+        let y = self.model.x2_of_temperature(sample.temperature_k);
+        if !self.started {
+            // A new session (the first, or the plant started over): the filter starts from
+            // its prior at the first sample's plant time.
+            self.est.reset_to_prior(sample.plant_time_s);
+            self.started = true;
+            self.counters.sessions += 1;
+        }
+        let innovation = match self.est.handle_sample(sample.plant_time_s, self.u, y) {
+            Ok(i) => i,
+            Err(_) => {
+                // Keep what was learnt, forget the covariance; fail-safe until it has seen
+                // `filter_recovery_samples` good samples again.
+                self.est.reset_keep_estimate(sample.plant_time_s);
+                self.counters.filter_failures += 1;
+                self.recovering = self.s.filter_recovery_samples.max(1);
+                f64::NAN
+            }
+        };
+        if innovation.is_finite() && self.recovering > 0 {
+            self.recovering -= 1;
+        }
+        self.counters.filter_floor_repairs = self.est.floor_repairs();
+        self.counters.samples_ok += 1;
+        self.last_valid_ns = Some(now_ns);
+        self.last = Some(LastSample {
+            seq: sample.seq,
+            plant_time_s: sample.plant_time_s,
+            temperature_k: sample.temperature_k,
+            innovation_k: innovation * self.model.scales.t0,
+        });
+        let (beta, u) = match self.s.mode {
+            ControlMode::OpenLoop | ControlMode::Deterministic => {
+                (f64::NAN, self.model.u_of(self.s.open_loop_u_cal_cm2_s_k))
+            }
+            ControlMode::Filtered => {
+                let e = self.est.estimate();
+                let (b, u) =
+                    self.law.compute(&self.est.control_model(), &Vector2::new(e.x[0], e.x[1]));
+                (b[0], u[0])
+            }
+            ControlMode::Unfiltered => {
+                let xs = self.model.state_from_measurement(&Vector1::new(y), &Vector2::zeros());
+                let (b, u) = self.law.compute(&self.model, &xs);
+                (b[0], u[0])
+            }
+        };
+        self.beta = beta;
+        self.u = u;
+    }
+
+    /// The command of this tick, given the current count of consecutive deadline misses.
+    /// Updates the health state first; the command is fail-safe while any reason holds.
+    pub fn poll_command(&mut self, now_ns: u64, consecutive_misses: u64) -> Command {
+        let before = self.reasons;
+        let since = self.last_valid_ns.unwrap_or(self.start_ns);
+        let stale =
+            self.last_valid_ns.is_none() || now_ns.saturating_sub(since) > self.s.sample_timeout_ns;
+        self.reasons.set(FailSafeReasons::NO_SAMPLES, stale);
+        self.reasons.set(
+            FailSafeReasons::DEADLINE_MISSES,
+            self.s.max_consecutive_misses > 0
+                && consecutive_misses >= self.s.max_consecutive_misses,
+        );
+        self.reasons.set(FailSafeReasons::FILTER, self.recovering > 0);
+        if before.is_empty() != self.reasons.is_empty() {
+            self.counters.mode_changes += 1;
+        }
+        let (u_phys, mode) = if self.reasons.is_empty() {
+            (self.model.u_physical(self.u), Mode::Normal)
+        } else {
+            (self.s.fail_safe_u_cal_cm2_s_k, Mode::FailSafe)
+        };
+        self.cmd_seq += 1;
+        self.counters.commands += 1;
+        Command {
+            seq: self.cmd_seq,
+            reply_to: self.last.map_or(0, |l| l.seq),
+            u_cal_cm2_s_k: u_phys,
+            mode,
+        }
+    }
+
+    /// The command to send on shutdown: fail-safe, so the plant goes safe at once.
+    pub fn shutdown_command(&mut self) -> Command {
+        self.cmd_seq += 1;
+        self.counters.commands += 1;
+        Command {
+            seq: self.cmd_seq,
+            reply_to: self.last.map_or(0, |l| l.seq),
+            u_cal_cm2_s_k: self.s.fail_safe_u_cal_cm2_s_k,
+            mode: Mode::FailSafe,
+        }
+    }
+
+    /// Why the core is fail-safe (empty: normal).
+    pub fn reasons(&self) -> FailSafeReasons {
+        self.reasons
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> &CoreCounters {
+        &self.counters
+    }
+
+    /// The filter's estimate.
+    pub fn estimate(&self) -> Estimate {
+        self.est.estimate()
+    }
+
+    /// The last accepted sample.
+    pub fn last_sample(&self) -> Option<LastSample> {
+        self.last
+    }
+
+    /// β and u (dimensionless) of the law at the last sample.
+    pub fn law_output(&self) -> (f64, f64) {
+        (self.beta, self.u)
+    }
+
+    /// The model (for unit conversions).
+    pub fn model(&self) -> &Cstr {
+        &self.model
+    }
+
+    /// Replace the control bounds at run time (SIGHUP).
+    pub fn set_law(&mut self, law: BangBang<2, 1>) {
+        self.law = law;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::FilterSpec;
+    use crate::model::cstr::CstrPhysical;
+    use crate::protocol::{MAX_DATAGRAM, encode_sample};
+
+    const PLANT: ([u8; 4], u16) = ([127, 0, 0, 1], 9001);
+
+    fn core(mode: ControlMode) -> ControllerCore {
+        let model = CstrPhysical::default().groups();
+        let est = Estimator::new(&FilterSpec::default(), model, Vector2::zeros(), 0.1).unwrap();
+        let law = BangBang {
+            q: Vector2::new(1.0, 1.0),
+            x_desired: Vector2::zeros(),
+            lower: Vector1::new(0.0),
+            upper: Vector1::new(3.0),
+            u_desired: Vector1::new(1.0),
+            singular_epsilon: 0.0,
+        };
+        let s = CoreSettings {
+            mode,
+            plant: PLANT.into(),
+            key: None,
+            plausibility: Plausibility { temperature_min_k: 250.0, temperature_max_k: 800.0 },
+            sample_timeout_ns: 500_000_000,
+            max_consecutive_misses: 5,
+            filter_recovery_samples: 3,
+            fail_safe_u_cal_cm2_s_k: 1.5e-3,
+            open_loop_u_cal_cm2_s_k: 5e-4,
+        };
+        ControllerCore::new(s, est, law, model, 0)
+    }
+
+    fn dgram(seq: u64, t: f64, temp: f64) -> ([u8; MAX_DATAGRAM], usize) {
+        let mut b = [0u8; MAX_DATAGRAM];
+        let n = encode_sample(
+            &Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns: 0 },
+            None,
+            &mut b,
+        );
+        (b, n)
+    }
+
+    fn feed(c: &mut ControllerCore, seq: u64, t: f64, temp: f64, now: u64) -> Result<(), Reject> {
+        let (b, n) = dgram(seq, t, temp);
+        c.handle_datagram(&b[..n], PLANT.into(), now)
+    }
+
+    #[test]
+    fn fail_safe_until_the_first_sample_then_normal_then_timeout() {
+        let mut c = core(ControlMode::Filtered);
+        let cmd = c.poll_command(1_000_000, 0);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
+        feed(&mut c, 0, 0.0, 440.0, 2_000_000).unwrap();
+        let cmd = c.poll_command(2_000_000, 0);
+        assert_eq!(cmd.mode, Mode::Normal);
+        assert_eq!(cmd.reply_to, 0);
+        // Too cold (x̂ below T^d once the estimate follows): least cooling, per Eq. (35).
+        for k in 1..50 {
+            feed(&mut c, k, k as f64 * 0.1, 440.0, 2_000_000 + k * 1_000_000).unwrap();
+        }
+        let cmd = c.poll_command(60_000_000, 0);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k, cmd.reply_to), (Mode::Normal, 0.0, 49));
+        // 0.5 s without a sample: fail-safe, counted as one change.
+        let cmd = c.poll_command(49 * 1_000_000 + 2_000_000 + 500_000_001, 0);
+        assert_eq!(cmd.mode, Mode::FailSafe);
+        assert_eq!(c.reasons().describe(), "no_samples");
+        assert_eq!(c.counters().mode_changes, 2);
+    }
+
+    #[test]
+    fn rejections_are_counted_by_reason_and_never_reach_the_filter() {
+        let mut c = core(ControlMode::Filtered);
+        feed(&mut c, 5, 0.5, 450.0, 1).unwrap();
+        let before = c.estimate();
+        let (b, n) = dgram(6, 0.6, 450.0);
+        assert_eq!(
+            c.handle_datagram(&b[..n], ([127, 0, 0, 2], 9001).into(), 2),
+            Err(Reject::Source)
+        );
+        assert_eq!(c.handle_datagram(&b[..n - 1], PLANT.into(), 2), Err(Reject::Length));
+        assert_eq!(feed(&mut c, 6, 0.6, f64::NAN, 2), Err(Reject::NonFinite));
+        assert_eq!(feed(&mut c, 6, 0.6, 5000.0, 2), Err(Reject::Implausible));
+        assert_eq!(feed(&mut c, 6, 0.6, -3.0, 2), Err(Reject::Implausible));
+        assert_eq!(feed(&mut c, 5, 0.5, 450.0, 2), Err(Reject::Replay));
+        assert_eq!(feed(&mut c, 4, 0.4, 450.0, 2), Err(Reject::Stale));
+        assert_eq!(feed(&mut c, 4, 0.4, 450.0, 2), Err(Reject::Replay));
+        assert_eq!(c.estimate(), before);
+        let r = &c.counters().rejected;
+        for (reason, n) in [
+            (Reject::Source, 1),
+            (Reject::Length, 1),
+            (Reject::NonFinite, 1),
+            (Reject::Implausible, 2),
+            (Reject::Replay, 2),
+            (Reject::Stale, 1),
+        ] {
+            assert_eq!(r.get(reason), n, "{reason:?}");
+        }
+        assert_eq!(c.counters().samples_ok, 1);
+        feed(&mut c, 7, 0.7, 450.0, 3).unwrap();
+        assert_eq!(c.counters().samples_ok, 2);
+    }
+
+    #[test]
+    fn a_plant_restart_is_a_new_session() {
+        let mut c = core(ControlMode::Filtered);
+        for k in 0..100 {
+            feed(&mut c, k, k as f64 * 0.1, 460.0, k).unwrap();
+        }
+        assert_eq!(c.counters().sessions, 1);
+        // The plant restarts: seq and plant time from 0 again.
+        feed(&mut c, 0, 0.0, 440.0, 200).unwrap();
+        feed(&mut c, 1, 0.1, 440.0, 201).unwrap();
+        assert_eq!(c.counters().sessions, 2);
+        assert_eq!(c.last_sample().unwrap().seq, 1);
+    }
+
+    #[test]
+    fn deadline_misses_and_filter_failures_go_fail_safe_and_recover() {
+        let mut c = core(ControlMode::Filtered);
+        feed(&mut c, 0, 0.0, 460.0, 0).unwrap();
+        assert_eq!(c.poll_command(1, 4).mode, Mode::Normal);
+        assert_eq!(c.poll_command(2, 5).mode, Mode::FailSafe);
+        assert_eq!(c.reasons().describe(), "deadline_misses");
+        assert_eq!(c.poll_command(3, 0).mode, Mode::Normal);
+        // A gap the filter cannot bridge (> max_gap_s = 60 s) is a filter failure.
+        feed(&mut c, 1, 100.0, 460.0, 4).unwrap();
+        assert_eq!(c.counters().filter_failures, 1);
+        assert_eq!(c.poll_command(5, 0).mode, Mode::FailSafe);
+        for k in 2..5 {
+            feed(&mut c, k, 100.0 + k as f64 * 0.1, 460.0, 5 + k).unwrap();
+        }
+        assert_eq!(c.poll_command(20, 0).mode, Mode::Normal);
+        assert!(c.estimate().x.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn the_unfiltered_law_switches_on_the_raw_measurement() {
+        let mut c = core(ControlMode::Unfiltered);
+        feed(&mut c, 0, 0.0, 470.0, 0).unwrap();
+        assert_eq!(c.poll_command(1, 0).u_cal_cm2_s_k, 1.5e-3, "too hot → most cooling");
+        feed(&mut c, 1, 0.1, 450.0, 2).unwrap();
+        assert_eq!(c.poll_command(3, 0).u_cal_cm2_s_k, 0.0, "too cold → no cooling");
+    }
+}

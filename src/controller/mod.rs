@@ -1,0 +1,502 @@
+//! The controller daemon: configuration, and the runtime that wires the pure core to a socket,
+//! a real-time thread and the tokio side (signals, logging, stats, telemetry).
+//!
+//! - [`core`]: datagrams and ticks in, commands out; pure, tested in simulated time.
+//! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
+//! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
+
+pub mod core;
+pub mod rt_loop;
+pub mod stats;
+
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use nalgebra::{Vector1, Vector2};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, ControlSpec, FilterSpec, Validator, parse_json, read_file};
+use crate::control::{BangBang, ControlMode};
+use crate::deadline::{DeadlineTracker, Schedule};
+use crate::estimator::Estimator;
+use crate::model::cstr::{Cstr, CstrPhysical};
+use crate::net::Endpoint;
+use crate::protocol::{Key, Plausibility};
+use crate::rt::{self, RtOptions};
+
+use self::core::{ControllerCore, CoreSettings, FailSafeReasons};
+use self::rt_loop::{InjectDelay, LoopExit, RtLoop, Snapshot, TickRecord};
+use self::stats::{Report, Stats};
+
+/// Real-time options of the loop thread (config `rt`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RtSpec {
+    /// SCHED_FIFO priority 1..=99; null: the default policy.
+    pub fifo_priority: Option<i32>,
+    /// mlockall(MCL_CURRENT | MCL_FUTURE).
+    pub lock_memory: bool,
+    /// Timer slack of the loop thread, ns (1 = tightest); null: the default 50 µs.
+    pub timer_slack_ns: Option<u64>,
+    /// CPUs to pin the loop thread to; null: any.
+    pub cpu_affinity: Option<Vec<usize>>,
+    /// Stack touched before the loop starts, KiB (no page faults later).
+    pub prefault_stack_kib: usize,
+}
+
+impl Default for RtSpec {
+    fn default() -> Self {
+        RtSpec {
+            fifo_priority: None,
+            lock_memory: false,
+            timer_slack_ns: Some(1),
+            cpu_affinity: None,
+            prefault_stack_kib: 256,
+        }
+    }
+}
+
+/// Test-only hooks (config `test_hooks`): never set them in production.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TestHooks {
+    /// Add `inject_delay_us` of compute to every n-th tick (0: off).
+    pub inject_delay_every_n_ticks: u64,
+    /// The injected delay, µs.
+    pub inject_delay_us: u64,
+    /// Stall the loop once, at this tick, for `stall_ms`.
+    pub stall_at_tick: Option<u64>,
+    /// Length of the stall, ms.
+    pub stall_ms: u64,
+}
+
+/// Plausible temperatures (config `plausibility`): samples outside are rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlausibilitySpec {
+    /// Lowest plausible temperature, K.
+    pub temperature_min_k: f64,
+    /// Highest plausible temperature, K.
+    pub temperature_max_k: f64,
+}
+
+impl Default for PlausibilitySpec {
+    fn default() -> Self {
+        PlausibilitySpec { temperature_min_k: 200.0, temperature_max_k: 800.0 }
+    }
+}
+
+/// The controller's configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// The socket to bind: `IP:port` or `fd:N` (inherited).
+    pub listen: Endpoint,
+    /// The plant's address: the only source accepted, and where commands go.
+    pub plant: SocketAddr,
+    /// Loop period, µs (100..=1_000_000).
+    pub period_us: u64,
+    /// Deadline after the scheduled start, µs (default: one period).
+    pub deadline_us: Option<u64>,
+    /// `filtered`, `unfiltered` or `open-loop`.
+    pub mode: ControlMode,
+    /// The filter's model of the plant.
+    pub physical: CstrPhysical,
+    /// The plant's nominal sample period (plant time), s.
+    pub sample_period_s: f64,
+    /// The filter.
+    pub filter: FilterSpec,
+    /// The control law.
+    pub control: ControlSpec,
+    /// No valid sample for this long (wall time): fail-safe, ms.
+    pub sample_timeout_ms: u64,
+    /// This many consecutive deadline misses: fail-safe (0: never).
+    pub max_consecutive_misses: u64,
+    /// Good samples after a filter failure before leaving fail-safe.
+    pub filter_recovery_samples: u32,
+    /// U in fail-safe mode; default: the upper bound (maximum cooling).
+    pub fail_safe_u_cal_cm2_s_k: Option<f64>,
+    /// Plausible temperatures.
+    pub plausibility: PlausibilitySpec,
+    /// Real-time options of the loop thread.
+    pub rt: RtSpec,
+    /// Periodic stats report, s.
+    pub stats_interval_s: f64,
+    /// Final stats as JSON, written on exit.
+    pub stats_path: Option<PathBuf>,
+    /// Per-tick telemetry CSV.
+    pub telemetry_path: Option<PathBuf>,
+    /// Every n-th tick goes to the telemetry CSV.
+    pub telemetry_decimation: u64,
+    /// Capacity of the tick-record queue (ticks).
+    pub queue_capacity: usize,
+    /// SO_RCVBUF, bytes (0: system default).
+    pub socket_rcvbuf_bytes: usize,
+    /// HMAC-SHA256 key file (raw bytes or hex); null: unauthenticated.
+    pub key_file: Option<PathBuf>,
+    /// Test-only hooks.
+    pub test_hooks: TestHooks,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig {
+            listen: Endpoint::Addr(([127, 0, 0, 1], 9100).into()),
+            plant: ([127, 0, 0, 1], 9101).into(),
+            period_us: 1000,
+            deadline_us: None,
+            mode: ControlMode::Filtered,
+            physical: CstrPhysical::default(),
+            sample_period_s: 0.1,
+            filter: FilterSpec::default(),
+            control: ControlSpec::default(),
+            sample_timeout_ms: 500,
+            max_consecutive_misses: 10,
+            filter_recovery_samples: 20,
+            fail_safe_u_cal_cm2_s_k: None,
+            plausibility: PlausibilitySpec::default(),
+            rt: RtSpec::default(),
+            stats_interval_s: 10.0,
+            stats_path: None,
+            telemetry_path: None,
+            telemetry_decimation: 1,
+            queue_capacity: 1 << 16,
+            socket_rcvbuf_bytes: 1 << 20,
+            key_file: None,
+            test_hooks: TestHooks::default(),
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// Read, parse and validate a file.
+    pub fn load(path: &Path) -> Result<ControllerConfig, ConfigError> {
+        let file = path.display().to_string();
+        let cfg: ControllerConfig = parse_json(&file, &read_file(path)?)?;
+        cfg.validate(&file)?;
+        Ok(cfg)
+    }
+
+    /// Check every field.
+    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let mut v = Validator::default();
+        v.int_range("period_us", self.period_us, 100, 1_000_000);
+        if let Some(d) = self.deadline_us {
+            v.int_range("deadline_us", d, 1, 10 * self.period_us.max(1));
+        }
+        if self.mode == ControlMode::Deterministic {
+            v.fail("mode", "\"deterministic\"", "\"filtered\", \"unfiltered\" or \"open-loop\" (deterministic needs the true state: simulation only)");
+        }
+        for (name, value) in self.physical.positive_fields() {
+            if !(value.is_finite() && value > 0.0) {
+                v.fail(&format!("physical.{name}"), value, "a finite number > 0");
+            }
+        }
+        v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
+        self.filter.validate(&mut v, "filter.", false);
+        self.control.validate(&mut v, "control.");
+        v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
+        v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
+        v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
+        if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
+            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, crate::config::U_MAX_CAL_CM2_S_K);
+        }
+        let p = &self.plausibility;
+        v.range("plausibility.temperature_min_k", p.temperature_min_k, 0.0, 5000.0);
+        v.range("plausibility.temperature_max_k", p.temperature_max_k, p.temperature_min_k, 5000.0);
+        if let Some(pr) = self.rt.fifo_priority {
+            v.int_range("rt.fifo_priority", pr.max(0) as u64, 1, 99);
+        }
+        if let Some(ns) = self.rt.timer_slack_ns {
+            v.int_range("rt.timer_slack_ns", ns, 1, u64::from(u32::MAX));
+        }
+        if let Some(cpus) = &self.rt.cpu_affinity {
+            if cpus.is_empty() {
+                v.fail("rt.cpu_affinity", "[]", "null or a non-empty list of CPU numbers");
+            }
+        }
+        v.int_range("rt.prefault_stack_kib", self.rt.prefault_stack_kib as u64, 0, 8192);
+        v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
+        v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
+        v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
+        v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
+        v.finish(file)
+    }
+
+    /// The deadline, µs.
+    pub fn deadline_us(&self) -> u64 {
+        self.deadline_us.unwrap_or(self.period_us)
+    }
+
+    /// U in fail-safe mode.
+    pub fn fail_safe_u(&self) -> f64 {
+        self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.control.u_upper_cal_cm2_s_k)
+    }
+
+    /// The law of Eq. (26) for the CSTR from the control settings.
+    pub fn law(&self, model: &Cstr) -> BangBang<2, 1> {
+        law_of(&self.control, model)
+    }
+}
+
+/// The bang-bang law of a control spec, in the model's dimensionless units.
+pub fn law_of(c: &ControlSpec, model: &Cstr) -> BangBang<2, 1> {
+    BangBang {
+        q: Vector2::new(c.q[0], c.q[1]),
+        x_desired: Vector2::zeros(),
+        lower: Vector1::new(model.u_of(c.u_lower_cal_cm2_s_k)),
+        upper: Vector1::new(model.u_of(c.u_upper_cal_cm2_s_k)),
+        u_desired: Vector1::new(1.0),
+        singular_epsilon: c.singular_epsilon,
+    }
+}
+
+/// Read a key file (raw bytes or hex), naming the file on error.
+pub fn load_key(path: &Path) -> Result<Key> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read key file {}", path.display()))?;
+    Key::from_file_contents(&bytes).map_err(|e| anyhow!("key file {}: {e}", path.display()))
+}
+
+fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
+    let (wake, exec) = stats.take_interval();
+    let i = &s.interval;
+    tracing::info!(
+        target: "cstrctl::stats",
+        ticks = s.ticks,
+        deadline_misses = s.lifetime.deadline_misses,
+        missed_cycles = s.lifetime.missed_cycles,
+        interval_deadline_misses = i.deadline_misses,
+        interval_missed_cycles = i.missed_cycles,
+        longest_miss_run = s.lifetime.longest_miss_run,
+        stale_ticks = s.looped.stale_ticks,
+        samples_ok = s.core.samples_ok,
+        samples_rejected = s.core.rejected.total(),
+        filter_failures = s.core.filter_failures,
+        records_dropped = s.looped.records_dropped,
+        wakeup_p50_us = wake.p50,
+        wakeup_p99_us = wake.p99,
+        wakeup_p999_us = wake.p999,
+        wakeup_max_us = wake.max,
+        exec_p50_us = exec.p50,
+        exec_p99_us = exec.p99,
+        exec_max_us = exec.max,
+        temperature_hat_k = model.temperature(s.estimate.x[1]),
+        last_sample_temperature_k = s.sample.map_or(f64::NAN, |l| l.temperature_k),
+        mode = if s.reasons == 0 { "normal" } else { "fail-safe" },
+        "loop stats"
+    );
+    for (reason, n) in s.core.rejected.iter().filter(|(_, n)| *n > 0) {
+        tracing::info!(target: "cstrctl::stats", reason, count = n, "samples rejected");
+    }
+}
+
+fn log_mode_change(s: &Snapshot) {
+    let r = FailSafeReasons(s.reasons);
+    if r.is_empty() {
+        tracing::info!(
+            mode = "normal",
+            mode_changes = s.core.mode_changes,
+            "normal operation resumed"
+        );
+    } else {
+        tracing::warn!(
+            mode = "fail-safe",
+            fail_safe_reasons = r.describe(),
+            mode_changes = s.core.mode_changes,
+            "entering fail-safe mode"
+        );
+    }
+}
+
+/// Run the daemon on a bound socket until `shutdown` resolves; returns the final report
+/// (also written to `stats_path`).
+pub async fn run(
+    cfg: ControllerConfig,
+    socket: UdpSocket,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<Report> {
+    let model = cfg.physical.groups();
+    let key = match &cfg.key_file {
+        Some(p) => Some(load_key(p)?),
+        None => {
+            tracing::warn!("no key_file configured: samples are not authenticated");
+            None
+        }
+    };
+    let est =
+        Estimator::new(&cfg.filter, model, Vector2::zeros(), cfg.sample_period_s).map_err(|e| {
+            anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+        })?;
+    let now = rt::monotonic_now_ns();
+    let core = ControllerCore::new(
+        CoreSettings {
+            mode: cfg.mode,
+            plant: cfg.plant,
+            key: key.clone(),
+            plausibility: Plausibility {
+                temperature_min_k: cfg.plausibility.temperature_min_k,
+                temperature_max_k: cfg.plausibility.temperature_max_k,
+            },
+            sample_timeout_ns: cfg.sample_timeout_ms * 1_000_000,
+            max_consecutive_misses: cfg.max_consecutive_misses,
+            filter_recovery_samples: cfg.filter_recovery_samples,
+            fail_safe_u_cal_cm2_s_k: cfg.fail_safe_u(),
+            open_loop_u_cal_cm2_s_k: cfg.control.open_loop_u_cal_cm2_s_k,
+        },
+        est,
+        cfg.law(&model),
+        model,
+        now,
+    );
+    let period_ns = cfg.period_us * 1000;
+    let (rec_tx, mut rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
+    let (snap_tx, mut snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
+    let stop = Arc::new(AtomicBool::new(false));
+    let heartbeat = Arc::new(AtomicU64::new(0));
+    let mut stats = Stats::new(
+        model,
+        &cfg.filter.estimate,
+        cfg.telemetry_path.as_deref().map(|p| (p, cfg.telemetry_decimation)),
+        cfg.period_us as f64,
+        cfg.deadline_us() as f64,
+    )?;
+    let local = socket.local_addr().ok();
+    let rt_loop = RtLoop {
+        socket,
+        plant: cfg.plant,
+        key,
+        core,
+        // First tick one period from now; the grid is absolute from there.
+        schedule: Schedule::new(now + period_ns, period_ns),
+        tracker: DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
+        snapshot_every: ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0)
+            as u64,
+        inject: InjectDelay {
+            every_n_ticks: cfg.test_hooks.inject_delay_every_n_ticks,
+            delay_ns: cfg.test_hooks.inject_delay_us * 1000,
+            stall_at_tick: cfg.test_hooks.stall_at_tick,
+            stall_ns: cfg.test_hooks.stall_ms * 1_000_000,
+        },
+        records: rec_tx,
+        snapshots: snap_tx,
+        stop: stop.clone(),
+        heartbeat: heartbeat.clone(),
+        final_fail_safe: true,
+    };
+    let opts = RtOptions {
+        fifo_priority: cfg.rt.fifo_priority,
+        lock_memory: cfg.rt.lock_memory,
+        timer_slack_ns: cfg.rt.timer_slack_ns,
+        cpu_affinity: cfg.rt.cpu_affinity.clone(),
+    };
+    let prefault = cfg.rt.prefault_stack_kib * 1024;
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<String, String>>(1);
+    let thread = std::thread::Builder::new()
+        .name("cstrctl-rt".into())
+        .stack_size(prefault + (1 << 20))
+        .spawn(move || -> Option<LoopExit> {
+            let applied = opts.apply_to_current_thread().and_then(|a| {
+                if prefault > 0 {
+                    rt::prefault_stack(prefault)?;
+                }
+                Ok(a)
+            });
+            match applied {
+                Ok(a) => {
+                    let _ = ready_tx.send(Ok(a.to_string()));
+                    Some(rt_loop.run())
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    None
+                }
+            }
+        })
+        .context("cannot start the real-time thread")?;
+    match ready_rx.recv() {
+        Ok(Ok(applied)) => tracing::info!(
+            listen = %local.map_or("?".into(), |a| a.to_string()),
+            plant = %cfg.plant,
+            period_us = cfg.period_us,
+            deadline_us = cfg.deadline_us(),
+            mode = cfg.mode.as_str(),
+            rt = %applied,
+            "controller loop running"
+        ),
+        Ok(Err(e)) => {
+            let _ = thread.join();
+            return Err(anyhow!("real-time setup of the loop thread failed: {e}"));
+        }
+        Err(_) => return Err(anyhow!("the real-time thread died during setup")),
+    }
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            _ = tick.tick() => {
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model);
+                if thread.is_finished() {
+                    break;
+                }
+            }
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    let exit = tokio::task::spawn_blocking(move || thread.join())
+        .await
+        .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
+        .map_err(|_| anyhow!("the real-time thread panicked"))?
+        .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
+    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model);
+    if let Some(e) = stats.close_telemetry() {
+        tracing::error!(error = %e, "telemetry incomplete");
+    }
+    let report = stats.report(&exit.snapshot);
+    if let Some(path) = &cfg.stats_path {
+        let text = serde_json::to_string_pretty(&report)? + "\n";
+        std::fs::write(path, text)
+            .with_context(|| format!("cannot write stats to {}", path.display()))?;
+    }
+    tracing::info!(
+        ticks = report.ticks,
+        deadline_misses = report.deadline_misses,
+        missed_cycles = report.missed_cycles,
+        stale_ticks = report.stale_ticks,
+        samples_ok = report.samples_ok,
+        samples_rejected = report.samples_rejected,
+        wakeup_p99_us = report.wakeup_latency_us.p99,
+        exec_p99_us = report.exec_time_us.p99,
+        telemetry_rows = report.telemetry_rows,
+        "controller stopped"
+    );
+    Ok(report)
+}
+
+fn drain(
+    rec: &mut rtrb::Consumer<TickRecord>,
+    snaps: &mut rtrb::Consumer<Snapshot>,
+    stats: &mut Stats,
+    model: &Cstr,
+) {
+    while let Ok(r) = rec.pop() {
+        stats.on_record(&r);
+    }
+    if let Some(e) = stats.take_telemetry_error() {
+        tracing::error!(error = %e, "telemetry write failed; control continues, rows from now on are lost");
+    }
+    while let Ok(s) = snaps.pop() {
+        if s.mode_changed {
+            log_mode_change(&s);
+        }
+        if s.periodic {
+            log_snapshot(&s, stats, model);
+        }
+    }
+}

@@ -1,0 +1,261 @@
+//! The real-time thread: a fixed-period loop on absolute deadlines. Per tick: drain the socket
+//! (non-blocking), feed the core, send one command, account the deadline, and hand a record
+//! to the non-real-time side through a wait-free queue. No allocation, lock, log call or
+//! blocking I/O happens in the loop; a full queue drops the record and counts it.
+
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use crate::controller::core::{ControllerCore, CoreCounters, LastSample};
+use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
+use crate::estimator::Estimate;
+use crate::protocol::{self, Key, MAX_DATAGRAM, Mode};
+use crate::rt;
+
+/// One tick, as recorded for histograms and telemetry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickRecord {
+    /// Tick number from 0.
+    pub tick: u64,
+    /// Timing of the tick.
+    pub timing: TickTiming,
+    /// Its deadline outcome.
+    pub outcome: TickOutcome,
+    /// Grid starts skipped after it (missed cycles).
+    pub skipped: u64,
+    /// Samples accepted during this tick.
+    pub new_samples: u32,
+    /// Datagrams rejected during this tick.
+    pub rejected: u32,
+    /// The newest accepted sample (if any so far).
+    pub sample: Option<LastSample>,
+    /// The filter's estimate.
+    pub estimate: Estimate,
+    /// β at the last sample.
+    pub beta: f64,
+    /// U commanded, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// Mode commanded.
+    pub mode: Mode,
+    /// Fail-safe reasons (bits of `FailSafeReasons`).
+    pub reasons: u8,
+}
+
+/// Counters of the loop itself, beside the core's.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LoopCounters {
+    /// Ticks with no new accepted sample.
+    pub stale_ticks: u64,
+    /// recv errors other than "would block".
+    pub recv_errors: u64,
+    /// send errors (the command of that tick was lost).
+    pub send_errors: u64,
+    /// Tick records dropped because the queue was full.
+    pub records_dropped: u64,
+    /// Snapshots dropped because their queue was full.
+    pub snapshots_dropped: u64,
+}
+
+/// A periodic or event snapshot of every counter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Ticks so far.
+    pub ticks: u64,
+    /// Deadline counters over the lifetime.
+    pub lifetime: DeadlineStats,
+    /// Deadline counters since the previous periodic snapshot.
+    pub interval: DeadlineStats,
+    /// The core's counters.
+    pub core: CoreCounters,
+    /// The loop's counters.
+    pub looped: LoopCounters,
+    /// Fail-safe reasons now.
+    pub reasons: u8,
+    /// The periodic report (interval counters reset with it).
+    pub periodic: bool,
+    /// The mode changed at this tick.
+    pub mode_changed: bool,
+    /// The newest accepted sample.
+    pub sample: Option<LastSample>,
+    /// The estimate now.
+    pub estimate: Estimate,
+}
+
+/// A compute delay injected for tests of the deadline accounting (never in production).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InjectDelay {
+    /// Every n-th tick (0: off), counted from tick 0.
+    pub every_n_ticks: u64,
+    /// Added before the command is sent, ns.
+    pub delay_ns: u64,
+    /// From this tick on, the loop stops ticking (sleeps) for `stall_ns` once: a stalled loop.
+    pub stall_at_tick: Option<u64>,
+    /// How long the stall lasts, ns.
+    pub stall_ns: u64,
+}
+
+/// Everything the loop needs, moved into its thread.
+#[derive(Debug)]
+pub struct RtLoop {
+    /// The socket (non-blocking), bound to `listen`.
+    pub socket: UdpSocket,
+    /// Where commands go.
+    pub plant: SocketAddr,
+    /// Key for outgoing commands.
+    pub key: Option<Key>,
+    /// The core.
+    pub core: ControllerCore,
+    /// Grid of starts.
+    pub schedule: Schedule,
+    /// Deadline bookkeeping.
+    pub tracker: DeadlineTracker,
+    /// Ticks between periodic snapshots.
+    pub snapshot_every: u64,
+    /// Test hook.
+    pub inject: InjectDelay,
+    /// Tick records out.
+    pub records: rtrb::Producer<TickRecord>,
+    /// Snapshots out.
+    pub snapshots: rtrb::Producer<Snapshot>,
+    /// Set to stop the loop.
+    pub stop: Arc<AtomicBool>,
+    /// Ticks completed: the heartbeat the watchdog watches.
+    pub heartbeat: Arc<AtomicU64>,
+    /// Send a final fail-safe command on exit.
+    pub final_fail_safe: bool,
+}
+
+/// What the loop leaves behind.
+#[derive(Debug, Clone)]
+pub struct LoopExit {
+    /// The last snapshot.
+    pub snapshot: Snapshot,
+    /// The core (for its final state).
+    pub core: ControllerCore,
+}
+
+impl RtLoop {
+    fn snapshot(
+        &mut self,
+        tick: u64,
+        periodic: bool,
+        mode_changed: bool,
+        counters: &LoopCounters,
+    ) -> Snapshot {
+        let (lifetime, interval) = if periodic {
+            self.tracker.snapshot_and_reset_interval()
+        } else {
+            (self.tracker.lifetime(), self.tracker.interval())
+        };
+        Snapshot {
+            ticks: tick,
+            lifetime,
+            interval,
+            core: *self.core.counters(),
+            looped: *counters,
+            reasons: self.core.reasons().0,
+            periodic,
+            mode_changed,
+            sample: self.core.last_sample(),
+            estimate: self.core.estimate(),
+        }
+    }
+
+    /// Run until `stop` is set. Call on the thread already set up for real time.
+    pub fn run(mut self) -> LoopExit {
+        let mut buf = [0u8; MAX_DATAGRAM + 1];
+        let mut out = [0u8; MAX_DATAGRAM];
+        let mut counters = LoopCounters::default();
+        let mut tick: u64 = 0;
+        let mut last_reasons = self.core.reasons().0;
+        let mut stalled = false;
+        while !self.stop.load(Ordering::Relaxed) {
+            let scheduled = self.schedule.next_deadline();
+            rt::sleep_until_ns(scheduled);
+            let woke = rt::monotonic_now_ns();
+            if !stalled && self.inject.stall_at_tick == Some(tick) {
+                stalled = true;
+                rt::sleep_until_ns(woke + self.inject.stall_ns);
+            }
+            let (mut accepted, mut rejected) = (0u32, 0u32);
+            loop {
+                match self.socket.recv_from(&mut buf) {
+                    Ok((n, src)) => match self.core.handle_datagram(&buf[..n], src, woke) {
+                        Ok(()) => accepted += 1,
+                        Err(_) => rejected += 1,
+                    },
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(_) => {
+                        // e.g. ECONNREFUSED from an earlier send while the plant is down.
+                        counters.recv_errors += 1;
+                        break;
+                    }
+                }
+            }
+            if accepted == 0 {
+                counters.stale_ticks += 1;
+            }
+            if self.inject.every_n_ticks > 0 && tick % self.inject.every_n_ticks == 0 {
+                rt::sleep_until_ns(rt::monotonic_now_ns() + self.inject.delay_ns);
+            }
+            let now = rt::monotonic_now_ns();
+            let cmd = self.core.poll_command(now, self.tracker.lifetime().consecutive_misses);
+            let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
+            if self.socket.send_to(&out[..n], self.plant).is_err() {
+                counters.send_errors += 1;
+            }
+            // The command is the tick's last work: sent and finished are one reading.
+            let sent = rt::monotonic_now_ns();
+            let (beta, _) = self.core.law_output();
+            let timing = TickTiming {
+                scheduled_ns: scheduled,
+                woke_ns: woke,
+                sent_ns: sent,
+                finished_ns: sent,
+            };
+            let outcome = self.tracker.record(&timing);
+            let skipped = self.schedule.advance(sent);
+            self.tracker.record_skipped(skipped);
+            let record = TickRecord {
+                tick,
+                timing,
+                outcome,
+                skipped,
+                new_samples: accepted,
+                rejected,
+                sample: self.core.last_sample(),
+                estimate: self.core.estimate(),
+                beta,
+                u_cal_cm2_s_k: cmd.u_cal_cm2_s_k,
+                mode: cmd.mode,
+                reasons: self.core.reasons().0,
+            };
+            if self.records.push(record).is_err() {
+                counters.records_dropped += 1;
+            }
+            tick += 1;
+            let reasons = self.core.reasons().0;
+            let periodic = self.snapshot_every > 0 && tick % self.snapshot_every == 0;
+            let mode_changed = reasons != last_reasons;
+            if periodic || mode_changed {
+                last_reasons = reasons;
+                let snap = self.snapshot(tick, periodic, mode_changed, &counters);
+                if self.snapshots.push(snap).is_err() {
+                    counters.snapshots_dropped += 1;
+                }
+            }
+            self.heartbeat.store(tick, Ordering::Release);
+        }
+        if self.final_fail_safe {
+            let cmd = self.core.shutdown_command();
+            let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
+            if self.socket.send_to(&out[..n], self.plant).is_err() {
+                counters.send_errors += 1;
+            }
+        }
+        let snapshot = self.snapshot(tick, false, false, &counters);
+        LoopExit { snapshot, core: self.core }
+    }
+}

@@ -1,0 +1,362 @@
+//! The non-real-time side of the loop's accounting: latency histograms (hdrhistogram) from the
+//! tick records, the telemetry CSV, and the run report. Runs on the tokio side, never on the
+//! real-time thread.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use hdrhistogram::Histogram;
+use serde::{Deserialize, Serialize};
+
+use crate::controller::core::FailSafeReasons;
+use crate::controller::rt_loop::{Snapshot, TickRecord};
+use crate::model::cstr::Cstr;
+use crate::protocol::{Mode, Reject};
+
+/// Percentiles of a latency, µs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+pub struct Percentiles {
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// 99.9th percentile.
+    pub p999: f64,
+    /// Largest.
+    pub max: f64,
+    /// Mean.
+    pub mean: f64,
+    /// Values recorded.
+    pub count: u64,
+}
+
+/// Percentiles of a histogram of ns values, in µs.
+pub fn percentiles(h: &Histogram<u64>) -> Percentiles {
+    let us = |ns: u64| ns as f64 / 1000.0;
+    if h.is_empty() {
+        return Percentiles::default();
+    }
+    Percentiles {
+        p50: us(h.value_at_quantile(0.5)),
+        p99: us(h.value_at_quantile(0.99)),
+        p999: us(h.value_at_quantile(0.999)),
+        max: us(h.max()),
+        mean: h.mean() / 1000.0,
+        count: h.len(),
+    }
+}
+
+fn histogram() -> Histogram<u64> {
+    // 1 ns to 1 h at 3 significant digits; values beyond are clamped by `saturating_record`.
+    Histogram::new_with_bounds(1, 3_600_000_000_000, 3).expect("static histogram bounds")
+}
+
+/// Latency histograms over some span.
+#[derive(Debug, Clone)]
+pub struct Histograms {
+    wakeup: Histogram<u64>,
+    exec: Histogram<u64>,
+    period: Histogram<u64>,
+}
+
+impl Default for Histograms {
+    fn default() -> Self {
+        Histograms { wakeup: histogram(), exec: histogram(), period: histogram() }
+    }
+}
+
+impl Histograms {
+    fn reset(&mut self) {
+        self.wakeup.reset();
+        self.exec.reset();
+        self.period.reset();
+    }
+}
+
+/// The telemetry CSV (decimated), written here, off the real-time thread.
+#[derive(Debug)]
+struct Telemetry {
+    path: PathBuf,
+    out: Option<BufWriter<File>>,
+    decimation: u64,
+    rows: u64,
+    lost: u64,
+    error: Option<String>,
+    reported: bool,
+}
+
+/// The run report (also the final stats JSON).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Report {
+    /// Ticks run.
+    pub ticks: u64,
+    /// Commands sent after their deadline.
+    pub deadline_misses: u64,
+    /// Grid starts skipped because the loop was late.
+    pub missed_cycles: u64,
+    /// Longest run of consecutive misses.
+    pub longest_miss_run: u64,
+    /// Ticks with no new sample.
+    pub stale_ticks: u64,
+    /// Samples accepted.
+    pub samples_ok: u64,
+    /// Datagrams rejected (all reasons).
+    pub samples_rejected: u64,
+    /// Rejections by reason (only non-zero ones).
+    pub rejected_by_reason: BTreeMap<String, u64>,
+    /// Duplicate or replayed samples (`replay`).
+    pub samples_duplicate: u64,
+    /// Samples older than one already applied (`stale`).
+    pub samples_late: u64,
+    /// Filter failures (each reset).
+    pub filter_failures: u64,
+    /// P's diagonal raised to its floor.
+    pub filter_floor_repairs: u64,
+    /// Plant sessions seen.
+    pub sessions: u64,
+    /// Changes between normal and fail-safe.
+    pub mode_changes: u64,
+    /// Commands sent.
+    pub commands: u64,
+    /// Receive errors.
+    pub recv_errors: u64,
+    /// Send errors.
+    pub send_errors: u64,
+    /// Tick records the queue had no room for.
+    pub records_dropped: u64,
+    /// Tick records received by this side.
+    pub records_seen: u64,
+    /// Telemetry rows written.
+    pub telemetry_rows: u64,
+    /// Telemetry rows that could not be written.
+    pub telemetry_rows_lost: u64,
+    /// Why telemetry stopped, if it did.
+    pub telemetry_error: Option<String>,
+    /// Wakeup latency, actual − scheduled start.
+    pub wakeup_latency_us: Percentiles,
+    /// Execution time, wakeup to command sent.
+    pub exec_time_us: Percentiles,
+    /// Time between successive wakeups.
+    pub period_us: Percentiles,
+    /// Configured period.
+    pub configured_period_us: f64,
+    /// Configured deadline.
+    pub configured_deadline_us: f64,
+    /// Mode at the end.
+    pub final_mode: String,
+    /// Fail-safe reasons at the end.
+    pub final_fail_safe_reasons: String,
+}
+
+/// Aggregates records and snapshots.
+#[derive(Debug)]
+pub struct Stats {
+    lifetime: Histograms,
+    interval: Histograms,
+    last_woke: Option<u64>,
+    records_seen: u64,
+    telemetry: Option<Telemetry>,
+    model: Cstr,
+    n_params: usize,
+    period_us: f64,
+    deadline_us: f64,
+}
+
+impl Stats {
+    /// New, with an optional telemetry CSV (created now; an error names the path).
+    pub fn new(
+        model: Cstr,
+        params: &[String],
+        telemetry: Option<(&Path, u64)>,
+        period_us: f64,
+        deadline_us: f64,
+    ) -> std::io::Result<Stats> {
+        let telemetry = match telemetry {
+            None => None,
+            Some((path, decimation)) => {
+                let f = File::create(path).map_err(|e| {
+                    std::io::Error::new(e.kind(), format!("telemetry {}: {e}", path.display()))
+                })?;
+                let mut out = BufWriter::with_capacity(1 << 16, f);
+                let mut header = String::from(
+                    "tick,scheduled_ns,wakeup_latency_us,exec_us,missed,skipped,new_samples,rejected,sample_seq,plant_time_s,y_k,innovation_k,c_hat_mol_cm3,temperature_hat_k",
+                );
+                for p in params {
+                    header.push_str(&format!(",{p}_hat"));
+                }
+                for i in 0..2 + params.len() {
+                    header.push_str(&format!(",p{i}{i}"));
+                }
+                header.push_str(",beta,u_cal_cm2_s_k,mode,fail_safe_reasons\n");
+                out.write_all(header.as_bytes())?;
+                Some(Telemetry {
+                    path: path.to_path_buf(),
+                    out: Some(out),
+                    decimation: decimation.max(1),
+                    rows: 0,
+                    lost: 0,
+                    error: None,
+                    reported: false,
+                })
+            }
+        };
+        Ok(Stats {
+            lifetime: Histograms::default(),
+            interval: Histograms::default(),
+            last_woke: None,
+            records_seen: 0,
+            telemetry,
+            model,
+            n_params: params.len(),
+            period_us,
+            deadline_us,
+        })
+    }
+
+    /// Take one tick record.
+    pub fn on_record(&mut self, r: &TickRecord) {
+        self.records_seen += 1;
+        let period = self.last_woke.map(|w| r.timing.woke_ns.saturating_sub(w));
+        self.last_woke = Some(r.timing.woke_ns);
+        for h in [&mut self.lifetime, &mut self.interval] {
+            h.wakeup.saturating_record(r.outcome.wakeup_latency_ns.max(1));
+            h.exec.saturating_record(r.outcome.exec_ns.max(1));
+            if let Some(p) = period {
+                h.period.saturating_record(p.max(1));
+            }
+        }
+        if let Some(t) = &mut self.telemetry {
+            if r.tick % t.decimation == 0 {
+                let line = telemetry_line(r, &self.model, self.n_params);
+                match &mut t.out {
+                    Some(out) => {
+                        if let Err(e) = out.write_all(line.as_bytes()) {
+                            t.error = Some(format!("{}: {e}", t.path.display()));
+                            t.out = None;
+                            t.lost += 1;
+                        } else {
+                            t.rows += 1;
+                        }
+                    }
+                    None => t.lost += 1,
+                }
+            }
+        }
+    }
+
+    /// A telemetry failure not yet reported (taken once).
+    pub fn take_telemetry_error(&mut self) -> Option<String> {
+        let t = self.telemetry.as_mut()?;
+        if t.reported {
+            return None;
+        }
+        t.reported = t.error.is_some();
+        t.error.clone()
+    }
+
+    /// Interval percentiles (wakeup, exec), then reset the interval.
+    pub fn take_interval(&mut self) -> (Percentiles, Percentiles) {
+        let r = (percentiles(&self.interval.wakeup), percentiles(&self.interval.exec));
+        self.interval.reset();
+        r
+    }
+
+    /// Flush and close the telemetry file; returns an error message if it failed.
+    pub fn close_telemetry(&mut self) -> Option<String> {
+        let t = self.telemetry.as_mut()?;
+        if let Some(mut out) = t.out.take() {
+            if let Err(e) = out.flush().and_then(|_| out.get_ref().sync_data()) {
+                t.error = Some(format!("{}: {e}", t.path.display()));
+            }
+        }
+        t.error.clone()
+    }
+
+    /// The report at `snap` (lifetime figures).
+    pub fn report(&self, snap: &Snapshot) -> Report {
+        let c = &snap.core;
+        let (rows, lost, err) =
+            self.telemetry.as_ref().map_or((0, 0, None), |t| (t.rows, t.lost, t.error.clone()));
+        let reasons = FailSafeReasons(snap.reasons);
+        Report {
+            ticks: snap.ticks,
+            deadline_misses: snap.lifetime.deadline_misses,
+            missed_cycles: snap.lifetime.missed_cycles,
+            longest_miss_run: snap.lifetime.longest_miss_run,
+            stale_ticks: snap.looped.stale_ticks,
+            samples_ok: c.samples_ok,
+            samples_rejected: c.rejected.total(),
+            rejected_by_reason: c
+                .rejected
+                .iter()
+                .filter(|(_, n)| *n > 0)
+                .map(|(r, n)| (r.to_string(), n))
+                .collect(),
+            samples_duplicate: c.rejected.get(Reject::Replay),
+            samples_late: c.rejected.get(Reject::Stale),
+            filter_failures: c.filter_failures,
+            filter_floor_repairs: c.filter_floor_repairs,
+            sessions: c.sessions,
+            mode_changes: c.mode_changes,
+            commands: c.commands,
+            recv_errors: snap.looped.recv_errors,
+            send_errors: snap.looped.send_errors,
+            records_dropped: snap.looped.records_dropped,
+            records_seen: self.records_seen,
+            telemetry_rows: rows,
+            telemetry_rows_lost: lost,
+            telemetry_error: err,
+            wakeup_latency_us: percentiles(&self.lifetime.wakeup),
+            exec_time_us: percentiles(&self.lifetime.exec),
+            period_us: percentiles(&self.lifetime.period),
+            configured_period_us: self.period_us,
+            configured_deadline_us: self.deadline_us,
+            final_mode: if reasons.is_empty() { "normal" } else { "fail-safe" }.to_string(),
+            final_fail_safe_reasons: reasons.describe(),
+        }
+    }
+}
+
+fn telemetry_line(r: &TickRecord, m: &Cstr, n_params: usize) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::with_capacity(256);
+    let (seq, t, y, inn) = r.sample.map_or((String::new(), f64::NAN, f64::NAN, f64::NAN), |l| {
+        (l.seq.to_string(), l.plant_time_s, l.temperature_k, l.innovation_k)
+    });
+    let e = &r.estimate;
+    let _ = write!(
+        s,
+        "{},{},{:.3},{:.3},{},{},{},{},{},{},{},{:.4},{:e},{:.4}",
+        r.tick,
+        r.timing.scheduled_ns,
+        r.outcome.wakeup_latency_ns as f64 / 1000.0,
+        r.outcome.exec_ns as f64 / 1000.0,
+        u8::from(r.outcome.missed),
+        r.skipped,
+        r.new_samples,
+        r.rejected,
+        seq,
+        t,
+        y,
+        inn,
+        m.concentration(e.x[0]),
+        m.temperature(e.x[1]),
+    );
+    for j in 0..n_params {
+        let _ = write!(s, ",{}", e.params[j]);
+    }
+    for j in 0..2 + n_params {
+        let _ = write!(s, ",{:e}", e.p_diag[j]);
+    }
+    let _ = writeln!(
+        s,
+        ",{:e},{:e},{},{}",
+        r.beta,
+        r.u_cal_cm2_s_k,
+        if r.mode == Mode::Normal { "normal" } else { "fail-safe" },
+        FailSafeReasons(r.reasons).describe()
+    );
+    s
+}

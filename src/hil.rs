@@ -1,0 +1,486 @@
+//! Hardware-in-the-loop: the plant simulator and the controller as two processes on
+//! 127.0.0.1, driven by a scenario case, with the same figures as `sim` plus the loop's timing.
+//!
+//! Ports are chosen without races: this process binds both sockets on port 0 and hands each
+//! child its socket as descriptor 3 (`listen: "fd:3"`), so every address is known before
+//! either child starts. Each case leaves in `DIR/CASE/` the two generated configs, the plant's
+//! record and summary, the controller's stats and telemetry, both logs, and a figure.
+
+use std::os::fd::{AsRawFd, OwnedFd};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Validator, parse_value};
+use crate::control::ControlMode;
+use crate::controller::ControllerConfig;
+use crate::controller::stats::{Percentiles, Report};
+use crate::metrics::{self, ControlFigures, Point};
+use crate::net::{self, Endpoint};
+use crate::noise::NoiseModel;
+use crate::plant::{Faults, PlantConfig, PlantSummary};
+use crate::plot::{Panel, Series, write_svg};
+use crate::scenario::CaseSpec;
+
+/// HIL settings of a case (scenario field `hil`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HilSpec {
+    /// Plant seconds per wall second.
+    pub time_scale: f64,
+    /// The controller's period, µs; default: one sample period of wall time.
+    pub period_us: Option<u64>,
+    /// Plant: no command for this long (wall) → fail-safe, ms.
+    pub command_timeout_ms: u64,
+    /// Controller: no sample for this long (wall) → fail-safe, ms.
+    pub sample_timeout_ms: u64,
+    /// Faults injected by the plant.
+    pub faults: Faults,
+    /// Fields merged into the generated controller config (e.g. `rt`, `test_hooks`).
+    pub controller: serde_json::Map<String, serde_json::Value>,
+    /// Fields merged into the generated plant config.
+    pub plant: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Default for HilSpec {
+    fn default() -> Self {
+        HilSpec {
+            time_scale: 100.0,
+            period_us: None,
+            command_timeout_ms: 200,
+            sample_timeout_ms: 200,
+            faults: Faults::default(),
+            controller: serde_json::Map::new(),
+            plant: serde_json::Map::new(),
+        }
+    }
+}
+
+impl HilSpec {
+    /// Check the fields that can be checked without generating the configs.
+    pub fn validate(&self, v: &mut Validator, prefix: &str) {
+        v.range(&format!("{prefix}time_scale"), self.time_scale, 1e-3, 1e4);
+        if let Some(p) = self.period_us {
+            v.int_range(&format!("{prefix}period_us"), p, 100, 1_000_000);
+        }
+        v.int_range(&format!("{prefix}command_timeout_ms"), self.command_timeout_ms, 1, 3_600_000);
+        v.int_range(&format!("{prefix}sample_timeout_ms"), self.sample_timeout_ms, 1, 3_600_000);
+    }
+}
+
+/// Timing figures of a HIL case.
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    /// Controller ticks.
+    pub ticks: u64,
+    /// Deadline misses.
+    pub deadline_misses: u64,
+    /// Missed cycles.
+    pub missed_cycles: u64,
+    /// Ticks with no new sample.
+    pub stale_ticks: u64,
+    /// Samples the controller rejected.
+    pub samples_rejected: u64,
+    /// Duplicate samples seen by the controller.
+    pub samples_duplicate: u64,
+    /// Late (out-of-order) samples seen by the controller.
+    pub samples_late: u64,
+    /// Samples the controller accepted.
+    pub samples_ok: u64,
+    /// Wakeup latency.
+    pub wakeup_latency_us: Percentiles,
+    /// Execution time.
+    pub exec_time_us: Percentiles,
+    /// Sample sent → command received, at the plant.
+    pub round_trip_us: Percentiles,
+    /// The controller's period.
+    pub period_us: f64,
+}
+
+/// The summary of one HIL case.
+#[derive(Debug, Clone, Serialize)]
+pub struct HilCase {
+    /// Case name.
+    pub name: String,
+    /// Control mode of the case.
+    pub mode: &'static str,
+    /// Noise model.
+    pub noise: &'static str,
+    /// Control figures, from the plant's record.
+    #[serde(flatten)]
+    pub control: ControlFigures,
+    /// The loop's timing.
+    pub timing: Timing,
+    /// The plant's own summary.
+    pub plant: PlantSummary,
+    /// The controller's final report.
+    pub controller: Report,
+}
+
+/// The generated pair of configs of a case, with the directory they run in.
+#[derive(Debug, Clone)]
+pub struct CaseConfigs {
+    /// The plant's.
+    pub plant: PlantConfig,
+    /// The controller's.
+    pub controller: ControllerConfig,
+}
+
+fn merge_into<T: Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    over: &serde_json::Map<String, serde_json::Value>,
+    what: &str,
+) -> Result<T> {
+    let mut v = serde_json::to_value(base)?;
+    if let serde_json::Value::Object(m) = &mut v {
+        for (k, x) in over {
+            m.insert(k.clone(), x.clone());
+        }
+    }
+    Ok(parse_value(what, "", v)?)
+}
+
+/// The configs a case runs with (before the sockets are filled in).
+pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
+    let h = &case.hil;
+    // Deterministic = exact measurements with β from them: the closest a real loop gets to
+    // "β from the true state".
+    let (noise, mode) = match case.mode {
+        ControlMode::Deterministic => (NoiseModel::None, ControlMode::Unfiltered),
+        m => (case.noise, m),
+    };
+    let wall_period_s = case.sample_period_s / h.time_scale;
+    let period_us = h.period_us.unwrap_or_else(|| (wall_period_s * 1e6).round().max(100.0) as u64);
+    let plant = PlantConfig {
+        listen: Endpoint::Fd(3),
+        controller: ([127, 0, 0, 1], 1).into(),
+        plant: case.plant.clone(),
+        noise,
+        seed: case.seed,
+        sample_period_s: case.sample_period_s,
+        time_scale: h.time_scale,
+        duration_s: Some(case.duration_s),
+        initial_u_cal_cm2_s_k: case.control.open_loop_u_cal_cm2_s_k,
+        command_timeout_ms: h.command_timeout_ms,
+        fail_safe_u_cal_cm2_s_k: None,
+        u_min_cal_cm2_s_k: case.control.u_lower_cal_cm2_s_k,
+        u_max_cal_cm2_s_k: case.control.u_upper_cal_cm2_s_k,
+        record_path: Some(dir.join("plant.csv")),
+        summary_path: Some(dir.join("plant-summary.json")),
+        key_file: None,
+        faults: h.faults.clone(),
+    };
+    let mut filter = case.filter.clone();
+    if filter.initial_state == crate::config::InitialEstimate::Named("true".into()) {
+        filter.initial_state = crate::config::InitialEstimate::State {
+            concentration_mol_cm3: case.plant.initial_concentration_mol_cm3,
+            temperature_k: case.plant.initial_temperature_k,
+        };
+    }
+    let controller = ControllerConfig {
+        listen: Endpoint::Fd(3),
+        plant: ([127, 0, 0, 1], 1).into(),
+        period_us,
+        mode,
+        physical: case.plant.physical,
+        sample_period_s: case.sample_period_s,
+        filter,
+        control: case.control.clone(),
+        sample_timeout_ms: h.sample_timeout_ms,
+        stats_interval_s: 1.0,
+        stats_path: Some(dir.join("controller-stats.json")),
+        telemetry_path: Some(dir.join("telemetry.csv")),
+        ..ControllerConfig::default()
+    };
+    let plant = merge_into(&plant, &h.plant, &format!("case {}: hil.plant", case.name))?;
+    let controller =
+        merge_into(&controller, &h.controller, &format!("case {}: hil.controller", case.name))?;
+    Ok(CaseConfigs { plant, controller })
+}
+
+/// Spawn `exe ARGS` with `fd` as its descriptor 3 and stderr to `log`.
+pub fn spawn_with_fd(exe: &Path, args: &[&str], fd: &OwnedFd, log: &Path) -> Result<Child> {
+    let log =
+        std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
+    let raw = fd.as_raw_fd();
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM");
+    // SAFETY: between fork and exec only async-signal-safe calls: dup2 (which clears
+    // FD_CLOEXEC on the new descriptor 3) or, when the socket already is 3, fcntl to clear it.
+    unsafe {
+        cmd.pre_exec(move || {
+            let rc = if raw == 3 { libc::fcntl(3, libc::F_SETFD, 0) } else { libc::dup2(raw, 3) };
+            if rc < 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn().with_context(|| format!("cannot start {}", exe.display()))
+}
+
+/// Send SIGTERM, wait up to `grace`, then SIGKILL.
+pub fn terminate(child: &mut Child, grace: Duration) -> Result<std::process::ExitStatus> {
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait()? {
+            return Ok(s);
+        }
+        if t0.elapsed() > grace {
+            child.kill()?;
+            return Ok(child.wait()?);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Run one case in `dir` with the binary `exe`.
+pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut cfgs = configs_for(case, dir)?;
+    let (plant_fd, plant_addr) = net::bind_loopback_inheritable()?;
+    let (ctrl_fd, ctrl_addr) = net::bind_loopback_inheritable()?;
+    cfgs.plant.controller = ctrl_addr;
+    cfgs.controller.plant = plant_addr;
+    let plant_path = dir.join("plant.json");
+    let ctrl_path = dir.join("controller.json");
+    std::fs::write(&plant_path, serde_json::to_string_pretty(&cfgs.plant)? + "\n")?;
+    std::fs::write(&ctrl_path, serde_json::to_string_pretty(&cfgs.controller)? + "\n")?;
+    cfgs.plant.validate(&plant_path.display().to_string())?;
+    cfgs.controller.validate(&ctrl_path.display().to_string())?;
+    let ctrl_args = ["controller", "--config", ctrl_path.to_str().ok_or_else(|| anyhow!("path"))?];
+    let plant_args = ["plant", "--config", plant_path.to_str().ok_or_else(|| anyhow!("path"))?];
+    let mut ctrl = spawn_with_fd(exe, &ctrl_args, &ctrl_fd, &dir.join("controller.log"))?;
+    let mut plant = match spawn_with_fd(exe, &plant_args, &plant_fd, &dir.join("plant.log")) {
+        Ok(p) => p,
+        Err(e) => {
+            let _ = terminate(&mut ctrl, Duration::from_secs(5));
+            return Err(e);
+        }
+    };
+    drop((plant_fd, ctrl_fd));
+    let limit = Duration::from_secs_f64(case.duration_s / case.hil.time_scale + 60.0);
+    let t0 = Instant::now();
+    let plant_status = loop {
+        if let Some(s) = plant.try_wait()? {
+            break s;
+        }
+        if let Some(s) = ctrl.try_wait()? {
+            let _ = terminate(&mut plant, Duration::from_secs(5));
+            bail!(
+                "the controller exited early ({s}); see {}",
+                dir.join("controller.log").display()
+            );
+        }
+        if t0.elapsed() > limit {
+            let _ = terminate(&mut plant, Duration::from_secs(5));
+            let _ = terminate(&mut ctrl, Duration::from_secs(5));
+            bail!("case {} did not finish within {limit:?}", case.name);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let ctrl_status = terminate(&mut ctrl, Duration::from_secs(10))?;
+    if !plant_status.success() {
+        bail!("the plant failed ({plant_status}); see {}", dir.join("plant.log").display());
+    }
+    if !ctrl_status.success() {
+        bail!(
+            "the controller failed ({ctrl_status}); see {}",
+            dir.join("controller.log").display()
+        );
+    }
+    summarize_case(case, &cfgs, dir)
+}
+
+/// The plant's record as metric points.
+pub fn read_plant_record(
+    path: &Path,
+    model: &crate::model::cstr::Cstr,
+) -> Result<Vec<(Point, f64, String)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let num = |j: usize| -> Result<f64> {
+            f.get(j)
+                .and_then(|s| s.parse::<f64>().ok())
+                .ok_or_else(|| anyhow!("{}:{}: bad field {j}", path.display(), i + 1))
+        };
+        let (t, c, temp, meas, u) = (num(0)?, num(1)?, num(2)?, num(3)?, num(4)?);
+        let x = model.to_state(c, temp);
+        out.push((
+            Point { t_s: t, x: [x[0], x[1]], temperature_k: temp, u },
+            meas,
+            f.get(5).unwrap_or(&"").to_string(),
+        ));
+    }
+    Ok(out)
+}
+
+fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<HilCase> {
+    let model = case.plant.physical.groups();
+    let record = read_plant_record(&dir.join("plant.csv"), &model)?;
+    let points: Vec<Point> = record.iter().map(|r| r.0).collect();
+    let control =
+        metrics::control_figures(&points, model.scales.residence_time_s, model.scales.t_d);
+    let plant: PlantSummary = read_json(&dir.join("plant-summary.json"))?;
+    let controller: Report = read_json(&dir.join("controller-stats.json"))?;
+    let timing = Timing {
+        ticks: controller.ticks,
+        deadline_misses: controller.deadline_misses,
+        missed_cycles: controller.missed_cycles,
+        stale_ticks: controller.stale_ticks,
+        samples_rejected: controller.samples_rejected,
+        samples_duplicate: controller.samples_duplicate,
+        samples_late: controller.samples_late,
+        samples_ok: controller.samples_ok,
+        wakeup_latency_us: controller.wakeup_latency_us,
+        exec_time_us: controller.exec_time_us,
+        round_trip_us: plant.round_trip_us,
+        period_us: cfgs.controller.period_us as f64,
+    };
+    let _ = plot_case(case, dir, &record, &model);
+    Ok(HilCase {
+        name: case.name.clone(),
+        mode: case.mode.as_str(),
+        noise: case.noise.label(),
+        control,
+        timing,
+        plant,
+        controller,
+    })
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("cannot parse {}", path.display()))
+}
+
+fn plot_case(
+    case: &CaseSpec,
+    dir: &Path,
+    record: &[(Point, f64, String)],
+    model: &crate::model::cstr::Cstr,
+) -> Result<()> {
+    let mut est = Vec::new();
+    if let Ok(text) = std::fs::read_to_string(dir.join("telemetry.csv")) {
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+        let col = |n: &str| header.iter().position(|h| *h == n);
+        if let (Some(ti), Some(th)) = (col("plant_time_s"), col("temperature_hat_k")) {
+            for l in lines {
+                let f: Vec<&str> = l.split(',').collect();
+                if let (Some(Ok(t)), Some(Ok(v))) =
+                    (f.get(ti).map(|s| s.parse::<f64>()), f.get(th).map(|s| s.parse::<f64>()))
+                {
+                    est.push((t, v));
+                }
+            }
+        }
+    }
+    let _ = model;
+    let panels = vec![
+        Panel {
+            title: format!("{} (HIL): temperature", case.name),
+            y_label: "T (K)".into(),
+            series: vec![
+                Series {
+                    name: "measured y".into(),
+                    points: record.iter().map(|r| (r.0.t_s, r.1)).collect(),
+                    faint: true,
+                },
+                Series {
+                    name: "true T".into(),
+                    points: record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect(),
+                    faint: false,
+                },
+                Series { name: "estimated T (controller)".into(), points: est, faint: false },
+            ],
+            y_range: None,
+        },
+        Panel {
+            title: "heat-transfer coefficient applied by the plant".into(),
+            y_label: "U (cal/cm² s K)".into(),
+            series: vec![Series {
+                name: "U".into(),
+                points: record.iter().map(|r| (r.0.t_s, r.0.u)).collect(),
+                faint: false,
+            }],
+            y_range: None,
+        },
+    ];
+    write_svg(&dir.join(format!("{}.svg", case.name)), "plant time (s)", &panels)?;
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct HilSummary<'a> {
+    scenario: &'a str,
+    description: &'a str,
+    cases: &'a [HilCase],
+}
+
+/// Write `DIR/summary.json` for the cases run.
+pub fn write_summary(
+    dir: &Path,
+    scenario: &str,
+    description: &str,
+    cases: &[HilCase],
+) -> Result<PathBuf> {
+    let path = dir.join("summary.json");
+    let s = HilSummary { scenario, description, cases };
+    std::fs::write(&path, serde_json::to_string_pretty(&s)? + "\n")
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(path)
+}
+
+/// The terminal table of HIL cases.
+pub fn table(cases: &[HilCase]) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<16} {:>10} {:>12} {:>9} {:>8} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9}",
+        "case",
+        "ISE",
+        "final |ΔT| K",
+        "settle s",
+        "switches",
+        "ticks",
+        "misses",
+        "stale",
+        "wake p99",
+        "exec p99",
+        "rtt p50"
+    );
+    for c in cases {
+        let t = &c.timing;
+        let _ = writeln!(
+            s,
+            "{:<16} {:>10.6} {:>12.3} {:>9} {:>8} {:>7} {:>7} {:>7} {:>7.1}µs {:>7.1}µs {:>7.1}µs",
+            c.name,
+            c.control.ise,
+            c.control.final_mean_abs_temperature_error_k,
+            c.control.settling_time_s.map_or("never".into(), |x| format!("{x:.1}")),
+            c.control.switches,
+            t.ticks,
+            t.deadline_misses,
+            t.stale_ticks,
+            t.wakeup_latency_us.p99,
+            t.exec_time_us.p99,
+            t.round_trip_us.p50,
+        );
+    }
+    s
+}

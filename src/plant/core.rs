@@ -1,0 +1,361 @@
+//! The plant simulator's pure core: the true CSTR integrated in plant time with the latest U
+//! held, noisy samples, command validation, the command timeout and round-trip bookkeeping.
+//! Time comes in as arguments (plant seconds for the model, monotonic ns for timeouts).
+
+use std::net::SocketAddr;
+
+use nalgebra::{Vector1, Vector2};
+
+use crate::integrate::rk4_step;
+use crate::model::Model;
+use crate::model::cstr::Cstr;
+use crate::noise::Noise;
+use crate::protocol::{
+    self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, ReplayWindow, Sample,
+};
+
+/// What U the plant applies and why.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlantMode {
+    /// The initial U, before any command.
+    Initial,
+    /// The latest command's U.
+    Commanded,
+    /// No command for the timeout: the configured fail-safe U.
+    TimedOut,
+}
+
+impl PlantMode {
+    /// Name as in the CSV and the logs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PlantMode::Initial => "initial",
+            PlantMode::Commanded => "commanded",
+            PlantMode::TimedOut => "fail-safe",
+        }
+    }
+}
+
+/// Settings of the plant core.
+#[derive(Debug, Clone)]
+pub struct PlantSettings {
+    /// The only source of commands accepted.
+    pub controller: SocketAddr,
+    /// HMAC key; None: unauthenticated.
+    pub key: Option<Key>,
+    /// Commands outside these U are rejected.
+    pub limits: CommandLimits,
+    /// No command for this long: fail-safe, ns (monotonic).
+    pub command_timeout_ns: u64,
+    /// U applied on timeout.
+    pub fail_safe_u_cal_cm2_s_k: f64,
+    /// U before any command.
+    pub initial_u_cal_cm2_s_k: f64,
+    /// Largest RK4 step, plant seconds.
+    pub max_step_s: f64,
+}
+
+/// Counters of the plant.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PlantCounters {
+    /// Commands applied.
+    pub commands_ok: u64,
+    /// Commands in fail-safe mode among them.
+    pub commands_fail_safe: u64,
+    /// Datagrams rejected, by reason.
+    pub rejected: RejectCounts,
+    /// Times the plant went to its fail-safe U on timeout.
+    pub timeouts: u64,
+    /// Controller sessions seen (its sequence numbers started over).
+    pub sessions: u64,
+}
+
+const RTT_SLOTS: usize = 4096;
+
+/// The plant core.
+#[derive(Debug, Clone)]
+pub struct PlantCore {
+    s: PlantSettings,
+    model: Cstr,
+    x: Vector2<f64>,
+    t_s: f64,
+    u_phys: f64,
+    mode: PlantMode,
+    noise: Noise,
+    window: ReplayWindow,
+    last_cmd_ns: u64,
+    last_cmd_seq: Option<u64>,
+    seq: u64,
+    sent: Box<[(u64, u64, bool); RTT_SLOTS]>,
+    counters: PlantCounters,
+}
+
+impl PlantCore {
+    /// A plant in state (c, T) = `x0` (dimensionless) at plant time 0, started at `now_ns`.
+    pub fn new(s: PlantSettings, model: Cstr, x0: Vector2<f64>, noise: Noise, now_ns: u64) -> Self {
+        PlantCore {
+            u_phys: s.initial_u_cal_cm2_s_k,
+            s,
+            model,
+            x: x0,
+            t_s: 0.0,
+            mode: PlantMode::Initial,
+            noise,
+            window: ReplayWindow::new(),
+            last_cmd_ns: now_ns,
+            last_cmd_seq: None,
+            seq: 0,
+            sent: Box::new([(u64::MAX, 0, false); RTT_SLOTS]),
+            counters: PlantCounters::default(),
+        }
+    }
+
+    /// Integrate the true plant to plant time `t_s` with the current U held.
+    pub fn advance_to(&mut self, t_s: f64) {
+        if t_s <= self.t_s {
+            return;
+        }
+        let tau = self.model.seconds_per_time_unit();
+        let span = t_s - self.t_s;
+        let n = (span / self.s.max_step_s).ceil().max(1.0);
+        let h = span / n / tau;
+        let u = Vector1::new(self.model.u_of(self.u_phys));
+        let m = self.model;
+        let mut f = |_t: f64, x: &Vector2<f64>| m.f(x, &u);
+        let t0 = self.t_s / tau;
+        for i in 0..n as u64 {
+            self.x = rk4_step(&mut f, t0 + h * i as f64, &self.x, h);
+        }
+        self.t_s = t_s;
+    }
+
+    /// Handle a datagram received at monotonic `now_ns`, plant time `t_s` (the plant is
+    /// integrated to `t_s` first: the command applies from its receipt on). Returns the round
+    /// trip of the sample it answers, if this is the first command answering it.
+    pub fn handle_datagram(
+        &mut self,
+        buf: &[u8],
+        src: SocketAddr,
+        now_ns: u64,
+        t_s: f64,
+    ) -> Result<Option<u64>, Reject> {
+        let r = self.accept(buf, src, now_ns, t_s);
+        if let Err(reason) = r {
+            self.counters.rejected.record(reason);
+        }
+        r
+    }
+
+    fn accept(
+        &mut self,
+        buf: &[u8],
+        src: SocketAddr,
+        now_ns: u64,
+        t_s: f64,
+    ) -> Result<Option<u64>, Reject> {
+        if src != self.s.controller {
+            return Err(Reject::Source);
+        }
+        let cmd = protocol::decode_command(buf, self.s.key.as_ref())?;
+        protocol::check_command(&cmd, &self.s.limits)?;
+        match self.window.highest() {
+            // A controller that restarted counts its commands from 1 again: a new session.
+            Some(h)
+                if cmd.seq < crate::controller::core::SESSION_RESTART_BELOW
+                    && h >= crate::controller::core::SESSION_MIN_HIGHEST =>
+            {
+                self.window.reset();
+                self.last_cmd_seq = None;
+                self.counters.sessions += 1;
+            }
+            Some(_) => {}
+            None => self.counters.sessions += 1,
+        }
+        if self.last_cmd_seq.is_some_and(|last| cmd.seq < last) {
+            // Older than the command in force: never applied over a newer one.
+            return self.window.check_and_update(cmd.seq).and(Err(Reject::Stale));
+        }
+        self.window.check_and_update(cmd.seq)?;
+        self.apply(&cmd, now_ns, t_s);
+        Ok(self.round_trip(cmd.reply_to, now_ns))
+    }
+
+    fn apply(&mut self, cmd: &Command, now_ns: u64, t_s: f64) {
+        self.advance_to(t_s);
+        self.u_phys = cmd.u_cal_cm2_s_k;
+        self.mode = PlantMode::Commanded;
+        self.last_cmd_ns = now_ns;
+        self.last_cmd_seq = Some(cmd.seq);
+        self.counters.commands_ok += 1;
+        if cmd.mode == Mode::FailSafe {
+            self.counters.commands_fail_safe += 1;
+        }
+    }
+
+    fn round_trip(&mut self, reply_to: u64, now_ns: u64) -> Option<u64> {
+        let slot = &mut self.sent[(reply_to % RTT_SLOTS as u64) as usize];
+        if slot.0 == reply_to && !slot.2 {
+            slot.2 = true;
+            Some(now_ns.saturating_sub(slot.1))
+        } else {
+            None
+        }
+    }
+
+    /// Check the command timeout at `now_ns`; true if the plant just went fail-safe.
+    pub fn poll_timeout(&mut self, now_ns: u64, t_s: f64) -> bool {
+        if self.mode != PlantMode::TimedOut
+            && now_ns.saturating_sub(self.last_cmd_ns) > self.s.command_timeout_ns
+        {
+            self.advance_to(t_s);
+            self.mode = PlantMode::TimedOut;
+            self.u_phys = self.s.fail_safe_u_cal_cm2_s_k;
+            self.counters.timeouts += 1;
+            // A controller that comes back starts a new session.
+            self.window.reset();
+            self.last_cmd_seq = None;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// The next sample (plant time now, noisy temperature); `sent_ns` is when it will be
+    /// sent (monotonic, for the round trip), `unix_ns` the wall clock for the datagram.
+    pub fn make_sample(&mut self, sent_ns: u64, unix_ns: u64) -> Sample {
+        let y = self.noise.measure(self.x[1]);
+        let s = Sample {
+            seq: self.seq,
+            plant_time_s: self.t_s,
+            temperature_k: self.model.temperature(y),
+            sent_unix_ns: unix_ns,
+        };
+        self.sent[(self.seq % RTT_SLOTS as u64) as usize] = (self.seq, sent_ns, false);
+        self.seq += 1;
+        s
+    }
+
+    /// Plant time, s.
+    pub fn time_s(&self) -> f64 {
+        self.t_s
+    }
+
+    /// True state (dimensionless).
+    pub fn state(&self) -> Vector2<f64> {
+        self.x
+    }
+
+    /// U applied now.
+    pub fn u(&self) -> f64 {
+        self.u_phys
+    }
+
+    /// Why that U.
+    pub fn mode(&self) -> PlantMode {
+        self.mode
+    }
+
+    /// Sequence number of the last applied command.
+    pub fn last_command_seq(&self) -> Option<u64> {
+        self.last_cmd_seq
+    }
+
+    /// Counters.
+    pub fn counters(&self) -> &PlantCounters {
+        &self.counters
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Cstr {
+        &self.model
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::cstr::CstrPhysical;
+    use crate::noise::NoiseModel;
+    use crate::protocol::{MAX_DATAGRAM, encode_command};
+
+    const CTRL: ([u8; 4], u16) = ([127, 0, 0, 1], 7000);
+
+    fn plant() -> PlantCore {
+        let m = CstrPhysical::default().groups();
+        let s = PlantSettings {
+            controller: CTRL.into(),
+            key: None,
+            limits: CommandLimits { u_min: 0.0, u_max: 1.5e-3 },
+            command_timeout_ns: 1_000_000_000,
+            fail_safe_u_cal_cm2_s_k: 1.5e-3,
+            initial_u_cal_cm2_s_k: 5e-4,
+            max_step_s: 0.025,
+        };
+        let x0 = m.to_state(3.531e-7, 440.91);
+        PlantCore::new(s, m, x0, Noise::new(NoiseModel::None, m.psi, 350.0, 1), 0)
+    }
+
+    fn cmd(
+        p: &mut PlantCore,
+        seq: u64,
+        reply_to: u64,
+        u: f64,
+        now: u64,
+        t: f64,
+    ) -> Result<Option<u64>, Reject> {
+        let mut b = [0u8; MAX_DATAGRAM];
+        let n = encode_command(
+            &Command { seq, reply_to, u_cal_cm2_s_k: u, mode: Mode::Normal },
+            None,
+            &mut b,
+        );
+        p.handle_datagram(&b[..n], CTRL.into(), now, t)
+    }
+
+    #[test]
+    fn the_open_loop_plant_decays_to_the_desired_state() {
+        let mut p = plant();
+        p.advance_to(1000.0);
+        assert!((p.model().temperature(p.state()[1]) - 460.91).abs() < 0.01);
+    }
+
+    #[test]
+    fn commands_apply_on_receipt_and_round_trips_are_matched_once() {
+        let mut p = plant();
+        let s = p.make_sample(100, 0);
+        assert_eq!(s.seq, 0);
+        assert_eq!(cmd(&mut p, 1, 0, 1.0e-3, 350, 0.05), Ok(Some(250)));
+        assert_eq!(p.time_s(), 0.05);
+        assert_eq!((p.u(), p.mode()), (1.0e-3, PlantMode::Commanded));
+        assert_eq!(cmd(&mut p, 2, 0, 1.0e-3, 400, 0.06), Ok(None), "second answer to sample 0");
+        assert_eq!(cmd(&mut p, 2, 0, 0.0, 500, 0.07), Err(Reject::Replay));
+        assert_eq!(cmd(&mut p, 3, 0, 2e-3, 500, 0.07), Err(Reject::Implausible));
+        assert_eq!(cmd(&mut p, 3, 0, f64::NAN, 500, 0.07), Err(Reject::NonFinite));
+        assert_eq!(p.u(), 1.0e-3, "rejected commands leave U alone");
+        let mut b = [0u8; MAX_DATAGRAM];
+        let n = encode_command(
+            &Command { seq: 9, reply_to: 0, u_cal_cm2_s_k: 0.0, mode: Mode::Normal },
+            None,
+            &mut b,
+        );
+        assert_eq!(
+            p.handle_datagram(&b[..n], ([10, 0, 0, 1], 7000).into(), 600, 0.08),
+            Err(Reject::Source)
+        );
+        assert_eq!(p.u(), 1.0e-3, "a forged source cannot move U");
+        assert_eq!(p.counters().rejected.total(), 4);
+    }
+
+    #[test]
+    fn no_command_for_the_timeout_goes_fail_safe_once() {
+        let mut p = plant();
+        cmd(&mut p, 1, 0, 0.0, 0, 0.0).unwrap();
+        assert!(!p.poll_timeout(1_000_000_000, 1.0));
+        assert!(p.poll_timeout(1_000_000_001, 1.0));
+        assert!(!p.poll_timeout(2_000_000_000, 2.0));
+        assert_eq!((p.u(), p.mode(), p.counters().timeouts), (1.5e-3, PlantMode::TimedOut, 1));
+        // A restarted controller (seq from 1 again) takes over.
+        cmd(&mut p, 1, 0, 0.0, 2_000_000_100, 2.0).unwrap();
+        assert_eq!(p.mode(), PlantMode::Commanded);
+    }
+}

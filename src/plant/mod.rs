@@ -1,0 +1,468 @@
+//! The plant simulator process: the true CSTR in (scaled) real time behind a UDP socket.
+//!
+//! Periodic on absolute deadlines like the controller: sample k leaves at wall time
+//! start + k·sample_period/time_scale. Between samples the thread waits on the socket (ppoll,
+//! ns resolution) and applies each command on receipt, integrating the plant up to the
+//! plant time of its arrival first. Faults (loss, duplication, reordering, delay) can be
+//! injected into the sample stream for tests.
+
+pub mod core;
+
+use std::collections::VecDeque;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result};
+use hdrhistogram::Histogram;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, PlantSpec, Validator, parse_json, read_file};
+use crate::controller::stats::Percentiles;
+use crate::net::{self, Endpoint};
+use crate::noise::{Noise, NoiseModel};
+use crate::protocol::{self, CommandLimits, MAX_DATAGRAM};
+use crate::rt;
+
+use self::core::{PlantCore, PlantMode, PlantSettings};
+
+/// Faults injected into the sample stream (config `faults`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Faults {
+    /// Drop every n-th sample (0: off).
+    pub drop_every_n: u64,
+    /// Send every n-th sample twice (0: off).
+    pub duplicate_every_n: u64,
+    /// Hold every n-th sample back and send it after the next one (0: off).
+    pub reorder_every_n: u64,
+    /// Probability of dropping a sample, 0..1.
+    pub drop_rate: f64,
+    /// Probability of sending a sample twice.
+    pub duplicate_rate: f64,
+    /// Probability of swapping a sample with the next.
+    pub reorder_rate: f64,
+    /// Probability of delaying a sample by `delay_ms`.
+    pub delay_rate: f64,
+    /// Delay of a delayed sample, wall ms.
+    pub delay_ms: f64,
+    /// Seed of the fault draws.
+    pub seed: u64,
+}
+
+impl Default for Faults {
+    fn default() -> Self {
+        Faults {
+            drop_every_n: 0,
+            duplicate_every_n: 0,
+            reorder_every_n: 0,
+            drop_rate: 0.0,
+            duplicate_rate: 0.0,
+            reorder_rate: 0.0,
+            delay_rate: 0.0,
+            delay_ms: 0.0,
+            seed: 7,
+        }
+    }
+}
+
+/// The plant simulator's configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantConfig {
+    /// The socket to bind: `IP:port` or `fd:N`.
+    pub listen: Endpoint,
+    /// The controller's address: where samples go, the only source of commands accepted.
+    pub controller: SocketAddr,
+    /// The true plant.
+    pub plant: PlantSpec,
+    /// Measurement noise.
+    pub noise: NoiseModel,
+    /// Seed of the noise.
+    pub seed: u64,
+    /// Plant time between samples, s.
+    pub sample_period_s: f64,
+    /// Plant seconds per wall second (1: real time).
+    pub time_scale: f64,
+    /// Plant time to run, s; null: until SIGTERM.
+    pub duration_s: Option<f64>,
+    /// U before the first command.
+    pub initial_u_cal_cm2_s_k: f64,
+    /// No command for this long (wall): hold, then go to the fail-safe U, ms.
+    pub command_timeout_ms: u64,
+    /// U on timeout; default: `u_max_cal_cm2_s_k` (maximum cooling).
+    pub fail_safe_u_cal_cm2_s_k: Option<f64>,
+    /// Smallest U accepted from a command.
+    pub u_min_cal_cm2_s_k: f64,
+    /// Largest U accepted from a command.
+    pub u_max_cal_cm2_s_k: f64,
+    /// Per-sample record (true state, measurement, applied U) as CSV.
+    pub record_path: Option<PathBuf>,
+    /// Summary JSON written on exit.
+    pub summary_path: Option<PathBuf>,
+    /// HMAC-SHA256 key file; null: unauthenticated.
+    pub key_file: Option<PathBuf>,
+    /// Faults injected into the sample stream.
+    pub faults: Faults,
+}
+
+impl Default for PlantConfig {
+    fn default() -> Self {
+        PlantConfig {
+            listen: Endpoint::Addr(([127, 0, 0, 1], 9101).into()),
+            controller: ([127, 0, 0, 1], 9100).into(),
+            plant: PlantSpec::default(),
+            noise: NoiseModel::ModelI,
+            seed: 1,
+            sample_period_s: 0.1,
+            time_scale: 1.0,
+            duration_s: None,
+            initial_u_cal_cm2_s_k: 5e-4,
+            command_timeout_ms: 1000,
+            fail_safe_u_cal_cm2_s_k: None,
+            u_min_cal_cm2_s_k: 0.0,
+            u_max_cal_cm2_s_k: 1.5e-3,
+            record_path: None,
+            summary_path: None,
+            key_file: None,
+            faults: Faults::default(),
+        }
+    }
+}
+
+impl PlantConfig {
+    /// Read, parse and validate a file.
+    pub fn load(path: &Path) -> Result<PlantConfig, ConfigError> {
+        let file = path.display().to_string();
+        let cfg: PlantConfig = parse_json(&file, &read_file(path)?)?;
+        cfg.validate(&file)?;
+        Ok(cfg)
+    }
+
+    /// Check every field.
+    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let mut v = Validator::default();
+        self.plant.validate(&mut v, "plant.");
+        match self.noise {
+            NoiseModel::ModelII { sigma } => v.range("noise.sigma", sigma, 0.0, 10.0),
+            NoiseModel::Gaussian { sigma_k } => v.range("noise.sigma_k", sigma_k, 0.0, 1000.0),
+            _ => {}
+        }
+        v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
+        v.range("time_scale", self.time_scale, 1e-3, 1e4);
+        if self.sample_period_s / self.time_scale < 50e-6 {
+            v.fail(
+                "time_scale",
+                self.time_scale,
+                format!("at most sample_period_s / 50 µs = {}", self.sample_period_s / 50e-6),
+            );
+        }
+        if let Some(d) = self.duration_s {
+            v.range_open_low("duration_s", d, 0.0, 1e7);
+        }
+        let umax = crate::config::U_MAX_CAL_CM2_S_K;
+        v.range("u_min_cal_cm2_s_k", self.u_min_cal_cm2_s_k, 0.0, umax);
+        v.range("u_max_cal_cm2_s_k", self.u_max_cal_cm2_s_k, self.u_min_cal_cm2_s_k, umax);
+        v.range("initial_u_cal_cm2_s_k", self.initial_u_cal_cm2_s_k, 0.0, umax);
+        if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
+            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
+        }
+        v.int_range("command_timeout_ms", self.command_timeout_ms, 1, 3_600_000);
+        let f = &self.faults;
+        for (name, p) in [
+            ("faults.drop_rate", f.drop_rate),
+            ("faults.duplicate_rate", f.duplicate_rate),
+            ("faults.reorder_rate", f.reorder_rate),
+            ("faults.delay_rate", f.delay_rate),
+        ] {
+            v.range(name, p, 0.0, 1.0);
+        }
+        v.range("faults.delay_ms", f.delay_ms, 0.0, 60_000.0);
+        v.finish(file)
+    }
+
+    fn fail_safe_u(&self) -> f64 {
+        self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.u_max_cal_cm2_s_k)
+    }
+}
+
+/// The plant's run summary (`summary_path`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PlantSummary {
+    /// Samples produced (before faults).
+    pub samples: u64,
+    /// Datagrams sent (after faults).
+    pub datagrams_sent: u64,
+    /// Samples dropped by fault injection.
+    pub faults_dropped: u64,
+    /// Samples duplicated.
+    pub faults_duplicated: u64,
+    /// Samples reordered.
+    pub faults_reordered: u64,
+    /// Samples delayed.
+    pub faults_delayed: u64,
+    /// Send errors.
+    pub send_errors: u64,
+    /// Commands applied.
+    pub commands_ok: u64,
+    /// Commands in fail-safe mode among them.
+    pub commands_fail_safe: u64,
+    /// Commands rejected, by reason (non-zero only).
+    pub commands_rejected_by_reason: std::collections::BTreeMap<String, u64>,
+    /// Times the plant went fail-safe on timeout.
+    pub timeouts: u64,
+    /// Controller sessions seen.
+    pub controller_sessions: u64,
+    /// Samples sent later than their slot by more than one period.
+    pub late_samples: u64,
+    /// Sample sent → first command answering it received, µs.
+    pub round_trip_us: Percentiles,
+    /// Plant time reached, s.
+    pub plant_time_s: f64,
+    /// Final true temperature, K.
+    pub final_temperature_k: f64,
+    /// Final U.
+    pub final_u_cal_cm2_s_k: f64,
+    /// Final mode.
+    pub final_mode: String,
+    /// Plant seconds per wall second.
+    pub time_scale: f64,
+}
+
+/// One datagram waiting to go out (reordering and delay).
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    due_ns: u64,
+    len: usize,
+    buf: [u8; MAX_DATAGRAM],
+}
+
+/// Run the plant on a bound socket until the duration is reached or `stop` is set.
+pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
+    let model = cfg.plant.physical.groups();
+    let key = match &cfg.key_file {
+        Some(p) => Some(crate::controller::load_key(p)?),
+        None => {
+            tracing::warn!("no key_file configured: commands are not authenticated");
+            None
+        }
+    };
+    let x0 =
+        model.to_state(cfg.plant.initial_concentration_mol_cm3, cfg.plant.initial_temperature_k);
+    let noise = Noise::new(cfg.noise, model.psi, model.scales.t0, cfg.seed);
+    let start = rt::monotonic_now_ns() + 5_000_000;
+    let mut core = PlantCore::new(
+        PlantSettings {
+            controller: cfg.controller,
+            key: key.clone(),
+            limits: CommandLimits { u_min: cfg.u_min_cal_cm2_s_k, u_max: cfg.u_max_cal_cm2_s_k },
+            command_timeout_ns: cfg.command_timeout_ms * 1_000_000,
+            fail_safe_u_cal_cm2_s_k: cfg.fail_safe_u(),
+            initial_u_cal_cm2_s_k: cfg.initial_u_cal_cm2_s_k,
+            max_step_s: cfg.sample_period_s / f64::from(cfg.plant.substeps.max(1)),
+        },
+        model,
+        x0,
+        noise,
+        start,
+    );
+    let mut record = match &cfg.record_path {
+        Some(p) => {
+            let f =
+                File::create(p).with_context(|| format!("cannot create record {}", p.display()))?;
+            let mut w = BufWriter::new(f);
+            writeln!(
+                w,
+                "t_s,c_mol_cm3,temperature_k,measured_temperature_k,u_cal_cm2_s_k,plant_mode,last_command_seq,sent"
+            )?;
+            Some(w)
+        }
+        None => None,
+    };
+    let period_ns = (cfg.sample_period_s / cfg.time_scale * 1e9).round() as u64;
+    let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
+    let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
+    let mut rtt =
+        Histogram::<u64>::new_with_bounds(1, 3_600_000_000_000, 3).expect("histogram bounds");
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.faults.seed);
+    let mut pending: VecDeque<Pending> = VecDeque::new();
+    let mut held: Option<Pending> = None;
+    let (
+        mut sent,
+        mut dropped,
+        mut duplicated,
+        mut reordered,
+        mut delayed,
+        mut send_errors,
+        mut late,
+    ) = (0u64, 0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
+    let mut buf = [0u8; MAX_DATAGRAM + 1];
+    let send = |socket: &UdpSocket, b: &[u8], sent: &mut u64, errors: &mut u64| {
+        if socket.send_to(b, cfg.controller).is_ok() {
+            *sent += 1;
+        } else {
+            *errors += 1;
+        }
+    };
+    tracing::info!(
+        listen = %socket.local_addr().map_or("?".into(), |a| a.to_string()),
+        controller = %cfg.controller,
+        time_scale = cfg.time_scale,
+        sample_period_s = cfg.sample_period_s,
+        noise = cfg.noise.label(),
+        "plant running"
+    );
+    let mut k: u64 = 0;
+    loop {
+        if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
+            break;
+        }
+        let deadline = start + k * period_ns;
+        // Wait for the slot, applying commands as they arrive and releasing delayed samples.
+        loop {
+            let now = rt::monotonic_now_ns();
+            while let Some(p) = pending.front() {
+                if p.due_ns > now {
+                    break;
+                }
+                let p = pending.pop_front().expect("front exists");
+                send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
+            }
+            if now >= deadline || stop.load(Ordering::Relaxed) {
+                break;
+            }
+            let wake = pending.front().map_or(deadline, |p| p.due_ns.min(deadline));
+            if net::wait_readable_until(&socket, wake.min(now + 100_000_000)) {
+                while let Ok((n, src)) = socket.recv_from(&mut buf) {
+                    let now = rt::monotonic_now_ns();
+                    let t = plant_time_at(now).min(k as f64 * cfg.sample_period_s);
+                    if let Ok(Some(r)) = core.handle_datagram(&buf[..n], src, now, t) {
+                        rtt.saturating_record(r.max(1));
+                    }
+                }
+            }
+        }
+        let now = rt::monotonic_now_ns();
+        if now > deadline + period_ns {
+            late += 1;
+        }
+        let t_k = k as f64 * cfg.sample_period_s;
+        if core.poll_timeout(now, t_k.min(plant_time_at(now))) {
+            tracing::warn!(
+                timeout_ms = cfg.command_timeout_ms,
+                fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
+                plant_time_s = t_k,
+                "no command within the timeout: plant at its fail-safe U"
+            );
+        }
+        core.advance_to(t_k);
+        let sample = core.make_sample(now, rt::realtime_now_unix_ns());
+        let mut p = Pending { due_ns: now, len: 0, buf: [0u8; MAX_DATAGRAM] };
+        p.len = protocol::encode_sample(&sample, key.as_ref(), &mut p.buf);
+        let f = &cfg.faults;
+        let every = |n: u64| n > 0 && k > 0 && k % n == 0;
+        let mut went = false;
+        if every(f.drop_every_n) || (f.drop_rate > 0.0 && rng.random::<f64>() < f.drop_rate) {
+            dropped += 1;
+        } else if every(f.reorder_every_n)
+            || (f.reorder_rate > 0.0 && rng.random::<f64>() < f.reorder_rate)
+        {
+            if held.is_none() {
+                held = Some(p);
+                reordered += 1;
+            } else {
+                send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
+                went = true;
+            }
+        } else if f.delay_rate > 0.0 && rng.random::<f64>() < f.delay_rate {
+            p.due_ns = now + (f.delay_ms * 1e6) as u64;
+            let at = pending.partition_point(|q| q.due_ns <= p.due_ns);
+            pending.insert(at, p);
+            delayed += 1;
+        } else {
+            send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
+            went = true;
+            if every(f.duplicate_every_n)
+                || (f.duplicate_rate > 0.0 && rng.random::<f64>() < f.duplicate_rate)
+            {
+                send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
+                duplicated += 1;
+            }
+        }
+        if went {
+            if let Some(h) = held.take() {
+                // The held-back sample goes after the one that overtook it.
+                send(&socket, &h.buf[..h.len], &mut sent, &mut send_errors);
+            }
+        }
+        if let Some(w) = &mut record {
+            let x = core.state();
+            writeln!(
+                w,
+                "{},{:e},{},{},{:e},{},{},{}",
+                t_k,
+                model.concentration(x[0]),
+                model.temperature(x[1]),
+                sample.temperature_k,
+                core.u(),
+                core.mode().as_str(),
+                core.last_command_seq().map_or(String::new(), |s| s.to_string()),
+                u8::from(went)
+            )?;
+        }
+        k += 1;
+    }
+    if let Some(mut w) = record {
+        w.flush().context("writing the plant record")?;
+    }
+    let c = core.counters();
+    let summary = PlantSummary {
+        samples: k,
+        datagrams_sent: sent,
+        faults_dropped: dropped,
+        faults_duplicated: duplicated,
+        faults_reordered: reordered,
+        faults_delayed: delayed,
+        send_errors,
+        commands_ok: c.commands_ok,
+        commands_fail_safe: c.commands_fail_safe,
+        commands_rejected_by_reason: c
+            .rejected
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(r, n)| (r.to_string(), n))
+            .collect(),
+        timeouts: c.timeouts,
+        controller_sessions: c.sessions,
+        late_samples: late,
+        round_trip_us: crate::controller::stats::percentiles(&rtt),
+        plant_time_s: core.time_s(),
+        final_temperature_k: model.temperature(core.state()[1]),
+        final_u_cal_cm2_s_k: core.u(),
+        final_mode: core.mode().as_str().to_string(),
+        time_scale: cfg.time_scale,
+    };
+    if let Some(p) = &cfg.summary_path {
+        std::fs::write(p, serde_json::to_string_pretty(&summary)? + "\n")
+            .with_context(|| format!("cannot write summary {}", p.display()))?;
+    }
+    tracing::info!(
+        samples = summary.samples,
+        commands_ok = summary.commands_ok,
+        timeouts = summary.timeouts,
+        round_trip_p50_us = summary.round_trip_us.p50,
+        final_temperature_k = summary.final_temperature_k,
+        "plant stopped"
+    );
+    Ok(summary)
+}
+
+/// Is `mode` the plant's fail-safe (for tests reading the record)?
+pub fn is_fail_safe(mode: &str) -> bool {
+    mode == PlantMode::TimedOut.as_str()
+}
