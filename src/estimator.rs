@@ -7,7 +7,7 @@
 use nalgebra::{SMatrix, SVector, Vector1, Vector2};
 
 use crate::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, Validator};
-use crate::filter::{Filter, FilterError, FilterSettings, FilterState};
+use crate::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
 use crate::model::augmented::{Augmented, Parametric};
 use crate::model::cstr::Cstr;
 
@@ -214,11 +214,27 @@ impl Estimator {
     /// Use a sample of the dimensionless temperature `y` taken at plant time `t_s`, with the
     /// dimensionless input `u` held since the previous one. Returns the innovation.
     pub fn handle_sample(&mut self, t_s: f64, u: f64, y: f64) -> Result<f64, FilterError> {
-        let u = Vector1::new(u);
+        self.handle_sample_switched(t_s, u, f64::NEG_INFINITY, u, y)
+    }
+
+    /// As [`Estimator::handle_sample`], with the input `u_before` until plant time
+    /// `switch_at_s` and `u_after` from then on.
+    pub fn handle_sample_switched(
+        &mut self,
+        t_s: f64,
+        u_before: f64,
+        switch_at_s: f64,
+        u_after: f64,
+        y: f64,
+    ) -> Result<f64, FilterError> {
         let y = Vector1::new(y);
         each!(mut self, i => {
-            let t = t_s / i.tau_s;
-            i.filter.handle_sample(t, &u, &y).map(|up| up.innovation[0])
+            let u = InputProfile {
+                before: Vector1::new(u_before),
+                switch_at: switch_at_s / i.tau_s,
+                after: Vector1::new(u_after),
+            };
+            i.filter.handle_sample_with(t_s / i.tau_s, &u, &y).map(|up| up.innovation[0])
         })
     }
 

@@ -146,6 +146,25 @@ pub struct Filter<Mdl, const NX: usize, const NU: usize, const NY: usize> {
     floor_repairs: u64,
 }
 
+/// The input over a sample interval: `before` until `switch_at`, `after` from then on (a
+/// command that reached the plant part-way through the interval).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InputProfile<const NU: usize> {
+    /// Input before the switch.
+    pub before: SVector<f64, NU>,
+    /// Model time of the switch (−∞: `after` throughout).
+    pub switch_at: f64,
+    /// Input from the switch on.
+    pub after: SVector<f64, NU>,
+}
+
+impl<const NU: usize> InputProfile<NU> {
+    /// One input held over the whole interval.
+    pub fn constant(u: SVector<f64, NU>) -> Self {
+        InputProfile { before: u, switch_at: f64::NEG_INFINITY, after: u }
+    }
+}
+
 /// The outcome of one accepted sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Update<const NY: usize> {
@@ -228,6 +247,16 @@ where
         u: &SVector<f64, NU>,
         y: &SVector<f64, NY>,
     ) -> Result<Update<NY>, FilterError> {
+        self.handle_sample_with(t1, &InputProfile::constant(*u), y)
+    }
+
+    /// As [`Filter::handle_sample`], with an input that switched during the interval.
+    pub fn handle_sample_with(
+        &mut self,
+        t1: f64,
+        u: &InputProfile<NU>,
+        y: &SVector<f64, NY>,
+    ) -> Result<Update<NY>, FilterError> {
         if t1 < self.t {
             return Err(FilterError::Backwards);
         }
@@ -253,13 +282,13 @@ where
     /// state is unchanged.
     pub fn predict(&self, t1: f64, u: &SVector<f64, NU>) -> Result<FilterState<NX>, FilterError> {
         let mut integ = self.integrator;
-        self.integrate_span(&mut integ, self.t, self.state, t1, u, None)
+        self.integrate_span(&mut integ, self.t, self.state, t1, &InputProfile::constant(*u), None)
     }
 
     fn try_advance(
         &mut self,
         t1: f64,
-        u: &SVector<f64, NU>,
+        u: &InputProfile<NU>,
         y: &SVector<f64, NY>,
     ) -> Result<FilterState<NX>, FilterError> {
         let mut integ = self.integrator;
@@ -268,7 +297,8 @@ where
                 // The sample is held over at most one nominal period before it; a start that
                 // differs from the filter's time by round-off is the filter's time.
                 let mut t_hold = (t1 - self.settings.sample_period).max(self.t);
-                if t_hold - self.t <= 1e-9 * self.settings.sample_period {
+                let resolution = 1e-9 * self.settings.sample_period + 8.0 * f64::EPSILON * t1.abs();
+                if t_hold - self.t <= resolution {
                     t_hold = self.t;
                 }
                 let s = self.integrate_span(&mut integ, self.t, self.state, t_hold, u, None)?;
@@ -288,6 +318,23 @@ where
     }
 
     fn integrate_span(
+        &self,
+        integ: &mut Integrator,
+        t0: f64,
+        s0: FilterState<NX>,
+        t1: f64,
+        u: &InputProfile<NU>,
+        y: Option<&SVector<f64, NY>>,
+    ) -> Result<FilterState<NX>, FilterError> {
+        if u.switch_at > t0 && u.switch_at < t1 {
+            let s = self.integrate_piece(integ, t0, s0, u.switch_at, &u.before, y)?;
+            return self.integrate_piece(integ, u.switch_at, s, t1, &u.after, y);
+        }
+        let held = if u.switch_at >= t1 { &u.before } else { &u.after };
+        self.integrate_piece(integ, t0, s0, t1, held, y)
+    }
+
+    fn integrate_piece(
         &self,
         integ: &mut Integrator,
         t0: f64,
@@ -518,6 +565,32 @@ mod tests {
         );
         let mut p = Matrix2::new(-1e-20, 0.0, 0.0, 1.0);
         assert_eq!(apply_floor(&mut p, 0.0), 0, "floor 0 disables the repair");
+    }
+
+    #[test]
+    fn a_switch_inside_the_interval_is_integrated_piecewise() {
+        let m = cstr();
+        let st = settings(FilterForm::Continuous, IntegratorConfig::Rk4 { substeps: 1 });
+        let mk = || Filter::new(m, st, 0.0, Vector2::zeros(), Matrix2::repeat(2.0));
+        let y = Vector1::new(0.01);
+        let (u0, u3) = (Vector1::new(0.0), Vector1::new(3.0));
+        let mut a = mk();
+        a.handle_sample_with(0.001, &InputProfile { before: u0, switch_at: 0.0005, after: u3 }, &y)
+            .unwrap();
+        let (mut b, mut c) = (mk(), mk());
+        b.handle_sample(0.001, &u0, &y).unwrap();
+        c.handle_sample(0.001, &u3, &y).unwrap();
+        // About halfway between the two constant inputs (f is affine in u; the rest of the
+        // equations bend it only slightly over one interval), and differing from both.
+        let mid = 0.5 * (b.state().x[1] + c.state().x[1]);
+        let spread = (b.state().x[1] - c.state().x[1]).abs();
+        assert!((a.state().x[1] - mid).abs() < 0.05 * spread, "{} vs {mid} ± {spread}", a.state().x[1]);
+        assert_ne!(a.state().x, b.state().x);
+        // A switch at or before the interval's start is the `after` input throughout.
+        let mut d = mk();
+        d.handle_sample_with(0.001, &InputProfile { before: u0, switch_at: 0.0, after: u3 }, &y)
+            .unwrap();
+        assert_eq!(d.state(), c.state());
     }
 
     #[test]

@@ -41,6 +41,9 @@ pub struct CaseSpec {
     pub sample_period_s: f64,
     /// Seed of the measurement noise.
     pub seed: u64,
+    /// Time from a sample to its command taking effect at the plant, s (0: at once; a real
+    /// loop has its round trip here).
+    pub actuation_delay_s: f64,
     /// The measurement noise.
     pub noise: NoiseModel,
     /// The true plant.
@@ -62,6 +65,7 @@ impl Default for CaseSpec {
             duration_s: 500.0,
             sample_period_s: 0.1,
             seed: 1,
+            actuation_delay_s: 0.0,
             noise: NoiseModel::ModelI,
             plant: PlantSpec::default(),
             control: ControlSpec::default(),
@@ -86,6 +90,12 @@ impl CaseSpec {
         }
         v.range_open_low(&format!("{prefix}duration_s"), self.duration_s, 0.0, 1e6);
         v.range(&format!("{prefix}sample_period_s"), self.sample_period_s, 1e-4, 100.0);
+        v.range(
+            &format!("{prefix}actuation_delay_s"),
+            self.actuation_delay_s,
+            0.0,
+            self.sample_period_s.max(0.0),
+        );
         if self.duration_s / self.sample_period_s > 1e7 {
             v.fail(&format!("{prefix}duration_s"), self.duration_s, "at most 1e7 sample periods");
         }

@@ -160,18 +160,23 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
             filter_failed,
         });
         if k < n {
-            let uu = Vector1::new(u);
+            // The command takes effect `actuation_delay_s` after the sample (0: at once).
+            let d = spec.actuation_delay_s.min(spec.sample_period_s) / tau_s;
             let dt = spec.sample_period_s / tau_s;
             let t = t_s / tau_s;
-            x = integ.integrate(|_, x: &Vector2<f64>| plant.f(x, &uu), t, x, t + dt).map_err(
-                |e| {
-                    invalid(vec![crate::config::FieldError {
-                        field: "plant".into(),
-                        value: format!("integration failed at t = {t_s} s: {e}"),
-                        allowed: "a plant that stays finite (check physical and substeps)".into(),
-                    }])
-                },
-            )?;
+            for (a, b, uu) in [(t, t + d, u_prev), (t + d, t + dt, u)] {
+                let uu = Vector1::new(uu);
+                x = integ.integrate(|_, x: &Vector2<f64>| plant.f(x, &uu), a, x, b).map_err(
+                    |e| {
+                        invalid(vec![crate::config::FieldError {
+                            field: "plant".into(),
+                            value: format!("integration failed at t = {t_s} s: {e}"),
+                            allowed: "a plant that stays finite (check physical and substeps)"
+                                .into(),
+                        }])
+                    },
+                )?;
+            }
         }
         u_prev = u;
     }

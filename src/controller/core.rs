@@ -124,7 +124,21 @@ pub struct ControllerCore {
     start_ns: u64,
     recovering: u32,
     reasons: FailSafeReasons,
+    /// u of the law at the last sample (sent at the next poll, unless fail-safe).
     u: f64,
+    /// u of the last command sent: what the plant is applying, so what the filter integrates
+    /// with. Not `u`: when two samples arrive within one tick, the law's u after the first is
+    /// never sent, and a filter that assumed it would drift off the plant for good once P is
+    /// small (0.17 K per such interval here).
+    u_sent: f64,
+    /// The command in force before the last change of u_sent, and the plant time at which
+    /// the change reached the plant (estimated from the sample's send stamp; see
+    /// `poll_command`). The filter integrates the interval piecewise with it.
+    switch: Option<(f64, f64)>,
+    /// The first sample of the session: (plant time, send stamp), to convert wall to plant time.
+    anchor: Option<(f64, u64)>,
+    /// The last accepted sample's send stamp (unix ns).
+    last_sent_unix_ns: u64,
     beta: f64,
     cmd_seq: u64,
     counters: CoreCounters,
@@ -162,6 +176,11 @@ impl ControllerCore {
             recovering: 0,
             reasons: FailSafeReasons(FailSafeReasons::NO_SAMPLES),
             u,
+            // The plant's U before any command is U^d: u = 1.
+            u_sent: 1.0,
+            switch: None,
+            anchor: None,
+            last_sent_unix_ns: 0,
             beta: f64::NAN,
             cmd_seq: 0,
             counters: CoreCounters::default(),
@@ -221,8 +240,17 @@ impl ControllerCore {
             self.est.reset_to_prior(sample.plant_time_s);
             self.started = true;
             self.counters.sessions += 1;
+            self.anchor = Some((sample.plant_time_s, sample.sent_unix_ns));
+            self.switch = None;
         }
-        let innovation = match self.est.handle_sample(sample.plant_time_s, self.u, y) {
+        let (u_before, switch_at) = self.switch.take().unwrap_or((self.u_sent, f64::NEG_INFINITY));
+        let innovation = match self.est.handle_sample_switched(
+            sample.plant_time_s,
+            u_before,
+            switch_at,
+            self.u_sent,
+            y,
+        ) {
             Ok(i) => i,
             Err(_) => {
                 // Keep what was learnt, forget the covariance; fail-safe until it has seen
@@ -239,6 +267,7 @@ impl ControllerCore {
         self.counters.filter_floor_repairs = self.est.floor_repairs();
         self.counters.samples_ok += 1;
         self.last_valid_ns = Some(now_ns);
+        self.last_sent_unix_ns = sample.sent_unix_ns;
         self.last = Some(LastSample {
             seq: sample.seq,
             plant_time_s: sample.plant_time_s,
@@ -265,9 +294,30 @@ impl ControllerCore {
         self.u = u;
     }
 
-    /// The command of this tick, given the current count of consecutive deadline misses.
+    /// Plant seconds per wall nanosecond, from the send stamps of this session's samples
+    /// (the plant's own clock: no clock of ours enters).
+    fn plant_seconds_per_ns(&self) -> Option<f64> {
+        let (t0, u0) = self.anchor?;
+        let l = self.last?;
+        let wall = self.last_sent_unix_ns.checked_sub(u0)?;
+        (wall > 0 && l.plant_time_s > t0).then(|| (l.plant_time_s - t0) / wall as f64)
+    }
+
+    /// The command of this tick, given the current count of consecutive deadline misses and
+    /// the wall clock (unix ns, the clock of the samples' send stamps) at which it is sent.
     /// Updates the health state first; the command is fail-safe while any reason holds.
-    pub fn poll_command(&mut self, now_ns: u64, consecutive_misses: u64) -> Command {
+    ///
+    /// When the command changes U, the plant applies it from its arrival on, part-way through
+    /// the interval after the last sample; that time is estimated as the last sample's plant
+    /// time plus (now − its send stamp) in plant seconds, so the filter integrates the next
+    /// interval with the input the plant really had. Without this, the jitter of the round
+    /// trip leaves a bias the filter, once P is small, never removes.
+    pub fn poll_command(
+        &mut self,
+        now_ns: u64,
+        now_unix_ns: u64,
+        consecutive_misses: u64,
+    ) -> Command {
         let before = self.reasons;
         let since = self.last_valid_ns.unwrap_or(self.start_ns);
         let stale =
@@ -289,6 +339,17 @@ impl ControllerCore {
         };
         self.cmd_seq += 1;
         self.counters.commands += 1;
+        let u_new = self.model.u_of(u_phys);
+        if u_new != self.u_sent {
+            if let (Some(l), Some(rate)) = (self.last, self.plant_seconds_per_ns()) {
+                let delay_s = now_unix_ns.saturating_sub(self.last_sent_unix_ns) as f64 * rate;
+                // The first change since the last sample is the one that splits the interval.
+                if self.switch.is_none() {
+                    self.switch = Some((self.u_sent, l.plant_time_s + delay_s));
+                }
+            }
+            self.u_sent = u_new;
+        }
         Command {
             seq: self.cmd_seq,
             reply_to: self.last.map_or(0, |l| l.seq),
@@ -397,20 +458,20 @@ mod tests {
     #[test]
     fn fail_safe_until_the_first_sample_then_normal_then_timeout() {
         let mut c = core(ControlMode::Filtered);
-        let cmd = c.poll_command(1_000_000, 0);
+        let cmd = c.poll_command(1_000_000, 0, 0);
         assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
         feed(&mut c, 0, 0.0, 440.0, 2_000_000).unwrap();
-        let cmd = c.poll_command(2_000_000, 0);
+        let cmd = c.poll_command(2_000_000, 0, 0);
         assert_eq!(cmd.mode, Mode::Normal);
         assert_eq!(cmd.reply_to, 0);
         // Too cold (x̂ below T^d once the estimate follows): least cooling, per Eq. (35).
         for k in 1..50 {
             feed(&mut c, k, k as f64 * 0.1, 440.0, 2_000_000 + k * 1_000_000).unwrap();
         }
-        let cmd = c.poll_command(60_000_000, 0);
+        let cmd = c.poll_command(60_000_000, 0, 0);
         assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k, cmd.reply_to), (Mode::Normal, 0.0, 49));
         // 0.5 s without a sample: fail-safe, counted as one change.
-        let cmd = c.poll_command(49 * 1_000_000 + 2_000_000 + 500_000_001, 0);
+        let cmd = c.poll_command(49 * 1_000_000 + 2_000_000 + 500_000_001, 0, 0);
         assert_eq!(cmd.mode, Mode::FailSafe);
         assert_eq!(c.reasons().describe(), "no_samples");
         assert_eq!(c.counters().mode_changes, 2);
@@ -468,18 +529,18 @@ mod tests {
     fn deadline_misses_and_filter_failures_go_fail_safe_and_recover() {
         let mut c = core(ControlMode::Filtered);
         feed(&mut c, 0, 0.0, 460.0, 0).unwrap();
-        assert_eq!(c.poll_command(1, 4).mode, Mode::Normal);
-        assert_eq!(c.poll_command(2, 5).mode, Mode::FailSafe);
+        assert_eq!(c.poll_command(1, 0, 4).mode, Mode::Normal);
+        assert_eq!(c.poll_command(2, 0, 5).mode, Mode::FailSafe);
         assert_eq!(c.reasons().describe(), "deadline_misses");
-        assert_eq!(c.poll_command(3, 0).mode, Mode::Normal);
+        assert_eq!(c.poll_command(3, 0, 0).mode, Mode::Normal);
         // A gap the filter cannot bridge (> max_gap_s = 60 s) is a filter failure.
         feed(&mut c, 1, 100.0, 460.0, 4).unwrap();
         assert_eq!(c.counters().filter_failures, 1);
-        assert_eq!(c.poll_command(5, 0).mode, Mode::FailSafe);
+        assert_eq!(c.poll_command(5, 0, 0).mode, Mode::FailSafe);
         for k in 2..5 {
             feed(&mut c, k, 100.0 + k as f64 * 0.1, 460.0, 5 + k).unwrap();
         }
-        assert_eq!(c.poll_command(20, 0).mode, Mode::Normal);
+        assert_eq!(c.poll_command(20, 0, 0).mode, Mode::Normal);
         assert!(c.estimate().x.iter().all(|v| v.is_finite()));
     }
 
@@ -487,8 +548,8 @@ mod tests {
     fn the_unfiltered_law_switches_on_the_raw_measurement() {
         let mut c = core(ControlMode::Unfiltered);
         feed(&mut c, 0, 0.0, 470.0, 0).unwrap();
-        assert_eq!(c.poll_command(1, 0).u_cal_cm2_s_k, 1.5e-3, "too hot → most cooling");
+        assert_eq!(c.poll_command(1, 0, 0).u_cal_cm2_s_k, 1.5e-3, "too hot → most cooling");
         feed(&mut c, 1, 0.1, 450.0, 2).unwrap();
-        assert_eq!(c.poll_command(3, 0).u_cal_cm2_s_k, 0.0, "too cold → no cooling");
+        assert_eq!(c.poll_command(3, 0, 0).u_cal_cm2_s_k, 0.0, "too cold → no cooling");
     }
 }

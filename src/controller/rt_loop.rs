@@ -201,7 +201,11 @@ impl RtLoop {
                 rt::sleep_until_ns(rt::monotonic_now_ns() + self.inject.delay_ns);
             }
             let now = rt::monotonic_now_ns();
-            let cmd = self.core.poll_command(now, self.tracker.lifetime().consecutive_misses);
+            let cmd = self.core.poll_command(
+                now,
+                rt::realtime_now_unix_ns(),
+                self.tracker.lifetime().consecutive_misses,
+            );
             let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
             if self.socket.send_to(&out[..n], self.plant).is_err() {
                 counters.send_errors += 1;

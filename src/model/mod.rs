@@ -9,6 +9,7 @@
 //! [`Model::seconds_per_time_unit`] converts plant seconds.
 
 pub mod augmented;
+pub mod cascade;
 pub mod cstr;
 
 use nalgebra::{SMatrix, SVector};

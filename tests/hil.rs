@@ -1,0 +1,314 @@
+//! Hardware-in-the-loop tests with real processes on 127.0.0.1 (issue #3, "What must hold").
+//! None asserts a wall-clock latency: counts and control outcomes only.
+
+use std::os::fd::OwnedFd;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use cstrctl::hil::{spawn_with_fd, terminate};
+use cstrctl::net::bind_loopback_inheritable;
+use serde_json::{Value, json};
+
+const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+
+/// The tests here run real-time processes; run them one at a time so that they do not load
+/// the 2-core machine for each other (outcomes, not timings, are asserted, but a loop starved
+/// of CPU for long enough does control worse).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn reference() -> Value {
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/hil-reference.json");
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn bound(r: &Value, name: &str) -> f64 {
+    r[name]["value"].as_f64().unwrap()
+}
+
+fn hil(args: &[&str], out: &Path) -> Value {
+    let o = Command::new(EXE).arg("hil").args(args).arg("--out").arg(out).output().unwrap();
+    assert!(
+        o.status.success(),
+        "hil failed: {}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+}
+
+fn case<'a>(s: &'a Value, name: &str) -> &'a Value {
+    s["cases"].as_array().unwrap().iter().find(|c| c["name"] == name).unwrap()
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+#[test]
+fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not() {
+    let _serial = serial();
+    let r = reference();
+    let dir = tempfile::tempdir().unwrap();
+    let s = hil(&["--scenario", "paper-control"], dir.path());
+    for name in ["deterministic", "filtered"] {
+        let c = case(&s, name);
+        let err = f(&c["final_mean_abs_temperature_error_k"]);
+        assert!(err <= bound(&r, "controlled_final_error_max_k"), "{name}: final error {err} K");
+        assert!(!c["settling_time_s"].is_null(), "{name} never settled");
+        let ratio = f(&c["ise"]) / f(&r["sim_ise"][name]);
+        assert!(ratio <= bound(&r, "ise_max_ratio_to_sim"), "{name}: ISE {} vs sim", f(&c["ise"]));
+        let t = &c["timing"];
+        assert!(f(&t["ticks"]) > 4000.0 && f(&t["samples_ok"]) > 4900.0, "{t}");
+        for k in ["wakeup_latency_us", "exec_time_us", "round_trip_us"] {
+            for p in ["p50", "p99", "max"] {
+                assert!(t[k][p].as_f64().is_some(), "timing.{k}.{p} missing");
+            }
+        }
+    }
+    let u = case(&s, "unfiltered");
+    let err = f(&u["final_mean_abs_temperature_error_k"]);
+    assert!(
+        err >= bound(&r, "unfiltered_final_error_min_k"),
+        "unfiltered final error only {err} K"
+    );
+    assert!(dir.path().join("filtered/filtered.svg").exists());
+}
+
+/// A scenario file with one case; `hil` fields merged in.
+fn scenario_file(dir: &Path, case: Value) -> PathBuf {
+    let s = json!({ "name": "test", "cases": [case] });
+    let p = dir.join("scenario.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&s).unwrap()).unwrap();
+    p
+}
+
+#[test]
+fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
+    let _serial = serial();
+    let r = reference();
+    let dir = tempfile::tempdir().unwrap();
+    let file = scenario_file(
+        dir.path(),
+        json!({
+            "name": "faults",
+            "mode": "filtered",
+            "duration_s": 400,
+            "hil": { "faults": { "drop_every_n": 7, "duplicate_every_n": 11, "reorder_every_n": 13 } }
+        }),
+    );
+    let s = hil(&["--scenario", file.to_str().unwrap()], &dir.path().join("out"));
+    let c = case(&s, "faults");
+    let err = f(&c["final_mean_abs_temperature_error_k"]);
+    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
+    let (p, ctl) = (&c["plant"], &c["controller"]);
+    assert!(
+        f(&p["faults_dropped"]) > 400.0
+            && f(&p["faults_duplicated"]) > 200.0
+            && f(&p["faults_reordered"]) > 150.0,
+        "{p}"
+    );
+    // Every duplicate is refused as a replay, every overtaken sample as late, and every
+    // datagram the plant sent is accounted for exactly once.
+    assert_eq!(ctl["samples_duplicate"], p["faults_duplicated"]);
+    assert_eq!(ctl["samples_late"], p["faults_reordered"]);
+    assert_eq!(
+        f(&ctl["samples_ok"]) + f(&ctl["samples_duplicate"]) + f(&ctl["samples_late"]),
+        f(&p["datagrams_sent"])
+    );
+    assert_eq!(
+        f(&p["samples"]) - f(&p["faults_dropped"]) + f(&p["faults_duplicated"]),
+        f(&p["datagrams_sent"])
+    );
+}
+
+fn controller_config(dir: &Path, plant: std::net::SocketAddr, extra: Value) -> PathBuf {
+    let mut cfg = json!({
+        "listen": "fd:3",
+        "plant": plant.to_string(),
+        "stats_path": dir.join("stats.json"),
+        "stats_interval_s": 0.5,
+    });
+    for (k, v) in extra.as_object().unwrap() {
+        cfg[k] = v.clone();
+    }
+    let p = dir.join("controller.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&cfg).unwrap()).unwrap();
+    p
+}
+
+fn run_controller_for(dir: &Path, extra: Value, run: Duration, during: impl FnOnce(u32)) -> Value {
+    let (_plant_fd, plant_addr): (OwnedFd, _) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, _) = bind_loopback_inheritable().unwrap();
+    let cfg = controller_config(dir, plant_addr, extra);
+    let mut child = spawn_with_fd(
+        Path::new(EXE),
+        &["controller", "--config", cfg.to_str().unwrap()],
+        &ctrl_fd,
+        &dir.join("controller.log"),
+    )
+    .unwrap();
+    std::thread::sleep(run / 2);
+    during(child.id());
+    std::thread::sleep(run / 2);
+    let st = terminate(&mut child, Duration::from_secs(10)).unwrap();
+    let log = std::fs::read_to_string(dir.join("controller.log")).unwrap_or_default();
+    assert!(st.success(), "controller failed: {log}");
+    serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
+    let _serial = serial();
+    // Period 20 ms, deadline 15 ms; every 10th tick takes 50 ms more: that tick misses its
+    // deadline and the two starts at +20 and +40 ms pass while it runs (missed cycles). The
+    // margins (15 ms of deadline slack, 10 ms before a third start) exceed this VM's ~9 ms
+    // stalls, so the counts are exact.
+    let dir = tempfile::tempdir().unwrap();
+    let s = run_controller_for(
+        dir.path(),
+        json!({ "period_us": 20000, "deadline_us": 15000,
+                "test_hooks": { "inject_delay_every_n_ticks": 10, "inject_delay_us": 50000 } }),
+        Duration::from_secs(3),
+        |_| {},
+    );
+    let ticks = f(&s["ticks"]) as u64;
+    let injected = (ticks - 1) / 10 + 1;
+    assert!(ticks > 40, "{s}");
+    assert_eq!(f(&s["deadline_misses"]) as u64, injected, "{s}");
+    assert_eq!(f(&s["missed_cycles"]) as u64, 2 * injected, "{s}");
+    assert_eq!(f(&s["longest_miss_run"]) as u64, 1);
+}
+
+#[test]
+fn a_stopped_controller_counts_the_cycles_it_missed() {
+    let _serial = serial();
+    // SIGSTOP for 1 s at a 20 ms period: about 1000/20 − 1 = 49 grid starts pass unserved. The
+    // stop's true length is known to the test only within signal-delivery jitter: ±3.
+    let dir = tempfile::tempdir().unwrap();
+    let mut stopped_for = Duration::ZERO;
+    let s = run_controller_for(
+        dir.path(),
+        json!({ "period_us": 20000, "deadline_us": 15000 }),
+        Duration::from_secs(3),
+        |pid| {
+            let t0 = std::time::Instant::now();
+            // SAFETY: signals to our own child.
+            unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+            std::thread::sleep(Duration::from_secs(1));
+            unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+            stopped_for = t0.elapsed();
+        },
+    );
+    let expected = (stopped_for.as_secs_f64() / 0.020).floor() - 1.0;
+    let missed = f(&s["missed_cycles"]);
+    assert!((missed - expected).abs() <= 3.0, "missed cycles {missed}, expected ≈ {expected}: {s}");
+    assert!(f(&s["deadline_misses"]) >= 1.0);
+}
+
+fn read_record(path: &Path) -> Vec<(f64, f64, f64, String)> {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            (v[0].parse().unwrap(), v[2].parse().unwrap(), v[4].parse().unwrap(), v[5].to_string())
+        })
+        .collect()
+}
+
+/// Maximum cooling (the default fail-safe U) quenches this exothermic reactor: from T^d it
+/// crosses the unstable 414 K steady state after about 40 s of plant time, and then no U ≥ 0
+/// with a 350 K coolant can re-ignite it. The outage here is kept well inside that (a 50 ms
+/// timeout and a restart 100 ms after the kill: about 15 s of plant time at ×100), so the
+/// restarted controller has a reactor to bring back.
+#[test]
+fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_control() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let plant_cfg = json!({
+        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": 100, "duration_s": 700,
+        "command_timeout_ms": 50, "record_path": d.join("plant.csv"), "summary_path": d.join("plant.json"),
+    });
+    std::fs::write(d.join("plant-config.json"), plant_cfg.to_string()).unwrap();
+    let cfg = controller_config(d, plant_addr, json!({ "sample_timeout_ms": 200 }));
+    let start_ctrl = |log: &str| {
+        spawn_with_fd(
+            Path::new(EXE),
+            &["controller", "--config", cfg.to_str().unwrap()],
+            &ctrl_fd,
+            &d.join(log),
+        )
+        .unwrap()
+    };
+    let mut ctrl = start_ctrl("controller-1.log");
+    let mut plant = spawn_with_fd(
+        Path::new(EXE),
+        &["plant", "--config", d.join("plant-config.json").to_str().unwrap()],
+        &plant_fd,
+        &d.join("plant.log"),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    ctrl.kill().unwrap();
+    ctrl.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let mut ctrl = start_ctrl("controller-2.log");
+    let st = plant.wait().unwrap();
+    assert!(st.success(), "{}", std::fs::read_to_string(d.join("plant.log")).unwrap());
+    terminate(&mut ctrl, Duration::from_secs(10)).unwrap();
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("plant.json")).unwrap()).unwrap();
+    // At least the kill's timeout (a stall of the loaded machine may add one) and the two
+    // controller sessions.
+    assert!(f(&summary["timeouts"]) >= 1.0, "{summary}");
+    assert!(f(&summary["controller_sessions"]) >= 2.0, "{summary}");
+    let rec = read_record(&d.join("plant.csv"));
+    let fs: Vec<&(f64, f64, f64, String)> =
+        rec.iter().filter(|r| cstrctl::plant::is_fail_safe(&r.3)).collect();
+    assert!(!fs.is_empty(), "the plant never went fail-safe");
+    // While fail-safe, the plant applies its fail-safe U (maximum cooling by default).
+    assert!(fs.iter().all(|r| r.2 == 1.5e-3));
+    let last_fs = fs.last().unwrap().0;
+    assert!(
+        last_fs > 290.0,
+        "the fail-safe came after the kill at ~300 s, not only at {last_fs} s"
+    );
+    let after: Vec<_> = rec.iter().filter(|r| r.0 > last_fs).collect();
+    assert!(after.iter().all(|r| r.3 == "commanded"), "control resumed");
+    // And control brings the reactor back: the last 100 s near the set point.
+    let before: Vec<f64> =
+        rec.iter().filter(|r| r.0 > 200.0 && r.0 < 280.0).map(|r| (r.1 - 460.91).abs()).collect();
+    if before.iter().sum::<f64>() / (before.len() as f64) >= 1.0 {
+        let keep = dir.keep();
+        panic!("not at the set point before the kill; see {}", keep.display());
+    }
+    let tail: Vec<f64> = rec.iter().filter(|r| r.0 > 600.0).map(|r| (r.1 - 460.91).abs()).collect();
+    let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+    let windows: Vec<String> = (0..7)
+        .map(|w| {
+            let v: Vec<f64> = rec
+                .iter()
+                .filter(|r| r.0 >= w as f64 * 100.0 && r.0 < (w + 1) as f64 * 100.0)
+                .map(|r| r.1)
+                .collect();
+            format!("{:.2}", v.iter().sum::<f64>() / v.len().max(1) as f64)
+        })
+        .collect();
+    let log2 = std::fs::read_to_string(d.join("controller-2.log")).unwrap_or_default();
+    let warnings: Vec<&str> = log2.lines().filter(|l| !l.contains(" INFO ")).collect();
+    if mean >= 1.0 {
+        eprintln!("kept {}", dir.keep().display());
+    }
+    assert!(
+        mean < 1.0,
+        "final mean error {mean} K after the restart; mean T per 100 s: {windows:?}; plant fail-safe until {last_fs} s; controller warnings: {warnings:#?}"
+    );
+}
