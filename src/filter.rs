@@ -584,7 +584,11 @@ mod tests {
         // equations bend it only slightly over one interval), and differing from both.
         let mid = 0.5 * (b.state().x[1] + c.state().x[1]);
         let spread = (b.state().x[1] - c.state().x[1]).abs();
-        assert!((a.state().x[1] - mid).abs() < 0.05 * spread, "{} vs {mid} ± {spread}", a.state().x[1]);
+        assert!(
+            (a.state().x[1] - mid).abs() < 0.05 * spread,
+            "{} vs {mid} ± {spread}",
+            a.state().x[1]
+        );
         assert_ne!(a.state().x, b.state().x);
         // A switch at or before the interval's start is the `after` input throughout.
         let mut d = mk();

@@ -390,6 +390,11 @@ impl ControllerCore {
         self.last
     }
 
+    /// The send stamp (plant's unix ns) of the last accepted sample.
+    pub fn last_sample_sent_unix_ns(&self) -> u64 {
+        self.last_sent_unix_ns
+    }
+
     /// β and u (dimensionless) of the law at the last sample.
     pub fn law_output(&self) -> (f64, f64) {
         (self.beta, self.u)

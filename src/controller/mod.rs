@@ -74,6 +74,24 @@ pub struct TestHooks {
     pub stall_ms: u64,
 }
 
+/// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlignSpec {
+    /// Align ticks to sample arrivals.
+    pub enabled: bool,
+    /// Start a tick this long before a sample is expected, µs.
+    pub lead_us: u64,
+    /// Wait at most this long in a tick for its sample, µs (< the period).
+    pub max_wait_us: u64,
+}
+
+impl Default for AlignSpec {
+    fn default() -> Self {
+        AlignSpec { enabled: false, lead_us: 50, max_wait_us: 300 }
+    }
+}
+
 /// Plausible temperatures (config `plausibility`): samples outside are rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -124,6 +142,8 @@ pub struct ControllerConfig {
     pub plausibility: PlausibilitySpec,
     /// Real-time options of the loop thread.
     pub rt: RtSpec,
+    /// Phase alignment of the ticks to the samples.
+    pub align: AlignSpec,
     /// Periodic stats report, s.
     pub stats_interval_s: f64,
     /// Final stats as JSON, written on exit.
@@ -160,6 +180,7 @@ impl Default for ControllerConfig {
             fail_safe_u_cal_cm2_s_k: None,
             plausibility: PlausibilitySpec::default(),
             rt: RtSpec::default(),
+            align: AlignSpec::default(),
             stats_interval_s: 10.0,
             stats_path: None,
             telemetry_path: None,
@@ -220,6 +241,10 @@ impl ControllerConfig {
             }
         }
         v.int_range("rt.prefault_stack_kib", self.rt.prefault_stack_kib as u64, 0, 8192);
+        if self.align.enabled {
+            v.int_range("align.lead_us", self.align.lead_us, 0, self.period_us / 2);
+            v.int_range("align.max_wait_us", self.align.max_wait_us, 0, self.period_us * 9 / 10);
+        }
         v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
         v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
         v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
@@ -387,6 +412,10 @@ pub async fn run(
         stop: stop.clone(),
         heartbeat: heartbeat.clone(),
         final_fail_safe: true,
+        align: cfg.align.enabled.then_some(rt_loop::Align {
+            lead_ns: cfg.align.lead_us * 1000,
+            max_wait_ns: cfg.align.max_wait_us * 1000,
+        }),
     };
     let opts = RtOptions {
         fifo_priority: cfg.rt.fifo_priority,

@@ -55,6 +55,25 @@ pub struct LoopCounters {
     pub records_dropped: u64,
     /// Snapshots dropped because their queue was full.
     pub snapshots_dropped: u64,
+    /// Times the grid was shifted to follow the samples' phase (`align`).
+    pub realignments: u64,
+    /// Ticks that waited on the socket for a sample (`align`).
+    pub waited_for_sample: u64,
+}
+
+/// Phase alignment of the ticks to the sample stream (config `align`).
+///
+/// Most of a round trip is otherwise the wait for the next tick (half a period on average).
+/// With alignment the grid is shifted so a tick starts `lead_ns` before a sample is expected,
+/// and a tick that finds no sample waits on the socket (ppoll) for at most `max_wait_ns`:
+/// the command then leaves right after the sample arrives. The wait counts in the tick's
+/// execution time; the deadline still applies to the send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Align {
+    /// Start ticks this long before the expected arrival.
+    pub lead_ns: u64,
+    /// Longest wait for a sample within a tick.
+    pub max_wait_ns: u64,
 }
 
 /// A periodic or event snapshot of every counter.
@@ -124,6 +143,8 @@ pub struct RtLoop {
     pub heartbeat: Arc<AtomicU64>,
     /// Send a final fail-safe command on exit.
     pub final_fail_safe: bool,
+    /// Phase alignment to the samples; None: a free-running grid.
+    pub align: Option<Align>,
 }
 
 /// What the loop leaves behind.
@@ -162,6 +183,27 @@ impl RtLoop {
         }
     }
 
+    /// Receive every datagram waiting, feeding the core; (accepted, rejected).
+    fn drain(&mut self, buf: &mut [u8], now: u64, counters: &mut LoopCounters) -> (u32, u32) {
+        let (mut accepted, mut rejected) = (0u32, 0u32);
+        loop {
+            match self.socket.recv_from(buf) {
+                Ok((n, src)) => match self.core.handle_datagram(&buf[..n], src, now) {
+                    Ok(()) => accepted += 1,
+                    Err(_) => rejected += 1,
+                },
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(_) => {
+                    // e.g. ECONNREFUSED from an earlier send while the plant is down.
+                    counters.recv_errors += 1;
+                    break;
+                }
+            }
+        }
+        (accepted, rejected)
+    }
+
     /// Run until `stop` is set. Call on the thread already set up for real time.
     pub fn run(mut self) -> LoopExit {
         let mut buf = [0u8; MAX_DATAGRAM + 1];
@@ -170,6 +212,7 @@ impl RtLoop {
         let mut tick: u64 = 0;
         let mut last_reasons = self.core.reasons().0;
         let mut stalled = false;
+        let mut arrival: Option<u64> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let scheduled = self.schedule.next_deadline();
             rt::sleep_until_ns(scheduled);
@@ -178,20 +221,25 @@ impl RtLoop {
                 stalled = true;
                 rt::sleep_until_ns(woke + self.inject.stall_ns);
             }
-            let (mut accepted, mut rejected) = (0u32, 0u32);
-            loop {
-                match self.socket.recv_from(&mut buf) {
-                    Ok((n, src)) => match self.core.handle_datagram(&buf[..n], src, woke) {
-                        Ok(()) => accepted += 1,
-                        Err(_) => rejected += 1,
-                    },
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
-                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                    Err(_) => {
-                        // e.g. ECONNREFUSED from an earlier send while the plant is down.
-                        counters.recv_errors += 1;
-                        break;
+            let (mut accepted, mut rejected) = self.drain(&mut buf, woke, &mut counters);
+            if let Some(a) = self.align {
+                if accepted == 0
+                    && crate::net::wait_readable_until(&self.socket, woke + a.max_wait_ns)
+                {
+                    counters.waited_for_sample += 1;
+                    let arrived = rt::monotonic_now_ns();
+                    let (acc, rej) = self.drain(&mut buf, arrived, &mut counters);
+                    (accepted, rejected) = (accepted + acc, rejected + rej);
+                    if acc > 0 {
+                        arrival = Some(arrived);
                     }
+                } else if accepted > 0 {
+                    // Already there when we woke: when it came is its send stamp (the plant's
+                    // wall clock) on our monotonic clock; loopback transit is negligible.
+                    let mono = rt::monotonic_now_ns() as i128;
+                    let real = rt::realtime_now_unix_ns() as i128;
+                    let sent = self.core.last_sample_sent_unix_ns() as i128 + (mono - real);
+                    arrival = u64::try_from(sent).ok();
                 }
             }
             if accepted == 0 {
@@ -222,6 +270,21 @@ impl RtLoop {
             let outcome = self.tracker.record(&timing);
             let skipped = self.schedule.advance(sent);
             self.tracker.record_skipped(skipped);
+            if let (Some(a), Some(at)) = (self.align, arrival.take()) {
+                // Keep the starts `lead` before the arrivals: shift the grid when the phase is
+                // off by more than a tenth of a period (a phase change, not missed cycles).
+                let period = self.schedule.period_ns();
+                let want = at.saturating_sub(a.lead_ns) % period;
+                let have = self.schedule.next_deadline() % period;
+                let err = (have + period - want) % period;
+                if err > period / 10 && err < period - period / 10 {
+                    let next = self.schedule.next_deadline() - err
+                        + if err > period / 2 { period } else { 0 };
+                    self.schedule.realign(next, 0);
+                    self.schedule.catch_up(rt::monotonic_now_ns());
+                    counters.realignments += 1;
+                }
+            }
             let record = TickRecord {
                 tick,
                 timing,

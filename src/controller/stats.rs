@@ -126,6 +126,10 @@ pub struct Report {
     pub send_errors: u64,
     /// Tick records the queue had no room for.
     pub records_dropped: u64,
+    /// Grid shifts to follow the samples' phase (`align`).
+    pub realignments: u64,
+    /// Ticks that waited on the socket for their sample (`align`).
+    pub waited_for_sample: u64,
     /// Tick records received by this side.
     pub records_seen: u64,
     /// Telemetry rows written.
@@ -304,6 +308,8 @@ impl Stats {
             recv_errors: snap.looped.recv_errors,
             send_errors: snap.looped.send_errors,
             records_dropped: snap.looped.records_dropped,
+            realignments: snap.looped.realignments,
+            waited_for_sample: snap.looped.waited_for_sample,
             records_seen: self.records_seen,
             telemetry_rows: rows,
             telemetry_rows_lost: lost,
