@@ -16,6 +16,7 @@
 //! - [`scenario`], [`sim`], [`metrics`], [`plot`]: offline simulation of the paper's studies
 //!   in simulated time, its figures of merit and plots.
 
+pub mod alloc_count;
 pub mod config;
 pub mod control;
 pub mod controller;

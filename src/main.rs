@@ -13,6 +13,10 @@ use cstrctl::plant::PlantConfig;
 use cstrctl::scenario::Scenario;
 use cstrctl::{hil, net, report, sim};
 
+/// Counts allocations per thread: the controller reports its real-time thread's (zero).
+#[global_allocator]
+static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+
 #[derive(Parser)]
 #[command(
     name = "cstrctl",

@@ -62,6 +62,9 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
         assert!(!c["settling_time_s"].is_null(), "{name} never settled");
         let ratio = f(&c["ise"]) / f(&r["sim_ise"][name]);
         assert!(ratio <= bound(&r, "ise_max_ratio_to_sim"), "{name}: ISE {} vs sim", f(&c["ise"]));
+        // The real-time thread allocated nothing after its first tick (counted by the
+        // binary's allocator).
+        assert_eq!(c["controller"]["rt_thread_allocations"], 0, "{name}");
         let t = &c["timing"];
         assert!(f(&t["ticks"]) > 4000.0 && f(&t["samples_ok"]) > 4900.0, "{t}");
         for k in ["wakeup_latency_us", "exec_time_us", "round_trip_us"] {

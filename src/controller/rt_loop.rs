@@ -59,6 +59,9 @@ pub struct LoopCounters {
     pub realignments: u64,
     /// Ticks that waited on the socket for a sample (`align`).
     pub waited_for_sample: u64,
+    /// Heap allocations by this thread after its first tick (None: not counted; see
+    /// `alloc_count`). Must stay 0.
+    pub allocations_after_first_tick: Option<u64>,
 }
 
 /// Phase alignment of the ticks to the sample stream (config `align`).
@@ -213,6 +216,7 @@ impl RtLoop {
         let mut last_reasons = self.core.reasons().0;
         let mut stalled = false;
         let mut arrival: Option<u64> = None;
+        let mut allocs_at_first_tick: Option<u64> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let scheduled = self.schedule.next_deadline();
             rt::sleep_until_ns(scheduled);
@@ -314,6 +318,11 @@ impl RtLoop {
                 }
             }
             self.heartbeat.store(tick, Ordering::Release);
+            if tick == 1 {
+                allocs_at_first_tick = crate::alloc_count::thread_allocations();
+            }
+            counters.allocations_after_first_tick = allocs_at_first_tick
+                .and_then(|a0| crate::alloc_count::thread_allocations().map(|a| a - a0));
         }
         if self.final_fail_safe {
             let cmd = self.core.shutdown_command();

@@ -130,6 +130,9 @@ pub struct Report {
     pub realignments: u64,
     /// Ticks that waited on the socket for their sample (`align`).
     pub waited_for_sample: u64,
+    /// Heap allocations of the real-time thread after its first tick (must be 0; null when
+    /// not counted).
+    pub rt_thread_allocations: Option<u64>,
     /// Tick records received by this side.
     pub records_seen: u64,
     /// Telemetry rows written.
@@ -310,6 +313,7 @@ impl Stats {
             records_dropped: snap.looped.records_dropped,
             realignments: snap.looped.realignments,
             waited_for_sample: snap.looped.waited_for_sample,
+            rt_thread_allocations: snap.looped.allocations_after_first_tick,
             records_seen: self.records_seen,
             telemetry_rows: rows,
             telemetry_rows_lost: lost,
