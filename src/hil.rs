@@ -173,6 +173,7 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         summary_path: Some(dir.join("plant-summary.json")),
         key_file: None,
         faults: h.faults.clone(),
+        log: crate::service::LogSpec::default(),
     };
     let mut filter = case.filter.clone();
     if filter.initial_state == crate::config::InitialEstimate::Named("true".into()) {

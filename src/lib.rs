@@ -35,4 +35,5 @@ pub mod protocol;
 pub mod report;
 pub mod rt;
 pub mod scenario;
+pub mod service;
 pub mod sim;

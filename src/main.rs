@@ -8,9 +8,10 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cstrctl::controller::ControllerConfig;
+use cstrctl::controller::{ControllerConfig, Event};
 use cstrctl::plant::PlantConfig;
 use cstrctl::scenario::Scenario;
+use cstrctl::service::{LogSpec, LogTarget};
 use cstrctl::{hil, net, report, sim};
 
 /// Counts allocations per thread: the controller reports its real-time thread's (zero).
@@ -54,6 +55,15 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Validate a configuration file and print the effective configuration (defaults filled
+    /// in). Errors name the field, the value and the allowed range.
+    CheckConfig {
+        /// The file.
+        file: PathBuf,
+        /// What it is (default: guessed from its fields).
+        #[arg(long, value_enum)]
+        kind: Option<ConfigKind>,
+    },
     /// Hardware-in-the-loop: plant and controller as two processes on 127.0.0.1. With no
     /// arguments, paper-control's filtered case.
     Hil {
@@ -76,26 +86,46 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
+            if cstrctl::service::logging_to_journal() {
+                tracing::error!(error = format!("{e:#}"), "exiting on error");
+            }
             eprintln!("cstrctl: error: {e:#}");
             ExitCode::FAILURE
         }
     }
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ConfigKind {
+    Controller,
+    Plant,
+    Scenario,
+}
+
+/// A scenario has `cases`; a plant config names its `controller`; else a controller config.
+fn guess_kind(text: &str) -> ConfigKind {
+    let v: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
+    if v.get("cases").is_some() {
+        ConfigKind::Scenario
+    } else if v.get("controller").is_some() || v.get("time_scale").is_some() {
+        ConfigKind::Plant
+    } else {
+        ConfigKind::Controller
+    }
+}
+
+fn stderr_logging() -> Result<cstrctl::service::LogHandle> {
+    let spec = LogSpec { level: "info".into(), target: LogTarget::Stderr };
+    cstrctl::service::init_logging(&spec)
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Sim { scenario, out, seed } => {
+            stderr_logging()?;
             let mut s = Scenario::load(&scenario)?;
             if let Some(seed) = seed {
                 s.cases.iter_mut().for_each(|c| c.seed = seed);
@@ -109,6 +139,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Plant { config } => {
             let cfg = PlantConfig::load(&config)?;
+            cstrctl::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, 1 << 20)?;
             let stop = Arc::new(AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
@@ -120,25 +151,60 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Controller { config } => {
             let cfg = ControllerConfig::load(&config)?;
+            let log = cstrctl::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
             let runtime = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()
                 .context("cannot start the tokio runtime")?;
             runtime.block_on(async move {
-                let mut term =
-                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                        .context("installing the SIGTERM handler")?;
-                let shutdown = async move {
-                    tokio::select! {
-                        _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-                        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT: shutting down"),
+                use tokio::signal::unix::{SignalKind, signal};
+                let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+                let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+                let mut hup = signal(SignalKind::hangup()).context("installing the SIGHUP handler")?;
+                let (tx, rx) = tokio::sync::mpsc::channel(4);
+                tokio::spawn(async move {
+                    loop {
+                        let ev = tokio::select! {
+                            _ = term.recv() => { tracing::info!("SIGTERM: shutting down"); Event::Shutdown }
+                            _ = int.recv() => { tracing::info!("SIGINT: shutting down"); Event::Shutdown }
+                            _ = hup.recv() => {
+                                tracing::info!(config = %config.display(), "SIGHUP: re-reading the configuration");
+                                Event::Reload(Box::new(ControllerConfig::load(&config).map_err(|e| e.to_string())))
+                            }
+                        };
+                        let last = matches!(ev, Event::Shutdown);
+                        if tx.send(ev).await.is_err() || last {
+                            break;
+                        }
                     }
-                };
-                cstrctl::controller::run(cfg, socket, shutdown).await.map(|_| ())
+                });
+                cstrctl::controller::run(cfg, socket, rx, log).await.map(|_| ())
             })
         }
+        Command::CheckConfig { file, kind } => {
+            let text = std::fs::read_to_string(&file)
+                .with_context(|| format!("cannot read {}", file.display()))?;
+            let kind = kind.unwrap_or_else(|| guess_kind(&text));
+            let name = file.display().to_string();
+            let effective = match kind {
+                ConfigKind::Controller => {
+                    serde_json::to_string_pretty(&ControllerConfig::load(&file)?)?
+                }
+                ConfigKind::Plant => serde_json::to_string_pretty(&PlantConfig::load(&file)?)?,
+                ConfigKind::Scenario => {
+                    let s = Scenario::parse(&name, &text)?;
+                    serde_json::to_string_pretty(&serde_json::json!({
+                        "name": s.name, "description": s.description, "cases": s.cases,
+                    }))?
+                }
+            };
+            println!("{effective}");
+            eprintln!("{name}: valid {kind:?} configuration (effective values above)");
+            Ok(())
+        }
         Command::Hil { scenario, mut cases, out, time_scale, fifo_priority } => {
+            stderr_logging()?;
             let name = scenario.unwrap_or_else(|| {
                 if cases.is_empty() {
                     cases.push("filtered".into());

@@ -76,6 +76,24 @@ pub struct CoreSettings {
     pub fail_safe_u_cal_cm2_s_k: f64,
     /// U held in open-loop mode, cal/(cm² s K).
     pub open_loop_u_cal_cm2_s_k: f64,
+    /// The innovation gate; None: off.
+    pub gate: Option<InnovationGate>,
+}
+
+/// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
+/// χ² threshold (one degree of freedom), as robot_localization gates its measurements. A
+/// sample that fails is counted (`innovation`) and never reaches the filter; after
+/// `max_consecutive` failures in a row the estimate, not the samples, is taken to be wrong:
+/// the filter restarts with its P(0) (which widens the gate) and the loop goes fail-safe
+/// while it recovers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InnovationGate {
+    /// R: the variance of the measurement noise, dimensionless ((σ/T0)²).
+    pub r: f64,
+    /// The χ² threshold.
+    pub threshold: f64,
+    /// Consecutive rejections before the filter is restarted.
+    pub max_consecutive: u32,
 }
 
 /// Counters of the core (all monotonic over the process lifetime).
@@ -93,6 +111,8 @@ pub struct CoreCounters {
     pub sessions: u64,
     /// Changes between normal and fail-safe mode.
     pub mode_changes: u64,
+    /// Filter restarts after `max_consecutive` innovation-gate rejections.
+    pub gate_restarts: u64,
     /// Commands produced.
     pub commands: u64,
 }
@@ -123,6 +143,7 @@ pub struct ControllerCore {
     last_valid_ns: Option<u64>,
     start_ns: u64,
     recovering: u32,
+    gated_in_a_row: u32,
     reasons: FailSafeReasons,
     /// u of the law at the last sample (sent at the next poll, unless fail-safe).
     u: f64,
@@ -174,6 +195,7 @@ impl ControllerCore {
             last_valid_ns: None,
             start_ns: now_ns,
             recovering: 0,
+            gated_in_a_row: 0,
             reasons: FailSafeReasons(FailSafeReasons::NO_SAMPLES),
             u,
             // The plant's U before any command is U^d: u = 1.
@@ -208,8 +230,32 @@ impl ControllerCore {
         let sample = protocol::decode_sample(buf, self.s.key.as_ref())?;
         protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
         self.sequence(&sample)?;
+        self.gate(&sample)?;
         self.use_sample(&sample, now_ns);
         Ok(())
+    }
+
+    /// The innovation test (see [`InnovationGate`]); not applied to a session's first sample.
+    fn gate(&mut self, sample: &Sample) -> Result<(), Reject> {
+        let Some(g) = self.s.gate else { return Ok(()) };
+        if !self.started {
+            return Ok(());
+        }
+        let e = self.est.estimate();
+        let r = self.model.x2_of_temperature(sample.temperature_k) - e.x[1];
+        let nis = r * r / (e.p_diag[1] + g.r);
+        if nis.is_finite() && nis <= g.threshold {
+            self.gated_in_a_row = 0;
+            return Ok(());
+        }
+        self.gated_in_a_row += 1;
+        if self.gated_in_a_row >= g.max_consecutive.max(1) {
+            self.gated_in_a_row = 0;
+            self.est.reset_keep_estimate(self.est.time_s());
+            self.counters.gate_restarts += 1;
+            self.recovering = self.s.filter_recovery_samples.max(1);
+        }
+        Err(Reject::Innovation)
     }
 
     /// Duplicates, replays and late samples are refused; a sender that started over is a new
@@ -405,9 +451,12 @@ impl ControllerCore {
         &self.model
     }
 
-    /// Replace the control bounds at run time (SIGHUP).
-    pub fn set_law(&mut self, law: BangBang<2, 1>) {
-        self.law = law;
+    /// Apply run-time changes (SIGHUP): the law, and the open-loop and fail-safe U. Takes
+    /// effect at the next sample (the law) or the next command (the U).
+    pub fn reconfigure(&mut self, r: &crate::controller::rt_loop::Reconfig) {
+        self.law = r.law;
+        self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
+        self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
     }
 }
 
@@ -441,6 +490,7 @@ mod tests {
             filter_recovery_samples: 3,
             fail_safe_u_cal_cm2_s_k: 1.5e-3,
             open_loop_u_cal_cm2_s_k: 5e-4,
+            gate: None,
         };
         ControllerCore::new(s, est, law, model, 0)
     }
@@ -547,6 +597,36 @@ mod tests {
         }
         assert_eq!(c.poll_command(20, 0, 0).mode, Mode::Normal);
         assert!(c.estimate().x.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn the_innovation_gate_refuses_jumps_and_restarts_a_lost_filter() {
+        let mut c = core(ControlMode::Filtered);
+        // σ = 50 K (error model I), χ²₁ at 99.9 %.
+        let r = (50.0_f64 / 350.0).powi(2);
+        c.s.gate = Some(InnovationGate { r, threshold: 10.83, max_consecutive: 5 });
+        for k in 0..2000 {
+            feed(&mut c, k, k as f64 * 0.1, 460.91, k).unwrap();
+        }
+        let before = c.estimate();
+        // 300 K above, with P small after 200 s: NIS ≈ 36 → refused, counted, the estimate
+        // untouched.
+        assert_eq!(feed(&mut c, 2000, 200.0, 760.0, 2000), Err(Reject::Innovation));
+        assert_eq!(c.estimate(), before);
+        assert_eq!(c.counters().rejected.get(Reject::Innovation), 1);
+        // Ordinary noise passes.
+        feed(&mut c, 2001, 200.1, 480.0, 2001).unwrap();
+        // A plant really elsewhere: after 5 refusals in a row the filter restarts, and the
+        // loop is fail-safe while it recovers.
+        for k in 2002..2007 {
+            assert_eq!(feed(&mut c, k, k as f64 * 0.1, 700.0, k), Err(Reject::Innovation));
+        }
+        assert_eq!(c.counters().gate_restarts, 1);
+        assert_eq!(c.poll_command(2010, 0, 0).mode, Mode::FailSafe);
+        assert!(
+            feed(&mut c, 2007, 200.7, 700.0, 2011).is_ok(),
+            "the restarted filter's P(0) widens the gate"
+        );
     }
 
     #[test]

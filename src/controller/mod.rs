@@ -92,6 +92,26 @@ impl Default for AlignSpec {
     }
 }
 
+/// The innovation gate (config `innovation_gate`; see `core::InnovationGate`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GateSpec {
+    /// Gate samples on their normalised innovation squared.
+    pub enabled: bool,
+    /// Standard deviation of the measurement noise, K (error model I: about 46 K).
+    pub noise_sd_k: f64,
+    /// χ² threshold on the NIS, one degree of freedom (10.83: 99.9 %).
+    pub threshold: f64,
+    /// Consecutive rejections after which the filter restarts.
+    pub max_consecutive: u32,
+}
+
+impl Default for GateSpec {
+    fn default() -> Self {
+        GateSpec { enabled: true, noise_sd_k: 50.0, threshold: 10.83, max_consecutive: 20 }
+    }
+}
+
 /// Plausible temperatures (config `plausibility`): samples outside are rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -140,6 +160,8 @@ pub struct ControllerConfig {
     pub fail_safe_u_cal_cm2_s_k: Option<f64>,
     /// Plausible temperatures.
     pub plausibility: PlausibilitySpec,
+    /// Outlier rejection on the innovation.
+    pub innovation_gate: GateSpec,
     /// Real-time options of the loop thread.
     pub rt: RtSpec,
     /// Phase alignment of the ticks to the samples.
@@ -156,8 +178,11 @@ pub struct ControllerConfig {
     pub queue_capacity: usize,
     /// SO_RCVBUF, bytes (0: system default).
     pub socket_rcvbuf_bytes: usize,
-    /// HMAC-SHA256 key file (raw bytes or hex); null: unauthenticated.
+    /// HMAC-SHA256 key file (raw bytes or hex); null: the systemd credential `cstrctl.key`
+    /// if there is one, else unauthenticated.
     pub key_file: Option<PathBuf>,
+    /// Logging.
+    pub log: crate::service::LogSpec,
     /// Test-only hooks.
     pub test_hooks: TestHooks,
 }
@@ -179,6 +204,7 @@ impl Default for ControllerConfig {
             filter_recovery_samples: 20,
             fail_safe_u_cal_cm2_s_k: None,
             plausibility: PlausibilitySpec::default(),
+            innovation_gate: GateSpec::default(),
             rt: RtSpec::default(),
             align: AlignSpec::default(),
             stats_interval_s: 10.0,
@@ -188,6 +214,7 @@ impl Default for ControllerConfig {
             queue_capacity: 1 << 16,
             socket_rcvbuf_bytes: 1 << 20,
             key_file: None,
+            log: crate::service::LogSpec::default(),
             test_hooks: TestHooks::default(),
         }
     }
@@ -229,6 +256,10 @@ impl ControllerConfig {
         let p = &self.plausibility;
         v.range("plausibility.temperature_min_k", p.temperature_min_k, 0.0, 5000.0);
         v.range("plausibility.temperature_max_k", p.temperature_max_k, p.temperature_min_k, 5000.0);
+        let g = &self.innovation_gate;
+        v.range_open_low("innovation_gate.noise_sd_k", g.noise_sd_k, 0.0, 1000.0);
+        v.range_open_low("innovation_gate.threshold", g.threshold, 0.0, 1e6);
+        v.int_range("innovation_gate.max_consecutive", u64::from(g.max_consecutive), 1, 1_000_000);
         if let Some(pr) = self.rt.fifo_priority {
             v.int_range("rt.fifo_priority", pr.max(0) as u64, 1, 99);
         }
@@ -249,6 +280,7 @@ impl ControllerConfig {
         v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
         v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
         v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
+        self.log.validate(&mut v);
         v.finish(file)
     }
 
@@ -268,6 +300,11 @@ impl ControllerConfig {
     }
 }
 
+/// Ticks between periodic snapshots.
+fn snapshot_every(cfg: &ControllerConfig) -> u64 {
+    ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0) as u64
+}
+
 /// The bang-bang law of a control spec, in the model's dimensionless units.
 pub fn law_of(c: &ControlSpec, model: &Cstr) -> BangBang<2, 1> {
     BangBang {
@@ -285,6 +322,70 @@ pub fn load_key(path: &Path) -> Result<Key> {
     let bytes =
         std::fs::read(path).with_context(|| format!("cannot read key file {}", path.display()))?;
     Key::from_file_contents(&bytes).map_err(|e| anyhow!("key file {}: {e}", path.display()))
+}
+
+/// The key to use: `key_file` if configured, else the systemd credential `cstrctl.key`
+/// (`$CREDENTIALS_DIRECTORY/cstrctl.key`; an empty or blank credential means none), else
+/// none — and then a warning, once, that `what` is unauthenticated.
+pub fn resolve_key(key_file: Option<&Path>, what: &str) -> Result<Option<Key>> {
+    if let Some(p) = key_file {
+        return load_key(p).map(Some);
+    }
+    if let Some(dir) = std::env::var_os("CREDENTIALS_DIRECTORY") {
+        let p = Path::new(&dir).join("cstrctl.key");
+        if let Ok(bytes) = std::fs::read(&p) {
+            if !bytes.iter().all(u8::is_ascii_whitespace) {
+                return Key::from_file_contents(&bytes)
+                    .map(Some)
+                    .map_err(|e| anyhow!("credential {}: {e}", p.display()));
+            }
+        }
+    }
+    tracing::warn!(
+        "no key configured (key_file, or the cstrctl.key credential): {what} are not authenticated"
+    );
+    Ok(None)
+}
+
+/// The fields SIGHUP may change; anything else needs a restart.
+pub const RELOADABLE: [&str; 3] = ["log.level", "stats_interval_s", "control"];
+
+/// Check that `new` differs from `old` only in what can change at run time; the error names
+/// the fields that cannot.
+pub fn check_reload(old: &ControllerConfig, new: &ControllerConfig) -> Result<(), String> {
+    let a = serde_json::to_value(old).unwrap_or_default();
+    let b = serde_json::to_value(new).unwrap_or_default();
+    let mut fixed = Vec::new();
+    if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
+        for (k, va) in a {
+            let vb = b.get(k).unwrap_or(&serde_json::Value::Null);
+            if va == vb || k == "stats_interval_s" || k == "control" {
+                continue;
+            }
+            if k == "log" && va.get("target") == vb.get("target") {
+                continue;
+            }
+            fixed.push(if k == "log" { "log.target".to_string() } else { k.clone() });
+        }
+    }
+    if fixed.is_empty() {
+        Ok(())
+    } else {
+        Err(format!(
+            "cannot change at run time: {} (only {} can; restart to apply the rest)",
+            fixed.join(", "),
+            RELOADABLE.join(", ")
+        ))
+    }
+}
+
+/// An event for the running daemon.
+#[derive(Debug)]
+pub enum Event {
+    /// Stop (SIGTERM, SIGINT).
+    Shutdown,
+    /// Re-read configuration (SIGHUP): the parsed and validated file, or why it is not.
+    Reload(Box<Result<ControllerConfig, String>>),
 }
 
 fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
@@ -343,16 +444,12 @@ fn log_mode_change(s: &Snapshot) {
 pub async fn run(
     cfg: ControllerConfig,
     socket: UdpSocket,
-    shutdown: impl std::future::Future<Output = ()>,
+    mut events: tokio::sync::mpsc::Receiver<Event>,
+    log: crate::service::LogHandle,
 ) -> Result<Report> {
+    let mut cfg = cfg;
     let model = cfg.physical.groups();
-    let key = match &cfg.key_file {
-        Some(p) => Some(load_key(p)?),
-        None => {
-            tracing::warn!("no key_file configured: samples are not authenticated");
-            None
-        }
-    };
+    let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
     let est =
         Estimator::new(&cfg.filter, model, Vector2::zeros(), cfg.sample_period_s).map_err(|e| {
             anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
@@ -372,6 +469,11 @@ pub async fn run(
             filter_recovery_samples: cfg.filter_recovery_samples,
             fail_safe_u_cal_cm2_s_k: cfg.fail_safe_u(),
             open_loop_u_cal_cm2_s_k: cfg.control.open_loop_u_cal_cm2_s_k,
+            gate: cfg.innovation_gate.enabled.then(|| core::InnovationGate {
+                r: (cfg.innovation_gate.noise_sd_k / model.scales.t0).powi(2),
+                threshold: cfg.innovation_gate.threshold,
+                max_consecutive: cfg.innovation_gate.max_consecutive,
+            }),
         },
         est,
         cfg.law(&model),
@@ -383,6 +485,7 @@ pub async fn run(
     let (snap_tx, mut snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
     let stop = Arc::new(AtomicBool::new(false));
     let heartbeat = Arc::new(AtomicU64::new(0));
+    let (mut reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
     let mut stats = Stats::new(
         model,
         &cfg.filter.estimate,
@@ -412,6 +515,7 @@ pub async fn run(
         stop: stop.clone(),
         heartbeat: heartbeat.clone(),
         final_fail_safe: true,
+        reconfig: reconf_rx,
         align: cfg.align.enabled.then_some(rt_loop::Align {
             lead_ns: cfg.align.lead_us * 1000,
             max_wait_ns: cfg.align.max_wait_us * 1000,
@@ -463,12 +567,58 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
+    tracing::warn!(
+        mode = "fail-safe",
+        fail_safe_reasons = FailSafeReasons(FailSafeReasons::NO_SAMPLES).describe(),
+        fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
+        "fail-safe until the first valid sample"
+    );
+    crate::service::notify(&[
+        sd_notify::NotifyState::Ready,
+        sd_notify::NotifyState::Status("running, awaiting samples"),
+    ]);
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    tokio::pin!(shutdown);
+    let wd_interval = crate::service::watchdog_interval();
+    let mut watchdog = crate::service::Watchdog::new(heartbeat.clone());
+    let mut wd_tick =
+        tokio::time::interval(wd_interval.map_or(Duration::from_secs(3600), |d| d / 2));
+    if let Some(d) = wd_interval {
+        tracing::info!(watchdog_usec = d.as_micros() as u64, "systemd watchdog enabled");
+    }
     loop {
         tokio::select! {
-            _ = &mut shutdown => break,
+            ev = events.recv() => match ev {
+                None | Some(Event::Shutdown) => break,
+                Some(Event::Reload(r)) => {
+                    let applied = (*r).and_then(|new| {
+                        check_reload(&cfg, &new)?;
+                        let r = rt_loop::Reconfig {
+                            law: new.law(&model),
+                            snapshot_every: snapshot_every(&new),
+                            open_loop_u_cal_cm2_s_k: new.control.open_loop_u_cal_cm2_s_k,
+                            fail_safe_u_cal_cm2_s_k: new.fail_safe_u(),
+                        };
+                        reconf_tx.push(r).map_err(|_| "the loop has not taken the previous reload yet; try again".to_string())?;
+                        log.set_level(&new.log.level).map_err(|e| e.to_string())?;
+                        Ok(new)
+                    });
+                    match applied {
+                        Ok(new) => {
+                            tracing::info!(
+                                log_level = new.log.level.as_str(),
+                                stats_interval_s = new.stats_interval_s,
+                                u_lower_cal_cm2_s_k = new.control.u_lower_cal_cm2_s_k,
+                                u_upper_cal_cm2_s_k = new.control.u_upper_cal_cm2_s_k,
+                                "SIGHUP: configuration reloaded"
+                            );
+                            cfg = new;
+                        }
+                        Err(e) => tracing::error!(error = %e, "SIGHUP: configuration not reloaded, keeping the running one"),
+                    }
+                }
+            },
+            _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
                 drain(&mut rec_rx, &mut snap_rx, &mut stats, &model);
                 if thread.is_finished() {
@@ -477,6 +627,10 @@ pub async fn run(
             }
         }
     }
+    crate::service::notify(&[
+        sd_notify::NotifyState::Stopping,
+        sd_notify::NotifyState::Status("stopping"),
+    ]);
     stop.store(true, Ordering::Relaxed);
     let exit = tokio::task::spawn_blocking(move || thread.join())
         .await
@@ -526,6 +680,22 @@ fn drain(
         }
         if s.periodic {
             log_snapshot(&s, stats, model);
+        }
+        if s.periodic || s.mode_changed {
+            let status = format!(
+                "{}; ticks {}, deadline misses {}, samples {} ok / {} rejected, T̂ {:.2} K",
+                if s.reasons == 0 {
+                    "normal".to_string()
+                } else {
+                    format!("FAIL-SAFE ({})", FailSafeReasons(s.reasons).describe())
+                },
+                s.ticks,
+                s.lifetime.deadline_misses,
+                s.core.samples_ok,
+                s.core.rejected.total(),
+                model.temperature(s.estimate.x[1]),
+            );
+            crate::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
     }
 }

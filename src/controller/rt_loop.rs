@@ -117,6 +117,19 @@ pub struct InjectDelay {
     pub stall_ns: u64,
 }
 
+/// Settings changed at run time (SIGHUP), handed to the loop through a wait-free queue.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reconfig {
+    /// The control law (bounds, Q, ε).
+    pub law: crate::control::BangBang<2, 1>,
+    /// Ticks between periodic snapshots.
+    pub snapshot_every: u64,
+    /// U in open-loop mode.
+    pub open_loop_u_cal_cm2_s_k: f64,
+    /// U in fail-safe mode.
+    pub fail_safe_u_cal_cm2_s_k: f64,
+}
+
 /// Everything the loop needs, moved into its thread.
 #[derive(Debug)]
 pub struct RtLoop {
@@ -146,6 +159,8 @@ pub struct RtLoop {
     pub heartbeat: Arc<AtomicU64>,
     /// Send a final fail-safe command on exit.
     pub final_fail_safe: bool,
+    /// Run-time changes from the non-real-time side.
+    pub reconfig: rtrb::Consumer<Reconfig>,
     /// Phase alignment to the samples; None: a free-running grid.
     pub align: Option<Align>,
 }
@@ -221,6 +236,10 @@ impl RtLoop {
             let scheduled = self.schedule.next_deadline();
             rt::sleep_until_ns(scheduled);
             let woke = rt::monotonic_now_ns();
+            if let Ok(r) = self.reconfig.pop() {
+                self.core.reconfigure(&r);
+                self.snapshot_every = r.snapshot_every;
+            }
             if !stalled && self.inject.stall_at_tick == Some(tick) {
                 stalled = true;
                 rt::sleep_until_ns(woke + self.inject.stall_ns);

@@ -118,6 +118,8 @@ pub struct Report {
     pub sessions: u64,
     /// Changes between normal and fail-safe.
     pub mode_changes: u64,
+    /// Filter restarts forced by the innovation gate.
+    pub gate_restarts: u64,
     /// Commands sent.
     pub commands: u64,
     /// Receive errors.
@@ -307,6 +309,7 @@ impl Stats {
             filter_floor_repairs: c.filter_floor_repairs,
             sessions: c.sessions,
             mode_changes: c.mode_changes,
+            gate_restarts: c.gate_restarts,
             commands: c.commands,
             recv_errors: snap.looped.recv_errors,
             send_errors: snap.looped.send_errors,

@@ -109,6 +109,8 @@ pub struct PlantConfig {
     pub key_file: Option<PathBuf>,
     /// Faults injected into the sample stream.
     pub faults: Faults,
+    /// Logging.
+    pub log: crate::service::LogSpec,
 }
 
 impl Default for PlantConfig {
@@ -131,6 +133,7 @@ impl Default for PlantConfig {
             summary_path: None,
             key_file: None,
             faults: Faults::default(),
+            log: crate::service::LogSpec::default(),
         }
     }
 }
@@ -183,6 +186,7 @@ impl PlantConfig {
             v.range(name, p, 0.0, 1.0);
         }
         v.range("faults.delay_ms", f.delay_ms, 0.0, 60_000.0);
+        self.log.validate(&mut v);
         v.finish(file)
     }
 
@@ -245,13 +249,7 @@ struct Pending {
 /// Run the plant on a bound socket until the duration is reached or `stop` is set.
 pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
     let model = cfg.plant.physical.groups();
-    let key = match &cfg.key_file {
-        Some(p) => Some(crate::controller::load_key(p)?),
-        None => {
-            tracing::warn!("no key_file configured: commands are not authenticated");
-            None
-        }
-    };
+    let key = crate::controller::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
     let x0 =
         model.to_state(cfg.plant.initial_concentration_mol_cm3, cfg.plant.initial_temperature_k);
     let noise = Noise::new(cfg.noise, model.psi, model.scales.t0, cfg.seed);
@@ -317,6 +315,10 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         noise = cfg.noise.label(),
         "plant running"
     );
+    crate::service::notify(&[
+        sd_notify::NotifyState::Ready,
+        sd_notify::NotifyState::Status("running"),
+    ]);
     let mut k: u64 = 0;
     loop {
         if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
@@ -417,6 +419,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         }
         k += 1;
     }
+    crate::service::notify(&[sd_notify::NotifyState::Stopping]);
     if let Some(mut w) = record {
         w.flush().context("writing the plant record")?;
     }

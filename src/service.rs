@@ -1,0 +1,186 @@
+//! Running as a service: logging to the journal or stderr, systemd notifications (READY,
+//! STATUS, STOPPING, WATCHDOG) and the watchdog gated on the real-time loop's heartbeat.
+//! Nothing here runs on the real-time thread: each journald event and each notification is
+//! a socket write.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use anyhow::{Result, anyhow};
+use sd_notify::NotifyState;
+use serde::{Deserialize, Serialize};
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::util::SubscriberInitExt;
+use tracing_subscriber::{EnvFilter, Registry, reload};
+
+/// Where logs go (config `log.target`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LogTarget {
+    /// The journal when started by systemd (`JOURNAL_STREAM` names our stderr), else stderr.
+    #[default]
+    Auto,
+    /// Human-readable lines on stderr.
+    Stderr,
+    /// The systemd journal, natively, with structured fields.
+    Journald,
+}
+
+/// Logging settings (config `log`).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogSpec {
+    /// A tracing filter: `info`, `debug`, `cstrctl=debug,info`, … (changeable by SIGHUP).
+    pub level: String,
+    /// Where logs go (fixed at start).
+    pub target: LogTarget,
+}
+
+impl Default for LogSpec {
+    fn default() -> Self {
+        LogSpec { level: "info".into(), target: LogTarget::Auto }
+    }
+}
+
+impl LogSpec {
+    /// Check the level parses.
+    pub fn validate(&self, v: &mut crate::config::Validator) {
+        if EnvFilter::try_new(&self.level).is_err() {
+            v.fail(
+                "log.level",
+                format!("{:?}", self.level),
+                "a tracing filter such as \"info\" or \"cstrctl=debug,warn\"",
+            );
+        }
+    }
+}
+
+/// Changes the log filter at run time (SIGHUP).
+#[derive(Debug, Clone)]
+pub struct LogHandle(Option<reload::Handle<EnvFilter, Registry>>);
+
+impl LogHandle {
+    /// Replace the filter.
+    pub fn set_level(&self, level: &str) -> Result<()> {
+        let f = EnvFilter::try_new(level).map_err(|e| anyhow!("log level {level:?}: {e}"))?;
+        match &self.0 {
+            Some(h) => h.reload(f).map_err(|e| anyhow!("reloading the log filter: {e}")),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Is stderr the journal stream systemd gave us? (`JOURNAL_STREAM` = "device:inode" of it.)
+fn stderr_is_journal() -> bool {
+    let Ok(v) = std::env::var("JOURNAL_STREAM") else { return false };
+    let Some((dev, ino)) = v.split_once(':') else { return false };
+    let mut st = std::mem::MaybeUninit::<libc::stat>::uninit();
+    // SAFETY: fstat on fd 2 into a valid stat buffer.
+    if unsafe { libc::fstat(2, st.as_mut_ptr()) } != 0 {
+        return false;
+    }
+    // SAFETY: fstat succeeded.
+    let st = unsafe { st.assume_init() };
+    dev.parse::<u64>().ok() == Some(st.st_dev) && ino.parse::<u64>().ok() == Some(st.st_ino)
+}
+
+static TO_JOURNAL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// True once logs go to the journal (then errors must be logged, not only printed).
+pub fn logging_to_journal() -> bool {
+    TO_JOURNAL.load(Ordering::Relaxed)
+}
+
+/// Install the global subscriber. `RUST_LOG`, when set, overrides `spec.level`.
+pub fn init_logging(spec: &LogSpec) -> Result<LogHandle> {
+    let level = std::env::var("RUST_LOG").unwrap_or_else(|_| spec.level.clone());
+    let filter = EnvFilter::try_new(&level).map_err(|e| anyhow!("log level {level:?}: {e}"))?;
+    let (filter, handle) = reload::Layer::new(filter);
+    let journald = match spec.target {
+        LogTarget::Stderr => None,
+        LogTarget::Journald => {
+            Some(journald_layer().map_err(|e| anyhow!("cannot log to the journal: {e}"))?)
+        }
+        LogTarget::Auto if stderr_is_journal() => journald_layer().ok(),
+        LogTarget::Auto => None,
+    };
+    TO_JOURNAL.store(journald.is_some(), Ordering::Relaxed);
+    let fmt = journald.is_none().then(|| {
+        tracing_subscriber::fmt::layer()
+            .with_writer(std::io::stderr)
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+    });
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(journald)
+        .with(fmt)
+        .try_init()
+        .map_err(|e| anyhow!("cannot install the logger: {e}"))?;
+    Ok(LogHandle(Some(handle)))
+}
+
+fn journald_layer() -> std::io::Result<tracing_journald::Layer> {
+    use tracing_journald::{Priority, PriorityMappings};
+    Ok(tracing_journald::layer()?
+        // Fields as `DEADLINE_MISSES=…`, filterable with `journalctl DEADLINE_MISSES=0`.
+        .with_field_prefix(None)
+        .with_priority_mappings(PriorityMappings {
+            error: Priority::Error,
+            warn: Priority::Warning,
+            info: Priority::Informational,
+            debug: Priority::Debug,
+            trace: Priority::Debug,
+        }))
+}
+
+/// Send notifications to systemd (a no-op without `NOTIFY_SOCKET`); failures are logged.
+pub fn notify(states: &[NotifyState]) {
+    if let Err(e) = sd_notify::notify(false, states) {
+        tracing::warn!(error = %e, "sd_notify failed");
+    }
+}
+
+/// The watchdog interval systemd asked for (`WATCHDOG_USEC`, honouring `WATCHDOG_PID` when
+/// set, as sd_watchdog_enabled(3) does).
+pub fn watchdog_interval() -> Option<Duration> {
+    let usec: u64 = std::env::var("WATCHDOG_USEC").ok()?.parse().ok()?;
+    if let Ok(pid) = std::env::var("WATCHDOG_PID") {
+        if pid.parse::<u32>().ok() != Some(std::process::id()) {
+            return None;
+        }
+    }
+    (usec > 0).then(|| Duration::from_micros(usec))
+}
+
+/// Pings the watchdog only while the loop's heartbeat advances.
+#[derive(Debug)]
+pub struct Watchdog {
+    heartbeat: Arc<AtomicU64>,
+    last: u64,
+    stalled: bool,
+}
+
+impl Watchdog {
+    /// Watch `heartbeat` (ticks completed by the loop).
+    pub fn new(heartbeat: Arc<AtomicU64>) -> Self {
+        let last = heartbeat.load(Ordering::Acquire);
+        Watchdog { heartbeat, last, stalled: false }
+    }
+
+    /// Call every half watchdog interval: pings if the loop ticked since the last call.
+    pub fn poll(&mut self) {
+        let now = self.heartbeat.load(Ordering::Acquire);
+        if now != self.last {
+            self.last = now;
+            if self.stalled {
+                self.stalled = false;
+                tracing::warn!(ticks = now, "real-time loop running again; watchdog pings resumed");
+            }
+            notify(&[NotifyState::Watchdog]);
+        } else if !self.stalled {
+            self.stalled = true;
+            tracing::error!(ticks = now, "real-time loop stalled: watchdog pings withheld");
+        }
+    }
+}

@@ -1,0 +1,238 @@
+//! Running as a service (issue #4): systemd notifications and the watchdog, SIGHUP reloads,
+//! clean shutdown, and native journald logging read back with journalctl.
+
+use std::net::UdpSocket;
+use std::os::unix::net::UnixDatagram;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cstrctl::protocol::{self, Mode};
+use serde_json::{Value, json};
+
+const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn write_config(path: &Path, plant: &str, extra: Value) {
+    let mut cfg = json!({ "listen": "127.0.0.1:0", "plant": plant, "log": { "target": "stderr" } });
+    for (k, v) in extra.as_object().unwrap() {
+        cfg[k] = v.clone();
+    }
+    std::fs::write(path, serde_json::to_string_pretty(&cfg).unwrap()).unwrap();
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, sig) };
+}
+
+fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        assert!(t0.elapsed() < limit, "the daemon did not exit");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn ready_status_watchdog_and_stopping_arrive_and_a_stalled_loop_stops_the_pings() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let sock_path = dir.path().join("notify.sock");
+    let notify = UnixDatagram::bind(&sock_path).unwrap();
+    notify.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
+    let cfg = dir.path().join("c.json");
+    // The loop stalls once, for 1.5 s, at tick 1500 (1.5 s in at 1 kHz).
+    write_config(
+        &cfg,
+        "127.0.0.1:9",
+        json!({ "stats_interval_s": 0.5, "test_hooks": { "stall_at_tick": 1500, "stall_ms": 1500 } }),
+    );
+    let mut child = Command::new(EXE)
+        .args(["controller", "--config", cfg.to_str().unwrap()])
+        .env("NOTIFY_SOCKET", &sock_path)
+        .env("WATCHDOG_USEC", "200000")
+        .env_remove("WATCHDOG_PID")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let mut msgs: Vec<(f64, String)> = Vec::new();
+    let mut buf = [0u8; 4096];
+    while t0.elapsed() < Duration::from_secs(5) {
+        if let Ok(n) = notify.recv(&mut buf) {
+            msgs.push((
+                t0.elapsed().as_secs_f64(),
+                String::from_utf8_lossy(&buf[..n]).into_owned(),
+            ));
+        }
+    }
+    signal(&child, libc::SIGTERM);
+    let st = wait_exit(&mut child, Duration::from_secs(10));
+    while let Ok(n) = notify.recv(&mut buf) {
+        msgs.push((t0.elapsed().as_secs_f64(), String::from_utf8_lossy(&buf[..n]).into_owned()));
+    }
+    assert!(st.success(), "exit {st}");
+    let has = |m: &str| msgs.iter().any(|(_, s)| s.lines().any(|l| l == m));
+    assert!(has("READY=1"), "{msgs:?}");
+    assert!(
+        msgs.iter().any(|(_, s)| s.starts_with("STATUS=") || s.contains("\nSTATUS=")),
+        "{msgs:?}"
+    );
+    assert!(has("STOPPING=1"), "{msgs:?}");
+    let ready_at = msgs.iter().find(|(_, s)| s.contains("READY=1")).unwrap().0;
+    let pings: Vec<f64> =
+        msgs.iter().filter(|(_, s)| s.lines().any(|l| l == "WATCHDOG=1")).map(|m| m.0).collect();
+    assert!(pings.len() >= 10, "{pings:?}");
+    assert!(pings[0] >= ready_at, "a ping before READY");
+    // One long silence (the stall), and pings on both sides of it.
+    let gaps: Vec<(f64, f64)> = pings.windows(2).map(|w| (w[0], w[1] - w[0])).collect();
+    let (at, longest) = gaps.iter().cloned().fold((0.0, 0.0), |a, g| if g.1 > a.1 { g } else { a });
+    assert!(longest >= 1.0, "no pause in the pings while the loop stalled: {pings:?}");
+    assert!(pings.iter().any(|&p| p < at) && pings.iter().any(|&p| p > at + longest), "{pings:?}");
+    let others = gaps.iter().filter(|g| g.0 != at).map(|g| g.1).fold(0.0, f64::max);
+    assert!(others < longest / 2.0, "pings also paused without a stall: {gaps:?}");
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(
+        err.contains("real-time loop stalled") && err.contains("watchdog pings resumed"),
+        "{err}"
+    );
+}
+
+/// Receive commands for `dur`; returns the U values seen, in order.
+fn commands(sock: &UdpSocket, dur: Duration) -> Vec<(f64, Mode)> {
+    let mut out = Vec::new();
+    let mut buf = [0u8; 128];
+    let t0 = Instant::now();
+    while t0.elapsed() < dur {
+        if let Ok(n) = sock.recv(&mut buf) {
+            if let Ok(c) = protocol::decode_command(&buf[..n], None) {
+                out.push((c.u_cal_cm2_s_k, c.mode));
+            }
+        }
+    }
+    out
+}
+
+fn last_u(sock: &UdpSocket) -> f64 {
+    let c = commands(sock, Duration::from_millis(300));
+    assert!(!c.is_empty(), "no commands");
+    c.last().unwrap().0
+}
+
+#[test]
+fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    // The test is the plant: it receives the commands. With no samples the controller is
+    // fail-safe and commands its fail-safe U, which defaults to the control's upper bound:
+    // a reload of the bounds shows in the commands.
+    let plant = UdpSocket::bind("127.0.0.1:0").unwrap();
+    plant.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+    let addr = plant.local_addr().unwrap().to_string();
+    let cfg = dir.path().join("c.json");
+    let bounds = |upper: f64| json!({ "control": { "u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": upper } });
+    write_config(&cfg, &addr, bounds(1.5e-3));
+    let mut child = Command::new(EXE)
+        .args(["controller", "--config", cfg.to_str().unwrap()])
+        .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(last_u(&plant), 1.5e-3);
+    // A good file: applied.
+    write_config(&cfg, &addr, bounds(1.0e-3));
+    signal(&child, libc::SIGHUP);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(last_u(&plant), 1.0e-3);
+    // A bad file (out of range): logged, the running configuration kept.
+    std::fs::write(
+        &cfg,
+        r#"{"listen": "127.0.0.1:0", "plant": "127.0.0.1:9", "filter": {"m": -1}}"#,
+    )
+    .unwrap();
+    signal(&child, libc::SIGHUP);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(last_u(&plant), 1.0e-3);
+    // A change that cannot be made at run time: refused, named.
+    let mut v = bounds(0.5e-3);
+    v["period_us"] = json!(2000);
+    write_config(&cfg, &addr, v);
+    signal(&child, libc::SIGHUP);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(last_u(&plant), 1.0e-3);
+    signal(&child, libc::SIGTERM);
+    let st = wait_exit(&mut child, Duration::from_secs(10));
+    assert!(st.success());
+    // The final command is fail-safe.
+    let log = std::fs::read_to_string(dir.path().join("log")).unwrap();
+    assert!(log.contains("SIGHUP: configuration reloaded"), "{log}");
+    assert!(log.contains("filter.m") && log.contains("keeping the running one"), "{log}");
+    assert!(log.contains("cannot change at run time: period_us"), "{log}");
+    assert!(log.contains("controller stopped"), "{log}");
+}
+
+fn with_journald() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/with-journald")
+}
+
+#[test]
+fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() {
+    let _s = serial();
+    let tool = with_journald();
+    assert!(tool.exists(), "{} missing (CI has shared/ beside the clone)", tool.display());
+    let dir = tempfile::tempdir().unwrap();
+    let jdir = dir.path().join("journal-root");
+    std::fs::create_dir_all(&jdir).unwrap();
+    let cfg = dir.path().join("c.json");
+    write_config(
+        &cfg,
+        "127.0.0.1:9",
+        json!({ "stats_interval_s": 0.3, "log": { "target": "journald", "level": "info" } }),
+    );
+    let script = format!(
+        "{EXE} controller --config {} & pid=$!; sleep 1.5; kill -TERM $pid; wait $pid",
+        cfg.display()
+    );
+    let out =
+        Command::new(&tool).args(["sh", "-c", &script]).env("JOURNAL_DIR", &jdir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let j = Command::new("journalctl")
+        .args([
+            "-D",
+            jdir.join("journal").to_str().unwrap(),
+            "-o",
+            "json",
+            "SYSLOG_IDENTIFIER=cstrctl",
+        ])
+        .output()
+        .unwrap();
+    let entries: Vec<Value> = String::from_utf8_lossy(&j.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let find =
+        |msg: &str| entries.iter().find(|e| e["MESSAGE"].as_str().is_some_and(|m| m.contains(msg)));
+    let stats = find("loop stats")
+        .unwrap_or_else(|| panic!("no stats entry among {} entries", entries.len()));
+    assert_eq!(stats["PRIORITY"], "6", "periodic stats are info");
+    for field in ["TICKS", "DEADLINE_MISSES", "MISSED_CYCLES", "WAKEUP_P99_US", "MODE"] {
+        assert!(stats.get(field).is_some(), "stats entry without {field}: {stats}");
+    }
+    // With no plant, the daemon is fail-safe from the start: that is a warning.
+    let warn = entries
+        .iter()
+        .find(|e| e.get("FAIL_SAFE_REASONS").is_some())
+        .unwrap_or_else(|| panic!("no fail-safe entry among {} entries", entries.len()));
+    assert_eq!(warn["PRIORITY"], "4");
+    assert!(find("controller stopped").is_some());
+}
