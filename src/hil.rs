@@ -44,6 +44,9 @@ pub struct HilSpec {
     pub controller: serde_json::Map<String, serde_json::Value>,
     /// Fields merged into the generated plant config.
     pub plant: serde_json::Map<String, serde_json::Value>,
+    /// Authenticate both directions with a fresh random HMAC key (written to the case
+    /// directory, mode 0600).
+    pub key: bool,
 }
 
 impl Default for HilSpec {
@@ -56,6 +59,7 @@ impl Default for HilSpec {
             faults: Faults::default(),
             controller: serde_json::Map::new(),
             plant: serde_json::Map::new(),
+            key: false,
         }
     }
 }
@@ -197,10 +201,34 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         telemetry_path: Some(dir.join("telemetry.csv")),
         ..ControllerConfig::default()
     };
+    let (mut plant, mut controller) = (plant, controller);
+    if h.key {
+        let path = dir.join("hmac.key");
+        write_random_key(&path)?;
+        plant.key_file = Some(path.clone());
+        controller.key_file = Some(path);
+    }
     let plant = merge_into(&plant, &h.plant, &format!("case {}: hil.plant", case.name))?;
     let controller =
         merge_into(&controller, &h.controller, &format!("case {}: hil.controller", case.name))?;
     Ok(CaseConfigs { plant, controller })
+}
+
+/// Write 32 random bytes from the OS, hex-encoded, to a new file readable only by its owner.
+pub fn write_random_key(path: &Path) -> Result<()> {
+    use std::io::{Read, Write};
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut key = [0u8; 32];
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut key)?;
+    let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+        .with_context(|| format!("cannot create key file {}", path.display()))?;
+    f.write_all(hex.as_bytes())?;
+    Ok(())
 }
 
 /// Spawn `exe ARGS` with `fd` as its descriptor 3 and stderr to `log`.

@@ -65,6 +65,20 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
         // The real-time thread allocated nothing after its first tick (counted by the
         // binary's allocator).
         assert_eq!(c["controller"]["rt_thread_allocations"], 0, "{name}");
+        // A normal run loses no telemetry: one row per tick (decimation 1), none dropped.
+        let ctl = &c["controller"];
+        assert_eq!(ctl["telemetry_rows"], ctl["ticks"], "{name}");
+        assert_eq!(
+            (f(&ctl["records_dropped"]), f(&ctl["telemetry_rows_lost"])),
+            (0.0, 0.0),
+            "{name}"
+        );
+        let rows = std::fs::read_to_string(dir.path().join(name).join("telemetry.csv"))
+            .unwrap()
+            .lines()
+            .count()
+            - 1;
+        assert_eq!(rows as f64, f(&ctl["telemetry_rows"]), "{name}: rows in the file");
         let t = &c["timing"];
         assert!(f(&t["ticks"]) > 4000.0 && f(&t["samples_ok"]) > 4900.0, "{t}");
         for k in ["wakeup_latency_us", "exec_time_us", "round_trip_us"] {
@@ -101,7 +115,7 @@ fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
             "name": "faults",
             "mode": "filtered",
             "duration_s": 400,
-            "hil": { "faults": { "drop_every_n": 7, "duplicate_every_n": 11, "reorder_every_n": 13 } }
+            "hil": { "key": true, "faults": { "drop_every_n": 7, "duplicate_every_n": 11, "reorder_every_n": 13 } }
         }),
     );
     let s = hil(&["--scenario", file.to_str().unwrap()], &dir.path().join("out"));
@@ -109,6 +123,10 @@ fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
     let err = f(&c["final_mean_abs_temperature_error_k"]);
     assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
     let (p, ctl) = (&c["plant"], &c["controller"]);
+    // Authenticated both ways (hil.key): every genuine datagram verified.
+    assert!(dir.path().join("out/faults/hmac.key").exists());
+    assert_eq!(ctl["rejected_by_reason"].get("tag_invalid"), None, "{ctl}");
+    assert_eq!(p["commands_rejected_by_reason"], json!({}), "{p}");
     assert!(
         f(&p["faults_dropped"]) > 400.0
             && f(&p["faults_duplicated"]) > 200.0

@@ -236,3 +236,36 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
     assert_eq!(warn["PRIORITY"], "4");
     assert!(find("controller stopped").is_some());
 }
+
+#[test]
+fn a_full_disk_or_unwritable_telemetry_path_loses_rows_not_control() {
+    let _s = serial();
+    for path in ["/dev/full", "/proc/no-such-dir/telemetry.csv"] {
+        let dir = tempfile::tempdir().unwrap();
+        let plant = UdpSocket::bind("127.0.0.1:0").unwrap();
+        plant.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+        let cfg = dir.path().join("c.json");
+        let stats = dir.path().join("stats.json");
+        write_config(
+            &cfg,
+            &plant.local_addr().unwrap().to_string(),
+            json!({ "telemetry_path": path, "stats_path": stats, "stats_interval_s": 0.2 }),
+        );
+        let mut child = Command::new(EXE)
+            .args(["controller", "--config", cfg.to_str().unwrap()])
+            .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
+            .spawn()
+            .unwrap();
+        // Commands keep coming while telemetry fails (a 64 KiB buffer fills in ~0.3 s).
+        std::thread::sleep(Duration::from_millis(800));
+        let n = commands(&plant, Duration::from_millis(300)).len();
+        assert!(n > 100, "{path}: only {n} commands in 0.3 s");
+        signal(&child, libc::SIGTERM);
+        assert!(wait_exit(&mut child, Duration::from_secs(10)).success(), "{path}");
+        let r: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+        assert!(r["telemetry_rows_lost"].as_u64().unwrap() > 0, "{path}: {r}");
+        assert!(r["telemetry_error"].as_str().unwrap().contains(path), "{path}: {r}");
+        let log = std::fs::read_to_string(dir.path().join("log")).unwrap();
+        assert!(log.contains("telemetry write failed; control continues"), "{path}: {log}");
+    }
+}

@@ -174,7 +174,8 @@ pub struct Stats {
 }
 
 impl Stats {
-    /// New, with an optional telemetry CSV (created now; an error names the path).
+    /// New, with an optional telemetry CSV (created now; if it cannot be, the rows are lost
+    /// and counted, and [`Stats::take_telemetry_error`] says why).
     pub fn new(
         model: Cstr,
         params: &[String],
@@ -185,10 +186,6 @@ impl Stats {
         let telemetry = match telemetry {
             None => None,
             Some((path, decimation)) => {
-                let f = File::create(path).map_err(|e| {
-                    std::io::Error::new(e.kind(), format!("telemetry {}: {e}", path.display()))
-                })?;
-                let mut out = BufWriter::with_capacity(1 << 16, f);
                 let mut header = String::from(
                     "tick,scheduled_ns,wakeup_latency_us,exec_us,missed,skipped,new_samples,rejected,sample_seq,plant_time_s,y_k,innovation_k,c_hat_mol_cm3,temperature_hat_k",
                 );
@@ -199,14 +196,24 @@ impl Stats {
                     header.push_str(&format!(",p{i}{i}"));
                 }
                 header.push_str(",beta,u_cal_cm2_s_k,mode,fail_safe_reasons\n");
-                out.write_all(header.as_bytes())?;
+                // An unwritable path does not stop the controller: telemetry is lost (and
+                // counted), control is not.
+                let opened = File::create(path).and_then(|f| {
+                    let mut out = BufWriter::with_capacity(1 << 16, f);
+                    out.write_all(header.as_bytes())?;
+                    Ok(out)
+                });
+                let (out, error) = match opened {
+                    Ok(out) => (Some(out), None),
+                    Err(e) => (None, Some(format!("{}: {e}", path.display()))),
+                };
                 Some(Telemetry {
                     path: path.to_path_buf(),
-                    out: Some(out),
+                    out,
                     decimation: decimation.max(1),
                     rows: 0,
                     lost: 0,
-                    error: None,
+                    error,
                     reported: false,
                 })
             }

@@ -347,6 +347,32 @@ mod tests {
     }
 
     #[test]
+    fn with_a_key_a_forged_or_replayed_command_cannot_move_u() {
+        let mut p = plant();
+        let key = Key::new(b"an operator's 32-byte secret key").unwrap();
+        let wrong = Key::new(b"an attacker's guess at that key!").unwrap();
+        p.s.key = Some(key.clone());
+        let send = |p: &mut PlantCore, k: Option<&Key>, seq: u64, u: f64| {
+            let mut b = [0u8; MAX_DATAGRAM];
+            let c = Command { seq, reply_to: 0, u_cal_cm2_s_k: u, mode: Mode::Normal };
+            let n = encode_command(&c, k, &mut b);
+            p.handle_datagram(&b[..n], CTRL.into(), seq, 0.0)
+        };
+        assert!(send(&mut p, Some(&key), 1, 1.0e-3).is_ok());
+        assert_eq!(send(&mut p, None, 2, 0.0), Err(Reject::TagMissing));
+        assert_eq!(send(&mut p, Some(&wrong), 3, 0.0), Err(Reject::TagInvalid));
+        // A recorded genuine command, replayed.
+        assert_eq!(send(&mut p, Some(&key), 1, 1.0e-3), Err(Reject::Replay));
+        // A truncated tag.
+        let mut b = [0u8; MAX_DATAGRAM];
+        let c = Command { seq: 4, reply_to: 0, u_cal_cm2_s_k: 0.0, mode: Mode::Normal };
+        let n = encode_command(&c, Some(&key), &mut b);
+        assert_eq!(p.handle_datagram(&b[..n - 1], CTRL.into(), 5, 0.0), Err(Reject::Length));
+        assert_eq!(p.u(), 1.0e-3, "only the genuine command moved U");
+        assert_eq!(p.counters().rejected.total(), 4);
+    }
+
+    #[test]
     fn no_command_for_the_timeout_goes_fail_safe_once() {
         let mut p = plant();
         cmd(&mut p, 1, 0, 0.0, 0, 0.0).unwrap();
