@@ -333,3 +333,35 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
         "final mean error {mean} K after the restart; mean T per 100 s: {windows:?}; plant fail-safe until {last_fs} s; controller warnings: {warnings:#?}"
     );
 }
+
+#[test]
+fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
+    let _serial = serial();
+    let r = reference();
+    let dir = tempfile::tempdir().unwrap();
+    let file = scenario_file(
+        dir.path(),
+        json!({
+            "name": "lossy",
+            "mode": "filtered",
+            "duration_s": 400,
+            "hil": { "faults": { "drop_rate": 0.2, "duplicate_rate": 0.05, "reorder_rate": 0.05,
+                                 "delay_rate": 0.02, "delay_ms": 2.5, "seed": 3 } }
+        }),
+    );
+    let s = hil(&["--scenario", file.to_str().unwrap()], &dir.path().join("out"));
+    let c = case(&s, "lossy");
+    let err = f(&c["final_mean_abs_temperature_error_k"]);
+    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K with 20% loss");
+    let (p, ctl) = (&c["plant"], &c["controller"]);
+    let lost = f(&p["faults_dropped"]) / f(&p["samples"]);
+    assert!((0.17..0.23).contains(&lost), "drop fraction {lost}");
+    assert!(f(&p["faults_delayed"]) > 0.0 && f(&p["faults_reordered"]) > 0.0, "{p}");
+    // Every datagram is either used or refused with a reason, never applied twice.
+    assert_eq!(
+        f(&ctl["samples_ok"]) + f(&ctl["samples_rejected"]),
+        f(&p["datagrams_sent"]),
+        "{ctl}"
+    );
+    assert!(f(&ctl["samples_duplicate"]) >= f(&p["faults_duplicated"]), "{ctl}");
+}

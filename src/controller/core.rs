@@ -138,6 +138,9 @@ pub struct ControllerCore {
     law: BangBang<2, 1>,
     model: Cstr,
     window: ReplayWindow,
+    /// After a restart of the plant: sequence numbers at or above this belong to the old
+    /// session.
+    old_session_floor: Option<u64>,
     started: bool,
     last: Option<LastSample>,
     last_valid_ns: Option<u64>,
@@ -190,6 +193,7 @@ impl ControllerCore {
             law,
             model,
             window: ReplayWindow::new(),
+            old_session_floor: None,
             started: false,
             last: None,
             last_valid_ns: None,
@@ -266,6 +270,20 @@ impl ControllerCore {
                 self.window.reset();
                 self.started = false;
                 self.last = None;
+                self.old_session_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
+            }
+        }
+        // A straggler of the previous session (delayed in the network) carries a sequence
+        // number from the old range.
+        if let Some(floor) = self.old_session_floor {
+            // The new session counts up from 0 with small gaps (loss); an old straggler
+            // jumps far ahead of it, into the old range. Until the new session reaches
+            // that range, such a jump is refused.
+            let highest = self.window.highest().unwrap_or(0);
+            if highest >= floor {
+                self.old_session_floor = None;
+            } else if sample.seq > highest + ReplayWindow::WIDTH {
+                return Err(Reject::Replay);
             }
         }
         if let Some(last) = self.last {
@@ -578,6 +596,17 @@ mod tests {
         feed(&mut c, 1, 0.1, 440.0, 201).unwrap();
         assert_eq!(c.counters().sessions, 2);
         assert_eq!(c.last_sample().unwrap().seq, 1);
+        // A late datagram of the old session is not applied to the new one: it jumps far
+        // ahead of the new count. (One within 64 of the new count cannot be told from a new
+        // sample by its sequence number; docs/SECURITY.md.)
+        assert_eq!(feed(&mut c, 99, 9.9, 460.0, 202), Err(Reject::Replay));
+        assert_eq!(feed(&mut c, 80, 8.0, 460.0, 203), Err(Reject::Replay));
+        assert_eq!(c.last_sample().unwrap().seq, 1);
+        // The new session goes on through the old range once it is past it.
+        for k in 2..200 {
+            feed(&mut c, k, k as f64 * 0.1, 460.0, 300 + k).unwrap();
+        }
+        assert_eq!(c.counters().sessions, 2);
     }
 
     #[test]

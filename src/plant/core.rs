@@ -83,6 +83,7 @@ pub struct PlantCore {
     mode: PlantMode,
     noise: Noise,
     window: ReplayWindow,
+    old_session_floor: Option<u64>,
     last_cmd_ns: u64,
     last_cmd_seq: Option<u64>,
     seq: u64,
@@ -102,6 +103,7 @@ impl PlantCore {
             mode: PlantMode::Initial,
             noise,
             window: ReplayWindow::new(),
+            old_session_floor: None,
             last_cmd_ns: now_ns,
             last_cmd_seq: None,
             seq: 0,
@@ -167,9 +169,22 @@ impl PlantCore {
                 self.window.reset();
                 self.last_cmd_seq = None;
                 self.counters.sessions += 1;
+                self.old_session_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
             }
             Some(_) => {}
             None => self.counters.sessions += 1,
+        }
+        // A straggler of the previous controller session is never applied.
+        if let Some(floor) = self.old_session_floor {
+            // The new session counts up from 0 with small gaps (loss); an old straggler
+            // jumps far ahead of it, into the old range. Until the new session reaches
+            // that range, such a jump is refused.
+            let highest = self.window.highest().unwrap_or(0);
+            if highest >= floor {
+                self.old_session_floor = None;
+            } else if cmd.seq > highest + ReplayWindow::WIDTH {
+                return Err(Reject::Replay);
+            }
         }
         if self.last_cmd_seq.is_some_and(|last| cmd.seq < last) {
             // Older than the command in force: never applied over a newer one.
