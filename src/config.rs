@@ -223,6 +223,21 @@ impl Default for ControlSpec {
     }
 }
 
+impl ControlSpec {
+    /// The bang-bang law of Eq. (26) for the CSTR, in the model's dimensionless units.
+    pub fn law(&self, model: &crate::model::cstr::Cstr) -> crate::control::BangBang<2, 1> {
+        use nalgebra::{Vector1, Vector2};
+        crate::control::BangBang {
+            q: Vector2::new(self.q[0], self.q[1]),
+            x_desired: Vector2::zeros(),
+            lower: Vector1::new(model.u_of(self.u_lower_cal_cm2_s_k)),
+            upper: Vector1::new(model.u_of(self.u_upper_cal_cm2_s_k)),
+            u_desired: Vector1::new(1.0),
+            singular_epsilon: self.singular_epsilon,
+        }
+    }
+}
+
 /// Largest U accepted anywhere (20 × the design value of the paper).
 pub const U_MAX_CAL_CM2_S_K: f64 = 1e-2;
 

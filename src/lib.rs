@@ -36,4 +36,5 @@ pub mod report;
 pub mod rt;
 pub mod scenario;
 pub mod service;
+pub mod session;
 pub mod sim;

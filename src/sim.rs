@@ -8,7 +8,7 @@ use nalgebra::{Vector1, Vector2};
 use serde::Serialize;
 
 use crate::config::ConfigError;
-use crate::control::{BangBang, ControlMode};
+use crate::control::ControlMode;
 use crate::estimator::{Estimate, Estimator};
 use crate::integrate::{Integrator, IntegratorConfig};
 use crate::metrics::{self, ControlFigures, Point};
@@ -106,14 +106,7 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
     let mut est =
         Estimator::new(&spec.filter, plant, x_true0, spec.sample_period_s).map_err(invalid)?;
     let c = &spec.control;
-    let law = BangBang {
-        q: Vector2::new(c.q[0], c.q[1]),
-        x_desired: Vector2::zeros(),
-        lower: Vector1::new(plant.u_of(c.u_lower_cal_cm2_s_k)),
-        upper: Vector1::new(plant.u_of(c.u_upper_cal_cm2_s_k)),
-        u_desired: Vector1::new(1.0),
-        singular_epsilon: c.singular_epsilon,
-    };
+    let law = c.law(&plant);
     let mut noise = Noise::new(spec.noise, plant.psi, plant.scales.t0, spec.seed);
     let mut integ = Integrator::new(IntegratorConfig::Rk4 { substeps: spec.plant.substeps });
     let tau_s = plant.seconds_per_time_unit();

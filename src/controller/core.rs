@@ -10,9 +10,8 @@ use crate::control::{BangBang, ControlMode};
 use crate::estimator::{Estimate, Estimator};
 use crate::model::Model;
 use crate::model::cstr::Cstr;
-use crate::protocol::{
-    self, Command, Key, Mode, Plausibility, Reject, RejectCounts, ReplayWindow, Sample,
-};
+use crate::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
+use crate::session::SessionWindow;
 
 /// Why the controller is in fail-safe mode (bit set; empty: normal).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -137,10 +136,7 @@ pub struct ControllerCore {
     est: Estimator,
     law: BangBang<2, 1>,
     model: Cstr,
-    window: ReplayWindow,
-    /// After a restart of the plant: sequence numbers at or above this belong to the old
-    /// session.
-    old_session_floor: Option<u64>,
+    window: SessionWindow,
     started: bool,
     last: Option<LastSample>,
     last_valid_ns: Option<u64>,
@@ -168,12 +164,6 @@ pub struct ControllerCore {
     counters: CoreCounters,
 }
 
-/// Sequence numbers below this, after a highest of at least [`SESSION_MIN_HIGHEST`], mean the
-/// sender started over (docs/PROTOCOL.md, "Sessions").
-pub const SESSION_RESTART_BELOW: u64 = 16;
-/// See [`SESSION_RESTART_BELOW`].
-pub const SESSION_MIN_HIGHEST: u64 = 64;
-
 impl ControllerCore {
     /// A core started at monotonic time `now_ns`, in fail-safe until the first valid sample.
     pub fn new(
@@ -192,8 +182,7 @@ impl ControllerCore {
             est,
             law,
             model,
-            window: ReplayWindow::new(),
-            old_session_floor: None,
+            window: SessionWindow::new(),
             started: false,
             last: None,
             last_valid_ns: None,
@@ -263,37 +252,14 @@ impl ControllerCore {
     }
 
     /// Duplicates, replays and late samples are refused; a sender that started over is a new
-    /// session: the window and the filter start afresh.
+    /// session: the filter starts afresh (`crate::session`).
     fn sequence(&mut self, sample: &Sample) -> Result<(), Reject> {
-        if let Some(h) = self.window.highest() {
-            if sample.seq < SESSION_RESTART_BELOW && h >= SESSION_MIN_HIGHEST {
-                self.window.reset();
-                self.started = false;
-                self.last = None;
-                self.old_session_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
-            }
+        let older = self.last.is_some_and(|l| sample.plant_time_s < l.plant_time_s);
+        if self.window.check(sample.seq, older)? {
+            self.started = false;
+            self.last = None;
         }
-        // A straggler of the previous session (delayed in the network) carries a sequence
-        // number from the old range.
-        if let Some(floor) = self.old_session_floor {
-            // The new session counts up from 0 with small gaps (loss); an old straggler
-            // jumps far ahead of it, into the old range. Until the new session reaches
-            // that range, such a jump is refused.
-            let highest = self.window.highest().unwrap_or(0);
-            if highest >= floor {
-                self.old_session_floor = None;
-            } else if sample.seq > highest + ReplayWindow::WIDTH {
-                return Err(Reject::Replay);
-            }
-        }
-        if let Some(last) = self.last {
-            if sample.seq < last.seq || sample.plant_time_s < last.plant_time_s {
-                // Older than one already applied: the filter cannot go back in time. Recorded
-                // in the window, so a second copy is a replay, not stale again.
-                return self.window.check_and_update(sample.seq).and(Err(Reject::Stale));
-            }
-        }
-        self.window.check_and_update(sample.seq)
+        Ok(())
     }
 
     fn use_sample(&mut self, sample: &Sample, now_ns: u64) {

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
-use nalgebra::{Vector1, Vector2};
+use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, ControlSpec, FilterSpec, Validator, parse_json, read_file};
@@ -296,25 +296,13 @@ impl ControllerConfig {
 
     /// The law of Eq. (26) for the CSTR from the control settings.
     pub fn law(&self, model: &Cstr) -> BangBang<2, 1> {
-        law_of(&self.control, model)
+        self.control.law(model)
     }
 }
 
 /// Ticks between periodic snapshots.
 fn snapshot_every(cfg: &ControllerConfig) -> u64 {
     ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0) as u64
-}
-
-/// The bang-bang law of a control spec, in the model's dimensionless units.
-pub fn law_of(c: &ControlSpec, model: &Cstr) -> BangBang<2, 1> {
-    BangBang {
-        q: Vector2::new(c.q[0], c.q[1]),
-        x_desired: Vector2::zeros(),
-        lower: Vector1::new(model.u_of(c.u_lower_cal_cm2_s_k)),
-        upper: Vector1::new(model.u_of(c.u_upper_cal_cm2_s_k)),
-        u_desired: Vector1::new(1.0),
-        singular_epsilon: c.singular_epsilon,
-    }
 }
 
 /// Read a key file (raw bytes or hex), naming the file on error.

@@ -10,9 +10,8 @@ use crate::integrate::rk4_step;
 use crate::model::Model;
 use crate::model::cstr::Cstr;
 use crate::noise::Noise;
-use crate::protocol::{
-    self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, ReplayWindow, Sample,
-};
+use crate::protocol::{self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, Sample};
+use crate::session::SessionWindow;
 
 /// What U the plant applies and why.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,8 +81,7 @@ pub struct PlantCore {
     u_phys: f64,
     mode: PlantMode,
     noise: Noise,
-    window: ReplayWindow,
-    old_session_floor: Option<u64>,
+    window: SessionWindow,
     last_cmd_ns: u64,
     last_cmd_seq: Option<u64>,
     seq: u64,
@@ -102,8 +100,7 @@ impl PlantCore {
             t_s: 0.0,
             mode: PlantMode::Initial,
             noise,
-            window: ReplayWindow::new(),
-            old_session_floor: None,
+            window: SessionWindow::new(),
             last_cmd_ns: now_ns,
             last_cmd_seq: None,
             seq: 0,
@@ -160,37 +157,9 @@ impl PlantCore {
         }
         let cmd = protocol::decode_command(buf, self.s.key.as_ref())?;
         protocol::check_command(&cmd, &self.s.limits)?;
-        match self.window.highest() {
-            // A controller that restarted counts its commands from 1 again: a new session.
-            Some(h)
-                if cmd.seq < crate::controller::core::SESSION_RESTART_BELOW
-                    && h >= crate::controller::core::SESSION_MIN_HIGHEST =>
-            {
-                self.window.reset();
-                self.last_cmd_seq = None;
-                self.counters.sessions += 1;
-                self.old_session_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
-            }
-            Some(_) => {}
-            None => self.counters.sessions += 1,
-        }
-        // A straggler of the previous controller session is never applied.
-        if let Some(floor) = self.old_session_floor {
-            // The new session counts up from 0 with small gaps (loss); an old straggler
-            // jumps far ahead of it, into the old range. Until the new session reaches
-            // that range, such a jump is refused.
-            let highest = self.window.highest().unwrap_or(0);
-            if highest >= floor {
-                self.old_session_floor = None;
-            } else if cmd.seq > highest + ReplayWindow::WIDTH {
-                return Err(Reject::Replay);
-            }
-        }
-        if self.last_cmd_seq.is_some_and(|last| cmd.seq < last) {
-            // Older than the command in force: never applied over a newer one.
-            return self.window.check_and_update(cmd.seq).and(Err(Reject::Stale));
-        }
-        self.window.check_and_update(cmd.seq)?;
+        // A restarted controller counts from 1 again: a new session (`crate::session`).
+        self.window.check(cmd.seq, false)?;
+        self.counters.sessions = self.window.sessions();
         self.apply(&cmd, now_ns, t_s);
         Ok(self.round_trip(cmd.reply_to, now_ns))
     }

@@ -1,0 +1,112 @@
+//! The receiver's sequence policy of docs/PROTOCOL.md ("Sequence numbers and sessions"), one
+//! home for both directions: the controller applies it to samples, the plant to commands.
+//!
+//! On top of the anti-replay window: a sender that starts over (a small sequence number after
+//! a large one) opens a new session; a straggler of the old session, far ahead of the new
+//! count, is refused until the new session reaches the old range; and a datagram older than
+//! the one in force is `Stale` (recorded, so a second copy is a `Replay`).
+
+use crate::protocol::{Reject, ReplayWindow};
+
+/// Sequence numbers below this, after a highest of at least [`SESSION_MIN_HIGHEST`], mean the
+/// sender started over.
+pub const SESSION_RESTART_BELOW: u64 = 16;
+/// See [`SESSION_RESTART_BELOW`].
+pub const SESSION_MIN_HIGHEST: u64 = 64;
+
+/// Sequence state of one peer.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SessionWindow {
+    window: ReplayWindow,
+    /// After a restart: the old session's range starts here.
+    old_floor: Option<u64>,
+    /// The sequence number of the datagram in force.
+    in_force: Option<u64>,
+    sessions: u64,
+}
+
+impl SessionWindow {
+    /// A window that has seen nothing: the first datagram opens the first session.
+    pub fn new() -> Self {
+        SessionWindow::default()
+    }
+
+    /// Check `seq`. `older` says the caller knows by other means (its time stamp) that the
+    /// datagram is older than the one in force. Ok(true): it opens a new session.
+    pub fn check(&mut self, seq: u64, older: bool) -> Result<bool, Reject> {
+        let mut new_session = false;
+        match self.window.highest() {
+            Some(h) if seq < SESSION_RESTART_BELOW && h >= SESSION_MIN_HIGHEST => {
+                self.window.reset();
+                self.in_force = None;
+                self.old_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
+                new_session = true;
+            }
+            Some(_) => {}
+            None => new_session = true,
+        }
+        if let Some(floor) = self.old_floor {
+            // The new session counts up from 0 with small gaps (loss); a straggler of the old
+            // one jumps far ahead of it. (One within the window of the new count cannot be
+            // told apart by its number: docs/SECURITY.md.)
+            let highest = self.window.highest().unwrap_or(0);
+            if highest >= floor {
+                self.old_floor = None;
+            } else if seq > highest + ReplayWindow::WIDTH {
+                return Err(Reject::Replay);
+            }
+        }
+        if !new_session && (older || self.in_force.is_some_and(|last| seq < last)) {
+            return self.window.check_and_update(seq).and(Err(Reject::Stale));
+        }
+        self.window.check_and_update(seq)?;
+        self.in_force = Some(seq);
+        if new_session {
+            self.sessions += 1;
+        }
+        Ok(new_session)
+    }
+
+    /// Forget the peer (e.g. after a timeout): whatever comes next opens a new session, with
+    /// no old range to guard (the sender may simply have been stalled).
+    pub fn reset(&mut self) {
+        self.window.reset();
+        self.in_force = None;
+        self.old_floor = None;
+    }
+
+    /// Sessions opened so far.
+    pub fn sessions(&self) -> u64 {
+        self.sessions
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn in_order_duplicates_late_restart_and_stragglers() {
+        let mut w = SessionWindow::new();
+        assert_eq!(w.check(0, false), Ok(true));
+        for s in 1..100 {
+            assert_eq!(w.check(s, false), Ok(false));
+        }
+        assert_eq!(w.check(99, false), Err(Reject::Replay));
+        assert_eq!(w.check(98, false), Err(Reject::Replay));
+        assert_eq!(w.check(101, false), Ok(false));
+        assert_eq!(w.check(100, false), Err(Reject::Stale), "older than the one in force");
+        assert_eq!(w.check(100, false), Err(Reject::Replay), "and a second copy is a replay");
+        assert_eq!(w.check(102, true), Err(Reject::Stale), "older by the caller's clock");
+        // The sender starts over.
+        assert_eq!(w.check(0, false), Ok(true));
+        assert_eq!(w.sessions(), 2);
+        assert_eq!(w.check(95, false), Err(Reject::Replay), "a straggler of the old session");
+        for s in 1..200 {
+            assert_eq!(w.check(s, false), Ok(false), "the new session climbs through {s}");
+        }
+        w.reset();
+        assert_eq!(w.check(5000, false), Ok(true), "after a reset anything opens a session");
+        assert_eq!(w.sessions(), 3);
+    }
+}
