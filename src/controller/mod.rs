@@ -487,7 +487,7 @@ pub async fn run(
         plant: cfg.plant,
         key,
         core,
-        // First tick one period from now; the grid is absolute from there.
+        // Re-laid by the loop when it starts; the grid is absolute from there.
         schedule: Schedule::new(now + period_ns, period_ns),
         tracker: DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
         snapshot_every: ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0)

@@ -224,6 +224,10 @@ impl RtLoop {
 
     /// Run until `stop` is set. Call on the thread already set up for real time.
     pub fn run(mut self) -> LoopExit {
+        // The grid starts one period from now, after the thread's set-up (mlockall and the
+        // stack prefault can take tens of ms): a grid laid before it would make tick 0 late.
+        let period = self.schedule.period_ns();
+        self.schedule = Schedule::new(rt::monotonic_now_ns() + period, period);
         let mut buf = [0u8; MAX_DATAGRAM + 1];
         let mut out = [0u8; MAX_DATAGRAM];
         let mut counters = LoopCounters::default();
