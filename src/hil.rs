@@ -178,6 +178,7 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         key_file: None,
         faults: h.faults.clone(),
         log: crate::service::LogSpec::default(),
+        ..PlantConfig::default()
     };
     let mut filter = case.filter.clone();
     if filter.initial_state == crate::config::InitialEstimate::Named("true".into()) {

@@ -60,6 +60,24 @@ impl Default for RtSpec {
     }
 }
 
+impl RtSpec {
+    /// Check every field (named `rt.…`).
+    pub fn validate(&self, v: &mut Validator) {
+        if let Some(pr) = self.fifo_priority {
+            v.int_range("rt.fifo_priority", pr.max(0) as u64, 1, 99);
+        }
+        if let Some(ns) = self.timer_slack_ns {
+            v.int_range("rt.timer_slack_ns", ns, 1, u64::from(u32::MAX));
+        }
+        if let Some(cpus) = &self.cpu_affinity {
+            if cpus.is_empty() {
+                v.fail("rt.cpu_affinity", "[]", "null or a non-empty list of CPU numbers");
+            }
+        }
+        v.int_range("rt.prefault_stack_kib", self.prefault_stack_kib as u64, 0, 8192);
+    }
+}
+
 /// Test-only hooks (config `test_hooks`): never set them in production.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -260,18 +278,7 @@ impl ControllerConfig {
         v.range_open_low("innovation_gate.noise_sd_k", g.noise_sd_k, 0.0, 1000.0);
         v.range_open_low("innovation_gate.threshold", g.threshold, 0.0, 1e6);
         v.int_range("innovation_gate.max_consecutive", u64::from(g.max_consecutive), 1, 1_000_000);
-        if let Some(pr) = self.rt.fifo_priority {
-            v.int_range("rt.fifo_priority", pr.max(0) as u64, 1, 99);
-        }
-        if let Some(ns) = self.rt.timer_slack_ns {
-            v.int_range("rt.timer_slack_ns", ns, 1, u64::from(u32::MAX));
-        }
-        if let Some(cpus) = &self.rt.cpu_affinity {
-            if cpus.is_empty() {
-                v.fail("rt.cpu_affinity", "[]", "null or a non-empty list of CPU numbers");
-            }
-        }
-        v.int_range("rt.prefault_stack_kib", self.rt.prefault_stack_kib as u64, 0, 8192);
+        self.rt.validate(&mut v);
         if self.align.enabled {
             v.int_range("align.lead_us", self.align.lead_us, 0, self.period_us / 2);
             v.int_range("align.max_wait_us", self.align.max_wait_us, 0, self.period_us * 9 / 10);

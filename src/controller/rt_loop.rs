@@ -235,6 +235,7 @@ impl RtLoop {
         let mut last_reasons = self.core.reasons().0;
         let mut stalled = false;
         let mut arrival: Option<u64> = None;
+        let mut off_phase = 0u32;
         let mut allocs_at_first_tick: Option<u64> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let scheduled = self.schedule.next_deadline();
@@ -254,15 +255,14 @@ impl RtLoop {
                     && crate::net::wait_readable_until(&self.socket, woke + a.max_wait_ns)
                 {
                     counters.waited_for_sample += 1;
-                    let arrived = rt::monotonic_now_ns();
-                    let (acc, rej) = self.drain(&mut buf, arrived, &mut counters);
+                    let (acc, rej) = self.drain(&mut buf, rt::monotonic_now_ns(), &mut counters);
                     (accepted, rejected) = (accepted + acc, rejected + rej);
-                    if acc > 0 {
-                        arrival = Some(arrived);
-                    }
-                } else if accepted > 0 {
-                    // Already there when we woke: when it came is its send stamp (the plant's
-                    // wall clock) on our monotonic clock; loopback transit is negligible.
+                }
+                if accepted > 0 {
+                    // When the sample left the plant: its send stamp (the plant's wall clock)
+                    // on our monotonic clock. The same estimate whether we waited for it or
+                    // found it (a ppoll return is late by our own wakeup latency, and mixing
+                    // the two made the grid oscillate).
                     let mono = rt::monotonic_now_ns() as i128;
                     let real = rt::realtime_now_unix_ns() as i128;
                     let sent = self.core.last_sample_sent_unix_ns() as i128 + (mono - real);
@@ -299,12 +299,20 @@ impl RtLoop {
             self.tracker.record_skipped(skipped);
             if let (Some(a), Some(at)) = (self.align, arrival.take()) {
                 // Keep the starts `lead` before the arrivals: shift the grid when the phase is
-                // off by more than a tenth of a period (a phase change, not missed cycles).
+                // off by more than a tenth of a period on three samples running (one late
+                // sample of the plant's is noise, not a phase change). A shift is a phase
+                // change, not lateness: its skipped starts are not missed cycles.
                 let period = self.schedule.period_ns();
                 let want = at.saturating_sub(a.lead_ns) % period;
                 let have = self.schedule.next_deadline() % period;
                 let err = (have + period - want) % period;
                 if err > period / 10 && err < period - period / 10 {
+                    off_phase += 1;
+                } else {
+                    off_phase = 0;
+                }
+                if off_phase >= 3 {
+                    off_phase = 0;
                     let next = self.schedule.next_deadline() - err
                         + if err > period / 2 { period } else { 0 };
                     self.schedule.realign(next, 0);

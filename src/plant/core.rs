@@ -219,6 +219,14 @@ impl PlantCore {
         s
     }
 
+    /// Re-stamp when sample `seq` was sent (monotonic ns), for its round trip.
+    pub fn mark_sent(&mut self, seq: u64, sent_ns: u64) {
+        let slot = &mut self.sent[(seq % RTT_SLOTS as u64) as usize];
+        if slot.0 == seq {
+            slot.1 = sent_ns;
+        }
+    }
+
     /// Plant time, s.
     pub fn time_s(&self) -> f64 {
         self.t_s

@@ -111,6 +111,9 @@ pub struct PlantConfig {
     pub faults: Faults,
     /// Logging.
     pub log: crate::service::LogSpec,
+    /// Real-time options of the plant's thread (same fields as the controller's `rt`; the
+    /// plant's own timing drives the sample stream a HIL run measures).
+    pub rt: crate::controller::RtSpec,
 }
 
 impl Default for PlantConfig {
@@ -134,6 +137,10 @@ impl Default for PlantConfig {
             key_file: None,
             faults: Faults::default(),
             log: crate::service::LogSpec::default(),
+            rt: crate::controller::RtSpec {
+                prefault_stack_kib: 0,
+                ..crate::controller::RtSpec::default()
+            },
         }
     }
 }
@@ -187,6 +194,7 @@ impl PlantConfig {
         }
         v.range("faults.delay_ms", f.delay_ms, 0.0, 60_000.0);
         self.log.validate(&mut v);
+        self.rt.validate(&mut v);
         v.finish(file)
     }
 
@@ -250,6 +258,14 @@ struct Pending {
 pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
     let model = cfg.plant.physical.groups();
     let key = crate::controller::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
+    let applied = crate::rt::RtOptions {
+        fifo_priority: cfg.rt.fifo_priority,
+        lock_memory: cfg.rt.lock_memory,
+        timer_slack_ns: cfg.rt.timer_slack_ns,
+        cpu_affinity: cfg.rt.cpu_affinity.clone(),
+    }
+    .apply_to_current_thread()
+    .map_err(|e| anyhow::anyhow!("real-time set-up of the plant failed: {e}"))?;
     let x0 =
         model.to_state(cfg.plant.initial_concentration_mol_cm3, cfg.plant.initial_temperature_k);
     let noise = Noise::new(cfg.noise, model.psi, model.scales.t0, cfg.seed);
@@ -313,6 +329,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         time_scale = cfg.time_scale,
         sample_period_s = cfg.sample_period_s,
         noise = cfg.noise.label(),
+        rt = %applied,
         "plant running"
     );
     crate::service::notify(&[
@@ -366,6 +383,8 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         let sample = core.make_sample(now, rt::realtime_now_unix_ns());
         let mut p = Pending { due_ns: now, len: 0, buf: [0u8; MAX_DATAGRAM] };
         p.len = protocol::encode_sample(&sample, key.as_ref(), &mut p.buf);
+        // The round trip starts when the datagram leaves, not before the plant's own work.
+        core.mark_sent(sample.seq, rt::monotonic_now_ns());
         let f = &cfg.faults;
         let every = |n: u64| n > 0 && k > 0 && k % n == 0;
         let mut went = false;

@@ -1,0 +1,304 @@
+#!/usr/bin/env bash
+# bench/loop.sh: the controller loop's wakeup latency and deadline misses against cyclictest,
+# measured in the same run, at the same period, policy (SCHED_FIFO), priority and CPU.
+#
+#   bench/loop.sh [--rounds R] [--round-secs S] [--rates "2000 5000 10000"]
+#                 [--sweep-rounds R] [--sweep-secs S] [--cpu C] [--prio P] [--pm-qos]
+#
+# 1 kHz: R rounds (default 3) of five subjects, S seconds each (default 8):
+#   ct-idle     cyclictest --default-system, the other CPU idle;
+#   ct-loaded   the same while the same HIL pair runs entirely on the other CPU (the load the
+#               measured loop's neighbours put on this 2-vCPU VM: it matters, see PERFORMANCE.md);
+#   ct-default  cyclictest with its own default (it holds /dev/cpu_dma_latency at 0), idle;
+#   loop        the controller's loop inside `cstrctl hil`;
+#   loop-pmqos  the same with this script holding /dev/cpu_dma_latency at 0 during the run
+#               (the tuning cyclictest applies by default; the controller does not).
+# The subjects alternate so that the host's drift falls on all of them alike; each subject's
+# figures are over its R·S seconds. Then per rate of --rates, --sweep-rounds rounds (default 1)
+# of [ct-idle, ct-loaded, loop], --sweep-secs each (default 12): the loop's deadline misses
+# (command sent more than one period after the scheduled start) against cyclictest's wakeups
+# later than one period.
+#
+# Layout: cyclictest and the loop's thread on CPU --cpu (default 1); the plant, the
+# controller's non-real-time thread and the `hil` supervisor on the other CPU (taskset).
+# --pm-qos holds /dev/cpu_dma_latency at 0 for the whole script (both subjects alike).
+#
+# Raw outputs: out/bench/loop/ (cyclictest histograms and stdout, each HIL run's directory
+# with summary.json, controller-stats.json, telemetry.csv); the summary: out/bench/loop/summary.json
+# and the table printed at the end. No timing asserts: this only measures and prints.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+ROUNDS=3 ROUND_SECS=8 RATES="2000 5000 10000" SWEEP_ROUNDS=1 SWEEP_SECS=12
+CPU=1 PRIO=80 PM_QOS=0 HIST_MAX_US=20000
+while (($#)); do
+  case $1 in
+    --rounds) ROUNDS=$2; shift 2 ;;
+    --round-secs) ROUND_SECS=$2; shift 2 ;;
+    --rates) RATES=$2; shift 2 ;;
+    --sweep-rounds) SWEEP_ROUNDS=$2; shift 2 ;;
+    --sweep-secs) SWEEP_SECS=$2; shift 2 ;;
+    --cpu) CPU=$2; shift 2 ;;
+    --prio) PRIO=$2; shift 2 ;;
+    --pm-qos) PM_QOS=1; shift ;;
+    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+    *) echo "loop.sh: unknown argument $1" >&2; exit 2 ;;
+  esac
+done
+NCPU=$(nproc)
+OTHER=$(( CPU == 0 ? 1 : 0 ))
+((NCPU >= 2)) || { echo "loop.sh: needs 2 CPUs (the loop's and the plant's)" >&2; exit 1; }
+OUT=out/bench/loop
+rm -rf "$OUT"; mkdir -p "$OUT"
+
+# --- children: tracked by pid, ended on exit -------------------------------------------
+PIDS=()
+kill_tree() {
+  local p=$1 c
+  for c in $(pgrep -P "$p" 2>/dev/null || true); do kill_tree "$c"; done
+  kill -TERM "$p" 2>/dev/null || true
+}
+forget() { local p=$1 q keep=(); for q in "${PIDS[@]}"; do [[ $q == "$p" ]] || keep+=("$q"); done; PIDS=("${keep[@]}"); }
+cleanup() { local p; for p in "${PIDS[@]}"; do kill_tree "$p"; done; }
+trap cleanup EXIT
+trap 'exit 130' INT TERM
+
+# --- prerequisites -------------------------------------------------------------------
+if ! command -v cyclictest >/dev/null; then
+  echo "== installing rt-tests (cyclictest)"
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq rt-tests >/dev/null
+fi
+echo "== cargo build --release"
+cargo build --release --quiet
+BIN=target/release/cstrctl
+if ((PM_QOS)); then
+  exec {PMFD}>/dev/cpu_dma_latency
+  printf '\0\0\0\0' >&"$PMFD"   # held until this script exits
+fi
+{
+  echo "date: $(date -u +%FT%TZ)"; echo "kernel: $(uname -r)"; echo "nproc: $NCPU"
+  echo "cyclictest: $(cyclictest --help 2>&1 | head -1)"; echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo '?')"
+  echo "cpu: $CPU (plant and the rest on $OTHER)  prio: $PRIO  pm_qos_held: $PM_QOS"
+  echo "cpuidle: $(cat /sys/devices/system/cpu/cpuidle/current_driver 2>/dev/null || echo '?')"
+  echo "clocksource: $(cat /sys/devices/system/clocksource/clocksource0/current_clocksource 2>/dev/null || echo '?')"
+} >"$OUT/machine.txt"
+
+# --- one cyclictest run: NAME PERIOD_US SECS [extra args] ------------------------------
+cyclic() {
+  local name=$1 period=$2 secs=$3; shift 3
+  cyclictest -m -p "$PRIO" --policy=fifo -a "$CPU" -t 1 -i "$period" -D "$secs" -q \
+    -h "$HIST_MAX_US" --histfile="$OUT/$name.hist" "$@" >"$OUT/$name.out" 2>&1 &
+  local pid=$!; PIDS+=("$pid")
+  wait "$pid" || { echo "cyclictest $name failed:" >&2; cat "$OUT/$name.out" >&2; return 1; }
+  forget "$pid"
+}
+
+# --- one HIL run of the loop: NAME PERIOD_US SECS LOOP_CPU ------------------------------
+# A one-case scenario (paper-control's filtered case) whose sample period equals the loop's
+# period in wall time: time_scale = 0.1 s / period. The supervisor, the plant and the
+# controller's non-real-time thread run on $OTHER; the loop's thread on LOOP_CPU.
+hil_start() {
+  local name=$1 period=$2 secs=$3 loop_cpu=$4 dir=$OUT/$1
+  mkdir -p "$dir"
+  python3 - "$dir/scenario.json" "$period" "$secs" "$PRIO" "$loop_cpu" <<'PY'
+import json, sys
+path, period_us, secs, prio, cpu = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+ts = 0.1 / (period_us * 1e-6)
+json.dump({
+    "name": f"bench-loop-{period_us}us",
+    "description": "bench/loop.sh: paper-control's filtered case with one sample per loop period",
+    "defaults": {
+        "duration_s": round(secs * ts, 6), "sample_period_s": 0.1, "seed": 1,
+        "noise": {"model": "I"},
+        "control": {"u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": 1.5e-3},
+        "filter": {"initial_state": "desired", "p0": 2, "m": 20},
+    },
+    "cases": [{"name": "loop", "mode": "filtered", "hil": {
+        "time_scale": ts, "period_us": period_us,
+        "controller": {"rt": {"fifo_priority": prio, "lock_memory": True,
+                              "timer_slack_ns": 1, "cpu_affinity": [cpu]}},
+    }}],
+}, open(path, "w"), indent=1)
+PY
+  taskset -c "$OTHER" "$BIN" hil --scenario "$dir/scenario.json" --out "$dir" >"$dir/hil.log" 2>&1 &
+  HIL_PID=$!; PIDS+=("$HIL_PID")
+}
+hil_wait() {
+  local pid=$1 dir=$2
+  wait "$pid" || { echo "hil in $dir failed:" >&2; tail -5 "$dir/hil.log" >&2; return 1; }
+  forget "$pid"
+}
+hil() { hil_start "$@"; hil_wait "$HIL_PID" "$OUT/$1"; }
+hil_pmqos() {
+  local q
+  exec {q}>/dev/cpu_dma_latency
+  printf '\0\0\0\0' >&"$q"
+  hil "$@"
+  exec {q}>&-
+}
+# cyclictest on $CPU while the same HIL pair runs entirely on $OTHER (loop thread included):
+# the limit under the load the measured loop's neighbours put on the VM.
+cyclic_loaded() {
+  local name=$1 period=$2 secs=$3
+  hil_start "load-$name" "$period" $((secs + 2)) "$OTHER"
+  local pid=$HIL_PID
+  sleep 1
+  cyclic "$name" "$period" "$secs" --default-system
+  hil_wait "$pid" "$OUT/load-$name"
+}
+
+echo "== 1 kHz: $ROUNDS rounds of cyclictest (idle), cyclictest (loaded), cyclictest (own pm-qos), loop, loop (pm-qos); ${ROUND_SECS} s each"
+for r in $(seq 1 "$ROUNDS"); do
+  echo "   round $r"
+  cyclic "ct-idle-1000-r$r" 1000 "$ROUND_SECS" --default-system
+  cyclic_loaded "ct-loaded-1000-r$r" 1000 "$ROUND_SECS"
+  cyclic "ct-default-1000-r$r" 1000 "$ROUND_SECS"
+  hil "loop-1000-r$r" 1000 "$ROUND_SECS" "$CPU"
+  hil_pmqos "looppm-1000-r$r" 1000 "$ROUND_SECS" "$CPU"
+done
+for rate in $RATES; do
+  period=$((1000000 / rate))
+  echo "== $rate Hz (period $period µs): $SWEEP_ROUNDS rounds of cyclictest (idle), cyclictest (loaded), loop; ${SWEEP_SECS} s each"
+  for r in $(seq 1 "$SWEEP_ROUNDS"); do
+    cyclic "ct-idle-$period-r$r" "$period" "$SWEEP_SECS" --default-system
+    cyclic_loaded "ct-loaded-$period-r$r" "$period" "$SWEEP_SECS"
+    hil "loop-$period-r$r" "$period" "$SWEEP_SECS" "$CPU"
+  done
+done
+
+echo "== summary"
+python3 - "$OUT" "$RATES" "$PRIO" <<'EOF'
+import csv, glob, json, os, sys
+
+out, rates, prio = sys.argv[1], [int(x) for x in sys.argv[2].split()], sys.argv[3]
+
+def cyclic(paths, period_us):
+    """Merge cyclictest histograms (1 µs buckets); overflows count as above the range."""
+    hist, over, mx, n_cyc = {}, 0, 0, 0
+    for p in paths:
+        for line in open(p):
+            if line.startswith("# Histogram Overflows:"):
+                over += int(line.split(":")[1])
+            elif line.startswith("# Max Latencies:"):
+                mx = max(mx, int(line.split(":")[1]))
+            elif line.startswith("# Total:"):
+                n_cyc += int(line.split(":")[1])
+            elif not line.startswith("#"):
+                a = line.split()
+                if len(a) >= 2:
+                    hist[int(a[0])] = hist.get(int(a[0]), 0) + int(a[1])
+    n = sum(hist.values()) + over
+    def q(p):
+        c = 0
+        for k in sorted(hist):
+            c += hist[k]
+            if c >= p * n:
+                return float(k)
+        return float(mx)
+    late = sum(v for k, v in hist.items() if k >= period_us) + over
+    return {"count": n, "p50": q(0.5), "p99": q(0.99), "p999": q(0.999), "max": float(mx),
+            "later_than_period": late, "overflows": over}
+
+def loop(dirs, period_us):
+    """The loop's ticks from telemetry.csv (tick 0 apart: it starts before the thread is set
+    up), cross-checked against the controller's own counters."""
+    wake, exec_, misses, ticks, first, rep_misses, rep_ticks, cycles, allocs, stale = \
+        [], [], 0, 0, [], 0, 0, 0, [], 0
+    rows_ok = True
+    for d in dirs:
+        s = json.load(open(os.path.join(d, "summary.json")))["cases"][0]
+        c = s["controller"]
+        rep_misses += c["deadline_misses"]; rep_ticks += c["ticks"]; cycles += c["missed_cycles"]
+        stale += c["stale_ticks"]
+        allocs.append(c["rt_thread_allocations"])
+        n_rows, m_rows = 0, 0
+        with open(os.path.join(d, "loop", "telemetry.csv")) as f:
+            for r in csv.DictReader(f):
+                n_rows += 1
+                missed = r["missed"] == "1"
+                m_rows += missed
+                if r["tick"] == "0":
+                    first.append({"wakeup_us": float(r["wakeup_latency_us"]), "missed": missed,
+                                  "skipped": int(r["skipped"])})
+                    continue
+                wake.append(float(r["wakeup_latency_us"])); exec_.append(float(r["exec_us"]))
+                misses += missed; ticks += 1
+        rows_ok &= (n_rows == c["ticks"] and m_rows == c["deadline_misses"])
+    def pct(v):
+        v = sorted(v); n = len(v)
+        at = lambda p: v[min(n - 1, max(0, int(-(-p * n // 1)) - 1))]
+        return {"count": n, "p50": at(0.5), "p99": at(0.99), "p999": at(0.999), "max": v[-1],
+                "mean": sum(v) / n}
+    return {"wakeup_us": pct(wake), "exec_us": pct(exec_), "deadline_misses": misses,
+            "ticks": ticks, "report_deadline_misses_incl_tick0": rep_misses,
+            "report_ticks": rep_ticks,
+            "missed_cycles": cycles - sum(t["skipped"] for t in first), "stale_ticks": stale,
+            "tick0": first, "rt_thread_allocations": allocs,
+            "telemetry_matches_report": rows_ok}
+
+res = {"machine": open(os.path.join(out, "machine.txt")).read(), "rates": {}}
+def runs(pat):
+    return sorted(glob.glob(os.path.join(out, pat)))
+for period in [1000] + [1000000 // r for r in rates]:
+    e = {"period_us": period,
+         "cyclictest_idle": cyclic(runs(f"ct-idle-{period}-r*.hist"), period),
+         "cyclictest_loaded": cyclic(runs(f"ct-loaded-{period}-r*.hist"), period),
+         "loop": loop(runs(f"loop-{period}-r*"), period)}
+    if runs(f"ct-default-{period}-r*.hist"):
+        e["cyclictest_default"] = cyclic(runs(f"ct-default-{period}-r*.hist"), period)
+    if runs(f"looppm-{period}-r*"):
+        e["loop_pmqos"] = loop(runs(f"looppm-{period}-r*"), period)
+    res["rates"][str(1000000 // period)] = e
+json.dump(res, open(os.path.join(out, "summary.json"), "w"), indent=1)
+
+k = res["rates"]["1000"]
+L = k["loop"]["wakeup_us"]
+print(f"\n1 kHz wakeup latency, µs (SCHED_FIFO {prio}, same CPU; loop tick 0 excluded)")
+print(f"{'':40}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}{'count':>9}")
+rows = [("cyclictest, other CPU idle", k["cyclictest_idle"]),
+        ("cyclictest, HIL load on other CPU", k["cyclictest_loaded"])]
+if "cyclictest_default" in k:
+    rows.append(("cyclictest, cpu_dma_latency=0, idle", k["cyclictest_default"]))
+rows.append(("controller loop (hil)", L))
+if "loop_pmqos" in k:
+    rows.append(("controller loop, cpu_dma_latency=0", k["loop_pmqos"]["wakeup_us"]))
+for name, v in rows:
+    print(f"{name:40}{v['p50']:9.1f}{v['p99']:9.1f}{v['p999']:9.1f}{v['max']:10.1f}{v['count']:9d}")
+def ratio(label, a, b):
+    r = {q: (a[q] / b[q] if b[q] else float('nan')) for q in ("p50", "p99", "p999", "max")}
+    print(f"{label:40}" + "".join(f"{r[q]:9.2f}" for q in ("p50", "p99", "p999")) + f"{r['max']:10.2f}")
+for name, v in rows[:2]:
+    ratio("loop / " + name, L, v)
+if "loop_pmqos" in k and "cyclictest_default" in k:
+    ratio("loop / cyclictest, both dma_latency=0", k["loop_pmqos"]["wakeup_us"], k["cyclictest_default"])
+for name, v in rows[:2]:
+    print(f"p99 target (≤ 1.2× {name}): {'met' if L['p99'] <= 1.2 * v['p99'] else 'NOT met'} ({L['p99'] / v['p99']:.2f}×)")
+if "loop_pmqos" in k and "cyclictest_default" in k:
+    a, b = k["loop_pmqos"]["wakeup_us"]["p99"], k["cyclictest_default"]["p99"]
+    print(f"p99 target (≤ 1.2×), both with cpu_dma_latency=0: {'met' if a <= 1.2 * b else 'NOT met'} ({a / b:.2f}×)")
+    lp = k["loop_pmqos"]
+    print(f"  loop with dma_latency=0: misses {lp['deadline_misses']}, exec p50 {lp['exec_us']['p50']:.1f} p99 {lp['exec_us']['p99']:.1f} µs;"
+          f" cyclictest dma_latency=0 late wakeups {k['cyclictest_default']['later_than_period']}")
+x = k["loop"]["exec_us"]
+print(f"loop exec time (wakeup → command sent), µs: p50 {x['p50']:.1f} p99 {x['p99']:.1f} p99.9 {x['p999']:.1f} max {x['max']:.1f}")
+print(f"tick 0 of each run (excluded above): {k['loop']['tick0']}")
+print("\nDeadline = one period. cyclictest: wakeups >= one period late; loop: commands sent > one period after the scheduled start (tick 0 excluded)")
+print(f"{'rate Hz':>8}{'period':>7}{'ct idle':>8}{'ct load':>8}{'loop':>6}{'cycles':>7}{'ct p99':>7}{'ctL p99':>8}{'wake p99':>9}{'exec p99':>9}{'ticks':>8}  within idle / loaded")
+best = {"idle": None, "loaded": None}
+for rate, e in sorted(res["rates"].items(), key=lambda x: int(x[0])):
+    ci, cl, l = e["cyclictest_idle"], e["cyclictest_loaded"], e["loop"]
+    ok = {"idle": l["deadline_misses"] <= ci["later_than_period"],
+          "loaded": l["deadline_misses"] <= cl["later_than_period"]}
+    for kk in ok:
+        if ok[kk] and (best[kk] is None or int(rate) > best[kk]):
+            best[kk] = int(rate)
+    print(f"{rate:>8}{e['period_us']:>7}{ci['later_than_period']:>8}{cl['later_than_period']:>8}{l['deadline_misses']:>6}"
+          f"{l['missed_cycles']:>7}{ci['p99']:>7.0f}{cl['p99']:>8.0f}{l['wakeup_us']['p99']:>9.1f}{l['exec_us']['p99']:>9.1f}{l['ticks']:>8}"
+          f"  {'yes' if ok['idle'] else 'no'} / {'yes' if ok['loaded'] else 'no'}")
+print(f"highest rate with loop misses <= cyclictest's late wakeups: other CPU idle {best['idle'] or 'none'} Hz;"
+      f" HIL load on the other CPU {best['loaded'] or 'none'} Hz")
+bad = [r for r, e in res["rates"].items() if not e["loop"]["telemetry_matches_report"]]
+print(f"telemetry rows and misses match the controller's counters: {'yes' if not bad else 'NO at ' + ', '.join(bad)}")
+print("rt_thread_allocations per run: " + "; ".join(f"{r} Hz {e['loop']['rt_thread_allocations']}" for r, e in res['rates'].items()))
+EOF
+echo "raw outputs in $OUT/"
