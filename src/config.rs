@@ -118,11 +118,18 @@ impl Validator {
 /// Parse JSON text into `T`, naming the field path on error.
 pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, ConfigError> {
     let de = &mut serde_json::Deserializer::from_str(text);
-    serde_path_to_error::deserialize(de).map_err(|e| ConfigError::Parse {
+    let v = serde_path_to_error::deserialize(&mut *de).map_err(|e| ConfigError::Parse {
         file: file.to_string(),
         path: e.path().to_string(),
         message: e.into_inner().to_string(),
-    })
+    })?;
+    // Anything after the first JSON value (a second object, a stray brace) is an error too.
+    de.end().map_err(|e| ConfigError::Parse {
+        file: file.to_string(),
+        path: ".".into(),
+        message: format!("after the configuration: {e}"),
+    })?;
+    Ok(v)
 }
 
 /// Parse an already-read JSON value into `T`, naming the field path on error.
@@ -284,12 +291,17 @@ pub enum InitialEstimate {
     /// the plant's initial state, as the paper's parameter study).
     Named(String),
     /// An explicit physical state.
-    State {
-        /// ĉ(0).
-        concentration_mol_cm3: f64,
-        /// T̂(0).
-        temperature_k: f64,
-    },
+    State(InitialState),
+}
+
+/// An explicit initial estimate (unknown fields rejected).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialState {
+    /// ĉ(0).
+    pub concentration_mol_cm3: f64,
+    /// T̂(0).
+    pub temperature_k: f64,
 }
 
 /// P(0): one number for every element, or the whole symmetric matrix.
@@ -401,7 +413,10 @@ impl FilterSpec {
                     "\"desired\" or {concentration_mol_cm3, temperature_k}"
                 },
             ),
-            InitialEstimate::State { concentration_mol_cm3, temperature_k } => {
+            InitialEstimate::State(crate::config::InitialState {
+                concentration_mol_cm3,
+                temperature_k,
+            }) => {
                 v.range(
                     &format!("{prefix}initial_state.concentration_mol_cm3"),
                     *concentration_mol_cm3,

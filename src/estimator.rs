@@ -153,9 +153,10 @@ impl Estimator {
         let x0 = match &spec.initial_state {
             InitialEstimate::Named(s) if s == "true" => true_x0,
             InitialEstimate::Named(_) => Vector2::zeros(),
-            InitialEstimate::State { concentration_mol_cm3, temperature_k } => {
-                model.to_state(*concentration_mol_cm3, *temperature_k)
-            }
+            InitialEstimate::State(crate::config::InitialState {
+                concentration_mol_cm3,
+                temperature_k,
+            }) => model.to_state(*concentration_mol_cm3, *temperature_k),
         };
         let idx: Vec<usize> =
             spec.estimate.iter().filter_map(|n| <Cstr as Parametric<2, 1>>::index_of(n)).collect();

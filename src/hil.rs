@@ -138,6 +138,7 @@ fn merge_into<T: Serialize + serde::de::DeserializeOwned>(
     base: &T,
     over: &serde_json::Map<String, serde_json::Value>,
     what: &str,
+    prefix: &str,
 ) -> Result<T> {
     let mut v = serde_json::to_value(base)?;
     if let serde_json::Value::Object(m) = &mut v {
@@ -145,7 +146,7 @@ fn merge_into<T: Serialize + serde::de::DeserializeOwned>(
             m.insert(k.clone(), x.clone());
         }
     }
-    Ok(parse_value(what, "", v)?)
+    Ok(parse_value(what, prefix, v)?)
 }
 
 /// The configs a case runs with (before the sockets are filled in).
@@ -154,7 +155,7 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
     // Deterministic = exact measurements with β from them: the closest a real loop gets to
     // "β from the true state".
     let (noise, mode) = match case.mode {
-        ControlMode::Deterministic => (NoiseModel::None, ControlMode::Unfiltered),
+        ControlMode::Deterministic => (NoiseModel::None {}, ControlMode::Unfiltered),
         m => (case.noise, m),
     };
     let wall_period_s = case.sample_period_s / h.time_scale;
@@ -182,10 +183,10 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
     };
     let mut filter = case.filter.clone();
     if filter.initial_state == crate::config::InitialEstimate::Named("true".into()) {
-        filter.initial_state = crate::config::InitialEstimate::State {
+        filter.initial_state = crate::config::InitialEstimate::State(crate::config::InitialState {
             concentration_mol_cm3: case.plant.initial_concentration_mol_cm3,
             temperature_k: case.plant.initial_temperature_k,
-        };
+        });
     }
     let controller = ControllerConfig {
         listen: Endpoint::Fd(3),
@@ -209,10 +210,60 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         plant.key_file = Some(path.clone());
         controller.key_file = Some(path);
     }
-    let plant = merge_into(&plant, &h.plant, &format!("case {}: hil.plant", case.name))?;
+    let plant = merge_into(&plant, &h.plant, &format!("case {}", case.name), "hil.plant.")?;
     let controller =
-        merge_into(&controller, &h.controller, &format!("case {}: hil.controller", case.name))?;
+        merge_into(&controller, &h.controller, &format!("case {}", case.name), "hil.controller.")?;
     Ok(CaseConfigs { plant, controller })
+}
+
+/// Check that the configs a case would run with are valid (without writing anything); the
+/// errors name the case's fields (`hil.controller.period_us`, `hil.faults.drop_rate`, …).
+pub fn check_case(case: &CaseSpec) -> Vec<crate::config::FieldError> {
+    use crate::config::{ConfigError, FieldError};
+    let mut h = case.hil.clone();
+    h.key = false;
+    let c = CaseSpec { hil: h, ..case.clone() };
+    let remap = |e: ConfigError, side: &str| -> Vec<FieldError> {
+        match e {
+            ConfigError::Parse { path, message, .. } => {
+                vec![FieldError { field: path, value: "(override)".into(), allowed: message }]
+            }
+            ConfigError::Invalid { errors, .. } => errors
+                .into_iter()
+                .map(|mut f| {
+                    f.field = match f.field.strip_prefix("faults.") {
+                        Some(rest) if side == "plant" => format!("hil.faults.{rest}"),
+                        _ => format!("hil.{side}.{}", f.field),
+                    };
+                    f
+                })
+                .collect(),
+            ConfigError::Io { file, source } => {
+                vec![FieldError { field: "hil".into(), value: file, allowed: source.to_string() }]
+            }
+        }
+    };
+    let cfgs = match configs_for(&c, Path::new(".")) {
+        Ok(c) => c,
+        Err(e) => {
+            return match e.downcast::<ConfigError>() {
+                Ok(ce) => remap(ce, ""),
+                Err(e) => vec![FieldError {
+                    field: "hil".into(),
+                    value: "(overrides)".into(),
+                    allowed: e.to_string(),
+                }],
+            };
+        }
+    };
+    let mut out = Vec::new();
+    if let Err(e) = cfgs.plant.validate("") {
+        out.extend(remap(e, "plant"));
+    }
+    if let Err(e) = cfgs.controller.validate("") {
+        out.extend(remap(e, "controller"));
+    }
+    out
 }
 
 /// Write 32 random bytes from the OS, hex-encoded, to a new file readable only by its owner.

@@ -9,15 +9,15 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 /// Which noise corrupts the temperature measurement (config `noise`).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "model", rename_all = "kebab-case", deny_unknown_fields)]
 pub enum NoiseModel {
-    /// y = x2, exact measurements.
-    None,
+    /// y = x2, exact measurements. (Variants are structs, so that an unknown field next to
+    /// `"model"` is an error, not ignored.)
+    None {},
     /// Error model I, Eq. (32): y = (x2 + ψ)·GAUSS(0, 0.1) + x2 (about ±50 K).
-    #[default]
     #[serde(rename = "I")]
-    ModelI,
+    ModelI {},
     /// Error model II, Eq. (33): y = x2·[0.1·GAUSS(0, σ) + 1] (about ±3 K).
     #[serde(rename = "II")]
     ModelII {
@@ -32,6 +32,12 @@ pub enum NoiseModel {
     },
 }
 
+impl Default for NoiseModel {
+    fn default() -> Self {
+        NoiseModel::ModelI {}
+    }
+}
+
 fn default_sigma_ii() -> f64 {
     0.5
 }
@@ -40,8 +46,8 @@ impl NoiseModel {
     /// Name as in summaries.
     pub fn label(&self) -> &'static str {
         match self {
-            NoiseModel::None => "none",
-            NoiseModel::ModelI => "I",
+            NoiseModel::None {} => "none",
+            NoiseModel::ModelI {} => "I",
             NoiseModel::ModelII { .. } => "II",
             NoiseModel::Gaussian { .. } => "gaussian",
         }
@@ -71,8 +77,8 @@ impl Noise {
     /// One noisy measurement of the dimensionless temperature x2.
     pub fn measure(&mut self, x2: f64) -> f64 {
         match self.model {
-            NoiseModel::None => x2,
-            NoiseModel::ModelI => (x2 + self.psi) * self.gauss(0.1) + x2,
+            NoiseModel::None {} => x2,
+            NoiseModel::ModelI {} => (x2 + self.psi) * self.gauss(0.1) + x2,
             NoiseModel::ModelII { sigma } => x2 * (0.1 * self.gauss(sigma) + 1.0),
             NoiseModel::Gaussian { sigma_k } => x2 + self.gauss(sigma_k / self.t0_k),
         }
@@ -95,7 +101,7 @@ mod tests {
     #[test]
     fn model_i_is_about_fifty_kelvin() {
         // Eq. (32): sd = 0.1·(x2 + ψ) in units of T0 = 350 K; at x2 = 0, 0.1317·350 = 46 K.
-        let (mean, sd) = spread(NoiseModel::ModelI, 0.0);
+        let (mean, sd) = spread(NoiseModel::ModelI {}, 0.0);
         assert!(mean.abs() < 0.005, "{mean}");
         assert!((sd * 350.0 - 46.09).abs() < 1.5, "{}", sd * 350.0);
     }
@@ -111,9 +117,9 @@ mod tests {
 
     #[test]
     fn the_same_seed_gives_the_same_samples() {
-        let mut a = Noise::new(NoiseModel::ModelI, 1.3, 350.0, 42);
-        let mut b = Noise::new(NoiseModel::ModelI, 1.3, 350.0, 42);
-        let mut c = Noise::new(NoiseModel::ModelI, 1.3, 350.0, 43);
+        let mut a = Noise::new(NoiseModel::ModelI {}, 1.3, 350.0, 42);
+        let mut b = Noise::new(NoiseModel::ModelI {}, 1.3, 350.0, 42);
+        let mut c = Noise::new(NoiseModel::ModelI {}, 1.3, 350.0, 43);
         let (va, vb, vc) = (a.measure(0.0), b.measure(0.0), c.measure(0.0));
         assert_eq!(va, vb);
         assert_ne!(va, vc);

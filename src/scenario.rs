@@ -66,7 +66,7 @@ impl Default for CaseSpec {
             sample_period_s: 0.1,
             seed: 1,
             actuation_delay_s: 0.0,
-            noise: NoiseModel::ModelI,
+            noise: NoiseModel::ModelI {},
             plant: PlantSpec::default(),
             control: ControlSpec::default(),
             filter: FilterSpec::default(),
@@ -106,7 +106,7 @@ impl CaseSpec {
             NoiseModel::Gaussian { sigma_k } => {
                 v.range(&format!("{prefix}noise.sigma_k"), sigma_k, 0.0, 1000.0)
             }
-            NoiseModel::None | NoiseModel::ModelI => {}
+            NoiseModel::None {} | NoiseModel::ModelI {} => {}
         }
         self.plant.validate(v, &format!("{prefix}plant."));
         self.control.validate(v, &format!("{prefix}control."));
@@ -162,7 +162,15 @@ impl Scenario {
             merge(&mut merged, serde_json::Value::Object(case));
             let prefix = format!("cases[{i}].");
             let spec: CaseSpec = parse_value(file, &prefix, merged)?;
+            let before = v.errors.len();
             spec.validate(&mut v, &prefix);
+            // The configs a HIL run would generate from this case (its `hil` overrides
+            // included) must be valid too: found now, not when `cstrctl hil` starts.
+            for e in
+                if v.errors.len() == before { crate::hil::check_case(&spec) } else { Vec::new() }
+            {
+                v.fail(&format!("{prefix}{}", e.field), e.value, e.allowed);
+            }
             if cases.iter().any(|c: &CaseSpec| c.name == spec.name) {
                 v.fail(
                     &format!("{prefix}name"),

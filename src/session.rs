@@ -14,6 +14,10 @@ pub const SESSION_RESTART_BELOW: u64 = 16;
 /// See [`SESSION_RESTART_BELOW`].
 pub const SESSION_MIN_HIGHEST: u64 = 64;
 
+/// Refusals of far-ahead datagrams after a restart before the old stream is taken to be the
+/// live one.
+pub const MAX_STRAGGLERS: u32 = 3;
+
 /// Sequence state of one peer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SessionWindow {
@@ -22,6 +26,8 @@ pub struct SessionWindow {
     old_floor: Option<u64>,
     /// The sequence number of the datagram in force.
     in_force: Option<u64>,
+    /// Datagrams refused as stragglers since the restart.
+    stragglers: u32,
     sessions: u64,
 }
 
@@ -40,6 +46,7 @@ impl SessionWindow {
                 self.window.reset();
                 self.in_force = None;
                 self.old_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
+                self.stragglers = 0;
                 new_session = true;
             }
             Some(_) => {}
@@ -49,11 +56,21 @@ impl SessionWindow {
             // The new session counts up from 0 with small gaps (loss); a straggler of the old
             // one jumps far ahead of it. (One within the window of the new count cannot be
             // told apart by its number: docs/SECURITY.md.)
+            // But a few such in a row mean the "restart" was itself a late or replayed early
+            // datagram and the old stream is the live one: follow it, as a session of its own
+            // (the refusal must not lock the genuine stream out).
             let highest = self.window.highest().unwrap_or(0);
             if highest >= floor {
                 self.old_floor = None;
             } else if seq > highest + ReplayWindow::WIDTH {
-                return Err(Reject::Replay);
+                self.stragglers += 1;
+                if self.stragglers < MAX_STRAGGLERS {
+                    return Err(Reject::Replay);
+                }
+                self.window.reset();
+                self.in_force = None;
+                self.old_floor = None;
+                new_session = true;
             }
         }
         if !new_session && (older || self.in_force.is_some_and(|last| seq < last)) {
@@ -108,5 +125,15 @@ mod tests {
         w.reset();
         assert_eq!(w.check(5000, false), Ok(true), "after a reset anything opens a session");
         assert_eq!(w.sessions(), 3);
+        // A late copy of an early datagram poses as a restart; the live stream goes on and,
+        // after MAX_STRAGGLERS refusals, is followed again.
+        for s in 5001..5100 {
+            w.check(s, false).unwrap();
+        }
+        assert_eq!(w.check(3, false), Ok(true));
+        assert_eq!(w.check(5100, false), Err(Reject::Replay));
+        assert_eq!(w.check(5101, false), Err(Reject::Replay));
+        assert_eq!(w.check(5102, false), Ok(true));
+        assert_eq!(w.check(5103, false), Ok(false));
     }
 }

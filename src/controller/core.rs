@@ -75,6 +75,10 @@ pub struct CoreSettings {
     pub fail_safe_u_cal_cm2_s_k: f64,
     /// U held in open-loop mode, cal/(cm² s K).
     pub open_loop_u_cal_cm2_s_k: f64,
+    /// The configured bounds of U, cal/(cm² s K): a normal command is clamped to them (u is
+    /// dimensionless inside; U = u·U^d may round one ulp past a bound, and a plant checking
+    /// its limits would refuse it).
+    pub u_bounds_cal_cm2_s_k: (f64, f64),
     /// The innovation gate; None: off.
     pub gate: Option<InnovationGate>,
 }
@@ -362,8 +366,9 @@ impl ControllerCore {
         if before.is_empty() != self.reasons.is_empty() {
             self.counters.mode_changes += 1;
         }
+        let (lo, hi) = self.s.u_bounds_cal_cm2_s_k;
         let (u_phys, mode) = if self.reasons.is_empty() {
-            (self.model.u_physical(self.u), Mode::Normal)
+            (self.model.u_physical(self.u).clamp(lo, hi), Mode::Normal)
         } else {
             (self.s.fail_safe_u_cal_cm2_s_k, Mode::FailSafe)
         };
@@ -441,6 +446,7 @@ impl ControllerCore {
         self.law = r.law;
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
         self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
+        self.s.u_bounds_cal_cm2_s_k = r.u_bounds_cal_cm2_s_k;
     }
 }
 
@@ -474,6 +480,7 @@ mod tests {
             filter_recovery_samples: 3,
             fail_safe_u_cal_cm2_s_k: 1.5e-3,
             open_loop_u_cal_cm2_s_k: 5e-4,
+            u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
             gate: None,
         };
         ControllerCore::new(s, est, law, model, 0)

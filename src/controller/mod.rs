@@ -296,6 +296,33 @@ impl ControllerConfig {
         self.deadline_us.unwrap_or(self.period_us)
     }
 
+    /// The settings of the pure core, with `key` for the samples.
+    pub fn core_settings(&self, key: Option<Key>, model: &Cstr) -> CoreSettings {
+        CoreSettings {
+            mode: self.mode,
+            plant: self.plant,
+            key,
+            plausibility: Plausibility {
+                temperature_min_k: self.plausibility.temperature_min_k,
+                temperature_max_k: self.plausibility.temperature_max_k,
+            },
+            sample_timeout_ns: self.sample_timeout_ms * 1_000_000,
+            max_consecutive_misses: self.max_consecutive_misses,
+            filter_recovery_samples: self.filter_recovery_samples,
+            fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
+            open_loop_u_cal_cm2_s_k: self.control.open_loop_u_cal_cm2_s_k,
+            u_bounds_cal_cm2_s_k: (
+                self.control.u_lower_cal_cm2_s_k,
+                self.control.u_upper_cal_cm2_s_k,
+            ),
+            gate: self.innovation_gate.enabled.then(|| core::InnovationGate {
+                r: (self.innovation_gate.noise_sd_k / model.scales.t0).powi(2),
+                threshold: self.innovation_gate.threshold,
+                max_consecutive: self.innovation_gate.max_consecutive,
+            }),
+        }
+    }
+
     /// U in fail-safe mode.
     pub fn fail_safe_u(&self) -> f64 {
         self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.control.u_upper_cal_cm2_s_k)
@@ -451,25 +478,7 @@ pub async fn run(
         })?;
     let now = rt::monotonic_now_ns();
     let core = ControllerCore::new(
-        CoreSettings {
-            mode: cfg.mode,
-            plant: cfg.plant,
-            key: key.clone(),
-            plausibility: Plausibility {
-                temperature_min_k: cfg.plausibility.temperature_min_k,
-                temperature_max_k: cfg.plausibility.temperature_max_k,
-            },
-            sample_timeout_ns: cfg.sample_timeout_ms * 1_000_000,
-            max_consecutive_misses: cfg.max_consecutive_misses,
-            filter_recovery_samples: cfg.filter_recovery_samples,
-            fail_safe_u_cal_cm2_s_k: cfg.fail_safe_u(),
-            open_loop_u_cal_cm2_s_k: cfg.control.open_loop_u_cal_cm2_s_k,
-            gate: cfg.innovation_gate.enabled.then(|| core::InnovationGate {
-                r: (cfg.innovation_gate.noise_sd_k / model.scales.t0).powi(2),
-                threshold: cfg.innovation_gate.threshold,
-                max_consecutive: cfg.innovation_gate.max_consecutive,
-            }),
-        },
+        cfg.core_settings(key.clone(), &model),
         est,
         cfg.law(&model),
         model,
@@ -593,6 +602,7 @@ pub async fn run(
                             snapshot_every: snapshot_every(&new),
                             open_loop_u_cal_cm2_s_k: new.control.open_loop_u_cal_cm2_s_k,
                             fail_safe_u_cal_cm2_s_k: new.fail_safe_u(),
+                            u_bounds_cal_cm2_s_k: (new.control.u_lower_cal_cm2_s_k, new.control.u_upper_cal_cm2_s_k),
                         };
                         reconf_tx.push(r).map_err(|_| "the loop has not taken the previous reload yet; try again".to_string())?;
                         log.set_level(&new.log.level).map_err(|e| e.to_string())?;

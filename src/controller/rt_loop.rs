@@ -128,6 +128,8 @@ pub struct Reconfig {
     pub open_loop_u_cal_cm2_s_k: f64,
     /// U in fail-safe mode.
     pub fail_safe_u_cal_cm2_s_k: f64,
+    /// Bounds of U.
+    pub u_bounds_cal_cm2_s_k: (f64, f64),
 }
 
 /// Everything the loop needs, moved into its thread.

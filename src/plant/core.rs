@@ -284,7 +284,7 @@ mod tests {
             max_step_s: 0.025,
         };
         let x0 = m.to_state(3.531e-7, 440.91);
-        PlantCore::new(s, m, x0, Noise::new(NoiseModel::None, m.psi, 350.0, 1), 0)
+        PlantCore::new(s, m, x0, Noise::new(NoiseModel::None {}, m.psi, 350.0, 1), 0)
     }
 
     fn cmd(

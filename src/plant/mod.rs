@@ -122,7 +122,7 @@ impl Default for PlantConfig {
             listen: Endpoint::Addr(([127, 0, 0, 1], 9101).into()),
             controller: ([127, 0, 0, 1], 9100).into(),
             plant: PlantSpec::default(),
-            noise: NoiseModel::ModelI,
+            noise: NoiseModel::ModelI {},
             seed: 1,
             sample_period_s: 0.1,
             time_scale: 1.0,

@@ -1,0 +1,757 @@
+//! Live floods against real processes on 127.0.0.1 (issue #5, "Bad input"): garbage,
+//! malformed, replayed and forged datagrams while the loop runs. Like tests/hil.rs, nothing
+//! here asserts a wall-clock latency: counts and control outcomes only.
+//!
+//! Two parts, because a datagram from a foreign address is refused as `source` before its
+//! content is looked at, and a test cannot send from the plant's address while the plant
+//! holds it:
+//! - the whole loop (plant and controller processes) flooded from a foreign socket: every
+//!   datagram counted as `source`, the set point still reached and held, the deadline
+//!   accounting close to the same run without the flood;
+//! - the test as the plant (it owns the plant's socket and spawns only the controller): valid
+//!   samples and every kind of garbage from the plant's own address, each rejection counted
+//!   under its reason with the exact number sent.
+
+use std::collections::BTreeMap;
+use std::net::{SocketAddr, UdpSocket};
+use std::os::fd::OwnedFd;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use cstrctl::hil::terminate;
+use cstrctl::net::bind_loopback_inheritable;
+use cstrctl::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
+use serde_json::{Value, json};
+
+const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+const T_DESIRED_K: f64 = 460.91;
+const U_MAX: f64 = 1.5e-3;
+const KEY_HEX: &str = "8f1e0c3a5b7d9e2f4a6c8e0b2d4f6a8c1e3b5d7f9a2c4e6b8d0f2a4c6e8b0d2f";
+
+/// Real-time processes: one test at a time, so they do not load the 2-core machine for each
+/// other (outcomes, not timings, are asserted, but a loop starved of CPU controls worse).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A daemon started by a test, killed if the test panics before it stops it (an orphaned
+/// controller would run until someone sends it SIGTERM).
+struct Daemon(std::process::Child);
+
+impl Daemon {
+    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
+        let args = [what, "--config", config.to_str().unwrap()];
+        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
+    }
+}
+
+impl std::ops::Deref for Daemon {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Daemon {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+fn read_json(p: &Path) -> Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+fn write_json(p: &Path, v: &Value) -> PathBuf {
+    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
+    p.to_path_buf()
+}
+
+/// Datagrams the kernel dropped on the loopback UDP socket bound to `port` because its
+/// receive buffer was full (the `drops` column of /proc/net/udp); None if not found.
+fn udp_drops(port: u16) -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/net/udp").ok()?;
+    text.lines().skip(1).find_map(|l| {
+        let cols: Vec<&str> = l.split_whitespace().collect();
+        let (ip, p) = cols.get(1)?.split_once(':')?;
+        (ip == "0100007F" && u16::from_str_radix(p, 16).ok()? == port)
+            .then(|| cols.last()?.parse().ok())?
+    })
+}
+
+/// SplitMix64: a deterministic, dependency-free source of garbage.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    fn below(&mut self, n: u64) -> u64 {
+        self.next() % n
+    }
+    fn pick<T: Copy>(&mut self, xs: &[T]) -> T {
+        xs[self.below(xs.len() as u64) as usize]
+    }
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+fn sample(seq: u64, t: f64, temp: f64, key: Option<&Key>) -> Vec<u8> {
+    let mut b = [0u8; MAX_DATAGRAM];
+    let s = Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns: unix_ns() };
+    let n = protocol::encode_sample(&s, key, &mut b);
+    b[..n].to_vec()
+}
+
+fn command(seq: u64, u: f64, mode: Mode, key: Option<&Key>) -> Vec<u8> {
+    let mut b = [0u8; MAX_DATAGRAM];
+    let c = Command { seq, reply_to: seq, u_cal_cm2_s_k: u, mode };
+    let n = protocol::encode_command(&c, key, &mut b);
+    b[..n].to_vec()
+}
+
+/// Flag and tag a modified 40-byte body with the test key, independently of `protocol`, so
+/// that the check behind the tag is the one that refuses it.
+fn seal(body: &[u8], key: Option<&Key>) -> Vec<u8> {
+    use hmac::{Hmac, Mac};
+    let mut b = body[..40].to_vec();
+    if key.is_none() {
+        return b;
+    }
+    b[6] |= 1;
+    let raw: Vec<u8> = (0..KEY_HEX.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&KEY_HEX[i..i + 2], 16).unwrap())
+        .collect();
+    let mut m = <Hmac<sha2::Sha256> as Mac>::new_from_slice(&raw).unwrap();
+    m.update(&b);
+    b.extend_from_slice(&m.finalize().into_bytes());
+    b
+}
+
+/// The valid sample stream of the test-as-plant: even sequence numbers (the odd ones are left
+/// free for `stale` samples), 0.1 s of plant time per sample, at the desired temperature (so
+/// that no innovation gate could refuse one).
+fn plant_time_of(seq: u64) -> f64 {
+    seq as f64 * 0.05
+}
+
+/// The kinds of garbage, each with the reason the controller must give.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Garbage {
+    /// Not 40 or 72 bytes.
+    Length,
+    /// 40 bytes with the tag flag, or 72 without it.
+    FlagLength,
+    Magic,
+    Version,
+    Kind,
+    Flags,
+    /// Tagged, but no key configured.
+    TagUnexpected,
+    /// Untagged, key configured.
+    TagMissing,
+    /// A forged or corrupted tag.
+    TagInvalid,
+    Reserved,
+    Mode,
+    NonFinite,
+    OutOfRange,
+    /// A well-formed command at the controller.
+    WrongKind,
+    Implausible,
+    /// A duplicate, or an old sequence number.
+    Replay,
+    /// A never-seen sequence number older than the newest applied.
+    Stale,
+}
+
+impl Garbage {
+    fn reason(self) -> &'static str {
+        match self {
+            Garbage::Length | Garbage::FlagLength => "length",
+            Garbage::Magic => "magic",
+            Garbage::Version => "version",
+            Garbage::Kind => "kind",
+            Garbage::Flags => "flags",
+            Garbage::TagUnexpected => "tag_unexpected",
+            Garbage::TagMissing => "tag_missing",
+            Garbage::TagInvalid => "tag_invalid",
+            Garbage::Reserved => "reserved",
+            Garbage::Mode => "mode",
+            Garbage::NonFinite => "non_finite",
+            Garbage::OutOfRange => "out_of_range",
+            Garbage::WrongKind => "wrong_kind",
+            Garbage::Implausible => "implausible",
+            Garbage::Replay => "replay",
+            Garbage::Stale => "stale",
+        }
+    }
+
+    fn all(keyed: bool) -> Vec<Garbage> {
+        use Garbage::*;
+        let mut v = vec![
+            Length,
+            FlagLength,
+            Magic,
+            Version,
+            Kind,
+            Flags,
+            Reserved,
+            Mode,
+            NonFinite,
+            OutOfRange,
+            WrongKind,
+            Implausible,
+            Replay,
+            Stale,
+        ];
+        v.extend(if keyed { vec![TagMissing, TagInvalid] } else { vec![TagUnexpected] });
+        v
+    }
+}
+
+/// One datagram of kind `g`. `last` is the newest valid sample's (even) seq, at least 100;
+/// the valid stream's sequence numbers are the even ones up to it. Sequence numbers of
+/// `replay` and `stale` samples stay ≥ 16 so that none looks like a restarted plant.
+fn garbage(g: Garbage, last: u64, key: Option<&Key>, rng: &mut Rng) -> Vec<u8> {
+    let base = || sample(last + 2, plant_time_of(last + 2), T_DESIRED_K, key);
+    let huge_seq = |rng: &mut Rng| rng.pick(&[u64::MAX, last + 1_000_000, 0, 1, last + 2]);
+    match g {
+        Garbage::Length => {
+            let mut b = base();
+            let len = loop {
+                let n = rng.below(200) as usize;
+                if n != 40 && n != 72 {
+                    break n;
+                }
+            };
+            b.resize(len, rng.next() as u8);
+            b
+        }
+        Garbage::FlagLength => {
+            let mut b = base();
+            b[6] ^= 1;
+            b
+        }
+        Garbage::Magic => {
+            let mut b = base();
+            let i = rng.below(4) as usize;
+            b[i] = b[i].wrapping_add(1 + rng.below(255) as u8);
+            b
+        }
+        Garbage::Version => {
+            let mut b = base();
+            b[4] = rng.pick(&[0u8, 2, 3, 0x7F, 0xFF]);
+            b
+        }
+        Garbage::Kind => {
+            let mut b = base();
+            b[5] = rng.pick(&[0u8, 3, 4, 0x81, 0xFF]);
+            b
+        }
+        Garbage::Flags => {
+            let mut b = base();
+            let bit = 1 + rng.below(15) as u32;
+            let flags = u16::from_le_bytes([b[6], b[7]]) | (1 << bit);
+            b[6..8].copy_from_slice(&flags.to_le_bytes());
+            b
+        }
+        Garbage::TagUnexpected => {
+            let mut b = base();
+            b[6] |= 1;
+            b.extend((0..32).map(|_| rng.next() as u8));
+            b
+        }
+        Garbage::TagMissing => sample(last + 2, plant_time_of(last + 2), T_DESIRED_K, None),
+        Garbage::TagInvalid => {
+            let mut b = base();
+            match rng.below(3) {
+                // A bit of the body or of the tag flipped (not of bytes 0..8, whose checks
+                // come before the tag's).
+                0 | 1 => {
+                    let i = 8 + rng.below(64) as usize;
+                    b[i] ^= 1 << rng.below(8);
+                }
+                // A different key.
+                _ => {
+                    let other = Key::new(b"an attacker's guess at the key").unwrap();
+                    b = sample(last + 2, plant_time_of(last + 2), 300.0, Some(&other));
+                }
+            }
+            b
+        }
+        Garbage::Reserved => {
+            let mut b = command(last + 2, 0.0, Mode::Normal, None);
+            b[33 + rng.below(7) as usize] = 1 + rng.below(255) as u8;
+            seal(&b, key)
+        }
+        Garbage::Mode => {
+            let mut b = command(last + 2, 0.0, Mode::Normal, None);
+            b[32] = 2 + rng.below(254) as u8;
+            seal(&b, key)
+        }
+        Garbage::NonFinite => {
+            let bad = rng.pick(&[f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -f64::NAN]);
+            match rng.below(3) {
+                0 => sample(huge_seq(rng), plant_time_of(last + 2), bad, key),
+                1 => sample(huge_seq(rng), bad, T_DESIRED_K, key),
+                _ => command(huge_seq(rng), bad, Mode::Normal, key),
+            }
+        }
+        Garbage::OutOfRange => {
+            let neg = -rng.pick(&[1e-300, 0.1, 1.0, 1e9, f64::MAX]);
+            match rng.below(2) {
+                0 => sample(huge_seq(rng), neg, T_DESIRED_K, key),
+                _ => command(huge_seq(rng), neg, Mode::Normal, key),
+            }
+        }
+        Garbage::WrongKind => {
+            let mode = rng.pick(&[Mode::Normal, Mode::FailSafe]);
+            command(huge_seq(rng), rng.unit() * U_MAX, mode, key)
+        }
+        Garbage::Implausible => {
+            let temp = rng.pick(&[
+                -3.0,
+                0.0,
+                f64::MIN_POSITIVE,
+                199.999,
+                800.001,
+                5000.0,
+                1e300,
+                -1e300,
+                f64::MAX,
+                f64::MIN,
+            ]);
+            let t = rng.pick(&[plant_time_of(last + 2), 0.0, 1e300]);
+            sample(huge_seq(rng), t, temp, key)
+        }
+        Garbage::Replay => {
+            let seq = match rng.below(3) {
+                // The newest again.
+                0 => last,
+                // An older one inside the 64-wide window (even: accepted before).
+                1 => last - 2 * (1 + rng.below(32)),
+                // Older than the window, accepted or not.
+                _ => 16 + rng.below(last - 64 - 16),
+            };
+            sample(seq, plant_time_of(seq), T_DESIRED_K, key)
+        }
+        // One per valid sample (odd, never used: the window takes it, then it is too old).
+        Garbage::Stale => sample(last - 1, plant_time_of(last - 1), T_DESIRED_K, key),
+    }
+}
+
+fn write_key(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let p = dir.join("cstrctl.key");
+    std::fs::write(&p, format!("{KEY_HEX}\n")).unwrap();
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).unwrap();
+    p
+}
+
+fn warnings_about_authentication(log: &Path) -> usize {
+    std::fs::read_to_string(log)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| l.contains("WARN") && l.to_lowercase().contains("authenticat"))
+        .count()
+}
+
+/// The test plays the plant: it owns the plant's socket, spawns the controller, and sends
+/// valid samples with every kind of garbage between them from the plant's own address (and
+/// some from a foreign socket). The sender waits for the command answering each valid sample
+/// before it sends more (the controller answers a sample in the tick after it, so a
+/// command's `reply_to` says that everything sent before has been read): the socket never
+/// holds more than one burst, nothing is dropped, and every datagram's reason is known in
+/// advance from the order it was sent in.
+fn play_the_plant(keyed: bool) {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let k = Key::from_file_contents(KEY_HEX.as_bytes()).unwrap();
+    let key = keyed.then_some(&k);
+    let (plant_fd, plant_addr): (OwnedFd, SocketAddr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let mut cfg = json!({
+        "listen": "fd:3",
+        "plant": plant_addr.to_string(),
+        "stats_path": d.join("stats.json"),
+        "stats_interval_s": 0.5,
+    });
+    if keyed {
+        cfg["key_file"] = json!(write_key(d));
+    }
+    let cfg = write_json(&d.join("controller.json"), &cfg);
+    let log = d.join("controller.log");
+    let mut ctrl = Daemon::start("controller", &cfg, &ctrl_fd, &log);
+    let plant = UdpSocket::from(plant_fd);
+    plant.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
+    let foreign = UdpSocket::bind("127.0.0.1:0").unwrap();
+
+    let kinds = Garbage::all(keyed);
+    let mut rng = Rng(if keyed { 0xC0FFEE } else { 0xBADC0DE });
+    let mut expected: BTreeMap<&str, u64> = BTreeMap::new();
+    let (mut valid, mut commands) = (0u64, 0u64);
+    let mut buf = [0u8; 128];
+    const SAMPLES: u64 = 600;
+    const GARBAGE_FROM: u64 = 60;
+    for i in 0..SAMPLES {
+        let seq = 2 * i;
+        if i >= GARBAGE_FROM {
+            let last = seq - 2;
+            let mut stale_sent = false;
+            for _ in 0..40 {
+                let mut g = rng.pick(&kinds);
+                if g == Garbage::Stale && std::mem::replace(&mut stale_sent, true) {
+                    g = Garbage::Replay;
+                }
+                plant.send_to(&garbage(g, last, key, &mut rng), ctrl_addr).unwrap();
+                *expected.entry(g.reason()).or_default() += 1;
+            }
+            for _ in 0..2 {
+                let g = rng.pick(&kinds);
+                foreign.send_to(&garbage(g, last, key, &mut rng), ctrl_addr).unwrap();
+                foreign.send_to(&sample(seq, plant_time_of(seq), 300.0, key), ctrl_addr).unwrap();
+                *expected.entry("source").or_default() += 2;
+            }
+        }
+        plant.send_to(&sample(seq, plant_time_of(seq), T_DESIRED_K, key), ctrl_addr).unwrap();
+        valid += 1;
+        // Wait for the command that answers it (the first one: any command in normal mode).
+        let t0 = Instant::now();
+        loop {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "no command answered sample {seq}; see {}",
+                log.display()
+            );
+            let Ok((n, src)) = plant.recv_from(&mut buf) else { continue };
+            assert_eq!(src, ctrl_addr);
+            let c = protocol::decode_command(&buf[..n], key)
+                .unwrap_or_else(|r| panic!("the controller sent a bad command ({r:?})"));
+            assert!(
+                c.u_cal_cm2_s_k.is_finite() && (0.0..=U_MAX).contains(&c.u_cal_cm2_s_k),
+                "{c:?}"
+            );
+            commands += 1;
+            if c.reply_to >= seq && (seq > 0 || c.mode == Mode::Normal) {
+                break;
+            }
+        }
+    }
+    // The foreign datagrams are not ordered with the plant's: give the loop time to read them.
+    std::thread::sleep(Duration::from_millis(200));
+    let drops = udp_drops(ctrl_addr.port());
+    let st = terminate(&mut ctrl, Duration::from_secs(10)).unwrap();
+    assert!(st.success(), "controller failed: {}", std::fs::read_to_string(&log).unwrap());
+    let s = read_json(&d.join("stats.json"));
+    eprintln!(
+        "keyed {keyed}: {valid} valid samples, {} garbage, {commands} commands read, drops {drops:?}",
+        expected.values().sum::<u64>()
+    );
+    // Pacing keeps the socket far from full; a drop would make the exact counts below wrong.
+    assert_eq!(drops.unwrap_or(0), 0, "the controller's socket dropped datagrams");
+    assert_eq!(f(&s["samples_ok"]) as u64, valid, "{s}");
+    let got: BTreeMap<String, u64> =
+        serde_json::from_value(s["rejected_by_reason"].clone()).unwrap();
+    let want: BTreeMap<String, u64> = expected.iter().map(|(k, v)| (k.to_string(), *v)).collect();
+    assert_eq!(got, want, "rejections by reason");
+    assert_eq!(f(&s["samples_rejected"]) as u64, want.values().sum::<u64>());
+    // Nothing forged started a session or broke the filter; the loop did not allocate.
+    assert_eq!(s["sessions"], 1, "{s}");
+    assert_eq!(s["filter_failures"], 0, "{s}");
+    assert_eq!(s["rt_thread_allocations"], 0, "{s}");
+    // The daemon says once, at start, that its input is unauthenticated, and only then.
+    assert_eq!(warnings_about_authentication(&log), usize::from(!keyed), "{}", log.display());
+}
+
+#[test]
+fn garbage_from_the_plant_address_is_counted_by_reason_exactly() {
+    let _serial = serial();
+    play_the_plant(false);
+}
+
+#[test]
+fn garbage_from_the_plant_address_with_a_key_is_counted_by_reason_exactly() {
+    let _serial = serial();
+    play_the_plant(true);
+}
+
+/// What one run of the whole loop left behind.
+struct LoopRun {
+    ctrl: Value,
+    plant: Value,
+    /// (plant time, true temperature) of every sample period.
+    record: Vec<(f64, f64)>,
+    /// Flood datagrams the kernel took (send_to succeeded): to the controller, to the plant.
+    flood_sent: (u64, u64),
+    /// Kernel drops on the controller's and the plant's sockets.
+    drops: (u64, u64),
+}
+
+/// Flood `targets` (alternating) from a socket of our own with up to `count` datagrams over
+/// about `span`, starting after `delay`: random bytes, forged samples and commands that would
+/// matter if they were believed (a cold temperature at the next sequence numbers, U = 0 at the
+/// plant), replays and every kind of malformed datagram. Bounded in count and in time.
+fn flood(
+    targets: [SocketAddr; 2],
+    count: u64,
+    delay: Duration,
+    span: Duration,
+    stop: Arc<AtomicBool>,
+) -> [u64; 2] {
+    let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+    s.set_nonblocking(true).unwrap();
+    let mut rng = Rng(0xF100D);
+    let kinds = Garbage::all(false);
+    let mut sent = [0u64; 2];
+    let t0 = Instant::now();
+    while t0.elapsed() < delay && !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let start = Instant::now();
+    let mut n = 0u64;
+    while n < count && start.elapsed() < span + Duration::from_secs(1) {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let due = ((start.elapsed().as_secs_f64() / span.as_secs_f64()) * count as f64) as u64;
+        while n < due.min(count) {
+            let which = (n % 2) as usize;
+            // The real plant sends about 1000 samples per wall second (×100, 0.1 s each):
+            // forge the sequence numbers it is at.
+            let seq = (start.elapsed() + delay).as_millis() as u64;
+            let b = match rng.below(6) {
+                0 => (0..rng.below(100)).map(|_| rng.next() as u8).collect(),
+                1 => sample(seq + rng.below(4), seq as f64 * 0.1, 300.0, None),
+                2 => command(1_000_000 + n, 0.0, Mode::Normal, None),
+                3 => command(rng.below(16), 0.0, Mode::Normal, None),
+                _ => garbage(rng.pick(&kinds), seq.max(200) & !1, None, &mut rng),
+            };
+            if s.send_to(&b, targets[which]).is_ok() {
+                sent[which] += 1;
+            }
+            n += 1;
+        }
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    sent
+}
+
+/// Where the flood goes: at the two daemons, or at two sockets of the test's own that nobody
+/// reads (the same work for the sender and the kernel's loopback path, none for the daemons).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Aim {
+    Daemons,
+    Sink,
+}
+
+fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let sinks = [UdpSocket::bind("127.0.0.1:0").unwrap(), UdpSocket::bind("127.0.0.1:0").unwrap()];
+    let targets = match aim {
+        Aim::Daemons => [ctrl_addr, plant_addr],
+        Aim::Sink => [sinks[0].local_addr().unwrap(), sinks[1].local_addr().unwrap()],
+    };
+    let plant_cfg = write_json(
+        &dir.join("plant-config.json"),
+        &json!({
+            "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": 100,
+            "duration_s": 400, "command_timeout_ms": 200,
+            "record_path": dir.join("plant.csv"), "summary_path": dir.join("plant.json"),
+        }),
+    );
+    let ctrl_cfg = write_json(
+        &dir.join("controller.json"),
+        &json!({
+            "listen": "fd:3", "plant": plant_addr.to_string(), "sample_timeout_ms": 200,
+            "stats_path": dir.join("stats.json"), "stats_interval_s": 1.0,
+        }),
+    );
+    let mut ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &dir.join("controller.log"));
+    let mut plant = Daemon::start("plant", &plant_cfg, &plant_fd, &dir.join("plant.log"));
+    let stop = Arc::new(AtomicBool::new(false));
+    let flooder = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            flood(targets, 200_000, Duration::from_millis(700), Duration::from_secs(3), stop)
+        })
+    };
+    // 400 s of plant time at ×100: 4 s; anything beyond a minute is a hang.
+    let t0 = Instant::now();
+    let st = loop {
+        if let Some(st) = plant.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            stop.store(true, Ordering::Relaxed);
+            let _ = terminate(&mut plant, Duration::from_secs(5));
+            let _ = terminate(&mut ctrl, Duration::from_secs(5));
+            panic!("the plant did not finish; see {}", dir.display());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    stop.store(true, Ordering::Relaxed);
+    let flood_sent = flooder.join().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let drops =
+        (udp_drops(ctrl_addr.port()).unwrap_or(0), udp_drops(plant_addr.port()).unwrap_or(0));
+    let cst = terminate(&mut ctrl, Duration::from_secs(10)).unwrap();
+    assert!(st.success(), "plant: {}", std::fs::read_to_string(dir.join("plant.log")).unwrap());
+    assert!(
+        cst.success(),
+        "controller: {}",
+        std::fs::read_to_string(dir.join("controller.log")).unwrap()
+    );
+    let record = std::fs::read_to_string(dir.join("plant.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            (v[0].parse().unwrap(), v[2].parse().unwrap())
+        })
+        .collect();
+    drop((plant_fd, ctrl_fd, sinks));
+    LoopRun {
+        ctrl: read_json(&dir.join("stats.json")),
+        plant: read_json(&dir.join("plant.json")),
+        record,
+        flood_sent: (flood_sent[0], flood_sent[1]),
+        drops,
+    }
+}
+
+fn final_error_k(r: &LoopRun) -> f64 {
+    let tail: Vec<f64> =
+        r.record.iter().filter(|(t, _)| *t > 300.0).map(|(_, x)| (x - T_DESIRED_K).abs()).collect();
+    assert!(tail.len() > 900, "{} samples in the last 100 s", tail.len());
+    tail.iter().sum::<f64>() / tail.len() as f64
+}
+
+fn reasons(v: &Value) -> BTreeMap<String, u64> {
+    serde_json::from_value(v.clone()).unwrap()
+}
+
+#[test]
+fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_point() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let sub = |name: &str| {
+        let p = dir.path().join(name);
+        std::fs::create_dir_all(&p).unwrap();
+        p
+    };
+    // The quiet run before and after the flooded one: what the loop shows without the flood
+    // is a spread, not one number.
+    let quiet = run_loop(&sub("quiet-1"), Aim::Sink);
+    let flooded = run_loop(&sub("flood"), Aim::Daemons);
+    let quiet_2 = run_loop(&sub("quiet-2"), Aim::Sink);
+    let (c, p) = (&flooded.ctrl, &flooded.plant);
+    let (to_ctrl, to_plant) = flooded.flood_sent;
+    eprintln!(
+        "flood sent {to_ctrl} to the controller, {to_plant} to the plant; drops {:?}; \
+         controller {}; plant {}; misses quiet {}/{} flood {}; \
+         final error quiet {:.3}/{:.3} K flood {:.3} K",
+        flooded.drops,
+        c["rejected_by_reason"],
+        p["commands_rejected_by_reason"],
+        quiet.ctrl["deadline_misses"],
+        quiet_2.ctrl["deadline_misses"],
+        c["deadline_misses"],
+        final_error_k(&quiet),
+        final_error_k(&quiet_2),
+        final_error_k(&flooded),
+    );
+    assert!(to_ctrl + to_plant > 100_000, "the flood did not get out: {to_ctrl} + {to_plant}");
+    for q in [&quiet, &quiet_2] {
+        assert!(q.flood_sent.0 + q.flood_sent.1 > 100_000, "the decoy flood did not get out");
+        assert!(reasons(&q.ctrl["rejected_by_reason"]).is_empty(), "{}", q.ctrl);
+    }
+
+    // The flooded loop reaches and holds the set point. (The quiet runs are only the
+    // baseline of the deadline accounting; their control is tests/hil.rs's business.)
+    let err = final_error_k(&flooded);
+    if err >= 1.0 {
+        panic!("flooded: final mean |T − T^d| = {err} K; see {}", dir.keep().display());
+    }
+
+    // Every flood datagram the controller read is a `source` rejection, and nothing else was
+    // refused (the plant's own samples come in order, without faults).
+    let cr = reasons(&c["rejected_by_reason"]);
+    assert_eq!(cr.keys().collect::<Vec<_>>(), ["source"], "{cr:?}");
+    assert!(cr["source"] > 0 && cr["source"] <= to_ctrl, "{cr:?} of {to_ctrl}");
+    // Nothing is counted that was not sent; what is missing was dropped by the kernel
+    // (counted by it: the socket's drops) or lost before the socket.
+    let ctrl_in = f(&c["samples_ok"]) as u64 + f(&c["samples_rejected"]) as u64;
+    let ctrl_sent = f(&p["datagrams_sent"]) as u64 + to_ctrl;
+    assert!(
+        ctrl_in + flooded.drops.0 <= ctrl_sent,
+        "controller: {ctrl_in} counted + {} dropped > {ctrl_sent} sent",
+        flooded.drops.0
+    );
+    assert!(f(&c["samples_ok"]) <= f(&p["datagrams_sent"]), "a forged sample was accepted");
+    assert_eq!(c["sessions"], 1, "a forged sample started a session: {c}");
+    assert_eq!(c["rt_thread_allocations"], 0, "the rejection path allocated: {c}");
+
+    // The same at the plant: forged commands are `source` rejections and move nothing.
+    let pr = reasons(&p["commands_rejected_by_reason"]);
+    assert_eq!(pr.keys().collect::<Vec<_>>(), ["source"], "{pr:?}");
+    assert!(pr["source"] > 0 && pr["source"] <= to_plant, "{pr:?} of {to_plant}");
+    let plant_in = f(&p["commands_ok"]) as u64 + pr.values().sum::<u64>();
+    let plant_sent = f(&c["commands"]) as u64 - f(&c["send_errors"]) as u64 + to_plant;
+    assert!(
+        plant_in + flooded.drops.1 <= plant_sent,
+        "plant: {plant_in} counted + {} dropped > {plant_sent} sent",
+        flooded.drops.1
+    );
+    assert!(f(&p["commands_ok"]) <= f(&c["commands"]), "a forged command was applied");
+    // A new controller session only after a command timeout (a stalled loop), never forged.
+    assert_eq!(
+        f(&p["controller_sessions"]),
+        1.0 + f(&p["timeouts"]),
+        "a forged command started a session: {p}"
+    );
+
+    // Deadline accounting: a loose behavioural bound, not a timing assertion. All three runs
+    // carry the same flood, generated by this process on the same two CPUs; in the quiet runs
+    // it goes to sockets nobody reads, so the difference is only what the daemons do with it.
+    // A loop that stalled on hostile input (blocking, logging or allocating per datagram:
+    // 33 000 a second reach each daemon) would miss far more than three times its quiet count.
+    // The scheduling noise of a loaded VM comes and goes between runs (single runs here range
+    // from 2 to 90 misses), hence the larger of the two quiet runs, and +20 for quiet runs
+    // with next to no misses.
+    let mq = f(&quiet.ctrl["deadline_misses"]).max(f(&quiet_2.ctrl["deadline_misses"]));
+    let mf = f(&c["deadline_misses"]);
+    assert!(mf <= 3.0 * mq + 20.0, "deadline misses: {mf} flooded vs {mq} quiet");
+}
