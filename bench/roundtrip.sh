@@ -41,16 +41,7 @@ OTHER=$(( CPU == 0 ? 1 : 0 ))
 OUT=out/bench/roundtrip
 rm -rf "$OUT"; mkdir -p "$OUT"
 
-PIDS=()
-kill_tree() {
-  local p=$1 c
-  for c in $(pgrep -P "$p" 2>/dev/null || true); do kill_tree "$c"; done
-  kill -TERM "$p" 2>/dev/null || true
-}
-forget() { local p=$1 q keep=(); for q in "${PIDS[@]}"; do [[ $q == "$p" ]] || keep+=("$q"); done; PIDS=("${keep[@]}"); }
-cleanup() { local p; for p in "${PIDS[@]}"; do kill_tree "$p"; done; }
-trap cleanup EXIT
-trap 'exit 130' INT TERM
+source bench/children.sh
 
 echo "== cargo build --release (cstrctl, examples/udp_echo)"
 cargo build --release --quiet

@@ -623,9 +623,10 @@ fn an_unknown_key_in_a_shipped_file_is_rejected_naming_its_path() {
 }
 
 /// `deny_unknown_fields` does not reach the unit variants of an internally tagged enum
-/// (serde-rs/serde#2123) nor an untagged struct variant: `{"model": "I", "sigma": 0.5}`
-/// (meant: model II with σ = 0.5) silently runs error model I, and a misplaced key inside
-/// `filter.initial_state` is dropped.
+/// (serde-rs/serde#2123) nor an untagged struct variant, so unit variants there must not be
+/// used: `{"model": "I", "sigma": 0.5}` (meant: model II with σ = 0.5) silently ran error
+/// model I, and a misplaced key inside `filter.initial_state` was dropped (found by this
+/// suite, fixed in src/noise.rs and src/config.rs).
 #[test]
 fn an_unknown_key_in_a_tagged_or_untagged_enum_is_rejected() {
     for text in [
@@ -645,9 +646,9 @@ fn an_unknown_key_in_a_tagged_or_untagged_enum_is_rejected() {
     }
 }
 
-/// A config file must be one JSON value. `parse_json` never calls `Deserializer::end`, so
-/// whatever follows the first value is ignored: two concatenated configs run with the first,
-/// and `{…} garbage` loads.
+/// A config file must be one JSON value. Without `Deserializer::end`, whatever follows the
+/// first value was ignored: two concatenated configs ran with the first, and `{…} garbage`
+/// loaded (found by this suite, fixed in `config::parse_json`).
 #[test]
 fn trailing_input_after_the_config_is_rejected() {
     for text in [r#"{"period_us": 1000} {"period_us": 5}"#, r#"{} garbage"#, "[] ]"] {
@@ -683,10 +684,10 @@ fn the_largest_integers_are_refused_without_overflow() {
     check_error(PLANT_FILE, &e).unwrap();
 }
 
-/// A scenario's `hil.controller` and `hil.plant` overrides are only read when `cstrctl hil`
-/// generates the configs (src/hil.rs `configs_for`), after the earlier cases have run, and
-/// that error names neither the scenario file nor the full field path. `hil.faults` is typed
-/// but not range-checked at parse time either.
+/// A scenario's `hil.controller` and `hil.plant` overrides, and `hil.faults`, are checked when
+/// the scenario is parsed, naming the file and the field. (They were read only when
+/// `cstrctl hil` generated the configs, after the earlier cases had run, with an error that
+/// named neither; found by this suite, fixed with `hil::check_case`.)
 #[test]
 fn invalid_hil_overrides_are_rejected_when_the_scenario_is_parsed() {
     for (case, field) in [
@@ -728,10 +729,8 @@ fn core_of(cfg: &ControllerConfig, key: Option<Key>) -> ControllerCore {
     cfg.validate("test").unwrap();
     let model = cfg.physical.groups();
     let est = Estimator::new(&cfg.filter, model, Vector2::zeros(), cfg.sample_period_s).unwrap();
-    let mut cfg = cfg.clone();
-    cfg.plant = PLANT.into();
-    let s = cfg.core_settings(key, &model);
-    ControllerCore::new(s, est, cfg.law(&model), model, 0)
+    let cfg = ControllerConfig { plant: PLANT.into(), ..cfg.clone() };
+    ControllerCore::new(cfg.core_settings(key, &model), est, cfg.law(&model), model, 0)
 }
 
 fn sample_bytes(seq: u64, t: f64, temp: f64, key: Option<&Key>) -> Vec<u8> {
@@ -801,12 +800,14 @@ fn feed_checked(
     Ok(r)
 }
 
-/// Every reason the core can return, reached once each in a fixed sequence, and counted once
-/// per rejection. (`innovation` is not returned by this core: the innovation gate is being
-/// added; when it is, a gated sample belongs in this list.)
+/// Every reason the core can return, each reached in a fixed sequence with the reason
+/// expected, and counted once per rejection. (P(0) is small here so that the innovation gate
+/// bites from the second sample on; with the paper's P(0) = 2 it takes a few hundred.)
 #[test]
 fn every_reason_the_core_returns_is_counted_once_per_rejection() {
-    let cfg = ControllerConfig::default();
+    let mut cfg = ControllerConfig::default();
+    assert!(cfg.innovation_gate.enabled, "the gate is on by default");
+    cfg.filter.p0 = P0Spec::All(1e-4);
     let k = key();
     let other = ([127, 0, 0, 1], 9999).into();
     let mut seen = std::collections::BTreeMap::<&str, u64>::new();
@@ -887,6 +888,9 @@ fn every_reason_the_core_returns_is_counted_once_per_rejection() {
             cases.push((bad_mode, PLANT.into(), Err(Reject::Mode)));
             cases.push((good(105), PLANT.into(), Ok(())));
         }
+        // Plausible, well-formed, in sequence, but 300 K off the estimate.
+        cases.push((sample_bytes(106, 10.6, 760.0, kk), PLANT.into(), Err(Reject::Innovation)));
+        cases.push((good(107), PLANT.into(), Ok(())));
         let mut errors = 0;
         for (i, (buf, src, want)) in cases.iter().enumerate() {
             let got = feed_checked(&mut c, buf, *src, 1_000 + i as u64).unwrap();
@@ -899,12 +903,10 @@ fn every_reason_the_core_returns_is_counted_once_per_rejection() {
         assert_eq!(c.counters().rejected.total(), errors);
         assert_eq!(c.counters().sessions, 1, "no rejected datagram started a session");
     }
-    let all: Vec<&str> =
-        Reject::ALL.iter().filter(|r| **r != Reject::Innovation).map(|r| r.as_str()).collect();
+    let mut all: Vec<&str> = Reject::ALL.iter().map(|r| r.as_str()).collect();
+    all.sort_unstable();
     let got: Vec<&str> = seen.keys().copied().collect();
-    let mut want = all.clone();
-    want.sort_unstable();
-    assert_eq!(got, want, "reasons reached");
+    assert_eq!(got, all, "every reason reached");
 }
 
 /// One adversarial thing happening to the core.
@@ -991,12 +993,15 @@ fn controller_configs() -> impl Strategy<Value = (ControllerConfig, bool)> {
             ..FilterSpec::default()
         }),
     ];
-    (modes, plaus, filter, any::<bool>()).prop_map(|(mode, (lo, hi), filter, keyed)| {
-        let mut c = ControllerConfig { mode, filter, ..ControllerConfig::default() };
-        c.plausibility.temperature_min_k = lo;
-        c.plausibility.temperature_max_k = hi;
-        (c, keyed)
-    })
+    (modes, plaus, filter, any::<bool>(), any::<bool>()).prop_map(
+        |(mode, (lo, hi), filter, keyed, gated)| {
+            let mut c = ControllerConfig { mode, filter, ..ControllerConfig::default() };
+            c.innovation_gate.enabled = gated;
+            c.plausibility.temperature_min_k = lo;
+            c.plausibility.temperature_max_k = hi;
+            (c, keyed)
+        },
+    )
 }
 
 fn estimate_is_sane(c: &ControllerCore) -> Result<(), TestCaseError> {
@@ -1102,11 +1107,11 @@ proptest! {
 /// One late copy of one of a session's first 16 samples: reordered by the network, or
 /// replayed by anyone who saw it (it verifies under the key, which does not change within a
 /// session). `SessionWindow::check` (src/session.rs) takes a sequence number below 16 after a
-/// highest of at least 64 for a restarted plant and opens a new session; its straggler rule
-/// then refuses everything more than 64 ahead of the new session's count, which is every
-/// genuine sample from then on. The controller stays fail-safe until the plant restarts.
-/// (Before the straggler rule, the same copy cost a filter re-initialisation and a short
-/// fail-safe.) The plant's side of the same rule recovers after its command timeout.
+/// highest of at least 64 for a restarted plant and opens a new session, and its straggler
+/// rule refuses what is far ahead of the new count: without more, that was every genuine
+/// sample from then on, and the controller stayed fail-safe until the plant restarted (found
+/// by this suite; fixed by following the old stream after a few stragglers). The genuine
+/// stream must go on.
 #[test]
 fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
     let k = key();
@@ -1138,19 +1143,67 @@ fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
     );
 }
 
-/// The command in normal mode is `u_physical(u_of(U*))`, i.e. (U*/U^d)·U^d, not U* itself.
-/// For some bounds that round trip is one ulp above U*, e.g. U* = 6.69e-4 with U^d = 5e-4 gives
-/// 6.690000000000001e-4; a plant whose `u_max_cal_cm2_s_k` is the controller's U* (as
-/// `hil::configs_for` sets it) then refuses every maximum-cooling command as `implausible`
-/// and falls back to its command timeout. (src/controller/core.rs, `poll_command`:
-/// `self.model.u_physical(self.u)`.)
+/// The other side of the same rule: the plant really restarted, and then a few datagrams of
+/// its old session arrive late (queued in the network or in a stalled controller's socket,
+/// or replayed: they verify under a key that outlived the restart). Refusing them is right;
+/// taking them for the live stream after `MAX_STRAGGLERS` refusals (src/session.rs, the fix
+/// of the test above) makes the controller follow the dead old session and refuse the
+/// restarted plant's samples as `replay` until its count passes the old range, which after a
+/// long session is days. (The plant recovers from the same rule through its command timeout;
+/// the controller has no such reset.)
+#[test]
+#[ignore = "bug: three late datagrams of the old session after a real plant restart lock the controller out of the new session until its count passes the old one (src/session.rs SessionWindow::check, MAX_STRAGGLERS)"]
+fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
+    let k = key();
+    let mut c = core_of(&ControllerConfig::default(), Some(k.clone()));
+    let ms = 1_000_000;
+    let mut now = 0;
+    let mut old = Vec::new();
+    for seq in 0..1000u64 {
+        let b = sample_bytes(seq, seq as f64 * 0.1, 460.91, Some(&k));
+        if seq >= 997 {
+            old.push(b.clone());
+        }
+        now += ms;
+        c.handle_datagram(&b, PLANT.into(), now).unwrap();
+    }
+    // The plant restarts: seq and plant time from 0.
+    for seq in 0..30u64 {
+        now += ms;
+        let b = sample_bytes(seq, seq as f64 * 0.1, 460.91, Some(&k));
+        c.handle_datagram(&b, PLANT.into(), now).unwrap();
+    }
+    let late: Vec<_> = old.iter().map(|b| c.handle_datagram(b, PLANT.into(), now)).collect();
+    let mut accepted = 0;
+    for seq in 30..130u64 {
+        now += ms;
+        let b = sample_bytes(seq, seq as f64 * 0.1, 460.91, Some(&k));
+        accepted += u64::from(c.handle_datagram(&b, PLANT.into(), now).is_ok());
+    }
+    assert!(
+        accepted >= 90,
+        "after the old session's stragglers ({late:?}), {accepted} of the restarted plant's \
+         next 100 samples accepted; sessions {}",
+        c.counters().sessions
+    );
+}
+
+/// The law works in u = U/U^d, and (U*/U^d)·U^d can be one ulp above U* (U* = 1.125e-3 with
+/// U^d = 5e-4 gives 1.1250000000000001e-3). A plant whose `u_max_cal_cm2_s_k` is the
+/// controller's U*, as `hil::configs_for` sets it, then refused every maximum-cooling command
+/// as `implausible` (found by this suite; fixed by clamping the command to the configured
+/// bounds in `poll_command`). Every bound from 5e-6 to 1e-2 in steps of 5e-6: the command is
+/// inside it and a plant with that limit applies it.
 #[test]
 fn the_commanded_u_never_exceeds_the_configured_bounds() {
+    let m = model();
+    let ctrl: SocketAddr = ([127, 0, 0, 1], 9100).into();
     let mut offenders = Vec::new();
     for i in 1..=2000 {
         // 5e-6 … 1e-2 in steps of 5e-6, as an operator would write them.
         let upper: f64 = format!("{}e-6", 5 * i).parse().unwrap();
         let mut cfg = ControllerConfig::default();
+        cfg.innovation_gate.enabled = false;
         cfg.control.u_upper_cal_cm2_s_k = upper;
         cfg.control.open_loop_u_cal_cm2_s_k = upper.min(5e-4);
         let mut c = core_of(&cfg, None);
@@ -1162,37 +1215,33 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
         let cmd = c.poll_command(31_000, 0, 0);
         assert_eq!(cmd.mode, Mode::Normal);
         let limits = CommandLimits { u_min: 0.0, u_max: upper };
-        if protocol::check_command(&cmd, &limits).is_err() {
-            offenders.push((upper, cmd.u_cal_cm2_s_k));
-        }
-    }
-    // And the plant really refuses it.
-    if let Some(&(upper, u)) = offenders.first() {
-        let m = model();
-        let ctrl: SocketAddr = ([127, 0, 0, 1], 9100).into();
         let mut p = PlantCore::new(
             PlantSettings {
                 controller: ctrl,
                 key: None,
-                limits: CommandLimits { u_min: 0.0, u_max: upper },
+                limits,
                 command_timeout_ns: 1_000_000_000,
                 fail_safe_u_cal_cm2_s_k: upper,
-                initial_u_cal_cm2_s_k: 5e-4,
+                initial_u_cal_cm2_s_k: 0.0,
                 max_step_s: 0.025,
             },
             m,
             m.to_state(3.531e-7, 460.91),
-            cstrctl::noise::Noise::new(cstrctl::noise::NoiseModel::None {}, m.psi, 350.0, 1),
+            cstrctl::noise::Noise::new(cstrctl::noise::NoiseModel::default(), m.psi, 350.0, 1),
             0,
         );
         let mut b = [0u8; MAX_DATAGRAM];
-        let cmd = Command { seq: 1, reply_to: 0, u_cal_cm2_s_k: u, mode: Mode::Normal };
         let n = protocol::encode_command(&cmd, None, &mut b);
-        assert_eq!(p.handle_datagram(&b[..n], ctrl, 1, 0.0), Err(Reject::Implausible));
+        let applied = p.handle_datagram(&b[..n], ctrl, 1, 0.0);
+        // Applied, and U* to within round-off (one ulp below is harmless, above is refused).
+        let close = (p.u() - upper).abs() <= 1e-12 * upper;
+        if protocol::check_command(&cmd, &limits).is_err() || applied.is_err() || !close {
+            offenders.push((upper, cmd.u_cal_cm2_s_k, applied));
+        }
     }
     assert!(
         offenders.is_empty(),
-        "{} of 2000 bounds give a command above U*, e.g. {:?}",
+        "{} of 2000 bounds give a maximum-cooling command the plant does not apply, e.g. {:?}",
         offenders.len(),
         &offenders[..offenders.len().min(5)]
     );

@@ -158,11 +158,14 @@ fn seal(body: &[u8], key: Option<&Key>) -> Vec<u8> {
     b
 }
 
-/// The valid sample stream of the test-as-plant: even sequence numbers (the odd ones are left
-/// free for `stale` samples), 0.1 s of plant time per sample, at the desired temperature (so
-/// that no innovation gate could refuse one).
+/// The valid sample stream of the test-as-plant: sequence numbers in steps of 4 (the two
+/// after each are left for samples the innovation gate refuses, the one before it for a
+/// `stale` one), 0.1 s of plant time per sample, at the desired temperature (which the gate
+/// always passes).
+const STEP: u64 = 4;
+
 fn plant_time_of(seq: u64) -> f64 {
-    seq as f64 * 0.05
+    seq as f64 * 0.1 / STEP as f64
 }
 
 /// The kinds of garbage, each with the reason the controller must give.
@@ -193,6 +196,8 @@ enum Garbage {
     Replay,
     /// A never-seen sequence number older than the newest applied.
     Stale,
+    /// In sequence and plausible, but hundreds of kelvin off the estimate.
+    Innovation,
 }
 
 impl Garbage {
@@ -214,6 +219,7 @@ impl Garbage {
             Garbage::Implausible => "implausible",
             Garbage::Replay => "replay",
             Garbage::Stale => "stale",
+            Garbage::Innovation => "innovation",
         }
     }
 
@@ -234,18 +240,21 @@ impl Garbage {
             Implausible,
             Replay,
             Stale,
+            Innovation,
         ];
         v.extend(if keyed { vec![TagMissing, TagInvalid] } else { vec![TagUnexpected] });
         v
     }
 }
 
-/// One datagram of kind `g`. `last` is the newest valid sample's (even) seq, at least 100;
-/// the valid stream's sequence numbers are the even ones up to it. Sequence numbers of
-/// `replay` and `stale` samples stay ≥ 16 so that none looks like a restarted plant.
-fn garbage(g: Garbage, last: u64, key: Option<&Key>, rng: &mut Rng) -> Vec<u8> {
-    let base = || sample(last + 2, plant_time_of(last + 2), T_DESIRED_K, key);
-    let huge_seq = |rng: &mut Rng| rng.pick(&[u64::MAX, last + 1_000_000, 0, 1, last + 2]);
+/// One datagram of kind `g`. `last` is the newest valid sample's seq (a multiple of
+/// [`STEP`], at least 200); `gated` is how many `innovation` samples were sent since it (0 or
+/// 1: they take `last + 1` and `last + 2`). Sequence numbers of `replay`, `stale` and
+/// `innovation` samples stay ≥ 16, so that none looks like a restarted plant.
+fn garbage(g: Garbage, last: u64, gated: u64, key: Option<&Key>, rng: &mut Rng) -> Vec<u8> {
+    let next = last + STEP;
+    let base = || sample(next, plant_time_of(next), T_DESIRED_K, key);
+    let huge_seq = |rng: &mut Rng| rng.pick(&[u64::MAX, last + 1_000_000, 0, 1, next]);
     match g {
         Garbage::Length => {
             let mut b = base();
@@ -292,7 +301,7 @@ fn garbage(g: Garbage, last: u64, key: Option<&Key>, rng: &mut Rng) -> Vec<u8> {
             b.extend((0..32).map(|_| rng.next() as u8));
             b
         }
-        Garbage::TagMissing => sample(last + 2, plant_time_of(last + 2), T_DESIRED_K, None),
+        Garbage::TagMissing => sample(next, plant_time_of(next), T_DESIRED_K, None),
         Garbage::TagInvalid => {
             let mut b = base();
             match rng.below(3) {
@@ -305,25 +314,25 @@ fn garbage(g: Garbage, last: u64, key: Option<&Key>, rng: &mut Rng) -> Vec<u8> {
                 // A different key.
                 _ => {
                     let other = Key::new(b"an attacker's guess at the key").unwrap();
-                    b = sample(last + 2, plant_time_of(last + 2), 300.0, Some(&other));
+                    b = sample(next, plant_time_of(next), 300.0, Some(&other));
                 }
             }
             b
         }
         Garbage::Reserved => {
-            let mut b = command(last + 2, 0.0, Mode::Normal, None);
+            let mut b = command(next, 0.0, Mode::Normal, None);
             b[33 + rng.below(7) as usize] = 1 + rng.below(255) as u8;
             seal(&b, key)
         }
         Garbage::Mode => {
-            let mut b = command(last + 2, 0.0, Mode::Normal, None);
+            let mut b = command(next, 0.0, Mode::Normal, None);
             b[32] = 2 + rng.below(254) as u8;
             seal(&b, key)
         }
         Garbage::NonFinite => {
             let bad = rng.pick(&[f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -f64::NAN]);
             match rng.below(3) {
-                0 => sample(huge_seq(rng), plant_time_of(last + 2), bad, key),
+                0 => sample(huge_seq(rng), plant_time_of(next), bad, key),
                 1 => sample(huge_seq(rng), bad, T_DESIRED_K, key),
                 _ => command(huge_seq(rng), bad, Mode::Normal, key),
             }
@@ -352,22 +361,27 @@ fn garbage(g: Garbage, last: u64, key: Option<&Key>, rng: &mut Rng) -> Vec<u8> {
                 f64::MAX,
                 f64::MIN,
             ]);
-            let t = rng.pick(&[plant_time_of(last + 2), 0.0, 1e300]);
+            let t = rng.pick(&[plant_time_of(next), 0.0, 1e300]);
             sample(huge_seq(rng), t, temp, key)
         }
         Garbage::Replay => {
             let seq = match rng.below(3) {
                 // The newest again.
                 0 => last,
-                // An older one inside the 64-wide window (even: accepted before).
-                1 => last - 2 * (1 + rng.below(32)),
+                // An older one inside the 64-wide window (a valid one: accepted before).
+                1 => last - STEP * (1 + rng.below(64 / STEP - 1)),
                 // Older than the window, accepted or not.
                 _ => 16 + rng.below(last - 64 - 16),
             };
             sample(seq, plant_time_of(seq), T_DESIRED_K, key)
         }
-        // One per valid sample (odd, never used: the window takes it, then it is too old).
+        // One per valid sample (never used: the window takes it, then it is too old).
         Garbage::Stale => sample(last - 1, plant_time_of(last - 1), T_DESIRED_K, key),
+        // Up to two per valid sample, in sequence (the window takes them, the gate refuses).
+        Garbage::Innovation => {
+            let seq = last + 1 + gated;
+            sample(seq, plant_time_of(seq), rng.pick(&[200.0, 800.0]), key)
+        }
     }
 }
 
@@ -401,11 +415,15 @@ fn play_the_plant(keyed: bool) {
     let key = keyed.then_some(&k);
     let (plant_fd, plant_addr): (OwnedFd, SocketAddr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    // A small P(0), so that the innovation gate is tight from the start: the NIS of a sample
+    // at 200 or 800 K stays above 22 against a threshold of 10.83 (with the paper's P(0) = 2
+    // the gate takes some 400 samples to tighten that far). The default gate otherwise.
     let mut cfg = json!({
         "listen": "fd:3",
         "plant": plant_addr.to_string(),
         "stats_path": d.join("stats.json"),
         "stats_interval_s": 0.5,
+        "filter": { "p0": 0.001 },
     });
     if keyed {
         cfg["key_file"] = json!(write_key(d));
@@ -425,21 +443,24 @@ fn play_the_plant(keyed: bool) {
     const SAMPLES: u64 = 600;
     const GARBAGE_FROM: u64 = 60;
     for i in 0..SAMPLES {
-        let seq = 2 * i;
+        let seq = STEP * i;
         if i >= GARBAGE_FROM {
-            let last = seq - 2;
-            let mut stale_sent = false;
+            let last = seq - STEP;
+            let (mut stale, mut gated) = (0, 0);
             for _ in 0..40 {
                 let mut g = rng.pick(&kinds);
-                if g == Garbage::Stale && std::mem::replace(&mut stale_sent, true) {
+                // Their sequence numbers are used up: what follows is a plain replay.
+                if (g == Garbage::Stale && stale == 1) || (g == Garbage::Innovation && gated == 2) {
                     g = Garbage::Replay;
                 }
-                plant.send_to(&garbage(g, last, key, &mut rng), ctrl_addr).unwrap();
+                plant.send_to(&garbage(g, last, gated, key, &mut rng), ctrl_addr).unwrap();
                 *expected.entry(g.reason()).or_default() += 1;
+                stale += u64::from(g == Garbage::Stale);
+                gated += u64::from(g == Garbage::Innovation);
             }
             for _ in 0..2 {
                 let g = rng.pick(&kinds);
-                foreign.send_to(&garbage(g, last, key, &mut rng), ctrl_addr).unwrap();
+                foreign.send_to(&garbage(g, last, 0, key, &mut rng), ctrl_addr).unwrap();
                 foreign.send_to(&sample(seq, plant_time_of(seq), 300.0, key), ctrl_addr).unwrap();
                 *expected.entry("source").or_default() += 2;
             }
@@ -486,9 +507,11 @@ fn play_the_plant(keyed: bool) {
     let want: BTreeMap<String, u64> = expected.iter().map(|(k, v)| (k.to_string(), *v)).collect();
     assert_eq!(got, want, "rejections by reason");
     assert_eq!(f(&s["samples_rejected"]) as u64, want.values().sum::<u64>());
-    // Nothing forged started a session or broke the filter; the loop did not allocate.
+    // Nothing forged started a session, broke the filter or forced a restart; the loop did
+    // not allocate.
     assert_eq!(s["sessions"], 1, "{s}");
     assert_eq!(s["filter_failures"], 0, "{s}");
+    assert_eq!(s["gate_restarts"], 0, "{s}");
     assert_eq!(s["rt_thread_allocations"], 0, "{s}");
     // The daemon says once, at start, that its input is unauthenticated, and only then.
     assert_eq!(warnings_about_authentication(&log), usize::from(!keyed), "{}", log.display());
@@ -540,12 +563,15 @@ fn flood(
     }
     let start = Instant::now();
     let mut n = 0u64;
-    while n < count && start.elapsed() < span + Duration::from_secs(1) {
+    // Steady, not bursty: at most 256 datagrams per wake-up (a descheduled flooder does not
+    // catch up with one burst of thousands), and none after `span` plus 10 %.
+    while n < count && start.elapsed() < span.mul_f64(1.1) {
         if stop.load(Ordering::Relaxed) {
             break;
         }
         let due = ((start.elapsed().as_secs_f64() / span.as_secs_f64()) * count as f64) as u64;
-        while n < due.min(count) {
+        let batch_end = due.min(count).min(n + 256);
+        while n < batch_end {
             let which = (n % 2) as usize;
             // The real plant sends about 1000 samples per wall second (×100, 0.1 s each):
             // forge the sequence numbers it is at.
@@ -555,7 +581,7 @@ fn flood(
                 1 => sample(seq + rng.below(4), seq as f64 * 0.1, 300.0, None),
                 2 => command(1_000_000 + n, 0.0, Mode::Normal, None),
                 3 => command(rng.below(16), 0.0, Mode::Normal, None),
-                _ => garbage(rng.pick(&kinds), seq.max(200) & !1, None, &mut rng),
+                _ => garbage(rng.pick(&kinds), seq.max(200), 0, None, &mut rng),
             };
             if s.send_to(&b, targets[which]).is_ok() {
                 sent[which] += 1;
@@ -681,7 +707,7 @@ fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_poi
     let (to_ctrl, to_plant) = flooded.flood_sent;
     eprintln!(
         "flood sent {to_ctrl} to the controller, {to_plant} to the plant; drops {:?}; \
-         controller {}; plant {}; misses quiet {}/{} flood {}; \
+         controller {}; plant {}; misses quiet {}/{} flood {}; missed cycles quiet {}/{} flood {}; \
          final error quiet {:.3}/{:.3} K flood {:.3} K",
         flooded.drops,
         c["rejected_by_reason"],
@@ -689,6 +715,9 @@ fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_poi
         quiet.ctrl["deadline_misses"],
         quiet_2.ctrl["deadline_misses"],
         c["deadline_misses"],
+        quiet.ctrl["missed_cycles"],
+        quiet_2.ctrl["missed_cycles"],
+        c["missed_cycles"],
         final_error_k(&quiet),
         final_error_k(&quiet_2),
         final_error_k(&flooded),
@@ -696,7 +725,8 @@ fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_poi
     assert!(to_ctrl + to_plant > 100_000, "the flood did not get out: {to_ctrl} + {to_plant}");
     for q in [&quiet, &quiet_2] {
         assert!(q.flood_sent.0 + q.flood_sent.1 > 100_000, "the decoy flood did not get out");
-        assert!(reasons(&q.ctrl["rejected_by_reason"]).is_empty(), "{}", q.ctrl);
+        let r = reasons(&q.ctrl["rejected_by_reason"]);
+        assert!(r.keys().all(|k| k == "innovation"), "{}", q.ctrl);
     }
 
     // The flooded loop reaches and holds the set point. (The quiet runs are only the
@@ -706,11 +736,14 @@ fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_poi
         panic!("flooded: final mean |T − T^d| = {err} K; see {}", dir.keep().display());
     }
 
-    // Every flood datagram the controller read is a `source` rejection, and nothing else was
-    // refused (the plant's own samples come in order, without faults).
+    // Every flood datagram the controller read is a `source` rejection. The plant's own
+    // samples come in order and without faults, so the only other reason is the innovation
+    // gate's, for the odd sample in the tail of error model I's noise.
     let cr = reasons(&c["rejected_by_reason"]);
-    assert_eq!(cr.keys().collect::<Vec<_>>(), ["source"], "{cr:?}");
-    assert!(cr["source"] > 0 && cr["source"] <= to_ctrl, "{cr:?} of {to_ctrl}");
+    assert!(cr.keys().all(|k| k == "source" || k == "innovation"), "{cr:?}");
+    assert!(cr.get("innovation").copied().unwrap_or(0) < 100, "{cr:?}");
+    let source = cr.get("source").copied().unwrap_or(0);
+    assert!(source > 0 && source <= to_ctrl, "{cr:?} of {to_ctrl}");
     // Nothing is counted that was not sent; what is missing was dropped by the kernel
     // (counted by it: the socket's drops) or lost before the socket.
     let ctrl_in = f(&c["samples_ok"]) as u64 + f(&c["samples_rejected"]) as u64;
