@@ -14,9 +14,9 @@ pub const SESSION_RESTART_BELOW: u64 = 16;
 /// See [`SESSION_RESTART_BELOW`].
 pub const SESSION_MIN_HIGHEST: u64 = 64;
 
-/// Refusals of far-ahead datagrams after a restart before the old stream is taken to be the
-/// live one.
-pub const MAX_STRAGGLERS: u32 = 3;
+/// Far-ahead datagrams in a row, counting up like a live stream with nothing of the new session
+/// between them, after which the old stream is taken to be the live one.
+pub const MAX_STRAGGLERS: u32 = 8;
 
 /// Sequence state of one peer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -26,8 +26,11 @@ pub struct SessionWindow {
     old_floor: Option<u64>,
     /// The sequence number of the datagram in force.
     in_force: Option<u64>,
-    /// Datagrams refused as stragglers since the restart.
+    /// Far-ahead datagrams in a row since the restart, each following the last (a live
+    /// stream), with no datagram of the new session between them.
     stragglers: u32,
+    /// The last of them.
+    last_straggler: Option<u64>,
     sessions: u64,
 }
 
@@ -47,6 +50,7 @@ impl SessionWindow {
                 self.in_force = None;
                 self.old_floor = Some(h.saturating_sub(ReplayWindow::WIDTH));
                 self.stragglers = 0;
+                self.last_straggler = None;
                 new_session = true;
             }
             Some(_) => {}
@@ -56,14 +60,18 @@ impl SessionWindow {
             // The new session counts up from 0 with small gaps (loss); a straggler of the old
             // one jumps far ahead of it. (One within the window of the new count cannot be
             // told apart by its number: docs/SECURITY.md.)
-            // But a few such in a row mean the "restart" was itself a late or replayed early
-            // datagram and the old stream is the live one: follow it, as a session of its own
-            // (the refusal must not lock the genuine stream out).
+            // But a live stream of them, with nothing of the new session in between, means
+            // the "restart" was itself a late or replayed early datagram: follow the old
+            // stream as a session of its own (the refusal must not lock the genuine stream
+            // out). A burst of real stragglers is short, and the new session's own datagrams
+            // interleave with it and reset the count.
             let highest = self.window.highest().unwrap_or(0);
             if highest >= floor {
                 self.old_floor = None;
             } else if seq > highest + ReplayWindow::WIDTH {
-                self.stragglers += 1;
+                let follows = self.last_straggler.is_some_and(|l| seq > l && seq <= l + 4);
+                self.stragglers = if follows { self.stragglers + 1 } else { 1 };
+                self.last_straggler = Some(seq);
                 if self.stragglers < MAX_STRAGGLERS {
                     return Err(Reject::Replay);
                 }
@@ -71,6 +79,9 @@ impl SessionWindow {
                 self.in_force = None;
                 self.old_floor = None;
                 new_session = true;
+            } else {
+                self.stragglers = 0;
+                self.last_straggler = None;
             }
         }
         if !new_session && (older || self.in_force.is_some_and(|last| seq < last)) {
@@ -131,9 +142,10 @@ mod tests {
             w.check(s, false).unwrap();
         }
         assert_eq!(w.check(3, false), Ok(true));
-        assert_eq!(w.check(5100, false), Err(Reject::Replay));
-        assert_eq!(w.check(5101, false), Err(Reject::Replay));
-        assert_eq!(w.check(5102, false), Ok(true));
-        assert_eq!(w.check(5103, false), Ok(false));
+        for s in 5100..5107 {
+            assert_eq!(w.check(s, false), Err(Reject::Replay));
+        }
+        assert_eq!(w.check(5107, false), Ok(true));
+        assert_eq!(w.check(5108, false), Ok(false));
     }
 }

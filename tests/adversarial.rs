@@ -1146,13 +1146,12 @@ fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
 /// The other side of the same rule: the plant really restarted, and then a few datagrams of
 /// its old session arrive late (queued in the network or in a stalled controller's socket,
 /// or replayed: they verify under a key that outlived the restart). Refusing them is right;
-/// taking them for the live stream after `MAX_STRAGGLERS` refusals (src/session.rs, the fix
-/// of the test above) makes the controller follow the dead old session and refuse the
-/// restarted plant's samples as `replay` until its count passes the old range, which after a
-/// long session is days. (The plant recovers from the same rule through its command timeout;
-/// the controller has no such reset.)
+/// taking them for the live stream after a few refusals (an earlier fix of the test above)
+/// made the controller follow the dead old session and refuse the restarted plant's samples as
+/// `replay` until its count passed the old range, which after a long session is days. Now only
+/// a run of `MAX_STRAGGLERS` counting up with nothing of the new session between them is
+/// followed (src/session.rs).
 #[test]
-#[ignore = "bug: three late datagrams of the old session after a real plant restart lock the controller out of the new session until its count passes the old one (src/session.rs SessionWindow::check, MAX_STRAGGLERS)"]
 fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
     let k = key();
     let mut c = core_of(&ControllerConfig::default(), Some(k.clone()));

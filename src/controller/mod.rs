@@ -252,7 +252,7 @@ impl ControllerConfig {
         let mut v = Validator::default();
         v.int_range("period_us", self.period_us, 100, 1_000_000);
         if let Some(d) = self.deadline_us {
-            v.int_range("deadline_us", d, 1, 10 * self.period_us.max(1));
+            v.int_range("deadline_us", d, 1, self.period_us.max(1).saturating_mul(10));
         }
         if self.mode == ControlMode::Deterministic {
             v.fail("mode", "\"deterministic\"", "\"filtered\", \"unfiltered\" or \"open-loop\" (deterministic needs the true state: simulation only)");
@@ -281,7 +281,12 @@ impl ControllerConfig {
         self.rt.validate(&mut v);
         if self.align.enabled {
             v.int_range("align.lead_us", self.align.lead_us, 0, self.period_us / 2);
-            v.int_range("align.max_wait_us", self.align.max_wait_us, 0, self.period_us * 9 / 10);
+            v.int_range(
+                "align.max_wait_us",
+                self.align.max_wait_us,
+                0,
+                self.period_us.saturating_mul(9) / 10,
+            );
         }
         v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
         v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
