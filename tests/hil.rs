@@ -96,12 +96,15 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
     assert!(dir.path().join("filtered/filtered.svg").exists());
 }
 
-/// A scenario file with one case; `hil` fields merged in.
-fn scenario_file(dir: &Path, case: Value) -> PathBuf {
-    let s = json!({ "name": "test", "cases": [case] });
-    let p = dir.join("scenario.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&s).unwrap()).unwrap();
-    p
+/// Run one case (its JSON, `hil` section included) through `cstrctl hil` in `dir/out`; its
+/// summary.
+fn run_one(dir: &Path, spec: Value) -> Value {
+    let name = spec["name"].as_str().unwrap().to_string();
+    let file = dir.join("scenario.json");
+    let s = json!({ "name": "test", "cases": [spec] });
+    std::fs::write(&file, serde_json::to_string_pretty(&s).unwrap()).unwrap();
+    let s = hil(&["--scenario", file.to_str().unwrap()], &dir.join("out"));
+    case(&s, &name).clone()
 }
 
 #[test]
@@ -109,7 +112,7 @@ fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
     let _serial = serial();
     let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let file = scenario_file(
+    let c = &run_one(
         dir.path(),
         json!({
             "name": "faults",
@@ -118,8 +121,6 @@ fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
             "hil": { "key": true, "faults": { "drop_every_n": 7, "duplicate_every_n": 11, "reorder_every_n": 13 } }
         }),
     );
-    let s = hil(&["--scenario", file.to_str().unwrap()], &dir.path().join("out"));
-    let c = case(&s, "faults");
     let err = f(&c["final_mean_abs_temperature_error_k"]);
     assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
     let (p, ctl) = (&c["plant"], &c["controller"]);
@@ -339,7 +340,7 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
     let _serial = serial();
     let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let file = scenario_file(
+    let c = &run_one(
         dir.path(),
         json!({
             "name": "lossy",
@@ -349,8 +350,6 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
                                  "delay_rate": 0.02, "delay_ms": 2.5, "seed": 3 } }
         }),
     );
-    let s = hil(&["--scenario", file.to_str().unwrap()], &dir.path().join("out"));
-    let c = case(&s, "lossy");
     let err = f(&c["final_mean_abs_temperature_error_k"]);
     assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K with 20% loss");
     let (p, ctl) = (&c["plant"], &c["controller"]);

@@ -5,12 +5,11 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use cstrctl::config::FilterSpec;
-use cstrctl::control::BangBang;
 use cstrctl::estimator::Estimator;
 use cstrctl::filter::FilterForm;
 use cstrctl::integrate::IntegratorConfig;
 use cstrctl::model::cstr::CstrPhysical;
-use nalgebra::{Vector1, Vector2};
+use nalgebra::Vector2;
 
 struct Counting;
 
@@ -51,14 +50,7 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn filter_and_control_steps_do_not_allocate() {
     let model = CstrPhysical::default().groups();
-    let law = BangBang {
-        q: Vector2::new(1.0, 1.0),
-        x_desired: Vector2::zeros(),
-        lower: Vector1::new(0.0),
-        upper: Vector1::new(3.0),
-        u_desired: Vector1::new(1.0),
-        singular_epsilon: 0.0,
-    };
+    let law = cstrctl::config::ControlSpec::default().law(&model);
     let merson = IntegratorConfig::Merson { atol: 1e-8, rtol: 1e-6, max_steps: 1000 };
     for (estimate, form, integrator) in [
         (vec![], FilterForm::Continuous, IntegratorConfig::Rk4 { substeps: 1 }),

@@ -462,14 +462,8 @@ mod tests {
     fn core(mode: ControlMode) -> ControllerCore {
         let model = CstrPhysical::default().groups();
         let est = Estimator::new(&FilterSpec::default(), model, Vector2::zeros(), 0.1).unwrap();
-        let law = BangBang {
-            q: Vector2::new(1.0, 1.0),
-            x_desired: Vector2::zeros(),
-            lower: Vector1::new(0.0),
-            upper: Vector1::new(3.0),
-            u_desired: Vector1::new(1.0),
-            singular_epsilon: 0.0,
-        };
+        // The default bounds: u from 0 to 3.
+        let law = crate::config::ControlSpec::default().law(&model);
         let s = CoreSettings {
             mode,
             plant: PLANT.into(),
