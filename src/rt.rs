@@ -47,6 +47,12 @@ pub fn monotonic_now_ns() -> u64 {
     clock_now_ns(libc::CLOCK_MONOTONIC)
 }
 
+/// CPU time the calling thread has used, ns (`CLOCK_THREAD_CPUTIME_ID`: a system call, not
+/// the vDSO; for snapshots, not for every tick).
+pub fn thread_cpu_time_ns() -> u64 {
+    clock_now_ns(libc::CLOCK_THREAD_CPUTIME_ID)
+}
+
 /// Nanoseconds since the Unix epoch on `CLOCK_REALTIME`: wall-clock time, which can jump. Only
 /// for the protocol's informational send stamp, never for scheduling.
 pub fn realtime_now_unix_ns() -> u64 {
@@ -84,6 +90,26 @@ pub fn sleep_until_ns(deadline_ns: u64) {
             return;
         }
     }
+}
+
+/// Sleeps until `spin_ns` before `deadline_ns`, then busy-waits on `CLOCK_MONOTONIC` until
+/// the deadline itself (`spin_ns` = 0: [`sleep_until_ns`] alone). A wakeup latency shorter
+/// than `spin_ns` is then hidden; the price is the spin, about `spin_ns` of CPU per call.
+/// Returns false when the early wakeup came at or after the deadline (the spin window was
+/// shorter than the wakeup latency), true otherwise. Returns no earlier than the deadline.
+pub fn sleep_until_ns_spinning(deadline_ns: u64, spin_ns: u64) -> bool {
+    if spin_ns == 0 {
+        sleep_until_ns(deadline_ns);
+        return true;
+    }
+    sleep_until_ns(deadline_ns.saturating_sub(spin_ns));
+    if monotonic_now_ns() >= deadline_ns {
+        return false;
+    }
+    while monotonic_now_ns() < deadline_ns {
+        std::hint::spin_loop();
+    }
+    true
 }
 
 /// An OS error number. Displays as the `strerror` text followed by the symbolic name, e.g.
@@ -584,6 +610,39 @@ mod tests {
     }
 
     static SIGNALS: AtomicUsize = AtomicUsize::new(0);
+
+    #[test]
+    fn thread_cpu_time_grows_with_work_and_not_with_sleep() {
+        on_own_thread(|| {
+            let t0 = thread_cpu_time_ns();
+            sleep_until_ns(monotonic_now_ns() + 20_000_000);
+            let slept = thread_cpu_time_ns() - t0;
+            let spin_until = monotonic_now_ns() + 20_000_000;
+            sleep_until_ns_spinning(spin_until, 20_000_000);
+            let spun = thread_cpu_time_ns() - t0 - slept;
+            // A 20 ms sleep costs microseconds of CPU; a 20 ms spin costs the CPU it is given
+            // (at least a quarter of it even on a loaded machine).
+            assert!(slept < 5_000_000, "sleep used {slept} ns of CPU");
+            assert!(spun > 5_000_000, "spin used {spun} ns of CPU");
+        });
+    }
+
+    #[test]
+    fn sleep_spinning_returns_no_earlier_than_the_deadline() {
+        for spin_ns in [0, 1, 200_000, 10_000_000] {
+            let deadline = monotonic_now_ns() + 2_000_000;
+            sleep_until_ns_spinning(deadline, spin_ns);
+            assert!(monotonic_now_ns() >= deadline, "spin {spin_ns} ns");
+        }
+    }
+
+    #[test]
+    fn sleep_spinning_reports_a_deadline_already_passed_as_an_overrun() {
+        // The early wakeup of a past deadline is itself past it: the spin could hide nothing.
+        assert!(!sleep_until_ns_spinning(monotonic_now_ns().saturating_sub(1), 1_000));
+        // Without a spin window there is nothing to overrun.
+        assert!(sleep_until_ns_spinning(monotonic_now_ns().saturating_sub(1), 0));
+    }
 
     extern "C" fn count_signal(_: libc::c_int) {
         SIGNALS.fetch_add(1, Ordering::Relaxed);

@@ -658,13 +658,9 @@ fn trailing_input_after_the_config_is_rejected() {
 
 /// Integer fields at their largest value. The controller's validation computes bounds from
 /// `period_us` (`10 * period_us` for `deadline_us`, `period_us * 9 / 10` for
-/// `align.max_wait_us`, src/controller/mod.rs `validate`) without checking for overflow: a
-/// release build wraps (harmlessly: `period_us` itself is refused), a debug build panics.
+/// `align.max_wait_us`, src/controller/mod.rs `validate`); they overflowed (a debug build
+/// panicked) until they saturated. Found by this suite.
 #[test]
-#[cfg_attr(
-    debug_assertions,
-    ignore = "bug: ControllerConfig::validate overflows (10 * period_us, period_us * 9) and panics in debug builds"
-)]
 fn the_largest_integers_are_refused_without_overflow() {
     let max = u64::MAX;
     for text in [
@@ -673,6 +669,7 @@ fn the_largest_integers_are_refused_without_overflow() {
         format!(r#"{{"queue_capacity": {max}, "socket_rcvbuf_bytes": {max}}}"#),
         format!(r#"{{"sample_timeout_ms": {max}, "max_consecutive_misses": {max}}}"#),
         format!(r#"{{"rt": {{"prefault_stack_kib": {max}, "timer_slack_ns": {max}}}}}"#),
+        format!(r#"{{"period_us": {max}, "rt": {{"spin_us": {max}}}}}"#),
     ] {
         let c: ControllerConfig = parse_json(CTRL_FILE, &text).unwrap();
         let e = c.validate(CTRL_FILE).unwrap_err();
@@ -682,6 +679,22 @@ fn the_largest_integers_are_refused_without_overflow() {
     let c: PlantConfig = parse_json(PLANT_FILE, &text).unwrap();
     let e = c.validate(PLANT_FILE).unwrap_err();
     check_error(PLANT_FILE, &e).unwrap();
+}
+
+/// `rt.spin_us` may be at most half the controller's period, and the plant (which does not
+/// spin) refuses any non-zero value rather than ignoring it; both errors name the field.
+#[test]
+fn a_spin_window_beyond_half_the_period_or_in_the_plant_is_refused_by_name() {
+    let ok: ControllerConfig =
+        parse_json(CTRL_FILE, r#"{"period_us": 1000, "rt": {"spin_us": 500}}"#).unwrap();
+    ok.validate(CTRL_FILE).unwrap();
+    let c: ControllerConfig =
+        parse_json(CTRL_FILE, r#"{"period_us": 1000, "rt": {"spin_us": 501}}"#).unwrap();
+    let e = c.validate(CTRL_FILE).unwrap_err().to_string();
+    assert!(e.contains("`rt.spin_us` = 501") && e.contains("[0, 500]"), "{e}");
+    let p: PlantConfig = parse_json(PLANT_FILE, r#"{"rt": {"spin_us": 10}}"#).unwrap();
+    let e = p.validate(PLANT_FILE).unwrap_err().to_string();
+    assert!(e.contains("`rt.spin_us` = 10") && e.contains("only the controller"), "{e}");
 }
 
 /// A scenario's `hil.controller` and `hil.plant` overrides, and `hil.faults`, are checked when

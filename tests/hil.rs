@@ -335,6 +335,31 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     );
 }
 
+/// `rt.spin_us`: the loop wakes early and busy-waits to each start. It still converges,
+/// allocates nothing on its real-time thread, and reports the thread's CPU and its overruns.
+#[test]
+fn a_loop_that_spins_to_its_starts_converges_without_allocating() {
+    let _serial = serial();
+    let r = reference();
+    let dir = tempfile::tempdir().unwrap();
+    let c = &run_one(
+        dir.path(),
+        json!({
+            "name": "spin",
+            "mode": "filtered",
+            "duration_s": 400,
+            "hil": { "controller": { "rt": { "spin_us": 200 } } }
+        }),
+    );
+    let err = f(&c["final_mean_abs_temperature_error_k"]);
+    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
+    let ctl = &c["controller"];
+    assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
+    let cpu = f(&ctl["rt_thread_cpu_percent"]);
+    assert!(cpu > 0.0 && cpu <= 100.0, "rt_thread_cpu_percent {cpu}");
+    assert!(f(&ctl["spin_overruns"]) <= f(&ctl["ticks"]), "{ctl}");
+}
+
 #[test]
 fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
     let _serial = serial();

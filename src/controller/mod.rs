@@ -46,6 +46,10 @@ pub struct RtSpec {
     pub cpu_affinity: Option<Vec<usize>>,
     /// Stack touched before the loop starts, KiB (no page faults later).
     pub prefault_stack_kib: usize,
+    /// Wake this long before each tick's start and busy-wait the rest on the clock, µs (0:
+    /// sleep the whole way). Hides the OS's wakeup latency up to this much, at the cost of
+    /// about this much CPU per tick. The controller's loop only.
+    pub spin_us: u64,
 }
 
 impl Default for RtSpec {
@@ -56,6 +60,7 @@ impl Default for RtSpec {
             timer_slack_ns: Some(1),
             cpu_affinity: None,
             prefault_stack_kib: 256,
+            spin_us: 0,
         }
     }
 }
@@ -279,6 +284,7 @@ impl ControllerConfig {
         v.range_open_low("innovation_gate.threshold", g.threshold, 0.0, 1e6);
         v.int_range("innovation_gate.max_consecutive", u64::from(g.max_consecutive), 1, 1_000_000);
         self.rt.validate(&mut v);
+        v.int_range("rt.spin_us", self.rt.spin_us, 0, self.period_us / 2);
         if self.align.enabled {
             v.int_range("align.lead_us", self.align.lead_us, 0, self.period_us / 2);
             v.int_range(
@@ -529,6 +535,9 @@ pub async fn run(
             lead_ns: cfg.align.lead_us * 1000,
             max_wait_ns: cfg.align.max_wait_us * 1000,
         }),
+        spin_ns: cfg.rt.spin_us * 1000,
+        started_ns: now,
+        cpu_at_start_ns: 0,
     };
     let opts = RtOptions {
         fifo_priority: cfg.rt.fifo_priority,

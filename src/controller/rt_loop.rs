@@ -59,6 +59,13 @@ pub struct LoopCounters {
     pub realignments: u64,
     /// Ticks that waited on the socket for a sample (`align`).
     pub waited_for_sample: u64,
+    /// Ticks whose early wakeup came at or after their start (`rt.spin_us`): the OS's
+    /// wakeup latency was longer than the spin window.
+    pub spin_overruns: u64,
+    /// CPU time of this thread since the loop started, ns (as of the snapshot).
+    pub cpu_ns: u64,
+    /// Wall time since the loop started, ns (as of the snapshot).
+    pub running_ns: u64,
     /// Heap allocations by this thread after its first tick (None: not counted; see
     /// `alloc_count`). Must stay 0.
     pub allocations_after_first_tick: Option<u64>,
@@ -165,6 +172,12 @@ pub struct RtLoop {
     pub reconfig: rtrb::Consumer<Reconfig>,
     /// Phase alignment to the samples; None: a free-running grid.
     pub align: Option<Align>,
+    /// Wake this long before each start and spin to it (0: sleep to the start).
+    pub spin_ns: u64,
+    /// Monotonic time when the loop started (set by `run`).
+    pub started_ns: u64,
+    /// The thread's CPU time when the loop started (set by `run`).
+    pub cpu_at_start_ns: u64,
 }
 
 /// What the loop leaves behind.
@@ -182,8 +195,10 @@ impl RtLoop {
         tick: u64,
         periodic: bool,
         mode_changed: bool,
-        counters: &LoopCounters,
+        counters: &mut LoopCounters,
     ) -> Snapshot {
+        counters.cpu_ns = rt::thread_cpu_time_ns().saturating_sub(self.cpu_at_start_ns);
+        counters.running_ns = rt::monotonic_now_ns().saturating_sub(self.started_ns);
         let (lifetime, interval) = if periodic {
             self.tracker.snapshot_and_reset_interval()
         } else {
@@ -229,7 +244,9 @@ impl RtLoop {
         // The grid starts one period from now, after the thread's set-up (mlockall and the
         // stack prefault can take tens of ms): a grid laid before it would make tick 0 late.
         let period = self.schedule.period_ns();
-        self.schedule = Schedule::new(rt::monotonic_now_ns() + period, period);
+        self.started_ns = rt::monotonic_now_ns();
+        self.cpu_at_start_ns = rt::thread_cpu_time_ns();
+        self.schedule = Schedule::new(self.started_ns + period, period);
         let mut buf = [0u8; MAX_DATAGRAM + 1];
         let mut out = [0u8; MAX_DATAGRAM];
         let mut counters = LoopCounters::default();
@@ -241,7 +258,9 @@ impl RtLoop {
         let mut allocs_at_first_tick: Option<u64> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let scheduled = self.schedule.next_deadline();
-            rt::sleep_until_ns(scheduled);
+            if !rt::sleep_until_ns_spinning(scheduled, self.spin_ns) {
+                counters.spin_overruns += 1;
+            }
             let woke = rt::monotonic_now_ns();
             if let Ok(r) = self.reconfig.pop() {
                 self.core.reconfigure(&r);
@@ -345,7 +364,7 @@ impl RtLoop {
             let mode_changed = reasons != last_reasons;
             if periodic || mode_changed {
                 last_reasons = reasons;
-                let snap = self.snapshot(tick, periodic, mode_changed, &counters);
+                let snap = self.snapshot(tick, periodic, mode_changed, &mut counters);
                 if self.snapshots.push(snap).is_err() {
                     counters.snapshots_dropped += 1;
                 }
@@ -364,7 +383,7 @@ impl RtLoop {
                 counters.send_errors += 1;
             }
         }
-        let snapshot = self.snapshot(tick, false, false, &counters);
+        let snapshot = self.snapshot(tick, false, false, &mut counters);
         LoopExit { snapshot, core: self.core }
     }
 }

@@ -132,6 +132,11 @@ pub struct Report {
     pub realignments: u64,
     /// Ticks that waited on the socket for their sample (`align`).
     pub waited_for_sample: u64,
+    /// Ticks whose early wakeup came at or after their start (`rt.spin_us`).
+    pub spin_overruns: u64,
+    /// CPU time of the real-time thread per second of loop, % of one CPU (its own
+    /// `CLOCK_THREAD_CPUTIME_ID` over the wall time since the loop started).
+    pub rt_thread_cpu_percent: f64,
     /// Heap allocations of the real-time thread after its first tick (must be 0; null when
     /// not counted).
     pub rt_thread_allocations: Option<u64>,
@@ -323,6 +328,12 @@ impl Stats {
             records_dropped: snap.looped.records_dropped,
             realignments: snap.looped.realignments,
             waited_for_sample: snap.looped.waited_for_sample,
+            spin_overruns: snap.looped.spin_overruns,
+            rt_thread_cpu_percent: if snap.looped.running_ns > 0 {
+                100.0 * snap.looped.cpu_ns as f64 / snap.looped.running_ns as f64
+            } else {
+                0.0
+            },
             rt_thread_allocations: snap.looped.allocations_after_first_tick,
             records_seen: self.records_seen,
             telemetry_rows: rows,

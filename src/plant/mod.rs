@@ -195,6 +195,9 @@ impl PlantConfig {
         v.range("faults.delay_ms", f.delay_ms, 0.0, 60_000.0);
         self.log.validate(&mut v);
         self.rt.validate(&mut v);
+        if self.rt.spin_us != 0 {
+            v.fail("rt.spin_us", self.rt.spin_us, "0 (only the controller's loop spins)");
+        }
         v.finish(file)
     }
 
