@@ -2,26 +2,31 @@
 # bench/loop.sh: the controller loop's wakeup latency and deadline misses against cyclictest,
 # measured in the same run, at the same period, policy (SCHED_FIFO), priority and CPU.
 #
-#   bench/loop.sh [--rounds R] [--round-secs S] [--rates "2000 5000 10000"]
+#   bench/loop.sh [--rounds R] [--round-secs S] [--spin-us U] [--rates "2000 5000 10000"]
 #                 [--sweep-rounds R] [--sweep-secs S] [--cpu C] [--prio P] [--pm-qos]
 #
-# 1 kHz: R rounds (default 3) of five subjects, S seconds each (default 8):
-#   ct-idle     cyclictest --default-system, the other CPU idle;
-#   ct-loaded   the same while the same HIL pair runs entirely on the other CPU (the load the
-#               measured loop's neighbours put on this 2-vCPU VM: it matters, see PERFORMANCE.md);
-#   ct-default  cyclictest with its own default (it holds /dev/cpu_dma_latency at 0), idle;
-#   loop        the controller's loop inside `cstrctl hil`;
-#   loop-pmqos  the same with this script holding /dev/cpu_dma_latency at 0 during the run
-#               (the tuning cyclictest applies by default; the controller does not).
-# The subjects alternate so that the host's drift falls on all of them alike; each subject's
-# figures are over its R·S seconds. Then per rate of --rates, --sweep-rounds rounds (default 1)
-# of [ct-idle, ct-loaded, loop], --sweep-secs each (default 12): the loop's deadline misses
-# (command sent more than one period after the scheduled start) against cyclictest's wakeups
-# later than one period.
+# 1 kHz: R rounds (default 5) of seven subjects, S seconds each (default 5):
+#   ct-idle        cyclictest --default-system, the other CPU idle;
+#   ct-loaded      the same while the same HIL pair runs entirely on the other CPU (the load the
+#                  measured loop's neighbours put on this 2-vCPU VM: it matters, see
+#                  PERFORMANCE.md);
+#   ct-default     cyclictest with its own default (it holds /dev/cpu_dma_latency at 0), idle;
+#   ct-default-loaded  the same with the HIL pair on the other CPU;
+#   loop           the controller's loop inside `cstrctl hil`;
+#   looppm         the same with this script holding /dev/cpu_dma_latency at 0 during the run
+#                  (the tuning cyclictest applies by default; the controller does not);
+#   loopspin       the loop with `rt.spin_us` = U (default 150): it wakes U µs early and
+#                  busy-waits to the start.
+# The subjects alternate so that the host's drift falls on all of them alike. Each subject's
+# figures are over its R·S seconds, and each ratio is also given per round (the loop against
+# the cyclictest run next to it), as the median and range over the rounds. Then per rate of
+# --rates, --sweep-rounds rounds (default 1) of [ct-idle, ct-loaded, loop], --sweep-secs each
+# (default 12): the loop's deadline misses (command sent more than one period after the
+# scheduled start) against cyclictest's wakeups later than one period.
 #
 # Layout: cyclictest and the loop's thread on CPU --cpu (default 1); the plant, the
 # controller's non-real-time thread and the `hil` supervisor on the other CPU (taskset).
-# --pm-qos holds /dev/cpu_dma_latency at 0 for the whole script (both subjects alike).
+# --pm-qos holds /dev/cpu_dma_latency at 0 for the whole script (all subjects alike).
 #
 # Raw outputs: out/bench/loop/ (cyclictest histograms and stdout, each HIL run's directory
 # with summary.json, controller-stats.json, telemetry.csv); the summary: out/bench/loop/summary.json
@@ -29,19 +34,20 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
-ROUNDS=3 ROUND_SECS=8 RATES="2000 5000 10000" SWEEP_ROUNDS=1 SWEEP_SECS=12
+ROUNDS=5 ROUND_SECS=5 SPIN_US=150 RATES="2000 5000 10000" SWEEP_ROUNDS=1 SWEEP_SECS=12
 CPU=1 PRIO=80 PM_QOS=0 HIST_MAX_US=20000
 while (($#)); do
   case $1 in
     --rounds) ROUNDS=$2; shift 2 ;;
     --round-secs) ROUND_SECS=$2; shift 2 ;;
+    --spin-us) SPIN_US=$2; shift 2 ;;
     --rates) RATES=$2; shift 2 ;;
     --sweep-rounds) SWEEP_ROUNDS=$2; shift 2 ;;
     --sweep-secs) SWEEP_SECS=$2; shift 2 ;;
     --cpu) CPU=$2; shift 2 ;;
     --prio) PRIO=$2; shift 2 ;;
     --pm-qos) PM_QOS=1; shift ;;
-    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,34p' "$0"; exit 0 ;;
     *) echo "loop.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -84,16 +90,16 @@ cyclic() {
   forget "$pid"
 }
 
-# --- one HIL run of the loop: NAME PERIOD_US SECS LOOP_CPU ------------------------------
+# --- one HIL run of the loop: NAME PERIOD_US SECS LOOP_CPU [SPIN_US] ----------------------
 # A one-case scenario (paper-control's filtered case) whose sample period equals the loop's
 # period in wall time: time_scale = 0.1 s / period. The supervisor, the plant and the
 # controller's non-real-time thread run on $OTHER; the loop's thread on LOOP_CPU.
 hil_start() {
-  local name=$1 period=$2 secs=$3 loop_cpu=$4 dir=$OUT/$1
+  local name=$1 period=$2 secs=$3 loop_cpu=$4 spin=${5:-0} dir=$OUT/$1
   mkdir -p "$dir"
-  python3 - "$dir/scenario.json" "$period" "$secs" "$PRIO" "$loop_cpu" <<'PY'
+  python3 - "$dir/scenario.json" "$period" "$secs" "$PRIO" "$loop_cpu" "$spin" <<'PY'
 import json, sys
-path, period_us, secs, prio, cpu = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+path, period_us, secs, prio, cpu, spin = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
 ts = 0.1 / (period_us * 1e-6)
 json.dump({
     "name": f"bench-loop-{period_us}us",
@@ -107,7 +113,8 @@ json.dump({
     "cases": [{"name": "loop", "mode": "filtered", "hil": {
         "time_scale": ts, "period_us": period_us,
         "controller": {"rt": {"fifo_priority": prio, "lock_memory": True,
-                              "timer_slack_ns": 1, "cpu_affinity": [cpu]}},
+                              "timer_slack_ns": 1, "cpu_affinity": [cpu],
+                              "spin_us": spin}},
     }}],
 }, open(path, "w"), indent=1)
 PY
@@ -128,40 +135,43 @@ hil_pmqos() {
   exec {q}>&-
 }
 # cyclictest on $CPU while the same HIL pair runs entirely on $OTHER (loop thread included):
-# the limit under the load the measured loop's neighbours put on the VM.
+# the limit under the load the measured loop's neighbours put on the VM. NAME PERIOD SECS
+# [cyclictest args]
 cyclic_loaded() {
-  local name=$1 period=$2 secs=$3
+  local name=$1 period=$2 secs=$3; shift 3
   hil_start "load-$name" "$period" $((secs + 2)) "$OTHER"
   local pid=$HIL_PID
   sleep 1
-  cyclic "$name" "$period" "$secs" --default-system
+  cyclic "$name" "$period" "$secs" "$@"
   hil_wait "$pid" "$OUT/load-$name"
 }
 
-echo "== 1 kHz: $ROUNDS rounds of cyclictest (idle), cyclictest (loaded), cyclictest (own pm-qos), loop, loop (pm-qos); ${ROUND_SECS} s each"
+echo "== 1 kHz: $ROUNDS rounds of cyclictest (idle, loaded, own pm-qos idle and loaded), loop, loop (pm-qos), loop (spin ${SPIN_US} µs); ${ROUND_SECS} s each"
 for r in $(seq 1 "$ROUNDS"); do
   echo "   round $r"
   cyclic "ct-idle-1000-r$r" 1000 "$ROUND_SECS" --default-system
-  cyclic_loaded "ct-loaded-1000-r$r" 1000 "$ROUND_SECS"
+  cyclic_loaded "ct-loaded-1000-r$r" 1000 "$ROUND_SECS" --default-system
   cyclic "ct-default-1000-r$r" 1000 "$ROUND_SECS"
+  cyclic_loaded "ct-defaultloaded-1000-r$r" 1000 "$ROUND_SECS"
   hil "loop-1000-r$r" 1000 "$ROUND_SECS" "$CPU"
   hil_pmqos "looppm-1000-r$r" 1000 "$ROUND_SECS" "$CPU"
+  hil "loopspin-1000-r$r" 1000 "$ROUND_SECS" "$CPU" "$SPIN_US"
 done
 for rate in $RATES; do
   period=$((1000000 / rate))
   echo "== $rate Hz (period $period µs): $SWEEP_ROUNDS rounds of cyclictest (idle), cyclictest (loaded), loop; ${SWEEP_SECS} s each"
   for r in $(seq 1 "$SWEEP_ROUNDS"); do
     cyclic "ct-idle-$period-r$r" "$period" "$SWEEP_SECS" --default-system
-    cyclic_loaded "ct-loaded-$period-r$r" "$period" "$SWEEP_SECS"
+    cyclic_loaded "ct-loaded-$period-r$r" "$period" "$SWEEP_SECS" --default-system
     hil "loop-$period-r$r" "$period" "$SWEEP_SECS" "$CPU"
   done
 done
 
 echo "== summary"
-python3 - "$OUT" "$RATES" "$PRIO" <<'EOF'
-import csv, glob, json, os, sys
+python3 - "$OUT" "$RATES" "$PRIO" "$SPIN_US" <<'EOF'
+import csv, glob, json, os, re, statistics, sys
 
-out, rates, prio = sys.argv[1], [int(x) for x in sys.argv[2].split()], sys.argv[3]
+out, rates, prio, spin_us = sys.argv[1], [int(x) for x in sys.argv[2].split()], sys.argv[3], sys.argv[4]
 
 def cyclic(paths, period_us):
     """Merge cyclictest histograms (1 µs buckets); overflows count as above the range."""
@@ -193,14 +203,16 @@ def cyclic(paths, period_us):
 def loop(dirs, period_us):
     """The loop's ticks from telemetry.csv (tick 0 apart: it starts before the thread is set
     up), cross-checked against the controller's own counters."""
-    wake, exec_, misses, ticks, first, rep_misses, rep_ticks, cycles, allocs, stale = \
-        [], [], 0, 0, [], 0, 0, 0, [], 0
+    wake, exec_, misses, ticks, first, rep_misses, rep_ticks, cycles, allocs, stale, spin_over = \
+        [], [], 0, 0, [], 0, 0, 0, [], 0, 0
+    cpu_pct = []
     rows_ok = True
     for d in dirs:
         s = json.load(open(os.path.join(d, "summary.json")))["cases"][0]
         c = s["controller"]
         rep_misses += c["deadline_misses"]; rep_ticks += c["ticks"]; cycles += c["missed_cycles"]
-        stale += c["stale_ticks"]
+        stale += c["stale_ticks"]; spin_over += c["spin_overruns"]
+        cpu_pct.append(c["rt_thread_cpu_percent"])
         allocs.append(c["rt_thread_allocations"])
         n_rows, m_rows = 0, 0
         with open(os.path.join(d, "loop", "telemetry.csv")) as f:
@@ -224,55 +236,84 @@ def loop(dirs, period_us):
             "ticks": ticks, "report_deadline_misses_incl_tick0": rep_misses,
             "report_ticks": rep_ticks,
             "missed_cycles": cycles - sum(t["skipped"] for t in first), "stale_ticks": stale,
+            "spin_overruns": spin_over,
+            "rt_thread_cpu_percent": sum(cpu_pct) / len(cpu_pct),
             "tick0": first, "rt_thread_allocations": allocs,
             "telemetry_matches_report": rows_ok}
 
-res = {"machine": open(os.path.join(out, "machine.txt")).read(), "rates": {}}
+res = {"machine": open(os.path.join(out, "machine.txt")).read(), "spin_us": int(spin_us), "rates": {}}
 def runs(pat):
     return sorted(glob.glob(os.path.join(out, pat)))
+def round_of(path):
+    return int(re.search(r"-r(\d+)", os.path.basename(path)).group(1))
+CYCLIC = {"cyclictest_idle": "ct-idle", "cyclictest_loaded": "ct-loaded",
+          "cyclictest_default": "ct-default", "cyclictest_default_loaded": "ct-defaultloaded"}
+LOOPS = {"loop": "loop", "loop_pmqos": "looppm", "loop_spin": "loopspin"}
 for period in [1000] + [1000000 // r for r in rates]:
-    e = {"period_us": period,
-         "cyclictest_idle": cyclic(runs(f"ct-idle-{period}-r*.hist"), period),
-         "cyclictest_loaded": cyclic(runs(f"ct-loaded-{period}-r*.hist"), period),
-         "loop": loop(runs(f"loop-{period}-r*"), period)}
-    if runs(f"ct-default-{period}-r*.hist"):
-        e["cyclictest_default"] = cyclic(runs(f"ct-default-{period}-r*.hist"), period)
-    if runs(f"looppm-{period}-r*"):
-        e["loop_pmqos"] = loop(runs(f"looppm-{period}-r*"), period)
+    e = {"period_us": period}
+    for key, pre in CYCLIC.items():
+        paths = runs(f"{pre}-{period}-r*.hist")
+        if paths:
+            e[key] = cyclic(paths, period)
+            e[key]["p99_by_round"] = {round_of(p): cyclic([p], period)["p99"] for p in paths}
+    for key, pre in LOOPS.items():
+        dirs = runs(f"{pre}-{period}-r*")
+        if dirs:
+            e[key] = loop(dirs, period)
+            e[key]["p99_by_round"] = {round_of(d): loop([d], period)["wakeup_us"]["p99"] for d in dirs}
     res["rates"][str(1000000 // period)] = e
-json.dump(res, open(os.path.join(out, "summary.json"), "w"), indent=1)
 
 k = res["rates"]["1000"]
 L = k["loop"]["wakeup_us"]
 print(f"\n1 kHz wakeup latency, µs (SCHED_FIFO {prio}, same CPU; loop tick 0 excluded)")
-print(f"{'':40}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}{'count':>9}")
-rows = [("cyclictest, other CPU idle", k["cyclictest_idle"]),
-        ("cyclictest, HIL load on other CPU", k["cyclictest_loaded"])]
-if "cyclictest_default" in k:
-    rows.append(("cyclictest, cpu_dma_latency=0, idle", k["cyclictest_default"]))
-rows.append(("controller loop (hil)", L))
-if "loop_pmqos" in k:
-    rows.append(("controller loop, cpu_dma_latency=0", k["loop_pmqos"]["wakeup_us"]))
-for name, v in rows:
-    print(f"{name:40}{v['p50']:9.1f}{v['p99']:9.1f}{v['p999']:9.1f}{v['max']:10.1f}{v['count']:9d}")
-def ratio(label, a, b):
-    r = {q: (a[q] / b[q] if b[q] else float('nan')) for q in ("p50", "p99", "p999", "max")}
-    print(f"{label:40}" + "".join(f"{r[q]:9.2f}" for q in ("p50", "p99", "p999")) + f"{r['max']:10.2f}")
-for name, v in rows[:2]:
-    ratio("loop / " + name, L, v)
-if "loop_pmqos" in k and "cyclictest_default" in k:
-    ratio("loop / cyclictest, both dma_latency=0", k["loop_pmqos"]["wakeup_us"], k["cyclictest_default"])
-for name, v in rows[:2]:
-    print(f"p99 target (≤ 1.2× {name}): {'met' if L['p99'] <= 1.2 * v['p99'] else 'NOT met'} ({L['p99'] / v['p99']:.2f}×)")
-if "loop_pmqos" in k and "cyclictest_default" in k:
-    a, b = k["loop_pmqos"]["wakeup_us"]["p99"], k["cyclictest_default"]["p99"]
-    print(f"p99 target (≤ 1.2×), both with cpu_dma_latency=0: {'met' if a <= 1.2 * b else 'NOT met'} ({a / b:.2f}×)")
-    lp = k["loop_pmqos"]
-    print(f"  loop with dma_latency=0: misses {lp['deadline_misses']}, exec p50 {lp['exec_us']['p50']:.1f} p99 {lp['exec_us']['p99']:.1f} µs;"
-          f" cyclictest dma_latency=0 late wakeups {k['cyclictest_default']['later_than_period']}")
-x = k["loop"]["exec_us"]
-print(f"loop exec time (wakeup → command sent), µs: p50 {x['p50']:.1f} p99 {x['p99']:.1f} p99.9 {x['p999']:.1f} max {x['max']:.1f}")
+print(f"{'':44}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}{'count':>9}")
+NAMES = {"cyclictest_idle": "cyclictest, other CPU idle",
+         "cyclictest_loaded": "cyclictest, HIL load on other CPU",
+         "cyclictest_default": "cyclictest, cpu_dma_latency=0, idle",
+         "cyclictest_default_loaded": "cyclictest, cpu_dma_latency=0, HIL load",
+         "loop": "controller loop (hil)",
+         "loop_pmqos": "controller loop, cpu_dma_latency=0",
+         "loop_spin": f"controller loop, rt.spin_us={spin_us}"}
+def lat(key):
+    return k[key]["wakeup_us"] if key in LOOPS else k[key]
+for key in list(CYCLIC) + list(LOOPS):
+    if key in k:
+        v = lat(key)
+        print(f"{NAMES[key]:44}{v['p50']:9.1f}{v['p99']:9.1f}{v['p999']:9.1f}{v['max']:10.1f}{v['count']:9d}")
+# Each ratio pooled over all rounds, and per round (the loop against the cyclictest run of its
+# own round): the host's drift between rounds moves both sides of a round alike.
+PAIRS = [("loop", "cyclictest_idle"), ("loop", "cyclictest_loaded"),
+         ("loop_pmqos", "cyclictest_default"), ("loop_pmqos", "cyclictest_default_loaded"),
+         ("loop_spin", "cyclictest_idle"), ("loop_spin", "cyclictest_loaded")]
+print(f"\n{'ratio':44}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}   p99 per round: median [min–max]")
+res["ratios_1khz"] = {}
+for a, b in PAIRS:
+    if a not in k or b not in k:
+        continue
+    A, B = lat(a), lat(b)
+    r = {q: (A[q] / B[q] if B[q] else float("nan")) for q in ("p50", "p99", "p999", "max")}
+    ra, rb = k[a]["p99_by_round"], k[b]["p99_by_round"]
+    per = [ra[i] / rb[i] for i in sorted(set(ra) & set(rb)) if rb[i]]
+    r["p99_by_round"] = per
+    r["p99_round_median"] = statistics.median(per) if per else float("nan")
+    res["ratios_1khz"][f"{a}/{b}"] = r
+    label = f"{a} / {b}"
+    print(f"{label:44}" + "".join(f"{r[q]:9.2f}" for q in ("p50", "p99", "p999")) + f"{r['max']:10.2f}"
+          + (f"   {r['p99_round_median']:.2f} [{min(per):.2f}–{max(per):.2f}]" if per else ""))
+for a, b in PAIRS[:4]:
+    r = res["ratios_1khz"].get(f"{a}/{b}")
+    if r:
+        verdict = lambda x: "met" if x <= 1.2 else "NOT met"
+        print(f"p99 target (≤ 1.2×) {a} / {b}: pooled {verdict(r['p99'])} ({r['p99']:.2f}×),"
+              f" per-round median {verdict(r['p99_round_median'])} ({r['p99_round_median']:.2f}×)")
+for key in LOOPS:
+    if key in k:
+        x = k[key]
+        print(f"{NAMES[key]}: exec (wakeup → command sent) p50 {x['exec_us']['p50']:.1f} p99 {x['exec_us']['p99']:.1f}"
+              f" p99.9 {x['exec_us']['p999']:.1f} max {x['exec_us']['max']:.1f} µs; misses {x['deadline_misses']};"
+              f" spin overruns {x['spin_overruns']}; loop thread CPU {x['rt_thread_cpu_percent']:.1f} % of one CPU")
 print(f"tick 0 of each run (excluded above): {k['loop']['tick0']}")
+json.dump(res, open(os.path.join(out, "summary.json"), "w"), indent=1)
 print("\nDeadline = one period. cyclictest: wakeups >= one period late; loop: commands sent > one period after the scheduled start (tick 0 excluded)")
 print(f"{'rate Hz':>8}{'period':>7}{'ct idle':>8}{'ct load':>8}{'loop':>6}{'cycles':>7}{'ct p99':>7}{'ctL p99':>8}{'wake p99':>9}{'exec p99':>9}{'ticks':>8}  within idle / loaded")
 best = {"idle": None, "loaded": None}
