@@ -360,6 +360,31 @@ fn a_loop_that_spins_to_its_starts_converges_without_allocating() {
     assert!(f(&ctl["spin_overruns"]) <= f(&ctl["ticks"]), "{ctl}");
 }
 
+/// `align`: the ticks follow the samples' phase and wait in the tick for their own sample.
+/// The loop converges, allocates nothing, and reports its waits and grid shifts. (How often
+/// it waits depends on the machine's timing, so it is not asserted here; the rule for which
+/// sample is a tick's own is unit-tested in `rt_loop`, and bench/roundtrip.sh measures it.)
+#[test]
+fn an_aligned_loop_waits_for_its_samples_and_converges() {
+    let _serial = serial();
+    let r = reference();
+    let dir = tempfile::tempdir().unwrap();
+    let c = &run_one(
+        dir.path(),
+        json!({
+            "name": "align",
+            "mode": "filtered",
+            "duration_s": 400,
+            "hil": { "controller": { "align": { "enabled": true } } }
+        }),
+    );
+    let err = f(&c["final_mean_abs_temperature_error_k"]);
+    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
+    let ctl = &c["controller"];
+    assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
+    assert!(ctl["waited_for_sample"].is_u64() && ctl["realignments"].is_u64(), "{ctl}");
+}
+
 #[test]
 fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
     let _serial = serial();

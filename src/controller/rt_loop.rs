@@ -189,6 +189,13 @@ pub struct LoopExit {
     pub core: ControllerCore,
 }
 
+/// Whether a sample sent at `sent_ns` is the one the tick starting at `scheduled_ns` waits
+/// for (expected `lead` after the start): sent no earlier than half a period before that.
+/// An older one belongs to the tick before.
+fn is_this_ticks_sample(sent_ns: u64, scheduled_ns: u64, align: Align, period_ns: u64) -> bool {
+    sent_ns >= (scheduled_ns + align.lead_ns).saturating_sub(period_ns / 2)
+}
+
 impl RtLoop {
     fn snapshot(
         &mut self,
@@ -239,6 +246,13 @@ impl RtLoop {
         (accepted, rejected)
     }
 
+    /// When the newest accepted sample left the plant, on our monotonic clock: its send stamp
+    /// (the plant's wall clock) less its age on ours. A stamp from the future reads as now.
+    fn last_sample_sent_mono_ns(&self) -> u64 {
+        let age = rt::realtime_now_unix_ns().saturating_sub(self.core.last_sample_sent_unix_ns());
+        rt::monotonic_now_ns().saturating_sub(age)
+    }
+
     /// Run until `stop` is set. Call on the thread already set up for real time.
     pub fn run(mut self) -> LoopExit {
         // The grid starts one period from now, after the thread's set-up (mlockall and the
@@ -272,22 +286,30 @@ impl RtLoop {
             }
             let (mut accepted, mut rejected) = self.drain(&mut buf, woke, &mut counters);
             if let Some(a) = self.align {
-                if accepted == 0
-                    && crate::net::wait_readable_until(&self.socket, woke + a.max_wait_ns)
+                // Wait (up to max_wait) until this tick's own sample is in. A sample found
+                // at the start may be the previous tick's, one that came after that tick
+                // stopped waiting: answering it without waiting left the loop one sample
+                // behind for good, every tick finding its predecessor's sample (the same-CPU
+                // layout of bench/roundtrip.sh: a round trip of one period).
+                let wait_until = woke + a.max_wait_ns;
+                let mut waited = false;
+                while !(accepted > 0
+                    && is_this_ticks_sample(self.last_sample_sent_mono_ns(), scheduled, a, period))
+                    && rt::monotonic_now_ns() < wait_until
+                    && crate::net::wait_readable_until(&self.socket, wait_until)
                 {
-                    counters.waited_for_sample += 1;
+                    waited = true;
                     let (acc, rej) = self.drain(&mut buf, rt::monotonic_now_ns(), &mut counters);
                     (accepted, rejected) = (accepted + acc, rejected + rej);
                 }
+                if waited {
+                    counters.waited_for_sample += 1;
+                }
                 if accepted > 0 {
-                    // When the sample left the plant: its send stamp (the plant's wall clock)
-                    // on our monotonic clock. The same estimate whether we waited for it or
-                    // found it (a ppoll return is late by our own wakeup latency, and mixing
-                    // the two made the grid oscillate).
-                    let mono = rt::monotonic_now_ns() as i128;
-                    let real = rt::realtime_now_unix_ns() as i128;
-                    let sent = self.core.last_sample_sent_unix_ns() as i128 + (mono - real);
-                    arrival = u64::try_from(sent).ok();
+                    // When the sample left the plant, from its send stamp: the same estimate
+                    // whether we waited for it or found it (a ppoll return is late by our
+                    // own wakeup latency, and mixing the two made the grid oscillate).
+                    arrival = Some(self.last_sample_sent_mono_ns());
                 }
             }
             if accepted == 0 {
@@ -385,5 +407,30 @@ impl RtLoop {
         }
         let snapshot = self.snapshot(tick, false, false, &mut counters);
         LoopExit { snapshot, core: self.core }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sample_from_the_previous_period_is_not_this_ticks() {
+        // 1 ms period, ticks start 50 µs before the expected arrival: the tick at t = 10 ms
+        // expects its sample at 10.05 ms and takes anything sent from 9.55 ms on.
+        let align = Align { lead_ns: 50_000, max_wait_ns: 300_000 };
+        let (start, period) = (10_000_000, 1_000_000);
+        for (sent, ours) in [
+            (10_050_000, true), // on time
+            (9_990_000, true),  // just before the start: already waiting in the socket
+            (9_550_000, true),  // the earliest this tick takes
+            (9_549_999, false), // the previous tick's
+            (9_050_000, false), // the previous tick's, on time for it
+            (10_400_000, true), // late, but still this period's
+        ] {
+            assert_eq!(is_this_ticks_sample(sent, start, align, period), ours, "sent at {sent} ns");
+        }
+        // Near the clock's origin the window saturates at 0 instead of wrapping.
+        assert!(is_this_ticks_sample(0, 0, align, period));
     }
 }
