@@ -20,8 +20,8 @@
 # The subjects alternate so that the host's drift falls on all of them alike. Each subject's
 # figures are over its R·S seconds, and each ratio is also given per round (the loop against
 # the cyclictest run next to it), as the median and range over the rounds. Then per rate of
-# --rates, --sweep-rounds rounds (default 1) of [ct-idle, ct-loaded, loop], --sweep-secs each
-# (default 12): the loop's deadline misses (command sent more than one period after the
+# --rates, --sweep-rounds rounds (default 2) of [ct-idle, ct-loaded, loop], --sweep-secs each
+# (default 6): the loop's deadline misses (command sent more than one period after the
 # scheduled start) against cyclictest's wakeups later than one period.
 #
 # Layout: cyclictest and the loop's thread on CPU --cpu (default 1); the plant, the
@@ -34,7 +34,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
-ROUNDS=5 ROUND_SECS=5 SPIN_US=150 RATES="2000 5000 10000" SWEEP_ROUNDS=1 SWEEP_SECS=12
+ROUNDS=5 ROUND_SECS=5 SPIN_US=150 RATES="2000 5000 10000" SWEEP_ROUNDS=2 SWEEP_SECS=6
 CPU=1 PRIO=80 PM_QOS=0 HIST_MAX_US=20000
 while (($#)); do
   case $1 in
@@ -255,12 +255,16 @@ for period in [1000] + [1000000 // r for r in rates]:
         paths = runs(f"{pre}-{period}-r*.hist")
         if paths:
             e[key] = cyclic(paths, period)
-            e[key]["p99_by_round"] = {round_of(p): cyclic([p], period)["p99"] for p in paths}
+            one = {round_of(p): cyclic([p], period) for p in paths}
+            e[key]["p99_by_round"] = {r: v["p99"] for r, v in one.items()}
+            e[key]["late_by_round"] = {r: v["later_than_period"] for r, v in one.items()}
     for key, pre in LOOPS.items():
         dirs = runs(f"{pre}-{period}-r*")
         if dirs:
             e[key] = loop(dirs, period)
-            e[key]["p99_by_round"] = {round_of(d): loop([d], period)["wakeup_us"]["p99"] for d in dirs}
+            one = {round_of(d): loop([d], period) for d in dirs}
+            e[key]["p99_by_round"] = {r: v["wakeup_us"]["p99"] for r, v in one.items()}
+            e[key]["misses_by_round"] = {r: v["deadline_misses"] for r, v in one.items()}
     res["rates"][str(1000000 // period)] = e
 
 k = res["rates"]["1000"]
@@ -327,6 +331,10 @@ for rate, e in sorted(res["rates"].items(), key=lambda x: int(x[0])):
     print(f"{rate:>8}{e['period_us']:>7}{ci['later_than_period']:>8}{cl['later_than_period']:>8}{l['deadline_misses']:>6}"
           f"{l['missed_cycles']:>7}{ci['p99']:>7.0f}{cl['p99']:>8.0f}{l['wakeup_us']['p99']:>9.1f}{l['exec_us']['p99']:>9.1f}{l['ticks']:>8}"
           f"  {'yes' if ok['idle'] else 'no'} / {'yes' if ok['loaded'] else 'no'}")
+print("per round (ct idle / ct loaded / loop): " + "; ".join(
+    f"{rate} Hz " + " / ".join(str(list(e[k][f].values())) for k, f in
+                               (("cyclictest_idle", "late_by_round"), ("cyclictest_loaded", "late_by_round"), ("loop", "misses_by_round")))
+    for rate, e in sorted(res["rates"].items(), key=lambda x: int(x[0]))))
 print(f"highest rate with loop misses <= cyclictest's late wakeups: other CPU idle {best['idle'] or 'none'} Hz;"
       f" HIL load on the other CPU {best['loaded'] or 'none'} Hz")
 bad = [r for r, e in res["rates"].items() if not e["loop"]["telemetry_matches_report"]]
