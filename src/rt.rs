@@ -112,6 +112,28 @@ pub fn sleep_until_ns_spinning(deadline_ns: u64, spin_ns: u64) -> bool {
     true
 }
 
+/// The PM QoS device of the CPUs' wake-up latency limit.
+pub const CPU_DMA_LATENCY: &str = "/dev/cpu_dma_latency";
+
+/// Asks the kernel to keep every CPU's idle-state exit latency at or below `us` µs (PM QoS,
+/// [`CPU_DMA_LATENCY`]), for as long as the returned file stays open: the request ends when
+/// it is closed, also when the process dies. 0 keeps idle CPUs out of every idle state with an
+/// exit latency (on this VM they poll instead of halting; the host sees them busy). It is
+/// machine-wide, as cyclictest's own default. The request is the 32-bit binary value the
+/// device takes.
+pub fn hold_cpu_dma_latency(us: u32) -> Result<std::fs::File, RtError> {
+    use std::io::Write;
+    let errno = |e: std::io::Error| RtError::CpuDmaLatency {
+        us,
+        errno: Errno(e.raw_os_error().unwrap_or(libc::EIO)),
+    };
+    let value =
+        i32::try_from(us).map_err(|_| RtError::CpuDmaLatency { us, errno: Errno(libc::EINVAL) })?;
+    let mut f = std::fs::OpenOptions::new().write(true).open(CPU_DMA_LATENCY).map_err(errno)?;
+    f.write_all(&value.to_ne_bytes()).map_err(errno)?;
+    Ok(f)
+}
+
 /// An OS error number. Displays as the `strerror` text followed by the symbolic name, e.g.
 /// `Operation not permitted (EPERM)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -259,6 +281,18 @@ pub enum RtError {
     /// The calling thread's stack bounds could not be read, so a prefault size cannot be checked.
     #[error("cannot read the stack bounds of the calling thread (pthread_getattr_np): {errno}")]
     StackBounds {
+        /// The error number.
+        errno: Errno,
+    },
+    /// `/dev/cpu_dma_latency` could not be opened or written.
+    #[error(
+        "cannot hold /dev/cpu_dma_latency at {us} us: {errno}: it needs write access to the \
+         device (root, or a udev rule; under systemd PrivateDevices=no and \
+         DeviceAllow=/dev/cpu_dma_latency rw)"
+    )]
+    CpuDmaLatency {
+        /// The latency asked for, µs.
+        us: u32,
         /// The error number.
         errno: Errno,
     },
@@ -625,6 +659,35 @@ mod tests {
             assert!(slept < 5_000_000, "sleep used {slept} ns of CPU");
             assert!(spun > 5_000_000, "spin used {spun} ns of CPU");
         });
+    }
+
+    /// The current machine-wide limit: reading the device gives it as a 32-bit value.
+    fn current_cpu_dma_latency() -> Option<i32> {
+        use std::io::Read;
+        let mut b = [0u8; 4];
+        std::fs::File::open(CPU_DMA_LATENCY).ok()?.read_exact(&mut b).ok()?;
+        Some(i32::from_ne_bytes(b))
+    }
+
+    #[test]
+    fn a_held_cpu_dma_latency_is_in_force_until_the_file_is_closed() {
+        if unsafe { libc::geteuid() } != 0 || current_cpu_dma_latency().is_none() {
+            eprintln!("skipped: needs root and {CPU_DMA_LATENCY}");
+            return;
+        }
+        let held = hold_cpu_dma_latency(7).unwrap();
+        // The limit in force is the smallest request held (another process may hold less).
+        assert!(current_cpu_dma_latency().unwrap() <= 7);
+        drop(held);
+        let f = hold_cpu_dma_latency(0).unwrap();
+        assert_eq!(current_cpu_dma_latency(), Some(0));
+        drop(f);
+    }
+
+    #[test]
+    fn a_cpu_dma_latency_the_device_cannot_take_is_refused_by_value() {
+        let e = hold_cpu_dma_latency(u32::MAX).unwrap_err().to_string();
+        assert!(e.contains("4294967295 us") && e.contains("EINVAL"), "{e}");
     }
 
     #[test]

@@ -697,6 +697,23 @@ fn a_spin_window_beyond_half_the_period_or_in_the_plant_is_refused_by_name() {
     assert!(e.contains("`rt.spin_us` = 10") && e.contains("only the controller"), "{e}");
 }
 
+/// `rt.cpu_dma_latency_us` is refused above 1 s (by name) in both daemons, and a value the
+/// 32-bit device cannot take is refused when parsed, not wrapped.
+#[test]
+fn a_cpu_dma_latency_out_of_range_is_refused_by_name() {
+    let text = r#"{"rt": {"cpu_dma_latency_us": 1000001}}"#;
+    let c: ControllerConfig = parse_json(CTRL_FILE, text).unwrap();
+    let e = c.validate(CTRL_FILE).unwrap_err().to_string();
+    assert!(e.contains("`rt.cpu_dma_latency_us` = 1000001"), "{e}");
+    let p: PlantConfig = parse_json(PLANT_FILE, text).unwrap();
+    let e = p.validate(PLANT_FILE).unwrap_err().to_string();
+    assert!(e.contains("`rt.cpu_dma_latency_us` = 1000001"), "{e}");
+    let e = parse_json::<ControllerConfig>(CTRL_FILE, r#"{"rt": {"cpu_dma_latency_us": -1}}"#)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("rt.cpu_dma_latency_us"), "{e}");
+}
+
 /// A scenario's `hil.controller` and `hil.plant` overrides, and `hil.faults`, are checked when
 /// the scenario is parsed, naming the file and the field. (They were read only when
 /// `cstrctl hil` generated the configs, after the earlier cases had run, with an error that

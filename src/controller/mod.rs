@@ -50,6 +50,9 @@ pub struct RtSpec {
     /// sleep the whole way). Hides the OS's wakeup latency up to this much, at the cost of
     /// about this much CPU per tick. The controller's loop only.
     pub spin_us: u64,
+    /// Hold `/dev/cpu_dma_latency` at this many µs while running (0: idle CPUs poll instead
+    /// of sleeping; machine-wide); null: leave power management alone.
+    pub cpu_dma_latency_us: Option<u32>,
 }
 
 impl Default for RtSpec {
@@ -61,6 +64,7 @@ impl Default for RtSpec {
             cpu_affinity: None,
             prefault_stack_kib: 256,
             spin_us: 0,
+            cpu_dma_latency_us: None,
         }
     }
 }
@@ -80,6 +84,25 @@ impl RtSpec {
             }
         }
         v.int_range("rt.prefault_stack_kib", self.prefault_stack_kib as u64, 0, 8192);
+        if let Some(us) = self.cpu_dma_latency_us {
+            v.int_range("rt.cpu_dma_latency_us", u64::from(us), 0, 1_000_000);
+        }
+    }
+
+    /// The thread settings, for `RtOptions::apply_to_current_thread` on the thread to run.
+    pub fn options(&self) -> RtOptions {
+        RtOptions {
+            fifo_priority: self.fifo_priority,
+            lock_memory: self.lock_memory,
+            timer_slack_ns: self.timer_slack_ns,
+            cpu_affinity: self.cpu_affinity.clone(),
+        }
+    }
+
+    /// Start holding `cpu_dma_latency_us`, if set: keep the file for as long as it should
+    /// hold (the request ends when it is closed).
+    pub fn hold_cpu_dma_latency(&self) -> Result<Option<std::fs::File>, rt::RtError> {
+        self.cpu_dma_latency_us.map(rt::hold_cpu_dma_latency).transpose()
     }
 }
 
@@ -539,12 +562,10 @@ pub async fn run(
         started_ns: now,
         cpu_at_start_ns: 0,
     };
-    let opts = RtOptions {
-        fifo_priority: cfg.rt.fifo_priority,
-        lock_memory: cfg.rt.lock_memory,
-        timer_slack_ns: cfg.rt.timer_slack_ns,
-        cpu_affinity: cfg.rt.cpu_affinity.clone(),
-    };
+    let opts = cfg.rt.options();
+    // Held until this function returns, after the loop has stopped.
+    let _pm_qos =
+        cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<String, String>>(1);
     let thread = std::thread::Builder::new()
@@ -577,6 +598,7 @@ pub async fn run(
             deadline_us = cfg.deadline_us(),
             mode = cfg.mode.as_str(),
             rt = %applied,
+            cpu_dma_latency_us = cfg.rt.cpu_dma_latency_us,
             "controller loop running"
         ),
         Ok(Err(e)) => {

@@ -261,14 +261,14 @@ struct Pending {
 pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
     let model = cfg.plant.physical.groups();
     let key = crate::controller::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
-    let applied = crate::rt::RtOptions {
-        fifo_priority: cfg.rt.fifo_priority,
-        lock_memory: cfg.rt.lock_memory,
-        timer_slack_ns: cfg.rt.timer_slack_ns,
-        cpu_affinity: cfg.rt.cpu_affinity.clone(),
-    }
-    .apply_to_current_thread()
-    .map_err(|e| anyhow::anyhow!("real-time set-up of the plant failed: {e}"))?;
+    let applied = cfg
+        .rt
+        .options()
+        .apply_to_current_thread()
+        .map_err(|e| anyhow::anyhow!("real-time set-up of the plant failed: {e}"))?;
+    // Held until the plant returns.
+    let _pm_qos =
+        cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow::anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let x0 =
         model.to_state(cfg.plant.initial_concentration_mol_cm3, cfg.plant.initial_temperature_k);
     let noise = Noise::new(cfg.noise, model.psi, model.scales.t0, cfg.seed);
@@ -333,6 +333,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         sample_period_s = cfg.sample_period_s,
         noise = cfg.noise.label(),
         rt = %applied,
+        cpu_dma_latency_us = cfg.rt.cpu_dma_latency_us,
         "plant running"
     );
     crate::service::notify(&[
