@@ -13,8 +13,8 @@
 #   ct-default     cyclictest with its own default (it holds /dev/cpu_dma_latency at 0), idle;
 #   ct-default-loaded  the same with the HIL pair on the other CPU;
 #   loop           the controller's loop inside `cstrctl hil`;
-#   looppm         the same with this script holding /dev/cpu_dma_latency at 0 during the run
-#                  (the tuning cyclictest applies by default; the controller does not);
+#   looppm         the same with `rt.cpu_dma_latency_us` = 0: the controller holds
+#                  /dev/cpu_dma_latency at 0 while it runs, as cyclictest does by default;
 #   loopspin       the loop with `rt.spin_us` = U (default 150): it wakes U µs early and
 #                  busy-waits to the start.
 # The subjects alternate so that the host's drift falls on all of them alike. Each subject's
@@ -90,16 +90,17 @@ cyclic() {
   forget "$pid"
 }
 
-# --- one HIL run of the loop: NAME PERIOD_US SECS LOOP_CPU [SPIN_US] ----------------------
+# --- one HIL run of the loop: NAME PERIOD_US SECS LOOP_CPU [SPIN_US [DMA_LATENCY_US]] --------
 # A one-case scenario (paper-control's filtered case) whose sample period equals the loop's
 # period in wall time: time_scale = 0.1 s / period. The supervisor, the plant and the
 # controller's non-real-time thread run on $OTHER; the loop's thread on LOOP_CPU.
 hil_start() {
-  local name=$1 period=$2 secs=$3 loop_cpu=$4 spin=${5:-0} dir=$OUT/$1
+  local name=$1 period=$2 secs=$3 loop_cpu=$4 spin=${5:-0} dma=${6:-null} dir=$OUT/$1
   mkdir -p "$dir"
-  python3 - "$dir/scenario.json" "$period" "$secs" "$PRIO" "$loop_cpu" "$spin" <<'PY'
+  python3 - "$dir/scenario.json" "$period" "$secs" "$PRIO" "$loop_cpu" "$spin" "$dma" <<'PY'
 import json, sys
 path, period_us, secs, prio, cpu, spin = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
+dma = json.loads(sys.argv[7])
 ts = 0.1 / (period_us * 1e-6)
 json.dump({
     "name": f"bench-loop-{period_us}us",
@@ -114,7 +115,7 @@ json.dump({
         "time_scale": ts, "period_us": period_us,
         "controller": {"rt": {"fifo_priority": prio, "lock_memory": True,
                               "timer_slack_ns": 1, "cpu_affinity": [cpu],
-                              "spin_us": spin}},
+                              "spin_us": spin, "cpu_dma_latency_us": dma}},
     }}],
 }, open(path, "w"), indent=1)
 PY
@@ -127,13 +128,6 @@ hil_wait() {
   forget "$pid"
 }
 hil() { hil_start "$@"; hil_wait "$HIL_PID" "$OUT/$1"; }
-hil_pmqos() {
-  local q
-  exec {q}>/dev/cpu_dma_latency
-  printf '\0\0\0\0' >&"$q"
-  hil "$@"
-  exec {q}>&-
-}
 # cyclictest on $CPU while the same HIL pair runs entirely on $OTHER (loop thread included):
 # the limit under the load the measured loop's neighbours put on the VM. NAME PERIOD SECS
 # [cyclictest args]
@@ -154,7 +148,7 @@ for r in $(seq 1 "$ROUNDS"); do
   cyclic "ct-default-1000-r$r" 1000 "$ROUND_SECS"
   cyclic_loaded "ct-defaultloaded-1000-r$r" 1000 "$ROUND_SECS"
   hil "loop-1000-r$r" 1000 "$ROUND_SECS" "$CPU"
-  hil_pmqos "looppm-1000-r$r" 1000 "$ROUND_SECS" "$CPU"
+  hil "looppm-1000-r$r" 1000 "$ROUND_SECS" "$CPU" 0 0
   hil "loopspin-1000-r$r" 1000 "$ROUND_SECS" "$CPU" "$SPIN_US"
 done
 for rate in $RATES; do
@@ -276,7 +270,7 @@ NAMES = {"cyclictest_idle": "cyclictest, other CPU idle",
          "cyclictest_default": "cyclictest, cpu_dma_latency=0, idle",
          "cyclictest_default_loaded": "cyclictest, cpu_dma_latency=0, HIL load",
          "loop": "controller loop (hil)",
-         "loop_pmqos": "controller loop, cpu_dma_latency=0",
+         "loop_pmqos": "controller loop, rt.cpu_dma_latency_us=0",
          "loop_spin": f"controller loop, rt.spin_us={spin_us}"}
 def lat(key):
     return k[key]["wakeup_us"] if key in LOOPS else k[key]
