@@ -20,9 +20,10 @@
 # The subjects alternate so that the host's drift falls on all of them alike. Each subject's
 # figures are over its R·S seconds, and each ratio is also given per round (the loop against
 # the cyclictest run next to it), as the median and range over the rounds. Then per rate of
-# --rates, --sweep-rounds rounds (default 2) of [ct-idle, ct-loaded, loop], --sweep-secs each
-# (default 6): the loop's deadline misses (command sent more than one period after the
-# scheduled start) against cyclictest's wakeups later than one period.
+# --rates, --sweep-rounds rounds (default 2) of [ct-idle, ct-loaded, ct-default, loop, looppm],
+# --sweep-secs each (default 6): the loop's deadline misses (command sent more than one period
+# after the scheduled start) against cyclictest's wakeups later than one period, without and
+# with cpu_dma_latency held at 0 on both sides.
 #
 # Layout: cyclictest and the loop's thread on CPU --cpu (default 1); the plant, the
 # controller's non-real-time thread and the `hil` supervisor on the other CPU (taskset).
@@ -153,11 +154,13 @@ for r in $(seq 1 "$ROUNDS"); do
 done
 for rate in $RATES; do
   period=$((1000000 / rate))
-  echo "== $rate Hz (period $period µs): $SWEEP_ROUNDS rounds of cyclictest (idle), cyclictest (loaded), loop; ${SWEEP_SECS} s each"
+  echo "== $rate Hz (period $period µs): $SWEEP_ROUNDS rounds of cyclictest (idle, loaded, own pm-qos), loop, loop (pm-qos); ${SWEEP_SECS} s each"
   for r in $(seq 1 "$SWEEP_ROUNDS"); do
     cyclic "ct-idle-$period-r$r" "$period" "$SWEEP_SECS" --default-system
     cyclic_loaded "ct-loaded-$period-r$r" "$period" "$SWEEP_SECS" --default-system
+    cyclic "ct-default-$period-r$r" "$period" "$SWEEP_SECS"
     hil "loop-$period-r$r" "$period" "$SWEEP_SECS" "$CPU"
+    hil "looppm-$period-r$r" "$period" "$SWEEP_SECS" "$CPU" 0 0
   done
 done
 
@@ -314,13 +317,16 @@ print(f"tick 0 of each run (excluded above): {k['loop']['tick0']}")
 json.dump(res, open(os.path.join(out, "summary.json"), "w"), indent=1)
 print("\nDeadline = one period. cyclictest: wakeups >= one period late; loop: commands sent > one period after the scheduled start (tick 0 excluded)")
 print(f"{'rate Hz':>8}{'period':>7}{'ct idle':>8}{'ct load':>8}{'loop':>6}{'cycles':>7}{'ct p99':>7}{'ctL p99':>8}{'wake p99':>9}{'exec p99':>9}{'ticks':>8}  within idle / loaded")
+# The highest rate up to which every rate measured kept within the limit.
 best = {"idle": None, "loaded": None}
+held = {"idle": True, "loaded": True}
 for rate, e in sorted(res["rates"].items(), key=lambda x: int(x[0])):
     ci, cl, l = e["cyclictest_idle"], e["cyclictest_loaded"], e["loop"]
     ok = {"idle": l["deadline_misses"] <= ci["later_than_period"],
           "loaded": l["deadline_misses"] <= cl["later_than_period"]}
     for kk in ok:
-        if ok[kk] and (best[kk] is None or int(rate) > best[kk]):
+        held[kk] = held[kk] and ok[kk]
+        if held[kk]:
             best[kk] = int(rate)
     print(f"{rate:>8}{e['period_us']:>7}{ci['later_than_period']:>8}{cl['later_than_period']:>8}{l['deadline_misses']:>6}"
           f"{l['missed_cycles']:>7}{ci['p99']:>7.0f}{cl['p99']:>8.0f}{l['wakeup_us']['p99']:>9.1f}{l['exec_us']['p99']:>9.1f}{l['ticks']:>8}"
@@ -329,7 +335,27 @@ print("per round (ct idle / ct loaded / loop): " + "; ".join(
     f"{rate} Hz " + " / ".join(str(list(e[k][f].values())) for k, f in
                                (("cyclictest_idle", "late_by_round"), ("cyclictest_loaded", "late_by_round"), ("loop", "misses_by_round")))
     for rate, e in sorted(res["rates"].items(), key=lambda x: int(x[0]))))
-print(f"highest rate with loop misses <= cyclictest's late wakeups: other CPU idle {best['idle'] or 'none'} Hz;"
+print("\nThe same with cpu_dma_latency held at 0 (cyclictest's default; the loop with rt.cpu_dma_latency_us = 0)")
+print(f"{'rate Hz':>8}{'period':>7}{'ct late':>8}{'loop':>6}{'cycles':>7}{'ct p99':>7}{'wake p99':>9}{'exec p99':>9}{'ticks':>8}  within")
+best_pm, held_pm = None, True
+for rate, e in sorted(res["rates"].items(), key=lambda x: int(x[0])):
+    if "cyclictest_default" not in e or "loop_pmqos" not in e:
+        continue
+    c, l = e["cyclictest_default"], e["loop_pmqos"]
+    ok = l["deadline_misses"] <= c["later_than_period"]
+    held_pm = held_pm and ok
+    best_pm = int(rate) if held_pm else best_pm
+    print(f"{rate:>8}{e['period_us']:>7}{c['later_than_period']:>8}{l['deadline_misses']:>6}{l['missed_cycles']:>7}"
+          f"{c['p99']:>7.0f}{l['wakeup_us']['p99']:>9.1f}{l['exec_us']['p99']:>9.1f}{l['ticks']:>8}  {'yes' if ok else 'no'}")
+print(f"highest rate up to which it held at every rate: {best_pm or 'none'} Hz")
+res["highest_rate_within"] = {"idle": best["idle"], "loaded": best["loaded"], "pmqos": best_pm}
+json.dump(res, open(os.path.join(out, "summary.json"), "w"), indent=1)
+if all(x in k for x in ("loop_pmqos", "loop_spin", "cyclictest_default", "cyclictest_default_loaded")):
+    print(f"1 kHz misses: loop with rt.cpu_dma_latency_us=0 {k['loop_pmqos']['deadline_misses']} against cyclictest with"
+          f" cpu_dma_latency=0 late {k['cyclictest_default']['later_than_period']} (idle) /"
+          f" {k['cyclictest_default_loaded']['later_than_period']} (HIL load);"
+          f" loop with rt.spin_us={spin_us} {k['loop_spin']['deadline_misses']}")
+print(f"highest rate up to which the loop's misses stayed <= cyclictest's late wakeups at every rate: other CPU idle {best['idle'] or 'none'} Hz;"
       f" HIL load on the other CPU {best['loaded'] or 'none'} Hz")
 bad = [r for r, e in res["rates"].items() if not e["loop"]["telemetry_matches_report"]]
 print(f"telemetry rows and misses match the controller's counters: {'yes' if not bad else 'NO at ' + ', '.join(bad)}")
