@@ -196,6 +196,21 @@ fn is_this_ticks_sample(sent_ns: u64, scheduled_ns: u64, align: Align, period_ns
     sent_ns >= (scheduled_ns + align.lead_ns).saturating_sub(period_ns / 2)
 }
 
+/// Whether the grid's phase is off, `err_ns` being how much later than wanted (`lead` before
+/// the expected arrival) the starts come, modulo the period. Late: off as soon as a start
+/// would come after the arrival (`err` > `lead`, at least 1 % of a period): the tick then
+/// finds its sample instead of waiting for it, and the round trip grows by `err` − `lead`.
+/// (A tenth of a period on this side too let the grid settle up to 50 µs after the arrivals
+/// at 1 kHz, for good: bench/roundtrip.sh, same-CPU layout, round trip 5.6× the floor.)
+/// Early: off beyond a tenth of a period, which the tick spends waiting.
+fn phase_is_off(err_ns: u64, align: Align, period_ns: u64) -> bool {
+    if err_ns <= period_ns / 2 {
+        err_ns > align.lead_ns.max(period_ns / 100)
+    } else {
+        period_ns - err_ns > period_ns / 10
+    }
+}
+
 impl RtLoop {
     fn snapshot(
         &mut self,
@@ -342,14 +357,14 @@ impl RtLoop {
             self.tracker.record_skipped(skipped);
             if let (Some(a), Some(at)) = (self.align, arrival.take()) {
                 // Keep the starts `lead` before the arrivals: shift the grid when the phase is
-                // off by more than a tenth of a period on three samples running (one late
-                // sample of the plant's is noise, not a phase change). A shift is a phase
-                // change, not lateness: its skipped starts are not missed cycles.
+                // off (`phase_is_off`) on three samples running (one late sample of the
+                // plant's is noise, not a phase change). A shift is a phase change, not
+                // lateness: its skipped starts are not missed cycles.
                 let period = self.schedule.period_ns();
                 let want = at.saturating_sub(a.lead_ns) % period;
                 let have = self.schedule.next_deadline() % period;
                 let err = (have + period - want) % period;
-                if err > period / 10 && err < period - period / 10 {
+                if phase_is_off(err, a, period) {
                     off_phase += 1;
                 } else {
                     off_phase = 0;
@@ -413,6 +428,29 @@ impl RtLoop {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_phase_is_off_once_the_starts_would_follow_the_arrivals() {
+        // 1 ms period, starts wanted 50 µs before the arrivals.
+        let align = Align { lead_ns: 50_000, max_wait_ns: 300_000 };
+        let period = 1_000_000;
+        for (err, off) in [
+            (0, false),       // on phase
+            (50_000, false),  // starts at the arrival
+            (50_001, true),   // starts after it: the tick would find its sample
+            (90_000, true),   // inside the old tenth-of-a-period band, once let stand
+            (500_000, true),  // half a period late
+            (500_001, true),  // half a period early
+            (899_999, true),  // early by just over a tenth
+            (900_000, false), // early by a tenth: waits 150 µs, tolerated
+            (999_000, false), // 1 µs early
+        ] {
+            assert_eq!(phase_is_off(err, align, period), off, "err {err} ns");
+        }
+        // With no lead the late side still tolerates 1 % of a period of jitter.
+        let no_lead = Align { lead_ns: 0, ..align };
+        assert!(!phase_is_off(10_000, no_lead, period) && phase_is_off(10_001, no_lead, period));
+    }
 
     #[test]
     fn a_sample_from_the_previous_period_is_not_this_ticks() {
