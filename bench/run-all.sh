@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# bench/run-all.sh: every benchmark of docs/PERFORMANCE.md, in one run (about 12 minutes on
+# bench/run-all.sh: every benchmark of docs/PERFORMANCE.md, in one run (about 11 minutes on
 # the 2-vCPU VM, plus the first build).
 #
 #   bench/run-all.sh [filter] [loop] [roundtrip] [footprint]     (default: all four, in order)
