@@ -1009,20 +1009,7 @@ fn op() -> impl Strategy<Value = Op> {
 fn controller_configs() -> impl Strategy<Value = (ControllerConfig, bool)> {
     let modes = prop_oneof![Just(ControlMode::Filtered), Just(ControlMode::Unfiltered)];
     let plaus = prop_oneof![Just((200.0, 800.0)), Just((0.0, 5000.0))];
-    let filter = prop_oneof![
-        Just(FilterSpec::default()),
-        Just(FilterSpec { form: FilterForm::ContinuousDiscrete, ..FilterSpec::default() }),
-        Just(FilterSpec {
-            estimate: vec!["k".into()],
-            p0: P0Spec::Matrix(vec![
-                vec![1.0, -1.0, -1.0],
-                vec![-1.0, 12.0, -2.0],
-                vec![-1.0, -2.0, 25.0]
-            ]),
-            m: 5.0,
-            ..FilterSpec::default()
-        }),
-    ];
+    let filter = proptest::sample::select(core_filter_specs());
     (modes, plaus, filter, any::<bool>(), any::<bool>()).prop_map(
         |(mode, (lo, hi), filter, keyed, gated)| {
             let mut c = ControllerConfig { mode, filter, ..ControllerConfig::default() };
@@ -1319,32 +1306,39 @@ fn measurement() -> impl Strategy<Value = f64> {
     ]
 }
 
-fn filter_specs() -> impl Strategy<Value = FilterSpec> {
-    prop_oneof![
-        Just(FilterSpec::default()),
-        Just(FilterSpec { form: FilterForm::ContinuousDiscrete, ..FilterSpec::default() }),
-        Just(FilterSpec {
+/// The filter set-ups the core's properties run: both forms, and k estimated with a full P(0).
+fn core_filter_specs() -> Vec<FilterSpec> {
+    vec![
+        FilterSpec::default(),
+        FilterSpec { form: FilterForm::ContinuousDiscrete, ..FilterSpec::default() },
+        FilterSpec {
             estimate: vec!["k".into()],
             p0: P0Spec::Matrix(vec![
                 vec![1.0, -1.0, -1.0],
                 vec![-1.0, 12.0, -2.0],
-                vec![-1.0, -2.0, 25.0]
+                vec![-1.0, -2.0, 25.0],
             ]),
             m: 5.0,
             ..FilterSpec::default()
-        }),
-        Just(FilterSpec {
-            estimate: vec!["k".into(), "theta".into()],
-            p0: P0Spec::Matrix(vec![
-                vec![1.0, 0.0, 0.0, 0.0],
-                vec![0.0, 1.0, 0.0, 0.0],
-                vec![0.0, 0.0, 1.0, 0.0],
-                vec![0.0, 0.0, 0.0, 1.0]
-            ]),
-            process_noise: vec![1e-6; 4],
-            ..FilterSpec::default()
-        }),
+        },
     ]
+}
+
+/// The filter's own properties also run k and θ estimated, with process noise.
+fn filter_specs() -> impl Strategy<Value = FilterSpec> {
+    let mut specs = core_filter_specs();
+    specs.push(FilterSpec {
+        estimate: vec!["k".into(), "theta".into()],
+        p0: P0Spec::Matrix(vec![
+            vec![1.0, 0.0, 0.0, 0.0],
+            vec![0.0, 1.0, 0.0, 0.0],
+            vec![0.0, 0.0, 1.0, 0.0],
+            vec![0.0, 0.0, 0.0, 1.0],
+        ]),
+        process_noise: vec![1e-6; 4],
+        ..FilterSpec::default()
+    });
+    proptest::sample::select(specs)
 }
 
 proptest! {

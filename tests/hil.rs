@@ -107,22 +107,26 @@ fn run_one(dir: &Path, spec: Value) -> Value {
     case(&s, &name).clone()
 }
 
+/// Run a 400 s filtered case named `name` with this `hil` section, in `dir`, and check that it
+/// reached the set point (final error within the reference bound); its summary.
+fn run_converged(dir: &Path, name: &str, hil: Value) -> Value {
+    let c =
+        run_one(dir, json!({ "name": name, "mode": "filtered", "duration_s": 400, "hil": hil }));
+    let err = f(&c["final_mean_abs_temperature_error_k"]);
+    let bound = bound(&reference(), "controlled_final_error_max_k");
+    assert!(err <= bound, "{name}: final error {err} K");
+    c
+}
+
 #[test]
 fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
     let _serial = serial();
-    let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let c = &run_one(
+    let c = &run_converged(
         dir.path(),
-        json!({
-            "name": "faults",
-            "mode": "filtered",
-            "duration_s": 400,
-            "hil": { "key": true, "faults": { "drop_every_n": 7, "duplicate_every_n": 11, "reorder_every_n": 13 } }
-        }),
+        "faults",
+        json!({ "key": true, "faults": { "drop_every_n": 7, "duplicate_every_n": 11, "reorder_every_n": 13 } }),
     );
-    let err = f(&c["final_mean_abs_temperature_error_k"]);
-    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
     let (p, ctl) = (&c["plant"], &c["controller"]);
     // Authenticated both ways (hil.key): every genuine datagram verified.
     assert!(dir.path().join("out/faults/hmac.key").exists());
@@ -340,19 +344,9 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
 #[test]
 fn a_loop_that_spins_to_its_starts_converges_without_allocating() {
     let _serial = serial();
-    let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let c = &run_one(
-        dir.path(),
-        json!({
-            "name": "spin",
-            "mode": "filtered",
-            "duration_s": 400,
-            "hil": { "controller": { "rt": { "spin_us": 200 } } }
-        }),
-    );
-    let err = f(&c["final_mean_abs_temperature_error_k"]);
-    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
+    let c =
+        &run_converged(dir.path(), "spin", json!({ "controller": { "rt": { "spin_us": 200 } } }));
     let ctl = &c["controller"];
     assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
     let cpu = f(&ctl["rt_thread_cpu_percent"]);
@@ -367,19 +361,12 @@ fn a_loop_that_spins_to_its_starts_converges_without_allocating() {
 #[test]
 fn an_aligned_loop_converges_without_allocating() {
     let _serial = serial();
-    let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let c = &run_one(
+    let c = &run_converged(
         dir.path(),
-        json!({
-            "name": "align",
-            "mode": "filtered",
-            "duration_s": 400,
-            "hil": { "controller": { "align": { "enabled": true } } }
-        }),
+        "align",
+        json!({ "controller": { "align": { "enabled": true } } }),
     );
-    let err = f(&c["final_mean_abs_temperature_error_k"]);
-    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K");
     let ctl = &c["controller"];
     assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
     assert!(ctl["waited_for_sample"].is_u64() && ctl["realignments"].is_u64(), "{ctl}");
@@ -388,20 +375,13 @@ fn an_aligned_loop_converges_without_allocating() {
 #[test]
 fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
     let _serial = serial();
-    let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let c = &run_one(
+    let c = &run_converged(
         dir.path(),
-        json!({
-            "name": "lossy",
-            "mode": "filtered",
-            "duration_s": 400,
-            "hil": { "faults": { "drop_rate": 0.2, "duplicate_rate": 0.05, "reorder_rate": 0.05,
-                                 "delay_rate": 0.02, "delay_ms": 2.5, "seed": 3 } }
-        }),
+        "lossy",
+        json!({ "faults": { "drop_rate": 0.2, "duplicate_rate": 0.05, "reorder_rate": 0.05,
+                            "delay_rate": 0.02, "delay_ms": 2.5, "seed": 3 } }),
     );
-    let err = f(&c["final_mean_abs_temperature_error_k"]);
-    assert!(err <= bound(&r, "controlled_final_error_max_k"), "final error {err} K with 20% loss");
     let (p, ctl) = (&c["plant"], &c["controller"]);
     let lost = f(&p["faults_dropped"]) / f(&p["samples"]);
     assert!((0.17..0.23).contains(&lost), "drop fraction {lost}");
