@@ -38,22 +38,9 @@ cargo build --release --quiet
 BIN=target/release/cstrctl
 DIR=$OUT/hil
 mkdir -p "$DIR"
-python3 - "$DIR/scenario.json" "$SECS" "$PRIO" "$CPU" <<'PY'
-import json, sys
-path, secs, prio, cpu = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-json.dump({
-    "name": "bench-footprint",
-    "description": "bench/footprint.sh: paper-control's filtered case at 1 kHz",
-    "defaults": {
-        "duration_s": secs * 100, "sample_period_s": 0.1, "seed": 1, "noise": {"model": "I"},
-        "control": {"u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": 1.5e-3},
-        "filter": {"initial_state": "desired", "p0": 2, "m": 20},
-    },
-    "cases": [{"name": "loop", "mode": "filtered", "hil": {"time_scale": 100, "period_us": 1000,
-        "controller": {"rt": {"fifo_priority": prio, "lock_memory": True, "timer_slack_ns": 1,
-                              "cpu_affinity": [cpu]}}}}],
-}, open(path, "w"), indent=1)
-PY
+python3 bench/scenario.py "$DIR/scenario.json" --name bench-footprint \
+  --description "bench/footprint.sh: paper-control's filtered case at 1 kHz" \
+  --period-us 1000 --secs "$SECS" --prio "$PRIO" --cpu "$CPU"
 
 echo "== 1 kHz HIL run, ${SECS} s, sampling /proc every 0.25 s"
 taskset -c "$OTHER" "$BIN" hil --scenario "$DIR/scenario.json" --out "$DIR" >"$DIR/hil.log" 2>&1 &

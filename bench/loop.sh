@@ -98,28 +98,10 @@ cyclic() {
 hil_start() {
   local name=$1 period=$2 secs=$3 loop_cpu=$4 spin=${5:-0} dma=${6:-null} dir=$OUT/$1
   mkdir -p "$dir"
-  python3 - "$dir/scenario.json" "$period" "$secs" "$PRIO" "$loop_cpu" "$spin" "$dma" <<'PY'
-import json, sys
-path, period_us, secs, prio, cpu, spin = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
-dma = json.loads(sys.argv[7])
-ts = 0.1 / (period_us * 1e-6)
-json.dump({
-    "name": f"bench-loop-{period_us}us",
-    "description": "bench/loop.sh: paper-control's filtered case with one sample per loop period",
-    "defaults": {
-        "duration_s": round(secs * ts, 6), "sample_period_s": 0.1, "seed": 1,
-        "noise": {"model": "I"},
-        "control": {"u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": 1.5e-3},
-        "filter": {"initial_state": "desired", "p0": 2, "m": 20},
-    },
-    "cases": [{"name": "loop", "mode": "filtered", "hil": {
-        "time_scale": ts, "period_us": period_us,
-        "controller": {"rt": {"fifo_priority": prio, "lock_memory": True,
-                              "timer_slack_ns": 1, "cpu_affinity": [cpu],
-                              "spin_us": spin, "cpu_dma_latency_us": dma}},
-    }}],
-}, open(path, "w"), indent=1)
-PY
+  python3 bench/scenario.py "$dir/scenario.json" --name "bench-loop-${period}us" \
+    --description "bench/loop.sh: paper-control's filtered case with one sample per loop period" \
+    --period-us "$period" --secs "$secs" --prio "$PRIO" --cpu "$loop_cpu" \
+    --controller "{\"rt\": {\"spin_us\": $spin, \"cpu_dma_latency_us\": $dma}}"
   taskset -c "$OTHER" "$BIN" hil --scenario "$dir/scenario.json" --out "$dir" >"$dir/hil.log" 2>&1 &
   HIL_PID=$!; PIDS+=("$HIL_PID")
 }

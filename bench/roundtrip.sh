@@ -76,24 +76,11 @@ echo_run() {
 hil() {
   local name=$1 pcpu=$2 lcpu=$3 align=$4 dir=$OUT/$1
   mkdir -p "$dir"
-  python3 - "$dir/scenario.json" "$SECS" "$PRIO" "$lcpu" "$align" <<'PY'
-import json, sys
-path, secs, prio, cpu, align = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == "1"
-ctrl = {"rt": {"fifo_priority": prio, "lock_memory": True, "timer_slack_ns": 1, "cpu_affinity": [cpu]}}
-if align:
-    ctrl["align"] = {"enabled": True}
-json.dump({
-    "name": "bench-roundtrip",
-    "description": "bench/roundtrip.sh: paper-control's filtered case at 1 kHz",
-    "defaults": {
-        "duration_s": secs * 100, "sample_period_s": 0.1, "seed": 1, "noise": {"model": "I"},
-        "control": {"u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": 1.5e-3},
-        "filter": {"initial_state": "desired", "p0": 2, "m": 20},
-    },
-    "cases": [{"name": "loop", "mode": "filtered",
-               "hil": {"time_scale": 100, "period_us": 1000, "controller": ctrl}}],
-}, open(path, "w"), indent=1)
-PY
+  local extra='{}'
+  ((align)) && extra='{"align": {"enabled": true}}'
+  python3 bench/scenario.py "$dir/scenario.json" --name bench-roundtrip \
+    --description "bench/roundtrip.sh: paper-control's filtered case at 1 kHz" \
+    --period-us 1000 --secs "$SECS" --prio "$PRIO" --cpu "$lcpu" --controller "$extra"
   taskset -c "$pcpu" "$BIN" hil --scenario "$dir/scenario.json" --out "$dir" >"$dir/hil.log" 2>&1 &
   local pid=$!; PIDS+=("$pid")
   wait "$pid" || { echo "hil $name failed:" >&2; tail -5 "$dir/hil.log" >&2; return 1; }
