@@ -24,7 +24,7 @@ fn settings<const N: usize>(integrator: IntegratorConfig) -> FilterSettings<N, 1
         sample_period: 0.001,
         max_step: 0.01,
         max_gap: 1e9,
-        p_floor: 1e-12,
+        p_max: 1e6,
     }
 }
 
@@ -36,7 +36,8 @@ fn interval<Mdl: Model<N, 1, 1>, const N: usize>(
     p0: SMatrix<f64, N, N>,
     integrator: IntegratorConfig,
 ) {
-    let mut f = Filter::new(model, settings::<N>(integrator), 0.0, x0, p0);
+    let mut f = Filter::new(model, settings::<N>(integrator), 0.0, x0, p0).expect("a PSD P(0)");
+    let prior = *f.state();
     let u = Vector1::new(1.0);
     let mut k = 0u64;
     c.bench_function(name, |b| {
@@ -46,7 +47,7 @@ fn interval<Mdl: Model<N, 1, 1>, const N: usize>(
             let y = 0.1 * (((k.wrapping_mul(2654435761) >> 8) % 2001) as f64 / 1000.0 - 1.0);
             let r = f.handle_sample(k as f64 * 0.001, &u, &Vector1::new(black_box(y)));
             if r.is_err() {
-                f.reinitialize(k as f64 * 0.001, x0, p0);
+                f.reinitialize(k as f64 * 0.001, prior);
             }
             black_box(f.state().x[0])
         })

@@ -33,7 +33,7 @@ fn settings<const N: usize>(integrator: IntegratorConfig) -> FilterSettings<N, 1
         sample_period: DT,
         max_step: 0.01,
         max_gap: 1e9,
-        p_floor: 1e-12,
+        p_max: 1e6,
     }
 }
 
@@ -52,7 +52,8 @@ fn interval<Mdl: Model<N, 1, 1>, const N: usize>(
 ) {
     let p0 = SMatrix::<f64, N, N>::identity() * 0.1;
     let y0 = model.h(&x0)[0];
-    let mut f = Filter::new(model, settings::<N>(integrator), 0.0, x0, p0);
+    let mut f = Filter::new(model, settings::<N>(integrator), 0.0, x0, p0).expect("a PSD P(0)");
+    let prior = *f.state();
     let u = Vector1::new(1.0);
     let (mut total, mut k, mut resets, mut evaluations) = (0u64, 0u64, 0u64, 0u64);
     c.bench_function(name, |b| {
@@ -62,7 +63,7 @@ fn interval<Mdl: Model<N, 1, 1>, const N: usize>(
             if k > REBASE {
                 evaluations += f.integrator_stats().evaluations;
                 let s = *f.state();
-                f.reinitialize(0.0, s.x, s.p);
+                f.reinitialize(0.0, s);
                 k = 1;
             }
             // The pseudo-noise of benches/filter.rs, about the measured steady temperature.
@@ -71,7 +72,7 @@ fn interval<Mdl: Model<N, 1, 1>, const N: usize>(
             if f.handle_sample(t, &u, &Vector1::new(black_box(y0 + e))).is_err() {
                 resets += 1;
                 evaluations += f.integrator_stats().evaluations;
-                f.reinitialize(t, x0, p0);
+                f.reinitialize(t, prior);
             }
             black_box(f.state().x[0])
         })

@@ -163,6 +163,37 @@ pub struct PlantSpec {
     pub initial_temperature_k: f64,
     /// RK4 steps per sample interval for the true plant, 1..=10000.
     pub substeps: u32,
+    /// Steps of the true plant's parameters during the run (a drift the filter has to
+    /// track): at plant time `at_s`, `parameter` (k, theta, e0 or l) becomes `value`.
+    pub parameter_steps: Vec<ParameterStep>,
+}
+
+/// One step of a plant parameter (`plant.parameter_steps`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParameterStep {
+    /// Plant time of the step, s (≥ 0).
+    pub at_s: f64,
+    /// Which dimensionless group: k, theta, e0 or l.
+    pub parameter: String,
+    /// Its new value.
+    pub value: f64,
+}
+
+impl PlantSpec {
+    /// The parameter steps as (time, index, value), in time order (validated names only).
+    pub fn steps(&self) -> Vec<(f64, usize, f64)> {
+        use crate::model::cstr::param::NAMES;
+        let mut v: Vec<(f64, usize, f64)> = self
+            .parameter_steps
+            .iter()
+            .filter_map(|s| {
+                NAMES.iter().position(|n| *n == s.parameter).map(|i| (s.at_s, i, s.value))
+            })
+            .collect();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        v
+    }
 }
 
 impl Default for PlantSpec {
@@ -172,6 +203,7 @@ impl Default for PlantSpec {
             initial_concentration_mol_cm3: 3.531e-7,
             initial_temperature_k: 440.91,
             substeps: 4,
+            parameter_steps: Vec::new(),
         }
     }
 }
@@ -198,6 +230,21 @@ impl PlantSpec {
             1000.0,
         );
         v.int_range(&format!("{prefix}substeps"), u64::from(self.substeps), 1, 10_000);
+        use crate::model::cstr::param::NAMES;
+        for (i, s) in self.parameter_steps.iter().enumerate() {
+            let f = format!("{prefix}parameter_steps[{i}]");
+            v.range(&format!("{f}.at_s"), s.at_s, 0.0, 1e9);
+            if !NAMES.contains(&s.parameter.as_str()) {
+                v.fail(
+                    &format!("{f}.parameter"),
+                    format!("{:?}", s.parameter),
+                    format!("one of {NAMES:?}"),
+                );
+            }
+            if !s.value.is_finite() {
+                v.fail(&format!("{f}.value"), s.value, "a finite number");
+            }
+        }
     }
 }
 
@@ -340,8 +387,55 @@ pub struct FilterSpec {
     pub max_step_s: f64,
     /// Longest gap between samples the filter bridges; beyond, it is re-initialised.
     pub max_gap_s: f64,
-    /// Floor of P's diagonal against round-off (see `filter`'s module doc), ≥ 0; 0: off.
-    pub p_floor: f64,
+    /// Largest trace of P accepted (dimensionless); beyond, the step is a filter failure.
+    pub p_max: f64,
+    /// The consistency monitor (`consistency`): off unless given.
+    pub consistency: Option<ConsistencySpec>,
+    /// What the estimator does when a step fails.
+    pub failures: FailureSpec,
+}
+
+/// The filter-consistency monitor (config `filter.consistency`; see `crate::consistency`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsistencySpec {
+    /// Standard deviation of the measurement noise, K (error model I at T^d: 46 K).
+    pub measurement_sd_k: f64,
+    /// Samples in the sliding window, 10..=100000.
+    pub window_samples: u32,
+    /// Significance of each test per evaluation, (0, 0.1].
+    pub significance: f64,
+    /// Added to P on a detection; default (null): the configured P(0).
+    pub inflate_p: Option<P0Spec>,
+}
+
+impl Default for ConsistencySpec {
+    fn default() -> Self {
+        ConsistencySpec {
+            measurement_sd_k: 46.0,
+            window_samples: 200,
+            significance: 1e-4,
+            inflate_p: None,
+        }
+    }
+}
+
+/// How filter failures are met (config `filter.failures`): each one re-initialises the
+/// filter from its last good estimate with P(0) and control goes on; only `max_failures`
+/// within `window_s` of plant time send the loop fail-safe (a watchdog's error budget).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FailureSpec {
+    /// Failures within the window that make the loop go fail-safe, 1..=64.
+    pub max_failures: u32,
+    /// The window, plant seconds, (0, 1e6].
+    pub window_s: f64,
+}
+
+impl Default for FailureSpec {
+    fn default() -> Self {
+        FailureSpec { max_failures: 3, window_s: 60.0 }
+    }
 }
 
 impl Default for FilterSpec {
@@ -359,7 +453,9 @@ impl Default for FilterSpec {
             integrator: IntegratorConfig::Rk4 { substeps: 1 },
             max_step_s: 1.0,
             max_gap_s: 60.0,
-            p_floor: 1e-12,
+            p_max: 1e6,
+            consistency: None,
+            failures: FailureSpec::default(),
         }
     }
 }
@@ -431,37 +527,6 @@ impl FilterSpec {
                 );
             }
         }
-        match &self.p0 {
-            P0Spec::All(x) => v.range_open_low(&format!("{prefix}p0"), *x, 0.0, 1e6),
-            P0Spec::Matrix(rows) => {
-                let square = rows.len() == n && rows.iter().all(|r| r.len() == n);
-                if !square {
-                    v.fail(
-                        &format!("{prefix}p0"),
-                        format!("{rows:?}"),
-                        format!("a {n}×{n} matrix (n = 2 + estimated parameters)"),
-                    );
-                } else {
-                    for (i, row) in rows.iter().enumerate() {
-                        for (j, &x) in row.iter().enumerate() {
-                            if !x.is_finite() || (rows[j][i] - x).abs() > 1e-12 * x.abs().max(1.0) {
-                                v.fail(
-                                    &format!("{prefix}p0[{i}][{j}]"),
-                                    x,
-                                    "finite and equal to p0[j][i] (symmetric)",
-                                );
-                            } else if i == j && x <= 0.0 {
-                                v.fail(
-                                    &format!("{prefix}p0[{i}][{i}]"),
-                                    x,
-                                    "a diagonal element > 0",
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
         v.range_open_low(&format!("{prefix}m"), self.m, 0.0, 1e9);
         if let Some(r) = self.r {
             v.range_open_low(&format!("{prefix}r"), r, 0.0, 1e12);
@@ -493,7 +558,67 @@ impl FilterSpec {
         }
         v.range_open_low(&format!("{prefix}max_step_s"), self.max_step_s, 0.0, 100.0);
         v.range_open_low(&format!("{prefix}max_gap_s"), self.max_gap_s, 0.0, 1e5);
-        v.range(&format!("{prefix}p_floor"), self.p_floor, 0.0, 1e-3);
+        v.range_open_low(&format!("{prefix}p_max"), self.p_max, 0.0, 1e12);
+        if let Some(c) = &self.consistency {
+            let p = format!("{prefix}consistency.");
+            v.range_open_low(&format!("{p}measurement_sd_k"), c.measurement_sd_k, 0.0, 1000.0);
+            v.int_range(&format!("{p}window_samples"), u64::from(c.window_samples), 10, 100_000);
+            v.range_open_low(&format!("{p}significance"), c.significance, 0.0, 0.1);
+            if let Some(ip) = &c.inflate_p {
+                validate_covariance(v, &format!("{p}inflate_p"), ip, n);
+            }
+        }
+        validate_covariance(v, &format!("{prefix}p0"), &self.p0, n);
+        let f = &self.failures;
+        v.int_range(&format!("{prefix}failures.max_failures"), u64::from(f.max_failures), 1, 64);
+        v.range_open_low(&format!("{prefix}failures.window_s"), f.window_s, 0.0, 1e6);
+    }
+}
+
+/// A covariance setting: a number > 0 for every element, or a symmetric n×n positive
+/// semi-definite matrix.
+fn validate_covariance(v: &mut Validator, field: &str, p: &P0Spec, n: usize) {
+    match p {
+        P0Spec::All(x) => v.range_open_low(field, *x, 0.0, 1e6),
+        P0Spec::Matrix(rows) => {
+            let square = rows.len() == n && rows.iter().all(|r| r.len() == n);
+            if !square {
+                v.fail(
+                    field,
+                    format!("{rows:?}"),
+                    format!("a {n}×{n} matrix (n = 2 + estimated parameters)"),
+                );
+                return;
+            }
+            let mut ok = true;
+            for (i, row) in rows.iter().enumerate() {
+                for (j, &x) in row.iter().enumerate() {
+                    if !x.is_finite() || (rows[j][i] - x).abs() > 1e-12 * x.abs().max(1.0) {
+                        v.fail(
+                            &format!("{field}[{i}][{j}]"),
+                            x,
+                            "finite and equal to [j][i] (symmetric)",
+                        );
+                        ok = false;
+                    } else if i == j && x <= 0.0 {
+                        v.fail(&format!("{field}[{i}][{i}]"), x, "a diagonal element > 0");
+                        ok = false;
+                    }
+                }
+            }
+            if ok {
+                let m = nalgebra::DMatrix::from_fn(n, n, |i, j| rows[i][j]);
+                let min = m.symmetric_eigenvalues().min();
+                let scale = (0..n).map(|i| rows[i][i]).fold(0.0, f64::max);
+                if min < -1e-12 * scale {
+                    v.fail(
+                        field,
+                        format!("{rows:?} (smallest eigenvalue {min:.3e})"),
+                        "a positive semi-definite matrix",
+                    );
+                }
+            }
+        }
     }
 }
 

@@ -4,9 +4,10 @@
 //! is a run-time choice, so this enum holds one instance per supported n (2 to 5: the state
 //! plus up to three parameters) and presents a dimension-free interface in physical terms.
 
-use nalgebra::{SMatrix, SVector, Vector1, Vector2};
+use nalgebra::{SMatrix, Vector1, Vector2};
 
 use crate::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, Validator};
+use crate::consistency::{ConsistencyMonitor, Inconsistency, WindowStats};
 use crate::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
 use crate::model::augmented::{Augmented, Parametric};
 use crate::model::cstr::Cstr;
@@ -18,15 +19,44 @@ pub const MAX_N: usize = 5;
 #[derive(Debug, Clone)]
 struct Inner<Mdl, const N: usize> {
     filter: Filter<Mdl, N, 1, 1>,
-    x0: SVector<f64, N>,
-    p0: SMatrix<f64, N, N>,
+    /// The prior (x̂(0), a factor of P(0)).
+    prior: FilterState<N>,
+    /// What a covariance inflation adds to P (`filter.consistency.inflate_p`).
+    inflation: SMatrix<f64, N, N>,
     /// Plant seconds per unit of model time (the residence time).
     tau_s: f64,
 }
 
-/// A CSTR estimator with 0 to 3 estimated parameters.
+/// A CSTR estimator with 0 to 3 estimated parameters, with its consistency monitor.
 #[derive(Debug, Clone)]
-pub enum Estimator {
+pub struct Estimator {
+    dim: Dim,
+    monitor: Option<Monitor>,
+    inflations: u64,
+}
+
+/// The consistency monitor and the measurement variance it normalises with.
+#[derive(Debug, Clone)]
+struct Monitor {
+    test: ConsistencyMonitor,
+    /// R of the measurement noise, dimensionless ((σ/T0)²).
+    r: f64,
+}
+
+/// What one sample did to the estimator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleOutcome {
+    /// y − h(x̂) (dimensionless; `filter::Update::innovation`).
+    pub innovation: f64,
+    /// The normalised innovation squared r²/(h_x P h_xᵀ + R) (NaN without a monitor).
+    pub nis: f64,
+    /// The consistency monitor fired on this sample, and P was inflated.
+    pub inflated: Option<Inconsistency>,
+}
+
+/// The filter at its dimension.
+#[derive(Debug, Clone)]
+enum Dim {
     /// n = 2: c and T.
     N2(Box<Inner2>),
     /// n = 3: one parameter.
@@ -37,55 +67,51 @@ pub enum Estimator {
     N5(Box<Inner5>),
 }
 
-#[doc(hidden)]
 #[derive(Debug, Clone)]
-pub struct Inner2(Inner<Cstr, 2>);
-#[doc(hidden)]
+struct Inner2(Inner<Cstr, 2>);
 #[derive(Debug, Clone)]
-pub struct Inner3(Inner<Augmented<Cstr, 2, 3>, 3>);
-#[doc(hidden)]
+struct Inner3(Inner<Augmented<Cstr, 2, 3>, 3>);
 #[derive(Debug, Clone)]
-pub struct Inner4(Inner<Augmented<Cstr, 2, 4>, 4>);
-#[doc(hidden)]
+struct Inner4(Inner<Augmented<Cstr, 2, 4>, 4>);
 #[derive(Debug, Clone)]
-pub struct Inner5(Inner<Augmented<Cstr, 2, 5>, 5>);
+struct Inner5(Inner<Augmented<Cstr, 2, 5>, 5>);
 
 macro_rules! each {
     ($self:expr, $i:ident => $body:expr) => {
-        match $self {
-            Estimator::N2(b) => {
+        match &$self.dim {
+            Dim::N2(b) => {
                 let $i = &b.0;
                 $body
             }
-            Estimator::N3(b) => {
+            Dim::N3(b) => {
                 let $i = &b.0;
                 $body
             }
-            Estimator::N4(b) => {
+            Dim::N4(b) => {
                 let $i = &b.0;
                 $body
             }
-            Estimator::N5(b) => {
+            Dim::N5(b) => {
                 let $i = &b.0;
                 $body
             }
         }
     };
     (mut $self:expr, $i:ident => $body:expr) => {
-        match $self {
-            Estimator::N2(b) => {
+        match &mut $self.dim {
+            Dim::N2(b) => {
                 let $i = &mut b.0;
                 $body
             }
-            Estimator::N3(b) => {
+            Dim::N3(b) => {
                 let $i = &mut b.0;
                 $body
             }
-            Estimator::N4(b) => {
+            Dim::N4(b) => {
                 let $i = &mut b.0;
                 $body
             }
-            Estimator::N5(b) => {
+            Dim::N5(b) => {
                 let $i = &mut b.0;
                 $body
             }
@@ -125,7 +151,7 @@ fn settings<const N: usize>(
         sample_period: dt,
         max_step: spec.max_step_s / tau_s,
         max_gap: spec.max_gap_s / tau_s,
-        p_floor: spec.p_floor,
+        p_max: spec.p_max,
     }
 }
 
@@ -174,36 +200,57 @@ impl Estimator {
                 allowed: "up to 3 of k, theta, e0, l".into(),
             }]
         }
+        let factor_err = |field: &str| {
+            let field = field.to_string();
+            move |e: FilterError| {
+                vec![FieldError {
+                    field: field.clone(),
+                    value: e.to_string(),
+                    allowed: "a positive semi-definite matrix".into(),
+                }]
+            }
+        };
+        macro_rules! inner {
+            ($n:literal, $model:expr, $z0:expr) => {{
+                let p0 = p0_matrix::<$n>(&spec.p0);
+                let inflate = spec.consistency.as_ref().and_then(|c| c.inflate_p.as_ref());
+                let inflation = inflate.map_or(p0, p0_matrix::<$n>);
+                let filter =
+                    Filter::new($model, settings::<$n>(spec, tau, sample_period_s), 0.0, $z0, p0)
+                        .map_err(factor_err("filter.p0"))?;
+                crate::filter::psd_factor(&inflation).map_err(|j| {
+                    factor_err("filter.consistency.inflate_p")(FilterError::NotPsd(j))
+                })?;
+                Inner { prior: *filter.state(), filter, inflation, tau_s: tau }
+            }};
+        }
         macro_rules! build {
             ($n:literal, $variant:ident, $inner:ident) => {{
                 let a = Augmented::<Cstr, 2, $n>::new(base, &idx).map_err(aug_err)?;
                 let z0 = a.augment(&x0);
-                let p0 = p0_matrix::<$n>(&spec.p0);
-                let filter =
-                    Filter::new(a, settings::<$n>(spec, tau, sample_period_s), 0.0, z0, p0);
-                Estimator::$variant(Box::new($inner(Inner { filter, x0: z0, p0, tau_s: tau })))
+                Dim::$variant(Box::new($inner(inner!($n, a, z0))))
             }};
         }
-        Ok(match idx.len() {
-            0 => {
-                let p0 = p0_matrix::<2>(&spec.p0);
-                let filter =
-                    Filter::new(model, settings::<2>(spec, tau, sample_period_s), 0.0, x0, p0);
-                Estimator::N2(Box::new(Inner2(Inner { filter, x0, p0, tau_s: tau })))
-            }
+        let dim = match idx.len() {
+            0 => Dim::N2(Box::new(Inner2(inner!(2, model, x0)))),
             1 => build!(3, N3, Inner3),
             2 => build!(4, N4, Inner4),
             _ => build!(5, N5, Inner5),
-        })
+        };
+        let monitor = spec.consistency.as_ref().map(|c| Monitor {
+            test: ConsistencyMonitor::new(c.window_samples as usize, c.significance),
+            r: (c.measurement_sd_k / model.scales.t0).powi(2),
+        });
+        Ok(Estimator { dim, monitor, inflations: 0 })
     }
 
     /// The augmented dimension n.
     pub fn dimension(&self) -> usize {
-        match self {
-            Estimator::N2(_) => 2,
-            Estimator::N3(_) => 3,
-            Estimator::N4(_) => 4,
-            Estimator::N5(_) => 5,
+        match self.dim {
+            Dim::N2(_) => 2,
+            Dim::N3(_) => 3,
+            Dim::N4(_) => 4,
+            Dim::N5(_) => 5,
         }
     }
 
@@ -213,8 +260,14 @@ impl Estimator {
     }
 
     /// Use a sample of the dimensionless temperature `y` taken at plant time `t_s`, with the
-    /// dimensionless input `u` held since the previous one. Returns the innovation.
-    pub fn handle_sample(&mut self, t_s: f64, u: f64, y: f64) -> Result<f64, FilterError> {
+    /// dimensionless input `u` held since the previous one. On an error the estimate is
+    /// left at its last good value (the caller restarts it: [`Estimator::reset_keep_estimate`]).
+    pub fn handle_sample(
+        &mut self,
+        t_s: f64,
+        u: f64,
+        y: f64,
+    ) -> Result<SampleOutcome, FilterError> {
         self.handle_sample_switched(t_s, u, f64::NEG_INFINITY, u, y)
     }
 
@@ -227,24 +280,76 @@ impl Estimator {
         switch_at_s: f64,
         u_after: f64,
         y: f64,
-    ) -> Result<f64, FilterError> {
+    ) -> Result<SampleOutcome, FilterError> {
         let y = Vector1::new(y);
-        each!(mut self, i => {
+        let up = each!(mut self, i => {
             let u = InputProfile {
                 before: Vector1::new(u_before),
                 switch_at: switch_at_s / i.tau_s,
                 after: Vector1::new(u_after),
             };
-            i.filter.handle_sample_with(t_s / i.tau_s, &u, &y).map(|up| up.innovation[0])
-        })
+            i.filter.handle_sample_with(t_s / i.tau_s, &u, &y)
+        })?;
+        let (r, hph) = (up.innovation[0], up.hph[(0, 0)]);
+        Ok(self.observe(r, hph))
+    }
+
+    /// The normalised innovation squared of a sample y (dimensionless temperature) against
+    /// the current estimate, without using it (NaN without a monitor): what an innovation
+    /// gate tests.
+    pub fn nis_of(&self, y: f64) -> f64 {
+        let Some(m) = &self.monitor else { return f64::NAN };
+        let e = self.estimate();
+        let r = y - e.x[1];
+        r * r / (e.p_diag[1] + m.r)
+    }
+
+    /// Count a sample the innovation gate refused into the consistency window: a filter
+    /// whose estimate has left the truth refuses the truth, and that is what the monitor is
+    /// there to see. Returns the detection, if this sample completed one (P inflated).
+    pub fn observe_refused(&mut self, y: f64) -> Option<Inconsistency> {
+        let e = self.estimate();
+        self.observe(y - e.x[1], e.p_diag[1]).inflated
+    }
+
+    fn observe(&mut self, r: f64, hph: f64) -> SampleOutcome {
+        let Some(m) = &mut self.monitor else {
+            return SampleOutcome { innovation: r, nis: f64::NAN, inflated: None };
+        };
+        let s = hph + m.r;
+        let nis = r * r / s;
+        let found = m.test.observe(r, s);
+        if found.is_some() {
+            // The inflation is validated positive semi-definite at construction, and S Sᵀ is,
+            // so the sum is: the factorisation cannot fail but on non-finite values, which
+            // a step's health check has already refused.
+            let ok = each!(mut self, i => i.filter.inflate(&i.inflation).is_ok());
+            if ok {
+                self.inflations += 1;
+            }
+        }
+        SampleOutcome { innovation: r, nis, inflated: found }
+    }
+
+    /// Covariance inflations by the consistency monitor so far.
+    pub fn inflations(&self) -> u64 {
+        self.inflations
+    }
+
+    /// The consistency monitor's last full window (None: no monitor).
+    pub fn consistency(&self) -> Option<WindowStats> {
+        self.monitor.as_ref().map(|m| m.test.last())
     }
 
     /// Restart from the configured prior at plant time `t_s`.
     pub fn reset_to_prior(&mut self, t_s: f64) {
         each!(mut self, i => {
             let t = t_s / i.tau_s;
-            i.filter.reinitialize(t, i.x0, i.p0)
-        })
+            i.filter.reinitialize(t, i.prior)
+        });
+        if let Some(m) = &mut self.monitor {
+            m.test.clear();
+        }
     }
 
     /// Restart at plant time `t_s` from the current estimate (the last good one) with the
@@ -253,8 +358,11 @@ impl Estimator {
         each!(mut self, i => {
             let t = t_s / i.tau_s;
             let x = i.filter.state().x;
-            i.filter.reinitialize(t, x, i.p0)
-        })
+            i.filter.reinitialize(t, FilterState { x, s: i.prior.s })
+        });
+        if let Some(m) = &mut self.monitor {
+            m.test.clear();
+        }
     }
 
     /// The current estimate.
@@ -264,17 +372,12 @@ impl Estimator {
 
     /// The model the controller acts on: the nominal CSTR with the estimated parameters.
     pub fn control_model(&self) -> Cstr {
-        match self {
-            Estimator::N2(b) => *b.0.filter.model(),
-            Estimator::N3(b) => with_params(&b.0.filter),
-            Estimator::N4(b) => with_params(&b.0.filter),
-            Estimator::N5(b) => with_params(&b.0.filter),
+        match &self.dim {
+            Dim::N2(b) => *b.0.filter.model(),
+            Dim::N3(b) => with_params(&b.0.filter),
+            Dim::N4(b) => with_params(&b.0.filter),
+            Dim::N5(b) => with_params(&b.0.filter),
         }
-    }
-
-    /// How many times a diagonal element of P was raised to its floor.
-    pub fn floor_repairs(&self) -> u64 {
-        each!(self, i => i.filter.floor_repairs())
     }
 
     /// Integrator work so far.
@@ -297,8 +400,7 @@ fn snapshot<const N: usize>(s: &FilterState<N>) -> Estimate {
     for j in 0..N - 2 {
         e.params[j] = s.x[2 + j];
     }
-    for j in 0..N {
-        e.p_diag[j] = s.p[(j, j)];
-    }
+    let d = s.p_diag();
+    e.p_diag[..N].copy_from_slice(d.as_slice());
     e
 }

@@ -8,16 +8,19 @@
 //! - [`model`]: the process model trait; the CSTR of Eqs. (27)–(31); state augmentation for
 //!   parameter estimation, Eqs. (18)–(19).
 //! - [`integrate`]: allocation-free RK4 and Kutta–Merson integrators.
-//! - [`filter`]: the nonlinear filter, Eqs. (16)–(17), and the continuous-discrete EKF.
+//! - [`filter`]: the nonlinear filter, Eqs. (16)–(17), and the continuous-discrete EKF, in
+//!   square-root form.
+//! - [`consistency`]: the NIS and innovation-mean tests that tell a filter that is wrong.
 //! - [`control`]: the instantaneous-optimal law, Eqs. (25)–(26).
 //! - [`estimator`]: the CSTR filter at the dimension a configuration picks.
 //! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
 //! - [`config`]: configuration structs and their validation.
-//! - [`scenario`], [`sim`], [`metrics`], [`plot`]: offline simulation of the paper's studies
+//! - [`scenario`], [`sim`], [`sweep`], [`metrics`], [`plot`]: offline simulation of the paper's studies
 //!   in simulated time, its figures of merit and plots.
 
 pub mod alloc_count;
 pub mod config;
+pub mod consistency;
 pub mod control;
 pub mod controller;
 pub mod deadline;
@@ -38,3 +41,4 @@ pub mod scenario;
 pub mod service;
 pub mod session;
 pub mod sim;
+pub mod sweep;

@@ -43,6 +43,22 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Run a scenario over many noise seeds and report the distribution of its figures
+    /// (failures, ISE, ISE against the deterministic case of the same seed).
+    Sweep {
+        /// A built-in scenario or a file, as for `sim`.
+        #[arg(long, default_value = "paper-control")]
+        scenario: String,
+        /// Seeds, `A..B` inclusive (or one seed).
+        #[arg(long, default_value = "1..40")]
+        seeds: String,
+        /// Where sweep.json goes.
+        #[arg(long, default_value = "out/sweep")]
+        out: PathBuf,
+        /// Threads (default: the CPUs available).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// Run the plant simulator (the true CSTR behind a UDP socket).
     Plant {
         /// Plant configuration (JSON; see docs/CONFIG.md).
@@ -122,6 +138,21 @@ fn stderr_logging() -> Result<cstrctl::service::LogHandle> {
     cstrctl::service::init_logging(&spec)
 }
 
+/// `A..B` (inclusive) or `N`.
+fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {
+    let bad =
+        || anyhow::anyhow!("--seeds {s:?}: expected A..B with 0 ≤ A ≤ B (inclusive), or one seed");
+    let (a, b) = match s.split_once("..") {
+        Some((a, b)) => (a.trim(), b.trim().trim_start_matches('=')),
+        None => (s.trim(), s.trim()),
+    };
+    let (a, b): (u64, u64) = (a.parse().map_err(|_| bad())?, b.parse().map_err(|_| bad())?);
+    if a > b {
+        return Err(bad());
+    }
+    Ok(a..=b)
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Sim { scenario, out, seed } => {
@@ -135,6 +166,21 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("writing outputs of {}", s.name))?;
             print!("{}", report::table(&runs.iter().map(|r| &r.summary).collect::<Vec<_>>()));
             println!("outputs in {}", out.display());
+            Ok(())
+        }
+        Command::Sweep { scenario, seeds, out, threads } => {
+            let s = Scenario::load(&scenario)?;
+            let range = parse_seeds(&seeds)?;
+            let threads = threads.unwrap_or_else(|| {
+                std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+            });
+            let w = cstrctl::sweep::run(&s, range, threads)?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let path = out.join("sweep.json");
+            std::fs::write(&path, serde_json::to_string_pretty(&w)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+            print!("{}", cstrctl::sweep::table(&w));
+            println!("written to {}", path.display());
             Ok(())
         }
         Command::Plant { config } => {

@@ -115,6 +115,10 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
     let mut x = x_true0;
     let mut u_prev = plant.u_of(c.open_loop_u_cal_cm2_s_k);
     let mut failures = 0;
+    // The true plant, whose parameters may step during the run; the filter keeps `plant`.
+    let mut truth = plant;
+    let steps = spec.plant.steps();
+    let mut next_step = 0;
     for k in 0..=n {
         let t_s = k as f64 * spec.sample_period_s;
         let y = noise.measure(x[1]);
@@ -139,7 +143,7 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
                 (b[0], u[0])
             }
             ControlMode::Deterministic => {
-                let (b, u) = law.compute(&plant, &x);
+                let (b, u) = law.compute(&truth, &x);
                 (b[0], u[0])
             }
         };
@@ -159,16 +163,22 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
             let t = t_s / tau_s;
             for (a, b, uu) in [(t, t + d, u_prev), (t + d, t + dt, u)] {
                 let uu = Vector1::new(uu);
-                x = integ.integrate(|_, x: &Vector2<f64>| plant.f(x, &uu), a, x, b).map_err(
-                    |e| {
-                        invalid(vec![crate::config::FieldError {
-                            field: "plant".into(),
-                            value: format!("integration failed at t = {t_s} s: {e}"),
-                            allowed: "a plant that stays finite (check physical and substeps)"
-                                .into(),
-                        }])
-                    },
-                )?;
+                // A parameter step applies from the first interval that starts at or after it.
+                while let Some(&(at, i, v)) = steps.get(next_step) {
+                    if at / tau_s > a {
+                        break;
+                    }
+                    crate::model::augmented::Parametric::<2, 1>::set(&mut truth, i, v);
+                    next_step += 1;
+                }
+                let m = truth;
+                x = integ.integrate(|_, x: &Vector2<f64>| m.f(x, &uu), a, x, b).map_err(|e| {
+                    invalid(vec![crate::config::FieldError {
+                        field: "plant".into(),
+                        value: format!("integration failed at t = {t_s} s: {e}"),
+                        allowed: "a plant that stays finite (check physical and substeps)".into(),
+                    }])
+                })?;
             }
         }
         u_prev = u;
@@ -193,7 +203,13 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
     for (j, name) in spec.filter.estimate.iter().enumerate() {
         let i = param::NAMES.iter().position(|n| n == name).unwrap_or(0);
         let vals: Vec<f64> = records.iter().filter(last).map(|r| r.estimate.params[j]).collect();
-        let truth = crate::model::augmented::Parametric::get(m, i);
+        let truth = spec
+            .plant
+            .parameter_steps
+            .iter()
+            .rev()
+            .find(|s| s.parameter == *name)
+            .map_or_else(|| crate::model::augmented::Parametric::get(m, i), |s| s.value);
         parameters.insert(
             name.clone(),
             ParameterFigure {

@@ -1378,7 +1378,7 @@ proptest! {
             let n = 2 + e.n_params;
             prop_assert!(e.x.iter().all(|v| v.is_finite()), "x̂ {:?} after ({:?}, {}, {})", e.x, s, u, y);
             prop_assert!(e.params[..e.n_params].iter().all(|v| v.is_finite()), "{:?}", e);
-            prop_assert!(e.p_diag[..n].iter().all(|v| v.is_finite() && *v > 0.0), "P {:?}", e.p_diag);
+            prop_assert!(e.p_diag[..n].iter().all(|v| v.is_finite() && *v >= 0.0), "P {:?}", e.p_diag);
             let (_, uc) = law.compute(&est.control_model(), &Vector2::new(e.x[0], e.x[1]));
             prop_assert!(
                 uc[0].is_finite() && uc[0] >= law.lower[0] && uc[0] <= law.upper[0],

@@ -71,6 +71,11 @@ pub struct CoreSettings {
     pub max_consecutive_misses: u64,
     /// Valid samples after a filter failure before leaving fail-safe.
     pub filter_recovery_samples: u32,
+    /// Filter failures within `filter_failure_window_s` of plant time that make the loop go
+    /// fail-safe; fewer are met by a restart from the last good estimate alone.
+    pub filter_max_failures: u32,
+    /// The window of `filter_max_failures`, plant seconds.
+    pub filter_failure_window_s: f64,
     /// U commanded in fail-safe mode, cal/(cm² s K).
     pub fail_safe_u_cal_cm2_s_k: f64,
     /// U held in open-loop mode, cal/(cm² s K).
@@ -85,10 +90,12 @@ pub struct CoreSettings {
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
 /// χ² threshold (one degree of freedom), as robot_localization gates its measurements. A
-/// sample that fails is counted (`innovation`) and never reaches the filter; after
-/// `max_consecutive` failures in a row the estimate, not the samples, is taken to be wrong:
-/// the filter restarts with its P(0) (which widens the gate) and the loop goes fail-safe
-/// while it recovers.
+/// sample that fails is counted (`innovation`) and never reaches the filter's update, but
+/// it does enter the consistency window (a filter that has left the truth refuses the truth:
+/// the monitor sees the refusals and inflates P, which widens the gate). After
+/// `max_consecutive` failures in a row the estimate, not the samples, is taken to be wrong
+/// at once: the filter restarts with its P(0) and the loop goes fail-safe while it
+/// recovers.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InnovationGate {
     /// R: the variance of the measurement noise, dimensionless ((σ/T0)²).
@@ -106,10 +113,16 @@ pub struct CoreCounters {
     pub samples_ok: u64,
     /// Datagrams rejected, by reason.
     pub rejected: RejectCounts,
-    /// Filter failures (each followed by a re-initialisation).
+    /// Filter failures (each followed by a re-initialisation from the last good estimate).
     pub filter_failures: u64,
-    /// Times P's diagonal was raised to its floor.
-    pub filter_floor_repairs: u64,
+    /// Times `filter_max_failures` within the window sent the loop fail-safe.
+    pub filter_fail_safes: u64,
+    /// Covariance inflations by the consistency monitor.
+    pub consistency_inflations: u64,
+    /// Polls (ticks) that found more than one new sample: a catch-up after a stall.
+    pub catch_up_ticks: u64,
+    /// The most samples one poll found.
+    pub max_samples_per_tick: u64,
     /// New plant sessions detected (sequence numbers started over).
     pub sessions: u64,
     /// Changes between normal and fail-safe mode.
@@ -133,6 +146,9 @@ pub struct LastSample {
     pub innovation_k: f64,
 }
 
+/// Most failures a failure budget may count (config `filter.failures.max_failures`).
+pub const MAX_FAILURE_BUDGET: usize = 64;
+
 /// The controller core.
 #[derive(Debug, Clone)]
 pub struct ControllerCore {
@@ -147,6 +163,13 @@ pub struct ControllerCore {
     start_ns: u64,
     recovering: u32,
     gated_in_a_row: u32,
+    /// Plant times of the recent filter failures (a ring; `failure_head` is the next slot).
+    failure_times: [f64; MAX_FAILURE_BUDGET],
+    failure_head: usize,
+    /// Samples accepted since the last poll.
+    samples_since_poll: u64,
+    /// The last consistency detection, for telemetry and logs.
+    last_inconsistency: Option<crate::consistency::Inconsistency>,
     reasons: FailSafeReasons,
     /// u of the law at the last sample (sent at the next poll, unless fail-safe).
     u: f64,
@@ -193,6 +216,10 @@ impl ControllerCore {
             start_ns: now_ns,
             recovering: 0,
             gated_in_a_row: 0,
+            failure_times: [f64::NEG_INFINITY; MAX_FAILURE_BUDGET],
+            failure_head: 0,
+            samples_since_poll: 0,
+            last_inconsistency: None,
             reasons: FailSafeReasons(FailSafeReasons::NO_SAMPLES),
             u,
             // The plant's U before any command is U^d: u = 1.
@@ -239,11 +266,18 @@ impl ControllerCore {
             return Ok(());
         }
         let e = self.est.estimate();
-        let r = self.model.x2_of_temperature(sample.temperature_k) - e.x[1];
+        let y = self.model.x2_of_temperature(sample.temperature_k);
+        let r = y - e.x[1];
         let nis = r * r / (e.p_diag[1] + g.r);
         if nis.is_finite() && nis <= g.threshold {
             self.gated_in_a_row = 0;
             return Ok(());
+        }
+        if let Some(kind) = self.est.observe_refused(y) {
+            self.counters.consistency_inflations += 1;
+            self.last_inconsistency = Some(kind);
+            self.gated_in_a_row = 0;
+            return Err(Reject::Innovation);
         }
         self.gated_in_a_row += 1;
         if self.gated_in_a_row >= g.max_consecutive.max(1) {
@@ -285,21 +319,30 @@ impl ControllerCore {
             self.u_sent,
             y,
         ) {
-            Ok(i) => i,
+            Ok(o) => {
+                if let Some(kind) = o.inflated {
+                    self.counters.consistency_inflations += 1;
+                    self.last_inconsistency = Some(kind);
+                }
+                o.innovation
+            }
             Err(_) => {
-                // Keep what was learnt, forget the covariance; fail-safe until it has seen
-                // `filter_recovery_samples` good samples again.
+                // Keep what was learnt, forget the covariance, keep controlling; fail-safe
+                // only when failures come faster than the budget allows.
                 self.est.reset_keep_estimate(sample.plant_time_s);
                 self.counters.filter_failures += 1;
-                self.recovering = self.s.filter_recovery_samples.max(1);
+                if self.failure_budget_spent(sample.plant_time_s) {
+                    self.counters.filter_fail_safes += 1;
+                    self.recovering = self.s.filter_recovery_samples.max(1);
+                }
                 f64::NAN
             }
         };
         if innovation.is_finite() && self.recovering > 0 {
             self.recovering -= 1;
         }
-        self.counters.filter_floor_repairs = self.est.floor_repairs();
         self.counters.samples_ok += 1;
+        self.samples_since_poll += 1;
         self.last_valid_ns = Some(now_ns);
         self.last_sent_unix_ns = sample.sent_unix_ns;
         self.last = Some(LastSample {
@@ -328,6 +371,17 @@ impl ControllerCore {
         self.u = u;
     }
 
+    /// Record a filter failure at plant time `t_s`; true when `filter_max_failures` of them
+    /// fall within the window ending at it.
+    fn failure_budget_spent(&mut self, t_s: f64) -> bool {
+        let n = (self.s.filter_max_failures as usize).clamp(1, MAX_FAILURE_BUDGET);
+        self.failure_times[self.failure_head % n] = t_s;
+        self.failure_head = (self.failure_head + 1) % n;
+        // The oldest of the last n failures is the slot to be written next.
+        let oldest = self.failure_times[self.failure_head % n];
+        t_s - oldest <= self.s.filter_failure_window_s
+    }
+
     /// Plant seconds per wall nanosecond, from the send stamps of this session's samples
     /// (the plant's own clock: no clock of ours enters).
     fn plant_seconds_per_ns(&self) -> Option<f64> {
@@ -353,6 +407,12 @@ impl ControllerCore {
         consecutive_misses: u64,
     ) -> Command {
         let before = self.reasons;
+        if self.samples_since_poll > 1 {
+            self.counters.catch_up_ticks += 1;
+        }
+        self.counters.max_samples_per_tick =
+            self.counters.max_samples_per_tick.max(self.samples_since_poll);
+        self.samples_since_poll = 0;
         let since = self.last_valid_ns.unwrap_or(self.start_ns);
         let stale =
             self.last_valid_ns.is_none() || now_ns.saturating_sub(since) > self.s.sample_timeout_ns;
@@ -420,6 +480,13 @@ impl ControllerCore {
         self.est.estimate()
     }
 
+    /// The consistency monitor's last full window and its last detection (None: no monitor).
+    pub fn consistency(
+        &self,
+    ) -> Option<(crate::consistency::WindowStats, Option<crate::consistency::Inconsistency>)> {
+        self.est.consistency().map(|w| (w, self.last_inconsistency))
+    }
+
     /// The last accepted sample.
     pub fn last_sample(&self) -> Option<LastSample> {
         self.last
@@ -472,6 +539,8 @@ mod tests {
             sample_timeout_ns: 500_000_000,
             max_consecutive_misses: 5,
             filter_recovery_samples: 3,
+            filter_max_failures: 1,
+            filter_failure_window_s: 60.0,
             fail_safe_u_cal_cm2_s_k: 1.5e-3,
             open_loop_u_cal_cm2_s_k: 5e-4,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),

@@ -28,7 +28,7 @@ use crate::net::Endpoint;
 use crate::protocol::{Key, Plausibility};
 use crate::rt::{self, RtOptions};
 
-use self::core::{ControllerCore, CoreSettings, FailSafeReasons};
+use self::core::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
 use self::rt_loop::{InjectDelay, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
 
@@ -343,6 +343,8 @@ impl ControllerConfig {
             sample_timeout_ns: self.sample_timeout_ms * 1_000_000,
             max_consecutive_misses: self.max_consecutive_misses,
             filter_recovery_samples: self.filter_recovery_samples,
+            filter_max_failures: self.filter.failures.max_failures,
+            filter_failure_window_s: self.filter.failures.window_s,
             fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
             open_loop_u_cal_cm2_s_k: self.control.open_loop_u_cal_cm2_s_k,
             u_bounds_cal_cm2_s_k: (
@@ -477,6 +479,34 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
     }
 }
 
+/// Filter failures and consistency detections since the last call, once each, at warning:
+/// an operator filters on `FILTER_EVENT` (`restart`, `inflation`).
+fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
+    let c = &s.core;
+    if c.filter_failures > seen.filter_failures {
+        tracing::warn!(
+            filter_event = "restart",
+            filter_failures = c.filter_failures,
+            new_failures = c.filter_failures - seen.filter_failures,
+            filter_fail_safes = c.filter_fail_safes,
+            temperature_hat_k = model.temperature(s.estimate.x[1]),
+            "filter step refused: restarted from the last good estimate"
+        );
+    }
+    if c.consistency_inflations > seen.consistency_inflations {
+        let (w, kind) = s.consistency.unwrap_or_default();
+        tracing::warn!(
+            filter_event = "inflation",
+            inconsistency = kind.map_or("unknown", |k| k.as_str()),
+            consistency_inflations = c.consistency_inflations,
+            window_mean_nis = w.mean_nis,
+            window_mean_z = w.mean_z,
+            "filter inconsistent with its innovations: covariance inflated"
+        );
+    }
+    *seen = *c;
+}
+
 fn log_mode_change(s: &Snapshot) {
     let r = FailSafeReasons(s.reasons);
     if r.is_empty() {
@@ -524,6 +554,7 @@ pub async fn run(
     let stop = Arc::new(AtomicBool::new(false));
     let heartbeat = Arc::new(AtomicU64::new(0));
     let (mut reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
+    let mut seen = CoreCounters::default();
     let mut stats = Stats::new(
         model,
         &cfg.filter.estimate,
@@ -661,7 +692,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen);
                 if thread.is_finished() {
                     break;
                 }
@@ -678,7 +709,7 @@ pub async fn run(
         .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
         .map_err(|_| anyhow!("the real-time thread panicked"))?
         .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
-    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model);
+    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen);
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
@@ -708,6 +739,7 @@ fn drain(
     snaps: &mut rtrb::Consumer<Snapshot>,
     stats: &mut Stats,
     model: &Cstr,
+    seen: &mut CoreCounters,
 ) {
     while let Ok(r) = rec.pop() {
         stats.on_record(&r);
@@ -716,6 +748,9 @@ fn drain(
         tracing::error!(error = %e, "telemetry write failed; control continues, rows from now on are lost");
     }
     while let Ok(s) = snaps.pop() {
+        if s.filter_event {
+            log_filter_events(&s, seen, model);
+        }
         if s.mode_changed {
             log_mode_change(&s);
         }

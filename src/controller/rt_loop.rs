@@ -7,6 +7,7 @@ use std::net::{SocketAddr, UdpSocket};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
+use crate::consistency::{Inconsistency, WindowStats};
 use crate::controller::core::{ControllerCore, CoreCounters, LastSample};
 use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
 use crate::estimator::Estimate;
@@ -105,6 +106,10 @@ pub struct Snapshot {
     pub periodic: bool,
     /// The mode changed at this tick.
     pub mode_changed: bool,
+    /// The filter failed or its consistency monitor fired since the previous snapshot.
+    pub filter_event: bool,
+    /// The consistency monitor's last window and detection (None: no monitor).
+    pub consistency: Option<(WindowStats, Option<Inconsistency>)>,
     /// The newest accepted sample.
     pub sample: Option<LastSample>,
     /// The estimate now.
@@ -235,6 +240,8 @@ impl RtLoop {
             reasons: self.core.reasons().0,
             periodic,
             mode_changed,
+            filter_event: false,
+            consistency: self.core.consistency(),
             sample: self.core.last_sample(),
             estimate: self.core.estimate(),
         }
@@ -281,6 +288,7 @@ impl RtLoop {
         let mut counters = LoopCounters::default();
         let mut tick: u64 = 0;
         let mut last_reasons = self.core.reasons().0;
+        let mut last_filter_events = 0u64;
         let mut stalled = false;
         let mut arrival: Option<u64> = None;
         let mut off_phase = 0u32;
@@ -399,9 +407,14 @@ impl RtLoop {
             let reasons = self.core.reasons().0;
             let periodic = self.snapshot_every > 0 && tick % self.snapshot_every == 0;
             let mode_changed = reasons != last_reasons;
-            if periodic || mode_changed {
+            let c = self.core.counters();
+            let filter_events = c.filter_failures + c.consistency_inflations;
+            let filter_event = filter_events != last_filter_events;
+            if periodic || mode_changed || filter_event {
                 last_reasons = reasons;
-                let snap = self.snapshot(tick, periodic, mode_changed, &mut counters);
+                last_filter_events = filter_events;
+                let mut snap = self.snapshot(tick, periodic, mode_changed, &mut counters);
+                snap.filter_event = filter_event;
                 if self.snapshots.push(snap).is_err() {
                     counters.snapshots_dropped += 1;
                 }

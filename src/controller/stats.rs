@@ -110,10 +110,16 @@ pub struct Report {
     pub samples_duplicate: u64,
     /// Samples older than one already applied (`stale`).
     pub samples_late: u64,
-    /// Filter failures (each reset).
+    /// Filter failures (each a restart from the last good estimate).
     pub filter_failures: u64,
-    /// P's diagonal raised to its floor.
-    pub filter_floor_repairs: u64,
+    /// Times the failure budget was spent and the loop went fail-safe for the filter.
+    pub filter_fail_safes: u64,
+    /// Covariance inflations by the consistency monitor.
+    pub consistency_inflations: u64,
+    /// Ticks that found more than one new sample (a catch-up after a stall).
+    pub catch_up_ticks: u64,
+    /// The most samples one tick found.
+    pub max_samples_per_tick: u64,
     /// Plant sessions seen.
     pub sessions: u64,
     /// Changes between normal and fail-safe.
@@ -318,7 +324,10 @@ impl Stats {
             samples_duplicate: c.rejected.get(Reject::Replay),
             samples_late: c.rejected.get(Reject::Stale),
             filter_failures: c.filter_failures,
-            filter_floor_repairs: c.filter_floor_repairs,
+            filter_fail_safes: c.filter_fail_safes,
+            consistency_inflations: c.consistency_inflations,
+            catch_up_ticks: c.catch_up_ticks,
+            max_samples_per_tick: c.max_samples_per_tick,
             sessions: c.sessions,
             mode_changes: c.mode_changes,
             gate_restarts: c.gate_restarts,

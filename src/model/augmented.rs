@@ -171,6 +171,11 @@ where
     fn seconds_per_time_unit(&self) -> f64 {
         self.base.seconds_per_time_unit()
     }
+
+    fn in_domain(&self, z: &SVector<f64, NX>) -> bool {
+        let (m, x) = self.split(z);
+        m.in_domain(&x)
+    }
 }
 
 #[cfg(test)]

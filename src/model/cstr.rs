@@ -273,6 +273,15 @@ impl Model<2, 1, 1> for Cstr {
     fn seconds_per_time_unit(&self) -> f64 {
         self.scales.residence_time_s
     }
+
+    /// A concentration between −c0 and 2 c0 and a temperature between 1 K and 10⁴ K: far
+    /// outside what the reactor can reach (0 ≤ c ≤ c0), far inside where the Arrhenius
+    /// term and its Jacobian stay finite.
+    fn in_domain(&self, x: &Vector2<f64>) -> bool {
+        let c = x[0] + self.phi;
+        let t = (x[1] + self.psi) * self.scales.t0;
+        (-1.0..=2.0).contains(&c) && (1.0..=1e4).contains(&t)
+    }
 }
 
 impl Parametric<2, 1> for Cstr {

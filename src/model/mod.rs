@@ -52,6 +52,12 @@ pub trait Model<const NX: usize, const NU: usize, const NY: usize> {
 
     /// Plant seconds per unit of model time.
     fn seconds_per_time_unit(&self) -> f64;
+
+    /// Whether x lies where the model means something (a filter whose estimate leaves it
+    /// has diverged, whatever its P says). Everywhere, by default.
+    fn in_domain(&self, _x: &SVector<f64, NX>) -> bool {
+        true
+    }
 }
 
 /// Finite-difference Jacobian (central differences), for checking analytic ones in tests.

@@ -87,6 +87,9 @@ pub struct PlantCore {
     seq: u64,
     sent: Box<[(u64, u64, bool); RTT_SLOTS]>,
     counters: PlantCounters,
+    /// Parameter steps still to come: (plant time, parameter index, value), in time order.
+    steps: Vec<(f64, usize, f64)>,
+    next_step: usize,
 }
 
 impl PlantCore {
@@ -106,11 +109,45 @@ impl PlantCore {
             seq: 0,
             sent: Box::new([(u64::MAX, 0, false); RTT_SLOTS]),
             counters: PlantCounters::default(),
+            steps: Vec::new(),
+            next_step: 0,
         }
     }
 
-    /// Integrate the true plant to plant time `t_s` with the current U held.
+    /// The true plant's parameters step during the run: (plant time, index, value) in time
+    /// order (`PlantSpec::steps`). A step at or before the current time applies at once.
+    pub fn with_parameter_steps(mut self, steps: Vec<(f64, usize, f64)>) -> Self {
+        self.steps = steps;
+        self.next_step = 0;
+        self.apply_steps_until(self.t_s);
+        self
+    }
+
+    fn apply_steps_until(&mut self, t_s: f64) {
+        use crate::model::augmented::Parametric;
+        while let Some(&(at, i, v)) = self.steps.get(self.next_step) {
+            if at > t_s {
+                break;
+            }
+            <Cstr as Parametric<2, 1>>::set(&mut self.model, i, v);
+            self.next_step += 1;
+        }
+    }
+
+    /// Integrate the true plant to plant time `t_s` with the current U held (and the
+    /// parameter steps on the way applied at their times).
     pub fn advance_to(&mut self, t_s: f64) {
+        while let Some(&(at, _, _)) = self.steps.get(self.next_step) {
+            if at > t_s {
+                break;
+            }
+            self.integrate_to(at);
+            self.apply_steps_until(at);
+        }
+        self.integrate_to(t_s);
+    }
+
+    fn integrate_to(&mut self, t_s: f64) {
         if t_s <= self.t_s {
             return;
         }

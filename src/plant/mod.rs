@@ -287,7 +287,8 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         x0,
         noise,
         start,
-    );
+    )
+    .with_parameter_steps(cfg.plant.steps());
     let mut record = match &cfg.record_path {
         Some(p) => {
             let f =

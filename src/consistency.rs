@@ -1,0 +1,258 @@
+//! Filter-consistency monitoring: the normalised innovation squared (NIS) over a sliding
+//! window against its χ² bound, and the window's mean normalised innovation against its
+//! normal bound (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and
+//! Navigation*, §5.4: the NIS and innovation-mean tests).
+//!
+//! For a consistent filter the normalised innovations z = r/√S, S = h_x P h_xᵀ + R, are
+//! white with unit variance: Σ z² over W samples is χ²_W and Σ z/√W is N(0, 1). An
+//! overconfident filter (P too small for its real error) inflates the first; a biased one
+//! (an estimate off by more than its P admits — the filter of the paper once P has faded,
+//! after a stall or a drift) shows in the second long before the first, because the bias
+//! adds W·b²/R to Σ z² but √W·b/√R to Σ z. Only the upper side of each is acted on: a
+//! filter more cautious than it needs to be (the paper's M is a bandwidth choice) is not a
+//! fault.
+//!
+//! The window is a fixed ring allocated once; a test runs on every sample once the window is
+//! full, and after a detection the window starts again, so one inconsistency is one event.
+
+/// Which test fired.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Inconsistency {
+    /// Σ z² above the χ²_W bound: the filter's P is too small for its errors.
+    Overconfident,
+    /// |Σ z|/√W above the normal bound: the innovations have a mean, the estimate a bias.
+    Biased,
+}
+
+impl Inconsistency {
+    /// Name for logs and stats.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Inconsistency::Overconfident => "overconfident",
+            Inconsistency::Biased => "biased",
+        }
+    }
+}
+
+/// The statistics of the last full window, for telemetry and logs.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct WindowStats {
+    /// Σ z² / W (1 for a consistent filter).
+    pub mean_nis: f64,
+    /// Σ z / √W (N(0, 1) for a consistent filter).
+    pub mean_z: f64,
+}
+
+/// The sliding-window NIS and innovation-mean tests.
+#[derive(Debug, Clone)]
+pub struct ConsistencyMonitor {
+    ring: Box<[f64]>,
+    head: usize,
+    len: usize,
+    sum_z: f64,
+    sum_z2: f64,
+    nis_bound: f64,
+    z_bound: f64,
+    last: WindowStats,
+}
+
+impl ConsistencyMonitor {
+    /// A monitor over `window` samples (≥ 2) testing at significance `alpha` (0 < α < 0.5)
+    /// per test.
+    pub fn new(window: usize, alpha: f64) -> Self {
+        let w = window.max(2);
+        ConsistencyMonitor {
+            ring: vec![0.0; w].into_boxed_slice(),
+            head: 0,
+            len: 0,
+            sum_z: 0.0,
+            sum_z2: 0.0,
+            nis_bound: chi2_quantile(1.0 - alpha, w as f64),
+            z_bound: normal_quantile(1.0 - alpha / 2.0),
+            last: WindowStats::default(),
+        }
+    }
+
+    /// The window length W.
+    pub fn window(&self) -> usize {
+        self.ring.len()
+    }
+
+    /// The χ²_W bound of Σ z² and the bound of |Σ z|/√W.
+    pub fn bounds(&self) -> (f64, f64) {
+        (self.nis_bound, self.z_bound)
+    }
+
+    /// The last full window's statistics.
+    pub fn last(&self) -> WindowStats {
+        self.last
+    }
+
+    /// Forget the window (after the filter was reset or inflated).
+    pub fn clear(&mut self) {
+        self.head = 0;
+        self.len = 0;
+        self.sum_z = 0.0;
+        self.sum_z2 = 0.0;
+    }
+
+    /// Take one innovation r with its variance s (> 0). A non-finite z (s = 0, r = ∞) counts
+    /// as a very large one, so a filter whose innovations overflow is flagged, not skipped.
+    pub fn observe(&mut self, r: f64, s: f64) -> Option<Inconsistency> {
+        let mut z = r / s.sqrt();
+        if !z.is_finite() {
+            z = if r.is_sign_negative() { -1e6 } else { 1e6 };
+        }
+        let w = self.ring.len();
+        if self.len == w {
+            let old = self.ring[self.head];
+            self.sum_z -= old;
+            self.sum_z2 -= old * old;
+        } else {
+            self.len += 1;
+        }
+        self.ring[self.head] = z;
+        self.sum_z += z;
+        self.sum_z2 += z * z;
+        self.head += 1;
+        if self.head == w {
+            self.head = 0;
+            // Once per window: the running sums again from the ring, so the subtraction's
+            // round-off never accumulates.
+            self.sum_z = self.ring.iter().sum();
+            self.sum_z2 = self.ring.iter().map(|z| z * z).sum();
+        }
+        if self.len < w {
+            return None;
+        }
+        let wf = w as f64;
+        self.last = WindowStats { mean_nis: self.sum_z2 / wf, mean_z: self.sum_z / wf.sqrt() };
+        let found = if self.sum_z2 > self.nis_bound {
+            Some(Inconsistency::Overconfident)
+        } else if self.last.mean_z.abs() > self.z_bound {
+            Some(Inconsistency::Biased)
+        } else {
+            None
+        };
+        if found.is_some() {
+            self.clear();
+        }
+        found
+    }
+}
+
+/// The standard normal quantile Φ⁻¹(p), 0 < p < 1 (P. J. Acklam's rational approximation,
+/// relative error below 1.2e-9).
+pub fn normal_quantile(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.38357751867269e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] =
+        [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
+    if !(p > 0.0 && p < 1.0) {
+        return if p <= 0.0 { f64::NEG_INFINITY } else { f64::INFINITY };
+    }
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    if p < 0.02425 {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - 0.02425 {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
+}
+
+/// The χ² quantile with `k` degrees of freedom at probability p (Wilson–Hilferty: χ²/k is
+/// close to the cube of a normal with mean 1 − 2/(9k) and variance 2/(9k); within 1 % of
+/// the tables for k ≥ 10 at p ≤ 0.999, closer as k grows; the windows here are ≥ 10).
+pub fn chi2_quantile(p: f64, k: f64) -> f64 {
+    let z = normal_quantile(p);
+    let v = 2.0 / (9.0 * k);
+    k * (1.0 - v + z * v.sqrt()).powi(3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    #[test]
+    fn quantiles_match_the_tables() {
+        // Φ⁻¹: Abramowitz & Stegun, Table 26.1 (1.959964 at 0.975, 3.090232 at 0.999,
+        // 3.719016 at 0.9999).
+        for (p, z) in [(0.975, 1.959964), (0.999, 3.090232), (0.9999, 3.719016), (0.5, 0.0)] {
+            assert!((normal_quantile(p) - z).abs() < 1e-5, "Φ⁻¹({p}) = {}", normal_quantile(p));
+            assert!((normal_quantile(1.0 - p) + z).abs() < 1e-5);
+        }
+        // χ² upper points: NIST/SEMATECH e-Handbook, Table 1.3.6.7.4 (k = 100: 135.807 at
+        // 0.99, 149.449 at 0.999; k = 10: 29.588 at 0.999).
+        for (p, k, x) in [(0.99, 100.0, 135.807), (0.999, 100.0, 149.449), (0.999, 10.0, 29.588)] {
+            let q = chi2_quantile(p, k);
+            assert!((q - x).abs() < 0.01 * x, "χ²({p}, {k}) = {q}, table {x}");
+        }
+    }
+
+    fn normal_stream(seed: u64) -> impl FnMut() -> f64 {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        move || StandardNormal.sample(&mut rng)
+    }
+
+    #[test]
+    fn a_consistent_filter_is_left_alone() {
+        // α = 1e-4 per test over W = 200: 100 000 white innovations, a handful of false
+        // alarms at most (the sliding window makes the tests dependent; about 6 expected).
+        let mut m = ConsistencyMonitor::new(200, 1e-4);
+        let mut z = normal_stream(1);
+        let s: f64 = 0.0173; // (σ/T0)² of error model I at T^d
+        let fired = (0..100_000).filter(|_| m.observe(z() * s.sqrt(), s).is_some()).count();
+        assert!(fired <= 15, "{fired} false alarms");
+    }
+
+    #[test]
+    fn a_bias_and_an_overconfidence_are_found() {
+        let s: f64 = 0.0173;
+        let mut z = normal_stream(2);
+        // A 15 K bias under error model I's 46 K: found within two windows.
+        let mut m = ConsistencyMonitor::new(200, 1e-4);
+        let bias = 15.0 / 350.0;
+        let at = (0..400).position(|_| m.observe(z() * s.sqrt() + bias, s).is_some());
+        assert!(matches!(at, Some(k) if k >= 199), "{at:?}");
+        // Errors twice what P admits: Σ z² ≈ 4W.
+        let mut m = ConsistencyMonitor::new(200, 1e-4);
+        let found = (0..400).find_map(|_| m.observe(2.0 * z() * s.sqrt(), s));
+        assert_eq!(found, Some(Inconsistency::Overconfident));
+        // Non-finite: flagged once the window is full, not skipped.
+        let mut m = ConsistencyMonitor::new(10, 1e-4);
+        let found = (0..10).find_map(|_| m.observe(1.0, 0.0));
+        assert!(found.is_some());
+        // After a detection the window starts over.
+        assert_eq!(m.observe(0.0, 1.0), None);
+    }
+}
