@@ -21,10 +21,11 @@ use crate::control::ControlMode;
 use crate::noise::NoiseModel;
 
 /// The built-in scenarios: (name, JSON text).
-pub const BUILTIN: [(&str, &str); 3] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     ("paper-estimation", include_str!("../config/scenarios/paper-estimation.json")),
     ("paper-parameter", include_str!("../config/scenarios/paper-parameter.json")),
     ("paper-control", include_str!("../config/scenarios/paper-control.json")),
+    ("drift", include_str!("../config/scenarios/drift.json")),
 ];
 
 /// One simulated run.

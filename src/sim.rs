@@ -82,6 +82,10 @@ pub struct CaseSummary {
     pub estimation: EstimationFigures,
     /// Samples the filter refused.
     pub filter_failures: u64,
+    /// Covariance inflations by the consistency monitor (0 without one).
+    pub consistency_inflations: u64,
+    /// Plant time of the first inflation, s.
+    pub first_inflation_s: Option<f64>,
 }
 
 /// A finished case.
@@ -115,6 +119,7 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
     let mut x = x_true0;
     let mut u_prev = plant.u_of(c.open_loop_u_cal_cm2_s_k);
     let mut failures = 0;
+    let mut first_inflation = None;
     // The true plant, whose parameters may step during the run; the filter keeps `plant`.
     let mut truth = plant;
     let steps = spec.plant.steps();
@@ -123,7 +128,12 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
         let t_s = k as f64 * spec.sample_period_s;
         let y = noise.measure(x[1]);
         let filter_failed = match est.handle_sample(t_s, u_prev, y) {
-            Ok(_) => false,
+            Ok(o) => {
+                if o.inflated.is_some() && first_inflation.is_none() {
+                    first_inflation = Some(t_s);
+                }
+                false
+            }
             Err(_) => {
                 est.reset_keep_estimate(t_s);
                 failures += 1;
@@ -183,7 +193,9 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
         }
         u_prev = u;
     }
-    let summary = summarize(spec, &plant, &records, failures);
+    let mut summary = summarize(spec, &plant, &records, failures);
+    summary.consistency_inflations = est.inflations();
+    summary.first_inflation_s = first_inflation;
     Ok(CaseRun { spec: spec.clone(), records, summary, model: plant })
 }
 
@@ -245,5 +257,7 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
         control,
         estimation,
         filter_failures: failures,
+        consistency_inflations: 0,
+        first_inflation_s: None,
     }
 }

@@ -49,6 +49,10 @@ pub struct CaseSweep {
     pub filter_failures: u64,
     /// Seeds with at least one refused step.
     pub runs_with_failures: usize,
+    /// Covariance inflations by the consistency monitor, summed over the seeds.
+    pub consistency_inflations: u64,
+    /// Seeds with at least one inflation.
+    pub runs_with_inflations: usize,
     /// ISE.
     pub ise: Spread,
     /// ISE over the deterministic case's ISE of the same seed (None: no deterministic case).
@@ -124,6 +128,8 @@ pub fn run(
                 runs: runs.len(),
                 filter_failures: runs.iter().map(|r| r.filter_failures).sum(),
                 runs_with_failures: runs.iter().filter(|r| r.filter_failures > 0).count(),
+                consistency_inflations: runs.iter().map(|r| r.consistency_inflations).sum(),
+                runs_with_inflations: runs.iter().filter(|r| r.consistency_inflations > 0).count(),
                 ise: Spread::of(&col(&|r| r.control.ise)),
                 ise_ratio_to_deterministic: det.map(|d| {
                     Spread::of(
@@ -149,13 +155,14 @@ pub fn run(
 /// The sweep as a table.
 pub fn table(w: &Sweep) -> String {
     let mut out = format!(
-        "{} over seeds {}..={} (median / p90 / max)\n{:<22} {:>5} {:>9} {:>26} {:>22} {:>20} {:>20}\n",
+        "{} over seeds {}..={} (median / p90 / max)\n{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20}\n",
         w.scenario,
         w.seeds.0,
         w.seeds.1,
         "case",
         "runs",
         "failures",
+        "inflations",
         "ISE",
         "ISE / deterministic",
         "final |ΔT| K",
@@ -164,10 +171,11 @@ pub fn table(w: &Sweep) -> String {
     let s3 = |s: &Spread, p: usize| format!("{:.p$} {:.p$} {:.p$}", s.median, s.p90, s.max);
     for c in &w.cases {
         out += &format!(
-            "{:<22} {:>5} {:>9} {:>26} {:>22} {:>20} {:>20}\n",
+            "{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20}\n",
             c.name,
             c.runs,
             c.filter_failures,
+            c.consistency_inflations,
             s3(&c.ise, 6),
             c.ise_ratio_to_deterministic.as_ref().map_or("-".into(), |s| s3(s, 3)),
             s3(&c.final_abs_temperature_error_k, 2),
