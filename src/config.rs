@@ -405,6 +405,14 @@ pub struct ConsistencySpec {
     pub window_samples: u32,
     /// Significance of each test per evaluation, (0, 0.1].
     pub significance: f64,
+    /// Samples running on which the NIS test must exceed its bound to count as a
+    /// detection, 1..=window_samples.
+    pub persist_samples: u32,
+    /// κ of the bias CUSUM, in σ of the innovation: half the smallest bias to find quickly,
+    /// (0, 10].
+    pub bias_allowance: f64,
+    /// h of the bias CUSUM, (0, 1e6].
+    pub bias_threshold: f64,
     /// Added to P on a detection; default (null): the configured P(0).
     pub inflate_p: Option<P0Spec>,
 }
@@ -413,8 +421,11 @@ impl Default for ConsistencySpec {
     fn default() -> Self {
         ConsistencySpec {
             measurement_sd_k: 46.0,
-            window_samples: 200,
-            significance: 1e-4,
+            window_samples: 300,
+            significance: 1e-6,
+            persist_samples: 30,
+            bias_allowance: 0.15,
+            bias_threshold: 40.0,
             inflate_p: None,
         }
     }
@@ -564,6 +575,14 @@ impl FilterSpec {
             v.range_open_low(&format!("{p}measurement_sd_k"), c.measurement_sd_k, 0.0, 1000.0);
             v.int_range(&format!("{p}window_samples"), u64::from(c.window_samples), 10, 100_000);
             v.range_open_low(&format!("{p}significance"), c.significance, 0.0, 0.1);
+            v.int_range(
+                &format!("{p}persist_samples"),
+                u64::from(c.persist_samples),
+                1,
+                u64::from(c.window_samples.max(1)),
+            );
+            v.range_open_low(&format!("{p}bias_allowance"), c.bias_allowance, 0.0, 10.0);
+            v.range_open_low(&format!("{p}bias_threshold"), c.bias_threshold, 0.0, 1e6);
             if let Some(ip) = &c.inflate_p {
                 validate_covariance(v, &format!("{p}inflate_p"), ip, n);
             }

@@ -1,26 +1,31 @@
 //! Filter-consistency monitoring: the normalised innovation squared (NIS) over a sliding
-//! window against its χ² bound, and the window's mean normalised innovation against its
-//! normal bound (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications to Tracking and
-//! Navigation*, §5.4: the NIS and innovation-mean tests).
+//! window against its χ² bound (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications
+//! to Tracking and Navigation*, §5.4), and a two-sided CUSUM on the normalised innovation
+//! for a bias (Page's test; Basseville & Nikiforov, *Detection of Abrupt Changes*, §2.2).
 //!
 //! For a consistent filter the normalised innovations z = r/√S, S = h_x P h_xᵀ + R, are
-//! white with unit variance: Σ z² over W samples is χ²_W and Σ z/√W is N(0, 1). An
-//! overconfident filter (P too small for its real error) inflates the first; a biased one
-//! (an estimate off by more than its P admits — the filter of the paper once P has faded,
-//! after a stall or a drift) shows in the second long before the first, because the bias
-//! adds W·b²/R to Σ z² but √W·b/√R to Σ z. Only the upper side of each is acted on: a
-//! filter more cautious than it needs to be (the paper's M is a bandwidth choice) is not a
-//! fault.
+//! white with unit variance: Σ z² over W samples is χ²_W. An overconfident filter (P too
+//! small for its real error) inflates it. A biased one (an estimate off by more than its P
+//! admits — the filter of the paper once P has faded, after a stall or a drift) barely does:
+//! a bias b adds only W·b²/R. It shows in the mean of z, and Page's CUSUM
+//! g⁺ ← max(0, g⁺ + z − κ), g⁻ ← max(0, g⁻ − z − κ), alarm when either exceeds h, finds a
+//! mean shift of 2κ in about h/κ samples while a consistent filter runs for ~e^(2κh)/(2κ²)
+//! samples between false alarms — far better than the mean of a sliding window at the same
+//! false-alarm rate (a 15 K bias under error model I's 46 K is a shift of 0.33σ). Only the
+//! upper side of the NIS test is acted on: a filter more cautious than it needs to be (the
+//! paper's M is a bandwidth choice) is not a fault.
 //!
 //! The window is a fixed ring allocated once; a test runs on every sample once the window is
-//! full, and after a detection the window starts again, so one inconsistency is one event.
+//! full. A detection needs the bound exceeded on `persist` samples running (a sustained
+//! inconsistency, not one excursion of the sliding sum), and after it the window starts
+//! again, so one inconsistency is one event.
 
 /// Which test fired.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Inconsistency {
     /// Σ z² above the χ²_W bound: the filter's P is too small for its errors.
     Overconfident,
-    /// |Σ z|/√W above the normal bound: the innovations have a mean, the estimate a bias.
+    /// The CUSUM of z crossed its threshold: the innovations have a mean, the estimate a bias.
     Biased,
 }
 
@@ -41,6 +46,17 @@ pub struct WindowStats {
     pub mean_nis: f64,
     /// Σ z / √W (N(0, 1) for a consistent filter).
     pub mean_z: f64,
+    /// The larger of the two CUSUM statistics (alarm at h).
+    pub cusum: f64,
+}
+
+/// Page's two-sided CUSUM on the normalised innovation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Cusum {
+    /// κ, the allowance: half the shift to detect, in units of σ.
+    pub allowance: f64,
+    /// h, the threshold.
+    pub threshold: f64,
 }
 
 /// The sliding-window NIS and innovation-mean tests.
@@ -52,14 +68,19 @@ pub struct ConsistencyMonitor {
     sum_z: f64,
     sum_z2: f64,
     nis_bound: f64,
-    z_bound: f64,
+    persist: u32,
+    exceeded: u32,
+    cusum: Cusum,
+    g_hi: f64,
+    g_lo: f64,
     last: WindowStats,
 }
 
 impl ConsistencyMonitor {
-    /// A monitor over `window` samples (≥ 2) testing at significance `alpha` (0 < α < 0.5)
-    /// per test.
-    pub fn new(window: usize, alpha: f64) -> Self {
+    /// A monitor with the NIS test over `window` samples (≥ 2) at significance `alpha`
+    /// (0 < α < 0.5), firing after `persist` (≥ 1) exceedances in a row, and the bias test
+    /// `cusum`.
+    pub fn new(window: usize, alpha: f64, persist: u32, cusum: Cusum) -> Self {
         let w = window.max(2);
         ConsistencyMonitor {
             ring: vec![0.0; w].into_boxed_slice(),
@@ -68,7 +89,11 @@ impl ConsistencyMonitor {
             sum_z: 0.0,
             sum_z2: 0.0,
             nis_bound: chi2_quantile(1.0 - alpha, w as f64),
-            z_bound: normal_quantile(1.0 - alpha / 2.0),
+            persist: persist.max(1),
+            exceeded: 0,
+            cusum,
+            g_hi: 0.0,
+            g_lo: 0.0,
             last: WindowStats::default(),
         }
     }
@@ -78,9 +103,9 @@ impl ConsistencyMonitor {
         self.ring.len()
     }
 
-    /// The χ²_W bound of Σ z² and the bound of |Σ z|/√W.
-    pub fn bounds(&self) -> (f64, f64) {
-        (self.nis_bound, self.z_bound)
+    /// The χ²_W bound of Σ z².
+    pub fn nis_bound(&self) -> f64 {
+        self.nis_bound
     }
 
     /// The last full window's statistics.
@@ -94,6 +119,9 @@ impl ConsistencyMonitor {
         self.len = 0;
         self.sum_z = 0.0;
         self.sum_z2 = 0.0;
+        self.exceeded = 0;
+        self.g_hi = 0.0;
+        self.g_lo = 0.0;
     }
 
     /// Take one innovation r with its variance s (> 0). A non-finite z (s = 0, r = ∞) counts
@@ -111,6 +139,16 @@ impl ConsistencyMonitor {
         } else {
             self.len += 1;
         }
+        // The CUSUM runs from the first sample; a huge z counts as a huge one.
+        let zc = z.clamp(-1e3, 1e3);
+        self.g_hi = (self.g_hi + zc - self.cusum.allowance).max(0.0);
+        self.g_lo = (self.g_lo - zc - self.cusum.allowance).max(0.0);
+        let cusum = self.g_hi.max(self.g_lo);
+        self.last.cusum = cusum;
+        if cusum > self.cusum.threshold {
+            self.clear();
+            return Some(Inconsistency::Biased);
+        }
         self.ring[self.head] = z;
         self.sum_z += z;
         self.sum_z2 += z * z;
@@ -126,18 +164,14 @@ impl ConsistencyMonitor {
             return None;
         }
         let wf = w as f64;
-        self.last = WindowStats { mean_nis: self.sum_z2 / wf, mean_z: self.sum_z / wf.sqrt() };
-        let found = if self.sum_z2 > self.nis_bound {
-            Some(Inconsistency::Overconfident)
-        } else if self.last.mean_z.abs() > self.z_bound {
-            Some(Inconsistency::Biased)
-        } else {
-            None
-        };
-        if found.is_some() {
-            self.clear();
+        self.last =
+            WindowStats { mean_nis: self.sum_z2 / wf, mean_z: self.sum_z / wf.sqrt(), cusum };
+        self.exceeded = if self.sum_z2 > self.nis_bound { self.exceeded + 1 } else { 0 };
+        if self.exceeded < self.persist {
+            return None;
         }
-        found
+        self.clear();
+        Some(Inconsistency::Overconfident)
     }
 }
 
@@ -224,35 +258,53 @@ mod tests {
         move || StandardNormal.sample(&mut rng)
     }
 
+    const CUSUM: Cusum = Cusum { allowance: 0.15, threshold: 40.0 };
+
     #[test]
     fn a_consistent_filter_is_left_alone() {
-        // α = 1e-4 per test over W = 200: 100 000 white innovations, a handful of false
-        // alarms at most (the sliding window makes the tests dependent; about 6 expected).
-        let mut m = ConsistencyMonitor::new(200, 1e-4);
+        // α = 1e-5 per NIS test over W = 300 with 30 in a row, CUSUM κ = 0.15, h = 40 (the
+        // shipped settings): 200 000 white innovations (40 runs of 500 s at 0.1 s) and no
+        // alarm. Page's test alone runs ~2.5e6 samples between false alarms at these settings
+        // (Siegmund's approximation, two-sided).
+        let mut m = ConsistencyMonitor::new(300, 1e-5, 30, CUSUM);
         let mut z = normal_stream(1);
         let s: f64 = 0.0173; // (σ/T0)² of error model I at T^d
-        let fired = (0..100_000).filter(|_| m.observe(z() * s.sqrt(), s).is_some()).count();
-        assert!(fired <= 15, "{fired} false alarms");
+        let fired = (0..200_000).filter(|_| m.observe(z() * s.sqrt(), s).is_some()).count();
+        assert_eq!(fired, 0);
     }
 
     #[test]
     fn a_bias_and_an_overconfidence_are_found() {
         let s: f64 = 0.0173;
         let mut z = normal_stream(2);
-        // A 15 K bias under error model I's 46 K: found within two windows.
-        let mut m = ConsistencyMonitor::new(200, 1e-4);
+        // A 15 K bias under error model I's 46 K (0.33σ): about h/(δ − κ) ≈ 220 samples.
+        let mut m = ConsistencyMonitor::new(300, 1e-5, 30, CUSUM);
         let bias = 15.0 / 350.0;
-        let at = (0..400).position(|_| m.observe(z() * s.sqrt() + bias, s).is_some());
-        assert!(matches!(at, Some(k) if k >= 199), "{at:?}");
-        // Errors twice what P admits: Σ z² ≈ 4W.
-        let mut m = ConsistencyMonitor::new(200, 1e-4);
-        let found = (0..400).find_map(|_| m.observe(2.0 * z() * s.sqrt(), s));
-        assert_eq!(found, Some(Inconsistency::Overconfident));
-        // Non-finite: flagged once the window is full, not skipped.
-        let mut m = ConsistencyMonitor::new(10, 1e-4);
-        let found = (0..10).find_map(|_| m.observe(1.0, 0.0));
-        assert!(found.is_some());
-        // After a detection the window starts over.
+        let at = (0..1000).position(|_| m.observe(z() * s.sqrt() + bias, s).is_some());
+        assert!(matches!(at, Some(k) if (100..400).contains(&k)), "{at:?}");
+        // … either sign.
+        let mut m = ConsistencyMonitor::new(300, 1e-5, 30, CUSUM);
+        let found = (0..1000).find_map(|_| m.observe(z() * s.sqrt() - bias, s));
+        assert_eq!(found, Some(Inconsistency::Biased));
+        // Errors twice what P admits: Σ z² ≈ 4W, no mean (the CUSUM, a random walk of
+        // twice the step, may see it first; without it, the NIS test does at W + persist).
+        let mut m = ConsistencyMonitor::new(300, 1e-5, 30, CUSUM);
+        assert!((0..1000).find_map(|_| m.observe(2.0 * z() * s.sqrt(), s)).is_some());
+        let lax = Cusum { allowance: 0.15, threshold: 1e9 };
+        let mut m = ConsistencyMonitor::new(300, 1e-5, 30, lax);
+        let at = (0..1000).position(|_| m.observe(2.0 * z() * s.sqrt(), s).is_some());
+        assert_eq!(at, Some(299 + 29));
         assert_eq!(m.observe(0.0, 1.0), None);
+        // Non-finite: flagged, not skipped.
+        let mut m = ConsistencyMonitor::new(10, 1e-4, 1, CUSUM);
+        assert!((0..10).find_map(|_| m.observe(1.0, 0.0)).is_some());
+        // After a detection the window and the CUSUM start over.
+        assert_eq!(m.observe(0.0, 1.0), None);
+        assert_eq!(m.last().cusum, 0.0);
+        // With persistence, an NIS detection waits for that many exceedances in a row.
+        let mut m = ConsistencyMonitor::new(10, 1e-4, 5, lax);
+        let at =
+            (0..20).position(|i| m.observe(if i % 2 == 0 { 1e3 } else { -1e3 }, 1.0).is_some());
+        assert_eq!(at, Some(9 + 4));
     }
 }

@@ -7,7 +7,7 @@
 use nalgebra::{SMatrix, Vector1, Vector2};
 
 use crate::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, Validator};
-use crate::consistency::{ConsistencyMonitor, Inconsistency, WindowStats};
+use crate::consistency::{ConsistencyMonitor, Cusum, Inconsistency, WindowStats};
 use crate::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
 use crate::model::augmented::{Augmented, Parametric};
 use crate::model::cstr::Cstr;
@@ -238,7 +238,12 @@ impl Estimator {
             _ => build!(5, N5, Inner5),
         };
         let monitor = spec.consistency.as_ref().map(|c| Monitor {
-            test: ConsistencyMonitor::new(c.window_samples as usize, c.significance),
+            test: ConsistencyMonitor::new(
+                c.window_samples as usize,
+                c.significance,
+                c.persist_samples,
+                Cusum { allowance: c.bias_allowance, threshold: c.bias_threshold },
+            ),
             r: (c.measurement_sd_k / model.scales.t0).powi(2),
         });
         Ok(Estimator { dim, monitor, inflations: 0 })

@@ -67,7 +67,8 @@ fn biased(consistency: bool) -> Scenario {
     });
     if consistency {
         filter["consistency"] = serde_json::json!({
-            "measurement_sd_k": 46, "window_samples": 200, "significance": 1e-4,
+            "measurement_sd_k": 46, "window_samples": 300, "significance": 1e-5, "persist_samples": 30,
+            "bias_allowance": 0.15, "bias_threshold": 40,
             "inflate_p": [[0.001, 0], [0, 1]]
         });
     }
@@ -96,16 +97,23 @@ fn a_biased_start_is_detected_and_the_estimate_converges() {
             let without = case(&biased(false), name, seed);
             let err = |run: &sim::CaseRun| {
                 let m = run.model;
-                mean(run.records.iter().filter(|r| (40.0..=50.0).contains(&r.t_s)).map(|r| {
-                    (m.temperature(r.estimate.x[1]) - m.temperature(r.x[1])).abs()
-                }))
+                mean(
+                    run.records
+                        .iter()
+                        .filter(|r| (40.0..=50.0).contains(&r.t_s))
+                        .map(|r| (m.temperature(r.estimate.x[1]) - m.temperature(r.x[1])).abs()),
+                )
             };
             let s = &with.summary;
             assert!(s.consistency_inflations >= 1, "{name} seed {seed}: {s:?}");
             assert!(s.first_inflation_s.is_some_and(|t| t <= 35.0), "{name} seed {seed}: {s:?}");
             assert!(err(&with) < 5.0, "{name} seed {seed}: {} K", err(&with));
             assert!(err(&without) > 7.0, "{name} seed {seed}: {} K", err(&without));
-            eprintln!("{name} seed {seed}: {:.2} K with, {:.2} K without", err(&with), err(&without));
+            eprintln!(
+                "{name} seed {seed}: {:.2} K with, {:.2} K without",
+                err(&with),
+                err(&without)
+            );
             assert_eq!(without.summary.consistency_inflations, 0);
         }
     }
