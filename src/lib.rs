@@ -13,6 +13,7 @@
 //! - [`estimator`]: the CSTR filter at the dimension a configuration picks.
 //! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
 //! - [`config`]: configuration structs and their validation.
+//! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream.
 //! - [`scenario`], [`sim`], [`metrics`], [`plot`]: offline simulation of the paper's studies
 //!   in simulated time, its figures of merit and plots.
 
@@ -22,6 +23,7 @@ pub mod control;
 pub mod controller;
 pub mod deadline;
 pub mod estimator;
+pub mod faults;
 pub mod filter;
 pub mod hil;
 pub mod integrate;

@@ -8,7 +8,6 @@
 
 pub mod core;
 
-use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::net::{SocketAddr, UdpSocket};
@@ -18,58 +17,19 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use hdrhistogram::Histogram;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, PlantSpec, Validator, parse_json, read_file};
 use crate::controller::stats::Percentiles;
+use crate::faults::FaultQueue;
 use crate::net::{self, Endpoint};
 use crate::noise::{Noise, NoiseModel};
-use crate::protocol::{self, CommandLimits, MAX_DATAGRAM};
+use crate::protocol::{self, CommandLimits, Key, MAX_DATAGRAM};
 use crate::rt;
 
 use self::core::{PlantCore, PlantMode, PlantSettings};
 
-/// Faults injected into the sample stream (config `faults`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Faults {
-    /// Drop every n-th sample (0: off).
-    pub drop_every_n: u64,
-    /// Send every n-th sample twice (0: off).
-    pub duplicate_every_n: u64,
-    /// Hold every n-th sample back and send it after the next one (0: off).
-    pub reorder_every_n: u64,
-    /// Probability of dropping a sample, 0..1.
-    pub drop_rate: f64,
-    /// Probability of sending a sample twice.
-    pub duplicate_rate: f64,
-    /// Probability of swapping a sample with the next.
-    pub reorder_rate: f64,
-    /// Probability of delaying a sample by `delay_ms`.
-    pub delay_rate: f64,
-    /// Delay of a delayed sample, wall ms.
-    pub delay_ms: f64,
-    /// Seed of the fault draws.
-    pub seed: u64,
-}
-
-impl Default for Faults {
-    fn default() -> Self {
-        Faults {
-            drop_every_n: 0,
-            duplicate_every_n: 0,
-            reorder_every_n: 0,
-            drop_rate: 0.0,
-            duplicate_rate: 0.0,
-            reorder_rate: 0.0,
-            delay_rate: 0.0,
-            delay_ms: 0.0,
-            seed: 7,
-        }
-    }
-}
+pub use crate::faults::Faults;
 
 /// The plant simulator's configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -183,16 +143,7 @@ impl PlantConfig {
             v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
         }
         v.int_range("command_timeout_ms", self.command_timeout_ms, 1, 3_600_000);
-        let f = &self.faults;
-        for (name, p) in [
-            ("faults.drop_rate", f.drop_rate),
-            ("faults.duplicate_rate", f.duplicate_rate),
-            ("faults.reorder_rate", f.reorder_rate),
-            ("faults.delay_rate", f.delay_rate),
-        ] {
-            v.range(name, p, 0.0, 1.0);
-        }
-        v.range("faults.delay_ms", f.delay_ms, 0.0, 60_000.0);
+        self.faults.validate(&mut v, "faults.");
         self.log.validate(&mut v);
         self.rt.validate(&mut v);
         if self.rt.spin_us != 0 {
@@ -203,6 +154,34 @@ impl PlantConfig {
 
     fn fail_safe_u(&self) -> f64 {
         self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.u_max_cal_cm2_s_k)
+    }
+
+    /// The settings of the pure core, with `key` for the commands.
+    pub fn core_settings(&self, key: Option<Key>) -> PlantSettings {
+        PlantSettings {
+            controller: self.controller,
+            key,
+            limits: CommandLimits { u_min: self.u_min_cal_cm2_s_k, u_max: self.u_max_cal_cm2_s_k },
+            command_timeout_ns: self.command_timeout_ms * 1_000_000,
+            fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
+            initial_u_cal_cm2_s_k: self.initial_u_cal_cm2_s_k,
+            max_step_s: self.sample_period_s / f64::from(self.plant.substeps.max(1)),
+        }
+    }
+
+    /// The plant core this configuration runs, started at monotonic `now_ns`: the true CSTR
+    /// in its initial state, its noise seeded.
+    pub fn core(&self, key: Option<Key>, now_ns: u64) -> PlantCore {
+        let model = self.plant.physical.groups();
+        let x0 = model
+            .to_state(self.plant.initial_concentration_mol_cm3, self.plant.initial_temperature_k);
+        let noise = Noise::new(self.noise, model.psi, model.scales.t0, self.seed);
+        PlantCore::new(self.core_settings(key), model, x0, noise, now_ns)
+    }
+
+    /// Wall ns between samples.
+    pub fn sample_period_ns(&self) -> u64 {
+        (self.sample_period_s / self.time_scale * 1e9).round() as u64
     }
 }
 
@@ -249,10 +228,9 @@ pub struct PlantSummary {
     pub time_scale: f64,
 }
 
-/// One datagram waiting to go out (reordering and delay).
+/// One encoded sample (held back or delayed by the fault injector).
 #[derive(Debug, Clone, Copy)]
 struct Pending {
-    due_ns: u64,
     len: usize,
     buf: [u8; MAX_DATAGRAM],
 }
@@ -269,25 +247,8 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     // Held until the plant returns.
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow::anyhow!("rt.cpu_dma_latency_us: {e}"))?;
-    let x0 =
-        model.to_state(cfg.plant.initial_concentration_mol_cm3, cfg.plant.initial_temperature_k);
-    let noise = Noise::new(cfg.noise, model.psi, model.scales.t0, cfg.seed);
     let start = rt::monotonic_now_ns() + 5_000_000;
-    let mut core = PlantCore::new(
-        PlantSettings {
-            controller: cfg.controller,
-            key: key.clone(),
-            limits: CommandLimits { u_min: cfg.u_min_cal_cm2_s_k, u_max: cfg.u_max_cal_cm2_s_k },
-            command_timeout_ns: cfg.command_timeout_ms * 1_000_000,
-            fail_safe_u_cal_cm2_s_k: cfg.fail_safe_u(),
-            initial_u_cal_cm2_s_k: cfg.initial_u_cal_cm2_s_k,
-            max_step_s: cfg.sample_period_s / f64::from(cfg.plant.substeps.max(1)),
-        },
-        model,
-        x0,
-        noise,
-        start,
-    );
+    let mut core = cfg.core(key.clone(), start);
     let mut record = match &cfg.record_path {
         Some(p) => {
             let f =
@@ -301,23 +262,13 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         }
         None => None,
     };
-    let period_ns = (cfg.sample_period_s / cfg.time_scale * 1e9).round() as u64;
+    let period_ns = cfg.sample_period_ns();
     let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
     let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
     let mut rtt =
         Histogram::<u64>::new_with_bounds(1, 3_600_000_000_000, 3).expect("histogram bounds");
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.faults.seed);
-    let mut pending: VecDeque<Pending> = VecDeque::new();
-    let mut held: Option<Pending> = None;
-    let (
-        mut sent,
-        mut dropped,
-        mut duplicated,
-        mut reordered,
-        mut delayed,
-        mut send_errors,
-        mut late,
-    ) = (0u64, 0u64, 0u64, 0u64, 0u64, 0u64, 0u64);
+    let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
+    let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
     let mut buf = [0u8; MAX_DATAGRAM + 1];
     let send = |socket: &UdpSocket, b: &[u8], sent: &mut u64, errors: &mut u64| {
         if socket.send_to(b, cfg.controller).is_ok() {
@@ -349,17 +300,12 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         // Wait for the slot, applying commands as they arrive and releasing delayed samples.
         loop {
             let now = rt::monotonic_now_ns();
-            while let Some(p) = pending.front() {
-                if p.due_ns > now {
-                    break;
-                }
-                let p = pending.pop_front().expect("front exists");
-                send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
-            }
+            faults
+                .release_due(now, |p| send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors));
             if now >= deadline || stop.load(Ordering::Relaxed) {
                 break;
             }
-            let wake = pending.front().map_or(deadline, |p| p.due_ns.min(deadline));
+            let wake = faults.next_due().map_or(deadline, |d| d.min(deadline));
             if net::wait_readable_until(&socket, wake.min(now + 100_000_000)) {
                 while let Ok((n, src)) = socket.recv_from(&mut buf) {
                     let now = rt::monotonic_now_ns();
@@ -385,46 +331,13 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         }
         core.advance_to(t_k);
         let sample = core.make_sample(now, rt::realtime_now_unix_ns());
-        let mut p = Pending { due_ns: now, len: 0, buf: [0u8; MAX_DATAGRAM] };
+        let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
         p.len = protocol::encode_sample(&sample, key.as_ref(), &mut p.buf);
         // The round trip starts when the datagram leaves, not before the plant's own work.
         core.mark_sent(sample.seq, rt::monotonic_now_ns());
-        let f = &cfg.faults;
-        let every = |n: u64| n > 0 && k > 0 && k % n == 0;
-        let mut went = false;
-        if every(f.drop_every_n) || (f.drop_rate > 0.0 && rng.random::<f64>() < f.drop_rate) {
-            dropped += 1;
-        } else if every(f.reorder_every_n)
-            || (f.reorder_rate > 0.0 && rng.random::<f64>() < f.reorder_rate)
-        {
-            if held.is_none() {
-                held = Some(p);
-                reordered += 1;
-            } else {
-                send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
-                went = true;
-            }
-        } else if f.delay_rate > 0.0 && rng.random::<f64>() < f.delay_rate {
-            p.due_ns = now + (f.delay_ms * 1e6) as u64;
-            let at = pending.partition_point(|q| q.due_ns <= p.due_ns);
-            pending.insert(at, p);
-            delayed += 1;
-        } else {
-            send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
-            went = true;
-            if every(f.duplicate_every_n)
-                || (f.duplicate_rate > 0.0 && rng.random::<f64>() < f.duplicate_rate)
-            {
-                send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors);
-                duplicated += 1;
-            }
-        }
-        if went {
-            if let Some(h) = held.take() {
-                // The held-back sample goes after the one that overtook it.
-                send(&socket, &h.buf[..h.len], &mut sent, &mut send_errors);
-            }
-        }
+        let went = faults
+            .offer(k, now, p, |p| send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors))
+            .went();
         if let Some(w) = &mut record {
             let x = core.state();
             writeln!(
@@ -447,13 +360,14 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         w.flush().context("writing the plant record")?;
     }
     let c = core.counters();
+    let fc = faults.counts();
     let summary = PlantSummary {
         samples: k,
         datagrams_sent: sent,
-        faults_dropped: dropped,
-        faults_duplicated: duplicated,
-        faults_reordered: reordered,
-        faults_delayed: delayed,
+        faults_dropped: fc.dropped,
+        faults_duplicated: fc.duplicated,
+        faults_reordered: fc.reordered,
+        faults_delayed: fc.delayed,
         send_errors,
         commands_ok: c.commands_ok,
         commands_fail_safe: c.commands_fail_safe,

@@ -1,0 +1,301 @@
+//! Seeded fault injection on a datagram stream: loss, duplication, reordering and delay.
+//!
+//! One pure implementation for the plant daemon's sample stream (config `faults`) and the
+//! in-memory links of [`crate::closed_loop`], so a fault test in simulated time exercises the
+//! same decisions a HIL run makes. Nothing here reads a clock or touches a socket: the caller
+//! passes the send time and receives the datagrams that go out now, in order, through a
+//! callback; delayed ones are released by [`FaultQueue::release_due`] when their time comes.
+//!
+//! For datagram `k` (counted from 0 by the caller) the decision is taken in this order, the
+//! first that applies winning: drop (every n-th, or at `drop_rate`); hold back (every n-th,
+//! or at `reorder_rate`) until the next datagram that goes out, which it then follows (if one
+//! is already held, this one goes at once instead); delay by `delay_ms` (at `delay_rate`);
+//! else send, a second time too if duplicated (every n-th, or at `duplicate_rate`). "Every
+//! n-th" never picks datagram 0. A random draw is made only for a rate above 0, so the draws
+//! of one fault do not shift those of another.
+
+use std::collections::VecDeque;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Faults injected into a datagram stream (config `faults`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Faults {
+    /// Drop every n-th sample (0: off).
+    pub drop_every_n: u64,
+    /// Send every n-th sample twice (0: off).
+    pub duplicate_every_n: u64,
+    /// Hold every n-th sample back and send it after the next one (0: off).
+    pub reorder_every_n: u64,
+    /// Probability of dropping a sample, 0..1.
+    pub drop_rate: f64,
+    /// Probability of sending a sample twice.
+    pub duplicate_rate: f64,
+    /// Probability of swapping a sample with the next.
+    pub reorder_rate: f64,
+    /// Probability of delaying a sample by `delay_ms`.
+    pub delay_rate: f64,
+    /// Delay of a delayed sample, wall ms.
+    pub delay_ms: f64,
+    /// Seed of the fault draws.
+    pub seed: u64,
+}
+
+impl Default for Faults {
+    fn default() -> Self {
+        Faults {
+            drop_every_n: 0,
+            duplicate_every_n: 0,
+            reorder_every_n: 0,
+            drop_rate: 0.0,
+            duplicate_rate: 0.0,
+            reorder_rate: 0.0,
+            delay_rate: 0.0,
+            delay_ms: 0.0,
+            seed: 7,
+        }
+    }
+}
+
+impl Faults {
+    /// Check every field; `prefix` names them (`faults.`).
+    pub fn validate(&self, v: &mut crate::config::Validator, prefix: &str) {
+        for (name, p) in [
+            ("drop_rate", self.drop_rate),
+            ("duplicate_rate", self.duplicate_rate),
+            ("reorder_rate", self.reorder_rate),
+            ("delay_rate", self.delay_rate),
+        ] {
+            v.range(&format!("{prefix}{name}"), p, 0.0, 1.0);
+        }
+        v.range(&format!("{prefix}delay_ms"), self.delay_ms, 0.0, 60_000.0);
+    }
+
+    /// Whether any fault is configured.
+    pub fn any(&self) -> bool {
+        self.drop_every_n > 0
+            || self.duplicate_every_n > 0
+            || self.reorder_every_n > 0
+            || self.drop_rate > 0.0
+            || self.duplicate_rate > 0.0
+            || self.reorder_rate > 0.0
+            || self.delay_rate > 0.0
+    }
+}
+
+/// What happened to one datagram.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fate {
+    /// Sent now (`duplicated`: twice).
+    Sent {
+        /// Sent a second time right after.
+        duplicated: bool,
+    },
+    /// Dropped.
+    Dropped,
+    /// Held back, to follow the next datagram that goes out.
+    Held,
+    /// Delayed; released by [`FaultQueue::release_due`] at `due_ns`.
+    Delayed {
+        /// When it goes out, on the caller's clock.
+        due_ns: u64,
+    },
+}
+
+impl Fate {
+    /// Whether the datagram itself went out at once.
+    pub fn went(self) -> bool {
+        matches!(self, Fate::Sent { .. })
+    }
+}
+
+/// Counts of the faults injected.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FaultCounts {
+    /// Datagrams offered.
+    pub offered: u64,
+    /// Datagrams that went out (duplicates and released ones included).
+    pub sent: u64,
+    /// Dropped.
+    pub dropped: u64,
+    /// Sent twice.
+    pub duplicated: u64,
+    /// Held back behind the next one.
+    pub reordered: u64,
+    /// Delayed.
+    pub delayed: u64,
+}
+
+/// The fault decisions and the datagrams they hold back, for items of type `T` (a datagram
+/// buffer: `Copy`, so holding one allocates nothing; only the delay queue grows, with the
+/// number of datagrams delayed at once).
+#[derive(Debug, Clone)]
+pub struct FaultQueue<T> {
+    f: Faults,
+    rng: ChaCha8Rng,
+    held: Option<T>,
+    pending: VecDeque<(u64, T)>,
+    counts: FaultCounts,
+}
+
+impl<T: Copy> FaultQueue<T> {
+    /// A queue injecting `faults`, its draws seeded by `faults.seed`.
+    pub fn new(faults: &Faults) -> Self {
+        FaultQueue {
+            f: faults.clone(),
+            rng: ChaCha8Rng::seed_from_u64(faults.seed),
+            held: None,
+            pending: VecDeque::new(),
+            counts: FaultCounts::default(),
+        }
+    }
+
+    /// Offer datagram number `k`, sent at `now_ns`; `out` receives every datagram that goes
+    /// out now, in order (a duplicate twice, a held-back one after the one that overtook it).
+    pub fn offer(&mut self, k: u64, now_ns: u64, item: T, mut out: impl FnMut(T)) -> Fate {
+        let f = &self.f;
+        let every = |n: u64| n > 0 && k > 0 && k % n == 0;
+        let rng = &mut self.rng;
+        let mut draw = |p: f64| p > 0.0 && rng.random::<f64>() < p;
+        self.counts.offered += 1;
+        let fate = if every(f.drop_every_n) || draw(f.drop_rate) {
+            self.counts.dropped += 1;
+            Fate::Dropped
+        } else if every(f.reorder_every_n) || draw(f.reorder_rate) {
+            if self.held.is_none() {
+                self.held = Some(item);
+                self.counts.reordered += 1;
+                Fate::Held
+            } else {
+                Fate::Sent { duplicated: false }
+            }
+        } else if draw(f.delay_rate) {
+            let due_ns = now_ns.saturating_add((f.delay_ms * 1e6) as u64);
+            let at = self.pending.partition_point(|(d, _)| *d <= due_ns);
+            self.pending.insert(at, (due_ns, item));
+            self.counts.delayed += 1;
+            Fate::Delayed { due_ns }
+        } else {
+            let duplicated = every(f.duplicate_every_n) || draw(f.duplicate_rate);
+            Fate::Sent { duplicated }
+        };
+        if let Fate::Sent { duplicated } = fate {
+            out(item);
+            self.counts.sent += 1;
+            if duplicated {
+                out(item);
+                self.counts.sent += 1;
+                self.counts.duplicated += 1;
+            }
+            if let Some(h) = self.held.take() {
+                out(h);
+                self.counts.sent += 1;
+            }
+        }
+        fate
+    }
+
+    /// When the next delayed datagram is due, if any.
+    pub fn next_due(&self) -> Option<u64> {
+        self.pending.front().map(|(d, _)| *d)
+    }
+
+    /// Send (through `out`, in order of their due times) the delayed datagrams due by `now_ns`.
+    pub fn release_due(&mut self, now_ns: u64, mut out: impl FnMut(T)) {
+        while let Some(&(due, item)) = self.pending.front() {
+            if due > now_ns {
+                break;
+            }
+            self.pending.pop_front();
+            self.counts.sent += 1;
+            out(item);
+        }
+    }
+
+    /// The counts so far.
+    pub fn counts(&self) -> FaultCounts {
+        self.counts
+    }
+
+    /// Whether the stream is left as it is (no fault configured).
+    pub fn is_transparent(&self) -> bool {
+        !self.f.any()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(f: &Faults, n: u64) -> (Vec<u64>, FaultCounts) {
+        let mut q = FaultQueue::new(f);
+        let mut out = Vec::new();
+        for k in 0..n {
+            q.release_due(k * 10, |x| out.push(x));
+            q.offer(k, k * 10, k, |x| out.push(x));
+        }
+        q.release_due(u64::MAX, |x| out.push(x));
+        (out, q.counts())
+    }
+
+    #[test]
+    fn every_n_faults_in_their_order_of_precedence() {
+        let f = Faults {
+            drop_every_n: 3,
+            duplicate_every_n: 2,
+            reorder_every_n: 5,
+            ..Faults::default()
+        };
+        let (out, c) = run(&f, 11);
+        // 3, 6, 9 dropped; 5 held behind 7 (10 is also reorder's: held behind nothing → it is
+        // held until the end and never goes); 2, 4, 8 sent twice (6 dropped first).
+        assert_eq!(out, vec![0, 1, 2, 2, 4, 4, 7, 5, 8, 8]);
+        assert_eq!(
+            c,
+            FaultCounts {
+                offered: 11,
+                sent: 10,
+                dropped: 3,
+                duplicated: 3,
+                reordered: 2,
+                delayed: 0
+            }
+        );
+    }
+
+    #[test]
+    fn a_second_reorder_while_one_is_held_goes_at_once_ahead_of_the_held_one() {
+        let f = Faults { reorder_every_n: 1, ..Faults::default() };
+        let (out, c) = run(&f, 4);
+        // 1 held; 2 would be held too but one already is: 2 goes, then 1; 3 held for good.
+        assert_eq!(out, vec![0, 2, 1]);
+        assert_eq!((c.reordered, c.sent), (2, 3));
+    }
+
+    #[test]
+    fn delayed_datagrams_are_released_in_due_order_and_the_draws_are_seeded() {
+        let f = Faults { delay_rate: 0.3, delay_ms: 25e-6, seed: 11, ..Faults::default() };
+        let (out, c) = run(&f, 1000);
+        assert_eq!(out.len(), 1000, "a delay loses nothing");
+        assert!((200..400).contains(&c.delayed), "{c:?}");
+        // A datagram delayed by 25 ns at 10 ns spacing comes out after the next two.
+        let late = out.windows(2).filter(|w| w[1] < w[0]).count() as u64;
+        assert!(late > 0 && late <= c.delayed, "{late} {c:?}");
+        assert_eq!(run(&f, 1000), (out, c), "same seed, same stream");
+        let other = Faults { seed: 12, ..f };
+        assert_ne!(run(&other, 1000).0, run(&f, 1000).0);
+    }
+
+    #[test]
+    fn rates_drop_about_their_fraction() {
+        let f = Faults { drop_rate: 0.2, duplicate_rate: 0.05, seed: 3, ..Faults::default() };
+        let (out, c) = run(&f, 20_000);
+        let lost = c.dropped as f64 / 20_000.0;
+        assert!((0.19..0.21).contains(&lost), "{lost}");
+        assert_eq!(out.len() as u64, c.offered - c.dropped + c.duplicated);
+        assert_eq!(c.sent, out.len() as u64);
+    }
+}
