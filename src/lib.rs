@@ -14,10 +14,13 @@
 //! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
 //! - [`config`]: configuration structs and their validation.
 //! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream.
+//! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock, joined by
+//!   in-memory links through the real codec.
 //! - [`scenario`], [`sim`], [`metrics`], [`plot`]: offline simulation of the paper's studies
-//!   in simulated time, its figures of merit and plots.
+//!   on that closed loop, its figures of merit and plots.
 
 pub mod alloc_count;
+pub mod closed_loop;
 pub mod config;
 pub mod control;
 pub mod controller;

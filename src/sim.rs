@@ -1,20 +1,36 @@
-//! Offline simulation in simulated time: plant, noise, filter and controller in one process,
-//! no sockets, no clock. The loop mirrors the daemon's: at each sample the filter takes the
-//! measurement, the law picks u, and the plant integrates with that u held until the next.
+//! Offline simulation in simulated time: the daemons' own cores, plant and controller, on
+//! the in-memory closed loop of [`crate::closed_loop`], so `sim`'s figures come from the code
+//! that runs in production (the codec included) and not from a second implementation.
+//!
+//! A case runs as `cstrctl hil` would run it (the configs of `hil::configs_for`, without the
+//! case's `hil` overrides), with two differences that make it the paper's scheme in
+//! simulated time: the controller ticks once per sample, at the sample's instant, and its
+//! command reaches the plant `actuation_delay_s` later (0: at the sample's plant time); and
+//! the daemon's safeguards that are not part of the paper's scheme are off or at their least
+//! (no innovation gate, plausibility limits at their widest, and a failed filter recovers
+//! after one good sample: the command of the failing sample's tick is still fail-safe, where
+//! the paper's scheme has no fail-safe at all; the daemon's default of 20 samples, 2 s of
+//! maximum cooling, moves the filtered ISE at seed 2 from 0.00084 to 0.00130). Still the
+//! daemon's: fail-safe before the first sample, and the filter integrating with the command
+//! actually sent.
+//!
+//! The deterministic mode (β from the true state) is the oracle. The core never runs it: like
+//! `hil`, the case runs the unfiltered law on exact measurements (no noise). For this CSTR β
+//! depends on the state only through the temperature (Eq. 35), so that is β of the true
+//! state, up to the rounding of the temperature in the datagram; the filter then runs on the
+//! exact measurements too, so its figures in this mode are those of noise-free samples.
 
 use std::collections::BTreeMap;
 
-use nalgebra::{Vector1, Vector2};
 use serde::Serialize;
 
-use crate::config::ConfigError;
-use crate::control::ControlMode;
-use crate::estimator::{Estimate, Estimator};
-use crate::integrate::{Integrator, IntegratorConfig};
+use crate::closed_loop::{Pair, PairSpec};
+use crate::config::{ConfigError, FieldError};
+use crate::estimator::Estimate;
+use crate::hil::{self, HilSpec};
 use crate::metrics::{self, ControlFigures, Point};
 use crate::model::Model;
 use crate::model::cstr::{Cstr, param};
-use crate::noise::Noise;
 use crate::scenario::CaseSpec;
 
 /// One sample of a simulated run.
@@ -97,82 +113,79 @@ pub struct CaseRun {
     pub model: Cstr,
 }
 
+fn case_error(spec: &CaseSpec, field: &str, value: String, allowed: &str) -> ConfigError {
+    ConfigError::Invalid {
+        file: format!("case {}", spec.name),
+        errors: vec![FieldError { field: field.into(), value, allowed: allowed.into() }],
+    }
+}
+
+/// The closed loop a case runs on (see the module docs), before it runs.
+pub fn pair_for(spec: &CaseSpec) -> Result<Pair, ConfigError> {
+    let invalid =
+        |field: &str, value: String, allowed: &str| case_error(spec, field, value, allowed);
+    // `sim` ignores the case's `hil` section (and so writes no key file).
+    let case = CaseSpec { hil: HilSpec::default(), ..spec.clone() };
+    let cfgs = hil::configs_for(&case, std::path::Path::new("."))
+        .map_err(|e| invalid("hil", e.to_string(), "a case hil can run"))?;
+    let (plant, mut ctl) = (cfgs.plant, cfgs.controller);
+    ctl.innovation_gate.enabled = false;
+    ctl.filter_recovery_samples = 1;
+    ctl.plausibility.temperature_min_k = 0.0;
+    ctl.plausibility.temperature_max_k = 5000.0;
+    let mut pair = PairSpec::from_configs(&plant, &ctl, None);
+    pair.controller_period_ns = pair.sample_period_ns;
+    pair.deadline_ns = pair.sample_period_ns;
+    pair.downlink.latency_ns = (spec.actuation_delay_s / spec.sample_period_s
+        * pair.sample_period_ns as f64)
+        .round() as u64;
+    let core =
+        ctl.core(None, 0).map_err(|e| invalid("filter", e, "settings the filter accepts"))?;
+    Pair::new(plant.core(None, 0), core, pair)
+        .map_err(|e| invalid("sample_period_s", e.to_string(), "at least 1 ns of wall time"))
+}
+
 /// Run one case.
 pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
-    let invalid = |errors| ConfigError::Invalid { file: format!("case {}", spec.name), errors };
-    let plant = spec.plant.physical.groups();
-    let x_true0 =
-        plant.to_state(spec.plant.initial_concentration_mol_cm3, spec.plant.initial_temperature_k);
-    let mut est =
-        Estimator::new(&spec.filter, plant, x_true0, spec.sample_period_s).map_err(invalid)?;
-    let c = &spec.control;
-    let law = c.law(&plant);
-    let mut noise = Noise::new(spec.noise, plant.psi, plant.scales.t0, spec.seed);
-    let mut integ = Integrator::new(IntegratorConfig::Rk4 { substeps: spec.plant.substeps });
-    let tau_s = plant.seconds_per_time_unit();
-    let n = (spec.duration_s / spec.sample_period_s).round() as usize;
-    let mut records = Vec::with_capacity(n + 1);
-    let mut x = x_true0;
-    let mut u_prev = plant.u_of(c.open_loop_u_cal_cm2_s_k);
-    let mut failures = 0;
-    for k in 0..=n {
-        let t_s = k as f64 * spec.sample_period_s;
-        let y = noise.measure(x[1]);
-        let filter_failed = match est.handle_sample(t_s, u_prev, y) {
-            Ok(_) => false,
-            Err(_) => {
-                est.reset_keep_estimate(t_s);
-                failures += 1;
-                true
-            }
-        };
-        let e = est.estimate();
-        let (beta, u) = match spec.mode {
-            ControlMode::OpenLoop => (f64::NAN, plant.u_of(c.open_loop_u_cal_cm2_s_k)),
-            ControlMode::Filtered => {
-                let (b, u) = law.compute(&est.control_model(), &Vector2::new(e.x[0], e.x[1]));
-                (b[0], u[0])
-            }
-            ControlMode::Unfiltered => {
-                let xs = plant.state_from_measurement(&Vector1::new(y), &Vector2::zeros());
-                let (b, u) = law.compute(&plant, &xs);
-                (b[0], u[0])
-            }
-            ControlMode::Deterministic => {
-                let (b, u) = law.compute(&plant, &x);
-                (b[0], u[0])
-            }
+    let invalid =
+        |field: &str, value: String, allowed: &str| case_error(spec, field, value, allowed);
+    let mut pair = pair_for(spec)?;
+    pair.run_to_end();
+    let plant = *pair.plant().model();
+    let mut by_seq = vec![None; pair.samples().len()];
+    for a in pair.accepted() {
+        if let Some(slot) = by_seq.get_mut(a.seq as usize) {
+            slot.get_or_insert(*a);
+        }
+    }
+    let mut records = Vec::with_capacity(pair.samples().len());
+    for (s, a) in pair.samples().iter().zip(&by_seq) {
+        if !(s.x[0].is_finite() && s.x[1].is_finite()) {
+            return Err(invalid(
+                "plant",
+                format!("a non-finite state at t = {} s", s.t_s),
+                "a plant that stays finite (check physical and substeps)",
+            ));
+        }
+        let Some(a) = a else {
+            return Err(invalid(
+                "filter",
+                format!("sample {} (t = {} s) refused by the controller", s.seq, s.t_s),
+                "a case whose every sample the controller accepts",
+            ));
         };
         records.push(Record {
-            t_s,
-            x: [x[0], x[1]],
-            y_k: plant.temperature(y),
-            estimate: e,
-            beta,
-            u: plant.u_physical(u),
-            filter_failed,
+            t_s: s.t_s,
+            x: s.x,
+            y_k: s.measured_k,
+            estimate: a.estimate,
+            beta: a.beta,
+            // The command of the tick that took the sample: U from then to the next one.
+            u: pair.ticks()[a.tick as usize].command.u_cal_cm2_s_k,
+            filter_failed: a.filter_failed,
         });
-        if k < n {
-            // The command takes effect `actuation_delay_s` after the sample (0: at once).
-            let d = spec.actuation_delay_s.min(spec.sample_period_s) / tau_s;
-            let dt = spec.sample_period_s / tau_s;
-            let t = t_s / tau_s;
-            for (a, b, uu) in [(t, t + d, u_prev), (t + d, t + dt, u)] {
-                let uu = Vector1::new(uu);
-                x = integ.integrate(|_, x: &Vector2<f64>| plant.f(x, &uu), a, x, b).map_err(
-                    |e| {
-                        invalid(vec![crate::config::FieldError {
-                            field: "plant".into(),
-                            value: format!("integration failed at t = {t_s} s: {e}"),
-                            allowed: "a plant that stays finite (check physical and substeps)"
-                                .into(),
-                        }])
-                    },
-                )?;
-            }
-        }
-        u_prev = u;
     }
+    let failures = pair.controller().counters().filter_failures;
     let summary = summarize(spec, &plant, &records, failures);
     Ok(CaseRun { spec: spec.clone(), records, summary, model: plant })
 }

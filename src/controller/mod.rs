@@ -366,6 +366,21 @@ impl ControllerConfig {
     pub fn law(&self, model: &Cstr) -> BangBang<2, 1> {
         self.control.law(model)
     }
+
+    /// The core this configuration runs, with `key` for the samples, started at monotonic
+    /// `now_ns`; the error names what is wrong with the filter settings.
+    pub fn core(&self, key: Option<Key>, now_ns: u64) -> Result<ControllerCore, String> {
+        let model = self.physical.groups();
+        let est = Estimator::new(&self.filter, model, Vector2::zeros(), self.sample_period_s)
+            .map_err(|e| e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))?;
+        Ok(ControllerCore::new(
+            self.core_settings(key, &model),
+            est,
+            self.law(&model),
+            model,
+            now_ns,
+        ))
+    }
 }
 
 /// Ticks between periodic snapshots.
@@ -506,18 +521,8 @@ pub async fn run(
     let mut cfg = cfg;
     let model = cfg.physical.groups();
     let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
-    let est =
-        Estimator::new(&cfg.filter, model, Vector2::zeros(), cfg.sample_period_s).map_err(|e| {
-            anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
-        })?;
     let now = rt::monotonic_now_ns();
-    let core = ControllerCore::new(
-        cfg.core_settings(key.clone(), &model),
-        est,
-        cfg.law(&model),
-        model,
-        now,
-    );
+    let core = cfg.core(key.clone(), now).map_err(|e| anyhow!("filter: {e}"))?;
     let period_ns = cfg.period_us * 1000;
     let (rec_tx, mut rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
     let (snap_tx, mut snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);

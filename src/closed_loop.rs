@@ -1,0 +1,745 @@
+//! The whole loop in memory: the plant's and the controller's pure cores on one virtual
+//! nanosecond clock, joined by two in-memory datagram links, through the real codec.
+//!
+//! Why: the daemons are thin shells around [`PlantCore`] and [`ControllerCore`], which take
+//! time as arguments. Driving both here, the way `plant::run` and `RtLoop::run` drive them
+//! (samples on the plant's grid, ticks on the controller's [`Schedule`] with its
+//! [`DeadlineTracker`], every datagram encoded to bytes and decoded again, faults from the
+//! same [`FaultQueue`] the plant daemon uses), gives one implementation of the loop for three
+//! uses: `sim` (the paper's figures come from the daemon's code), fault and fail-safe tests
+//! that are exact, fast and seeded instead of timed with real processes, and what-if runs of
+//! stalls and overruns no real machine produces on demand. The design is quinn-proto's `Pair`.
+//!
+//! # The clock and the order of events
+//!
+//! One monotonic clock, in ns from 0, read by both sides; the wall clock of the send stamps
+//! is [`UNIX_OFFSET_NS`] plus it. Sample `k` is made at `k·sample_period_ns` (plant time
+//! `k·sample_period_s`, exactly); the controller's ticks start on its own grid from
+//! `first_tick_ns`. At one instant events run in this order: commands arriving at the plant
+//! (applied before a sample made at the same instant, as the plant daemon applies whatever
+//! it received by its slot), the plant's sample, then the controller's tick, which drains
+//! every datagram that has arrived by its wakeup. A command with no latency sent in that tick
+//! reaches the plant at the same instant, so it applies from the sample's plant time on.
+//!
+//! # A tick
+//!
+//! As in `RtLoop::run`: wake at the scheduled start (or at the end of a [`Stall`] covering
+//! it), drain the uplink into `handle_datagram`, add the tick's execution time ([`ExecDelay`]),
+//! `poll_command` with the consecutive misses so far, encode and send, then record the timing
+//! and advance the schedule (skipped starts are missed cycles). The phase aligner and spin
+//! wakeups of the real loop are not modelled: ticks start on their grid.
+
+use std::collections::VecDeque;
+use std::net::SocketAddr;
+
+use crate::controller::ControllerConfig;
+use crate::controller::core::{ControllerCore, CoreCounters};
+use crate::controller::rt_loop::TickRecord;
+use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickTiming};
+use crate::estimator::Estimate;
+use crate::faults::{Fate, FaultCounts, FaultQueue, Faults};
+use crate::plant::PlantConfig;
+use crate::plant::core::{PlantCore, PlantMode};
+use crate::protocol::{self, Command, Key, MAX_DATAGRAM};
+
+/// The virtual wall clock (unix ns) at monotonic 0: late 2023, so stamps look like real ones.
+pub const UNIX_OFFSET_NS: u64 = 1_700_000_000_000_000_000;
+
+/// One datagram on a link.
+#[derive(Debug, Clone, Copy)]
+pub struct Datagram {
+    len: usize,
+    buf: [u8; MAX_DATAGRAM],
+}
+
+impl Datagram {
+    /// Its bytes.
+    pub fn bytes(&self) -> &[u8] {
+        &self.buf[..self.len]
+    }
+}
+
+/// One direction of the network: a fixed latency, the seeded faults of [`FaultQueue`], and
+/// outages (windows of send time in which every datagram is lost).
+#[derive(Debug, Clone)]
+pub struct Link {
+    latency_ns: u64,
+    faults: FaultQueue<Datagram>,
+    outages: Vec<(u64, u64)>,
+    /// (arrival, datagram), by arrival.
+    in_flight: VecDeque<(u64, Datagram)>,
+    offered: u64,
+    lost_to_outages: u64,
+    delivered: u64,
+}
+
+/// Counts of one link.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkCounts {
+    /// Faults injected (and datagrams offered to the injector).
+    pub faults: FaultCounts,
+    /// Datagrams lost to an outage (not offered to the injector).
+    pub lost_to_outages: u64,
+    /// Datagrams delivered to the receiver.
+    pub delivered: u64,
+}
+
+/// The settings of one link.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LinkSpec {
+    /// From send to arrival, ns.
+    pub latency_ns: u64,
+    /// Faults injected; datagram `k` is the k-th sent on the link.
+    pub faults: Faults,
+    /// Send-time windows `[from, until)` in which every datagram is lost.
+    pub outages: Vec<(u64, u64)>,
+}
+
+impl Link {
+    /// A link with these settings.
+    pub fn new(spec: &LinkSpec) -> Self {
+        Link {
+            latency_ns: spec.latency_ns,
+            faults: FaultQueue::new(&spec.faults),
+            outages: spec.outages.clone(),
+            in_flight: VecDeque::new(),
+            offered: 0,
+            lost_to_outages: 0,
+            delivered: 0,
+        }
+    }
+
+    fn arrive(in_flight: &mut VecDeque<(u64, Datagram)>, at: u64, d: Datagram) {
+        // Stable: equal arrivals keep their order of sending.
+        let i = in_flight.partition_point(|(a, _)| *a <= at);
+        in_flight.insert(i, (at, d));
+    }
+
+    fn release(&mut self, now_ns: u64) {
+        let (lat, in_flight) = (self.latency_ns, &mut self.in_flight);
+        while let Some(due) = self.faults.next_due().filter(|&d| d <= now_ns) {
+            self.faults.release_due(due, |d| Link::arrive(in_flight, due.saturating_add(lat), d));
+        }
+    }
+
+    /// Send `d` at `now_ns`; its fate (None: lost to an outage).
+    pub fn send(&mut self, now_ns: u64, d: Datagram) -> Option<Fate> {
+        self.release(now_ns);
+        if self.outages.iter().any(|&(a, b)| (a..b).contains(&now_ns)) {
+            self.lost_to_outages += 1;
+            return None;
+        }
+        let k = self.offered;
+        self.offered += 1;
+        let (at, in_flight) = (now_ns.saturating_add(self.latency_ns), &mut self.in_flight);
+        Some(self.faults.offer(k, now_ns, d, |d| Link::arrive(in_flight, at, d)))
+    }
+
+    /// The next datagram arrived by `now_ns`, if any.
+    pub fn recv(&mut self, now_ns: u64) -> Option<Datagram> {
+        self.release(now_ns);
+        match self.in_flight.front() {
+            Some(&(at, d)) if at <= now_ns => {
+                self.in_flight.pop_front();
+                self.delivered += 1;
+                Some(d)
+            }
+            _ => None,
+        }
+    }
+
+    /// When the next datagram arrives (delayed ones included), if any is on its way.
+    pub fn next_arrival(&self) -> Option<u64> {
+        let delayed = self.faults.next_due().map(|d| d.saturating_add(self.latency_ns));
+        match (self.in_flight.front().map(|(a, _)| *a), delayed) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// Its counts.
+    pub fn counts(&self) -> LinkCounts {
+        LinkCounts {
+            faults: self.faults.counts(),
+            lost_to_outages: self.lost_to_outages,
+            delivered: self.delivered,
+        }
+    }
+}
+
+/// The controller gets no tick starting in `[from_ns, until_ns)`: the tick due first in it
+/// wakes at `until_ns` (a thread not scheduled, or stopped); samples wait in the link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stall {
+    /// First instant of the stall, ns.
+    pub from_ns: u64,
+    /// The instant the thread runs again, ns.
+    pub until_ns: u64,
+}
+
+/// Extra execution time of ticks `first_tick..last_tick` (every `every_n`-th of them counted
+/// from tick 0; 1: each), added before the command is sent, as `rt_loop`'s test hook does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ExecDelay {
+    /// First tick affected.
+    pub first_tick: u64,
+    /// First tick no longer affected.
+    pub last_tick: u64,
+    /// Every n-th tick in the range (by tick number; ≥ 1).
+    pub every_n: u64,
+    /// Added time, ns.
+    pub delay_ns: u64,
+}
+
+impl ExecDelay {
+    fn applies(&self, tick: u64) -> bool {
+        (self.first_tick..self.last_tick).contains(&tick) && tick % self.every_n.max(1) == 0
+    }
+}
+
+/// How the loop runs: the two grids, the links and the injected timing faults.
+#[derive(Debug, Clone)]
+pub struct PairSpec {
+    /// Plant time between samples, s.
+    pub sample_period_s: f64,
+    /// Wall (virtual) time between samples, ns (> 0).
+    pub sample_period_ns: u64,
+    /// The last sample made is number `last_sample` (None: no end).
+    pub last_sample: Option<u64>,
+    /// The controller's period, ns (> 0).
+    pub controller_period_ns: u64,
+    /// Its deadline after each scheduled start, ns.
+    pub deadline_ns: u64,
+    /// Its first tick's start, ns.
+    pub first_tick_ns: u64,
+    /// Execution time of every tick, ns (from wakeup to send).
+    pub exec_ns: u64,
+    /// Extra execution time of some ticks.
+    pub exec_delays: Vec<ExecDelay>,
+    /// Stalls of the controller.
+    pub stalls: Vec<Stall>,
+    /// Plant → controller.
+    pub uplink: LinkSpec,
+    /// Controller → plant.
+    pub downlink: LinkSpec,
+    /// The plant's address (the source of samples the controller accepts).
+    pub plant_addr: SocketAddr,
+    /// The controller's address (the source of commands the plant accepts).
+    pub controller_addr: SocketAddr,
+    /// The key both sides sign with; None: unauthenticated.
+    pub key: Option<Key>,
+}
+
+impl PairSpec {
+    /// What the two daemons' configurations describe: `plant`'s sample grid and faults (on
+    /// the uplink), `controller`'s period, deadline and test hooks (as exec delays, and the
+    /// stall as a window from that tick's start); both sides use `key`; no latency; the
+    /// controller's first tick comes at the first sample.
+    pub fn from_configs(
+        plant: &PlantConfig,
+        controller: &ControllerConfig,
+        key: Option<Key>,
+    ) -> PairSpec {
+        let period_ns = controller.period_us * 1000;
+        let h = &controller.test_hooks;
+        let mut exec_delays = Vec::new();
+        if h.inject_delay_every_n_ticks > 0 {
+            exec_delays.push(ExecDelay {
+                first_tick: 0,
+                last_tick: u64::MAX,
+                every_n: h.inject_delay_every_n_ticks,
+                delay_ns: h.inject_delay_us * 1000,
+            });
+        }
+        let stalls = h
+            .stall_at_tick
+            .map(|t| {
+                let from_ns = t.saturating_mul(period_ns);
+                Stall { from_ns, until_ns: from_ns.saturating_add(h.stall_ms * 1_000_000) }
+            })
+            .into_iter()
+            .collect();
+        PairSpec {
+            sample_period_s: plant.sample_period_s,
+            sample_period_ns: plant.sample_period_ns(),
+            last_sample: plant.duration_s.map(|d| (d / plant.sample_period_s).round() as u64),
+            controller_period_ns: period_ns,
+            deadline_ns: controller.deadline_us() * 1000,
+            first_tick_ns: 0,
+            exec_ns: 0,
+            exec_delays,
+            stalls,
+            uplink: LinkSpec { faults: plant.faults.clone(), ..LinkSpec::default() },
+            downlink: LinkSpec::default(),
+            plant_addr: controller.plant,
+            controller_addr: plant.controller,
+            key,
+        }
+    }
+}
+
+/// Why a pair cannot be built.
+#[derive(Debug, thiserror::Error)]
+pub enum PairError {
+    /// A period of 0 ns.
+    #[error("{0} must be > 0 ns")]
+    ZeroPeriod(&'static str),
+    /// The controller's filter settings.
+    #[error("filter: {0}")]
+    Filter(String),
+}
+
+/// One sample, as the plant made it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleRecord {
+    /// Sequence number.
+    pub seq: u64,
+    /// When it was made and sent, ns.
+    pub sent_ns: u64,
+    /// Plant time, s.
+    pub t_s: f64,
+    /// True dimensionless state.
+    pub x: [f64; 2],
+    /// The temperature sent (with noise), K.
+    pub measured_k: f64,
+    /// U the plant applied when it was made.
+    pub u_cal_cm2_s_k: f64,
+    /// Why that U.
+    pub plant_mode: PlantMode,
+    /// What the uplink did with it (None: lost to an outage).
+    pub fate: Option<Fate>,
+}
+
+/// One sample the controller accepted, as it left the core.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AcceptedRecord {
+    /// The tick that drained it.
+    pub tick: u64,
+    /// Its sequence number.
+    pub seq: u64,
+    /// Its plant time, s.
+    pub t_s: f64,
+    /// The filter's estimate after it.
+    pub estimate: Estimate,
+    /// β of the law at it (NaN in open loop).
+    pub beta: f64,
+    /// u of the law at it (dimensionless; sent at the next command unless fail-safe).
+    pub u_law: f64,
+    /// The filter failed on it (and was re-initialised).
+    pub filter_failed: bool,
+}
+
+/// One tick of the controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickLog {
+    /// What `RtLoop` records of a tick.
+    pub record: TickRecord,
+    /// The command sent.
+    pub command: Command,
+    /// The core's counters after it.
+    pub counters: CoreCounters,
+}
+
+/// The plant and the controller on one virtual clock.
+#[derive(Debug)]
+pub struct Pair {
+    spec: PairSpec,
+    plant: PlantCore,
+    controller: ControllerCore,
+    schedule: Schedule,
+    tracker: DeadlineTracker,
+    uplink: Link,
+    downlink: Link,
+    now_ns: u64,
+    next_sample: u64,
+    tick: u64,
+    samples: Vec<SampleRecord>,
+    accepted: Vec<AcceptedRecord>,
+    ticks: Vec<TickLog>,
+    round_trips_ns: Vec<u64>,
+}
+
+enum Event {
+    Command,
+    Sample,
+    Tick,
+}
+
+impl Pair {
+    /// A pair of these cores (both started at monotonic 0), joined as `spec` says.
+    pub fn new(
+        plant: PlantCore,
+        controller: ControllerCore,
+        spec: PairSpec,
+    ) -> Result<Pair, PairError> {
+        if spec.sample_period_ns == 0 {
+            return Err(PairError::ZeroPeriod("sample_period_ns"));
+        }
+        if spec.controller_period_ns == 0 {
+            return Err(PairError::ZeroPeriod("controller_period_ns"));
+        }
+        let cap = spec.last_sample.map_or(0, |n| n as usize + 1).min(1 << 24);
+        let ticks_cap = spec.last_sample.map_or(0, |n| {
+            ((n + 1).saturating_mul(spec.sample_period_ns) / spec.controller_period_ns + 1) as usize
+        });
+        Ok(Pair {
+            schedule: Schedule::new(spec.first_tick_ns, spec.controller_period_ns),
+            tracker: DeadlineTracker::new(spec.controller_period_ns, Some(spec.deadline_ns)),
+            uplink: Link::new(&spec.uplink),
+            downlink: Link::new(&spec.downlink),
+            plant,
+            controller,
+            now_ns: 0,
+            next_sample: 0,
+            tick: 0,
+            samples: Vec::with_capacity(cap),
+            accepted: Vec::with_capacity(cap),
+            ticks: Vec::with_capacity(ticks_cap.min(1 << 24)),
+            round_trips_ns: Vec::with_capacity(cap),
+            spec,
+        })
+    }
+
+    /// The pair the two daemons' configurations describe (see [`PairSpec::from_configs`]),
+    /// its cores built the way the daemons build theirs.
+    pub fn from_configs(
+        plant: &PlantConfig,
+        controller: &ControllerConfig,
+        key: Option<Key>,
+    ) -> Result<Pair, PairError> {
+        let spec = PairSpec::from_configs(plant, controller, key.clone());
+        let core = controller.core(key.clone(), 0).map_err(PairError::Filter)?;
+        Pair::new(plant.core(key, 0), core, spec)
+    }
+
+    /// Plant time at monotonic `ns`: exact on the sample grid, linear between its points.
+    fn plant_time_at(&self, ns: u64) -> f64 {
+        let p = self.spec.sample_period_ns;
+        let k = ns / p;
+        k as f64 * self.spec.sample_period_s
+            + (ns % p) as f64 * (self.spec.sample_period_s / p as f64)
+    }
+
+    fn sample_due(&self) -> Option<u64> {
+        let k = self.next_sample;
+        if self.spec.last_sample.is_some_and(|n| k > n) {
+            return None;
+        }
+        Some(k.saturating_mul(self.spec.sample_period_ns))
+    }
+
+    /// When the next tick wakes: its start, or the end of a stall that covers it.
+    fn tick_due(&self) -> u64 {
+        let mut s = self.schedule.next_deadline();
+        // Stalls may chain (one ending inside another).
+        while let Some(st) =
+            self.spec.stalls.iter().find(|st| (st.from_ns..st.until_ns).contains(&s))
+        {
+            s = st.until_ns;
+        }
+        s
+    }
+
+    /// Run every event up to and including `end_ns`.
+    pub fn run_to(&mut self, end_ns: u64) {
+        loop {
+            let mut next = (self.tick_due(), Event::Tick);
+            if let Some(t) = self.sample_due().filter(|&t| t <= next.0) {
+                next = (t, Event::Sample);
+            }
+            if let Some(t) = self.downlink.next_arrival().filter(|&t| t <= next.0) {
+                next = (t, Event::Command);
+            }
+            let (t, event) = next;
+            if t > end_ns {
+                break;
+            }
+            self.now_ns = self.now_ns.max(t);
+            match event {
+                Event::Command => self.deliver_commands(t),
+                Event::Sample => self.make_sample(t),
+                Event::Tick => self.run_tick(t),
+            }
+        }
+        self.now_ns = self.now_ns.max(end_ns);
+    }
+
+    /// Run until the last sample has been made and the tick at or after it has run.
+    pub fn run_to_end(&mut self) {
+        if let Some(n) = self.spec.last_sample {
+            let last = n.saturating_mul(self.spec.sample_period_ns);
+            while self.sample_due().is_some() || self.schedule.next_deadline() <= last {
+                let end = self.tick_due();
+                self.run_to(end);
+            }
+        }
+    }
+
+    fn deliver_commands(&mut self, t: u64) {
+        let cap = self.next_sample as f64 * self.spec.sample_period_s;
+        let t_s = self.plant_time_at(t).min(cap);
+        while let Some(d) = self.downlink.recv(t) {
+            if let Ok(Some(rtt)) =
+                self.plant.handle_datagram(d.bytes(), self.spec.controller_addr, t, t_s)
+            {
+                self.round_trips_ns.push(rtt);
+            }
+        }
+    }
+
+    fn make_sample(&mut self, t: u64) {
+        let k = self.next_sample;
+        let t_k = k as f64 * self.spec.sample_period_s;
+        self.plant.poll_timeout(t, t_k.min(self.plant_time_at(t)));
+        self.plant.advance_to(t_k);
+        let sample = self.plant.make_sample(t, UNIX_OFFSET_NS + t);
+        let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
+        d.len = protocol::encode_sample(&sample, self.spec.key.as_ref(), &mut d.buf);
+        self.plant.mark_sent(sample.seq, t);
+        let fate = self.uplink.send(t, d);
+        let x = self.plant.state();
+        self.samples.push(SampleRecord {
+            seq: sample.seq,
+            sent_ns: t,
+            t_s: t_k,
+            x: [x[0], x[1]],
+            measured_k: sample.temperature_k,
+            u_cal_cm2_s_k: self.plant.u(),
+            plant_mode: self.plant.mode(),
+            fate,
+        });
+        self.next_sample += 1;
+    }
+
+    fn run_tick(&mut self, woke: u64) {
+        let scheduled = self.schedule.next_deadline();
+        let (mut accepted, mut rejected) = (0u32, 0u32);
+        while let Some(d) = self.uplink.recv(woke) {
+            let failures = self.controller.counters().filter_failures;
+            match self.controller.handle_datagram(d.bytes(), self.spec.plant_addr, woke) {
+                Ok(()) => {
+                    accepted += 1;
+                    let (beta, u_law) = self.controller.law_output();
+                    let last = self.controller.last_sample().unwrap_or_default();
+                    self.accepted.push(AcceptedRecord {
+                        tick: self.tick,
+                        seq: last.seq,
+                        t_s: last.plant_time_s,
+                        estimate: self.controller.estimate(),
+                        beta,
+                        u_law,
+                        filter_failed: self.controller.counters().filter_failures > failures,
+                    });
+                }
+                Err(_) => rejected += 1,
+            }
+        }
+        let tick = self.tick;
+        let extra: u64 =
+            self.spec.exec_delays.iter().filter(|e| e.applies(tick)).map(|e| e.delay_ns).sum();
+        let sent = woke.saturating_add(self.spec.exec_ns).saturating_add(extra);
+        let misses = self.tracker.lifetime().consecutive_misses;
+        let cmd = self.controller.poll_command(sent, UNIX_OFFSET_NS + sent, misses);
+        let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
+        d.len = protocol::encode_command(&cmd, self.spec.key.as_ref(), &mut d.buf);
+        self.downlink.send(sent, d);
+        let timing =
+            TickTiming { scheduled_ns: scheduled, woke_ns: woke, sent_ns: sent, finished_ns: sent };
+        let outcome = self.tracker.record(&timing);
+        let skipped = self.schedule.advance(sent);
+        self.tracker.record_skipped(skipped);
+        let (beta, _) = self.controller.law_output();
+        self.ticks.push(TickLog {
+            record: TickRecord {
+                tick,
+                timing,
+                outcome,
+                skipped,
+                new_samples: accepted,
+                rejected,
+                sample: self.controller.last_sample(),
+                estimate: self.controller.estimate(),
+                beta,
+                u_cal_cm2_s_k: cmd.u_cal_cm2_s_k,
+                mode: cmd.mode,
+                reasons: self.controller.reasons().0,
+            },
+            command: cmd,
+            counters: *self.controller.counters(),
+        });
+        self.tick += 1;
+    }
+
+    /// Replace the controller by `core` (a restarted daemon: its sequence numbers start over)
+    /// from now on; the schedule and deadline counters start over with it, at the next start.
+    pub fn restart_controller(&mut self, core: ControllerCore) {
+        self.controller = core;
+        let p = self.spec.controller_period_ns;
+        let mut s = Schedule::new(self.schedule.next_deadline(), p);
+        s.catch_up(self.now_ns);
+        self.schedule = s;
+        self.tracker = DeadlineTracker::new(p, Some(self.spec.deadline_ns));
+    }
+
+    /// The virtual clock, ns.
+    pub fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+
+    /// The plant.
+    pub fn plant(&self) -> &PlantCore {
+        &self.plant
+    }
+
+    /// The controller.
+    pub fn controller(&self) -> &ControllerCore {
+        &self.controller
+    }
+
+    /// The controller's deadline counters over its life.
+    pub fn deadlines(&self) -> DeadlineStats {
+        self.tracker.lifetime()
+    }
+
+    /// Plant → controller.
+    pub fn uplink(&self) -> LinkCounts {
+        self.uplink.counts()
+    }
+
+    /// Controller → plant.
+    pub fn downlink(&self) -> LinkCounts {
+        self.downlink.counts()
+    }
+
+    /// Every sample the plant made.
+    pub fn samples(&self) -> &[SampleRecord] {
+        &self.samples
+    }
+
+    /// Every sample the controller accepted.
+    pub fn accepted(&self) -> &[AcceptedRecord] {
+        &self.accepted
+    }
+
+    /// Every tick.
+    pub fn ticks(&self) -> &[TickLog] {
+        &self.ticks
+    }
+
+    /// Round trips the plant measured (sample sent → first command answering it), ns.
+    pub fn round_trips_ns(&self) -> &[u64] {
+        &self.round_trips_ns
+    }
+
+    /// The settings.
+    pub fn spec(&self) -> &PairSpec {
+        &self.spec
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::Mode;
+
+    fn datagram(tag: u8) -> Datagram {
+        let mut d = Datagram { len: 1, buf: [0u8; MAX_DATAGRAM] };
+        d.buf[0] = tag;
+        d
+    }
+
+    fn drain(l: &mut Link, now: u64) -> Vec<u8> {
+        std::iter::from_fn(|| l.recv(now)).map(|d| d.bytes()[0]).collect()
+    }
+
+    #[test]
+    fn a_link_delivers_after_its_latency_in_order_and_loses_what_an_outage_covers() {
+        let mut l = Link::new(&LinkSpec {
+            latency_ns: 100,
+            outages: vec![(20, 30)],
+            ..LinkSpec::default()
+        });
+        for (t, tag) in [(0, 0), (10, 1), (20, 2), (29, 3), (30, 4)] {
+            l.send(t, datagram(tag));
+        }
+        assert_eq!(l.next_arrival(), Some(100));
+        assert_eq!(drain(&mut l, 109), vec![0]);
+        assert_eq!(drain(&mut l, 130), vec![1, 4]);
+        assert_eq!(l.next_arrival(), None);
+        assert_eq!((l.counts().lost_to_outages, l.counts().delivered), (2, 3));
+    }
+
+    #[test]
+    fn a_delayed_datagram_arrives_its_delay_plus_the_latency_after_it_was_sent() {
+        let faults = Faults { delay_rate: 1.0, delay_ms: 1e-4, ..Faults::default() };
+        let mut l = Link::new(&LinkSpec { latency_ns: 50, faults, ..LinkSpec::default() });
+        l.send(0, datagram(7));
+        // Delayed by 100 ns, then 50 ns on the wire.
+        assert_eq!(l.next_arrival(), Some(150));
+        assert_eq!(drain(&mut l, 149), Vec::<u8>::new());
+        assert_eq!(drain(&mut l, 150), vec![7]);
+    }
+
+    /// A plant at ×100 (a sample every 1 ms of wall time) and a controller ticking every 1 ms,
+    /// `duration_s` of plant time.
+    fn configs(duration_s: f64) -> (PlantConfig, ControllerConfig) {
+        let plant = PlantConfig {
+            time_scale: 100.0,
+            duration_s: Some(duration_s),
+            ..PlantConfig::default()
+        };
+        (plant, ControllerConfig::default())
+    }
+
+    #[test]
+    fn each_tick_answers_its_sample_and_the_plant_applies_it_from_the_samples_plant_time() {
+        let (p, c) = configs(10.0);
+        let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+        pair.run_to_end();
+        assert_eq!(pair.samples().len(), 101);
+        assert_eq!(pair.ticks().len(), 101);
+        for (k, t) in pair.ticks().iter().enumerate() {
+            assert_eq!(t.record.new_samples, 1, "tick {k}");
+            assert_eq!(t.command.reply_to, k as u64);
+            assert_eq!(t.command.mode, Mode::Normal, "the first sample came before tick 0");
+            assert!(!t.record.outcome.missed);
+        }
+        // The command of tick k reached the plant at sample k's instant: sample k + 1 was made
+        // with it.
+        for (t, s) in pair.ticks().iter().zip(&pair.samples()[1..]) {
+            assert_eq!(s.u_cal_cm2_s_k, t.command.u_cal_cm2_s_k, "sample {}", s.seq);
+        }
+        assert!(pair.round_trips_ns().iter().all(|&r| r == 0));
+        assert_eq!(pair.uplink().delivered, 101);
+        assert_eq!(pair.plant().counters().commands_ok, 101);
+    }
+
+    #[test]
+    fn fail_safe_until_the_first_sample_arrives() {
+        let (p, c) = configs(1.0);
+        let mut spec = PairSpec::from_configs(&p, &c, None);
+        // Samples take 1.5 ms: ticks 0 and 1 find none.
+        spec.uplink.latency_ns = 1_500_000;
+        let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+        pair.run_to(3_000_000);
+        let modes: Vec<_> =
+            pair.ticks().iter().map(|t| (t.record.new_samples, t.command.mode)).collect();
+        assert_eq!(
+            modes,
+            vec![(0, Mode::FailSafe), (0, Mode::FailSafe), (1, Mode::Normal), (1, Mode::Normal)]
+        );
+        assert_eq!(
+            pair.ticks()[0].record.reasons,
+            crate::controller::core::FailSafeReasons::NO_SAMPLES
+        );
+    }
+
+    #[test]
+    fn a_zero_period_is_refused() {
+        let (p, c) = configs(1.0);
+        let mut spec = PairSpec::from_configs(&p, &c, None);
+        spec.controller_period_ns = 0;
+        let e = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap_err();
+        assert_eq!(e.to_string(), "controller_period_ns must be > 0 ns");
+    }
+}
