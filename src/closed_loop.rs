@@ -232,9 +232,11 @@ pub struct PairSpec {
 
 impl PairSpec {
     /// What the two daemons' configurations describe: `plant`'s sample grid and faults (on
-    /// the uplink), `controller`'s period, deadline and test hooks (as exec delays, and the
-    /// stall as a window from that tick's start); both sides use `key`; no latency; the
-    /// controller's first tick comes at the first sample.
+    /// the uplink), `controller`'s period, deadline and test hooks; both sides use `key`; no
+    /// latency; the controller's first tick comes at the first sample. The hooks' delay
+    /// becomes an [`ExecDelay`]; their stall, which `RtLoop` sleeps after waking, a [`Stall`]
+    /// from that tick's start on the unbroken grid: the same misses and missed cycles, its
+    /// time recorded as wakeup latency rather than execution time.
     pub fn from_configs(
         plant: &PlantConfig,
         controller: &ControllerConfig,
@@ -464,7 +466,8 @@ impl Pair {
         self.now_ns = self.now_ns.max(end_ns);
     }
 
-    /// Run until the last sample has been made and the tick at or after it has run.
+    /// Run until the last sample has been made and the tick at or after it has run (with no
+    /// last sample: return at once; use [`Pair::run_to`]).
     pub fn run_to_end(&mut self) {
         if let Some(n) = self.spec.last_sample {
             let last = n.saturating_mul(self.spec.sample_period_ns);

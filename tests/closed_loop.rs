@@ -17,6 +17,10 @@ use cstrctl::scenario::CaseSpec;
 
 const MS: u64 = 1_000_000;
 
+// Counts per thread: the allocation test below measures its own thread only.
+#[global_allocator]
+static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+
 /// The configs `cstrctl hil` runs a filtered case of `duration_s` with: ×100, a sample and a
 /// tick every 1 ms of wall time.
 fn hil_configs(duration_s: f64, faults: Faults) -> (PlantConfig, ControllerConfig) {
@@ -330,4 +334,19 @@ fn the_deterministic_case_computes_beta_from_the_true_state() {
         assert!((a.beta - beta[0]).abs() <= 1e-12, "sample {}: {} vs {}", s.seq, a.beta, beta[0]);
         assert_eq!(a.u_law, u[0], "sample {}", s.seq);
     }
+}
+
+/// The per-tick path of both daemons (codec, `handle_datagram`, `poll_command`, the plant's
+/// integration and command handling, the deadline bookkeeping), through the pair, allocates
+/// nothing once the loop runs: the pair's own records are reserved for the whole run.
+#[test]
+fn the_loop_allocates_nothing_per_tick() {
+    let (p, c) = hil_configs(200.0, Faults::default());
+    let mut pair = Pair::from_configs(&p, &c, Some(key())).unwrap();
+    pair.run_to(100 * MS);
+    let before = cstrctl::alloc_count::thread_allocations().unwrap();
+    pair.run_to_end();
+    let after = cstrctl::alloc_count::thread_allocations().unwrap();
+    assert_eq!(pair.ticks().len(), 2001);
+    assert_eq!(after - before, 0, "allocations over 1900 ticks");
 }
