@@ -287,8 +287,8 @@ pub enum PairError {
     #[error("{0} must be > 0 ns")]
     ZeroPeriod(&'static str),
     /// The controller's filter settings.
-    #[error("filter: {0}")]
-    Filter(String),
+    #[error("filter: {}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))]
+    Filter(Vec<crate::config::FieldError>),
 }
 
 /// One sample, as the plant made it.

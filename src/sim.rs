@@ -139,8 +139,9 @@ pub fn pair_for(spec: &CaseSpec) -> Result<Pair, ConfigError> {
     pair.downlink.latency_ns = (spec.actuation_delay_s / spec.sample_period_s
         * pair.sample_period_ns as f64)
         .round() as u64;
-    let core =
-        ctl.core(None, 0).map_err(|e| invalid("filter", e, "settings the filter accepts"))?;
+    let core = ctl
+        .core(None, 0)
+        .map_err(|errors| ConfigError::Invalid { file: format!("case {}", spec.name), errors })?;
     Pair::new(plant.core(None, 0), core, pair)
         .map_err(|e| invalid("sample_period_s", e.to_string(), "at least 1 ns of wall time"))
 }

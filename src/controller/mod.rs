@@ -368,11 +368,14 @@ impl ControllerConfig {
     }
 
     /// The core this configuration runs, with `key` for the samples, started at monotonic
-    /// `now_ns`; the error names what is wrong with the filter settings.
-    pub fn core(&self, key: Option<Key>, now_ns: u64) -> Result<ControllerCore, String> {
+    /// `now_ns`; the errors name the filter settings it refuses.
+    pub fn core(
+        &self,
+        key: Option<Key>,
+        now_ns: u64,
+    ) -> Result<ControllerCore, Vec<crate::config::FieldError>> {
         let model = self.physical.groups();
-        let est = Estimator::new(&self.filter, model, Vector2::zeros(), self.sample_period_s)
-            .map_err(|e| e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))?;
+        let est = Estimator::new(&self.filter, model, Vector2::zeros(), self.sample_period_s)?;
         Ok(ControllerCore::new(
             self.core_settings(key, &model),
             est,
@@ -522,7 +525,9 @@ pub async fn run(
     let model = cfg.physical.groups();
     let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
     let now = rt::monotonic_now_ns();
-    let core = cfg.core(key.clone(), now).map_err(|e| anyhow!("filter: {e}"))?;
+    let core = cfg.core(key.clone(), now).map_err(|e| {
+        anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+    })?;
     let period_ns = cfg.period_us * 1000;
     let (rec_tx, mut rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
     let (snap_tx, mut snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
