@@ -122,10 +122,9 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_converges_and_is_rep
     assert!(err <= 1.0, "final error {err} K");
     // Seeded: the same run again is the same to the bit; another seed is another run.
     let again = run(&p);
-    assert_eq!(again.ticks(), pair.ticks());
-    assert_eq!(again.samples(), pair.samples());
+    assert!(same(again.ticks(), pair.ticks()) && same(again.samples(), pair.samples()));
     let other = PlantConfig { faults: Faults { seed: 4, ..faults }, ..p };
-    assert_ne!(run(&other).ticks(), pair.ticks());
+    assert!(!same(run(&other).ticks(), pair.ticks()));
 }
 
 /// A controller with a 20 ms period and a 15 ms deadline (as in tests/hil.rs), and a ×100
@@ -349,4 +348,85 @@ fn the_loop_allocates_nothing_per_tick() {
     let after = cstrctl::alloc_count::thread_allocations().unwrap();
     assert_eq!(pair.ticks().len(), 2001);
     assert_eq!(after - before, 0, "allocations over 1900 ticks");
+}
+
+fn same<T: std::fmt::Debug>(a: &[T], b: &[T]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| format!("{x:?}") == format!("{y:?}"))
+}
+
+fn faults_strategy() -> impl proptest::strategy::Strategy<Value = Faults> {
+    use proptest::prelude::*;
+    (
+        0u64..6,
+        0u64..6,
+        0u64..6,
+        0.0..0.3f64,
+        0.0..0.2f64,
+        0.0..0.2f64,
+        0.0..0.2f64,
+        0.0..5.0f64,
+        any::<u64>(),
+    )
+        .prop_map(|(d, u, r, dr, ur, rr, yr, ms, seed)| Faults {
+            drop_every_n: d,
+            duplicate_every_n: u,
+            reorder_every_n: r,
+            drop_rate: dr,
+            duplicate_rate: ur,
+            reorder_rate: rr,
+            delay_rate: yr,
+            delay_ms: ms,
+            seed,
+        })
+}
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+    /// Whatever both links do (faults, latency) and however late the ticks run, every
+    /// datagram delivered is used or refused with a reason exactly once on each side, the
+    /// filter never goes back in sequence, and the run is a function of its inputs.
+    #[test]
+    fn any_faults_on_both_links_are_accounted_for_and_deterministic(
+        up in faults_strategy(),
+        down in faults_strategy(),
+        up_latency_us in 0u64..3000,
+        down_latency_us in 0u64..3000,
+        first_tick_us in 0u64..1000,
+        delay_every in 1u64..20,
+        delay_us in 0u64..5000,
+    ) {
+        let (p, c) = hil_configs(30.0, Faults::default());
+        let mut spec = PairSpec::from_configs(&p, &c, Some(key()));
+        spec.uplink.faults = up;
+        spec.downlink.faults = down;
+        spec.uplink.latency_ns = up_latency_us * 1000;
+        spec.downlink.latency_ns = down_latency_us * 1000;
+        spec.first_tick_ns = first_tick_us * 1000;
+        spec.exec_delays.push(ExecDelay { first_tick: 0, last_tick: u64::MAX, every_n: delay_every, delay_ns: delay_us * 1000 });
+        let run = || {
+            let mut pair =
+                Pair::new(p.core(Some(key()), 0), c.core(Some(key()), 0).unwrap(), spec.clone()).unwrap();
+            pair.run_to_end();
+            pair.run_to(pair.now_ns() + 50 * MS);
+            pair
+        };
+        let pair = run();
+        let ctl = pair.controller().counters();
+        proptest::prop_assert_eq!(ctl.samples_ok + ctl.rejected.total(), pair.uplink().delivered);
+        let plant = pair.plant().counters();
+        proptest::prop_assert_eq!(plant.commands_ok + plant.rejected.total(), pair.downlink().delivered);
+        proptest::prop_assert_eq!(ctl.commands, pair.ticks().len() as u64);
+        for l in [pair.uplink(), pair.downlink()] {
+            let f = l.faults;
+            proptest::prop_assert!(l.delivered <= f.sent);
+            proptest::prop_assert!(f.sent <= f.offered - f.dropped + f.duplicated);
+        }
+        proptest::prop_assert!(pair.accepted().windows(2).all(|w| w[0].seq < w[1].seq));
+        // Bit for bit (Debug prints every f64 exactly; a β of NaN before the first sample
+        // compares equal this way).
+        let again = run();
+        proptest::prop_assert!(same(again.ticks(), pair.ticks()), "ticks differ");
+        proptest::prop_assert!(same(again.samples(), pair.samples()), "samples differ");
+    }
 }
