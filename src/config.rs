@@ -234,15 +234,32 @@ impl PlantSpec {
         for (i, s) in self.parameter_steps.iter().enumerate() {
             let f = format!("{prefix}parameter_steps[{i}]");
             v.range(&format!("{f}.at_s"), s.at_s, 0.0, 1e9);
-            if !NAMES.contains(&s.parameter.as_str()) {
-                v.fail(
+            match NAMES.iter().position(|n| *n == s.parameter) {
+                None => v.fail(
                     &format!("{f}.parameter"),
                     format!("{:?}", s.parameter),
                     format!("one of {NAMES:?}"),
-                );
-            }
-            if !s.value.is_finite() {
-                v.fail(&format!("{f}.value"), s.value, "a finite number");
+                ),
+                Some(i) => {
+                    // The group keeps its sign (L < 0: exothermic) and stays within 1e6.
+                    let nominal = crate::model::augmented::Parametric::<2, 1>::get(
+                        &self.physical.groups(),
+                        i,
+                    );
+                    // (A nominal value already bad is reported at `physical`, not again here.)
+                    let same_sign = !(nominal.is_finite() && nominal != 0.0)
+                        || s.value.signum() == nominal.signum();
+                    let ok =
+                        s.value.is_finite() && s.value != 0.0 && same_sign && s.value.abs() <= 1e6;
+                    if !ok {
+                        let allowed = if nominal < 0.0 {
+                            "a number in [-1000000, 0) (the sign of the nominal value)"
+                        } else {
+                            "a number in (0, 1000000] (the sign of the nominal value)"
+                        };
+                        v.fail(&format!("{f}.value"), s.value, allowed);
+                    }
+                }
             }
         }
     }

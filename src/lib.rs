@@ -15,16 +15,21 @@
 //! - [`estimator`]: the CSTR filter at the dimension a configuration picks.
 //! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
 //! - [`config`]: configuration structs and their validation.
-//! - [`scenario`], [`sim`], [`sweep`], [`metrics`], [`plot`]: offline simulation of the paper's studies
-//!   in simulated time, its figures of merit and plots.
+//! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream.
+//! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock, joined by
+//!   in-memory links through the real codec.
+//! - [`scenario`], [`sim`], [`sweep`], [`metrics`], [`plot`]: offline simulation of the
+//!   paper's studies on that closed loop (one seed or many), its figures of merit and plots.
 
 pub mod alloc_count;
+pub mod closed_loop;
 pub mod config;
 pub mod consistency;
 pub mod control;
 pub mod controller;
 pub mod deadline;
 pub mod estimator;
+pub mod faults;
 pub mod filter;
 pub mod hil;
 pub mod integrate;
