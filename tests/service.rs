@@ -3,12 +3,14 @@
 
 use std::net::UdpSocket;
 use std::os::unix::net::UnixDatagram;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use cstrctl::protocol::{self, Mode};
 use serde_json::{Value, json};
+
+mod support;
 
 const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
 
@@ -181,18 +183,38 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     assert!(log.contains("controller stopped"), "{log}");
 }
 
-fn with_journald() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/with-journald")
+/// Why the journald harness cannot run here, if it cannot: the checks of
+/// `tests/support/with-journald`, made first so that the reason is the test's own message.
+fn journald_harness_missing() -> Option<String> {
+    // SAFETY: geteuid has no preconditions.
+    let uid = unsafe { libc::geteuid() };
+    if uid != 0 {
+        return Some(format!("needs root for a private mount namespace (running as uid {uid})"));
+    }
+    let journald = std::env::var("JOURNALD").unwrap_or("/lib/systemd/systemd-journald".into());
+    if !Path::new(&journald).exists() {
+        return Some(format!("{journald} not found (Debian/Ubuntu: apt-get install systemd)"));
+    }
+    for tool in ["unshare", "journalctl"] {
+        let found = Command::new(tool).arg("--version").stdout(Stdio::null()).status();
+        if found.is_err() {
+            return Some(format!("`{tool}` not found (apt-get install util-linux systemd)"));
+        }
+    }
+    None
 }
 
 #[test]
 fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() {
+    const TEST: &str = "the_daemon_logs_natively_to_journald";
     let _s = serial();
-    let tool = with_journald();
-    assert!(tool.exists(), "{} missing (CI has shared/ beside the clone)", tool.display());
+    if let Some(reason) = journald_harness_missing() {
+        if support::cannot_run(TEST, &reason) {
+            return;
+        }
+    }
     let dir = tempfile::tempdir().unwrap();
     let jdir = dir.path().join("journal-root");
-    std::fs::create_dir_all(&jdir).unwrap();
     let cfg = dir.path().join("c.json");
     write_config(
         &cfg,
@@ -203,9 +225,20 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
         "{EXE} controller --config {} & pid=$!; sleep 1.5; kill -TERM $pid; wait $pid",
         cfg.display()
     );
-    let out =
-        Command::new(&tool).args(["sh", "-c", &script]).env("JOURNAL_DIR", &jdir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(support::with_journald())
+        .arg(&jdir)
+        .args(["sh", "-c", &script])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if out.status.code() == Some(77) {
+        // The harness found something missing that the checks above did not (e.g. a
+        // container that refuses unshare).
+        if support::cannot_run(TEST, stderr.trim()) {
+            return;
+        }
+    }
+    assert!(out.status.success(), "with-journald: {}: {stderr}", out.status);
     let j = Command::new("journalctl")
         .args([
             "-D",
