@@ -33,22 +33,26 @@ impl fmt::Display for FieldError {
 /// A configuration file that cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
+    /// The file could not be read. (The cause is part of the message and deliberately not
+    /// also a `source()`, so that a chain printed with `{:#}` says it once.)
+    #[error("{file}: cannot read: {cause}")]
     Io {
         /// The file.
         file: String,
         /// Why.
-        source: std::io::Error,
+        cause: std::io::Error,
     },
-    /// The file is not valid JSON of the expected shape (syntax, type, unknown field).
-    #[error("{file}: {path}: {message}")]
+    /// The file is not JSON (a syntax error, with its line and column), or not JSON of the
+    /// expected shape (a wrong type, an unknown field: with the path of the field).
+    #[error("{file}: {}{message}", .path.as_ref().map(|p| format!("{p}: ")).unwrap_or_default())]
     Parse {
         /// The file.
         file: String,
-        /// Path of the offending field (`.` for the top level).
-        path: String,
-        /// serde's message (names the unknown field and the expected ones).
+        /// Path of the offending field (`.` for the top level); `None` for a syntax error,
+        /// which is not about any field.
+        path: Option<String>,
+        /// serde's message (names the unknown field and the expected ones; a syntax error's
+        /// line and column).
         message: String,
     },
     /// Fields with values outside their allowed range.
@@ -73,6 +77,13 @@ impl Validator {
     /// A validator whose field names start with `prefix` (e.g. `cases[2].`).
     pub fn with_prefix(prefix: impl Into<String>) -> Self {
         Validator { prefix: prefix.into(), errors: Vec::new() }
+    }
+
+    /// Whether `field` (without the prefix) already has an error: a check that derives from
+    /// it would only repeat the same fault in other words.
+    pub fn failed(&self, field: &str) -> bool {
+        let full = format!("{}{}", self.prefix, field);
+        self.errors.iter().any(|e| e.field == full)
     }
 
     /// Record an error.
@@ -115,21 +126,64 @@ impl Validator {
     }
 }
 
-/// Parse JSON text into `T`, naming the field path on error.
+/// Parse JSON text into `T`, naming the field path of a type error, and the line and column
+/// (only) of a syntax error.
 pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, ConfigError> {
     let de = &mut serde_json::Deserializer::from_str(text);
-    let v = serde_path_to_error::deserialize(&mut *de).map_err(|e| ConfigError::Parse {
-        file: file.to_string(),
-        path: e.path().to_string(),
-        message: e.into_inner().to_string(),
+    let v = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
+        let path = e.path().to_string();
+        // Where the text stops being JSON between fields, or ends early, serde_path_to_error's
+        // path is only how far the parser had got (`control.?` in a truncated file), not a
+        // field at fault: then the line and column alone say where. A bad token in a field's
+        // value (`"m": NaN`) keeps the field's path.
+        let between_fields =
+            e.path().iter().any(|s| matches!(s, serde_path_to_error::Segment::Unknown));
+        let inner = e.into_inner();
+        let no_field = inner.is_eof() || (inner.is_syntax() && between_fields);
+        ConfigError::Parse {
+            file: file.to_string(),
+            path: (!no_field).then_some(path),
+            message: inner.to_string(),
+        }
     })?;
     // Anything after the first JSON value (a second object, a stray brace) is an error too.
     de.end().map_err(|e| ConfigError::Parse {
         file: file.to_string(),
-        path: ".".into(),
+        path: None,
         message: format!("after the configuration: {e}"),
     })?;
     Ok(v)
+}
+
+/// The top level of `text` as a JSON object, checking that every field in `required` is
+/// there: for the daemons' files, where an empty object would otherwise load as all defaults.
+pub fn require_fields(
+    file: &str,
+    text: &str,
+    required: &[(&str, &str)],
+) -> Result<(), ConfigError> {
+    let v: serde_json::Value = parse_json(file, text)?;
+    let Some(obj) = v.as_object() else {
+        let kind = match v {
+            serde_json::Value::Array(_) => "an array",
+            serde_json::Value::String(_) => "a string",
+            serde_json::Value::Number(_) => "a number",
+            serde_json::Value::Bool(_) => "a boolean",
+            _ => "null",
+        };
+        return Err(ConfigError::Parse {
+            file: file.to_string(),
+            path: None,
+            message: format!("the configuration is {kind}; it must be a JSON object {{...}}"),
+        });
+    };
+    let mut v = Validator::default();
+    for (field, allowed) in required {
+        if !obj.contains_key(*field) {
+            v.fail(field, "(missing)", format!("{allowed} (required: there is no safe default)"));
+        }
+    }
+    v.finish(file)
 }
 
 /// Parse an already-read JSON value into `T`, naming the field path on error.
@@ -140,7 +194,7 @@ pub fn parse_value<T: DeserializeOwned>(
 ) -> Result<T, ConfigError> {
     serde_path_to_error::deserialize(v).map_err(|e| ConfigError::Parse {
         file: file.to_string(),
-        path: format!("{prefix}{}", e.path()),
+        path: Some(format!("{prefix}{}", e.path())),
         message: e.into_inner().to_string(),
     })
 }
@@ -148,7 +202,7 @@ pub fn parse_value<T: DeserializeOwned>(
 /// Read a file to a string, naming it on error.
 pub fn read_file(path: &Path) -> Result<String, ConfigError> {
     std::fs::read_to_string(path)
-        .map_err(|source| ConfigError::Io { file: path.display().to_string(), source })
+        .map_err(|cause| ConfigError::Io { file: path.display().to_string(), cause })
 }
 
 /// The plant: physical parameters and initial state.
@@ -184,12 +238,15 @@ impl PlantSpec {
                 v.fail(&format!("{prefix}physical.{name}"), value, "a finite number > 0");
             }
         }
-        let c0 = self.physical.feed_concentration_mol_cm3;
+        // Bounded by c0, unless c0 itself is bad (then only its own error is reported).
+        let c0_field = format!("{prefix}physical.feed_concentration_mol_cm3");
+        let c0 =
+            if v.failed(&c0_field) { f64::MAX } else { self.physical.feed_concentration_mol_cm3 };
         v.range(
             &format!("{prefix}initial_concentration_mol_cm3"),
             self.initial_concentration_mol_cm3,
             0.0,
-            c0.max(0.0),
+            c0,
         );
         v.range(
             &format!("{prefix}initial_temperature_k"),
@@ -266,7 +323,12 @@ impl ControlSpec {
             0.0,
             U_MAX_CAL_CM2_S_K,
         );
-        if self.u_upper_cal_cm2_s_k < self.u_lower_cal_cm2_s_k {
+        let (lower, upper) =
+            (format!("{prefix}u_lower_cal_cm2_s_k"), format!("{prefix}u_upper_cal_cm2_s_k"));
+        if !v.failed(&lower)
+            && !v.failed(&upper)
+            && self.u_upper_cal_cm2_s_k < self.u_lower_cal_cm2_s_k
+        {
             v.fail(
                 &format!("{prefix}u_upper_cal_cm2_s_k"),
                 self.u_upper_cal_cm2_s_k,

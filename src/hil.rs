@@ -225,9 +225,11 @@ pub fn check_case(case: &CaseSpec) -> Vec<crate::config::FieldError> {
     let c = CaseSpec { hil: h, ..case.clone() };
     let remap = |e: ConfigError, side: &str| -> Vec<FieldError> {
         match e {
-            ConfigError::Parse { path, message, .. } => {
-                vec![FieldError { field: path, value: "(override)".into(), allowed: message }]
-            }
+            ConfigError::Parse { path, message, .. } => vec![FieldError {
+                field: path.unwrap_or_else(|| "hil".into()),
+                value: "(override)".into(),
+                allowed: message,
+            }],
             ConfigError::Invalid { errors, .. } => errors
                 .into_iter()
                 .map(|mut f| {
@@ -238,8 +240,8 @@ pub fn check_case(case: &CaseSpec) -> Vec<crate::config::FieldError> {
                     f
                 })
                 .collect(),
-            ConfigError::Io { file, source } => {
-                vec![FieldError { field: "hil".into(), value: file, allowed: source.to_string() }]
+            ConfigError::Io { file, cause } => {
+                vec![FieldError { field: "hil".into(), value: file, allowed: cause.to_string() }]
             }
         }
     };

@@ -62,13 +62,14 @@ impl std::fmt::Display for Endpoint {
 /// A socket could not be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {
-    /// Binding the address failed.
-    #[error("cannot bind UDP {addr}: {source}")]
+    /// Binding the address failed. (The causes here are part of the messages, not also a
+    /// `source()`, so that a chain printed with `{:#}` says them once.)
+    #[error("cannot bind UDP {addr}: {cause}")]
     Bind {
         /// The address.
         addr: SocketAddr,
         /// Why.
-        source: io::Error,
+        cause: io::Error,
     },
     /// The inherited descriptor is not a usable datagram socket.
     #[error("fd:{fd} is not an inherited UDP socket: {reason}")]
@@ -79,12 +80,12 @@ pub enum NetError {
         reason: String,
     },
     /// A socket option was refused.
-    #[error("socket option {option} refused: {source}")]
+    #[error("socket option {option} refused: {cause}")]
     Option {
         /// Which.
         option: &'static str,
         /// Why.
-        source: io::Error,
+        cause: io::Error,
     },
 }
 
@@ -94,8 +95,8 @@ pub fn open_udp(listen: Endpoint, rcvbuf: usize) -> Result<UdpSocket, NetError> 
     let socket = match listen {
         Endpoint::Addr(addr) => {
             let s = Socket::new(Domain::for_address(addr), Type::DGRAM, Some(Protocol::UDP))
-                .map_err(|source| NetError::Bind { addr, source })?;
-            s.bind(&addr.into()).map_err(|source| NetError::Bind { addr, source })?;
+                .map_err(|cause| NetError::Bind { addr, cause })?;
+            s.bind(&addr.into()).map_err(|cause| NetError::Bind { addr, cause })?;
             s
         }
         Endpoint::Fd(fd) => {
@@ -125,11 +126,11 @@ pub fn open_udp(listen: Endpoint, rcvbuf: usize) -> Result<UdpSocket, NetError> 
     if rcvbuf > 0 {
         socket
             .set_recv_buffer_size(rcvbuf)
-            .map_err(|source| NetError::Option { option: "SO_RCVBUF", source })?;
+            .map_err(|cause| NetError::Option { option: "SO_RCVBUF", cause })?;
     }
     socket
         .set_nonblocking(true)
-        .map_err(|source| NetError::Option { option: "O_NONBLOCK", source })?;
+        .map_err(|cause| NetError::Option { option: "O_NONBLOCK", cause })?;
     Ok(socket.into())
 }
 

@@ -194,7 +194,7 @@ impl Scenario {
             Some((n, text)) => Scenario::parse(&format!("built-in scenario {n}"), text),
             None => Err(ConfigError::Io {
                 file: name_or_path.to_string(),
-                source: std::io::Error::new(
+                cause: std::io::Error::new(
                     std::io::ErrorKind::NotFound,
                     format!(
                         "no such file, and not a built-in scenario (built-in: {})",

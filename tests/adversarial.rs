@@ -35,8 +35,18 @@ fn check_error(file: &str, e: &ConfigError) -> Result<(), TestCaseError> {
     prop_assert!(s.starts_with(&format!("{file}: ")), "error does not start with the file: {s}");
     if let ConfigError::Parse { file: f, path, message } = e {
         prop_assert_eq!(f, file);
-        // (The path is empty only for a key that is itself empty: `{"": 0}`.)
-        prop_assert!(s.starts_with(&format!("{file}: {path}: ")), "path missing: {}", s);
+        match path {
+            // (The path is empty only for a key that is itself empty: `{"": 0}`.)
+            Some(path) => {
+                prop_assert!(s.starts_with(&format!("{file}: {path}: ")), "path missing: {}", s)
+            }
+            // Not JSON: where, by line and column, and no field path.
+            None => prop_assert!(
+                s == format!("{file}: {message}") && message.contains(" line "),
+                "a syntax error without its line: {}",
+                s
+            ),
+        }
         prop_assert!(!message.is_empty(), "{}", s);
     } else if let ConfigError::Invalid { file: f, errors } = e {
         prop_assert_eq!(f, file);

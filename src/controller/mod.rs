@@ -19,7 +19,9 @@ use anyhow::{Context, Result, anyhow};
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, ControlSpec, FilterSpec, Validator, parse_json, read_file};
+use crate::config::{
+    ConfigError, ControlSpec, FilterSpec, Validator, parse_json, read_file, require_fields,
+};
 use crate::control::{BangBang, ControlMode};
 use crate::deadline::{DeadlineTracker, Schedule};
 use crate::estimator::Estimator;
@@ -270,9 +272,22 @@ impl ControllerConfig {
     /// Read, parse and validate a file.
     pub fn load(path: &Path) -> Result<ControllerConfig, ConfigError> {
         let file = path.display().to_string();
-        let cfg: ControllerConfig = parse_json(&file, &read_file(path)?)?;
+        let text = read_file(path)?;
+        let cfg = ControllerConfig::parse(&file, &text)?;
         cfg.validate(&file)?;
         Ok(cfg)
+    }
+
+    /// Parse a file's text (not yet validated). `listen` and `plant` must be given: `{}` is
+    /// not a controller config. The defaults of the other fields are safe, but a controller
+    /// that binds some default port and commands whatever answers on another is not.
+    pub fn parse(file: &str, text: &str) -> Result<ControllerConfig, ConfigError> {
+        require_fields(
+            file,
+            text,
+            &[("listen", "\"IP:port\" to bind, or \"fd:N\""), ("plant", "the plant's \"IP:port\"")],
+        )?;
+        parse_json(file, text)
     }
 
     /// Check every field.
@@ -685,7 +700,7 @@ pub async fn run(
     let report = stats.report(&exit.snapshot);
     if let Some(path) = &cfg.stats_path {
         let text = serde_json::to_string_pretty(&report)? + "\n";
-        std::fs::write(path, text)
+        crate::report::write_output(path, &text)
             .with_context(|| format!("cannot write stats to {}", path.display()))?;
     }
     tracing::info!(

@@ -203,7 +203,7 @@ impl Stats {
                 header.push_str(",beta,u_cal_cm2_s_k,mode,fail_safe_reasons\n");
                 // An unwritable path does not stop the controller: telemetry is lost (and
                 // counted), control is not.
-                let opened = File::create(path).and_then(|f| {
+                let opened = crate::report::create_output(path).and_then(|f| {
                     let mut out = BufWriter::with_capacity(1 << 16, f);
                     out.write_all(header.as_bytes())?;
                     Ok(out)

@@ -9,7 +9,6 @@
 pub mod core;
 
 use std::collections::VecDeque;
-use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
@@ -22,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, PlantSpec, Validator, parse_json, read_file};
+use crate::config::{ConfigError, PlantSpec, Validator, parse_json, read_file, require_fields};
 use crate::controller::stats::Percentiles;
 use crate::net::{self, Endpoint};
 use crate::noise::{Noise, NoiseModel};
@@ -149,9 +148,25 @@ impl PlantConfig {
     /// Read, parse and validate a file.
     pub fn load(path: &Path) -> Result<PlantConfig, ConfigError> {
         let file = path.display().to_string();
-        let cfg: PlantConfig = parse_json(&file, &read_file(path)?)?;
+        let text = read_file(path)?;
+        let cfg = PlantConfig::parse(&file, &text)?;
         cfg.validate(&file)?;
         Ok(cfg)
+    }
+
+    /// Parse a file's text (not yet validated). `listen` and `controller` must be given: the
+    /// other fields have defaults, but an empty file is far more likely a mistake than a wish
+    /// for the default addresses.
+    pub fn parse(file: &str, text: &str) -> Result<PlantConfig, ConfigError> {
+        require_fields(
+            file,
+            text,
+            &[
+                ("listen", "\"IP:port\" to bind, or \"fd:N\""),
+                ("controller", "the controller's \"IP:port\""),
+            ],
+        )?;
+        parse_json(file, text)
     }
 
     /// Check every field.
@@ -165,7 +180,12 @@ impl PlantConfig {
         }
         v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
         v.range("time_scale", self.time_scale, 1e-3, 1e4);
-        if self.sample_period_s / self.time_scale < 50e-6 {
+        // The wall-time sample period, only from two valid values: a bad one is reported once,
+        // as itself, not again as a time_scale derived from it.
+        if !v.failed("sample_period_s")
+            && !v.failed("time_scale")
+            && self.sample_period_s / self.time_scale < 50e-6
+        {
             v.fail(
                 "time_scale",
                 self.time_scale,
@@ -177,7 +197,8 @@ impl PlantConfig {
         }
         let umax = crate::config::U_MAX_CAL_CM2_S_K;
         v.range("u_min_cal_cm2_s_k", self.u_min_cal_cm2_s_k, 0.0, umax);
-        v.range("u_max_cal_cm2_s_k", self.u_max_cal_cm2_s_k, self.u_min_cal_cm2_s_k, umax);
+        let u_min = if v.failed("u_min_cal_cm2_s_k") { 0.0 } else { self.u_min_cal_cm2_s_k };
+        v.range("u_max_cal_cm2_s_k", self.u_max_cal_cm2_s_k, u_min, umax);
         v.range("initial_u_cal_cm2_s_k", self.initial_u_cal_cm2_s_k, 0.0, umax);
         if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
             v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
@@ -290,8 +311,8 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     );
     let mut record = match &cfg.record_path {
         Some(p) => {
-            let f =
-                File::create(p).with_context(|| format!("cannot create record {}", p.display()))?;
+            let f = crate::report::create_output(p)
+                .with_context(|| format!("cannot create record {}", p.display()))?;
             let mut w = BufWriter::new(f);
             writeln!(
                 w,
@@ -474,7 +495,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         time_scale: cfg.time_scale,
     };
     if let Some(p) = &cfg.summary_path {
-        std::fs::write(p, serde_json::to_string_pretty(&summary)? + "\n")
+        crate::report::write_output(p, &(serde_json::to_string_pretty(&summary)? + "\n"))
             .with_context(|| format!("cannot write summary {}", p.display()))?;
     }
     tracing::info!(
