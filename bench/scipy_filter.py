@@ -33,7 +33,7 @@ values cstrctl's own `Filter` gives for the same run (Kutta-Merson at atol = rto
 pasted below as RUST_REFERENCE. Each prints one JSON line with the largest difference.
 
 The dimensionless groups are computed from the physical set exactly as `CstrPhysical::groups`
-in src/model/cstr.rs does (../shared/CSTR-PARAMETERS.md).
+in src/model/cstr.rs does (docs/MODEL.md, "The parameter set").
 
 Run: `python3 bench/scipy_filter.py [--intervals 2000] [--warmup 200]`
 (requirements: bench/requirements.txt).

@@ -275,7 +275,7 @@ pub struct ControlSpec {
 }
 
 impl Default for ControlSpec {
-    /// u between 0 and 3 (CSTR-PARAMETERS.md, "Control").
+    /// u between 0 and 3 (docs/MODEL.md, "Control bounds").
     fn default() -> Self {
         ControlSpec {
             q: [1.0, 1.0],

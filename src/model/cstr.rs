@@ -2,7 +2,8 @@
 //!
 //! Physical parameters (CGS, as in the paper) are reduced once to the dimensionless groups of
 //! Eqs. (30)–(31); the filter, the controller and the plant simulator all use [`Cstr`].
-//! Reconstructed values: `../shared/CSTR-PARAMETERS.md`.
+//! The reconstructed parameter set, where each value comes from, and the steady states:
+//! docs/MODEL.md.
 
 use nalgebra::{SMatrix, SVector, Vector2};
 use serde::{Deserialize, Serialize};
@@ -39,7 +40,7 @@ pub struct CstrPhysical {
 }
 
 impl Default for CstrPhysical {
-    /// The reconstructed set of `CSTR-PARAMETERS.md`.
+    /// The reconstructed set of docs/MODEL.md, "The parameter set".
     fn default() -> Self {
         CstrPhysical {
             residence_time_s: 100.0,
@@ -319,7 +320,7 @@ mod tests {
 
     #[test]
     fn groups_match_the_parameters_file() {
-        // Values from ../shared/CSTR-PARAMETERS.md, "Dimensionless form".
+        // docs/MODEL.md, "Dimensionless groups" (tests/model_doc.rs checks the whole table).
         let m = cstr();
         for (got, want, tol) in [
             (m.phi, 0.023476, 1e-6),
@@ -366,7 +367,7 @@ mod tests {
 
     #[test]
     fn three_steady_states_with_the_stability_of_the_parameters_file() {
-        // CSTR-PARAMETERS.md, "Steady states at u = 1": 350.303 K stable, 413.811 K saddle,
+        // docs/MODEL.md, "Steady states", u = 1: 350.303 K stable, 413.811 K saddle,
         // 460.910 K stable; eigenvalues (-1.003, -1.448), (-0.893, +4.986), (-31.378, -1.685).
         let m = cstr();
         let ss = m.steady_states(1.0);
