@@ -23,7 +23,7 @@ use crate::metrics::{self, ControlFigures, Point};
 use crate::net::{self, Endpoint};
 use crate::noise::NoiseModel;
 use crate::plant::{Faults, PlantConfig, PlantSummary};
-use crate::plot::{Panel, Series, write_svg};
+use crate::plot::{Panel, Role, Series, input_panels, write_svg};
 use crate::scenario::CaseSpec;
 
 /// HIL settings of a case (scenario field `hil`).
@@ -472,37 +472,29 @@ fn plot_case(
             }
         }
     }
-    let _ = model;
-    let panels = vec![
-        Panel {
-            title: format!("{} (HIL): temperature", case.name),
-            y_label: "T (K)".into(),
-            series: vec![
-                Series {
-                    name: "measured y".into(),
-                    points: record.iter().map(|r| (r.0.t_s, r.1)).collect(),
-                    faint: true,
-                },
-                Series {
-                    name: "true T".into(),
-                    points: record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect(),
-                    faint: false,
-                },
-                Series { name: "estimated T (controller)".into(), points: est, faint: false },
-            ],
-            y_range: None,
-        },
-        Panel {
-            title: "heat-transfer coefficient applied by the plant".into(),
-            y_label: "U (cal/cm² s K)".into(),
-            series: vec![Series {
-                name: "U".into(),
-                points: record.iter().map(|r| (r.0.t_s, r.0.u)).collect(),
-                faint: false,
-            }],
-            y_range: None,
-        },
-    ];
+    let truth: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect();
+    let t_d = model.scales.t_d;
+    let mut panels = vec![Panel::new(
+        format!("{} (HIL): temperature", case.name),
+        "T (K)",
+        vec![
+            Series::new(
+                "measured y",
+                Role::Measured,
+                record.iter().map(|r| (r.0.t_s, r.1)).collect(),
+            ),
+            Series::level(format!("T^d = {t_d} K"), Role::SetPoint, t_d, &truth),
+            Series::new("true T (plant)", Role::True, truth),
+            Series::new("estimated T (controller)", Role::Estimate, est),
+        ],
+    )];
+    let u: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.u)).collect();
+    panels.extend(input_panels(
+        "heat-transfer coefficient applied by the plant",
+        &u,
+        case.control.u_lower_cal_cm2_s_k,
+        case.control.u_upper_cal_cm2_s_k,
+    ));
     write_svg(&dir.join(format!("{}.svg", case.name)), "plant time (s)", &panels)?;
     Ok(())
 }

@@ -1,18 +1,69 @@
-//! SVG line charts (plotters, SVG backend only), stacked in panels like the paper's figures.
+//! SVG figures (plotters, SVG backend only), stacked in panels like the paper's figures, drawn
+//! for a control engineer's first glance:
+//!
+//! * one colour per quantity across all panels of a figure: the true state in blue, the
+//!   filter's estimate in vermillion, set points and other references dashed, the raw
+//!   measurement as small light points behind the curves (never a filled band);
+//! * the input U as a step plot; when it chatters (a bang-bang law switching every few
+//!   samples), a step plot would be a solid block, so [`input_panels`] draws its duty cycle
+//!   (the mean U over short windows) and a strip of the switching rate instead;
+//! * legends beside the data, in a column of their own; room for the last x tick label;
+//!   y axes scaled to the data (a constant U of 5e-4 is drawn at 5e-4, on an axis of U).
 
 use std::path::Path;
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
-/// One line.
+/// What a series is: decides its colour, line style and drawing order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The true (simulated) value: blue, solid.
+    True,
+    /// The true value of a constant (a parameter): blue, dashed.
+    TrueConstant,
+    /// The filter's estimate: vermillion, solid.
+    Estimate,
+    /// The raw measurement: small light grey points, drawn first.
+    Measured,
+    /// A set point or reference (T^d, c^d): black, dashed.
+    SetPoint,
+    /// A bound of the input: grey, dashed, thin.
+    Bound,
+    /// The input, or a quantity derived from it: black, drawn as steps (held between points).
+    Input,
+    /// One case of a comparison across cases: a colour per case, the same in every panel;
+    /// the estimate lighter and thinner than the true value.
+    Case {
+        /// The case's position in the comparison.
+        index: usize,
+        /// The filter's estimate rather than the true value.
+        estimate: bool,
+    },
+}
+
+/// One series of points.
 #[derive(Debug, Clone)]
 pub struct Series {
     /// Legend text.
     pub name: String,
-    /// (x, y) points; non-finite points are skipped.
+    /// (x, y) points, in x order; non-finite points are skipped.
     pub points: Vec<(f64, f64)>,
-    /// Draw faint and thin (e.g. the raw noisy measurement).
-    pub faint: bool,
+    /// What it is.
+    pub role: Role,
+}
+
+impl Series {
+    /// A series of `role`.
+    pub fn new(name: impl Into<String>, role: Role, points: Vec<(f64, f64)>) -> Self {
+        Series { name: name.into(), points, role }
+    }
+
+    /// A horizontal line at `y` over the x range of `over`.
+    pub fn level(name: impl Into<String>, role: Role, y: f64, over: &[(f64, f64)]) -> Self {
+        let (x0, x1) = x_extent(over).unwrap_or((0.0, 1.0));
+        Series::new(name, role, vec![(x0, y), (x1, y)])
+    }
 }
 
 /// One chart of a figure, sharing the figure's x axis.
@@ -22,10 +73,19 @@ pub struct Panel {
     pub title: String,
     /// y-axis label.
     pub y_label: String,
-    /// Its lines.
+    /// Its series.
     pub series: Vec<Series>,
-    /// Fixed y range; None: fitted to the non-faint series.
+    /// Fixed y range; None: fitted to every series but the measurement.
     pub y_range: Option<(f64, f64)>,
+    /// Height in pixels.
+    pub height: u32,
+}
+
+impl Panel {
+    /// A panel of the default height with a fitted y range.
+    pub fn new(title: impl Into<String>, y_label: impl Into<String>, series: Vec<Series>) -> Self {
+        Panel { title: title.into(), y_label: y_label.into(), series, y_range: None, height: 250 }
+    }
 }
 
 /// Drawing failed (an I/O error writing the file, mostly).
@@ -36,20 +96,38 @@ pub struct PlotError {
     message: String,
 }
 
-const COLORS: [RGBColor; 6] = [
-    RGBColor(0, 0, 0),
-    RGBColor(200, 30, 30),
-    RGBColor(20, 90, 200),
-    RGBColor(20, 150, 60),
-    RGBColor(180, 110, 0),
-    RGBColor(120, 40, 160),
+const BLUE: RGBColor = RGBColor(0, 114, 178);
+const VERMILLION: RGBColor = RGBColor(213, 94, 0);
+const GREY: RGBColor = RGBColor(150, 150, 150);
+/// Colours of the cases of a comparison (Okabe–Ito, without black, kept for references).
+const CASE_COLORS: [RGBColor; 6] = [
+    RGBColor(0, 114, 178),
+    RGBColor(213, 94, 0),
+    RGBColor(0, 158, 115),
+    RGBColor(204, 121, 167),
+    RGBColor(230, 159, 0),
+    RGBColor(86, 180, 233),
 ];
 
-/// At most about this many points are drawn per line.
-const MAX_POINTS: usize = 3000;
+/// Figure width, and of it the legend column's.
+const WIDTH: u32 = 1000;
+const LEGEND_WIDTH: u32 = 220;
 
-/// Min–max decimation: each bucket keeps its lowest and highest point, in time order, so a
-/// chattering signal (a bang-bang input) still draws as the band it is, not as an alias.
+/// At most about this many points are drawn per line, and this many measurement points.
+const MAX_POINTS: usize = 3000;
+const MAX_MEASURED_POINTS: usize = 2500;
+
+/// More switches than this in a figure's width make a step plot of U a solid block: then
+/// [`input_panels`] draws the duty cycle and the switching rate.
+pub const CHATTER_SWITCHES: usize = 80;
+
+fn x_extent(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    let mut it = points.iter().filter(|p| p.0.is_finite()).map(|p| p.0);
+    let first = it.next()?;
+    Some(it.fold((first, first), |(a, b), x| (a.min(x), b.max(x))))
+}
+
+/// Min–max decimation: each bucket keeps its lowest and highest point, in x order.
 fn decimate(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
     let finite: Vec<(f64, f64)> =
         points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
@@ -72,18 +150,137 @@ fn decimate(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
     out
 }
 
-/// Tick labels that stay readable for tiny quantities (concentrations in mol/cm³).
+/// The corners of a step plot: each value held until the next point's x.
+fn steps(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let finite: Vec<(f64, f64)> =
+        points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let mut out: Vec<(f64, f64)> = Vec::with_capacity(2 * finite.len());
+    for (i, &(x, y)) in finite.iter().enumerate() {
+        match out.last() {
+            Some(&(_, prev)) if prev == y && i + 1 < finite.len() => continue,
+            Some(&(_, prev)) => out.extend([(x, prev), (x, y)]),
+            None => out.push((x, y)),
+        }
+    }
+    out.dedup();
+    out
+}
+
+/// A power of ten to divide the axis values by, so that the tick labels stay short (a
+/// concentration of 1.5e-7 mol/cm³ is drawn as 1.5 on an axis "×10⁻⁷"), or 0 for none.
+fn axis_exponent(y0: f64, y1: f64) -> i32 {
+    let m = y0.abs().max(y1.abs());
+    if m > 0.0 && !(1e-2..1e5).contains(&m) { m.log10().floor() as i32 } else { 0 }
+}
+
+fn superscript(n: i32) -> String {
+    n.to_string()
+        .chars()
+        .map(|c| match c {
+            '-' => '⁻',
+            d => "⁰¹²³⁴⁵⁶⁷⁸⁹".chars().nth(d.to_digit(10).unwrap_or(0) as usize).unwrap_or(d),
+        })
+        .collect()
+}
+
+/// Tick labels with as many decimals as the (scaled) span needs.
 fn format_tick(v: f64, span: f64) -> String {
-    if span < 1e-3 && v != 0.0 {
-        format!("{v:.2e}")
+    let decimals = if span > 0.0 { (1.0 - span.log10().floor()).clamp(0.0, 8.0) } else { 2.0 };
+    let s = format!("{v:.*}", decimals as usize);
+    if s.trim_start_matches('-').chars().all(|c| c == '0' || c == '.') { "0".into() } else { s }
+}
+
+/// The y range to draw: `fixed`, or fitted to every non-measurement point with a margin; a
+/// constant gets a margin relative to its own size (not ±1, which rounds a small U away).
+fn y_extent(lines: &[(&Series, Vec<(f64, f64)>)], fixed: Option<(f64, f64)>) -> (f64, f64) {
+    let (y0, y1) = fixed.unwrap_or_else(|| {
+        lines
+            .iter()
+            .filter(|(s, _)| s.role != Role::Measured)
+            .flat_map(|(_, p)| p.iter())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)))
+    });
+    if !(y0.is_finite() && y1.is_finite()) {
+        (0.0, 1.0)
+    } else if y1 > y0 {
+        let pad = 0.06 * (y1 - y0);
+        (y0 - pad, y1 + pad)
     } else {
-        let decimals = (2.0 - span.log10().floor()).clamp(0.0, 8.0) as usize;
-        format!("{v:.decimals$}")
+        let pad = if y0 == 0.0 { 1.0 } else { 0.1 * y0.abs() };
+        (y0 - pad, y0 + pad)
     }
 }
 
-/// A series with its colour index and decimated points.
-type Line<'a> = (usize, &'a Series, Vec<(f64, f64)>);
+fn color_of(role: Role) -> RGBColor {
+    match role {
+        Role::True | Role::TrueConstant => BLUE,
+        Role::Estimate => VERMILLION,
+        Role::Measured | Role::Bound => GREY,
+        Role::SetPoint | Role::Input => BLACK,
+        Role::Case { index, .. } => CASE_COLORS[index % CASE_COLORS.len()],
+    }
+}
+
+fn style_of(role: Role) -> ShapeStyle {
+    let c = color_of(role);
+    match role {
+        Role::Case { estimate: true, .. } => c.mix(0.85).stroke_width(1),
+        // Earlier cases wider, so a later one drawn over an equal curve (the filtered loop on
+        // the deterministic one) leaves it visible as a border.
+        Role::Case { index, estimate: false } => {
+            c.stroke_width(4u32.saturating_sub(index as u32).max(2))
+        }
+        Role::Bound | Role::Input | Role::Measured => c.stroke_width(1),
+        Role::SetPoint | Role::TrueConstant => c.stroke_width(1),
+        _ => c.stroke_width(2),
+    }
+}
+
+fn is_dashed(role: Role) -> bool {
+    matches!(role, Role::SetPoint | Role::Bound | Role::TrueConstant)
+}
+
+/// Drawing order: the measurement first (behind), references next, the curves on top.
+fn layer(role: Role) -> u8 {
+    match role {
+        Role::Measured => 0,
+        Role::Bound | Role::SetPoint | Role::TrueConstant => 1,
+        Role::Case { estimate: true, .. } | Role::Estimate => 3,
+        _ => 2,
+    }
+}
+
+/// The legend column beside one panel: each series' glyph and name, in the panel's order.
+fn draw_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    series: &[Series],
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    let font = ("sans-serif", 13).into_font().color(&BLACK);
+    for (i, s) in series.iter().enumerate() {
+        let y = 40 + 20 * i as i32;
+        let style = style_of(s.role);
+        match s.role {
+            Role::Measured => {
+                for dx in [3, 9, 15, 21] {
+                    area.draw(&Circle::new((6 + dx, y + (dx % 4) - 1), 2, GREY.filled()))?;
+                }
+            }
+            r if is_dashed(r) => {
+                for x in [6, 16] {
+                    area.draw(&PathElement::new(vec![(x, y), (x + 7, y)], style))?;
+                }
+            }
+            Role::Input => {
+                let pts = vec![(6, y + 4), (14, y + 4), (14, y - 4), (22, y - 4), (22, y + 4)];
+                area.draw(&PathElement::new(pts, style))?;
+                area.draw(&PathElement::new(vec![(22, y + 4), (28, y + 4)], style))?;
+            }
+            _ => area.draw(&PathElement::new(vec![(6, y), (28, y)], style))?,
+        }
+        area.draw(&Text::new(s.name.clone(), (36, y - 7), font.clone()))?;
+    }
+    Ok(())
+}
 
 /// Write a figure of stacked panels to `path`.
 pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), PlotError> {
@@ -91,69 +288,250 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
         path: path.display().to_string(),
         message: e.to_string(),
     };
-    let height = 260 * panels.len().max(1) as u32;
-    let root = SVGBackend::new(path, (900, height)).into_drawing_area();
+    let height: u32 = panels.iter().map(|p| p.height).sum::<u32>().max(100);
+    let root = SVGBackend::new(path, (WIDTH, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let areas = root.split_evenly((panels.len().max(1), 1));
-    for (panel, area) in panels.iter().zip(areas.iter()) {
-        let lines: Vec<Line> =
-            panel.series.iter().enumerate().map(|(i, s)| (i, s, decimate(&s.points))).collect();
-        let all = || lines.iter().flat_map(|(_, _, p)| p.iter());
-        let (x0, x1) =
-            all().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.0), b.max(p.0)));
-        let (y0, y1) = panel.y_range.unwrap_or_else(|| {
-            lines
-                .iter()
-                .filter(|(_, s, _)| !s.faint)
-                .flat_map(|(_, _, p)| p.iter())
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)))
-        });
-        let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
-        let (y0, y1) = if y0.is_finite() && y1 > y0 {
-            let pad = 0.05 * (y1 - y0);
-            (y0 - pad, y1 + pad)
-        } else if y0.is_finite() {
-            (y0 - 1.0, y0 + 1.0)
+    // The same x range in every panel: the widest.
+    let (x0, x1) = panels
+        .iter()
+        .flat_map(|p| p.series.iter())
+        .filter_map(|s| x_extent(&s.points))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (lo, hi)| (a.min(lo), b.max(hi)));
+    let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
+    let mut top = 0i32;
+    for panel in panels {
+        let area = root.clone().shrink((0, top), (WIDTH, panel.height));
+        top += panel.height as i32;
+        let (plot_area, legend_area) = area.split_horizontally(WIDTH - LEGEND_WIDTH);
+        let mut lines: Vec<(&Series, Vec<(f64, f64)>)> = panel
+            .series
+            .iter()
+            .map(|s| {
+                let pts = match s.role {
+                    Role::Input => steps(&s.points),
+                    Role::Measured => {
+                        let stride = s.points.len().div_ceil(MAX_MEASURED_POINTS).max(1);
+                        s.points.iter().copied().step_by(stride).collect()
+                    }
+                    _ => decimate(&s.points),
+                };
+                (s, pts)
+            })
+            .collect();
+        lines.sort_by_key(|(s, _)| layer(s.role));
+        let (y0, y1) = y_extent(&lines, panel.y_range);
+        let exp = axis_exponent(y0, y1);
+        let scale = 10f64.powi(-exp);
+        let (sy0, sy1) = (y0 * scale, y1 * scale);
+        let y_label = if exp == 0 {
+            panel.y_label.clone()
         } else {
-            (0.0, 1.0)
+            format!("{} ×10{}", panel.y_label, superscript(exp))
         };
-        let mut chart = ChartBuilder::on(area)
-            .caption(&panel.title, ("sans-serif", 16))
-            .margin(8)
-            .x_label_area_size(32)
-            .y_label_area_size(70)
-            .build_cartesian_2d(x0..x1, y0..y1)
+        let mut chart = ChartBuilder::on(&plot_area)
+            .caption(&panel.title, ("sans-serif", 15))
+            .margin_top(6)
+            .margin_left(6)
+            // Room for the last x tick label, centred on the right edge.
+            .margin_right(28)
+            .margin_bottom(4)
+            .x_label_area_size(36)
+            .y_label_area_size(72)
+            .build_cartesian_2d(x0..x1, sy0..sy1)
             .map_err(|e| err(&e))?;
         chart
             .configure_mesh()
             .x_desc(x_label)
-            .y_desc(panel.y_label.as_str())
-            .y_label_formatter(&|v| format_tick(*v, y1 - y0))
+            .y_desc(y_label.as_str())
+            .y_labels(6)
+            .x_labels(11)
+            .y_label_formatter(&|v| format_tick(*v, sy1 - sy0))
+            .x_label_formatter(&|v| format_tick(*v, x1 - x0))
+            .label_style(("sans-serif", 12))
+            .axis_desc_style(("sans-serif", 13))
             .light_line_style(WHITE.mix(0.0))
+            .bold_line_style(RGBColor(235, 235, 235))
             .draw()
             .map_err(|e| err(&e))?;
-        for (i, s, pts) in &lines {
-            let color = if s.faint { RGBColor(170, 170, 170) } else { COLORS[i % COLORS.len()] };
-            let clipped = pts.iter().map(|&(x, y)| (x, y.clamp(y0, y1)));
-            chart
-                .draw_series(LineSeries::new(
-                    clipped,
-                    color.stroke_width(if s.faint { 1 } else { 2 }),
-                ))
-                .map_err(|e| err(&e))?
-                .label(s.name.as_str())
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
-                });
+        for (s, pts) in &lines {
+            let style = style_of(s.role);
+            let scaled = |&(x, y): &(f64, f64)| (x, y * scale);
+            match s.role {
+                Role::Measured => {
+                    let color = GREY.mix(0.45).filled();
+                    let inside = pts.iter().map(scaled).filter(|p| p.1 >= sy0 && p.1 <= sy1);
+                    chart
+                        .draw_series(inside.map(|p| Circle::new(p, 1, color)))
+                        .map_err(|e| err(&e))?;
+                }
+                r if is_dashed(r) => {
+                    let clamped: Vec<(f64, f64)> =
+                        pts.iter().map(scaled).map(|(x, y)| (x, y.clamp(sy0, sy1))).collect();
+                    chart
+                        .draw_series(DashedLineSeries::new(clamped, 7, 5, style))
+                        .map_err(|e| err(&e))?;
+                }
+                _ => {
+                    let clamped = pts.iter().map(scaled).map(|(x, y)| (x, y.clamp(sy0, sy1)));
+                    chart.draw_series(LineSeries::new(clamped, style)).map_err(|e| err(&e))?;
+                }
+            }
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| err(&e))?;
+        draw_legend(&legend_area, &panel.series).map_err(|e| err(&e))?;
     }
     root.present().map_err(|e| err(&e))?;
     Ok(())
+}
+
+/// U (cal/(cm² s K)) as drawn: in units of 10⁻³, so the tick labels read 0 … 1.5.
+const U_SCALE: f64 = 1e3;
+const U_LABEL: &str = "U (10⁻³ cal/cm² s K)";
+
+/// A round window length near `span / 100`: 1, 2 or 5 times a power of ten.
+fn window_for(span: f64) -> f64 {
+    let raw = (span / 100.0).max(1e-9);
+    let p = 10f64.powf(raw.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).find(|w| *w >= raw).unwrap_or(10.0 * p)
+}
+
+/// The panels of an input U held between its points (`(t, U)`, U in cal/(cm² s K)) with the
+/// control's bounds: a step plot of U if it switches at most [`CHATTER_SWITCHES`] times; else
+/// the mean U over short windows (its duty cycle between the bounds) and a strip of the
+/// switching rate.
+pub fn input_panels(title: &str, points: &[(f64, f64)], lower: f64, upper: f64) -> Vec<Panel> {
+    let finite: Vec<(f64, f64)> =
+        points.iter().copied().filter(|(t, u)| t.is_finite() && u.is_finite()).collect();
+    let switches = finite.windows(2).filter(|w| w[0].1 != w[1].1).count();
+    let lo = lower.min(finite.iter().map(|p| p.1).fold(f64::INFINITY, f64::min));
+    let hi = upper.max(finite.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max));
+    let y_range = (lo.is_finite() && hi.is_finite()).then_some((lo * U_SCALE, hi * U_SCALE));
+    let bounds = |over: &[(f64, f64)]| {
+        vec![
+            Series::level(
+                format!("U* = {:.2}", upper * U_SCALE),
+                Role::Bound,
+                upper * U_SCALE,
+                over,
+            ),
+            Series::level(
+                format!("U_* = {:.2}", lower * U_SCALE),
+                Role::Bound,
+                lower * U_SCALE,
+                over,
+            ),
+        ]
+    };
+    let scaled: Vec<(f64, f64)> = finite.iter().map(|&(t, u)| (t, u * U_SCALE)).collect();
+    let Some((t0, t1)) = x_extent(&finite).filter(|(a, b)| b > a) else {
+        let mut series = vec![Series::new("U", Role::Input, scaled.clone())];
+        series.extend(bounds(&scaled));
+        return vec![Panel { y_range, ..Panel::new(title, U_LABEL, series) }];
+    };
+    if switches <= CHATTER_SWITCHES {
+        let mut series = vec![Series::new("U (held)", Role::Input, scaled.clone())];
+        series.extend(bounds(&scaled));
+        let title = match switches {
+            0 => format!("{title}: constant"),
+            1 => format!("{title}: 1 switch"),
+            n => format!("{title}: {n} switches"),
+        };
+        return vec![Panel { y_range, ..Panel::new(title, U_LABEL, series) }];
+    }
+    // Chattering: per window, the time-weighted mean of U (held between points) and the
+    // number of switches per second.
+    let w = window_for(t1 - t0);
+    let n = ((t1 - t0) / w).ceil() as usize;
+    let (mut integral, mut count) = (vec![0.0; n], vec![0usize; n]);
+    for pair in finite.windows(2) {
+        let ((ta, ua), (tb, ub)) = (pair[0], pair[1]);
+        if ua != ub {
+            count[(((tb - t0) / w) as usize).min(n - 1)] += 1;
+        }
+        // Spread ua over [ta, tb) across the windows it covers.
+        let mut a = ta;
+        while a < tb {
+            let mut i = (((a - t0) / w) as usize).min(n - 1);
+            if t0 + (i + 1) as f64 * w <= a && i + 1 < n {
+                i += 1; // a on a window's edge, rounded down
+            }
+            let end = if i + 1 == n { tb } else { (t0 + (i + 1) as f64 * w).min(tb) };
+            integral[i] += ua * (end - a);
+            a = end;
+        }
+    }
+    let mut mean = Vec::with_capacity(n + 1);
+    let mut rate = Vec::with_capacity(n + 1);
+    for i in 0..n {
+        let a = t0 + i as f64 * w;
+        let len = (t1.min(a + w) - a).max(f64::MIN_POSITIVE);
+        mean.push((a, integral[i] / len * U_SCALE));
+        rate.push((a, count[i] as f64 / len));
+    }
+    if let (Some(&(_, m)), Some(&(_, r))) = (mean.last(), rate.last()) {
+        mean.push((t1, m));
+        rate.push((t1, r));
+    }
+    let per = (t1 - t0) / switches as f64;
+    let mut series = vec![Series::new(format!("mean U over {w} s (duty)"), Role::Input, mean)];
+    series.extend(bounds(&scaled));
+    let title = format!("{title}: {switches} switches (one per {per:.2} s), mean over {w} s");
+    let u_panel = Panel { y_range, ..Panel::new(title, U_LABEL, series) };
+    let rate_panel = Panel {
+        height: 150,
+        ..Panel::new(
+            format!("switching rate of U ({w} s windows)"),
+            "switches/s",
+            vec![Series::new("switches per second", Role::Input, rate)],
+        )
+    };
+    vec![u_panel, rate_panel]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn steps_hold_each_value_until_the_next_point() {
+        let s = steps(&[(0.0, 1.0), (1.0, 1.0), (2.0, 3.0), (3.0, 3.0)]);
+        assert_eq!(s, vec![(0.0, 1.0), (2.0, 1.0), (2.0, 3.0), (3.0, 3.0)]);
+    }
+
+    #[test]
+    fn a_constant_small_u_keeps_its_value_on_the_axis() {
+        let s = Series::new("U", Role::Input, vec![(0.0, 5e-4), (1.0, 5e-4)]);
+        let (y0, y1) = y_extent(&[(&s, s.points.clone())], None);
+        assert!(y0 > 4e-4 && y1 < 6e-4, "({y0}, {y1})");
+        assert_eq!(axis_exponent(y0, y1), -4);
+        assert_eq!(superscript(-4), "⁻⁴");
+    }
+
+    #[test]
+    fn a_chattering_input_is_drawn_as_its_duty_cycle_and_switching_rate() {
+        // U held for 0.1 s at a time over 100 s: at 0 one sample in five, else at 1.5e-3, so
+        // 80 % of each 1 s window at the top (mean 1.2e-3) with 4 switches.
+        let pts: Vec<(f64, f64)> =
+            (0..=1000).map(|i| (i as f64 * 0.1, if i % 5 == 0 { 0.0 } else { 1.5e-3 })).collect();
+        let panels = input_panels("U", &pts, 0.0, 1.5e-3);
+        assert_eq!(panels.len(), 2, "{:?}", panels.iter().map(|p| &p.title).collect::<Vec<_>>());
+        let mean = &panels[0].series[0].points;
+        let inner = &mean[1..mean.len() - 2];
+        assert!(inner.iter().all(|p| (p.1 - 1.2).abs() < 1e-9), "{inner:?}");
+        let rate = &panels[1].series[0].points;
+        assert!(rate[1..rate.len() - 2].iter().all(|p| (p.1 - 4.0).abs() < 1e-9), "{rate:?}");
+        // A step plot for an input that switches a few times.
+        let few: Vec<(f64, f64)> =
+            (0..=100).map(|i| (i as f64, if i < 50 { 0.0 } else { 5e-4 })).collect();
+        let panels = input_panels("U", &few, 0.0, 1.5e-3);
+        assert_eq!(panels.len(), 1);
+        assert!(panels[0].title.ends_with(": 1 switch"), "{}", panels[0].title);
+        assert_eq!(panels[0].y_range, Some((0.0, 1.5)));
+    }
+
+    #[test]
+    fn ticks_are_short() {
+        assert_eq!(format_tick(1.5, 1.5), "1.5");
+        assert_eq!(format_tick(460.0, 40.0), "460");
+        assert_eq!(format_tick(-0.0000001, 1.0), "0");
+    }
 }

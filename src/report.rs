@@ -8,7 +8,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::Serialize;
 
-use crate::plot::{Panel, Series, write_svg};
+use crate::plot::{Panel, Role, Series, input_panels, write_svg};
 use crate::sim::{CaseRun, CaseSummary};
 
 #[derive(Serialize)]
@@ -101,106 +101,105 @@ fn write_csv(path: &Path, run: &CaseRun) -> Result<()> {
     Ok(())
 }
 
-fn series(name: &str, run: &CaseRun, f: impl Fn(&crate::sim::Record) -> f64) -> Series {
-    Series {
-        name: name.into(),
-        points: run.records.iter().map(|r| (r.t_s, f(r))).collect(),
-        faint: false,
-    }
+fn series(name: &str, role: Role, run: &CaseRun, f: impl Fn(&crate::sim::Record) -> f64) -> Series {
+    Series::new(name, role, run.records.iter().map(|r| (r.t_s, f(r))).collect())
 }
 
 fn case_panels(run: &CaseRun) -> Vec<Panel> {
     let m = run.model;
-    let mut meas = series("measured y", run, |r| r.y_k);
-    meas.faint = true;
+    let s = &m.scales;
+    let true_t = series("true T", Role::True, run, |r| m.temperature(r.x[1]));
+    let true_c = series("true c", Role::True, run, |r| m.concentration(r.x[0]));
+    let t_d = Series::level(format!("T^d = {} K", s.t_d), Role::SetPoint, s.t_d, &true_t.points);
+    let c_d = Series::level(format!("c^d = {:.3e}", s.c_d), Role::SetPoint, s.c_d, &true_c.points);
     let mut panels = vec![
-        Panel {
-            title: format!(
+        Panel::new(
+            format!(
                 "{}: temperature ({} mode, noise {})",
                 run.spec.name, run.summary.mode, run.summary.noise
             ),
-            y_label: "T (K)".into(),
-            series: vec![
-                meas,
-                series("true T", run, |r| m.temperature(r.x[1])),
-                series("estimated T", run, |r| m.temperature(r.estimate.x[1])),
+            "T (K)",
+            vec![
+                series("measured y", Role::Measured, run, |r| r.y_k),
+                t_d,
+                true_t,
+                series("estimated T", Role::Estimate, run, |r| m.temperature(r.estimate.x[1])),
             ],
-            y_range: None,
-        },
-        Panel {
-            title: "concentration".into(),
-            y_label: "c (mol/cm³)".into(),
-            series: vec![
-                series("true c", run, |r| m.concentration(r.x[0])),
-                series("estimated c", run, |r| m.concentration(r.estimate.x[0])),
+        ),
+        Panel::new(
+            "concentration",
+            "c (mol/cm³)",
+            vec![
+                c_d,
+                true_c,
+                series("estimated c", Role::Estimate, run, |r| m.concentration(r.estimate.x[0])),
             ],
-            y_range: None,
-        },
-        Panel {
-            title: "heat-transfer coefficient".into(),
-            y_label: "U (cal/cm² s K)".into(),
-            series: vec![series("U", run, |r| r.u)],
-            y_range: None,
-        },
+        ),
     ];
+    let u: Vec<(f64, f64)> = run.records.iter().map(|r| (r.t_s, r.u)).collect();
+    let ctl = &run.spec.control;
+    panels.extend(input_panels(
+        "heat-transfer coefficient",
+        &u,
+        ctl.u_lower_cal_cm2_s_k,
+        ctl.u_upper_cal_cm2_s_k,
+    ));
     for (j, name) in run.spec.filter.estimate.iter().enumerate() {
         let truth = run.summary.estimation.parameters.get(name).map_or(f64::NAN, |p| p.true_value);
-        panels.push(Panel {
-            title: format!("parameter {name}"),
-            y_label: name.clone(),
-            series: vec![
-                series(&format!("{name} true"), run, |_| truth),
-                series(&format!("{name} estimated"), run, |r| r.estimate.params[j]),
-            ],
-            y_range: None,
-        });
+        let est =
+            series(&format!("{name} estimated"), Role::Estimate, run, |r| r.estimate.params[j]);
+        let truth =
+            Series::level(format!("{name} true = {truth}"), Role::TrueConstant, truth, &est.points);
+        panels.push(Panel::new(format!("parameter {name}"), name.clone(), vec![truth, est]));
     }
     panels
 }
 
 fn comparison_panels(runs: &[CaseRun]) -> Vec<Panel> {
     let m = runs[0].model;
+    let s = &m.scales;
     let mut t = Vec::new();
     let mut c = Vec::new();
-    for run in runs {
-        t.push(series(&format!("{} true", run.spec.name), run, |r| m.temperature(r.x[1])));
-        c.push(series(&format!("{} true", run.spec.name), run, |r| m.concentration(r.x[0])));
+    for (index, run) in runs.iter().enumerate() {
+        let truth = Role::Case { index, estimate: false };
+        let estimate = Role::Case { index, estimate: true };
+        t.push(series(&format!("{} true", run.spec.name), truth, run, |r| m.temperature(r.x[1])));
+        c.push(series(&format!("{} true", run.spec.name), truth, run, |r| m.concentration(r.x[0])));
         if run.spec.mode != crate::control::ControlMode::Deterministic {
-            t.push(series(&format!("{} estimated", run.spec.name), run, |r| {
+            t.push(series(&format!("{} estimated", run.spec.name), estimate, run, |r| {
                 m.temperature(r.estimate.x[1])
             }));
-            c.push(series(&format!("{} estimated", run.spec.name), run, |r| {
+            c.push(series(&format!("{} estimated", run.spec.name), estimate, run, |r| {
                 m.concentration(r.estimate.x[0])
             }));
         }
     }
+    let span: Vec<(f64, f64)> =
+        runs.iter().flat_map(|r| r.records.iter().map(|x| (x.t_s, 0.0))).collect();
+    t.insert(0, Series::level(format!("T^d = {} K", s.t_d), Role::SetPoint, s.t_d, &span));
+    c.insert(0, Series::level(format!("c^d = {:.3e}", s.c_d), Role::SetPoint, s.c_d, &span));
     let mut panels = vec![
-        Panel {
-            title: "temperature (cf. paper Figs. 4, 7)".into(),
-            y_label: "T (K)".into(),
-            series: t,
-            y_range: None,
-        },
-        Panel {
-            title: "concentration (cf. paper Figs. 3, 6)".into(),
-            y_label: "c (mol/cm³)".into(),
-            series: c,
-            y_range: None,
-        },
+        Panel::new("temperature (cf. paper Figs. 4, 7)", "T (K)", t),
+        Panel::new("concentration (cf. paper Figs. 3, 6)", "c (mol/cm³)", c),
     ];
     let mut k = Vec::new();
-    for run in runs {
+    let mut truths = std::collections::BTreeMap::new();
+    for (index, run) in runs.iter().enumerate() {
         for (j, name) in run.spec.filter.estimate.iter().enumerate() {
-            k.push(series(&format!("{} {name}", run.spec.name), run, |r| r.estimate.params[j]));
+            let role = Role::Case { index, estimate: true };
+            k.push(series(&format!("{} {name}", run.spec.name), role, run, |r| {
+                r.estimate.params[j]
+            }));
+            if let Some(p) = run.summary.estimation.parameters.get(name) {
+                truths.insert(name.clone(), p.true_value);
+            }
         }
     }
     if !k.is_empty() {
-        panels.push(Panel {
-            title: "parameter estimates (cf. paper Fig. 5)".into(),
-            y_label: "estimate".into(),
-            series: k,
-            y_range: None,
-        });
+        for (name, v) in truths {
+            k.insert(0, Series::level(format!("true {name} = {v}"), Role::SetPoint, v, &span));
+        }
+        panels.push(Panel::new("parameter estimates (cf. paper Fig. 5)", "estimate", k));
     }
     panels
 }
