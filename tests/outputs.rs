@@ -1,0 +1,91 @@
+//! The shipped configs write where README and docs/CONFIG.md say: under `out/` in the working
+//! directory, created if missing, and git ignores it.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+
+const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A shipped config with its sockets moved off 9100/9101 (the tests run beside other users of
+/// those ports: its own to a free port, its peer to the discard port) and `extra` set.
+fn shipped(name: &str, dir: &Path, extra: Value) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(repo().join("config").join(name)).unwrap();
+    let mut v: Value = serde_json::from_str(&text).unwrap();
+    v["listen"] = json!("127.0.0.1:0");
+    for (k, x) in extra.as_object().unwrap() {
+        v[k] = x.clone();
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, v.to_string()).unwrap();
+    path
+}
+
+#[test]
+fn the_shipped_configs_write_under_out_in_the_working_directory() {
+    let cwd = tempfile::tempdir().unwrap();
+    let etc = tempfile::tempdir().unwrap();
+    let plant = shipped(
+        "plant.json",
+        etc.path(),
+        json!({ "controller": "127.0.0.1:9", "duration_s": 2, "time_scale": 10 }),
+    );
+    let out = Command::new(EXE)
+        .args(["plant", "--config", plant.to_str().unwrap()])
+        .current_dir(cwd.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["out/plant.csv", "out/plant-summary.json"] {
+        assert!(cwd.path().join(f).is_file(), "the plant did not write {f}");
+    }
+    let ctl = shipped(
+        "controller.json",
+        etc.path(),
+        json!({ "plant": "127.0.0.1:9", "log": { "target": "stderr" } }),
+    );
+    let mut child = Command::new(EXE)
+        .args(["controller", "--config", ctl.to_str().unwrap()])
+        .current_dir(cwd.path())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: a signal to our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "the controller did not stop");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status}");
+    let stats = cwd.path().join("out/controller-stats.json");
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert!(report["ticks"].as_u64().unwrap() > 0, "{report}");
+}
+
+#[test]
+fn git_ignores_out() {
+    let ignore = std::fs::read_to_string(repo().join(".gitignore")).unwrap();
+    assert!(ignore.lines().any(|l| l.trim() == "/out/"), ".gitignore does not ignore /out/");
+    for name in ["controller.json", "plant.json", "reactor2.json", "plant-reactor2.json"] {
+        let v: Value = serde_json::from_str(
+            &std::fs::read_to_string(repo().join("config").join(name)).unwrap(),
+        )
+        .unwrap();
+        for field in ["stats_path", "telemetry_path", "record_path", "summary_path"] {
+            if let Some(p) = v.get(field).and_then(Value::as_str) {
+                assert!(p.starts_with("out/"), "config/{name}: {field} = {p:?} is not under out/");
+            }
+        }
+    }
+}
