@@ -501,7 +501,7 @@ impl Default for ConsistencySpec {
         ConsistencySpec {
             measurement_sd_k: 46.0,
             window_samples: 300,
-            significance: 1e-6,
+            significance: 1e-5,
             persist_samples: 30,
             bias_allowance: 0.15,
             bias_threshold: 40.0,
@@ -691,11 +691,14 @@ fn validate_covariance(v: &mut Validator, field: &str, p: &P0Spec, n: usize) {
             let mut ok = true;
             for (i, row) in rows.iter().enumerate() {
                 for (j, &x) in row.iter().enumerate() {
-                    if !x.is_finite() || (rows[j][i] - x).abs() > 1e-12 * x.abs().max(1.0) {
+                    if !x.is_finite()
+                        || x.abs() > 1e6
+                        || (rows[j][i] - x).abs() > 1e-12 * x.abs().max(1.0)
+                    {
                         v.fail(
                             &format!("{field}[{i}][{j}]"),
                             x,
-                            "finite and equal to [j][i] (symmetric)",
+                            "in [-1000000, 1000000] and equal to [j][i] (symmetric)",
                         );
                         ok = false;
                     } else if i == j && x <= 0.0 {

@@ -416,8 +416,8 @@ fn shipped() -> Vec<(String, Kind, Value)> {
 }
 
 /// Keys whose values are enums (internally tagged: `noise`, `integrator`; untagged: `p0`,
-/// `initial_state`): serde reports a bad value inside one at the enum, not deeper.
-const ENUM_KEYS: [&str; 4] = ["noise", "integrator", "p0", "initial_state"];
+/// `inflate_p`, `initial_state`): serde reports a bad value inside one at the enum, not deeper.
+const ENUM_KEYS: [&str; 5] = ["noise", "integrator", "p0", "inflate_p", "initial_state"];
 
 fn truncate_at_enum(p: &[Seg]) -> Vec<Seg> {
     match p.iter().position(|s| matches!(s, Seg::Key(k) if ENUM_KEYS.contains(&k.as_str()))) {
@@ -538,7 +538,20 @@ fn a_mutated_number_in_a_shipped_file_is_rejected_naming_the_field() {
 /// the error names the file, the object and the missing key.
 #[test]
 fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
-    let defaults = |kind| match kind {
+    // `filter.consistency` is off (null) by default; a key deleted inside a given one takes
+    // the default of its own field.
+    let with_consistency = serde_json::to_value(ControllerConfig {
+        filter: cstrctl::config::FilterSpec {
+            consistency: Some(Default::default()),
+            ..Default::default()
+        },
+        ..ControllerConfig::default()
+    })
+    .unwrap();
+    let defaults = |kind, p: &[Seg]| match kind {
+        Kind::Controller if path_str(p).starts_with("filter.consistency.") => {
+            with_consistency.clone()
+        }
         Kind::Controller => serde_json::to_value(ControllerConfig::default()).unwrap(),
         Kind::Plant => serde_json::to_value(PlantConfig::default()).unwrap(),
         Kind::Scenario => Value::Null,
@@ -557,7 +570,7 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
                     if kind != Kind::Scenario {
                         assert_eq!(
                             get(&parsed, p),
-                            get(&defaults(kind), p),
+                            get(&defaults(kind, p), p),
                             "{file}: without {at} the value is not the default"
                         );
                     }
