@@ -58,6 +58,10 @@ enum Command {
         /// Threads (default: the CPUs available).
         #[arg(long)]
         threads: Option<usize>,
+        /// Run every case with the `filter` of this controller config instead of its own
+        /// (e.g. config/controller.json: the shipped settings on the paper's scenario).
+        #[arg(long)]
+        filter_from: Option<PathBuf>,
     },
     /// Run the plant simulator (the true CSTR behind a UDP socket).
     Plant {
@@ -168,8 +172,12 @@ fn run(cli: Cli) -> Result<()> {
             println!("outputs in {}", out.display());
             Ok(())
         }
-        Command::Sweep { scenario, seeds, out, threads } => {
-            let s = Scenario::load(&scenario)?;
+        Command::Sweep { scenario, seeds, out, threads, filter_from } => {
+            let mut s = Scenario::load(&scenario)?;
+            if let Some(file) = filter_from {
+                let filter = ControllerConfig::load(&file)?.filter;
+                s.cases.iter_mut().for_each(|c| c.filter = filter.clone());
+            }
             let range = parse_seeds(&seeds)?;
             let threads = threads.unwrap_or_else(|| {
                 std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)

@@ -110,11 +110,69 @@ fn a_biased_start_is_detected_and_the_estimate_converges() {
             assert!(err(&with) < 5.0, "{name} seed {seed}: {} K", err(&with));
             assert!(err(&without) > 7.0, "{name} seed {seed}: {} K", err(&without));
             eprintln!(
-                "{name} seed {seed}: {:.2} K with, {:.2} K without",
+                "{name} seed {seed}: first inflation {:?} s, {:.2} K with, {:.2} K without",
+                s.first_inflation_s,
                 err(&with),
                 err(&without)
             );
             assert_eq!(without.summary.consistency_inflations, 0);
         }
+    }
+}
+
+/// The configs `cstrctl hil` runs a filtered case of `duration_s` with (×100, a sample and a
+/// tick every 1 ms of wall time), the controller's filter as shipped in
+/// config/controller.json.
+fn hil_with_shipped_filter(
+    duration_s: f64,
+) -> (cstrctl::plant::PlantConfig, cstrctl::controller::ControllerConfig) {
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(p)).unwrap();
+    let case = cstrctl::scenario::CaseSpec {
+        name: "case".into(),
+        mode: cstrctl::control::ControlMode::Filtered,
+        duration_s,
+        filter: shipped.filter,
+        ..Default::default()
+    };
+    let c = cstrctl::hil::configs_for(&case, std::path::Path::new(".")).unwrap();
+    (c.plant, c.controller)
+}
+
+/// A 50 ms stall of the controller (no ticks; samples queue in the link) at plant t = 300 s,
+/// in the seeded closed loop: the stall is counted (49 starts missed), the catch-up too (one
+/// tick took the 51 samples 300.0–305.0 s, in order, with the U the plant had), and the loop
+/// is back at the set point: mean |T − T^d| over the last 100 s ≤ 1 K, no filter failure.
+#[test]
+fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
+    use cstrctl::closed_loop::{Pair, PairSpec, Stall};
+    const MS: u64 = 1_000_000;
+    for seed in 1..=3 {
+        let (mut p, c) = hil_with_shipped_filter(500.0);
+        p.seed = seed;
+        let mut spec = PairSpec::from_configs(&p, &c, None);
+        spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3050 * MS });
+        let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+        pair.run_to_end();
+        let k = pair.controller().counters();
+        assert_eq!((k.catch_up_ticks, k.max_samples_per_tick), (1, 51), "seed {seed}");
+        assert_eq!(pair.deadlines().missed_cycles, 49, "seed {seed}");
+        assert_eq!(k.filter_failures, 0, "seed {seed}");
+        let m = pair.plant().model();
+        let t_end = pair.samples().last().unwrap().t_s;
+        let err = mean(
+            pair.samples()
+                .iter()
+                .filter(|s| s.t_s >= t_end - 100.0)
+                .map(|s| (m.temperature(s.x[1]) - m.scales.t_d).abs()),
+        );
+        assert!(err <= 1.0, "seed {seed}: final error {err} K");
+        // The estimate after the catch-up follows the plant: mean |T̂ − T| over 310–400 s.
+        let est =
+            mean(pair.accepted().iter().filter(|a| (310.0..=400.0).contains(&a.t_s)).map(|a| {
+                let s = &pair.samples()[a.seq as usize];
+                (m.temperature(a.estimate.x[1]) - m.temperature(s.x[1])).abs()
+            }));
+        assert!(est < 1.0, "seed {seed}: estimation error {est} K after the stall");
     }
 }
