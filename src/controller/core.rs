@@ -331,7 +331,10 @@ impl ControllerCore {
                 // only when failures come faster than the budget allows.
                 self.est.reset_keep_estimate(sample.plant_time_s);
                 self.counters.filter_failures += 1;
-                if self.failure_budget_spent(sample.plant_time_s) {
+                // Only a loop that acts on the estimate needs to wait for it.
+                if self.failure_budget_spent(sample.plant_time_s)
+                    && self.s.mode == ControlMode::Filtered
+                {
                     self.counters.filter_fail_safes += 1;
                     self.recovering = self.s.filter_recovery_samples.max(1);
                 }
@@ -527,8 +530,12 @@ mod tests {
     const PLANT: ([u8; 4], u16) = ([127, 0, 0, 1], 9001);
 
     fn core(mode: ControlMode) -> ControllerCore {
+        core_with(mode, &FilterSpec::default())
+    }
+
+    fn core_with(mode: ControlMode, spec: &FilterSpec) -> ControllerCore {
         let model = CstrPhysical::default().groups();
-        let est = Estimator::new(&FilterSpec::default(), model, Vector2::zeros(), 0.1).unwrap();
+        let est = Estimator::new(spec, model, Vector2::zeros(), 0.1).unwrap();
         // The default bounds: u from 0 to 3.
         let law = crate::config::ControlSpec::default().law(&model);
         let s = CoreSettings {
@@ -691,6 +698,55 @@ mod tests {
         assert!(
             feed(&mut c, 2007, 200.7, 700.0, 2011).is_ok(),
             "the restarted filter's P(0) widens the gate"
+        );
+    }
+
+    /// A filter that has left the truth, with a P that claims it knows better, refuses the
+    /// truth at its gate. With the plant's noise one sample in a few still passes, so the
+    /// gate's own restart (`max_consecutive` refusals in a row) never comes; the refusals in
+    /// the consistency window do: P is inflated, the gate opens, the estimate comes back.
+    #[test]
+    fn a_gate_that_locks_the_truth_out_is_a_diverged_filter() {
+        let sd_k = 5.0;
+        let spec = FilterSpec {
+            p0: crate::config::P0Spec::Matrix(vec![vec![1e-8, 0.0], vec![0.0, 1e-8]]),
+            consistency: Some(crate::config::ConsistencySpec {
+                measurement_sd_k: sd_k,
+                inflate_p: Some(crate::config::P0Spec::Matrix(vec![
+                    vec![1e-3, 0.0],
+                    vec![0.0, 1.0],
+                ])),
+                ..Default::default()
+            }),
+            ..FilterSpec::default()
+        };
+        let model = CstrPhysical::default().groups();
+        let run = |spec: &FilterSpec| {
+            let mut c = core_with(ControlMode::OpenLoop, spec);
+            // σ = 5 K, χ²₁ at 99.9 %: |r| ≤ 16.5 K passes, and 20 in a row restart.
+            let r = (sd_k / 350.0).powi(2);
+            c.s.gate = Some(InnovationGate { r, threshold: 10.83, max_consecutive: 20 });
+            // The estimate starts at T^d = 460.91 K and holds it (P tiny); the plant is 20 K
+            // hotter, and every tenth sample scatters to within the gate.
+            for k in 0..1200u64 {
+                let temp = if k % 10 == 9 { 470.91 } else { 480.91 };
+                let _ = feed(&mut c, k, k as f64 * 0.1, temp, k);
+            }
+            c
+        };
+        let t_hat = |c: &ControllerCore| model.temperature(c.estimate().x[1]);
+        let locked = run(&FilterSpec { consistency: None, ..spec.clone() });
+        assert_eq!(locked.counters().gate_restarts, 0, "never 20 refusals in a row");
+        assert!(t_hat(&locked) < 465.0, "without the monitor it stays out: {}", t_hat(&locked));
+        let c = run(&spec);
+        let k = c.counters();
+        assert!(k.consistency_inflations >= 1 && k.filter_failures == 0, "{k:?}");
+        // More than half the way to the plant (480.91 K) after 2 min, where it had not moved.
+        assert!(t_hat(&c) > 470.91, "with it the estimate comes back: {}", t_hat(&c));
+        assert!(
+            k.rejected.get(Reject::Innovation)
+                < locked.counters().rejected.get(Reject::Innovation) / 2,
+            "and the gate opens: {k:?}"
         );
     }
 
