@@ -52,6 +52,122 @@ pub struct BangBang<const NX: usize, const NU: usize> {
     pub u_desired: SVector<f64, NU>,
     /// ε: |β_i| ≤ ε is treated as singular.
     pub singular_epsilon: f64,
+    /// The actuator's limits, applied to the command by [`Actuator`] (off: the paper's law).
+    pub limits: ActuatorLimits,
+}
+
+/// What the actuator allows, in plant time: applied by [`Actuator`] to the law's output.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActuatorLimits {
+    /// Least plant time between the starts of two moves of the input, s (0: none). Without a
+    /// rate limit a move is one change of the command, so this is the least time between
+    /// changes of U.
+    pub min_dwell_s: f64,
+    /// Largest change of the input per plant second, in the law's units (infinite: none).
+    pub rate_per_s: f64,
+}
+
+impl ActuatorLimits {
+    /// No limit: the paper's law.
+    pub const NONE: ActuatorLimits = ActuatorLimits { min_dwell_s: 0.0, rate_per_s: f64::INFINITY };
+
+    /// Whether every limit is off.
+    pub fn is_none(&self) -> bool {
+        self.min_dwell_s <= 0.0 && self.rate_per_s == f64::INFINITY
+    }
+}
+
+/// What [`Actuator`] has done, counted over its life.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActuatorCounts {
+    /// Moves started: changes of the level the input heads for.
+    pub moves: u64,
+    /// Steps at which the law asked for another level and the dwell held the current one.
+    pub dwell_holds: u64,
+    /// Steps at which the rate limit kept the input short of its level.
+    pub rate_limited: u64,
+}
+
+/// The actuator limits of one input applied to a law's output: a minimum dwell between the
+/// starts of moves and a rate limit, both in plant time. Pure (time comes in as an argument)
+/// and allocation-free; with [`ActuatorLimits::NONE`] the output is the law's, bit for bit.
+///
+/// A move starts when the law asks for a level other than the one the input heads for and at
+/// least `min_dwell_s` has passed since the previous move started; until then the request is
+/// held (counted in `dwell_holds`). The input then goes to the level at no more than
+/// `rate_per_s` per plant second of the steps' times.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Actuator {
+    /// The input now (the last output).
+    pub level: f64,
+    /// The level it heads for.
+    pub target: f64,
+    /// Plant time at which the current move started (−∞: none yet).
+    pub moved_at_s: f64,
+    /// Plant time of the last step (NaN: none yet).
+    pub last_s: f64,
+    /// Counters.
+    pub counts: ActuatorCounts,
+}
+
+impl Actuator {
+    /// An actuator at `level`, with no move yet (the first may start at once).
+    pub fn new(level: f64) -> Self {
+        Actuator {
+            level,
+            target: level,
+            moved_at_s: f64::NEG_INFINITY,
+            last_s: f64::NAN,
+            counts: ActuatorCounts::default(),
+        }
+    }
+
+    /// The input at plant time `t_s` when the law asks for `wanted`.
+    pub fn step(&mut self, limits: &ActuatorLimits, wanted: f64, t_s: f64) -> f64 {
+        if wanted != self.target {
+            if t_s - self.moved_at_s >= limits.min_dwell_s || limits.min_dwell_s <= 0.0 {
+                self.target = wanted;
+                self.moved_at_s = t_s;
+                self.counts.moves += 1;
+            } else {
+                self.counts.dwell_holds += 1;
+            }
+        }
+        let dt = if self.last_s.is_nan() { 0.0 } else { (t_s - self.last_s).max(0.0) };
+        self.last_s = t_s;
+        if limits.rate_per_s == f64::INFINITY {
+            self.level = self.target;
+        } else {
+            let max = limits.rate_per_s * dt;
+            let d = self.target - self.level;
+            if d.abs() > max {
+                self.level += max.copysign(d);
+                self.counts.rate_limited += 1;
+            } else {
+                self.level = self.target;
+            }
+        }
+        self.level
+    }
+
+    /// The plant's clock started over (a new session): the times kept refer to the old one,
+    /// so the next move may start at once and the next step ramps from nothing.
+    pub fn restart_clock(&mut self) {
+        self.moved_at_s = f64::NEG_INFINITY;
+        self.last_s = f64::NAN;
+    }
+
+    /// The input was set to `level` at plant time `t_s` from outside the limits (a fail-safe
+    /// command): a change counts as a move, and the limits go on from there.
+    pub fn force(&mut self, level: f64, t_s: f64) {
+        if level != self.level || level != self.target {
+            self.moved_at_s = t_s;
+            self.counts.moves += 1;
+        }
+        self.level = level;
+        self.target = level;
+        self.last_s = t_s;
+    }
 }
 
 impl<const NX: usize, const NU: usize> BangBang<NX, NU> {
@@ -80,6 +196,11 @@ impl<const NX: usize, const NU: usize> BangBang<NX, NU> {
         })
     }
 
+    /// Whether the law at β takes the singular branch (U = U^d) for input `i`.
+    pub fn is_singular(&self, beta: &SVector<f64, NU>, i: usize) -> bool {
+        !beta[i].is_finite() || beta[i].abs() <= self.singular_epsilon
+    }
+
     /// β and u at state x.
     pub fn compute<const NY: usize>(
         &self,
@@ -105,6 +226,7 @@ mod tests {
             upper: Vector1::new(3.0),
             u_desired: Vector1::new(1.0),
             singular_epsilon: 0.0,
+            limits: ActuatorLimits::NONE,
         }
     }
 
@@ -131,6 +253,63 @@ mod tests {
         assert_eq!(c.law(&Vector1::new(-5e-7))[0], 1.0);
         assert_eq!(c.law(&Vector1::new(f64::NAN))[0], 1.0);
         assert_eq!(c.law(&Vector1::new(-2e-6))[0], 3.0);
+    }
+
+    #[test]
+    fn without_limits_the_actuator_passes_the_law_through() {
+        let mut a = Actuator::new(1.0);
+        for (k, w) in [3.0, 0.0, 0.0, 3.0, 1.0, 0.1 + 0.2].into_iter().enumerate() {
+            assert_eq!(a.step(&ActuatorLimits::NONE, w, k as f64 * 0.1).to_bits(), w.to_bits());
+        }
+        assert_eq!(a.counts, ActuatorCounts { moves: 5, dwell_holds: 0, rate_limited: 0 });
+    }
+
+    #[test]
+    fn the_dwell_holds_a_level_until_it_has_passed() {
+        let lim = ActuatorLimits { min_dwell_s: 1.0, rate_per_s: f64::INFINITY };
+        let mut a = Actuator::new(1.0);
+        // The law alternates every 0.1 s; the input may change once per second.
+        let mut changes = Vec::new();
+        let mut prev = a.level;
+        for k in 0..50 {
+            let t = k as f64 * 0.1;
+            let u = a.step(&lim, if k % 2 == 0 { 3.0 } else { 0.0 }, t);
+            if u != prev {
+                changes.push(t);
+            }
+            prev = u;
+        }
+        assert!(changes.len() >= 4, "{changes:?}");
+        for w in changes.windows(2) {
+            assert!(w[1] - w[0] >= 1.0 - 1e-12, "{changes:?}");
+        }
+        assert_eq!(a.counts.moves as usize, changes.len());
+        assert!(a.counts.dwell_holds > 0);
+    }
+
+    #[test]
+    fn the_rate_limit_ramps_in_plant_time() {
+        let lim = ActuatorLimits { min_dwell_s: 0.0, rate_per_s: 0.5 };
+        let mut a = Actuator::new(1.0);
+        assert_eq!(a.step(&lim, 3.0, 10.0), 1.0, "no time has passed at the first step");
+        assert_eq!(a.step(&lim, 3.0, 11.0), 1.5);
+        // Two steps at the same plant time move nothing.
+        assert_eq!(a.step(&lim, 3.0, 11.0), 1.5);
+        assert_eq!(a.step(&lim, 3.0, 13.0), 2.5);
+        assert_eq!(a.step(&lim, 3.0, 20.0), 3.0);
+        assert_eq!(a.step(&lim, 0.0, 21.0), 2.5);
+        assert_eq!(a.counts.rate_limited, 5);
+        assert_eq!(a.counts.moves, 2);
+    }
+
+    #[test]
+    fn a_forced_level_restarts_the_dwell() {
+        let lim = ActuatorLimits { min_dwell_s: 5.0, rate_per_s: f64::INFINITY };
+        let mut a = Actuator::new(1.0);
+        assert_eq!(a.step(&lim, 0.0, 0.0), 0.0);
+        a.force(3.0, 10.0);
+        assert_eq!(a.step(&lim, 0.0, 12.0), 3.0, "within 5 s of the forced change");
+        assert_eq!(a.step(&lim, 0.0, 15.0), 0.0);
     }
 
     #[test]
@@ -175,6 +354,7 @@ mod tests {
             upper: Vector2::new(1.0, 2.0),
             u_desired: Vector2::zeros(),
             singular_epsilon: 0.0,
+            limits: ActuatorLimits::NONE,
         };
         let (beta, u) = c.compute(&Two, &Vector2::new(0.5, 0.5));
         assert_eq!(beta, Vector2::new(1.0, -2.0));

@@ -58,6 +58,10 @@ enum Command {
         /// Threads (default: the CPUs available).
         #[arg(long)]
         threads: Option<usize>,
+        /// Print the law's trade-off table (ε, dwell, rate limit against ISE, switches and
+        /// settling; Markdown, as in docs/CONTROL.md) instead of the estimator's.
+        #[arg(long)]
+        law: bool,
     },
     /// Run the plant simulator (the true CSTR behind a UDP socket).
     Plant {
@@ -168,7 +172,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("outputs in {}", out.display());
             Ok(())
         }
-        Command::Sweep { scenario, seeds, out, threads } => {
+        Command::Sweep { scenario, seeds, out, threads, law } => {
             let s = Scenario::load(&scenario)?;
             let range = parse_seeds(&seeds)?;
             let threads = threads.unwrap_or_else(|| {
@@ -179,7 +183,11 @@ fn run(cli: Cli) -> Result<()> {
             let path = out.join("sweep.json");
             std::fs::write(&path, serde_json::to_string_pretty(&w)?)
                 .with_context(|| format!("writing {}", path.display()))?;
-            print!("{}", cstrctl::sweep::table(&w));
+            if law {
+                print!("{}", cstrctl::sweep::law_table(&w));
+            } else {
+                print!("{}", cstrctl::sweep::table(&w));
+            }
             println!("written to {}", path.display());
             Ok(())
         }

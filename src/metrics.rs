@@ -26,6 +26,10 @@ pub struct ControlFigures {
     pub settling_time_s: Option<f64>,
     /// Number of changes of U.
     pub switches: u64,
+    /// Changes of U per minute of plant time.
+    pub switches_per_minute: f64,
+    /// Time-averaged U, cal/(cm² s K) (each sample's U held to the next sample).
+    pub mean_u_cal_cm2_s_k: f64,
 }
 
 /// Settling band of `settling_time_s`, K.
@@ -56,11 +60,16 @@ pub fn control_figures(points: &[Point], tau_s: f64, t_desired_k: f64) -> Contro
             Some(_) => None,
         };
     let switches = points.windows(2).filter(|w| w[0].u != w[1].u).count() as u64;
+    let span_s = points.last().zip(points.first()).map_or(0.0, |(l, f)| l.t_s - f.t_s);
+    let u_dt: f64 = points.windows(2).map(|w| w[0].u * (w[1].t_s - w[0].t_s)).sum();
+    let per_span = |x: f64| if span_s > 0.0 { x / span_s } else { f64::NAN };
     ControlFigures {
         ise,
         final_mean_abs_temperature_error_k: final_mean,
         settling_time_s,
         switches,
+        switches_per_minute: per_span(switches as f64 * 60.0),
+        mean_u_cal_cm2_s_k: per_span(u_dt),
     }
 }
 
@@ -103,6 +112,9 @@ mod tests {
         let f = control_figures(&pts, 100.0, 460.0);
         assert_eq!(f.settling_time_s, Some(4.0));
         assert_eq!(f.switches, 9);
+        // 9 changes in 9 s; U = 0, 1, 0, … held for 1 s each: 4 of the 9 seconds at 1.
+        assert!((f.switches_per_minute - 60.0).abs() < 1e-12);
+        assert!((f.mean_u_cal_cm2_s_k - 4.0 / 9.0).abs() < 1e-12);
         pts[3].temperature_k = 460.0;
         assert_eq!(control_figures(&pts, 100.0, 460.0).settling_time_s, Some(0.0));
     }

@@ -21,11 +21,12 @@ use crate::control::ControlMode;
 use crate::noise::NoiseModel;
 
 /// The built-in scenarios: (name, JSON text).
-pub const BUILTIN: [(&str, &str); 4] = [
+pub const BUILTIN: [(&str, &str); 5] = [
     ("paper-estimation", include_str!("../config/scenarios/paper-estimation.json")),
     ("paper-parameter", include_str!("../config/scenarios/paper-parameter.json")),
     ("paper-control", include_str!("../config/scenarios/paper-control.json")),
     ("drift", include_str!("../config/scenarios/drift.json")),
+    ("law-tradeoff", include_str!("../config/scenarios/law-tradeoff.json")),
 ];
 
 /// One simulated run.

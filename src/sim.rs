@@ -102,6 +102,12 @@ pub struct CaseSummary {
     pub consistency_inflations: u64,
     /// Plant time of the sample after which the first inflation was seen, s.
     pub first_inflation_s: Option<f64>,
+    /// Fraction of plant time in the law's singular interval (|β| ≤ ε: U = U^d), from the
+    /// controller core's counters.
+    pub singular_time_fraction: f64,
+    /// Moves of U started, requests held by the minimum dwell, and commands cut short by
+    /// the rate limit (`control.min_dwell_s`, `control.rate_limit_cal_cm2_s_k_per_s`).
+    pub actuator: crate::control::ActuatorCounts,
 }
 
 /// A finished case.
@@ -192,7 +198,10 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
     }
     let failures = pair.controller().counters().filter_failures;
     let mut summary = summarize(spec, &plant, &records, failures);
-    summary.consistency_inflations = pair.controller().counters().consistency_inflations;
+    let counters = pair.controller().counters();
+    summary.consistency_inflations = counters.consistency_inflations;
+    summary.singular_time_fraction = counters.law_figures().singular_time_fraction;
+    summary.actuator = counters.actuator;
     summary.first_inflation_s = pair
         .ticks()
         .iter()
@@ -255,5 +264,7 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
         filter_failures: failures,
         consistency_inflations: 0,
         first_inflation_s: None,
+        singular_time_fraction: f64::NAN,
+        actuator: Default::default(),
     }
 }

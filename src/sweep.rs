@@ -43,6 +43,8 @@ pub struct CaseSweep {
     pub name: String,
     /// Its mode.
     pub mode: &'static str,
+    /// Its noise model.
+    pub noise: &'static str,
     /// Seeds run.
     pub runs: usize,
     /// Refused filter steps, summed over the seeds.
@@ -63,6 +65,60 @@ pub struct CaseSweep {
     pub final_estimation_error_k: Spread,
     /// Changes of U.
     pub switches: Spread,
+    /// Moves of U started (without a rate limit, the same as `switches` less fail-safe ones;
+    /// with one, a ramp is one move of several changes).
+    pub moves: Spread,
+    /// Changes of U per minute of plant time.
+    pub switches_per_minute: Spread,
+    /// Plant time after which |T − T^d| stays below 1 K, s (∞, written null: never).
+    pub settling_time_s: Spread,
+    /// Time-averaged U, cal/(cm² s K).
+    pub mean_u_cal_cm2_s_k: Spread,
+    /// Fraction of plant time in the singular interval.
+    pub singular_time_fraction: Spread,
+    /// The case's settings of the law: ε, the minimum dwell (s), the rate limit.
+    pub law: LawSettings,
+    /// The case that runs the paper's law (ε = 0, no actuator limit) with otherwise the same
+    /// mode, noise, plant and filter (None: the scenario has none).
+    pub paper_law_case: Option<String>,
+    /// ISE over that case's ISE of the same seed.
+    pub ise_ratio_to_paper_law: Option<Spread>,
+    /// That case's changes of U over this case's, per seed (∞: this case made none).
+    pub fewer_switches_than_paper_law: Option<Spread>,
+}
+
+/// The settings of a case's law that trade ISE for switching.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct LawSettings {
+    /// `control.singular_epsilon`.
+    pub singular_epsilon: f64,
+    /// `control.min_dwell_s`.
+    pub min_dwell_s: f64,
+    /// `control.rate_limit_cal_cm2_s_k_per_s`.
+    pub rate_limit_cal_cm2_s_k_per_s: Option<f64>,
+}
+
+/// The case of `cases` that runs the paper's law with the same everything else as `c`.
+fn paper_law_case(
+    cases: &[crate::scenario::CaseSpec],
+    c: &crate::scenario::CaseSpec,
+) -> Option<usize> {
+    let paper = crate::config::ControlSpec {
+        singular_epsilon: 0.0,
+        min_dwell_s: 0.0,
+        rate_limit_cal_cm2_s_k_per_s: None,
+        ..c.control.clone()
+    };
+    cases.iter().position(|b| {
+        b.mode == c.mode
+            && b.noise == c.noise
+            && b.plant == c.plant
+            && b.filter == c.filter
+            && b.duration_s == c.duration_s
+            && b.sample_period_s == c.sample_period_s
+            && b.actuation_delay_s == c.actuation_delay_s
+            && b.control == paper
+    })
 }
 
 /// The sweep of a scenario.
@@ -125,6 +181,7 @@ pub fn run(
             CaseSweep {
                 name: c.name.clone(),
                 mode: c.mode.as_str(),
+                noise: c.noise.label(),
                 runs: runs.len(),
                 filter_failures: runs.iter().map(|r| r.filter_failures).sum(),
                 runs_with_failures: runs.iter().filter(|r| r.filter_failures > 0).count(),
@@ -146,6 +203,35 @@ pub fn run(
                     r.estimation.final_temperature_error_k
                 })),
                 switches: Spread::of(&col(&|r| r.control.switches as f64)),
+                moves: Spread::of(&col(&|r| r.actuator.moves as f64)),
+                switches_per_minute: Spread::of(&col(&|r| r.control.switches_per_minute)),
+                settling_time_s: Spread::of(&col(&|r| {
+                    r.control.settling_time_s.unwrap_or(f64::INFINITY)
+                })),
+                mean_u_cal_cm2_s_k: Spread::of(&col(&|r| r.control.mean_u_cal_cm2_s_k)),
+                singular_time_fraction: Spread::of(&col(&|r| r.singular_time_fraction)),
+                law: LawSettings {
+                    singular_epsilon: c.control.singular_epsilon,
+                    min_dwell_s: c.control.min_dwell_s,
+                    rate_limit_cal_cm2_s_k_per_s: c.control.rate_limit_cal_cm2_s_k_per_s,
+                },
+                paper_law_case: paper_law_case(&s.cases, c).map(|b| s.cases[b].name.clone()),
+                ise_ratio_to_paper_law: paper_law_case(&s.cases, c).map(|b| {
+                    Spread::of(
+                        &results
+                            .values()
+                            .map(|v| v[i].control.ise / v[b].control.ise)
+                            .collect::<Vec<_>>(),
+                    )
+                }),
+                fewer_switches_than_paper_law: paper_law_case(&s.cases, c).map(|b| {
+                    Spread::of(
+                        &results
+                            .values()
+                            .map(|v| v[b].control.switches as f64 / v[i].control.switches as f64)
+                            .collect::<Vec<_>>(),
+                    )
+                }),
             }
         })
         .collect();
@@ -180,6 +266,48 @@ pub fn table(w: &Sweep) -> String {
             c.ise_ratio_to_deterministic.as_ref().map_or("-".into(), |s| s3(s, 3)),
             s3(&c.final_abs_temperature_error_k, 2),
             s3(&c.final_estimation_error_k, 2),
+        );
+    }
+    out
+}
+
+/// The sweep as the law's trade-off table (medians over the seeds; p90 of the ISE ratios):
+/// one row per case, Markdown.
+pub fn law_table(w: &Sweep) -> String {
+    let mut out = format!(
+        "{} over seeds {}..={}: medians (p90 of the ISE ratios in brackets)\n\n\
+         | case | mode | noise | ε | dwell s | rate limit | ISE | ISE / deterministic | ISE / paper law | switches | moves | switches/min | fewer switches × | settle s | singular % | mean U |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        w.scenario, w.seeds.0, w.seeds.1
+    );
+    let ratio = |s: &Option<Spread>| {
+        s.as_ref().map_or("-".into(), |s| format!("{:.3} ({:.3})", s.median, s.p90))
+    };
+    for c in &w.cases {
+        out += &format!(
+            "| {} | {} | {} | {:e} | {} | {} | {:.6} | {} | {} | {} | {} | {:.1} | {} | {} | {:.0} | {:.3e} |\n",
+            c.name,
+            c.mode,
+            c.noise,
+            c.law.singular_epsilon,
+            c.law.min_dwell_s,
+            c.law.rate_limit_cal_cm2_s_k_per_s.map_or("-".into(), |r| format!("{r:e}")),
+            c.ise.median,
+            ratio(&c.ise_ratio_to_deterministic),
+            ratio(&c.ise_ratio_to_paper_law),
+            c.switches.median,
+            c.moves.median,
+            c.switches_per_minute.median,
+            c.fewer_switches_than_paper_law
+                .as_ref()
+                .map_or("-".into(), |s| format!("{:.0}", s.median)),
+            if c.settling_time_s.median.is_finite() {
+                format!("{:.1}", c.settling_time_s.median)
+            } else {
+                "never".into()
+            },
+            100.0 * c.singular_time_fraction.median,
+            c.mean_u_cal_cm2_s_k.median,
         );
     }
     out

@@ -6,7 +6,7 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
-use crate::control::{BangBang, ControlMode};
+use crate::control::{Actuator, BangBang, ControlMode};
 use crate::estimator::{Estimate, Estimator};
 use crate::model::Model;
 use crate::model::cstr::Cstr;
@@ -107,7 +107,7 @@ pub struct InnovationGate {
 }
 
 /// Counters of the core (all monotonic over the process lifetime).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CoreCounters {
     /// Samples accepted and fed to the filter.
     pub samples_ok: u64,
@@ -131,6 +131,43 @@ pub struct CoreCounters {
     pub gate_restarts: u64,
     /// Commands produced.
     pub commands: u64,
+    /// Commands whose U differs from the previous command's: changes of U at the actuator
+    /// (fail-safe ones included).
+    pub u_changes: u64,
+    /// What the actuator limits did (`control.min_dwell_s`, `control.rate_limit_…`).
+    pub actuator: crate::control::ActuatorCounts,
+    /// Plant time between consecutive accepted samples of a session, summed, s: the time the
+    /// figures below are over.
+    pub law_time_s: f64,
+    /// ∫ U dt over `law_time_s`, with the U the plant was sent, cal/(cm² s K)·s.
+    pub u_integral: f64,
+    /// The part of `law_time_s` that followed a sample at which the law was singular
+    /// (|β| ≤ ε: U = U^d), s.
+    pub singular_time_s: f64,
+}
+
+/// Per-run figures of the law, from [`CoreCounters`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct LawFigures {
+    /// Changes of U per minute of plant time.
+    pub u_changes_per_minute: f64,
+    /// Time-averaged U, cal/(cm² s K).
+    pub mean_u_cal_cm2_s_k: f64,
+    /// Fraction of plant time in the singular interval.
+    pub singular_time_fraction: f64,
+}
+
+impl CoreCounters {
+    /// The law's figures so far (NaN before two samples).
+    pub fn law_figures(&self) -> LawFigures {
+        let t = self.law_time_s;
+        let per = |x: f64| if t > 0.0 { x / t } else { f64::NAN };
+        LawFigures {
+            u_changes_per_minute: per(self.u_changes as f64 * 60.0),
+            mean_u_cal_cm2_s_k: per(self.u_integral),
+            singular_time_fraction: per(self.singular_time_s),
+        }
+    }
 }
 
 /// The state after the last accepted sample, for telemetry.
@@ -187,6 +224,10 @@ pub struct ControllerCore {
     /// The last accepted sample's send stamp (unix ns).
     last_sent_unix_ns: u64,
     beta: f64,
+    /// The law took its singular branch at the last sample.
+    singular: bool,
+    /// The actuator limits' state (u, dimensionless).
+    actuator: Actuator,
     cmd_seq: u64,
     counters: CoreCounters,
 }
@@ -228,6 +269,8 @@ impl ControllerCore {
             anchor: None,
             last_sent_unix_ns: 0,
             beta: f64::NAN,
+            singular: false,
+            actuator: Actuator::new(1.0),
             cmd_seq: 0,
             counters: CoreCounters::default(),
         }
@@ -302,6 +345,8 @@ impl ControllerCore {
 
     fn use_sample(&mut self, sample: &Sample, now_ns: u64) {
         let y = self.model.x2_of_temperature(sample.temperature_k);
+        // The previous sample of this session (None at a session's first).
+        let previous = self.last.filter(|_| self.started);
         if !self.started {
             // A new session (the first, or the plant started over): the filter starts from
             // its prior at the first sample's plant time.
@@ -310,8 +355,22 @@ impl ControllerCore {
             self.counters.sessions += 1;
             self.anchor = Some((sample.plant_time_s, sample.sent_unix_ns));
             self.switch = None;
+            self.actuator.restart_clock();
         }
         let (u_before, switch_at) = self.switch.take().unwrap_or((self.u_sent, f64::NEG_INFINITY));
+        if let Some(p) = previous {
+            let (t0, t1) = (p.plant_time_s, sample.plant_time_s);
+            if t1 > t0 {
+                let split = switch_at.clamp(t0, t1);
+                let c = &mut self.counters;
+                c.law_time_s += t1 - t0;
+                c.u_integral += self.model.u_physical(u_before) * (split - t0)
+                    + self.model.u_physical(self.u_sent) * (t1 - split);
+                if self.singular {
+                    c.singular_time_s += t1 - t0;
+                }
+            }
+        }
         let innovation = match self.est.handle_sample_switched(
             sample.plant_time_s,
             u_before,
@@ -351,24 +410,25 @@ impl ControllerCore {
             temperature_k: sample.temperature_k,
             innovation_k: innovation * self.model.scales.t0,
         });
-        let (beta, u) = match self.s.mode {
+        let (beta, u, singular) = match self.s.mode {
             ControlMode::OpenLoop | ControlMode::Deterministic => {
-                (f64::NAN, self.model.u_of(self.s.open_loop_u_cal_cm2_s_k))
+                (f64::NAN, self.model.u_of(self.s.open_loop_u_cal_cm2_s_k), false)
             }
             ControlMode::Filtered => {
                 let e = self.est.estimate();
                 let (b, u) =
                     self.law.compute(&self.est.control_model(), &Vector2::new(e.x[0], e.x[1]));
-                (b[0], u[0])
+                (b[0], u[0], self.law.is_singular(&b, 0))
             }
             ControlMode::Unfiltered => {
                 let xs = self.model.state_from_measurement(&Vector1::new(y), &Vector2::zeros());
                 let (b, u) = self.law.compute(&self.model, &xs);
-                (b[0], u[0])
+                (b[0], u[0], self.law.is_singular(&b, 0))
             }
         };
         self.beta = beta;
         self.u = u;
+        self.singular = singular;
     }
 
     /// Record a filter failure at plant time `t_s`; true when `filter_max_failures` of them
@@ -427,15 +487,23 @@ impl ControllerCore {
             self.counters.mode_changes += 1;
         }
         let (lo, hi) = self.s.u_bounds_cal_cm2_s_k;
+        // The actuator limits run on the plant time of the sample the command answers.
+        let t_s = self.last.map_or(0.0, |l| l.plant_time_s);
         let (u_phys, mode) = if self.reasons.is_empty() {
-            (self.model.u_physical(self.u).clamp(lo, hi), Mode::Normal)
+            let u = self.actuator.step(&self.law.limits, self.u, t_s);
+            (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
         } else {
-            (self.s.fail_safe_u_cal_cm2_s_k, Mode::FailSafe)
+            // Fail-safe goes past the limits at once: safety before the actuator's wear.
+            let u_fs = self.s.fail_safe_u_cal_cm2_s_k;
+            self.actuator.force(self.model.u_of(u_fs), t_s);
+            (u_fs, Mode::FailSafe)
         };
         self.cmd_seq += 1;
         self.counters.commands += 1;
+        self.counters.actuator = self.actuator.counts;
         let u_new = self.model.u_of(u_phys);
         if u_new != self.u_sent {
+            self.counters.u_changes += 1;
             if let (Some(l), Some(rate)) = (self.last, self.plant_seconds_per_ns()) {
                 let delay_s = now_unix_ns.saturating_sub(self.last_sent_unix_ns) as f64 * rate;
                 // The first change since the last sample is the one that splits the interval.
@@ -507,8 +575,9 @@ impl ControllerCore {
         &self.model
     }
 
-    /// Apply run-time changes (SIGHUP): the law, and the open-loop and fail-safe U. Takes
-    /// effect at the next sample (the law) or the next command (the U).
+    /// Apply run-time changes (SIGHUP): the law (with its actuator limits, which go on from
+    /// the actuator's present state), and the open-loop and fail-safe U. Takes effect at the
+    /// next sample (the law) or the next command (the U and the limits).
     pub fn reconfigure(&mut self, r: &crate::controller::rt_loop::Reconfig) {
         self.law = r.law;
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
@@ -692,6 +761,90 @@ mod tests {
             feed(&mut c, 2007, 200.7, 700.0, 2011).is_ok(),
             "the restarted filter's P(0) widens the gate"
         );
+    }
+
+    /// Samples alternating 470 K / 450 K every 0.1 s (the unfiltered law asks for a change at
+    /// every sample), one poll per sample: (plant time, U) of each command.
+    fn alternate(c: &mut ControllerCore, n: u64) -> Vec<(f64, f64)> {
+        (0..n)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                feed(c, k, t, if k % 2 == 0 { 470.0 } else { 450.0 }, k * 100_000_000).unwrap();
+                (t, c.poll_command(k * 100_000_000 + 1, 0, 0).u_cal_cm2_s_k)
+            })
+            .collect()
+    }
+
+    fn changes(cmds: &[(f64, f64)]) -> Vec<f64> {
+        let mut prev = 5e-4; // U^d, the plant's U before any command
+        let mut at = Vec::new();
+        for &(t, u) in cmds {
+            if u != prev {
+                at.push(t);
+            }
+            prev = u;
+        }
+        at
+    }
+
+    #[test]
+    fn the_core_honours_the_minimum_dwell() {
+        let mut c = core(ControlMode::Unfiltered);
+        let paper = changes(&alternate(&mut c, 100));
+        assert_eq!(paper.len(), 100, "the paper's law changes U at every sample");
+        assert_eq!(c.counters().u_changes, 100);
+        let mut c = core(ControlMode::Unfiltered);
+        c.law.limits.min_dwell_s = 1.0;
+        let at = changes(&alternate(&mut c, 100));
+        assert!(at.len() >= 9, "{at:?}");
+        for w in at.windows(2) {
+            assert!(w[1] - w[0] >= 1.0 - 1e-9, "changes at {at:?}");
+        }
+        assert_eq!(c.counters().u_changes as usize, at.len());
+        assert_eq!(c.counters().actuator.moves as usize, at.len());
+        assert!(c.counters().actuator.dwell_holds > 0);
+    }
+
+    #[test]
+    fn the_core_honours_the_rate_limit() {
+        let mut c = core(ControlMode::Unfiltered);
+        // 1e-3 cal/(cm² s K) per s: at most 1e-4 per 0.1 s sample.
+        c.law.limits.rate_per_s = c.model.u_of(1e-3);
+        let cmds = alternate(&mut c, 100);
+        let mut prev = (0.0, 5e-4);
+        for &(t, u) in &cmds {
+            assert!((u - prev.1).abs() <= 1e-3 * (t - prev.0) + 1e-15, "{prev:?} → ({t}, {u})");
+            prev = (t, u);
+        }
+        assert!(c.counters().actuator.rate_limited > 0);
+        let mut c = core(ControlMode::Unfiltered);
+        c.law.limits.rate_per_s = c.model.u_of(1e-3);
+        // A steady request is reached: too hot throughout → U ramps to U* and stays.
+        for k in 0..30 {
+            feed(&mut c, k, k as f64 * 0.1, 470.0, k).unwrap();
+            c.poll_command(k, 0, 0);
+        }
+        assert_eq!(c.poll_command(31, 0, 0).u_cal_cm2_s_k, 1.5e-3);
+    }
+
+    #[test]
+    fn the_law_figures_are_time_averages() {
+        let mut c = core(ControlMode::Unfiltered);
+        c.law.singular_epsilon = f64::INFINITY;
+        // Always singular: U = U^d all the time.
+        alternate(&mut c, 101);
+        let f = c.counters().law_figures();
+        assert!((c.counters().law_time_s - 10.0).abs() < 1e-9);
+        assert!((f.mean_u_cal_cm2_s_k - 5e-4).abs() < 1e-15, "{f:?}");
+        assert!((f.singular_time_fraction - 1.0).abs() < 1e-12, "{f:?}");
+        assert_eq!(f.u_changes_per_minute, 0.0);
+        let mut c = core(ControlMode::Unfiltered);
+        alternate(&mut c, 101);
+        let f = c.counters().law_figures();
+        // 0 and 1.5e-3 in turn, each for half the time; 101 changes in 10 s.
+        assert!((f.mean_u_cal_cm2_s_k - 7.5e-4).abs() < 1e-12, "{f:?}");
+        assert_eq!(f.singular_time_fraction, 0.0);
+        assert!((f.u_changes_per_minute - 606.0).abs() < 1e-9, "{f:?}");
     }
 
     #[test]

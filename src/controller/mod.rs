@@ -482,6 +482,7 @@ pub enum Event {
 fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
     let (wake, exec) = stats.take_interval();
     let i = &s.interval;
+    let law = s.core.law_figures();
     tracing::info!(
         target: "cstrctl::stats",
         ticks = s.ticks,
@@ -505,6 +506,12 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
         temperature_hat_k = model.temperature(s.estimate.x[1]),
         last_sample_temperature_k = s.sample.map_or(f64::NAN, |l| l.temperature_k),
         mode = if s.reasons == 0 { "normal" } else { "fail-safe" },
+        u_changes = s.core.u_changes,
+        u_changes_per_minute = law.u_changes_per_minute,
+        mean_u_cal_cm2_s_k = law.mean_u_cal_cm2_s_k,
+        singular_time_fraction = law.singular_time_fraction,
+        dwell_holds = s.core.actuator.dwell_holds,
+        rate_limited = s.core.actuator.rate_limited,
         "loop stats"
     );
     for (reason, n) in s.core.rejected.iter().filter(|(_, n)| *n > 0) {

@@ -168,6 +168,39 @@ pub struct Report {
     pub final_mode: String,
     /// Fail-safe reasons at the end.
     pub final_fail_safe_reasons: String,
+    /// Changes of the commanded U (fail-safe ones included).
+    #[serde(default)]
+    pub u_changes: u64,
+    /// The law's per-run figures: changes of U per minute, time-averaged U, fraction of
+    /// plant time in the singular interval (null before two samples).
+    #[serde(default)]
+    pub law: LawReport,
+    /// What the actuator limits did: moves started, requests held by the dwell, commands cut
+    /// short by the rate limit.
+    #[serde(default)]
+    pub actuator: crate::control::ActuatorCounts,
+}
+
+/// [`crate::controller::core::LawFigures`] with null for a figure not yet defined.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct LawReport {
+    /// Changes of U per minute of plant time.
+    pub u_changes_per_minute: Option<f64>,
+    /// Time-averaged U, cal/(cm² s K).
+    pub mean_u_cal_cm2_s_k: Option<f64>,
+    /// Fraction of plant time in the singular interval.
+    pub singular_time_fraction: Option<f64>,
+}
+
+impl From<crate::controller::core::LawFigures> for LawReport {
+    fn from(f: crate::controller::core::LawFigures) -> Self {
+        let some = |x: f64| x.is_finite().then_some(x);
+        LawReport {
+            u_changes_per_minute: some(f.u_changes_per_minute),
+            mean_u_cal_cm2_s_k: some(f.mean_u_cal_cm2_s_k),
+            singular_time_fraction: some(f.singular_time_fraction),
+        }
+    }
 }
 
 /// Aggregates records and snapshots.
@@ -355,6 +388,9 @@ impl Stats {
             configured_deadline_us: self.deadline_us,
             final_mode: if reasons.is_empty() { "normal" } else { "fail-safe" }.to_string(),
             final_fail_safe_reasons: reasons.describe(),
+            u_changes: c.u_changes,
+            law: c.law_figures().into(),
+            actuator: c.actuator,
         }
     }
 }
