@@ -85,9 +85,10 @@ enum Command {
         kind: Option<ConfigKind>,
     },
     /// Hardware-in-the-loop: plant and controller as two processes on 127.0.0.1. With no
-    /// arguments, paper-control's filtered case.
+    /// arguments, shipped-law's filtered case: paper-control's filtered loop with the law of
+    /// the shipped configs (docs/CONTROL.md).
     Hil {
-        /// A built-in scenario or a file (default: paper-control, case filtered).
+        /// A built-in scenario or a file (default: shipped-law, case filtered).
         #[arg(long)]
         scenario: Option<String>,
         /// Run only these cases (repeatable; default: all, or "filtered" without --scenario).
@@ -104,6 +105,9 @@ enum Command {
         fifo_priority: Option<i32>,
     },
 }
+
+/// The scenario `cstrctl hil` runs with no arguments (its case `filtered`): the shipped law.
+const DEFAULT_HIL_SCENARIO: &str = "shipped-law";
 
 fn main() -> ExitCode {
     match run(Cli::parse()) {
@@ -263,7 +267,7 @@ fn run(cli: Cli) -> Result<()> {
                 if cases.is_empty() {
                     cases.push("filtered".into());
                 }
-                "paper-control".into()
+                DEFAULT_HIL_SCENARIO.into()
             });
             let s = Scenario::load(&name)?;
             for c in &cases {

@@ -21,12 +21,13 @@ use crate::control::ControlMode;
 use crate::noise::NoiseModel;
 
 /// The built-in scenarios: (name, JSON text).
-pub const BUILTIN: [(&str, &str); 5] = [
+pub const BUILTIN: [(&str, &str); 6] = [
     ("paper-estimation", include_str!("../config/scenarios/paper-estimation.json")),
     ("paper-parameter", include_str!("../config/scenarios/paper-parameter.json")),
     ("paper-control", include_str!("../config/scenarios/paper-control.json")),
     ("drift", include_str!("../config/scenarios/drift.json")),
     ("law-tradeoff", include_str!("../config/scenarios/law-tradeoff.json")),
+    ("shipped-law", include_str!("../config/scenarios/shipped-law.json")),
 ];
 
 /// One simulated run.

@@ -59,3 +59,116 @@ fn the_paper_mode_is_unchanged_bit_for_bit() {
         assert_eq!(got.get(k), Some(v), "{k} changed");
     }
 }
+
+fn paper_control_filtered(noise_model_ii: bool) -> cstrctl::scenario::CaseSpec {
+    let s = Scenario::load("law-tradeoff").unwrap();
+    let name = if noise_model_ii { "II-eps0-dwell0" } else { "I-eps0-dwell0" };
+    s.cases.into_iter().find(|c| c.name == name).expect("the paper-law case")
+}
+
+fn changes_of_u(records: &[Record]) -> Vec<(f64, f64)> {
+    records.windows(2).filter(|w| w[0].u != w[1].u).map(|w| (w[1].t_s, w[1].u)).collect()
+}
+
+/// The minimum dwell on the whole closed loop (the daemon's core, through the wire format):
+/// where the paper's law changes U at almost every sample, no two changes of U come closer
+/// than the dwell, in plant time.
+#[test]
+fn a_closed_loop_run_honours_the_dwell() {
+    let mut c = paper_control_filtered(false);
+    let paper = run_case(&c).unwrap();
+    c.control.min_dwell_s = 2.0;
+    let run = run_case(&c).unwrap();
+    let at = changes_of_u(&run.records);
+    assert!(changes_of_u(&paper.records).len() > 1000, "the paper's law chatters");
+    assert!(at.len() > 20, "the dwell binds: {} changes", at.len());
+    for w in at.windows(2) {
+        assert!(w[1].0 - w[0].0 >= 2.0 - 1e-9, "changes of U at {} s and {} s", w[0].0, w[1].0);
+    }
+    assert!(run.summary.actuator.dwell_holds > 0);
+    // Every change of U between samples is a move the law started (no rate limit here).
+    assert!(run.summary.actuator.moves >= run.summary.control.switches, "{:?}", run.summary);
+}
+
+/// The rate limit on the whole closed loop: between consecutive samples U moves by at most
+/// the limit times their spacing.
+#[test]
+fn a_closed_loop_run_honours_the_rate_limit() {
+    let mut c = paper_control_filtered(false);
+    let rate = 2e-4;
+    c.control.rate_limit_cal_cm2_s_k_per_s = Some(rate);
+    let run = run_case(&c).unwrap();
+    let mut ramps = 0;
+    for w in run.records.windows(2) {
+        let du = (w[1].u - w[0].u).abs();
+        assert!(
+            du <= rate * (w[1].t_s - w[0].t_s) * (1.0 + 1e-9),
+            "U from {} to {} in {} s",
+            w[0].u,
+            w[1].u,
+            w[1].t_s - w[0].t_s
+        );
+        ramps += usize::from(du > 0.0 && du < 1e-4);
+    }
+    assert!(ramps > 100, "U ramps ({ramps} partial steps)");
+    assert!(run.summary.actuator.rate_limited > 0);
+}
+
+/// The law the shipped controller configs use.
+fn shipped_law() -> cstrctl::config::ControlSpec {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    cstrctl::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap().control
+}
+
+/// The shipped configs, the units' configs and `cstrctl hil`'s default scenario run one law.
+#[test]
+fn the_shipped_configs_and_hil_agree_on_the_law() {
+    let law = |c: &cstrctl::config::ControlSpec| {
+        (c.singular_epsilon, c.min_dwell_s, c.rate_limit_cal_cm2_s_k_per_s)
+    };
+    let want = law(&shipped_law());
+    assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/reactor2.json");
+    let r2 = cstrctl::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap();
+    assert_eq!(law(&r2.control), want, "config/reactor2.json");
+    for c in Scenario::load("shipped-law").unwrap().cases {
+        assert_eq!(law(&c.control), want, "shipped-law case {}", c.name);
+    }
+    for name in ["paper-control", "paper-estimation", "paper-parameter"] {
+        for c in Scenario::load(name).unwrap().cases {
+            assert_eq!(law(&c.control), (0.0, 0.0, None), "{name} keeps the paper's law");
+        }
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len().div_ceil(2) - 1]
+}
+
+/// Issue 13's goal for the shipped law on paper-control's filtered loop: at least 100×
+/// fewer changes of U than the paper's law at no more than 5 % more ISE, median over seeds
+/// (docs/CONTROL.md has the 20-seed sweep; here 8 seeds, both error models).
+#[test]
+fn the_shipped_law_meets_the_goal() {
+    for model_ii in [false, true] {
+        let (mut ise, mut fewer) = (Vec::new(), Vec::new());
+        for seed in 1..=8 {
+            let mut c = paper_control_filtered(model_ii);
+            c.seed = seed;
+            let paper = run_case(&c).unwrap().summary;
+            c.control = cstrctl::config::ControlSpec {
+                u_lower_cal_cm2_s_k: c.control.u_lower_cal_cm2_s_k,
+                u_upper_cal_cm2_s_k: c.control.u_upper_cal_cm2_s_k,
+                ..shipped_law()
+            };
+            let shipped = run_case(&c).unwrap().summary;
+            ise.push(shipped.control.ise / paper.control.ise);
+            fewer.push(paper.control.switches as f64 / shipped.control.switches.max(1) as f64);
+        }
+        let (ise, fewer) = (median(ise), median(fewer));
+        eprintln!("model II: {model_ii}: ISE × {ise:.4}, {fewer:.0}× fewer switches");
+        assert!(ise <= 1.05, "ISE × {ise}");
+        assert!(fewer >= 100.0, "only {fewer}× fewer switches");
+    }
+}
