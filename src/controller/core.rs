@@ -830,6 +830,12 @@ mod tests {
     #[test]
     fn the_law_figures_are_time_averages() {
         let mut c = core(ControlMode::Unfiltered);
+        // Before two samples there is no time to average over: null in the stats report
+        // (which must read back: `hil` reads the controller's stats file).
+        let r = crate::controller::stats::LawReport::from(c.counters().law_figures());
+        assert_eq!(r, Default::default());
+        let json = serde_json::to_string(&r).unwrap();
+        assert_eq!(serde_json::from_str::<crate::controller::stats::LawReport>(&json).unwrap(), r);
         c.law.singular_epsilon = f64::INFINITY;
         // Always singular: U = U^d all the time.
         alternate(&mut c, 101);
@@ -845,6 +851,9 @@ mod tests {
         assert!((f.mean_u_cal_cm2_s_k - 7.5e-4).abs() < 1e-12, "{f:?}");
         assert_eq!(f.singular_time_fraction, 0.0);
         assert!((f.u_changes_per_minute - 606.0).abs() < 1e-9, "{f:?}");
+        let r = crate::controller::stats::LawReport::from(f);
+        assert_eq!(r.singular_time_fraction, Some(0.0));
+        assert_eq!(r.u_changes_per_minute, Some(f.u_changes_per_minute));
     }
 
     #[test]
