@@ -4,6 +4,10 @@
 use cstrctl::scenario::Scenario;
 use cstrctl::sim::{Record, run_case};
 
+// Counts per thread: the allocation test below measures its own thread only.
+#[global_allocator]
+static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+
 /// FNV-1a over the bits of every field of every record that the law and the filter decide.
 fn digest(records: &[Record]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -203,4 +207,22 @@ fn the_shipped_law_meets_the_goal() {
         assert!(ise <= 1.05, "ISE × {ise}");
         assert!(fewer >= 100.0, "only {fewer}× fewer switches");
     }
+}
+
+/// The per-tick path with both actuator limits on (the dwell binding, U ramping), through
+/// the closed loop, allocates nothing once the loop runs.
+#[test]
+fn the_limited_law_allocates_nothing_per_tick() {
+    let mut c = paper_control_filtered(false);
+    c.control.min_dwell_s = 2.0;
+    c.control.rate_limit_cal_cm2_s_k_per_s = Some(2e-4);
+    let mut pair = cstrctl::sim::pair_for(&c).unwrap();
+    pair.run_to(100 * pair.spec().sample_period_ns);
+    let before = cstrctl::alloc_count::thread_allocations().unwrap();
+    pair.run_to_end();
+    let after = cstrctl::alloc_count::thread_allocations().unwrap();
+    let a = pair.controller().counters().actuator;
+    assert!(a.dwell_holds > 0 && a.rate_limited > 0, "{a:?}");
+    assert!(pair.ticks().len() > 4000);
+    assert_eq!(after - before, 0, "allocations over {} ticks", pair.ticks().len() - 100);
 }
