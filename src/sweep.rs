@@ -318,6 +318,38 @@ mod tests {
     use super::*;
 
     #[test]
+    fn each_case_is_compared_with_the_paper_law_on_the_same_noise() {
+        let s = Scenario::parse(
+            "t.json",
+            r#"{"name": "t", "defaults": {"duration_s": 60, "mode": "filtered"},
+                "cases": [
+                  {"name": "I-paper", "noise": {"model": "I"}},
+                  {"name": "II-paper", "noise": {"model": "II", "sigma": 0.5}},
+                  {"name": "II-eps", "noise": {"model": "II", "sigma": 0.5},
+                   "control": {"singular_epsilon": 1e-3, "min_dwell_s": 1}},
+                  {"name": "I-unfiltered", "mode": "unfiltered", "noise": {"model": "I"}}]}"#,
+        )
+        .unwrap();
+        let w = run(&s, 1..=2, 1).unwrap();
+        let base: Vec<_> = w.cases.iter().map(|c| c.paper_law_case.as_deref()).collect();
+        assert_eq!(
+            base,
+            [Some("I-paper"), Some("II-paper"), Some("II-paper"), Some("I-unfiltered")]
+        );
+        let paper = &w.cases[1];
+        assert_eq!(paper.ise_ratio_to_paper_law.unwrap().max, 1.0);
+        assert_eq!(paper.fewer_switches_than_paper_law.unwrap().median, 1.0);
+        let eps = &w.cases[2];
+        assert!(eps.fewer_switches_than_paper_law.unwrap().median > 10.0, "{eps:?}");
+        assert_eq!(eps.law.min_dwell_s, 1.0);
+        let t = law_table(&w);
+        assert!(
+            t.lines().any(|l| l.starts_with("| II-eps | filtered | II | 1e-3 | 1 | - |")),
+            "{t}"
+        );
+    }
+
+    #[test]
     fn the_spread_is_by_nearest_rank() {
         let v: Vec<f64> = (1..=10).map(f64::from).collect();
         assert_eq!(Spread::of(&v), Spread { median: 5.0, p90: 9.0, max: 10.0 });
