@@ -62,6 +62,10 @@ enum Command {
         /// (e.g. config/controller.json: the shipped settings on the paper's scenario).
         #[arg(long)]
         filter_from: Option<PathBuf>,
+        /// Print the law's trade-off table (ε, dwell, rate limit against ISE, switches and
+        /// settling; Markdown, as in docs/CONTROL.md) instead of the estimator's.
+        #[arg(long)]
+        law: bool,
     },
     /// Run the plant simulator (the true CSTR behind a UDP socket).
     Plant {
@@ -85,9 +89,10 @@ enum Command {
         kind: Option<ConfigKind>,
     },
     /// Hardware-in-the-loop: plant and controller as two processes on 127.0.0.1. With no
-    /// arguments, paper-control's filtered case.
+    /// arguments, shipped-law's filtered case: paper-control's filtered loop with the law of
+    /// the shipped configs (docs/CONTROL.md).
     Hil {
-        /// A built-in scenario or a file (default: paper-control, case filtered).
+        /// A built-in scenario or a file (default: shipped-law, case filtered).
         #[arg(long)]
         scenario: Option<String>,
         /// Run only these cases (repeatable; default: all, or "filtered" without --scenario).
@@ -104,6 +109,9 @@ enum Command {
         fifo_priority: Option<i32>,
     },
 }
+
+/// The scenario `cstrctl hil` runs with no arguments (its case `filtered`): the shipped law.
+const DEFAULT_HIL_SCENARIO: &str = "shipped-law";
 
 fn main() -> ExitCode {
     match run(Cli::parse()) {
@@ -172,7 +180,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("outputs in {}", out.display());
             Ok(())
         }
-        Command::Sweep { scenario, seeds, out, threads, filter_from } => {
+        Command::Sweep { scenario, seeds, out, threads, filter_from, law } => {
             let mut s = Scenario::load(&scenario)?;
             if let Some(file) = filter_from {
                 let filter = ControllerConfig::load(&file)?.filter;
@@ -187,7 +195,11 @@ fn run(cli: Cli) -> Result<()> {
             let path = out.join("sweep.json");
             std::fs::write(&path, serde_json::to_string_pretty(&w)?)
                 .with_context(|| format!("writing {}", path.display()))?;
-            print!("{}", cstrctl::sweep::table(&w));
+            if law {
+                print!("{}", cstrctl::sweep::law_table(&w));
+            } else {
+                print!("{}", cstrctl::sweep::table(&w));
+            }
             println!("written to {}", path.display());
             Ok(())
         }
@@ -263,7 +275,7 @@ fn run(cli: Cli) -> Result<()> {
                 if cases.is_empty() {
                     cases.push("filtered".into());
                 }
-                "paper-control".into()
+                DEFAULT_HIL_SCENARIO.into()
             });
             let s = Scenario::load(&name)?;
             for c in &cases {

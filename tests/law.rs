@@ -1,0 +1,228 @@
+//! The actuator-friendly law (issue 13, part 1): the paper's mode unchanged bit-for-bit, the
+//! actuator limits honoured in a closed-loop run, and the shipped default's goal figure.
+
+use cstrctl::scenario::Scenario;
+use cstrctl::sim::{Record, run_case};
+
+// Counts per thread: the allocation test below measures its own thread only.
+#[global_allocator]
+static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+
+/// FNV-1a over the bits of every field of every record that the law and the filter decide.
+fn digest(records: &[Record]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |v: f64| {
+        for b in v.to_bits().to_le_bytes() {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    for r in records {
+        for v in [r.t_s, r.x[0], r.x[1], r.y_k, r.beta, r.u, r.estimate.x[0], r.estimate.x[1]] {
+            eat(v);
+        }
+        for p in r.estimate.params.iter().chain(r.estimate.p_diag.iter()) {
+            eat(*p);
+        }
+    }
+    format!("{h:016x}")
+}
+
+const DIGESTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/paper-mode-digests.json");
+
+/// Every case of the paper scenarios, at seeds 1 and 2: the same records, bit for bit, as
+/// before the actuator limits existed (the digests in the data file were written by the
+/// commit it names, with `PAPER_MODE_DIGESTS=write`).
+#[test]
+fn the_paper_mode_is_unchanged_bit_for_bit() {
+    let mut got = serde_json::Map::new();
+    for name in ["paper-control", "paper-estimation", "paper-parameter"] {
+        let s = Scenario::load(name).unwrap();
+        for seed in [1, 2] {
+            for c in &s.cases {
+                let mut c = c.clone();
+                c.seed = seed;
+                let run = run_case(&c).unwrap();
+                got.insert(format!("{name}/{}/seed{seed}", c.name), digest(&run.records).into());
+            }
+        }
+    }
+    if std::env::var("PAPER_MODE_DIGESTS").as_deref() == Ok("write") {
+        let doc = serde_json::json!({
+            "source": "written by `PAPER_MODE_DIGESTS=write cargo test --release --test law the_paper_mode` at commit 6631a6d (before the actuator limits); FNV-1a over the bits of every sim record",
+            "digests": got,
+        });
+        std::fs::write(DIGESTS, serde_json::to_string_pretty(&doc).unwrap() + "\n").unwrap();
+        return;
+    }
+    let want: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(DIGESTS).expect("digest file")).unwrap();
+    let want = want["digests"].as_object().expect("digests");
+    assert_eq!(want.len(), got.len(), "cases: {:?} vs {:?}", want.keys(), got.keys());
+    for (k, v) in want {
+        assert_eq!(got.get(k), Some(v), "{k} changed");
+    }
+}
+
+fn paper_control_filtered(noise_model_ii: bool) -> cstrctl::scenario::CaseSpec {
+    let s = Scenario::load("law-tradeoff").unwrap();
+    let name = if noise_model_ii { "II-eps0-dwell0" } else { "I-eps0-dwell0" };
+    s.cases.into_iter().find(|c| c.name == name).expect("the paper-law case")
+}
+
+fn changes_of_u(records: &[Record]) -> Vec<(f64, f64)> {
+    records.windows(2).filter(|w| w[0].u != w[1].u).map(|w| (w[1].t_s, w[1].u)).collect()
+}
+
+/// The minimum dwell on the whole closed loop (the daemon's core, through the wire format):
+/// where the paper's law changes U at almost every sample, no two changes of U come closer
+/// than the dwell, in plant time.
+#[test]
+fn a_closed_loop_run_honours_the_dwell() {
+    let mut c = paper_control_filtered(false);
+    let paper = run_case(&c).unwrap();
+    c.control.min_dwell_s = 2.0;
+    let run = run_case(&c).unwrap();
+    let at = changes_of_u(&run.records);
+    assert!(changes_of_u(&paper.records).len() > 1000, "the paper's law chatters");
+    assert!(at.len() > 20, "the dwell binds: {} changes", at.len());
+    for w in at.windows(2) {
+        assert!(w[1].0 - w[0].0 >= 2.0 - 1e-9, "changes of U at {} s and {} s", w[0].0, w[1].0);
+    }
+    assert!(run.summary.actuator.dwell_holds > 0);
+    // Every change of U between samples is a move the law started (no rate limit here).
+    assert!(run.summary.actuator.moves >= run.summary.control.switches, "{:?}", run.summary);
+}
+
+/// The rate limit on the whole closed loop: between consecutive samples U moves by at most
+/// the limit times their spacing.
+#[test]
+fn a_closed_loop_run_honours_the_rate_limit() {
+    let mut c = paper_control_filtered(false);
+    let rate = 2e-4;
+    c.control.rate_limit_cal_cm2_s_k_per_s = Some(rate);
+    let run = run_case(&c).unwrap();
+    let mut ramps = 0;
+    for w in run.records.windows(2) {
+        let du = (w[1].u - w[0].u).abs();
+        assert!(
+            du <= rate * (w[1].t_s - w[0].t_s) * (1.0 + 1e-9),
+            "U from {} to {} in {} s",
+            w[0].u,
+            w[1].u,
+            w[1].t_s - w[0].t_s
+        );
+        ramps += usize::from(du > 0.0 && du < 1e-4);
+    }
+    assert!(ramps > 100, "U ramps ({ramps} partial steps)");
+    assert!(run.summary.actuator.rate_limited > 0);
+}
+
+/// The law the shipped controller configs use.
+fn shipped_law() -> cstrctl::config::ControlSpec {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    cstrctl::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap().control
+}
+
+/// The shipped configs, the units' configs and `cstrctl hil`'s default scenario run one law.
+#[test]
+fn the_shipped_configs_and_hil_agree_on_the_law() {
+    let law = |c: &cstrctl::config::ControlSpec| {
+        (c.singular_epsilon, c.min_dwell_s, c.rate_limit_cal_cm2_s_k_per_s)
+    };
+    let want = law(&shipped_law());
+    assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/reactor2.json");
+    let r2 = cstrctl::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap();
+    assert_eq!(law(&r2.control), want, "config/reactor2.json");
+    for c in Scenario::load("shipped-law").unwrap().cases {
+        assert_eq!(law(&c.control), want, "shipped-law case {}", c.name);
+    }
+    // The trade-off's check of the shipped law with the shipped filter runs the shipped filter.
+    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/controller.json"
+    )))
+    .unwrap();
+    let t = Scenario::load("law-tradeoff").unwrap();
+    let with_filter: Vec<_> =
+        t.cases.iter().filter(|c| c.name.contains("shipped-filter")).collect();
+    assert_eq!(with_filter.len(), 4);
+    for c in with_filter {
+        assert_eq!(c.filter, shipped.filter, "{}", c.name);
+        if c.name.ends_with("shipped-law") {
+            assert_eq!(law(&c.control), want, "{}", c.name);
+        }
+    }
+    // The trade-off's check of the shipped law with the shipped filter runs the shipped filter.
+    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/config/controller.json"
+    )))
+    .unwrap();
+    let t = Scenario::load("law-tradeoff").unwrap();
+    let with_filter: Vec<_> =
+        t.cases.iter().filter(|c| c.name.contains("shipped-filter")).collect();
+    assert_eq!(with_filter.len(), 4);
+    for c in with_filter {
+        assert_eq!(c.filter, shipped.filter, "{}", c.name);
+        if c.name.ends_with("shipped-law") {
+            assert_eq!(law(&c.control), want, "{}", c.name);
+        }
+    }
+    for name in ["paper-control", "paper-estimation", "paper-parameter"] {
+        for c in Scenario::load(name).unwrap().cases {
+            assert_eq!(law(&c.control), (0.0, 0.0, None), "{name} keeps the paper's law");
+        }
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len().div_ceil(2) - 1]
+}
+
+/// Issue 13's goal for the shipped law on paper-control's filtered loop: at least 100×
+/// fewer changes of U than the paper's law at no more than 5 % more ISE, median over seeds
+/// (docs/CONTROL.md has the 20-seed sweep; here 8 seeds, both error models).
+#[test]
+fn the_shipped_law_meets_the_goal() {
+    for model_ii in [false, true] {
+        let (mut ise, mut fewer) = (Vec::new(), Vec::new());
+        for seed in 1..=8 {
+            let mut c = paper_control_filtered(model_ii);
+            c.seed = seed;
+            let paper = run_case(&c).unwrap().summary;
+            c.control = cstrctl::config::ControlSpec {
+                u_lower_cal_cm2_s_k: c.control.u_lower_cal_cm2_s_k,
+                u_upper_cal_cm2_s_k: c.control.u_upper_cal_cm2_s_k,
+                ..shipped_law()
+            };
+            let shipped = run_case(&c).unwrap().summary;
+            ise.push(shipped.control.ise / paper.control.ise);
+            fewer.push(paper.control.switches as f64 / shipped.control.switches.max(1) as f64);
+        }
+        let (ise, fewer) = (median(ise), median(fewer));
+        eprintln!("model II: {model_ii}: ISE × {ise:.4}, {fewer:.0}× fewer switches");
+        assert!(ise <= 1.05, "ISE × {ise}");
+        assert!(fewer >= 100.0, "only {fewer}× fewer switches");
+    }
+}
+
+/// The per-tick path with both actuator limits on (the dwell binding, U ramping), through
+/// the closed loop, allocates nothing once the loop runs.
+#[test]
+fn the_limited_law_allocates_nothing_per_tick() {
+    let mut c = paper_control_filtered(false);
+    c.control.min_dwell_s = 2.0;
+    c.control.rate_limit_cal_cm2_s_k_per_s = Some(2e-4);
+    let mut pair = cstrctl::sim::pair_for(&c).unwrap();
+    pair.run_to(100 * pair.spec().sample_period_ns);
+    let before = cstrctl::alloc_count::thread_allocations().unwrap();
+    pair.run_to_end();
+    let after = cstrctl::alloc_count::thread_allocations().unwrap();
+    let a = pair.controller().counters().actuator;
+    assert!(a.dwell_holds > 0 && a.rate_limited > 0, "{a:?}");
+    assert!(pair.ticks().len() > 4000);
+    assert_eq!(after - before, 0, "allocations over {} ticks", pair.ticks().len() - 100);
+}
