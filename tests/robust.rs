@@ -139,25 +139,27 @@ fn hil_with_shipped_filter(
     (c.plant, c.controller)
 }
 
-/// A 50 ms stall of the controller (no ticks; samples queue in the link) at plant t = 300 s,
-/// in the seeded closed loop: the stall is counted (49 starts missed), the catch-up too (one
-/// tick took the 51 samples 300.0–305.0 s, in order, with the U the plant had), and the loop
-/// is back at the set point: mean |T − T^d| over the last 100 s ≤ 1 K, no filter failure.
+/// A stall of the controller (no ticks; samples queue in the link) of 50 and of 100 ms at
+/// plant t = 300 s, in the seeded closed loop: the stall is counted (49 / 99 starts missed),
+/// the catch-up too (one tick took the 51 / 101 samples from 300.0 s on, in order, with the U
+/// the plant had), and the loop is back at the set point: mean |T − T^d| over the last 100 s
+/// ≤ 1 K, no filter failure.
 #[test]
 fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
     use cstrctl::closed_loop::{Pair, PairSpec, Stall};
     const MS: u64 = 1_000_000;
-    for seed in 1..=3 {
+    for (stall_ms, seed) in [(50, 1), (50, 2), (50, 3), (100, 1), (100, 2), (100, 3)] {
         let (mut p, c) = hil_with_shipped_filter(500.0);
         p.seed = seed;
         let mut spec = PairSpec::from_configs(&p, &c, None);
-        spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3050 * MS });
+        spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: (3000 + stall_ms) * MS });
         let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
         pair.run_to_end();
         let k = pair.controller().counters();
-        assert_eq!((k.catch_up_ticks, k.max_samples_per_tick), (1, 51), "seed {seed}");
-        assert_eq!(pair.deadlines().missed_cycles, 49, "seed {seed}");
-        assert_eq!(k.filter_failures, 0, "seed {seed}");
+        let seed = format!("{stall_ms} ms, seed {seed}");
+        assert_eq!((k.catch_up_ticks, k.max_samples_per_tick), (1, stall_ms + 1), "{seed}");
+        assert_eq!(pair.deadlines().missed_cycles, stall_ms - 1, "{seed}");
+        assert_eq!(k.filter_failures, 0, "{seed}");
         let m = pair.plant().model();
         let t_end = pair.samples().last().unwrap().t_s;
         let err = mean(
@@ -166,13 +168,13 @@ fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
                 .filter(|s| s.t_s >= t_end - 100.0)
                 .map(|s| (m.temperature(s.x[1]) - m.scales.t_d).abs()),
         );
-        assert!(err <= 1.0, "seed {seed}: final error {err} K");
+        assert!(err <= 1.0, "{seed}: final error {err} K");
         // The estimate after the catch-up follows the plant: mean |T̂ − T| over 310–400 s.
         let est =
             mean(pair.accepted().iter().filter(|a| (310.0..=400.0).contains(&a.t_s)).map(|a| {
                 let s = &pair.samples()[a.seq as usize];
                 (m.temperature(a.estimate.x[1]) - m.temperature(s.x[1])).abs()
             }));
-        assert!(est < 1.0, "seed {seed}: estimation error {est} K after the stall");
+        assert!(est < 1.0, "{seed}: estimation error {est} K after the stall");
     }
 }

@@ -1,0 +1,182 @@
+//! The robust estimator with real processes (the same in simulated time, exactly:
+//! tests/robust.rs): a controller stopped by SIGSTOP for 50 ms mid-run catches up and
+//! recovers; a biased estimate is found by the consistency monitor, which logs it once at
+//! warning with the fields an operator filters on.
+
+use std::path::Path;
+use std::time::Duration;
+
+use cstrctl::hil::{spawn_with_fd, terminate};
+use cstrctl::net::bind_loopback_inheritable;
+use serde_json::{Value, json};
+
+const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+
+fn shipped_filter() -> Value {
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+    v["filter"].clone()
+}
+
+/// (t_s, temperature_k) of the plant's record.
+fn temperatures(path: &Path) -> Vec<(f64, f64)> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
+    let (t, temp) = (col("t_s"), col("temperature_k"));
+    lines
+        .map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            (v[t].parse().unwrap(), v[temp].parse().unwrap())
+        })
+        .collect()
+}
+
+/// Plant and controller as processes at ×100 for `duration_s` of plant time; `during` runs
+/// 3 s in, with the controller's pid. The controller's stats, its log and the plant's record.
+fn run_pair(
+    d: &Path,
+    duration_s: f64,
+    plant_extra: Value,
+    ctrl_extra: Value,
+    during: impl FnOnce(u32),
+) -> (Value, String, Vec<(f64, f64)>) {
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let mut plant_cfg = json!({
+        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": 100,
+        "duration_s": duration_s, "command_timeout_ms": 200,
+        "record_path": d.join("plant.csv"), "summary_path": d.join("plant.json"),
+    });
+    for (k, v) in plant_extra.as_object().unwrap() {
+        plant_cfg[k] = v.clone();
+    }
+    std::fs::write(d.join("plant.json.cfg"), plant_cfg.to_string()).unwrap();
+    let mut ctrl_cfg = json!({
+        "listen": "fd:3", "plant": plant_addr.to_string(), "period_us": 1000,
+        "sample_timeout_ms": 200, "filter": shipped_filter(),
+        "stats_path": d.join("stats.json"), "stats_interval_s": 1,
+        "telemetry_path": d.join("telemetry.csv"),
+    });
+    for (k, v) in ctrl_extra.as_object().unwrap() {
+        ctrl_cfg[k] = v.clone();
+    }
+    std::fs::write(d.join("controller.json"), ctrl_cfg.to_string()).unwrap();
+    let mut ctrl = spawn_with_fd(
+        Path::new(EXE),
+        &["controller", "--config", d.join("controller.json").to_str().unwrap()],
+        &ctrl_fd,
+        &d.join("controller.log"),
+    )
+    .unwrap();
+    let mut plant = spawn_with_fd(
+        Path::new(EXE),
+        &["plant", "--config", d.join("plant.json.cfg").to_str().unwrap()],
+        &plant_fd,
+        &d.join("plant.log"),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    during(ctrl.id());
+    let st = plant.wait().unwrap();
+    assert!(st.success(), "{}", std::fs::read_to_string(d.join("plant.log")).unwrap());
+    let st = terminate(&mut ctrl, Duration::from_secs(10)).unwrap();
+    let log = std::fs::read_to_string(d.join("controller.log")).unwrap_or_default();
+    assert!(st.success(), "controller failed: {log}");
+    let s: Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("stats.json")).unwrap()).unwrap();
+    (s, log, temperatures(&d.join("plant.csv")))
+}
+
+/// Mean |T − T^d| of the plant's record after plant time `from_s`, and how many samples.
+fn error_after(rec: &[(f64, f64)], from_s: f64) -> (f64, usize) {
+    let tail: Vec<f64> =
+        rec.iter().filter(|r| r.0 > from_s).map(|r| (r.1 - 460.91).abs()).collect();
+    (tail.iter().sum::<f64>() / tail.len() as f64, tail.len())
+}
+
+#[test]
+fn a_controller_stopped_for_50_ms_catches_up_and_recovers() {
+    let dir = tempfile::tempdir().unwrap();
+    // About 300 s of plant time in: stop the controller for 50 ms (5 s of plant time).
+    let (s, log, rec) = run_pair(dir.path(), 600.0, json!({}), json!({}), |pid| {
+        // SAFETY: signals to our own child.
+        unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
+        std::thread::sleep(Duration::from_millis(50));
+        unsafe { libc::kill(pid as i32, libc::SIGCONT) };
+    });
+    let n = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k}: {s}"));
+    // The stop is seen: ≥ 30 starts missed and one tick that took ≥ 30 samples (50 of them at
+    // 1 per ms, less what signal delivery and this loaded machine take off the 50 ms).
+    assert!(n("missed_cycles") >= 30.0, "{s}");
+    assert!(n("max_samples_per_tick") >= 30.0, "{s}");
+    assert!(n("catch_up_ticks") >= 1.0, "{s}");
+    assert_eq!(n("filter_failures"), 0.0, "{s}");
+    // And the loop recovers: the last 100 s of plant time within 1 K of T^d.
+    let (mean, len) = error_after(&rec, 500.0);
+    assert!(len > 900, "{len} samples after 500 s");
+    assert!(mean < 1.0, "final mean |T − T^d| {mean} K; controller log: {log}");
+}
+
+/// The plant at T^d, the controller's estimate started 15 K above it with a P(0) that claims
+/// ±0.35 K: the monitor finds the bias, inflates P, and says so once per detection at
+/// warning, with `filter_event="inflation"` (FILTER_EVENT in the journal) and the kind.
+#[test]
+fn a_biased_estimate_is_found_logged_once_and_corrected() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut filter = shipped_filter();
+    filter["initial_state"] = json!({ "concentration_mol_cm3": 1.531e-7, "temperature_k": 475.91 });
+    filter["p0"] = json!([[1e-6, 0], [0, 1e-6]]);
+    let (s, log, rec) = run_pair(
+        dir.path(),
+        300.0,
+        json!({ "plant": { "initial_concentration_mol_cm3": 1.531e-7, "initial_temperature_k": 460.91 } }),
+        json!({ "filter": filter }),
+        |_| {},
+    );
+    let inflations = s["consistency_inflations"].as_u64().unwrap();
+    assert!(inflations >= 1, "{s}");
+    let lines: Vec<&str> =
+        log.lines().filter(|l| l.contains("filter_event=\"inflation\"")).collect();
+    assert_eq!(lines.len() as u64, inflations, "one warning per detection: {log}");
+    assert!(lines.iter().all(|l| l.contains("WARN") && l.contains("inconsistency=")), "{lines:?}");
+    // Corrected: the loop holds T^d over the second half of the run.
+    let (mean, _) = error_after(&rec, 150.0);
+    assert!(mean < 1.0, "mean |T − T^d| {mean} K after 150 s; log: {log}");
+}
+
+/// The drift scenario's filtered case run by `cstrctl hil`: the plant daemon steps its k at
+/// 250 s (`plant.parameter_steps`), the controller (k estimated) tracks it.
+#[test]
+fn the_drift_scenario_runs_hardware_in_the_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(EXE)
+        .args(["hil", "--scenario", "drift", "--out"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let s: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    let c = s["cases"].as_array().unwrap().iter().find(|c| c["name"] == "filtered").unwrap();
+    // k̂ from the controller's telemetry, averaged over 330–350 s of plant time (80–100 s
+    // after the step), as tests/robust.rs does in simulated time.
+    let text = std::fs::read_to_string(dir.path().join("filtered/telemetry.csv")).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col =
+        |n: &str| head.iter().position(|h| *h == n).unwrap_or_else(|| panic!("{n}: {head:?}"));
+    let (t, k) = (col("plant_time_s"), col("k_hat"));
+    let ks: Vec<f64> = lines
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter(|v| v[t].parse::<f64>().is_ok_and(|t| (330.0..=350.0).contains(&t)))
+        .map(|v| v[k].parse().unwrap())
+        .collect();
+    assert!(ks.len() > 150, "{} telemetry rows in 330–350 s", ks.len());
+    let k_hat = ks.iter().sum::<f64>() / ks.len() as f64;
+    assert!((k_hat - 0.6).abs() <= 0.03 * 0.6, "k̂ {k_hat}: {c}");
+    let err = c["final_mean_abs_temperature_error_k"].as_f64().unwrap();
+    assert!(err < 1.0, "final |T − T^d| {err} K: {c}");
+}
