@@ -32,9 +32,9 @@
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 
-use crate::controller::ControllerConfig;
 use crate::controller::core::{ControllerCore, CoreCounters};
 use crate::controller::rt_loop::TickRecord;
+use crate::controller::{ControllerConfig, TestHooks};
 use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickTiming};
 use crate::estimator::Estimate;
 use crate::faults::{Fate, FaultCounts, FaultQueue, Faults};
@@ -178,7 +178,7 @@ pub struct Stall {
 }
 
 /// Extra execution time of ticks `first_tick..last_tick` (every `every_n`-th of them counted
-/// from tick 0; 1: each), added before the command is sent, as `rt_loop`'s test hook does.
+/// from tick 0; 1: each), added before the command is sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ExecDelay {
     /// First tick affected.
@@ -192,7 +192,8 @@ pub struct ExecDelay {
 }
 
 impl ExecDelay {
-    fn applies(&self, tick: u64) -> bool {
+    /// Whether tick `tick` gets the delay.
+    pub fn applies(&self, tick: u64) -> bool {
         (self.first_tick..self.last_tick).contains(&tick) && tick % self.every_n.max(1) == 0
     }
 }
@@ -232,51 +233,49 @@ pub struct PairSpec {
 
 impl PairSpec {
     /// What the two daemons' configurations describe: `plant`'s sample grid and faults (on
-    /// the uplink), `controller`'s period, deadline and test hooks; both sides use `key`; no
-    /// latency; the controller's first tick comes at the first sample. The hooks' delay
-    /// becomes an [`ExecDelay`]; their stall, which `RtLoop` sleeps after waking, a [`Stall`]
-    /// from that tick's start on the unbroken grid: the same misses and missed cycles, its
-    /// time recorded as wakeup latency rather than execution time.
+    /// the uplink), `controller`'s period and deadline; both sides use `key`; no latency; the
+    /// controller's first tick comes at the first sample.
     pub fn from_configs(
         plant: &PlantConfig,
         controller: &ControllerConfig,
         key: Option<Key>,
     ) -> PairSpec {
-        let period_ns = controller.period_us * 1000;
-        let h = &controller.test_hooks;
-        let mut exec_delays = Vec::new();
-        if h.inject_delay_every_n_ticks > 0 {
-            exec_delays.push(ExecDelay {
-                first_tick: 0,
-                last_tick: u64::MAX,
-                every_n: h.inject_delay_every_n_ticks,
-                delay_ns: h.inject_delay_us * 1000,
-            });
-        }
-        let stalls = h
-            .stall_at_tick
-            .map(|t| {
-                let from_ns = t.saturating_mul(period_ns);
-                Stall { from_ns, until_ns: from_ns.saturating_add(h.stall_ms * 1_000_000) }
-            })
-            .into_iter()
-            .collect();
         PairSpec {
             sample_period_s: plant.sample_period_s,
             sample_period_ns: plant.sample_period_ns(),
             last_sample: plant.duration_s.map(|d| (d / plant.sample_period_s).round() as u64),
-            controller_period_ns: period_ns,
+            controller_period_ns: controller.period_us * 1000,
             deadline_ns: controller.deadline_us() * 1000,
             first_tick_ns: 0,
             exec_ns: 0,
-            exec_delays,
-            stalls,
+            exec_delays: Vec::new(),
+            stalls: Vec::new(),
             uplink: LinkSpec { faults: plant.faults.clone(), ..LinkSpec::default() },
             downlink: LinkSpec::default(),
             plant_addr: controller.plant,
             controller_addr: plant.controller,
             key,
         }
+    }
+
+    /// With the timing faults of the daemon's [`TestHooks`]: their delay becomes an
+    /// [`ExecDelay`]; their stall, which holds the loop's wakeup, a [`Stall`] from that tick's
+    /// start on the unbroken grid: the same misses and missed cycles.
+    pub fn with_hooks(mut self, h: &TestHooks) -> PairSpec {
+        if h.inject_delay_every_n_ticks > 0 {
+            self.exec_delays.push(ExecDelay {
+                first_tick: 0,
+                last_tick: u64::MAX,
+                every_n: h.inject_delay_every_n_ticks,
+                delay_ns: h.inject_delay_us * 1000,
+            });
+        }
+        if let Some(t) = h.stall_at_tick {
+            let from_ns = t.saturating_mul(self.controller_period_ns);
+            self.stalls
+                .push(Stall { from_ns, until_ns: from_ns.saturating_add(h.stall_ms * 1_000_000) });
+        }
+        self
     }
 }
 

@@ -40,7 +40,7 @@ pub struct HilSpec {
     pub sample_timeout_ms: u64,
     /// Faults injected by the plant.
     pub faults: Faults,
-    /// Fields merged into the generated controller config (e.g. `rt`, `test_hooks`).
+    /// Fields merged into the generated controller config (e.g. `rt`, `align`).
     pub controller: serde_json::Map<String, serde_json::Value>,
     /// Fields merged into the generated plant config.
     pub plant: serde_json::Map<String, serde_json::Value>,
@@ -287,12 +287,23 @@ pub fn write_random_key(path: &Path) -> Result<()> {
 
 /// Spawn `exe ARGS` with `fd` as its descriptor 3 and stderr to `log`.
 pub fn spawn_with_fd(exe: &Path, args: &[&str], fd: &OwnedFd, log: &Path) -> Result<Child> {
+    spawn_with_fd_env(exe, args, fd, log, &[])
+}
+
+/// As [`spawn_with_fd`], with these variables added to the child's environment.
+pub fn spawn_with_fd_env(
+    exe: &Path,
+    args: &[&str],
+    fd: &OwnedFd,
+    log: &Path,
+    env: &[(&str, &str)],
+) -> Result<Child> {
     let log =
         std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
     let raw = fd.as_raw_fd();
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
-    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM");
+    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM").envs(env.iter().copied());
     // SAFETY: between fork and exec only async-signal-safe calls: dup2 (which clears
     // FD_CLOEXEC on the new descriptor 3) or, when the socket already is 3, fcntl to clear it.
     unsafe {

@@ -149,6 +149,31 @@ pub fn wait_readable_until(socket: &UdpSocket, deadline_ns: u64) -> bool {
     rc > 0 && (pfd.revents & libc::POLLIN) != 0
 }
 
+/// The datagram endpoint of the real-time loop: the daemon's non-blocking UDP socket, or a
+/// virtual one in tests (`controller::virtual_rt`), which delivers scripted datagrams on a
+/// virtual clock. Called on the per-tick path: no allocation, lock or log.
+pub trait Datagrams {
+    /// Receive one datagram without blocking (`WouldBlock` when none is waiting).
+    fn recv_from(&mut self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)>;
+    /// Wait until a datagram is waiting or the monotonic clock reaches `deadline_ns`; true
+    /// when one is (false may also be an interruption: callers loop on their clock).
+    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool;
+    /// Send one datagram to `to`.
+    fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> io::Result<usize>;
+}
+
+impl Datagrams for UdpSocket {
+    fn recv_from(&mut self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)> {
+        UdpSocket::recv_from(self, buf)
+    }
+    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
+        wait_readable_until(self, deadline_ns)
+    }
+    fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> io::Result<usize> {
+        UdpSocket::send_to(self, buf, to)
+    }
+}
+
 /// A socket bound to 127.0.0.1 on a free port, for a supervisor to hand to a child as `fd:N`
 /// (the port is known before the child starts, so nothing races for it).
 pub fn bind_loopback_inheritable() -> io::Result<(OwnedFd, SocketAddr)> {

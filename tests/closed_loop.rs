@@ -6,8 +6,8 @@
 
 use cstrctl::closed_loop::{ExecDelay, Pair, PairSpec, Stall};
 use cstrctl::control::ControlMode;
-use cstrctl::controller::ControllerConfig;
 use cstrctl::controller::core::FailSafeReasons;
+use cstrctl::controller::{ControllerConfig, TestHooks};
 use cstrctl::faults::{Fate, Faults};
 use cstrctl::hil::{HilSpec, configs_for};
 use cstrctl::plant::PlantConfig;
@@ -144,10 +144,14 @@ fn slow_controller(duration_s: f64) -> (PlantConfig, ControllerConfig) {
 fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
     // Every 10th tick takes 50 ms more: it misses its 15 ms deadline, and the starts at +20
     // and +40 ms pass while it runs.
-    let (p, mut c) = slow_controller(300.0);
-    c.test_hooks.inject_delay_every_n_ticks = 10;
-    c.test_hooks.inject_delay_us = 50_000;
-    let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+    let (p, c) = slow_controller(300.0);
+    let hooks = TestHooks {
+        inject_delay_every_n_ticks: 10,
+        inject_delay_us: 50_000,
+        ..TestHooks::default()
+    };
+    let spec = PairSpec::from_configs(&p, &c, None).with_hooks(&hooks);
+    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
     pair.run_to(3000 * MS);
     let d = pair.deadlines();
     let injected = (d.ticks - 1) / 10 + 1;

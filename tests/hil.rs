@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use cstrctl::hil::{spawn_with_fd, terminate};
+use cstrctl::controller::TestHooks;
+use cstrctl::hil::{spawn_with_fd, spawn_with_fd_env, terminate};
 use cstrctl::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
@@ -167,15 +168,27 @@ fn controller_config(dir: &Path, plant: std::net::SocketAddr, extra: Value) -> P
     p
 }
 
-fn run_controller_for(dir: &Path, extra: Value, run: Duration, during: impl FnOnce(u32)) -> Value {
+/// Run a controller with config fields `extra` (and `hooks` in its environment, unless null)
+/// for `run`, calling `during` with its pid half-way; its final stats.
+fn run_controller_for(
+    dir: &Path,
+    extra: Value,
+    hooks: Value,
+    run: Duration,
+    during: impl FnOnce(u32),
+) -> Value {
     let (_plant_fd, plant_addr): (OwnedFd, _) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, _) = bind_loopback_inheritable().unwrap();
     let cfg = controller_config(dir, plant_addr, extra);
-    let mut child = spawn_with_fd(
+    let hooks = hooks.to_string();
+    let env: &[(&str, &str)] =
+        if hooks == "null" { &[] } else { &[(TestHooks::ENV, hooks.as_str())] };
+    let mut child = spawn_with_fd_env(
         Path::new(EXE),
         &["controller", "--config", cfg.to_str().unwrap()],
         &ctrl_fd,
         &dir.join("controller.log"),
+        env,
     )
     .unwrap();
     std::thread::sleep(run / 2);
@@ -197,8 +210,8 @@ fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
     let dir = tempfile::tempdir().unwrap();
     let s = run_controller_for(
         dir.path(),
-        json!({ "period_us": 20000, "deadline_us": 15000,
-                "test_hooks": { "inject_delay_every_n_ticks": 10, "inject_delay_us": 50000 } }),
+        json!({ "period_us": 20000, "deadline_us": 15000 }),
+        json!({ "inject_delay_every_n_ticks": 10, "inject_delay_us": 50000 }),
         Duration::from_secs(3),
         |_| {},
     );
@@ -220,6 +233,7 @@ fn a_stopped_controller_counts_the_cycles_it_missed() {
     let s = run_controller_for(
         dir.path(),
         json!({ "period_us": 20000, "deadline_us": 15000 }),
+        Value::Null,
         Duration::from_secs(3),
         |pid| {
             let t0 = std::time::Instant::now();

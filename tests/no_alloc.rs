@@ -1,51 +1,25 @@
 //! The per-sample path allocates nothing: filter step, control law, codec and deadline
-//! bookkeeping, counted with a global allocator that counts.
+//! bookkeeping, and the daemon's whole real-time loop on a virtual clock and socket, counted
+//! by the allocator the binary installs (per thread: the harness allocates on its own threads
+//! meanwhile).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
+use cstrctl::closed_loop::ExecDelay;
 use cstrctl::config::FilterSpec;
+use cstrctl::controller::virtual_rt::VirtualClock;
+use cstrctl::controller::{AlignSpec, ControllerConfig, build_loop};
 use cstrctl::estimator::Estimator;
 use cstrctl::filter::FilterForm;
 use cstrctl::integrate::IntegratorConfig;
 use cstrctl::model::cstr::CstrPhysical;
+use cstrctl::protocol::{self, Key, Sample};
 use nalgebra::Vector2;
 
-struct Counting;
-
-thread_local! {
-    // Per thread: the test harness allocates on its own threads meanwhile.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count() {
-    ALLOCS.with(|c| c.set(c.get() + 1));
-}
+#[global_allocator]
+static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
 
 fn allocs() -> u64 {
-    ALLOCS.with(Cell::get)
+    cstrctl::alloc_count::thread_allocations().expect("the counting allocator is installed")
 }
-
-// SAFETY: forwards to the system allocator unchanged; only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 #[test]
 fn filter_and_control_steps_do_not_allocate() {
@@ -109,5 +83,49 @@ fn codec_and_deadline_bookkeeping_do_not_allocate() {
         let skipped = sched.advance(start + 30_000);
         tracker.record_skipped(skipped);
     }
+    assert_eq!(allocs() - before, 0);
+}
+
+/// `RtLoop::run` itself, as the daemon builds it (aligned, signed both ways, a delayed tick
+/// now and then): receive, `handle_datagram`, `poll_command`, encode, send, deadline
+/// accounting, records and snapshots. The loop counts its own thread's allocations after its
+/// first tick, the figure the daemon reports as `rt_thread_allocations`.
+#[test]
+fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
+    let key = Key::new(b"a 32-byte key for the tests here").unwrap();
+    let cfg = ControllerConfig {
+        align: AlignSpec { enabled: true, ..AlignSpec::default() },
+        stats_interval_s: 0.05,
+        ..ControllerConfig::default()
+    };
+    let (clock, mut socket) = VirtualClock::with_socket(0);
+    let mut buf = [0u8; protocol::MAX_DATAGRAM];
+    for k in 0..2100u64 {
+        let at = k * 1_000_000 + 300_000;
+        let s = Sample {
+            seq: k,
+            plant_time_s: k as f64 * 0.1,
+            temperature_k: 460.0 + (k % 7) as f64,
+            sent_unix_ns: clock.unix_at(at),
+        };
+        let n = protocol::encode_sample(&s, Some(&key), &mut buf);
+        socket.deliver(at, cfg.plant, &buf[..n]);
+    }
+    socket.delay_sends(ExecDelay {
+        first_tick: 0,
+        last_tick: u64::MAX,
+        every_n: 97,
+        delay_ns: 3_000_000,
+    });
+    let core = cfg.core(Some(key.clone()), 0).unwrap();
+    let (mut rt_loop, _ends) = build_loop(&cfg, clock, socket, Some(key), core);
+    rt_loop.socket.stop_after(2000, rt_loop.stop.clone());
+    let before = allocs();
+    let exit = rt_loop.run();
+    let s = exit.snapshot;
+    assert_eq!(s.ticks, 2000);
+    assert!(s.core.samples_ok > 1900 && s.lifetime.deadline_misses > 0, "{s:?}");
+    assert_eq!(s.looped.allocations_after_first_tick, Some(0), "{s:?}");
+    // Nor did its first tick, nor the final fail-safe command.
     assert_eq!(allocs() - before, 0);
 }

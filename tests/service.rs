@@ -53,13 +53,10 @@ fn ready_status_watchdog_and_stopping_arrive_and_a_stalled_loop_stops_the_pings(
     notify.set_read_timeout(Some(Duration::from_millis(50))).unwrap();
     let cfg = dir.path().join("c.json");
     // The loop stalls once, for 1.5 s, at tick 1500 (1.5 s in at 1 kHz).
-    write_config(
-        &cfg,
-        "127.0.0.1:9",
-        json!({ "stats_interval_s": 0.5, "test_hooks": { "stall_at_tick": 1500, "stall_ms": 1500 } }),
-    );
+    write_config(&cfg, "127.0.0.1:9", json!({ "stats_interval_s": 0.5 }));
     let mut child = Command::new(EXE)
         .args(["controller", "--config", cfg.to_str().unwrap()])
+        .env("CSTRCTL_TEST_HOOKS", r#"{ "stall_at_tick": 1500, "stall_ms": 1500 }"#)
         .env("NOTIFY_SOCKET", &sock_path)
         .env("WATCHDOG_USEC", "200000")
         .env_remove("WATCHDOG_PID")

@@ -4,10 +4,12 @@
 //! - [`core`]: datagrams and ticks in, commands out; pure, tested in simulated time.
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
+//! - [`virtual_rt`]: a virtual clock and socket, to run the loop on scripted time in tests.
 
 pub mod core;
 pub mod rt_loop;
 pub mod stats;
+pub mod virtual_rt;
 
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
@@ -31,7 +33,7 @@ use crate::protocol::{Key, Plausibility};
 use crate::rt::{self, RtOptions};
 
 use self::core::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
-use self::rt_loop::{InjectDelay, LoopExit, RtLoop, Snapshot, TickRecord};
+use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
 
 /// Real-time options of the loop thread (config `rt`).
@@ -108,18 +110,90 @@ impl RtSpec {
     }
 }
 
-/// Test-only hooks (config `test_hooks`): never set them in production.
+/// Timing faults for the real-process tests, which cannot reach into the loop: from the
+/// environment variable [`TestHooks::ENV`] (JSON, these fields), read once at start-up. Unset
+/// in production, and then the loop runs on the bare OS clock and socket; in-process tests
+/// script the same faults on a virtual clock instead (`virtual_rt`, `closed_loop`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TestHooks {
-    /// Add `inject_delay_us` of compute to every n-th tick (0: off).
+    /// Add `inject_delay_us` before the command of every n-th tick (0: off).
     pub inject_delay_every_n_ticks: u64,
     /// The injected delay, µs.
     pub inject_delay_us: u64,
-    /// Stall the loop once, at this tick, for `stall_ms`.
+    /// Stall the loop once, as it wakes for this tick, for `stall_ms`.
     pub stall_at_tick: Option<u64>,
     /// Length of the stall, ms.
     pub stall_ms: u64,
+}
+
+impl TestHooks {
+    /// The environment variable the controller daemon reads them from.
+    pub const ENV: &'static str = "CSTRCTL_TEST_HOOKS";
+
+    /// The hooks in [`Self::ENV`]; None when it is unset or empty.
+    pub fn from_env() -> Result<Option<TestHooks>> {
+        match std::env::var(Self::ENV) {
+            Ok(v) if !v.trim().is_empty() => serde_json::from_str(&v)
+                .map(Some)
+                .with_context(|| format!("{}={v}: not a test hooks object", Self::ENV)),
+            _ => Ok(None),
+        }
+    }
+}
+
+/// The OS clock with [`TestHooks`]' stall: the wakeup of tick `stall_at_tick` comes late.
+#[derive(Debug)]
+struct HookedClock {
+    stall: Option<(u64, u64)>,
+    sleeps: u64,
+}
+
+impl rt::Clock for HookedClock {
+    fn monotonic_ns(&self) -> u64 {
+        rt::monotonic_now_ns()
+    }
+    fn unix_ns(&self) -> u64 {
+        rt::realtime_now_unix_ns()
+    }
+    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool {
+        let on_time = rt::sleep_until_ns_spinning(deadline_ns, spin_ns);
+        if let Some((tick, ns)) = self.stall {
+            if tick == self.sleeps {
+                rt::sleep_until_ns(rt::monotonic_now_ns() + ns);
+            }
+        }
+        self.sleeps += 1;
+        on_time
+    }
+    fn thread_cpu_ns(&self) -> u64 {
+        rt::thread_cpu_time_ns()
+    }
+}
+
+/// The UDP socket with [`TestHooks`]' delay: every n-th command (one per tick) leaves late.
+#[derive(Debug)]
+struct HookedSocket {
+    socket: UdpSocket,
+    every_n: u64,
+    delay_ns: u64,
+    sends: u64,
+}
+
+impl crate::net::Datagrams for HookedSocket {
+    fn recv_from(&mut self, buf: &mut [u8]) -> std::io::Result<(usize, SocketAddr)> {
+        self.socket.recv_from(buf)
+    }
+    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
+        crate::net::wait_readable_until(&self.socket, deadline_ns)
+    }
+    fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> std::io::Result<usize> {
+        if self.every_n > 0 && self.sends % self.every_n == 0 {
+            rt::sleep_until_ns(rt::monotonic_now_ns() + self.delay_ns);
+        }
+        self.sends += 1;
+        self.socket.send_to(buf, to)
+    }
 }
 
 /// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
@@ -231,8 +305,6 @@ pub struct ControllerConfig {
     pub key_file: Option<PathBuf>,
     /// Logging.
     pub log: crate::service::LogSpec,
-    /// Test-only hooks.
-    pub test_hooks: TestHooks,
 }
 
 impl Default for ControllerConfig {
@@ -263,7 +335,6 @@ impl Default for ControllerConfig {
             socket_rcvbuf_bytes: 1 << 20,
             key_file: None,
             log: crate::service::LogSpec::default(),
-            test_hooks: TestHooks::default(),
         }
     }
 }
@@ -558,37 +629,39 @@ fn log_mode_change(s: &Snapshot) {
     }
 }
 
-/// Run the daemon on a bound socket until `shutdown` resolves; returns the final report
-/// (also written to `stats_path`).
-pub async fn run(
-    cfg: ControllerConfig,
-    socket: UdpSocket,
-    mut events: tokio::sync::mpsc::Receiver<Event>,
-    log: crate::service::LogHandle,
-) -> Result<Report> {
-    let mut cfg = cfg;
-    let model = cfg.physical.groups();
-    let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
-    let now = rt::monotonic_now_ns();
-    let core = cfg.core(key.clone(), now).map_err(|e| {
-        anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
-    })?;
+/// The other ends of a loop's queues and flags.
+#[derive(Debug)]
+pub struct LoopEnds {
+    /// Tick records in.
+    pub records: rtrb::Consumer<TickRecord>,
+    /// Snapshots in.
+    pub snapshots: rtrb::Consumer<Snapshot>,
+    /// Run-time changes to the loop.
+    pub reconfig: rtrb::Producer<rt_loop::Reconfig>,
+    /// Set to stop the loop.
+    pub stop: Arc<AtomicBool>,
+    /// Ticks completed.
+    pub heartbeat: Arc<AtomicU64>,
+}
+
+/// The loop `cfg` describes, on `clock` and `socket`, running `core` and signing with `key`;
+/// and the other ends of its queues. The daemon and the tests build it alike.
+pub fn build_loop<C: Clock, E: Datagrams>(
+    cfg: &ControllerConfig,
+    clock: C,
+    socket: E,
+    key: Option<Key>,
+    core: ControllerCore,
+) -> (RtLoop<C, E>, LoopEnds) {
     let period_ns = cfg.period_us * 1000;
-    let (rec_tx, mut rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
-    let (snap_tx, mut snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
+    let now = clock.monotonic_ns();
+    let (rec_tx, rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
+    let (snap_tx, snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
+    let (reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
     let stop = Arc::new(AtomicBool::new(false));
     let heartbeat = Arc::new(AtomicU64::new(0));
-    let (mut reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
-    let mut seen = CoreCounters::default();
-    let mut stats = Stats::new(
-        model,
-        &cfg.filter.estimate,
-        cfg.telemetry_path.as_deref().map(|p| (p, cfg.telemetry_decimation)),
-        cfg.period_us as f64,
-        cfg.deadline_us() as f64,
-    )?;
-    let local = socket.local_addr().ok();
     let rt_loop = RtLoop {
+        clock,
         socket,
         plant: cfg.plant,
         key,
@@ -596,14 +669,7 @@ pub async fn run(
         // Re-laid by the loop when it starts; the grid is absolute from there.
         schedule: Schedule::new(now + period_ns, period_ns),
         tracker: DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
-        snapshot_every: ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0)
-            as u64,
-        inject: InjectDelay {
-            every_n_ticks: cfg.test_hooks.inject_delay_every_n_ticks,
-            delay_ns: cfg.test_hooks.inject_delay_us * 1000,
-            stall_at_tick: cfg.test_hooks.stall_at_tick,
-            stall_ns: cfg.test_hooks.stall_ms * 1_000_000,
-        },
+        snapshot_every: snapshot_every(cfg),
         records: rec_tx,
         snapshots: snap_tx,
         stop: stop.clone(),
@@ -618,11 +684,24 @@ pub async fn run(
         started_ns: now,
         cpu_at_start_ns: 0,
     };
-    let opts = cfg.rt.options();
-    // Held until this function returns, after the loop has stopped.
-    let _pm_qos =
-        cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
-    let prefault = cfg.rt.prefault_stack_kib * 1024;
+    let ends =
+        LoopEnds { records: rec_rx, snapshots: snap_rx, reconfig: reconf_tx, stop, heartbeat };
+    (rt_loop, ends)
+}
+
+type ReadyRx = std::sync::mpsc::Receiver<Result<String, String>>;
+
+/// Start the real-time thread: set it up as `opts` says, then run the loop on it. The receiver
+/// tells how the set-up went.
+fn spawn_loop<C, E>(
+    rt_loop: RtLoop<C, E>,
+    opts: RtOptions,
+    prefault: usize,
+) -> Result<(std::thread::JoinHandle<Option<LoopExit>>, ReadyRx)>
+where
+    C: Clock + Send + 'static,
+    E: Datagrams + Send + 'static,
+{
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<String, String>>(1);
     let thread = std::thread::Builder::new()
         .name("cstrctl-rt".into())
@@ -646,6 +725,68 @@ pub async fn run(
             }
         })
         .context("cannot start the real-time thread")?;
+    Ok((thread, ready_rx))
+}
+
+/// Run the daemon on a bound socket until `shutdown` resolves; returns the final report
+/// (also written to `stats_path`).
+pub async fn run(
+    cfg: ControllerConfig,
+    socket: UdpSocket,
+    mut events: tokio::sync::mpsc::Receiver<Event>,
+    log: crate::service::LogHandle,
+) -> Result<Report> {
+    let mut cfg = cfg;
+    let model = cfg.physical.groups();
+    let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
+    let now = rt::monotonic_now_ns();
+    let core = cfg.core(key.clone(), now).map_err(|e| {
+        anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+    })?;
+    let mut seen = CoreCounters::default();
+    let mut stats = Stats::new(
+        model,
+        &cfg.filter.estimate,
+        cfg.telemetry_path.as_deref().map(|p| (p, cfg.telemetry_decimation)),
+        cfg.period_us as f64,
+        cfg.deadline_us() as f64,
+    )?;
+    let local = socket.local_addr().ok();
+    let opts = cfg.rt.options();
+    // Held until this function returns, after the loop has stopped.
+    let _pm_qos =
+        cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
+    let prefault = cfg.rt.prefault_stack_kib * 1024;
+    let (thread, ends, ready_rx) = match TestHooks::from_env()? {
+        None => {
+            let (rt_loop, ends) = build_loop(&cfg, rt::OsClock, socket, key, core);
+            let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
+            (thread, ends, ready)
+        }
+        Some(h) => {
+            tracing::warn!(hooks = ?h, "{} is set: timing faults injected into the loop (tests only)", TestHooks::ENV);
+            let clock = HookedClock {
+                stall: h.stall_at_tick.map(|t| (t, h.stall_ms * 1_000_000)),
+                sleeps: 0,
+            };
+            let socket = HookedSocket {
+                socket,
+                every_n: h.inject_delay_every_n_ticks,
+                delay_ns: h.inject_delay_us * 1000,
+                sends: 0,
+            };
+            let (rt_loop, ends) = build_loop(&cfg, clock, socket, key, core);
+            let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
+            (thread, ends, ready)
+        }
+    };
+    let LoopEnds {
+        records: mut rec_rx,
+        snapshots: mut snap_rx,
+        reconfig: mut reconf_tx,
+        stop,
+        heartbeat,
+    } = ends;
     match ready_rx.recv() {
         Ok(Ok(applied)) => tracing::info!(
             listen = %local.map_or("?".into(), |a| a.to_string()),

@@ -2,8 +2,14 @@
 //! (non-blocking), feed the core, send one command, account the deadline, and hand a record
 //! to the non-real-time side through a wait-free queue. No allocation, lock, log call or
 //! blocking I/O happens in the loop; a full queue drops the record and counts it.
+//!
+//! The loop is generic over its clock ([`Clock`]) and its socket ([`Datagrams`]) so that the
+//! daemon's own loop code, deadline accounting and phase alignment included, can be run on a
+//! virtual clock with scripted datagrams and delays (`controller::virtual_rt`): exactly, in
+//! simulated time, on the test's thread. The daemon hands it the OS's clock and its UDP socket.
+//! The phase aligner's rules are a plain type ([`PhaseAligner`]) for the same reason.
 
-use std::net::{SocketAddr, UdpSocket};
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
@@ -11,8 +17,9 @@ use crate::consistency::{Inconsistency, WindowStats};
 use crate::controller::core::{ControllerCore, CoreCounters, LastSample};
 use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
 use crate::estimator::Estimate;
+pub use crate::net::Datagrams;
 use crate::protocol::{self, Key, MAX_DATAGRAM, Mode};
-use crate::rt;
+pub use crate::rt::Clock;
 
 /// One tick, as recorded for histograms and telemetry.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -116,19 +123,6 @@ pub struct Snapshot {
     pub estimate: Estimate,
 }
 
-/// A compute delay injected for tests of the deadline accounting (never in production).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct InjectDelay {
-    /// Every n-th tick (0: off), counted from tick 0.
-    pub every_n_ticks: u64,
-    /// Added before the command is sent, ns.
-    pub delay_ns: u64,
-    /// From this tick on, the loop stops ticking (sleeps) for `stall_ns` once: a stalled loop.
-    pub stall_at_tick: Option<u64>,
-    /// How long the stall lasts, ns.
-    pub stall_ns: u64,
-}
-
 /// Settings changed at run time (SIGHUP), handed to the loop through a wait-free queue.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reconfig {
@@ -146,9 +140,11 @@ pub struct Reconfig {
 
 /// Everything the loop needs, moved into its thread.
 #[derive(Debug)]
-pub struct RtLoop {
+pub struct RtLoop<C: Clock, E: Datagrams> {
+    /// The clocks and the sleep.
+    pub clock: C,
     /// The socket (non-blocking), bound to `listen`.
-    pub socket: UdpSocket,
+    pub socket: E,
     /// Where commands go.
     pub plant: SocketAddr,
     /// Key for outgoing commands.
@@ -161,8 +157,6 @@ pub struct RtLoop {
     pub tracker: DeadlineTracker,
     /// Ticks between periodic snapshots.
     pub snapshot_every: u64,
-    /// Test hook.
-    pub inject: InjectDelay,
     /// Tick records out.
     pub records: rtrb::Producer<TickRecord>,
     /// Snapshots out.
@@ -216,7 +210,73 @@ fn phase_is_off(err_ns: u64, align: Align, period_ns: u64) -> bool {
     }
 }
 
-impl RtLoop {
+/// The phase aligner (config `align`): which sample is a tick's own, and when and where to
+/// shift the grid so the starts stay `lead` before the arrivals. Pure: it sees the loop's
+/// readings as arguments, so its rules are tested apart from any clock or socket.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PhaseAligner {
+    align: Align,
+    period_ns: u64,
+    /// When this tick's newest sample left the plant (monotonic), once it has one.
+    arrival: Option<u64>,
+    /// Samples running on which the phase was off.
+    off_phase: u32,
+}
+
+impl PhaseAligner {
+    /// Off-phase samples running that shift the grid: one late sample of the plant's is
+    /// noise, not a phase change.
+    pub const OFF_PHASE_RUN: u32 = 3;
+
+    /// An aligner for a grid of `period_ns`.
+    pub fn new(align: Align, period_ns: u64) -> Self {
+        PhaseAligner { align, period_ns, arrival: None, off_phase: 0 }
+    }
+
+    /// Until when a tick that woke at `woke_ns` may wait for its sample.
+    pub fn wait_until_ns(&self, woke_ns: u64) -> u64 {
+        woke_ns.saturating_add(self.align.max_wait_ns)
+    }
+
+    /// Whether the tick starting at `scheduled_ns`, having accepted `accepted` samples so far,
+    /// the newest sent at `last_sent_ns` (monotonic), has its own sample and stops waiting.
+    /// A sample found at the start may be the previous tick's, one that came after that tick
+    /// stopped waiting: answering it without waiting left the loop one sample behind for good,
+    /// every tick finding its predecessor's sample (the same-CPU layout of
+    /// bench/roundtrip.sh: a round trip of one period).
+    pub fn has_its_sample(&self, accepted: u32, last_sent_ns: u64, scheduled_ns: u64) -> bool {
+        accepted > 0 && is_this_ticks_sample(last_sent_ns, scheduled_ns, self.align, self.period_ns)
+    }
+
+    /// The tick's newest sample left the plant at `sent_ns` (monotonic). From its send stamp:
+    /// the same estimate whether the tick waited for it or found it (a ppoll return is late by
+    /// our own wakeup latency, and mixing the two made the grid oscillate).
+    pub fn on_sample(&mut self, sent_ns: u64) {
+        self.arrival = Some(sent_ns);
+    }
+
+    /// After a tick, the grid's next start being `next_start_ns`: the start to shift it to, when
+    /// the phase was off (`phase_is_off`) on [`Self::OFF_PHASE_RUN`] samples running. A tick
+    /// without a sample neither counts nor breaks the run.
+    pub fn after_tick(&mut self, next_start_ns: u64) -> Option<u64> {
+        let at = self.arrival.take()?;
+        let period = self.period_ns;
+        let want = at.saturating_sub(self.align.lead_ns) % period;
+        let err = (next_start_ns % period + period - want) % period;
+        if !phase_is_off(err, self.align, period) {
+            self.off_phase = 0;
+            return None;
+        }
+        self.off_phase += 1;
+        if self.off_phase < Self::OFF_PHASE_RUN {
+            return None;
+        }
+        self.off_phase = 0;
+        Some(next_start_ns - err + if err > period / 2 { period } else { 0 })
+    }
+}
+
+impl<C: Clock, E: Datagrams> RtLoop<C, E> {
     fn snapshot(
         &mut self,
         tick: u64,
@@ -224,8 +284,8 @@ impl RtLoop {
         mode_changed: bool,
         counters: &mut LoopCounters,
     ) -> Snapshot {
-        counters.cpu_ns = rt::thread_cpu_time_ns().saturating_sub(self.cpu_at_start_ns);
-        counters.running_ns = rt::monotonic_now_ns().saturating_sub(self.started_ns);
+        counters.cpu_ns = self.clock.thread_cpu_ns().saturating_sub(self.cpu_at_start_ns);
+        counters.running_ns = self.clock.monotonic_ns().saturating_sub(self.started_ns);
         let (lifetime, interval) = if periodic {
             self.tracker.snapshot_and_reset_interval()
         } else {
@@ -271,8 +331,8 @@ impl RtLoop {
     /// When the newest accepted sample left the plant, on our monotonic clock: its send stamp
     /// (the plant's wall clock) less its age on ours. A stamp from the future reads as now.
     fn last_sample_sent_mono_ns(&self) -> u64 {
-        let age = rt::realtime_now_unix_ns().saturating_sub(self.core.last_sample_sent_unix_ns());
-        rt::monotonic_now_ns().saturating_sub(age)
+        let age = self.clock.unix_ns().saturating_sub(self.core.last_sample_sent_unix_ns());
+        self.clock.monotonic_ns().saturating_sub(age)
     }
 
     /// Run until `stop` is set. Call on the thread already set up for real time.
@@ -280,8 +340,8 @@ impl RtLoop {
         // The grid starts one period from now, after the thread's set-up (mlockall and the
         // stack prefault can take tens of ms): a grid laid before it would make tick 0 late.
         let period = self.schedule.period_ns();
-        self.started_ns = rt::monotonic_now_ns();
-        self.cpu_at_start_ns = rt::thread_cpu_time_ns();
+        self.started_ns = self.clock.monotonic_ns();
+        self.cpu_at_start_ns = self.clock.thread_cpu_ns();
         self.schedule = Schedule::new(self.started_ns + period, period);
         let mut buf = [0u8; MAX_DATAGRAM + 1];
         let mut out = [0u8; MAX_DATAGRAM];
@@ -289,62 +349,45 @@ impl RtLoop {
         let mut tick: u64 = 0;
         let mut last_reasons = self.core.reasons().0;
         let mut last_filter_events = 0u64;
-        let mut stalled = false;
-        let mut arrival: Option<u64> = None;
-        let mut off_phase = 0u32;
+        let mut aligner = self.align.map(|a| PhaseAligner::new(a, period));
         let mut allocs_at_first_tick: Option<u64> = None;
         while !self.stop.load(Ordering::Relaxed) {
             let scheduled = self.schedule.next_deadline();
-            if !rt::sleep_until_ns_spinning(scheduled, self.spin_ns) {
+            if !self.clock.sleep_until_ns(scheduled, self.spin_ns) {
                 counters.spin_overruns += 1;
             }
-            let woke = rt::monotonic_now_ns();
+            let woke = self.clock.monotonic_ns();
             if let Ok(r) = self.reconfig.pop() {
                 self.core.reconfigure(&r);
                 self.snapshot_every = r.snapshot_every;
             }
-            if !stalled && self.inject.stall_at_tick == Some(tick) {
-                stalled = true;
-                rt::sleep_until_ns(woke + self.inject.stall_ns);
-            }
             let (mut accepted, mut rejected) = self.drain(&mut buf, woke, &mut counters);
-            if let Some(a) = self.align {
-                // Wait (up to max_wait) until this tick's own sample is in. A sample found
-                // at the start may be the previous tick's, one that came after that tick
-                // stopped waiting: answering it without waiting left the loop one sample
-                // behind for good, every tick finding its predecessor's sample (the same-CPU
-                // layout of bench/roundtrip.sh: a round trip of one period).
-                let wait_until = woke + a.max_wait_ns;
+            if let Some(al) = aligner.as_mut() {
+                // Wait (up to max_wait) until this tick's own sample is in.
+                let wait_until = al.wait_until_ns(woke);
                 let mut waited = false;
-                while !(accepted > 0
-                    && is_this_ticks_sample(self.last_sample_sent_mono_ns(), scheduled, a, period))
-                    && rt::monotonic_now_ns() < wait_until
-                    && crate::net::wait_readable_until(&self.socket, wait_until)
+                while !al.has_its_sample(accepted, self.last_sample_sent_mono_ns(), scheduled)
+                    && self.clock.monotonic_ns() < wait_until
+                    && self.socket.wait_readable_until(wait_until)
                 {
                     waited = true;
-                    let (acc, rej) = self.drain(&mut buf, rt::monotonic_now_ns(), &mut counters);
+                    let now = self.clock.monotonic_ns();
+                    let (acc, rej) = self.drain(&mut buf, now, &mut counters);
                     (accepted, rejected) = (accepted + acc, rejected + rej);
                 }
                 if waited {
                     counters.waited_for_sample += 1;
                 }
                 if accepted > 0 {
-                    // When the sample left the plant, from its send stamp: the same estimate
-                    // whether we waited for it or found it (a ppoll return is late by our
-                    // own wakeup latency, and mixing the two made the grid oscillate).
-                    arrival = Some(self.last_sample_sent_mono_ns());
+                    al.on_sample(self.last_sample_sent_mono_ns());
                 }
             }
             if accepted == 0 {
                 counters.stale_ticks += 1;
             }
-            if self.inject.every_n_ticks > 0 && tick % self.inject.every_n_ticks == 0 {
-                rt::sleep_until_ns(rt::monotonic_now_ns() + self.inject.delay_ns);
-            }
-            let now = rt::monotonic_now_ns();
             let cmd = self.core.poll_command(
-                now,
-                rt::realtime_now_unix_ns(),
+                self.clock.monotonic_ns(),
+                self.clock.unix_ns(),
                 self.tracker.lifetime().consecutive_misses,
             );
             let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
@@ -352,7 +395,7 @@ impl RtLoop {
                 counters.send_errors += 1;
             }
             // The command is the tick's last work: sent and finished are one reading.
-            let sent = rt::monotonic_now_ns();
+            let sent = self.clock.monotonic_ns();
             let (beta, _) = self.core.law_output();
             let timing = TickTiming {
                 scheduled_ns: scheduled,
@@ -363,28 +406,14 @@ impl RtLoop {
             let outcome = self.tracker.record(&timing);
             let skipped = self.schedule.advance(sent);
             self.tracker.record_skipped(skipped);
-            if let (Some(a), Some(at)) = (self.align, arrival.take()) {
-                // Keep the starts `lead` before the arrivals: shift the grid when the phase is
-                // off (`phase_is_off`) on three samples running (one late sample of the
-                // plant's is noise, not a phase change). A shift is a phase change, not
-                // lateness: its skipped starts are not missed cycles.
-                let period = self.schedule.period_ns();
-                let want = at.saturating_sub(a.lead_ns) % period;
-                let have = self.schedule.next_deadline() % period;
-                let err = (have + period - want) % period;
-                if phase_is_off(err, a, period) {
-                    off_phase += 1;
-                } else {
-                    off_phase = 0;
-                }
-                if off_phase >= 3 {
-                    off_phase = 0;
-                    let next = self.schedule.next_deadline() - err
-                        + if err > period / 2 { period } else { 0 };
-                    self.schedule.realign(next, 0);
-                    self.schedule.catch_up(rt::monotonic_now_ns());
-                    counters.realignments += 1;
-                }
+            if let Some(next) =
+                aligner.as_mut().and_then(|a| a.after_tick(self.schedule.next_deadline()))
+            {
+                // A shift is a phase change, not lateness: its skipped starts are not missed
+                // cycles.
+                self.schedule.realign(next, 0);
+                self.schedule.catch_up(self.clock.monotonic_ns());
+                counters.realignments += 1;
             }
             let record = TickRecord {
                 tick,
@@ -441,6 +470,200 @@ impl RtLoop {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::closed_loop::{ExecDelay, Stall};
+    use crate::controller::virtual_rt::{VirtualClock, VirtualSocket};
+    use crate::controller::{ControllerConfig, build_loop};
+    use crate::protocol::Sample;
+
+    const US: u64 = 1_000;
+    const MS: u64 = 1_000_000;
+
+    fn aligner() -> PhaseAligner {
+        // 1 ms period, starts wanted 50 µs before the arrivals.
+        PhaseAligner::new(Align { lead_ns: 50 * US, max_wait_ns: 300 * US }, MS)
+    }
+
+    #[test]
+    fn the_aligner_waits_for_its_ticks_own_sample() {
+        let a = aligner();
+        assert_eq!(a.wait_until_ns(10 * MS), 10 * MS + 300 * US);
+        // The tick at 10 ms: nothing yet, the previous tick's sample, then its own.
+        assert!(!a.has_its_sample(0, 10 * MS + 50 * US, 10 * MS));
+        assert!(!a.has_its_sample(1, 9 * MS + 50 * US, 10 * MS));
+        assert!(a.has_its_sample(2, 10 * MS + 50 * US, 10 * MS));
+    }
+
+    #[test]
+    fn three_off_phase_samples_running_shift_the_grid_to_lead_the_arrivals() {
+        // Samples leave at k ms + 300 µs; the starts come on the whole ms, 250 µs early.
+        let mut a = aligner();
+        for k in 10..12 {
+            a.on_sample(k * MS + 300 * US);
+            assert_eq!(a.after_tick((k + 1) * MS), None, "sample {k}");
+        }
+        a.on_sample(12 * MS + 300 * US);
+        // The next start moves 250 µs on: 50 µs before the next arrival.
+        assert_eq!(a.after_tick(13 * MS), Some(13 * MS + 250 * US));
+        // The run starts over after a shift.
+        a.on_sample(13 * MS + 300 * US);
+        assert_eq!(a.after_tick(14 * MS), None);
+    }
+
+    #[test]
+    fn an_on_phase_sample_breaks_the_run_and_a_tick_without_one_does_not() {
+        let mut a = aligner();
+        let tick = |a: &mut PhaseAligner, k: u64, next_phase_ns: u64| {
+            a.on_sample(k * MS + 300 * US);
+            a.after_tick((k + 1) * MS + next_phase_ns)
+        };
+        assert_eq!(tick(&mut a, 1, 0), None);
+        assert_eq!(tick(&mut a, 2, 0), None);
+        // On phase: 50 µs before the arrival.
+        assert_eq!(tick(&mut a, 3, 250 * US), None);
+        assert_eq!(tick(&mut a, 4, 0), None);
+        assert_eq!(tick(&mut a, 5, 0), None);
+        // A tick without a sample: no arrival to judge.
+        assert_eq!(a.after_tick(7 * MS), None);
+        assert_eq!(tick(&mut a, 7, 0), Some(8 * MS + 250 * US));
+        // Within the tolerances: 40 µs late, or 10 µs early.
+        for phase in [290 * US, 240 * US] {
+            for k in 10..14 {
+                assert_eq!(tick(&mut a, k, phase), None, "phase {phase} ns, sample {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_start_after_the_arrival_is_off_phase() {
+        let mut a = aligner();
+        // Starts 100 µs after the arrivals (150 µs later than wanted): the ticks find their
+        // samples instead of waiting, and the grid moves back to 50 µs before them.
+        for k in 1..3 {
+            a.on_sample(k * MS + 300 * US);
+            assert_eq!(a.after_tick((k + 1) * MS + 400 * US), None);
+        }
+        a.on_sample(3 * MS + 300 * US);
+        assert_eq!(a.after_tick(4 * MS + 400 * US), Some(4 * MS + 250 * US));
+        // A start at the arrival itself is not off.
+        for k in 5..9 {
+            a.on_sample(k * MS + 300 * US);
+            assert_eq!(a.after_tick((k + 1) * MS + 300 * US), None);
+        }
+    }
+
+    /// The daemon's loop, as `cfg` builds it, on a virtual clock from 0 for `ticks` ticks;
+    /// `script` sets the socket's arrivals and the timing faults. Its exit and its records.
+    fn run_virtual(
+        cfg: &ControllerConfig,
+        ticks: u64,
+        script: impl FnOnce(&mut VirtualClock, &mut VirtualSocket),
+    ) -> (LoopExit, Vec<TickRecord>) {
+        let (mut clock, mut socket) = VirtualClock::with_socket(0);
+        script(&mut clock, &mut socket);
+        let core = cfg.core(None, 0).unwrap();
+        let (rt_loop, mut ends) = build_loop(cfg, clock, socket, None, core);
+        let mut rt_loop = rt_loop;
+        rt_loop.socket.stop_after(ticks, ends.stop.clone());
+        let exit = rt_loop.run();
+        let records = std::iter::from_fn(|| ends.records.pop().ok()).collect();
+        (exit, records)
+    }
+
+    fn slow_config() -> ControllerConfig {
+        ControllerConfig { period_us: 20_000, deadline_us: Some(15_000), ..Default::default() }
+    }
+
+    #[test]
+    fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
+        // Every 10th tick's command leaves 50 ms late: it misses its 15 ms deadline and the
+        // starts at +20 and +40 ms pass meanwhile (missed cycles); the next tick is on time.
+        let (exit, records) = run_virtual(&slow_config(), 100, |_, socket| {
+            socket.delay_sends(ExecDelay {
+                first_tick: 0,
+                last_tick: u64::MAX,
+                every_n: 10,
+                delay_ns: 50 * MS,
+            });
+        });
+        let d = exit.snapshot.lifetime;
+        assert_eq!(
+            (d.ticks, d.deadline_misses, d.missed_cycles, d.longest_miss_run),
+            (100, 10, 20, 1)
+        );
+        assert_eq!(records.len(), 100);
+        let mut start = 20 * MS;
+        for r in &records {
+            let injected = r.tick % 10 == 0;
+            assert_eq!(r.timing.scheduled_ns, start, "tick {}", r.tick);
+            assert_eq!(r.timing.woke_ns, start, "tick {}", r.tick);
+            assert_eq!(r.timing.sent_ns - start, if injected { 50 * MS } else { 0 });
+            assert_eq!((r.outcome.missed, r.skipped), (injected, if injected { 2 } else { 0 }));
+            start += (1 + r.skipped) * 20 * MS;
+        }
+        // The last tick's start: the first at 20 ms, then 99 ticks and 20 missed cycles on.
+        assert_eq!(records[99].timing.scheduled_ns, (1 + 99 + 20) * 20 * MS);
+    }
+
+    #[test]
+    fn a_stalled_loop_misses_one_deadline_and_counts_the_starts_it_slept_through() {
+        // Stopped from 1 s to 2 s at a 20 ms period: the tick due at 1 s runs at 2 s (a miss)
+        // and the 49 starts between pass unserved; the start at 2 s runs on time.
+        let (exit, records) = run_virtual(&slow_config(), 100, |clock, _| {
+            clock.stalls.push(Stall { from_ns: 1000 * MS, until_ns: 2000 * MS });
+        });
+        let d = exit.snapshot.lifetime;
+        assert_eq!(
+            (d.ticks, d.deadline_misses, d.missed_cycles, d.longest_miss_run),
+            (100, 1, 49, 1)
+        );
+        let t = records[49];
+        assert_eq!(
+            (t.timing.scheduled_ns, t.timing.woke_ns, t.skipped),
+            (1000 * MS, 2000 * MS, 49)
+        );
+        assert!(t.outcome.missed);
+        let t = records[50];
+        assert_eq!((t.timing.scheduled_ns, t.timing.sent_ns), (2000 * MS, 2000 * MS));
+        assert!(!t.outcome.missed);
+    }
+
+    #[test]
+    fn an_aligned_loop_waits_for_its_samples_and_shifts_its_grid_once() {
+        // Samples leave (and arrive) at k ms + 300 µs; the grid starts on the whole ms.
+        let cfg = ControllerConfig {
+            align: crate::controller::AlignSpec { enabled: true, lead_us: 50, max_wait_us: 300 },
+            ..Default::default()
+        };
+        let (exit, records) = run_virtual(&cfg, 50, |clock, socket| {
+            let mut buf = [0u8; MAX_DATAGRAM];
+            for k in 0..60u64 {
+                let at = k * MS + 300 * US;
+                let s = Sample {
+                    seq: k,
+                    plant_time_s: k as f64 * 0.1,
+                    temperature_k: 460.0,
+                    sent_unix_ns: clock.unix_at(at),
+                };
+                let n = protocol::encode_sample(&s, None, &mut buf);
+                socket.deliver(at, cfg.plant, &buf[..n]);
+            }
+        });
+        let l = exit.snapshot.looped;
+        // Every tick waited for its sample; after three 250 µs-early samples the grid moved
+        // to 50 µs before the arrivals, and stayed.
+        assert_eq!((l.realignments, l.waited_for_sample, l.stale_ticks), (1, 50, 0));
+        for r in &records {
+            let (phase, wait) = if r.tick < 3 { (0, 300 * US) } else { (250 * US, 50 * US) };
+            assert_eq!(r.timing.scheduled_ns % MS, phase, "tick {}", r.tick);
+            assert_eq!(r.timing.sent_ns - r.timing.scheduled_ns, wait, "tick {}", r.tick);
+            assert_eq!(r.sample.unwrap().seq, r.tick + 1, "tick {}", r.tick);
+        }
+        // Tick 0 found sample 0 waiting (sent before its start: not its own) and waited for 1.
+        assert_eq!(records[0].new_samples, 2);
+        assert!(records[1..].iter().all(|r| r.new_samples == 1));
+        assert_eq!(exit.core.counters().samples_ok, 51);
+        assert_eq!(exit.snapshot.lifetime.missed_cycles, 0);
+    }
 
     #[test]
     fn the_phase_is_off_once_the_starts_would_follow_the_arrivals() {

@@ -1,0 +1,187 @@
+//! A virtual clock and socket for [`RtLoop`](super::rt_loop::RtLoop): the daemon's own loop
+//! code on scripted time, so its deadline accounting, phase alignment and per-tick allocations
+//! are tested exactly, on the test's thread, in no wall time. The two share one virtual
+//! monotonic time: a sleep or a wait moves it, the clock's other readings do not (a tick
+//! computes in no time unless a [`ExecDelay`] says otherwise). Timing faults use the closed
+//! loop's types, with the same meaning: a [`Stall`] holds every wakeup inside it until its end;
+//! an [`ExecDelay`] (by send, one per tick) delays the command before it leaves.
+
+use std::cell::Cell;
+use std::collections::VecDeque;
+use std::io;
+use std::net::SocketAddr;
+use std::rc::Rc;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use crate::closed_loop::{ExecDelay, Stall};
+use crate::net::Datagrams;
+use crate::protocol::MAX_DATAGRAM;
+use crate::rt::Clock;
+
+/// A virtual clock: monotonic time from a shared cell, Unix time at a fixed offset from it.
+#[derive(Debug, Clone)]
+pub struct VirtualClock {
+    now: Rc<Cell<u64>>,
+    /// Unix time at monotonic 0, ns.
+    pub unix_offset_ns: u64,
+    /// Wakeups inside one of these come at its end.
+    pub stalls: Vec<Stall>,
+}
+
+impl VirtualClock {
+    /// A clock at monotonic `start_ns` (Unix time 1.7e18 ns at monotonic 0), and the socket
+    /// that shares its time, sending to nobody yet.
+    pub fn with_socket(start_ns: u64) -> (VirtualClock, VirtualSocket) {
+        let now = Rc::new(Cell::new(start_ns));
+        let clock = VirtualClock {
+            now: now.clone(),
+            unix_offset_ns: 1_700_000_000_000_000_000,
+            stalls: Vec::new(),
+        };
+        let socket = VirtualSocket {
+            now,
+            inbox: VecDeque::new(),
+            sent: Vec::new(),
+            sends: 0,
+            delays: Vec::new(),
+            stop_after: None,
+        };
+        (clock, socket)
+    }
+
+    /// Unix time at monotonic `mono_ns` on this clock.
+    pub fn unix_at(&self, mono_ns: u64) -> u64 {
+        self.unix_offset_ns + mono_ns
+    }
+}
+
+impl Clock for VirtualClock {
+    fn monotonic_ns(&self) -> u64 {
+        self.now.get()
+    }
+    fn unix_ns(&self) -> u64 {
+        self.unix_at(self.now.get())
+    }
+    fn sleep_until_ns(&mut self, deadline_ns: u64, _spin_ns: u64) -> bool {
+        let mut t = self.now.get().max(deadline_ns);
+        if let Some(s) = self.stalls.iter().find(|s| (s.from_ns..s.until_ns).contains(&t)) {
+            t = s.until_ns;
+        }
+        self.now.set(t);
+        true
+    }
+    fn thread_cpu_ns(&self) -> u64 {
+        // Busy whenever awake, and only then: the loop's time, which is all a test can know.
+        self.now.get()
+    }
+}
+
+/// A datagram on its way to the loop.
+#[derive(Debug, Clone, Copy)]
+struct Arrival {
+    at_ns: u64,
+    from: SocketAddr,
+    len: usize,
+    bytes: [u8; MAX_DATAGRAM],
+}
+
+/// A datagram the loop sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sent {
+    /// When it left (virtual monotonic), ns.
+    pub at_ns: u64,
+    /// Where to.
+    pub to: SocketAddr,
+    /// Its length.
+    pub len: usize,
+    /// Its bytes (the first `len`).
+    pub bytes: [u8; MAX_DATAGRAM],
+}
+
+/// A virtual socket: datagrams delivered at scripted times, sends recorded.
+#[derive(Debug)]
+pub struct VirtualSocket {
+    now: Rc<Cell<u64>>,
+    inbox: VecDeque<Arrival>,
+    sent: Vec<Sent>,
+    sends: u64,
+    delays: Vec<ExecDelay>,
+    stop_after: Option<(u64, Arc<AtomicBool>)>,
+}
+
+impl VirtualSocket {
+    /// Deliver `bytes` from `from` at `at_ns` (the arrivals must come in time order).
+    pub fn deliver(&mut self, at_ns: u64, from: SocketAddr, bytes: &[u8]) {
+        assert!(self.inbox.back().is_none_or(|a| a.at_ns <= at_ns), "arrivals out of order");
+        let mut a = Arrival { at_ns, from, len: bytes.len(), bytes: [0; MAX_DATAGRAM] };
+        a.bytes[..bytes.len()].copy_from_slice(bytes);
+        self.inbox.push_back(a);
+    }
+
+    /// Delay the commands of the ticks `delay` names (send k is tick k's).
+    pub fn delay_sends(&mut self, delay: ExecDelay) {
+        self.delays.push(delay);
+    }
+
+    /// Set `stop` once `n` datagrams are sent (the loop then runs `n` ticks), and keep room
+    /// for all of them, so that recording them allocates nothing.
+    pub fn stop_after(&mut self, n: u64, stop: Arc<AtomicBool>) {
+        self.sent.reserve(n as usize + 1);
+        self.stop_after = Some((n, stop));
+    }
+
+    /// The datagrams sent so far.
+    pub fn sent(&self) -> &[Sent] {
+        &self.sent
+    }
+
+    /// Datagrams not yet received.
+    pub fn pending(&self) -> usize {
+        self.inbox.len()
+    }
+}
+
+impl Datagrams for VirtualSocket {
+    fn recv_from(&mut self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)> {
+        match self.inbox.front() {
+            Some(a) if a.at_ns <= self.now.get() => {
+                let a = self.inbox.pop_front().expect("a front");
+                let n = a.len.min(buf.len());
+                buf[..n].copy_from_slice(&a.bytes[..n]);
+                Ok((n, a.from))
+            }
+            _ => Err(io::ErrorKind::WouldBlock.into()),
+        }
+    }
+
+    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
+        let now = self.now.get();
+        match self.inbox.front() {
+            Some(a) if a.at_ns <= deadline_ns => {
+                self.now.set(now.max(a.at_ns));
+                true
+            }
+            _ => {
+                self.now.set(now.max(deadline_ns));
+                false
+            }
+        }
+    }
+
+    fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> io::Result<usize> {
+        let k = self.sends;
+        let delay: u64 = self.delays.iter().filter(|d| d.applies(k)).map(|d| d.delay_ns).sum();
+        self.now.set(self.now.get() + delay);
+        let mut s = Sent { at_ns: self.now.get(), to, len: buf.len(), bytes: [0; MAX_DATAGRAM] };
+        s.bytes[..buf.len()].copy_from_slice(buf);
+        self.sent.push(s);
+        self.sends += 1;
+        if let Some((n, stop)) = &self.stop_after {
+            if self.sends >= *n {
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+        Ok(buf.len())
+    }
+}
