@@ -82,10 +82,10 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
         assert_eq!(rows as f64, f(&ctl["telemetry_rows"]), "{name}: rows in the file");
         let t = &c["timing"];
         assert!(f(&t["ticks"]) > 4000.0 && f(&t["samples_ok"]) > 4900.0, "{t}");
+        // Percentiles of real histograms: ordered, and not all zero (each tick takes time).
         for k in ["wakeup_latency_us", "exec_time_us", "round_trip_us"] {
-            for p in ["p50", "p99", "max"] {
-                assert!(t[k][p].as_f64().is_some(), "timing.{k}.{p} missing");
-            }
+            let (p50, p99, max) = (f(&t[k]["p50"]), f(&t[k]["p99"]), f(&t[k]["max"]));
+            assert!(0.0 <= p50 && p50 <= p99 && p99 <= max && max > 0.0, "{name}: timing.{k}: {t}");
         }
     }
     let u = case(&s, "unfiltered");
@@ -365,7 +365,9 @@ fn a_loop_that_spins_to_its_starts_converges_without_allocating() {
     assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
     let cpu = f(&ctl["rt_thread_cpu_percent"]);
     assert!(cpu > 0.0 && cpu <= 100.0, "rt_thread_cpu_percent {cpu}");
-    assert!(ctl["spin_overruns"].is_u64(), "{ctl}");
+    // An overrun is a tick whose early wakeup came too late to spin: at most every tick.
+    let (overruns, ticks) = (f(&ctl["spin_overruns"]), f(&ctl["ticks"]));
+    assert!(ticks > 3000.0 && overruns <= ticks, "{ctl}");
 }
 
 /// `align`: the ticks follow the samples' phase and wait in the tick for their own sample.
@@ -383,7 +385,12 @@ fn an_aligned_loop_converges_without_allocating() {
     );
     let ctl = &c["controller"];
     assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
-    assert!(ctl["waited_for_sample"].is_u64() && ctl["realignments"].is_u64(), "{ctl}");
+    // Some of the 4000 ticks waited (the rule is tested exactly in `rt_loop`); waits are
+    // per tick, and a shift takes three samples running off phase.
+    let (waited, shifts, ticks) =
+        (f(&ctl["waited_for_sample"]), f(&ctl["realignments"]), f(&ctl["ticks"]));
+    assert!(ticks > 3000.0 && waited > 0.0 && waited <= ticks, "{ctl}");
+    assert!(shifts <= ticks / 3.0, "{ctl}");
 }
 
 #[test]

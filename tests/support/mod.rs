@@ -26,3 +26,28 @@ pub fn cannot_run(test: &str, reason: &str) -> bool {
 pub fn with_journald() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/support/with-journald")
 }
+
+/// The filter set-ups the adversarial core and filter suites run: both forms, and k estimated with a full P(0).
+pub fn core_filter_specs() -> Vec<cstrctl::config::FilterSpec> {
+    use cstrctl::config::{FilterSpec, P0Spec};
+    use cstrctl::filter::FilterForm;
+    vec![
+        FilterSpec::default(),
+        FilterSpec { form: FilterForm::ContinuousDiscrete, ..FilterSpec::default() },
+        FilterSpec {
+            estimate: vec!["k".into()],
+            p0: P0Spec::Matrix(vec![
+                vec![1.0, -1.0, -1.0],
+                vec![-1.0, 12.0, -2.0],
+                vec![-1.0, -2.0, 25.0],
+            ]),
+            m: 5.0,
+            ..FilterSpec::default()
+        },
+    ]
+}
+
+/// The CSTR of the default physical parameters (the paper's).
+pub fn model() -> cstrctl::model::cstr::Cstr {
+    cstrctl::model::cstr::CstrPhysical::default().groups()
+}
