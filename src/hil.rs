@@ -268,13 +268,20 @@ pub fn check_case(case: &CaseSpec) -> Vec<crate::config::FieldError> {
     out
 }
 
-/// Write 32 random bytes from the OS, hex-encoded, to a new file readable only by its owner.
+/// Write 32 random bytes from the OS, hex-encoded (the form an operator pastes from `openssl
+/// rand -hex 32`), to a new file readable only by its owner.
 pub fn write_random_key(path: &Path) -> Result<()> {
-    use std::io::{Read, Write};
+    use rand::TryRngCore;
+    use std::fmt::Write as _;
+    use std::io::Write;
     use std::os::unix::fs::OpenOptionsExt;
     let mut key = [0u8; 32];
-    std::fs::File::open("/dev/urandom")?.read_exact(&mut key)?;
-    let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+    rand::rngs::OsRng.try_fill_bytes(&mut key).context("no random bytes from the OS")?;
+    let mut hex = String::with_capacity(64);
+    for b in key {
+        let _ = write!(hex, "{b:02x}");
+    }
+    key.fill(0);
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)

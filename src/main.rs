@@ -188,6 +188,7 @@ fn run(cli: Cli) -> Result<()> {
             cstrctl::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, 1 << 20)?;
             let stop = Arc::new(AtomicBool::new(false));
+            // See `controller_signals` for why signal-hook serves both daemons.
             for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
                 signal_hook::flag::register(sig, stop.clone())
                     .context("installing signal handlers")?;
@@ -203,28 +204,8 @@ fn run(cli: Cli) -> Result<()> {
                 .enable_all()
                 .build()
                 .context("cannot start the tokio runtime")?;
+            let rx = controller_signals(config)?;
             runtime.block_on(async move {
-                use tokio::signal::unix::{SignalKind, signal};
-                let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
-                let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
-                let mut hup = signal(SignalKind::hangup()).context("installing the SIGHUP handler")?;
-                let (tx, rx) = tokio::sync::mpsc::channel(4);
-                tokio::spawn(async move {
-                    loop {
-                        let ev = tokio::select! {
-                            _ = term.recv() => { tracing::info!("SIGTERM: shutting down"); Event::Shutdown }
-                            _ = int.recv() => { tracing::info!("SIGINT: shutting down"); Event::Shutdown }
-                            _ = hup.recv() => {
-                                tracing::info!(config = %config.display(), "SIGHUP: re-reading the configuration");
-                                Event::Reload(Box::new(ControllerConfig::load(&config).map_err(|e| e.to_string())))
-                            }
-                        };
-                        let last = matches!(ev, Event::Shutdown);
-                        if tx.send(ev).await.is_err() || last {
-                            break;
-                        }
-                    }
-                });
                 cstrctl::controller::run(cfg, socket, rx, log).await.map(|_| ())
             })
         }
@@ -291,4 +272,46 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// The controller's signals as daemon events, from a thread of their own: SIGTERM and SIGINT
+/// stop it, SIGHUP re-reads `config`.
+///
+/// One signal mechanism serves both daemons: signal-hook. The plant's loop is synchronous and
+/// polls a flag that signal-hook sets; tokio's signals would need a runtime in the plant for
+/// the signals alone (and are built on signal-hook's registry anyway). The controller's
+/// events go from signal-hook's iterator into the channel its tokio side selects on.
+fn controller_signals(config: PathBuf) -> Result<tokio::sync::mpsc::Receiver<Event>> {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP])
+        .context("installing signal handlers")?;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    std::thread::Builder::new()
+        .name("cstrctl-signals".into())
+        .spawn(move || {
+            for sig in signals.forever() {
+                let ev = match sig {
+                    SIGHUP => {
+                        tracing::info!(config = %config.display(), "SIGHUP: re-reading the configuration");
+                        Event::Reload(Box::new(
+                            ControllerConfig::load(&config).map_err(|e| e.to_string()),
+                        ))
+                    }
+                    SIGTERM => {
+                        tracing::info!("SIGTERM: shutting down");
+                        Event::Shutdown
+                    }
+                    _ => {
+                        tracing::info!("SIGINT: shutting down");
+                        Event::Shutdown
+                    }
+                };
+                let last = matches!(ev, Event::Shutdown);
+                if tx.blocking_send(ev).is_err() || last {
+                    break;
+                }
+            }
+        })
+        .context("cannot start the signal thread")?;
+    Ok(rx)
 }

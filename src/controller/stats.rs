@@ -48,8 +48,9 @@ pub fn percentiles(h: &Histogram<u64>) -> Percentiles {
     }
 }
 
-fn histogram() -> Histogram<u64> {
-    // 1 ns to 1 h at 3 significant digits; values beyond are clamped by `saturating_record`.
+/// A histogram of latencies in ns, as both daemons keep them: 1 ns to 1 h at 3 significant
+/// digits (values beyond are clamped by `saturating_record`), so their percentiles compare.
+pub fn latency_histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 3_600_000_000_000, 3).expect("static histogram bounds")
 }
 
@@ -63,7 +64,11 @@ pub struct Histograms {
 
 impl Default for Histograms {
     fn default() -> Self {
-        Histograms { wakeup: histogram(), exec: histogram(), period: histogram() }
+        Histograms {
+            wakeup: latency_histogram(),
+            exec: latency_histogram(),
+            period: latency_histogram(),
+        }
     }
 }
 

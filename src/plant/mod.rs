@@ -15,7 +15,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
-use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, PlantSpec, Validator, parse_json, read_file, require_fields};
@@ -287,8 +286,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let period_ns = cfg.sample_period_ns();
     let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
     let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
-    let mut rtt =
-        Histogram::<u64>::new_with_bounds(1, 3_600_000_000_000, 3).expect("histogram bounds");
+    let mut rtt = crate::controller::stats::latency_histogram();
     let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
     let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
     let mut buf = [0u8; MAX_DATAGRAM + 1];
