@@ -407,25 +407,20 @@ pub fn read_plant_record(
     path: &Path,
     model: &crate::model::cstr::Cstr,
 ) -> Result<Vec<(Point, f64, String)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        let num = |j: usize| -> Result<f64> {
-            f.get(j)
-                .and_then(|s| s.parse::<f64>().ok())
-                .ok_or_else(|| anyhow!("{}:{}: bad field {j}", path.display(), i + 1))
-        };
-        let (t, c, temp, meas, u) = (num(0)?, num(1)?, num(2)?, num(3)?, num(4)?);
-        let x = model.to_state(c, temp);
-        out.push((
-            Point { t_s: t, x: [x[0], x[1]], temperature_k: temp, u },
-            meas,
-            f.get(5).unwrap_or(&"").to_string(),
-        ));
-    }
-    Ok(out)
+    let rows = crate::plant::read_record(path)?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            let x = model.to_state(r.c_mol_cm3, r.temperature_k);
+            let p = Point {
+                t_s: r.t_s,
+                x: [x[0], x[1]],
+                temperature_k: r.temperature_k,
+                u: r.u_cal_cm2_s_k,
+            };
+            (p, r.measured_temperature_k, r.plant_mode.as_str().to_string())
+        })
+        .collect())
 }
 
 fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<HilCase> {
@@ -475,20 +470,8 @@ fn plot_case(
     model: &crate::model::cstr::Cstr,
 ) -> Result<()> {
     let mut est = Vec::new();
-    if let Ok(text) = std::fs::read_to_string(dir.join("telemetry.csv")) {
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let col = |n: &str| header.iter().position(|h| *h == n);
-        if let (Some(ti), Some(th)) = (col("plant_time_s"), col("temperature_hat_k")) {
-            for l in lines {
-                let f: Vec<&str> = l.split(',').collect();
-                if let (Some(Ok(t)), Some(Ok(v))) =
-                    (f.get(ti).map(|s| s.parse::<f64>()), f.get(th).map(|s| s.parse::<f64>()))
-                {
-                    est.push((t, v));
-                }
-            }
-        }
+    if let Ok(rows) = crate::controller::stats::read_telemetry(&dir.join("telemetry.csv")) {
+        est.extend(rows.iter().map(|r| (r.plant_time_s, r.temperature_hat_k)));
     }
     let truth: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect();
     let t_d = model.scales.t_d;

@@ -2,11 +2,10 @@
 //! the style of the paper's, and the terminal table.
 
 use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::plot::{Panel, Role, Series, input_panels, write_svg};
 use crate::sim::{CaseRun, CaseSummary};
@@ -60,42 +59,73 @@ pub fn write_sim_outputs(
     Ok(())
 }
 
+/// One row of `trajectory-CASE.csv`: one per sample. The columns of the estimated parameters
+/// (`NAME_hat`) and of P's diagonal (`pII`) depend on the case's filter; by name, the rest read
+/// back as this type.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryRow<'a> {
+    /// Plant time, s.
+    pub t_s: f64,
+    /// True concentration, mol/cm³.
+    pub c_mol_cm3: f64,
+    /// True temperature, K.
+    pub temperature_k: f64,
+    /// The measured temperature, K.
+    pub measured_temperature_k: f64,
+    /// Estimated concentration, mol/cm³.
+    pub c_hat_mol_cm3: f64,
+    /// Estimated temperature, K.
+    pub temperature_hat_k: f64,
+    /// Estimated parameters, in the filter's order.
+    #[serde(skip_deserializing)]
+    pub params: &'a [f64],
+    /// P's diagonal.
+    #[serde(skip_deserializing)]
+    pub p_diag: &'a [f64],
+    /// β of the law (NaN in open loop).
+    pub beta: f64,
+    /// U applied, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// 1: the filter refused this sample.
+    pub filter_failed: u8,
+}
+
+impl TrajectoryRow<'_> {
+    /// The header of a case whose filter estimates `params`.
+    pub fn header(params: &[String]) -> Vec<String> {
+        let fixed =
+            "t_s,c_mol_cm3,temperature_k,measured_temperature_k,c_hat_mol_cm3,temperature_hat_k";
+        let mut h: Vec<String> = fixed.split(',').map(String::from).collect();
+        h.extend(params.iter().map(|p| format!("{p}_hat")));
+        h.extend((0..2 + params.len()).map(|i| format!("p{i}{i}")));
+        h.extend(["beta", "u_cal_cm2_s_k", "filter_failed"].map(String::from));
+        h
+    }
+}
+
 fn write_csv(path: &Path, run: &CaseRun) -> Result<()> {
     let m = &run.model;
     let file =
         std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
-    let mut w = std::io::BufWriter::new(file);
-    let n = 2 + run.spec.filter.estimate.len();
-    let mut header = String::from(
-        "t_s,c_mol_cm3,temperature_k,measured_temperature_k,c_hat_mol_cm3,temperature_hat_k",
-    );
-    for p in &run.spec.filter.estimate {
-        write!(header, ",{p}_hat")?;
-    }
-    for i in 0..n {
-        write!(header, ",p{i}{i}")?;
-    }
-    header.push_str(",beta,u_cal_cm2_s_k,filter_failed\n");
-    w.write_all(header.as_bytes())?;
+    let mut w = csv::WriterBuilder::new().has_headers(false).from_writer(file);
+    let estimate = &run.spec.filter.estimate;
+    let n = 2 + estimate.len();
+    w.write_record(TrajectoryRow::header(estimate))?;
     for r in &run.records {
         let e = &r.estimate;
-        let mut line = format!(
-            "{},{:e},{},{},{:e},{}",
-            r.t_s,
-            m.concentration(r.x[0]),
-            m.temperature(r.x[1]),
-            r.y_k,
-            m.concentration(e.x[0]),
-            m.temperature(e.x[1])
-        );
-        for j in 0..e.n_params {
-            write!(line, ",{}", e.params[j])?;
-        }
-        for j in 0..n {
-            write!(line, ",{:e}", e.p_diag[j])?;
-        }
-        writeln!(line, ",{:e},{:e},{}", r.beta, r.u, u8::from(r.filter_failed))?;
-        w.write_all(line.as_bytes())?;
+        w.serialize(TrajectoryRow {
+            t_s: r.t_s,
+            c_mol_cm3: m.concentration(r.x[0]),
+            temperature_k: m.temperature(r.x[1]),
+            measured_temperature_k: r.y_k,
+            c_hat_mol_cm3: m.concentration(e.x[0]),
+            temperature_hat_k: m.temperature(e.x[1]),
+            params: &e.params[..e.n_params],
+            p_diag: &e.p_diag[..n],
+            beta: r.beta,
+            u_cal_cm2_s_k: r.u,
+            filter_failed: u8::from(r.filter_failed),
+        })?;
     }
     w.flush().with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())

@@ -434,3 +434,44 @@ proptest::proptest! {
         proptest::prop_assert!(same(again.samples(), pair.samples()), "samples differ");
     }
 }
+
+/// The telemetry CSV the controller writes from its tick records reads back by column name,
+/// row for row, the filter's own columns (here k estimated) included in the header and in
+/// every row (the reader refuses a row of another length).
+#[test]
+fn telemetry_rows_read_back_by_name() {
+    let (p, mut c) = hil_configs(20.0, Faults::default());
+    c.filter.estimate = vec!["k".into()];
+    c.filter.p0 = cstrctl::config::P0Spec::All(1.0);
+    let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+    pair.run_to_end();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("telemetry.csv");
+    let model = c.physical.groups();
+    let mut stats = cstrctl::controller::stats::Stats::new(
+        model,
+        &c.filter.estimate,
+        Some((&path, 1)),
+        1e3,
+        1e3,
+    )
+    .unwrap();
+    for t in pair.ticks() {
+        stats.on_record(&t.record);
+    }
+    assert_eq!(stats.close_telemetry(), None);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let header = text.lines().next().unwrap();
+    assert!(header.contains(",temperature_hat_k,k_hat,p00,p11,p22,beta,"), "{header}");
+    let rows = cstrctl::controller::stats::read_telemetry(&path).unwrap();
+    assert_eq!(rows.len(), pair.ticks().len());
+    for (row, t) in rows.iter().zip(pair.ticks()) {
+        let r = &t.record;
+        assert_eq!((row.tick, row.sample_seq), (r.tick, r.sample.map(|s| s.seq)));
+        assert_eq!(row.temperature_hat_k, model.temperature(r.estimate.x[1]));
+        assert_eq!(row.u_cal_cm2_s_k, r.u_cal_cm2_s_k);
+        if let Some(s) = r.sample {
+            assert_eq!((row.plant_time_s, row.y_k), (s.plant_time_s, s.temperature_k));
+        }
+    }
+}

@@ -659,14 +659,10 @@ fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
         "controller: {}",
         std::fs::read_to_string(dir.join("controller.log")).unwrap()
     );
-    let record = std::fs::read_to_string(dir.join("plant.csv"))
+    let record = cstrctl::plant::read_record(&dir.join("plant.csv"))
         .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            (v[0].parse().unwrap(), v[2].parse().unwrap())
-        })
+        .iter()
+        .map(|r| (r.t_s, r.temperature_k))
         .collect();
     drop((plant_fd, ctrl_fd, sinks));
     LoopRun {

@@ -9,6 +9,8 @@ use std::time::Duration;
 use cstrctl::controller::TestHooks;
 use cstrctl::hil::{spawn_with_fd, spawn_with_fd_env, terminate};
 use cstrctl::net::bind_loopback_inheritable;
+use cstrctl::plant::RecordRow;
+use cstrctl::plant::core::PlantMode;
 use serde_json::{Value, json};
 
 const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
@@ -250,17 +252,6 @@ fn a_stopped_controller_counts_the_cycles_it_missed() {
     assert!(f(&s["deadline_misses"]) >= 1.0);
 }
 
-fn read_record(path: &Path) -> Vec<(f64, f64, f64, String)> {
-    let text = std::fs::read_to_string(path).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            (v[0].parse().unwrap(), v[2].parse().unwrap(), v[4].parse().unwrap(), v[5].to_string())
-        })
-        .collect()
-}
-
 /// Maximum cooling (the default fail-safe U) quenches this exothermic reactor: from T^d it
 /// crosses the unstable 414 K steady state after about 40 s of plant time, and then no U ≥ 0
 /// with a 350 K coolant can re-ignite it. The outage here is kept well inside that (a 50 ms
@@ -310,34 +301,37 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     // controller sessions.
     assert!(f(&summary["timeouts"]) >= 1.0, "{summary}");
     assert!(f(&summary["controller_sessions"]) >= 2.0, "{summary}");
-    let rec = read_record(&d.join("plant.csv"));
-    let fs: Vec<&(f64, f64, f64, String)> =
-        rec.iter().filter(|r| cstrctl::plant::is_fail_safe(&r.3)).collect();
+    let rec = cstrctl::plant::read_record(&d.join("plant.csv")).unwrap();
+    let fs: Vec<&RecordRow> = rec.iter().filter(|r| r.plant_mode == PlantMode::TimedOut).collect();
     assert!(!fs.is_empty(), "the plant never went fail-safe");
     // While fail-safe, the plant applies its fail-safe U (maximum cooling by default).
-    assert!(fs.iter().all(|r| r.2 == 1.5e-3));
-    let last_fs = fs.last().unwrap().0;
+    assert!(fs.iter().all(|r| r.u_cal_cm2_s_k == 1.5e-3));
+    let last_fs = fs.last().unwrap().t_s;
     assert!(
         last_fs > 290.0,
         "the fail-safe came after the kill at ~300 s, not only at {last_fs} s"
     );
-    let after: Vec<_> = rec.iter().filter(|r| r.0 > last_fs).collect();
-    assert!(after.iter().all(|r| r.3 == "commanded"), "control resumed");
+    let after: Vec<_> = rec.iter().filter(|r| r.t_s > last_fs).collect();
+    assert!(after.iter().all(|r| r.plant_mode == PlantMode::Commanded), "control resumed");
     // And control brings the reactor back: the last 100 s near the set point.
-    let before: Vec<f64> =
-        rec.iter().filter(|r| r.0 > 200.0 && r.0 < 280.0).map(|r| (r.1 - 460.91).abs()).collect();
+    let before: Vec<f64> = rec
+        .iter()
+        .filter(|r| r.t_s > 200.0 && r.t_s < 280.0)
+        .map(|r| (r.temperature_k - 460.91).abs())
+        .collect();
     if before.iter().sum::<f64>() / (before.len() as f64) >= 1.0 {
         let keep = dir.keep();
         panic!("not at the set point before the kill; see {}", keep.display());
     }
-    let tail: Vec<f64> = rec.iter().filter(|r| r.0 > 600.0).map(|r| (r.1 - 460.91).abs()).collect();
+    let tail: Vec<f64> =
+        rec.iter().filter(|r| r.t_s > 600.0).map(|r| (r.temperature_k - 460.91).abs()).collect();
     let mean = tail.iter().sum::<f64>() / tail.len() as f64;
     let windows: Vec<String> = (0..7)
         .map(|w| {
             let v: Vec<f64> = rec
                 .iter()
-                .filter(|r| r.0 >= w as f64 * 100.0 && r.0 < (w + 1) as f64 * 100.0)
-                .map(|r| r.1)
+                .filter(|r| r.t_s >= w as f64 * 100.0 && r.t_s < (w + 1) as f64 * 100.0)
+                .map(|r| r.temperature_k)
                 .collect();
             format!("{:.2}", v.iter().sum::<f64>() / v.len().max(1) as f64)
         })

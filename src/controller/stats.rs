@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use hdrhistogram::Histogram;
@@ -84,7 +84,7 @@ impl Histograms {
 #[derive(Debug)]
 struct Telemetry {
     path: PathBuf,
-    out: Option<BufWriter<File>>,
+    out: Option<csv::Writer<BufWriter<File>>>,
     decimation: u64,
     rows: u64,
     lost: u64,
@@ -202,21 +202,14 @@ impl Stats {
         let telemetry = match telemetry {
             None => None,
             Some((path, decimation)) => {
-                let mut header = String::from(
-                    "tick,scheduled_ns,wakeup_latency_us,exec_us,missed,skipped,new_samples,rejected,sample_seq,plant_time_s,y_k,innovation_k,c_hat_mol_cm3,temperature_hat_k",
-                );
-                for p in params {
-                    header.push_str(&format!(",{p}_hat"));
-                }
-                for i in 0..2 + params.len() {
-                    header.push_str(&format!(",p{i}{i}"));
-                }
-                header.push_str(",beta,u_cal_cm2_s_k,mode,fail_safe_reasons\n");
+                let header = TelemetryRow::header(params);
                 // An unwritable path does not stop the controller: telemetry is lost (and
                 // counted), control is not.
                 let opened = crate::report::create_output(path).and_then(|f| {
-                    let mut out = BufWriter::with_capacity(1 << 16, f);
-                    out.write_all(header.as_bytes())?;
+                    let mut out = csv::WriterBuilder::new()
+                        .has_headers(false)
+                        .from_writer(BufWriter::with_capacity(1 << 16, f));
+                    out.write_record(&header)?;
                     Ok(out)
                 });
                 let (out, error) = match opened {
@@ -261,10 +254,10 @@ impl Stats {
         }
         if let Some(t) = &mut self.telemetry {
             if r.tick % t.decimation == 0 {
-                let line = telemetry_line(r, &self.model, self.n_params);
+                let row = TelemetryRow::of(r, &self.model, self.n_params);
                 match &mut t.out {
                     Some(out) => {
-                        if let Err(e) = out.write_all(line.as_bytes()) {
+                        if let Err(e) = out.serialize(row) {
                             t.error = Some(format!("{}: {e}", t.path.display()));
                             t.out = None;
                             t.lost += 1;
@@ -299,7 +292,7 @@ impl Stats {
     pub fn close_telemetry(&mut self) -> Option<String> {
         let t = self.telemetry.as_mut()?;
         if let Some(mut out) = t.out.take() {
-            if let Err(e) = out.flush().and_then(|_| out.get_ref().sync_data()) {
+            if let Err(e) = out.flush().and_then(|_| out.get_ref().get_ref().sync_data()) {
                 t.error = Some(format!("{}: {e}", t.path.display()));
             }
         }
@@ -364,44 +357,96 @@ impl Stats {
     }
 }
 
-fn telemetry_line(r: &TickRecord, m: &Cstr, n_params: usize) -> String {
-    use std::fmt::Write as _;
-    let mut s = String::with_capacity(256);
-    let (seq, t, y, inn) = r.sample.map_or((String::new(), f64::NAN, f64::NAN, f64::NAN), |l| {
-        (l.seq.to_string(), l.plant_time_s, l.temperature_k, l.innovation_k)
-    });
-    let e = &r.estimate;
-    let _ = write!(
-        s,
-        "{},{},{:.3},{:.3},{},{},{},{},{},{},{},{:.4},{:e},{:.4}",
-        r.tick,
-        r.timing.scheduled_ns,
-        r.outcome.wakeup_latency_ns as f64 / 1000.0,
-        r.outcome.exec_ns as f64 / 1000.0,
-        u8::from(r.outcome.missed),
-        r.skipped,
-        r.new_samples,
-        r.rejected,
-        seq,
-        t,
-        y,
-        inn,
-        m.concentration(e.x[0]),
-        m.temperature(e.x[1]),
-    );
-    for j in 0..n_params {
-        let _ = write!(s, ",{}", e.params[j]);
+/// One row of the telemetry CSV (`telemetry_path`): written here, read back by `hil` for its
+/// figures, by column name. The columns of the estimated parameters (`NAME_hat`) and of P's
+/// diagonal (`pII`) depend on the filter: written in place, not read back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TelemetryRow<'a> {
+    /// Tick number.
+    pub tick: u64,
+    /// Its scheduled start, monotonic ns.
+    pub scheduled_ns: u64,
+    /// Wakeup latency, µs.
+    pub wakeup_latency_us: f64,
+    /// Execution time, µs.
+    pub exec_us: f64,
+    /// 1: the tick missed its deadline.
+    pub missed: u8,
+    /// Grid starts skipped after it.
+    pub skipped: u64,
+    /// Samples accepted in the tick.
+    pub new_samples: u32,
+    /// Datagrams rejected in the tick.
+    pub rejected: u32,
+    /// The newest accepted sample's sequence number (empty: none yet).
+    pub sample_seq: Option<u64>,
+    /// Its plant time, s (NaN: none yet).
+    pub plant_time_s: f64,
+    /// Its temperature, K (NaN: none yet).
+    pub y_k: f64,
+    /// Its innovation, K (NaN: none yet).
+    pub innovation_k: f64,
+    /// Estimated concentration, mol/cm³.
+    pub c_hat_mol_cm3: f64,
+    /// Estimated temperature, K.
+    pub temperature_hat_k: f64,
+    /// Estimated parameters, in the filter's order.
+    #[serde(skip_deserializing)]
+    pub params: &'a [f64],
+    /// P's diagonal.
+    #[serde(skip_deserializing)]
+    pub p_diag: &'a [f64],
+    /// β at the last sample.
+    pub beta: f64,
+    /// U commanded, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// `normal` or `fail-safe`.
+    pub mode: std::borrow::Cow<'a, str>,
+    /// Why fail-safe (empty: normal).
+    pub fail_safe_reasons: String,
+}
+
+impl<'a> TelemetryRow<'a> {
+    /// The header of a file whose filter estimates `params`.
+    pub fn header(params: &[String]) -> Vec<String> {
+        let fixed = "tick,scheduled_ns,wakeup_latency_us,exec_us,missed,skipped,new_samples,rejected,sample_seq,plant_time_s,y_k,innovation_k,c_hat_mol_cm3,temperature_hat_k";
+        let mut h: Vec<String> = fixed.split(',').map(String::from).collect();
+        h.extend(params.iter().map(|p| format!("{p}_hat")));
+        h.extend((0..2 + params.len()).map(|i| format!("p{i}{i}")));
+        h.extend(["beta", "u_cal_cm2_s_k", "mode", "fail_safe_reasons"].map(String::from));
+        h
     }
-    for j in 0..2 + n_params {
-        let _ = write!(s, ",{:e}", e.p_diag[j]);
+
+    /// The row of tick record `r`, with `n_params` parameters estimated.
+    pub fn of(r: &'a TickRecord, m: &Cstr, n_params: usize) -> Self {
+        let e = &r.estimate;
+        TelemetryRow {
+            tick: r.tick,
+            scheduled_ns: r.timing.scheduled_ns,
+            wakeup_latency_us: r.outcome.wakeup_latency_ns as f64 / 1000.0,
+            exec_us: r.outcome.exec_ns as f64 / 1000.0,
+            missed: u8::from(r.outcome.missed),
+            skipped: r.skipped,
+            new_samples: r.new_samples,
+            rejected: r.rejected,
+            sample_seq: r.sample.map(|l| l.seq),
+            plant_time_s: r.sample.map_or(f64::NAN, |l| l.plant_time_s),
+            y_k: r.sample.map_or(f64::NAN, |l| l.temperature_k),
+            innovation_k: r.sample.map_or(f64::NAN, |l| l.innovation_k),
+            c_hat_mol_cm3: m.concentration(e.x[0]),
+            temperature_hat_k: m.temperature(e.x[1]),
+            params: &e.params[..n_params],
+            p_diag: &e.p_diag[..2 + n_params],
+            beta: r.beta,
+            u_cal_cm2_s_k: r.u_cal_cm2_s_k,
+            mode: if r.mode == Mode::Normal { "normal" } else { "fail-safe" }.into(),
+            fail_safe_reasons: FailSafeReasons(r.reasons).describe(),
+        }
     }
-    let _ = writeln!(
-        s,
-        ",{:e},{:e},{},{}",
-        r.beta,
-        r.u_cal_cm2_s_k,
-        if r.mode == Mode::Normal { "normal" } else { "fail-safe" },
-        FailSafeReasons(r.reasons).describe()
-    );
-    s
+}
+
+/// The rows of a telemetry CSV, by column name (the filter-dependent columns left out).
+pub fn read_telemetry(path: &Path) -> std::io::Result<Vec<TelemetryRow<'static>>> {
+    let mut r = csv::Reader::from_path(path)?;
+    r.deserialize().collect::<Result<_, _>>().map_err(std::io::Error::other)
 }

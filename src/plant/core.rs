@@ -13,14 +13,16 @@ use crate::noise::Noise;
 use crate::protocol::{self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, Sample};
 use crate::session::SessionWindow;
 
-/// What U the plant applies and why.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// What U the plant applies and why (named in the record as [`PlantMode::as_str`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum PlantMode {
     /// The initial U, before any command.
     Initial,
     /// The latest command's U.
     Commanded,
     /// No command for the timeout: the configured fail-safe U.
+    #[serde(rename = "fail-safe")]
     TimedOut,
 }
 

@@ -8,7 +8,7 @@
 
 pub mod core;
 
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -274,12 +274,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         Some(p) => {
             let f = crate::report::create_output(p)
                 .with_context(|| format!("cannot create record {}", p.display()))?;
-            let mut w = BufWriter::new(f);
-            writeln!(
-                w,
-                "t_s,c_mol_cm3,temperature_k,measured_temperature_k,u_cal_cm2_s_k,plant_mode,last_command_seq,sent"
-            )?;
-            Some(w)
+            Some(csv::Writer::from_writer(BufWriter::new(f)))
         }
         None => None,
     };
@@ -360,18 +355,17 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             .went();
         if let Some(w) = &mut record {
             let x = core.state();
-            writeln!(
-                w,
-                "{},{:e},{},{},{:e},{},{},{}",
-                t_k,
-                model.concentration(x[0]),
-                model.temperature(x[1]),
-                sample.temperature_k,
-                core.u(),
-                core.mode().as_str(),
-                core.last_command_seq().map_or(String::new(), |s| s.to_string()),
-                u8::from(went)
-            )?;
+            w.serialize(RecordRow {
+                t_s: t_k,
+                c_mol_cm3: model.concentration(x[0]),
+                temperature_k: model.temperature(x[1]),
+                measured_temperature_k: sample.temperature_k,
+                u_cal_cm2_s_k: core.u(),
+                plant_mode: core.mode(),
+                last_command_seq: core.last_command_seq(),
+                sent: u8::from(went),
+            })
+            .context("writing the plant record")?;
         }
         k += 1;
     }
@@ -422,7 +416,34 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     Ok(summary)
 }
 
-/// Is `mode` the plant's fail-safe (for tests reading the record)?
-pub fn is_fail_safe(mode: &str) -> bool {
-    mode == PlantMode::TimedOut.as_str()
+/// One row of the plant's record (`record_path`): what the plant wrote, as `hil` and the
+/// tests read it back, by column name.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RecordRow {
+    /// Plant time of the sample, s.
+    pub t_s: f64,
+    /// True concentration, mol/cm³.
+    pub c_mol_cm3: f64,
+    /// True temperature, K.
+    pub temperature_k: f64,
+    /// The temperature sent (with its noise), K.
+    pub measured_temperature_k: f64,
+    /// U applied, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// Why that U.
+    pub plant_mode: PlantMode,
+    /// The newest command applied (empty: none yet).
+    pub last_command_seq: Option<u64>,
+    /// 1 when the sample left at once, 0 when the fault injector dropped or held it.
+    pub sent: u8,
+}
+
+/// Read a plant record written by [`run`].
+pub fn read_record(path: &Path) -> Result<Vec<RecordRow>> {
+    let mut r =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    r.deserialize()
+        .enumerate()
+        .map(|(i, row)| row.with_context(|| format!("{}: row {}", path.display(), i + 1)))
+        .collect()
 }
