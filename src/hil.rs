@@ -40,7 +40,7 @@ pub struct HilSpec {
     pub sample_timeout_ms: u64,
     /// Faults injected by the plant.
     pub faults: Faults,
-    /// Fields merged into the generated controller config (e.g. `rt`, `test_hooks`).
+    /// Fields merged into the generated controller config (e.g. `rt`, `align`).
     pub controller: serde_json::Map<String, serde_json::Value>,
     /// Fields merged into the generated plant config.
     pub plant: serde_json::Map<String, serde_json::Value>,
@@ -268,13 +268,20 @@ pub fn check_case(case: &CaseSpec) -> Vec<crate::config::FieldError> {
     out
 }
 
-/// Write 32 random bytes from the OS, hex-encoded, to a new file readable only by its owner.
+/// Write 32 random bytes from the OS, hex-encoded (the form an operator pastes from `openssl
+/// rand -hex 32`), to a new file readable only by its owner.
 pub fn write_random_key(path: &Path) -> Result<()> {
-    use std::io::{Read, Write};
+    use rand::TryRngCore;
+    use std::fmt::Write as _;
+    use std::io::Write;
     use std::os::unix::fs::OpenOptionsExt;
     let mut key = [0u8; 32];
-    std::fs::File::open("/dev/urandom")?.read_exact(&mut key)?;
-    let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+    rand::rngs::OsRng.try_fill_bytes(&mut key).context("no random bytes from the OS")?;
+    let mut hex = String::with_capacity(64);
+    for b in key {
+        let _ = write!(hex, "{b:02x}");
+    }
+    key.fill(0);
     let mut f = std::fs::OpenOptions::new()
         .write(true)
         .create_new(true)
@@ -287,12 +294,23 @@ pub fn write_random_key(path: &Path) -> Result<()> {
 
 /// Spawn `exe ARGS` with `fd` as its descriptor 3 and stderr to `log`.
 pub fn spawn_with_fd(exe: &Path, args: &[&str], fd: &OwnedFd, log: &Path) -> Result<Child> {
+    spawn_with_fd_env(exe, args, fd, log, &[])
+}
+
+/// As [`spawn_with_fd`], with these variables added to the child's environment.
+pub fn spawn_with_fd_env(
+    exe: &Path,
+    args: &[&str],
+    fd: &OwnedFd,
+    log: &Path,
+    env: &[(&str, &str)],
+) -> Result<Child> {
     let log =
         std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
     let raw = fd.as_raw_fd();
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
-    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM");
+    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM").envs(env.iter().copied());
     // SAFETY: between fork and exec only async-signal-safe calls: dup2 (which clears
     // FD_CLOEXEC on the new descriptor 3) or, when the socket already is 3, fcntl to clear it.
     unsafe {
@@ -389,25 +407,20 @@ pub fn read_plant_record(
     path: &Path,
     model: &crate::model::cstr::Cstr,
 ) -> Result<Vec<(Point, f64, String)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, line) in text.lines().enumerate().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        let num = |j: usize| -> Result<f64> {
-            f.get(j)
-                .and_then(|s| s.parse::<f64>().ok())
-                .ok_or_else(|| anyhow!("{}:{}: bad field {j}", path.display(), i + 1))
-        };
-        let (t, c, temp, meas, u) = (num(0)?, num(1)?, num(2)?, num(3)?, num(4)?);
-        let x = model.to_state(c, temp);
-        out.push((
-            Point { t_s: t, x: [x[0], x[1]], temperature_k: temp, u },
-            meas,
-            f.get(5).unwrap_or(&"").to_string(),
-        ));
-    }
-    Ok(out)
+    let rows = crate::plant::read_record(path)?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            let x = model.to_state(r.c_mol_cm3, r.temperature_k);
+            let p = Point {
+                t_s: r.t_s,
+                x: [x[0], x[1]],
+                temperature_k: r.temperature_k,
+                u: r.u_cal_cm2_s_k,
+            };
+            (p, r.measured_temperature_k, r.plant_mode.as_str().to_string())
+        })
+        .collect())
 }
 
 fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<HilCase> {
@@ -457,20 +470,8 @@ fn plot_case(
     model: &crate::model::cstr::Cstr,
 ) -> Result<()> {
     let mut est = Vec::new();
-    if let Ok(text) = std::fs::read_to_string(dir.join("telemetry.csv")) {
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let col = |n: &str| header.iter().position(|h| *h == n);
-        if let (Some(ti), Some(th)) = (col("plant_time_s"), col("temperature_hat_k")) {
-            for l in lines {
-                let f: Vec<&str> = l.split(',').collect();
-                if let (Some(Ok(t)), Some(Ok(v))) =
-                    (f.get(ti).map(|s| s.parse::<f64>()), f.get(th).map(|s| s.parse::<f64>()))
-                {
-                    est.push((t, v));
-                }
-            }
-        }
+    if let Ok(rows) = crate::controller::stats::read_telemetry(&dir.join("telemetry.csv")) {
+        est.extend(rows.iter().map(|r| (r.plant_time_s, r.temperature_hat_k)));
     }
     let truth: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect();
     let t_d = model.scales.t_d;

@@ -6,8 +6,8 @@
 
 use cstrctl::closed_loop::{ExecDelay, Pair, PairSpec, Stall};
 use cstrctl::control::ControlMode;
-use cstrctl::controller::ControllerConfig;
 use cstrctl::controller::core::FailSafeReasons;
+use cstrctl::controller::{ControllerConfig, TestHooks};
 use cstrctl::faults::{Fate, Faults};
 use cstrctl::hil::{HilSpec, configs_for};
 use cstrctl::plant::PlantConfig;
@@ -144,10 +144,14 @@ fn slow_controller(duration_s: f64) -> (PlantConfig, ControllerConfig) {
 fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
     // Every 10th tick takes 50 ms more: it misses its 15 ms deadline, and the starts at +20
     // and +40 ms pass while it runs.
-    let (p, mut c) = slow_controller(300.0);
-    c.test_hooks.inject_delay_every_n_ticks = 10;
-    c.test_hooks.inject_delay_us = 50_000;
-    let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+    let (p, c) = slow_controller(300.0);
+    let hooks = TestHooks {
+        inject_delay_every_n_ticks: 10,
+        inject_delay_us: 50_000,
+        ..TestHooks::default()
+    };
+    let spec = PairSpec::from_configs(&p, &c, None).with_hooks(&hooks);
+    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
     pair.run_to(3000 * MS);
     let d = pair.deadlines();
     let injected = (d.ticks - 1) / 10 + 1;
@@ -428,5 +432,46 @@ proptest::proptest! {
         let again = run();
         proptest::prop_assert!(same(again.ticks(), pair.ticks()), "ticks differ");
         proptest::prop_assert!(same(again.samples(), pair.samples()), "samples differ");
+    }
+}
+
+/// The telemetry CSV the controller writes from its tick records reads back by column name,
+/// row for row, the filter's own columns (here k estimated) included in the header and in
+/// every row (the reader refuses a row of another length).
+#[test]
+fn telemetry_rows_read_back_by_name() {
+    let (p, mut c) = hil_configs(20.0, Faults::default());
+    c.filter.estimate = vec!["k".into()];
+    c.filter.p0 = cstrctl::config::P0Spec::All(1.0);
+    let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+    pair.run_to_end();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("telemetry.csv");
+    let model = c.physical.groups();
+    let mut stats = cstrctl::controller::stats::Stats::new(
+        model,
+        &c.filter.estimate,
+        Some((&path, 1)),
+        1e3,
+        1e3,
+    )
+    .unwrap();
+    for t in pair.ticks() {
+        stats.on_record(&t.record);
+    }
+    assert_eq!(stats.close_telemetry(), None);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let header = text.lines().next().unwrap();
+    assert!(header.contains(",temperature_hat_k,k_hat,p00,p11,p22,beta,"), "{header}");
+    let rows = cstrctl::controller::stats::read_telemetry(&path).unwrap();
+    assert_eq!(rows.len(), pair.ticks().len());
+    for (row, t) in rows.iter().zip(pair.ticks()) {
+        let r = &t.record;
+        assert_eq!((row.tick, row.sample_seq), (r.tick, r.sample.map(|s| s.seq)));
+        assert_eq!(row.temperature_hat_k, model.temperature(r.estimate.x[1]));
+        assert_eq!(row.u_cal_cm2_s_k, r.u_cal_cm2_s_k);
+        if let Some(s) = r.sample {
+            assert_eq!((row.plant_time_s, row.y_k), (s.plant_time_s, s.temperature_k));
+        }
     }
 }

@@ -6,8 +6,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use cstrctl::hil::{spawn_with_fd, terminate};
+use cstrctl::controller::TestHooks;
+use cstrctl::hil::{spawn_with_fd, spawn_with_fd_env, terminate};
 use cstrctl::net::bind_loopback_inheritable;
+use cstrctl::plant::RecordRow;
+use cstrctl::plant::core::PlantMode;
 use serde_json::{Value, json};
 
 const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
@@ -81,10 +84,10 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
         assert_eq!(rows as f64, f(&ctl["telemetry_rows"]), "{name}: rows in the file");
         let t = &c["timing"];
         assert!(f(&t["ticks"]) > 4000.0 && f(&t["samples_ok"]) > 4900.0, "{t}");
+        // Percentiles of real histograms: ordered, and not all zero (each tick takes time).
         for k in ["wakeup_latency_us", "exec_time_us", "round_trip_us"] {
-            for p in ["p50", "p99", "max"] {
-                assert!(t[k][p].as_f64().is_some(), "timing.{k}.{p} missing");
-            }
+            let (p50, p99, max) = (f(&t[k]["p50"]), f(&t[k]["p99"]), f(&t[k]["max"]));
+            assert!(0.0 <= p50 && p50 <= p99 && p99 <= max && max > 0.0, "{name}: timing.{k}: {t}");
         }
     }
     let u = case(&s, "unfiltered");
@@ -167,15 +170,27 @@ fn controller_config(dir: &Path, plant: std::net::SocketAddr, extra: Value) -> P
     p
 }
 
-fn run_controller_for(dir: &Path, extra: Value, run: Duration, during: impl FnOnce(u32)) -> Value {
+/// Run a controller with config fields `extra` (and `hooks` in its environment, unless null)
+/// for `run`, calling `during` with its pid half-way; its final stats.
+fn run_controller_for(
+    dir: &Path,
+    extra: Value,
+    hooks: Value,
+    run: Duration,
+    during: impl FnOnce(u32),
+) -> Value {
     let (_plant_fd, plant_addr): (OwnedFd, _) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, _) = bind_loopback_inheritable().unwrap();
     let cfg = controller_config(dir, plant_addr, extra);
-    let mut child = spawn_with_fd(
+    let hooks = hooks.to_string();
+    let env: &[(&str, &str)] =
+        if hooks == "null" { &[] } else { &[(TestHooks::ENV, hooks.as_str())] };
+    let mut child = spawn_with_fd_env(
         Path::new(EXE),
         &["controller", "--config", cfg.to_str().unwrap()],
         &ctrl_fd,
         &dir.join("controller.log"),
+        env,
     )
     .unwrap();
     std::thread::sleep(run / 2);
@@ -197,8 +212,8 @@ fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
     let dir = tempfile::tempdir().unwrap();
     let s = run_controller_for(
         dir.path(),
-        json!({ "period_us": 20000, "deadline_us": 15000,
-                "test_hooks": { "inject_delay_every_n_ticks": 10, "inject_delay_us": 50000 } }),
+        json!({ "period_us": 20000, "deadline_us": 15000 }),
+        json!({ "inject_delay_every_n_ticks": 10, "inject_delay_us": 50000 }),
         Duration::from_secs(3),
         |_| {},
     );
@@ -220,6 +235,7 @@ fn a_stopped_controller_counts_the_cycles_it_missed() {
     let s = run_controller_for(
         dir.path(),
         json!({ "period_us": 20000, "deadline_us": 15000 }),
+        Value::Null,
         Duration::from_secs(3),
         |pid| {
             let t0 = std::time::Instant::now();
@@ -234,17 +250,6 @@ fn a_stopped_controller_counts_the_cycles_it_missed() {
     let missed = f(&s["missed_cycles"]);
     assert!((missed - expected).abs() <= 3.0, "missed cycles {missed}, expected ≈ {expected}: {s}");
     assert!(f(&s["deadline_misses"]) >= 1.0);
-}
-
-fn read_record(path: &Path) -> Vec<(f64, f64, f64, String)> {
-    let text = std::fs::read_to_string(path).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            (v[0].parse().unwrap(), v[2].parse().unwrap(), v[4].parse().unwrap(), v[5].to_string())
-        })
-        .collect()
 }
 
 /// Maximum cooling (the default fail-safe U) quenches this exothermic reactor: from T^d it
@@ -296,34 +301,37 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     // controller sessions.
     assert!(f(&summary["timeouts"]) >= 1.0, "{summary}");
     assert!(f(&summary["controller_sessions"]) >= 2.0, "{summary}");
-    let rec = read_record(&d.join("plant.csv"));
-    let fs: Vec<&(f64, f64, f64, String)> =
-        rec.iter().filter(|r| cstrctl::plant::is_fail_safe(&r.3)).collect();
+    let rec = cstrctl::plant::read_record(&d.join("plant.csv")).unwrap();
+    let fs: Vec<&RecordRow> = rec.iter().filter(|r| r.plant_mode == PlantMode::TimedOut).collect();
     assert!(!fs.is_empty(), "the plant never went fail-safe");
     // While fail-safe, the plant applies its fail-safe U (maximum cooling by default).
-    assert!(fs.iter().all(|r| r.2 == 1.5e-3));
-    let last_fs = fs.last().unwrap().0;
+    assert!(fs.iter().all(|r| r.u_cal_cm2_s_k == 1.5e-3));
+    let last_fs = fs.last().unwrap().t_s;
     assert!(
         last_fs > 290.0,
         "the fail-safe came after the kill at ~300 s, not only at {last_fs} s"
     );
-    let after: Vec<_> = rec.iter().filter(|r| r.0 > last_fs).collect();
-    assert!(after.iter().all(|r| r.3 == "commanded"), "control resumed");
+    let after: Vec<_> = rec.iter().filter(|r| r.t_s > last_fs).collect();
+    assert!(after.iter().all(|r| r.plant_mode == PlantMode::Commanded), "control resumed");
     // And control brings the reactor back: the last 100 s near the set point.
-    let before: Vec<f64> =
-        rec.iter().filter(|r| r.0 > 200.0 && r.0 < 280.0).map(|r| (r.1 - 460.91).abs()).collect();
+    let before: Vec<f64> = rec
+        .iter()
+        .filter(|r| r.t_s > 200.0 && r.t_s < 280.0)
+        .map(|r| (r.temperature_k - 460.91).abs())
+        .collect();
     if before.iter().sum::<f64>() / (before.len() as f64) >= 1.0 {
         let keep = dir.keep();
         panic!("not at the set point before the kill; see {}", keep.display());
     }
-    let tail: Vec<f64> = rec.iter().filter(|r| r.0 > 600.0).map(|r| (r.1 - 460.91).abs()).collect();
+    let tail: Vec<f64> =
+        rec.iter().filter(|r| r.t_s > 600.0).map(|r| (r.temperature_k - 460.91).abs()).collect();
     let mean = tail.iter().sum::<f64>() / tail.len() as f64;
     let windows: Vec<String> = (0..7)
         .map(|w| {
             let v: Vec<f64> = rec
                 .iter()
-                .filter(|r| r.0 >= w as f64 * 100.0 && r.0 < (w + 1) as f64 * 100.0)
-                .map(|r| r.1)
+                .filter(|r| r.t_s >= w as f64 * 100.0 && r.t_s < (w + 1) as f64 * 100.0)
+                .map(|r| r.temperature_k)
                 .collect();
             format!("{:.2}", v.iter().sum::<f64>() / v.len().max(1) as f64)
         })
@@ -351,7 +359,9 @@ fn a_loop_that_spins_to_its_starts_converges_without_allocating() {
     assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
     let cpu = f(&ctl["rt_thread_cpu_percent"]);
     assert!(cpu > 0.0 && cpu <= 100.0, "rt_thread_cpu_percent {cpu}");
-    assert!(ctl["spin_overruns"].is_u64(), "{ctl}");
+    // An overrun is a tick whose early wakeup came too late to spin: at most every tick.
+    let (overruns, ticks) = (f(&ctl["spin_overruns"]), f(&ctl["ticks"]));
+    assert!(ticks > 3000.0 && overruns <= ticks, "{ctl}");
 }
 
 /// `align`: the ticks follow the samples' phase and wait in the tick for their own sample.
@@ -369,7 +379,12 @@ fn an_aligned_loop_converges_without_allocating() {
     );
     let ctl = &c["controller"];
     assert_eq!(ctl["rt_thread_allocations"], 0, "{ctl}");
-    assert!(ctl["waited_for_sample"].is_u64() && ctl["realignments"].is_u64(), "{ctl}");
+    // Some of the 4000 ticks waited (the rule is tested exactly in `rt_loop`); waits are
+    // per tick, and a shift takes three samples running off phase.
+    let (waited, shifts, ticks) =
+        (f(&ctl["waited_for_sample"]), f(&ctl["realignments"]), f(&ctl["ticks"]));
+    assert!(ticks > 3000.0 && waited > 0.0 && waited <= ticks, "{ctl}");
+    assert!(shifts <= ticks / 3.0, "{ctl}");
 }
 
 #[test]
