@@ -178,3 +178,21 @@ fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
         assert!(est < 1.0, "{seed}: estimation error {est} K after the stall");
     }
 }
+
+/// What `cstrctl hil` runs with no arguments (the shipped-law scenario) is the filter the
+/// shipped controller configs run, not a copy that drifts from it.
+#[test]
+fn the_main_job_and_the_shipped_configs_run_one_filter() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config");
+    let shipped = |f: &str| {
+        cstrctl::controller::ControllerConfig::load(&std::path::Path::new(dir).join(f))
+            .unwrap()
+            .filter
+    };
+    let want = shipped("controller.json");
+    assert_eq!(shipped("reactor2.json"), want);
+    assert!(want.consistency.is_some() && !want.process_noise.is_empty(), "{want:?}");
+    for c in Scenario::load("shipped-law").unwrap().cases {
+        assert_eq!(c.filter, want, "shipped-law case {}", c.name);
+    }
+}
