@@ -59,7 +59,7 @@ pub struct Cusum {
     pub threshold: f64,
 }
 
-/// The sliding-window NIS and innovation-mean tests.
+/// The sliding-window NIS test and the bias CUSUM.
 #[derive(Debug, Clone)]
 pub struct ConsistencyMonitor {
     ring: Box<[f64]>,
