@@ -550,22 +550,16 @@ impl Pair {
         let outcome = self.tracker.record(&timing);
         let skipped = self.schedule.advance(sent);
         self.tracker.record_skipped(skipped);
-        let (beta, _) = self.controller.law_output();
         self.ticks.push(TickLog {
-            record: TickRecord {
+            record: TickRecord::after_command(
+                &self.controller,
+                &cmd,
                 tick,
                 timing,
                 outcome,
                 skipped,
-                new_samples: accepted,
-                rejected,
-                sample: self.controller.last_sample(),
-                estimate: self.controller.estimate(),
-                beta,
-                u_cal_cm2_s_k: cmd.u_cal_cm2_s_k,
-                mode: cmd.mode,
-                reasons: self.controller.reasons().0,
-            },
+                (accepted, rejected),
+            ),
             command: cmd,
             counters: *self.controller.counters(),
         });

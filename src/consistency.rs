@@ -98,16 +98,6 @@ impl ConsistencyMonitor {
         }
     }
 
-    /// The window length W.
-    pub fn window(&self) -> usize {
-        self.ring.len()
-    }
-
-    /// The χ²_W bound of Σ z².
-    pub fn nis_bound(&self) -> f64 {
-        self.nis_bound
-    }
-
     /// The last full window's statistics.
     pub fn last(&self) -> WindowStats {
         self.last

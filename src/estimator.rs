@@ -299,16 +299,6 @@ impl Estimator {
         Ok(self.observe(r, hph))
     }
 
-    /// The normalised innovation squared of a sample y (dimensionless temperature) against
-    /// the current estimate, without using it (NaN without a monitor): what an innovation
-    /// gate tests.
-    pub fn nis_of(&self, y: f64) -> f64 {
-        let Some(m) = &self.monitor else { return f64::NAN };
-        let e = self.estimate();
-        let r = y - e.x[1];
-        r * r / (e.p_diag[1] + m.r)
-    }
-
     /// Count a sample the innovation gate refused into the consistency window: a filter
     /// whose estimate has left the truth refuses the truth, and that is what the monitor is
     /// there to see. Returns the detection, if this sample completed one (P inflated).

@@ -334,15 +334,11 @@ where
         if t1 - self.t > self.settings.max_gap {
             return Err(FilterError::GapTooLong);
         }
-        let x = &self.state.x;
-        let H = self.model.h_x(x);
-        let HS = H * self.state.s;
-        let update = Update { innovation: y - self.model.h(x), hph: HS * HS.transpose() };
         match self.try_advance(t1, u, y) {
             Ok((s, up)) => {
                 self.state = s;
                 self.t = t1;
-                Ok(up.unwrap_or(update))
+                Ok(up)
             }
             Err(e) => {
                 self.t = t1;
@@ -363,7 +359,7 @@ where
         t1: f64,
         u: &InputProfile<NU>,
         y: &SVector<f64, NY>,
-    ) -> Result<(FilterState<NX>, Option<Update<NY>>), FilterError> {
+    ) -> Result<(FilterState<NX>, Update<NY>), FilterError> {
         let mut integ = self.integrator;
         let (s, update) = match self.settings.form {
             FilterForm::Continuous => {
@@ -374,13 +370,13 @@ where
                 if t_hold - self.t <= resolution {
                     t_hold = self.t;
                 }
+                let update = self.innovation(&self.state, y);
                 let s = self.integrate_span(&mut integ, self.t, self.state, t_hold, u, None)?;
-                (self.integrate_span(&mut integ, t_hold, s, t1, u, Some(y))?, None)
+                (self.integrate_span(&mut integ, t_hold, s, t1, u, Some(y))?, update)
             }
             FilterForm::ContinuousDiscrete => {
                 let s = self.integrate_span(&mut integ, self.t, self.state, t1, u, None)?;
-                let (s, up) = self.potter_update(&s, y)?;
-                (s, Some(up))
+                self.potter_update(&s, y)?
             }
         };
         check(&s, self.settings.p_max)?;
@@ -462,6 +458,13 @@ where
         FilterState { x: dx, s: G * s.s }
     }
 
+    /// y − h(x̂) and h_x P h_xᵀ at `s`.
+    #[allow(non_snake_case)]
+    fn innovation(&self, s: &FilterState<NX>, y: &SVector<f64, NY>) -> Update<NY> {
+        let HS = self.model.h_x(&s.x) * s.s;
+        Update { innovation: y - self.model.h(&s.x), hph: HS * HS.transpose() }
+    }
+
     /// The discrete update in Potter's square-root form, one measurement component at a
     /// time (R diagonal): S⁺ = S (I − γ a aᵀ/σ²), a = Sᵀ h_jᵀ, σ² = aᵀa + R_jj,
     /// γ = 1/(1 + √(R_jj/σ²)); S⁺S⁺ᵀ is the Joseph-form P⁺ exactly.
@@ -472,9 +475,8 @@ where
         y: &SVector<f64, NY>,
     ) -> Result<(FilterState<NX>, Update<NY>), FilterError> {
         let H = self.model.h_x(&prior.x);
-        let r0 = y - self.model.h(&prior.x);
-        let HS = H * prior.s;
-        let update = Update { innovation: r0, hph: HS * HS.transpose() };
+        let update = self.innovation(prior, y);
+        let r0 = update.innovation;
         let mut s = *prior;
         for j in 0..NY {
             let h = H.row(j);

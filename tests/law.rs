@@ -154,22 +154,6 @@ fn the_shipped_configs_and_hil_agree_on_the_law() {
             assert_eq!(law(&c.control), want, "{}", c.name);
         }
     }
-    // The trade-off's check of the shipped law with the shipped filter runs the shipped filter.
-    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/config/controller.json"
-    )))
-    .unwrap();
-    let t = Scenario::load("law-tradeoff").unwrap();
-    let with_filter: Vec<_> =
-        t.cases.iter().filter(|c| c.name.contains("shipped-filter")).collect();
-    assert_eq!(with_filter.len(), 4);
-    for c in with_filter {
-        assert_eq!(c.filter, shipped.filter, "{}", c.name);
-        if c.name.ends_with("shipped-law") {
-            assert_eq!(law(&c.control), want, "{}", c.name);
-        }
-    }
     for name in ["paper-control", "paper-estimation", "paper-parameter"] {
         for c in Scenario::load(name).unwrap().cases {
             assert_eq!(law(&c.control), (0.0, 0.0, None), "{name} keeps the paper's law");

@@ -18,7 +18,7 @@ use crate::controller::core::{ControllerCore, CoreCounters, LastSample};
 use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
 use crate::estimator::Estimate;
 pub use crate::net::Datagrams;
-use crate::protocol::{self, Key, MAX_DATAGRAM, Mode};
+use crate::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
 pub use crate::rt::Clock;
 
 /// One tick, as recorded for histograms and telemetry.
@@ -48,6 +48,35 @@ pub struct TickRecord {
     pub mode: Mode,
     /// Fail-safe reasons (bits of `FailSafeReasons`).
     pub reasons: u8,
+}
+
+impl TickRecord {
+    /// The record of tick `tick`, which sent `cmd`: its deadline figures, the (accepted,
+    /// rejected) counts of its drain, and the rest read from the core after the command.
+    pub fn after_command(
+        core: &ControllerCore,
+        cmd: &Command,
+        tick: u64,
+        timing: TickTiming,
+        outcome: TickOutcome,
+        skipped: u64,
+        (new_samples, rejected): (u32, u32),
+    ) -> Self {
+        TickRecord {
+            tick,
+            timing,
+            outcome,
+            skipped,
+            new_samples,
+            rejected,
+            sample: core.last_sample(),
+            estimate: core.estimate(),
+            beta: core.law_output().0,
+            u_cal_cm2_s_k: cmd.u_cal_cm2_s_k,
+            mode: cmd.mode,
+            reasons: core.reasons().0,
+        }
+    }
 }
 
 /// Counters of the loop itself, beside the core's.
@@ -396,7 +425,6 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             }
             // The command is the tick's last work: sent and finished are one reading.
             let sent = self.clock.monotonic_ns();
-            let (beta, _) = self.core.law_output();
             let timing = TickTiming {
                 scheduled_ns: scheduled,
                 woke_ns: woke,
@@ -415,20 +443,15 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                 self.schedule.catch_up(self.clock.monotonic_ns());
                 counters.realignments += 1;
             }
-            let record = TickRecord {
+            let record = TickRecord::after_command(
+                &self.core,
+                &cmd,
                 tick,
                 timing,
                 outcome,
                 skipped,
-                new_samples: accepted,
-                rejected,
-                sample: self.core.last_sample(),
-                estimate: self.core.estimate(),
-                beta,
-                u_cal_cm2_s_k: cmd.u_cal_cm2_s_k,
-                mode: cmd.mode,
-                reasons: self.core.reasons().0,
-            };
+                (accepted, rejected),
+            );
             if self.records.push(record).is_err() {
                 counters.records_dropped += 1;
             }
