@@ -458,7 +458,8 @@ pub struct InitialState {
     pub temperature_k: f64,
 }
 
-/// P(0): one number for every element, or the whole symmetric matrix.
+/// P(0): one number for every element, the whole symmetric matrix, or the standard
+/// deviations of the initial errors in physical units (a diagonal P(0)).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum P0Spec {
@@ -466,6 +467,39 @@ pub enum P0Spec {
     All(f64),
     /// Row-major, n×n, symmetric.
     Matrix(Vec<Vec<f64>>),
+    /// Independent initial errors of the given standard deviations.
+    Sd(P0Sd),
+}
+
+/// How far off x̂(0) may be, one standard deviation per component (config `filter.p0` as
+/// `{concentration_sd_mol_cm3, temperature_sd_k, parameter_sd}`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct P0Sd {
+    /// σ of ĉ(0), mol/cm³.
+    pub concentration_sd_mol_cm3: f64,
+    /// σ of T̂(0), K.
+    pub temperature_sd_k: f64,
+    /// σ of each estimated parameter's initial guess (dimensionless, as the parameter), in
+    /// the order of `filter.estimate`.
+    #[serde(default)]
+    pub parameter_sd: Vec<f64>,
+}
+
+impl P0Spec {
+    /// The n×n matrix, dimensionless; `c0_mol_cm3` and `t0_k` are the model's scales.
+    pub fn matrix(&self, n: usize, c0_mol_cm3: f64, t0_k: f64) -> nalgebra::DMatrix<f64> {
+        match self {
+            P0Spec::All(v) => nalgebra::DMatrix::repeat(n, n, *v),
+            P0Spec::Matrix(rows) => nalgebra::DMatrix::from_fn(n, n, |i, j| rows[i][j]),
+            P0Spec::Sd(sd) => nalgebra::DMatrix::from_fn(n, n, |i, j| match (i, j) {
+                (0, 0) => (sd.concentration_sd_mol_cm3 / c0_mol_cm3).powi(2),
+                (1, 1) => (sd.temperature_sd_k / t0_k).powi(2),
+                (i, j) if i == j => sd.parameter_sd.get(i - 2).map_or(0.0, |v| v * v),
+                _ => 0.0,
+            }),
+        }
+    }
 }
 
 /// The filter's settings (all dimensionless but the times).
@@ -486,6 +520,9 @@ pub struct FilterSpec {
     pub m: f64,
     /// R, the measurement variance of the discrete update (dimensionless); default 1/(M Δτ).
     pub r: Option<f64>,
+    /// Where R comes from instead of M: the sensor's declared noise, or an estimate from
+    /// the innovations (`filter.measurement_noise`; null: the paper's M, or `r`).
+    pub measurement_noise: Option<MeasurementNoiseSpec>,
     /// Diagonal of the fictitious process noise added to P' (one per element of z); empty: off.
     pub process_noise: Vec<f64>,
     /// The integrator of the filter equations.
@@ -502,12 +539,77 @@ pub struct FilterSpec {
     pub failures: FailureSpec,
 }
 
+/// The measurement noise the filter assumes (config `filter.measurement_noise`): declared
+/// from the sensor's data sheet, σ(T) = √(sd_k² + (relative · T_rel)²), or estimated from the
+/// innovations (`adaptive`); either way bounded by `min_sd_k` and `max_sd_k`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MeasurementNoiseSpec {
+    /// Additive standard deviation, K.
+    pub sd_k: Option<f64>,
+    /// Multiplicative part: this fraction of the temperature named by `relative_to`.
+    pub relative: Option<f64>,
+    /// What `relative` multiplies: `absolute` (T in K, as error model I) or `desired`
+    /// (|T − T^d|, as error model II).
+    pub relative_to: RelativeTo,
+    /// Estimate σ from the innovations instead (excludes `sd_k` and `relative`).
+    pub adaptive: Option<AdaptiveNoiseSpec>,
+    /// Smallest σ used, K: a sensor is never exact, and R = 0 would make the filter
+    /// trust one sample absolutely.
+    pub min_sd_k: f64,
+    /// Largest σ used, K.
+    pub max_sd_k: f64,
+}
+
+impl Default for MeasurementNoiseSpec {
+    fn default() -> Self {
+        MeasurementNoiseSpec {
+            sd_k: None,
+            relative: None,
+            relative_to: RelativeTo::Absolute,
+            adaptive: None,
+            min_sd_k: 0.01,
+            max_sd_k: 500.0,
+        }
+    }
+}
+
+/// The temperature a multiplicative measurement error is proportional to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RelativeTo {
+    /// T itself, K.
+    #[default]
+    Absolute,
+    /// |T − T^d|.
+    Desired,
+}
+
+/// Covariance matching on the innovations (config `filter.measurement_noise.adaptive`; see
+/// `crate::estimator`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptiveNoiseSpec {
+    /// σ assumed until the window has filled, K.
+    pub initial_sd_k: f64,
+    /// Length of the exponential window, samples, 10..=100000.
+    pub window_samples: u32,
+}
+
+impl Default for AdaptiveNoiseSpec {
+    fn default() -> Self {
+        AdaptiveNoiseSpec { initial_sd_k: 20.0, window_samples: 100 }
+    }
+}
+
 /// The filter-consistency monitor (config `filter.consistency`; see `crate::consistency`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConsistencySpec {
-    /// Standard deviation of the measurement noise, K (error model I at T^d: 46 K).
-    pub measurement_sd_k: f64,
+    /// Standard deviation of the measurement noise, K, that normalises the innovations;
+    /// null: the filter's own R when `measurement_noise` gives one, else 46 K (error model I
+    /// at T^d).
+    pub measurement_sd_k: Option<f64>,
     /// Samples in the sliding window, 10..=100000.
     pub window_samples: u32,
     /// Significance of each test per evaluation, (0, 0.1].
@@ -527,7 +629,7 @@ pub struct ConsistencySpec {
 impl Default for ConsistencySpec {
     fn default() -> Self {
         ConsistencySpec {
-            measurement_sd_k: 46.0,
+            measurement_sd_k: None,
             window_samples: 300,
             significance: 1e-5,
             persist_samples: 30,
@@ -567,6 +669,7 @@ impl Default for FilterSpec {
             p0: P0Spec::All(2.0),
             m: 20.0,
             r: None,
+            measurement_noise: None,
             process_noise: Vec::new(),
             integrator: IntegratorConfig::Rk4 { substeps: 1 },
             max_step_s: 1.0,
@@ -574,6 +677,63 @@ impl Default for FilterSpec {
             p_max: 1e6,
             consistency: None,
             failures: FailureSpec::default(),
+        }
+    }
+}
+
+impl MeasurementNoiseSpec {
+    fn validate(&self, v: &mut Validator, p: &str, filter: &FilterSpec) {
+        if let Some(sd) = self.sd_k {
+            v.range(&format!("{p}sd_k"), sd, 0.0, 1000.0);
+        }
+        if let Some(rel) = self.relative {
+            v.range(&format!("{p}relative"), rel, 0.0, 1.0);
+        }
+        v.range_open_low(&format!("{p}min_sd_k"), self.min_sd_k, 0.0, 1000.0);
+        v.range(&format!("{p}max_sd_k"), self.max_sd_k, self.min_sd_k, 1e4);
+        match &self.adaptive {
+            Some(a) => {
+                if self.sd_k.is_some() || self.relative.is_some() {
+                    v.fail(
+                        &format!("{p}adaptive"),
+                        "given with sd_k or relative",
+                        "either a declared noise (sd_k, relative) or adaptive, not both",
+                    );
+                }
+                if filter.form != crate::filter::FilterForm::ContinuousDiscrete {
+                    v.fail(
+                        &format!("{p}adaptive"),
+                        format!("with filter.form {:?}", filter.form),
+                        "only with filter.form \"continuous-discrete\" (it matches the \
+                         innovations of the discrete update)",
+                    );
+                }
+                v.range(
+                    &format!("{p}adaptive.initial_sd_k"),
+                    a.initial_sd_k,
+                    self.min_sd_k,
+                    self.max_sd_k,
+                );
+                v.int_range(
+                    &format!("{p}adaptive.window_samples"),
+                    u64::from(a.window_samples),
+                    10,
+                    100_000,
+                );
+            }
+            None if self.sd_k.is_none() && self.relative.is_none() => v.fail(
+                &format!("{p}sd_k"),
+                "none of sd_k, relative, adaptive",
+                "at least one of sd_k, relative (a declared noise) or adaptive",
+            ),
+            None => {}
+        }
+        if filter.r.is_some() {
+            v.fail(
+                &format!("{p}sd_k"),
+                "given with filter.r",
+                "either filter.r or filter.measurement_noise",
+            );
         }
     }
 }
@@ -679,7 +839,9 @@ impl FilterSpec {
         v.range_open_low(&format!("{prefix}p_max"), self.p_max, 0.0, 1e12);
         if let Some(c) = &self.consistency {
             let p = format!("{prefix}consistency.");
-            v.range_open_low(&format!("{p}measurement_sd_k"), c.measurement_sd_k, 0.0, 1000.0);
+            if let Some(sd) = c.measurement_sd_k {
+                v.range_open_low(&format!("{p}measurement_sd_k"), sd, 0.0, 1000.0);
+            }
             v.int_range(&format!("{p}window_samples"), u64::from(c.window_samples), 10, 100_000);
             v.range_open_low(&format!("{p}significance"), c.significance, 0.0, 0.1);
             v.int_range(
@@ -694,6 +856,9 @@ impl FilterSpec {
                 validate_covariance(v, &format!("{p}inflate_p"), ip, n);
             }
         }
+        if let Some(mn) = &self.measurement_noise {
+            mn.validate(v, &format!("{prefix}measurement_noise."), self);
+        }
         validate_covariance(v, &format!("{prefix}p0"), &self.p0, n);
         let f = &self.failures;
         v.int_range(&format!("{prefix}failures.max_failures"), u64::from(f.max_failures), 1, 64);
@@ -706,6 +871,30 @@ impl FilterSpec {
 fn validate_covariance(v: &mut Validator, field: &str, p: &P0Spec, n: usize) {
     match p {
         P0Spec::All(x) => v.range_open_low(field, *x, 0.0, 1e6),
+        P0Spec::Sd(sd) => {
+            v.range_open_low(
+                &format!("{field}.concentration_sd_mol_cm3"),
+                sd.concentration_sd_mol_cm3,
+                0.0,
+                1.0,
+            );
+            v.range_open_low(
+                &format!("{field}.temperature_sd_k"),
+                sd.temperature_sd_k,
+                0.0,
+                1000.0,
+            );
+            if sd.parameter_sd.len() != n - 2 {
+                v.fail(
+                    &format!("{field}.parameter_sd"),
+                    format!("{:?}", sd.parameter_sd),
+                    format!("{} numbers, one per estimated parameter", n - 2),
+                );
+            }
+            for (i, x) in sd.parameter_sd.iter().enumerate() {
+                v.range_open_low(&format!("{field}.parameter_sd[{i}]"), *x, 0.0, 1000.0);
+            }
+        }
         P0Spec::Matrix(rows) => {
             let square = rows.len() == n && rows.iter().all(|r| r.len() == n);
             if !square {

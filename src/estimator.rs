@@ -6,7 +6,7 @@
 
 use nalgebra::{SMatrix, Vector1, Vector2};
 
-use crate::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, Validator};
+use crate::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, RelativeTo, Validator};
 use crate::consistency::{ConsistencyMonitor, Cusum, Inconsistency, WindowStats};
 use crate::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
 use crate::model::augmented::{Augmented, Parametric};
@@ -14,6 +14,10 @@ use crate::model::cstr::Cstr;
 
 /// Largest augmented dimension supported.
 pub const MAX_N: usize = 5;
+
+/// σ the consistency monitor normalises with when neither `filter.consistency.
+/// measurement_sd_k` nor `filter.measurement_noise` says: error model I at T^d, K.
+pub const DEFAULT_MONITOR_SD_K: f64 = 46.0;
 
 /// The filter and its prior, at one dimension.
 #[derive(Debug, Clone)]
@@ -33,14 +37,103 @@ pub struct Estimator {
     dim: Dim,
     monitor: Option<Monitor>,
     inflations: u64,
+    noise: NoiseSource,
+    /// The R of the last sample (dimensionless).
+    r: f64,
+    /// T0, K (R in kelvin for reports).
+    t0_k: f64,
 }
 
 /// The consistency monitor and the measurement variance it normalises with.
 #[derive(Debug, Clone)]
 struct Monitor {
     test: ConsistencyMonitor,
-    /// R of the measurement noise, dimensionless ((σ/T0)²).
+    /// R of the measurement noise, dimensionless ((σ/T0)²); None: the filter's own R.
+    r: Option<f64>,
+}
+
+/// Where the filter's R comes from, sample by sample (`filter.measurement_noise`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum NoiseSource {
+    /// The paper's M (or `filter.r`): one R throughout.
+    Fixed,
+    /// The sensor's declared noise at the current estimate: R(x̂) = var + (rel (x̂2 +
+    /// offset))², with offset ψ for a fraction of T, 0 for a fraction of T − T^d; bounded.
+    Declared { var: f64, rel: f64, offset: f64, min: f64, max: f64 },
+    /// Estimated from the innovations.
+    Adaptive(AdaptiveR),
+}
+
+impl NoiseSource {
+    /// R for a sample about to be used, at the estimate x̂2 before it (None: unchanged).
+    fn variance(&self, x2: f64) -> Option<f64> {
+        match *self {
+            NoiseSource::Fixed => None,
+            NoiseSource::Declared { var, rel, offset, min, max } => {
+                Some((var + (rel * (x2 + offset)).powi(2)).clamp(min, max))
+            }
+            NoiseSource::Adaptive(a) => Some(a.r),
+        }
+    }
+}
+
+/// The measurement noise estimated from the post-fit residuals over an exponential window
+/// (residual-based covariance matching: Mohamed & Schwarz 1999, "Adaptive Kalman filtering
+/// for INS/GPS", J. Geodesy 73; with a forgetting factor, Akhlaghi, Zhou & Huang 2017,
+/// "Adaptive adjustment of noise covariance in Kalman filter for dynamic state estimation").
+/// For a consistent filter the residual ε = y − h(x̂⁺) after the discrete update has
+/// E[ε²] = R − h_x P⁺ h_xᵀ, so
+///
+/// ```text
+/// R̂ = ⟨ε² + h_x P⁺ h_xᵀ⟩,   clamped to [R_min, R_max]
+/// ```
+///
+/// with ⟨·⟩ the running mean over the first W samples and an exponential window of W
+/// samples after (weight 1/min(k, W)); until the 30th sample, R is the configured initial
+/// one. Both terms are positive and of the size of R, so the estimate is positive and a
+/// transient with a large P cannot swamp it. (The innovation form, ⟨ν²⟩ − ⟨h_x P⁻ h_xᵀ⟩,
+/// subtracts two terms of the size of P: with the service's P(0) they were 1000 times R
+/// under error model II, and their difference took the estimate to its floor for minutes.)
+/// While P⁻ is large against R̂ the residual carries little information and R̂ moves
+/// slowly; once P⁻ ≪ R̂ it converges to R (+2 P⁻, a conservative bias). Fixed size,
+/// nothing allocated: one multiply-add per sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptiveR {
     r: f64,
+    mean: f64,
+    n: u64,
+    window: u64,
+    min: f64,
+    max: f64,
+}
+
+/// Samples before the first estimate replaces the initial R.
+const WARMUP: u64 = 30;
+
+impl AdaptiveR {
+    /// Start from R = `initial`, window `window` samples, bounds [`min`, `max`] (all
+    /// dimensionless variances).
+    pub fn new(initial: f64, window: u64, min: f64, max: f64) -> Self {
+        AdaptiveR { r: initial, mean: 0.0, n: 0, window: window.max(1), min, max }
+    }
+
+    /// Fold in one accepted sample's post-fit residual ε and h_x P⁺ h_xᵀ.
+    pub fn observe(&mut self, residual: f64, hph_posterior: f64) {
+        let v = residual * residual + hph_posterior;
+        if !v.is_finite() {
+            return;
+        }
+        self.n += 1;
+        self.mean += (v - self.mean) / self.n.min(self.window) as f64;
+        if self.n >= WARMUP.min(self.window) {
+            self.r = self.mean.clamp(self.min, self.max);
+        }
+    }
+
+    /// The current R̂.
+    pub fn r(&self) -> f64 {
+        self.r
+    }
 }
 
 /// What one sample did to the estimator.
@@ -130,6 +223,9 @@ pub struct Estimate {
     pub n_params: usize,
     /// The diagonal of P; the first 2 + n_params are valid.
     pub p_diag: [f64; MAX_N],
+    /// σ of the measurement noise the filter used for the last sample, K
+    /// ([`Estimator::measurement_sd_k`]).
+    pub measurement_sd_k: f64,
 }
 
 fn settings<const N: usize>(
@@ -155,11 +251,9 @@ fn settings<const N: usize>(
     }
 }
 
-fn p0_matrix<const N: usize>(p0: &P0Spec) -> SMatrix<f64, N, N> {
-    match p0 {
-        P0Spec::All(v) => SMatrix::repeat(*v),
-        P0Spec::Matrix(rows) => SMatrix::from_fn(|i, j| rows[i][j]),
-    }
+fn p0_matrix<const N: usize>(p0: &P0Spec, model: &Cstr) -> SMatrix<f64, N, N> {
+    let m = p0.matrix(N, model.scales.c0, model.scales.t0);
+    SMatrix::from_fn(|i, j| m[(i, j)])
 }
 
 impl Estimator {
@@ -193,6 +287,7 @@ impl Estimator {
             }
         }
         let tau = model.scales.residence_time_s;
+        let t0 = model.scales.t0;
         fn aug_err(e: crate::model::augmented::AugmentError) -> Vec<FieldError> {
             vec![FieldError {
                 field: "filter.estimate".into(),
@@ -212,9 +307,9 @@ impl Estimator {
         };
         macro_rules! inner {
             ($n:literal, $model:expr, $z0:expr) => {{
-                let p0 = p0_matrix::<$n>(&spec.p0);
+                let p0 = p0_matrix::<$n>(&spec.p0, &model);
                 let inflate = spec.consistency.as_ref().and_then(|c| c.inflate_p.as_ref());
-                let inflation = inflate.map_or(p0, p0_matrix::<$n>);
+                let inflation = inflate.map_or(p0, |p| p0_matrix::<$n>(p, &model));
                 let filter =
                     Filter::new($model, settings::<$n>(spec, tau, sample_period_s), 0.0, $z0, p0)
                         .map_err(factor_err("filter.p0"))?;
@@ -244,9 +339,40 @@ impl Estimator {
                 c.persist_samples,
                 Cusum { allowance: c.bias_allowance, threshold: c.bias_threshold },
             ),
-            r: (c.measurement_sd_k / model.scales.t0).powi(2),
+            r: match (c.measurement_sd_k, &spec.measurement_noise) {
+                (Some(sd), _) => Some((sd / t0).powi(2)),
+                (None, Some(_)) => None,
+                (None, None) => Some((DEFAULT_MONITOR_SD_K / t0).powi(2)),
+            },
         });
-        Ok(Estimator { dim, monitor, inflations: 0 })
+        let var = |sd_k: f64| (sd_k / t0).powi(2);
+        let noise = match &spec.measurement_noise {
+            None => NoiseSource::Fixed,
+            Some(mn) => match &mn.adaptive {
+                Some(a) => NoiseSource::Adaptive(AdaptiveR::new(
+                    var(a.initial_sd_k),
+                    u64::from(a.window_samples),
+                    var(mn.min_sd_k),
+                    var(mn.max_sd_k),
+                )),
+                None => NoiseSource::Declared {
+                    var: var(mn.sd_k.unwrap_or(0.0)),
+                    rel: mn.relative.unwrap_or(0.0),
+                    offset: match mn.relative_to {
+                        RelativeTo::Absolute => model.scales.t_d / t0,
+                        RelativeTo::Desired => 0.0,
+                    },
+                    min: var(mn.min_sd_k),
+                    max: var(mn.max_sd_k),
+                },
+            },
+        };
+        let mut est = Estimator { dim, monitor, inflations: 0, noise, r: 0.0, t0_k: t0 };
+        est.r = est
+            .noise
+            .variance(x0[1])
+            .unwrap_or_else(|| each!(est, i => i.filter.settings().r[(0, 0)]));
+        Ok(est)
     }
 
     /// The augmented dimension n.
@@ -286,6 +412,11 @@ impl Estimator {
         u_after: f64,
         y: f64,
     ) -> Result<SampleOutcome, FilterError> {
+        let x2 = each!(self, i => i.filter.state().x[1]);
+        if let Some(r) = self.noise.variance(x2) {
+            each!(mut self, i => i.filter.set_measurement_variance(&Vector1::new(r)))?;
+            self.r = r;
+        }
         let y = Vector1::new(y);
         let up = each!(mut self, i => {
             let u = InputProfile {
@@ -296,6 +427,11 @@ impl Estimator {
             i.filter.handle_sample_with(t_s / i.tau_s, &u, &y)
         })?;
         let (r, hph) = (up.innovation[0], up.hph[(0, 0)]);
+        if let NoiseSource::Adaptive(a) = &mut self.noise {
+            // h = x2: the residual and h_x P⁺ h_xᵀ at the updated estimate.
+            let post = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
+            a.observe(y[0] - post.0, post.1);
+        }
         Ok(self.observe(r, hph))
     }
 
@@ -311,7 +447,7 @@ impl Estimator {
         let Some(m) = &mut self.monitor else {
             return SampleOutcome { innovation: r, nis: f64::NAN, inflated: None };
         };
-        let s = hph + m.r;
+        let s = hph + m.r.unwrap_or(self.r);
         let nis = r * r / s;
         let found = m.test.observe(r, s);
         if found.is_some() {
@@ -324,6 +460,12 @@ impl Estimator {
             }
         }
         SampleOutcome { innovation: r, nis, inflated: found }
+    }
+
+    /// The measurement noise σ the filter used for the last sample, K (the declared or
+    /// adaptive one; with the paper's M, the σ that M stands for: √(1/(M Δτ)) T0).
+    pub fn measurement_sd_k(&self) -> f64 {
+        self.r.sqrt() * self.t0_k
     }
 
     /// Covariance inflations by the consistency monitor so far.
@@ -362,7 +504,8 @@ impl Estimator {
 
     /// The current estimate.
     pub fn estimate(&self) -> Estimate {
-        each!(self, i => snapshot(i.filter.state()))
+        let e = each!(self, i => snapshot(i.filter.state()));
+        Estimate { measurement_sd_k: self.measurement_sd_k(), ..e }
     }
 
     /// The model the controller acts on: the nominal CSTR with the estimated parameters.

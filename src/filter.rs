@@ -307,6 +307,21 @@ where
         Ok(())
     }
 
+    /// Set the measurement noise of the samples to come, R (diagonal) per sample: the
+    /// discrete update uses R, the continuous form M = R⁻¹/Δt, the same information per
+    /// sample (module doc). Nothing is allocated; a non-positive or non-finite element is
+    /// refused and nothing changes.
+    pub fn set_measurement_variance(&mut self, r: &SVector<f64, NY>) -> Result<(), FilterError> {
+        if !r.iter().all(|v| *v > 0.0 && v.is_finite()) {
+            return Err(FilterError::SingularInnovation);
+        }
+        for j in 0..NY {
+            self.settings.r[(j, j)] = r[j];
+            self.settings.m[(j, j)] = 1.0 / (r[j] * self.settings.sample_period);
+        }
+        Ok(())
+    }
+
     /// Advance to time `t1` with input `u` held, using the sample `y` taken at `t1`.
     ///
     /// On error nothing changes but the time, which moves to `t1` when the error is about the

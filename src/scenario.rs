@@ -21,13 +21,15 @@ use crate::control::ControlMode;
 use crate::noise::NoiseModel;
 
 /// The built-in scenarios: (name, JSON text).
-pub const BUILTIN: [(&str, &str); 6] = [
+pub const BUILTIN: [(&str, &str); 8] = [
     ("paper-estimation", include_str!("../config/scenarios/paper-estimation.json")),
     ("paper-parameter", include_str!("../config/scenarios/paper-parameter.json")),
     ("paper-control", include_str!("../config/scenarios/paper-control.json")),
     ("drift", include_str!("../config/scenarios/drift.json")),
     ("law-tradeoff", include_str!("../config/scenarios/law-tradeoff.json")),
     ("shipped-law", include_str!("../config/scenarios/shipped-law.json")),
+    ("estimation-benchmark", include_str!("../config/scenarios/estimation-benchmark.json")),
+    ("tuned-control", include_str!("../config/scenarios/tuned-control.json")),
 ];
 
 /// One simulated run.

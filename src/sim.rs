@@ -61,6 +61,14 @@ pub struct EstimationFigures {
     pub final_concentration_error_mol_cm3: f64,
     /// Mean |T̂ − T| over plant time 40–50 s, K (convergence within the first 50 s).
     pub temperature_error_40_50s_k: f64,
+    /// RMS of T̂ − T from 50 s of plant time to the end, K (the estimator's accuracy once
+    /// converged).
+    pub rms_temperature_error_k: f64,
+    /// RMS of T̂ − T over the first 50 s, K (its convergence).
+    pub rms_temperature_error_0_50s_k: f64,
+    /// σ of the measurement noise the filter assumed at the last sample, K (the declared or
+    /// adaptive one; with the paper's M, the σ it stands for).
+    pub final_measurement_sd_k: f64,
     /// Standard deviation of the measurement error y − T over the run, K.
     pub measurement_error_sd_k: f64,
     /// Largest |y − T| over the run, K.
@@ -210,6 +218,12 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
     Ok(CaseRun { spec: spec.clone(), records, summary, model: plant })
 }
 
+/// Root mean square (NaN when empty).
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (n, s) = v.fold((0usize, 0.0), |(n, s), e| (n + 1, s + e * e));
+    (s / n as f64).sqrt()
+}
+
 fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> CaseSummary {
     let points: Vec<Point> = records
         .iter()
@@ -250,6 +264,9 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
                 .map(t_err)
                 .collect::<Vec<_>>(),
         ),
+        rms_temperature_error_k: rms(records.iter().filter(|r| r.t_s >= 50.0).map(t_err)),
+        rms_temperature_error_0_50s_k: rms(records.iter().filter(|r| r.t_s < 50.0).map(t_err)),
+        final_measurement_sd_k: records.last().map_or(f64::NAN, |r| r.estimate.measurement_sd_k),
         measurement_error_sd_k: metrics::std_dev(&meas),
         measurement_error_max_k: meas.iter().fold(0.0, |a: f64, b| a.max(b.abs())),
         parameters,

@@ -63,6 +63,8 @@ pub struct CaseSweep {
     pub final_abs_temperature_error_k: Spread,
     /// Mean |T̂ − T| over the last 100 s, K.
     pub final_estimation_error_k: Spread,
+    /// RMS of T̂ − T from 50 s of plant time to the end, K.
+    pub rms_estimation_error_k: Spread,
     /// Changes of U.
     pub switches: Spread,
     /// Moves of U started (without a rate limit, the same as `switches` less fail-safe ones;
@@ -202,6 +204,7 @@ pub fn run(
                 final_estimation_error_k: Spread::of(&col(&|r| {
                     r.estimation.final_temperature_error_k
                 })),
+                rms_estimation_error_k: Spread::of(&col(&|r| r.estimation.rms_temperature_error_k)),
                 switches: Spread::of(&col(&|r| r.control.switches as f64)),
                 moves: Spread::of(&col(&|r| r.actuator.moves as f64)),
                 switches_per_minute: Spread::of(&col(&|r| r.control.switches_per_minute)),
@@ -241,7 +244,7 @@ pub fn run(
 /// The sweep as a table.
 pub fn table(w: &Sweep) -> String {
     let mut out = format!(
-        "{} over seeds {}..={} (median / p90 / max)\n{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20}\n",
+        "{} over seeds {}..={} (median / p90 / max)\n{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20} {:>23} {:>17}\n",
         w.scenario,
         w.seeds.0,
         w.seeds.1,
@@ -252,12 +255,14 @@ pub fn table(w: &Sweep) -> String {
         "ISE",
         "ISE / deterministic",
         "final |ΔT| K",
-        "final |T̂−T| K"
+        "final |T̂−T| K",
+        "RMS T̂−T 50 s– K",
+        "switches"
     );
     let s3 = |s: &Spread, p: usize| format!("{:.p$} {:.p$} {:.p$}", s.median, s.p90, s.max);
     for c in &w.cases {
         out += &format!(
-            "{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20}\n",
+            "{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20} {:>23} {:>17}\n",
             c.name,
             c.runs,
             c.filter_failures,
@@ -266,6 +271,8 @@ pub fn table(w: &Sweep) -> String {
             c.ise_ratio_to_deterministic.as_ref().map_or("-".into(), |s| s3(s, 3)),
             s3(&c.final_abs_temperature_error_k, 2),
             s3(&c.final_estimation_error_k, 2),
+            s3(&c.rms_estimation_error_k, 4),
+            s3(&c.switches, 0),
         );
     }
     out

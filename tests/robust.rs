@@ -195,4 +195,17 @@ fn the_main_job_and_the_shipped_configs_run_one_filter() {
     for c in Scenario::load("shipped-law").unwrap().cases {
         assert_eq!(c.filter, want, "shipped-law case {}", c.name);
     }
+    for c in Scenario::load("estimation-benchmark").unwrap().cases {
+        assert_eq!(c.filter, want, "estimation-benchmark case {}", c.name);
+    }
+    let tuned: Vec<_> = Scenario::load("tuned-control")
+        .unwrap()
+        .cases
+        .into_iter()
+        .filter(|c| c.name.ends_with("-tuned"))
+        .collect();
+    assert_eq!(tuned.len(), 2, "a tuned case per error model");
+    for c in tuned {
+        assert_eq!(c.filter, want, "tuned-control case {}", c.name);
+    }
 }

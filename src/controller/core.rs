@@ -780,7 +780,7 @@ mod tests {
         let spec = FilterSpec {
             p0: crate::config::P0Spec::Matrix(vec![vec![1e-8, 0.0], vec![0.0, 1e-8]]),
             consistency: Some(crate::config::ConsistencySpec {
-                measurement_sd_k: sd_k,
+                measurement_sd_k: Some(sd_k),
                 inflate_p: Some(crate::config::P0Spec::Matrix(vec![
                     vec![1e-3, 0.0],
                     vec![0.0, 1.0],

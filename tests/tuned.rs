@@ -1,0 +1,251 @@
+//! The estimator tuned to its sensor (issue: as good as the best hand-tuned EKF, without hand
+//! tuning): R from the sensor's declared noise or from the innovations, a non-singular P(0)
+//! for the service. In simulated time, seeded, exact.
+
+use cstrctl::config::{
+    AdaptiveNoiseSpec, FilterSpec, MeasurementNoiseSpec, P0Sd, P0Spec, Validator,
+};
+use cstrctl::filter::FilterForm;
+use cstrctl::noise::NoiseModel;
+use cstrctl::scenario::{CaseSpec, Scenario};
+use cstrctl::{sim, sweep};
+
+/// One open-loop case of the estimation benchmark (U = U^d, x̂(0) at the desired state)
+/// with `filter` and additive Gaussian noise of `sigma_k`.
+fn gaussian_case(filter: FilterSpec, sigma_k: f64, seed: u64) -> CaseSpec {
+    let s = Scenario::load("estimation-benchmark").unwrap();
+    CaseSpec {
+        name: "gaussian".into(),
+        noise: NoiseModel::Gaussian { sigma_k },
+        seed,
+        filter,
+        ..s.cases[0].clone()
+    }
+}
+
+fn shipped_filter() -> FilterSpec {
+    Scenario::load("estimation-benchmark").unwrap().cases[0].filter.clone()
+}
+
+/// With additive noise of known σ and the shipped (adaptive) settings, the estimate of R
+/// converges to the true variance within a factor of 2, whatever σ: the initial 50 K is
+/// forgotten within the window. Checked at the end of the run and as the mean over its
+/// last 100 s.
+#[test]
+fn the_adaptive_r_converges_to_the_true_noise_variance() {
+    for (sigma_k, seed) in [(46.0, 1), (10.0, 2), (2.0, 3)] {
+        let run = sim::run_case(&gaussian_case(shipped_filter(), sigma_k, seed)).unwrap();
+        let end = run.summary.estimation.final_measurement_sd_k;
+        let tail: Vec<f64> = run
+            .records
+            .iter()
+            .filter(|r| r.t_s >= 400.0)
+            .map(|r| r.estimate.measurement_sd_k)
+            .collect();
+        let mean_var = tail.iter().map(|s| s * s).sum::<f64>() / tail.len() as f64;
+        for (what, var) in [("final", end * end), ("mean of the last 100 s", mean_var)] {
+            let ratio = var / (sigma_k * sigma_k);
+            assert!(
+                (0.5..=2.0).contains(&ratio),
+                "σ = {sigma_k} K: {what} R̂ is {ratio:.3} × the true variance"
+            );
+        }
+        assert_eq!(run.summary.filter_failures, 0);
+        // It did move: the initial guess was 50 K.
+        let first = run.records[0].estimate.measurement_sd_k;
+        assert_eq!(first, 50.0, "the configured initial σ until the window has data");
+    }
+}
+
+/// A declared σ is used as given: the filter's R is (σ/T0)² on every sample, and the run is
+/// bit for bit the one with that R written as `filter.r`.
+#[test]
+fn a_declared_sigma_is_used_as_given() {
+    let sigma_k = 12.5;
+    let declared = FilterSpec {
+        measurement_noise: Some(MeasurementNoiseSpec {
+            sd_k: Some(sigma_k),
+            ..MeasurementNoiseSpec::default()
+        }),
+        ..shipped_filter()
+    };
+    let a = sim::run_case(&gaussian_case(declared, sigma_k, 4)).unwrap();
+    assert!(
+        a.records.iter().all(|r| (r.estimate.measurement_sd_k - sigma_k).abs() < 1e-12),
+        "R is the declared one throughout"
+    );
+    let t0 = a.model.scales.t0;
+    let fixed =
+        FilterSpec { measurement_noise: None, r: Some((sigma_k / t0).powi(2)), ..shipped_filter() };
+    let b = sim::run_case(&gaussian_case(fixed, sigma_k, 4)).unwrap();
+    assert_eq!(a.records.len(), b.records.len());
+    for (x, y) in a.records.iter().zip(&b.records) {
+        assert_eq!(x.estimate.x, y.estimate.x, "t = {} s", x.t_s);
+    }
+}
+
+/// A multiplicative declared noise follows the estimate: error model II's 5 % of |T − T^d|
+/// gives a σ that shrinks as the estimate nears T^d, down to `min_sd_k`.
+#[test]
+fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
+    let spec = FilterSpec {
+        measurement_noise: Some(MeasurementNoiseSpec {
+            relative: Some(0.05),
+            relative_to: cstrctl::config::RelativeTo::Desired,
+            min_sd_k: 0.2,
+            ..MeasurementNoiseSpec::default()
+        }),
+        ..shipped_filter()
+    };
+    let case =
+        CaseSpec { noise: NoiseModel::ModelII { sigma: 0.5 }, ..gaussian_case(spec, 0.0, 1) };
+    let run = sim::run_case(&case).unwrap();
+    let m = run.model;
+    // R is set from the estimate before each sample; a record holds the estimate after its
+    // sample, so each σ is compared with the previous record's estimate.
+    for w in run.records.windows(2) {
+        let dt_hat = (m.temperature(w[0].estimate.x[1]) - m.scales.t_d).abs();
+        let want = (0.05 * dt_hat).max(0.2);
+        assert!(
+            (w[1].estimate.measurement_sd_k - want).abs() < 1e-9 * want.max(1.0),
+            "t = {} s: σ {} K, want {want} K",
+            w[1].t_s,
+            w[1].estimate.measurement_sd_k
+        );
+    }
+    assert_eq!(run.records.last().unwrap().estimate.measurement_sd_k, 0.2, "at the floor");
+}
+
+/// The benchmark the issue sets: on `estimation-benchmark` (the shipped settings, no
+/// per-case tuning) over seeds 1..20, the median RMS |T̂ − T| over 50–500 s within 1.1× the
+/// best hand-tuned EKF under error model I and within 2× under model II, with no filter
+/// failure. The EKF figures (0.228 K and 0.0055 K, the best of a grid of R, Q and P(0)
+/// settings of filterpy's ExtendedKalmanFilter on the same measurement sequences) are those
+/// of docs/PERFORMANCE.md, "Against a reference EKF" (bench/ekf_compare.py).
+#[test]
+fn the_shipped_estimator_matches_the_best_hand_tuned_ekf() {
+    const BEST_EKF_K: [(&str, f64, f64); 2] = [("model-I", 0.228, 1.1), ("model-II", 0.0055, 2.0)];
+    let s = Scenario::load("estimation-benchmark").unwrap();
+    let w = sweep::run(&s, 1..=20, 2).unwrap();
+    for (name, ekf, factor) in BEST_EKF_K {
+        let c = w.cases.iter().find(|c| c.name == name).unwrap();
+        assert_eq!(c.filter_failures, 0, "{name}");
+        let rms = c.rms_estimation_error_k.median;
+        assert!(rms <= factor * ekf, "{name}: median RMS {rms} K against {factor} × {ekf} K");
+    }
+    // And the paper's settings on the same samples are what the comparison starts from
+    // (issue: 0.352 K and 0.468 K): the shipped ones are better under both models.
+    let p = sweep::run(&Scenario::load("paper-estimation").unwrap(), 1..=20, 2).unwrap();
+    for name in ["model-I", "model-II"] {
+        let shipped = w.cases.iter().find(|c| c.name == name).unwrap().rms_estimation_error_k;
+        let paper = p.cases.iter().find(|c| c.name == name).unwrap().rms_estimation_error_k;
+        assert!(shipped.median < paper.median, "{name}: {shipped:?} against {paper:?}");
+    }
+}
+
+/// The closed-loop effect (scenario tuned-control): the tuned estimator under error model I
+/// follows the deterministic loop at least as closely as the paper's filter, median over
+/// seeds.
+#[test]
+fn the_tuned_estimator_in_the_closed_loop() {
+    let s = Scenario::load("tuned-control").unwrap();
+    let w = sweep::run(&s, 1..=20, 2).unwrap();
+    let ratio = |n: &str| {
+        let c = w.cases.iter().find(|c| c.name == n).unwrap();
+        assert_eq!(c.filter_failures, 0, "{n}");
+        c.ise_ratio_to_deterministic.unwrap()
+    };
+    for m in ["model-I", "model-II"] {
+        let (tuned, paper) = (ratio(&format!("{m}-tuned")), ratio(&format!("{m}-filtered")));
+        assert!(tuned.median <= paper.median, "{m}: tuned {tuned:?}, paper {paper:?}");
+        assert!(tuned.median < 1.05, "{m}: {tuned:?}");
+    }
+}
+
+/// Bad settings get errors that name the field and what is allowed.
+#[test]
+fn measurement_noise_settings_are_validated() {
+    let errors = |f: &FilterSpec| {
+        let mut v = Validator::default();
+        f.validate(&mut v, "filter.", true);
+        v.errors.iter().map(|e| format!("{}: {}", e.field, e.allowed)).collect::<Vec<_>>()
+    };
+    let adaptive = MeasurementNoiseSpec {
+        adaptive: Some(AdaptiveNoiseSpec::default()),
+        ..MeasurementNoiseSpec::default()
+    };
+    let has = |errs: &[String], field: &str, allowed: &str| {
+        assert!(
+            errs.iter().any(|e| e.starts_with(field) && e.contains(allowed)),
+            "{field} / {allowed}: {errs:?}"
+        )
+    };
+    // Adaptive needs the discrete update's innovations.
+    let e = errors(&FilterSpec {
+        form: FilterForm::Continuous,
+        measurement_noise: Some(adaptive.clone()),
+        ..shipped_filter()
+    });
+    has(&e, "filter.measurement_noise.adaptive", "continuous-discrete");
+    // Declared and adaptive at once.
+    let e = errors(&FilterSpec {
+        measurement_noise: Some(MeasurementNoiseSpec { sd_k: Some(5.0), ..adaptive.clone() }),
+        ..shipped_filter()
+    });
+    has(&e, "filter.measurement_noise.adaptive", "not both");
+    // Neither.
+    let e = errors(&FilterSpec {
+        measurement_noise: Some(MeasurementNoiseSpec::default()),
+        ..shipped_filter()
+    });
+    has(&e, "filter.measurement_noise.sd_k", "at least one of");
+    // R given twice.
+    let e = errors(&FilterSpec { r: Some(1.0), ..shipped_filter() });
+    has(&e, "filter.measurement_noise", "either filter.r or");
+    // Out of range.
+    let e = errors(&FilterSpec {
+        measurement_noise: Some(MeasurementNoiseSpec {
+            sd_k: Some(-1.0),
+            relative: Some(2.0),
+            ..MeasurementNoiseSpec::default()
+        }),
+        ..shipped_filter()
+    });
+    has(&e, "filter.measurement_noise.sd_k", "[0, 1000]");
+    has(&e, "filter.measurement_noise.relative", "[0, 1]");
+    let e = errors(&FilterSpec {
+        measurement_noise: Some(MeasurementNoiseSpec {
+            adaptive: Some(AdaptiveNoiseSpec { initial_sd_k: 50.0, window_samples: 3 }),
+            ..MeasurementNoiseSpec::default()
+        }),
+        ..shipped_filter()
+    });
+    has(&e, "filter.measurement_noise.adaptive.window_samples", "10");
+    // P(0) as standard deviations: one per estimated parameter.
+    let e = errors(&FilterSpec {
+        estimate: vec!["k".into()],
+        p0: P0Spec::Sd(P0Sd {
+            concentration_sd_mol_cm3: 2e-7,
+            temperature_sd_k: 35.0,
+            parameter_sd: vec![],
+        }),
+        consistency: None,
+        ..shipped_filter()
+    });
+    has(&e, "filter.p0.parameter_sd", "1 numbers");
+    assert!(errors(&shipped_filter()).is_empty(), "{:?}", errors(&shipped_filter()));
+}
+
+/// The service's default P(0) is not singular (the paper's 2·𝟙 is rank one), and is the
+/// one the shipped config states in physical units.
+#[test]
+fn the_shipped_p0_is_not_singular() {
+    let f = shipped_filter();
+    let P0Spec::Sd(sd) = &f.p0 else { panic!("the shipped P(0) is given as σ: {:?}", f.p0) };
+    let m = cstrctl::model::cstr::CstrPhysical::default().groups();
+    let p = f.p0.matrix(2, m.scales.c0, m.scales.t0);
+    let eig = p.clone().symmetric_eigenvalues();
+    assert!(eig.iter().all(|e| *e > 0.0), "{p}");
+    assert!((p[(1, 1)].sqrt() * m.scales.t0 - sd.temperature_sd_k).abs() < 1e-9);
+    assert!(matches!(f.form, FilterForm::ContinuousDiscrete));
+}
