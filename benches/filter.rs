@@ -2,6 +2,10 @@
 //! i.e. a 0.1 s sample period), for n = 2 (c, T) and n = 3 (c, T, k: the paper's nine
 //! equations), with RK4 (one step) and adaptive Kutta–Merson.
 //!
+//! And one sample of the whole estimator as the shipped controller config configures it
+//! (continuous-discrete EKF with the adaptive R, process noise and the consistency monitor),
+//! at n = 2 and with k estimated (n = 3).
+//!
 //! Run: `cargo bench --bench filter`.
 
 use std::hint::black_box;
@@ -70,5 +74,39 @@ fn filter_interval(c: &mut Criterion) {
     interval(c, "filter interval n=3 merson", a, z0, p3, merson);
 }
 
-criterion_group!(benches, filter_interval);
+fn shipped_estimator(c: &mut Criterion) {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(path))
+        .expect("the shipped controller config")
+        .filter;
+    let m = CstrPhysical::default().groups();
+    let mut with_k = shipped.clone();
+    with_k.estimate = vec!["k".into()];
+    if let cstrctl::config::P0Spec::Sd(sd) = &mut with_k.p0 {
+        sd.parameter_sd = vec![0.1];
+    }
+    with_k.process_noise.push(1e-7);
+    with_k.consistency =
+        with_k.consistency.map(|c| cstrctl::config::ConsistencySpec { inflate_p: None, ..c });
+    for (name, spec) in
+        [("estimator sample shipped n=2", shipped), ("estimator sample shipped n=3", with_k)]
+    {
+        let mut e = cstrctl::estimator::Estimator::new(&spec, m, Vector2::zeros(), 0.1)
+            .expect("a valid filter spec");
+        let mut k = 0u64;
+        c.bench_function(name, |b| {
+            b.iter(|| {
+                k += 1;
+                let y = 0.1 * (((k.wrapping_mul(2654435761) >> 8) % 2001) as f64 / 1000.0 - 1.0);
+                let t = k as f64 * 0.1;
+                if e.handle_sample(t, 1.0, black_box(y)).is_err() {
+                    e.reset_keep_estimate(t);
+                }
+                black_box(e.estimate().x[0])
+            })
+        });
+    }
+}
+
+criterion_group!(benches, filter_interval, shipped_estimator);
 criterion_main!(benches);

@@ -460,7 +460,7 @@ pub struct InitialState {
 
 /// P(0): one number for every element, the whole symmetric matrix, or the standard
 /// deviations of the initial errors in physical units (a diagonal P(0)).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(untagged)]
 pub enum P0Spec {
     /// Every element equal (the paper's P(0) = 2).
@@ -484,6 +484,30 @@ pub struct P0Sd {
     /// the order of `filter.estimate`.
     #[serde(default)]
     pub parameter_sd: Vec<f64>,
+}
+
+// By hand, not `untagged`: an object with a key missing or misspelt is named as such, not
+// "did not match any variant".
+impl<'de> Deserialize<'de> for P0Spec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let v = serde_json::Value::deserialize(d)?;
+        match v {
+            serde_json::Value::Number(n) => {
+                n.as_f64().map(P0Spec::All).ok_or_else(|| D::Error::custom("a finite number"))
+            }
+            serde_json::Value::Array(_) => {
+                serde_json::from_value(v).map(P0Spec::Matrix).map_err(D::Error::custom)
+            }
+            serde_json::Value::Object(_) => {
+                serde_json::from_value(v).map(P0Spec::Sd).map_err(D::Error::custom)
+            }
+            other => Err(D::Error::custom(format!(
+                "expected a number, an n×n matrix or {{concentration_sd_mol_cm3, \
+                 temperature_sd_k, parameter_sd}}, found {other}"
+            ))),
+        }
+    }
 }
 
 impl P0Spec {

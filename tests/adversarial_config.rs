@@ -534,9 +534,24 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
         ..ControllerConfig::default()
     })
     .unwrap();
+    // Likewise `filter.measurement_noise` (null: the paper's M) and its `adaptive`.
+    let with_noise = serde_json::to_value(ControllerConfig {
+        filter: cstrctl::config::FilterSpec {
+            measurement_noise: Some(cstrctl::config::MeasurementNoiseSpec {
+                adaptive: Some(Default::default()),
+                ..Default::default()
+            }),
+            ..Default::default()
+        },
+        ..ControllerConfig::default()
+    })
+    .unwrap();
     let defaults = |kind, p: &[Seg]| match kind {
         Kind::Controller if path_str(p).starts_with("filter.consistency.") => {
             with_consistency.clone()
+        }
+        Kind::Controller if path_str(p).starts_with("filter.measurement_noise.") => {
+            with_noise.clone()
         }
         Kind::Controller => serde_json::to_value(ControllerConfig::default()).unwrap(),
         Kind::Plant => serde_json::to_value(PlantConfig::default()).unwrap(),
