@@ -2,7 +2,8 @@
 # bench/run-all.sh: every benchmark of docs/PERFORMANCE.md, in one run (about 11 minutes on
 # the 2-vCPU VM, plus the first build).
 #
-#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint]     (default: all four, in order)
+#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint] [ekf]
+#                    (default: the four timing parts, in order; ekf only when named)
 #
 #   filter     the filter's cost per sample interval (Criterion: benches/filter.rs and
 #              benches/filter_scaling.rs, medians from target/criterion/*/new/estimates.json)
@@ -12,17 +13,21 @@
 #   loop       bench/loop.sh       wakeup latency and deadline misses against cyclictest
 #   roundtrip  bench/roundtrip.sh  the plant's round trip against a UDP echo floor, ±alignment
 #   footprint  bench/footprint.sh  allocations, memory, CPU time; instructions per interval
+#   ekf        bench/ekf_compare.py the estimator's accuracy against filterpy's EKF on the same
+#              measurements (paper-estimation, seeds 1..20; about 5 minutes; numpy, scipy and
+#              filterpy pip-installed from bench/requirements.txt if missing). Not timing, so
+#              not in the default set.
 #
 # Raw outputs under out/bench/ (one directory per part, each with a summary.json); the whole
 # console output is also kept in out/bench/run-all.log. Nothing leaves 127.0.0.1, except the
-# package installs (apt, pip) when cyclictest, valgrind, numpy or scipy are missing.
+# package installs (apt, pip) when cyclictest, valgrind, numpy, scipy or filterpy are missing.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 PARTS=("$@")
 ((${#PARTS[@]})) || PARTS=(filter loop roundtrip footprint)
 for p in "${PARTS[@]}"; do
-  case $p in filter|loop|roundtrip|footprint) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
+  case $p in filter|loop|roundtrip|footprint|ekf) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
 done
 mkdir -p out/bench
 exec > >(tee out/bench/run-all.log) 2>&1
@@ -117,10 +122,22 @@ PY
   echo "raw outputs in $out/"
 }
 
+ekf() {
+  if ! python3 -c 'import numpy, scipy, filterpy' 2>/dev/null; then
+    echo "== pip install -r bench/requirements.txt"
+    python3 -m pip install --quiet -r bench/requirements.txt
+  fi
+  echo "== cargo build --release"
+  cargo build --release 2>&1 | tail -1
+  echo "== python3 bench/ekf_compare.py --all (writes out/bench/ekf/)"
+  python3 bench/ekf_compare.py --all & CHILD=$!; wait "$CHILD"; CHILD=""
+}
+
 run_part() {
   local t=$SECONDS
   case $1 in
     filter) filter ;;
+    ekf) ekf ;;
     *) bash "bench/$1.sh" & CHILD=$!; wait "$CHILD"; CHILD="" ;;
   esac
   echo "== $1 took $((SECONDS - t)) s"
