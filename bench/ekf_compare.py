@@ -67,6 +67,7 @@ import scipy.linalg
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.dont_write_bytecode = True  # no bench/__pycache__ from the import below
 import scipy_filter  # noqa: E402  the model code: PHYSICAL, groups, FilterEquations
 
 PHYS = scipy_filter.PHYSICAL
