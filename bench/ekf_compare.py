@@ -553,7 +553,10 @@ def print_tables(agg, opts, meta):
         if b:
             parts.append(f"cstrctl / best EKF: {cs / b['median_rms_k']['50-500 s']:.2f}")
         print(f"- {case}: " + "; ".join(parts))
-        for st in c["settings"]:
+        failing = [st for st in c["settings"] if st["failures"]]
+        if failing and not opts.all:
+            print(f"  - {len(failing)} setting(s) failed in at least one seed (--all lists them)")
+        for st in failing if opts.all else []:
             if st["failures"]:
                 where = ", ".join(f"seed {sd}: {f['status']} at {f['failed_at_s']:g} s"
                                   for sd, f in zip(c["seeds"], st["failed"]) if f["status"] != "ok")
@@ -649,6 +652,14 @@ def main():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     os.chdir(root)
     t_start = time.time()
+    started = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    try:  # the commit at the start: what runs is what was there then
+        git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True).stdout.strip() or "?"
+        if subprocess.run(["git", "diff", "--quiet"]).returncode != 0:
+            git += " (dirty)"
+    except OSError:
+        git = "?"
     checks = self_check()
     sim_root = opts.from_dir or os.path.join(opts.out, "sim")
     if not opts.from_dir:
@@ -678,18 +689,10 @@ def main():
     else:
         results = [work(j) for j in jobs]
     agg = aggregate(results, opts)
-    try:
-        git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True).stdout.strip() or "?"
-        if subprocess.run(["git", "diff", "--quiet"]).returncode != 0:
-            git += " (dirty)"
-    except OSError:
-        git = "?"
     import filterpy
     meta = {
         "scenario": scen_name or opts.scenario, "scenario_arg": opts.scenario,
-        "seeds": opts.seeds, "date": datetime.datetime.now(datetime.timezone.utc).strftime(
-            "%Y-%m-%d %H:%M UTC"), "git": git,
+        "seeds": opts.seeds, "date": started, "git": git,
         "command": "python3 bench/ekf_compare.py " + " ".join(sys.argv[1:]),
         "versions": {"python": sys.version.split()[0], "numpy": np.__version__,
                      "scipy": scipy.__version__, "filterpy": filterpy.__version__},
