@@ -528,7 +528,7 @@ def print_tables(agg, opts, meta):
         rows = [(f"cstrctl, {case}", cs["median_rms_k"], f"{cs['seeds_with_failures']} of {n}")]
         e = c.get("ekf_at_cstrctl_settings")
         if e:
-            rows.append((f"EKF at cstrctl's paper settings, {case} (R = 50, Q = 0, P(0) = 2·𝟙)",
+            rows.append((f"EKF at the paper's settings, {case} (R = 50, Q = 0, P(0) = 2·𝟙)",
                          e["median_rms_k"], f"{e['failures']} of {n}"))
         for f in ("ekf", "ukf"):
             b = c.get(f"best_{f}")
@@ -547,7 +547,8 @@ def print_tables(agg, opts, meta):
         parts = []
         if e:
             q = c["cstrctl_over_ekf_same_settings"]
-            parts.append("cstrctl / EKF at the same settings, per seed: " + ", ".join(
+            parts.append("cstrctl / EKF at the paper's settings (cstrctl's own in the paper "
+                         "scenarios), per seed: " + ", ".join(
                 f"{w} median {q[w]['median']:.3f} (range {q[w]['min']:.3f}–{q[w]['max']:.3f})"
                 for w in WINDOWS))
         if b:
