@@ -201,6 +201,12 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         stats_interval_s: 1.0,
         stats_path: Some(dir.join("controller-stats.json")),
         telemetry_path: Some(dir.join("telemetry.csv")),
+        // The flight recorder, as under the systemd unit: `cstrctl replay DIR/recording`.
+        recorder: crate::recorder::RecorderSpec {
+            enabled: true,
+            dir: dir.join("recording"),
+            ..Default::default()
+        },
         ..ControllerConfig::default()
     };
     let (mut plant, mut controller) = (plant, controller);

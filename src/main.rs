@@ -108,13 +108,56 @@ enum Command {
         #[arg(long)]
         fifo_priority: Option<i32>,
     },
+    /// Replay a flight recording (`recorder` in the controller config) through a fresh
+    /// controller core at the recorded times and check every command bit for bit; exits
+    /// non-zero at the first that differs, or at a bad or truncated record.
+    Replay {
+        /// Recording files, or a directory (its newest run). A file brings the later files of
+        /// its run beside it.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Also replay the samples through this controller config and report the difference
+        /// (open loop: the plant did not see those commands).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The HMAC key the recording was made with (default: the recorded `key_file`).
+        #[arg(long)]
+        key: Option<PathBuf>,
+    },
+    /// Draw a daemon run: from a recording (replayed for the estimates) or a telemetry CSV.
+    Plot {
+        /// A recording file or directory, or a telemetry CSV (`.csv`).
+        input: PathBuf,
+        /// Output directory for control.svg, estimator.svg and timing.svg.
+        #[arg(long, default_value = "out/plot")]
+        out: PathBuf,
+        /// For a telemetry CSV: the run's controller config (bounds, set point, gate).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// For a recording made with an HMAC key: the key file.
+        #[arg(long)]
+        key: Option<PathBuf>,
+    },
 }
 
 /// The scenario `cstrctl hil` runs with no arguments (its case `filtered`): the shipped law.
 const DEFAULT_HIL_SCENARIO: &str = "shipped-law";
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    if let Command::Replay { files, config, key } = &cli.command {
+        return match cstrctl::replay::run(files, key.as_deref(), config.as_deref()) {
+            Ok((text, ok)) => {
+                print!("{text}");
+                if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE }
+            }
+            Err(e) => {
+                eprintln!("cstrctl: error: {e:#}");
+                ExitCode::FAILURE
+            }
+        };
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             if cstrctl::service::logging_to_journal() {
@@ -289,6 +332,16 @@ fn run(cli: Cli) -> Result<()> {
             let path = hil::write_summary(&out, &s.name, &s.description, &results)?;
             print!("{}", hil::table(&results));
             println!("summary in {}", path.display());
+            Ok(())
+        }
+        Command::Replay { .. } => unreachable!("handled in main"),
+        Command::Plot { input, out, config, key } => {
+            let (files, note) =
+                cstrctl::run_plot::run(&input, &out, config.as_deref(), key.as_deref())?;
+            println!("{note}");
+            for f in files {
+                println!("wrote {}", f.display());
+            }
             Ok(())
         }
     }

@@ -305,6 +305,9 @@ pub struct ControllerConfig {
     pub key_file: Option<PathBuf>,
     /// Logging.
     pub log: crate::service::LogSpec,
+    /// The flight recorder (`crate::recorder`): every input of the core and every command,
+    /// for `cstrctl replay` and `cstrctl plot`.
+    pub recorder: crate::recorder::RecorderSpec,
 }
 
 impl Default for ControllerConfig {
@@ -335,6 +338,7 @@ impl Default for ControllerConfig {
             socket_rcvbuf_bytes: 1 << 20,
             key_file: None,
             log: crate::service::LogSpec::default(),
+            recorder: crate::recorder::RecorderSpec::default(),
         }
     }
 }
@@ -408,6 +412,7 @@ impl ControllerConfig {
         v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
         v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
         self.log.validate(&mut v);
+        self.recorder.validate(&mut v);
         v.finish(file)
     }
 
@@ -442,6 +447,21 @@ impl ControllerConfig {
                 threshold: self.innovation_gate.threshold,
                 max_consecutive: self.innovation_gate.max_consecutive,
             }),
+        }
+    }
+
+    /// The run-time change (SIGHUP) to this configuration, for a core of `model`; what the
+    /// loop applies, and what a replay applies at the recorded tick.
+    pub fn reconfig(&self, model: &Cstr) -> rt_loop::Reconfig {
+        rt_loop::Reconfig {
+            law: self.law(model),
+            snapshot_every: snapshot_every(self),
+            open_loop_u_cal_cm2_s_k: self.control.open_loop_u_cal_cm2_s_k,
+            fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
+            u_bounds_cal_cm2_s_k: (
+                self.control.u_lower_cal_cm2_s_k,
+                self.control.u_upper_cal_cm2_s_k,
+            ),
         }
     }
 
@@ -636,6 +656,53 @@ fn log_mode_change(s: &Snapshot) {
     }
 }
 
+/// The non-real-time side of a recording: the writer thread and its inputs.
+struct Recording {
+    /// The real-time end, until the loop takes it.
+    tx: Option<crate::recorder::RecorderTx>,
+    reconfigs: std::sync::mpsc::Sender<serde_json::Value>,
+    stop: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<crate::recorder::WriterReport>,
+}
+
+/// Start the recorder's writer if `cfg.recorder` is enabled, its first file written (so that
+/// a directory it cannot write is an error at start-up). The core was built at `core_start_ns`.
+fn start_recorder(
+    cfg: &ControllerConfig,
+    key: Option<&Key>,
+    core_start_ns: u64,
+) -> Result<Option<Recording>> {
+    if !cfg.recorder.enabled {
+        return Ok(None);
+    }
+    let config = serde_json::to_value(cfg)?;
+    // Replay rebuilds the core from this JSON: it must give back this very configuration.
+    let back: ControllerConfig = serde_json::from_value(config.clone())?;
+    if &back != cfg {
+        return Err(anyhow!("recorder: the configuration does not read back from JSON unchanged"));
+    }
+    let (tx, rx) = crate::recorder::queue(cfg.recorder.queue_capacity);
+    let (reconf_tx, reconf_rx) = std::sync::mpsc::channel();
+    let stop = Arc::new(AtomicBool::new(false));
+    let setup = crate::recorder::WriterSetup {
+        spec: cfg.recorder.clone(),
+        run_id: crate::recorder::new_run_id(),
+        core_start_ns,
+        key_fingerprint: key.map(crate::recorder::key_fingerprint),
+        config,
+    };
+    let dir = cfg.recorder.dir.display().to_string();
+    let thread = crate::recorder::spawn_writer(setup, rx, reconf_rx, stop.clone())
+        .with_context(|| format!("recorder.dir {dir}: cannot start recording"))?;
+    tracing::info!(
+        dir,
+        max_file_bytes = cfg.recorder.max_file_bytes,
+        max_files = cfg.recorder.max_files,
+        "recording"
+    );
+    Ok(Some(Recording { tx: Some(tx), reconfigs: reconf_tx, stop, thread }))
+}
+
 /// The other ends of a loop's queues and flags.
 #[derive(Debug)]
 pub struct LoopEnds {
@@ -690,6 +757,7 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         spin_ns: cfg.rt.spin_us * 1000,
         started_ns: now,
         cpu_at_start_ns: 0,
+        recorder: None,
     };
     let ends =
         LoopEnds { records: rec_rx, snapshots: snap_rx, reconfig: reconf_tx, stop, heartbeat };
@@ -764,9 +832,11 @@ pub async fn run(
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
+    let mut recording = start_recorder(&cfg, key.as_ref(), now)?;
     let (thread, ends, ready_rx) = match TestHooks::from_env()? {
         None => {
-            let (rt_loop, ends) = build_loop(&cfg, rt::OsClock, socket, key, core);
+            let (mut rt_loop, ends) = build_loop(&cfg, rt::OsClock, socket, key, core);
+            rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
             (thread, ends, ready)
         }
@@ -782,7 +852,8 @@ pub async fn run(
                 delay_ns: h.inject_delay_us * 1000,
                 sends: 0,
             };
-            let (rt_loop, ends) = build_loop(&cfg, clock, socket, key, core);
+            let (mut rt_loop, ends) = build_loop(&cfg, clock, socket, key, core);
+            rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
             (thread, ends, ready)
         }
@@ -837,14 +908,12 @@ pub async fn run(
                 Some(Event::Reload(r)) => {
                     let applied = (*r).and_then(|new| {
                         check_reload(&cfg, &new)?;
-                        let r = rt_loop::Reconfig {
-                            law: new.law(&model),
-                            snapshot_every: snapshot_every(&new),
-                            open_loop_u_cal_cm2_s_k: new.control.open_loop_u_cal_cm2_s_k,
-                            fail_safe_u_cal_cm2_s_k: new.fail_safe_u(),
-                            u_bounds_cal_cm2_s_k: (new.control.u_lower_cal_cm2_s_k, new.control.u_upper_cal_cm2_s_k),
-                        };
+                        let r = new.reconfig(&model);
                         reconf_tx.push(r).map_err(|_| "the loop has not taken the previous reload yet; try again".to_string())?;
+                        if let Some(rec) = &recording {
+                            // The writer pairs it with the loop's event of the change.
+                            let _ = rec.reconfigs.send(serde_json::to_value(&new).unwrap_or_default());
+                        }
                         log.set_level(&new.log.level).map_err(|e| e.to_string())?;
                         Ok(new)
                     });
@@ -886,7 +955,26 @@ pub async fn run(
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
-    let report = stats.report(&exit.snapshot);
+    let mut report = stats.report(&exit.snapshot);
+    if let Some(rec) = recording {
+        rec.stop.store(true, Ordering::Release);
+        let w = tokio::task::spawn_blocking(move || rec.thread.join())
+            .await
+            .map_err(|e| anyhow!("joining the recorder: {e}"))?
+            .map_err(|_| anyhow!("the recorder thread panicked"))?;
+        if let Some(e) = &w.error {
+            tracing::error!(error = %e, "recording incomplete");
+        }
+        tracing::info!(
+            records = w.records_written,
+            bytes = w.bytes_written,
+            files = w.files_started,
+            events_lost = w.events_lost,
+            first_file = %w.first_file.as_deref().map_or("".into(), |p| p.display().to_string()),
+            "recording closed"
+        );
+        report.recorder = Some(w);
+    }
     if let Some(path) = &cfg.stats_path {
         let text = serde_json::to_string_pretty(&report)? + "\n";
         crate::report::write_output(path, &text)

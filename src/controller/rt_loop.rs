@@ -19,6 +19,7 @@ use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, Tic
 use crate::estimator::Estimate;
 pub use crate::net::Datagrams;
 use crate::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
+use crate::recorder::{EventKind, RecEvent};
 pub use crate::rt::Clock;
 
 /// One tick, as recorded for histograms and telemetry.
@@ -92,6 +93,8 @@ pub struct LoopCounters {
     pub records_dropped: u64,
     /// Snapshots dropped because their queue was full.
     pub snapshots_dropped: u64,
+    /// Flight-recorder events lost because its queue was full (`recorder`).
+    pub recorder_events_lost: u64,
     /// Times the grid was shifted to follow the samples' phase (`align`).
     pub realignments: u64,
     /// Ticks that waited on the socket for a sample (`align`).
@@ -206,6 +209,8 @@ pub struct RtLoop<C: Clock, E: Datagrams> {
     pub started_ns: u64,
     /// The thread's CPU time when the loop started (set by `run`).
     pub cpu_at_start_ns: u64,
+    /// The flight recorder's real-time end (`crate::recorder`); None: not recording.
+    pub recorder: Option<crate::recorder::RecorderTx>,
 }
 
 /// What the loop leaves behind.
@@ -315,6 +320,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
     ) -> Snapshot {
         counters.cpu_ns = self.clock.thread_cpu_ns().saturating_sub(self.cpu_at_start_ns);
         counters.running_ns = self.clock.monotonic_ns().saturating_sub(self.started_ns);
+        counters.recorder_events_lost = self.recorder.as_ref().map_or(0, |r| r.lost());
         let (lifetime, interval) = if periodic {
             self.tracker.snapshot_and_reset_interval()
         } else {
@@ -337,14 +343,25 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
     }
 
     /// Receive every datagram waiting, feeding the core; (accepted, rejected).
-    fn drain(&mut self, buf: &mut [u8], now: u64, counters: &mut LoopCounters) -> (u32, u32) {
+    fn drain(
+        &mut self,
+        buf: &mut [u8],
+        now: u64,
+        tick: u64,
+        counters: &mut LoopCounters,
+    ) -> (u32, u32) {
         let (mut accepted, mut rejected) = (0u32, 0u32);
         loop {
             match self.socket.recv_from(buf) {
-                Ok((n, src)) => match self.core.handle_datagram(&buf[..n], src, now) {
-                    Ok(()) => accepted += 1,
-                    Err(_) => rejected += 1,
-                },
+                Ok((n, src)) => {
+                    if let Some(r) = self.recorder.as_mut() {
+                        r.datagram(tick, now, src, &buf[..n]);
+                    }
+                    match self.core.handle_datagram(&buf[..n], src, now) {
+                        Ok(()) => accepted += 1,
+                        Err(_) => rejected += 1,
+                    }
+                }
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
                 Err(_) => {
@@ -389,8 +406,13 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             if let Ok(r) = self.reconfig.pop() {
                 self.core.reconfigure(&r);
                 self.snapshot_every = r.snapshot_every;
+                if let Some(rec) = self.recorder.as_mut() {
+                    let mut ev = RecEvent::new(EventKind::Reconfig, tick);
+                    ev.now_ns = woke;
+                    rec.push(ev);
+                }
             }
-            let (mut accepted, mut rejected) = self.drain(&mut buf, woke, &mut counters);
+            let (mut accepted, mut rejected) = self.drain(&mut buf, woke, tick, &mut counters);
             if let Some(al) = aligner.as_mut() {
                 // Wait (up to max_wait) until this tick's own sample is in.
                 let wait_until = al.wait_until_ns(woke);
@@ -401,7 +423,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                 {
                     waited = true;
                     let now = self.clock.monotonic_ns();
-                    let (acc, rej) = self.drain(&mut buf, now, &mut counters);
+                    let (acc, rej) = self.drain(&mut buf, now, tick, &mut counters);
                     (accepted, rejected) = (accepted + acc, rejected + rej);
                 }
                 if waited {
@@ -414,11 +436,9 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             if accepted == 0 {
                 counters.stale_ticks += 1;
             }
-            let cmd = self.core.poll_command(
-                self.clock.monotonic_ns(),
-                self.clock.unix_ns(),
-                self.tracker.lifetime().consecutive_misses,
-            );
+            let (poll_ns, poll_unix_ns) = (self.clock.monotonic_ns(), self.clock.unix_ns());
+            let misses = self.tracker.lifetime().consecutive_misses;
+            let cmd = self.core.poll_command(poll_ns, poll_unix_ns, misses);
             let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
             if self.socket.send_to(&out[..n], self.plant).is_err() {
                 counters.send_errors += 1;
@@ -455,6 +475,17 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             if self.records.push(record).is_err() {
                 counters.records_dropped += 1;
             }
+            if let Some(rec) = self.recorder.as_mut() {
+                let mut ev = RecEvent::new(EventKind::Poll, tick);
+                ev.now_ns = poll_ns;
+                ev.unix_ns = poll_unix_ns;
+                ev.consecutive_misses = misses;
+                (ev.scheduled_ns, ev.woke_ns, ev.sent_ns) = (scheduled, woke, sent);
+                (ev.missed, ev.skipped) = (outcome.missed, skipped);
+                (ev.new_samples, ev.rejected) = (accepted, rejected);
+                ev.set_bytes(&out[..n]);
+                rec.push(ev);
+            }
             tick += 1;
             let reasons = self.core.reasons().0;
             let periodic = self.snapshot_every > 0 && tick % self.snapshot_every == 0;
@@ -481,6 +512,11 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         if self.final_fail_safe {
             let cmd = self.core.shutdown_command();
             let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
+            if let Some(rec) = self.recorder.as_mut() {
+                let mut ev = RecEvent::new(EventKind::Shutdown, tick);
+                ev.set_bytes(&out[..n]);
+                rec.push(ev);
+            }
             if self.socket.send_to(&out[..n], self.plant).is_err() {
                 counters.send_errors += 1;
             }

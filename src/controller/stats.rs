@@ -184,6 +184,12 @@ pub struct Report {
     /// short by the rate limit.
     #[serde(default)]
     pub actuator: crate::control::ActuatorCounts,
+    /// Flight-recorder events the real-time thread lost to a full queue (`recorder`).
+    #[serde(default)]
+    pub recorder_events_lost: u64,
+    /// What the flight recorder wrote (null: not recording).
+    #[serde(default)]
+    pub recorder: Option<crate::recorder::WriterReport>,
 }
 
 /// [`crate::controller::core::LawFigures`] with null for a figure not yet defined.
@@ -389,6 +395,8 @@ impl Stats {
             u_changes: c.u_changes,
             law: c.law_figures().into(),
             actuator: c.actuator,
+            recorder_events_lost: snap.looped.recorder_events_lost,
+            recorder: None,
         }
     }
 }

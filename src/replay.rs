@@ -1,0 +1,566 @@
+//! `cstrctl replay`: a recording (`crate::recorder`) fed through a fresh controller core at
+//! the recorded times, every command compared bit for bit with the one the daemon sent; and,
+//! with another configuration, the same samples through other settings (open loop: the plant
+//! never saw those commands).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+
+use crate::controller::ControllerConfig;
+use crate::controller::core::ControllerCore;
+use crate::controller::rt_loop::TickRecord;
+use crate::deadline::{TickOutcome, TickTiming};
+use crate::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
+use crate::recorder::{self, FileRecords, Header, PollRecord, ReadError, Record};
+
+/// The files of one run, in order, read.
+#[derive(Debug)]
+pub struct Loaded {
+    /// The header of the first file.
+    pub header: Header,
+    /// Every file's records (up to its first bad one).
+    pub files: Vec<FileRecords>,
+}
+
+/// The files `paths` name, in order: a directory gives its newest run; a file gives itself and
+/// the later files of its run beside it.
+pub fn resolve(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let files =
+                recorder::list_files(p).with_context(|| format!("reading {}", p.display()))?;
+            let last = files
+                .iter()
+                .filter_map(|f| recorder::parse_file_name(f))
+                .map(|(run, _)| run)
+                .max()
+                .ok_or_else(|| {
+                    anyhow!("{}: no recording files (cstrctl-*.cstrrec)", p.display())
+                })?;
+            out.extend(
+                files
+                    .into_iter()
+                    .filter(|f| recorder::parse_file_name(f).is_some_and(|(r, _)| r == last)),
+            );
+        } else {
+            if !p.exists() {
+                bail!("{}: no such file", p.display());
+            }
+            out.push(p.clone());
+            if let Some((run, index)) = recorder::parse_file_name(p) {
+                let dir =
+                    p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+                let mut later: Vec<(u32, PathBuf)> = recorder::list_files(dir)
+                    .unwrap_or_default()
+                    .into_iter()
+                    .filter_map(|f| {
+                        let (r, i) = recorder::parse_file_name(&f)?;
+                        (r == run && i > index && !paths.contains(&f)).then_some((i, f))
+                    })
+                    .collect();
+                later.sort();
+                out.extend(later.into_iter().map(|(_, f)| f));
+            }
+        }
+    }
+    out.dedup();
+    Ok(out)
+}
+
+/// Read `files` (in order). The first must start with a header; a file that cannot be opened
+/// is an error, a bad record is not (it ends the replay there: `FileRecords::error`).
+pub fn load(files: &[PathBuf]) -> Result<Loaded> {
+    let mut read = Vec::new();
+    for f in files {
+        read.push(recorder::read_file(f).with_context(|| format!("cannot read {}", f.display()))?);
+    }
+    let first = read.first().ok_or_else(|| anyhow!("no recording given"))?;
+    let header = match first.records.first() {
+        Some((_, Record::Header(h))) => (**h).clone(),
+        _ => {
+            return Err(match &first.error {
+                Some(e) => anyhow!("{e}"),
+                None => anyhow!("{}: does not start with a header record", first.path.display()),
+            });
+        }
+    };
+    Ok(Loaded { header, files: read })
+}
+
+/// The first command that differs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mismatch {
+    /// The tick.
+    pub tick: u64,
+    /// Its poll time (monotonic ns).
+    pub now_ns: u64,
+    /// The recorded command's bytes.
+    pub recorded: Vec<u8>,
+    /// The replayed command's bytes.
+    pub replayed: Vec<u8>,
+}
+
+/// The open-loop comparison with another configuration.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct OpenLoop {
+    /// Ticks compared.
+    pub ticks: u64,
+    /// Ticks at which U differs.
+    pub ticks_u_differs: u64,
+    /// Changes of U, recorded configuration / other.
+    pub u_changes: (u64, u64),
+    /// Mean U over the ticks, cal/(cm² s K), recorded / other.
+    pub mean_u_cal_cm2_s_k: (f64, f64),
+    /// Fail-safe ticks, recorded / other.
+    pub fail_safe_ticks: (u64, u64),
+    /// Largest |ΔT̂|, K.
+    pub max_abs_dt_hat_k: f64,
+    /// RMS ΔT̂, K.
+    pub rms_dt_hat_k: f64,
+    /// Largest |Δβ| where both are finite.
+    pub max_abs_dbeta: f64,
+    /// Samples accepted, recorded / other.
+    pub samples_ok: (u64, u64),
+    /// Samples rejected, recorded / other.
+    pub samples_rejected: (u64, u64),
+    /// Run-time changes not applied to the other configuration.
+    pub reconfigs_skipped: u64,
+}
+
+/// What a replay found.
+#[derive(Debug, Clone, Default)]
+pub struct Outcome {
+    /// Files replayed.
+    pub files: Vec<PathBuf>,
+    /// Datagrams fed.
+    pub datagrams: u64,
+    /// Commands compared (polls and the final one).
+    pub commands: u64,
+    /// Of them, identical.
+    pub identical: u64,
+    /// Run-time changes applied.
+    pub reconfigs: u64,
+    /// The last tick replayed.
+    pub last_tick: Option<u64>,
+    /// The first command that differs (the replay stops there).
+    pub mismatch: Option<Mismatch>,
+    /// Why the replay stopped before the end of the recording (a bad or truncated record, lost
+    /// events, a missing file).
+    pub stopped: Option<String>,
+    /// The recording ends without an end record (the daemon did not stop cleanly).
+    pub no_end: bool,
+    /// Per tick, the record the daemon's telemetry would have had (when asked for).
+    pub ticks: Vec<TickRecord>,
+    /// The comparison with another configuration (when asked for).
+    pub open_loop: Option<OpenLoop>,
+}
+
+impl Outcome {
+    /// Exact: every command identical, and the whole recording replayed.
+    pub fn exact(&self) -> bool {
+        self.mismatch.is_none() && self.stopped.is_none() && self.commands == self.identical
+    }
+}
+
+/// What to do.
+#[derive(Debug, Default)]
+pub struct Options {
+    /// The HMAC key (else the recorded config's `key_file`, if it can be read).
+    pub key: Option<Key>,
+    /// Replay the samples through this configuration too (open loop).
+    pub other: Option<ControllerConfig>,
+    /// Keep the per-tick records (for figures).
+    pub keep_ticks: bool,
+}
+
+/// The recorded configuration of `l`.
+pub fn recorded_config(l: &Loaded) -> Result<ControllerConfig> {
+    serde_json::from_value(l.header.config.clone())
+        .context("the recording's header holds no controller configuration this cstrctl reads")
+}
+
+/// The key to replay with: `given`, else the recorded config's `key_file`; checked against the
+/// recorded fingerprint.
+fn key_for(l: &Loaded, cfg: &ControllerConfig, given: Option<Key>) -> Result<Option<Key>> {
+    let Some(fp) = &l.header.key_fingerprint else { return Ok(None) };
+    let key = match given {
+        Some(k) => k,
+        None => match cfg.key_file.as_deref().map(crate::controller::load_key) {
+            Some(Ok(k)) => k,
+            _ => bail!(
+                "the recording was made with an HMAC key (fingerprint {fp}); give it with --key FILE"
+            ),
+        },
+    };
+    let have = recorder::key_fingerprint(&key);
+    if &have != fp {
+        bail!("the key given has fingerprint {have}; the recording was made with {fp}");
+    }
+    Ok(Some(key))
+}
+
+fn describe(bytes: &[u8], key: Option<&Key>) -> String {
+    let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+    match protocol::decode_command(bytes, key) {
+        Ok(c) => format!(
+            "seq {} reply_to {} U {:e} {} [{hex}]",
+            c.seq,
+            c.reply_to,
+            c.u_cal_cm2_s_k,
+            if c.mode == Mode::Normal { "normal" } else { "fail-safe" }
+        ),
+        Err(e) => format!("undecodable ({e}) [{hex}]"),
+    }
+}
+
+fn encode(cmd: &Command, key: Option<&Key>) -> Vec<u8> {
+    let mut out = [0u8; MAX_DATAGRAM];
+    let n = protocol::encode_command(cmd, key, &mut out);
+    out[..n].to_vec()
+}
+
+/// Replay `l`. A recording that does not start its run (file index > 0) is refused: the core's
+/// state at its start is not recorded.
+pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
+    let h = &l.header;
+    if h.file_index != 0 {
+        bail!(
+            "{} is file {} of run {}: the recording starts mid-run (the files before it were \
+             rotated away or not given), and the core's state at its start is not recorded, \
+             so it cannot be replayed exactly; replay from file {}",
+            l.files[0].path.display(),
+            h.file_index,
+            h.run_id,
+            recorder::file_name(&h.run_id, 0)
+        );
+    }
+    let cfg = recorded_config(l)?;
+    let key = key_for(l, &cfg, opts.key)?;
+    let build = |c: &ControllerConfig| {
+        c.core(key.clone(), h.core_start_ns).map_err(|e| {
+            anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+        })
+    };
+    let mut core = build(&cfg)?;
+    let model = cfg.physical.groups();
+    let mut other: Option<(ControllerCore, OpenLoopAcc)> = match &opts.other {
+        None => None,
+        Some(o) => {
+            // The plant the recording came from is the source to accept, whatever the other
+            // file names.
+            let o = ControllerConfig { plant: cfg.plant, ..o.clone() };
+            Some((build(&o)?, OpenLoopAcc::default()))
+        }
+    };
+    let mut out =
+        Outcome { files: l.files.iter().map(|f| f.path.clone()).collect(), ..Default::default() };
+    let mut ended = false;
+    'files: for (i, f) in l.files.iter().enumerate() {
+        if ended {
+            out.stopped = Some(format!(
+                "{}: follows a file that ended the run; not replayed",
+                f.path.display()
+            ));
+            break;
+        }
+        for (off, r) in &f.records {
+            match r {
+                Record::Header(fh) => {
+                    if fh.run_id != h.run_id || fh.file_index as usize != i {
+                        out.stopped = Some(format!(
+                            "{}: at byte {off}: file {} of run {}, where file {i} of run {} \
+                             was expected (a file of the run is missing)",
+                            f.path.display(),
+                            fh.file_index,
+                            fh.run_id,
+                            h.run_id
+                        ));
+                        break 'files;
+                    }
+                }
+                Record::Datagram { tick, now_ns, src, bytes } => {
+                    out.datagrams += 1;
+                    out.last_tick = Some(*tick);
+                    let _ = core.handle_datagram(bytes, *src, *now_ns);
+                    if let Some((o, _)) = other.as_mut() {
+                        let _ = o.handle_datagram(bytes, *src, *now_ns);
+                    }
+                }
+                Record::Poll(p) => {
+                    out.last_tick = Some(p.tick);
+                    let cmd = core.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
+                    let bytes = encode(&cmd, key.as_ref());
+                    out.commands += 1;
+                    if bytes != p.command {
+                        out.mismatch = Some(Mismatch {
+                            tick: p.tick,
+                            now_ns: p.now_ns,
+                            recorded: p.command.clone(),
+                            replayed: bytes,
+                        });
+                        break 'files;
+                    }
+                    out.identical += 1;
+                    if opts.keep_ticks {
+                        out.ticks.push(tick_record(&core, &cmd, p));
+                    }
+                    if let Some((o, acc)) = other.as_mut() {
+                        let oc = o.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
+                        acc.add(&core, &cmd, o, &oc, &model);
+                    }
+                }
+                Record::Reconfig { config, .. } => {
+                    let new: ControllerConfig = serde_json::from_value(config.clone())
+                        .with_context(|| {
+                            format!("{}: at byte {off}: reconfiguration", f.path.display())
+                        })?;
+                    core.reconfigure(&new.reconfig(&model));
+                    out.reconfigs += 1;
+                    if let Some((_, acc)) = other.as_mut() {
+                        acc.reconfigs_skipped += 1;
+                    }
+                }
+                Record::Lost { count } => {
+                    out.stopped = Some(format!(
+                        "{}: at byte {off}: {count} events lost here (the recorder's queue was \
+                         full); the replay cannot be exact beyond",
+                        f.path.display()
+                    ));
+                    break 'files;
+                }
+                Record::Shutdown { command, .. } => {
+                    let cmd = core.shutdown_command();
+                    let bytes = encode(&cmd, key.as_ref());
+                    out.commands += 1;
+                    if &bytes != command {
+                        out.mismatch = Some(Mismatch {
+                            tick: out.last_tick.map_or(0, |t| t + 1),
+                            now_ns: 0,
+                            recorded: command.clone(),
+                            replayed: bytes,
+                        });
+                        break 'files;
+                    }
+                    out.identical += 1;
+                }
+                Record::End { continued } => {
+                    if !continued {
+                        ended = true;
+                    }
+                }
+            }
+        }
+        if let Some(e) = &f.error {
+            out.stopped = Some(stop_text(e, f));
+            break;
+        }
+        if i + 1 == l.files.len() && !ended {
+            let last_is_end =
+                matches!(f.records.last(), Some((_, Record::End { continued: true })));
+            if last_is_end {
+                out.stopped = Some(format!(
+                    "{}: the run goes on in file {} of run {}, which was not found",
+                    f.path.display(),
+                    i + 1,
+                    h.run_id
+                ));
+            } else {
+                out.no_end = true;
+            }
+        }
+    }
+    out.open_loop = other.map(|(o, acc)| acc.finish(&core, &o));
+    Ok(out)
+}
+
+fn stop_text(e: &ReadError, f: &FileRecords) -> String {
+    format!("{e} (of {} bytes; the {} records before it were replayed)", f.len, f.records.len())
+}
+
+/// The tick record the daemon's loop made for poll `p` (its telemetry row).
+fn tick_record(core: &ControllerCore, cmd: &Command, p: &PollRecord) -> TickRecord {
+    let timing = TickTiming {
+        scheduled_ns: p.scheduled_ns,
+        woke_ns: p.woke_ns,
+        sent_ns: p.sent_ns,
+        finished_ns: p.sent_ns,
+    };
+    let outcome = TickOutcome {
+        wakeup_latency_ns: p.woke_ns.saturating_sub(p.scheduled_ns),
+        exec_ns: p.sent_ns.saturating_sub(p.woke_ns),
+        missed: p.missed,
+        consecutive_misses: p.consecutive_misses,
+    };
+    TickRecord::after_command(
+        core,
+        cmd,
+        p.tick,
+        timing,
+        outcome,
+        p.skipped,
+        (p.new_samples, p.rejected),
+    )
+}
+
+#[derive(Debug, Default)]
+struct OpenLoopAcc {
+    s: OpenLoop,
+    last_u: Option<(f64, f64)>,
+    sum_u: (f64, f64),
+    sum_dt2: f64,
+    reconfigs_skipped: u64,
+}
+
+impl OpenLoopAcc {
+    fn add(
+        &mut self,
+        a: &ControllerCore,
+        ca: &Command,
+        b: &ControllerCore,
+        cb: &Command,
+        model: &crate::model::cstr::Cstr,
+    ) {
+        let s = &mut self.s;
+        s.ticks += 1;
+        let (ua, ub) = (ca.u_cal_cm2_s_k, cb.u_cal_cm2_s_k);
+        if ua != ub {
+            s.ticks_u_differs += 1;
+        }
+        if let Some((pa, pb)) = self.last_u {
+            s.u_changes.0 += u64::from(pa != ua);
+            s.u_changes.1 += u64::from(pb != ub);
+        }
+        self.last_u = Some((ua, ub));
+        self.sum_u.0 += ua;
+        self.sum_u.1 += ub;
+        s.fail_safe_ticks.0 += u64::from(ca.mode != Mode::Normal);
+        s.fail_safe_ticks.1 += u64::from(cb.mode != Mode::Normal);
+        let dt = model.temperature(a.estimate().x[1]) - model.temperature(b.estimate().x[1]);
+        if dt.is_finite() {
+            s.max_abs_dt_hat_k = s.max_abs_dt_hat_k.max(dt.abs());
+            self.sum_dt2 += dt * dt;
+        }
+        let db = a.law_output().0 - b.law_output().0;
+        if db.is_finite() {
+            s.max_abs_dbeta = s.max_abs_dbeta.max(db.abs());
+        }
+    }
+
+    fn finish(mut self, a: &ControllerCore, b: &ControllerCore) -> OpenLoop {
+        let n = self.s.ticks.max(1) as f64;
+        self.s.mean_u_cal_cm2_s_k = (self.sum_u.0 / n, self.sum_u.1 / n);
+        self.s.rms_dt_hat_k = (self.sum_dt2 / n).sqrt();
+        self.s.samples_ok = (a.counters().samples_ok, b.counters().samples_ok);
+        self.s.samples_rejected = (a.counters().rejected.total(), b.counters().rejected.total());
+        self.s.reconfigs_skipped = self.reconfigs_skipped;
+        self.s
+    }
+}
+
+/// The replay's report, for people.
+pub fn text(o: &Outcome, key: Option<&Key>) -> String {
+    let mut s = String::new();
+    let files: Vec<String> = o.files.iter().map(|f| f.display().to_string()).collect();
+    let _ = writeln!(s, "replayed {} file(s): {}", files.len(), files.join(", "));
+    let _ = writeln!(
+        s,
+        "{} datagrams fed, {} run-time changes applied, {} commands compared, {} identical{}",
+        o.datagrams,
+        o.reconfigs,
+        o.commands,
+        o.identical,
+        o.last_tick.map_or(String::new(), |t| format!(", up to tick {t}"))
+    );
+    if let Some(m) = &o.mismatch {
+        let _ = writeln!(
+            s,
+            "MISMATCH at tick {} (poll at monotonic {} ns):\n  recorded: {}\n  replayed: {}",
+            m.tick,
+            m.now_ns,
+            describe(&m.recorded, key),
+            describe(&m.replayed, key)
+        );
+    }
+    if let Some(e) = &o.stopped {
+        let _ = writeln!(s, "STOPPED: {e}");
+    }
+    if o.no_end {
+        let _ = writeln!(
+            s,
+            "note: the recording has no end record (the daemon did not stop cleanly, or the \
+             last file was cut at a record boundary): replayed up to its last record"
+        );
+    }
+    if o.exact() {
+        let _ = writeln!(s, "exact: every command bit-for-bit the same");
+    }
+    if let Some(ol) = &o.open_loop {
+        let _ = writeln!(
+            s,
+            "\nOPEN LOOP — the other configuration's commands were never sent: the samples are \
+             those the plant produced under the recorded commands, so these are the other \
+             settings' answers to this data, not what a loop running them would have done.\n\
+             {:<34} {:>14} {:>14}\n\
+             {:<34} {:>14} {:>14}\n\
+             {:<34} {:>14} {:>14}\n\
+             {:<34} {:>14.6e} {:>14.6e}\n\
+             {:<34} {:>14} {:>14}\n\
+             {:<34} {:>14} {:>14}\n\
+             ticks compared {}, U differs at {} ({:.1} %); T̂ difference max {:.3} K, RMS {:.3} K; β difference max {:.3e}",
+            "",
+            "recorded",
+            "other",
+            "changes of U",
+            ol.u_changes.0,
+            ol.u_changes.1,
+            "fail-safe ticks",
+            ol.fail_safe_ticks.0,
+            ol.fail_safe_ticks.1,
+            "mean U, cal/(cm² s K)",
+            ol.mean_u_cal_cm2_s_k.0,
+            ol.mean_u_cal_cm2_s_k.1,
+            "samples accepted",
+            ol.samples_ok.0,
+            ol.samples_ok.1,
+            "samples rejected",
+            ol.samples_rejected.0,
+            ol.samples_rejected.1,
+            ol.ticks,
+            ol.ticks_u_differs,
+            100.0 * ol.ticks_u_differs as f64 / ol.ticks.max(1) as f64,
+            ol.max_abs_dt_hat_k,
+            ol.rms_dt_hat_k,
+            ol.max_abs_dbeta,
+        );
+        if ol.reconfigs_skipped > 0 {
+            let _ = writeln!(
+                s,
+                "({} recorded run-time changes were not applied to the other configuration)",
+                ol.reconfigs_skipped
+            );
+        }
+    }
+    s
+}
+
+/// `cstrctl replay`: the text to print and whether the replay was exact (and complete).
+pub fn run(
+    paths: &[PathBuf],
+    key_file: Option<&Path>,
+    other: Option<&Path>,
+) -> Result<(String, bool)> {
+    let files = resolve(paths)?;
+    let l = load(&files)?;
+    let key = key_file.map(crate::controller::load_key).transpose()?;
+    let other = other.map(ControllerConfig::load).transpose()?;
+    let open_loop = other.is_some();
+    let cfg = recorded_config(&l)?;
+    let used_key = key_for(&l, &cfg, key.clone())?;
+    let o = replay(&l, Options { key, other, keep_ticks: false })?;
+    let t = text(&o, used_key.as_ref());
+    let ok = if open_loop { o.mismatch.is_none() && o.stopped.is_none() } else { o.exact() };
+    Ok((t, ok))
+}

@@ -1,0 +1,326 @@
+//! `cstrctl plot`: figures of a daemon run, from its recording (replayed to get the estimates)
+//! or its telemetry CSV, drawn as the sim's are (`crate::plot`).
+//!
+//! Three figures in the output directory: `control.svg` (T measured and estimated, ĉ, U, β),
+//! `estimator.svg` (the innovations with the gate, P's diagonal) and `timing.svg` (wakeup
+//! latency, deadline misses and skipped starts), all over the run's wall time.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, anyhow, bail};
+
+use crate::controller::ControllerConfig;
+use crate::controller::rt_loop::TickRecord;
+use crate::plot::{Panel, Role, Series, input_panels, write_svg};
+use crate::protocol::Mode;
+
+/// One tick of a run, as the figures need it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    /// Scheduled start, monotonic ns.
+    pub scheduled_ns: u64,
+    /// Wakeup latency, µs.
+    pub wakeup_latency_us: f64,
+    /// Missed its deadline.
+    pub missed: bool,
+    /// Starts skipped after it.
+    pub skipped: u64,
+    /// Samples accepted in it.
+    pub new_samples: u32,
+    /// The newest sample's sequence number.
+    pub sample_seq: Option<u64>,
+    /// Its temperature, K.
+    pub y_k: f64,
+    /// Its innovation, K.
+    pub innovation_k: f64,
+    /// ĉ, mol/cm³.
+    pub c_hat_mol_cm3: f64,
+    /// T̂, K.
+    pub temperature_hat_k: f64,
+    /// P's diagonal (dimensionless).
+    pub p_diag: Vec<f64>,
+    /// β.
+    pub beta: f64,
+    /// U commanded.
+    pub u_cal_cm2_s_k: f64,
+    /// Fail-safe.
+    pub fail_safe: bool,
+}
+
+impl Row {
+    /// The row of a tick record.
+    pub fn of(r: &TickRecord, cfg: &ControllerConfig) -> Row {
+        let m = cfg.physical.groups();
+        let n = cfg.filter.dimension();
+        Row {
+            scheduled_ns: r.timing.scheduled_ns,
+            wakeup_latency_us: r.outcome.wakeup_latency_ns as f64 / 1000.0,
+            missed: r.outcome.missed,
+            skipped: r.skipped,
+            new_samples: r.new_samples,
+            sample_seq: r.sample.map(|l| l.seq),
+            y_k: r.sample.map_or(f64::NAN, |l| l.temperature_k),
+            innovation_k: r.sample.map_or(f64::NAN, |l| l.innovation_k),
+            c_hat_mol_cm3: m.concentration(r.estimate.x[0]),
+            temperature_hat_k: m.temperature(r.estimate.x[1]),
+            p_diag: r.estimate.p_diag[..n].to_vec(),
+            beta: r.beta,
+            u_cal_cm2_s_k: r.u_cal_cm2_s_k,
+            fail_safe: r.mode != Mode::Normal,
+        }
+    }
+}
+
+/// The rows of a telemetry CSV (`telemetry_path`), P's diagonal from its `pII` columns.
+pub fn read_telemetry_rows(path: &Path) -> Result<Vec<Row>> {
+    let mut r =
+        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let headers = r.headers().with_context(|| format!("{}: no header", path.display()))?.clone();
+    let col = |name: &str| {
+        headers.iter().position(|h| h == name).ok_or_else(|| {
+            anyhow!("{}: no column {name:?}: not a cstrctl telemetry file", path.display())
+        })
+    };
+    let cols = [
+        "scheduled_ns",
+        "wakeup_latency_us",
+        "missed",
+        "skipped",
+        "new_samples",
+        "sample_seq",
+        "y_k",
+        "innovation_k",
+        "c_hat_mol_cm3",
+        "temperature_hat_k",
+        "beta",
+        "u_cal_cm2_s_k",
+        "mode",
+    ]
+    .map(col);
+    let [sched, wake, missed, skipped, new, seq, y, inn, c, t, beta, u, mode] = cols;
+    let (sched, wake, missed, skipped, new, seq, y, inn, c, t, beta, u, mode) =
+        (sched?, wake?, missed?, skipped?, new?, seq?, y?, inn?, c?, t?, beta?, u?, mode?);
+    let p_cols: Vec<usize> =
+        (0..).map_while(|i| headers.iter().position(|h| h == format!("p{i}{i}"))).collect();
+    let mut rows = Vec::new();
+    for (i, rec) in r.records().enumerate() {
+        let line = i + 2;
+        let rec = rec.with_context(|| format!("{}: line {line}", path.display()))?;
+        let f = |k: usize| -> Result<f64> {
+            let s = rec.get(k).unwrap_or("");
+            s.parse::<f64>().map_err(|_| {
+                anyhow!(
+                    "{}: line {line}, column {}: {s:?} is not a number",
+                    path.display(),
+                    &headers[k]
+                )
+            })
+        };
+        let n = |k: usize| -> Result<u64> {
+            let s = rec.get(k).unwrap_or("");
+            s.parse::<u64>().map_err(|_| {
+                anyhow!(
+                    "{}: line {line}, column {}: {s:?} is not an integer",
+                    path.display(),
+                    &headers[k]
+                )
+            })
+        };
+        rows.push(Row {
+            scheduled_ns: n(sched)?,
+            wakeup_latency_us: f(wake)?,
+            missed: n(missed)? != 0,
+            skipped: n(skipped)?,
+            new_samples: n(new)? as u32,
+            sample_seq: match rec.get(seq).unwrap_or("") {
+                "" => None,
+                _ => Some(n(seq)?),
+            },
+            y_k: f(y)?,
+            innovation_k: f(inn)?,
+            c_hat_mol_cm3: f(c)?,
+            temperature_hat_k: f(t)?,
+            p_diag: p_cols.iter().map(|&k| f(k)).collect::<Result<_>>()?,
+            beta: f(beta)?,
+            u_cal_cm2_s_k: f(u)?,
+            fail_safe: rec.get(mode) != Some("normal"),
+        });
+    }
+    if rows.is_empty() {
+        bail!("{}: no rows", path.display());
+    }
+    Ok(rows)
+}
+
+/// Draw `rows` of a run under `cfg` into `out`; the files written.
+pub fn draw(rows: &[Row], cfg: &ControllerConfig, title: &str, out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let t0 = rows.first().map_or(0, |r| r.scheduled_ns);
+    let t = |r: &Row| r.scheduled_ns.saturating_sub(t0) as f64 * 1e-9;
+    let model = cfg.physical.groups();
+    // The ticks that took a new sample (the first tick to show each one).
+    let mut fresh: Vec<&Row> = Vec::new();
+    for r in rows {
+        if r.new_samples > 0
+            && r.sample_seq.is_some()
+            && fresh.last().is_none_or(|l| l.sample_seq != r.sample_seq)
+        {
+            fresh.push(r);
+        }
+    }
+    let pts = |f: &dyn Fn(&Row) -> f64| rows.iter().map(|r| (t(r), f(r))).collect::<Vec<_>>();
+    let fresh_pts =
+        |f: &dyn Fn(&Row) -> f64| fresh.iter().map(|r| (t(r), f(r))).collect::<Vec<_>>();
+    let t_hat = pts(&|r| r.temperature_hat_k);
+    let c_hat = pts(&|r| r.c_hat_mol_cm3);
+    let td = model.temperature(cfg.control.law(&model).x_desired[1]);
+    let cd = model.concentration(cfg.control.law(&model).x_desired[0]);
+    let mut control = vec![
+        Panel::new(
+            format!("{title}: temperature"),
+            "T (K)",
+            vec![
+                Series::new("y (measured)", Role::Measured, fresh_pts(&|r| r.y_k)),
+                Series::new("T̂ (estimate)", Role::Estimate, t_hat.clone()),
+                Series::level(format!("T^d = {td:.2} K"), Role::SetPoint, td, &t_hat),
+            ],
+        ),
+        Panel::new(
+            "concentration",
+            "c (mol/cm³)",
+            vec![
+                Series::new("ĉ (estimate)", Role::Estimate, c_hat.clone()),
+                Series::level("c^d", Role::SetPoint, cd, &c_hat),
+            ],
+        ),
+    ];
+    control.extend(input_panels(
+        "U commanded",
+        &pts(&|r| r.u_cal_cm2_s_k),
+        cfg.control.u_lower_cal_cm2_s_k,
+        cfg.control.u_upper_cal_cm2_s_k,
+    ));
+    control.push(Panel::new(
+        "switching function",
+        "β",
+        vec![
+            Series::new("β", Role::Estimate, pts(&|r| r.beta)),
+            Series::level("0", Role::Bound, 0.0, &t_hat),
+        ],
+    ));
+    control.push(Panel::new(
+        "fail-safe",
+        "1: fail-safe",
+        vec![Series::new("fail-safe", Role::Input, pts(&|r| f64::from(u8::from(r.fail_safe))))],
+    ));
+    let g = &cfg.innovation_gate;
+    let t0k = model.scales.t0;
+    // The gate: NIS = r² / (P₂₂ + R) ≤ threshold, in K: |r| ≤ T0 √(threshold (P₂₂ + R)).
+    let gate = |r: &Row| {
+        let p = r.p_diag.get(1).copied().unwrap_or(f64::NAN);
+        t0k * (g.threshold * (p + (g.noise_sd_k / t0k).powi(2))).sqrt()
+    };
+    let mut inn =
+        vec![Series::new("innovation y − h(x̂)", Role::Measured, fresh_pts(&|r| r.innovation_k))];
+    if g.enabled {
+        inn.push(Series::new("gate +", Role::SetPoint, pts(&gate)));
+        inn.push(Series::new("gate −", Role::SetPoint, pts(&|r| -gate(r))));
+    }
+    let mut estimator = vec![Panel::new(
+        format!("{title}: innovations{}", if g.enabled { " and the gate" } else { " (gate off)" }),
+        "K",
+        inn,
+    )];
+    let names = ["c", "T", "p1", "p2", "p3", "p4"];
+    let mut params = vec!["c".to_string(), "T".to_string()];
+    params.extend(cfg.filter.estimate.iter().cloned());
+    for i in 0..rows.first().map_or(0, |r| r.p_diag.len()) {
+        let name = params.get(i).map_or(names[i.min(5)], String::as_str);
+        estimator.push(Panel::new(
+            format!("P's diagonal: {name}"),
+            format!("log10 P{i}{i}"),
+            vec![Series::new(
+                format!("log10 P{i}{i}"),
+                Role::Estimate,
+                pts(&|r| r.p_diag.get(i).copied().unwrap_or(f64::NAN).log10()),
+            )],
+        ));
+    }
+    let missed: Vec<(f64, f64)> =
+        rows.iter().filter(|r| r.missed).map(|r| (t(r), r.wakeup_latency_us)).collect();
+    let skipped: Vec<(f64, f64)> =
+        rows.iter().filter(|r| r.skipped > 0).map(|r| (t(r), r.skipped as f64)).collect();
+    let timing = vec![
+        Panel::new(
+            format!(
+                "{title}: wakeup latency ({} deadline misses)",
+                rows.iter().filter(|r| r.missed).count()
+            ),
+            "µs",
+            vec![
+                Series::new("wakeup latency", Role::Estimate, pts(&|r| r.wakeup_latency_us)),
+                Series::new("ticks that missed", Role::True, missed),
+            ],
+        ),
+        Panel::new(
+            format!("starts skipped ({} in all)", rows.iter().map(|r| r.skipped).sum::<u64>()),
+            "starts",
+            vec![Series::new("skipped after the tick", Role::True, skipped)],
+        ),
+    ];
+    let mut written = Vec::new();
+    for (name, panels) in [("control", control), ("estimator", estimator), ("timing", timing)] {
+        let p = out.join(format!("{name}.svg"));
+        write_svg(&p, "wall time since the first tick (s)", &panels)?;
+        written.push(p);
+    }
+    Ok(written)
+}
+
+/// `cstrctl plot`: a recording (file or directory: replayed) or a telemetry CSV (with the
+/// controller config of the run, for the bounds, set points and gate; default: the defaults).
+pub fn run(
+    input: &Path,
+    out: &Path,
+    config: Option<&Path>,
+    key_file: Option<&Path>,
+) -> Result<(Vec<PathBuf>, String)> {
+    let is_csv = input.extension().is_some_and(|e| e == "csv");
+    if is_csv {
+        let cfg = match config {
+            Some(c) => ControllerConfig::load(c)?,
+            None => ControllerConfig::default(),
+        };
+        let rows = read_telemetry_rows(input)?;
+        let title = input.file_name().map_or("run".into(), |n| n.to_string_lossy().into_owned());
+        let files = draw(&rows, &cfg, &title, out)?;
+        return Ok((files, format!("{} telemetry rows", rows.len())));
+    }
+    let files = crate::replay::resolve(&[input.to_path_buf()])?;
+    let l = crate::replay::load(&files)?;
+    let cfg = crate::replay::recorded_config(&l)?;
+    let key = key_file.map(crate::controller::load_key).transpose()?;
+    let o =
+        crate::replay::replay(&l, crate::replay::Options { key, other: None, keep_ticks: true })?;
+    if o.ticks.is_empty() {
+        bail!(
+            "{}: no ticks to draw{}",
+            input.display(),
+            o.stopped.map_or(String::new(), |s| format!(" ({s})"))
+        );
+    }
+    let rows: Vec<Row> = o.ticks.iter().map(|r| Row::of(r, &cfg)).collect();
+    let title = format!("run {}", l.header.run_id);
+    let drawn = draw(&rows, &cfg, &title, out)?;
+    let mut note = format!("{} ticks replayed", rows.len());
+    if !o.exact() {
+        note += &format!(
+            "; the replay was not exact ({}): the figures stop there",
+            o.stopped
+                .clone()
+                .or(o.mismatch.map(|m| format!("mismatch at tick {}", m.tick)))
+                .unwrap_or_default()
+        );
+    }
+    Ok((drawn, note))
+}

@@ -1,0 +1,342 @@
+//! The flight recorder and replay: the daemon's own loop on a virtual clock, with loss,
+//! duplication and reordering of its samples, a delayed tick now and then and a run-time
+//! change, recorded through the real writer and replayed bit for bit; rotation; corrupted and
+//! truncated files; lost events; the open-loop comparison with other settings.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use cstrctl::closed_loop::ExecDelay;
+use cstrctl::controller::virtual_rt::VirtualClock;
+use cstrctl::controller::{ControllerConfig, build_loop};
+use cstrctl::model::cstr::CstrPhysical;
+use cstrctl::protocol::{self, Key, Sample};
+use cstrctl::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
+use cstrctl::replay::{self, Options};
+
+const KEY: &[u8] = b"a 32-byte key for the tests here";
+
+/// The plant's temperature as a slow swing with a deterministic wiggle.
+fn temperature(k: u64) -> f64 {
+    460.0 + 8.0 * (k as f64 * 0.01).sin() + ((k * 7919 % 101) as f64 / 50.0 - 1.0) * 3.0
+}
+
+struct Run {
+    dir: tempfile::TempDir,
+    writer: WriterReport,
+    lost: u64,
+    cfg: ControllerConfig,
+}
+
+/// The loop of `cfg` for `ticks` ticks on a virtual clock, fed samples every ms (every 7th
+/// dropped, every 11th duplicated, every 13th swapped with the next), signed with `KEY`, every
+/// 97th command 3 ms late, a stranger's datagram every 50 ms, the control law changed at run
+/// time if `reload`; recorded with `spec` (its dir replaced by a temporary one) through the
+/// real writer, which runs beside the loop if `drain`, else only after it.
+fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
+    let dir = tempfile::tempdir().unwrap();
+    let key = Key::new(KEY).unwrap();
+    let cfg = ControllerConfig {
+        recorder: RecorderSpec { enabled: true, dir: dir.path().join("rec"), ..spec },
+        stats_interval_s: 0.05,
+        ..ControllerConfig::default()
+    };
+    let (clock, mut socket) = VirtualClock::with_socket(0);
+    let mut buf = [0u8; protocol::MAX_DATAGRAM];
+    let mut arrivals: Vec<(u64, Vec<u8>)> = Vec::new();
+    for k in 0..ticks + 100 {
+        let at = k * 1_000_000 + 300_000;
+        let s = Sample {
+            seq: k,
+            plant_time_s: k as f64 * 0.1,
+            temperature_k: temperature(k),
+            sent_unix_ns: clock.unix_at(at),
+        };
+        let n = protocol::encode_sample(&s, Some(&key), &mut buf);
+        if k % 7 == 3 {
+            continue;
+        }
+        arrivals.push((at, buf[..n].to_vec()));
+        if k % 11 == 5 {
+            arrivals.push((at + 10_000, buf[..n].to_vec()));
+        }
+    }
+    let stranger: std::net::SocketAddr = ([127, 0, 0, 9], 9101).into();
+    // Reordering: swap the bytes of every 13th arrival with the next one's.
+    for i in (0..arrivals.len() - 1).filter(|i| i % 13 == 6) {
+        let b = arrivals[i].1.clone();
+        arrivals[i].1 = arrivals[i + 1].1.clone();
+        arrivals[i + 1].1 = b;
+    }
+    for (i, (at, b)) in arrivals.iter().enumerate() {
+        socket.deliver(*at, if i % 50 == 25 { stranger } else { cfg.plant }, b);
+    }
+    socket.delay_sends(ExecDelay {
+        first_tick: 0,
+        last_tick: u64::MAX,
+        every_n: 97,
+        delay_ns: 3_000_000,
+    });
+    let core = cfg.core(Some(key.clone()), 0).unwrap();
+    let (mut rt_loop, mut ends) = build_loop(&cfg, clock, socket, Some(key.clone()), core);
+    rt_loop.socket.stop_after(ticks, rt_loop.stop.clone());
+    let (tx, rx) = recorder::queue(cfg.recorder.queue_capacity);
+    rt_loop.recorder = Some(tx);
+    let (reconf_json_tx, reconf_json_rx) = std::sync::mpsc::channel();
+    let stop = Arc::new(AtomicBool::new(false));
+    let setup = WriterSetup {
+        spec: cfg.recorder.clone(),
+        run_id: "00000000000000000001".into(),
+        core_start_ns: 0,
+        key_fingerprint: Some(recorder::key_fingerprint(&key)),
+        config: serde_json::to_value(&cfg).unwrap(),
+    };
+    // Without `drain` the writer starts after the loop: a small queue overflows.
+    let mut pending = Some((setup, rx, reconf_json_rx));
+    let mut writer = None;
+    if drain {
+        let (s, r, j) = pending.take().unwrap();
+        writer = Some(recorder::spawn_writer(s, r, j, stop.clone()).unwrap());
+    }
+    if reload {
+        // Hand the loop a change before it starts: it applies it at its first tick, as it
+        // would at any other (the tick is what is recorded).
+        let new = ControllerConfig {
+            control: cstrctl::config::ControlSpec {
+                singular_epsilon: 0.002,
+                min_dwell_s: 1.0,
+                ..cfg.control.clone()
+            },
+            ..cfg.clone()
+        };
+        let model = CstrPhysical::default().groups();
+        ends.reconfig.push(new.reconfig(&model)).unwrap();
+        reconf_json_tx.send(serde_json::to_value(&new).unwrap()).unwrap();
+    }
+    let exit = rt_loop.run();
+    if let Some((s, r, j)) = pending.take() {
+        writer = Some(recorder::spawn_writer(s, r, j, stop.clone()).unwrap());
+    }
+    stop.store(true, Ordering::Release);
+    let writer = writer.unwrap().join().unwrap();
+    assert_eq!(exit.snapshot.ticks, ticks);
+    let c = exit.snapshot.core;
+    assert!(c.rejected.total() > 0 && c.samples_ok > ticks / 2, "{c:?}");
+    Run { dir, writer, lost: exit.snapshot.looped.recorder_events_lost, cfg }
+}
+
+fn files_of(run: &Run) -> Vec<PathBuf> {
+    recorder::list_files(&run.dir.path().join("rec")).unwrap()
+}
+
+fn replay_files(files: &[PathBuf], other: Option<ControllerConfig>) -> replay::Outcome {
+    let l = replay::load(files).unwrap();
+    replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), other, keep_ticks: false })
+        .unwrap()
+}
+
+#[test]
+fn a_faulty_run_with_a_reload_replays_bit_for_bit() {
+    let run = record(3000, RecorderSpec::default(), true, true);
+    assert_eq!((run.lost, run.writer.events_lost, &run.writer.error), (0, 0, &None));
+    let files = files_of(&run);
+    assert_eq!(files.len(), 1);
+    let o = replay_files(&files, None);
+    assert!(o.exact(), "{}", replay::text(&o, None));
+    // Every tick's command and the final fail-safe one.
+    assert_eq!((o.commands, o.identical, o.reconfigs), (3001, 3001, 1));
+    assert!(!o.no_end);
+    // The datagrams: every arrival, duplicates included, was fed.
+    assert!(o.datagrams > 2700, "{}", o.datagrams);
+}
+
+#[test]
+fn a_different_core_is_caught_at_the_first_tick_that_differs() {
+    let run = record(2000, RecorderSpec::default(), false, true);
+    let mut l = replay::load(&files_of(&run)).unwrap();
+    // The same recording replayed as if the core had another ε: named where it first tells.
+    l.header.config["control"]["singular_epsilon"] = serde_json::json!(0.002);
+    let o = replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), ..Default::default() })
+        .unwrap();
+    let m = o.mismatch.clone().expect("a mismatch");
+    assert!(!o.exact());
+    assert_eq!(o.identical, o.commands - 1);
+    assert_eq!(m.tick, o.last_tick.unwrap());
+    assert_ne!(m.recorded, m.replayed);
+    let text = replay::text(&o, Some(&Key::new(KEY).unwrap()));
+    assert!(text.contains(&format!("MISMATCH at tick {}", m.tick)), "{text}");
+}
+
+#[test]
+fn the_wrong_key_or_none_is_refused_by_its_fingerprint() {
+    let run = record(200, RecorderSpec::default(), false, true);
+    let l = replay::load(&files_of(&run)).unwrap();
+    let e = replay::replay(&l, Options::default()).unwrap_err().to_string();
+    assert!(e.contains("give it with --key"), "{e}");
+    let wrong = Key::new(b"another key entirely, 32 bytes!!").unwrap();
+    let e = replay::replay(&l, Options { key: Some(wrong), ..Default::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("fingerprint"), "{e}");
+}
+
+#[test]
+fn a_rotated_recording_replays_across_its_files_and_a_mid_run_file_is_refused() {
+    let spec = RecorderSpec { max_file_bytes: 1 << 16, max_files: 100, ..Default::default() };
+    let run = record(4000, spec, false, true);
+    let files = files_of(&run);
+    assert!(files.len() >= 3, "{files:?}");
+    // Each file within its limit.
+    for f in &files {
+        assert!(std::fs::metadata(f).unwrap().len() <= 1 << 16, "{}", f.display());
+    }
+    // The first file brings the rest of its run.
+    let o = replay_files(&replay::resolve(&files[..1].to_vec()).unwrap(), None);
+    assert!(o.exact(), "{}", replay::text(&o, None));
+    assert_eq!(o.files.len(), files.len());
+    assert_eq!(o.commands, 4001);
+    // From the second file on, the core's state is not known.
+    let l = replay::load(&files[1..]).unwrap();
+    let e = replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), ..Default::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("starts mid-run") && e.contains("file 1 of run"), "{e}");
+    // A missing file in the middle stops the replay where it is missing.
+    let gap: Vec<PathBuf> =
+        files.iter().enumerate().filter(|(i, _)| *i != 1).map(|(_, f)| f.clone()).collect();
+    let o = replay_files(&gap, None);
+    let stop = o.stopped.clone().expect("stopped");
+    assert!(stop.contains("a file of the run is missing"), "{stop}");
+    assert_eq!(o.commands, o.identical);
+}
+
+#[test]
+fn rotation_keeps_at_most_max_files_and_a_recording_without_its_start_is_refused() {
+    let spec = RecorderSpec { max_file_bytes: 1 << 16, max_files: 2, ..Default::default() };
+    let run = record(4000, spec, false, true);
+    let files = files_of(&run);
+    assert_eq!(files.len(), 2, "{files:?}");
+    assert!(run.writer.files_deleted >= 1);
+    let l = replay::load(&replay::resolve(&[run.dir.path().join("rec")]).unwrap()).unwrap();
+    let e = replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), ..Default::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("starts mid-run"), "{e}");
+}
+
+fn copy_with(src: &Path, f: impl FnOnce(&mut Vec<u8>)) -> PathBuf {
+    let mut b = std::fs::read(src).unwrap();
+    f(&mut b);
+    let dst = src.with_file_name("cstrctl-damaged-00000.cstrrec");
+    std::fs::write(&dst, b).unwrap();
+    dst
+}
+
+#[test]
+fn a_flipped_byte_is_named_by_its_record_offset_and_the_replay_goes_up_to_it() {
+    let run = record(2000, RecorderSpec::default(), false, true);
+    let good = &files_of(&run)[0];
+    let len = std::fs::metadata(good).unwrap().len() as usize;
+    let flip_at = len / 2;
+    let damaged = copy_with(good, |b| b[flip_at] ^= 0x40);
+    let l = replay::load(std::slice::from_ref(&damaged)).unwrap();
+    let err = l.files[0].error.clone().expect("a read error");
+    // The bad record starts at or before the flipped byte, after the good ones.
+    let last_good = l.files[0].records.last().unwrap().0;
+    assert!(err.offset <= flip_at as u64 && err.offset > last_good, "{err:?}");
+    assert!(err.message.contains("bad CRC") || err.message.contains("length"), "{err}");
+    assert!(err.to_string().contains(&format!("at byte {}", err.offset)));
+    assert!(err.to_string().contains(&damaged.display().to_string()));
+    let o = replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), ..Default::default() })
+        .unwrap();
+    assert!(!o.exact());
+    assert!(o.mismatch.is_none() && o.commands > 500 && o.commands == o.identical, "{o:?}");
+    assert!(o.stopped.as_deref().unwrap().contains(&format!("at byte {}", err.offset)));
+}
+
+#[test]
+fn a_truncated_file_is_named_at_its_last_record_and_the_replay_goes_up_to_it() {
+    let run = record(2000, RecorderSpec::default(), false, true);
+    let good = &files_of(&run)[0];
+    let full = replay::load(std::slice::from_ref(good)).unwrap();
+    // Cut inside the 100th record from the end.
+    let records = &full.files[0].records;
+    let (cut_record, _) = records[records.len() - 100];
+    let damaged = copy_with(good, |b| b.truncate(cut_record as usize + 11));
+    let l = replay::load(std::slice::from_ref(&damaged)).unwrap();
+    let err = l.files[0].error.clone().expect("a read error");
+    assert_eq!(err.offset, cut_record);
+    assert!(err.message.contains("truncated"), "{err}");
+    assert_eq!(l.files[0].records.len(), records.len() - 100);
+    let o = replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), ..Default::default() })
+        .unwrap();
+    assert!(!o.exact() && o.mismatch.is_none() && o.identical > 1500, "{o:?}");
+    // Not a recording at all.
+    let junk = copy_with(good, |b| b[0] = b'X');
+    let e = replay::load(std::slice::from_ref(&junk)).unwrap_err().to_string();
+    assert!(e.contains("at byte 0") && e.contains("not a cstrctl recording"), "{e}");
+}
+
+#[test]
+fn a_full_queue_loses_events_counts_them_and_the_replay_stops_there() {
+    let spec = RecorderSpec { queue_capacity: 1000, ..Default::default() };
+    let run = record(2000, spec, false, false);
+    assert!(run.lost > 0);
+    assert_eq!(run.writer.events_lost, run.lost);
+    let o = replay_files(&files_of(&run), None);
+    assert!(!o.exact() && o.mismatch.is_none(), "{o:?}");
+    assert!(o.stopped.as_deref().unwrap().contains("events lost"), "{o:?}");
+    assert!(o.identical > 100);
+}
+
+#[test]
+fn other_settings_give_a_labelled_open_loop_difference() {
+    let run = record(3000, RecorderSpec::default(), false, true);
+    let other = ControllerConfig {
+        control: cstrctl::config::ControlSpec {
+            singular_epsilon: 0.002,
+            min_dwell_s: 1.0,
+            ..run.cfg.control.clone()
+        },
+        // Another plant address in the file does not matter: the recorded plant is the source.
+        plant: ([127, 0, 0, 1], 1).into(),
+        ..run.cfg.clone()
+    };
+    let o = replay_files(&files_of(&run), Some(other));
+    assert!(o.exact(), "the recorded configuration is still checked");
+    let ol = o.open_loop.clone().unwrap();
+    assert_eq!(ol.ticks, 3000);
+    assert_eq!(ol.samples_ok.0, ol.samples_ok.1);
+    assert!(ol.ticks_u_differs > 0 && ol.u_changes.1 < ol.u_changes.0, "{ol:?}");
+    let text = replay::text(&o, None);
+    assert!(text.contains("OPEN LOOP") && text.contains("never sent"), "{text}");
+    // The same settings: no difference at all.
+    let o = replay_files(&files_of(&run), Some(run.cfg.clone()));
+    let ol = o.open_loop.unwrap();
+    assert_eq!((ol.ticks_u_differs, ol.max_abs_dt_hat_k, ol.max_abs_dbeta), (0, 0.0, 0.0));
+}
+
+#[test]
+fn plot_draws_a_recording_and_a_telemetry_file() {
+    let run = record(1500, RecorderSpec::default(), false, true);
+    let out = run.dir.path().join("plot");
+    let key = run.dir.path().join("key");
+    std::fs::write(&key, KEY).unwrap();
+    let (files, note) =
+        cstrctl::run_plot::run(&run.dir.path().join("rec"), &out, None, Some(&key)).unwrap();
+    assert!(note.starts_with("1500 ticks"), "{note}");
+    for f in &files {
+        let svg = std::fs::read_to_string(f).unwrap();
+        assert!(svg.contains("<svg") && svg.len() > 2000, "{}", f.display());
+    }
+    let control = std::fs::read_to_string(out.join("control.svg")).unwrap();
+    assert!(control.contains("T̂ (estimate)") && control.contains("β"));
+    let est = std::fs::read_to_string(out.join("estimator.svg")).unwrap();
+    assert!(est.contains("gate") && est.contains("P"));
+    // A CSV that is not telemetry is refused with the column it lacks.
+    let csv = run.dir.path().join("x.csv");
+    std::fs::write(&csv, "a,b\n1,2\n").unwrap();
+    let e = cstrctl::run_plot::run(&csv, &out, None, None).unwrap_err().to_string();
+    assert!(e.contains("no column \"scheduled_ns\""), "{e}");
+}
