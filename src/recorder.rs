@@ -34,8 +34,8 @@
 //! # Rotation
 //! A file grows to at most `recorder.max_file_bytes`, then the next one of the run starts
 //! (index + 1, a header of its own); the oldest files beyond `recorder.max_files` are
-//! deleted. The core's state is not checkpointed: a file that does not start its run (index
-//! > 0) replays exactly only after the files before it. `cstrctl replay` says so, and refuses
+//! deleted. The core's state is not checkpointed: a file that does not start its run (an index
+//! above 0) replays exactly only after the files before it. `cstrctl replay` says so, and refuses
 //! a set whose first file is not the run's first.
 
 use std::io::{BufWriter, Write};
@@ -77,7 +77,7 @@ pub struct RecorderSpec {
     pub max_file_bytes: u64,
     /// Files kept in `dir` (the oldest beyond are deleted).
     pub max_files: u32,
-    /// Capacity of the queue from the real-time thread, events (each about 220 bytes).
+    /// Capacity of the queue from the real-time thread, events (each at most 208 bytes).
     pub queue_capacity: usize,
 }
 
@@ -236,6 +236,23 @@ impl RecorderTx {
     /// Events lost to a full queue.
     pub fn lost(&self) -> u64 {
         self.lost
+    }
+}
+
+impl RecorderRx {
+    /// Events waiting.
+    pub fn len(&self) -> usize {
+        self.rx.slots()
+    }
+
+    /// No event waiting.
+    pub fn is_empty(&self) -> bool {
+        self.rx.is_empty()
+    }
+
+    /// The oldest event waiting.
+    pub fn pop(&mut self) -> Option<RecEvent> {
+        self.rx.pop().ok()
     }
 }
 
@@ -1014,6 +1031,13 @@ mod tests {
             );
             assert_eq!(r.command, vec![9; 40]);
         }
+    }
+
+    /// docs/CONFIG.md gives the queue's memory per event.
+    #[test]
+    fn an_event_is_at_most_208_bytes() {
+        let n = std::mem::size_of::<RecEvent>();
+        assert!(n <= 208 && n > 160, "{n}");
     }
 
     #[test]

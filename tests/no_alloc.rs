@@ -88,7 +88,7 @@ fn codec_and_deadline_bookkeeping_do_not_allocate() {
 
 /// `RtLoop::run` itself, as the daemon builds it (aligned, signed both ways, a delayed tick
 /// now and then): receive, `handle_datagram`, `poll_command`, encode, send, deadline
-/// accounting, records and snapshots. The loop counts its own thread's allocations after its
+/// accounting, records, snapshots and the flight recorder's events. The loop counts its own thread's allocations after its
 /// first tick, the figure the daemon reports as `rt_thread_allocations`.
 #[test]
 fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
@@ -120,12 +120,18 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     let core = cfg.core(Some(key.clone()), 0).unwrap();
     let (mut rt_loop, _ends) = build_loop(&cfg, clock, socket, Some(key), core);
     rt_loop.socket.stop_after(2000, rt_loop.stop.clone());
+    // With the flight recorder's real-time end: every datagram, poll and the final command
+    // pushed (the queue, preallocated, holds them all; no writer drains it here).
+    let (tx, rx) = cstrctl::recorder::queue(8192);
+    rt_loop.recorder = Some(tx);
     let before = allocs();
     let exit = rt_loop.run();
     let s = exit.snapshot;
     assert_eq!(s.ticks, 2000);
     assert!(s.core.samples_ok > 1900 && s.lifetime.deadline_misses > 0, "{s:?}");
     assert_eq!(s.looped.allocations_after_first_tick, Some(0), "{s:?}");
+    assert_eq!(s.looped.recorder_events_lost, 0);
+    assert!(rx.len() > 4000, "{} events recorded", rx.len());
     // Nor did its first tick, nor the final fail-safe command.
     assert_eq!(allocs() - before, 0);
 }

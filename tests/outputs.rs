@@ -71,6 +71,14 @@ fn the_shipped_configs_write_under_out_in_the_working_directory() {
     let stats = cwd.path().join("out/controller-stats.json");
     let report: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
     assert!(report["ticks"].as_u64().unwrap() > 0, "{report}");
+    // The flight recorder is on in the shipped config, under out/ too, and its recording of
+    // this (sample-less) run replays exactly.
+    let rec = cwd.path().join("out/recordings");
+    let files: Vec<_> = std::fs::read_dir(&rec).unwrap().collect();
+    assert_eq!(files.len(), 1, "{}", rec.display());
+    let o = Command::new(EXE).args(["replay", rec.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && text.contains("exact"), "{text}");
 }
 
 #[test]
@@ -82,8 +90,13 @@ fn git_ignores_out() {
             &std::fs::read_to_string(repo().join("config").join(name)).unwrap(),
         )
         .unwrap();
-        for field in ["stats_path", "telemetry_path", "record_path", "summary_path"] {
-            if let Some(p) = v.get(field).and_then(Value::as_str) {
+        let recorder_dir = v.pointer("/recorder/dir").cloned();
+        for (field, value) in ["stats_path", "telemetry_path", "record_path", "summary_path"]
+            .map(|f| (f, v.get(f).cloned()))
+            .into_iter()
+            .chain([("recorder.dir", recorder_dir)])
+        {
+            if let Some(p) = value.as_ref().and_then(Value::as_str) {
                 assert!(p.starts_with("out/"), "config/{name}: {field} = {p:?} is not under out/");
             }
         }

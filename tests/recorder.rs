@@ -192,7 +192,7 @@ fn a_rotated_recording_replays_across_its_files_and_a_mid_run_file_is_refused() 
         assert!(std::fs::metadata(f).unwrap().len() <= 1 << 16, "{}", f.display());
     }
     // The first file brings the rest of its run.
-    let o = replay_files(&replay::resolve(&files[..1].to_vec()).unwrap(), None);
+    let o = replay_files(&replay::resolve(&files[..1]).unwrap(), None);
     assert!(o.exact(), "{}", replay::text(&o, None));
     assert_eq!(o.files.len(), files.len());
     assert_eq!(o.commands, 4001);

@@ -357,3 +357,25 @@ fn units_keep_the_settings_the_daemon_relies_on() {
     }
     assert!(problems.is_empty(), "unit settings:\n  {}", problems.join("\n  "));
 }
+
+/// The flight recorder is on under the controller units, in their state directory: the
+/// shipped configs they run (installed as `/etc/cstrctl/controller.json` and, for the
+/// template, `/etc/cstrctl/INSTANCE.json`; systemd/README.md) enable it with a relative
+/// directory, and the working directory is the state directory (checked above).
+#[test]
+fn the_controller_units_record_into_their_state_directory() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    for (unit, shipped) in
+        [(UNITS[0], "config/controller.json"), (UNITS[2], "config/reactor2.json")]
+    {
+        let settings = service_settings(&read_unit(unit));
+        let cwd = settings.iter().find(|(k, _)| k == "WorkingDirectory").map(|(_, v)| v.clone());
+        assert_eq!(cwd, Some(format!("%S/{}", unit.state)), "{}", unit.file);
+        let cfg = cstrctl::controller::ControllerConfig::load(&root.join(shipped)).unwrap();
+        assert!(cfg.recorder.enabled, "{shipped}: recorder.enabled");
+        assert!(
+            cfg.recorder.dir.is_relative(),
+            "{shipped}: recorder.dir must be relative (into the state directory)"
+        );
+    }
+}
