@@ -123,6 +123,8 @@ pub struct HilCase {
     pub plant: PlantSummary,
     /// The controller's final report.
     pub controller: Report,
+    /// The replay of the controller's flight recording (None: not recording).
+    pub replay: Option<crate::replay::Check>,
 }
 
 /// The generated pair of configs of a case, with the directory they run in.
@@ -452,6 +454,20 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         period_us: cfgs.controller.period_us as f64,
     };
     let _ = plot_case(case, dir, &record, &model);
+    // Every recorded run must replay bit for bit: a difference is a determinism bug.
+    let replay = if cfgs.controller.recorder.enabled {
+        let c = crate::replay::check_dir(&cfgs.controller.recorder.dir)?;
+        if c.note.as_deref().is_some_and(|n| n.contains("MISMATCH")) {
+            return Err(anyhow!(
+                "the recording in {} does not replay: {}",
+                cfgs.controller.recorder.dir.display(),
+                c.note.unwrap_or_default()
+            ));
+        }
+        Some(c)
+    } else {
+        None
+    };
     Ok(HilCase {
         name: case.name.clone(),
         mode: case.mode.as_str(),
@@ -460,6 +476,7 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         timing,
         plant,
         controller,
+        replay,
     })
 }
 

@@ -564,3 +564,38 @@ pub fn run(
     let ok = if open_loop { o.mismatch.is_none() && o.stopped.is_none() } else { o.exact() };
     Ok((t, ok))
 }
+
+/// A recorded run's replay, for `cstrctl hil`'s summary.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Check {
+    /// Every command identical and the whole recording replayed.
+    pub exact: bool,
+    /// Commands compared.
+    pub commands: u64,
+    /// Of them, identical.
+    pub identical: u64,
+    /// Why the replay stopped early or what differed (None: exact).
+    pub note: Option<String>,
+}
+
+/// Replay the newest run in `dir`; an error only if it cannot be read at all. A mismatch is
+/// in [`Check::note`] (and `exact` false).
+pub fn check_dir(dir: &Path) -> Result<Check> {
+    let files = resolve(&[dir.to_path_buf()])?;
+    let l = load(&files)?;
+    let o = replay(&l, Options::default())?;
+    let note = if o.exact() {
+        None
+    } else {
+        Some(
+            text(&o, None)
+                .lines()
+                .filter(|l| {
+                    l.starts_with("MISMATCH") || l.starts_with("STOPPED") || l.starts_with("  ")
+                })
+                .collect::<Vec<_>>()
+                .join("; "),
+        )
+    };
+    Ok(Check { exact: o.exact(), commands: o.commands, identical: o.identical, note })
+}

@@ -340,3 +340,22 @@ fn plot_draws_a_recording_and_a_telemetry_file() {
     let e = cstrctl::run_plot::run(&csv, &out, None, None).unwrap_err().to_string();
     assert!(e.contains("no column \"scheduled_ns\""), "{e}");
 }
+
+#[test]
+fn recorder_settings_out_of_range_are_refused_by_name() {
+    let text = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9",
+        "recorder": { "enabled": true, "dir": "", "max_file_bytes": 1000, "max_files": 0, "queue_capacity": 8 } }"#;
+    let cfg = ControllerConfig::parse("c.json", text).unwrap();
+    let e = cfg.validate("c.json").unwrap_err().to_string();
+    for (field, allowed) in [
+        ("recorder.dir", "a directory path"),
+        ("recorder.max_file_bytes", "[65536, 1099511627776]"),
+        ("recorder.max_files", "[1, 100000]"),
+        ("recorder.queue_capacity", "[64, 4194304]"),
+    ] {
+        assert!(e.contains(field) && e.contains(allowed), "{field}: {e}");
+    }
+    let bad = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9", "recorder": { "size": 1 } }"#;
+    let e = ControllerConfig::parse("c.json", bad).unwrap_err().to_string();
+    assert!(e.contains("size"), "{e}");
+}

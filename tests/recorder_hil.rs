@@ -46,6 +46,12 @@ fn a_hil_run_with_faults_is_recorded_and_replays_bit_for_bit() {
         .unwrap();
     assert!(o.status.success(), "hil failed: {}", text(&o));
     let case = out.join("faults");
+    // hil itself replayed the recording (and would have failed on a difference).
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let replay = &summary["cases"][0]["replay"];
+    assert_eq!(replay["exact"], true, "{replay}");
+    assert!(replay["commands"].as_u64().unwrap() > 1000, "{replay}");
     let stats: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(case.join("controller-stats.json")).unwrap())
             .unwrap();

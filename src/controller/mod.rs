@@ -587,6 +587,7 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
         samples_rejected = s.core.rejected.total(),
         filter_failures = s.core.filter_failures,
         records_dropped = s.looped.records_dropped,
+        recorder_events_lost = s.looped.recorder_events_lost,
         wakeup_p50_us = wake.p50,
         wakeup_p99_us = wake.p99,
         wakeup_p999_us = wake.p999,
