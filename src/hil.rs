@@ -123,6 +123,8 @@ pub struct HilCase {
     pub plant: PlantSummary,
     /// The controller's final report.
     pub controller: Report,
+    /// The replay of the controller's flight recording (None: not recording).
+    pub replay: Option<crate::replay::Check>,
 }
 
 /// The generated pair of configs of a case, with the directory they run in.
@@ -201,6 +203,12 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         stats_interval_s: 1.0,
         stats_path: Some(dir.join("controller-stats.json")),
         telemetry_path: Some(dir.join("telemetry.csv")),
+        // The flight recorder, as under the systemd unit: `cstrctl replay DIR/recording`.
+        recorder: crate::recorder::RecorderSpec {
+            enabled: true,
+            dir: dir.join("recording"),
+            ..Default::default()
+        },
         ..ControllerConfig::default()
     };
     let (mut plant, mut controller) = (plant, controller);
@@ -446,6 +454,20 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         period_us: cfgs.controller.period_us as f64,
     };
     let _ = plot_case(case, dir, &record, &model);
+    // Every recorded run must replay bit for bit: a difference is a determinism bug.
+    let replay = if cfgs.controller.recorder.enabled {
+        let c = crate::replay::check_dir(&cfgs.controller.recorder.dir)?;
+        if c.note.as_deref().is_some_and(|n| n.contains("MISMATCH")) {
+            return Err(anyhow!(
+                "the recording in {} does not replay: {}",
+                cfgs.controller.recorder.dir.display(),
+                c.note.unwrap_or_default()
+            ));
+        }
+        Some(c)
+    } else {
+        None
+    };
     Ok(HilCase {
         name: case.name.clone(),
         mode: case.mode.as_str(),
@@ -454,6 +476,7 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         timing,
         plant,
         controller,
+        replay,
     })
 }
 
