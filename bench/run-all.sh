@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# bench/run-all.sh: every benchmark of docs/PERFORMANCE.md, in one run (about 11 minutes on
+# bench/run-all.sh: every benchmark of docs/PERFORMANCE.md, in one run (about 20 minutes on
 # the 2-vCPU VM, plus the first build).
 #
-#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint]     (default: all four, in order)
+#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint] [loops]   (default: all five, in order)
 #
 #   filter     the filter's cost per sample interval (Criterion: benches/filter.rs and
 #              benches/filter_scaling.rs, medians from target/criterion/*/new/estimates.json)
@@ -12,6 +12,8 @@
 #   loop       bench/loop.sh       wakeup latency and deadline misses against cyclictest
 #   roundtrip  bench/roundtrip.sh  the plant's round trip against a UDP echo floor, ±alignment
 #   footprint  bench/footprint.sh  allocations, memory, CPU time; instructions per interval
+#   loops      bench/loops.sh      N = 1…16 controller/plant pairs at 1 kHz, other and fifo, against
+#                                  cyclictest in the same run: misses, wakeup p99, CPU per loop
 #
 # Raw outputs under out/bench/ (one directory per part, each with a summary.json); the whole
 # console output is also kept in out/bench/run-all.log. Nothing leaves 127.0.0.1, except the
@@ -20,9 +22,9 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 PARTS=("$@")
-((${#PARTS[@]})) || PARTS=(filter loop roundtrip footprint)
+((${#PARTS[@]})) || PARTS=(filter loop roundtrip footprint loops)
 for p in "${PARTS[@]}"; do
-  case $p in filter|loop|roundtrip|footprint) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
+  case $p in filter|loop|roundtrip|footprint|loops) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
 done
 mkdir -p out/bench
 exec > >(tee out/bench/run-all.log) 2>&1
