@@ -208,7 +208,7 @@ def point(a):
         opener = open
         if not os.path.exists(tel) and os.path.exists(tel + ".gz"):
             tel, opener = tel + ".gz", gzip.open
-        wake, exe, misses, cycles, failsafe, stale, rows = [], [], 0, 0, 0, 0, 0
+        wake, exe, misses, cycles, failsafe, stale, rows, run, longest = [], [], 0, 0, 0, 0, 0, 0, 0
         with opener(tel, "rt") as f:
             for r in csv.DictReader(f):
                 rows += 1
@@ -218,6 +218,9 @@ def point(a):
                 wake.append(float(r["wakeup_latency_us"]))
                 exe.append(float(r["exec_us"]))
                 misses += r["missed"] == "1"
+                # A run of misses, as the controller counts it for max_consecutive_misses.
+                run = run + 1 if r["missed"] == "1" else 0
+                longest = max(longest, run)
                 cycles += int(r["skipped"])
                 failsafe += r["mode"] != "normal"
                 stale += r["new_samples"] == "0"
@@ -225,7 +228,7 @@ def point(a):
         ps = json.load(open(os.path.join(ld, "plant-summary.json")))
         loops.append({
             "index": i, "ticks": len(wake), "deadline_misses": misses, "missed_cycles": cycles,
-            "fail_safe_ticks": failsafe, "ticks_without_new_sample": stale,
+            "fail_safe_ticks": failsafe, "ticks_without_new_sample": stale, "longest_miss_run": longest,
             "wakeup_us": {"p50": pct(wake, 0.5), "p99": pct(wake, 0.99), "p999": pct(wake, 0.999),
                           "max": max(wake) if wake else float("nan")},
             "exec_us": {"p50": pct(exe, 0.5), "p99": pct(exe, 0.99)},
@@ -262,11 +265,14 @@ def point(a):
             "misses_per_loop_max": max(l["deadline_misses"] for l in loops),
             "missed_cycles_per_loop_mean": statistics.mean(l["missed_cycles"] for l in loops),
             "fail_safe_ticks_total": sum(l["fail_safe_ticks"] for l in loops),
+            "loops_with_fail_safe": sum(l["fail_safe_ticks"] > 0 for l in loops),
+            "longest_miss_run_max": max(l["longest_miss_run"] for l in loops),
             "ticks_per_loop_mean": statistics.mean(l["ticks"] for l in loops),
             "wakeup_p99_median": med([l["wakeup_us"]["p99"] for l in loops]),
             "wakeup_p99_max": max(l["wakeup_us"]["p99"] for l in loops),
             "wakeup_p50_median": med([l["wakeup_us"]["p50"] for l in loops]),
             "exec_p99_median": med([l["exec_us"]["p99"] for l in loops]),
+            "exec_p50_median": med([l["exec_us"]["p50"] for l in loops]),
             "ct_late_per_thread": statistics.mean(t["late"] for t in ref),
             "ct_late_by_thread": [t["late"] for t in ct],
             "ct_p99": max(t["p99"] for t in ref), "ct_p99_by_thread": [t["p99"] for t in ct],
@@ -333,8 +339,8 @@ def summary(a):
           " scheduled start; cyclictest late = wakeups >= one period late, per cyclictest thread (one per CPU;"
           " the pinned layout: the loop CPU's thread)")
     hdr = ("| layout | policy | N | misses per loop, mean (max) | cyclictest late per thread | wakeup p99, median over loops (max) |"
-           " cyclictest p99 | exec p99 | controller CPU per loop | of which loop thread | plant CPU per loop |"
-           " all pairs | machine busy (rest) | ctx switches/s | fail-safe ticks | load 1 min start → end |")
+           " cyclictest p99 | exec p50 / p99 | controller CPU per loop | of which loop thread | plant CPU per loop |"
+           " all pairs | machine busy (rest) | ctx switches/s | longest miss run | fail-safe ticks (loops) | load 1 min start → end |")
     print()
     print(hdr)
     print("|" + "---|" * (hdr.count("|") - 1))
@@ -342,11 +348,11 @@ def summary(a):
         cpus = p["machine_cpus"]
         print(f"| {p['layout']} | {p['policy']} | {p['n']} | {p['misses_per_loop_mean']:.1f} ({p['misses_per_loop_max']}) |"
               f" {p['ct_late_per_thread']:.1f} | {p['wakeup_p99_median']:.0f} ({p['wakeup_p99_max']:.0f}) µs |"
-              f" {p['ct_p99']:.0f} µs | {p['exec_p99_median']:.0f} µs | {p['controller_cpu_pct_mean']:.1f} % |"
+              f" {p['ct_p99']:.0f} µs | {p['exec_p50_median']:.0f} / {p['exec_p99_median']:.0f} µs | {p['controller_cpu_pct_mean']:.1f} % |"
               f" {p['rt_thread_cpu_pct_mean']:.1f} % | {p['plant_cpu_pct_mean']:.1f} % |"
               f" {p['controllers_cpu_pct_total'] + p['plants_cpu_pct_total']:.0f} % |"
               f" {p['machine_busy_pct']:.0f} % ({p['rest_of_machine_pct']:.0f} %) of {100 * cpus} % |"
-              f" {p['ctxt_per_s'] / 1000:.1f} k | {p['fail_safe_ticks_total']} |"
+              f" {p['ctxt_per_s'] / 1000:.1f} k | {p['longest_miss_run_max']} | {p['fail_safe_ticks_total']} ({p['loops_with_fail_safe']}) |"
               f" {p['loadavg_start'].split()[0]} → {p['loadavg_end'].split()[0]} |")
     print("\nCPU figures: % of one CPU, utime + stime from /proc/PID/stat over the window (the loop thread:"
           " /proc/PID/task/TID/stat); 'rest' = machine busy (/proc/stat) minus all pairs: cyclictest and other tenants.")
