@@ -1,12 +1,12 @@
 #!/usr/bin/env python3
-"""bench/loops.py: the helpers of bench/loops.sh (many controller/plant pairs on one machine).
+r"""bench/loops.py: the helpers of bench/loops.sh (many controller/plant pairs on one machine).
 
     python3 bench/loops.py configs DIR --n N --policy other|fifo --layout free|pinned \
         --base-port P [--prio 80] [--period-us 1000] [--loop-cpu 1]
     python3 bench/loops.py ports-free BASE COUNT
-    python3 bench/loops.py snap OUT.json PIDFILE
+    python3 bench/loops.py snap OUT.json PIDFILE --at start|end
     python3 bench/loops.py point DIR [--period-us 1000]
-    python3 bench/loops.py summary OUTDIR
+    python3 bench/loops.py summary OUTDIR [--tolerance 1.5]
 
 configs   writes DIR/loopI/{controller,plant}.json for I = 0 … N-1 from the shipped
           config/controller.json and config/plant.json: loop I's controller listens on
@@ -93,9 +93,11 @@ def status_fields(path):
 
 
 def snap(a):
-    t_mono = time.monotonic_ns()
-    out = {"monotonic_ns": t_mono, "unix_s": time.time(), "loadavg": open("/proc/loadavg").read().strip(),
-           "procs": []}
+    # The window's clock is read after the /proc reads at its start and before them at its end
+    # (--at start|end), so the reader's own work falls outside the window.
+    out = {"loadavg": open("/proc/loadavg").read().strip(), "procs": []}
+    if a.at == "end":
+        out["monotonic_ns"], out["unix_s"] = time.monotonic_ns(), time.time()
     st = {}
     for line in open("/proc/stat"):
         w = line.split()
@@ -120,6 +122,8 @@ def snap(a):
         except (OSError, IndexError, ValueError):
             e["alive"] = False
         out["procs"].append(e)
+    if a.at == "start":
+        out["monotonic_ns"], out["unix_s"] = time.monotonic_ns(), time.time()
     json.dump(out, open(a.out, "w"))
 
 
@@ -172,7 +176,7 @@ def cpu_busy(st0, st1, key):
     a, b = st0[key], st1[key]
     d = [y - x for x, y in zip(a, b)]
     idle = d[3] + (d[4] if len(d) > 4 else 0)   # idle + iowait
-    return (sum(d[:8]) - idle) / TCK   # user … steal (guest time is already in user)
+    return (sum(d[:7]) - idle) / TCK   # user … softirq (guest time is already in user; steal apart)
 
 
 def point(a):
@@ -287,6 +291,8 @@ def point(a):
             "machine_busy_pct": busy, "machine_cpus": ncpu,
             "rest_of_machine_pct": busy - ours_c - ours_p,
             "ctxt_per_s": (s1["stat"]["ctxt"] - s0["stat"]["ctxt"]) / wall,
+            # Time the host ran something else on the vCPUs (all CPUs, in the window).
+            "steal_ms": (s1["stat"]["cpu"][7] - s0["stat"]["cpu"][7]) / TCK * 1000,
             "intr_per_s": (s1["stat"]["intr"] - s0["stat"]["intr"]) / wall,
             "telemetry_complete": all(l["lifetime"]["telemetry_rows"] == l["lifetime"]["telemetry_rows_in_file"]
                                       and l["lifetime"]["records_dropped"] == 0 for l in loops),
@@ -319,18 +325,30 @@ def summary(a):
                        "unix_start": p["unix_start"], **p["agg"],
                        "misses_by_loop": [l["deadline_misses"] for l in p["loops"]],
                        "wakeup_p99_by_loop": [l["wakeup_us"]["p99"] for l in p["loops"]]} for p in pts]}
-    # Where it breaks: per layout and policy, the first N whose loops miss more often, on
-    # average, than one cyclictest thread of the same run wakes late (the loop.sh criterion
-    # per loop), and the first N with any fail-safe tick.
+    # Where it breaks, per layout and policy. A point holds when its loops stay at the machine's
+    # limit measured beside them: the mean misses per loop at most TOL times cyclictest's late
+    # wakeups per thread (at least 1), and the median wakeup p99 at most TOL times cyclictest's
+    # p99. Reported: the largest N up to which every point held, the first N that did not, and
+    # the first N with a fail-safe tick.
+    tol = a.tolerance
+    res["tolerance"] = tol
     res["breaks"] = {}
+    for p in res["points"]:
+        p["holds"] = (p["misses_per_loop_mean"] <= tol * max(p["ct_late_per_thread"], 1.0)
+                      and p["wakeup_p99_median"] <= tol * p["ct_p99"])
     for lay in sorted({p["layout"] for p in res["points"]}, key=lambda x: order.get(x, 9)):
         for pol in sorted({p["policy"] for p in res["points"]}, key=lambda x: order.get(x, 9)):
             ps = [p for p in res["points"] if p["layout"] == lay and p["policy"] == pol]
             if not ps:
                 continue
-            over = [p["n"] for p in ps if p["misses_per_loop_mean"] > p["ct_late_per_thread"]]
+            held, first_bad = None, None
+            for p in ps:
+                if p["holds"] and first_bad is None:
+                    held = p["n"]
+                elif not p["holds"] and first_bad is None:
+                    first_bad = p["n"]
             fs = [p["n"] for p in ps if p["fail_safe_ticks_total"] > 0]
-            res["breaks"][f"{lay}/{pol}"] = {"first_n_misses_over_cyclictest": over[0] if over else None,
+            res["breaks"][f"{lay}/{pol}"] = {"held_up_to_n": held, "first_n_not_held": first_bad,
                                             "first_n_with_fail_safe": fs[0] if fs else None}
     json.dump(res, open(os.path.join(a.outdir, "summary.json"), "w"), indent=1)
 
@@ -340,7 +358,7 @@ def summary(a):
           " the pinned layout: the loop CPU's thread)")
     hdr = ("| layout | policy | N | misses per loop, mean (max) | cyclictest late per thread | wakeup p99, median over loops (max) |"
            " cyclictest p99 | exec p50 / p99 | controller CPU per loop | of which loop thread | plant CPU per loop |"
-           " all pairs | machine busy (rest) | ctx switches/s | longest miss run | fail-safe ticks (loops) | load 1 min start → end |")
+           " all pairs | machine busy (rest) | steal | ctx switches/s | longest miss run | fail-safe ticks (loops) | load 1 min start → end | holds |")
     print()
     print(hdr)
     print("|" + "---|" * (hdr.count("|") - 1))
@@ -351,14 +369,17 @@ def summary(a):
               f" {p['ct_p99']:.0f} µs | {p['exec_p50_median']:.0f} / {p['exec_p99_median']:.0f} µs | {p['controller_cpu_pct_mean']:.1f} % |"
               f" {p['rt_thread_cpu_pct_mean']:.1f} % | {p['plant_cpu_pct_mean']:.1f} % |"
               f" {p['controllers_cpu_pct_total'] + p['plants_cpu_pct_total']:.0f} % |"
-              f" {p['machine_busy_pct']:.0f} % ({p['rest_of_machine_pct']:.0f} %) of {100 * cpus} % |"
+              f" {p['machine_busy_pct']:.0f} % ({p['rest_of_machine_pct']:.0f} %) of {100 * cpus} % | {p['steal_ms']:.0f} ms |"
               f" {p['ctxt_per_s'] / 1000:.1f} k | {p['longest_miss_run_max']} | {p['fail_safe_ticks_total']} ({p['loops_with_fail_safe']}) |"
-              f" {p['loadavg_start'].split()[0]} → {p['loadavg_end'].split()[0]} |")
+              f" {p['loadavg_start'].split()[0]} → {p['loadavg_end'].split()[0]} | {'yes' if p['holds'] else 'no'} |")
     print("\nCPU figures: % of one CPU, utime + stime from /proc/PID/stat over the window (the loop thread:"
-          " /proc/PID/task/TID/stat); 'rest' = machine busy (/proc/stat) minus all pairs: cyclictest and other tenants.")
+          " /proc/PID/task/TID/stat); 'rest' = machine busy (/proc/stat) minus all pairs: cyclictest and other tenants;"
+          " steal: /proc/stat's steal time over the window, all CPUs (the host running something else on them).")
+    print(f"A point holds when its loops' mean misses <= {tol} x cyclictest's late wakeups per thread (at least 1)"
+          f" and their median wakeup p99 <= {tol} x cyclictest's p99.")
     for k, v in res["breaks"].items():
-        print(f"{k}: first N whose mean misses per loop exceed cyclictest's late wakeups per thread:"
-              f" {v['first_n_misses_over_cyclictest'] or 'none'}; first N with a fail-safe tick: {v['first_n_with_fail_safe'] or 'none'}")
+        print(f"{k}: held at every N up to {v['held_up_to_n'] or 'none'}; first N not held: {v['first_n_not_held'] or 'none'};"
+              f" first N with a fail-safe tick: {v['first_n_with_fail_safe'] or 'none'}")
     bad = [f"{p['layout']}/{p['policy']}/N={p['n']}" for p in res["points"] if not p["telemetry_complete"]]
     print("telemetry complete (rows = the controller's count, no record dropped): " + ("yes" if not bad else "NO at " + ", ".join(bad)))
     print("rt_thread_allocations seen: " + ", ".join(sorted({x for p in res["points"] for x in p["rt_thread_allocations"]})))
@@ -384,12 +405,14 @@ def main():
     c = sub.add_parser("snap")
     c.add_argument("out")
     c.add_argument("pidfile")
+    c.add_argument("--at", choices=["start", "end"], required=True)
     c.set_defaults(f=snap)
     c = sub.add_parser("point")
     c.add_argument("dir")
     c.set_defaults(f=point)
     c = sub.add_parser("summary")
     c.add_argument("outdir")
+    c.add_argument("--tolerance", type=float, default=1.5)
     c.set_defaults(f=summary)
     a = ap.parse_args()
     a.f(a)

@@ -5,10 +5,10 @@
 #
 #   bench/loops.sh [--duration S] [--ns "1 2 4 8 16"] [--policies "other fifo"]
 #                  [--layouts "free pinned"] [--settle S] [--base-port P] [--prio P]
-#                  [--keep-telemetry]
+#                  [--keep-telemetry] [--tolerance T]
 #
 # Per point (layout, policy, N): N plants, then N controllers, each with its own generated
-# config in out/bench/loops/LAYOUT-POLICY-nN/loopI/ (bench/loops.py configs: the shipped
+# config in out/bench/loops/LAYOUT-POLICY-nNN/loopI/ (bench/loops.py configs: the shipped
 # config/controller.json and config/plant.json, ports 127.0.0.1:P+2I and P+2I+1, default P
 # 23100; one sample per 1 ms: the plant's time_scale = 0.1 s / 1 ms = 100). The controller's
 # rt: fifo_priority PRIO (default 80) for fifo, null for other; lock_memory true;
@@ -31,14 +31,17 @@
 # start (src/deadline.rs); cyclictest's late wakeups: at least one period late.
 # Per point: out/bench/loops/POINT/ (configs, logs, controller-stats.json,
 # plant-summary.json, telemetry.csv(.gz), cyclictest.hist/.out, snap-start/end.json,
-# point.json); the whole sweep: out/bench/loops/summary.json and the tables printed at the
-# end, the last one markdown ready for docs/PERFORMANCE.md. Default sweep: 20 points of
-# about 25 s, under 9 minutes. No timing asserts: this only measures and prints.
+# point.json, and one line printed); the whole sweep: out/bench/loops/summary.json and a
+# markdown table printed at the end, ready for docs/PERFORMANCE.md, and per layout and policy
+# the largest N up to which every point "held": the loops' mean misses at most T (default
+# 1.5) times cyclictest's late wakeups per thread (at least 1), and their median wakeup p99
+# at most T times cyclictest's p99. Default sweep: 20 points of about 25 s, under 9 minutes.
+# No timing asserts: this only measures and prints.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 DURATION=20 NS="1 2 4 8 16" POLICIES="other fifo" LAYOUTS="free pinned" SETTLE=2 BASE_PORT=23100
-PRIO=80 KEEP_TELEMETRY=0 PERIOD_US=1000 LOOP_CPU=1 HIST_MAX_US=20000
+PRIO=80 KEEP_TELEMETRY=0 TOLERANCE=1.5 PERIOD_US=1000 LOOP_CPU=1 HIST_MAX_US=20000
 while (($#)); do
   case $1 in
     --duration) DURATION=$2; shift 2 ;;
@@ -49,7 +52,8 @@ while (($#)); do
     --base-port) BASE_PORT=$2; shift 2 ;;
     --prio) PRIO=$2; shift 2 ;;
     --keep-telemetry) KEEP_TELEMETRY=1; shift ;;
-    -h|--help) sed -n '2,36p' "$0"; exit 0 ;;
+    --tolerance) TOLERANCE=$2; shift 2 ;;
+    -h|--help) sed -n '2,39p' "$0"; exit 0 ;;
     *) echo "loops.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -128,13 +132,15 @@ run_point() {
     kill -0 "${p##*:}" 2>/dev/null || { echo "loops.sh: a ${p%%:*} of $name did not start:" >&2; tail -3 "$dir"/loop*/*.log >&2; return 1; }
   done
   if [[ $policy == fifo ]]; then ct_pol=(-p "$PRIO" --policy=fifo); else ct_pol=(--policy=other); fi
-  python3 bench/loops.py snap "$dir/snap-start.json" "$dir/pids"
+  # The /proc reader runs SCHED_FIFO 1: below the loops and cyclictest, above everything
+  # SCHED_OTHER, so that a saturated machine does not hold the window's ends back.
+  chrt -f 1 python3 bench/loops.py snap "$dir/snap-start.json" "$dir/pids" --at start
   cyclictest -m "${ct_pol[@]}" -t "$NCPU" -a "0-$((NCPU - 1))" -i "$PERIOD_US" -D "$DURATION" -q \
     -h "$HIST_MAX_US" --histfile="$dir/cyclictest.hist" --default-system >"$dir/cyclictest.out" 2>&1 &
   local ct=$!; PIDS+=("$ct")
   wait "$ct" || { echo "loops.sh: cyclictest in $name failed:" >&2; cat "$dir/cyclictest.out" >&2; return 1; }
   forget "$ct"
-  python3 bench/loops.py snap "$dir/snap-end.json" "$dir/pids"
+  chrt -f 1 python3 bench/loops.py snap "$dir/snap-end.json" "$dir/pids" --at end
   stop_all
   python3 bench/loops.py point "$dir"
   if ((!KEEP_TELEMETRY)); then gzip -1 "$dir"/loop*/telemetry.csv; fi
@@ -153,5 +159,5 @@ for layout in $LAYOUTS; do
 done
 echo "loadavg at end: $(cat /proc/loadavg)" >>"$OUT/machine.txt"
 echo "== summary (sweep took $((SECONDS - T0)) s)"
-python3 bench/loops.py summary "$OUT"
+python3 bench/loops.py summary "$OUT" --tolerance "$TOLERANCE"
 echo "raw outputs in $OUT/"
