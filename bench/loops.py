@@ -6,7 +6,7 @@ r"""bench/loops.py: the helpers of bench/loops.sh (many controller/plant pairs o
     python3 bench/loops.py ports-free BASE COUNT
     python3 bench/loops.py snap OUT.json PIDFILE --at start|end
     python3 bench/loops.py point DIR [--period-us 1000]
-    python3 bench/loops.py summary OUTDIR [--tolerance 1.5]
+    python3 bench/loops.py summary OUTDIR [--tolerance 2]
 
 configs   writes DIR/loopI/{controller,plant}.json for I = 0 … N-1 from the shipped
           config/controller.json and config/plant.json: loop I's controller listens on
@@ -352,8 +352,9 @@ def summary(a):
                                             "first_n_with_fail_safe": fs[0] if fs else None}
     json.dump(res, open(os.path.join(a.outdir, "summary.json"), "w"), indent=1)
 
+    pts_w = [dict(p, duration_s=q["meta"]["duration_s"]) for p, q in zip(res["points"], pts)]
     w = pts[0]["window_s"]
-    print(f"\nMany loops at 1 kHz: per point a {w:.0f} s window; misses = commands sent more than one period after the"
+    print(f"\nMany loops at 1 kHz: per point a {w:.0f} s window (cyclictest's duration: {pts[0]['meta']['duration_s']} s); misses = commands sent more than one period after the"
           " scheduled start; cyclictest late = wakeups >= one period late, per cyclictest thread (one per CPU;"
           " the pinned layout: the loop CPU's thread)")
     hdr = ("| layout | policy | N | misses per loop, mean (max) | cyclictest late per thread | wakeup p99, median over loops (max) |"
@@ -380,6 +381,11 @@ def summary(a):
     for k, v in res["breaks"].items():
         print(f"{k}: held at every N up to {v['held_up_to_n'] or 'none'}; first N not held: {v['first_n_not_held'] or 'none'};"
               f" first N with a fail-safe tick: {v['first_n_with_fail_safe'] or 'none'}")
+    # The loops' counts are over the window between the snapshots, cyclictest's over its
+    # --duration inside it: flag a window that came out much longer (a starved reader).
+    long = [f"{p['layout']}/{p['policy']}/N={p['n']} ({p['window_s']:.1f} s)" for p in pts_w
+            if p["window_s"] > 1.1 * p["duration_s"] + 1]
+    print("windows within 10 % + 1 s of cyclictest's duration: " + ("yes" if not long else "NO at " + ", ".join(long)))
     bad = [f"{p['layout']}/{p['policy']}/N={p['n']}" for p in res["points"] if not p["telemetry_complete"]]
     print("telemetry complete (rows = the controller's count, no record dropped): " + ("yes" if not bad else "NO at " + ", ".join(bad)))
     print("rt_thread_allocations seen: " + ", ".join(sorted({x for p in res["points"] for x in p["rt_thread_allocations"]})))
@@ -412,7 +418,7 @@ def main():
     c.set_defaults(f=point)
     c = sub.add_parser("summary")
     c.add_argument("outdir")
-    c.add_argument("--tolerance", type=float, default=1.5)
+    c.add_argument("--tolerance", type=float, default=2.0)
     c.set_defaults(f=summary)
     a = ap.parse_args()
     a.f(a)

@@ -33,15 +33,16 @@
 # plant-summary.json, telemetry.csv(.gz), cyclictest.hist/.out, snap-start/end.json,
 # point.json, and one line printed); the whole sweep: out/bench/loops/summary.json and a
 # markdown table printed at the end, ready for docs/PERFORMANCE.md, and per layout and policy
-# the largest N up to which every point "held": the loops' mean misses at most T (default
-# 1.5) times cyclictest's late wakeups per thread (at least 1), and their median wakeup p99
-# at most T times cyclictest's p99. Default sweep: 20 points of about 25 s, under 9 minutes.
+# the largest N up to which every point "held": the loops' mean misses at most T times
+# cyclictest's late wakeups per thread (at least 1), and their median wakeup p99 at most T
+# times cyclictest's p99 (default T = 2: one loop against cyclictest, bench/loop.sh, spreads
+# that much here). Default sweep: 20 points of about 25 s, under 9 minutes.
 # No timing asserts: this only measures and prints.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 DURATION=20 NS="1 2 4 8 16" POLICIES="other fifo" LAYOUTS="free pinned" SETTLE=2 BASE_PORT=23100
-PRIO=80 KEEP_TELEMETRY=0 TOLERANCE=1.5 PERIOD_US=1000 LOOP_CPU=1 HIST_MAX_US=20000
+PRIO=80 KEEP_TELEMETRY=0 TOLERANCE=2 PERIOD_US=1000 LOOP_CPU=1 HIST_MAX_US=20000
 while (($#)); do
   case $1 in
     --duration) DURATION=$2; shift 2 ;;
@@ -53,7 +54,7 @@ while (($#)); do
     --prio) PRIO=$2; shift 2 ;;
     --keep-telemetry) KEEP_TELEMETRY=1; shift ;;
     --tolerance) TOLERANCE=$2; shift 2 ;;
-    -h|--help) sed -n '2,39p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,40p' "$0"; exit 0 ;;
     *) echo "loops.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
