@@ -7,11 +7,11 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use cstrctl::filter::{Filter, FilterForm, FilterSettings};
-use cstrctl::integrate::IntegratorConfig;
-use cstrctl::model::Model;
-use cstrctl::model::augmented::Augmented;
-use cstrctl::model::cstr::{CstrPhysical, param};
+use cstrctl::core::filter::{Filter, FilterForm, FilterSettings};
+use cstrctl::core::integrate::IntegratorConfig;
+use cstrctl::core::model::Model;
+use cstrctl::core::model::augmented::Augmented;
+use cstrctl::core::model::cstr::{CstrPhysical, param};
 use nalgebra::{SMatrix, SVector, Vector1, Vector2};
 
 fn settings<const N: usize>(integrator: IntegratorConfig) -> FilterSettings<N, 1> {

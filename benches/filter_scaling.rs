@@ -14,11 +14,11 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use cstrctl::filter::{Filter, FilterForm, FilterSettings};
-use cstrctl::integrate::IntegratorConfig;
-use cstrctl::model::Model;
-use cstrctl::model::cascade::Cascade;
-use cstrctl::model::cstr::{Cstr, CstrPhysical};
+use cstrctl::core::filter::{Filter, FilterForm, FilterSettings};
+use cstrctl::core::integrate::IntegratorConfig;
+use cstrctl::core::model::Model;
+use cstrctl::core::model::cascade::Cascade;
+use cstrctl::core::model::cstr::{Cstr, CstrPhysical};
 use nalgebra::{SMatrix, SVector, Vector1};
 
 const DT: f64 = 0.001;

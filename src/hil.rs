@@ -15,16 +15,16 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Validator, parse_value};
-use crate::control::ControlMode;
-use crate::controller::ControllerConfig;
-use crate::controller::stats::{Percentiles, Report};
-use crate::metrics::{self, ControlFigures, Point};
-use crate::net::{self, Endpoint};
-use crate::noise::NoiseModel;
-use crate::plant::{Faults, PlantConfig, PlantSummary};
-use crate::plot::{Panel, Role, Series, input_panels, write_svg};
-use crate::scenario::CaseSpec;
+use crate::core::config::{Validator, parse_value};
+use crate::core::control::ControlMode;
+use crate::core::noise::NoiseModel;
+use crate::offline::metrics::{self, ControlFigures, Point};
+use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
+use crate::offline::scenario::CaseSpec;
+use crate::runtime::controller::ControllerConfig;
+use crate::runtime::controller::stats::{Percentiles, Report};
+use crate::runtime::net::{self, Endpoint};
+use crate::runtime::plant::{Faults, PlantConfig, PlantSummary};
 
 /// HIL settings of a case (scenario field `hil`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -178,15 +178,16 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         summary_path: Some(dir.join("plant-summary.json")),
         key_file: None,
         faults: h.faults.clone(),
-        log: crate::service::LogSpec::default(),
+        log: crate::runtime::service::LogSpec::default(),
         ..PlantConfig::default()
     };
     let mut filter = case.filter.clone();
-    if filter.initial_state == crate::config::InitialEstimate::Named("true".into()) {
-        filter.initial_state = crate::config::InitialEstimate::State(crate::config::InitialState {
-            concentration_mol_cm3: case.plant.initial_concentration_mol_cm3,
-            temperature_k: case.plant.initial_temperature_k,
-        });
+    if filter.initial_state == crate::core::config::InitialEstimate::Named("true".into()) {
+        filter.initial_state =
+            crate::core::config::InitialEstimate::State(crate::core::config::InitialState {
+                concentration_mol_cm3: case.plant.initial_concentration_mol_cm3,
+                temperature_k: case.plant.initial_temperature_k,
+            });
     }
     let controller = ControllerConfig {
         listen: Endpoint::Fd(3),
@@ -218,8 +219,8 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
 
 /// Check that the configs a case would run with are valid (without writing anything); the
 /// errors name the case's fields (`hil.controller.period_us`, `hil.faults.drop_rate`, …).
-pub fn check_case(case: &CaseSpec) -> Vec<crate::config::FieldError> {
-    use crate::config::{ConfigError, FieldError};
+pub fn check_case(case: &CaseSpec) -> Vec<crate::core::config::FieldError> {
+    use crate::core::config::{ConfigError, FieldError};
     let mut h = case.hil.clone();
     h.key = false;
     let c = CaseSpec { hil: h, ..case.clone() };
@@ -405,9 +406,9 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
 /// The plant's record as metric points.
 pub fn read_plant_record(
     path: &Path,
-    model: &crate::model::cstr::Cstr,
+    model: &crate::core::model::cstr::Cstr,
 ) -> Result<Vec<(Point, f64, String)>> {
-    let rows = crate::plant::read_record(path)?;
+    let rows = crate::runtime::plant::read_record(path)?;
     Ok(rows
         .iter()
         .map(|r| {
@@ -467,10 +468,11 @@ fn plot_case(
     case: &CaseSpec,
     dir: &Path,
     record: &[(Point, f64, String)],
-    model: &crate::model::cstr::Cstr,
+    model: &crate::core::model::cstr::Cstr,
 ) -> Result<()> {
     let mut est = Vec::new();
-    if let Ok(rows) = crate::controller::stats::read_telemetry(&dir.join("telemetry.csv")) {
+    if let Ok(rows) = crate::runtime::controller::stats::read_telemetry(&dir.join("telemetry.csv"))
+    {
         est.extend(rows.iter().map(|r| (r.plant_time_s, r.temperature_hat_k)));
     }
     let truth: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect();

@@ -8,15 +8,18 @@ use std::sync::atomic::AtomicBool;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cstrctl::controller::{ControllerConfig, Event};
-use cstrctl::plant::PlantConfig;
-use cstrctl::scenario::Scenario;
-use cstrctl::service::{LogSpec, LogTarget};
-use cstrctl::{hil, net, report, sim};
+use cstrctl::hil;
+use cstrctl::offline::scenario::Scenario;
+use cstrctl::offline::{report, sim};
+use cstrctl::runtime::controller::{ControllerConfig, Event};
+use cstrctl::runtime::net;
+use cstrctl::runtime::plant::PlantConfig;
+use cstrctl::runtime::service::{LogSpec, LogTarget};
 
 /// Counts allocations per thread: the controller reports its real-time thread's (zero).
 #[global_allocator]
-static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
+    cstrctl::runtime::alloc_count::CountingAllocator;
 
 #[derive(Parser)]
 #[command(
@@ -117,7 +120,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            if cstrctl::service::logging_to_journal() {
+            if cstrctl::runtime::service::logging_to_journal() {
                 tracing::error!(error = format!("{e:#}"), "exiting on error");
             }
             eprintln!("cstrctl: error: {e:#}");
@@ -145,9 +148,9 @@ fn guess_kind(text: &str) -> ConfigKind {
     }
 }
 
-fn stderr_logging() -> Result<cstrctl::service::LogHandle> {
+fn stderr_logging() -> Result<cstrctl::runtime::service::LogHandle> {
     let spec = LogSpec { level: "info".into(), target: LogTarget::Stderr };
-    cstrctl::service::init_logging(&spec)
+    cstrctl::runtime::service::init_logging(&spec)
 }
 
 /// `A..B` (inclusive) or `N`.
@@ -190,22 +193,22 @@ fn run(cli: Cli) -> Result<()> {
             let threads = threads.unwrap_or_else(|| {
                 std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
             });
-            let w = cstrctl::sweep::run(&s, range, threads)?;
+            let w = cstrctl::offline::sweep::run(&s, range, threads)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let path = out.join("sweep.json");
             std::fs::write(&path, serde_json::to_string_pretty(&w)?)
                 .with_context(|| format!("writing {}", path.display()))?;
             if law {
-                print!("{}", cstrctl::sweep::law_table(&w));
+                print!("{}", cstrctl::offline::sweep::law_table(&w));
             } else {
-                print!("{}", cstrctl::sweep::table(&w));
+                print!("{}", cstrctl::offline::sweep::table(&w));
             }
             println!("written to {}", path.display());
             Ok(())
         }
         Command::Plant { config } => {
             let cfg = PlantConfig::load(&config)?;
-            cstrctl::service::init_logging(&cfg.log)?;
+            cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, 1 << 20)?;
             let stop = Arc::new(AtomicBool::new(false));
             // See `controller_signals` for why signal-hook serves both daemons.
@@ -213,12 +216,12 @@ fn run(cli: Cli) -> Result<()> {
                 signal_hook::flag::register(sig, stop.clone())
                     .context("installing signal handlers")?;
             }
-            cstrctl::plant::run(&cfg, socket, stop)?;
+            cstrctl::runtime::plant::run(&cfg, socket, stop)?;
             Ok(())
         }
         Command::Controller { config } => {
             let cfg = ControllerConfig::load(&config)?;
-            let log = cstrctl::service::init_logging(&cfg.log)?;
+            let log = cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
             let runtime = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
@@ -226,7 +229,7 @@ fn run(cli: Cli) -> Result<()> {
                 .context("cannot start the tokio runtime")?;
             let rx = controller_signals(config)?;
             runtime.block_on(async move {
-                cstrctl::controller::run(cfg, socket, rx, log).await.map(|_| ())
+                cstrctl::runtime::controller::run(cfg, socket, rx, log).await.map(|_| ())
             })
         }
         Command::CheckConfig { file, kind } => {

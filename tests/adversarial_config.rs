@@ -2,10 +2,10 @@
 //! random and mutated documents never panic a parser, and every refusal names the file and
 //! the field, so an operator can fix the file from the message alone.
 
-use cstrctl::config::{ConfigError, parse_json};
-use cstrctl::controller::ControllerConfig;
-use cstrctl::plant::PlantConfig;
-use cstrctl::scenario::{CaseSpec, Scenario};
+use cstrctl::core::config::{ConfigError, parse_json};
+use cstrctl::offline::scenario::{CaseSpec, Scenario};
+use cstrctl::runtime::controller::ControllerConfig;
+use cstrctl::runtime::plant::PlantConfig;
 use proptest::prelude::*;
 use proptest::test_runner::TestCaseError;
 use serde_json::{Map, Value};
@@ -527,7 +527,7 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
     // `filter.consistency` is off (null) by default; a key deleted inside a given one takes
     // the default of its own field.
     let with_consistency = serde_json::to_value(ControllerConfig {
-        filter: cstrctl::config::FilterSpec {
+        filter: cstrctl::core::config::FilterSpec {
             consistency: Some(Default::default()),
             ..Default::default()
         },

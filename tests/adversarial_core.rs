@@ -5,13 +5,15 @@
 
 use std::net::SocketAddr;
 
-use cstrctl::config::P0Spec;
-use cstrctl::control::ControlMode;
-use cstrctl::controller::ControllerConfig;
-use cstrctl::controller::core::ControllerCore;
-use cstrctl::estimator::Estimator;
-use cstrctl::plant::core::{PlantCore, PlantSettings};
-use cstrctl::protocol::{self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Reject, Sample};
+use cstrctl::core::config::P0Spec;
+use cstrctl::core::control::ControlMode;
+use cstrctl::core::controller::ControllerCore;
+use cstrctl::core::estimator::Estimator;
+use cstrctl::core::plant::{PlantCore, PlantSettings};
+use cstrctl::core::protocol::{
+    self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Reject, Sample,
+};
+use cstrctl::runtime::controller::ControllerConfig;
 use nalgebra::Vector2;
 use proptest::prelude::*;
 
@@ -515,7 +517,12 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
             },
             m,
             m.to_state(3.531e-7, 460.91),
-            cstrctl::noise::Noise::new(cstrctl::noise::NoiseModel::default(), m.psi, 350.0, 1),
+            cstrctl::core::noise::Noise::new(
+                cstrctl::core::noise::NoiseModel::default(),
+                m.psi,
+                350.0,
+                1,
+            ),
             0,
         );
         let mut b = [0u8; MAX_DATAGRAM];

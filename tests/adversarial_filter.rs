@@ -3,8 +3,8 @@
 //! a step is taken or refused, the estimate stays finite, and the law's output stays in
 //! bounds.
 
-use cstrctl::config::{ControlSpec, FilterSpec, P0Spec};
-use cstrctl::estimator::Estimator;
+use cstrctl::core::config::{ControlSpec, FilterSpec, P0Spec};
+use cstrctl::core::estimator::Estimator;
 use nalgebra::Vector2;
 use proptest::prelude::*;
 

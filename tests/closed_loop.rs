@@ -1,25 +1,26 @@
 //! Faults and fail-safes of the whole loop, in simulated time: the plant's and the
-//! controller's cores on the in-memory closed loop (`cstrctl::closed_loop`), configured as
+//! controller's cores on the in-memory closed loop (`cstrctl::runtime::closed_loop`), configured as
 //! `cstrctl hil` configures the two processes. The real-process versions in tests/hil.rs
 //! assert what wall-clock timing allows (bounds, "at least"); here every count is exact,
 //! derived from the spec, and a run takes milliseconds.
 
-use cstrctl::closed_loop::{ExecDelay, Pair, PairSpec, Stall};
-use cstrctl::control::ControlMode;
-use cstrctl::controller::core::FailSafeReasons;
-use cstrctl::controller::{ControllerConfig, TestHooks};
-use cstrctl::faults::{Fate, Faults};
+use cstrctl::core::control::ControlMode;
+use cstrctl::core::controller::FailSafeReasons;
+use cstrctl::core::faults::{Fate, Faults};
+use cstrctl::core::plant::PlantMode;
+use cstrctl::core::protocol::{Key, Mode, Reject};
 use cstrctl::hil::{HilSpec, configs_for};
-use cstrctl::plant::PlantConfig;
-use cstrctl::plant::core::PlantMode;
-use cstrctl::protocol::{Key, Mode, Reject};
-use cstrctl::scenario::CaseSpec;
+use cstrctl::offline::scenario::CaseSpec;
+use cstrctl::runtime::closed_loop::{ExecDelay, Pair, PairSpec, Stall};
+use cstrctl::runtime::controller::{ControllerConfig, TestHooks};
+use cstrctl::runtime::plant::PlantConfig;
 
 const MS: u64 = 1_000_000;
 
 // Counts per thread: the allocation test below measures its own thread only.
 #[global_allocator]
-static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
+    cstrctl::runtime::alloc_count::CountingAllocator;
 
 /// The configs `cstrctl hil` runs a filtered case of `duration_s` with: ×100, a sample and a
 /// tick every 1 ms of wall time.
@@ -322,9 +323,9 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
 /// of the plant's true state at that sample.
 #[test]
 fn the_deterministic_case_computes_beta_from_the_true_state() {
-    let s = cstrctl::scenario::Scenario::load("paper-control").unwrap();
+    let s = cstrctl::offline::scenario::Scenario::load("paper-control").unwrap();
     let case = s.cases.iter().find(|c| c.mode == ControlMode::Deterministic).unwrap();
-    let mut pair = cstrctl::sim::pair_for(case).unwrap();
+    let mut pair = cstrctl::offline::sim::pair_for(case).unwrap();
     pair.run_to_end();
     let m = *pair.plant().model();
     let law = case.control.law(&m);
@@ -347,9 +348,9 @@ fn the_loop_allocates_nothing_per_tick() {
     let (p, c) = hil_configs(200.0, Faults::default());
     let mut pair = Pair::from_configs(&p, &c, Some(key())).unwrap();
     pair.run_to(100 * MS);
-    let before = cstrctl::alloc_count::thread_allocations().unwrap();
+    let before = cstrctl::runtime::alloc_count::thread_allocations().unwrap();
     pair.run_to_end();
-    let after = cstrctl::alloc_count::thread_allocations().unwrap();
+    let after = cstrctl::runtime::alloc_count::thread_allocations().unwrap();
     assert_eq!(pair.ticks().len(), 2001);
     assert_eq!(after - before, 0, "allocations over 1900 ticks");
 }
@@ -442,13 +443,13 @@ proptest::proptest! {
 fn telemetry_rows_read_back_by_name() {
     let (p, mut c) = hil_configs(20.0, Faults::default());
     c.filter.estimate = vec!["k".into()];
-    c.filter.p0 = cstrctl::config::P0Spec::All(1.0);
+    c.filter.p0 = cstrctl::core::config::P0Spec::All(1.0);
     let mut pair = Pair::from_configs(&p, &c, None).unwrap();
     pair.run_to_end();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("telemetry.csv");
     let model = c.physical.groups();
-    let mut stats = cstrctl::controller::stats::Stats::new(
+    let mut stats = cstrctl::runtime::controller::stats::Stats::new(
         model,
         &c.filter.estimate,
         Some((&path, 1)),
@@ -463,7 +464,7 @@ fn telemetry_rows_read_back_by_name() {
     let text = std::fs::read_to_string(&path).unwrap();
     let header = text.lines().next().unwrap();
     assert!(header.contains(",temperature_hat_k,k_hat,p00,p11,p22,beta,"), "{header}");
-    let rows = cstrctl::controller::stats::read_telemetry(&path).unwrap();
+    let rows = cstrctl::runtime::controller::stats::read_telemetry(&path).unwrap();
     assert_eq!(rows.len(), pair.ticks().len());
     for (row, t) in rows.iter().zip(pair.ticks()) {
         let r = &t.record;

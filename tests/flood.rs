@@ -20,9 +20,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use cstrctl::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
 use cstrctl::hil::terminate;
-use cstrctl::net::bind_loopback_inheritable;
-use cstrctl::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
+use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
 const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
@@ -659,7 +659,7 @@ fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
         "controller: {}",
         std::fs::read_to_string(dir.join("controller.log")).unwrap()
     );
-    let record = cstrctl::plant::read_record(&dir.join("plant.csv"))
+    let record = cstrctl::runtime::plant::read_record(&dir.join("plant.csv"))
         .unwrap()
         .iter()
         .map(|r| (r.t_s, r.temperature_k))

@@ -6,11 +6,11 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use cstrctl::controller::TestHooks;
+use cstrctl::core::plant::PlantMode;
 use cstrctl::hil::{spawn_with_fd, spawn_with_fd_env, terminate};
-use cstrctl::net::bind_loopback_inheritable;
-use cstrctl::plant::RecordRow;
-use cstrctl::plant::core::PlantMode;
+use cstrctl::runtime::controller::TestHooks;
+use cstrctl::runtime::net::bind_loopback_inheritable;
+use cstrctl::runtime::plant::RecordRow;
 use serde_json::{Value, json};
 
 const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
@@ -301,7 +301,7 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     // controller sessions.
     assert!(f(&summary["timeouts"]) >= 1.0, "{summary}");
     assert!(f(&summary["controller_sessions"]) >= 2.0, "{summary}");
-    let rec = cstrctl::plant::read_record(&d.join("plant.csv")).unwrap();
+    let rec = cstrctl::runtime::plant::read_record(&d.join("plant.csv")).unwrap();
     let fs: Vec<&RecordRow> = rec.iter().filter(|r| r.plant_mode == PlantMode::TimedOut).collect();
     assert!(!fs.is_empty(), "the plant never went fail-safe");
     // While fail-safe, the plant applies its fail-safe U (maximum cooling by default).

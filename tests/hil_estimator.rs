@@ -7,7 +7,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use cstrctl::hil::{spawn_with_fd, terminate};
-use cstrctl::net::bind_loopback_inheritable;
+use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
 const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");

@@ -1,12 +1,13 @@
 //! The actuator-friendly law (issue 13, part 1): the paper's mode unchanged bit-for-bit, the
 //! actuator limits honoured in a closed-loop run, and the shipped default's goal figure.
 
-use cstrctl::scenario::Scenario;
-use cstrctl::sim::{Record, run_case};
+use cstrctl::offline::scenario::Scenario;
+use cstrctl::offline::sim::{Record, run_case};
 
 // Counts per thread: the allocation test below measures its own thread only.
 #[global_allocator]
-static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
+    cstrctl::runtime::alloc_count::CountingAllocator;
 
 /// FNV-1a over the bits of every field of every record that the law and the filter decide.
 fn digest(records: &[Record]) -> String {
@@ -64,7 +65,7 @@ fn the_paper_mode_is_unchanged_bit_for_bit() {
     }
 }
 
-fn paper_control_filtered(noise_model_ii: bool) -> cstrctl::scenario::CaseSpec {
+fn paper_control_filtered(noise_model_ii: bool) -> cstrctl::offline::scenario::CaseSpec {
     let s = Scenario::load("law-tradeoff").unwrap();
     let name = if noise_model_ii { "II-eps0-dwell0" } else { "I-eps0-dwell0" };
     s.cases.into_iter().find(|c| c.name == name).expect("the paper-law case")
@@ -119,30 +120,32 @@ fn a_closed_loop_run_honours_the_rate_limit() {
 }
 
 /// The law the shipped controller configs use.
-fn shipped_law() -> cstrctl::config::ControlSpec {
+fn shipped_law() -> cstrctl::core::config::ControlSpec {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    cstrctl::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap().control
+    cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path))
+        .unwrap()
+        .control
 }
 
 /// The shipped configs, the units' configs and `cstrctl hil`'s default scenario run one law.
 #[test]
 fn the_shipped_configs_and_hil_agree_on_the_law() {
-    let law = |c: &cstrctl::config::ControlSpec| {
+    let law = |c: &cstrctl::core::config::ControlSpec| {
         (c.singular_epsilon, c.min_dwell_s, c.rate_limit_cal_cm2_s_k_per_s)
     };
     let want = law(&shipped_law());
     assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/reactor2.json");
-    let r2 = cstrctl::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap();
+    let r2 =
+        cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap();
     assert_eq!(law(&r2.control), want, "config/reactor2.json");
     for c in Scenario::load("shipped-law").unwrap().cases {
         assert_eq!(law(&c.control), want, "shipped-law case {}", c.name);
     }
     // The trade-off's check of the shipped law with the shipped filter runs the shipped filter.
-    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/config/controller.json"
-    )))
+    let shipped = cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(
+        concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json"),
+    ))
     .unwrap();
     let t = Scenario::load("law-tradeoff").unwrap();
     let with_filter: Vec<_> =
@@ -177,7 +180,7 @@ fn the_shipped_law_meets_the_goal() {
             let mut c = paper_control_filtered(model_ii);
             c.seed = seed;
             let paper = run_case(&c).unwrap().summary;
-            c.control = cstrctl::config::ControlSpec {
+            c.control = cstrctl::core::config::ControlSpec {
                 u_lower_cal_cm2_s_k: c.control.u_lower_cal_cm2_s_k,
                 u_upper_cal_cm2_s_k: c.control.u_upper_cal_cm2_s_k,
                 ..shipped_law()
@@ -200,11 +203,11 @@ fn the_limited_law_allocates_nothing_per_tick() {
     let mut c = paper_control_filtered(false);
     c.control.min_dwell_s = 2.0;
     c.control.rate_limit_cal_cm2_s_k_per_s = Some(2e-4);
-    let mut pair = cstrctl::sim::pair_for(&c).unwrap();
+    let mut pair = cstrctl::offline::sim::pair_for(&c).unwrap();
     pair.run_to(100 * pair.spec().sample_period_ns);
-    let before = cstrctl::alloc_count::thread_allocations().unwrap();
+    let before = cstrctl::runtime::alloc_count::thread_allocations().unwrap();
     pair.run_to_end();
-    let after = cstrctl::alloc_count::thread_allocations().unwrap();
+    let after = cstrctl::runtime::alloc_count::thread_allocations().unwrap();
     let a = pair.controller().counters().actuator;
     assert!(a.dwell_holds > 0 && a.rate_limited > 0, "{a:?}");
     assert!(pair.ticks().len() > 4000);

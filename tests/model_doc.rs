@@ -3,8 +3,8 @@
 //! eigenvalues) must say what `CstrPhysical::default()`, `groups()` and `steady_states()`
 //! compute, to the digits printed.
 
-use cstrctl::model::Model;
-use cstrctl::model::cstr::{Cstr, CstrPhysical};
+use cstrctl::core::model::Model;
+use cstrctl::core::model::cstr::{Cstr, CstrPhysical};
 use nalgebra::SVector;
 
 fn model_md() -> String {

@@ -3,28 +3,30 @@
 //! by the allocator the binary installs (per thread: the harness allocates on its own threads
 //! meanwhile).
 
-use cstrctl::closed_loop::ExecDelay;
-use cstrctl::config::FilterSpec;
-use cstrctl::controller::virtual_rt::VirtualClock;
-use cstrctl::controller::{AlignSpec, ControllerConfig, build_loop};
-use cstrctl::estimator::Estimator;
-use cstrctl::filter::FilterForm;
-use cstrctl::integrate::IntegratorConfig;
-use cstrctl::model::cstr::CstrPhysical;
-use cstrctl::protocol::{self, Key, Sample};
+use cstrctl::core::config::FilterSpec;
+use cstrctl::core::estimator::Estimator;
+use cstrctl::core::filter::FilterForm;
+use cstrctl::core::integrate::IntegratorConfig;
+use cstrctl::core::model::cstr::CstrPhysical;
+use cstrctl::core::protocol::{self, Key, Sample};
+use cstrctl::runtime::closed_loop::ExecDelay;
+use cstrctl::runtime::controller::virtual_rt::VirtualClock;
+use cstrctl::runtime::controller::{AlignSpec, ControllerConfig, build_loop};
 use nalgebra::Vector2;
 
 #[global_allocator]
-static ALLOC: cstrctl::alloc_count::CountingAllocator = cstrctl::alloc_count::CountingAllocator;
+static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
+    cstrctl::runtime::alloc_count::CountingAllocator;
 
 fn allocs() -> u64 {
-    cstrctl::alloc_count::thread_allocations().expect("the counting allocator is installed")
+    cstrctl::runtime::alloc_count::thread_allocations()
+        .expect("the counting allocator is installed")
 }
 
 #[test]
 fn filter_and_control_steps_do_not_allocate() {
     let model = CstrPhysical::default().groups();
-    let law = cstrctl::config::ControlSpec::default().law(&model);
+    let law = cstrctl::core::config::ControlSpec::default().law(&model);
     let merson = IntegratorConfig::Merson { atol: 1e-8, rtol: 1e-6, max_steps: 1000 };
     for (estimate, form, integrator) in [
         (vec![], FilterForm::Continuous, IntegratorConfig::Rk4 { substeps: 1 }),
@@ -58,8 +60,8 @@ fn filter_and_control_steps_do_not_allocate() {
 
 #[test]
 fn codec_and_deadline_bookkeeping_do_not_allocate() {
-    use cstrctl::deadline::{DeadlineTracker, Schedule, TickTiming};
-    use cstrctl::protocol::{self, Command, Mode, Sample};
+    use cstrctl::core::deadline::{DeadlineTracker, Schedule, TickTiming};
+    use cstrctl::core::protocol::{self, Command, Mode, Sample};
     let key = protocol::Key::new(b"0123456789abcdef0123456789abcdef").unwrap();
     let mut buf = [0u8; protocol::MAX_DATAGRAM];
     let mut sched = Schedule::new(1_000_000, 1_000_000);

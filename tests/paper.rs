@@ -2,8 +2,8 @@
 //! Bounds and regression figures come from `tests/data/paper-reference.json`, which cites
 //! where each comes from.
 
-use cstrctl::scenario::Scenario;
-use cstrctl::sim::{CaseSummary, run_case};
+use cstrctl::offline::scenario::Scenario;
+use cstrctl::offline::sim::{CaseSummary, run_case};
 use serde_json::Value;
 
 fn reference() -> Value {

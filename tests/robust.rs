@@ -1,9 +1,9 @@
 //! The robust estimator (issue: the filter never fails, never diverges silently, recovers):
 //! in simulated time, seeded, exact.
 
-use cstrctl::scenario::Scenario;
-use cstrctl::sim;
-use cstrctl::sweep;
+use cstrctl::offline::scenario::Scenario;
+use cstrctl::offline::sim;
+use cstrctl::offline::sweep;
 
 /// The paper's own settings (singular P(0), no process noise) over many noise seeds: not a
 /// single refused step. Before the factored filter, 6 of seeds 1..40 of paper-control failed
@@ -125,12 +125,13 @@ fn a_biased_start_is_detected_and_the_estimate_converges() {
 /// config/controller.json.
 fn hil_with_shipped_filter(
     duration_s: f64,
-) -> (cstrctl::plant::PlantConfig, cstrctl::controller::ControllerConfig) {
+) -> (cstrctl::runtime::plant::PlantConfig, cstrctl::runtime::controller::ControllerConfig) {
     let p = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(p)).unwrap();
-    let case = cstrctl::scenario::CaseSpec {
+    let shipped =
+        cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(p)).unwrap();
+    let case = cstrctl::offline::scenario::CaseSpec {
         name: "case".into(),
-        mode: cstrctl::control::ControlMode::Filtered,
+        mode: cstrctl::core::control::ControlMode::Filtered,
         duration_s,
         filter: shipped.filter,
         ..Default::default()
@@ -146,7 +147,7 @@ fn hil_with_shipped_filter(
 /// ≤ 1 K, no filter failure.
 #[test]
 fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
-    use cstrctl::closed_loop::{Pair, PairSpec, Stall};
+    use cstrctl::runtime::closed_loop::{Pair, PairSpec, Stall};
     const MS: u64 = 1_000_000;
     for (stall_ms, seed) in [(50, 1), (50, 2), (50, 3), (100, 1), (100, 2), (100, 3)] {
         let (mut p, c) = hil_with_shipped_filter(500.0);
@@ -185,7 +186,7 @@ fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
 fn the_main_job_and_the_shipped_configs_run_one_filter() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config");
     let shipped = |f: &str| {
-        cstrctl::controller::ControllerConfig::load(&std::path::Path::new(dir).join(f))
+        cstrctl::runtime::controller::ControllerConfig::load(&std::path::Path::new(dir).join(f))
             .unwrap()
             .filter
     };

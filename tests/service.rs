@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use cstrctl::protocol::{self, Mode};
+use cstrctl::core::protocol::{self, Mode};
 use serde_json::{Value, json};
 
 mod support;

@@ -28,9 +28,9 @@ pub fn with_journald() -> PathBuf {
 }
 
 /// The filter set-ups the adversarial core and filter suites run: both forms, and k estimated with a full P(0).
-pub fn core_filter_specs() -> Vec<cstrctl::config::FilterSpec> {
-    use cstrctl::config::{FilterSpec, P0Spec};
-    use cstrctl::filter::FilterForm;
+pub fn core_filter_specs() -> Vec<cstrctl::core::config::FilterSpec> {
+    use cstrctl::core::config::{FilterSpec, P0Spec};
+    use cstrctl::core::filter::FilterForm;
     vec![
         FilterSpec::default(),
         FilterSpec { form: FilterForm::ContinuousDiscrete, ..FilterSpec::default() },
@@ -48,6 +48,6 @@ pub fn core_filter_specs() -> Vec<cstrctl::config::FilterSpec> {
 }
 
 /// The CSTR of the default physical parameters (the paper's).
-pub fn model() -> cstrctl::model::cstr::Cstr {
-    cstrctl::model::cstr::CstrPhysical::default().groups()
+pub fn model() -> cstrctl::core::model::cstr::Cstr {
+    cstrctl::core::model::cstr::CstrPhysical::default().groups()
 }

@@ -32,15 +32,15 @@
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 
-use crate::controller::core::{ControllerCore, CoreCounters};
-use crate::controller::rt_loop::TickRecord;
-use crate::controller::{ControllerConfig, TestHooks};
-use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickTiming};
-use crate::estimator::Estimate;
-use crate::faults::{Fate, FaultCounts, FaultQueue, Faults};
-use crate::plant::PlantConfig;
-use crate::plant::core::{PlantCore, PlantMode};
-use crate::protocol::{self, Command, Key, MAX_DATAGRAM};
+use crate::core::controller::{ControllerCore, CoreCounters};
+use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickTiming};
+use crate::core::estimator::Estimate;
+use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults};
+use crate::core::plant::{PlantCore, PlantMode};
+use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
+use crate::runtime::controller::rt_loop::TickRecord;
+use crate::runtime::controller::{ControllerConfig, TestHooks};
+use crate::runtime::plant::PlantConfig;
 
 /// The virtual wall clock (unix ns) at monotonic 0: late 2023, so stamps look like real ones.
 pub const UNIX_OFFSET_NS: u64 = 1_700_000_000_000_000_000;
@@ -287,7 +287,7 @@ pub enum PairError {
     ZeroPeriod(&'static str),
     /// The controller's filter settings.
     #[error("filter: {}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))]
-    Filter(Vec<crate::config::FieldError>),
+    Filter(Vec<crate::core::config::FieldError>),
 }
 
 /// One sample, as the plant made it.
@@ -636,7 +636,7 @@ impl Pair {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::Mode;
+    use crate::core::protocol::Mode;
 
     fn datagram(tag: u8) -> Datagram {
         let mut d = Datagram { len: 1, buf: [0u8; MAX_DATAGRAM] };
@@ -726,7 +726,7 @@ mod tests {
         );
         assert_eq!(
             pair.ticks()[0].record.reasons,
-            crate::controller::core::FailSafeReasons::NO_SAMPLES
+            crate::core::controller::FailSafeReasons::NO_SAMPLES
         );
     }
 

@@ -13,13 +13,13 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
-use crate::consistency::{Inconsistency, WindowStats};
-use crate::controller::core::{ControllerCore, CoreCounters, LastSample};
-use crate::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
-use crate::estimator::Estimate;
-pub use crate::net::Datagrams;
-use crate::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
-pub use crate::rt::Clock;
+use crate::core::consistency::{Inconsistency, WindowStats};
+use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
+use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
+use crate::core::estimator::Estimate;
+use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
+pub use crate::runtime::net::Datagrams;
+pub use crate::runtime::os::Clock;
 
 /// One tick, as recorded for histograms and telemetry.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -156,7 +156,7 @@ pub struct Snapshot {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reconfig {
     /// The control law (bounds, Q, ε).
-    pub law: crate::control::BangBang<2, 1>,
+    pub law: crate::core::control::BangBang<2, 1>,
     /// Ticks between periodic snapshots.
     pub snapshot_every: u64,
     /// U in open-loop mode.
@@ -473,10 +473,10 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             }
             self.heartbeat.store(tick, Ordering::Release);
             if tick == 1 {
-                allocs_at_first_tick = crate::alloc_count::thread_allocations();
+                allocs_at_first_tick = crate::runtime::alloc_count::thread_allocations();
             }
             counters.allocations_after_first_tick = allocs_at_first_tick
-                .and_then(|a0| crate::alloc_count::thread_allocations().map(|a| a - a0));
+                .and_then(|a0| crate::runtime::alloc_count::thread_allocations().map(|a| a - a0));
         }
         if self.final_fail_safe {
             let cmd = self.core.shutdown_command();
@@ -493,10 +493,10 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::closed_loop::{ExecDelay, Stall};
-    use crate::controller::virtual_rt::{VirtualClock, VirtualSocket};
-    use crate::controller::{ControllerConfig, build_loop};
-    use crate::protocol::Sample;
+    use crate::core::protocol::Sample;
+    use crate::runtime::closed_loop::{ExecDelay, Stall};
+    use crate::runtime::controller::virtual_rt::{VirtualClock, VirtualSocket};
+    use crate::runtime::controller::{ControllerConfig, build_loop};
 
     const US: u64 = 1_000;
     const MS: u64 = 1_000_000;
@@ -654,7 +654,11 @@ mod tests {
     fn an_aligned_loop_waits_for_its_samples_and_shifts_its_grid_once() {
         // Samples leave (and arrive) at k ms + 300 µs; the grid starts on the whole ms.
         let cfg = ControllerConfig {
-            align: crate::controller::AlignSpec { enabled: true, lead_us: 50, max_wait_us: 300 },
+            align: crate::runtime::controller::AlignSpec {
+                enabled: true,
+                lead_us: 50,
+                max_wait_us: 300,
+            },
             ..Default::default()
         };
         let (exit, records) = run_virtual(&cfg, 50, |clock, socket| {

@@ -321,7 +321,7 @@ impl Parametric<2, 1> for Cstr {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::numeric_jacobian;
+    use crate::core::model::numeric_jacobian;
 
     fn cstr() -> Cstr {
         CstrPhysical::default().groups()

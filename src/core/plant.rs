@@ -6,12 +6,14 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
-use crate::integrate::rk4_step;
-use crate::model::Model;
-use crate::model::cstr::Cstr;
-use crate::noise::Noise;
-use crate::protocol::{self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, Sample};
-use crate::session::SessionWindow;
+use crate::core::integrate::rk4_step;
+use crate::core::model::Model;
+use crate::core::model::cstr::Cstr;
+use crate::core::noise::Noise;
+use crate::core::protocol::{
+    self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, Sample,
+};
+use crate::core::session::SessionWindow;
 
 /// What U the plant applies and why (named in the record as [`PlantMode::as_str`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -126,7 +128,7 @@ impl PlantCore {
     }
 
     fn apply_steps_until(&mut self, t_s: f64) {
-        use crate::model::augmented::Parametric;
+        use crate::core::model::augmented::Parametric;
         while let Some(&(at, i, v)) = self.steps.get(self.next_step) {
             if at > t_s {
                 break;
@@ -196,7 +198,7 @@ impl PlantCore {
         }
         let cmd = protocol::decode_command(buf, self.s.key.as_ref())?;
         protocol::check_command(&cmd, &self.s.limits)?;
-        // A restarted controller counts from 1 again: a new session (`crate::session`).
+        // A restarted controller counts from 1 again: a new session (`crate::core::session`).
         self.window.check(cmd.seq, false)?;
         self.counters.sessions = self.window.sessions();
         self.apply(&cmd, now_ns, t_s);
@@ -305,9 +307,9 @@ impl PlantCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::cstr::CstrPhysical;
-    use crate::noise::NoiseModel;
-    use crate::protocol::{MAX_DATAGRAM, encode_command};
+    use crate::core::model::cstr::CstrPhysical;
+    use crate::core::noise::NoiseModel;
+    use crate::core::protocol::{MAX_DATAGRAM, encode_command};
 
     const CTRL: ([u8; 4], u16) = ([127, 0, 0, 1], 7000);
 

@@ -6,8 +6,6 @@
 //! plant time of its arrival first. Faults (loss, duplication, reordering, delay) can be
 //! injected into the sample stream for tests.
 
-pub mod core;
-
 use std::io::BufWriter;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
@@ -17,17 +15,19 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, PlantSpec, Validator, parse_json, read_file, require_fields};
-use crate::controller::stats::Percentiles;
-use crate::faults::FaultQueue;
-use crate::net::{self, Endpoint};
-use crate::noise::{Noise, NoiseModel};
-use crate::protocol::{self, CommandLimits, Key, MAX_DATAGRAM};
-use crate::rt;
+use crate::core::config::{
+    ConfigError, PlantSpec, Validator, parse_json, read_file, require_fields,
+};
+use crate::core::faults::FaultQueue;
+use crate::core::noise::{Noise, NoiseModel};
+use crate::core::protocol::{self, CommandLimits, Key, MAX_DATAGRAM};
+use crate::runtime::controller::stats::Percentiles;
+use crate::runtime::net::{self, Endpoint};
+use crate::runtime::os;
 
-use self::core::{PlantCore, PlantMode, PlantSettings};
+use crate::core::plant::{PlantCore, PlantMode, PlantSettings};
 
-pub use crate::faults::Faults;
+pub use crate::core::faults::Faults;
 
 /// The plant simulator's configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -68,10 +68,10 @@ pub struct PlantConfig {
     /// Faults injected into the sample stream.
     pub faults: Faults,
     /// Logging.
-    pub log: crate::service::LogSpec,
+    pub log: crate::runtime::service::LogSpec,
     /// Real-time options of the plant's thread (same fields as the controller's `rt`; the
     /// plant's own timing drives the sample stream a HIL run measures).
-    pub rt: crate::controller::RtSpec,
+    pub rt: crate::runtime::controller::RtSpec,
 }
 
 impl Default for PlantConfig {
@@ -94,10 +94,10 @@ impl Default for PlantConfig {
             summary_path: None,
             key_file: None,
             faults: Faults::default(),
-            log: crate::service::LogSpec::default(),
-            rt: crate::controller::RtSpec {
+            log: crate::runtime::service::LogSpec::default(),
+            rt: crate::runtime::controller::RtSpec {
                 prefault_stack_kib: 0,
-                ..crate::controller::RtSpec::default()
+                ..crate::runtime::controller::RtSpec::default()
             },
         }
     }
@@ -154,7 +154,7 @@ impl PlantConfig {
         if let Some(d) = self.duration_s {
             v.range_open_low("duration_s", d, 0.0, 1e7);
         }
-        let umax = crate::config::U_MAX_CAL_CM2_S_K;
+        let umax = crate::core::config::U_MAX_CAL_CM2_S_K;
         v.range("u_min_cal_cm2_s_k", self.u_min_cal_cm2_s_k, 0.0, umax);
         let u_min = if v.failed("u_min_cal_cm2_s_k") { 0.0 } else { self.u_min_cal_cm2_s_k };
         v.range("u_max_cal_cm2_s_k", self.u_max_cal_cm2_s_k, u_min, umax);
@@ -259,7 +259,8 @@ struct Pending {
 /// Run the plant on a bound socket until the duration is reached or `stop` is set.
 pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
     let model = cfg.plant.physical.groups();
-    let key = crate::controller::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
+    let key =
+        crate::runtime::controller::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
     let applied = cfg
         .rt
         .options()
@@ -268,11 +269,11 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     // Held until the plant returns.
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow::anyhow!("rt.cpu_dma_latency_us: {e}"))?;
-    let start = rt::monotonic_now_ns() + 5_000_000;
+    let start = os::monotonic_now_ns() + 5_000_000;
     let mut core = cfg.core(key.clone(), start);
     let mut record = match &cfg.record_path {
         Some(p) => {
-            let f = crate::report::create_output(p)
+            let f = crate::offline::report::create_output(p)
                 .with_context(|| format!("cannot create record {}", p.display()))?;
             Some(csv::Writer::from_writer(BufWriter::new(f)))
         }
@@ -281,7 +282,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let period_ns = cfg.sample_period_ns();
     let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
     let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
-    let mut rtt = crate::controller::stats::latency_histogram();
+    let mut rtt = crate::runtime::controller::stats::latency_histogram();
     let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
     let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
     let mut buf = [0u8; MAX_DATAGRAM + 1];
@@ -302,7 +303,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         cpu_dma_latency_us = cfg.rt.cpu_dma_latency_us,
         "plant running"
     );
-    crate::service::notify(&[
+    crate::runtime::service::notify(&[
         sd_notify::NotifyState::Ready,
         sd_notify::NotifyState::Status("running"),
     ]);
@@ -314,7 +315,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         let deadline = start + k * period_ns;
         // Wait for the slot, applying commands as they arrive and releasing delayed samples.
         loop {
-            let now = rt::monotonic_now_ns();
+            let now = os::monotonic_now_ns();
             faults
                 .release_due(now, |p| send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors));
             if now >= deadline || stop.load(Ordering::Relaxed) {
@@ -323,7 +324,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             let wake = faults.next_due().map_or(deadline, |d| d.min(deadline));
             if net::wait_readable_until(&socket, wake.min(now + 100_000_000)) {
                 while let Ok((n, src)) = socket.recv_from(&mut buf) {
-                    let now = rt::monotonic_now_ns();
+                    let now = os::monotonic_now_ns();
                     let t = plant_time_at(now).min(k as f64 * cfg.sample_period_s);
                     if let Ok(Some(r)) = core.handle_datagram(&buf[..n], src, now, t) {
                         rtt.saturating_record(r.max(1));
@@ -331,7 +332,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
                 }
             }
         }
-        let now = rt::monotonic_now_ns();
+        let now = os::monotonic_now_ns();
         if now > deadline + period_ns {
             late += 1;
         }
@@ -345,11 +346,11 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             );
         }
         core.advance_to(t_k);
-        let sample = core.make_sample(now, rt::realtime_now_unix_ns());
+        let sample = core.make_sample(now, os::realtime_now_unix_ns());
         let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
         p.len = protocol::encode_sample(&sample, key.as_ref(), &mut p.buf);
         // The round trip starts when the datagram leaves, not before the plant's own work.
-        core.mark_sent(sample.seq, rt::monotonic_now_ns());
+        core.mark_sent(sample.seq, os::monotonic_now_ns());
         let went = faults
             .offer(k, now, p, |p| send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors))
             .went();
@@ -369,7 +370,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         }
         k += 1;
     }
-    crate::service::notify(&[sd_notify::NotifyState::Stopping]);
+    crate::runtime::service::notify(&[sd_notify::NotifyState::Stopping]);
     if let Some(mut w) = record {
         w.flush().context("writing the plant record")?;
     }
@@ -394,7 +395,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         timeouts: c.timeouts,
         controller_sessions: c.sessions,
         late_samples: late,
-        round_trip_us: crate::controller::stats::percentiles(&rtt),
+        round_trip_us: crate::runtime::controller::stats::percentiles(&rtt),
         plant_time_s: core.time_s(),
         final_temperature_k: model.temperature(core.state()[1]),
         final_u_cal_cm2_s_k: core.u(),
@@ -402,7 +403,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         time_scale: cfg.time_scale,
     };
     if let Some(p) = &cfg.summary_path {
-        crate::report::write_output(p, &(serde_json::to_string_pretty(&summary)? + "\n"))
+        crate::offline::report::write_output(p, &(serde_json::to_string_pretty(&summary)? + "\n"))
             .with_context(|| format!("cannot write summary {}", p.display()))?;
     }
     tracing::info!(

@@ -7,10 +7,10 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::config::ConfigError;
-use crate::control::ControlMode;
-use crate::scenario::Scenario;
-use crate::sim::{self, CaseSummary};
+use crate::core::config::ConfigError;
+use crate::core::control::ControlMode;
+use crate::offline::scenario::Scenario;
+use crate::offline::sim::{self, CaseSummary};
 
 /// Median, 90th percentile and largest of a sample (nearest rank).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -100,10 +100,10 @@ pub struct LawSettings {
 
 /// The case of `cases` that runs the paper's law with the same everything else as `c`.
 fn paper_law_case(
-    cases: &[crate::scenario::CaseSpec],
-    c: &crate::scenario::CaseSpec,
+    cases: &[crate::offline::scenario::CaseSpec],
+    c: &crate::offline::scenario::CaseSpec,
 ) -> Option<usize> {
-    let paper = crate::config::ControlSpec {
+    let paper = crate::core::config::ControlSpec {
         singular_epsilon: 0.0,
         min_dwell_s: 0.0,
         rate_limit_cal_cm2_s_k_per_s: None,

@@ -1,7 +1,7 @@
 //! Seeded fault injection on a datagram stream: loss, duplication, reordering and delay.
 //!
 //! One pure implementation for the plant daemon's sample stream (config `faults`) and the
-//! in-memory links of [`crate::closed_loop`], so a fault test in simulated time exercises the
+//! in-memory links of [`crate::runtime::closed_loop`], so a fault test in simulated time exercises the
 //! same decisions a HIL run makes. Nothing here reads a clock or touches a socket: the caller
 //! passes the send time and receives the datagrams that go out now, in order, through a
 //! callback; delayed ones are released by [`FaultQueue::release_due`] when their time comes.
@@ -62,7 +62,7 @@ impl Default for Faults {
 
 impl Faults {
     /// Check every field; `prefix` names them (`faults.`).
-    pub fn validate(&self, v: &mut crate::config::Validator, prefix: &str) {
+    pub fn validate(&self, v: &mut crate::core::config::Validator, prefix: &str) {
         for (name, p) in [
             ("drop_rate", self.drop_rate),
             ("duplicate_rate", self.duplicate_rate),

@@ -6,11 +6,11 @@
 
 use nalgebra::{SMatrix, Vector1, Vector2};
 
-use crate::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, Validator};
-use crate::consistency::{ConsistencyMonitor, Cusum, Inconsistency, WindowStats};
-use crate::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
-use crate::model::augmented::{Augmented, Parametric};
-use crate::model::cstr::Cstr;
+use crate::core::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, Validator};
+use crate::core::consistency::{ConsistencyMonitor, Cusum, Inconsistency, WindowStats};
+use crate::core::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
+use crate::core::model::augmented::{Augmented, Parametric};
+use crate::core::model::cstr::Cstr;
 
 /// Largest augmented dimension supported.
 pub const MAX_N: usize = 5;
@@ -179,7 +179,7 @@ impl Estimator {
         let x0 = match &spec.initial_state {
             InitialEstimate::Named(s) if s == "true" => true_x0,
             InitialEstimate::Named(_) => Vector2::zeros(),
-            InitialEstimate::State(crate::config::InitialState {
+            InitialEstimate::State(crate::core::config::InitialState {
                 concentration_mol_cm3,
                 temperature_k,
             }) => model.to_state(*concentration_mol_cm3, *temperature_k),
@@ -193,7 +193,7 @@ impl Estimator {
             }
         }
         let tau = model.scales.residence_time_s;
-        fn aug_err(e: crate::model::augmented::AugmentError) -> Vec<FieldError> {
+        fn aug_err(e: crate::core::model::augmented::AugmentError) -> Vec<FieldError> {
             vec![FieldError {
                 field: "filter.estimate".into(),
                 value: e.to_string(),
@@ -218,7 +218,7 @@ impl Estimator {
                 let filter =
                     Filter::new($model, settings::<$n>(spec, tau, sample_period_s), 0.0, $z0, p0)
                         .map_err(factor_err("filter.p0"))?;
-                crate::filter::psd_factor(&inflation).map_err(|j| {
+                crate::core::filter::psd_factor(&inflation).map_err(|j| {
                     factor_err("filter.consistency.inflate_p")(FilterError::NotPsd(j))
                 })?;
                 Inner { prior: *filter.state(), filter, inflation, tau_s: tau }
@@ -376,7 +376,7 @@ impl Estimator {
     }
 
     /// Integrator work so far.
-    pub fn integrator_stats(&self) -> crate::integrate::IntegratorStats {
+    pub fn integrator_stats(&self) -> crate::core::integrate::IntegratorStats {
         each!(self, i => i.filter.integrator_stats())
     }
 }

@@ -9,9 +9,9 @@ use std::path::Path;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::filter::FilterForm;
-use crate::integrate::IntegratorConfig;
-use crate::model::cstr::CstrPhysical;
+use crate::core::filter::FilterForm;
+use crate::core::integrate::IntegratorConfig;
+use crate::core::model::cstr::CstrPhysical;
 
 /// One invalid field.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -237,7 +237,7 @@ pub struct ParameterStep {
 impl PlantSpec {
     /// The parameter steps as (time, index, value), in time order (validated names only).
     pub fn steps(&self) -> Vec<(f64, usize, f64)> {
-        use crate::model::cstr::param::NAMES;
+        use crate::core::model::cstr::param::NAMES;
         let mut v: Vec<(f64, usize, f64)> = self
             .parameter_steps
             .iter()
@@ -287,7 +287,7 @@ impl PlantSpec {
             1000.0,
         );
         v.int_range(&format!("{prefix}substeps"), u64::from(self.substeps), 1, 10_000);
-        use crate::model::cstr::param::NAMES;
+        use crate::core::model::cstr::param::NAMES;
         for (i, s) in self.parameter_steps.iter().enumerate() {
             let f = format!("{prefix}parameter_steps[{i}]");
             v.range(&format!("{f}.at_s"), s.at_s, 0.0, 1e9);
@@ -299,7 +299,7 @@ impl PlantSpec {
                 ),
                 Some(i) => {
                     // The group keeps its sign (L < 0: exothermic) and stays within 1e6.
-                    let nominal = crate::model::augmented::Parametric::<2, 1>::get(
+                    let nominal = crate::core::model::augmented::Parametric::<2, 1>::get(
                         &self.physical.groups(),
                         i,
                     );
@@ -365,16 +365,19 @@ impl Default for ControlSpec {
 
 impl ControlSpec {
     /// The bang-bang law of Eq. (26) for the CSTR, in the model's dimensionless units.
-    pub fn law(&self, model: &crate::model::cstr::Cstr) -> crate::control::BangBang<2, 1> {
+    pub fn law(
+        &self,
+        model: &crate::core::model::cstr::Cstr,
+    ) -> crate::core::control::BangBang<2, 1> {
         use nalgebra::{Vector1, Vector2};
-        crate::control::BangBang {
+        crate::core::control::BangBang {
             q: Vector2::new(self.q[0], self.q[1]),
             x_desired: Vector2::zeros(),
             lower: Vector1::new(model.u_of(self.u_lower_cal_cm2_s_k)),
             upper: Vector1::new(model.u_of(self.u_upper_cal_cm2_s_k)),
             u_desired: Vector1::new(1.0),
             singular_epsilon: self.singular_epsilon,
-            limits: crate::control::ActuatorLimits {
+            limits: crate::core::control::ActuatorLimits {
                 min_dwell_s: self.min_dwell_s,
                 // u = U / U^d, so a rate of U is one of u scaled the same way.
                 rate_per_s: self
@@ -502,7 +505,7 @@ pub struct FilterSpec {
     pub failures: FailureSpec,
 }
 
-/// The filter-consistency monitor (config `filter.consistency`; see `crate::consistency`).
+/// The filter-consistency monitor (config `filter.consistency`; see `crate::core::consistency`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConsistencySpec {
@@ -586,7 +589,7 @@ impl FilterSpec {
 
     /// Check every field (`simulation` allows `initial_state: "true"`).
     pub fn validate(&self, v: &mut Validator, prefix: &str, simulation: bool) {
-        use crate::model::cstr::param::NAMES;
+        use crate::core::model::cstr::param::NAMES;
         let n = self.dimension();
         if self.estimate.len() > 3 {
             v.fail(
@@ -627,7 +630,7 @@ impl FilterSpec {
                     "\"desired\" or {concentration_mol_cm3, temperature_k}"
                 },
             ),
-            InitialEstimate::State(crate::config::InitialState {
+            InitialEstimate::State(crate::core::config::InitialState {
                 concentration_mol_cm3,
                 temperature_k,
             }) => {

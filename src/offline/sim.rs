@@ -1,5 +1,5 @@
 //! Offline simulation in simulated time: the daemons' own cores, plant and controller, on
-//! the in-memory closed loop of [`crate::closed_loop`], so `sim`'s figures come from the code
+//! the in-memory closed loop of [`crate::runtime::closed_loop`], so `sim`'s figures come from the code
 //! that runs in production (the codec included) and not from a second implementation.
 //!
 //! A case runs as `cstrctl hil` would run it (the configs of `hil::configs_for`, without the
@@ -24,14 +24,14 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::closed_loop::{Pair, PairSpec};
-use crate::config::{ConfigError, FieldError};
-use crate::estimator::Estimate;
+use crate::core::config::{ConfigError, FieldError};
+use crate::core::estimator::Estimate;
+use crate::core::model::Model;
+use crate::core::model::cstr::{Cstr, param};
 use crate::hil::{self, HilSpec};
-use crate::metrics::{self, ControlFigures, Point};
-use crate::model::Model;
-use crate::model::cstr::{Cstr, param};
-use crate::scenario::CaseSpec;
+use crate::offline::metrics::{self, ControlFigures, Point};
+use crate::offline::scenario::CaseSpec;
+use crate::runtime::closed_loop::{Pair, PairSpec};
 
 /// One sample of a simulated run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -107,7 +107,7 @@ pub struct CaseSummary {
     pub singular_time_fraction: f64,
     /// Moves of U started, requests held by the minimum dwell, and commands cut short by
     /// the rate limit (`control.min_dwell_s`, `control.rate_limit_cal_cm2_s_k_per_s`).
-    pub actuator: crate::control::ActuatorCounts,
+    pub actuator: crate::core::control::ActuatorCounts,
 }
 
 /// A finished case.
@@ -226,7 +226,7 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
     for (j, name) in spec.filter.estimate.iter().enumerate() {
         let i = param::NAMES.iter().position(|n| n == name).unwrap_or(0);
         let vals: Vec<f64> = records.iter().filter(last).map(|r| r.estimate.params[j]).collect();
-        let truth = crate::model::augmented::Parametric::get(m, i);
+        let truth = crate::core::model::augmented::Parametric::get(m, i);
         parameters.insert(
             name.clone(),
             ParameterFigure {

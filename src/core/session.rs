@@ -6,7 +6,7 @@
 //! count, is refused until the new session reaches the old range; and a datagram older than
 //! the one in force is `Stale` (recorded, so a second copy is a `Replay`).
 
-use crate::protocol::{Reject, ReplayWindow};
+use crate::core::protocol::{Reject, ReplayWindow};
 
 /// Sequence numbers below this, after a highest of at least [`SESSION_MIN_HIGHEST`], mean the
 /// sender started over.

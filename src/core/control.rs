@@ -4,12 +4,12 @@
 //! Ḟ = βᵀ u + γ with β = 2 S(x̂)ᵀ Q (x̂ − x^d) (Eq. 25), so Ḟ is least with u_i at its upper
 //! bound where β_i < 0 and at its lower bound where β_i > 0 (Eq. 26); on a singular interval,
 //! |β_i| ≤ ε, u_i takes its final desired value. The CSTR case (Eqs. 34–35,
-//! β = −2 k (x̂2 + ψ − ψc) q2 x̂2) is this law applied to [`crate::model::cstr::Cstr`].
+//! β = −2 k (x̂2 + ψ − ψc) q2 x̂2) is this law applied to [`crate::core::model::cstr::Cstr`].
 
 use nalgebra::SVector;
 use serde::{Deserialize, Serialize};
 
-use crate::model::Model;
+use crate::core::model::Model;
 
 /// Where β is computed from (config `mode`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -215,7 +215,7 @@ impl<const NX: usize, const NU: usize> BangBang<NX, NU> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::cstr::CstrPhysical;
+    use crate::core::model::cstr::CstrPhysical;
     use nalgebra::{Vector1, Vector2};
 
     fn law() -> BangBang<2, 1> {

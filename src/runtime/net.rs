@@ -137,7 +137,7 @@ pub fn open_udp(listen: Endpoint, rcvbuf: usize) -> Result<UdpSocket, NetError> 
 /// Wait until `socket` is readable or the monotonic clock reaches `deadline_ns` (ppoll, ns
 /// resolution); true when readable. EINTR counts as a timeout: callers loop on their clock.
 pub fn wait_readable_until(socket: &UdpSocket, deadline_ns: u64) -> bool {
-    let now = crate::rt::monotonic_now_ns();
+    let now = crate::runtime::os::monotonic_now_ns();
     let rem = deadline_ns.saturating_sub(now);
     let ts = libc::timespec {
         tv_sec: (rem / 1_000_000_000) as libc::time_t,
@@ -206,6 +206,6 @@ mod tests {
         let e = open_udp(Endpoint::Fd(999_999), 0).unwrap_err().to_string();
         assert!(e.contains("fd:999999"), "{e}");
         // readable wait times out on a quiet socket.
-        assert!(!wait_readable_until(&s, crate::rt::monotonic_now_ns() + 1_000_000));
+        assert!(!wait_readable_until(&s, crate::runtime::os::monotonic_now_ns() + 1_000_000));
     }
 }

@@ -14,20 +14,20 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{
+use crate::core::config::{
     ConfigError, ControlSpec, FilterSpec, PlantSpec, Validator, parse_json, parse_value, read_file,
 };
-use crate::control::ControlMode;
-use crate::noise::NoiseModel;
+use crate::core::control::ControlMode;
+use crate::core::noise::NoiseModel;
 
 /// The built-in scenarios: (name, JSON text).
 pub const BUILTIN: [(&str, &str); 6] = [
-    ("paper-estimation", include_str!("../config/scenarios/paper-estimation.json")),
-    ("paper-parameter", include_str!("../config/scenarios/paper-parameter.json")),
-    ("paper-control", include_str!("../config/scenarios/paper-control.json")),
-    ("drift", include_str!("../config/scenarios/drift.json")),
-    ("law-tradeoff", include_str!("../config/scenarios/law-tradeoff.json")),
-    ("shipped-law", include_str!("../config/scenarios/shipped-law.json")),
+    ("paper-estimation", include_str!("../../config/scenarios/paper-estimation.json")),
+    ("paper-parameter", include_str!("../../config/scenarios/paper-parameter.json")),
+    ("paper-control", include_str!("../../config/scenarios/paper-control.json")),
+    ("drift", include_str!("../../config/scenarios/drift.json")),
+    ("law-tradeoff", include_str!("../../config/scenarios/law-tradeoff.json")),
+    ("shipped-law", include_str!("../../config/scenarios/shipped-law.json")),
 ];
 
 /// One simulated run.
@@ -232,7 +232,7 @@ mod tests {
         .unwrap();
         assert_eq!((s.cases[0].filter.m, s.cases[1].filter.m), (5.0, 7.0));
         assert_eq!(s.cases[1].duration_s, 10.0);
-        assert_eq!(s.cases[1].filter.p0, crate::config::P0Spec::All(1.0));
+        assert_eq!(s.cases[1].filter.p0, crate::core::config::P0Spec::All(1.0));
     }
 
     #[test]

@@ -6,12 +6,12 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
-use crate::control::{Actuator, BangBang, ControlMode};
-use crate::estimator::{Estimate, Estimator};
-use crate::model::Model;
-use crate::model::cstr::Cstr;
-use crate::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
-use crate::session::SessionWindow;
+use crate::core::control::{Actuator, BangBang, ControlMode};
+use crate::core::estimator::{Estimate, Estimator};
+use crate::core::model::Model;
+use crate::core::model::cstr::Cstr;
+use crate::core::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
+use crate::core::session::SessionWindow;
 
 /// Why the controller is in fail-safe mode (bit set; empty: normal).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -135,7 +135,7 @@ pub struct CoreCounters {
     /// (fail-safe ones included).
     pub u_changes: u64,
     /// What the actuator limits did (`control.min_dwell_s`, `control.rate_limit_…`).
-    pub actuator: crate::control::ActuatorCounts,
+    pub actuator: crate::core::control::ActuatorCounts,
     /// Plant time between consecutive accepted samples of a session, summed, s: the time the
     /// figures below are over.
     pub law_time_s: f64,
@@ -206,7 +206,7 @@ pub struct ControllerCore {
     /// Samples accepted since the last poll.
     samples_since_poll: u64,
     /// The last consistency detection, for telemetry and logs.
-    last_inconsistency: Option<crate::consistency::Inconsistency>,
+    last_inconsistency: Option<crate::core::consistency::Inconsistency>,
     reasons: FailSafeReasons,
     /// u of the law at the last sample (sent at the next poll, unless fail-safe).
     u: f64,
@@ -333,7 +333,7 @@ impl ControllerCore {
     }
 
     /// Duplicates, replays and late samples are refused; a sender that started over is a new
-    /// session: the filter starts afresh (`crate::session`).
+    /// session: the filter starts afresh (`crate::core::session`).
     fn sequence(&mut self, sample: &Sample) -> Result<(), Reject> {
         let older = self.last.is_some_and(|l| sample.plant_time_s < l.plant_time_s);
         if self.window.check(sample.seq, older)? {
@@ -554,7 +554,10 @@ impl ControllerCore {
     /// The consistency monitor's last full window and its last detection (None: no monitor).
     pub fn consistency(
         &self,
-    ) -> Option<(crate::consistency::WindowStats, Option<crate::consistency::Inconsistency>)> {
+    ) -> Option<(
+        crate::core::consistency::WindowStats,
+        Option<crate::core::consistency::Inconsistency>,
+    )> {
         self.est.consistency().map(|w| (w, self.last_inconsistency))
     }
 
@@ -581,7 +584,7 @@ impl ControllerCore {
     /// Apply run-time changes (SIGHUP): the law (with its actuator limits, which go on from
     /// the actuator's present state), and the open-loop and fail-safe U. Takes effect at the
     /// next sample (the law) or the next command (the U and the limits).
-    pub fn reconfigure(&mut self, r: &crate::controller::rt_loop::Reconfig) {
+    pub fn reconfigure(&mut self, r: &crate::runtime::controller::rt_loop::Reconfig) {
         self.law = r.law;
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
         self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
@@ -592,9 +595,9 @@ impl ControllerCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::FilterSpec;
-    use crate::model::cstr::CstrPhysical;
-    use crate::protocol::{MAX_DATAGRAM, encode_sample};
+    use crate::core::config::FilterSpec;
+    use crate::core::model::cstr::CstrPhysical;
+    use crate::core::protocol::{MAX_DATAGRAM, encode_sample};
 
     const PLANT: ([u8; 4], u16) = ([127, 0, 0, 1], 9001);
 
@@ -606,7 +609,7 @@ mod tests {
         let model = CstrPhysical::default().groups();
         let est = Estimator::new(spec, model, Vector2::zeros(), 0.1).unwrap();
         // The default bounds: u from 0 to 3.
-        let law = crate::config::ControlSpec::default().law(&model);
+        let law = crate::core::config::ControlSpec::default().law(&model);
         let s = CoreSettings {
             mode,
             plant: PLANT.into(),
@@ -778,10 +781,10 @@ mod tests {
     fn a_gate_that_locks_the_truth_out_is_a_diverged_filter() {
         let sd_k = 5.0;
         let spec = FilterSpec {
-            p0: crate::config::P0Spec::Matrix(vec![vec![1e-8, 0.0], vec![0.0, 1e-8]]),
-            consistency: Some(crate::config::ConsistencySpec {
+            p0: crate::core::config::P0Spec::Matrix(vec![vec![1e-8, 0.0], vec![0.0, 1e-8]]),
+            consistency: Some(crate::core::config::ConsistencySpec {
                 measurement_sd_k: sd_k,
-                inflate_p: Some(crate::config::P0Spec::Matrix(vec![
+                inflate_p: Some(crate::core::config::P0Spec::Matrix(vec![
                     vec![1e-3, 0.0],
                     vec![0.0, 1.0],
                 ])),
@@ -888,10 +891,13 @@ mod tests {
         let mut c = core(ControlMode::Unfiltered);
         // Before two samples there is no time to average over: null in the stats report
         // (which must read back: `hil` reads the controller's stats file).
-        let r = crate::controller::stats::LawReport::from(c.counters().law_figures());
+        let r = crate::runtime::controller::stats::LawReport::from(c.counters().law_figures());
         assert_eq!(r, Default::default());
         let json = serde_json::to_string(&r).unwrap();
-        assert_eq!(serde_json::from_str::<crate::controller::stats::LawReport>(&json).unwrap(), r);
+        assert_eq!(
+            serde_json::from_str::<crate::runtime::controller::stats::LawReport>(&json).unwrap(),
+            r
+        );
         c.law.singular_epsilon = f64::INFINITY;
         // Always singular: U = U^d all the time.
         alternate(&mut c, 101);
@@ -907,7 +913,7 @@ mod tests {
         assert!((f.mean_u_cal_cm2_s_k - 7.5e-4).abs() < 1e-12, "{f:?}");
         assert_eq!(f.singular_time_fraction, 0.0);
         assert!((f.u_changes_per_minute - 606.0).abs() < 1e-9, "{f:?}");
-        let r = crate::controller::stats::LawReport::from(f);
+        let r = crate::runtime::controller::stats::LawReport::from(f);
         assert_eq!(r.singular_time_fraction, Some(0.0));
         assert_eq!(r.u_changes_per_minute, Some(f.u_changes_per_minute));
     }

@@ -229,8 +229,8 @@ impl<const TANKS: usize, const NX: usize> Model<NX, 1, 1> for Cascade<TANKS, NX>
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::cstr::CstrPhysical;
-    use crate::model::numeric_jacobian;
+    use crate::core::model::cstr::CstrPhysical;
+    use crate::core::model::numeric_jacobian;
     use nalgebra::Vector2;
 
     fn cstr() -> Cstr {

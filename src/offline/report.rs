@@ -7,8 +7,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::plot::{Panel, Role, Series, input_panels, write_svg};
-use crate::sim::{CaseRun, CaseSummary};
+use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
+use crate::offline::sim::{CaseRun, CaseSummary};
 
 #[derive(Serialize)]
 struct Summary<'a> {
@@ -131,7 +131,12 @@ fn write_csv(path: &Path, run: &CaseRun) -> Result<()> {
     Ok(())
 }
 
-fn series(name: &str, role: Role, run: &CaseRun, f: impl Fn(&crate::sim::Record) -> f64) -> Series {
+fn series(
+    name: &str,
+    role: Role,
+    run: &CaseRun,
+    f: impl Fn(&crate::offline::sim::Record) -> f64,
+) -> Series {
     Series::new(name, role, run.records.iter().map(|r| (r.t_s, f(r))).collect())
 }
 
@@ -195,7 +200,7 @@ fn comparison_panels(runs: &[CaseRun]) -> Vec<Panel> {
         let estimate = Role::Case { index, estimate: true };
         t.push(series(&format!("{} true", run.spec.name), truth, run, |r| m.temperature(r.x[1])));
         c.push(series(&format!("{} true", run.spec.name), truth, run, |r| m.concentration(r.x[0])));
-        if run.spec.mode != crate::control::ControlMode::Deterministic {
+        if run.spec.mode != crate::core::control::ControlMode::Deterministic {
             t.push(series(&format!("{} estimated", run.spec.name), estimate, run, |r| {
                 m.temperature(r.estimate.x[1])
             }));

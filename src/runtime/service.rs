@@ -45,7 +45,7 @@ impl Default for LogSpec {
 
 impl LogSpec {
     /// Check the level parses.
-    pub fn validate(&self, v: &mut crate::config::Validator) {
+    pub fn validate(&self, v: &mut crate::core::config::Validator) {
         if EnvFilter::try_new(&self.level).is_err() {
             v.fail(
                 "log.level",

@@ -59,8 +59,8 @@
 use nalgebra::{SMatrix, SVector};
 use serde::{Deserialize, Serialize};
 
-use crate::integrate::{IntegrateError, Integrator, IntegratorConfig, OdeState};
-use crate::model::Model;
+use crate::core::integrate::{IntegrateError, Integrator, IntegratorConfig, OdeState};
+use crate::core::model::Model;
 
 /// The filter's integrated state: the estimate and a factor of P.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -279,7 +279,7 @@ where
     }
 
     /// Integrator work counters.
-    pub fn integrator_stats(&self) -> crate::integrate::IntegratorStats {
+    pub fn integrator_stats(&self) -> crate::core::integrate::IntegratorStats {
         self.integrator.stats()
     }
 
@@ -565,8 +565,8 @@ pub fn check<const NX: usize>(s: &FilterState<NX>, p_max: f64) -> Result<(), Fil
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::cstr::{Cstr, CstrPhysical};
-    use crate::noise::{Noise, NoiseModel};
+    use crate::core::model::cstr::{Cstr, CstrPhysical};
+    use crate::core::noise::{Noise, NoiseModel};
     use nalgebra::{Matrix2, Vector1, Vector2};
 
     fn settings(form: FilterForm, integrator: IntegratorConfig) -> FilterSettings<2, 1> {

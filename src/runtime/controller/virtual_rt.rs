@@ -14,10 +14,10 @@ use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crate::closed_loop::{ExecDelay, Stall};
-use crate::net::Datagrams;
-use crate::protocol::MAX_DATAGRAM;
-use crate::rt::Clock;
+use crate::core::protocol::MAX_DATAGRAM;
+use crate::runtime::closed_loop::{ExecDelay, Stall};
+use crate::runtime::net::Datagrams;
+use crate::runtime::os::Clock;
 
 /// A virtual clock: monotonic time from a shared cell, Unix time at a fixed offset from it.
 #[derive(Debug, Clone)]

@@ -1,12 +1,13 @@
 //! The controller daemon: configuration, and the runtime that wires the pure core to a socket,
 //! a real-time thread and the tokio side (signals, logging, stats, telemetry).
 //!
-//! - [`core`]: datagrams and ticks in, commands out; pure, tested in simulated time.
+//! The pure core it wires is [`crate::core::controller`]: datagrams and ticks in, commands
+//! out; tested in simulated time.
+//!
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
 //! - [`virtual_rt`]: a virtual clock and socket, to run the loop on scripted time in tests.
 
-pub mod core;
 pub mod rt_loop;
 pub mod stats;
 pub mod virtual_rt;
@@ -21,20 +22,20 @@ use anyhow::{Context, Result, anyhow};
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{
+use crate::core::config::{
     ConfigError, ControlSpec, FilterSpec, Validator, parse_json, read_file, require_fields,
 };
-use crate::control::{BangBang, ControlMode};
-use crate::deadline::{DeadlineTracker, Schedule};
-use crate::estimator::Estimator;
-use crate::model::cstr::{Cstr, CstrPhysical};
-use crate::net::Endpoint;
-use crate::protocol::{Key, Plausibility};
-use crate::rt::{self, RtOptions};
+use crate::core::control::{BangBang, ControlMode};
+use crate::core::deadline::{DeadlineTracker, Schedule};
+use crate::core::estimator::Estimator;
+use crate::core::model::cstr::{Cstr, CstrPhysical};
+use crate::core::protocol::{Key, Plausibility};
+use crate::runtime::net::Endpoint;
+use crate::runtime::os::{self, RtOptions};
 
-use self::core::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
 use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
+use crate::core::controller::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
 
 /// Real-time options of the loop thread (config `rt`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -105,8 +106,8 @@ impl RtSpec {
 
     /// Start holding `cpu_dma_latency_us`, if set: keep the file for as long as it should
     /// hold (the request ends when it is closed).
-    pub fn hold_cpu_dma_latency(&self) -> Result<Option<std::fs::File>, rt::RtError> {
-        self.cpu_dma_latency_us.map(rt::hold_cpu_dma_latency).transpose()
+    pub fn hold_cpu_dma_latency(&self) -> Result<Option<std::fs::File>, os::RtError> {
+        self.cpu_dma_latency_us.map(os::hold_cpu_dma_latency).transpose()
     }
 }
 
@@ -149,25 +150,25 @@ struct HookedClock {
     sleeps: u64,
 }
 
-impl rt::Clock for HookedClock {
+impl os::Clock for HookedClock {
     fn monotonic_ns(&self) -> u64 {
-        rt::monotonic_now_ns()
+        os::monotonic_now_ns()
     }
     fn unix_ns(&self) -> u64 {
-        rt::realtime_now_unix_ns()
+        os::realtime_now_unix_ns()
     }
     fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool {
-        let on_time = rt::sleep_until_ns_spinning(deadline_ns, spin_ns);
+        let on_time = os::sleep_until_ns_spinning(deadline_ns, spin_ns);
         if let Some((tick, ns)) = self.stall {
             if tick == self.sleeps {
-                rt::sleep_until_ns(rt::monotonic_now_ns() + ns);
+                os::sleep_until_ns(os::monotonic_now_ns() + ns);
             }
         }
         self.sleeps += 1;
         on_time
     }
     fn thread_cpu_ns(&self) -> u64 {
-        rt::thread_cpu_time_ns()
+        os::thread_cpu_time_ns()
     }
 }
 
@@ -180,16 +181,16 @@ struct HookedSocket {
     sends: u64,
 }
 
-impl crate::net::Datagrams for HookedSocket {
+impl crate::runtime::net::Datagrams for HookedSocket {
     fn recv_from(&mut self, buf: &mut [u8]) -> std::io::Result<(usize, SocketAddr)> {
         self.socket.recv_from(buf)
     }
     fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
-        crate::net::wait_readable_until(&self.socket, deadline_ns)
+        crate::runtime::net::wait_readable_until(&self.socket, deadline_ns)
     }
     fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> std::io::Result<usize> {
         if self.every_n > 0 && self.sends % self.every_n == 0 {
-            rt::sleep_until_ns(rt::monotonic_now_ns() + self.delay_ns);
+            os::sleep_until_ns(os::monotonic_now_ns() + self.delay_ns);
         }
         self.sends += 1;
         self.socket.send_to(buf, to)
@@ -214,7 +215,7 @@ impl Default for AlignSpec {
     }
 }
 
-/// The innovation gate (config `innovation_gate`; see `core::InnovationGate`).
+/// The innovation gate (config `innovation_gate`; see `crate::core::controller::InnovationGate`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GateSpec {
@@ -304,7 +305,7 @@ pub struct ControllerConfig {
     /// if there is one, else unauthenticated.
     pub key_file: Option<PathBuf>,
     /// Logging.
-    pub log: crate::service::LogSpec,
+    pub log: crate::runtime::service::LogSpec,
 }
 
 impl Default for ControllerConfig {
@@ -334,7 +335,7 @@ impl Default for ControllerConfig {
             queue_capacity: 1 << 16,
             socket_rcvbuf_bytes: 1 << 20,
             key_file: None,
-            log: crate::service::LogSpec::default(),
+            log: crate::runtime::service::LogSpec::default(),
         }
     }
 }
@@ -383,7 +384,7 @@ impl ControllerConfig {
         v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
         v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
         if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
-            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, crate::config::U_MAX_CAL_CM2_S_K);
+            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, crate::core::config::U_MAX_CAL_CM2_S_K);
         }
         let p = &self.plausibility;
         v.range("plausibility.temperature_min_k", p.temperature_min_k, 0.0, 5000.0);
@@ -437,7 +438,7 @@ impl ControllerConfig {
                 self.control.u_lower_cal_cm2_s_k,
                 self.control.u_upper_cal_cm2_s_k,
             ),
-            gate: self.innovation_gate.enabled.then(|| core::InnovationGate {
+            gate: self.innovation_gate.enabled.then(|| crate::core::controller::InnovationGate {
                 r: (self.innovation_gate.noise_sd_k / model.scales.t0).powi(2),
                 threshold: self.innovation_gate.threshold,
                 max_consecutive: self.innovation_gate.max_consecutive,
@@ -461,7 +462,7 @@ impl ControllerConfig {
         &self,
         key: Option<Key>,
         now_ns: u64,
-    ) -> Result<ControllerCore, Vec<crate::config::FieldError>> {
+    ) -> Result<ControllerCore, Vec<crate::core::config::FieldError>> {
         let model = self.physical.groups();
         let est = Estimator::new(&self.filter, model, Vector2::zeros(), self.sample_period_s)?;
         Ok(ControllerCore::new(
@@ -716,7 +717,7 @@ where
         .spawn(move || -> Option<LoopExit> {
             let applied = opts.apply_to_current_thread().and_then(|a| {
                 if prefault > 0 {
-                    rt::prefault_stack(prefault)?;
+                    os::prefault_stack(prefault)?;
                 }
                 Ok(a)
             });
@@ -741,12 +742,12 @@ pub async fn run(
     cfg: ControllerConfig,
     socket: UdpSocket,
     mut events: tokio::sync::mpsc::Receiver<Event>,
-    log: crate::service::LogHandle,
+    log: crate::runtime::service::LogHandle,
 ) -> Result<Report> {
     let mut cfg = cfg;
     let model = cfg.physical.groups();
     let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
-    let now = rt::monotonic_now_ns();
+    let now = os::monotonic_now_ns();
     let core = cfg.core(key.clone(), now).map_err(|e| {
         anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
     })?;
@@ -766,7 +767,7 @@ pub async fn run(
     let prefault = cfg.rt.prefault_stack_kib * 1024;
     let (thread, ends, ready_rx) = match TestHooks::from_env()? {
         None => {
-            let (rt_loop, ends) = build_loop(&cfg, rt::OsClock, socket, key, core);
+            let (rt_loop, ends) = build_loop(&cfg, os::OsClock, socket, key, core);
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
             (thread, ends, ready)
         }
@@ -817,14 +818,14 @@ pub async fn run(
         fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
         "fail-safe until the first valid sample"
     );
-    crate::service::notify(&[
+    crate::runtime::service::notify(&[
         sd_notify::NotifyState::Ready,
         sd_notify::NotifyState::Status("running, awaiting samples"),
     ]);
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let wd_interval = crate::service::watchdog_interval();
-    let mut watchdog = crate::service::Watchdog::new(heartbeat.clone());
+    let wd_interval = crate::runtime::service::watchdog_interval();
+    let mut watchdog = crate::runtime::service::Watchdog::new(heartbeat.clone());
     let mut wd_tick =
         tokio::time::interval(wd_interval.map_or(Duration::from_secs(3600), |d| d / 2));
     if let Some(d) = wd_interval {
@@ -872,7 +873,7 @@ pub async fn run(
             }
         }
     }
-    crate::service::notify(&[
+    crate::runtime::service::notify(&[
         sd_notify::NotifyState::Stopping,
         sd_notify::NotifyState::Status("stopping"),
     ]);
@@ -889,7 +890,7 @@ pub async fn run(
     let report = stats.report(&exit.snapshot);
     if let Some(path) = &cfg.stats_path {
         let text = serde_json::to_string_pretty(&report)? + "\n";
-        crate::report::write_output(path, &text)
+        crate::offline::report::write_output(path, &text)
             .with_context(|| format!("cannot write stats to {}", path.display()))?;
     }
     tracing::info!(
@@ -944,7 +945,7 @@ fn drain(
                 s.core.rejected.total(),
                 model.temperature(s.estimate.x[1]),
             );
-            crate::service::notify(&[sd_notify::NotifyState::Status(&status)]);
+            crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
     }
 }

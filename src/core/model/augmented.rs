@@ -181,8 +181,8 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::cstr::{CstrPhysical, param};
-    use crate::model::numeric_jacobian;
+    use crate::core::model::cstr::{CstrPhysical, param};
+    use crate::core::model::numeric_jacobian;
 
     #[test]
     fn augmented_jacobian_matches_finite_differences() {

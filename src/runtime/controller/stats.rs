@@ -10,10 +10,10 @@ use std::path::{Path, PathBuf};
 use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 
-use crate::controller::core::FailSafeReasons;
-use crate::controller::rt_loop::{Snapshot, TickRecord};
-use crate::model::cstr::Cstr;
-use crate::protocol::{Mode, Reject};
+use crate::core::controller::FailSafeReasons;
+use crate::core::model::cstr::Cstr;
+use crate::core::protocol::{Mode, Reject};
+use crate::runtime::controller::rt_loop::{Snapshot, TickRecord};
 
 /// Percentiles of a latency, µs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
@@ -183,10 +183,10 @@ pub struct Report {
     /// What the actuator limits did: moves started, requests held by the dwell, commands cut
     /// short by the rate limit.
     #[serde(default)]
-    pub actuator: crate::control::ActuatorCounts,
+    pub actuator: crate::core::control::ActuatorCounts,
 }
 
-/// [`crate::controller::core::LawFigures`] with null for a figure not yet defined.
+/// [`crate::core::controller::LawFigures`] with null for a figure not yet defined.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct LawReport {
     /// Changes of U per minute of plant time.
@@ -197,8 +197,8 @@ pub struct LawReport {
     pub singular_time_fraction: Option<f64>,
 }
 
-impl From<crate::controller::core::LawFigures> for LawReport {
-    fn from(f: crate::controller::core::LawFigures) -> Self {
+impl From<crate::core::controller::LawFigures> for LawReport {
+    fn from(f: crate::core::controller::LawFigures) -> Self {
         let some = |x: f64| x.is_finite().then_some(x);
         LawReport {
             u_changes_per_minute: some(f.u_changes_per_minute),
@@ -238,7 +238,7 @@ impl Stats {
                 let header = TelemetryRow::header(params);
                 // An unwritable path does not stop the controller: telemetry is lost (and
                 // counted), control is not.
-                let opened = crate::report::create_output(path).and_then(|f| {
+                let opened = crate::offline::report::create_output(path).and_then(|f| {
                     let mut out = csv::WriterBuilder::new()
                         .has_headers(false)
                         .from_writer(BufWriter::with_capacity(1 << 16, f));

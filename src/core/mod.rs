@@ -1,0 +1,36 @@
+//! The pure core: everything that decides, none of it touching the OS. Time comes in as
+//! arguments (nanoseconds), datagrams as byte slices; nothing here opens a socket or a file,
+//! reads a clock, sleeps, spawns or logs, so all of it runs the same on the real-time thread,
+//! in the in-memory closed loop and in unit tests. It uses nothing of the layers above it.
+//!
+//! - [`model`]: the process model trait; the CSTR of Eqs. (27)–(31); state augmentation for
+//!   parameter estimation, Eqs. (18)–(19).
+//! - [`integrate`]: allocation-free RK4 and Kutta–Merson integrators.
+//! - [`filter`]: the nonlinear filter, Eqs. (16)–(17), and the continuous-discrete EKF, in
+//!   square-root form.
+//! - [`consistency`]: the NIS and innovation-mean tests that tell a filter that is wrong.
+//! - [`estimator`]: the CSTR filter at the dimension a configuration picks.
+//! - [`control`]: the instantaneous-optimal law, Eqs. (25)–(26), and the actuator limits.
+//! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
+//! - [`config`]: the settings' schema (filter, law, plant) and their validation.
+//! - [`deadline`]: the loop's schedule and deadline bookkeeping.
+//! - [`protocol`]: the UDP wire format, HMAC keys and the rejection reasons.
+//! - [`session`]: a peer's session (restart detection, replay window).
+//! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream.
+//! - [`controller`]: the controller's core: datagrams and ticks in, commands out.
+//! - [`plant`]: the plant simulator's core: commands in, samples out.
+
+pub mod config;
+pub mod consistency;
+pub mod control;
+pub mod controller;
+pub mod deadline;
+pub mod estimator;
+pub mod faults;
+pub mod filter;
+pub mod integrate;
+pub mod model;
+pub mod noise;
+pub mod plant;
+pub mod protocol;
+pub mod session;

@@ -1,0 +1,21 @@
+//! Where the cores run. On the OS: the two daemons ([`controller`], [`plant`]), the
+//! controller's real-time loop, the OS calls of a real-time thread ([`os`]), sockets
+//! ([`net`]), logging and sd_notify ([`service`]). In memory: [`closed_loop`], both cores on
+//! one virtual clock joined by links through the real codec (and the controller's own loop on
+//! a scripted clock and socket, `controller::virtual_rt`). Uses [`crate::core`] only.
+//!
+//! - [`os`]: scheduling, memory locking, clocks and sleeping of the real-time thread.
+//! - [`net`]: endpoints (`IP:port` or an inherited descriptor) and the datagram socket.
+//! - [`service`]: journald/stderr logging, sd_notify and the watchdog.
+//! - [`alloc_count`]: the counting allocator that shows the loop allocates nothing.
+//! - [`controller`]: the controller daemon: config, real-time loop, stats.
+//! - [`plant`]: the plant simulator daemon.
+//! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock.
+
+pub mod alloc_count;
+pub mod closed_loop;
+pub mod controller;
+pub mod net;
+pub mod os;
+pub mod plant;
+pub mod service;
