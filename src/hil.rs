@@ -13,68 +13,15 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, anyhow, bail};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::core::config::{Validator, parse_value};
-use crate::core::control::ControlMode;
-use crate::core::noise::NoiseModel;
 use crate::offline::metrics::{self, ControlFigures, Point};
 use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
-use crate::offline::scenario::CaseSpec;
-use crate::runtime::controller::ControllerConfig;
-use crate::runtime::controller::stats::{Percentiles, Report};
-use crate::runtime::net::{self, Endpoint};
-use crate::runtime::plant::{Faults, PlantConfig, PlantSummary};
-
-/// HIL settings of a case (scenario field `hil`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct HilSpec {
-    /// Plant seconds per wall second.
-    pub time_scale: f64,
-    /// The controller's period, µs; default: one sample period of wall time.
-    pub period_us: Option<u64>,
-    /// Plant: no command for this long (wall) → fail-safe, ms.
-    pub command_timeout_ms: u64,
-    /// Controller: no sample for this long (wall) → fail-safe, ms.
-    pub sample_timeout_ms: u64,
-    /// Faults injected by the plant.
-    pub faults: Faults,
-    /// Fields merged into the generated controller config (e.g. `rt`, `align`).
-    pub controller: serde_json::Map<String, serde_json::Value>,
-    /// Fields merged into the generated plant config.
-    pub plant: serde_json::Map<String, serde_json::Value>,
-    /// Authenticate both directions with a fresh random HMAC key (written to the case
-    /// directory, mode 0600).
-    pub key: bool,
-}
-
-impl Default for HilSpec {
-    fn default() -> Self {
-        HilSpec {
-            time_scale: 100.0,
-            period_us: None,
-            command_timeout_ms: 200,
-            sample_timeout_ms: 200,
-            faults: Faults::default(),
-            controller: serde_json::Map::new(),
-            plant: serde_json::Map::new(),
-            key: false,
-        }
-    }
-}
-
-impl HilSpec {
-    /// Check the fields that can be checked without generating the configs.
-    pub fn validate(&self, v: &mut Validator, prefix: &str) {
-        v.range(&format!("{prefix}time_scale"), self.time_scale, 1e-3, 1e4);
-        if let Some(p) = self.period_us {
-            v.int_range(&format!("{prefix}period_us"), p, 100, 1_000_000);
-        }
-        v.int_range(&format!("{prefix}command_timeout_ms"), self.command_timeout_ms, 1, 3_600_000);
-        v.int_range(&format!("{prefix}sample_timeout_ms"), self.sample_timeout_ms, 1, 3_600_000);
-    }
-}
+use crate::offline::scenario::{CaseConfigs, CaseSpec, configs_for};
+use crate::runtime::controller::stats::Report;
+use crate::runtime::net;
+use crate::runtime::plant::PlantSummary;
+use crate::runtime::stats::Percentiles;
 
 /// Timing figures of a HIL case.
 #[derive(Debug, Clone, Serialize)]
@@ -123,150 +70,6 @@ pub struct HilCase {
     pub plant: PlantSummary,
     /// The controller's final report.
     pub controller: Report,
-}
-
-/// The generated pair of configs of a case, with the directory they run in.
-#[derive(Debug, Clone)]
-pub struct CaseConfigs {
-    /// The plant's.
-    pub plant: PlantConfig,
-    /// The controller's.
-    pub controller: ControllerConfig,
-}
-
-fn merge_into<T: Serialize + serde::de::DeserializeOwned>(
-    base: &T,
-    over: &serde_json::Map<String, serde_json::Value>,
-    what: &str,
-    prefix: &str,
-) -> Result<T> {
-    let mut v = serde_json::to_value(base)?;
-    if let serde_json::Value::Object(m) = &mut v {
-        for (k, x) in over {
-            m.insert(k.clone(), x.clone());
-        }
-    }
-    Ok(parse_value(what, prefix, v)?)
-}
-
-/// The configs a case runs with (before the sockets are filled in).
-pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
-    let h = &case.hil;
-    // Deterministic = exact measurements with β from them: the closest a real loop gets to
-    // "β from the true state".
-    let (noise, mode) = match case.mode {
-        ControlMode::Deterministic => (NoiseModel::None {}, ControlMode::Unfiltered),
-        m => (case.noise, m),
-    };
-    let wall_period_s = case.sample_period_s / h.time_scale;
-    let period_us = h.period_us.unwrap_or_else(|| (wall_period_s * 1e6).round().max(100.0) as u64);
-    let plant = PlantConfig {
-        listen: Endpoint::Fd(3),
-        controller: ([127, 0, 0, 1], 1).into(),
-        plant: case.plant.clone(),
-        noise,
-        seed: case.seed,
-        sample_period_s: case.sample_period_s,
-        time_scale: h.time_scale,
-        duration_s: Some(case.duration_s),
-        initial_u_cal_cm2_s_k: case.control.open_loop_u_cal_cm2_s_k,
-        command_timeout_ms: h.command_timeout_ms,
-        fail_safe_u_cal_cm2_s_k: None,
-        u_min_cal_cm2_s_k: case.control.u_lower_cal_cm2_s_k,
-        u_max_cal_cm2_s_k: case.control.u_upper_cal_cm2_s_k,
-        record_path: Some(dir.join("plant.csv")),
-        summary_path: Some(dir.join("plant-summary.json")),
-        key_file: None,
-        faults: h.faults.clone(),
-        log: crate::runtime::service::LogSpec::default(),
-        ..PlantConfig::default()
-    };
-    let mut filter = case.filter.clone();
-    if filter.initial_state == crate::core::config::InitialEstimate::Named("true".into()) {
-        filter.initial_state =
-            crate::core::config::InitialEstimate::State(crate::core::config::InitialState {
-                concentration_mol_cm3: case.plant.initial_concentration_mol_cm3,
-                temperature_k: case.plant.initial_temperature_k,
-            });
-    }
-    let controller = ControllerConfig {
-        listen: Endpoint::Fd(3),
-        plant: ([127, 0, 0, 1], 1).into(),
-        period_us,
-        mode,
-        physical: case.plant.physical,
-        sample_period_s: case.sample_period_s,
-        filter,
-        control: case.control.clone(),
-        sample_timeout_ms: h.sample_timeout_ms,
-        stats_interval_s: 1.0,
-        stats_path: Some(dir.join("controller-stats.json")),
-        telemetry_path: Some(dir.join("telemetry.csv")),
-        ..ControllerConfig::default()
-    };
-    let (mut plant, mut controller) = (plant, controller);
-    if h.key {
-        let path = dir.join("hmac.key");
-        write_random_key(&path)?;
-        plant.key_file = Some(path.clone());
-        controller.key_file = Some(path);
-    }
-    let plant = merge_into(&plant, &h.plant, &format!("case {}", case.name), "hil.plant.")?;
-    let controller =
-        merge_into(&controller, &h.controller, &format!("case {}", case.name), "hil.controller.")?;
-    Ok(CaseConfigs { plant, controller })
-}
-
-/// Check that the configs a case would run with are valid (without writing anything); the
-/// errors name the case's fields (`hil.controller.period_us`, `hil.faults.drop_rate`, …).
-pub fn check_case(case: &CaseSpec) -> Vec<crate::core::config::FieldError> {
-    use crate::core::config::{ConfigError, FieldError};
-    let mut h = case.hil.clone();
-    h.key = false;
-    let c = CaseSpec { hil: h, ..case.clone() };
-    let remap = |e: ConfigError, side: &str| -> Vec<FieldError> {
-        match e {
-            ConfigError::Parse { path, message, .. } => vec![FieldError {
-                field: path.unwrap_or_else(|| "hil".into()),
-                value: "(override)".into(),
-                allowed: message,
-            }],
-            ConfigError::Invalid { errors, .. } => errors
-                .into_iter()
-                .map(|mut f| {
-                    f.field = match f.field.strip_prefix("faults.") {
-                        Some(rest) if side == "plant" => format!("hil.faults.{rest}"),
-                        _ => format!("hil.{side}.{}", f.field),
-                    };
-                    f
-                })
-                .collect(),
-            ConfigError::Io { file, cause } => {
-                vec![FieldError { field: "hil".into(), value: file, allowed: cause.to_string() }]
-            }
-        }
-    };
-    let cfgs = match configs_for(&c, Path::new(".")) {
-        Ok(c) => c,
-        Err(e) => {
-            return match e.downcast::<ConfigError>() {
-                Ok(ce) => remap(ce, ""),
-                Err(e) => vec![FieldError {
-                    field: "hil".into(),
-                    value: "(overrides)".into(),
-                    allowed: e.to_string(),
-                }],
-            };
-        }
-    };
-    let mut out = Vec::new();
-    if let Err(e) = cfgs.plant.validate("") {
-        out.extend(remap(e, "plant"));
-    }
-    if let Err(e) = cfgs.controller.validate("") {
-        out.extend(remap(e, "controller"));
-    }
-    out
 }
 
 /// Write 32 random bytes from the OS, hex-encoded (the form an operator pastes from `openssl
@@ -349,6 +152,9 @@ pub fn terminate(child: &mut Child, grace: Duration) -> Result<std::process::Exi
 pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cfgs = configs_for(case, dir)?;
+    if case.hil.key {
+        write_random_key(&dir.join(crate::offline::scenario::KEY_FILE))?;
+    }
     let (plant_fd, plant_addr) = net::bind_loopback_inheritable()?;
     let (ctrl_fd, ctrl_addr) = net::bind_loopback_inheritable()?;
     cfgs.plant.controller = ctrl_addr;

@@ -718,7 +718,7 @@ fn a_cpu_dma_latency_out_of_range_is_refused_by_name() {
 /// A scenario's `hil.controller` and `hil.plant` overrides, and `hil.faults`, are checked when
 /// the scenario is parsed, naming the file and the field. (They were read only when
 /// `cstrctl hil` generated the configs, after the earlier cases had run, with an error that
-/// named neither; found by this suite, fixed with `hil::check_case`.)
+/// named neither; found by this suite, fixed with `scenario::check_case`.)
 #[test]
 fn invalid_hil_overrides_are_rejected_when_the_scenario_is_parsed() {
     for (case, field) in [

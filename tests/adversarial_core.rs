@@ -480,7 +480,7 @@ fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
 
 /// The law works in u = U/U^d, and (U*/U^d)·U^d can be one ulp above U* (U* = 1.125e-3 with
 /// U^d = 5e-4 gives 1.1250000000000001e-3). A plant whose `u_max_cal_cm2_s_k` is the
-/// controller's U*, as `hil::configs_for` sets it, then refused every maximum-cooling command
+/// controller's U*, as `scenario::configs_for` sets it, then refused every maximum-cooling command
 /// as `implausible` (found by this suite; fixed by clamping the command to the configured
 /// bounds in `poll_command`). Every bound from 5e-6 to 1e-2 in steps of 5e-6: the command is
 /// inside it and a plant with that limit applies it.

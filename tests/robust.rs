@@ -136,7 +136,7 @@ fn hil_with_shipped_filter(
         filter: shipped.filter,
         ..Default::default()
     };
-    let c = cstrctl::hil::configs_for(&case, std::path::Path::new(".")).unwrap();
+    let c = cstrctl::offline::scenario::configs_for(&case, std::path::Path::new(".")).unwrap();
     (c.plant, c.controller)
 }
 

@@ -4,7 +4,6 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
-use std::path::Path;
 
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -197,12 +196,6 @@ pub fn parse_value<T: DeserializeOwned>(
         path: Some(format!("{prefix}{}", e.path())),
         message: e.into_inner().to_string(),
     })
-}
-
-/// Read a file to a string, naming it on error.
-pub fn read_file(path: &Path) -> Result<String, ConfigError> {
-    std::fs::read_to_string(path)
-        .map_err(|cause| ConfigError::Io { file: path.display().to_string(), cause })
 }
 
 /// The plant: physical parameters and initial state.

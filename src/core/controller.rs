@@ -584,12 +584,29 @@ impl ControllerCore {
     /// Apply run-time changes (SIGHUP): the law (with its actuator limits, which go on from
     /// the actuator's present state), and the open-loop and fail-safe U. Takes effect at the
     /// next sample (the law) or the next command (the U and the limits).
-    pub fn reconfigure(&mut self, r: &crate::runtime::controller::rt_loop::Reconfig) {
+    pub fn reconfigure(&mut self, r: &Reconfig) {
         self.law = r.law;
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
         self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
         self.s.u_bounds_cal_cm2_s_k = r.u_bounds_cal_cm2_s_k;
     }
+}
+
+/// Settings changed at run time (SIGHUP), handed to the real-time loop
+/// through a wait-free queue; the loop takes `snapshot_every`, [`ControllerCore::reconfigure`]
+/// the rest.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reconfig {
+    /// The control law (bounds, Q, ε).
+    pub law: crate::core::control::BangBang<2, 1>,
+    /// Ticks between periodic snapshots.
+    pub snapshot_every: u64,
+    /// U in open-loop mode.
+    pub open_loop_u_cal_cm2_s_k: f64,
+    /// U in fail-safe mode.
+    pub fail_safe_u_cal_cm2_s_k: f64,
+    /// Bounds of U.
+    pub u_bounds_cal_cm2_s_k: (f64, f64),
 }
 
 #[cfg(test)]

@@ -17,21 +17,6 @@ struct Summary<'a> {
     cases: Vec<&'a CaseSummary>,
 }
 
-/// Create `path` for writing, and its parent directories first: the shipped configs write to
-/// `out/...` relative to the working directory, which need not exist yet.
-pub fn create_output(path: &Path) -> std::io::Result<std::fs::File> {
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent)?;
-    }
-    std::fs::File::create(path)
-}
-
-/// Write `contents` to `path` as [`create_output`] creates it.
-pub fn write_output(path: &Path, contents: &str) -> std::io::Result<()> {
-    use std::io::Write as _;
-    create_output(path)?.write_all(contents.as_bytes())
-}
-
 /// Write every output of a simulated scenario into `dir` (created if needed).
 pub fn write_sim_outputs(
     dir: &Path,

@@ -9,16 +9,25 @@
 //! Each case is `defaults` deep-merged with the case's own fields, then read as a
 //! [`CaseSpec`] (unknown fields rejected) and validated. The built-in scenarios are the files
 //! under `config/scenarios/`, compiled in so that `cstrctl sim --scenario NAME` works anywhere.
+//!
+//! A case is also the pair of daemon configs it runs with ([`configs_for`]): the same for
+//! `cstrctl sim` (in memory) and `cstrctl hil` (as processes), and checked with the case
+//! ([`check_case`]).
 
 use std::path::Path;
 
+use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
 use crate::core::config::{
-    ConfigError, ControlSpec, FilterSpec, PlantSpec, Validator, parse_json, parse_value, read_file,
+    ConfigError, ControlSpec, FilterSpec, PlantSpec, Validator, parse_json, parse_value,
 };
 use crate::core::control::ControlMode;
 use crate::core::noise::NoiseModel;
+use crate::runtime::controller::ControllerConfig;
+use crate::runtime::files::read_file;
+use crate::runtime::net::Endpoint;
+use crate::runtime::plant::{Faults, PlantConfig};
 
 /// The built-in scenarios: (name, JSON text).
 pub const BUILTIN: [(&str, &str); 6] = [
@@ -56,7 +65,7 @@ pub struct CaseSpec {
     /// The filter.
     pub filter: FilterSpec,
     /// Settings of a hardware-in-the-loop run of this case (`cstrctl hil`; ignored by `sim`).
-    pub hil: crate::hil::HilSpec,
+    pub hil: HilSpec,
 }
 
 impl Default for CaseSpec {
@@ -73,7 +82,7 @@ impl Default for CaseSpec {
             plant: PlantSpec::default(),
             control: ControlSpec::default(),
             filter: FilterSpec::default(),
-            hil: crate::hil::HilSpec::default(),
+            hil: HilSpec::default(),
         }
     }
 }
@@ -169,9 +178,7 @@ impl Scenario {
             spec.validate(&mut v, &prefix);
             // The configs a HIL run would generate from this case (its `hil` overrides
             // included) must be valid too: found now, not when `cstrctl hil` starts.
-            for e in
-                if v.errors.len() == before { crate::hil::check_case(&spec) } else { Vec::new() }
-            {
+            for e in if v.errors.len() == before { check_case(&spec) } else { Vec::new() } {
                 v.fail(&format!("{prefix}{}", e.field), e.value, e.allowed);
             }
             if cases.iter().any(|c: &CaseSpec| c.name == spec.name) {
@@ -207,6 +214,200 @@ impl Scenario {
             }),
         }
     }
+}
+
+/// HIL settings of a case (scenario field `hil`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HilSpec {
+    /// Plant seconds per wall second.
+    pub time_scale: f64,
+    /// The controller's period, µs; default: one sample period of wall time.
+    pub period_us: Option<u64>,
+    /// Plant: no command for this long (wall) → fail-safe, ms.
+    pub command_timeout_ms: u64,
+    /// Controller: no sample for this long (wall) → fail-safe, ms.
+    pub sample_timeout_ms: u64,
+    /// Faults injected by the plant.
+    pub faults: Faults,
+    /// Fields merged into the generated controller config (e.g. `rt`, `align`).
+    pub controller: serde_json::Map<String, serde_json::Value>,
+    /// Fields merged into the generated plant config.
+    pub plant: serde_json::Map<String, serde_json::Value>,
+    /// Authenticate both directions with a fresh random HMAC key (written to the case
+    /// directory, mode 0600).
+    pub key: bool,
+}
+
+impl Default for HilSpec {
+    fn default() -> Self {
+        HilSpec {
+            time_scale: 100.0,
+            period_us: None,
+            command_timeout_ms: 200,
+            sample_timeout_ms: 200,
+            faults: Faults::default(),
+            controller: serde_json::Map::new(),
+            plant: serde_json::Map::new(),
+            key: false,
+        }
+    }
+}
+
+impl HilSpec {
+    /// Check the fields that can be checked without generating the configs.
+    pub fn validate(&self, v: &mut Validator, prefix: &str) {
+        v.range(&format!("{prefix}time_scale"), self.time_scale, 1e-3, 1e4);
+        if let Some(p) = self.period_us {
+            v.int_range(&format!("{prefix}period_us"), p, 100, 1_000_000);
+        }
+        v.int_range(&format!("{prefix}command_timeout_ms"), self.command_timeout_ms, 1, 3_600_000);
+        v.int_range(&format!("{prefix}sample_timeout_ms"), self.sample_timeout_ms, 1, 3_600_000);
+    }
+}
+
+/// The generated pair of configs of a case, with the directory they run in.
+#[derive(Debug, Clone)]
+pub struct CaseConfigs {
+    /// The plant's.
+    pub plant: PlantConfig,
+    /// The controller's.
+    pub controller: ControllerConfig,
+}
+
+fn merge_into<T: Serialize + serde::de::DeserializeOwned>(
+    base: &T,
+    over: &serde_json::Map<String, serde_json::Value>,
+    what: &str,
+    prefix: &str,
+) -> Result<T> {
+    let mut v = serde_json::to_value(base)?;
+    if let serde_json::Value::Object(m) = &mut v {
+        for (k, x) in over {
+            m.insert(k.clone(), x.clone());
+        }
+    }
+    Ok(parse_value(what, prefix, v)?)
+}
+
+/// The key file of a case with `hil.key`, in its directory; `hil::run_case` writes it.
+pub const KEY_FILE: &str = "hmac.key";
+
+/// The configs a case runs with (before the sockets are filled in). Pure: with `hil.key` they
+/// name the key file [`KEY_FILE`] in `dir`, which the caller writes (`hil::run_case`).
+pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
+    let h = &case.hil;
+    // Deterministic = exact measurements with β from them: the closest a real loop gets to
+    // "β from the true state".
+    let (noise, mode) = match case.mode {
+        ControlMode::Deterministic => (NoiseModel::None {}, ControlMode::Unfiltered),
+        m => (case.noise, m),
+    };
+    let wall_period_s = case.sample_period_s / h.time_scale;
+    let period_us = h.period_us.unwrap_or_else(|| (wall_period_s * 1e6).round().max(100.0) as u64);
+    let plant = PlantConfig {
+        listen: Endpoint::Fd(3),
+        controller: ([127, 0, 0, 1], 1).into(),
+        plant: case.plant.clone(),
+        noise,
+        seed: case.seed,
+        sample_period_s: case.sample_period_s,
+        time_scale: h.time_scale,
+        duration_s: Some(case.duration_s),
+        initial_u_cal_cm2_s_k: case.control.open_loop_u_cal_cm2_s_k,
+        command_timeout_ms: h.command_timeout_ms,
+        fail_safe_u_cal_cm2_s_k: None,
+        u_min_cal_cm2_s_k: case.control.u_lower_cal_cm2_s_k,
+        u_max_cal_cm2_s_k: case.control.u_upper_cal_cm2_s_k,
+        record_path: Some(dir.join("plant.csv")),
+        summary_path: Some(dir.join("plant-summary.json")),
+        key_file: None,
+        faults: h.faults.clone(),
+        log: crate::runtime::service::LogSpec::default(),
+        ..PlantConfig::default()
+    };
+    let mut filter = case.filter.clone();
+    if filter.initial_state == crate::core::config::InitialEstimate::Named("true".into()) {
+        filter.initial_state =
+            crate::core::config::InitialEstimate::State(crate::core::config::InitialState {
+                concentration_mol_cm3: case.plant.initial_concentration_mol_cm3,
+                temperature_k: case.plant.initial_temperature_k,
+            });
+    }
+    let controller = ControllerConfig {
+        listen: Endpoint::Fd(3),
+        plant: ([127, 0, 0, 1], 1).into(),
+        period_us,
+        mode,
+        physical: case.plant.physical,
+        sample_period_s: case.sample_period_s,
+        filter,
+        control: case.control.clone(),
+        sample_timeout_ms: h.sample_timeout_ms,
+        stats_interval_s: 1.0,
+        stats_path: Some(dir.join("controller-stats.json")),
+        telemetry_path: Some(dir.join("telemetry.csv")),
+        ..ControllerConfig::default()
+    };
+    let (mut plant, mut controller) = (plant, controller);
+    if h.key {
+        let path = dir.join(KEY_FILE);
+        plant.key_file = Some(path.clone());
+        controller.key_file = Some(path);
+    }
+    let plant = merge_into(&plant, &h.plant, &format!("case {}", case.name), "hil.plant.")?;
+    let controller =
+        merge_into(&controller, &h.controller, &format!("case {}", case.name), "hil.controller.")?;
+    Ok(CaseConfigs { plant, controller })
+}
+
+/// Check that the configs a case would run with are valid (without writing anything); the
+/// errors name the case's fields (`hil.controller.period_us`, `hil.faults.drop_rate`, …).
+pub fn check_case(case: &CaseSpec) -> Vec<crate::core::config::FieldError> {
+    use crate::core::config::{ConfigError, FieldError};
+    let remap = |e: ConfigError, side: &str| -> Vec<FieldError> {
+        match e {
+            ConfigError::Parse { path, message, .. } => vec![FieldError {
+                field: path.unwrap_or_else(|| "hil".into()),
+                value: "(override)".into(),
+                allowed: message,
+            }],
+            ConfigError::Invalid { errors, .. } => errors
+                .into_iter()
+                .map(|mut f| {
+                    f.field = match f.field.strip_prefix("faults.") {
+                        Some(rest) if side == "plant" => format!("hil.faults.{rest}"),
+                        _ => format!("hil.{side}.{}", f.field),
+                    };
+                    f
+                })
+                .collect(),
+            ConfigError::Io { file, cause } => {
+                vec![FieldError { field: "hil".into(), value: file, allowed: cause.to_string() }]
+            }
+        }
+    };
+    let cfgs = match configs_for(case, Path::new(".")) {
+        Ok(c) => c,
+        Err(e) => {
+            return match e.downcast::<ConfigError>() {
+                Ok(ce) => remap(ce, ""),
+                Err(e) => vec![FieldError {
+                    field: "hil".into(),
+                    value: "(overrides)".into(),
+                    allowed: e.to_string(),
+                }],
+            };
+        }
+    };
+    let mut out = Vec::new();
+    if let Err(e) = cfgs.plant.validate("") {
+        out.extend(remap(e, "plant"));
+    }
+    if let Err(e) = cfgs.controller.validate("") {
+        out.extend(remap(e, "controller"));
+    }
+    out
 }
 
 #[cfg(test)]

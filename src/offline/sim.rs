@@ -2,7 +2,7 @@
 //! the in-memory closed loop of [`crate::runtime::closed_loop`], so `sim`'s figures come from the code
 //! that runs in production (the codec included) and not from a second implementation.
 //!
-//! A case runs as `cstrctl hil` would run it (the configs of `hil::configs_for`, without the
+//! A case runs as `cstrctl hil` would run it (the configs of `scenario::configs_for`, without the
 //! case's `hil` overrides), with two differences that make it the paper's scheme in
 //! simulated time: the controller ticks once per sample, at the sample's instant, and its
 //! command reaches the plant `actuation_delay_s` later (0: at the sample's plant time); and
@@ -28,9 +28,8 @@ use crate::core::config::{ConfigError, FieldError};
 use crate::core::estimator::Estimate;
 use crate::core::model::Model;
 use crate::core::model::cstr::{Cstr, param};
-use crate::hil::{self, HilSpec};
 use crate::offline::metrics::{self, ControlFigures, Point};
-use crate::offline::scenario::CaseSpec;
+use crate::offline::scenario::{self, CaseSpec, HilSpec};
 use crate::runtime::closed_loop::{Pair, PairSpec};
 
 /// One sample of a simulated run.
@@ -136,7 +135,7 @@ pub fn pair_for(spec: &CaseSpec) -> Result<Pair, ConfigError> {
         |field: &str, value: String, allowed: &str| case_error(spec, field, value, allowed);
     // `sim` ignores the case's `hil` section (and so writes no key file).
     let case = CaseSpec { hil: HilSpec::default(), ..spec.clone() };
-    let cfgs = hil::configs_for(&case, std::path::Path::new("."))
+    let cfgs = scenario::configs_for(&case, std::path::Path::new("."))
         .map_err(|e| invalid("hil", e.to_string(), "a case hil can run"))?;
     let (plant, mut ctl) = (cfgs.plant, cfgs.controller);
     ctl.innovation_gate.enabled = false;

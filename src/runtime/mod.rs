@@ -7,6 +7,8 @@
 //! - [`os`]: scheduling, memory locking, clocks and sleeping of the real-time thread.
 //! - [`net`]: endpoints (`IP:port` or an inherited descriptor) and the datagram socket.
 //! - [`service`]: journald/stderr logging, sd_notify and the watchdog.
+//! - [`files`]: configuration text, HMAC keys (file or systemd credential), output files.
+//! - [`stats`]: the latency histogram and percentiles both daemons report.
 //! - [`alloc_count`]: the counting allocator that shows the loop allocates nothing.
 //! - [`controller`]: the controller daemon: config, real-time loop, stats.
 //! - [`plant`]: the plant simulator daemon.
@@ -15,7 +17,9 @@
 pub mod alloc_count;
 pub mod closed_loop;
 pub mod controller;
+pub mod files;
 pub mod net;
 pub mod os;
 pub mod plant;
 pub mod service;
+pub mod stats;

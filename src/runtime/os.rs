@@ -25,6 +25,10 @@ use std::ffi::CStr;
 use std::fmt;
 use std::mem::MaybeUninit;
 
+use serde::{Deserialize, Serialize};
+
+use crate::core::config::Validator;
+
 const NS_PER_SEC: u64 = 1_000_000_000;
 
 /// Reads `clock` as nanoseconds (negative times, before the clock's epoch, read as 0).
@@ -626,6 +630,80 @@ impl fmt::Display for AppliedRt {
             f.write_str("none (default scheduling)")?;
         }
         Ok(())
+    }
+}
+
+/// Real-time options of the loop thread (config `rt`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RtSpec {
+    /// SCHED_FIFO priority 1..=99; null: the default policy.
+    pub fifo_priority: Option<i32>,
+    /// mlockall(MCL_CURRENT | MCL_FUTURE).
+    pub lock_memory: bool,
+    /// Timer slack of the loop thread, ns (1 = tightest); null: the default 50 µs.
+    pub timer_slack_ns: Option<u64>,
+    /// CPUs to pin the loop thread to; null: any.
+    pub cpu_affinity: Option<Vec<usize>>,
+    /// Stack touched before the loop starts, KiB (no page faults later).
+    pub prefault_stack_kib: usize,
+    /// Wake this long before each tick's start and busy-wait the rest on the clock, µs (0:
+    /// sleep the whole way). Hides the OS's wakeup latency up to this much, at the cost of
+    /// about this much CPU per tick. The controller's loop only.
+    pub spin_us: u64,
+    /// Hold `/dev/cpu_dma_latency` at this many µs while running (0: idle CPUs poll instead
+    /// of sleeping; machine-wide); null: leave power management alone.
+    pub cpu_dma_latency_us: Option<u32>,
+}
+
+impl Default for RtSpec {
+    fn default() -> Self {
+        RtSpec {
+            fifo_priority: None,
+            lock_memory: false,
+            timer_slack_ns: Some(1),
+            cpu_affinity: None,
+            prefault_stack_kib: 256,
+            spin_us: 0,
+            cpu_dma_latency_us: None,
+        }
+    }
+}
+
+impl RtSpec {
+    /// Check every field (named `rt.…`).
+    pub fn validate(&self, v: &mut Validator) {
+        if let Some(pr) = self.fifo_priority {
+            v.int_range("rt.fifo_priority", pr.max(0) as u64, 1, 99);
+        }
+        if let Some(ns) = self.timer_slack_ns {
+            v.int_range("rt.timer_slack_ns", ns, 1, u64::from(u32::MAX));
+        }
+        if let Some(cpus) = &self.cpu_affinity {
+            if cpus.is_empty() {
+                v.fail("rt.cpu_affinity", "[]", "null or a non-empty list of CPU numbers");
+            }
+        }
+        v.int_range("rt.prefault_stack_kib", self.prefault_stack_kib as u64, 0, 8192);
+        if let Some(us) = self.cpu_dma_latency_us {
+            v.int_range("rt.cpu_dma_latency_us", u64::from(us), 0, 1_000_000);
+        }
+    }
+
+    /// The thread settings, for `RtOptions::apply_to_current_thread` on the thread to run.
+    pub fn options(&self) -> RtOptions {
+        RtOptions {
+            fifo_priority: self.fifo_priority,
+            lock_memory: self.lock_memory,
+            timer_slack_ns: self.timer_slack_ns,
+            cpu_affinity: self.cpu_affinity.clone(),
+        }
+    }
+
+    /// Start holding `cpu_dma_latency_us`, if set: keep the file for as long as it should
+    /// hold (the request ends when it is closed).
+    pub fn hold_cpu_dma_latency(&self) -> Result<Option<std::fs::File>, RtError> {
+        self.cpu_dma_latency_us.map(hold_cpu_dma_latency).transpose()
     }
 }
 

@@ -15,15 +15,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::core::config::{
-    ConfigError, PlantSpec, Validator, parse_json, read_file, require_fields,
-};
+use crate::core::config::{ConfigError, PlantSpec, Validator, parse_json, require_fields};
 use crate::core::faults::FaultQueue;
 use crate::core::noise::{Noise, NoiseModel};
 use crate::core::protocol::{self, CommandLimits, Key, MAX_DATAGRAM};
-use crate::runtime::controller::stats::Percentiles;
+use crate::runtime::files::read_file;
 use crate::runtime::net::{self, Endpoint};
 use crate::runtime::os;
+use crate::runtime::stats::Percentiles;
 
 use crate::core::plant::{PlantCore, PlantMode, PlantSettings};
 
@@ -71,7 +70,7 @@ pub struct PlantConfig {
     pub log: crate::runtime::service::LogSpec,
     /// Real-time options of the plant's thread (same fields as the controller's `rt`; the
     /// plant's own timing drives the sample stream a HIL run measures).
-    pub rt: crate::runtime::controller::RtSpec,
+    pub rt: crate::runtime::os::RtSpec,
 }
 
 impl Default for PlantConfig {
@@ -95,9 +94,9 @@ impl Default for PlantConfig {
             key_file: None,
             faults: Faults::default(),
             log: crate::runtime::service::LogSpec::default(),
-            rt: crate::runtime::controller::RtSpec {
+            rt: crate::runtime::os::RtSpec {
                 prefault_stack_kib: 0,
-                ..crate::runtime::controller::RtSpec::default()
+                ..crate::runtime::os::RtSpec::default()
             },
         }
     }
@@ -259,8 +258,7 @@ struct Pending {
 /// Run the plant on a bound socket until the duration is reached or `stop` is set.
 pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
     let model = cfg.plant.physical.groups();
-    let key =
-        crate::runtime::controller::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
+    let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
     let applied = cfg
         .rt
         .options()
@@ -273,7 +271,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let mut core = cfg.core(key.clone(), start);
     let mut record = match &cfg.record_path {
         Some(p) => {
-            let f = crate::offline::report::create_output(p)
+            let f = crate::runtime::files::create_output(p)
                 .with_context(|| format!("cannot create record {}", p.display()))?;
             Some(csv::Writer::from_writer(BufWriter::new(f)))
         }
@@ -282,7 +280,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let period_ns = cfg.sample_period_ns();
     let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
     let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
-    let mut rtt = crate::runtime::controller::stats::latency_histogram();
+    let mut rtt = crate::runtime::stats::latency_histogram();
     let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
     let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
     let mut buf = [0u8; MAX_DATAGRAM + 1];
@@ -395,7 +393,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         timeouts: c.timeouts,
         controller_sessions: c.sessions,
         late_samples: late,
-        round_trip_us: crate::runtime::controller::stats::percentiles(&rtt),
+        round_trip_us: crate::runtime::stats::percentiles(&rtt),
         plant_time_s: core.time_s(),
         final_temperature_k: model.temperature(core.state()[1]),
         final_u_cal_cm2_s_k: core.u(),
@@ -403,7 +401,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         time_scale: cfg.time_scale,
     };
     if let Some(p) = &cfg.summary_path {
-        crate::offline::report::write_output(p, &(serde_json::to_string_pretty(&summary)? + "\n"))
+        crate::runtime::files::write_output(p, &(serde_json::to_string_pretty(&summary)? + "\n"))
             .with_context(|| format!("cannot write summary {}", p.display()))?;
     }
     tracing::info!(

@@ -23,93 +23,21 @@ use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
 use crate::core::config::{
-    ConfigError, ControlSpec, FilterSpec, Validator, parse_json, read_file, require_fields,
+    ConfigError, ControlSpec, FilterSpec, Validator, parse_json, require_fields,
 };
 use crate::core::control::{BangBang, ControlMode};
 use crate::core::deadline::{DeadlineTracker, Schedule};
 use crate::core::estimator::Estimator;
 use crate::core::model::cstr::{Cstr, CstrPhysical};
 use crate::core::protocol::{Key, Plausibility};
+use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
+pub use crate::runtime::os::RtSpec;
 use crate::runtime::os::{self, RtOptions};
 
 use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
 use crate::core::controller::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
-
-/// Real-time options of the loop thread (config `rt`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RtSpec {
-    /// SCHED_FIFO priority 1..=99; null: the default policy.
-    pub fifo_priority: Option<i32>,
-    /// mlockall(MCL_CURRENT | MCL_FUTURE).
-    pub lock_memory: bool,
-    /// Timer slack of the loop thread, ns (1 = tightest); null: the default 50 µs.
-    pub timer_slack_ns: Option<u64>,
-    /// CPUs to pin the loop thread to; null: any.
-    pub cpu_affinity: Option<Vec<usize>>,
-    /// Stack touched before the loop starts, KiB (no page faults later).
-    pub prefault_stack_kib: usize,
-    /// Wake this long before each tick's start and busy-wait the rest on the clock, µs (0:
-    /// sleep the whole way). Hides the OS's wakeup latency up to this much, at the cost of
-    /// about this much CPU per tick. The controller's loop only.
-    pub spin_us: u64,
-    /// Hold `/dev/cpu_dma_latency` at this many µs while running (0: idle CPUs poll instead
-    /// of sleeping; machine-wide); null: leave power management alone.
-    pub cpu_dma_latency_us: Option<u32>,
-}
-
-impl Default for RtSpec {
-    fn default() -> Self {
-        RtSpec {
-            fifo_priority: None,
-            lock_memory: false,
-            timer_slack_ns: Some(1),
-            cpu_affinity: None,
-            prefault_stack_kib: 256,
-            spin_us: 0,
-            cpu_dma_latency_us: None,
-        }
-    }
-}
-
-impl RtSpec {
-    /// Check every field (named `rt.…`).
-    pub fn validate(&self, v: &mut Validator) {
-        if let Some(pr) = self.fifo_priority {
-            v.int_range("rt.fifo_priority", pr.max(0) as u64, 1, 99);
-        }
-        if let Some(ns) = self.timer_slack_ns {
-            v.int_range("rt.timer_slack_ns", ns, 1, u64::from(u32::MAX));
-        }
-        if let Some(cpus) = &self.cpu_affinity {
-            if cpus.is_empty() {
-                v.fail("rt.cpu_affinity", "[]", "null or a non-empty list of CPU numbers");
-            }
-        }
-        v.int_range("rt.prefault_stack_kib", self.prefault_stack_kib as u64, 0, 8192);
-        if let Some(us) = self.cpu_dma_latency_us {
-            v.int_range("rt.cpu_dma_latency_us", u64::from(us), 0, 1_000_000);
-        }
-    }
-
-    /// The thread settings, for `RtOptions::apply_to_current_thread` on the thread to run.
-    pub fn options(&self) -> RtOptions {
-        RtOptions {
-            fifo_priority: self.fifo_priority,
-            lock_memory: self.lock_memory,
-            timer_slack_ns: self.timer_slack_ns,
-            cpu_affinity: self.cpu_affinity.clone(),
-        }
-    }
-
-    /// Start holding `cpu_dma_latency_us`, if set: keep the file for as long as it should
-    /// hold (the request ends when it is closed).
-    pub fn hold_cpu_dma_latency(&self) -> Result<Option<std::fs::File>, os::RtError> {
-        self.cpu_dma_latency_us.map(os::hold_cpu_dma_latency).transpose()
-    }
-}
 
 /// Timing faults for the real-process tests, which cannot reach into the loop: from the
 /// environment variable [`TestHooks::ENV`] (JSON, these fields), read once at start-up. Unset
@@ -480,36 +408,6 @@ fn snapshot_every(cfg: &ControllerConfig) -> u64 {
     ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0) as u64
 }
 
-/// Read a key file (raw bytes or hex), naming the file on error.
-pub fn load_key(path: &Path) -> Result<Key> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("cannot read key file {}", path.display()))?;
-    Key::from_file_contents(&bytes).map_err(|e| anyhow!("key file {}: {e}", path.display()))
-}
-
-/// The key to use: `key_file` if configured, else the systemd credential `cstrctl.key`
-/// (`$CREDENTIALS_DIRECTORY/cstrctl.key`; an empty or blank credential means none), else
-/// none — and then a warning, once, that `what` is unauthenticated.
-pub fn resolve_key(key_file: Option<&Path>, what: &str) -> Result<Option<Key>> {
-    if let Some(p) = key_file {
-        return load_key(p).map(Some);
-    }
-    if let Some(dir) = std::env::var_os("CREDENTIALS_DIRECTORY") {
-        let p = Path::new(&dir).join("cstrctl.key");
-        if let Ok(bytes) = std::fs::read(&p) {
-            if !bytes.iter().all(u8::is_ascii_whitespace) {
-                return Key::from_file_contents(&bytes)
-                    .map(Some)
-                    .map_err(|e| anyhow!("credential {}: {e}", p.display()));
-            }
-        }
-    }
-    tracing::warn!(
-        "no key configured (key_file, or the cstrctl.key credential): {what} are not authenticated"
-    );
-    Ok(None)
-}
-
 /// The fields SIGHUP may change; anything else needs a restart.
 pub const RELOADABLE: [&str; 3] = ["log.level", "stats_interval_s", "control"];
 
@@ -746,7 +644,7 @@ pub async fn run(
 ) -> Result<Report> {
     let mut cfg = cfg;
     let model = cfg.physical.groups();
-    let key = resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
+    let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
     let now = os::monotonic_now_ns();
     let core = cfg.core(key.clone(), now).map_err(|e| {
         anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
@@ -890,7 +788,7 @@ pub async fn run(
     let report = stats.report(&exit.snapshot);
     if let Some(path) = &cfg.stats_path {
         let text = serde_json::to_string_pretty(&report)? + "\n";
-        crate::offline::report::write_output(path, &text)
+        crate::runtime::files::write_output(path, &text)
             .with_context(|| format!("cannot write stats to {}", path.display()))?;
     }
     tracing::info!(

@@ -14,6 +14,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use crate::core::consistency::{Inconsistency, WindowStats};
+pub use crate::core::controller::Reconfig;
 use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
 use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickOutcome, TickTiming};
 use crate::core::estimator::Estimate;
@@ -150,21 +151,6 @@ pub struct Snapshot {
     pub sample: Option<LastSample>,
     /// The estimate now.
     pub estimate: Estimate,
-}
-
-/// Settings changed at run time (SIGHUP), handed to the loop through a wait-free queue.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Reconfig {
-    /// The control law (bounds, Q, ε).
-    pub law: crate::core::control::BangBang<2, 1>,
-    /// Ticks between periodic snapshots.
-    pub snapshot_every: u64,
-    /// U in open-loop mode.
-    pub open_loop_u_cal_cm2_s_k: f64,
-    /// U in fail-safe mode.
-    pub fail_safe_u_cal_cm2_s_k: f64,
-    /// Bounds of U.
-    pub u_bounds_cal_cm2_s_k: (f64, f64),
 }
 
 /// Everything the loop needs, moved into its thread.

@@ -14,45 +14,7 @@ use crate::core::controller::FailSafeReasons;
 use crate::core::model::cstr::Cstr;
 use crate::core::protocol::{Mode, Reject};
 use crate::runtime::controller::rt_loop::{Snapshot, TickRecord};
-
-/// Percentiles of a latency, µs.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-pub struct Percentiles {
-    /// Median.
-    pub p50: f64,
-    /// 99th percentile.
-    pub p99: f64,
-    /// 99.9th percentile.
-    pub p999: f64,
-    /// Largest.
-    pub max: f64,
-    /// Mean.
-    pub mean: f64,
-    /// Values recorded.
-    pub count: u64,
-}
-
-/// Percentiles of a histogram of ns values, in µs.
-pub fn percentiles(h: &Histogram<u64>) -> Percentiles {
-    let us = |ns: u64| ns as f64 / 1000.0;
-    if h.is_empty() {
-        return Percentiles::default();
-    }
-    Percentiles {
-        p50: us(h.value_at_quantile(0.5)),
-        p99: us(h.value_at_quantile(0.99)),
-        p999: us(h.value_at_quantile(0.999)),
-        max: us(h.max()),
-        mean: h.mean() / 1000.0,
-        count: h.len(),
-    }
-}
-
-/// A histogram of latencies in ns, as both daemons keep them: 1 ns to 1 h at 3 significant
-/// digits (values beyond are clamped by `saturating_record`), so their percentiles compare.
-pub fn latency_histogram() -> Histogram<u64> {
-    Histogram::new_with_bounds(1, 3_600_000_000_000, 3).expect("static histogram bounds")
-}
+pub use crate::runtime::stats::{Percentiles, latency_histogram, percentiles};
 
 /// Latency histograms over some span.
 #[derive(Debug, Clone)]
@@ -238,7 +200,7 @@ impl Stats {
                 let header = TelemetryRow::header(params);
                 // An unwritable path does not stop the controller: telemetry is lost (and
                 // counted), control is not.
-                let opened = crate::offline::report::create_output(path).and_then(|f| {
+                let opened = crate::runtime::files::create_output(path).and_then(|f| {
                     let mut out = csv::WriterBuilder::new()
                         .has_headers(false)
                         .from_writer(BufWriter::with_capacity(1 << 16, f));
