@@ -1,8 +1,10 @@
 //! Seeded fault injection on a datagram stream: loss, duplication, reordering and delay.
 //!
 //! One pure implementation for the plant daemon's sample stream (config `faults`) and the
-//! in-memory links of [`crate::runtime::closed_loop`], so a fault test in simulated time exercises the
-//! same decisions a HIL run makes. Nothing here reads a clock or touches a socket: the caller
+//! in-memory links of the runtime's closed loop (`runtime::closed_loop`), so a fault test in
+//! simulated time exercises the same decisions a HIL run makes. The scripted timing faults of
+//! that loop and of the controller's loop on a virtual clock ([`Stall`], [`ExecDelay`]) are
+//! here too. Nothing here reads a clock or touches a socket: the caller
 //! passes the send time and receives the datagrams that go out now, in order, through a
 //! callback; delayed ones are released by [`FaultQueue::release_due`] when their time comes.
 //!
@@ -223,6 +225,37 @@ impl<T: Copy> FaultQueue<T> {
     /// Whether the stream is left as it is (no fault configured).
     pub fn is_transparent(&self) -> bool {
         !self.f.any()
+    }
+}
+
+/// The controller gets no tick starting in `[from_ns, until_ns)`: the tick due first in it
+/// wakes at `until_ns` (a thread not scheduled, or stopped); samples wait in the link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stall {
+    /// First instant of the stall, ns.
+    pub from_ns: u64,
+    /// The instant the thread runs again, ns.
+    pub until_ns: u64,
+}
+
+/// Extra execution time of ticks `first_tick..last_tick` (every `every_n`-th of them counted
+/// from tick 0; 1: each), added before the command is sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ExecDelay {
+    /// First tick affected.
+    pub first_tick: u64,
+    /// First tick no longer affected.
+    pub last_tick: u64,
+    /// Every n-th tick in the range (by tick number; ≥ 1).
+    pub every_n: u64,
+    /// Added time, ns.
+    pub delay_ns: u64,
+}
+
+impl ExecDelay {
+    /// Whether tick `tick` gets the delay.
+    pub fn applies(&self, tick: u64) -> bool {
+        (self.first_tick..self.last_tick).contains(&tick) && tick % self.every_n.max(1) == 0
     }
 }
 

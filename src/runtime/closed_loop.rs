@@ -35,6 +35,7 @@ use std::net::SocketAddr;
 use crate::core::controller::{ControllerCore, CoreCounters};
 use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickTiming};
 use crate::core::estimator::Estimate;
+pub use crate::core::faults::{ExecDelay, Stall};
 use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults};
 use crate::core::plant::{PlantCore, PlantMode};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
@@ -164,37 +165,6 @@ impl Link {
             lost_to_outages: self.lost_to_outages,
             delivered: self.delivered,
         }
-    }
-}
-
-/// The controller gets no tick starting in `[from_ns, until_ns)`: the tick due first in it
-/// wakes at `until_ns` (a thread not scheduled, or stopped); samples wait in the link.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Stall {
-    /// First instant of the stall, ns.
-    pub from_ns: u64,
-    /// The instant the thread runs again, ns.
-    pub until_ns: u64,
-}
-
-/// Extra execution time of ticks `first_tick..last_tick` (every `every_n`-th of them counted
-/// from tick 0; 1: each), added before the command is sent.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ExecDelay {
-    /// First tick affected.
-    pub first_tick: u64,
-    /// First tick no longer affected.
-    pub last_tick: u64,
-    /// Every n-th tick in the range (by tick number; ≥ 1).
-    pub every_n: u64,
-    /// Added time, ns.
-    pub delay_ns: u64,
-}
-
-impl ExecDelay {
-    /// Whether tick `tick` gets the delay.
-    pub fn applies(&self, tick: u64) -> bool {
-        (self.first_tick..self.last_tick).contains(&tick) && tick % self.every_n.max(1) == 0
     }
 }
 

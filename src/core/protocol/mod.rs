@@ -19,13 +19,23 @@
 //! input, because [`decode`] sits directly behind `recv_from` and sees whatever the network sends.
 //! [`decode`] only answers "is this a well-formed, authentic datagram?"; the session-level checks
 //! (source address, plausibility, replay, staleness, the filter's innovation gate) belong to the
-//! caller, which gets [`check_sample_plausible`], [`check_command`] and [`ReplayWindow`] from here
-//! and counts every rejection in one [`RejectCounts`] table.
+//! caller, which gets [`check_sample_plausible`], [`check_command`] (in [`reject`]) and
+//! `ReplayWindow` (in [`crate::core::session`]), and counts every rejection in one
+//! [`RejectCounts`] table.
+//!
+//! - this file: the codec (layout, [`encode`], [`decode`]);
+//! - [`key`]: the HMAC-SHA256 key and key files;
+//! - [`reject`]: why a datagram was not acted on, the counts, and the receivers' own checks.
 
 #![forbid(unsafe_code)]
 
-use hmac::{Hmac, Mac};
-use sha2::Sha256;
+pub mod key;
+pub mod reject;
+
+pub use key::{Key, KeyError, MAX_KEY_LEN};
+pub use reject::{
+    CommandLimits, Plausibility, Reject, RejectCounts, check_command, check_sample_plausible,
+};
 
 /// Length of a datagram without a tag.
 pub const DATAGRAM_LEN: usize = 40;
@@ -48,15 +58,8 @@ pub const KIND_COMMAND: u8 = 2;
 /// Flag bit 0: a 32-byte HMAC-SHA256 tag over bytes 0..40 follows the body.
 pub const FLAG_TAG: u16 = 1;
 
-/// The shortest key [`Key::new`] accepts is one byte; the longest is this many bytes. HMAC itself
-/// allows any length, the cap only keeps [`Key::from_file_contents`] allocation-free and stops a
-/// misconfigured path (say, a log file) from silently becoming a key.
-pub const MAX_KEY_LEN: usize = 256;
-
 const MODE_NORMAL: u8 = 0;
 const MODE_FAIL_SAFE: u8 = 1;
-
-type HmacSha256 = Hmac<Sha256>;
 
 /// A temperature measurement from the plant (kind 1).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -100,284 +103,6 @@ pub enum Message {
     Sample(Sample),
     /// A command from the controller.
     Command(Command),
-}
-
-/// Why a datagram was not acted on.
-///
-/// The first block is returned by [`decode`]; the rest are for the caller's own checks, so that
-/// every drop is counted in the same [`RejectCounts`] table under one set of names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
-pub enum Reject {
-    /// Not 40 or 72 bytes long, or the length disagrees with flag bit 0.
-    #[error("datagram length is not 40 or 72 bytes or disagrees with the tag flag")]
-    Length,
-    /// Bytes 0..4 are not `CSTR`.
-    #[error("bad magic")]
-    Magic,
-    /// Unsupported protocol version.
-    #[error("unsupported protocol version")]
-    Version,
-    /// The kind byte is neither 1 (sample) nor 2 (command).
-    #[error("unknown message kind")]
-    Kind,
-    /// A flag bit other than bit 0 is set.
-    #[error("unknown flag bits set")]
-    Flags,
-    /// A reserved byte of a command is not zero.
-    #[error("reserved bytes are not zero")]
-    Reserved,
-    /// The command's mode byte is neither 0 nor 1.
-    #[error("unknown command mode")]
-    Mode,
-    /// A floating-point field is NaN or infinite.
-    #[error("non-finite value")]
-    NonFinite,
-    /// A negative plant time or a negative U (basic sanity, not plausibility).
-    #[error("value out of range")]
-    OutOfRange,
-    /// A key is configured but the datagram carries no tag.
-    #[error("authentication tag missing")]
-    TagMissing,
-    /// The datagram carries a tag but no key is configured.
-    #[error("unexpected authentication tag")]
-    TagUnexpected,
-    /// The tag does not verify with the configured key.
-    #[error("authentication tag invalid")]
-    TagInvalid,
-    /// A valid message of the kind this receiver does not accept.
-    #[error("wrong message kind for this receiver")]
-    WrongKind,
-    /// The datagram came from an address other than the configured peer.
-    #[error("datagram from an unexpected source address")]
-    Source,
-    /// A value outside the configured plausibility range.
-    #[error("implausible value")]
-    Implausible,
-    /// The measurement failed the filter's innovation gate.
-    #[error("innovation gate failed")]
-    Innovation,
-    /// The sequence number is a duplicate or older than the anti-replay window.
-    #[error("replayed or too old sequence number")]
-    Replay,
-    /// Older than the newest message already applied.
-    #[error("stale message")]
-    Stale,
-}
-
-impl Reject {
-    /// Number of variants.
-    pub const COUNT: usize = 18;
-
-    /// Every variant, in declaration order, so that `ALL[r.index()] == r`.
-    pub const ALL: [Reject; Reject::COUNT] = [
-        Reject::Length,
-        Reject::Magic,
-        Reject::Version,
-        Reject::Kind,
-        Reject::Flags,
-        Reject::Reserved,
-        Reject::Mode,
-        Reject::NonFinite,
-        Reject::OutOfRange,
-        Reject::TagMissing,
-        Reject::TagUnexpected,
-        Reject::TagInvalid,
-        Reject::WrongKind,
-        Reject::Source,
-        Reject::Implausible,
-        Reject::Innovation,
-        Reject::Replay,
-        Reject::Stale,
-    ];
-
-    /// Position in [`Reject::ALL`], for table lookups.
-    pub const fn index(self) -> usize {
-        // A fieldless enum's discriminants are its declaration order; a test checks ALL matches.
-        self as usize
-    }
-
-    /// Stable snake_case name, used as a JSON key and log field; never change an existing one.
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            Reject::Length => "length",
-            Reject::Magic => "magic",
-            Reject::Version => "version",
-            Reject::Kind => "kind",
-            Reject::Flags => "flags",
-            Reject::Reserved => "reserved",
-            Reject::Mode => "mode",
-            Reject::NonFinite => "non_finite",
-            Reject::OutOfRange => "out_of_range",
-            Reject::TagMissing => "tag_missing",
-            Reject::TagUnexpected => "tag_unexpected",
-            Reject::TagInvalid => "tag_invalid",
-            Reject::WrongKind => "wrong_kind",
-            Reject::Source => "source",
-            Reject::Implausible => "implausible",
-            Reject::Innovation => "innovation",
-            Reject::Replay => "replay",
-            Reject::Stale => "stale",
-        }
-    }
-}
-
-/// One counter per [`Reject`] reason.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
-pub struct RejectCounts([u64; Reject::COUNT]);
-
-impl RejectCounts {
-    /// All counters at zero.
-    pub const fn new() -> Self {
-        Self([0; Reject::COUNT])
-    }
-
-    /// Counts one rejection. Saturates rather than wrapping or panicking: a counter that has
-    /// reached `u64::MAX` is already telling the operator everything it can.
-    pub fn record(&mut self, reason: Reject) {
-        let c = &mut self.0[reason.index()];
-        *c = c.saturating_add(1);
-    }
-
-    /// The count for one reason.
-    pub fn get(&self, reason: Reject) -> u64 {
-        self.0[reason.index()]
-    }
-
-    /// Sum over all reasons (saturating).
-    pub fn total(&self) -> u64 {
-        self.0.iter().fold(0u64, |acc, &c| acc.saturating_add(c))
-    }
-
-    /// `(name, count)` for every reason in [`Reject::ALL`] order, zeros included, so that a
-    /// serialised table always has the same keys.
-    pub fn iter(&self) -> impl Iterator<Item = (&'static str, u64)> + use<> {
-        let counts = self.0;
-        Reject::ALL.into_iter().map(move |r| (r.as_str(), counts[r.index()]))
-    }
-}
-
-/// Why a key could not be built.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
-pub enum KeyError {
-    /// The key (or the key file, after trimming whitespace) is empty.
-    #[error("HMAC key is empty")]
-    Empty,
-    /// The key is longer than [`MAX_KEY_LEN`] bytes.
-    #[error("HMAC key is {len} bytes, at most {MAX_KEY_LEN} are allowed")]
-    TooLong {
-        /// Length of the rejected key in bytes.
-        len: usize,
-    },
-}
-
-/// A shared HMAC-SHA256 key.
-///
-/// Only the keyed HMAC state (the hashed inner and outer pads) is kept, not the raw bytes: it is
-/// all that signing and verifying need, it saves re-keying for every datagram, and it leaves one
-/// copy of secret material fewer in memory. `Debug` prints only the key length.
-#[derive(Clone)]
-pub struct Key {
-    mac: HmacSha256,
-    len: usize,
-}
-
-impl Key {
-    /// Builds a key from raw bytes: 1 to [`MAX_KEY_LEN`] bytes.
-    pub fn new(bytes: &[u8]) -> Result<Self, KeyError> {
-        if bytes.is_empty() {
-            return Err(KeyError::Empty);
-        }
-        if bytes.len() > MAX_KEY_LEN {
-            return Err(KeyError::TooLong { len: bytes.len() });
-        }
-        // HMAC accepts keys of any length, so this cannot fail; map it anyway rather than unwrap.
-        let mac = <HmacSha256 as Mac>::new_from_slice(bytes)
-            .map_err(|_| KeyError::TooLong { len: bytes.len() })?;
-        Ok(Self { mac, len: bytes.len() })
-    }
-
-    /// Builds a key from the contents of a key file, which may be hex or raw bytes.
-    ///
-    /// * Leading and trailing ASCII whitespace is trimmed. If what remains is only hex digits
-    ///   (either case), of even length and at least 32 digits (16 bytes), it is decoded as hex.
-    ///   This is the recommended format (e.g. `openssl rand -hex 32 > key`): it survives editors
-    ///   and a trailing newline.
-    /// * Otherwise the **untrimmed** contents are the key, byte for byte, so a binary key file
-    ///   (`head -c 32 /dev/urandom > key`) is used exactly as the peer reads it even if it happens
-    ///   to start or end with a whitespace byte. Note that a text passphrase written with
-    ///   `echo` therefore includes its trailing newline.
-    /// * A file that is empty or only whitespace is [`KeyError::Empty`]; a key longer than
-    ///   [`MAX_KEY_LEN`] bytes (after hex decoding) is [`KeyError::TooLong`].
-    ///
-    /// A short hex-looking string (under 32 digits) or an odd number of digits is deliberately not
-    /// decoded: such a string is more likely a passphrase than a key, and guessing wrong would
-    /// silently produce a different key from the peer's.
-    pub fn from_file_contents(contents: &[u8]) -> Result<Self, KeyError> {
-        let trimmed = contents.trim_ascii();
-        if trimmed.is_empty() {
-            return Err(KeyError::Empty);
-        }
-        let pairs = trimmed.chunks_exact(2);
-        let is_hex = trimmed.len() >= 32
-            && pairs.remainder().is_empty()
-            && trimmed.iter().all(|b| b.is_ascii_hexdigit());
-        if !is_hex {
-            return Self::new(contents);
-        }
-        let len = trimmed.len() / 2;
-        if len > MAX_KEY_LEN {
-            return Err(KeyError::TooLong { len });
-        }
-        let mut buf = [0u8; MAX_KEY_LEN];
-        for (dst, pair) in buf.iter_mut().zip(pairs) {
-            if let [hi, lo] = *pair {
-                *dst = (hex_val(hi) << 4) | hex_val(lo);
-            }
-        }
-        let key = buf.get(..len).map_or(Err(KeyError::TooLong { len }), Self::new);
-        // Best effort: don't leave the decoded key on the stack longer than needed.
-        buf.fill(0);
-        key
-    }
-
-    /// Length of the key in bytes.
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    /// Always false: an empty key cannot be built. Present for API symmetry with `len`.
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
-    fn tag(&self, body: &[u8; DATAGRAM_LEN]) -> [u8; TAG_LEN] {
-        let mut mac = self.mac.clone();
-        mac.update(body);
-        mac.finalize().into_bytes().into()
-    }
-
-    fn verify(&self, body: &[u8; DATAGRAM_LEN], tag: &[u8]) -> Result<(), Reject> {
-        let mut mac = self.mac.clone();
-        mac.update(body);
-        // Constant-time comparison, so the tag cannot be guessed byte by byte from timing.
-        mac.verify_slice(tag).map_err(|_| Reject::TagInvalid)
-    }
-}
-
-impl std::fmt::Debug for Key {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Key").field("len", &self.len).finish_non_exhaustive()
-    }
-}
-
-/// Value of one ASCII hex digit; only called on bytes already checked with `is_ascii_hexdigit`.
-fn hex_val(b: u8) -> u8 {
-    match b {
-        b'0'..=b'9' => b - b'0',
-        b'a'..=b'f' => b - b'a' + 10,
-        b'A'..=b'F' => b - b'A' + 10,
-        _ => 0,
-    }
 }
 
 fn header(kind: u8, seq: u64) -> [u8; DATAGRAM_LEN] {
@@ -560,119 +285,14 @@ pub fn decode_command(buf: &[u8], key: Option<&Key>) -> Result<Command, Reject> 
     }
 }
 
-/// The range of temperatures a receiver is prepared to believe, K (inclusive at both ends).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Plausibility {
-    /// Lowest plausible temperature, K.
-    pub temperature_min_k: f64,
-    /// Highest plausible temperature, K.
-    pub temperature_max_k: f64,
-}
-
-/// [`Reject::Implausible`] unless `temperature_min_k <= temperature_k <= temperature_max_k`.
-///
-/// Written as a positive test so that a NaN anywhere (value or bounds) is rejected, never passed.
-pub fn check_sample_plausible(s: &Sample, p: &Plausibility) -> Result<(), Reject> {
-    if s.temperature_k >= p.temperature_min_k && s.temperature_k <= p.temperature_max_k {
-        Ok(())
-    } else {
-        Err(Reject::Implausible)
-    }
-}
-
-/// The range of U a plant is prepared to apply, cal/(cm² s K) (inclusive at both ends).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CommandLimits {
-    /// Smallest acceptable U.
-    pub u_min: f64,
-    /// Largest acceptable U.
-    pub u_max: f64,
-}
-
-/// [`Reject::Implausible`] unless `u_min <= u_cal_cm2_s_k <= u_max`, for either mode (NaN-safe
-/// like [`check_sample_plausible`]). The controller can run it before sending, too.
-pub fn check_command(c: &Command, limits: &CommandLimits) -> Result<(), Reject> {
-    if c.u_cal_cm2_s_k >= limits.u_min && c.u_cal_cm2_s_k <= limits.u_max {
-        Ok(())
-    } else {
-        Err(Reject::Implausible)
-    }
-}
-
-/// Sliding anti-replay window over one peer's sequence numbers, as in IPsec/DTLS.
-///
-/// It remembers the highest sequence number accepted and a 64-bit bitmap of the 64 numbers
-/// below it (bit `i` set = `highest - 1 - i` was accepted). A number above the highest is
-/// accepted and slides the window; one inside the window is accepted once; a duplicate, or
-/// anything more than 64 below the highest, is [`Reject::Replay`]. So up to 64 datagrams of
-/// reordering are tolerated while every datagram is accepted at most once.
-///
-/// Call it only after [`decode`] has verified the tag: otherwise a forged datagram with a huge
-/// `seq` would slide the window and lock the real peer out. Whether an accepted but older-than-
-/// newest message is still used is the caller's staleness policy ([`Reject::Stale`]), and
-/// deciding that the peer restarted (a new session) and calling [`ReplayWindow::reset`] is the
-/// caller's session policy; see `docs/PROTOCOL.md`.
-#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
-pub struct ReplayWindow {
-    highest: Option<u64>,
-    bitmap: u64,
-}
-
-impl ReplayWindow {
-    /// Width of the window below the highest sequence number.
-    pub const WIDTH: u64 = 64;
-
-    /// An empty window: the first sequence number seen is accepted, whatever it is.
-    pub const fn new() -> Self {
-        Self { highest: None, bitmap: 0 }
-    }
-
-    /// Forgets everything, for a new session (e.g. after the peer restarted at seq 0).
-    pub fn reset(&mut self) {
-        *self = Self::new();
-    }
-
-    /// The highest sequence number accepted since the last reset.
-    pub fn highest(&self) -> Option<u64> {
-        self.highest
-    }
-
-    /// Accepts and records `seq` if it is new, or returns [`Reject::Replay`] without changing
-    /// anything if it is a duplicate or older than the window.
-    pub fn check_and_update(&mut self, seq: u64) -> Result<(), Reject> {
-        let Some(highest) = self.highest else {
-            self.highest = Some(seq);
-            self.bitmap = 0;
-            return Ok(());
-        };
-        if seq > highest {
-            let shift = seq - highest;
-            // The old highest moves to bit `shift - 1`; everything shifted past bit 63 falls out.
-            // `checked_shl` because a shift of 64 or more is an overflow for `<<` on u64.
-            let shift32 = u32::try_from(shift).unwrap_or(u32::MAX);
-            let moved = self.bitmap.checked_shl(shift32).unwrap_or(0);
-            let old_highest = 1u64.checked_shl(shift32 - 1).unwrap_or(0);
-            self.bitmap = moved | old_highest;
-            self.highest = Some(seq);
-            return Ok(());
-        }
-        let back = highest - seq;
-        if back == 0 || back > Self::WIDTH {
-            return Err(Reject::Replay);
-        }
-        let bit = 1u64 << (back - 1);
-        if self.bitmap & bit != 0 {
-            return Err(Reject::Replay);
-        }
-        self.bitmap |= bit;
-        Ok(())
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hmac::{Hmac, Mac};
     use proptest::prelude::*;
+    use sha2::Sha256;
+
+    type HmacSha256 = Hmac<Sha256>;
 
     /// The key used by the test vectors and by the worked examples in docs/PROTOCOL.md.
     const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
@@ -962,45 +582,6 @@ mod tests {
     }
 
     #[test]
-    fn reject_names_and_indices() {
-        let mut seen = std::collections::HashSet::new();
-        for (i, r) in Reject::ALL.into_iter().enumerate() {
-            assert_eq!(r.index(), i);
-            let name = r.as_str();
-            assert!(seen.insert(name), "duplicate name {name}");
-            assert!(!name.is_empty());
-            assert!(name.bytes().all(|b| b.is_ascii_lowercase() || b == b'_'), "{name}");
-            assert!(!r.to_string().is_empty());
-        }
-        assert_eq!(Reject::TagInvalid.as_str(), "tag_invalid");
-        assert_eq!(Reject::NonFinite.as_str(), "non_finite");
-    }
-
-    #[test]
-    fn reject_counts() {
-        let mut c = RejectCounts::new();
-        assert_eq!(c, RejectCounts::default());
-        assert_eq!(c.total(), 0);
-        c.record(Reject::Replay);
-        c.record(Reject::Replay);
-        c.record(Reject::Length);
-        assert_eq!(c.get(Reject::Replay), 2);
-        assert_eq!(c.get(Reject::Length), 1);
-        assert_eq!(c.get(Reject::Stale), 0);
-        assert_eq!(c.total(), 3);
-        let items: Vec<_> = c.iter().collect();
-        assert_eq!(items.len(), Reject::COUNT);
-        assert_eq!(items[0], ("length", 1));
-        assert!(items.contains(&("replay", 2)));
-        assert_eq!(items.iter().map(|(_, n)| n).sum::<u64>(), 3);
-        // Saturation instead of overflow.
-        let mut full = RejectCounts([u64::MAX; Reject::COUNT]);
-        full.record(Reject::Magic);
-        assert_eq!(full.get(Reject::Magic), u64::MAX);
-        assert_eq!(full.total(), u64::MAX);
-    }
-
-    #[test]
     fn key_construction() {
         assert_eq!(Key::new(b"").err(), Some(KeyError::Empty));
         assert!(Key::new(&[7u8; MAX_KEY_LEN]).is_ok());
@@ -1089,67 +670,6 @@ mod tests {
         }
         let c = Command { u_cal_cm2_s_k: f64::NAN, ..command() };
         assert_eq!(check_command(&c, &l), Err(Reject::Implausible));
-    }
-
-    #[test]
-    fn replay_in_order_and_duplicates() {
-        let mut w = ReplayWindow::new();
-        assert_eq!(w.highest(), None);
-        for s in 0..200 {
-            assert_eq!(w.check_and_update(s), Ok(()), "{s}");
-            assert_eq!(w.check_and_update(s), Err(Reject::Replay), "dup {s}");
-        }
-        assert_eq!(w.highest(), Some(199));
-        for s in 135..200 {
-            assert_eq!(w.check_and_update(s), Err(Reject::Replay), "old dup {s}");
-        }
-        assert_eq!(w.check_and_update(0), Err(Reject::Replay));
-    }
-
-    #[test]
-    fn replay_reordering_within_window() {
-        let mut w = ReplayWindow::new();
-        assert_eq!(w.check_and_update(100), Ok(()));
-        for s in [105, 101, 104, 102, 103] {
-            assert_eq!(w.check_and_update(s), Ok(()), "{s}");
-        }
-        assert_eq!(w.highest(), Some(105));
-        for s in 100..=105 {
-            assert_eq!(w.check_and_update(s), Err(Reject::Replay), "dup {s}");
-        }
-        // Never-seen numbers below the first one but inside the window are accepted once.
-        assert_eq!(w.check_and_update(41), Ok(()), "105 - 64");
-        assert_eq!(w.check_and_update(41), Err(Reject::Replay));
-        assert_eq!(w.check_and_update(40), Err(Reject::Replay), "105 - 65 is outside");
-        assert_eq!(w.check_and_update(99), Ok(()));
-    }
-
-    #[test]
-    fn replay_far_old_and_large_jump() {
-        let mut w = ReplayWindow::new();
-        assert_eq!(w.check_and_update(0), Ok(()));
-        // Jump of exactly 64: 0 is now at the edge of the window and must still be remembered.
-        assert_eq!(w.check_and_update(64), Ok(()));
-        assert_eq!(w.check_and_update(0), Err(Reject::Replay));
-        assert_eq!(w.check_and_update(1), Ok(()), "1 was never seen");
-        // Jump of 65: everything before falls out; 65 below is too old, 64 below is unseen.
-        assert_eq!(w.check_and_update(129), Ok(()));
-        assert_eq!(w.check_and_update(64), Err(Reject::Replay), "129 - 65");
-        assert_eq!(w.check_and_update(65), Ok(()), "129 - 64, never seen");
-        // Huge jump, bigger than any shift width.
-        assert_eq!(w.check_and_update(1_000_000_000_000), Ok(()));
-        assert_eq!(w.check_and_update(129), Err(Reject::Replay));
-        assert_eq!(w.check_and_update(999_999_999_999), Ok(()));
-        assert_eq!(w.check_and_update(u64::MAX), Ok(()));
-        assert_eq!(w.check_and_update(u64::MAX), Err(Reject::Replay));
-        assert_eq!(w.check_and_update(u64::MAX - 64), Ok(()));
-        assert_eq!(w.check_and_update(u64::MAX - 65), Err(Reject::Replay));
-        assert_eq!(w.check_and_update(0), Err(Reject::Replay));
-        // A new session starts from scratch.
-        w.reset();
-        assert_eq!(w.highest(), None);
-        assert_eq!(w.check_and_update(0), Ok(()));
-        assert_eq!(w.highest(), Some(0));
     }
 
     fn finite() -> impl Strategy<Value = f64> {
@@ -1266,27 +786,5 @@ mod tests {
             }
         }
 
-        /// The window against a simple model: a seq is accepted iff it was never accepted
-        /// before and is at most 64 below the highest accepted so far.
-        #[test]
-        fn prop_replay_window_matches_model(
-            start in any::<u64>(),
-            steps in proptest::collection::vec(0u64..200, 1..300),
-        ) {
-            let mut w = ReplayWindow::new();
-            let mut accepted = std::collections::HashSet::new();
-            let mut highest: Option<u64> = None;
-            for s in steps {
-                let seq = start.wrapping_add(s);
-                let expect = !accepted.contains(&seq)
-                    && highest.is_none_or(|h| seq > h || h - seq <= 64);
-                prop_assert_eq!(w.check_and_update(seq).is_ok(), expect, "seq {}", seq);
-                if expect {
-                    accepted.insert(seq);
-                    highest = Some(highest.map_or(seq, |h| h.max(seq)));
-                }
-                prop_assert_eq!(w.highest(), highest);
-            }
-        }
     }
 }

@@ -479,8 +479,8 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::faults::{ExecDelay, Stall};
     use crate::core::protocol::Sample;
-    use crate::runtime::closed_loop::{ExecDelay, Stall};
     use crate::runtime::controller::virtual_rt::{VirtualClock, VirtualSocket};
     use crate::runtime::controller::{ControllerConfig, build_loop};
 

@@ -3,7 +3,7 @@
 //! are tested exactly, on the test's thread, in no wall time. The two share one virtual
 //! monotonic time: a sleep or a wait moves it, the clock's other readings do not (a tick
 //! computes in no time unless a [`ExecDelay`] says otherwise). Timing faults use the closed
-//! loop's types, with the same meaning: a [`Stall`] holds every wakeup inside it until its end;
+//! loop's types (`core::faults`), with the same meaning: a [`Stall`] holds every wakeup inside it until its end;
 //! an [`ExecDelay`] (by send, one per tick) delays the command before it leaves.
 
 use std::cell::Cell;
@@ -14,8 +14,8 @@ use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use crate::core::faults::{ExecDelay, Stall};
 use crate::core::protocol::MAX_DATAGRAM;
-use crate::runtime::closed_loop::{ExecDelay, Stall};
 use crate::runtime::net::Datagrams;
 use crate::runtime::os::Clock;
 
