@@ -33,7 +33,7 @@ values cstrctl's own `Filter` gives for the same run (Kutta-Merson at atol = rto
 pasted below as RUST_REFERENCE. Each prints one JSON line with the largest difference.
 
 The dimensionless groups are computed from the physical set exactly as `CstrPhysical::groups`
-in src/model/cstr.rs does (docs/MODEL.md, "The parameter set").
+in src/core/model/cstr.rs does (docs/MODEL.md, "The parameter set").
 
 Run: `python3 bench/scipy_filter.py [--intervals 2000] [--warmup 200]`
 (requirements: bench/requirements.txt).
@@ -47,7 +47,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-# CstrPhysical::default() (src/model/cstr.rs), CGS.
+# CstrPhysical::default() (src/core/model/cstr.rs), CGS.
 PHYSICAL = {
     "residence_time_s": 100.0,
     "feed_concentration_mol_cm3": 6.521540e-6,

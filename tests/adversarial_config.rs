@@ -627,7 +627,7 @@ fn an_unknown_key_in_a_shipped_file_is_rejected_naming_its_path() {
 /// (serde-rs/serde#2123) nor an untagged struct variant, so unit variants there must not be
 /// used: `{"model": "I", "sigma": 0.5}` (meant: model II with σ = 0.5) silently ran error
 /// model I, and a misplaced key inside `filter.initial_state` was dropped (found by this
-/// suite, fixed in src/noise.rs and src/config.rs).
+/// suite, fixed in src/core/noise.rs and src/core/config.rs).
 #[test]
 fn an_unknown_key_in_a_tagged_or_untagged_enum_is_rejected() {
     for text in [
@@ -659,7 +659,7 @@ fn trailing_input_after_the_config_is_rejected() {
 
 /// Integer fields at their largest value. The controller's validation computes bounds from
 /// `period_us` (`10 * period_us` for `deadline_us`, `period_us * 9 / 10` for
-/// `align.max_wait_us`, src/controller/mod.rs `validate`); they overflowed (a debug build
+/// `align.max_wait_us`, src/runtime/controller/mod.rs `validate`); they overflowed (a debug build
 /// panicked) until they saturated. Found by this suite.
 #[test]
 fn the_largest_integers_are_refused_without_overflow() {

@@ -397,7 +397,7 @@ proptest! {
 
 /// One late copy of one of a session's first 16 samples: reordered by the network, or
 /// replayed by anyone who saw it (it verifies under the key, which does not change within a
-/// session). `SessionWindow::check` (src/session.rs) takes a sequence number below 16 after a
+/// session). `SessionWindow::check` (src/core/session.rs) takes a sequence number below 16 after a
 /// highest of at least 64 for a restarted plant and opens a new session, and its straggler
 /// rule refuses what is far ahead of the new count: without more, that was every genuine
 /// sample from then on, and the controller stayed fail-safe until the plant restarted (found
@@ -441,7 +441,7 @@ fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
 /// made the controller follow the dead old session and refuse the restarted plant's samples as
 /// `replay` until its count passed the old range, which after a long session is days. Now only
 /// a run of `MAX_STRAGGLERS` counting up with nothing of the new session between them is
-/// followed (src/session.rs).
+/// followed (src/core/session.rs).
 #[test]
 fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
     let k = key();
