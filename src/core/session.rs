@@ -117,9 +117,9 @@ impl SessionWindow {
 /// anything more than 64 below the highest, is [`Reject::Replay`]. So up to 64 datagrams of
 /// reordering are tolerated while every datagram is accepted at most once.
 ///
-/// Call it only after [`decode`] has verified the tag: otherwise a forged datagram with a huge
-/// `seq` would slide the window and lock the real peer out. Whether an accepted but older-than-
-/// newest message is still used is the caller's staleness policy ([`Reject::Stale`]), and
+/// Call it only after [`decode`](crate::core::protocol::decode) has verified the tag: otherwise
+/// a forged datagram with a huge `seq` would slide the window and lock the real peer out.
+/// Whether an accepted but older-than-newest message is still used is the caller's staleness policy ([`Reject::Stale`]), and
 /// deciding that the peer restarted (a new session) and calling [`ReplayWindow::reset`] is the
 /// caller's session policy; see `docs/PROTOCOL.md`.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]

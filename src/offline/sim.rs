@@ -1,6 +1,6 @@
 //! Offline simulation in simulated time: the daemons' own cores, plant and controller, on
-//! the in-memory closed loop of [`crate::runtime::closed_loop`], so `sim`'s figures come from the code
-//! that runs in production (the codec included) and not from a second implementation.
+//! the in-memory closed loop of [`crate::runtime::closed_loop`], so `sim`'s figures come from
+//! the code that runs in production (the codec included) and not from a second implementation.
 //!
 //! A case runs as `cstrctl hil` would run it (the configs of `scenario::configs_for`, without the
 //! case's `hil` overrides), with two differences that make it the paper's scheme in

@@ -7,8 +7,9 @@ use super::{Command, Sample};
 
 /// Why a datagram was not acted on.
 ///
-/// The first block is returned by [`decode`]; the rest are for the caller's own checks, so that
-/// every drop is counted in the same [`RejectCounts`] table under one set of names.
+/// The first block is returned by [`decode`](super::decode); the rest are for the caller's own
+/// checks, so that every drop is counted in the same [`RejectCounts`] table under one set of
+/// names.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
 pub enum Reject {
     /// Not 40 or 72 bytes long, or the length disagrees with flag bit 0.

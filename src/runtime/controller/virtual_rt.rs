@@ -3,8 +3,9 @@
 //! are tested exactly, on the test's thread, in no wall time. The two share one virtual
 //! monotonic time: a sleep or a wait moves it, the clock's other readings do not (a tick
 //! computes in no time unless a [`ExecDelay`] says otherwise). Timing faults use the closed
-//! loop's types (`core::faults`), with the same meaning: a [`Stall`] holds every wakeup inside it until its end;
-//! an [`ExecDelay`] (by send, one per tick) delays the command before it leaves.
+//! loop's types (`core::faults`), with the same meaning: a [`Stall`] holds every wakeup inside
+//! it until its end; an [`ExecDelay`] (by send, one per tick) delays the command before it
+//! leaves.
 
 use std::cell::Cell;
 use std::collections::VecDeque;
