@@ -14,9 +14,10 @@
 //! - [`noise`]: the paper's measurement error models, Eqs. (32)–(33).
 //! - [`config`]: the settings' schema (filter, law, plant) and their validation.
 //! - [`deadline`]: the loop's schedule and deadline bookkeeping.
-//! - [`protocol`]: the UDP wire format, HMAC keys and the rejection reasons.
-//! - [`session`]: a peer's session (restart detection, replay window).
-//! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream.
+//! - [`protocol`]: the UDP wire format, HMAC keys, the rejection reasons, the replay window.
+//! - [`session`]: a peer's sessions (a restarted peer, on top of the replay window).
+//! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream, and
+//!   scripted timing faults (stalls, execution delays).
 //! - [`controller`]: the controller's core: datagrams and ticks in, commands out.
 //! - [`plant`]: the plant simulator's core: commands in, samples out.
 

@@ -20,22 +20,25 @@
 //! [`decode`] only answers "is this a well-formed, authentic datagram?"; the session-level checks
 //! (source address, plausibility, replay, staleness, the filter's innovation gate) belong to the
 //! caller, which gets [`check_sample_plausible`], [`check_command`] (in [`reject`]) and
-//! `ReplayWindow` (in [`crate::core::session`]), and counts every rejection in one
+//! [`ReplayWindow`] (in [`replay`]) from here and counts every rejection in one
 //! [`RejectCounts`] table.
 //!
 //! - this file: the codec (layout, [`encode`], [`decode`]);
 //! - [`key`]: the HMAC-SHA256 key and key files;
-//! - [`reject`]: why a datagram was not acted on, the counts, and the receivers' own checks.
+//! - [`reject`]: why a datagram was not acted on, the counts, and the receivers' own checks;
+//! - [`replay`]: the anti-replay window.
 
 #![forbid(unsafe_code)]
 
 pub mod key;
 pub mod reject;
+pub mod replay;
 
 pub use key::{Key, KeyError, MAX_KEY_LEN};
 pub use reject::{
     CommandLimits, Plausibility, Reject, RejectCounts, check_command, check_sample_plausible,
 };
+pub use replay::ReplayWindow;
 
 /// Length of a datagram without a tag.
 pub const DATAGRAM_LEN: usize = 40;
