@@ -28,7 +28,7 @@
 #           (taskset -c 0). The loops are set against cyclictest's CPU-1 thread.
 #
 # Deadline miss: a command sent more than one period (1000 µs) after its tick's scheduled
-# start (src/deadline.rs); cyclictest's late wakeups: at least one period late.
+# start (src/core/deadline.rs); cyclictest's late wakeups: at least one period late.
 # Per point: out/bench/loops/POINT/ (configs, logs, controller-stats.json,
 # plant-summary.json, telemetry.csv(.gz), cyclictest.hist/.out, snap-start/end.json,
 # point.json, and one line printed); the whole sweep: out/bench/loops/summary.json and a

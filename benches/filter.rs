@@ -11,11 +11,11 @@
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use cstrctl::filter::{Filter, FilterForm, FilterSettings};
-use cstrctl::integrate::IntegratorConfig;
-use cstrctl::model::Model;
-use cstrctl::model::augmented::Augmented;
-use cstrctl::model::cstr::{CstrPhysical, param};
+use cstrctl::core::filter::{Filter, FilterForm, FilterSettings};
+use cstrctl::core::integrate::IntegratorConfig;
+use cstrctl::core::model::Model;
+use cstrctl::core::model::augmented::Augmented;
+use cstrctl::core::model::cstr::{CstrPhysical, param};
 use nalgebra::{SMatrix, SVector, Vector1, Vector2};
 
 fn settings<const N: usize>(integrator: IntegratorConfig) -> FilterSettings<N, 1> {
@@ -76,22 +76,22 @@ fn filter_interval(c: &mut Criterion) {
 
 fn shipped_estimator(c: &mut Criterion) {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let shipped = cstrctl::controller::ControllerConfig::load(std::path::Path::new(path))
+    let shipped = cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path))
         .expect("the shipped controller config")
         .filter;
     let m = CstrPhysical::default().groups();
     let mut with_k = shipped.clone();
     with_k.estimate = vec!["k".into()];
-    if let cstrctl::config::P0Spec::Sd(sd) = &mut with_k.p0 {
+    if let cstrctl::core::config::P0Spec::Sd(sd) = &mut with_k.p0 {
         sd.parameter_sd = vec![0.1];
     }
     with_k.process_noise.push(1e-7);
     with_k.consistency =
-        with_k.consistency.map(|c| cstrctl::config::ConsistencySpec { inflate_p: None, ..c });
+        with_k.consistency.map(|c| cstrctl::core::config::ConsistencySpec { inflate_p: None, ..c });
     for (name, spec) in
         [("estimator sample shipped n=2", shipped), ("estimator sample shipped n=3", with_k)]
     {
-        let mut e = cstrctl::estimator::Estimator::new(&spec, m, Vector2::zeros(), 0.1)
+        let mut e = cstrctl::core::estimator::Estimator::new(&spec, m, Vector2::zeros(), 0.1)
             .expect("a valid filter spec");
         let mut k = 0u64;
         c.bench_function(name, |b| {

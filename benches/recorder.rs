@@ -9,16 +9,16 @@
 use std::hint::black_box;
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
-use cstrctl::controller::virtual_rt::VirtualClock;
-use cstrctl::controller::{ControllerConfig, build_loop};
-use cstrctl::protocol::{self, Key, Sample};
-use cstrctl::recorder::{self, EventKind, RecEvent};
+use cstrctl::core::protocol::{self, Key, Sample};
+use cstrctl::runtime::controller::virtual_rt::VirtualClock;
+use cstrctl::runtime::controller::{ControllerConfig, build_loop};
+use cstrctl::runtime::recorder::{self, EventKind, RecEvent};
 
 const TICKS: u64 = 1000;
 
-type Loop = cstrctl::controller::rt_loop::RtLoop<
+type Loop = cstrctl::runtime::controller::rt_loop::RtLoop<
     VirtualClock,
-    cstrctl::controller::virtual_rt::VirtualSocket,
+    cstrctl::runtime::controller::virtual_rt::VirtualSocket,
 >;
 
 fn setup(record: bool) -> (Loop, Option<recorder::RecorderRx>) {

@@ -2,10 +2,10 @@
 //! random and mutated documents never panic a parser, and every refusal names the file and
 //! the field, so an operator can fix the file from the message alone.
 
-use cstrctl::config::{ConfigError, parse_json};
-use cstrctl::controller::ControllerConfig;
-use cstrctl::plant::PlantConfig;
-use cstrctl::scenario::{CaseSpec, Scenario};
+use cstrctl::core::config::{ConfigError, parse_json};
+use cstrctl::offline::scenario::{CaseSpec, Scenario};
+use cstrctl::runtime::controller::ControllerConfig;
+use cstrctl::runtime::plant::PlantConfig;
 use proptest::prelude::*;
 use proptest::test_runner::TestCaseError;
 use serde_json::{Map, Value};
@@ -527,7 +527,7 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
     // `filter.consistency` is off (null) by default; a key deleted inside a given one takes
     // the default of its own field.
     let with_consistency = serde_json::to_value(ControllerConfig {
-        filter: cstrctl::config::FilterSpec {
+        filter: cstrctl::core::config::FilterSpec {
             consistency: Some(Default::default()),
             ..Default::default()
         },
@@ -536,8 +536,8 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
     .unwrap();
     // Likewise `filter.measurement_noise` (null: the paper's M) and its `adaptive`.
     let with_noise = serde_json::to_value(ControllerConfig {
-        filter: cstrctl::config::FilterSpec {
-            measurement_noise: Some(cstrctl::config::MeasurementNoiseSpec {
+        filter: cstrctl::core::config::FilterSpec {
+            measurement_noise: Some(cstrctl::core::config::MeasurementNoiseSpec {
                 adaptive: Some(Default::default()),
                 ..Default::default()
             }),
@@ -642,7 +642,7 @@ fn an_unknown_key_in_a_shipped_file_is_rejected_naming_its_path() {
 /// (serde-rs/serde#2123) nor an untagged struct variant, so unit variants there must not be
 /// used: `{"model": "I", "sigma": 0.5}` (meant: model II with σ = 0.5) silently ran error
 /// model I, and a misplaced key inside `filter.initial_state` was dropped (found by this
-/// suite, fixed in src/noise.rs and src/config.rs).
+/// suite, fixed in src/core/noise.rs and src/core/config.rs).
 #[test]
 fn an_unknown_key_in_a_tagged_or_untagged_enum_is_rejected() {
     for text in [
@@ -674,7 +674,7 @@ fn trailing_input_after_the_config_is_rejected() {
 
 /// Integer fields at their largest value. The controller's validation computes bounds from
 /// `period_us` (`10 * period_us` for `deadline_us`, `period_us * 9 / 10` for
-/// `align.max_wait_us`, src/controller/mod.rs `validate`); they overflowed (a debug build
+/// `align.max_wait_us`, src/runtime/controller/mod.rs `validate`); they overflowed (a debug build
 /// panicked) until they saturated. Found by this suite.
 #[test]
 fn the_largest_integers_are_refused_without_overflow() {
@@ -733,7 +733,7 @@ fn a_cpu_dma_latency_out_of_range_is_refused_by_name() {
 /// A scenario's `hil.controller` and `hil.plant` overrides, and `hil.faults`, are checked when
 /// the scenario is parsed, naming the file and the field. (They were read only when
 /// `cstrctl hil` generated the configs, after the earlier cases had run, with an error that
-/// named neither; found by this suite, fixed with `hil::check_case`.)
+/// named neither; found by this suite, fixed with `scenario::check_case`.)
 #[test]
 fn invalid_hil_overrides_are_rejected_when_the_scenario_is_parsed() {
     for (case, field) in [

@@ -5,13 +5,15 @@
 
 use std::net::SocketAddr;
 
-use cstrctl::config::P0Spec;
-use cstrctl::control::ControlMode;
-use cstrctl::controller::ControllerConfig;
-use cstrctl::controller::core::ControllerCore;
-use cstrctl::estimator::Estimator;
-use cstrctl::plant::core::{PlantCore, PlantSettings};
-use cstrctl::protocol::{self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Reject, Sample};
+use cstrctl::core::config::P0Spec;
+use cstrctl::core::control::ControlMode;
+use cstrctl::core::controller::ControllerCore;
+use cstrctl::core::estimator::Estimator;
+use cstrctl::core::plant::{PlantCore, PlantSettings};
+use cstrctl::core::protocol::{
+    self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Reject, Sample,
+};
+use cstrctl::runtime::controller::ControllerConfig;
 use nalgebra::Vector2;
 use proptest::prelude::*;
 
@@ -395,7 +397,7 @@ proptest! {
 
 /// One late copy of one of a session's first 16 samples: reordered by the network, or
 /// replayed by anyone who saw it (it verifies under the key, which does not change within a
-/// session). `SessionWindow::check` (src/session.rs) takes a sequence number below 16 after a
+/// session). `SessionWindow::check` (src/core/session.rs) takes a sequence number below 16 after a
 /// highest of at least 64 for a restarted plant and opens a new session, and its straggler
 /// rule refuses what is far ahead of the new count: without more, that was every genuine
 /// sample from then on, and the controller stayed fail-safe until the plant restarted (found
@@ -439,7 +441,7 @@ fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
 /// made the controller follow the dead old session and refuse the restarted plant's samples as
 /// `replay` until its count passed the old range, which after a long session is days. Now only
 /// a run of `MAX_STRAGGLERS` counting up with nothing of the new session between them is
-/// followed (src/session.rs).
+/// followed (src/core/session.rs).
 #[test]
 fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
     let k = key();
@@ -478,7 +480,7 @@ fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
 
 /// The law works in u = U/U^d, and (U*/U^d)·U^d can be one ulp above U* (U* = 1.125e-3 with
 /// U^d = 5e-4 gives 1.1250000000000001e-3). A plant whose `u_max_cal_cm2_s_k` is the
-/// controller's U*, as `hil::configs_for` sets it, then refused every maximum-cooling command
+/// controller's U*, as `scenario::configs_for` sets it, then refused every maximum-cooling command
 /// as `implausible` (found by this suite; fixed by clamping the command to the configured
 /// bounds in `poll_command`). Every bound from 5e-6 to 1e-2 in steps of 5e-6: the command is
 /// inside it and a plant with that limit applies it.
@@ -515,7 +517,12 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
             },
             m,
             m.to_state(3.531e-7, 460.91),
-            cstrctl::noise::Noise::new(cstrctl::noise::NoiseModel::default(), m.psi, 350.0, 1),
+            cstrctl::core::noise::Noise::new(
+                cstrctl::core::noise::NoiseModel::default(),
+                m.psi,
+                350.0,
+                1,
+            ),
             0,
         );
         let mut b = [0u8; MAX_DATAGRAM];

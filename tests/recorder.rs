@@ -7,13 +7,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use cstrctl::closed_loop::ExecDelay;
-use cstrctl::controller::virtual_rt::VirtualClock;
-use cstrctl::controller::{ControllerConfig, build_loop};
-use cstrctl::model::cstr::CstrPhysical;
-use cstrctl::protocol::{self, Key, Sample};
-use cstrctl::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
-use cstrctl::replay::{self, Options};
+use cstrctl::core::model::cstr::CstrPhysical;
+use cstrctl::core::protocol::{self, Key, Sample};
+use cstrctl::offline::replay::{self, Options};
+use cstrctl::runtime::closed_loop::ExecDelay;
+use cstrctl::runtime::controller::virtual_rt::VirtualClock;
+use cstrctl::runtime::controller::{ControllerConfig, build_loop};
+use cstrctl::runtime::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
 
 const KEY: &[u8] = b"a 32-byte key for the tests here";
 
@@ -103,7 +103,7 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
         // Hand the loop a change before it starts: it applies it at its first tick, as it
         // would at any other (the tick is what is recorded).
         let new = ControllerConfig {
-            control: cstrctl::config::ControlSpec {
+            control: cstrctl::core::config::ControlSpec {
                 singular_epsilon: 0.002,
                 min_dwell_s: 1.0,
                 ..cfg.control.clone()
@@ -294,7 +294,7 @@ fn a_full_queue_loses_events_counts_them_and_the_replay_stops_there() {
 fn other_settings_give_a_labelled_open_loop_difference() {
     let run = record(3000, RecorderSpec::default(), false, true);
     let other = ControllerConfig {
-        control: cstrctl::config::ControlSpec {
+        control: cstrctl::core::config::ControlSpec {
             singular_epsilon: 0.002,
             min_dwell_s: 1.0,
             ..run.cfg.control.clone()
@@ -324,7 +324,8 @@ fn plot_draws_a_recording_and_a_telemetry_file() {
     let key = run.dir.path().join("key");
     std::fs::write(&key, KEY).unwrap();
     let (files, note) =
-        cstrctl::run_plot::run(&run.dir.path().join("rec"), &out, None, Some(&key)).unwrap();
+        cstrctl::offline::run_plot::run(&run.dir.path().join("rec"), &out, None, Some(&key))
+            .unwrap();
     assert!(note.starts_with("1500 ticks"), "{note}");
     for f in &files {
         let svg = std::fs::read_to_string(f).unwrap();
@@ -337,7 +338,7 @@ fn plot_draws_a_recording_and_a_telemetry_file() {
     // A CSV that is not telemetry is refused with the column it lacks.
     let csv = run.dir.path().join("x.csv");
     std::fs::write(&csv, "a,b\n1,2\n").unwrap();
-    let e = cstrctl::run_plot::run(&csv, &out, None, None).unwrap_err().to_string();
+    let e = cstrctl::offline::run_plot::run(&csv, &out, None, None).unwrap_err().to_string();
     assert!(e.contains("no column \"scheduled_ns\""), "{e}");
 }
 

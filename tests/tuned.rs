@@ -2,13 +2,13 @@
 //! tuning): R from the sensor's declared noise or from the innovations, a non-singular P(0)
 //! for the service. In simulated time, seeded, exact.
 
-use cstrctl::config::{
+use cstrctl::core::config::{
     AdaptiveNoiseSpec, FilterSpec, MeasurementNoiseSpec, P0Sd, P0Spec, Validator,
 };
-use cstrctl::filter::FilterForm;
-use cstrctl::noise::NoiseModel;
-use cstrctl::scenario::{CaseSpec, Scenario};
-use cstrctl::{sim, sweep};
+use cstrctl::core::filter::FilterForm;
+use cstrctl::core::noise::NoiseModel;
+use cstrctl::offline::scenario::{CaseSpec, Scenario};
+use cstrctl::offline::{sim, sweep};
 
 /// One open-loop case of the estimation benchmark (U = U^d, x̂(0) at the desired state)
 /// with `filter` and additive Gaussian noise of `sigma_k`.
@@ -91,7 +91,7 @@ fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
     let spec = FilterSpec {
         measurement_noise: Some(MeasurementNoiseSpec {
             relative: Some(0.05),
-            relative_to: cstrctl::config::RelativeTo::Desired,
+            relative_to: cstrctl::core::config::RelativeTo::Desired,
             min_sd_k: 0.2,
             ..MeasurementNoiseSpec::default()
         }),
@@ -242,7 +242,7 @@ fn measurement_noise_settings_are_validated() {
 fn the_shipped_p0_is_not_singular() {
     let f = shipped_filter();
     let P0Spec::Sd(sd) = &f.p0 else { panic!("the shipped P(0) is given as σ: {:?}", f.p0) };
-    let m = cstrctl::model::cstr::CstrPhysical::default().groups();
+    let m = cstrctl::core::model::cstr::CstrPhysical::default().groups();
     let p = f.p0.matrix(2, m.scales.c0, m.scales.t0);
     let eig = p.clone().symmetric_eigenvalues();
     assert!(eig.iter().all(|e| *e > 0.0), "{p}");

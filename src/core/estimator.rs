@@ -1,0 +1,544 @@
+//! The CSTR filter at the dimension a configuration asks for.
+//!
+//! The filter is generic over its dimension at compile time; which parameters are estimated
+//! is a run-time choice, so this enum holds one instance per supported n (2 to 5: the state
+//! plus up to three parameters) and presents a dimension-free interface in physical terms.
+
+use nalgebra::{SMatrix, Vector1, Vector2};
+
+use crate::core::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, RelativeTo, Validator};
+use crate::core::consistency::{ConsistencyMonitor, Cusum, Inconsistency, WindowStats};
+use crate::core::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
+use crate::core::model::augmented::{Augmented, Parametric};
+use crate::core::model::cstr::Cstr;
+
+/// Largest augmented dimension supported.
+pub const MAX_N: usize = 5;
+
+/// σ the consistency monitor normalises with when neither `filter.consistency.
+/// measurement_sd_k` nor `filter.measurement_noise` says: error model I at T^d, K.
+pub const DEFAULT_MONITOR_SD_K: f64 = 46.0;
+
+/// The filter and its prior, at one dimension.
+#[derive(Debug, Clone)]
+struct Inner<Mdl, const N: usize> {
+    filter: Filter<Mdl, N, 1, 1>,
+    /// The prior (x̂(0), a factor of P(0)).
+    prior: FilterState<N>,
+    /// What a covariance inflation adds to P (`filter.consistency.inflate_p`).
+    inflation: SMatrix<f64, N, N>,
+    /// Plant seconds per unit of model time (the residence time).
+    tau_s: f64,
+}
+
+/// A CSTR estimator with 0 to 3 estimated parameters, with its consistency monitor.
+#[derive(Debug, Clone)]
+pub struct Estimator {
+    dim: Dim,
+    monitor: Option<Monitor>,
+    inflations: u64,
+    noise: NoiseSource,
+    /// The R of the last sample (dimensionless).
+    r: f64,
+    /// T0, K (R in kelvin for reports).
+    t0_k: f64,
+}
+
+/// The consistency monitor and the measurement variance it normalises with.
+#[derive(Debug, Clone)]
+struct Monitor {
+    test: ConsistencyMonitor,
+    /// R of the measurement noise, dimensionless ((σ/T0)²); None: the filter's own R.
+    r: Option<f64>,
+}
+
+/// Where the filter's R comes from, sample by sample (`filter.measurement_noise`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum NoiseSource {
+    /// The paper's M (or `filter.r`): one R throughout.
+    Fixed,
+    /// The sensor's declared noise at the current estimate: R(x̂) = var + (rel (x̂2 +
+    /// offset))², with offset ψ for a fraction of T, 0 for a fraction of T − T^d; bounded.
+    Declared { var: f64, rel: f64, offset: f64, min: f64, max: f64 },
+    /// Estimated from the innovations.
+    Adaptive(AdaptiveR),
+}
+
+impl NoiseSource {
+    /// R for a sample about to be used, at the estimate x̂2 before it (None: unchanged).
+    fn variance(&self, x2: f64) -> Option<f64> {
+        match *self {
+            NoiseSource::Fixed => None,
+            NoiseSource::Declared { var, rel, offset, min, max } => {
+                Some((var + (rel * (x2 + offset)).powi(2)).clamp(min, max))
+            }
+            NoiseSource::Adaptive(a) => Some(a.r),
+        }
+    }
+}
+
+/// The measurement noise estimated from the post-fit residuals over an exponential window
+/// (residual-based covariance matching: Mohamed & Schwarz 1999, "Adaptive Kalman filtering
+/// for INS/GPS", J. Geodesy 73; with a forgetting factor, Akhlaghi, Zhou & Huang 2017,
+/// "Adaptive adjustment of noise covariance in Kalman filter for dynamic state estimation").
+/// For a consistent filter the residual ε = y − h(x̂⁺) after the discrete update has
+/// E[ε²] = R − h_x P⁺ h_xᵀ, so
+///
+/// ```text
+/// R̂ = ⟨ε² + h_x P⁺ h_xᵀ⟩,   clamped to [R_min, R_max]
+/// ```
+///
+/// with ⟨·⟩ the running mean over the first W samples and an exponential window of W
+/// samples after (weight 1/min(k, W)); until the 30th sample, R is the configured initial
+/// one. Both terms are positive and of the size of R, so the estimate is positive and a
+/// transient with a large P cannot swamp it. (The innovation form, ⟨ν²⟩ − ⟨h_x P⁻ h_xᵀ⟩,
+/// subtracts two terms of the size of P: with the service's P(0) they were 1000 times R
+/// under error model II, and their difference took the estimate to its floor for minutes.)
+/// While P⁻ is large against R̂ the residual carries little information and R̂ moves
+/// slowly; once P⁻ ≪ R̂ it converges to R (+2 P⁻, a conservative bias). Fixed size,
+/// nothing allocated: one multiply-add per sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptiveR {
+    r: f64,
+    mean: f64,
+    n: u64,
+    window: u64,
+    min: f64,
+    max: f64,
+}
+
+/// Samples before the first estimate replaces the initial R.
+const WARMUP: u64 = 30;
+
+impl AdaptiveR {
+    /// Start from R = `initial`, window `window` samples, bounds [`min`, `max`] (all
+    /// dimensionless variances).
+    pub fn new(initial: f64, window: u64, min: f64, max: f64) -> Self {
+        AdaptiveR { r: initial, mean: 0.0, n: 0, window: window.max(1), min, max }
+    }
+
+    /// Fold in one accepted sample's post-fit residual ε and h_x P⁺ h_xᵀ.
+    pub fn observe(&mut self, residual: f64, hph_posterior: f64) {
+        let v = residual * residual + hph_posterior;
+        if !v.is_finite() {
+            return;
+        }
+        self.n += 1;
+        self.mean += (v - self.mean) / self.n.min(self.window) as f64;
+        if self.n >= WARMUP.min(self.window) {
+            self.r = self.mean.clamp(self.min, self.max);
+        }
+    }
+
+    /// The current R̂.
+    pub fn r(&self) -> f64 {
+        self.r
+    }
+}
+
+/// What one sample did to the estimator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleOutcome {
+    /// y − h(x̂) (dimensionless; `filter::Update::innovation`).
+    pub innovation: f64,
+    /// The normalised innovation squared r²/(h_x P h_xᵀ + R) (NaN without a monitor).
+    pub nis: f64,
+    /// The consistency monitor fired on this sample, and P was inflated.
+    pub inflated: Option<Inconsistency>,
+}
+
+/// The filter at its dimension.
+#[derive(Debug, Clone)]
+enum Dim {
+    /// n = 2: c and T.
+    N2(Box<Inner2>),
+    /// n = 3: one parameter.
+    N3(Box<Inner3>),
+    /// n = 4: two parameters.
+    N4(Box<Inner4>),
+    /// n = 5: three parameters.
+    N5(Box<Inner5>),
+}
+
+#[derive(Debug, Clone)]
+struct Inner2(Inner<Cstr, 2>);
+#[derive(Debug, Clone)]
+struct Inner3(Inner<Augmented<Cstr, 2, 3>, 3>);
+#[derive(Debug, Clone)]
+struct Inner4(Inner<Augmented<Cstr, 2, 4>, 4>);
+#[derive(Debug, Clone)]
+struct Inner5(Inner<Augmented<Cstr, 2, 5>, 5>);
+
+macro_rules! each {
+    ($self:expr, $i:ident => $body:expr) => {
+        match &$self.dim {
+            Dim::N2(b) => {
+                let $i = &b.0;
+                $body
+            }
+            Dim::N3(b) => {
+                let $i = &b.0;
+                $body
+            }
+            Dim::N4(b) => {
+                let $i = &b.0;
+                $body
+            }
+            Dim::N5(b) => {
+                let $i = &b.0;
+                $body
+            }
+        }
+    };
+    (mut $self:expr, $i:ident => $body:expr) => {
+        match &mut $self.dim {
+            Dim::N2(b) => {
+                let $i = &mut b.0;
+                $body
+            }
+            Dim::N3(b) => {
+                let $i = &mut b.0;
+                $body
+            }
+            Dim::N4(b) => {
+                let $i = &mut b.0;
+                $body
+            }
+            Dim::N5(b) => {
+                let $i = &mut b.0;
+                $body
+            }
+        }
+    };
+}
+
+/// A snapshot of the estimate in physical terms, fixed-size (nothing allocated).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Estimate {
+    /// x̂ (dimensionless c and T).
+    pub x: [f64; 2],
+    /// Estimated parameters, in the order configured; `n_params` are valid.
+    pub params: [f64; 3],
+    /// How many parameters are estimated.
+    pub n_params: usize,
+    /// The diagonal of P; the first 2 + n_params are valid.
+    pub p_diag: [f64; MAX_N],
+    /// σ of the measurement noise the filter used for the last sample, K
+    /// ([`Estimator::measurement_sd_k`]).
+    pub measurement_sd_k: f64,
+}
+
+fn settings<const N: usize>(
+    spec: &FilterSpec,
+    tau_s: f64,
+    sample_period_s: f64,
+) -> FilterSettings<N, 1> {
+    let dt = sample_period_s / tau_s;
+    let mut q = SMatrix::<f64, N, N>::zeros();
+    for (i, v) in spec.process_noise.iter().enumerate().take(N) {
+        q[(i, i)] = *v;
+    }
+    FilterSettings {
+        form: spec.form,
+        m: SMatrix::<f64, 1, 1>::new(spec.m),
+        r: SMatrix::<f64, 1, 1>::new(spec.r.unwrap_or(1.0 / (spec.m * dt))),
+        process_noise: q,
+        integrator: spec.integrator,
+        sample_period: dt,
+        max_step: spec.max_step_s / tau_s,
+        max_gap: spec.max_gap_s / tau_s,
+        p_max: spec.p_max,
+    }
+}
+
+fn p0_matrix<const N: usize>(p0: &P0Spec, model: &Cstr) -> SMatrix<f64, N, N> {
+    let m = p0.matrix(N, model.scales.c0, model.scales.t0);
+    SMatrix::from_fn(|i, j| m[(i, j)])
+}
+
+impl Estimator {
+    /// Build from a validated spec. `model` is the filter's model of the plant (with the
+    /// nominal parameters); `true_x0` is used for `initial_state: "true"`.
+    pub fn new(
+        spec: &FilterSpec,
+        model: Cstr,
+        true_x0: Vector2<f64>,
+        sample_period_s: f64,
+    ) -> Result<Estimator, Vec<FieldError>> {
+        let mut v = Validator::default();
+        spec.validate(&mut v, "filter.", true);
+        if !v.errors.is_empty() {
+            return Err(v.errors);
+        }
+        let x0 = match &spec.initial_state {
+            InitialEstimate::Named(s) if s == "true" => true_x0,
+            InitialEstimate::Named(_) => Vector2::zeros(),
+            InitialEstimate::State(crate::core::config::InitialState {
+                concentration_mol_cm3,
+                temperature_k,
+            }) => model.to_state(*concentration_mol_cm3, *temperature_k),
+        };
+        let idx: Vec<usize> =
+            spec.estimate.iter().filter_map(|n| <Cstr as Parametric<2, 1>>::index_of(n)).collect();
+        let mut base = model;
+        for (name, v) in &spec.initial_parameters {
+            if let Some(i) = <Cstr as Parametric<2, 1>>::index_of(name) {
+                base.set(i, *v);
+            }
+        }
+        let tau = model.scales.residence_time_s;
+        let t0 = model.scales.t0;
+        fn aug_err(e: crate::core::model::augmented::AugmentError) -> Vec<FieldError> {
+            vec![FieldError {
+                field: "filter.estimate".into(),
+                value: e.to_string(),
+                allowed: "up to 3 of k, theta, e0, l".into(),
+            }]
+        }
+        let factor_err = |field: &str| {
+            let field = field.to_string();
+            move |e: FilterError| {
+                vec![FieldError {
+                    field: field.clone(),
+                    value: e.to_string(),
+                    allowed: "a positive semi-definite matrix".into(),
+                }]
+            }
+        };
+        macro_rules! inner {
+            ($n:literal, $model:expr, $z0:expr) => {{
+                let p0 = p0_matrix::<$n>(&spec.p0, &model);
+                let inflate = spec.consistency.as_ref().and_then(|c| c.inflate_p.as_ref());
+                let inflation = inflate.map_or(p0, |p| p0_matrix::<$n>(p, &model));
+                let filter =
+                    Filter::new($model, settings::<$n>(spec, tau, sample_period_s), 0.0, $z0, p0)
+                        .map_err(factor_err("filter.p0"))?;
+                crate::core::filter::psd_factor(&inflation).map_err(|j| {
+                    factor_err("filter.consistency.inflate_p")(FilterError::NotPsd(j))
+                })?;
+                Inner { prior: *filter.state(), filter, inflation, tau_s: tau }
+            }};
+        }
+        macro_rules! build {
+            ($n:literal, $variant:ident, $inner:ident) => {{
+                let a = Augmented::<Cstr, 2, $n>::new(base, &idx).map_err(aug_err)?;
+                let z0 = a.augment(&x0);
+                Dim::$variant(Box::new($inner(inner!($n, a, z0))))
+            }};
+        }
+        let dim = match idx.len() {
+            0 => Dim::N2(Box::new(Inner2(inner!(2, model, x0)))),
+            1 => build!(3, N3, Inner3),
+            2 => build!(4, N4, Inner4),
+            _ => build!(5, N5, Inner5),
+        };
+        let monitor = spec.consistency.as_ref().map(|c| Monitor {
+            test: ConsistencyMonitor::new(
+                c.window_samples as usize,
+                c.significance,
+                c.persist_samples,
+                Cusum { allowance: c.bias_allowance, threshold: c.bias_threshold },
+            ),
+            r: match (c.measurement_sd_k, &spec.measurement_noise) {
+                (Some(sd), _) => Some((sd / t0).powi(2)),
+                (None, Some(_)) => None,
+                (None, None) => Some((DEFAULT_MONITOR_SD_K / t0).powi(2)),
+            },
+        });
+        let var = |sd_k: f64| (sd_k / t0).powi(2);
+        let noise = match &spec.measurement_noise {
+            None => NoiseSource::Fixed,
+            Some(mn) => match &mn.adaptive {
+                Some(a) => NoiseSource::Adaptive(AdaptiveR::new(
+                    var(a.initial_sd_k),
+                    u64::from(a.window_samples),
+                    var(mn.min_sd_k),
+                    var(mn.max_sd_k),
+                )),
+                None => NoiseSource::Declared {
+                    var: var(mn.sd_k.unwrap_or(0.0)),
+                    rel: mn.relative.unwrap_or(0.0),
+                    offset: match mn.relative_to {
+                        RelativeTo::Absolute => model.scales.t_d / t0,
+                        RelativeTo::Desired => 0.0,
+                    },
+                    min: var(mn.min_sd_k),
+                    max: var(mn.max_sd_k),
+                },
+            },
+        };
+        let mut est = Estimator { dim, monitor, inflations: 0, noise, r: 0.0, t0_k: t0 };
+        est.r = est
+            .noise
+            .variance(x0[1])
+            .unwrap_or_else(|| each!(est, i => i.filter.settings().r[(0, 0)]));
+        Ok(est)
+    }
+
+    /// The augmented dimension n.
+    pub fn dimension(&self) -> usize {
+        match self.dim {
+            Dim::N2(_) => 2,
+            Dim::N3(_) => 3,
+            Dim::N4(_) => 4,
+            Dim::N5(_) => 5,
+        }
+    }
+
+    /// The filter's time, plant seconds.
+    pub fn time_s(&self) -> f64 {
+        each!(self, i => i.filter.time() * i.tau_s)
+    }
+
+    /// Use a sample of the dimensionless temperature `y` taken at plant time `t_s`, with the
+    /// dimensionless input `u` held since the previous one. On an error the estimate is
+    /// left at its last good value (the caller restarts it: [`Estimator::reset_keep_estimate`]).
+    pub fn handle_sample(
+        &mut self,
+        t_s: f64,
+        u: f64,
+        y: f64,
+    ) -> Result<SampleOutcome, FilterError> {
+        self.handle_sample_switched(t_s, u, f64::NEG_INFINITY, u, y)
+    }
+
+    /// As [`Estimator::handle_sample`], with the input `u_before` until plant time
+    /// `switch_at_s` and `u_after` from then on.
+    pub fn handle_sample_switched(
+        &mut self,
+        t_s: f64,
+        u_before: f64,
+        switch_at_s: f64,
+        u_after: f64,
+        y: f64,
+    ) -> Result<SampleOutcome, FilterError> {
+        let x2 = each!(self, i => i.filter.state().x[1]);
+        if let Some(r) = self.noise.variance(x2) {
+            each!(mut self, i => i.filter.set_measurement_variance(&Vector1::new(r)))?;
+            self.r = r;
+        }
+        let y = Vector1::new(y);
+        let up = each!(mut self, i => {
+            let u = InputProfile {
+                before: Vector1::new(u_before),
+                switch_at: switch_at_s / i.tau_s,
+                after: Vector1::new(u_after),
+            };
+            i.filter.handle_sample_with(t_s / i.tau_s, &u, &y)
+        })?;
+        let (r, hph) = (up.innovation[0], up.hph[(0, 0)]);
+        if let NoiseSource::Adaptive(a) = &mut self.noise {
+            // h = x2: the residual and h_x P⁺ h_xᵀ at the updated estimate.
+            let post = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
+            a.observe(y[0] - post.0, post.1);
+        }
+        Ok(self.observe(r, hph))
+    }
+
+    /// Count a sample the innovation gate refused into the consistency window: a filter
+    /// whose estimate has left the truth refuses the truth, and that is what the monitor is
+    /// there to see. Returns the detection, if this sample completed one (P inflated).
+    pub fn observe_refused(&mut self, y: f64) -> Option<Inconsistency> {
+        let e = self.estimate();
+        self.observe(y - e.x[1], e.p_diag[1]).inflated
+    }
+
+    fn observe(&mut self, r: f64, hph: f64) -> SampleOutcome {
+        let Some(m) = &mut self.monitor else {
+            return SampleOutcome { innovation: r, nis: f64::NAN, inflated: None };
+        };
+        let s = hph + m.r.unwrap_or(self.r);
+        let nis = r * r / s;
+        let found = m.test.observe(r, s);
+        if found.is_some() {
+            // The inflation is validated positive semi-definite at construction, and S Sᵀ is,
+            // so the sum is: the factorisation cannot fail but on non-finite values, which
+            // a step's health check has already refused.
+            let ok = each!(mut self, i => i.filter.inflate(&i.inflation).is_ok());
+            if ok {
+                self.inflations += 1;
+            }
+        }
+        SampleOutcome { innovation: r, nis, inflated: found }
+    }
+
+    /// The measurement noise σ the filter used for the last sample, K (the declared or
+    /// adaptive one; with the paper's M, the σ that M stands for: √(1/(M Δτ)) T0).
+    pub fn measurement_sd_k(&self) -> f64 {
+        self.r.sqrt() * self.t0_k
+    }
+
+    /// Covariance inflations by the consistency monitor so far.
+    pub fn inflations(&self) -> u64 {
+        self.inflations
+    }
+
+    /// The consistency monitor's last full window (None: no monitor).
+    pub fn consistency(&self) -> Option<WindowStats> {
+        self.monitor.as_ref().map(|m| m.test.last())
+    }
+
+    /// Restart from the configured prior at plant time `t_s`.
+    pub fn reset_to_prior(&mut self, t_s: f64) {
+        each!(mut self, i => {
+            let t = t_s / i.tau_s;
+            i.filter.reinitialize(t, i.prior)
+        });
+        if let Some(m) = &mut self.monitor {
+            m.test.clear();
+        }
+    }
+
+    /// Restart at plant time `t_s` from the current estimate (the last good one) with the
+    /// configured P(0): keeps what was learnt, forgets the covariance that went bad.
+    pub fn reset_keep_estimate(&mut self, t_s: f64) {
+        each!(mut self, i => {
+            let t = t_s / i.tau_s;
+            let x = i.filter.state().x;
+            i.filter.reinitialize(t, FilterState { x, s: i.prior.s })
+        });
+        if let Some(m) = &mut self.monitor {
+            m.test.clear();
+        }
+    }
+
+    /// The current estimate.
+    pub fn estimate(&self) -> Estimate {
+        let e = each!(self, i => snapshot(i.filter.state()));
+        Estimate { measurement_sd_k: self.measurement_sd_k(), ..e }
+    }
+
+    /// The model the controller acts on: the nominal CSTR with the estimated parameters.
+    pub fn control_model(&self) -> Cstr {
+        match &self.dim {
+            Dim::N2(b) => *b.0.filter.model(),
+            Dim::N3(b) => with_params(&b.0.filter),
+            Dim::N4(b) => with_params(&b.0.filter),
+            Dim::N5(b) => with_params(&b.0.filter),
+        }
+    }
+
+    /// Integrator work so far.
+    pub fn integrator_stats(&self) -> crate::core::integrate::IntegratorStats {
+        each!(self, i => i.filter.integrator_stats())
+    }
+}
+
+fn with_params<const N: usize>(f: &Filter<Augmented<Cstr, 2, N>, N, 1, 1>) -> Cstr {
+    let a = f.model();
+    let mut m = *a.base();
+    for (j, &p) in a.params().iter().enumerate() {
+        m.set(p, f.state().x[2 + j]);
+    }
+    m
+}
+
+fn snapshot<const N: usize>(s: &FilterState<N>) -> Estimate {
+    let mut e = Estimate { x: [s.x[0], s.x[1]], n_params: N - 2, ..Estimate::default() };
+    for j in 0..N - 2 {
+        e.params[j] = s.x[2 + j];
+    }
+    let d = s.p_diag();
+    e.p_diag[..N].copy_from_slice(d.as_slice());
+    e
+}

@@ -1,0 +1,28 @@
+//! Where the cores run. On the OS: the two daemons ([`controller`], [`plant`]), the
+//! controller's real-time loop, the OS calls of a real-time thread ([`os`]), sockets
+//! ([`net`]), logging and sd_notify ([`service`]). In memory: [`closed_loop`], both cores on
+//! one virtual clock joined by links through the real codec (and the controller's own loop on
+//! a scripted clock and socket, `controller::virtual_rt`). Uses [`crate::core`] only.
+//!
+//! - [`os`]: scheduling, memory locking, clocks and sleeping of the real-time thread.
+//! - [`net`]: endpoints (`IP:port` or an inherited descriptor) and the datagram socket.
+//! - [`service`]: journald/stderr logging, sd_notify and the watchdog.
+//! - [`files`]: configuration text, HMAC keys (file or systemd credential), output files.
+//! - [`stats`]: the latency histogram and percentiles both daemons report.
+//! - [`alloc_count`]: the counting allocator that shows the loop allocates nothing.
+//! - [`controller`]: the controller daemon: config, real-time loop, stats.
+//! - [`plant`]: the plant simulator daemon.
+//! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock.
+//! - [`recorder`]: the flight recorder: the real-time end (a wait-free queue), the writer
+//!   thread, and the file format it writes and reads.
+
+pub mod alloc_count;
+pub mod closed_loop;
+pub mod controller;
+pub mod files;
+pub mod net;
+pub mod os;
+pub mod plant;
+pub mod recorder;
+pub mod service;
+pub mod stats;
