@@ -28,12 +28,24 @@ fn filter_and_control_steps_do_not_allocate() {
     let model = CstrPhysical::default().groups();
     let law = cstrctl::core::config::ControlSpec::default().law(&model);
     let merson = IntegratorConfig::Merson { atol: 1e-8, rtol: 1e-6, max_steps: 1000 };
-    for (estimate, form, integrator) in [
+    let mut specs: Vec<FilterSpec> = [
         (vec![], FilterForm::Continuous, IntegratorConfig::Rk4 { substeps: 1 }),
         (vec!["k".to_string()], FilterForm::Continuous, merson),
         (vec!["k".into(), "theta".into(), "e0".into()], FilterForm::ContinuousDiscrete, merson),
-    ] {
-        let spec = FilterSpec { estimate, form, integrator, ..FilterSpec::default() };
+    ]
+    .into_iter()
+    .map(|(estimate, form, integrator)| FilterSpec {
+        estimate,
+        form,
+        integrator,
+        ..FilterSpec::default()
+    })
+    .collect();
+    // And the shipped filter: the discrete update with R estimated from the residuals,
+    // process noise (a re-factorisation per sample) and the consistency monitor.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    specs.push(ControllerConfig::load(std::path::Path::new(shipped)).unwrap().filter);
+    for spec in specs {
         let mut est = Estimator::new(&spec, model, Vector2::zeros(), 0.1).unwrap();
         let mut u = 1.0;
         let mut step = |k: u64, est: &mut Estimator| {
