@@ -53,6 +53,10 @@ def configs(a):
                  stats_path=os.path.join(d, "controller-stats.json"),
                  telemetry_path=os.path.join(d, "telemetry.csv"), telemetry_decimation=1,
                  key_file=None)
+        # One recording directory per loop, as each unit instance has its own state directory
+        # (the recorder prunes the oldest files of its directory).
+        if "recorder" in c:
+            c["recorder"] = dict(c["recorder"], dir=os.path.join(d, "recordings"))
         c["rt"] = dict(c.get("rt", {}), fifo_priority=a.prio if a.policy == "fifo" else None,
                        lock_memory=True, timer_slack_ns=1,
                        cpu_affinity=[a.loop_cpu] if a.layout == "pinned" else None)

@@ -269,7 +269,11 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
         "command_timeout_ms": 50, "record_path": d.join("plant.csv"), "summary_path": d.join("plant.json"),
     });
     std::fs::write(d.join("plant-config.json"), plant_cfg.to_string()).unwrap();
-    let cfg = controller_config(d, plant_addr, json!({ "sample_timeout_ms": 200 }));
+    let cfg = controller_config(
+        d,
+        plant_addr,
+        json!({ "sample_timeout_ms": 200, "plant_command_timeout_ms": 50 }),
+    );
     let start_ctrl = |log: &str| {
         spawn_with_fd(
             Path::new(EXE),

@@ -75,12 +75,17 @@ fn a_declared_sigma_is_used_as_given() {
         "R is the declared one throughout"
     );
     let t0 = a.model.scales.t0;
-    let fixed =
+    // The same R as `filter.r`; its monitor told the same σ (without a measurement_noise the
+    // monitor's default is 46 K), so that nothing but where R comes from differs.
+    let mut fixed =
         FilterSpec { measurement_noise: None, r: Some((sigma_k / t0).powi(2)), ..shipped_filter() };
+    if let Some(c) = &mut fixed.consistency {
+        c.measurement_sd_k = Some(sigma_k);
+    }
     let b = sim::run_case(&gaussian_case(fixed, sigma_k, 4)).unwrap();
     assert_eq!(a.records.len(), b.records.len());
     for (x, y) in a.records.iter().zip(&b.records) {
-        assert_eq!(x.estimate.x, y.estimate.x, "t = {} s", x.t_s);
+        assert_eq!(x.estimate, y.estimate, "t = {} s", x.t_s);
     }
 }
 
@@ -201,7 +206,7 @@ fn measurement_noise_settings_are_validated() {
     has(&e, "filter.measurement_noise.sd_k", "at least one of");
     // R given twice.
     let e = errors(&FilterSpec { r: Some(1.0), ..shipped_filter() });
-    has(&e, "filter.measurement_noise", "either filter.r or");
+    has(&e, "filter.r", "either filter.r or");
     // Out of range.
     let e = errors(&FilterSpec {
         measurement_noise: Some(MeasurementNoiseSpec {

@@ -610,7 +610,8 @@ pub enum RelativeTo {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AdaptiveNoiseSpec {
-    /// σ assumed until the window has filled, K.
+    /// σ assumed for the first 30 samples (`window_samples` if fewer), K (err large:
+    /// docs/ESTIMATOR.md).
     pub initial_sd_k: f64,
     /// Length of the exponential window, samples, 10..=100000.
     pub window_samples: u32,
@@ -618,7 +619,7 @@ pub struct AdaptiveNoiseSpec {
 
 impl Default for AdaptiveNoiseSpec {
     fn default() -> Self {
-        AdaptiveNoiseSpec { initial_sd_k: 20.0, window_samples: 100 }
+        AdaptiveNoiseSpec { initial_sd_k: 50.0, window_samples: 150 }
     }
 }
 
@@ -748,11 +749,12 @@ impl MeasurementNoiseSpec {
             ),
             None => {}
         }
-        if filter.r.is_some() {
+        if let Some(r) = filter.r {
+            let r_field = format!("{}r", p.strip_suffix("measurement_noise.").unwrap_or(p));
             v.fail(
-                &format!("{p}sd_k"),
-                "given with filter.r",
-                "either filter.r or filter.measurement_noise",
+                &r_field,
+                format!("{r} (with measurement_noise)"),
+                "either filter.r or filter.measurement_noise, not both",
             );
         }
     }

@@ -86,6 +86,11 @@ pub struct CoreSettings {
     pub u_bounds_cal_cm2_s_k: (f64, f64),
     /// The innovation gate; None: off.
     pub gate: Option<InnovationGate>,
+    /// The plant's command timeout (monotonic ns; 0: not known). When two commands are further
+    /// apart than this (the controller stalled), the plant has applied its own fail-safe U for
+    /// a while, which the filter cannot know: it restarts from its estimate with P(0) at the
+    /// next sample, so that the measurements, not the wrong input, steer it back.
+    pub plant_command_timeout_ns: u64,
 }
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
@@ -129,6 +134,9 @@ pub struct CoreCounters {
     pub mode_changes: u64,
     /// Filter restarts after `max_consecutive` innovation-gate rejections.
     pub gate_restarts: u64,
+    /// Gaps between commands longer than the plant's command timeout (each restarted the
+    /// filter's covariance at the next sample: `plant_command_timeout_ns`).
+    pub command_gaps: u64,
     /// Commands produced.
     pub commands: u64,
     /// Commands whose U differs from the previous command's: changes of U at the actuator
@@ -205,6 +213,10 @@ pub struct ControllerCore {
     failure_head: usize,
     /// Samples accepted since the last poll.
     samples_since_poll: u64,
+    /// Monotonic time of the last command produced.
+    last_command_ns: Option<u64>,
+    /// A command gap beyond the plant's timeout was seen: the input over it is unknown.
+    input_unknown: bool,
     /// The last consistency detection, for telemetry and logs.
     last_inconsistency: Option<crate::core::consistency::Inconsistency>,
     reasons: FailSafeReasons,
@@ -260,6 +272,8 @@ impl ControllerCore {
             failure_times: [f64::NEG_INFINITY; MAX_FAILURE_BUDGET],
             failure_head: 0,
             samples_since_poll: 0,
+            last_command_ns: None,
+            input_unknown: false,
             last_inconsistency: None,
             reasons: FailSafeReasons(FailSafeReasons::NO_SAMPLES),
             u,
@@ -358,6 +372,11 @@ impl ControllerCore {
             self.actuator.restart_clock();
         }
         let (u_before, switch_at) = self.switch.take().unwrap_or((self.u_sent, f64::NEG_INFINITY));
+        if std::mem::take(&mut self.input_unknown) && previous.is_some() {
+            // The plant went its own way during the gap (`CoreSettings::
+            // plant_command_timeout_ns`): keep the estimate, forget the confidence.
+            self.est.reset_keep_estimate(self.est.time_s());
+        }
         if let Some(p) = previous {
             let (t0, t1) = (p.plant_time_s, sample.plant_time_s);
             if t1 > t0 {
@@ -470,6 +489,14 @@ impl ControllerCore {
         consecutive_misses: u64,
     ) -> Command {
         let before = self.reasons;
+        let timeout = self.s.plant_command_timeout_ns;
+        if let Some(last) = self.last_command_ns.replace(now_ns)
+            && timeout > 0
+            && now_ns.saturating_sub(last) > timeout
+        {
+            self.counters.command_gaps += 1;
+            self.input_unknown = true;
+        }
         if self.samples_since_poll > 1 {
             self.counters.catch_up_ticks += 1;
         }
@@ -633,6 +660,7 @@ mod tests {
             key: None,
             plausibility: Plausibility { temperature_min_k: 250.0, temperature_max_k: 800.0 },
             sample_timeout_ns: 500_000_000,
+            plant_command_timeout_ns: 0,
             max_consecutive_misses: 5,
             filter_recovery_samples: 3,
             filter_max_failures: 1,
@@ -758,6 +786,39 @@ mod tests {
         }
         assert_eq!(c.poll_command(20, 0, 0).mode, Mode::Normal);
         assert!(c.estimate().x.iter().all(|v| v.is_finite()));
+    }
+
+    /// A stall of the controller longer than the plant's command timeout: the plant applied
+    /// its own fail-safe U meanwhile, unseen by the filter. The next sample restarts P from
+    /// P(0) around the estimate (counted once per gap); gaps within the timeout change
+    /// nothing. Before this, a 66 ms host stall in a HIL run left the paper's filter (no
+    /// monitor, P faded) 11 K off the plant for good.
+    #[test]
+    fn a_command_gap_beyond_the_plants_timeout_restarts_the_covariance() {
+        let ms = 1_000_000;
+        let run = |timeout_ns: u64| {
+            let mut c = core(ControlMode::Filtered);
+            c.s.plant_command_timeout_ns = timeout_ns;
+            let mut now = 0;
+            for k in 0..3000u64 {
+                now = k * ms;
+                feed(&mut c, k, k as f64 * 0.1, 460.91, now).unwrap();
+                c.poll_command(now, 0, 0);
+            }
+            let faded = c.estimate().p_diag[1];
+            // The stall: 80 ms without a command, then the queued samples.
+            now += 80 * ms;
+            c.poll_command(now, 0, 0);
+            feed(&mut c, 3000, 300.0, 460.91, now).unwrap();
+            (c.counters().command_gaps, faded, c.estimate().p_diag[1])
+        };
+        let (gaps, faded, after) = run(50 * ms);
+        assert_eq!(gaps, 1);
+        assert!(after > 100.0 * faded, "P22 {faded:e} → {after:e}: restarted");
+        let (gaps, faded, after) = run(100 * ms);
+        assert_eq!(gaps, 0, "80 ms is within a 100 ms timeout");
+        assert!(after <= faded * 1.01, "P22 {faded:e} → {after:e}: untouched");
+        assert_eq!(run(0).0, 0, "0: the timeout is not known, nothing is assumed");
     }
 
     #[test]

@@ -89,8 +89,8 @@ impl NoiseSource {
 /// ```
 ///
 /// with ⟨·⟩ the running mean over the first W samples and an exponential window of W
-/// samples after (weight 1/min(k, W)); until the 30th sample, R is the configured initial
-/// one. Both terms are positive and of the size of R, so the estimate is positive and a
+/// samples after (weight 1/min(k, W)); for the first 30 samples (W if shorter), R is the
+/// configured initial one. Both terms are positive and of the size of R, so the estimate is positive and a
 /// transient with a large P cannot swamp it. (The innovation form, ⟨ν²⟩ − ⟨h_x P⁻ h_xᵀ⟩,
 /// subtracts two terms of the size of P: with the service's P(0) they were 1000 times R
 /// under error model II, and their difference took the estimate to its floor for minutes.)
@@ -100,6 +100,7 @@ impl NoiseSource {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdaptiveR {
     r: f64,
+    initial: f64,
     mean: f64,
     n: u64,
     window: u64,
@@ -114,7 +115,7 @@ impl AdaptiveR {
     /// Start from R = `initial`, window `window` samples, bounds [`min`, `max`] (all
     /// dimensionless variances).
     pub fn new(initial: f64, window: u64, min: f64, max: f64) -> Self {
-        AdaptiveR { r: initial, mean: 0.0, n: 0, window: window.max(1), min, max }
+        AdaptiveR { r: initial, initial, mean: 0.0, n: 0, window: window.max(1), min, max }
     }
 
     /// Fold in one accepted sample's post-fit residual ε and h_x P⁺ h_xᵀ.
@@ -133,6 +134,12 @@ impl AdaptiveR {
     /// The current R̂.
     pub fn r(&self) -> f64 {
         self.r
+    }
+
+    /// Start over from `initial` (a new plant session: the residuals so far say nothing of
+    /// the sensor that comes now).
+    fn restart(&mut self) {
+        *self = AdaptiveR::new(self.initial, self.window, self.min, self.max);
     }
 }
 
@@ -478,8 +485,13 @@ impl Estimator {
         self.monitor.as_ref().map(|m| m.test.last())
     }
 
-    /// Restart from the configured prior at plant time `t_s`.
+    /// Restart from the configured prior at plant time `t_s` (a new plant session: the
+    /// adaptive R starts over too; a restart that keeps the estimate keeps R̂, since the
+    /// sensor has not changed).
     pub fn reset_to_prior(&mut self, t_s: f64) {
+        if let NoiseSource::Adaptive(a) = &mut self.noise {
+            a.restart();
+        }
         each!(mut self, i => {
             let t = t_s / i.tau_s;
             i.filter.reinitialize(t, i.prior)

@@ -346,6 +346,7 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         filter,
         control: case.control.clone(),
         sample_timeout_ms: h.sample_timeout_ms,
+        plant_command_timeout_ms: h.command_timeout_ms,
         stats_interval_s: 1.0,
         stats_path: Some(dir.join("controller-stats.json")),
         telemetry_path: Some(dir.join("telemetry.csv")),

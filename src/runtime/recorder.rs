@@ -764,8 +764,17 @@ pub fn list_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
                 && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("cstrctl-"))
         })
         .collect();
-    v.sort();
+    // By the numbers in the name, not the text: an index past 99999 would sort first.
+    v.sort_by_key(|p| (file_order(p), p.clone()));
     Ok(v)
+}
+
+/// (run id, file index) of a recording file's name `cstrctl-RUN-INDEX.cstrrec`; None for a
+/// name of another shape (sorted first, so it is never taken for the newest).
+fn file_order(p: &Path) -> Option<(u128, u64)> {
+    let stem = p.file_stem()?.to_str()?.strip_prefix("cstrctl-")?;
+    let (run, index) = stem.rsplit_once('-')?;
+    Some((run.parse().ok()?, index.parse().ok()?))
 }
 
 /// The run id and index of a recording file, from its name.
@@ -819,13 +828,22 @@ impl Writer {
         let mut p = vec![T_HEADER];
         p.extend_from_slice(&serde_json::to_vec(&h).map_err(std::io::Error::other)?);
         self.frame(&p)?;
+        // The header on disk at once: a daemon that fails right after start leaves a file
+        // that says what it was, not an empty one.
+        if let Some(f) = self.file.as_mut() {
+            f.out.flush()?;
+        }
         self.prune()
     }
 
-    /// Delete the oldest files beyond `max_files` (never the one being written).
+    /// Delete the oldest files beyond `max_files`, never one of this run's the writer has
+    /// not rotated past (the one being written): a clock that stepped back would otherwise
+    /// make this run sort oldest and lose its newest file.
     fn prune(&mut self) -> std::io::Result<()> {
-        let files = list_files(&self.setup.spec.dir)?;
-        let keep = self.setup.spec.max_files.max(1) as usize;
+        let current = self.setup.spec.dir.join(file_name(&self.setup.run_id, self.index));
+        let files: Vec<PathBuf> =
+            list_files(&self.setup.spec.dir)?.into_iter().filter(|p| *p != current).collect();
+        let keep = (self.setup.spec.max_files.max(1) as usize).saturating_sub(1);
         if files.len() > keep {
             for p in &files[..files.len() - keep] {
                 std::fs::remove_file(p)?;

@@ -203,6 +203,10 @@ pub struct ControllerConfig {
     pub control: ControlSpec,
     /// No valid sample for this long (wall time): fail-safe, ms.
     pub sample_timeout_ms: u64,
+    /// The plant's `command_timeout_ms`: a stall of the controller longer than this has
+    /// sent the plant fail-safe on its own, so the filter restarts its covariance at the next
+    /// sample (`core::controller::CoreSettings::plant_command_timeout_ns`). 0: not known.
+    pub plant_command_timeout_ms: u64,
     /// This many consecutive deadline misses: fail-safe (0: never).
     pub max_consecutive_misses: u64,
     /// Good samples after a filter failure before leaving fail-safe.
@@ -252,6 +256,7 @@ impl Default for ControllerConfig {
             filter: FilterSpec::default(),
             control: ControlSpec::default(),
             sample_timeout_ms: 500,
+            plant_command_timeout_ms: 1000,
             max_consecutive_misses: 10,
             filter_recovery_samples: 20,
             fail_safe_u_cal_cm2_s_k: None,
@@ -313,6 +318,7 @@ impl ControllerConfig {
         self.filter.validate(&mut v, "filter.", false);
         self.control.validate(&mut v, "control.");
         v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
+        v.int_range("plant_command_timeout_ms", self.plant_command_timeout_ms, 0, 3_600_000);
         v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
         v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
         if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
@@ -361,6 +367,7 @@ impl ControllerConfig {
                 temperature_max_k: self.plausibility.temperature_max_k,
             },
             sample_timeout_ns: self.sample_timeout_ms * 1_000_000,
+            plant_command_timeout_ns: self.plant_command_timeout_ms * 1_000_000,
             max_consecutive_misses: self.max_consecutive_misses,
             filter_recovery_samples: self.filter_recovery_samples,
             filter_max_failures: self.filter.failures.max_failures,
@@ -533,6 +540,15 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
             window_mean_nis = w.mean_nis,
             window_mean_z = w.mean_z,
             "filter inconsistent with its innovations: covariance inflated"
+        );
+    }
+    if c.command_gaps > seen.command_gaps {
+        tracing::warn!(
+            filter_event = "command_gap",
+            command_gaps = c.command_gaps,
+            temperature_hat_k = model.temperature(s.estimate.x[1]),
+            "no command for longer than the plant's command timeout: the plant applied its \
+             own fail-safe U meanwhile; the filter's covariance restarted"
         );
     }
     *seen = *c;

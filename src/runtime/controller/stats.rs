@@ -93,6 +93,10 @@ pub struct Report {
     pub mode_changes: u64,
     /// Filter restarts forced by the innovation gate.
     pub gate_restarts: u64,
+    /// Gaps between commands beyond the plant's command timeout (each restarted the
+    /// filter's covariance: `plant_command_timeout_ms`).
+    #[serde(default)]
+    pub command_gaps: u64,
     /// Commands sent.
     pub commands: u64,
     /// Receive errors.
@@ -330,6 +334,7 @@ impl Stats {
             sessions: c.sessions,
             mode_changes: c.mode_changes,
             gate_restarts: c.gate_restarts,
+            command_gaps: c.command_gaps,
             commands: c.commands,
             recv_errors: snap.looped.recv_errors,
             send_errors: snap.looped.send_errors,
