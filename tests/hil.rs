@@ -117,7 +117,12 @@ fn run_converged(dir: &Path, name: &str, hil: Value) -> Value {
         run_one(dir, json!({ "name": name, "mode": "filtered", "duration_s": 400, "hil": hil }));
     let err = f(&c["final_mean_abs_temperature_error_k"]);
     let bound = bound(&reference(), "controlled_final_error_max_k");
-    assert!(err <= bound, "{name}: final error {err} K");
+    if err > bound {
+        // Keep the run's outputs (both logs, telemetry, the recording) to look at.
+        let keep = std::env::temp_dir().join(format!("cstrctl-hil-{name}-{}", std::process::id()));
+        let _ = std::fs::rename(dir, &keep);
+        panic!("{name}: final error {err} K; outputs in {}", keep.display());
+    }
     c
 }
 

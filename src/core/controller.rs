@@ -371,7 +371,18 @@ impl ControllerCore {
             self.switch = None;
             self.actuator.restart_clock();
         }
-        let (u_before, switch_at) = self.switch.take().unwrap_or((self.u_sent, f64::NEG_INFINITY));
+        // A switch of U still ahead of this sample (a command that reached the plant after
+        // several queued samples, as after a stall) stays pending for the samples after it:
+        // until it, the plant applied `u_before`.
+        let (u_before, switch_at) = match self.switch {
+            Some((u_before, at)) => {
+                if at <= sample.plant_time_s {
+                    self.switch = None;
+                }
+                (u_before, at)
+            }
+            None => (self.u_sent, f64::NEG_INFINITY),
+        };
         if std::mem::take(&mut self.input_unknown) && previous.is_some() {
             // The plant went its own way during the gap (`CoreSettings::
             // plant_command_timeout_ns`): keep the estimate, forget the confidence.
@@ -786,6 +797,50 @@ mod tests {
         }
         assert_eq!(c.poll_command(20, 0, 0).mode, Mode::Normal);
         assert!(c.estimate().x.iter().all(|v| v.is_finite()));
+    }
+
+    /// After a stall the plant sends its queued samples in a burst, and the command sent at
+    /// the end of the stall reaches it only after them: every sample before the switch is
+    /// integrated with the old U, not only the first. (Before, the first sample consumed the
+    /// switch and the rest were integrated with the new U: in a HIL run a 10 ms stall with
+    /// maximum cooling in force took T 2.3 K down while T̂ rose, and the paper's filter,
+    /// its P faded, stayed wrong.)
+    #[test]
+    fn a_switch_after_queued_samples_applies_to_all_samples_before_it() {
+        let ms = 1_000_000u64;
+        let mut c = core(ControlMode::OpenLoop);
+        // Plant time runs at 100 plant seconds per wall second: a sample every 1 ms of wall
+        // time, stamped with its send time (the core's plant-clock anchor).
+        let dgram_at = |seq: u64, unix_ns: u64| {
+            let mut b = [0u8; MAX_DATAGRAM];
+            let t = seq as f64 * 0.1;
+            let n = encode_sample(
+                &Sample { seq, plant_time_s: t, temperature_k: 460.0, sent_unix_ns: unix_ns },
+                None,
+                &mut b,
+            );
+            (b, n)
+        };
+        let unix0 = 1_000_000_000 * ms;
+        for k in 0..100u64 {
+            let (b, n) = dgram_at(k, unix0 + k * ms);
+            c.handle_datagram(&b[..n], PLANT.into(), k * ms).unwrap();
+            c.poll_command(k * ms, unix0 + k * ms, 0);
+        }
+        let before = c.counters().u_integral;
+        // The stall: the last sample (seq 99) was sent at unix0 + 99 ms; the command of the
+        // late tick leaves 10 ms later, so it takes effect 1 s of plant time after 9.9 s. It
+        // changes U: open loop held 5e-4, and the late tick's misses send it fail-safe (1.5e-3).
+        let cmd = c.poll_command(109 * ms, unix0 + 109 * ms, 5);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
+        for k in 100..=110u64 {
+            let (b, n) = dgram_at(k, unix0 + k * ms);
+            c.handle_datagram(&b[..n], PLANT.into(), 110 * ms).unwrap();
+        }
+        // 9.9 → 11.0 s: 5e-4 until the switch at 10.9 s, 1.5e-3 after.
+        let got = c.counters().u_integral - before;
+        let want = 5e-4 * 1.0 + 1.5e-3 * 0.1;
+        assert!((got - want).abs() < 1e-12, "∫U dt over the burst {got:e}, want {want:e}");
     }
 
     /// A stall of the controller longer than the plant's command timeout: the plant applied
