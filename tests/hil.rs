@@ -112,9 +112,19 @@ fn run_one(dir: &Path, spec: Value) -> Value {
 
 /// Run a 400 s filtered case named `name` with this `hil` section, in `dir`, and check that it
 /// reached the set point (final error within the reference bound); its summary.
+///
+/// These tests are about the loop (faults, alignment, spinning), so they run the filter a
+/// service runs, the shipped one: the paper's filter (no process noise, no monitor, P faded
+/// after a few minutes) cannot come back from a host stall that put its input off, and made
+/// them fail now and then on this VM (docs/ESTIMATOR.md).
 fn run_converged(dir: &Path, name: &str, hil: Value) -> Value {
-    let c =
-        run_one(dir, json!({ "name": name, "mode": "filtered", "duration_s": 400, "hil": hil }));
+    let c = run_one(
+        dir,
+        json!({
+            "name": name, "mode": "filtered", "duration_s": 400, "hil": hil,
+            "filter": shipped_filter(),
+        }),
+    );
     let err = f(&c["final_mean_abs_temperature_error_k"]);
     let bound = bound(&reference(), "controlled_final_error_max_k");
     if err > bound {
@@ -160,12 +170,21 @@ fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
     );
 }
 
+/// The `filter` section of the shipped controller config.
+fn shipped_filter() -> Value {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    v["filter"].clone()
+}
+
+/// A controller config with the shipped filter (see `run_converged`) and `extra`.
 fn controller_config(dir: &Path, plant: std::net::SocketAddr, extra: Value) -> PathBuf {
     let mut cfg = json!({
         "listen": "fd:3",
         "plant": plant.to_string(),
         "stats_path": dir.join("stats.json"),
         "stats_interval_s": 0.5,
+        "filter": shipped_filter(),
     });
     for (k, v) in extra.as_object().unwrap() {
         cfg[k] = v.clone();
