@@ -57,7 +57,21 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
     let _serial = serial();
     let r = reference();
     let dir = tempfile::tempdir().unwrap();
-    let s = hil(&["--scenario", "paper-control"], dir.path());
+    // paper-control, its filtered case with the shipped filter (see `run_converged`: the
+    // paper's filter, P faded, cannot come back from a host stall that upset the plant, and
+    // made this fail now and then; the paper's own figures are checked in simulated time,
+    // tests/paper.rs). The ISE bound against the paper filter's sim ISE is loose enough for
+    // either (`cstrctl sim --scenario tuned-control --seed 1`: 0.000778 paper, 0.000768 shipped).
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenarios/paper-control.json");
+    let mut sc: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    for c in sc["cases"].as_array_mut().unwrap() {
+        if c["name"] == "filtered" {
+            c["filter"] = shipped_filter();
+        }
+    }
+    let file = dir.path().join("paper-control-shipped-filter.json");
+    std::fs::write(&file, sc.to_string()).unwrap();
+    let s = hil(&["--scenario", file.to_str().unwrap()], dir.path());
     for name in ["deterministic", "filtered"] {
         let c = case(&s, name);
         let err = f(&c["final_mean_abs_temperature_error_k"]);
