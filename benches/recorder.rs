@@ -9,7 +9,7 @@
 use std::hint::black_box;
 
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
-use cstrctl::core::protocol::{self, Key, Sample};
+use cstrctl::core::protocol::Key;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{ControllerConfig, build_loop};
 use cstrctl::runtime::recorder::{self, EventKind, RecEvent};
@@ -25,18 +25,7 @@ fn setup(record: bool) -> (Loop, Option<recorder::RecorderRx>) {
     let key = Key::new(b"a 32-byte key for the tests here").unwrap();
     let cfg = ControllerConfig::default();
     let (clock, mut socket) = VirtualClock::with_socket(0);
-    let mut buf = [0u8; protocol::MAX_DATAGRAM];
-    for k in 0..TICKS + 10 {
-        let at = k * 1_000_000 + 300_000;
-        let s = Sample {
-            seq: k,
-            plant_time_s: k as f64 * 0.1,
-            temperature_k: 460.0 + (k % 7) as f64,
-            sent_unix_ns: clock.unix_at(at),
-        };
-        let n = protocol::encode_sample(&s, Some(&key), &mut buf);
-        socket.deliver(at, cfg.plant, &buf[..n]);
-    }
+    socket.deliver_sample_stream(&clock, cfg.plant, Some(&key), TICKS + 10);
     let core = cfg.core(Some(key.clone()), 0).unwrap();
     let (mut l, ends) = build_loop(&cfg, clock, socket, Some(key), core);
     std::mem::forget(ends);

@@ -8,7 +8,7 @@ use cstrctl::core::estimator::Estimator;
 use cstrctl::core::filter::FilterForm;
 use cstrctl::core::integrate::IntegratorConfig;
 use cstrctl::core::model::cstr::CstrPhysical;
-use cstrctl::core::protocol::{self, Key, Sample};
+use cstrctl::core::protocol::Key;
 use cstrctl::runtime::closed_loop::ExecDelay;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{AlignSpec, ControllerConfig, build_loop};
@@ -113,18 +113,7 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
         ..ControllerConfig::default()
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);
-    let mut buf = [0u8; protocol::MAX_DATAGRAM];
-    for k in 0..2100u64 {
-        let at = k * 1_000_000 + 300_000;
-        let s = Sample {
-            seq: k,
-            plant_time_s: k as f64 * 0.1,
-            temperature_k: 460.0 + (k % 7) as f64,
-            sent_unix_ns: clock.unix_at(at),
-        };
-        let n = protocol::encode_sample(&s, Some(&key), &mut buf);
-        socket.deliver(at, cfg.plant, &buf[..n]);
-    }
+    socket.deliver_sample_stream(&clock, cfg.plant, Some(&key), 2100);
     socket.delay_sends(ExecDelay {
         first_tick: 0,
         last_tick: u64::MAX,

@@ -120,6 +120,30 @@ impl VirtualSocket {
         self.inbox.push_back(a);
     }
 
+    /// The scripted plant of the loop's tests and benches: `n` samples from `from`, one per
+    /// 1 ms, 300 µs after each start (seq k at plant time 0.1·k s, 460–466 K), stamped with
+    /// `clock`'s Unix time and tagged with `key`.
+    pub fn deliver_sample_stream(
+        &mut self,
+        clock: &VirtualClock,
+        from: SocketAddr,
+        key: Option<&crate::core::protocol::Key>,
+        n: u64,
+    ) {
+        let mut buf = [0u8; MAX_DATAGRAM];
+        for k in 0..n {
+            let at = k * 1_000_000 + 300_000;
+            let s = crate::core::protocol::Sample {
+                seq: k,
+                plant_time_s: k as f64 * 0.1,
+                temperature_k: 460.0 + (k % 7) as f64,
+                sent_unix_ns: clock.unix_at(at),
+            };
+            let len = crate::core::protocol::encode_sample(&s, key, &mut buf);
+            self.deliver(at, from, &buf[..len]);
+        }
+    }
+
     /// Delay the commands of the ticks `delay` names (send k is tick k's).
     pub fn delay_sends(&mut self, delay: ExecDelay) {
         self.delays.push(delay);
