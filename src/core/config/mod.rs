@@ -1,0 +1,221 @@
+//! Configuration shared by `sim`, the plant and the controller: raw serde structs with
+//! `deny_unknown_fields` and units in the field names, validated once into runtime objects,
+//! with errors that name the file, the field, the value and what is allowed.
+//!
+//! This module holds the error machinery (`ConfigError`, `Validator`, `parse_json`); one file
+//! per schema the core consumes: [`plant`] (the true plant), [`control`] (the law) and
+//! [`filter`] (the estimator). Their types are re-exported here.
+
+mod control;
+mod filter;
+mod plant;
+
+use std::fmt;
+
+use serde::de::DeserializeOwned;
+
+pub use self::control::{ControlSpec, MAX_DWELL_S, MAX_RATE_CAL_CM2_S_K_PER_S, U_MAX_CAL_CM2_S_K};
+pub use self::filter::{
+    AdaptiveNoiseSpec, ConsistencySpec, FailureSpec, FilterSpec, InitialEstimate, InitialState,
+    MeasurementNoiseSpec, P0Sd, P0Spec, RelativeTo,
+};
+pub use self::plant::{ParameterStep, PlantSpec};
+
+/// One invalid field.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldError {
+    /// Dotted path of the field, e.g. `filter.m`.
+    pub field: String,
+    /// The value found.
+    pub value: String,
+    /// What is allowed.
+    pub allowed: String,
+}
+
+impl fmt::Display for FieldError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "field `{}` = {}: allowed: {}", self.field, self.value, self.allowed)
+    }
+}
+
+/// A configuration file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read. (The cause is part of the message and deliberately not
+    /// also a `source()`, so that a chain printed with `{:#}` says it once.)
+    #[error("{file}: cannot read: {cause}")]
+    Io {
+        /// The file.
+        file: String,
+        /// Why.
+        cause: std::io::Error,
+    },
+    /// The file is not JSON (a syntax error, with its line and column), or not JSON of the
+    /// expected shape (a wrong type, an unknown field: with the path of the field).
+    #[error("{file}: {}{message}", .path.as_ref().map(|p| format!("{p}: ")).unwrap_or_default())]
+    Parse {
+        /// The file.
+        file: String,
+        /// Path of the offending field (`.` for the top level); `None` for a syntax error,
+        /// which is not about any field.
+        path: Option<String>,
+        /// serde's message (names the unknown field and the expected ones; a syntax error's
+        /// line and column).
+        message: String,
+    },
+    /// Fields with values outside their allowed range.
+    #[error("{file}: {}", .errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))]
+    Invalid {
+        /// The file.
+        file: String,
+        /// Every invalid field.
+        errors: Vec<FieldError>,
+    },
+}
+
+/// Collects field errors during validation.
+#[derive(Debug, Default)]
+pub struct Validator {
+    prefix: String,
+    /// Errors found so far.
+    pub errors: Vec<FieldError>,
+}
+
+impl Validator {
+    /// A validator whose field names start with `prefix` (e.g. `cases[2].`).
+    pub fn with_prefix(prefix: impl Into<String>) -> Self {
+        Validator { prefix: prefix.into(), errors: Vec::new() }
+    }
+
+    /// Whether `field` (without the prefix) already has an error: a check that derives from
+    /// it would only repeat the same fault in other words.
+    pub fn failed(&self, field: &str) -> bool {
+        let full = format!("{}{}", self.prefix, field);
+        self.errors.iter().any(|e| e.field == full)
+    }
+
+    /// Record an error.
+    pub fn fail(&mut self, field: &str, value: impl fmt::Display, allowed: impl Into<String>) {
+        self.errors.push(FieldError {
+            field: format!("{}{}", self.prefix, field),
+            value: value.to_string(),
+            allowed: allowed.into(),
+        });
+    }
+
+    /// Require lo ≤ v ≤ hi (and finite).
+    pub fn range(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v >= lo && v <= hi) {
+            self.fail(field, v, format!("a number in [{lo}, {hi}]"));
+        }
+    }
+
+    /// Require lo < v ≤ hi (and finite).
+    pub fn range_open_low(&mut self, field: &str, v: f64, lo: f64, hi: f64) {
+        if !(v.is_finite() && v > lo && v <= hi) {
+            self.fail(field, v, format!("a number in ({lo}, {hi}]"));
+        }
+    }
+
+    /// Require an integer in lo..=hi.
+    pub fn int_range(&mut self, field: &str, v: u64, lo: u64, hi: u64) {
+        if !(lo..=hi).contains(&v) {
+            self.fail(field, v, format!("an integer in [{lo}, {hi}]"));
+        }
+    }
+
+    /// Finish: Ok, or every error at once.
+    pub fn finish(self, file: &str) -> Result<(), ConfigError> {
+        if self.errors.is_empty() {
+            Ok(())
+        } else {
+            Err(ConfigError::Invalid { file: file.to_string(), errors: self.errors })
+        }
+    }
+}
+
+/// Parse JSON text into `T`, naming the field path of a type error, and the line and column
+/// (only) of a syntax error.
+pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, ConfigError> {
+    let de = &mut serde_json::Deserializer::from_str(text);
+    let v = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
+        let path = e.path().to_string();
+        // Where the text stops being JSON between fields, or ends early, serde_path_to_error's
+        // path is only how far the parser had got (`control.?` in a truncated file), not a
+        // field at fault: then the line and column alone say where. A bad token in a field's
+        // value (`"m": NaN`) keeps the field's path.
+        let between_fields =
+            e.path().iter().any(|s| matches!(s, serde_path_to_error::Segment::Unknown));
+        let inner = e.into_inner();
+        let no_field = inner.is_eof() || (inner.is_syntax() && between_fields);
+        ConfigError::Parse {
+            file: file.to_string(),
+            path: (!no_field).then_some(path),
+            message: inner.to_string(),
+        }
+    })?;
+    // Anything after the first JSON value (a second object, a stray brace) is an error too.
+    de.end().map_err(|e| ConfigError::Parse {
+        file: file.to_string(),
+        path: None,
+        message: format!("after the configuration: {e}"),
+    })?;
+    Ok(v)
+}
+
+/// The top level of `text` as a JSON object, checking that every field in `required` is
+/// there: for the daemons' files, where an empty object would otherwise load as all defaults.
+pub fn require_fields(
+    file: &str,
+    text: &str,
+    required: &[(&str, &str)],
+) -> Result<(), ConfigError> {
+    let v: serde_json::Value = parse_json(file, text)?;
+    let Some(obj) = v.as_object() else {
+        let kind = match v {
+            serde_json::Value::Array(_) => "an array",
+            serde_json::Value::String(_) => "a string",
+            serde_json::Value::Number(_) => "a number",
+            serde_json::Value::Bool(_) => "a boolean",
+            _ => "null",
+        };
+        return Err(ConfigError::Parse {
+            file: file.to_string(),
+            path: None,
+            message: format!("the configuration is {kind}; it must be a JSON object {{...}}"),
+        });
+    };
+    let mut v = Validator::default();
+    for (field, allowed) in required {
+        if !obj.contains_key(*field) {
+            v.fail(field, "(missing)", format!("{allowed} (required: there is no safe default)"));
+        }
+    }
+    v.finish(file)
+}
+
+/// Parse an already-read JSON value into `T`, naming the field path on error.
+pub fn parse_value<T: DeserializeOwned>(
+    file: &str,
+    prefix: &str,
+    v: serde_json::Value,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(v).map_err(|e| ConfigError::Parse {
+        file: file.to_string(),
+        path: Some(format!("{prefix}{}", e.path())),
+        message: e.into_inner().to_string(),
+    })
+}
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_are_valid() {
+        let mut v = Validator::default();
+        FilterSpec::default().validate(&mut v, "", false);
+        ControlSpec::default().validate(&mut v, "");
+        PlantSpec::default().validate(&mut v, "");
+        assert!(v.errors.is_empty(), "{:?}", v.errors);
+    }
+}
