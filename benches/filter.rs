@@ -76,8 +76,9 @@ fn filter_interval(c: &mut Criterion) {
 
 fn shipped_estimator(c: &mut Criterion) {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let shipped = cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path))
+    let shipped = cstrctl::runtime::controller::ControllerSetup::load(std::path::Path::new(path))
         .expect("the shipped controller config")
+        .into_config()
         .filter;
     let m = CstrPhysical::default().groups();
     let mut with_k = shipped.clone();

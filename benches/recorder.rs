@@ -11,7 +11,7 @@ use std::hint::black_box;
 use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
 use cstrctl::core::protocol::Key;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
-use cstrctl::runtime::controller::{ControllerConfig, build_loop};
+use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup, build_loop};
 use cstrctl::runtime::recorder::{self, EventKind, RecEvent};
 
 const TICKS: u64 = 1000;
@@ -26,8 +26,9 @@ fn setup(record: bool) -> (Loop, Option<recorder::RecorderRx>) {
     let cfg = ControllerConfig::default();
     let (clock, mut socket) = VirtualClock::with_socket(0);
     socket.deliver_sample_stream(&clock, cfg.plant, Some(&key), TICKS + 10);
-    let core = cfg.core(Some(key.clone()), 0).unwrap();
-    let (mut l, ends) = build_loop(&cfg, clock, socket, Some(key), core);
+    let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+    let core = controller.core(Some(key.clone()), 0);
+    let (mut l, ends) = build_loop(&controller, clock, socket, Some(key), core);
     std::mem::forget(ends);
     l.socket.stop_after(TICKS, l.stop.clone());
     let rx = record.then(|| {

@@ -17,7 +17,7 @@ use serde::Serialize;
 
 use crate::offline::metrics::{self, ControlFigures, Point};
 use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
-use crate::offline::scenario::{CaseConfigs, CaseSpec, configs_for};
+use crate::offline::scenario::{CaseConfigs, CaseSpec, Scenario, configs_for};
 use crate::runtime::controller::stats::Report;
 use crate::runtime::net;
 use crate::runtime::plant::PlantSummary;
@@ -330,6 +330,72 @@ struct HilSummary<'a> {
     scenario: &'a str,
     description: &'a str,
     cases: &'a [HilCase],
+}
+
+/// The scenario `cstrctl hil` runs with no arguments (its case `filtered`): the shipped law.
+pub const DEFAULT_SCENARIO: &str = "shipped-law";
+
+/// What `cstrctl hil` runs, as its command line gives it.
+#[derive(Debug, Clone, Default)]
+pub struct Selection {
+    /// A built-in scenario or a file; None: [`DEFAULT_SCENARIO`], case `filtered`.
+    pub scenario: Option<String>,
+    /// Only these cases (default: all, or `filtered` without a scenario).
+    pub cases: Vec<String>,
+    /// Override every case's time scale.
+    pub time_scale: Option<f64>,
+    /// Run the controller loop under SCHED_FIFO at this priority.
+    pub fifo_priority: Option<i32>,
+}
+
+impl Selection {
+    /// The scenario with only the selected cases, the overrides applied; a case the scenario
+    /// does not have is an error naming it.
+    pub fn scenario(&self) -> Result<Scenario> {
+        let mut cases = self.cases.clone();
+        let name = self.scenario.clone().unwrap_or_else(|| {
+            if cases.is_empty() {
+                cases.push("filtered".into());
+            }
+            DEFAULT_SCENARIO.into()
+        });
+        let mut s = Scenario::load(&name)?;
+        for c in &cases {
+            if !s.cases.iter().any(|x| &x.name == c) {
+                bail!("scenario {} has no case {c:?}", s.name);
+            }
+        }
+        s.cases.retain(|c| cases.is_empty() || cases.contains(&c.name));
+        for case in &mut s.cases {
+            if let Some(ts) = self.time_scale {
+                case.hil.time_scale = ts;
+            }
+            if let Some(p) = self.fifo_priority {
+                case.hil.controller.insert(
+                    "rt".into(),
+                    serde_json::json!({ "fifo_priority": p, "timer_slack_ns": 1 }),
+                );
+            }
+        }
+        Ok(s)
+    }
+}
+
+/// Run every case of `s` with the daemons of executable `exe`, each in `out/CASE/`, saying
+/// on stderr which one runs; then write `out/summary.json` (its path returned).
+pub fn run(exe: &Path, s: &Scenario, out: &Path) -> Result<(Vec<HilCase>, PathBuf)> {
+    let mut results = Vec::new();
+    for case in &s.cases {
+        eprintln!(
+            "hil: case {} ({} s of plant time at ×{})",
+            case.name, case.duration_s, case.hil.time_scale
+        );
+        let r = run_case(exe, case, &out.join(&case.name))
+            .with_context(|| format!("case {}", case.name))?;
+        results.push(r);
+    }
+    let path = write_summary(out, &s.name, &s.description, &results)?;
+    Ok((results, path))
 }
 
 /// Write `DIR/summary.json` for the cases run.

@@ -10,8 +10,8 @@ use clap::{Parser, Subcommand};
 
 use cstrctl::hil;
 use cstrctl::offline::scenario::Scenario;
-use cstrctl::offline::{report, sim};
-use cstrctl::runtime::controller::{ControllerConfig, Event};
+use cstrctl::offline::{report, sim, sweep};
+use cstrctl::runtime::controller::{ControllerSetup, Event};
 use cstrctl::runtime::net;
 use cstrctl::runtime::plant::PlantConfig;
 use cstrctl::runtime::service::{LogSpec, LogTarget};
@@ -143,25 +143,15 @@ enum Command {
     },
 }
 
-/// The scenario `cstrctl hil` runs with no arguments (its case `filtered`): the shipped law.
-const DEFAULT_HIL_SCENARIO: &str = "shipped-law";
-
 fn main() -> ExitCode {
-    let cli = Cli::parse();
-    if let Command::Replay { files, config, key } = &cli.command {
-        return match cstrctl::offline::replay::run(files, key.as_deref(), config.as_deref()) {
-            Ok((text, ok)) => {
-                print!("{text}");
-                if ok { ExitCode::SUCCESS } else { ExitCode::FAILURE }
-            }
-            Err(e) => {
-                eprintln!("cstrctl: error: {e:#}");
-                ExitCode::FAILURE
-            }
-        };
-    }
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+    run(Cli::parse())
+}
+
+/// Run the command; its exit code: failure on an error (printed, and logged when logging
+/// goes to the journal) and on a replay that differs from its recording.
+fn run(cli: Cli) -> ExitCode {
+    match command(cli.command) {
+        Ok(code) => code,
         Err(e) => {
             if cstrctl::runtime::service::logging_to_journal() {
                 tracing::error!(error = format!("{e:#}"), "exiting on error");
@@ -211,8 +201,8 @@ fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {
     Ok(a..=b)
 }
 
-fn run(cli: Cli) -> Result<()> {
-    match cli.command {
+fn command(command: Command) -> Result<ExitCode> {
+    match command {
         Command::Sim { scenario, out, seed } => {
             stderr_logging()?;
             let mut s = Scenario::load(&scenario)?;
@@ -224,30 +214,21 @@ fn run(cli: Cli) -> Result<()> {
                 .with_context(|| format!("writing outputs of {}", s.name))?;
             print!("{}", report::table(&runs.iter().map(|r| &r.summary).collect::<Vec<_>>()));
             println!("outputs in {}", out.display());
-            Ok(())
         }
         Command::Sweep { scenario, seeds, out, threads, filter_from, law } => {
             let mut s = Scenario::load(&scenario)?;
             if let Some(file) = filter_from {
-                let filter = ControllerConfig::load(&file)?.filter;
+                let filter = ControllerSetup::load(&file)?.into_config().filter;
                 s.cases.iter_mut().for_each(|c| c.filter = filter.clone());
             }
             let range = parse_seeds(&seeds)?;
             let threads = threads.unwrap_or_else(|| {
                 std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
             });
-            let w = cstrctl::offline::sweep::run(&s, range, threads)?;
-            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let path = out.join("sweep.json");
-            std::fs::write(&path, serde_json::to_string_pretty(&w)?)
-                .with_context(|| format!("writing {}", path.display()))?;
-            if law {
-                print!("{}", cstrctl::offline::sweep::law_table(&w));
-            } else {
-                print!("{}", cstrctl::offline::sweep::table(&w));
-            }
+            let w = sweep::run(&s, range, threads)?;
+            let path = sweep::write(&out, &w)?;
+            print!("{}", if law { sweep::law_table(&w) } else { sweep::table(&w) });
             println!("written to {}", path.display());
-            Ok(())
         }
         Command::Plant { config } => {
             let cfg = PlantConfig::load(&config)?;
@@ -260,10 +241,10 @@ fn run(cli: Cli) -> Result<()> {
                     .context("installing signal handlers")?;
             }
             cstrctl::runtime::plant::run(&cfg, socket, stop)?;
-            Ok(())
         }
         Command::Controller { config } => {
-            let cfg = ControllerConfig::load(&config)?;
+            let setup = ControllerSetup::load(&config)?;
+            let cfg = setup.config();
             let log = cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
             let runtime = tokio::runtime::Builder::new_current_thread()
@@ -271,18 +252,17 @@ fn run(cli: Cli) -> Result<()> {
                 .build()
                 .context("cannot start the tokio runtime")?;
             let rx = controller_signals(config)?;
-            runtime.block_on(async move {
-                cstrctl::runtime::controller::run(cfg, socket, rx, log).await.map(|_| ())
-            })
+            runtime.block_on(cstrctl::runtime::controller::run(setup, socket, rx, log))?;
         }
         Command::CheckConfig { file, kind } => {
             let text = std::fs::read_to_string(&file)
                 .with_context(|| format!("cannot read {}", file.display()))?;
             let kind = kind.unwrap_or_else(|| guess_kind(&text));
             let name = file.display().to_string();
+            // Through the same path as the daemons' start-up (and the controller's SIGHUP).
             let effective = match kind {
                 ConfigKind::Controller => {
-                    serde_json::to_string_pretty(&ControllerConfig::load(&file)?)?
+                    serde_json::to_string_pretty(ControllerSetup::load(&file)?.config())?
                 }
                 ConfigKind::Plant => serde_json::to_string_pretty(&PlantConfig::load(&file)?)?,
                 ConfigKind::Scenario => {
@@ -294,50 +274,23 @@ fn run(cli: Cli) -> Result<()> {
             };
             println!("{effective}");
             eprintln!("{name}: valid {kind:?} configuration (effective values above)");
-            Ok(())
         }
-        Command::Hil { scenario, mut cases, out, time_scale, fifo_priority } => {
+        Command::Hil { scenario, cases, out, time_scale, fifo_priority } => {
             stderr_logging()?;
-            let name = scenario.unwrap_or_else(|| {
-                if cases.is_empty() {
-                    cases.push("filtered".into());
-                }
-                DEFAULT_HIL_SCENARIO.into()
-            });
-            let s = Scenario::load(&name)?;
-            for c in &cases {
-                if !s.cases.iter().any(|x| &x.name == c) {
-                    anyhow::bail!("scenario {} has no case {c:?}", s.name);
-                }
-            }
+            let s = hil::Selection { scenario, cases, time_scale, fifo_priority }.scenario()?;
             let exe = std::env::current_exe().context("cannot find this executable")?;
-            let mut results = Vec::new();
-            for mut case in
-                s.cases.into_iter().filter(|c| cases.is_empty() || cases.contains(&c.name))
-            {
-                if let Some(ts) = time_scale {
-                    case.hil.time_scale = ts;
-                }
-                if let Some(p) = fifo_priority {
-                    case.hil.controller.insert(
-                        "rt".into(),
-                        serde_json::json!({ "fifo_priority": p, "timer_slack_ns": 1 }),
-                    );
-                }
-                eprintln!(
-                    "hil: case {} ({} s of plant time at ×{})",
-                    case.name, case.duration_s, case.hil.time_scale
-                );
-                let r = hil::run_case(&exe, &case, &out.join(&case.name))
-                    .with_context(|| format!("case {}", case.name))?;
-                results.push(r);
-            }
-            let path = hil::write_summary(&out, &s.name, &s.description, &results)?;
+            let (results, path) = hil::run(&exe, &s, &out)?;
             print!("{}", hil::table(&results));
             println!("summary in {}", path.display());
-            Ok(())
         }
-        Command::Replay { .. } => unreachable!("handled in main"),
+        Command::Replay { files, config, key } => {
+            let (text, ok) =
+                cstrctl::offline::replay::run(&files, key.as_deref(), config.as_deref())?;
+            print!("{text}");
+            if !ok {
+                return Ok(ExitCode::FAILURE);
+            }
+        }
         Command::Plot { input, out, config, key } => {
             let (files, note) =
                 cstrctl::offline::run_plot::run(&input, &out, config.as_deref(), key.as_deref())?;
@@ -345,9 +298,9 @@ fn run(cli: Cli) -> Result<()> {
             for f in files {
                 println!("wrote {}", f.display());
             }
-            Ok(())
         }
     }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The controller's signals as daemon events, from a thread of their own: SIGTERM and SIGINT
@@ -369,9 +322,7 @@ fn controller_signals(config: PathBuf) -> Result<tokio::sync::mpsc::Receiver<Eve
                 let ev = match sig {
                     SIGHUP => {
                         tracing::info!(config = %config.display(), "SIGHUP: re-reading the configuration");
-                        Event::Reload(Box::new(
-                            ControllerConfig::load(&config).map_err(|e| e.to_string()),
-                        ))
+                        Event::Reload(Box::new(ControllerSetup::load(&config)))
                     }
                     SIGTERM => {
                         tracing::info!("SIGTERM: shutting down");

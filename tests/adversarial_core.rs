@@ -8,13 +8,11 @@ use std::net::SocketAddr;
 use cstrctl::core::config::P0Spec;
 use cstrctl::core::control::ControlMode;
 use cstrctl::core::controller::ControllerCore;
-use cstrctl::core::estimator::Estimator;
 use cstrctl::core::plant::{PlantCore, PlantSettings};
 use cstrctl::core::protocol::{
     self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Reject, Sample,
 };
-use cstrctl::runtime::controller::ControllerConfig;
-use nalgebra::Vector2;
+use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup};
 use proptest::prelude::*;
 
 mod support;
@@ -30,11 +28,8 @@ fn key() -> Key {
 
 /// A core built from a controller config the way `controller::run` builds it.
 fn core_of(cfg: &ControllerConfig, key: Option<Key>) -> ControllerCore {
-    cfg.validate("test").unwrap();
-    let model = cfg.physical.groups();
-    let est = Estimator::new(&cfg.filter, model, Vector2::zeros(), cfg.sample_period_s).unwrap();
     let cfg = ControllerConfig { plant: PLANT.into(), ..cfg.clone() };
-    ControllerCore::new(cfg.core_settings(key, &model), est, cfg.law(&model), model, 0)
+    ControllerSetup::new("test", cfg).unwrap().core(key, 0)
 }
 
 fn sample_bytes(seq: u64, t: f64, temp: f64, key: Option<&Key>) -> Vec<u8> {

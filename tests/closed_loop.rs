@@ -11,7 +11,7 @@ use cstrctl::core::plant::PlantMode;
 use cstrctl::core::protocol::{Key, Mode, Reject};
 use cstrctl::offline::scenario::{CaseSpec, HilSpec, configs_for};
 use cstrctl::runtime::closed_loop::{ExecDelay, Pair, PairSpec, Stall};
-use cstrctl::runtime::controller::{ControllerConfig, TestHooks};
+use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup, TestHooks};
 use cstrctl::runtime::plant::PlantConfig;
 
 const MS: u64 = 1_000_000;
@@ -151,7 +151,12 @@ fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
         ..TestHooks::default()
     };
     let spec = PairSpec::from_configs(&p, &c, None).with_hooks(&hooks);
-    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+    let mut pair = Pair::new(
+        p.core(None, 0),
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
+        spec,
+    )
+    .unwrap();
     pair.run_to(3000 * MS);
     let d = pair.deadlines();
     let injected = (d.ticks - 1) / 10 + 1;
@@ -174,7 +179,12 @@ fn a_stopped_controller_counts_the_cycles_it_missed() {
     let (p, c) = slow_controller(300.0);
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.stalls.push(Stall { from_ns: 1000 * MS, until_ns: 2000 * MS });
-    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+    let mut pair = Pair::new(
+        p.core(None, 0),
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
+        spec,
+    )
+    .unwrap();
     pair.run_to(3000 * MS);
     let d = pair.deadlines();
     assert_eq!((d.missed_cycles, d.deadline_misses), (49, 1));
@@ -197,7 +207,12 @@ fn a_50_ms_stall_at_300_s_delivers_its_samples_in_one_tick_and_control_goes_on()
     let (p, c) = hil_configs(500.0, Faults::default());
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3050 * MS });
-    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+    let mut pair = Pair::new(
+        p.core(None, 0),
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
+        spec,
+    )
+    .unwrap();
     pair.run_to_end();
     let late: Vec<_> = pair.ticks().iter().filter(|t| t.record.outcome.missed).collect();
     assert_eq!(late.len(), 1);
@@ -225,7 +240,12 @@ fn ten_deadline_misses_in_a_row_go_fail_safe_until_a_tick_is_on_time() {
         every_n: 1,
         delay_ns: 1_500_000,
     });
-    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+    let mut pair = Pair::new(
+        p.core(None, 0),
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
+        spec,
+    )
+    .unwrap();
     pair.run_to_end();
     let fail_safe: Vec<u64> = pair
         .ticks()
@@ -258,7 +278,12 @@ fn no_samples_for_the_timeout_goes_fail_safe_and_the_plant_cools_until_they_retu
     let (p, c) = hil_configs(500.0, Faults::default());
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.uplink.outages.push((3000 * MS, 3300 * MS));
-    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+    let mut pair = Pair::new(
+        p.core(None, 0),
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
+        spec,
+    )
+    .unwrap();
     pair.run_to_end();
     assert_eq!(pair.uplink().lost_to_outages, 300);
     let fail_safe: Vec<u64> = pair
@@ -293,9 +318,16 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     p.command_timeout_ms = 50;
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3100 * MS });
-    let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+    let mut pair = Pair::new(
+        p.core(None, 0),
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
+        spec,
+    )
+    .unwrap();
     pair.run_to(3100 * MS - 1);
-    pair.restart_controller(c.core(None, 3100 * MS).unwrap());
+    pair.restart_controller(
+        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 3100 * MS),
+    );
     pair.run_to_end();
     let plant = pair.plant().counters();
     assert_eq!((plant.timeouts, plant.sessions), (1, 2));
@@ -410,7 +442,7 @@ proptest::proptest! {
         spec.exec_delays.push(ExecDelay { first_tick: 0, last_tick: u64::MAX, every_n: delay_every, delay_ns: delay_us * 1000 });
         let run = || {
             let mut pair =
-                Pair::new(p.core(Some(key()), 0), c.core(Some(key()), 0).unwrap(), spec.clone()).unwrap();
+                Pair::new(p.core(Some(key()), 0), ControllerSetup::new("c.json", c.clone()).unwrap().core(Some(key()), 0), spec.clone()).unwrap();
             pair.run_to_end();
             pair.run_to(pair.now_ns() + 50 * MS);
             pair

@@ -122,8 +122,9 @@ fn a_closed_loop_run_honours_the_rate_limit() {
 /// The law the shipped controller configs use.
 fn shipped_law() -> cstrctl::core::config::ControlSpec {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path))
+    cstrctl::runtime::controller::ControllerSetup::load(std::path::Path::new(path))
         .unwrap()
+        .into_config()
         .control
 }
 
@@ -136,17 +137,19 @@ fn the_shipped_configs_and_hil_agree_on_the_law() {
     let want = law(&shipped_law());
     assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/reactor2.json");
-    let r2 =
-        cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap();
+    let r2 = cstrctl::runtime::controller::ControllerSetup::load(std::path::Path::new(path))
+        .unwrap()
+        .into_config();
     assert_eq!(law(&r2.control), want, "config/reactor2.json");
     for c in Scenario::load("shipped-law").unwrap().cases {
         assert_eq!(law(&c.control), want, "shipped-law case {}", c.name);
     }
     // The trade-off's check of the shipped law with the shipped filter runs the shipped filter.
-    let shipped = cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(
+    let shipped = cstrctl::runtime::controller::ControllerSetup::load(std::path::Path::new(
         concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json"),
     ))
-    .unwrap();
+    .unwrap()
+    .into_config();
     let t = Scenario::load("law-tradeoff").unwrap();
     let with_filter: Vec<_> =
         t.cases.iter().filter(|c| c.name.contains("shipped-filter")).collect();

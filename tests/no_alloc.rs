@@ -11,7 +11,7 @@ use cstrctl::core::model::cstr::CstrPhysical;
 use cstrctl::core::protocol::Key;
 use cstrctl::runtime::closed_loop::ExecDelay;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
-use cstrctl::runtime::controller::{AlignSpec, ControllerConfig, build_loop};
+use cstrctl::runtime::controller::{AlignSpec, ControllerConfig, ControllerSetup, build_loop};
 use nalgebra::Vector2;
 
 #[global_allocator]
@@ -44,7 +44,7 @@ fn filter_and_control_steps_do_not_allocate() {
     // And the shipped filter: the discrete update with R estimated from the residuals,
     // process noise (a re-factorisation per sample) and the consistency monitor.
     let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    specs.push(ControllerConfig::load(std::path::Path::new(shipped)).unwrap().filter);
+    specs.push(ControllerSetup::load(std::path::Path::new(shipped)).unwrap().into_config().filter);
     for spec in specs {
         let mut est = Estimator::new(&spec, model, Vector2::zeros(), 0.1).unwrap();
         let mut u = 1.0;
@@ -120,8 +120,9 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
         every_n: 97,
         delay_ns: 3_000_000,
     });
-    let core = cfg.core(Some(key.clone()), 0).unwrap();
-    let (mut rt_loop, _ends) = build_loop(&cfg, clock, socket, Some(key), core);
+    let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+    let core = controller.core(Some(key.clone()), 0);
+    let (mut rt_loop, _ends) = build_loop(&controller, clock, socket, Some(key), core);
     rt_loop.socket.stop_after(2000, rt_loop.stop.clone());
     // With the flight recorder's real-time end: every datagram, poll and the final command
     // pushed (the queue, preallocated, holds them all; no writer drains it here).

@@ -7,12 +7,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use cstrctl::core::model::cstr::CstrPhysical;
 use cstrctl::core::protocol::{self, Key, Sample};
 use cstrctl::offline::replay::{self, Options};
 use cstrctl::runtime::closed_loop::ExecDelay;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
-use cstrctl::runtime::controller::{ControllerConfig, build_loop};
+use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup, build_loop};
 use cstrctl::runtime::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
 
 const KEY: &[u8] = b"a 32-byte key for the tests here";
@@ -78,8 +77,9 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
         every_n: 97,
         delay_ns: 3_000_000,
     });
-    let core = cfg.core(Some(key.clone()), 0).unwrap();
-    let (mut rt_loop, mut ends) = build_loop(&cfg, clock, socket, Some(key.clone()), core);
+    let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+    let core = controller.core(Some(key.clone()), 0);
+    let (mut rt_loop, mut ends) = build_loop(&controller, clock, socket, Some(key.clone()), core);
     rt_loop.socket.stop_after(ticks, rt_loop.stop.clone());
     let (tx, rx) = recorder::queue(cfg.recorder.queue_capacity);
     rt_loop.recorder = Some(tx);
@@ -110,8 +110,9 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
             },
             ..cfg.clone()
         };
-        let model = CstrPhysical::default().groups();
-        ends.reconfig.push(new.reconfig(&model)).unwrap();
+        ends.reconfig
+            .push(ControllerSetup::new("c.json", new.clone()).unwrap().reconfig())
+            .unwrap();
         reconf_json_tx.send(serde_json::to_value(&new).unwrap()).unwrap();
     }
     let exit = rt_loop.run();
@@ -346,8 +347,7 @@ fn plot_draws_a_recording_and_a_telemetry_file() {
 fn recorder_settings_out_of_range_are_refused_by_name() {
     let text = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9",
         "recorder": { "enabled": true, "dir": "", "max_file_bytes": 1000, "max_files": 0, "queue_capacity": 8 } }"#;
-    let cfg = ControllerConfig::parse("c.json", text).unwrap();
-    let e = cfg.validate("c.json").unwrap_err().to_string();
+    let e = ControllerSetup::parse("c.json", text).unwrap_err().to_string();
     for (field, allowed) in [
         ("recorder.dir", "a directory path"),
         ("recorder.max_file_bytes", "[65536, 1099511627776]"),
@@ -357,6 +357,6 @@ fn recorder_settings_out_of_range_are_refused_by_name() {
         assert!(e.contains(field) && e.contains(allowed), "{field}: {e}");
     }
     let bad = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9", "recorder": { "size": 1 } }"#;
-    let e = ControllerConfig::parse("c.json", bad).unwrap_err().to_string();
+    let e = ControllerSetup::parse("c.json", bad).unwrap_err().to_string();
     assert!(e.contains("size"), "{e}");
 }

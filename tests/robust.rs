@@ -127,8 +127,9 @@ fn hil_with_shipped_filter(
     duration_s: f64,
 ) -> (cstrctl::runtime::plant::PlantConfig, cstrctl::runtime::controller::ControllerConfig) {
     let p = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let shipped =
-        cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(p)).unwrap();
+    let shipped = cstrctl::runtime::controller::ControllerSetup::load(std::path::Path::new(p))
+        .unwrap()
+        .into_config();
     let case = cstrctl::offline::scenario::CaseSpec {
         name: "case".into(),
         mode: cstrctl::core::control::ControlMode::Filtered,
@@ -154,7 +155,14 @@ fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
         p.seed = seed;
         let mut spec = PairSpec::from_configs(&p, &c, None);
         spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: (3000 + stall_ms) * MS });
-        let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+        let mut pair = Pair::new(
+            p.core(None, 0),
+            cstrctl::runtime::controller::ControllerSetup::new("c.json", c.clone())
+                .unwrap()
+                .core(None, 0),
+            spec,
+        )
+        .unwrap();
         pair.run_to_end();
         let k = pair.controller().counters();
         let seed = format!("{stall_ms} ms, seed {seed}");
@@ -186,8 +194,9 @@ fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
 fn the_main_job_and_the_shipped_configs_run_one_filter() {
     let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config");
     let shipped = |f: &str| {
-        cstrctl::runtime::controller::ControllerConfig::load(&std::path::Path::new(dir).join(f))
+        cstrctl::runtime::controller::ControllerSetup::load(&std::path::Path::new(dir).join(f))
             .unwrap()
+            .into_config()
             .filter
     };
     let want = shipped("controller.json");

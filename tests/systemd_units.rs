@@ -371,8 +371,9 @@ fn the_controller_units_record_into_their_state_directory() {
         let settings = service_settings(&read_unit(unit));
         let cwd = settings.iter().find(|(k, _)| k == "WorkingDirectory").map(|(_, v)| v.clone());
         assert_eq!(cwd, Some(format!("%S/{}", unit.state)), "{}", unit.file);
-        let cfg =
-            cstrctl::runtime::controller::ControllerConfig::load(&root.join(shipped)).unwrap();
+        let cfg = cstrctl::runtime::controller::ControllerSetup::load(&root.join(shipped))
+            .unwrap()
+            .into_config();
         assert!(cfg.recorder.enabled, "{shipped}: recorder.enabled");
         assert!(
             cfg.recorder.dir.is_relative(),

@@ -11,8 +11,8 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::core::controller::ControllerCore;
 use crate::core::deadline::{TickOutcome, TickTiming};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
-use crate::runtime::controller::ControllerConfig;
 use crate::runtime::controller::rt_loop::TickRecord;
+use crate::runtime::controller::{ControllerConfig, ControllerSetup};
 use crate::runtime::recorder::{self, FileRecords, Header, PollRecord, ReadError, Record};
 
 /// The files of one run, in order, read.
@@ -240,9 +240,8 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
     let cfg = recorded_config(l)?;
     let key = key_for(l, &cfg, opts.key)?;
     let build = |c: &ControllerConfig| {
-        c.core(key.clone(), h.core_start_ns).map_err(|e| {
-            anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
-        })
+        ControllerSetup::in_process("the recorded configuration", c.clone())
+            .map(|s| s.core(key.clone(), h.core_start_ns))
     };
     let mut core = build(&cfg)?;
     let model = cfg.physical.groups();
@@ -317,7 +316,8 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         .with_context(|| {
                             format!("{}: at byte {off}: reconfiguration", f.path.display())
                         })?;
-                    core.reconfigure(&new.reconfig(&model));
+                    let new = ControllerSetup::in_process("the reconfiguration", new)?;
+                    core.reconfigure(&new.reconfig());
                     out.reconfigs += 1;
                     if let Some((_, acc)) = other.as_mut() {
                         acc.reconfigs_skipped += 1;
@@ -555,7 +555,7 @@ pub fn run(
     let files = resolve(paths)?;
     let l = load(&files)?;
     let key = key_file.map(crate::runtime::files::load_key).transpose()?;
-    let other = other.map(ControllerConfig::load).transpose()?;
+    let other = other.map(ControllerSetup::load).transpose()?.map(ControllerSetup::into_config);
     let open_loop = other.is_some();
     let cfg = recorded_config(&l)?;
     let used_key = key_for(&l, &cfg, key.clone())?;

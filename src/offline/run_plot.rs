@@ -11,8 +11,8 @@ use anyhow::{Context, Result, anyhow, bail};
 
 use crate::core::protocol::Mode;
 use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
-use crate::runtime::controller::ControllerConfig;
 use crate::runtime::controller::rt_loop::TickRecord;
+use crate::runtime::controller::{ControllerConfig, ControllerSetup};
 
 /// One tick of a run, as the figures need it.
 #[derive(Debug, Clone, PartialEq)]
@@ -288,7 +288,7 @@ pub fn run(
     let is_csv = input.extension().is_some_and(|e| e == "csv");
     if is_csv {
         let cfg = match config {
-            Some(c) => ControllerConfig::load(c)?,
+            Some(c) => ControllerSetup::load(c)?.into_config(),
             None => ControllerConfig::default(),
         };
         let rows = read_telemetry_rows(input)?;

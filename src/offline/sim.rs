@@ -31,6 +31,7 @@ use crate::core::model::cstr::{Cstr, param};
 use crate::offline::metrics::{self, ControlFigures, Point};
 use crate::offline::scenario::{self, CaseSpec, HilSpec};
 use crate::runtime::closed_loop::{Pair, PairSpec};
+use crate::runtime::controller::ControllerSetup;
 
 /// One sample of a simulated run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -156,9 +157,7 @@ pub fn pair_for(spec: &CaseSpec) -> Result<Pair, ConfigError> {
     pair.downlink.latency_ns = (spec.actuation_delay_s / spec.sample_period_s
         * pair.sample_period_ns as f64)
         .round() as u64;
-    let core = ctl
-        .core(None, 0)
-        .map_err(|errors| ConfigError::Invalid { file: format!("case {}", spec.name), errors })?;
+    let core = ControllerSetup::in_process(&format!("case {}", spec.name), ctl)?.core(None, 0);
     Pair::new(plant.core(None, 0), core, pair)
         .map_err(|e| invalid("sample_period_s", e.to_string(), "at least 1 ns of wall time"))
 }

@@ -4,6 +4,9 @@
 //! the draw, shows only here.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
 
 use serde::Serialize;
 
@@ -239,6 +242,15 @@ pub fn run(
         })
         .collect();
     Ok(Sweep { scenario: s.name.clone(), seeds: (*seeds.start(), *seeds.end()), cases })
+}
+
+/// Write `dir/sweep.json`; returns its path.
+pub fn write(dir: &Path, w: &Sweep) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join("sweep.json");
+    std::fs::write(&path, serde_json::to_string_pretty(w)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
 }
 
 /// The sweep as a table.

@@ -40,7 +40,7 @@ use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults};
 use crate::core::plant::{PlantCore, PlantMode};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
 use crate::runtime::controller::rt_loop::TickRecord;
-use crate::runtime::controller::{ControllerConfig, TestHooks};
+use crate::runtime::controller::{ControllerConfig, ControllerSetup, TestHooks};
 use crate::runtime::plant::PlantConfig;
 
 /// The virtual wall clock (unix ns) at monotonic 0: late 2023, so stamps look like real ones.
@@ -256,8 +256,8 @@ pub enum PairError {
     #[error("{0} must be > 0 ns")]
     ZeroPeriod(&'static str),
     /// The controller's filter settings.
-    #[error("filter: {}", .0.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))]
-    Filter(Vec<crate::core::config::FieldError>),
+    #[error(transparent)]
+    Filter(#[from] crate::core::config::ConfigError),
 }
 
 /// One sample, as the plant made it.
@@ -379,7 +379,8 @@ impl Pair {
         key: Option<Key>,
     ) -> Result<Pair, PairError> {
         let spec = PairSpec::from_configs(plant, controller, key.clone());
-        let core = controller.core(key.clone(), 0).map_err(PairError::Filter)?;
+        let core =
+            ControllerSetup::in_process("controller", controller.clone())?.core(key.clone(), 0);
         Pair::new(plant.core(key, 0), core, spec)
     }
 
@@ -686,7 +687,12 @@ mod tests {
         let mut spec = PairSpec::from_configs(&p, &c, None);
         // Samples take 1.5 ms: ticks 0 and 1 find none.
         spec.uplink.latency_ns = 1_500_000;
-        let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+        let mut pair = Pair::new(
+            p.core(None, 0),
+            ControllerSetup::new("c.json", c).unwrap().core(None, 0),
+            spec,
+        )
+        .unwrap();
         pair.run_to(3_000_000);
         let modes: Vec<_> =
             pair.ticks().iter().map(|t| (t.record.new_samples, t.command.mode)).collect();
@@ -705,7 +711,12 @@ mod tests {
         let (p, c) = configs(1.0);
         let mut spec = PairSpec::from_configs(&p, &c, None);
         spec.controller_period_ns = 0;
-        let e = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap_err();
+        let e = Pair::new(
+            p.core(None, 0),
+            ControllerSetup::new("c.json", c).unwrap().core(None, 0),
+            spec,
+        )
+        .unwrap_err();
         assert_eq!(e.to_string(), "controller_period_ns must be > 0 ns");
     }
 }

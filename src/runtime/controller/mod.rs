@@ -8,36 +8,34 @@
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
 //! - [`virtual_rt`]: a virtual clock and socket, to run the loop on scripted time in tests.
 
+pub mod config;
 pub mod rt_loop;
 pub mod stats;
 pub mod virtual_rt;
 
+pub use self::config::{
+    AlignSpec, ControllerConfig, ControllerSetup, GateSpec, PlausibilitySpec, RELOADABLE,
+    ReloadError,
+};
+
 use std::net::{SocketAddr, UdpSocket};
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
-use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
-use crate::core::config::{
-    ConfigError, ControlSpec, FilterSpec, Validator, parse_json, require_fields,
-};
-use crate::core::control::{BangBang, ControlMode};
+use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
-use crate::core::estimator::Estimator;
-use crate::core::model::cstr::{Cstr, CstrPhysical};
-use crate::core::protocol::{Key, Plausibility};
-use crate::runtime::files::read_file;
-use crate::runtime::net::Endpoint;
+use crate::core::model::cstr::Cstr;
+use crate::core::protocol::Key;
 pub use crate::runtime::os::RtSpec;
 use crate::runtime::os::{self, RtOptions};
 
 use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
-use crate::core::controller::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
+use crate::core::controller::{ControllerCore, CoreCounters, FailSafeReasons};
 
 /// Timing faults for the real-process tests, which cannot reach into the loop: from the
 /// environment variable [`TestHooks::ENV`] (JSON, these fields), read once at start-up. Unset
@@ -125,355 +123,13 @@ impl crate::runtime::net::Datagrams for HookedSocket {
     }
 }
 
-/// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct AlignSpec {
-    /// Align ticks to sample arrivals.
-    pub enabled: bool,
-    /// Start a tick this long before a sample is expected, µs.
-    pub lead_us: u64,
-    /// Wait at most this long in a tick for its sample, µs (< the period).
-    pub max_wait_us: u64,
-}
-
-impl Default for AlignSpec {
-    fn default() -> Self {
-        AlignSpec { enabled: false, lead_us: 50, max_wait_us: 300 }
-    }
-}
-
-/// The innovation gate (config `innovation_gate`; see `crate::core::controller::InnovationGate`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct GateSpec {
-    /// Gate samples on their normalised innovation squared.
-    pub enabled: bool,
-    /// Standard deviation of the measurement noise, K (error model I: about 46 K).
-    pub noise_sd_k: f64,
-    /// χ² threshold on the NIS, one degree of freedom (10.83: 99.9 %).
-    pub threshold: f64,
-    /// Consecutive rejections after which the filter restarts.
-    pub max_consecutive: u32,
-}
-
-impl Default for GateSpec {
-    fn default() -> Self {
-        GateSpec { enabled: true, noise_sd_k: 50.0, threshold: 10.83, max_consecutive: 20 }
-    }
-}
-
-/// Plausible temperatures (config `plausibility`): samples outside are rejected.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PlausibilitySpec {
-    /// Lowest plausible temperature, K.
-    pub temperature_min_k: f64,
-    /// Highest plausible temperature, K.
-    pub temperature_max_k: f64,
-}
-
-impl Default for PlausibilitySpec {
-    fn default() -> Self {
-        PlausibilitySpec { temperature_min_k: 200.0, temperature_max_k: 800.0 }
-    }
-}
-
-/// The controller's configuration file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ControllerConfig {
-    /// The socket to bind: `IP:port` or `fd:N` (inherited).
-    pub listen: Endpoint,
-    /// The plant's address: the only source accepted, and where commands go.
-    pub plant: SocketAddr,
-    /// Loop period, µs (100..=1_000_000).
-    pub period_us: u64,
-    /// Deadline after the scheduled start, µs (default: one period).
-    pub deadline_us: Option<u64>,
-    /// `filtered`, `unfiltered` or `open-loop`.
-    pub mode: ControlMode,
-    /// The filter's model of the plant.
-    pub physical: CstrPhysical,
-    /// The plant's nominal sample period (plant time), s.
-    pub sample_period_s: f64,
-    /// The filter.
-    pub filter: FilterSpec,
-    /// The control law.
-    pub control: ControlSpec,
-    /// No valid sample for this long (wall time): fail-safe, ms.
-    pub sample_timeout_ms: u64,
-    /// The plant's `command_timeout_ms`: a stall of the controller longer than this has
-    /// sent the plant fail-safe on its own, so the filter restarts its covariance at the next
-    /// sample (`core::controller::CoreSettings::plant_command_timeout_ns`). 0: not known.
-    pub plant_command_timeout_ms: u64,
-    /// This many consecutive deadline misses: fail-safe (0: never).
-    pub max_consecutive_misses: u64,
-    /// Good samples after a filter failure before leaving fail-safe.
-    pub filter_recovery_samples: u32,
-    /// U in fail-safe mode; default: the upper bound (maximum cooling).
-    pub fail_safe_u_cal_cm2_s_k: Option<f64>,
-    /// Plausible temperatures.
-    pub plausibility: PlausibilitySpec,
-    /// Outlier rejection on the innovation.
-    pub innovation_gate: GateSpec,
-    /// Real-time options of the loop thread.
-    pub rt: RtSpec,
-    /// Phase alignment of the ticks to the samples.
-    pub align: AlignSpec,
-    /// Periodic stats report, s.
-    pub stats_interval_s: f64,
-    /// Final stats as JSON, written on exit.
-    pub stats_path: Option<PathBuf>,
-    /// Per-tick telemetry CSV.
-    pub telemetry_path: Option<PathBuf>,
-    /// Every n-th tick goes to the telemetry CSV.
-    pub telemetry_decimation: u64,
-    /// Capacity of the tick-record queue (ticks).
-    pub queue_capacity: usize,
-    /// SO_RCVBUF, bytes (0: system default).
-    pub socket_rcvbuf_bytes: usize,
-    /// HMAC-SHA256 key file (raw bytes or hex); null: the systemd credential `cstrctl.key`
-    /// if there is one, else unauthenticated.
-    pub key_file: Option<PathBuf>,
-    /// Logging.
-    pub log: crate::runtime::service::LogSpec,
-    /// The flight recorder (`crate::runtime::recorder`): every input of the core and every command,
-    /// for `cstrctl replay` and `cstrctl plot`.
-    pub recorder: crate::runtime::recorder::RecorderSpec,
-}
-
-impl Default for ControllerConfig {
-    fn default() -> Self {
-        ControllerConfig {
-            listen: Endpoint::Addr(([127, 0, 0, 1], 9100).into()),
-            plant: ([127, 0, 0, 1], 9101).into(),
-            period_us: 1000,
-            deadline_us: None,
-            mode: ControlMode::Filtered,
-            physical: CstrPhysical::default(),
-            sample_period_s: 0.1,
-            filter: FilterSpec::default(),
-            control: ControlSpec::default(),
-            sample_timeout_ms: 500,
-            plant_command_timeout_ms: 1000,
-            max_consecutive_misses: 10,
-            filter_recovery_samples: 20,
-            fail_safe_u_cal_cm2_s_k: None,
-            plausibility: PlausibilitySpec::default(),
-            innovation_gate: GateSpec::default(),
-            rt: RtSpec::default(),
-            align: AlignSpec::default(),
-            stats_interval_s: 10.0,
-            stats_path: None,
-            telemetry_path: None,
-            telemetry_decimation: 1,
-            queue_capacity: 1 << 16,
-            socket_rcvbuf_bytes: 1 << 20,
-            key_file: None,
-            log: crate::runtime::service::LogSpec::default(),
-            recorder: crate::runtime::recorder::RecorderSpec::default(),
-        }
-    }
-}
-
-impl ControllerConfig {
-    /// Read, parse and validate a file.
-    pub fn load(path: &Path) -> Result<ControllerConfig, ConfigError> {
-        let file = path.display().to_string();
-        let text = read_file(path)?;
-        let cfg = ControllerConfig::parse(&file, &text)?;
-        cfg.validate(&file)?;
-        Ok(cfg)
-    }
-
-    /// Parse a file's text (not yet validated). `listen` and `plant` must be given: `{}` is
-    /// not a controller config. The defaults of the other fields are safe, but a controller
-    /// that binds some default port and commands whatever answers on another is not.
-    pub fn parse(file: &str, text: &str) -> Result<ControllerConfig, ConfigError> {
-        require_fields(
-            file,
-            text,
-            &[("listen", "\"IP:port\" to bind, or \"fd:N\""), ("plant", "the plant's \"IP:port\"")],
-        )?;
-        parse_json(file, text)
-    }
-
-    /// Check every field.
-    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
-        let mut v = Validator::default();
-        v.int_range("period_us", self.period_us, 100, 1_000_000);
-        if let Some(d) = self.deadline_us {
-            v.int_range("deadline_us", d, 1, self.period_us.max(1).saturating_mul(10));
-        }
-        if self.mode == ControlMode::Deterministic {
-            v.fail("mode", "\"deterministic\"", "\"filtered\", \"unfiltered\" or \"open-loop\" (deterministic needs the true state: simulation only)");
-        }
-        for (name, value) in self.physical.positive_fields() {
-            if !(value.is_finite() && value > 0.0) {
-                v.fail(&format!("physical.{name}"), value, "a finite number > 0");
-            }
-        }
-        v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
-        self.filter.validate(&mut v, "filter.", false);
-        self.control.validate(&mut v, "control.");
-        v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
-        v.int_range("plant_command_timeout_ms", self.plant_command_timeout_ms, 0, 3_600_000);
-        v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
-        v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
-        if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
-            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, crate::core::config::U_MAX_CAL_CM2_S_K);
-        }
-        let p = &self.plausibility;
-        v.range("plausibility.temperature_min_k", p.temperature_min_k, 0.0, 5000.0);
-        v.range("plausibility.temperature_max_k", p.temperature_max_k, p.temperature_min_k, 5000.0);
-        let g = &self.innovation_gate;
-        v.range_open_low("innovation_gate.noise_sd_k", g.noise_sd_k, 0.0, 1000.0);
-        v.range_open_low("innovation_gate.threshold", g.threshold, 0.0, 1e6);
-        v.int_range("innovation_gate.max_consecutive", u64::from(g.max_consecutive), 1, 1_000_000);
-        self.rt.validate(&mut v);
-        v.int_range("rt.spin_us", self.rt.spin_us, 0, self.period_us / 2);
-        if self.align.enabled {
-            v.int_range("align.lead_us", self.align.lead_us, 0, self.period_us / 2);
-            v.int_range(
-                "align.max_wait_us",
-                self.align.max_wait_us,
-                0,
-                self.period_us.saturating_mul(9) / 10,
-            );
-        }
-        v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
-        v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
-        v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
-        v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
-        self.log.validate(&mut v);
-        self.recorder.validate(&mut v);
-        v.finish(file)
-    }
-
-    /// The deadline, µs.
-    pub fn deadline_us(&self) -> u64 {
-        self.deadline_us.unwrap_or(self.period_us)
-    }
-
-    /// The settings of the pure core, with `key` for the samples.
-    pub fn core_settings(&self, key: Option<Key>, model: &Cstr) -> CoreSettings {
-        CoreSettings {
-            mode: self.mode,
-            plant: self.plant,
-            key,
-            plausibility: Plausibility {
-                temperature_min_k: self.plausibility.temperature_min_k,
-                temperature_max_k: self.plausibility.temperature_max_k,
-            },
-            sample_timeout_ns: self.sample_timeout_ms * 1_000_000,
-            plant_command_timeout_ns: self.plant_command_timeout_ms * 1_000_000,
-            max_consecutive_misses: self.max_consecutive_misses,
-            filter_recovery_samples: self.filter_recovery_samples,
-            filter_max_failures: self.filter.failures.max_failures,
-            filter_failure_window_s: self.filter.failures.window_s,
-            fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
-            open_loop_u_cal_cm2_s_k: self.control.open_loop_u_cal_cm2_s_k,
-            u_bounds_cal_cm2_s_k: (
-                self.control.u_lower_cal_cm2_s_k,
-                self.control.u_upper_cal_cm2_s_k,
-            ),
-            gate: self.innovation_gate.enabled.then(|| crate::core::controller::InnovationGate {
-                r: (self.innovation_gate.noise_sd_k / model.scales.t0).powi(2),
-                threshold: self.innovation_gate.threshold,
-                max_consecutive: self.innovation_gate.max_consecutive,
-            }),
-        }
-    }
-
-    /// The run-time change (SIGHUP) to this configuration, for a core of `model`; what the
-    /// loop applies, and what a replay applies at the recorded tick.
-    pub fn reconfig(&self, model: &Cstr) -> rt_loop::Reconfig {
-        rt_loop::Reconfig {
-            law: self.law(model),
-            snapshot_every: snapshot_every(self),
-            open_loop_u_cal_cm2_s_k: self.control.open_loop_u_cal_cm2_s_k,
-            fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
-            u_bounds_cal_cm2_s_k: (
-                self.control.u_lower_cal_cm2_s_k,
-                self.control.u_upper_cal_cm2_s_k,
-            ),
-        }
-    }
-
-    /// U in fail-safe mode.
-    pub fn fail_safe_u(&self) -> f64 {
-        self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.control.u_upper_cal_cm2_s_k)
-    }
-
-    /// The law of Eq. (26) for the CSTR from the control settings.
-    pub fn law(&self, model: &Cstr) -> BangBang<2, 1> {
-        self.control.law(model)
-    }
-
-    /// The core this configuration runs, with `key` for the samples, started at monotonic
-    /// `now_ns`; the errors name the filter settings it refuses.
-    pub fn core(
-        &self,
-        key: Option<Key>,
-        now_ns: u64,
-    ) -> Result<ControllerCore, Vec<crate::core::config::FieldError>> {
-        let model = self.physical.groups();
-        let est = Estimator::new(&self.filter, model, Vector2::zeros(), self.sample_period_s)?;
-        Ok(ControllerCore::new(
-            self.core_settings(key, &model),
-            est,
-            self.law(&model),
-            model,
-            now_ns,
-        ))
-    }
-}
-
-/// Ticks between periodic snapshots.
-fn snapshot_every(cfg: &ControllerConfig) -> u64 {
-    ((cfg.stats_interval_s * 1e6) / cfg.period_us as f64).round().max(1.0) as u64
-}
-
-/// The fields SIGHUP may change; anything else needs a restart.
-pub const RELOADABLE: [&str; 3] = ["log.level", "stats_interval_s", "control"];
-
-/// Check that `new` differs from `old` only in what can change at run time; the error names
-/// the fields that cannot.
-pub fn check_reload(old: &ControllerConfig, new: &ControllerConfig) -> Result<(), String> {
-    let a = serde_json::to_value(old).unwrap_or_default();
-    let b = serde_json::to_value(new).unwrap_or_default();
-    let mut fixed = Vec::new();
-    if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
-        for (k, va) in a {
-            let vb = b.get(k).unwrap_or(&serde_json::Value::Null);
-            if va == vb || k == "stats_interval_s" || k == "control" {
-                continue;
-            }
-            if k == "log" && va.get("target") == vb.get("target") {
-                continue;
-            }
-            fixed.push(if k == "log" { "log.target".to_string() } else { k.clone() });
-        }
-    }
-    if fixed.is_empty() {
-        Ok(())
-    } else {
-        Err(format!(
-            "cannot change at run time: {} (only {} can; restart to apply the rest)",
-            fixed.join(", "),
-            RELOADABLE.join(", ")
-        ))
-    }
-}
-
 /// An event for the running daemon.
 #[derive(Debug)]
 pub enum Event {
     /// Stop (SIGTERM, SIGINT).
     Shutdown,
-    /// Re-read configuration (SIGHUP): the parsed and validated file, or why it is not.
-    Reload(Box<Result<ControllerConfig, String>>),
+    /// Re-read configuration (SIGHUP): the file's setup, or why it does not load.
+    Reload(Box<Result<ControllerSetup, ConfigError>>),
 }
 
 fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
@@ -634,15 +290,16 @@ pub struct LoopEnds {
     pub heartbeat: Arc<AtomicU64>,
 }
 
-/// The loop `cfg` describes, on `clock` and `socket`, running `core` and signing with `key`;
+/// The loop `setup` describes, on `clock` and `socket`, running `core` and signing with `key`;
 /// and the other ends of its queues. The daemon and the tests build it alike.
 pub fn build_loop<C: Clock, E: Datagrams>(
-    cfg: &ControllerConfig,
+    setup: &ControllerSetup,
     clock: C,
     socket: E,
     key: Option<Key>,
     core: ControllerCore,
 ) -> (RtLoop<C, E>, LoopEnds) {
+    let cfg = setup.config();
     let period_ns = cfg.period_us * 1000;
     let now = clock.monotonic_ns();
     let (rec_tx, rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
@@ -659,17 +316,14 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         // Re-laid by the loop when it starts; the grid is absolute from there.
         schedule: Schedule::new(now + period_ns, period_ns),
         tracker: DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
-        snapshot_every: snapshot_every(cfg),
+        snapshot_every: setup.reconfig().snapshot_every,
         records: rec_tx,
         snapshots: snap_tx,
         stop: stop.clone(),
         heartbeat: heartbeat.clone(),
         final_fail_safe: true,
         reconfig: reconf_rx,
-        align: cfg.align.enabled.then_some(rt_loop::Align {
-            lead_ns: cfg.align.lead_us * 1000,
-            max_wait_ns: cfg.align.max_wait_us * 1000,
-        }),
+        align: setup.align(),
         spin_ns: cfg.rt.spin_us * 1000,
         started_ns: now,
         cpu_at_start_ns: 0,
@@ -722,18 +376,17 @@ where
 /// Run the daemon on a bound socket until `shutdown` resolves; returns the final report
 /// (also written to `stats_path`).
 pub async fn run(
-    cfg: ControllerConfig,
+    setup: ControllerSetup,
     socket: UdpSocket,
     mut events: tokio::sync::mpsc::Receiver<Event>,
     log: crate::runtime::service::LogHandle,
 ) -> Result<Report> {
-    let mut cfg = cfg;
-    let model = cfg.physical.groups();
+    let mut setup = setup;
+    let cfg = setup.config();
+    let model = setup.model();
     let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
     let now = os::monotonic_now_ns();
-    let core = cfg.core(key.clone(), now).map_err(|e| {
-        anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
-    })?;
+    let core = setup.core(key.clone(), now);
     let mut seen = CoreCounters::default();
     let mut stats = Stats::new(
         model,
@@ -743,15 +396,15 @@ pub async fn run(
         cfg.deadline_us() as f64,
     )?;
     let local = socket.local_addr().ok();
-    let opts = cfg.rt.options();
+    let opts = setup.rt_options().clone();
     // Held until this function returns, after the loop has stopped.
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
-    let mut recording = start_recorder(&cfg, key.as_ref(), now)?;
+    let mut recording = start_recorder(cfg, key.as_ref(), now)?;
     let (thread, ends, ready_rx) = match TestHooks::from_env()? {
         None => {
-            let (mut rt_loop, ends) = build_loop(&cfg, os::OsClock, socket, key, core);
+            let (mut rt_loop, ends) = build_loop(&setup, os::OsClock, socket, key, core);
             rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
             (thread, ends, ready)
@@ -768,7 +421,7 @@ pub async fn run(
                 delay_ns: h.inject_delay_us * 1000,
                 sends: 0,
             };
-            let (mut rt_loop, ends) = build_loop(&cfg, clock, socket, key, core);
+            let (mut rt_loop, ends) = build_loop(&setup, clock, socket, key, core);
             rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
             (thread, ends, ready)
@@ -782,32 +435,13 @@ pub async fn run(
         heartbeat,
     } = ends;
     match ready_rx.recv() {
-        Ok(Ok(applied)) => tracing::info!(
-            listen = %local.map_or("?".into(), |a| a.to_string()),
-            plant = %cfg.plant,
-            period_us = cfg.period_us,
-            deadline_us = cfg.deadline_us(),
-            mode = cfg.mode.as_str(),
-            rt = %applied,
-            cpu_dma_latency_us = cfg.rt.cpu_dma_latency_us,
-            "controller loop running"
-        ),
+        Ok(Ok(applied)) => log_running(setup.config(), local, &applied),
         Ok(Err(e)) => {
             let _ = thread.join();
             return Err(anyhow!("real-time setup of the loop thread failed: {e}"));
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
-    tracing::warn!(
-        mode = "fail-safe",
-        fail_safe_reasons = FailSafeReasons(FailSafeReasons::NO_SAMPLES).describe(),
-        fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
-        "fail-safe until the first valid sample"
-    );
-    crate::runtime::service::notify(&[
-        sd_notify::NotifyState::Ready,
-        sd_notify::NotifyState::Status("running, awaiting samples"),
-    ]);
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let wd_interval = crate::runtime::service::watchdog_interval();
@@ -822,28 +456,8 @@ pub async fn run(
             ev = events.recv() => match ev {
                 None | Some(Event::Shutdown) => break,
                 Some(Event::Reload(r)) => {
-                    let applied = (*r).and_then(|new| {
-                        check_reload(&cfg, &new)?;
-                        let r = new.reconfig(&model);
-                        reconf_tx.push(r).map_err(|_| "the loop has not taken the previous reload yet; try again".to_string())?;
-                        if let Some(rec) = &recording {
-                            // The writer pairs it with the loop's event of the change.
-                            let _ = rec.reconfigs.send(serde_json::to_value(&new).unwrap_or_default());
-                        }
-                        log.set_level(&new.log.level).map_err(|e| e.to_string())?;
-                        Ok(new)
-                    });
-                    match applied {
-                        Ok(new) => {
-                            tracing::info!(
-                                log_level = new.log.level.as_str(),
-                                stats_interval_s = new.stats_interval_s,
-                                u_lower_cal_cm2_s_k = new.control.u_lower_cal_cm2_s_k,
-                                u_upper_cal_cm2_s_k = new.control.u_upper_cal_cm2_s_k,
-                                "SIGHUP: configuration reloaded"
-                            );
-                            cfg = new;
-                        }
+                    match reload(&setup, *r, &mut reconf_tx, recording.as_ref(), &log) {
+                        Ok(new) => setup = new,
                         Err(e) => tracing::error!(error = %e, "SIGHUP: configuration not reloaded, keeping the running one"),
                     }
                 }
@@ -873,26 +487,91 @@ pub async fn run(
     }
     let mut report = stats.report(&exit.snapshot);
     if let Some(rec) = recording {
-        rec.stop.store(true, Ordering::Release);
-        let w = tokio::task::spawn_blocking(move || rec.thread.join())
-            .await
-            .map_err(|e| anyhow!("joining the recorder: {e}"))?
-            .map_err(|_| anyhow!("the recorder thread panicked"))?;
-        if let Some(e) = &w.error {
-            tracing::error!(error = %e, "recording incomplete");
-        }
-        tracing::info!(
-            records = w.records_written,
-            bytes = w.bytes_written,
-            files = w.files_started,
-            events_lost = w.events_lost,
-            first_file = %w.first_file.as_deref().map_or("".into(), |p| p.display().to_string()),
-            "recording closed"
-        );
-        report.recorder = Some(w);
+        report.recorder = Some(close_recorder(rec).await?);
     }
+    finish(setup.config(), &report)?;
+    Ok(report)
+}
+
+/// The loop thread is running, its real-time set-up `applied`: say so, and that it is
+/// fail-safe until the first sample; tell systemd it is ready.
+fn log_running(cfg: &ControllerConfig, local: Option<SocketAddr>, applied: &str) {
+    tracing::info!(
+        listen = %local.map_or("?".into(), |a| a.to_string()),
+        plant = %cfg.plant,
+        period_us = cfg.period_us,
+        deadline_us = cfg.deadline_us(),
+        mode = cfg.mode.as_str(),
+        rt = %applied,
+        cpu_dma_latency_us = cfg.rt.cpu_dma_latency_us,
+        "controller loop running"
+    );
+    tracing::warn!(
+        mode = "fail-safe",
+        fail_safe_reasons = FailSafeReasons(FailSafeReasons::NO_SAMPLES).describe(),
+        fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
+        "fail-safe until the first valid sample"
+    );
+    crate::runtime::service::notify(&[
+        sd_notify::NotifyState::Ready,
+        sd_notify::NotifyState::Status("running, awaiting samples"),
+    ]);
+}
+
+/// Apply a SIGHUP's configuration `new` to the running loop (its run-time part, through
+/// `reconf_tx`) and to the logging; returns the setup now running. On an error nothing has
+/// changed, but for a log level that did not apply after the loop took the rest.
+fn reload(
+    running: &ControllerSetup,
+    new: Result<ControllerSetup, ConfigError>,
+    reconf_tx: &mut rtrb::Producer<rt_loop::Reconfig>,
+    recording: Option<&Recording>,
+    log: &crate::runtime::service::LogHandle,
+) -> Result<ControllerSetup, ReloadError> {
+    let new = new?;
+    running.check_reload(&new)?;
+    reconf_tx.push(new.reconfig()).map_err(|_| ReloadError::Busy)?;
+    if let Some(rec) = recording {
+        // The writer pairs it with the loop's event of the change.
+        let _ = rec.reconfigs.send(serde_json::to_value(new.config()).unwrap_or_default());
+    }
+    let cfg = new.config();
+    log.set_level(&cfg.log.level).map_err(ReloadError::LogLevel)?;
+    tracing::info!(
+        log_level = cfg.log.level.as_str(),
+        stats_interval_s = cfg.stats_interval_s,
+        u_lower_cal_cm2_s_k = cfg.control.u_lower_cal_cm2_s_k,
+        u_upper_cal_cm2_s_k = cfg.control.u_upper_cal_cm2_s_k,
+        "SIGHUP: configuration reloaded"
+    );
+    Ok(new)
+}
+
+/// Stop the recorder's writer and wait for its report.
+async fn close_recorder(rec: Recording) -> Result<crate::runtime::recorder::WriterReport> {
+    rec.stop.store(true, Ordering::Release);
+    let w = tokio::task::spawn_blocking(move || rec.thread.join())
+        .await
+        .map_err(|e| anyhow!("joining the recorder: {e}"))?
+        .map_err(|_| anyhow!("the recorder thread panicked"))?;
+    if let Some(e) = &w.error {
+        tracing::error!(error = %e, "recording incomplete");
+    }
+    tracing::info!(
+        records = w.records_written,
+        bytes = w.bytes_written,
+        files = w.files_started,
+        events_lost = w.events_lost,
+        first_file = %w.first_file.as_deref().map_or("".into(), |p| p.display().to_string()),
+        "recording closed"
+    );
+    Ok(w)
+}
+
+/// Write the final report to `stats_path` and log its summary.
+fn finish(cfg: &ControllerConfig, report: &Report) -> Result<()> {
     if let Some(path) = &cfg.stats_path {
-        let text = serde_json::to_string_pretty(&report)? + "\n";
+        let text = serde_json::to_string_pretty(report)? + "\n";
         crate::runtime::files::write_output(path, &text)
             .with_context(|| format!("cannot write stats to {}", path.display()))?;
     }
@@ -908,7 +587,7 @@ pub async fn run(
         telemetry_rows = report.telemetry_rows,
         "controller stopped"
     );
-    Ok(report)
+    Ok(())
 }
 
 fn drain(

@@ -518,7 +518,7 @@ mod tests {
     use crate::core::faults::{ExecDelay, Stall};
     use crate::core::protocol::Sample;
     use crate::runtime::controller::virtual_rt::{VirtualClock, VirtualSocket};
-    use crate::runtime::controller::{ControllerConfig, build_loop};
+    use crate::runtime::controller::{ControllerConfig, ControllerSetup, build_loop};
 
     const US: u64 = 1_000;
     const MS: u64 = 1_000_000;
@@ -605,8 +605,9 @@ mod tests {
     ) -> (LoopExit, Vec<TickRecord>) {
         let (mut clock, mut socket) = VirtualClock::with_socket(0);
         script(&mut clock, &mut socket);
-        let core = cfg.core(None, 0).unwrap();
-        let (rt_loop, mut ends) = build_loop(cfg, clock, socket, None, core);
+        let setup = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+        let core = setup.core(None, 0);
+        let (rt_loop, mut ends) = build_loop(&setup, clock, socket, None, core);
         let mut rt_loop = rt_loop;
         rt_loop.socket.stop_after(ticks, ends.stop.clone());
         let exit = rt_loop.run();

@@ -1,0 +1,443 @@
+//! The controller daemon's configuration: the raw file ([`ControllerConfig`], serde, defaults
+//! filled in) and what it describes once validated ([`ControllerSetup`]: the core's settings,
+//! the checked filter, the law and the other run-time values, built once). `load`, `parse`,
+//! `check-config` and SIGHUP all go through [`ControllerSetup::new`].
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use crate::core::config::{
+    ConfigError, ControlSpec, FilterSpec, Validator, parse_json, require_fields,
+};
+use crate::core::control::{BangBang, ControlMode};
+use crate::core::controller::{ControllerCore, CoreSettings, InnovationGate, Reconfig};
+use crate::core::estimator::Estimator;
+use crate::core::model::cstr::{Cstr, CstrPhysical};
+use crate::core::protocol::{Key, Plausibility};
+use crate::runtime::files::read_file;
+use crate::runtime::net::Endpoint;
+use crate::runtime::os::{RtOptions, RtSpec};
+
+use super::rt_loop::Align;
+
+/// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlignSpec {
+    /// Align ticks to sample arrivals.
+    pub enabled: bool,
+    /// Start a tick this long before a sample is expected, µs.
+    pub lead_us: u64,
+    /// Wait at most this long in a tick for its sample, µs (< the period).
+    pub max_wait_us: u64,
+}
+
+impl Default for AlignSpec {
+    fn default() -> Self {
+        AlignSpec { enabled: false, lead_us: 50, max_wait_us: 300 }
+    }
+}
+
+/// The innovation gate (config `innovation_gate`; see `crate::core::controller::InnovationGate`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GateSpec {
+    /// Gate samples on their normalised innovation squared.
+    pub enabled: bool,
+    /// Standard deviation of the measurement noise, K (error model I: about 46 K).
+    pub noise_sd_k: f64,
+    /// χ² threshold on the NIS, one degree of freedom (10.83: 99.9 %).
+    pub threshold: f64,
+    /// Consecutive rejections after which the filter restarts.
+    pub max_consecutive: u32,
+}
+
+impl Default for GateSpec {
+    fn default() -> Self {
+        GateSpec { enabled: true, noise_sd_k: 50.0, threshold: 10.83, max_consecutive: 20 }
+    }
+}
+
+/// Plausible temperatures (config `plausibility`): samples outside are rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlausibilitySpec {
+    /// Lowest plausible temperature, K.
+    pub temperature_min_k: f64,
+    /// Highest plausible temperature, K.
+    pub temperature_max_k: f64,
+}
+
+impl Default for PlausibilitySpec {
+    fn default() -> Self {
+        PlausibilitySpec { temperature_min_k: 200.0, temperature_max_k: 800.0 }
+    }
+}
+
+/// The controller's configuration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// The socket to bind: `IP:port` or `fd:N` (inherited).
+    pub listen: Endpoint,
+    /// The plant's address: the only source accepted, and where commands go.
+    pub plant: SocketAddr,
+    /// Loop period, µs (100..=1_000_000).
+    pub period_us: u64,
+    /// Deadline after the scheduled start, µs (default: one period).
+    pub deadline_us: Option<u64>,
+    /// `filtered`, `unfiltered` or `open-loop`.
+    pub mode: ControlMode,
+    /// The filter's model of the plant.
+    pub physical: CstrPhysical,
+    /// The plant's nominal sample period (plant time), s.
+    pub sample_period_s: f64,
+    /// The filter.
+    pub filter: FilterSpec,
+    /// The control law.
+    pub control: ControlSpec,
+    /// No valid sample for this long (wall time): fail-safe, ms.
+    pub sample_timeout_ms: u64,
+    /// The plant's `command_timeout_ms`: a stall of the controller longer than this has
+    /// sent the plant fail-safe on its own, so the filter restarts its covariance at the next
+    /// sample (`core::controller::CoreSettings::plant_command_timeout_ns`). 0: not known.
+    pub plant_command_timeout_ms: u64,
+    /// This many consecutive deadline misses: fail-safe (0: never).
+    pub max_consecutive_misses: u64,
+    /// Good samples after a filter failure before leaving fail-safe.
+    pub filter_recovery_samples: u32,
+    /// U in fail-safe mode; default: the upper bound (maximum cooling).
+    pub fail_safe_u_cal_cm2_s_k: Option<f64>,
+    /// Plausible temperatures.
+    pub plausibility: PlausibilitySpec,
+    /// Outlier rejection on the innovation.
+    pub innovation_gate: GateSpec,
+    /// Real-time options of the loop thread.
+    pub rt: RtSpec,
+    /// Phase alignment of the ticks to the samples.
+    pub align: AlignSpec,
+    /// Periodic stats report, s.
+    pub stats_interval_s: f64,
+    /// Final stats as JSON, written on exit.
+    pub stats_path: Option<PathBuf>,
+    /// Per-tick telemetry CSV.
+    pub telemetry_path: Option<PathBuf>,
+    /// Every n-th tick goes to the telemetry CSV.
+    pub telemetry_decimation: u64,
+    /// Capacity of the tick-record queue (ticks).
+    pub queue_capacity: usize,
+    /// SO_RCVBUF, bytes (0: system default).
+    pub socket_rcvbuf_bytes: usize,
+    /// HMAC-SHA256 key file (raw bytes or hex); null: the systemd credential `cstrctl.key`
+    /// if there is one, else unauthenticated.
+    pub key_file: Option<PathBuf>,
+    /// Logging.
+    pub log: crate::runtime::service::LogSpec,
+    /// The flight recorder (`crate::runtime::recorder`): every input of the core and every command,
+    /// for `cstrctl replay` and `cstrctl plot`.
+    pub recorder: crate::runtime::recorder::RecorderSpec,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig {
+            listen: Endpoint::Addr(([127, 0, 0, 1], 9100).into()),
+            plant: ([127, 0, 0, 1], 9101).into(),
+            period_us: 1000,
+            deadline_us: None,
+            mode: ControlMode::Filtered,
+            physical: CstrPhysical::default(),
+            sample_period_s: 0.1,
+            filter: FilterSpec::default(),
+            control: ControlSpec::default(),
+            sample_timeout_ms: 500,
+            plant_command_timeout_ms: 1000,
+            max_consecutive_misses: 10,
+            filter_recovery_samples: 20,
+            fail_safe_u_cal_cm2_s_k: None,
+            plausibility: PlausibilitySpec::default(),
+            innovation_gate: GateSpec::default(),
+            rt: RtSpec::default(),
+            align: AlignSpec::default(),
+            stats_interval_s: 10.0,
+            stats_path: None,
+            telemetry_path: None,
+            telemetry_decimation: 1,
+            queue_capacity: 1 << 16,
+            socket_rcvbuf_bytes: 1 << 20,
+            key_file: None,
+            log: crate::runtime::service::LogSpec::default(),
+            recorder: crate::runtime::recorder::RecorderSpec::default(),
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// Check every field.
+    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let mut v = Validator::default();
+        v.int_range("period_us", self.period_us, 100, 1_000_000);
+        if let Some(d) = self.deadline_us {
+            v.int_range("deadline_us", d, 1, self.period_us.max(1).saturating_mul(10));
+        }
+        if self.mode == ControlMode::Deterministic {
+            v.fail("mode", "\"deterministic\"", "\"filtered\", \"unfiltered\" or \"open-loop\" (deterministic needs the true state: simulation only)");
+        }
+        for (name, value) in self.physical.positive_fields() {
+            if !(value.is_finite() && value > 0.0) {
+                v.fail(&format!("physical.{name}"), value, "a finite number > 0");
+            }
+        }
+        v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
+        self.filter.validate(&mut v, "filter.", false);
+        self.control.validate(&mut v, "control.");
+        v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
+        v.int_range("plant_command_timeout_ms", self.plant_command_timeout_ms, 0, 3_600_000);
+        v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
+        v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
+        if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
+            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, crate::core::config::U_MAX_CAL_CM2_S_K);
+        }
+        let p = &self.plausibility;
+        v.range("plausibility.temperature_min_k", p.temperature_min_k, 0.0, 5000.0);
+        v.range("plausibility.temperature_max_k", p.temperature_max_k, p.temperature_min_k, 5000.0);
+        let g = &self.innovation_gate;
+        v.range_open_low("innovation_gate.noise_sd_k", g.noise_sd_k, 0.0, 1000.0);
+        v.range_open_low("innovation_gate.threshold", g.threshold, 0.0, 1e6);
+        v.int_range("innovation_gate.max_consecutive", u64::from(g.max_consecutive), 1, 1_000_000);
+        self.rt.validate(&mut v);
+        v.int_range("rt.spin_us", self.rt.spin_us, 0, self.period_us / 2);
+        if self.align.enabled {
+            v.int_range("align.lead_us", self.align.lead_us, 0, self.period_us / 2);
+            v.int_range(
+                "align.max_wait_us",
+                self.align.max_wait_us,
+                0,
+                self.period_us.saturating_mul(9) / 10,
+            );
+        }
+        v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
+        v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
+        v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
+        v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
+        self.log.validate(&mut v);
+        self.recorder.validate(&mut v);
+        v.finish(file)
+    }
+
+    /// The deadline, µs.
+    pub fn deadline_us(&self) -> u64 {
+        self.deadline_us.unwrap_or(self.period_us)
+    }
+
+    /// U in fail-safe mode.
+    pub fn fail_safe_u(&self) -> f64 {
+        self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.control.u_upper_cal_cm2_s_k)
+    }
+
+    /// Ticks between periodic snapshots.
+    fn snapshot_every(&self) -> u64 {
+        ((self.stats_interval_s * 1e6) / self.period_us as f64).round().max(1.0) as u64
+    }
+}
+
+/// A controller configuration, validated, and the run-time values it describes, built once:
+/// what the daemon runs, what SIGHUP hands the loop, what `check-config` checks.
+#[derive(Debug, Clone)]
+pub struct ControllerSetup {
+    config: ControllerConfig,
+    model: Cstr,
+    /// The core's settings, without the key (resolved when the daemon starts).
+    settings: CoreSettings,
+    /// The filter at its prior: every core starts from a copy.
+    estimator: Estimator,
+    reconfig: Reconfig,
+    rt: RtOptions,
+    align: Option<Align>,
+}
+
+impl ControllerSetup {
+    /// Read, parse and validate a file.
+    pub fn load(path: &Path) -> Result<ControllerSetup, ConfigError> {
+        let file = path.display().to_string();
+        let text = read_file(path)?;
+        ControllerSetup::parse(&file, &text)
+    }
+
+    /// Parse and validate a file's text. `listen` and `plant` must be given: `{}` is not a
+    /// controller config. The defaults of the other fields are safe, but a controller that
+    /// binds some default port and commands whatever answers on another is not.
+    pub fn parse(file: &str, text: &str) -> Result<ControllerSetup, ConfigError> {
+        require_fields(
+            file,
+            text,
+            &[("listen", "\"IP:port\" to bind, or \"fd:N\""), ("plant", "the plant's \"IP:port\"")],
+        )?;
+        ControllerSetup::new(file, parse_json(file, text)?)
+    }
+
+    /// Validate `config` (from `file`, which the errors name) and build what it describes.
+    pub fn new(file: &str, config: ControllerConfig) -> Result<ControllerSetup, ConfigError> {
+        config.validate(file)?;
+        ControllerSetup::in_process(file, config)
+    }
+
+    /// What `config` describes for a core run in process (`sim`, a replay, the closed loop
+    /// of the tests), checking only the filter, as the core needs: a simulated case may be
+    /// `deterministic`, which the daemon refuses, and a recording replays under the rules it
+    /// was made with.
+    pub fn in_process(
+        file: &str,
+        config: ControllerConfig,
+    ) -> Result<ControllerSetup, ConfigError> {
+        let model = config.physical.groups();
+        // Beyond the field checks, the filter refuses a P(0) it cannot factor.
+        let estimator =
+            Estimator::new(&config.filter, model, Vector2::zeros(), config.sample_period_s)
+                .map_err(|errors| ConfigError::Invalid { file: file.to_string(), errors })?;
+        let c = &config;
+        let law = c.control.law(&model);
+        let u_bounds = (c.control.u_lower_cal_cm2_s_k, c.control.u_upper_cal_cm2_s_k);
+        let settings = CoreSettings {
+            mode: c.mode,
+            plant: c.plant,
+            key: None,
+            plausibility: Plausibility {
+                temperature_min_k: c.plausibility.temperature_min_k,
+                temperature_max_k: c.plausibility.temperature_max_k,
+            },
+            sample_timeout_ns: c.sample_timeout_ms * 1_000_000,
+            plant_command_timeout_ns: c.plant_command_timeout_ms * 1_000_000,
+            max_consecutive_misses: c.max_consecutive_misses,
+            filter_recovery_samples: c.filter_recovery_samples,
+            filter_max_failures: c.filter.failures.max_failures,
+            filter_failure_window_s: c.filter.failures.window_s,
+            fail_safe_u_cal_cm2_s_k: c.fail_safe_u(),
+            open_loop_u_cal_cm2_s_k: c.control.open_loop_u_cal_cm2_s_k,
+            u_bounds_cal_cm2_s_k: u_bounds,
+            gate: c.innovation_gate.enabled.then(|| InnovationGate {
+                r: (c.innovation_gate.noise_sd_k / model.scales.t0).powi(2),
+                threshold: c.innovation_gate.threshold,
+                max_consecutive: c.innovation_gate.max_consecutive,
+            }),
+        };
+        let reconfig = Reconfig {
+            law,
+            snapshot_every: c.snapshot_every(),
+            open_loop_u_cal_cm2_s_k: c.control.open_loop_u_cal_cm2_s_k,
+            fail_safe_u_cal_cm2_s_k: c.fail_safe_u(),
+            u_bounds_cal_cm2_s_k: u_bounds,
+        };
+        let align = c.align.enabled.then_some(Align {
+            lead_ns: c.align.lead_us * 1000,
+            max_wait_ns: c.align.max_wait_us * 1000,
+        });
+        let rt = c.rt.options();
+        Ok(ControllerSetup { config, model, settings, estimator, reconfig, rt, align })
+    }
+
+    /// The configuration (validated, defaults filled in): what the recorder writes and
+    /// `check-config` prints.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.config
+    }
+
+    /// The configuration, by value.
+    pub fn into_config(self) -> ControllerConfig {
+        self.config
+    }
+
+    /// The filter's model of the plant (the law's and the reports' units).
+    pub fn model(&self) -> Cstr {
+        self.model
+    }
+
+    /// The settings of the pure core, with `key` for the samples.
+    pub fn core_settings(&self, key: Option<Key>) -> CoreSettings {
+        CoreSettings { key, ..self.settings.clone() }
+    }
+
+    /// The law of Eq. (26) for the CSTR from the control settings.
+    pub fn law(&self) -> &BangBang<2, 1> {
+        &self.reconfig.law
+    }
+
+    /// The run-time part (what SIGHUP may change): what the loop applies, and what a replay
+    /// applies at the recorded tick.
+    pub fn reconfig(&self) -> Reconfig {
+        self.reconfig
+    }
+
+    /// The real-time options of the loop thread.
+    pub fn rt_options(&self) -> &RtOptions {
+        &self.rt
+    }
+
+    /// Phase alignment of the ticks to the samples; None: off.
+    pub fn align(&self) -> Option<Align> {
+        self.align
+    }
+
+    /// The core this configuration runs, with `key` for the samples, started at monotonic
+    /// `now_ns`.
+    pub fn core(&self, key: Option<Key>, now_ns: u64) -> ControllerCore {
+        ControllerCore::new(
+            self.core_settings(key),
+            self.estimator.clone(),
+            self.reconfig.law,
+            self.model,
+            now_ns,
+        )
+    }
+
+    /// Check that `new` differs from this one only in what can change at run time
+    /// ([`RELOADABLE`]); the error names the fields that cannot.
+    pub fn check_reload(&self, new: &ControllerSetup) -> Result<(), ReloadError> {
+        let a = serde_json::to_value(&self.config).unwrap_or_default();
+        let b = serde_json::to_value(&new.config).unwrap_or_default();
+        let mut fields = Vec::new();
+        if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
+            for (k, va) in a {
+                let vb = b.get(k).unwrap_or(&serde_json::Value::Null);
+                if va == vb || k == "stats_interval_s" || k == "control" {
+                    continue;
+                }
+                if k == "log" && va.get("target") == vb.get("target") {
+                    continue;
+                }
+                fields.push(if k == "log" { "log.target".to_string() } else { k.clone() });
+            }
+        }
+        if fields.is_empty() { Ok(()) } else { Err(ReloadError::NotReloadable { fields }) }
+    }
+}
+
+/// The fields SIGHUP may change; anything else needs a restart.
+pub const RELOADABLE: [&str; 3] = ["log.level", "stats_interval_s", "control"];
+
+/// Why a SIGHUP did not change the running configuration (it keeps running unchanged).
+#[derive(Debug, thiserror::Error)]
+pub enum ReloadError {
+    /// The file does not load.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// It changes fields that only a restart can (named, in the file's order).
+    #[error(
+        "cannot change at run time: {} (only {} can; restart to apply the rest)",
+        .fields.join(", "),
+        RELOADABLE.join(", ")
+    )]
+    NotReloadable {
+        /// The fields.
+        fields: Vec<String>,
+    },
+    /// The loop's queue of changes is full.
+    #[error("the loop has not taken the previous reload yet; try again")]
+    Busy,
+    /// The new log level cannot be applied.
+    #[error("{0}")]
+    LogLevel(anyhow::Error),
+}
