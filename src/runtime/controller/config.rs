@@ -441,3 +441,131 @@ pub enum ReloadError {
     #[error("{0}")]
     LogLevel(anyhow::Error),
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::service::LogTarget;
+
+    const MINIMAL: &str = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9" }"#;
+
+    fn setup(cfg: ControllerConfig) -> ControllerSetup {
+        ControllerSetup::new("c.json", cfg).unwrap()
+    }
+
+    fn running() -> ControllerSetup {
+        ControllerSetup::parse("c.json", MINIMAL).unwrap()
+    }
+
+    #[test]
+    fn a_reload_that_changes_a_field_fixed_at_start_is_refused_naming_the_field() {
+        let old = running();
+        let new = setup(ControllerConfig { period_us: 2000, ..old.config().clone() });
+        let e = old.check_reload(&new).unwrap_err();
+        match &e {
+            ReloadError::NotReloadable { fields } => assert_eq!(fields, &["period_us"]),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(
+            e.to_string(),
+            "cannot change at run time: period_us (only log.level, stats_interval_s, control \
+             can; restart to apply the rest)"
+        );
+        // The log's target is fixed too; its level is not. Every fixed field is named.
+        let mut cfg = old.config().clone();
+        cfg.log.target = LogTarget::Stderr;
+        cfg.log.level = "debug".into();
+        cfg.sample_timeout_ms += 1;
+        let Err(ReloadError::NotReloadable { fields }) = old.check_reload(&setup(cfg)) else {
+            panic!("accepted")
+        };
+        assert_eq!(fields, ["log.target", "sample_timeout_ms"]);
+    }
+
+    #[test]
+    fn a_reload_of_the_reloadable_fields_is_accepted_and_carries_them_to_the_loop() {
+        let old = running();
+        let mut cfg = old.config().clone();
+        cfg.log.level = "debug".into();
+        cfg.stats_interval_s = 2.0;
+        cfg.control.u_upper_cal_cm2_s_k = 1e-3;
+        let new = setup(cfg);
+        old.check_reload(&new).unwrap();
+        let r = new.reconfig();
+        assert_eq!(r.u_bounds_cal_cm2_s_k, (0.0, 1e-3));
+        // No fail_safe_u given: the upper bound, as it is now.
+        assert_eq!(r.fail_safe_u_cal_cm2_s_k, 1e-3);
+        // 2 s of 1 ms ticks.
+        assert_eq!(r.snapshot_every, 2000);
+        assert_eq!(r.law, new.config().control.law(&new.model()));
+        assert_ne!(r.law, *old.law());
+    }
+
+    #[test]
+    fn the_setup_refuses_what_validation_refuses_as_a_config_error_naming_the_field() {
+        let text = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9", "filter": { "m": -1 } }"#;
+        match ControllerSetup::parse("c.json", text).unwrap_err() {
+            ConfigError::Invalid { file, errors } => {
+                assert_eq!(file, "c.json");
+                assert_eq!(errors.len(), 1, "{errors:?}");
+                assert_eq!(errors[0].field, "filter.m");
+            }
+            other => panic!("{other:?}"),
+        }
+        // A file without the addresses is refused before any default is taken.
+        let e = ControllerSetup::parse("c.json", "{}").unwrap_err().to_string();
+        assert!(e.contains("field `listen`") && e.contains("field `plant`"), "{e}");
+        // `deterministic` is for simulation: refused by the daemon's setup, not in process.
+        let det = ControllerConfig { mode: ControlMode::Deterministic, ..running().into_config() };
+        let e = ControllerSetup::new("c.json", det.clone()).unwrap_err().to_string();
+        assert!(e.contains("field `mode`"), "{e}");
+        ControllerSetup::in_process("c.json", det).unwrap();
+    }
+
+    #[test]
+    fn the_core_settings_are_the_configs_in_the_cores_units() {
+        let cfg = ControllerConfig {
+            sample_timeout_ms: 700,
+            plant_command_timeout_ms: 0,
+            fail_safe_u_cal_cm2_s_k: Some(1e-3),
+            ..running().into_config()
+        };
+        let s = setup(cfg.clone());
+        let c = s.core_settings(None);
+        assert_eq!(c.plant, cfg.plant);
+        assert_eq!(c.sample_timeout_ns, 700_000_000);
+        assert_eq!(c.plant_command_timeout_ns, 0);
+        assert_eq!(c.fail_safe_u_cal_cm2_s_k, 1e-3);
+        assert_eq!(s.reconfig().fail_safe_u_cal_cm2_s_k, 1e-3);
+        assert!(c.key.is_none());
+        // The gate's R is its σ over the model's temperature scale, squared.
+        let g = c.gate.unwrap();
+        let t0 = s.model().scales.t0;
+        assert_eq!(g.r, (cfg.innovation_gate.noise_sd_k / t0).powi(2));
+        assert_eq!(s.align(), None);
+        let aligned = setup(ControllerConfig {
+            align: AlignSpec { enabled: true, lead_us: 40, max_wait_us: 200 },
+            ..cfg
+        });
+        assert_eq!(aligned.align(), Some(Align { lead_ns: 40_000, max_wait_ns: 200_000 }));
+    }
+
+    #[test]
+    fn two_cores_of_one_setup_start_alike() {
+        let s = running();
+        let (a, b) = (s.core(None, 5), s.core(None, 5));
+        assert_eq!(a.estimate(), b.estimate());
+        assert_eq!(
+            a.estimate(),
+            ControllerSetup::parse("c.json", MINIMAL).unwrap().core(None, 5).estimate()
+        );
+    }
+
+    #[test]
+    fn the_shipped_configs_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
+        for f in ["controller.json", "reactor2.json"] {
+            ControllerSetup::load(&dir.join(f)).unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+}
