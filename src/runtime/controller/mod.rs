@@ -4,6 +4,7 @@
 //! The pure core it wires is [`crate::core::controller`]: datagrams and ticks in, commands
 //! out; tested in simulated time.
 //!
+//! - [`config`]: the configuration file and the setup validated from it, once.
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
 //! - [`virtual_rt`]: a virtual clock and socket, to run the loop on scripted time in tests.
