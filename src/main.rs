@@ -120,7 +120,8 @@ enum Command {
         #[arg(required = true)]
         files: Vec<PathBuf>,
         /// Also replay the samples through this controller config and report the difference
-        /// (open loop: the plant did not see those commands).
+        /// (open loop: the plant did not see those commands; its filter integrates the
+        /// recorded ones).
         #[arg(long)]
         config: Option<PathBuf>,
         /// The HMAC key the recording was made with (default: the recorded `key_file`).

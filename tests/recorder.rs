@@ -309,6 +309,10 @@ fn other_settings_give_a_labelled_open_loop_difference() {
     assert_eq!(ol.ticks, 3000);
     assert_eq!(ol.samples_ok.0, ol.samples_ok.1);
     assert!(ol.ticks_u_differs > 0 && ol.u_changes.1 < ol.u_changes.0, "{ol:?}");
+    // Only the law changed: its filter, fed the U the plant was really sent, estimates
+    // exactly what the recorded one did, and refuses the same samples.
+    assert_eq!((ol.max_abs_dt_hat_k, ol.rms_dt_hat_k), (0.0, 0.0), "{ol:?}");
+    assert_eq!(ol.samples_rejected.0, ol.samples_rejected.1, "{ol:?}");
     let text = replay::text(&o, None);
     assert!(text.contains("OPEN LOOP") && text.contains("never sent"), "{text}");
     // The same settings: no difference at all.
@@ -359,4 +363,47 @@ fn recorder_settings_out_of_range_are_refused_by_name() {
     let bad = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9", "recorder": { "size": 1 } }"#;
     let e = ControllerConfig::parse("c.json", bad).unwrap_err().to_string();
     assert!(e.contains("size"), "{e}");
+}
+
+/// A recording made by `cstrctl hil` (a 35 s case at ×20 with a key and dropped, duplicated and
+/// reordered samples) with the code before the recorder was split into its format, queue,
+/// files and writer (commit 4a1d814): every later build must still read it and replay it bit
+/// for bit. Its key is beside it.
+const OLD_RECORDING: &str = "tests/data/recording-before-split.cstrrec";
+
+fn old_recording(other: Option<ControllerConfig>) -> replay::Outcome {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let key = cstrctl::runtime::files::load_key(&root.join("tests/data/recording-before-split.key"))
+        .unwrap();
+    let l = replay::load(&[root.join(OLD_RECORDING)]).unwrap();
+    replay::replay(&l, Options { key: Some(key), other, keep_ticks: false }).unwrap()
+}
+
+#[test]
+fn a_recording_made_before_the_split_still_replays_exactly() {
+    let o = old_recording(None);
+    assert!(o.exact() && !o.no_end, "{}", replay::text(&o, None));
+    // The counts `cstrctl replay` reported when the file was made.
+    assert_eq!((o.datagrams, o.commands, o.identical, o.last_tick), (326, 352, 352, Some(350)));
+}
+
+#[test]
+fn a_law_only_change_estimates_exactly_what_the_recording_did() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let l = replay::load(&[root.join(OLD_RECORDING)]).unwrap();
+    let cfg = replay::recorded_config(&l).unwrap();
+    let other = ControllerConfig {
+        control: cstrctl::core::config::ControlSpec {
+            singular_epsilon: 0.05,
+            min_dwell_s: 2.0,
+            ..cfg.control.clone()
+        },
+        ..cfg
+    };
+    let o = old_recording(Some(other));
+    assert!(o.exact());
+    let ol = o.open_loop.unwrap();
+    assert!(ol.ticks_u_differs > 0 && ol.u_changes.1 != ol.u_changes.0, "{ol:?}");
+    assert_eq!((ol.max_abs_dt_hat_k, ol.rms_dt_hat_k), (0.0, 0.0), "{ol:?}");
+    assert_eq!((ol.samples_ok.0, ol.samples_rejected.0), (ol.samples_ok.1, ol.samples_rejected.1));
 }

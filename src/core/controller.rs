@@ -499,6 +499,29 @@ impl ControllerCore {
         now_unix_ns: u64,
         consecutive_misses: u64,
     ) -> Command {
+        let cmd = self.decide(now_ns, consecutive_misses);
+        self.note_sent(cmd.u_cal_cm2_s_k, now_unix_ns);
+        cmd
+    }
+
+    /// As [`Self::poll_command`], but the plant is taken to have been sent
+    /// `applied_u_cal_cm2_s_k`, not this command's U: the filter and the law's accounting go
+    /// on with the input the plant really had. For `cstrctl replay --config`, where another
+    /// configuration answers recorded samples that came from the recorded commands.
+    pub fn poll_command_applied(
+        &mut self,
+        now_ns: u64,
+        now_unix_ns: u64,
+        consecutive_misses: u64,
+        applied_u_cal_cm2_s_k: f64,
+    ) -> Command {
+        let cmd = self.decide(now_ns, consecutive_misses);
+        self.note_sent(applied_u_cal_cm2_s_k, now_unix_ns);
+        cmd
+    }
+
+    /// The health update and the command of this tick (the input timeline not yet told).
+    fn decide(&mut self, now_ns: u64, consecutive_misses: u64) -> Command {
         let before = self.reasons;
         let timeout = self.s.plant_command_timeout_ns;
         if let Some(last) = self.last_command_ns.replace(now_ns)
@@ -542,6 +565,17 @@ impl ControllerCore {
         self.cmd_seq += 1;
         self.counters.commands += 1;
         self.counters.actuator = self.actuator.counts;
+        Command {
+            seq: self.cmd_seq,
+            reply_to: self.last.map_or(0, |l| l.seq),
+            u_cal_cm2_s_k: u_phys,
+            mode,
+        }
+    }
+
+    /// The plant was sent `u_phys` at `now_unix_ns`: a change of U splits the interval after
+    /// the last sample (see [`Self::poll_command`]).
+    fn note_sent(&mut self, u_phys: f64, now_unix_ns: u64) {
         let u_new = self.model.u_of(u_phys);
         if u_new != self.u_sent {
             self.counters.u_changes += 1;
@@ -553,12 +587,6 @@ impl ControllerCore {
                 }
             }
             self.u_sent = u_new;
-        }
-        Command {
-            seq: self.cmd_seq,
-            reply_to: self.last.map_or(0, |l| l.seq),
-            u_cal_cm2_s_k: u_phys,
-            mode,
         }
     }
 

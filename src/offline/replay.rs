@@ -1,7 +1,7 @@
 //! `cstrctl replay`: a recording (`crate::runtime::recorder`) fed through a fresh controller core at
 //! the recorded times, every command compared bit for bit with the one the daemon sent; and,
 //! with another configuration, the same samples through other settings (open loop: the plant
-//! never saw those commands).
+//! never saw those commands, so the other filter integrates with the recorded ones).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -308,7 +308,14 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         out.ticks.push(tick_record(&core, &cmd, p));
                     }
                     if let Some((o, acc)) = other.as_mut() {
-                        let oc = o.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
+                        // The plant applied the recorded command (`cmd`, checked identical
+                        // above), never the other's: the other filter integrates with it.
+                        let oc = o.poll_command_applied(
+                            p.now_ns,
+                            p.unix_ns,
+                            p.consecutive_misses,
+                            cmd.u_cal_cm2_s_k,
+                        );
                         acc.add(&core, &cmd, o, &oc, &model);
                     }
                 }
