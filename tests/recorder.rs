@@ -373,8 +373,9 @@ const OLD_RECORDING: &str = "tests/data/recording-before-split.cstrrec";
 
 fn old_recording(other: Option<ControllerConfig>) -> replay::Outcome {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let key = cstrctl::runtime::files::load_key(&root.join("tests/data/recording-before-split.key"))
-        .unwrap();
+    let key =
+        cstrctl::runtime::files::load_key(&root.join("tests/data/recording-before-split.key"))
+            .unwrap();
     let l = replay::load(&[root.join(OLD_RECORDING)]).unwrap();
     replay::replay(&l, Options { key: Some(key), other, keep_ticks: false }).unwrap()
 }
@@ -406,4 +407,21 @@ fn a_law_only_change_estimates_exactly_what_the_recording_did() {
     assert!(ol.ticks_u_differs > 0 && ol.u_changes.1 != ol.u_changes.0, "{ol:?}");
     assert_eq!((ol.max_abs_dt_hat_k, ol.rms_dt_hat_k), (0.0, 0.0), "{ol:?}");
     assert_eq!((ol.samples_ok.0, ol.samples_rejected.0), (ol.samples_ok.1, ol.samples_rejected.1));
+}
+
+#[test]
+fn the_recording_made_before_the_split_encodes_again_to_the_same_bytes() {
+    use cstrctl::core::recording::{self, Encoder};
+    let bytes = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join(OLD_RECORDING)).unwrap();
+    let (records, error) = recording::decode_file(&bytes);
+    assert_eq!(error, None);
+    let mut out = recording::preamble().to_vec();
+    let (mut enc, mut p) = (Encoder::default(), Vec::new());
+    for (offset, r) in &records {
+        assert_eq!(*offset, out.len() as u64);
+        p.clear();
+        enc.record(r, &mut p).unwrap();
+        recording::frame(&p, &mut out);
+    }
+    assert!(out == bytes, "the format written today differs from the one of the recording");
 }

@@ -15,6 +15,7 @@
 //! - [`config`]: the settings' schema (filter, law, plant) and their validation.
 //! - [`deadline`]: the loop's schedule and deadline bookkeeping.
 //! - [`protocol`]: the UDP wire format, HMAC keys, the rejection reasons, the replay window.
+//! - [`recording`]: the flight recorder's format on byte slices (events, records, framing).
 //! - [`session`]: a peer's sessions (a restarted peer, on top of the replay window).
 //! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream, and
 //!   scripted timing faults (stalls, execution delays).
@@ -34,4 +35,5 @@ pub mod model;
 pub mod noise;
 pub mod plant;
 pub mod protocol;
+pub mod recording;
 pub mod session;

@@ -13,7 +13,7 @@ use crate::core::deadline::{TickOutcome, TickTiming};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
 use crate::runtime::controller::ControllerConfig;
 use crate::runtime::controller::rt_loop::TickRecord;
-use crate::runtime::recorder::{self, FileRecords, Header, PollRecord, ReadError, Record};
+use crate::runtime::recorder::{self, EventKind, FileRecords, Header, ReadError, RecEvent, Record};
 
 /// The files of one run, in order, read.
 #[derive(Debug)]
@@ -281,24 +281,24 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         break 'files;
                     }
                 }
-                Record::Datagram { tick, now_ns, src, bytes } => {
+                Record::Event(ev) if ev.kind == EventKind::Datagram => {
                     out.datagrams += 1;
-                    out.last_tick = Some(*tick);
-                    let _ = core.handle_datagram(bytes, *src, *now_ns);
+                    out.last_tick = Some(ev.tick);
+                    let _ = core.handle_datagram(ev.bytes(), ev.src, ev.now_ns);
                     if let Some((o, _)) = other.as_mut() {
-                        let _ = o.handle_datagram(bytes, *src, *now_ns);
+                        let _ = o.handle_datagram(ev.bytes(), ev.src, ev.now_ns);
                     }
                 }
-                Record::Poll(p) => {
+                Record::Event(p) if p.kind == EventKind::Poll => {
                     out.last_tick = Some(p.tick);
                     let cmd = core.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
                     let bytes = encode(&cmd, key.as_ref());
                     out.commands += 1;
-                    if bytes != p.command {
+                    if bytes != p.bytes() {
                         out.mismatch = Some(Mismatch {
                             tick: p.tick,
                             now_ns: p.now_ns,
-                            recorded: p.command.clone(),
+                            recorded: p.bytes().to_vec(),
                             replayed: bytes,
                         });
                         break 'files;
@@ -319,6 +319,22 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         acc.add(&core, &cmd, o, &oc, &model);
                     }
                 }
+                Record::Event(ev) => {
+                    // The final command (the decoder makes no other kind of event record).
+                    let cmd = core.shutdown_command();
+                    let bytes = encode(&cmd, key.as_ref());
+                    out.commands += 1;
+                    if bytes != ev.bytes() {
+                        out.mismatch = Some(Mismatch {
+                            tick: out.last_tick.map_or(0, |t| t + 1),
+                            now_ns: 0,
+                            recorded: ev.bytes().to_vec(),
+                            replayed: bytes,
+                        });
+                        break 'files;
+                    }
+                    out.identical += 1;
+                }
                 Record::Reconfig { config, .. } => {
                     let new: ControllerConfig = serde_json::from_value(config.clone())
                         .with_context(|| {
@@ -337,21 +353,6 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         f.path.display()
                     ));
                     break 'files;
-                }
-                Record::Shutdown { command, .. } => {
-                    let cmd = core.shutdown_command();
-                    let bytes = encode(&cmd, key.as_ref());
-                    out.commands += 1;
-                    if &bytes != command {
-                        out.mismatch = Some(Mismatch {
-                            tick: out.last_tick.map_or(0, |t| t + 1),
-                            now_ns: 0,
-                            recorded: command.clone(),
-                            replayed: bytes,
-                        });
-                        break 'files;
-                    }
-                    out.identical += 1;
                 }
                 Record::End { continued } => {
                     if !continued {
@@ -388,7 +389,7 @@ fn stop_text(e: &ReadError, f: &FileRecords) -> String {
 }
 
 /// The tick record the daemon's loop made for poll `p` (its telemetry row).
-fn tick_record(core: &ControllerCore, cmd: &Command, p: &PollRecord) -> TickRecord {
+fn tick_record(core: &ControllerCore, cmd: &Command, p: &RecEvent) -> TickRecord {
     let timing = TickTiming {
         scheduled_ns: p.scheduled_ns,
         woke_ns: p.woke_ns,

@@ -1,0 +1,272 @@
+//! The recorder's writer: a thread of its own that drains the queue into files, rotating
+//! them by size and pruning the oldest. The bytes are the format's (`core::recording`); this
+//! is only where they go.
+
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use super::RecorderSpec;
+use super::files::{file_name, list_files};
+use super::queue::RecorderRx;
+use crate::core::recording::{
+    self, EventKind, FILE_PREAMBLE_LEN, FORMAT_VERSION, FRAME_LEN, Header, RecEvent,
+};
+
+/// What the writer did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct WriterReport {
+    /// Records written (headers and ends included).
+    pub records_written: u64,
+    /// Bytes written over all files.
+    pub bytes_written: u64,
+    /// Files started.
+    pub files_started: u64,
+    /// Old files deleted by rotation.
+    pub files_deleted: u64,
+    /// Events the real-time side lost (gaps seen by the writer).
+    pub events_lost: u64,
+    /// The first file of this run.
+    pub first_file: Option<PathBuf>,
+    /// Why recording stopped early, if it did.
+    pub error: Option<String>,
+}
+
+/// What the writer needs to start.
+#[derive(Debug, Clone)]
+pub struct WriterSetup {
+    /// Directory and limits.
+    pub spec: RecorderSpec,
+    /// Names the run (and its files).
+    pub run_id: String,
+    /// The core's start time.
+    pub core_start_ns: u64,
+    /// Fingerprint of the key, if any.
+    pub key_fingerprint: Option<String>,
+    /// The configuration (JSON) the core was built with.
+    pub config: serde_json::Value,
+}
+
+struct OpenFile {
+    out: BufWriter<std::fs::File>,
+    bytes: u64,
+    enc: recording::Encoder,
+}
+
+/// The writer: drains the queue into files. Runs on a thread of its own.
+struct Writer {
+    setup: WriterSetup,
+    index: u32,
+    file: Option<OpenFile>,
+    report: WriterReport,
+    next_seq: u64,
+    config: serde_json::Value,
+    payload: Vec<u8>,
+    framed: Vec<u8>,
+}
+
+impl Writer {
+    fn open(&mut self, first_seq: u64) -> std::io::Result<()> {
+        let dir = &self.setup.spec.dir;
+        std::fs::create_dir_all(dir)?;
+        let path = dir.join(file_name(&self.setup.run_id, self.index));
+        let f = std::fs::OpenOptions::new().write(true).create_new(true).open(&path)?;
+        let mut out = BufWriter::with_capacity(1 << 16, f);
+        out.write_all(&recording::preamble())?;
+        self.file =
+            Some(OpenFile { out, bytes: FILE_PREAMBLE_LEN, enc: recording::Encoder::default() });
+        self.report.files_started += 1;
+        if self.report.first_file.is_none() {
+            self.report.first_file = Some(path);
+        }
+        let h = Header {
+            format_version: FORMAT_VERSION,
+            build_version: env!("CARGO_PKG_VERSION").to_string(),
+            run_id: self.setup.run_id.clone(),
+            file_index: self.index,
+            first_seq,
+            core_start_ns: self.setup.core_start_ns,
+            key_fingerprint: self.setup.key_fingerprint.clone(),
+            config: self.config.clone(),
+        };
+        let mut p = Vec::new();
+        recording::header_payload(&h, &mut p).map_err(std::io::Error::other)?;
+        self.frame(&p)?;
+        // The header on disk at once: a daemon that fails right after start leaves a file
+        // that says what it was, not an empty one.
+        if let Some(f) = self.file.as_mut() {
+            f.out.flush()?;
+        }
+        self.prune()
+    }
+
+    /// Delete the oldest files beyond `max_files`, never one of this run's the writer has
+    /// not rotated past (the one being written): a clock that stepped back would otherwise
+    /// make this run sort oldest and lose its newest file.
+    fn prune(&mut self) -> std::io::Result<()> {
+        let current = self.setup.spec.dir.join(file_name(&self.setup.run_id, self.index));
+        let files: Vec<PathBuf> =
+            list_files(&self.setup.spec.dir)?.into_iter().filter(|p| *p != current).collect();
+        let keep = (self.setup.spec.max_files.max(1) as usize).saturating_sub(1);
+        if files.len() > keep {
+            for p in &files[..files.len() - keep] {
+                std::fs::remove_file(p)?;
+                self.report.files_deleted += 1;
+            }
+        }
+        Ok(())
+    }
+
+    fn frame(&mut self, payload: &[u8]) -> std::io::Result<()> {
+        let f = self.file.as_mut().expect("a file is open");
+        self.framed.clear();
+        recording::frame(payload, &mut self.framed);
+        f.out.write_all(&self.framed)?;
+        let n = FRAME_LEN + payload.len() as u64;
+        f.bytes += n;
+        self.report.bytes_written += n;
+        self.report.records_written += 1;
+        Ok(())
+    }
+
+    fn lost(&mut self, count: u64) -> std::io::Result<()> {
+        let mut p = Vec::new();
+        recording::lost_payload(count, &mut p);
+        self.frame(&p)
+    }
+
+    fn close(&mut self, continued: bool) -> std::io::Result<()> {
+        if self.file.is_some() {
+            let mut p = Vec::new();
+            recording::end_payload(continued, &mut p);
+            self.frame(&p)?;
+            let mut f = self.file.take().expect("open");
+            f.out.flush()?;
+            f.out.get_ref().sync_data()?;
+        }
+        Ok(())
+    }
+
+    fn write_event(
+        &mut self,
+        ev: &RecEvent,
+        reconfigs: &std::sync::mpsc::Receiver<serde_json::Value>,
+    ) -> std::io::Result<()> {
+        if ev.seq != self.next_seq {
+            let count = ev.seq.wrapping_sub(self.next_seq);
+            self.report.events_lost += count;
+            if self.file.is_some() {
+                self.lost(count)?;
+            }
+        }
+        self.next_seq = ev.seq + 1;
+        let reconfig = if ev.kind == EventKind::Reconfig {
+            // Sent by the non-real-time side before or right after it handed the change to
+            // the loop: wait for it a little.
+            let c = reconfigs.recv_timeout(Duration::from_secs(5)).map_err(|_| {
+                std::io::Error::other("a reconfiguration was applied but its config never came")
+            })?;
+            self.config = c;
+            Some(self.config.clone())
+        } else {
+            None
+        };
+        let mut p = std::mem::take(&mut self.payload);
+        p.clear();
+        let max = self.setup.spec.max_file_bytes;
+        // Encode with the current file's deltas; if it would not fit, start the next file
+        // and encode again with its fresh state.
+        self.file.as_mut().expect("open").enc.event(ev, reconfig.as_ref(), &mut p);
+        if self.file.as_ref().expect("open").bytes + FRAME_LEN + p.len() as u64 + 10 > max {
+            self.close(true)?;
+            self.index += 1;
+            self.open(ev.seq)?;
+            p.clear();
+            self.file.as_mut().expect("open").enc.event(ev, reconfig.as_ref(), &mut p);
+        }
+        let r = self.frame(&p);
+        self.payload = p;
+        r
+    }
+}
+
+/// The writer's thread: drains `rx` into files under `setup.spec.dir` until `stop` is set and
+/// the queue is empty. `reconfigs` brings the configuration of each run-time change, in the
+/// order they were handed to the loop. An I/O error stops the recording (the queue is still
+/// drained, so the loop never notices) and is reported.
+pub fn spawn_writer(
+    setup: WriterSetup,
+    mut rx: RecorderRx,
+    reconfigs: std::sync::mpsc::Receiver<serde_json::Value>,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<std::thread::JoinHandle<WriterReport>> {
+    let config = setup.config.clone();
+    let mut w = Writer {
+        setup,
+        index: 0,
+        file: None,
+        report: WriterReport::default(),
+        next_seq: 0,
+        config,
+        payload: Vec::with_capacity(256),
+        framed: Vec::with_capacity(512),
+    };
+    // The first file is opened here, so that a directory that cannot be written is an error
+    // at start-up, not a silent loss.
+    w.open(0)?;
+    std::thread::Builder::new().name("cstrctl-recorder".into()).spawn(move || {
+        let mut failed = false;
+        loop {
+            let stopping = stop.load(Ordering::Acquire);
+            let mut any = false;
+            while let Some(ev) = rx.pop() {
+                any = true;
+                if !failed {
+                    if let Err(e) = w.write_event(&ev, &reconfigs) {
+                        w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
+                        tracing::error!(error = %e, dir = %w.setup.spec.dir.display(), "recording stopped");
+                        failed = true;
+                        w.file = None;
+                    }
+                }
+            }
+            if any && !failed {
+                if let Some(f) = w.file.as_mut() {
+                    if let Err(e) = f.out.flush() {
+                        w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
+                        failed = true;
+                        w.file = None;
+                    }
+                }
+            }
+            if stopping && rx.is_empty() {
+                break;
+            }
+            if !any {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        // Events lost after the last one that came through.
+        let total = rx.pushed();
+        if total > w.next_seq {
+            let count = total - w.next_seq;
+            w.report.events_lost += count;
+            if !failed {
+                if let Err(e) = w.lost(count) {
+                    w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
+                    failed = true;
+                }
+            }
+        }
+        if !failed {
+            if let Err(e) = w.close(false) {
+                w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
+            }
+        }
+        w.report
+    })
+}
