@@ -5,6 +5,7 @@
 //! derived from the spec, and a run takes milliseconds.
 
 use cstrctl::core::control::ControlMode;
+use cstrctl::core::controller::FailSafeReason::{DeadlineMisses, NoSamples};
 use cstrctl::core::controller::FailSafeReasons;
 use cstrctl::core::faults::{Fate, Faults};
 use cstrctl::core::plant::PlantMode;
@@ -237,7 +238,7 @@ fn ten_deadline_misses_in_a_row_go_fail_safe_until_a_tick_is_on_time() {
     // the first fail-safe one, and the first on-time tick (1020) still sees the run of 20.
     assert_eq!(fail_safe, (1010..=1020).collect::<Vec<_>>());
     for t in pair.ticks().iter().filter(|t| t.command.mode == Mode::FailSafe) {
-        assert_eq!(t.record.reasons, FailSafeReasons::DEADLINE_MISSES);
+        assert_eq!(FailSafeReasons::from_bits(t.record.reasons), DeadlineMisses.into());
         assert_eq!(t.command.u_cal_cm2_s_k, c.fail_safe_u());
     }
     let d = pair.deadlines();
@@ -269,7 +270,9 @@ fn no_samples_for_the_timeout_goes_fail_safe_and_the_plant_cools_until_they_retu
         .collect();
     assert_eq!(fail_safe, (3200..3300).collect::<Vec<_>>());
     assert!(
-        pair.ticks()[3200..3300].iter().all(|t| t.record.reasons == FailSafeReasons::NO_SAMPLES)
+        pair.ticks()[3200..3300]
+            .iter()
+            .all(|t| FailSafeReasons::from_bits(t.record.reasons) == NoSamples.into())
     );
     // The plant, still commanded, applied the fail-safe U from tick 3200's command on.
     for s in &pair.samples()[3201..=3300] {

@@ -13,43 +13,90 @@ use crate::core::model::cstr::Cstr;
 use crate::core::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
 use crate::core::session::SessionWindow;
 
-/// Why the controller is in fail-safe mode (bit set; empty: normal).
+/// A reason for the controller to be in fail-safe mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FailSafeReason {
+    /// No valid sample yet, or none for `sample_timeout`.
+    NoSamples,
+    /// Too many consecutive deadline misses.
+    DeadlineMisses,
+    /// The filter failed and is recovering.
+    Filter,
+}
+
+impl FailSafeReason {
+    /// Every reason, in the order they are described.
+    pub const ALL: [FailSafeReason; 3] =
+        [FailSafeReason::NoSamples, FailSafeReason::DeadlineMisses, FailSafeReason::Filter];
+
+    /// Its name in logs and stats.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FailSafeReason::NoSamples => "no_samples",
+            FailSafeReason::DeadlineMisses => "deadline_misses",
+            FailSafeReason::Filter => "filter_failure",
+        }
+    }
+
+    /// Its bit in [`FailSafeReasons::bits`].
+    const fn bit(self) -> u8 {
+        match self {
+            FailSafeReason::NoSamples => 1,
+            FailSafeReason::DeadlineMisses => 2,
+            FailSafeReason::Filter => 4,
+        }
+    }
+}
+
+/// Why the controller is in fail-safe mode: a set of [`FailSafeReason`]s (empty: normal).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct FailSafeReasons(pub u8);
+pub struct FailSafeReasons(u8);
+
+impl From<FailSafeReason> for FailSafeReasons {
+    fn from(r: FailSafeReason) -> Self {
+        FailSafeReasons(r.bit())
+    }
+}
 
 impl FailSafeReasons {
-    /// No valid sample yet, or none for `sample_timeout`.
-    pub const NO_SAMPLES: u8 = 1;
-    /// Too many consecutive deadline misses.
-    pub const DEADLINE_MISSES: u8 = 2;
-    /// The filter failed and is recovering.
-    pub const FILTER: u8 = 4;
-
     /// No reason: normal operation.
     pub fn is_empty(self) -> bool {
         self.0 == 0
     }
 
-    fn set(&mut self, bit: u8, on: bool) {
+    /// `r` holds.
+    pub fn contains(self, r: FailSafeReason) -> bool {
+        self.0 & r.bit() != 0
+    }
+
+    /// `r` holds if `on`.
+    pub fn set(&mut self, r: FailSafeReason, on: bool) {
         if on {
-            self.0 |= bit;
+            self.0 |= r.bit();
         } else {
-            self.0 &= !bit;
+            self.0 &= !r.bit();
         }
     }
 
-    /// Names of the reasons, for logs ("no_samples+filter").
+    /// The reasons that hold, in the order of [`FailSafeReason::ALL`].
+    pub fn iter(self) -> impl Iterator<Item = FailSafeReason> {
+        FailSafeReason::ALL.into_iter().filter(move |r| self.contains(*r))
+    }
+
+    /// As one byte (telemetry and stats keep the set so: no heap, `Copy`); see
+    /// [`Self::from_bits`].
+    pub fn bits(self) -> u8 {
+        self.0
+    }
+
+    /// The set of [`Self::bits`]; bits of no reason are dropped.
+    pub fn from_bits(bits: u8) -> Self {
+        FailSafeReasons(bits & FailSafeReason::ALL.iter().fold(0, |m, r| m | r.bit()))
+    }
+
+    /// Names of the reasons, for logs ("no_samples+filter_failure"; "none" when empty).
     pub fn describe(self) -> String {
-        let mut v = Vec::new();
-        for (bit, name) in [
-            (Self::NO_SAMPLES, "no_samples"),
-            (Self::DEADLINE_MISSES, "deadline_misses"),
-            (Self::FILTER, "filter_failure"),
-        ] {
-            if self.0 & bit != 0 {
-                v.push(name);
-            }
-        }
+        let v: Vec<&str> = self.iter().map(FailSafeReason::as_str).collect();
         if v.is_empty() { "none".into() } else { v.join("+") }
     }
 }
@@ -194,52 +241,241 @@ pub struct LastSample {
 /// Most failures a failure budget may count (config `filter.failures.max_failures`).
 pub const MAX_FAILURE_BUDGET: usize = 64;
 
+/// The failure budget: the plant times of the recent filter failures, a ring of the last
+/// `filter_max_failures`.
+#[derive(Debug, Clone)]
+struct FailureBudget {
+    times: [f64; MAX_FAILURE_BUDGET],
+    /// The next slot.
+    head: usize,
+}
+
+impl FailureBudget {
+    fn new() -> Self {
+        FailureBudget { times: [f64::NEG_INFINITY; MAX_FAILURE_BUDGET], head: 0 }
+    }
+
+    /// Record a filter failure at plant time `t_s`; true when `max_failures` of them fall
+    /// within the window ending at it.
+    fn spend(&mut self, t_s: f64, max_failures: u32, window_s: f64) -> bool {
+        let n = (max_failures as usize).clamp(1, MAX_FAILURE_BUDGET);
+        self.times[self.head % n] = t_s;
+        self.head = (self.head + 1) % n;
+        // The oldest of the last n failures is the slot to be written next.
+        let oldest = self.times[self.head % n];
+        t_s - oldest <= window_s
+    }
+}
+
+/// The innovation gate's run of refusals in a row (its settings: [`InnovationGate`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct GateRun {
+    refused_in_a_row: u32,
+}
+
+impl GateRun {
+    /// The run is over: a sample passed, or the refusal was the monitor's to answer.
+    fn reset(&mut self) {
+        self.refused_in_a_row = 0;
+    }
+
+    /// One more refusal; true when it makes `max_consecutive` in a row (the filter is to
+    /// restart, and the run starts over).
+    fn refused(&mut self, max_consecutive: u32) -> bool {
+        self.refused_in_a_row += 1;
+        if self.refused_in_a_row >= max_consecutive.max(1) {
+            self.refused_in_a_row = 0;
+            return true;
+        }
+        false
+    }
+}
+
+/// The input timeline: what the plant is applying, so what the filter integrates with.
+#[derive(Debug, Clone, Copy)]
+struct InputTimeline {
+    /// u of the last command sent. Not the law's u: when two samples arrive within one tick,
+    /// the law's u after the first is never sent, and a filter that assumed it would drift
+    /// off the plant for good once P is small.
+    u_sent: f64,
+    /// The command in force before the last change of `u_sent`, and the plant time at which
+    /// the change reached the plant (estimated from the sample's send stamp; see
+    /// `ControllerCore::poll_command`). The filter integrates the interval piecewise with it.
+    switch: Option<(f64, f64)>,
+    /// Monotonic time of the last command produced.
+    last_command_ns: Option<u64>,
+    /// A command gap beyond the plant's timeout was seen: the input over it is unknown.
+    unknown: bool,
+}
+
+impl InputTimeline {
+    fn new() -> Self {
+        // The plant's U before any command is U^d: u = 1.
+        InputTimeline { u_sent: 1.0, switch: None, last_command_ns: None, unknown: false }
+    }
+
+    /// The input over the interval that ends at a sample at plant time `t_s`: the u before
+    /// the pending switch and its time (−∞: none, `u_sent` throughout). A switch still ahead
+    /// of this sample (a command that reached the plant after several queued samples, as
+    /// after a stall) stays pending for the samples after it: until it, the plant applied
+    /// the u before.
+    fn interval_until(&mut self, t_s: f64) -> (f64, f64) {
+        match self.switch {
+            Some((u_before, at)) => {
+                if at <= t_s {
+                    self.switch = None;
+                }
+                (u_before, at)
+            }
+            None => (self.u_sent, f64::NEG_INFINITY),
+        }
+    }
+
+    /// A command at `now_ns`; true when it follows the previous one by more than
+    /// `timeout_ns` (0: not known), which leaves the input over the gap unknown.
+    fn command_at(&mut self, now_ns: u64, timeout_ns: u64) -> bool {
+        if let Some(last) = self.last_command_ns.replace(now_ns)
+            && timeout_ns > 0
+            && now_ns.saturating_sub(last) > timeout_ns
+        {
+            self.unknown = true;
+            return true;
+        }
+        false
+    }
+
+    /// The plant was sent `u` (a change of u_sent), reaching it at plant time `arrival_s`
+    /// (None: not known). The first change since the last sample splits the interval.
+    fn switch_to(&mut self, u: f64, arrival_s: Option<f64>) {
+        if let Some(at) = arrival_s
+            && self.switch.is_none()
+        {
+            self.switch = Some((self.u_sent, at));
+        }
+        self.u_sent = u;
+    }
+}
+
+/// The plant's stream of samples in this session: its replay window, its first and last
+/// accepted samples.
+#[derive(Debug, Clone)]
+struct SampleStream {
+    window: SessionWindow,
+    /// A session's first sample has been accepted.
+    started: bool,
+    last: Option<LastSample>,
+    /// The first sample of the session: (plant time, send stamp), to convert wall to plant
+    /// time.
+    anchor: Option<(f64, u64)>,
+    /// The last accepted sample's send stamp (unix ns).
+    last_sent_unix_ns: u64,
+}
+
+impl SampleStream {
+    /// Plant seconds per wall nanosecond, from the send stamps of this session's samples
+    /// (the plant's own clock: no clock of ours enters).
+    fn plant_seconds_per_ns(&self) -> Option<f64> {
+        let (t0, u0) = self.anchor?;
+        let l = self.last?;
+        let wall = self.last_sent_unix_ns.checked_sub(u0)?;
+        (wall > 0 && l.plant_time_s > t0).then(|| (l.plant_time_s - t0) / wall as f64)
+    }
+
+    /// The plant time at which a command sent at `now_unix_ns` reaches the plant: the last
+    /// sample's plant time plus (now − its send stamp) in plant seconds.
+    fn arrival_s(&self, now_unix_ns: u64) -> Option<f64> {
+        let (l, rate) = (self.last?, self.plant_seconds_per_ns()?);
+        let delay_s = now_unix_ns.saturating_sub(self.last_sent_unix_ns) as f64 * rate;
+        Some(l.plant_time_s + delay_s)
+    }
+}
+
+/// The loop's health: why it is fail-safe, and what that is judged from.
+#[derive(Debug, Clone, Copy)]
+struct Health {
+    reasons: FailSafeReasons,
+    /// Monotonic time of the last valid sample.
+    last_valid_ns: Option<u64>,
+    /// Monotonic time the core started (the sample timeout counts from it before a sample).
+    start_ns: u64,
+    /// Valid samples still to come before a filter failure stops holding the loop fail-safe.
+    recovering: u32,
+}
+
+impl Health {
+    /// The filter failed or restarted: `samples` valid samples (at least one) before it is
+    /// trusted again.
+    fn recover(&mut self, samples: u32) {
+        self.recovering = samples.max(1);
+    }
+
+    /// The reasons at `now_ns` with `consecutive_misses`; true when the mode changed.
+    fn update(&mut self, now_ns: u64, consecutive_misses: u64, s: &CoreSettings) -> bool {
+        let before = self.reasons;
+        let since = self.last_valid_ns.unwrap_or(self.start_ns);
+        let stale =
+            self.last_valid_ns.is_none() || now_ns.saturating_sub(since) > s.sample_timeout_ns;
+        self.reasons.set(FailSafeReason::NoSamples, stale);
+        self.reasons.set(
+            FailSafeReason::DeadlineMisses,
+            s.max_consecutive_misses > 0 && consecutive_misses >= s.max_consecutive_misses,
+        );
+        self.reasons.set(FailSafeReason::Filter, self.recovering > 0);
+        before.is_empty() != self.reasons.is_empty()
+    }
+}
+
+/// The control law with its actuator limits, and its output at the last sample.
+#[derive(Debug, Clone)]
+struct LawState {
+    law: BangBang<2, 1>,
+    /// The actuator limits' state (u, dimensionless).
+    actuator: Actuator,
+    /// u of the law at the last sample (sent at the next poll, unless fail-safe).
+    u: f64,
+    beta: f64,
+    /// The law took its singular branch at the last sample.
+    singular: bool,
+}
+
+impl CoreCounters {
+    /// The law's accounting over the interval from `t0` to `t1` between two samples: the
+    /// plant applied `u_before` (dimensionless) up to `split`, then `u_after`.
+    #[allow(clippy::too_many_arguments)]
+    fn account_law(
+        &mut self,
+        model: &Cstr,
+        (t0, t1): (f64, f64),
+        u_before: f64,
+        split: f64,
+        u_after: f64,
+        singular: bool,
+    ) {
+        self.law_time_s += t1 - t0;
+        self.u_integral +=
+            model.u_physical(u_before) * (split - t0) + model.u_physical(u_after) * (t1 - split);
+        if singular {
+            self.singular_time_s += t1 - t0;
+        }
+    }
+}
+
 /// The controller core.
 #[derive(Debug, Clone)]
 pub struct ControllerCore {
     s: CoreSettings,
     est: Estimator,
-    law: BangBang<2, 1>,
     model: Cstr,
-    window: SessionWindow,
-    started: bool,
-    last: Option<LastSample>,
-    last_valid_ns: Option<u64>,
-    start_ns: u64,
-    recovering: u32,
-    gated_in_a_row: u32,
-    /// Plant times of the recent filter failures (a ring; `failure_head` is the next slot).
-    failure_times: [f64; MAX_FAILURE_BUDGET],
-    failure_head: usize,
+    law: LawState,
+    stream: SampleStream,
+    input: InputTimeline,
+    health: Health,
+    gate: GateRun,
+    failures: FailureBudget,
     /// Samples accepted since the last poll.
     samples_since_poll: u64,
-    /// Monotonic time of the last command produced.
-    last_command_ns: Option<u64>,
-    /// A command gap beyond the plant's timeout was seen: the input over it is unknown.
-    input_unknown: bool,
     /// The last consistency detection, for telemetry and logs.
     last_inconsistency: Option<crate::core::consistency::Inconsistency>,
-    reasons: FailSafeReasons,
-    /// u of the law at the last sample (sent at the next poll, unless fail-safe).
-    u: f64,
-    /// u of the last command sent: what the plant is applying, so what the filter integrates
-    /// with. Not `u`: when two samples arrive within one tick, the law's u after the first is
-    /// never sent, and a filter that assumed it would drift off the plant for good once P is
-    /// small (0.17 K per such interval here).
-    u_sent: f64,
-    /// The command in force before the last change of u_sent, and the plant time at which
-    /// the change reached the plant (estimated from the sample's send stamp; see
-    /// `poll_command`). The filter integrates the interval piecewise with it.
-    switch: Option<(f64, f64)>,
-    /// The first sample of the session: (plant time, send stamp), to convert wall to plant time.
-    anchor: Option<(f64, u64)>,
-    /// The last accepted sample's send stamp (unix ns).
-    last_sent_unix_ns: u64,
-    beta: f64,
-    /// The law took its singular branch at the last sample.
-    singular: bool,
-    /// The actuator limits' state (u, dimensionless).
-    actuator: Actuator,
     cmd_seq: u64,
     counters: CoreCounters,
 }
@@ -260,31 +496,26 @@ impl ControllerCore {
         ControllerCore {
             s,
             est,
-            law,
             model,
-            window: SessionWindow::new(),
-            started: false,
-            last: None,
-            last_valid_ns: None,
-            start_ns: now_ns,
-            recovering: 0,
-            gated_in_a_row: 0,
-            failure_times: [f64::NEG_INFINITY; MAX_FAILURE_BUDGET],
-            failure_head: 0,
+            law: LawState { law, actuator: Actuator::new(1.0), u, beta: f64::NAN, singular: false },
+            stream: SampleStream {
+                window: SessionWindow::new(),
+                started: false,
+                last: None,
+                anchor: None,
+                last_sent_unix_ns: 0,
+            },
+            input: InputTimeline::new(),
+            health: Health {
+                reasons: FailSafeReason::NoSamples.into(),
+                last_valid_ns: None,
+                start_ns: now_ns,
+                recovering: 0,
+            },
+            gate: GateRun::default(),
+            failures: FailureBudget::new(),
             samples_since_poll: 0,
-            last_command_ns: None,
-            input_unknown: false,
             last_inconsistency: None,
-            reasons: FailSafeReasons(FailSafeReasons::NO_SAMPLES),
-            u,
-            // The plant's U before any command is U^d: u = 1.
-            u_sent: 1.0,
-            switch: None,
-            anchor: None,
-            last_sent_unix_ns: 0,
-            beta: f64::NAN,
-            singular: false,
-            actuator: Actuator::new(1.0),
             cmd_seq: 0,
             counters: CoreCounters::default(),
         }
@@ -319,7 +550,7 @@ impl ControllerCore {
     /// The innovation test (see [`InnovationGate`]); not applied to a session's first sample.
     fn gate(&mut self, sample: &Sample) -> Result<(), Reject> {
         let Some(g) = self.s.gate else { return Ok(()) };
-        if !self.started {
+        if !self.stream.started {
             return Ok(());
         }
         let e = self.est.estimate();
@@ -327,21 +558,19 @@ impl ControllerCore {
         let r = y - e.x[1];
         let nis = r * r / (e.p_diag[1] + g.r);
         if nis.is_finite() && nis <= g.threshold {
-            self.gated_in_a_row = 0;
+            self.gate.reset();
             return Ok(());
         }
         if let Some(kind) = self.est.observe_refused(y) {
             self.counters.consistency_inflations += 1;
             self.last_inconsistency = Some(kind);
-            self.gated_in_a_row = 0;
+            self.gate.reset();
             return Err(Reject::Innovation);
         }
-        self.gated_in_a_row += 1;
-        if self.gated_in_a_row >= g.max_consecutive.max(1) {
-            self.gated_in_a_row = 0;
+        if self.gate.refused(g.max_consecutive) {
             self.est.reset_keep_estimate(self.est.time_s());
             self.counters.gate_restarts += 1;
-            self.recovering = self.s.filter_recovery_samples.max(1);
+            self.health.recover(self.s.filter_recovery_samples);
         }
         Err(Reject::Innovation)
     }
@@ -349,10 +578,11 @@ impl ControllerCore {
     /// Duplicates, replays and late samples are refused; a sender that started over is a new
     /// session: the filter starts afresh (`crate::core::session`).
     fn sequence(&mut self, sample: &Sample) -> Result<(), Reject> {
-        let older = self.last.is_some_and(|l| sample.plant_time_s < l.plant_time_s);
-        if self.window.check(sample.seq, older)? {
-            self.started = false;
-            self.last = None;
+        let st = &mut self.stream;
+        let older = st.last.is_some_and(|l| sample.plant_time_s < l.plant_time_s);
+        if st.window.check(sample.seq, older)? {
+            st.started = false;
+            st.last = None;
         }
         Ok(())
     }
@@ -360,30 +590,20 @@ impl ControllerCore {
     fn use_sample(&mut self, sample: &Sample, now_ns: u64) {
         let y = self.model.x2_of_temperature(sample.temperature_k);
         // The previous sample of this session (None at a session's first).
-        let previous = self.last.filter(|_| self.started);
-        if !self.started {
+        let previous = self.stream.last.filter(|_| self.stream.started);
+        if !self.stream.started {
             // A new session (the first, or the plant started over): the filter starts from
             // its prior at the first sample's plant time.
             self.est.reset_to_prior(sample.plant_time_s);
-            self.started = true;
+            self.stream.started = true;
             self.counters.sessions += 1;
-            self.anchor = Some((sample.plant_time_s, sample.sent_unix_ns));
-            self.switch = None;
-            self.actuator.restart_clock();
+            self.stream.anchor = Some((sample.plant_time_s, sample.sent_unix_ns));
+            self.input.switch = None;
+            self.law.actuator.restart_clock();
         }
-        // A switch of U still ahead of this sample (a command that reached the plant after
-        // several queued samples, as after a stall) stays pending for the samples after it:
-        // until it, the plant applied `u_before`.
-        let (u_before, switch_at) = match self.switch {
-            Some((u_before, at)) => {
-                if at <= sample.plant_time_s {
-                    self.switch = None;
-                }
-                (u_before, at)
-            }
-            None => (self.u_sent, f64::NEG_INFINITY),
-        };
-        if std::mem::take(&mut self.input_unknown) && previous.is_some() {
+        let (u_before, switch_at) = self.input.interval_until(sample.plant_time_s);
+        let u_sent = self.input.u_sent;
+        if std::mem::take(&mut self.input.unknown) && previous.is_some() {
             // The plant went its own way during the gap (`CoreSettings::
             // plant_command_timeout_ns`): keep the estimate, forget the confidence.
             self.est.reset_keep_estimate(self.est.time_s());
@@ -392,20 +612,21 @@ impl ControllerCore {
             let (t0, t1) = (p.plant_time_s, sample.plant_time_s);
             if t1 > t0 {
                 let split = switch_at.clamp(t0, t1);
-                let c = &mut self.counters;
-                c.law_time_s += t1 - t0;
-                c.u_integral += self.model.u_physical(u_before) * (split - t0)
-                    + self.model.u_physical(self.u_sent) * (t1 - split);
-                if self.singular {
-                    c.singular_time_s += t1 - t0;
-                }
+                self.counters.account_law(
+                    &self.model,
+                    (t0, t1),
+                    u_before,
+                    split,
+                    u_sent,
+                    self.law.singular,
+                );
             }
         }
         let innovation = match self.est.handle_sample_switched(
             sample.plant_time_s,
             u_before,
             switch_at,
-            self.u_sent,
+            u_sent,
             y,
         ) {
             Ok(o) => {
@@ -420,29 +641,33 @@ impl ControllerCore {
                 // only when failures come faster than the budget allows.
                 self.est.reset_keep_estimate(sample.plant_time_s);
                 self.counters.filter_failures += 1;
+                let spent = self.failures.spend(
+                    sample.plant_time_s,
+                    self.s.filter_max_failures,
+                    self.s.filter_failure_window_s,
+                );
                 // Only a loop that acts on the estimate needs to wait for it.
-                if self.failure_budget_spent(sample.plant_time_s)
-                    && self.s.mode == ControlMode::Filtered
-                {
+                if spent && self.s.mode == ControlMode::Filtered {
                     self.counters.filter_fail_safes += 1;
-                    self.recovering = self.s.filter_recovery_samples.max(1);
+                    self.health.recover(self.s.filter_recovery_samples);
                 }
                 f64::NAN
             }
         };
-        if innovation.is_finite() && self.recovering > 0 {
-            self.recovering -= 1;
+        if innovation.is_finite() && self.health.recovering > 0 {
+            self.health.recovering -= 1;
         }
         self.counters.samples_ok += 1;
         self.samples_since_poll += 1;
-        self.last_valid_ns = Some(now_ns);
-        self.last_sent_unix_ns = sample.sent_unix_ns;
-        self.last = Some(LastSample {
+        self.health.last_valid_ns = Some(now_ns);
+        self.stream.last_sent_unix_ns = sample.sent_unix_ns;
+        self.stream.last = Some(LastSample {
             seq: sample.seq,
             plant_time_s: sample.plant_time_s,
             temperature_k: sample.temperature_k,
             innovation_k: innovation * self.model.scales.t0,
         });
+        let law = &mut self.law;
         let (beta, u, singular) = match self.s.mode {
             ControlMode::OpenLoop | ControlMode::Deterministic => {
                 (f64::NAN, self.model.u_of(self.s.open_loop_u_cal_cm2_s_k), false)
@@ -450,38 +675,16 @@ impl ControllerCore {
             ControlMode::Filtered => {
                 let e = self.est.estimate();
                 let (b, u) =
-                    self.law.compute(&self.est.control_model(), &Vector2::new(e.x[0], e.x[1]));
-                (b[0], u[0], self.law.is_singular(&b, 0))
+                    law.law.compute(&self.est.control_model(), &Vector2::new(e.x[0], e.x[1]));
+                (b[0], u[0], law.law.is_singular(&b, 0))
             }
             ControlMode::Unfiltered => {
                 let xs = self.model.state_from_measurement(&Vector1::new(y), &Vector2::zeros());
-                let (b, u) = self.law.compute(&self.model, &xs);
-                (b[0], u[0], self.law.is_singular(&b, 0))
+                let (b, u) = law.law.compute(&self.model, &xs);
+                (b[0], u[0], law.law.is_singular(&b, 0))
             }
         };
-        self.beta = beta;
-        self.u = u;
-        self.singular = singular;
-    }
-
-    /// Record a filter failure at plant time `t_s`; true when `filter_max_failures` of them
-    /// fall within the window ending at it.
-    fn failure_budget_spent(&mut self, t_s: f64) -> bool {
-        let n = (self.s.filter_max_failures as usize).clamp(1, MAX_FAILURE_BUDGET);
-        self.failure_times[self.failure_head % n] = t_s;
-        self.failure_head = (self.failure_head + 1) % n;
-        // The oldest of the last n failures is the slot to be written next.
-        let oldest = self.failure_times[self.failure_head % n];
-        t_s - oldest <= self.s.filter_failure_window_s
-    }
-
-    /// Plant seconds per wall nanosecond, from the send stamps of this session's samples
-    /// (the plant's own clock: no clock of ours enters).
-    fn plant_seconds_per_ns(&self) -> Option<f64> {
-        let (t0, u0) = self.anchor?;
-        let l = self.last?;
-        let wall = self.last_sent_unix_ns.checked_sub(u0)?;
-        (wall > 0 && l.plant_time_s > t0).then(|| (l.plant_time_s - t0) / wall as f64)
+        (law.beta, law.u, law.singular) = (beta, u, singular);
     }
 
     /// The command of this tick, given the current count of consecutive deadline misses and
@@ -522,14 +725,8 @@ impl ControllerCore {
 
     /// The health update and the command of this tick (the input timeline not yet told).
     fn decide(&mut self, now_ns: u64, consecutive_misses: u64) -> Command {
-        let before = self.reasons;
-        let timeout = self.s.plant_command_timeout_ns;
-        if let Some(last) = self.last_command_ns.replace(now_ns)
-            && timeout > 0
-            && now_ns.saturating_sub(last) > timeout
-        {
+        if self.input.command_at(now_ns, self.s.plant_command_timeout_ns) {
             self.counters.command_gaps += 1;
-            self.input_unknown = true;
         }
         if self.samples_since_poll > 1 {
             self.counters.catch_up_ticks += 1;
@@ -537,37 +734,29 @@ impl ControllerCore {
         self.counters.max_samples_per_tick =
             self.counters.max_samples_per_tick.max(self.samples_since_poll);
         self.samples_since_poll = 0;
-        let since = self.last_valid_ns.unwrap_or(self.start_ns);
-        let stale =
-            self.last_valid_ns.is_none() || now_ns.saturating_sub(since) > self.s.sample_timeout_ns;
-        self.reasons.set(FailSafeReasons::NO_SAMPLES, stale);
-        self.reasons.set(
-            FailSafeReasons::DEADLINE_MISSES,
-            self.s.max_consecutive_misses > 0
-                && consecutive_misses >= self.s.max_consecutive_misses,
-        );
-        self.reasons.set(FailSafeReasons::FILTER, self.recovering > 0);
-        if before.is_empty() != self.reasons.is_empty() {
+        if self.health.update(now_ns, consecutive_misses, &self.s) {
             self.counters.mode_changes += 1;
         }
         let (lo, hi) = self.s.u_bounds_cal_cm2_s_k;
+        let last = self.stream.last;
         // The actuator limits run on the plant time of the sample the command answers.
-        let t_s = self.last.map_or(0.0, |l| l.plant_time_s);
-        let (u_phys, mode) = if self.reasons.is_empty() {
-            let u = self.actuator.step(&self.law.limits, self.u, t_s);
+        let t_s = last.map_or(0.0, |l| l.plant_time_s);
+        let law = &mut self.law;
+        let (u_phys, mode) = if self.health.reasons.is_empty() {
+            let u = law.actuator.step(&law.law.limits, law.u, t_s);
             (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
         } else {
             // Fail-safe goes past the limits at once: safety before the actuator's wear.
             let u_fs = self.s.fail_safe_u_cal_cm2_s_k;
-            self.actuator.force(self.model.u_of(u_fs), t_s);
+            law.actuator.force(self.model.u_of(u_fs), t_s);
             (u_fs, Mode::FailSafe)
         };
         self.cmd_seq += 1;
         self.counters.commands += 1;
-        self.counters.actuator = self.actuator.counts;
+        self.counters.actuator = law.actuator.counts;
         Command {
             seq: self.cmd_seq,
-            reply_to: self.last.map_or(0, |l| l.seq),
+            reply_to: last.map_or(0, |l| l.seq),
             u_cal_cm2_s_k: u_phys,
             mode,
         }
@@ -577,16 +766,9 @@ impl ControllerCore {
     /// the last sample (see [`Self::poll_command`]).
     fn note_sent(&mut self, u_phys: f64, now_unix_ns: u64) {
         let u_new = self.model.u_of(u_phys);
-        if u_new != self.u_sent {
+        if u_new != self.input.u_sent {
             self.counters.u_changes += 1;
-            if let (Some(l), Some(rate)) = (self.last, self.plant_seconds_per_ns()) {
-                let delay_s = now_unix_ns.saturating_sub(self.last_sent_unix_ns) as f64 * rate;
-                // The first change since the last sample is the one that splits the interval.
-                if self.switch.is_none() {
-                    self.switch = Some((self.u_sent, l.plant_time_s + delay_s));
-                }
-            }
-            self.u_sent = u_new;
+            self.input.switch_to(u_new, self.stream.arrival_s(now_unix_ns));
         }
     }
 
@@ -596,7 +778,7 @@ impl ControllerCore {
         self.counters.commands += 1;
         Command {
             seq: self.cmd_seq,
-            reply_to: self.last.map_or(0, |l| l.seq),
+            reply_to: self.stream.last.map_or(0, |l| l.seq),
             u_cal_cm2_s_k: self.s.fail_safe_u_cal_cm2_s_k,
             mode: Mode::FailSafe,
         }
@@ -604,7 +786,7 @@ impl ControllerCore {
 
     /// Why the core is fail-safe (empty: normal).
     pub fn reasons(&self) -> FailSafeReasons {
-        self.reasons
+        self.health.reasons
     }
 
     /// Counters.
@@ -629,17 +811,17 @@ impl ControllerCore {
 
     /// The last accepted sample.
     pub fn last_sample(&self) -> Option<LastSample> {
-        self.last
+        self.stream.last
     }
 
     /// The send stamp (plant's unix ns) of the last accepted sample.
     pub fn last_sample_sent_unix_ns(&self) -> u64 {
-        self.last_sent_unix_ns
+        self.stream.last_sent_unix_ns
     }
 
     /// β and u (dimensionless) of the law at the last sample.
     pub fn law_output(&self) -> (f64, f64) {
-        (self.beta, self.u)
+        (self.law.beta, self.law.u)
     }
 
     /// The model (for unit conversions).
@@ -651,7 +833,7 @@ impl ControllerCore {
     /// the actuator's present state), and the open-loop and fail-safe U. Takes effect at the
     /// next sample (the law) or the next command (the U and the limits).
     pub fn reconfigure(&mut self, r: &Reconfig) {
-        self.law = r.law;
+        self.law.law = r.law;
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
         self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
         self.s.u_bounds_cal_cm2_s_k = r.u_bounds_cal_cm2_s_k;
@@ -747,6 +929,24 @@ mod tests {
         assert_eq!(cmd.mode, Mode::FailSafe);
         assert_eq!(c.reasons().describe(), "no_samples");
         assert_eq!(c.counters().mode_changes, 2);
+    }
+
+    #[test]
+    fn fail_safe_reasons_are_a_set_that_iterates_in_order_and_keeps_its_bits() {
+        let mut r = FailSafeReasons::default();
+        assert_eq!((r.is_empty(), r.describe()), (true, "none".to_string()));
+        r.set(FailSafeReason::Filter, true);
+        r.set(FailSafeReason::NoSamples, true);
+        r.set(FailSafeReason::DeadlineMisses, true);
+        r.set(FailSafeReason::DeadlineMisses, false);
+        assert_eq!(
+            r.iter().collect::<Vec<_>>(),
+            [FailSafeReason::NoSamples, FailSafeReason::Filter]
+        );
+        assert_eq!(r.describe(), "no_samples+filter_failure");
+        assert!(r.contains(FailSafeReason::Filter) && !r.contains(FailSafeReason::DeadlineMisses));
+        assert_eq!(FailSafeReasons::from_bits(r.bits()), r);
+        assert_eq!(FailSafeReasons::from_bits(0xf8), FailSafeReasons::default());
     }
 
     #[test]
@@ -1014,7 +1214,7 @@ mod tests {
         assert_eq!(paper.len(), 100, "the paper's law changes U at every sample");
         assert_eq!(c.counters().u_changes, 100);
         let mut c = core(ControlMode::Unfiltered);
-        c.law.limits.min_dwell_s = 1.0;
+        c.law.law.limits.min_dwell_s = 1.0;
         let at = changes(&alternate(&mut c, 100));
         assert!(at.len() >= 9, "{at:?}");
         for w in at.windows(2) {
@@ -1029,7 +1229,7 @@ mod tests {
     fn the_core_honours_the_rate_limit() {
         let mut c = core(ControlMode::Unfiltered);
         // 1e-3 cal/(cm² s K) per s: at most 1e-4 per 0.1 s sample.
-        c.law.limits.rate_per_s = c.model.u_of(1e-3);
+        c.law.law.limits.rate_per_s = c.model.u_of(1e-3);
         let cmds = alternate(&mut c, 100);
         let mut prev = (0.0, 5e-4);
         for &(t, u) in &cmds {
@@ -1038,7 +1238,7 @@ mod tests {
         }
         assert!(c.counters().actuator.rate_limited > 0);
         let mut c = core(ControlMode::Unfiltered);
-        c.law.limits.rate_per_s = c.model.u_of(1e-3);
+        c.law.law.limits.rate_per_s = c.model.u_of(1e-3);
         // A steady request is reached: too hot throughout → U ramps to U* and stays.
         for k in 0..30 {
             feed(&mut c, k, k as f64 * 0.1, 470.0, k).unwrap();
@@ -1059,7 +1259,7 @@ mod tests {
             serde_json::from_str::<crate::runtime::controller::stats::LawReport>(&json).unwrap(),
             r
         );
-        c.law.singular_epsilon = f64::INFINITY;
+        c.law.law.singular_epsilon = f64::INFINITY;
         // Always singular: U = U^d all the time.
         alternate(&mut c, 101);
         let f = c.counters().law_figures();

@@ -694,10 +694,9 @@ mod tests {
             modes,
             vec![(0, Mode::FailSafe), (0, Mode::FailSafe), (1, Mode::Normal), (1, Mode::Normal)]
         );
-        assert_eq!(
-            pair.ticks()[0].record.reasons,
-            crate::core::controller::FailSafeReasons::NO_SAMPLES
-        );
+        let first =
+            crate::core::controller::FailSafeReasons::from_bits(pair.ticks()[0].record.reasons);
+        assert_eq!(first, crate::core::controller::FailSafeReason::NoSamples.into());
     }
 
     #[test]

@@ -37,7 +37,9 @@ use crate::runtime::os::{self, RtOptions};
 
 use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
-use crate::core::controller::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
+use crate::core::controller::{
+    ControllerCore, CoreCounters, CoreSettings, FailSafeReason, FailSafeReasons,
+};
 
 /// Timing faults for the real-process tests, which cannot reach into the loop: from the
 /// environment variable [`TestHooks::ENV`] (JSON, these fields), read once at start-up. Unset
@@ -555,7 +557,7 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
 }
 
 fn log_mode_change(s: &Snapshot) {
-    let r = FailSafeReasons(s.reasons);
+    let r = FailSafeReasons::from_bits(s.reasons);
     if r.is_empty() {
         tracing::info!(
             mode = "normal",
@@ -800,7 +802,7 @@ pub async fn run(
     }
     tracing::warn!(
         mode = "fail-safe",
-        fail_safe_reasons = FailSafeReasons(FailSafeReasons::NO_SAMPLES).describe(),
+        fail_safe_reasons = FailSafeReasons::from(FailSafeReason::NoSamples).describe(),
         fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
         "fail-safe until the first valid sample"
     );
@@ -940,7 +942,7 @@ fn drain(
                 if s.reasons == 0 {
                     "normal".to_string()
                 } else {
-                    format!("FAIL-SAFE ({})", FailSafeReasons(s.reasons).describe())
+                    format!("FAIL-SAFE ({})", FailSafeReasons::from_bits(s.reasons).describe())
                 },
                 s.ticks,
                 s.lifetime.deadline_misses,

@@ -76,7 +76,7 @@ impl TickRecord {
             beta: core.law_output().0,
             u_cal_cm2_s_k: cmd.u_cal_cm2_s_k,
             mode: cmd.mode,
-            reasons: core.reasons().0,
+            reasons: core.reasons().bits(),
         }
     }
 }
@@ -318,7 +318,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             interval,
             core: *self.core.counters(),
             looped: *counters,
-            reasons: self.core.reasons().0,
+            reasons: self.core.reasons().bits(),
             periodic,
             mode_changed,
             filter_event: false,
@@ -379,7 +379,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         let mut out = [0u8; MAX_DATAGRAM];
         let mut counters = LoopCounters::default();
         let mut tick: u64 = 0;
-        let mut last_reasons = self.core.reasons().0;
+        let mut last_reasons = self.core.reasons().bits();
         let mut last_filter_events = 0u64;
         let mut aligner = self.align.map(|a| PhaseAligner::new(a, period));
         let mut allocs_at_first_tick: Option<u64> = None;
@@ -473,7 +473,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                 rec.push(ev);
             }
             tick += 1;
-            let reasons = self.core.reasons().0;
+            let reasons = self.core.reasons().bits();
             let periodic = self.snapshot_every > 0 && tick % self.snapshot_every == 0;
             let mode_changed = reasons != last_reasons;
             let c = self.core.counters();

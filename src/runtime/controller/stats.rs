@@ -309,7 +309,7 @@ impl Stats {
         let c = &snap.core;
         let (rows, lost, err) =
             self.telemetry.as_ref().map_or((0, 0, None), |t| (t.rows, t.lost, t.error.clone()));
-        let reasons = FailSafeReasons(snap.reasons);
+        let reasons = FailSafeReasons::from_bits(snap.reasons);
         Report {
             ticks: snap.ticks,
             deadline_misses: snap.lifetime.deadline_misses,
@@ -451,7 +451,7 @@ impl<'a> TelemetryRow<'a> {
             beta: r.beta,
             u_cal_cm2_s_k: r.u_cal_cm2_s_k,
             mode: if r.mode == Mode::Normal { "normal" } else { "fail-safe" }.into(),
-            fail_safe_reasons: FailSafeReasons(r.reasons).describe(),
+            fail_safe_reasons: FailSafeReasons::from_bits(r.reasons).describe(),
         }
     }
 }
