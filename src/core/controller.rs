@@ -441,7 +441,6 @@ struct LawState {
 impl CoreCounters {
     /// The law's accounting over the interval from `t0` to `t1` between two samples: the
     /// plant applied `u_before` (dimensionless) up to `split`, then `u_after`.
-    #[allow(clippy::too_many_arguments)]
     fn account_law(
         &mut self,
         model: &Cstr,
