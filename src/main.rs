@@ -211,6 +211,18 @@ fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {
     Ok(a..=b)
 }
 
+/// The timing faults a real-process test asks of the controller daemon, from the environment
+/// variable `TestHooks::ENV` (JSON); None when it is unset or empty, as in production.
+fn test_hooks() -> Result<Option<cstrctl::core::faults::TestHooks>> {
+    use cstrctl::core::faults::TestHooks;
+    match std::env::var(TestHooks::ENV) {
+        Ok(v) if !v.trim().is_empty() => serde_json::from_str(&v)
+            .map(Some)
+            .with_context(|| format!("{}={v}: not a test hooks object", TestHooks::ENV)),
+        _ => Ok(None),
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Sim { scenario, out, seed } => {
@@ -264,6 +276,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Controller { config } => {
             let cfg = ControllerConfig::load(&config)?;
+            let hooks = test_hooks()?;
             let log = cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
             let runtime = tokio::runtime::Builder::new_current_thread()
@@ -272,7 +285,7 @@ fn run(cli: Cli) -> Result<()> {
                 .context("cannot start the tokio runtime")?;
             let rx = controller_signals(config)?;
             runtime.block_on(async move {
-                cstrctl::runtime::controller::run(cfg, socket, rx, log).await.map(|_| ())
+                cstrctl::runtime::controller::run(cfg, socket, rx, log, hooks).await.map(|_| ())
             })
         }
         Command::CheckConfig { file, kind } => {

@@ -13,6 +13,7 @@ use cstrctl::core::plant::{PlantCore, PlantSettings};
 use cstrctl::core::protocol::{
     self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Reject, Sample,
 };
+use cstrctl::core::time::{MonoNs, UnixNs};
 use cstrctl::runtime::controller::ControllerConfig;
 use nalgebra::Vector2;
 use proptest::prelude::*;
@@ -362,7 +363,7 @@ proptest! {
                 Op::Bytes(b) => (b, PLANT.into()),
                 Op::Poll { dt_ns, misses, unix } => {
                     now += dt_ns;
-                    let cmd = c.poll_command(now, unix, misses);
+                    let cmd = c.poll_command(MonoNs(now), UnixNs(unix), misses);
                     let u = cmd.u_cal_cm2_s_k;
                     prop_assert!(u.is_finite(), "{:?}", cmd);
                     match cmd.mode {
@@ -422,7 +423,7 @@ fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
         let b = sample_bytes(seq, seq as f64 * 0.1, 460.91, Some(&k));
         accepted += u64::from(c.handle_datagram(&b, PLANT.into(), (seq + 1) * ms).is_ok());
     }
-    let cmd = c.poll_command(750 * ms, 0, 0);
+    let cmd = c.poll_command(MonoNs(750 * ms), UnixNs(0), 0);
     assert!(
         accepted >= 90 && cmd.mode == Mode::Normal,
         "after the late copy ({late:?}, sessions {}), {accepted} of 100 genuine samples \
@@ -502,7 +503,7 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
             let b = sample_bytes(k, k as f64 * 0.1, 480.0, None);
             c.handle_datagram(&b, PLANT.into(), k * 1000).unwrap();
         }
-        let cmd = c.poll_command(31_000, 0, 0);
+        let cmd = c.poll_command(MonoNs(31_000), UnixNs(0), 0);
         assert_eq!(cmd.mode, Mode::Normal);
         let limits = CommandLimits { u_min: 0.0, u_max: upper };
         let mut p = PlantCore::new(

@@ -5,11 +5,12 @@
 
 use cstrctl::core::config::FilterSpec;
 use cstrctl::core::estimator::Estimator;
+use cstrctl::core::faults::{ExecDelay, TimingFaults};
 use cstrctl::core::filter::FilterForm;
 use cstrctl::core::integrate::IntegratorConfig;
 use cstrctl::core::model::cstr::CstrPhysical;
 use cstrctl::core::protocol::Key;
-use cstrctl::runtime::closed_loop::ExecDelay;
+use cstrctl::runtime::clock::FaultySocket;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{AlignSpec, ControllerConfig, build_loop};
 use nalgebra::Vector2;
@@ -114,12 +115,10 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);
     socket.deliver_sample_stream(&clock, cfg.plant, Some(&key), 2100);
-    socket.delay_sends(ExecDelay {
-        first_tick: 0,
-        last_tick: u64::MAX,
-        every_n: 97,
-        delay_ns: 3_000_000,
-    });
+    // Every 97th command late by 3 ms, through the wrapper the daemon's test hooks use.
+    let delays =
+        vec![ExecDelay { first_tick: 0, last_tick: u64::MAX, every_n: 97, delay_ns: 3_000_000 }];
+    let socket = FaultySocket::new(socket, clock.clone(), TimingFaults { delays, stalls: vec![] });
     let core = cfg.core(Some(key.clone()), 0).unwrap();
     let (mut rt_loop, _ends) = build_loop(&cfg, clock, socket, Some(key), core);
     rt_loop.socket.stop_after(2000, rt_loop.stop.clone());

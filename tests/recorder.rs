@@ -7,10 +7,11 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use cstrctl::core::faults::{ExecDelay, TimingFaults};
 use cstrctl::core::model::cstr::CstrPhysical;
 use cstrctl::core::protocol::{self, Key, Sample};
 use cstrctl::offline::replay::{self, Options};
-use cstrctl::runtime::closed_loop::ExecDelay;
+use cstrctl::runtime::clock::FaultySocket;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{ControllerConfig, build_loop};
 use cstrctl::runtime::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
@@ -72,12 +73,10 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
     for (i, (at, b)) in arrivals.iter().enumerate() {
         socket.deliver(*at, if i % 50 == 25 { stranger } else { cfg.plant }, b);
     }
-    socket.delay_sends(ExecDelay {
-        first_tick: 0,
-        last_tick: u64::MAX,
-        every_n: 97,
-        delay_ns: 3_000_000,
-    });
+    // Every 97th command late by 3 ms, through the wrapper the daemon's test hooks use.
+    let delays =
+        vec![ExecDelay { first_tick: 0, last_tick: u64::MAX, every_n: 97, delay_ns: 3_000_000 }];
+    let socket = FaultySocket::new(socket, clock.clone(), TimingFaults { delays, stalls: vec![] });
     let core = cfg.core(Some(key.clone()), 0).unwrap();
     let (mut rt_loop, mut ends) = build_loop(&cfg, clock, socket, Some(key.clone()), core);
     rt_loop.socket.stop_after(ticks, rt_loop.stop.clone());

@@ -12,6 +12,7 @@ use crate::core::model::Model;
 use crate::core::model::cstr::Cstr;
 use crate::core::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
 use crate::core::session::SessionWindow;
+use crate::core::time::{MonoNs, UnixNs};
 
 /// Why the controller is in fail-safe mode (bit set; empty: normal).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -495,8 +496,8 @@ impl ControllerCore {
     /// trip leaves a bias the filter, once P is small, never removes.
     pub fn poll_command(
         &mut self,
-        now_ns: u64,
-        now_unix_ns: u64,
+        MonoNs(now_ns): MonoNs,
+        UnixNs(now_unix_ns): UnixNs,
         consecutive_misses: u64,
     ) -> Command {
         let before = self.reasons;
@@ -702,20 +703,20 @@ mod tests {
     #[test]
     fn fail_safe_until_the_first_sample_then_normal_then_timeout() {
         let mut c = core(ControlMode::Filtered);
-        let cmd = c.poll_command(1_000_000, 0, 0);
+        let cmd = c.poll_command(MonoNs(1_000_000), UnixNs(0), 0);
         assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
         feed(&mut c, 0, 0.0, 440.0, 2_000_000).unwrap();
-        let cmd = c.poll_command(2_000_000, 0, 0);
+        let cmd = c.poll_command(MonoNs(2_000_000), UnixNs(0), 0);
         assert_eq!(cmd.mode, Mode::Normal);
         assert_eq!(cmd.reply_to, 0);
         // Too cold (x̂ below T^d once the estimate follows): least cooling, per Eq. (35).
         for k in 1..50 {
             feed(&mut c, k, k as f64 * 0.1, 440.0, 2_000_000 + k * 1_000_000).unwrap();
         }
-        let cmd = c.poll_command(60_000_000, 0, 0);
+        let cmd = c.poll_command(MonoNs(60_000_000), UnixNs(0), 0);
         assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k, cmd.reply_to), (Mode::Normal, 0.0, 49));
         // 0.5 s without a sample: fail-safe, counted as one change.
-        let cmd = c.poll_command(49 * 1_000_000 + 2_000_000 + 500_000_001, 0, 0);
+        let cmd = c.poll_command(MonoNs(49 * 1_000_000 + 2_000_000 + 500_000_001), UnixNs(0), 0);
         assert_eq!(cmd.mode, Mode::FailSafe);
         assert_eq!(c.reasons().describe(), "no_samples");
         assert_eq!(c.counters().mode_changes, 2);
@@ -784,18 +785,18 @@ mod tests {
     fn deadline_misses_and_filter_failures_go_fail_safe_and_recover() {
         let mut c = core(ControlMode::Filtered);
         feed(&mut c, 0, 0.0, 460.0, 0).unwrap();
-        assert_eq!(c.poll_command(1, 0, 4).mode, Mode::Normal);
-        assert_eq!(c.poll_command(2, 0, 5).mode, Mode::FailSafe);
+        assert_eq!(c.poll_command(MonoNs(1), UnixNs(0), 4).mode, Mode::Normal);
+        assert_eq!(c.poll_command(MonoNs(2), UnixNs(0), 5).mode, Mode::FailSafe);
         assert_eq!(c.reasons().describe(), "deadline_misses");
-        assert_eq!(c.poll_command(3, 0, 0).mode, Mode::Normal);
+        assert_eq!(c.poll_command(MonoNs(3), UnixNs(0), 0).mode, Mode::Normal);
         // A gap the filter cannot bridge (> max_gap_s = 60 s) is a filter failure.
         feed(&mut c, 1, 100.0, 460.0, 4).unwrap();
         assert_eq!(c.counters().filter_failures, 1);
-        assert_eq!(c.poll_command(5, 0, 0).mode, Mode::FailSafe);
+        assert_eq!(c.poll_command(MonoNs(5), UnixNs(0), 0).mode, Mode::FailSafe);
         for k in 2..5 {
             feed(&mut c, k, 100.0 + k as f64 * 0.1, 460.0, 5 + k).unwrap();
         }
-        assert_eq!(c.poll_command(20, 0, 0).mode, Mode::Normal);
+        assert_eq!(c.poll_command(MonoNs(20), UnixNs(0), 0).mode, Mode::Normal);
         assert!(c.estimate().x.iter().all(|v| v.is_finite()));
     }
 
@@ -825,13 +826,13 @@ mod tests {
         for k in 0..100u64 {
             let (b, n) = dgram_at(k, unix0 + k * ms);
             c.handle_datagram(&b[..n], PLANT.into(), k * ms).unwrap();
-            c.poll_command(k * ms, unix0 + k * ms, 0);
+            c.poll_command(MonoNs(k * ms), UnixNs(unix0 + k * ms), 0);
         }
         let before = c.counters().u_integral;
         // The stall: the last sample (seq 99) was sent at unix0 + 99 ms; the command of the
         // late tick leaves 10 ms later, so it takes effect 1 s of plant time after 9.9 s. It
         // changes U: open loop held 5e-4, and the late tick's misses send it fail-safe (1.5e-3).
-        let cmd = c.poll_command(109 * ms, unix0 + 109 * ms, 5);
+        let cmd = c.poll_command(MonoNs(109 * ms), UnixNs(unix0 + 109 * ms), 5);
         assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
         for k in 100..=110u64 {
             let (b, n) = dgram_at(k, unix0 + k * ms);
@@ -858,12 +859,12 @@ mod tests {
             for k in 0..3000u64 {
                 now = k * ms;
                 feed(&mut c, k, k as f64 * 0.1, 460.91, now).unwrap();
-                c.poll_command(now, 0, 0);
+                c.poll_command(MonoNs(now), UnixNs(0), 0);
             }
             let faded = c.estimate().p_diag[1];
             // The stall: 80 ms without a command, then the queued samples.
             now += 80 * ms;
-            c.poll_command(now, 0, 0);
+            c.poll_command(MonoNs(now), UnixNs(0), 0);
             feed(&mut c, 3000, 300.0, 460.91, now).unwrap();
             (c.counters().command_gaps, faded, c.estimate().p_diag[1])
         };
@@ -899,7 +900,7 @@ mod tests {
             assert_eq!(feed(&mut c, k, k as f64 * 0.1, 700.0, k), Err(Reject::Innovation));
         }
         assert_eq!(c.counters().gate_restarts, 1);
-        assert_eq!(c.poll_command(2010, 0, 0).mode, Mode::FailSafe);
+        assert_eq!(c.poll_command(MonoNs(2010), UnixNs(0), 0).mode, Mode::FailSafe);
         assert!(
             feed(&mut c, 2007, 200.7, 700.0, 2011).is_ok(),
             "the restarted filter's P(0) widens the gate"
@@ -962,7 +963,7 @@ mod tests {
             .map(|k| {
                 let t = k as f64 * 0.1;
                 feed(c, k, t, if k % 2 == 0 { 470.0 } else { 450.0 }, k * 100_000_000).unwrap();
-                (t, c.poll_command(k * 100_000_000 + 1, 0, 0).u_cal_cm2_s_k)
+                (t, c.poll_command(MonoNs(k * 100_000_000 + 1), UnixNs(0), 0).u_cal_cm2_s_k)
             })
             .collect()
     }
@@ -1014,9 +1015,9 @@ mod tests {
         // A steady request is reached: too hot throughout → U ramps to U* and stays.
         for k in 0..30 {
             feed(&mut c, k, k as f64 * 0.1, 470.0, k).unwrap();
-            c.poll_command(k, 0, 0);
+            c.poll_command(MonoNs(k), UnixNs(0), 0);
         }
-        assert_eq!(c.poll_command(31, 0, 0).u_cal_cm2_s_k, 1.5e-3);
+        assert_eq!(c.poll_command(MonoNs(31), UnixNs(0), 0).u_cal_cm2_s_k, 1.5e-3);
     }
 
     #[test]
@@ -1055,8 +1056,16 @@ mod tests {
     fn the_unfiltered_law_switches_on_the_raw_measurement() {
         let mut c = core(ControlMode::Unfiltered);
         feed(&mut c, 0, 0.0, 470.0, 0).unwrap();
-        assert_eq!(c.poll_command(1, 0, 0).u_cal_cm2_s_k, 1.5e-3, "too hot → most cooling");
+        assert_eq!(
+            c.poll_command(MonoNs(1), UnixNs(0), 0).u_cal_cm2_s_k,
+            1.5e-3,
+            "too hot → most cooling"
+        );
         feed(&mut c, 1, 0.1, 450.0, 2).unwrap();
-        assert_eq!(c.poll_command(3, 0, 0).u_cal_cm2_s_k, 0.0, "too cold → no cooling");
+        assert_eq!(
+            c.poll_command(MonoNs(3), UnixNs(0), 0).u_cal_cm2_s_k,
+            0.0,
+            "too cold → no cooling"
+        );
     }
 }

@@ -4,7 +4,7 @@
 //! in-memory links of the runtime's closed loop (`runtime::closed_loop`), so a fault test in
 //! simulated time exercises the same decisions a HIL run makes. The scripted timing faults of
 //! that loop and of the controller's loop on a virtual clock ([`Stall`], [`ExecDelay`]) are
-//! here too. Nothing here reads a clock or touches a socket: the caller
+//! here too ([`TimingFaults`], and the daemon's [`TestHooks`] that become them). Nothing here reads a clock or touches a socket: the caller
 //! passes the send time and receives the datagrams that go out now, in order, through a
 //! callback; delayed ones are released by [`FaultQueue::release_due`] when their time comes.
 //!
@@ -259,6 +259,83 @@ impl ExecDelay {
     }
 }
 
+/// The scripted timing faults of the controller's loop: stalls of its wakeups and delays of
+/// its commands. Times are on the loop's grid: 0 is tick 0's scheduled start. Every injected
+/// stall and delay is decided here, whoever applies it (the closed loop on its virtual clock,
+/// `runtime::clock::Faulty` on the daemon's or the virtual clock).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct TimingFaults {
+    /// Wakeups inside one of these come at its end.
+    pub stalls: Vec<Stall>,
+    /// Extra execution time of some ticks, before their command leaves.
+    pub delays: Vec<ExecDelay>,
+}
+
+impl TimingFaults {
+    /// When a wakeup due at `t_ns` comes: at once, or at the end of the stall covering it
+    /// (stalls may chain, one ending inside another).
+    pub fn wake_ns(&self, t_ns: u64) -> u64 {
+        let mut t = t_ns;
+        while let Some(st) = self.stalls.iter().find(|st| (st.from_ns..st.until_ns).contains(&t)) {
+            t = st.until_ns;
+        }
+        t
+    }
+
+    /// The extra execution time of tick `tick`, ns.
+    pub fn delay_ns(&self, tick: u64) -> u64 {
+        self.delays.iter().filter(|d| d.applies(tick)).map(|d| d.delay_ns).sum()
+    }
+
+    /// Whether there is no fault at all.
+    pub fn is_empty(&self) -> bool {
+        self.stalls.is_empty() && self.delays.is_empty()
+    }
+}
+
+/// The timing faults a real-process test asks of the controller daemon (the environment
+/// variable [`TestHooks::ENV`], JSON of these fields, which `main` reads and hands to the
+/// daemon): plain data, turned into [`TimingFaults`] by [`TestHooks::timing`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TestHooks {
+    /// Add `inject_delay_us` before the command of every n-th tick (0: off).
+    pub inject_delay_every_n_ticks: u64,
+    /// The injected delay, µs.
+    pub inject_delay_us: u64,
+    /// Stall the loop once, as it wakes for this tick, for `stall_ms`.
+    pub stall_at_tick: Option<u64>,
+    /// Length of the stall, ms.
+    pub stall_ms: u64,
+}
+
+impl TestHooks {
+    /// The environment variable `main` reads them from.
+    pub const ENV: &'static str = "CSTRCTL_TEST_HOOKS";
+
+    /// The faults of a loop of period `period_ns`: the delay an [`ExecDelay`] of every n-th
+    /// tick; the stall a [`Stall`] from that tick's start on the unbroken grid.
+    pub fn timing(&self, period_ns: u64) -> TimingFaults {
+        let mut f = TimingFaults::default();
+        if self.inject_delay_every_n_ticks > 0 {
+            f.delays.push(ExecDelay {
+                first_tick: 0,
+                last_tick: u64::MAX,
+                every_n: self.inject_delay_every_n_ticks,
+                delay_ns: self.inject_delay_us * 1000,
+            });
+        }
+        if let Some(t) = self.stall_at_tick {
+            let from_ns = t.saturating_mul(period_ns);
+            f.stalls.push(Stall {
+                from_ns,
+                until_ns: from_ns.saturating_add(self.stall_ms * 1_000_000),
+            });
+        }
+        f
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -320,6 +397,31 @@ mod tests {
         assert_eq!(run(&f, 1000), (out, c), "same seed, same stream");
         let other = Faults { seed: 12, ..f };
         assert_ne!(run(&other, 1000).0, run(&f, 1000).0);
+    }
+
+    #[test]
+    fn a_wakeup_in_a_stall_comes_at_its_end_and_chained_stalls_chain() {
+        let f = TimingFaults {
+            stalls: vec![Stall { from_ns: 10, until_ns: 20 }, Stall { from_ns: 15, until_ns: 30 }],
+            delays: vec![ExecDelay { first_tick: 2, last_tick: 10, every_n: 3, delay_ns: 5 }],
+        };
+        assert_eq!((f.wake_ns(9), f.wake_ns(10), f.wake_ns(19), f.wake_ns(30)), (9, 30, 30, 30));
+        let delays: Vec<u64> = (0..12).map(|k| f.delay_ns(k)).collect();
+        assert_eq!(delays, vec![0, 0, 0, 5, 0, 0, 5, 0, 0, 5, 0, 0]);
+    }
+
+    #[test]
+    fn test_hooks_are_a_delay_of_every_nth_tick_and_a_stall_from_a_ticks_start() {
+        let h = TestHooks {
+            inject_delay_every_n_ticks: 10,
+            inject_delay_us: 50,
+            stall_at_tick: Some(3),
+            stall_ms: 2,
+        };
+        let f = h.timing(1_000_000);
+        assert_eq!(f.stalls, vec![Stall { from_ns: 3_000_000, until_ns: 5_000_000 }]);
+        assert_eq!((f.delay_ns(0), f.delay_ns(5), f.delay_ns(20)), (50_000, 0, 50_000));
+        assert!(TestHooks::default().timing(1_000_000).is_empty());
     }
 
     #[test]

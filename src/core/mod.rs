@@ -19,6 +19,9 @@
 //! - [`faults`]: seeded loss, duplication, reordering and delay of a datagram stream, and
 //!   scripted timing faults (stalls, execution delays).
 //! - [`controller`]: the controller's core: datagrams and ticks in, commands out.
+//! - [`tick`]: the controller's tick (the core, its schedule, deadlines and phase
+//!   alignment), which the daemon's loop and the closed loop both drive.
+//! - [`time`]: monotonic and Unix instants as distinct types.
 //! - [`plant`]: the plant simulator's core: commands in, samples out.
 
 pub mod config;
@@ -35,3 +38,5 @@ pub mod noise;
 pub mod plant;
 pub mod protocol;
 pub mod session;
+pub mod tick;
+pub mod time;

@@ -11,6 +11,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::core::controller::ControllerCore;
 use crate::core::deadline::{TickOutcome, TickTiming};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
+use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::controller::ControllerConfig;
 use crate::runtime::controller::rt_loop::TickRecord;
 use crate::runtime::recorder::{self, FileRecords, Header, PollRecord, ReadError, Record};
@@ -291,7 +292,11 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                 }
                 Record::Poll(p) => {
                     out.last_tick = Some(p.tick);
-                    let cmd = core.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
+                    let cmd = core.poll_command(
+                        MonoNs(p.now_ns),
+                        UnixNs(p.unix_ns),
+                        p.consecutive_misses,
+                    );
                     let bytes = encode(&cmd, key.as_ref());
                     out.commands += 1;
                     if bytes != p.command {
@@ -308,7 +313,11 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         out.ticks.push(tick_record(&core, &cmd, p));
                     }
                     if let Some((o, acc)) = other.as_mut() {
-                        let oc = o.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
+                        let oc = o.poll_command(
+                            MonoNs(p.now_ns),
+                            UnixNs(p.unix_ns),
+                            p.consecutive_misses,
+                        );
                         acc.add(&core, &cmd, o, &oc, &model);
                     }
                 }

@@ -23,28 +23,31 @@
 //!
 //! # A tick
 //!
-//! As in `RtLoop::run`: wake at the scheduled start (or at the end of a [`Stall`] covering
-//! it), drain the uplink into `handle_datagram`, add the tick's execution time ([`ExecDelay`]),
-//! `poll_command` with the consecutive misses so far, encode and send, then record the timing
-//! and advance the schedule (skipped starts are missed cycles). The phase aligner and spin
-//! wakeups of the real loop are not modelled: ticks start on their grid.
+//! The daemon's own tick ([`Tick`], `core::tick`), driven as `RtLoop::run` drives it: wake at
+//! the scheduled start (or at the end of a [`Stall`] covering it, [`TimingFaults`]), drain the
+//! uplink into `handle_datagram`; with alignment on, wait for the tick's own sample (the tick
+//! resumes at the next arrival on the uplink or at the end of its wait, the other events
+//! running meanwhile); add the tick's execution time ([`ExecDelay`]), poll the command, encode
+//! and send it, and finish the tick (deadline, missed cycles, a shift of the grid). The spin
+//! wakeups of the real loop are not modelled.
 
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 
 use crate::core::controller::{ControllerCore, CoreCounters};
-use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule, TickTiming};
+use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule};
 use crate::core::estimator::Estimate;
 pub use crate::core::faults::{ExecDelay, Stall};
-use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults};
+use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults, TestHooks, TimingFaults};
 use crate::core::plant::{PlantCore, PlantMode};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
-use crate::runtime::controller::rt_loop::TickRecord;
-use crate::runtime::controller::{ControllerConfig, TestHooks};
+use crate::core::tick::{Align, Tick, TickRecord};
+use crate::core::time::{MonoNs, UnixNs};
+use crate::runtime::controller::ControllerConfig;
 use crate::runtime::plant::PlantConfig;
 
-/// The virtual wall clock (unix ns) at monotonic 0: late 2023, so stamps look like real ones.
-pub const UNIX_OFFSET_NS: u64 = 1_700_000_000_000_000_000;
+/// The virtual wall clock (unix ns) at monotonic 0 (the virtual clock's own).
+pub const UNIX_OFFSET_NS: u64 = crate::runtime::clock::VIRTUAL_UNIX_OFFSET_NS;
 
 /// One datagram on a link.
 #[derive(Debug, Clone, Copy)]
@@ -189,6 +192,8 @@ pub struct PairSpec {
     pub exec_delays: Vec<ExecDelay>,
     /// Stalls of the controller.
     pub stalls: Vec<Stall>,
+    /// Phase alignment of the controller's ticks to the samples (None: a free-running grid).
+    pub align: Option<Align>,
     /// Plant → controller.
     pub uplink: LinkSpec,
     /// Controller → plant.
@@ -220,6 +225,9 @@ impl PairSpec {
             exec_ns: 0,
             exec_delays: Vec::new(),
             stalls: Vec::new(),
+            align: controller.align.enabled.then(|| {
+                Align::from_micros(controller.align.lead_us, controller.align.max_wait_us)
+            }),
             uplink: LinkSpec { faults: plant.faults.clone(), ..LinkSpec::default() },
             downlink: LinkSpec::default(),
             plant_addr: controller.plant,
@@ -232,19 +240,9 @@ impl PairSpec {
     /// [`ExecDelay`]; their stall, which holds the loop's wakeup, a [`Stall`] from that tick's
     /// start on the unbroken grid: the same misses and missed cycles.
     pub fn with_hooks(mut self, h: &TestHooks) -> PairSpec {
-        if h.inject_delay_every_n_ticks > 0 {
-            self.exec_delays.push(ExecDelay {
-                first_tick: 0,
-                last_tick: u64::MAX,
-                every_n: h.inject_delay_every_n_ticks,
-                delay_ns: h.inject_delay_us * 1000,
-            });
-        }
-        if let Some(t) = h.stall_at_tick {
-            let from_ns = t.saturating_mul(self.controller_period_ns);
-            self.stalls
-                .push(Stall { from_ns, until_ns: from_ns.saturating_add(h.stall_ms * 1_000_000) });
-        }
+        let f = h.timing(self.controller_period_ns);
+        self.exec_delays.extend(f.delays);
+        self.stalls.extend(f.stalls);
         self
     }
 }
@@ -316,14 +314,15 @@ pub struct TickLog {
 pub struct Pair {
     spec: PairSpec,
     plant: PlantCore,
-    controller: ControllerCore,
-    schedule: Schedule,
-    tracker: DeadlineTracker,
+    tick: Tick,
+    /// The controller's stalls and execution delays, on its grid from `first_tick_ns`.
+    timing: TimingFaults,
+    /// The tick in progress waits for its sample until then (alignment).
+    waiting: Option<u64>,
     uplink: Link,
     downlink: Link,
     now_ns: u64,
     next_sample: u64,
-    tick: u64,
     samples: Vec<SampleRecord>,
     accepted: Vec<AcceptedRecord>,
     ticks: Vec<TickLog>,
@@ -354,15 +353,19 @@ impl Pair {
             ((n + 1).saturating_mul(spec.sample_period_ns) / spec.controller_period_ns + 1) as usize
         });
         Ok(Pair {
-            schedule: Schedule::new(spec.first_tick_ns, spec.controller_period_ns),
-            tracker: DeadlineTracker::new(spec.controller_period_ns, Some(spec.deadline_ns)),
+            tick: Tick::new(
+                controller,
+                Schedule::new(spec.first_tick_ns, spec.controller_period_ns),
+                DeadlineTracker::new(spec.controller_period_ns, Some(spec.deadline_ns)),
+                spec.align,
+            ),
+            timing: TimingFaults { stalls: spec.stalls.clone(), delays: spec.exec_delays.clone() },
+            waiting: None,
             uplink: Link::new(&spec.uplink),
             downlink: Link::new(&spec.downlink),
             plant,
-            controller,
             now_ns: 0,
             next_sample: 0,
-            tick: 0,
             samples: Vec::with_capacity(cap),
             accepted: Vec::with_capacity(cap),
             ticks: Vec::with_capacity(ticks_cap.min(1 << 24)),
@@ -399,16 +402,17 @@ impl Pair {
         Some(k.saturating_mul(self.spec.sample_period_ns))
     }
 
-    /// When the next tick wakes: its start, or the end of a stall that covers it.
+    /// When the tick runs next: the next one's wakeup (its start, or the end of a stall that
+    /// covers it), or for one waiting for its sample, the next arrival or the end of its wait.
     fn tick_due(&self) -> u64 {
-        let mut s = self.schedule.next_deadline();
-        // Stalls may chain (one ending inside another).
-        while let Some(st) =
-            self.spec.stalls.iter().find(|st| (st.from_ns..st.until_ns).contains(&s))
-        {
-            s = st.until_ns;
+        match self.waiting {
+            Some(until) => self.uplink.next_arrival().map_or(until, |a| a.min(until)),
+            None => {
+                let first = self.spec.first_tick_ns;
+                let start = self.tick.next_wakeup().0;
+                first + self.timing.wake_ns(start - first)
+            }
         }
-        s
     }
 
     /// Run every event up to and including `end_ns`.
@@ -440,7 +444,7 @@ impl Pair {
     pub fn run_to_end(&mut self) {
         if let Some(n) = self.spec.last_sample {
             let last = n.saturating_mul(self.spec.sample_period_ns);
-            while self.sample_due().is_some() || self.schedule.next_deadline() <= last {
+            while self.sample_due().is_some() || self.tick.next_wakeup().0 <= last {
                 let end = self.tick_due();
                 self.run_to(end);
             }
@@ -483,68 +487,61 @@ impl Pair {
         self.next_sample += 1;
     }
 
-    fn run_tick(&mut self, woke: u64) {
-        let scheduled = self.schedule.next_deadline();
-        let (mut accepted, mut rejected) = (0u32, 0u32);
-        while let Some(d) = self.uplink.recv(woke) {
-            let failures = self.controller.counters().filter_failures;
-            match self.controller.handle_datagram(d.bytes(), self.spec.plant_addr, woke) {
-                Ok(()) => {
-                    accepted += 1;
-                    let (beta, u_law) = self.controller.law_output();
-                    let last = self.controller.last_sample().unwrap_or_default();
-                    self.accepted.push(AcceptedRecord {
-                        tick: self.tick,
-                        seq: last.seq,
-                        t_s: last.plant_time_s,
-                        estimate: self.controller.estimate(),
-                        beta,
-                        u_law,
-                        filter_failed: self.controller.counters().filter_failures > failures,
-                    });
-                }
-                Err(_) => rejected += 1,
+    /// The tick's part at `t`: its start, or its resumption while it waits for its sample.
+    fn run_tick(&mut self, t: u64) {
+        match self.waiting.take() {
+            None => self.tick.begin(MonoNs(t)),
+            // The wait ended without a datagram: on to the command, as the real loop does.
+            Some(until) if self.uplink.next_arrival().is_none_or(|a| a > until) => {
+                return self.send_command(t);
+            }
+            Some(_) => {}
+        }
+        self.drain(t);
+        match self.tick.alignment_wait(MonoNs(t), UnixNs(UNIX_OFFSET_NS + t)) {
+            Some(until) => self.waiting = Some(until.0),
+            None => self.send_command(t),
+        }
+    }
+
+    /// Hand every datagram arrived by `t` to the tick.
+    fn drain(&mut self, t: u64) {
+        let tick = self.tick.ticks();
+        while let Some(d) = self.uplink.recv(t) {
+            let failures = self.tick.core().counters().filter_failures;
+            if self.tick.handle_datagram(d.bytes(), self.spec.plant_addr, MonoNs(t)).is_ok() {
+                let c = self.tick.core();
+                let (beta, u_law) = c.law_output();
+                let last = c.last_sample().unwrap_or_default();
+                self.accepted.push(AcceptedRecord {
+                    tick,
+                    seq: last.seq,
+                    t_s: last.plant_time_s,
+                    estimate: c.estimate(),
+                    beta,
+                    u_law,
+                    filter_failed: c.counters().filter_failures > failures,
+                });
             }
         }
-        let tick = self.tick;
-        let extra: u64 =
-            self.spec.exec_delays.iter().filter(|e| e.applies(tick)).map(|e| e.delay_ns).sum();
-        let sent = woke.saturating_add(self.spec.exec_ns).saturating_add(extra);
-        let misses = self.tracker.lifetime().consecutive_misses;
-        let cmd = self.controller.poll_command(sent, UNIX_OFFSET_NS + sent, misses);
+    }
+
+    /// The tick's command, after its execution time from `t`, and the end of the tick.
+    fn send_command(&mut self, t: u64) {
+        let extra = self.timing.delay_ns(self.tick.ticks());
+        let sent = t.saturating_add(self.spec.exec_ns).saturating_add(extra);
+        let cmd = self.tick.poll_command(MonoNs(sent), UnixNs(UNIX_OFFSET_NS + sent));
         let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
         d.len = protocol::encode_command(&cmd, self.spec.key.as_ref(), &mut d.buf);
         self.downlink.send(sent, d);
-        let timing =
-            TickTiming { scheduled_ns: scheduled, woke_ns: woke, sent_ns: sent, finished_ns: sent };
-        let outcome = self.tracker.record(&timing);
-        let skipped = self.schedule.advance(sent);
-        self.tracker.record_skipped(skipped);
-        self.ticks.push(TickLog {
-            record: TickRecord::after_command(
-                &self.controller,
-                &cmd,
-                tick,
-                timing,
-                outcome,
-                skipped,
-                (accepted, rejected),
-            ),
-            command: cmd,
-            counters: *self.controller.counters(),
-        });
-        self.tick += 1;
+        let record = self.tick.finish_tick(&cmd, MonoNs(sent));
+        self.ticks.push(TickLog { record, command: cmd, counters: *self.tick.core().counters() });
     }
 
     /// Replace the controller by `core` (a restarted daemon: its sequence numbers start over)
     /// from now on; the schedule and deadline counters start over with it, at the next start.
     pub fn restart_controller(&mut self, core: ControllerCore) {
-        self.controller = core;
-        let p = self.spec.controller_period_ns;
-        let mut s = Schedule::new(self.schedule.next_deadline(), p);
-        s.catch_up(self.now_ns);
-        self.schedule = s;
-        self.tracker = DeadlineTracker::new(p, Some(self.spec.deadline_ns));
+        self.tick.restart_core(core, MonoNs(self.now_ns));
     }
 
     /// The virtual clock, ns.
@@ -559,12 +556,12 @@ impl Pair {
 
     /// The controller.
     pub fn controller(&self) -> &ControllerCore {
-        &self.controller
+        self.tick.core()
     }
 
     /// The controller's deadline counters over its life.
     pub fn deadlines(&self) -> DeadlineStats {
-        self.tracker.lifetime()
+        self.tick.deadlines().lifetime()
     }
 
     /// Plant → controller.

@@ -5,6 +5,8 @@
 //! a scripted clock and socket, `controller::virtual_rt`). Uses [`crate::core`] only.
 //!
 //! - [`os`]: scheduling, memory locking, clocks and sleeping of the real-time thread.
+//! - [`clock`]: the loop's clock seam: the OS's clock, the virtual clock, and the wrappers
+//!   that inject stalls and delays.
 //! - [`net`]: endpoints (`IP:port` or an inherited descriptor) and the datagram socket.
 //! - [`service`]: journald/stderr logging, sd_notify and the watchdog.
 //! - [`files`]: configuration text, HMAC keys (file or systemd credential), output files.
@@ -17,6 +19,7 @@
 //!   thread, and the file format it writes and reads.
 
 pub mod alloc_count;
+pub mod clock;
 pub mod closed_loop;
 pub mod controller;
 pub mod files;

@@ -116,43 +116,6 @@ pub fn sleep_until_ns_spinning(deadline_ns: u64, spin_ns: u64) -> bool {
     true
 }
 
-/// The clocks and the sleep of the real-time loop, behind one small type so that a test can
-/// hand the loop a virtual clock instead (`controller::virtual_rt`): the loop's deadline
-/// accounting then runs on exact, scripted times. Every method is called on the per-tick path:
-/// an implementation must not allocate, lock or log.
-pub trait Clock {
-    /// Now on the monotonic clock of all deadlines, ns.
-    fn monotonic_ns(&self) -> u64;
-    /// Now on the wall clock (Unix epoch), ns: for send stamps only.
-    fn unix_ns(&self) -> u64;
-    /// Sleep until monotonic `deadline_ns`, waking `spin_ns` early and busy-waiting the rest;
-    /// false when the early wakeup came at or after the deadline (see
-    /// [`sleep_until_ns_spinning`]).
-    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool;
-    /// CPU time the loop's thread has used, ns (read for snapshots, not every tick).
-    fn thread_cpu_ns(&self) -> u64;
-}
-
-/// The OS's clocks: `CLOCK_MONOTONIC`, `CLOCK_REALTIME`, `clock_nanosleep` and
-/// `CLOCK_THREAD_CPUTIME_ID` of the calling thread.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct OsClock;
-
-impl Clock for OsClock {
-    fn monotonic_ns(&self) -> u64 {
-        monotonic_now_ns()
-    }
-    fn unix_ns(&self) -> u64 {
-        realtime_now_unix_ns()
-    }
-    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool {
-        sleep_until_ns_spinning(deadline_ns, spin_ns)
-    }
-    fn thread_cpu_ns(&self) -> u64 {
-        thread_cpu_time_ns()
-    }
-}
-
 /// The PM QoS device of the CPUs' wake-up latency limit.
 pub const CPU_DMA_LATENCY: &str = "/dev/cpu_dma_latency";
 

@@ -6,7 +6,8 @@
 //!
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
-//! - [`virtual_rt`]: a virtual clock and socket, to run the loop on scripted time in tests.
+//! - [`virtual_rt`]: a virtual socket, to run the loop on scripted time in tests (with the
+//!   virtual clock of `runtime::clock`).
 
 pub mod rt_loop;
 pub mod stats;
@@ -28,8 +29,11 @@ use crate::core::config::{
 use crate::core::control::{BangBang, ControlMode};
 use crate::core::deadline::{DeadlineTracker, Schedule};
 use crate::core::estimator::Estimator;
+pub use crate::core::faults::TestHooks;
 use crate::core::model::cstr::{Cstr, CstrPhysical};
 use crate::core::protocol::{Key, Plausibility};
+use crate::core::tick::{Align, Tick};
+use crate::runtime::clock::{Faulty, FaultySocket, OsClock};
 use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
 pub use crate::runtime::os::RtSpec;
@@ -38,92 +42,6 @@ use crate::runtime::os::{self, RtOptions};
 use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
 use crate::core::controller::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
-
-/// Timing faults for the real-process tests, which cannot reach into the loop: from the
-/// environment variable [`TestHooks::ENV`] (JSON, these fields), read once at start-up. Unset
-/// in production, and then the loop runs on the bare OS clock and socket; in-process tests
-/// script the same faults on a virtual clock instead (`virtual_rt`, `closed_loop`).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TestHooks {
-    /// Add `inject_delay_us` before the command of every n-th tick (0: off).
-    pub inject_delay_every_n_ticks: u64,
-    /// The injected delay, µs.
-    pub inject_delay_us: u64,
-    /// Stall the loop once, as it wakes for this tick, for `stall_ms`.
-    pub stall_at_tick: Option<u64>,
-    /// Length of the stall, ms.
-    pub stall_ms: u64,
-}
-
-impl TestHooks {
-    /// The environment variable the controller daemon reads them from.
-    pub const ENV: &'static str = "CSTRCTL_TEST_HOOKS";
-
-    /// The hooks in [`Self::ENV`]; None when it is unset or empty.
-    pub fn from_env() -> Result<Option<TestHooks>> {
-        match std::env::var(Self::ENV) {
-            Ok(v) if !v.trim().is_empty() => serde_json::from_str(&v)
-                .map(Some)
-                .with_context(|| format!("{}={v}: not a test hooks object", Self::ENV)),
-            _ => Ok(None),
-        }
-    }
-}
-
-/// The OS clock with [`TestHooks`]' stall: the wakeup of tick `stall_at_tick` comes late.
-#[derive(Debug)]
-struct HookedClock {
-    stall: Option<(u64, u64)>,
-    sleeps: u64,
-}
-
-impl os::Clock for HookedClock {
-    fn monotonic_ns(&self) -> u64 {
-        os::monotonic_now_ns()
-    }
-    fn unix_ns(&self) -> u64 {
-        os::realtime_now_unix_ns()
-    }
-    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool {
-        let on_time = os::sleep_until_ns_spinning(deadline_ns, spin_ns);
-        if let Some((tick, ns)) = self.stall {
-            if tick == self.sleeps {
-                os::sleep_until_ns(os::monotonic_now_ns() + ns);
-            }
-        }
-        self.sleeps += 1;
-        on_time
-    }
-    fn thread_cpu_ns(&self) -> u64 {
-        os::thread_cpu_time_ns()
-    }
-}
-
-/// The UDP socket with [`TestHooks`]' delay: every n-th command (one per tick) leaves late.
-#[derive(Debug)]
-struct HookedSocket {
-    socket: UdpSocket,
-    every_n: u64,
-    delay_ns: u64,
-    sends: u64,
-}
-
-impl crate::runtime::net::Datagrams for HookedSocket {
-    fn recv_from(&mut self, buf: &mut [u8]) -> std::io::Result<(usize, SocketAddr)> {
-        self.socket.recv_from(buf)
-    }
-    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
-        crate::runtime::net::wait_readable_until(&self.socket, deadline_ns)
-    }
-    fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> std::io::Result<usize> {
-        if self.every_n > 0 && self.sends % self.every_n == 0 {
-            os::sleep_until_ns(os::monotonic_now_ns() + self.delay_ns);
-        }
-        self.sends += 1;
-        self.socket.send_to(buf, to)
-    }
-}
 
 /// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -645,6 +563,8 @@ pub fn build_loop<C: Clock, E: Datagrams>(
 ) -> (RtLoop<C, E>, LoopEnds) {
     let period_ns = cfg.period_us * 1000;
     let now = clock.monotonic_ns();
+    let align =
+        cfg.align.enabled.then(|| Align::from_micros(cfg.align.lead_us, cfg.align.max_wait_us));
     let (rec_tx, rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
     let (snap_tx, snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
     let (reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
@@ -655,10 +575,13 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         socket,
         plant: cfg.plant,
         key,
-        core,
-        // Re-laid by the loop when it starts; the grid is absolute from there.
-        schedule: Schedule::new(now + period_ns, period_ns),
-        tracker: DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
+        // The grid is re-laid by the loop when it starts; absolute from there.
+        tick: Tick::new(
+            core,
+            Schedule::new(now + period_ns, period_ns),
+            DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
+            align,
+        ),
         snapshot_every: snapshot_every(cfg),
         records: rec_tx,
         snapshots: snap_tx,
@@ -666,10 +589,6 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         heartbeat: heartbeat.clone(),
         final_fail_safe: true,
         reconfig: reconf_rx,
-        align: cfg.align.enabled.then_some(rt_loop::Align {
-            lead_ns: cfg.align.lead_us * 1000,
-            max_wait_ns: cfg.align.max_wait_us * 1000,
-        }),
         spin_ns: cfg.rt.spin_us * 1000,
         started_ns: now,
         cpu_at_start_ns: 0,
@@ -720,12 +639,14 @@ where
 }
 
 /// Run the daemon on a bound socket until `shutdown` resolves; returns the final report
-/// (also written to `stats_path`).
+/// (also written to `stats_path`). `hooks`: the timing faults a real-process test injects
+/// into the loop (None in production: the bare OS clock and socket).
 pub async fn run(
     cfg: ControllerConfig,
     socket: UdpSocket,
     mut events: tokio::sync::mpsc::Receiver<Event>,
     log: crate::runtime::service::LogHandle,
+    hooks: Option<TestHooks>,
 ) -> Result<Report> {
     let mut cfg = cfg;
     let model = cfg.physical.groups();
@@ -749,25 +670,18 @@ pub async fn run(
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
     let mut recording = start_recorder(&cfg, key.as_ref(), now)?;
-    let (thread, ends, ready_rx) = match TestHooks::from_env()? {
+    let (thread, ends, ready_rx) = match hooks {
         None => {
-            let (mut rt_loop, ends) = build_loop(&cfg, os::OsClock, socket, key, core);
+            let (mut rt_loop, ends) = build_loop(&cfg, OsClock, socket, key, core);
             rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
             (thread, ends, ready)
         }
         Some(h) => {
             tracing::warn!(hooks = ?h, "{} is set: timing faults injected into the loop (tests only)", TestHooks::ENV);
-            let clock = HookedClock {
-                stall: h.stall_at_tick.map(|t| (t, h.stall_ms * 1_000_000)),
-                sleeps: 0,
-            };
-            let socket = HookedSocket {
-                socket,
-                every_n: h.inject_delay_every_n_ticks,
-                delay_ns: h.inject_delay_us * 1000,
-                sends: 0,
-            };
+            let faults = h.timing(cfg.period_us * 1000);
+            let clock = Faulty::new(OsClock, faults.clone());
+            let socket = FaultySocket::new(socket, OsClock, faults);
             let (mut rt_loop, ends) = build_loop(&cfg, clock, socket, key, core);
             rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
             let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;

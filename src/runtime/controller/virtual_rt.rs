@@ -1,11 +1,9 @@
-//! A virtual clock and socket for [`RtLoop`](super::rt_loop::RtLoop): the daemon's own loop
-//! code on scripted time, so its deadline accounting, phase alignment and per-tick allocations
-//! are tested exactly, on the test's thread, in no wall time. The two share one virtual
-//! monotonic time: a sleep or a wait moves it, the clock's other readings do not (a tick
-//! computes in no time unless a [`ExecDelay`] says otherwise). Timing faults use the closed
-//! loop's types (`core::faults`), with the same meaning: a [`Stall`] holds every wakeup inside
-//! it until its end; an [`ExecDelay`] (by send, one per tick) delays the command before it
-//! leaves.
+//! A virtual socket for [`RtLoop`](super::rt_loop::RtLoop), sharing its time with the
+//! [`VirtualClock`] (`runtime::clock`): the daemon's own loop code on scripted time, so its
+//! deadline accounting, phase alignment and per-tick allocations are tested exactly, on the
+//! test's thread, in no wall time. A sleep or a wait moves the shared time, the other readings
+//! do not. Timing faults come from the same wrappers the daemon's hooks use
+//! (`runtime::clock::{Faulty, FaultySocket}`).
 
 use std::cell::Cell;
 use std::collections::VecDeque;
@@ -15,66 +13,23 @@ use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crate::core::faults::{ExecDelay, Stall};
 use crate::core::protocol::MAX_DATAGRAM;
+pub use crate::runtime::clock::VirtualClock;
 use crate::runtime::net::Datagrams;
-use crate::runtime::os::Clock;
-
-/// A virtual clock: monotonic time from a shared cell, Unix time at a fixed offset from it.
-#[derive(Debug, Clone)]
-pub struct VirtualClock {
-    now: Rc<Cell<u64>>,
-    /// Unix time at monotonic 0, ns.
-    pub unix_offset_ns: u64,
-    /// Wakeups inside one of these come at its end.
-    pub stalls: Vec<Stall>,
-}
 
 impl VirtualClock {
-    /// A clock at monotonic `start_ns` (Unix time 1.7e18 ns at monotonic 0), and the socket
-    /// that shares its time, sending to nobody yet.
+    /// A clock at monotonic `start_ns`, and the socket that shares its time, sending to nobody
+    /// yet.
     pub fn with_socket(start_ns: u64) -> (VirtualClock, VirtualSocket) {
-        let now = Rc::new(Cell::new(start_ns));
-        let clock = VirtualClock {
-            now: now.clone(),
-            unix_offset_ns: 1_700_000_000_000_000_000,
-            stalls: Vec::new(),
-        };
+        let clock = VirtualClock::at(start_ns);
         let socket = VirtualSocket {
-            now,
+            now: clock.now.clone(),
             inbox: VecDeque::new(),
             sent: Vec::new(),
             sends: 0,
-            delays: Vec::new(),
             stop_after: None,
         };
         (clock, socket)
-    }
-
-    /// Unix time at monotonic `mono_ns` on this clock.
-    pub fn unix_at(&self, mono_ns: u64) -> u64 {
-        self.unix_offset_ns + mono_ns
-    }
-}
-
-impl Clock for VirtualClock {
-    fn monotonic_ns(&self) -> u64 {
-        self.now.get()
-    }
-    fn unix_ns(&self) -> u64 {
-        self.unix_at(self.now.get())
-    }
-    fn sleep_until_ns(&mut self, deadline_ns: u64, _spin_ns: u64) -> bool {
-        let mut t = self.now.get().max(deadline_ns);
-        if let Some(s) = self.stalls.iter().find(|s| (s.from_ns..s.until_ns).contains(&t)) {
-            t = s.until_ns;
-        }
-        self.now.set(t);
-        true
-    }
-    fn thread_cpu_ns(&self) -> u64 {
-        // Busy whenever awake, and only then: the loop's time, which is all a test can know.
-        self.now.get()
     }
 }
 
@@ -107,7 +62,6 @@ pub struct VirtualSocket {
     inbox: VecDeque<Arrival>,
     sent: Vec<Sent>,
     sends: u64,
-    delays: Vec<ExecDelay>,
     stop_after: Option<(u64, Arc<AtomicBool>)>,
 }
 
@@ -142,11 +96,6 @@ impl VirtualSocket {
             let len = crate::core::protocol::encode_sample(&s, key, &mut buf);
             self.deliver(at, from, &buf[..len]);
         }
-    }
-
-    /// Delay the commands of the ticks `delay` names (send k is tick k's).
-    pub fn delay_sends(&mut self, delay: ExecDelay) {
-        self.delays.push(delay);
     }
 
     /// Set `stop` once `n` datagrams are sent (the loop then runs `n` ticks), and keep room
@@ -195,9 +144,6 @@ impl Datagrams for VirtualSocket {
     }
 
     fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> io::Result<usize> {
-        let k = self.sends;
-        let delay: u64 = self.delays.iter().filter(|d| d.applies(k)).map(|d| d.delay_ns).sum();
-        self.now.set(self.now.get() + delay);
         let mut s = Sent { at_ns: self.now.get(), to, len: buf.len(), bytes: [0; MAX_DATAGRAM] };
         s.bytes[..buf.len()].copy_from_slice(buf);
         self.sent.push(s);
