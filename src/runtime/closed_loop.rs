@@ -41,7 +41,7 @@ pub use crate::core::faults::{ExecDelay, Stall};
 use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults, TestHooks, TimingFaults};
 use crate::core::plant::{PlantCore, PlantMode};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
-use crate::core::tick::{Align, Tick, TickRecord};
+use crate::core::tick::{Align, Tick, TickCounters, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::controller::ControllerConfig;
 use crate::runtime::plant::PlantConfig;
@@ -559,6 +559,11 @@ impl Pair {
         self.tick.core()
     }
 
+    /// The controller's tick counters (stale ticks, waits for a sample, shifts of the grid).
+    pub fn tick_counters(&self) -> TickCounters {
+        self.tick.counters()
+    }
+
     /// The controller's deadline counters over its life.
     pub fn deadlines(&self) -> DeadlineStats {
         self.tick.deadlines().lifetime()
@@ -695,6 +700,37 @@ mod tests {
             pair.ticks()[0].record.reasons,
             crate::core::controller::FailSafeReasons::NO_SAMPLES
         );
+    }
+
+    #[test]
+    fn an_aligned_controller_waits_for_its_samples_and_shifts_its_grid_to_them() {
+        // Samples leave every 1 ms on the whole ms; the ticks start 700 µs after them.
+        let (p, c) = configs(5.0);
+        let align =
+            crate::runtime::controller::AlignSpec { enabled: true, lead_us: 50, max_wait_us: 300 };
+        let run = |c: &ControllerConfig| {
+            let mut spec = PairSpec::from_configs(&p, c, None);
+            spec.first_tick_ns = 700_000;
+            let mut pair = Pair::new(p.core(None, 0), c.core(None, 0).unwrap(), spec).unwrap();
+            pair.run_to_end();
+            pair
+        };
+        let free = run(&c);
+        assert!(free.round_trips_ns().iter().all(|&r| r == 700_000));
+        assert_eq!(free.tick_counters().realignments, 0);
+        let aligned = run(&ControllerConfig { align, ..c });
+        // Tick 0 finds sample 0 (sent before its start: the previous period's) and waits for
+        // 1: every command leaves at its sample's arrival. After three samples 250 µs early the
+        // grid moves to 50 µs before them, and stays.
+        assert!(aligned.round_trips_ns().iter().all(|&r| r == 0), "{:?}", aligned.round_trips_ns());
+        let t = aligned.tick_counters();
+        assert_eq!((t.realignments, t.stale_ticks), (1, 0));
+        assert_eq!(t.waited_for_sample, aligned.ticks().len() as u64);
+        for l in &aligned.ticks()[3..] {
+            assert_eq!(l.record.timing.scheduled_ns % 1_000_000, 950_000, "tick {}", l.record.tick);
+            assert_eq!(l.record.timing.sent_ns - l.record.timing.scheduled_ns, 50_000);
+        }
+        assert_eq!(aligned.deadlines().missed_cycles, 0);
     }
 
     #[test]
