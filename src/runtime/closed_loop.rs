@@ -3,8 +3,8 @@
 //!
 //! Why: the daemons are thin shells around [`PlantCore`] and [`ControllerCore`], which take
 //! time as arguments. Driving both here, the way `plant::run` and `RtLoop::run` drive them
-//! (samples on the plant's grid, ticks on the controller's [`Schedule`] with its
-//! [`DeadlineTracker`], every datagram encoded to bytes and decoded again, faults from the
+//! (samples on the plant's grid, ticks of the daemon's own [`Tick`] with its schedule,
+//! deadlines and phase alignment, every datagram encoded to bytes and decoded again, faults from the
 //! same [`FaultQueue`] the plant daemon uses), gives one implementation of the loop for three
 //! uses: `sim` (the paper's figures come from the daemon's code), fault and fail-safe tests
 //! that are exact, fast and seeded instead of timed with real processes, and what-if runs of
@@ -190,7 +190,7 @@ pub struct PairSpec {
     pub exec_ns: u64,
     /// Extra execution time of some ticks.
     pub exec_delays: Vec<ExecDelay>,
-    /// Stalls of the controller.
+    /// Stalls of the controller, on its grid (0 is the first tick's start, `first_tick_ns`).
     pub stalls: Vec<Stall>,
     /// Phase alignment of the controller's ticks to the samples (None: a free-running grid).
     pub align: Option<Align>,
@@ -410,7 +410,7 @@ impl Pair {
             None => {
                 let first = self.spec.first_tick_ns;
                 let start = self.tick.next_wakeup().0;
-                first + self.timing.wake_ns(start - first)
+                first + self.timing.wake_ns(start.saturating_sub(first))
             }
         }
     }
