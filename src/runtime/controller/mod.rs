@@ -43,7 +43,7 @@ use self::rt_loop::{Clock, Datagrams, LoopExit, RtLoop, Snapshot, TickRecord};
 use self::stats::{Report, Stats};
 use crate::core::controller::{ControllerCore, CoreCounters, CoreSettings, FailSafeReasons};
 
-/// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
+/// Phase alignment of the loop to the sample stream (config `align`; see `core::tick::Align`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AlignSpec {

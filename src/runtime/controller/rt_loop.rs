@@ -20,13 +20,14 @@ use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
 use crate::core::deadline::DeadlineStats;
 use crate::core::estimator::Estimate;
 use crate::core::protocol::{self, Key, MAX_DATAGRAM};
-pub use crate::core::tick::{Align, PhaseAligner, Tick, TickRecord};
+pub use crate::core::tick::{Tick, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
 pub use crate::runtime::clock::Clock;
 pub use crate::runtime::net::Datagrams;
 use crate::runtime::recorder::{EventKind, RecEvent};
 
-/// Counters of the loop itself, beside the core's.
+/// Counters of the loop itself, beside the core's. `stale_ticks`, `realignments` and
+/// `waited_for_sample` are the tick's (`core::tick::TickCounters`), copied at each snapshot.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LoopCounters {
     /// Ticks with no new accepted sample.
