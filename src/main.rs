@@ -202,6 +202,18 @@ fn parse_seeds(s: &str) -> Result<std::ops::RangeInclusive<u64>> {
     Ok(a..=b)
 }
 
+/// The timing faults a real-process test asks of the controller daemon, from the environment
+/// variable `TestHooks::ENV` (JSON); None when it is unset or empty, as in production.
+fn test_hooks() -> Result<Option<cstrctl::core::faults::TestHooks>> {
+    use cstrctl::core::faults::TestHooks;
+    match std::env::var(TestHooks::ENV) {
+        Ok(v) if !v.trim().is_empty() => serde_json::from_str(&v)
+            .map(Some)
+            .with_context(|| format!("{}={v}: not a test hooks object", TestHooks::ENV)),
+        _ => Ok(None),
+    }
+}
+
 fn command(command: Command) -> Result<ExitCode> {
     match command {
         Command::Sim { scenario, out, seed } => {
@@ -246,6 +258,7 @@ fn command(command: Command) -> Result<ExitCode> {
         Command::Controller { config } => {
             let setup = ControllerSetup::load(&config)?;
             let cfg = setup.config();
+            let hooks = test_hooks()?;
             let log = cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
             let runtime = tokio::runtime::Builder::new_current_thread()
@@ -253,7 +266,7 @@ fn command(command: Command) -> Result<ExitCode> {
                 .build()
                 .context("cannot start the tokio runtime")?;
             let rx = controller_signals(config)?;
-            runtime.block_on(cstrctl::runtime::controller::run(setup, socket, rx, log))?;
+            runtime.block_on(cstrctl::runtime::controller::run(setup, socket, rx, log, hooks))?;
         }
         Command::CheckConfig { file, kind } => {
             let text = std::fs::read_to_string(&file)

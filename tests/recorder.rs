@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use cstrctl::core::faults::{ExecDelay, TimingFaults};
 use cstrctl::core::protocol::{self, Key, Sample};
 use cstrctl::offline::replay::{self, Options};
-use cstrctl::runtime::closed_loop::ExecDelay;
+use cstrctl::runtime::clock::FaultySocket;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup, build_loop};
 use cstrctl::runtime::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
@@ -71,12 +72,10 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
     for (i, (at, b)) in arrivals.iter().enumerate() {
         socket.deliver(*at, if i % 50 == 25 { stranger } else { cfg.plant }, b);
     }
-    socket.delay_sends(ExecDelay {
-        first_tick: 0,
-        last_tick: u64::MAX,
-        every_n: 97,
-        delay_ns: 3_000_000,
-    });
+    // Every 97th command late by 3 ms, through the wrapper the daemon's test hooks use.
+    let delays =
+        vec![ExecDelay { first_tick: 0, last_tick: u64::MAX, every_n: 97, delay_ns: 3_000_000 }];
+    let socket = FaultySocket::new(socket, clock.clone(), TimingFaults { delays, stalls: vec![] });
     let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
     let core = controller.core(Some(key.clone()), 0);
     let (mut rt_loop, mut ends) = build_loop(&controller, clock, socket, Some(key.clone()), core);

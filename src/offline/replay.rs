@@ -11,6 +11,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use crate::core::controller::ControllerCore;
 use crate::core::deadline::{TickOutcome, TickTiming};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
+use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::controller::rt_loop::TickRecord;
 use crate::runtime::controller::{ControllerConfig, ControllerSetup};
 use crate::runtime::recorder::{self, EventKind, FileRecords, Header, ReadError, RecEvent, Record};
@@ -290,7 +291,11 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                 }
                 Record::Event(p) if p.kind == EventKind::Poll => {
                     out.last_tick = Some(p.tick);
-                    let cmd = core.poll_command(p.now_ns, p.unix_ns, p.consecutive_misses);
+                    let cmd = core.poll_command(
+                        MonoNs(p.now_ns),
+                        UnixNs(p.unix_ns),
+                        p.consecutive_misses,
+                    );
                     let bytes = encode(&cmd, key.as_ref());
                     out.commands += 1;
                     if bytes != p.bytes() {
@@ -310,8 +315,8 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         // The plant applied the recorded command (`cmd`, checked identical
                         // above), never the other's: the other filter integrates with it.
                         let oc = o.poll_command_applied(
-                            p.now_ns,
-                            p.unix_ns,
+                            MonoNs(p.now_ns),
+                            UnixNs(p.unix_ns),
                             p.consecutive_misses,
                             cmd.u_cal_cm2_s_k,
                         );

@@ -21,7 +21,7 @@ use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
 use crate::runtime::os::{RtOptions, RtSpec};
 
-use super::rt_loop::Align;
+use crate::core::tick::Align;
 
 /// Phase alignment of the loop to the sample stream (config `align`; see `rt_loop::Align`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
