@@ -219,7 +219,8 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
         json!({ "stats_interval_s": 0.3, "log": { "target": "journald", "level": "info" } }),
     );
     let script = format!(
-        "{EXE} controller --config {} & pid=$!; sleep 1.5; kill -TERM $pid; wait $pid",
+        "CSTRCTL_SYSLOG_IDENTIFIER=cstrctl-controller@reactor9 {EXE} controller --config {} & pid=$!; \
+         sleep 1.5; kill -TERM $pid; wait $pid",
         cfg.display()
     );
     let out = Command::new(support::with_journald())
@@ -242,7 +243,10 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
             jdir.join("journal").to_str().unwrap(),
             "-o",
             "json",
-            "SYSLOG_IDENTIFIER=cstrctl",
+            // The units' identifier, as `journalctl -t` finds it (it was `cstrctl`, the
+            // program's name, whatever the unit said: issue 19).
+            "-t",
+            "cstrctl-controller@reactor9",
         ])
         .output()
         .unwrap();

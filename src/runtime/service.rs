@@ -120,9 +120,26 @@ pub fn init_logging(spec: &LogSpec) -> Result<LogHandle> {
     Ok(LogHandle(Some(handle)))
 }
 
+/// The environment variable that names the journal's `SYSLOG_IDENTIFIER` of every entry. The
+/// units set it to their `SyslogIdentifier=` (systemd applies that only to stdout/stderr lines,
+/// not to native journal entries, and passes it to no process), so that `journalctl -t
+/// cstrctl-controller@NAME` finds the daemon's entries. Unset or empty: the program's name.
+pub const SYSLOG_IDENTIFIER_ENV: &str = "CSTRCTL_SYSLOG_IDENTIFIER";
+
+/// The identifier from `$CSTRCTL_SYSLOG_IDENTIFIER`, if it names one.
+fn syslog_identifier(value: Option<std::ffi::OsString>) -> Option<String> {
+    let v = value?.into_string().ok()?;
+    let v = v.trim();
+    (!v.is_empty()).then(|| v.to_owned())
+}
+
 fn journald_layer() -> std::io::Result<tracing_journald::Layer> {
     use tracing_journald::{Priority, PriorityMappings};
-    Ok(tracing_journald::layer()?
+    let mut layer = tracing_journald::layer()?;
+    if let Some(id) = syslog_identifier(std::env::var_os(SYSLOG_IDENTIFIER_ENV)) {
+        layer = layer.with_syslog_identifier(id);
+    }
+    Ok(layer
         // Fields as `DEADLINE_MISSES=…`, filterable with `journalctl DEADLINE_MISSES=0`.
         .with_field_prefix(None)
         .with_priority_mappings(PriorityMappings {
@@ -151,6 +168,16 @@ pub fn watchdog_interval() -> Option<Duration> {
         }
     }
     (usec > 0).then(|| Duration::from_micros(usec))
+}
+
+/// When [`Watchdog::poll`] runs: every `interval / 2`, the first one half an interval after
+/// start. Not at once, as `tokio::time::interval` would: the loop's heartbeat has had no time
+/// to move then, and the poll took the running loop for a stalled one (a false `err`).
+pub fn watchdog_polls(interval: Duration) -> tokio::time::Interval {
+    let every = interval / 2;
+    let mut polls = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+    polls.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    polls
 }
 
 /// Pings the watchdog only while the loop's heartbeat advances.
@@ -182,5 +209,31 @@ impl Watchdog {
             self.stalled = true;
             tracing::error!(ticks = now, "real-time loop stalled: watchdog pings withheld");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_syslog_identifier_comes_from_the_environment_when_set() {
+        let id = |v: Option<&str>| syslog_identifier(v.map(Into::into));
+        assert_eq!(
+            id(Some("cstrctl-controller@reactor2")).as_deref(),
+            Some("cstrctl-controller@reactor2")
+        );
+        assert_eq!(id(Some(" cstrctl-plant\n")).as_deref(), Some("cstrctl-plant"));
+        assert_eq!(id(Some("")), None);
+        assert_eq!(id(None), None);
+    }
+
+    // The false stall alarm at start (issue 19): the first poll came at once, before the loop's
+    // first deadline. An hour's interval: no host stall can make the first poll due here.
+    #[tokio::test]
+    async fn the_first_watchdog_poll_waits_half_an_interval() {
+        let mut polls = watchdog_polls(Duration::from_secs(7200));
+        let first = tokio::time::timeout(Duration::ZERO, polls.tick()).await;
+        assert!(first.is_err(), "the first watchdog poll came at once");
     }
 }

@@ -813,7 +813,7 @@ pub async fn run(
     let wd_interval = crate::runtime::service::watchdog_interval();
     let mut watchdog = crate::runtime::service::Watchdog::new(heartbeat.clone());
     let mut wd_tick =
-        tokio::time::interval(wd_interval.map_or(Duration::from_secs(3600), |d| d / 2));
+        crate::runtime::service::watchdog_polls(wd_interval.unwrap_or(Duration::from_secs(3600)));
     if let Some(d) = wd_interval {
         tracing::info!(watchdog_usec = d.as_micros() as u64, "systemd watchdog enabled");
     }
