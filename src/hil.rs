@@ -32,7 +32,7 @@ pub struct Timing {
     pub deadline_misses: u64,
     /// Missed cycles.
     pub missed_cycles: u64,
-    /// Ticks with no new sample.
+    /// Ticks that found no new sample (the controller's `ticks_without_new_sample`).
     pub stale_ticks: u64,
     /// Samples the controller rejected.
     pub samples_rejected: u64,
@@ -244,7 +244,7 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         ticks: controller.ticks,
         deadline_misses: controller.deadline_misses,
         missed_cycles: controller.missed_cycles,
-        stale_ticks: controller.stale_ticks,
+        stale_ticks: controller.ticks_without_new_sample,
         samples_rejected: controller.samples_rejected,
         samples_duplicate: controller.samples_duplicate,
         samples_late: controller.samples_late,
@@ -296,7 +296,7 @@ fn plot_case(
     let mut est = Vec::new();
     if let Ok(rows) = crate::runtime::controller::stats::read_telemetry(&dir.join("telemetry.csv"))
     {
-        est.extend(rows.iter().map(|r| (r.plant_time_s, r.temperature_hat_k)));
+        est.extend(rows.iter().filter_map(|r| r.plant_time_s.zip(r.temperature_hat_k)));
     }
     let truth: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect();
     let t_d = model.scales.t_d;
@@ -352,7 +352,7 @@ pub fn table(cases: &[HilCase]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<16} {:>10} {:>12} {:>9} {:>8} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9}",
+        "{:<16} {:>10} {:>12} {:>9} {:>8} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9}",
         "case",
         "ISE",
         "final |ΔT| K",
@@ -360,7 +360,7 @@ pub fn table(cases: &[HilCase]) -> String {
         "switches",
         "ticks",
         "misses",
-        "stale",
+        "no-sample",
         "wake p99",
         "exec p99",
         "rtt p50"
@@ -369,7 +369,7 @@ pub fn table(cases: &[HilCase]) -> String {
         let t = &c.timing;
         let _ = writeln!(
             s,
-            "{:<16} {:>10.6} {:>12.3} {:>9} {:>8} {:>7} {:>7} {:>7} {:>7.1}µs {:>7.1}µs {:>7.1}µs",
+            "{:<16} {:>10.6} {:>12.3} {:>9} {:>8} {:>7} {:>7} {:>9} {:>7.1}µs {:>7.1}µs {:>7.1}µs",
             c.name,
             c.control.ise,
             c.control.final_mean_abs_temperature_error_k,

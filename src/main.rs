@@ -276,8 +276,8 @@ fn run(cli: Cli) -> Result<()> {
             })
         }
         Command::CheckConfig { file, kind } => {
-            let text = std::fs::read_to_string(&file)
-                .with_context(|| format!("cannot read {}", file.display()))?;
+            // The daemons' wording for a file they cannot read (`ConfigError::Io`).
+            let text = cstrctl::runtime::files::read_file(&file)?;
             let kind = kind.unwrap_or_else(|| guess_kind(&text));
             let name = file.display().to_string();
             let effective = match kind {

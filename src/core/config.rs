@@ -142,7 +142,7 @@ pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, Conf
         ConfigError::Parse {
             file: file.to_string(),
             path: (!no_field).then_some(path),
-            message: inner.to_string(),
+            message: syntax_message(&inner, text),
         }
     })?;
     // Anything after the first JSON value (a second object, a stray brace) is an error too.
@@ -152,6 +152,26 @@ pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, Conf
         message: format!("after the configuration: {e}"),
     })?;
     Ok(v)
+}
+
+/// serde_json's message, with the character it stopped at named when its own words describe
+/// what it expected rather than what it found: a doubled comma is "key must be a string".
+fn syntax_message(e: &serde_json::Error, text: &str) -> String {
+    if !e.is_syntax() || e.line() == 0 {
+        return e.to_string();
+    }
+    // serde_json counts columns in bytes, 1-based, and points at the offending character.
+    let found = text
+        .lines()
+        .nth(e.line() - 1)
+        .and_then(|l| l.get(e.column().saturating_sub(1)..))
+        .and_then(|rest| rest.chars().next());
+    match found {
+        Some(c) if !c.is_whitespace() => {
+            format!("unexpected '{c}' at line {} column {} ({e})", e.line(), e.column())
+        }
+        _ => e.to_string(),
+    }
 }
 
 /// The top level of `text` as a JSON object, checking that every field in `required` is
@@ -965,6 +985,16 @@ fn validate_covariance(v: &mut Validator, field: &str, p: &P0Spec, n: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_doubled_comma_is_named_as_the_character_found() {
+        let text = "{\n  \"listen\": \"127.0.0.1:9100\",\n  \"plant\": \"127.0.0.1:9101\",,\n  \"mode\": \"filtered\"\n}";
+        let s = parse_json::<serde_json::Value>("c.json", text).unwrap_err().to_string();
+        assert!(s.starts_with("c.json: unexpected ',' at line 3 column "), "{s}");
+        // A syntax error serde_json already words by what it found keeps its own words.
+        let s = parse_json::<serde_json::Value>("c.json", "{\"a\": 1").unwrap_err().to_string();
+        assert!(s.contains("EOF while parsing") && !s.contains("unexpected '"), "{s}");
+    }
 
     #[test]
     fn unknown_fields_are_named() {

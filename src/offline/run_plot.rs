@@ -108,6 +108,10 @@ pub fn read_telemetry_rows(path: &Path) -> Result<Vec<Row>> {
         let rec = rec.with_context(|| format!("{}: line {line}", path.display()))?;
         let f = |k: usize| -> Result<f64> {
             let s = rec.get(k).unwrap_or("");
+            if s.is_empty() {
+                // Not defined yet (before the first sample): not drawn.
+                return Ok(f64::NAN);
+            }
             s.parse::<f64>().map_err(|_| {
                 anyhow!(
                     "{}: line {line}, column {}: {s:?} is not a number",

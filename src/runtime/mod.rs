@@ -8,6 +8,7 @@
 //! - [`net`]: endpoints (`IP:port` or an inherited descriptor) and the datagram socket.
 //! - [`service`]: journald/stderr logging, sd_notify and the watchdog.
 //! - [`files`]: configuration text, HMAC keys (file or systemd credential), output files.
+//! - [`human`]: what an operator reads: rounded figures, warnings in words.
 //! - [`stats`]: the latency histogram and percentiles both daemons report.
 //! - [`alloc_count`]: the counting allocator that shows the loop allocates nothing.
 //! - [`controller`]: the controller daemon: config, real-time loop, stats.
@@ -20,6 +21,7 @@ pub mod alloc_count;
 pub mod closed_loop;
 pub mod controller;
 pub mod files;
+pub mod human;
 pub mod net;
 pub mod os;
 pub mod plant;

@@ -62,6 +62,8 @@ pub struct PlantConfig {
     pub record_path: Option<PathBuf>,
     /// Summary JSON written on exit.
     pub summary_path: Option<PathBuf>,
+    /// A line on the plant's state and counters every this many wall seconds.
+    pub stats_interval_s: f64,
     /// HMAC-SHA256 key file; null: unauthenticated.
     pub key_file: Option<PathBuf>,
     /// Faults injected into the sample stream.
@@ -91,6 +93,7 @@ impl Default for PlantConfig {
             u_max_cal_cm2_s_k: 1.5e-3,
             record_path: None,
             summary_path: None,
+            stats_interval_s: 10.0,
             key_file: None,
             faults: Faults::default(),
             log: crate::runtime::service::LogSpec::default(),
@@ -162,6 +165,15 @@ impl PlantConfig {
             v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
         }
         v.int_range("command_timeout_ms", self.command_timeout_ms, 1, 3_600_000);
+        v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
+        if self.listen == Endpoint::Addr(self.controller) {
+            v.fail(
+                "listen",
+                self.controller,
+                "an address other than `controller`'s: listen is this plant's socket, \
+                 controller the controller's (the plant would sample to itself)",
+            );
+        }
         self.faults.validate(&mut v, "faults.");
         self.log.validate(&mut v);
         self.rt.validate(&mut v);
@@ -305,6 +317,9 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         sd_notify::NotifyState::Ready,
         sd_notify::NotifyState::Status("running"),
     ]);
+    let mut key_notice = crate::runtime::human::KeyNotice::new(crate::runtime::human::Side::Plant);
+    let stats_every_ns = (cfg.stats_interval_s * 1e9) as u64;
+    let mut next_stats_ns = start + stats_every_ns;
     let mut k: u64 = 0;
     loop {
         if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
@@ -339,11 +354,18 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             tracing::warn!(
                 timeout_ms = cfg.command_timeout_ms,
                 fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
-                plant_time_s = t_k,
+                plant_time_s = crate::runtime::human::round_to(t_k, 6),
                 "no command within the timeout: plant at its fail-safe U"
             );
         }
         core.advance_to(t_k);
+        if let Some((reason, w)) = key_notice.check(&core.counters().rejected) {
+            tracing::warn!(key_mismatch = reason, "{w}");
+        }
+        if now >= next_stats_ns {
+            next_stats_ns = now + stats_every_ns;
+            tracing::info!("{}", status_line(&core, &model, sent));
+        }
         let sample = core.make_sample(now, os::realtime_now_unix_ns());
         let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
         p.len = protocol::encode_sample(&sample, key.as_ref(), &mut p.buf);
@@ -413,6 +435,25 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         "plant stopped"
     );
     Ok(summary)
+}
+
+/// The plant's periodic line: its state and counters, rounded for a person.
+fn status_line(core: &PlantCore, model: &crate::core::model::cstr::Cstr, sent: u64) -> String {
+    use crate::runtime::human::sig;
+    let x = core.state();
+    let c = core.counters();
+    format!(
+        "plant t {} s: T {} K, c {} mol/cm³, U {} cal/(cm² s K) ({}); samples sent {sent}, \
+         commands {} ok, {} rejected, timeouts {}",
+        sig(core.time_s(), 6),
+        sig(model.temperature(x[1]), 4),
+        sig(model.concentration(x[0]), 3),
+        sig(core.u(), 3),
+        core.mode().as_str(),
+        c.commands_ok,
+        c.rejected.total(),
+        c.timeouts,
+    )
 }
 
 /// One row of the plant's record (`record_path`): what the plant wrote, as `hil` and the

@@ -85,6 +85,9 @@ fn stderr_is_journal() -> bool {
     dev.parse::<u64>().ok() == Some(st.st_dev) && ino.parse::<u64>().ok() == Some(st.st_ino)
 }
 
+/// The target of the structured stats events, left out of the stderr view.
+pub const STATS_TARGET: &str = "cstrctl::stats";
+
 static TO_JOURNAL: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// True once logs go to the journal (then errors must be logged, not only printed).
@@ -107,9 +110,13 @@ pub fn init_logging(spec: &LogSpec) -> Result<LogHandle> {
     };
     TO_JOURNAL.store(journald.is_some(), Ordering::Relaxed);
     let fmt = journald.is_none().then(|| {
+        use tracing_subscriber::Layer as _;
         tracing_subscriber::fmt::layer()
             .with_writer(std::io::stderr)
             .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            // The structured stats events (every counter, exact) are for the journal's
+            // fields; a person on stderr reads their rounded line (`cstrctl::human`).
+            .with_filter(tracing_subscriber::filter::filter_fn(|m| m.target() != STATS_TARGET))
     });
     tracing_subscriber::registry()
         .with(filter)

@@ -5,9 +5,11 @@
 //! out; tested in simulated time.
 //!
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
+//! - [`operator`]: the lines for a person: the rounded stats line, STATUS=, warnings in words.
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
 //! - [`virtual_rt`]: a virtual clock and socket, to run the loop on scripted time in tests.
 
+pub mod operator;
 pub mod rt_loop;
 pub mod stats;
 pub mod virtual_rt;
@@ -318,6 +320,30 @@ impl ControllerConfig {
         self.filter.validate(&mut v, "filter.", false);
         self.control.validate(&mut v, "control.");
         v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
+        // The samples' wall period is the plant's (its sample_period_s / time_scale), not known
+        // here; the loop looks for a sample once a tick, so a timeout under one tick fires
+        // between any two samples. (At run time a timeout under the samples' measured wall
+        // period is warned about: `human::SampleCadence`.)
+        if !v.failed("period_us") && self.sample_timeout_ms.saturating_mul(1000) < self.period_us {
+            v.fail(
+                "sample_timeout_ms",
+                self.sample_timeout_ms,
+                format!(
+                    "at least one tick, period_us = {} µs (and above the plant's wall sample \
+                     period, its sample_period_s / time_scale), or the loop goes fail-safe \
+                     between samples",
+                    self.period_us
+                ),
+            );
+        }
+        if self.listen == Endpoint::Addr(self.plant) {
+            v.fail(
+                "listen",
+                self.plant,
+                "an address other than `plant`'s: listen is this controller's socket, plant \
+                 the plant's (the controller would command itself)",
+            );
+        }
         v.int_range("plant_command_timeout_ms", self.plant_command_timeout_ms, 0, 3_600_000);
         v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
         v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
@@ -476,10 +502,12 @@ pub enum Event {
     Reload(Box<Result<ControllerConfig, String>>),
 }
 
-fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
+fn log_snapshot(s: &Snapshot, stats: &mut Stats, operator: &operator::Operator) {
     let (wake, exec) = stats.take_interval();
     let i = &s.interval;
-    let law = s.core.law_figures();
+    // None (the field left out) where a figure is not defined yet: no NaN in the journal.
+    let law = stats::LawReport::from(s.core.law_figures());
+    let est = operator.estimate(s);
     tracing::info!(
         target: "cstrctl::stats",
         ticks = s.ticks,
@@ -488,7 +516,7 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
         interval_deadline_misses = i.deadline_misses,
         interval_missed_cycles = i.missed_cycles,
         longest_miss_run = s.lifetime.longest_miss_run,
-        stale_ticks = s.looped.stale_ticks,
+        ticks_without_new_sample = s.looped.stale_ticks,
         samples_ok = s.core.samples_ok,
         samples_rejected = s.core.rejected.total(),
         filter_failures = s.core.filter_failures,
@@ -501,8 +529,10 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
         exec_p50_us = exec.p50,
         exec_p99_us = exec.p99,
         exec_max_us = exec.max,
-        temperature_hat_k = model.temperature(s.estimate.x[1]),
-        last_sample_temperature_k = s.sample.map_or(f64::NAN, |l| l.temperature_k),
+        temperature_hat_k = est.map(|e| e.0),
+        c_hat_mol_cm3 = est.map(|e| e.1),
+        last_sample_temperature_k = s.sample.map(|l| l.temperature_k),
+        last_sample_plant_time_s = s.sample.map(|l| crate::runtime::human::round_to(l.plant_time_s, 6)),
         mode = if s.reasons == 0 { "normal" } else { "fail-safe" },
         u_changes = s.core.u_changes,
         u_changes_per_minute = law.u_changes_per_minute,
@@ -512,6 +542,8 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, model: &Cstr) {
         rate_limited = s.core.actuator.rate_limited,
         "loop stats"
     );
+    // The line a person reads; the event above is for `journalctl -o json` and filters.
+    tracing::info!(target: "cstrctl::human", "{}", operator.stats_line(s, wake.p99));
     for (reason, n) in s.core.rejected.iter().filter(|(_, n)| *n > 0) {
         tracing::info!(target: "cstrctl::stats", reason, count = n, "samples rejected");
     }
@@ -735,6 +767,7 @@ pub async fn run(
         anyhow!("filter: {}", e.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
     })?;
     let mut seen = CoreCounters::default();
+    let mut operator = operator::Operator::new(&cfg, now);
     let mut stats = Stats::new(
         model,
         &cfg.filter.estimate,
@@ -850,7 +883,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator);
                 if thread.is_finished() {
                     break;
                 }
@@ -867,7 +900,7 @@ pub async fn run(
         .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
         .map_err(|_| anyhow!("the real-time thread panicked"))?
         .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
-    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen);
+    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator);
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
@@ -900,7 +933,7 @@ pub async fn run(
         ticks = report.ticks,
         deadline_misses = report.deadline_misses,
         missed_cycles = report.missed_cycles,
-        stale_ticks = report.stale_ticks,
+        ticks_without_new_sample = report.ticks_without_new_sample,
         samples_ok = report.samples_ok,
         samples_rejected = report.samples_rejected,
         wakeup_p99_us = report.wakeup_latency_us.p99,
@@ -917,14 +950,23 @@ fn drain(
     stats: &mut Stats,
     model: &Cstr,
     seen: &mut CoreCounters,
+    operator: &mut operator::Operator,
 ) {
     while let Ok(r) = rec.pop() {
         stats.on_record(&r);
+        if let Some(w) = operator.on_record(&r) {
+            tracing::warn!(sample_timeout = true, "{w}");
+        }
     }
     if let Some(e) = stats.take_telemetry_error() {
         tracing::error!(error = %e, "telemetry write failed; control continues, rows from now on are lost");
     }
+    let now = os::monotonic_now_ns();
+    let mut newest = None;
     while let Ok(s) = snaps.pop() {
+        if let Some((reason, w)) = operator.key_mismatch(&s) {
+            tracing::warn!(key_mismatch = reason, "{w}");
+        }
         if s.filter_event {
             log_filter_events(&s, seen, model);
         }
@@ -932,22 +974,18 @@ fn drain(
             log_mode_change(&s);
         }
         if s.periodic {
-            log_snapshot(&s, stats, model);
+            log_snapshot(&s, stats, operator);
         }
         if s.periodic || s.mode_changed {
-            let status = format!(
-                "{}; ticks {}, deadline misses {}, samples {} ok / {} rejected, T̂ {:.2} K",
-                if s.reasons == 0 {
-                    "normal".to_string()
-                } else {
-                    format!("FAIL-SAFE ({})", FailSafeReasons(s.reasons).describe())
-                },
-                s.ticks,
-                s.lifetime.deadline_misses,
-                s.core.samples_ok,
-                s.core.rejected.total(),
-                model.temperature(s.estimate.x[1]),
-            );
+            let status = operator.status(&s, now);
+            crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
+        }
+        newest = Some(s);
+    }
+    if let Some(w) = operator.silence(now) {
+        tracing::warn!(no_samples = true, "{w}");
+        if let Some(s) = &newest {
+            let status = operator.status(s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
     }

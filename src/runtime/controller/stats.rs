@@ -65,8 +65,10 @@ pub struct Report {
     pub missed_cycles: u64,
     /// Longest run of consecutive misses.
     pub longest_miss_run: u64,
-    /// Ticks with no new sample.
-    pub stale_ticks: u64,
+    /// Ticks that found no new sample: most of them at a loop faster than the samples (a
+    /// 1 kHz loop on 10 Hz samples: 99 %), nothing amiss. (Formerly `stale_ticks`.)
+    #[serde(alias = "stale_ticks")]
+    pub ticks_without_new_sample: u64,
     /// Samples accepted.
     pub samples_ok: u64,
     /// Datagrams rejected (all reasons).
@@ -315,7 +317,7 @@ impl Stats {
             deadline_misses: snap.lifetime.deadline_misses,
             missed_cycles: snap.lifetime.missed_cycles,
             longest_miss_run: snap.lifetime.longest_miss_run,
-            stale_ticks: snap.looped.stale_ticks,
+            ticks_without_new_sample: snap.looped.stale_ticks,
             samples_ok: c.samples_ok,
             samples_rejected: c.rejected.total(),
             rejected_by_reason: c
@@ -391,16 +393,17 @@ pub struct TelemetryRow<'a> {
     pub rejected: u32,
     /// The newest accepted sample's sequence number (empty: none yet).
     pub sample_seq: Option<u64>,
-    /// Its plant time, s (NaN: none yet).
-    pub plant_time_s: f64,
-    /// Its temperature, K (NaN: none yet).
-    pub y_k: f64,
-    /// Its innovation, K (NaN: none yet).
-    pub innovation_k: f64,
-    /// Estimated concentration, mol/cm³.
-    pub c_hat_mol_cm3: f64,
-    /// Estimated temperature, K.
-    pub temperature_hat_k: f64,
+    /// Its plant time, s (empty: none yet).
+    pub plant_time_s: Option<f64>,
+    /// Its temperature, K (empty: none yet).
+    pub y_k: Option<f64>,
+    /// Its innovation, K (empty: none yet).
+    pub innovation_k: Option<f64>,
+    /// Estimated concentration, mol/cm³ (empty before the first sample: the filter's prior
+    /// is no estimate of anything).
+    pub c_hat_mol_cm3: Option<f64>,
+    /// Estimated temperature, K (empty before the first sample).
+    pub temperature_hat_k: Option<f64>,
     /// Estimated parameters, in the filter's order.
     #[serde(skip_deserializing)]
     pub params: &'a [f64],
@@ -441,11 +444,11 @@ impl<'a> TelemetryRow<'a> {
             new_samples: r.new_samples,
             rejected: r.rejected,
             sample_seq: r.sample.map(|l| l.seq),
-            plant_time_s: r.sample.map_or(f64::NAN, |l| l.plant_time_s),
-            y_k: r.sample.map_or(f64::NAN, |l| l.temperature_k),
-            innovation_k: r.sample.map_or(f64::NAN, |l| l.innovation_k),
-            c_hat_mol_cm3: m.concentration(e.x[0]),
-            temperature_hat_k: m.temperature(e.x[1]),
+            plant_time_s: r.sample.map(|l| l.plant_time_s),
+            y_k: r.sample.map(|l| l.temperature_k),
+            innovation_k: r.sample.map(|l| l.innovation_k),
+            c_hat_mol_cm3: r.sample.map(|_| m.concentration(e.x[0])),
+            temperature_hat_k: r.sample.map(|_| m.temperature(e.x[1])),
             params: &e.params[..n_params],
             p_diag: &e.p_diag[..2 + n_params],
             beta: r.beta,
