@@ -9,8 +9,8 @@ use std::net::SocketAddr;
 
 use crate::core::protocol::{Reject, RejectCounts};
 
-/// `x` to `sig` significant digits, without a float's representation noise
-/// (`41.900000000000006` → `41.9`); `—` when `x` is not finite.
+/// `x` to `sig` significant digits, without a float's representation noise or trailing
+/// zeros (`41.900000000000006` → `41.9`); `—` when `x` is not finite.
 pub fn sig(x: f64, sig: usize) -> String {
     if !x.is_finite() {
         return "—".into();
@@ -23,7 +23,8 @@ pub fn sig(x: f64, sig: usize) -> String {
         return format!("{:.*e}", sig.saturating_sub(1), x);
     }
     let decimals = (sig as i32 - 1 - mag).max(0) as usize;
-    format!("{x:.decimals$}")
+    let s = format!("{x:.decimals$}");
+    if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s }
 }
 
 /// `x` rounded to `decimals` places, for a structured field a person may read too
@@ -44,23 +45,44 @@ pub enum Side {
 
 /// Says once, per direction, that the two daemons disagree on the key: every datagram is
 /// rejected as `tag_unexpected` (the peer signs, this side has no key) or `tag_missing` (this
-/// side has a key, the peer does not sign), and the loop sits in fail-safe.
+/// side has a key, the peer does not sign), and the loop sits in fail-safe. Only while
+/// nothing is accepted — from the start, or over two checks in a row: a forged datagram
+/// among valid ones is an attack, counted, not a misconfiguration.
 #[derive(Debug, Clone)]
 pub struct KeyNotice {
     side: Side,
     said_unexpected: bool,
     said_missing: bool,
+    /// (accepted, tag_unexpected, tag_missing) at the previous check.
+    seen: (u64, u64, u64),
+    /// Checks in a row that accepted nothing.
+    quiet_checks: u32,
 }
 
 impl KeyNotice {
     /// For `side`.
     pub fn new(side: Side) -> Self {
-        KeyNotice { side, said_unexpected: false, said_missing: false }
+        KeyNotice {
+            side,
+            said_unexpected: false,
+            said_missing: false,
+            seen: (0, 0, 0),
+            quiet_checks: 0,
+        }
     }
 
-    /// The warning to log now, if the counters show a mismatch not yet reported: the reason's
-    /// name and the sentence.
-    pub fn check(&mut self, rejected: &RejectCounts) -> Option<(&'static str, &'static str)> {
+    /// The warning to log now, if the counters show a mismatch not yet reported (tag
+    /// rejections since the previous check, and nothing `accepted`): the reason's name and the
+    /// sentence.
+    pub fn check(
+        &mut self,
+        rejected: &RejectCounts,
+        accepted: u64,
+    ) -> Option<(&'static str, &'static str)> {
+        let now = (accepted, rejected.get(Reject::TagUnexpected), rejected.get(Reject::TagMissing));
+        let before = std::mem::replace(&mut self.seen, now);
+        self.quiet_checks = if now.0 == before.0 { self.quiet_checks + 1 } else { 0 };
+        let quiet = accepted == 0 || self.quiet_checks >= 2;
         let (peer_signs, unsigned) = match self.side {
             Side::Controller => (
                 "the plant sends authenticated samples but no key is configured here \
@@ -75,11 +97,11 @@ impl KeyNotice {
                  has no key (give it the same key_file), so every command is rejected",
             ),
         };
-        if !self.said_unexpected && rejected.get(Reject::TagUnexpected) > 0 {
+        if !self.said_unexpected && quiet && now.1 > before.1 {
             self.said_unexpected = true;
             return Some((Reject::TagUnexpected.as_str(), peer_signs));
         }
-        if !self.said_missing && rejected.get(Reject::TagMissing) > 0 {
+        if !self.said_missing && quiet && now.2 > before.2 {
             self.said_missing = true;
             return Some((Reject::TagMissing.as_str(), unsigned));
         }
@@ -196,7 +218,10 @@ mod tests {
 
     #[test]
     fn sig_rounds_representation_noise_and_names_no_value() {
-        assert_eq!(sig(41.900000000000006, 4), "41.90");
+        assert_eq!(sig(41.900000000000006, 4), "41.9");
+        assert_eq!(sig(41.900000000000006, 6), "41.9");
+        assert_eq!(sig(10.0, 6), "10");
+        assert_eq!(sig(0.0015, 3), "0.0015");
         assert_eq!(sig(460.91, 4), "460.9");
         assert_eq!(sig(1.531e-7, 3), "1.53e-7");
         assert_eq!(sig(-0.0012345, 2), "-0.0012");
@@ -208,16 +233,16 @@ mod tests {
     fn a_key_on_one_side_is_said_once_per_direction_in_words() {
         let mut n = KeyNotice::new(Side::Controller);
         let mut r = RejectCounts::new();
-        assert_eq!(n.check(&r), None);
+        assert_eq!(n.check(&r, 0), None);
         r.record(Reject::TagUnexpected);
-        let (reason, says) = n.check(&r).unwrap();
+        let (reason, says) = n.check(&r, 0).unwrap();
         assert_eq!(reason, "tag_unexpected");
         assert!(says.starts_with("the plant sends authenticated samples but no key is configured here (key_file / credential cstrctl.key)"), "{says}");
         r.record(Reject::TagUnexpected);
-        assert_eq!(n.check(&r), None, "once");
+        assert_eq!(n.check(&r, 0), None, "once");
         r.record(Reject::TagMissing);
         assert!(
-            n.check(&r)
+            n.check(&r, 0)
                 .unwrap()
                 .1
                 .starts_with("samples arrive without a tag but a key is configured")
@@ -225,7 +250,25 @@ mod tests {
         let mut p = KeyNotice::new(Side::Plant);
         let mut r = RejectCounts::new();
         r.record(Reject::TagUnexpected);
-        assert!(p.check(&r).unwrap().1.starts_with("the controller sends authenticated commands"));
+        assert!(
+            p.check(&r, 0).unwrap().1.starts_with("the controller sends authenticated commands")
+        );
+    }
+
+    #[test]
+    fn forged_tags_among_accepted_datagrams_are_no_key_mismatch() {
+        let mut n = KeyNotice::new(Side::Controller);
+        let mut r = RejectCounts::new();
+        r.record(Reject::TagUnexpected);
+        assert_eq!(n.check(&r, 10), None);
+        r.record(Reject::TagUnexpected);
+        assert_eq!(n.check(&r, 20), None);
+        // A check with only forged ones (the valid ones paused) is not yet a mismatch.
+        r.record(Reject::TagUnexpected);
+        assert_eq!(n.check(&r, 20), None);
+        // Two in a row: now it is the configuration (the peer restarted with a key).
+        r.record(Reject::TagUnexpected);
+        assert_eq!(n.check(&r, 20).map(|w| w.0), Some("tag_unexpected"));
     }
 
     #[test]

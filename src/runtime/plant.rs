@@ -359,7 +359,9 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             );
         }
         core.advance_to(t_k);
-        if let Some((reason, w)) = key_notice.check(&core.counters().rejected) {
+        if let Some((reason, w)) =
+            key_notice.check(&core.counters().rejected, core.counters().commands_ok)
+        {
             tracing::warn!(key_mismatch = reason, "{w}");
         }
         if now >= next_stats_ns {
@@ -431,7 +433,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         commands_ok = summary.commands_ok,
         timeouts = summary.timeouts,
         round_trip_p50_us = summary.round_trip_us.p50,
-        final_temperature_k = summary.final_temperature_k,
+        final_temperature_k = crate::runtime::human::round_to(summary.final_temperature_k, 4),
         "plant stopped"
     );
     Ok(summary)

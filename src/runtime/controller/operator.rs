@@ -61,7 +61,7 @@ impl Operator {
 
     /// The key mismatch the snapshot's counters show, once: (reason, sentence).
     pub fn key_mismatch(&mut self, s: &Snapshot) -> Option<(&'static str, &'static str)> {
-        self.key.check(&s.core.rejected)
+        self.key.check(&s.core.rejected, s.core.samples_ok)
     }
 
     /// The no-sample warning due at monotonic `now_ns`, if any (rate-limited).
@@ -114,7 +114,7 @@ impl Operator {
             .map(|(r, n)| format!("{r} {n}"))
             .collect::<Vec<_>>();
         format!(
-            "{}: {est}; U {} (U^d {}) cal/(cm² s K), β {}; {} changes of U ({rate}); \
+            "{}: {est}; U {} (U^d {}) cal/(cm² s K), β {}; changes of U {} ({rate}); \
              samples {} ok, {} rejected{}; ticks {}, deadline misses {} ({} this interval), \
              wakeup p99 {} µs",
             Self::mode(s),

@@ -1,0 +1,264 @@
+//! What a new user meets (issue 20): the daemons say in words what is wrong — a key on one
+//! side only, no plant, a sample timeout shorter than the samples' period — invent no
+//! estimate before the first sample, print no NaN, and check-config refuses contradictions
+//! with the fields named. Outcomes only: every wait below is a bound for something to have
+//! happened at all, never a timing asserted.
+
+use std::os::fd::OwnedFd;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use cstrctl::hil::terminate;
+use cstrctl::runtime::controller::ControllerConfig;
+use cstrctl::runtime::net::bind_loopback_inheritable;
+use serde_json::{Value, json};
+
+const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+const KEY_HEX: &str = "8f1e0c3a5b7d9e2f4a6c8e0b2d4f6a8c1e3b5d7f9a2c4e6b8d0f2a4c6e8b0d2f";
+
+/// Real-time processes: one test at a time on the 2-core machine.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A daemon, killed if the test panics before it stops it.
+struct Daemon(std::process::Child);
+
+impl Daemon {
+    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
+        let args = [what, "--config", config.to_str().unwrap()];
+        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
+    }
+
+    fn stop(mut self) {
+        terminate(&mut self.0, Duration::from_secs(10)).unwrap();
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+fn write_json(p: &Path, v: &Value) -> PathBuf {
+    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
+    p.to_path_buf()
+}
+
+fn write_key(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let p = dir.join("cstrctl.key");
+    std::fs::write(&p, format!("{KEY_HEX}\n")).unwrap();
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).unwrap();
+    p
+}
+
+/// Wait (at most `limit`, a bound for a hang, not a timing) until `log` has a line with
+/// `what`; the log's text.
+fn wait_for(log: &Path, what: &str, limit: Duration) -> String {
+    let t0 = Instant::now();
+    loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        if text.contains(what) || t0.elapsed() > limit {
+            return text;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn lines_with<'a>(text: &'a str, what: &str) -> Vec<&'a str> {
+    text.lines().filter(|l| l.contains(what)).collect()
+}
+
+#[test]
+fn a_key_on_one_side_only_is_said_once_at_warning_on_both_sides() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let plant_cfg = write_json(
+        &d.join("plant.json"),
+        &json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": 10,
+                 "key_file": write_key(d) }),
+    );
+    let ctrl_cfg = write_json(
+        &d.join("controller.json"),
+        &json!({ "listen": "fd:3", "plant": plant_addr.to_string(), "stats_interval_s": 0.3 }),
+    );
+    let (plant_log, ctrl_log) = (d.join("plant.log"), d.join("controller.log"));
+    let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &ctrl_log);
+    let plant = Daemon::start("plant", &plant_cfg, &plant_fd, &plant_log);
+    let says_ctrl = "the plant sends authenticated samples but no key is configured here \
+                     (key_file / credential cstrctl.key)";
+    let says_plant = "commands arrive without a tag but a key is configured here";
+    wait_for(&ctrl_log, says_ctrl, Duration::from_secs(20));
+    wait_for(&plant_log, says_plant, Duration::from_secs(20));
+    // Several more stats intervals: still said once.
+    std::thread::sleep(Duration::from_secs(1));
+    plant.stop();
+    ctrl.stop();
+    for (log, says) in [(&ctrl_log, says_ctrl), (&plant_log, says_plant)] {
+        let text = std::fs::read_to_string(log).unwrap();
+        let l = lines_with(&text, says);
+        assert_eq!(l.len(), 1, "{}: said once:\n{text}", log.display());
+        assert!(l[0].contains("WARN"), "{}: at warning: {}", log.display(), l[0]);
+    }
+}
+
+#[test]
+fn a_controller_without_a_plant_says_so_and_invents_no_estimate() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // The plant's address is bound (so nothing else answers there) and silent.
+    let (_plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, _) = bind_loopback_inheritable().unwrap();
+    let stats = d.join("stats.json");
+    let ctrl_cfg = write_json(
+        &d.join("controller.json"),
+        &json!({ "listen": "fd:3", "plant": plant_addr.to_string(), "stats_interval_s": 0.5,
+                 "stats_path": stats }),
+    );
+    let log = d.join("controller.log");
+    let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &log);
+    let says = format!("no sample from {plant_addr} for 5 s (none since start)");
+    wait_for(&log, &says, Duration::from_secs(30));
+    ctrl.stop();
+    let text = std::fs::read_to_string(&log).unwrap();
+    let l = lines_with(&text, &says);
+    assert_eq!(l.len(), 1, "rate-limited: once in the first minute:\n{text}");
+    assert!(l[0].contains("WARN"), "{}", l[0]);
+    // The periodic line shows the estimate as unknown, not the filter's prior (T^d).
+    let stats_lines = lines_with(&text, "changes of U ");
+    assert!(!stats_lines.is_empty(), "no periodic line:\n{text}");
+    for l in &stats_lines {
+        assert!(l.contains(&format!("T̂ — (no sample yet from {plant_addr})")), "{l}");
+        assert!(l.contains("rate: none yet"), "{l}");
+    }
+    assert!(!text.contains("NaN"), "NaN in the log:\n{text}");
+    assert!(!text.contains("temperature_hat_k"), "an estimate logged:\n{text}");
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    assert_eq!(r["samples_ok"], 0, "{r}");
+    assert_eq!(r["law"]["u_changes_per_minute"], Value::Null, "{r}");
+}
+
+#[test]
+fn a_sample_timeout_under_the_samples_period_is_said_and_the_plant_reports_periodically() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    // Real time: a sample every 100 ms, against a 50 ms timeout.
+    let plant_cfg = write_json(
+        &d.join("plant.json"),
+        &json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(), "stats_interval_s": 0.3 }),
+    );
+    let ctrl_cfg = write_json(
+        &d.join("controller.json"),
+        &json!({ "listen": "fd:3", "plant": plant_addr.to_string(), "sample_timeout_ms": 50 }),
+    );
+    let (plant_log, ctrl_log) = (d.join("plant.log"), d.join("controller.log"));
+    let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &ctrl_log);
+    let plant = Daemon::start("plant", &plant_cfg, &plant_fd, &plant_log);
+    let says = "longer than sample_timeout_ms = 50: the loop goes fail-safe between samples";
+    wait_for(&ctrl_log, says, Duration::from_secs(20));
+    let plant_text = wait_for(&plant_log, "plant t ", Duration::from_secs(20));
+    plant.stop();
+    ctrl.stop();
+    let text = std::fs::read_to_string(&ctrl_log).unwrap();
+    assert_eq!(lines_with(&text, says).len(), 1, "{text}");
+    let l = lines_with(&plant_text, "plant t ");
+    assert!(!l.is_empty() && l[0].contains("K, c ") && l[0].contains("commands "), "{plant_text}");
+    // Rounded: no float noise such as 41.900000000000006.
+    for l in l {
+        assert!(!l.contains("0000000"), "{l}");
+    }
+}
+
+fn check_config(path: &Path) -> (bool, String) {
+    let out = Command::new(EXE).args(["check-config", path.to_str().unwrap()]).output().unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn a_missing_file_is_worded_alike_by_check_config_and_the_daemons() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.json");
+    let (ok, cc) = check_config(&missing);
+    assert!(!ok);
+    let out = Command::new(EXE)
+        .args(["controller", "--config", missing.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let ctrl = String::from_utf8_lossy(&out.stderr).into_owned();
+    let want = format!("{}: cannot read: No such file or directory", missing.display());
+    assert!(cc.contains(&want), "check-config: {cc}");
+    assert!(ctrl.contains(&want), "controller: {ctrl}");
+}
+
+#[test]
+fn a_doubled_comma_is_named_by_check_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("c.json");
+    std::fs::write(
+        &p,
+        "{\n  \"listen\": \"127.0.0.1:9100\",\n  \"plant\": \"127.0.0.1:9101\",\n  \"period_us\": 1000,,\n  \"mode\": \"filtered\"\n}\n",
+    )
+    .unwrap();
+    let (ok, err) = check_config(&p);
+    assert!(!ok);
+    assert!(err.contains("unexpected ',' at line 4 column 21"), "{err}");
+}
+
+fn controller_errors(extra: Value) -> String {
+    let mut v = json!({ "listen": "127.0.0.1:9100", "plant": "127.0.0.1:9101" });
+    for (k, x) in extra.as_object().unwrap() {
+        v[k] = x.clone();
+    }
+    let cfg = ControllerConfig::parse("c.json", &v.to_string()).unwrap();
+    cfg.validate("c.json").map_or_else(|e| e.to_string(), |_| String::new())
+}
+
+#[test]
+fn check_config_refuses_contradictions_naming_the_fields() {
+    // listen is the plant's own address.
+    let e = controller_errors(json!({ "listen": "127.0.0.1:9101" }));
+    assert!(
+        e.contains("field `listen` = 127.0.0.1:9101: allowed: an address other than `plant`'s"),
+        "{e}"
+    );
+    // A timeout under one tick of a 100 ms loop.
+    let e = controller_errors(json!({ "period_us": 100_000, "sample_timeout_ms": 50 }));
+    assert!(
+        e.contains(
+            "field `sample_timeout_ms` = 50: allowed: at least one tick, period_us = 100000 µs"
+        ),
+        "{e}"
+    );
+    // The shipped and the default timing pass.
+    assert_eq!(controller_errors(json!({ "period_us": 100_000, "sample_timeout_ms": 100 })), "");
+    assert_eq!(controller_errors(json!({})), "");
+    // The plant alike: listen is the controller's address.
+    let p = cstrctl::runtime::plant::PlantConfig::parse(
+        "p.json",
+        r#"{"listen": "127.0.0.1:9100", "controller": "127.0.0.1:9100"}"#,
+    )
+    .unwrap();
+    let e = p.validate("p.json").unwrap_err().to_string();
+    assert!(
+        e.contains(
+            "field `listen` = 127.0.0.1:9100: allowed: an address other than `controller`'s"
+        ),
+        "{e}"
+    );
+}
