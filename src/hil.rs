@@ -293,14 +293,17 @@ fn plot_case(
     record: &[(Point, f64, String)],
     model: &crate::core::model::cstr::Cstr,
 ) -> Result<()> {
-    let mut est = Vec::new();
+    let (mut est, mut c_est) = (Vec::new(), Vec::new());
     if let Ok(rows) = crate::runtime::controller::stats::read_telemetry(&dir.join("telemetry.csv"))
     {
         est.extend(rows.iter().filter_map(|r| r.plant_time_s.zip(r.temperature_hat_k)));
+        c_est.extend(rows.iter().filter_map(|r| r.plant_time_s.zip(r.c_hat_mol_cm3)));
     }
     let truth: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.temperature_k)).collect();
-    let t_d = model.scales.t_d;
-    let mut panels = vec![Panel::new(
+    let c_truth: Vec<(f64, f64)> =
+        record.iter().map(|r| (r.0.t_s, model.concentration(r.0.x[0]))).collect();
+    let (t_d, c_d) = (model.scales.t_d, model.scales.c_d);
+    let mut panels = crate::offline::plot::with_close_up(Panel::new(
         format!("{} (HIL): temperature", case.name),
         "T (K)",
         vec![
@@ -313,13 +316,29 @@ fn plot_case(
             Series::new("true T (plant)", Role::True, truth),
             Series::new("estimated T (controller)", Role::Estimate, est),
         ],
-    )];
+    ));
+    panels.push(Panel::new(
+        "concentration",
+        "c (mol/cm³)",
+        vec![
+            Series::level(format!("c^d = {c_d:.3e}"), Role::SetPoint, c_d, &c_truth),
+            Series::new("true c (plant)", Role::True, c_truth),
+            Series::new("estimated c (controller)", Role::Estimate, c_est),
+        ],
+    ));
     let u: Vec<(f64, f64)> = record.iter().map(|r| (r.0.t_s, r.0.u)).collect();
     panels.extend(input_panels(
         "heat-transfer coefficient applied by the plant",
         &u,
-        case.control.u_lower_cal_cm2_s_k,
-        case.control.u_upper_cal_cm2_s_k,
+        crate::offline::plot::InputRefs {
+            lower: case.control.u_lower_cal_cm2_s_k,
+            upper: case.control.u_upper_cal_cm2_s_k,
+            design: model.u_physical(1.0),
+            // The controller counts its changes of U from U^d (its core's U before the first
+            // command); its first commands reach the plant before the plant's first sample,
+            // so the record starts after that change: count it as the controller does.
+            initial: Some(model.u_physical(1.0)),
+        },
     ));
     write_svg(&dir.join(format!("{}.svg", case.name)), "plant time (s)", &panels)?;
     Ok(())

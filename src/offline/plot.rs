@@ -32,6 +32,9 @@ pub enum Role {
     Bound,
     /// The input, or a quantity derived from it: black, drawn as steps (held between points).
     Input,
+    /// Isolated events (a missed deadline, skipped starts): a black marker per point, never joined
+    /// by lines — a line from one miss to the next would draw a sustained miss.
+    Event,
     /// One case of a comparison across cases: a colour per case, the same in every panel;
     /// the estimate lighter and thinner than the true value.
     Case {
@@ -190,20 +193,33 @@ fn format_tick(v: f64, span: f64) -> String {
     if s.trim_start_matches('-').chars().all(|c| c == '0' || c == '.') { "0".into() } else { s }
 }
 
-/// The y range to draw: `fixed`, or fitted to every non-measurement point with a margin; a
-/// constant gets a margin relative to its own size (not ±1, which rounds a small U away).
+/// The y range to draw: `fixed`, or fitted to every curve and to the measurement's central
+/// 99 % (its cloud shown whole, a rare outlier left out) with a margin; a constant gets a
+/// margin relative to its own size (not ±1, which rounds a small U away).
 fn y_extent(lines: &[(&Series, Vec<(f64, f64)>)], fixed: Option<(f64, f64)>) -> (f64, f64) {
     let (y0, y1) = fixed.unwrap_or_else(|| {
-        lines
+        let curves = lines
             .iter()
             .filter(|(s, _)| s.role != Role::Measured)
             .flat_map(|(_, p)| p.iter())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let mut measured: Vec<f64> = lines
+            .iter()
+            .filter(|(s, _)| s.role == Role::Measured)
+            .flat_map(|(_, p)| p.iter().map(|p| p.1))
+            .filter(|y| y.is_finite())
+            .collect();
+        if measured.is_empty() {
+            return curves;
+        }
+        measured.sort_by(f64::total_cmp);
+        let at = |q: f64| measured[((measured.len() - 1) as f64 * q).round() as usize];
+        (curves.0.min(at(0.005)), curves.1.max(at(0.995)))
     });
     if !(y0.is_finite() && y1.is_finite()) {
         (0.0, 1.0)
     } else if y1 > y0 {
-        let pad = 0.06 * (y1 - y0);
+        let pad = 0.08 * (y1 - y0);
         (y0 - pad, y1 + pad)
     } else {
         let pad = if y0 == 0.0 { 1.0 } else { 0.1 * y0.abs() };
@@ -217,6 +233,7 @@ fn color_of(role: Role) -> RGBColor {
         Role::Estimate => VERMILLION,
         Role::Measured | Role::Bound => GREY,
         Role::SetPoint | Role::Input => BLACK,
+        Role::Event => BLACK,
         Role::Case { index, .. } => CASE_COLORS[index % CASE_COLORS.len()],
     }
 }
@@ -230,8 +247,13 @@ fn style_of(role: Role) -> ShapeStyle {
         Role::Case { index, estimate: false } => {
             c.stroke_width(4u32.saturating_sub(index as u32).max(2))
         }
-        Role::Bound | Role::Input | Role::Measured => c.stroke_width(1),
-        Role::SetPoint | Role::TrueConstant => c.stroke_width(1),
+        Role::Bound | Role::Input | Role::Measured | Role::Event => c.stroke_width(1),
+        // A set point drawn over the curves that reach it, dashed, so both stay visible.
+        Role::SetPoint => c.stroke_width(2),
+        Role::TrueConstant => c.stroke_width(1),
+        // The truth wider than the estimate drawn over it: where they agree the truth shows
+        // as a border on both sides, not hidden under it.
+        Role::True => c.mix(0.55).stroke_width(5),
         _ => c.stroke_width(2),
     }
 }
@@ -240,12 +262,15 @@ fn is_dashed(role: Role) -> bool {
     matches!(role, Role::SetPoint | Role::Bound | Role::TrueConstant)
 }
 
-/// Drawing order: the measurement first (behind), references next, the curves on top.
+/// Drawing order: the measurement first (behind), bounds next, the curves, then the set
+/// points (dashed, so the curve under them shows through) and events on top.
 fn layer(role: Role) -> u8 {
     match role {
         Role::Measured => 0,
-        Role::Bound | Role::SetPoint | Role::TrueConstant => 1,
+        Role::Bound | Role::TrueConstant => 1,
         Role::Case { estimate: true, .. } | Role::Estimate => 3,
+        Role::SetPoint => 4,
+        Role::Event => 5,
         _ => 2,
     }
 }
@@ -260,6 +285,7 @@ fn draw_legend<DB: DrawingBackend>(
         let y = 40 + 20 * i as i32;
         let style = style_of(s.role);
         match s.role {
+            Role::Event => area.draw(&Circle::new((17, y), 3, BLACK.filled()))?,
             Role::Measured => {
                 for dx in [3, 9, 15, 21] {
                     area.draw(&Circle::new((6 + dx, y + (dx % 4) - 1), 2, GREY.filled()))?;
@@ -309,6 +335,7 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
             .map(|s| {
                 let pts = match s.role {
                     Role::Input => steps(&s.points),
+                    Role::Event => s.points.clone(),
                     Role::Measured => {
                         let stride = s.points.len().div_ceil(MAX_MEASURED_POINTS).max(1);
                         s.points.iter().copied().step_by(stride).collect()
@@ -357,6 +384,13 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
             let style = style_of(s.role);
             let scaled = |&(x, y): &(f64, f64)| (x, y * scale);
             match s.role {
+                Role::Event => {
+                    let color = BLACK.filled();
+                    let inside = pts.iter().map(scaled).filter(|p| p.1 >= sy0 && p.1 <= sy1);
+                    chart
+                        .draw_series(inside.map(|p| Circle::new(p, 3, color)))
+                        .map_err(|e| err(&e))?;
+                }
                 Role::Measured => {
                     let color = GREY.mix(0.45).filled();
                     let inside = pts.iter().map(scaled).filter(|p| p.1 >= sy0 && p.1 <= sy1);
@@ -383,6 +417,31 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
     Ok(())
 }
 
+/// `panel`, and when its measurement's cloud is much wider than its curves (±50 K of noise
+/// around curves within a few K of each other), a close-up of the curves without the
+/// measurement below it: the first shows the whole cloud, the second the truth, the estimate
+/// and the set point apart.
+pub fn with_close_up(panel: Panel) -> Vec<Panel> {
+    let span = |f: &dyn Fn(&Series) -> bool| {
+        let ys = panel.series.iter().filter(|s| f(s)).flat_map(|s| s.points.iter().map(|p| p.1));
+        let (a, b) = ys
+            .filter(|y| y.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+        b - a
+    };
+    let curves = span(&|s| s.role != Role::Measured);
+    let cloud = span(&|s| s.role == Role::Measured);
+    if !(cloud.is_finite() && curves.is_finite() && cloud > 3.0 * curves) {
+        return vec![panel];
+    }
+    let close = Panel {
+        title: format!("{}, close up (without the measurement)", panel.title),
+        series: panel.series.iter().filter(|s| s.role != Role::Measured).cloned().collect(),
+        ..panel.clone()
+    };
+    vec![panel, close]
+}
+
 /// U (cal/(cm² s K)) as drawn: in units of 10⁻³, so the tick labels read 0 … 1.5.
 const U_SCALE: f64 = 1e3;
 const U_LABEL: &str = "U (10⁻³ cal/cm² s K)";
@@ -394,14 +453,43 @@ fn window_for(span: f64) -> f64 {
     [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).find(|w| *w >= raw).unwrap_or(10.0 * p)
 }
 
+/// Changes of U, as the controller counts them (`u_changes`): every point whose U differs
+/// from the U in force before it — from `initial` (the U before the first point: the
+/// plant's initial U, U^d, for a controller's commands) if given, else from the first point.
+pub fn u_changes(initial: Option<f64>, points: &[(f64, f64)]) -> usize {
+    let mut before = initial;
+    let mut n = 0;
+    for &(_, u) in points.iter().filter(|(t, u)| t.is_finite() && u.is_finite()) {
+        if before.is_some_and(|b| b != u) {
+            n += 1;
+        }
+        before = Some(u);
+    }
+    n
+}
+
+/// What [`input_panels`] draws U against.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InputRefs {
+    /// The control's lower bound U_*.
+    pub lower: f64,
+    /// The control's upper bound U*.
+    pub upper: f64,
+    /// U^d, the design U (the singular arc's): drawn dashed, where U sits while |β| ≤ ε.
+    pub design: f64,
+    /// The U before the first point, counted by [`u_changes`] (None: count from the first).
+    pub initial: Option<f64>,
+}
+
 /// The panels of an input U held between its points (`(t, U)`, U in cal/(cm² s K)) with the
-/// control's bounds: a step plot of U if it switches at most [`CHATTER_SWITCHES`] times; else
-/// the mean U over short windows (its duty cycle between the bounds) and a strip of the
-/// switching rate.
-pub fn input_panels(title: &str, points: &[(f64, f64)], lower: f64, upper: f64) -> Vec<Panel> {
+/// control's bounds and U^d: a step plot of U if it changes at most [`CHATTER_SWITCHES`]
+/// times; else the mean U over short windows (its duty cycle between the bounds) and a strip
+/// of the switching rate. The count in the title is [`u_changes`].
+pub fn input_panels(title: &str, points: &[(f64, f64)], refs: InputRefs) -> Vec<Panel> {
+    let InputRefs { lower, upper, design, initial } = refs;
     let finite: Vec<(f64, f64)> =
         points.iter().copied().filter(|(t, u)| t.is_finite() && u.is_finite()).collect();
-    let switches = finite.windows(2).filter(|w| w[0].1 != w[1].1).count();
+    let switches = u_changes(initial, &finite);
     let lo = lower.min(finite.iter().map(|p| p.1).fold(f64::INFINITY, f64::min));
     let hi = upper.max(finite.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max));
     let y_range = (lo.is_finite() && hi.is_finite()).then_some((lo * U_SCALE, hi * U_SCALE));
@@ -419,6 +507,12 @@ pub fn input_panels(title: &str, points: &[(f64, f64)], lower: f64, upper: f64) 
                 lower * U_SCALE,
                 over,
             ),
+            Series::level(
+                format!("U^d = {:.2}", design * U_SCALE),
+                Role::SetPoint,
+                design * U_SCALE,
+                over,
+            ),
         ]
     };
     let scaled: Vec<(f64, f64)> = finite.iter().map(|&(t, u)| (t, u * U_SCALE)).collect();
@@ -432,8 +526,8 @@ pub fn input_panels(title: &str, points: &[(f64, f64)], lower: f64, upper: f64) 
         series.extend(bounds(&scaled));
         let title = match switches {
             0 => format!("{title}: constant"),
-            1 => format!("{title}: 1 switch"),
-            n => format!("{title}: {n} switches"),
+            1 => format!("{title}: 1 change of U"),
+            n => format!("{title}: {n} changes of U"),
         };
         return vec![Panel { y_range, ..Panel::new(title, U_LABEL, series) }];
     }
@@ -474,14 +568,14 @@ pub fn input_panels(title: &str, points: &[(f64, f64)], lower: f64, upper: f64) 
     let per = (t1 - t0) / switches as f64;
     let mut series = vec![Series::new(format!("mean U over {w} s (duty)"), Role::Input, mean)];
     series.extend(bounds(&scaled));
-    let title = format!("{title}: {switches} switches (one per {per:.2} s), mean over {w} s");
+    let title = format!("{title}: {switches} changes of U (one per {per:.2} s), mean over {w} s");
     let u_panel = Panel { y_range, ..Panel::new(title, U_LABEL, series) };
     let rate_panel = Panel {
         height: 150,
         ..Panel::new(
-            format!("switching rate of U ({w} s windows)"),
-            "switches/s",
-            vec![Series::new("switches per second", Role::Input, rate)],
+            format!("rate of changes of U ({w} s windows)"),
+            "changes/s",
+            vec![Series::new("changes of U per second", Role::Input, rate)],
         )
     };
     vec![u_panel, rate_panel]
@@ -512,7 +606,8 @@ mod tests {
         // 80 % of each 1 s window at the top (mean 1.2e-3) with 4 switches.
         let pts: Vec<(f64, f64)> =
             (0..=1000).map(|i| (i as f64 * 0.1, if i % 5 == 0 { 0.0 } else { 1.5e-3 })).collect();
-        let panels = input_panels("U", &pts, 0.0, 1.5e-3);
+        let refs = InputRefs { lower: 0.0, upper: 1.5e-3, design: 5e-4, initial: None };
+        let panels = input_panels("U", &pts, refs);
         assert_eq!(panels.len(), 2, "{:?}", panels.iter().map(|p| &p.title).collect::<Vec<_>>());
         let mean = &panels[0].series[0].points;
         let inner = &mean[1..mean.len() - 2];
@@ -522,10 +617,51 @@ mod tests {
         // A step plot for an input that switches a few times.
         let few: Vec<(f64, f64)> =
             (0..=100).map(|i| (i as f64, if i < 50 { 0.0 } else { 5e-4 })).collect();
-        let panels = input_panels("U", &few, 0.0, 1.5e-3);
+        let panels = input_panels("U", &few, refs);
         assert_eq!(panels.len(), 1);
-        assert!(panels[0].title.ends_with(": 1 switch"), "{}", panels[0].title);
+        assert!(panels[0].title.ends_with(": 1 change of U"), "{}", panels[0].title);
+        // U^d drawn, dashed, among the references.
+        let ud = panels[0].series.iter().find(|s| s.name.starts_with("U^d")).unwrap();
+        assert_eq!((ud.role, ud.points[0].1), (Role::SetPoint, 0.5));
+        // Counted as the controller counts: the first command away from U^d is a change.
+        let panels = input_panels("U", &few[50..], InputRefs { initial: Some(5e-4), ..refs });
+        assert!(panels[0].title.ends_with(": constant"), "{}", panels[0].title);
+        let panels = input_panels("U", &few, InputRefs { initial: Some(5e-4), ..refs });
+        assert!(panels[0].title.ends_with(": 2 changes of U"), "{}", panels[0].title);
         assert_eq!(panels[0].y_range, Some((0.0, 1.5)));
+    }
+
+    #[test]
+    fn the_measurement_cloud_is_inside_the_axis_and_events_are_not_joined() {
+        // ±50 K around 460 K, the curves within ±1 K: the axis holds the cloud's central 99 %.
+        let y: Vec<(f64, f64)> = (0..1000)
+            .map(|i| (i as f64, 460.0 + 50.0 * ((i * 37 % 200) as f64 / 100.0 - 1.0)))
+            .collect();
+        let m = Series::new("y", Role::Measured, y);
+        let t = Series::new("T", Role::True, vec![(0.0, 459.0), (999.0, 461.0)]);
+        let (y0, y1) = y_extent(&[(&m, m.points.clone()), (&t, t.points.clone())], None);
+        assert!(y0 < 411.0 && y1 > 509.0, "({y0}, {y1})");
+        // Set points over the curves, events over everything, the truth wider than the estimate.
+        assert!(layer(Role::SetPoint) > layer(Role::Estimate));
+        assert!(layer(Role::Event) > layer(Role::SetPoint));
+        assert!(style_of(Role::True).stroke_width > style_of(Role::Estimate).stroke_width);
+    }
+
+    #[test]
+    fn a_wide_measurement_cloud_gets_a_close_up_of_the_curves() {
+        let y: Vec<(f64, f64)> =
+            (0..100).map(|i| (i as f64, 410.0 + (i % 2) as f64 * 100.0)).collect();
+        let t = vec![(0.0, 455.0), (99.0, 461.0)];
+        let p = Panel::new(
+            "T",
+            "K",
+            vec![Series::new("y", Role::Measured, y), Series::new("T", Role::True, t.clone())],
+        );
+        let v = with_close_up(p);
+        assert_eq!(v.len(), 2);
+        assert!(v[1].series.iter().all(|s| s.role != Role::Measured));
+        let p = Panel::new("T", "K", vec![Series::new("T", Role::True, t)]);
+        assert_eq!(with_close_up(p).len(), 1);
     }
 
     #[test]

@@ -132,37 +132,41 @@ fn case_panels(run: &CaseRun) -> Vec<Panel> {
     let true_c = series("true c", Role::True, run, |r| m.concentration(r.x[0]));
     let t_d = Series::level(format!("T^d = {} K", s.t_d), Role::SetPoint, s.t_d, &true_t.points);
     let c_d = Series::level(format!("c^d = {:.3e}", s.c_d), Role::SetPoint, s.c_d, &true_c.points);
-    let mut panels = vec![
-        Panel::new(
-            format!(
-                "{}: temperature ({} mode, noise {})",
-                run.spec.name, run.summary.mode, run.summary.noise
-            ),
-            "T (K)",
-            vec![
-                series("measured y", Role::Measured, run, |r| r.y_k),
-                t_d,
-                true_t,
-                series("estimated T", Role::Estimate, run, |r| m.temperature(r.estimate.x[1])),
-            ],
+    let mut panels = crate::offline::plot::with_close_up(Panel::new(
+        format!(
+            "{}: temperature ({} mode, noise {})",
+            run.spec.name, run.summary.mode, run.summary.noise
         ),
-        Panel::new(
-            "concentration",
-            "c (mol/cm³)",
-            vec![
-                c_d,
-                true_c,
-                series("estimated c", Role::Estimate, run, |r| m.concentration(r.estimate.x[0])),
-            ],
-        ),
-    ];
+        "T (K)",
+        vec![
+            series("measured y", Role::Measured, run, |r| r.y_k),
+            t_d,
+            true_t,
+            series("estimated T", Role::Estimate, run, |r| m.temperature(r.estimate.x[1])),
+        ],
+    ));
+    panels.extend([Panel::new(
+        "concentration",
+        "c (mol/cm³)",
+        vec![
+            c_d,
+            true_c,
+            series("estimated c", Role::Estimate, run, |r| m.concentration(r.estimate.x[0])),
+        ],
+    )]);
     let u: Vec<(f64, f64)> = run.records.iter().map(|r| (r.t_s, r.u)).collect();
     let ctl = &run.spec.control;
     panels.extend(input_panels(
         "heat-transfer coefficient",
         &u,
-        ctl.u_lower_cal_cm2_s_k,
-        ctl.u_upper_cal_cm2_s_k,
+        crate::offline::plot::InputRefs {
+            lower: ctl.u_lower_cal_cm2_s_k,
+            upper: ctl.u_upper_cal_cm2_s_k,
+            design: m.u_physical(1.0),
+            // The records start at t = 0 with the U then in force: `switches` in summary.json
+            // counts from there too.
+            initial: None,
+        },
     ));
     for (j, name) in run.spec.filter.estimate.iter().enumerate() {
         let truth = run.summary.estimation.parameters.get(name).map_or(f64::NAN, |p| p.true_value);

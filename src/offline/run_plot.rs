@@ -3,14 +3,16 @@
 //!
 //! Three figures in the output directory: `control.svg` (T measured and estimated, ĉ, U, β),
 //! `estimator.svg` (the innovations with the gate, P's diagonal) and `timing.svg` (wakeup
-//! latency, deadline misses and skipped starts), all over the run's wall time.
+//! latency, deadline misses and skipped starts), all over the run's wall time: seconds after
+//! the first tick, whose UTC clock time (from a recording) the axis names, so that a moment
+//! in the figure can be found among the journal's timestamps.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
 
 use crate::core::protocol::Mode;
-use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
+use crate::offline::plot::{InputRefs, Panel, Role, Series, input_panels, write_svg};
 use crate::runtime::controller::ControllerConfig;
 use crate::runtime::controller::rt_loop::TickRecord;
 
@@ -156,9 +158,49 @@ pub fn read_telemetry_rows(path: &Path) -> Result<Vec<Row>> {
     Ok(rows)
 }
 
-/// Draw `rows` of a run under `cfg` into `out`; the files written.
-pub fn draw(rows: &[Row], cfg: &ControllerConfig, title: &str, out: &Path) -> Result<Vec<PathBuf>> {
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn clock_times_read_as_the_journal_prints_them() {
+        // 1797481460.278 s: the run id of the plot (date -u -d @1797481460).
+        assert_eq!(super::utc(1_797_481_460_278_069_759), "2026-12-17 04:24:20.278");
+        assert_eq!(super::utc(0), "1970-01-01 00:00:00.000");
+        assert_eq!(super::utc(951_782_400_000_000_000), "2000-02-29 00:00:00.000");
+    }
+}
+
+/// `unix_ns` as `YYYY-MM-DD HH:MM:SS.mmm` UTC (the journal's clock; days to a civil date by
+/// H. Hinnant's `civil_from_days`).
+pub fn utc(unix_ns: u64) -> String {
+    let secs = unix_ns / 1_000_000_000;
+    let ms = (unix_ns / 1_000_000) % 1000;
+    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02}.{ms:03}", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+/// Draw `rows` of a run under `cfg` into `out`; the files written. `first_tick_unix_ns`: the
+/// clock time of the first row, when known, named on the x axis.
+pub fn draw(
+    rows: &[Row],
+    cfg: &ControllerConfig,
+    title: &str,
+    first_tick_unix_ns: Option<u64>,
+    out: &Path,
+) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let x_label = match first_tick_unix_ns {
+        Some(ns) => format!("s after the first tick, {} UTC", utc(ns)),
+        None => "s after the first tick".to_string(),
+    };
     let t0 = rows.first().map_or(0, |r| r.scheduled_ns);
     let t = |r: &Row| r.scheduled_ns.saturating_sub(t0) as f64 * 1e-9;
     let model = cfg.physical.groups();
@@ -179,30 +221,33 @@ pub fn draw(rows: &[Row], cfg: &ControllerConfig, title: &str, out: &Path) -> Re
     let c_hat = pts(&|r| r.c_hat_mol_cm3);
     let td = model.temperature(cfg.control.law(&model).x_desired[1]);
     let cd = model.concentration(cfg.control.law(&model).x_desired[0]);
-    let mut control = vec![
-        Panel::new(
-            format!("{title}: temperature"),
-            "T (K)",
-            vec![
-                Series::new("y (measured)", Role::Measured, fresh_pts(&|r| r.y_k)),
-                Series::new("T̂ (estimate)", Role::Estimate, t_hat.clone()),
-                Series::level(format!("T^d = {td:.2} K"), Role::SetPoint, td, &t_hat),
-            ],
-        ),
-        Panel::new(
-            "concentration",
-            "c (mol/cm³)",
-            vec![
-                Series::new("ĉ (estimate)", Role::Estimate, c_hat.clone()),
-                Series::level("c^d", Role::SetPoint, cd, &c_hat),
-            ],
-        ),
-    ];
+    let mut control = crate::offline::plot::with_close_up(Panel::new(
+        format!("{title}: temperature"),
+        "T (K)",
+        vec![
+            Series::new("y (measured)", Role::Measured, fresh_pts(&|r| r.y_k)),
+            Series::new("T̂ (estimate)", Role::Estimate, t_hat.clone()),
+            Series::level(format!("T^d = {td:.2} K"), Role::SetPoint, td, &t_hat),
+        ],
+    ));
+    control.extend([Panel::new(
+        "concentration",
+        "c (mol/cm³)",
+        vec![
+            Series::new("ĉ (estimate)", Role::Estimate, c_hat.clone()),
+            Series::level("c^d", Role::SetPoint, cd, &c_hat),
+        ],
+    )]);
     control.extend(input_panels(
         "U commanded",
         &pts(&|r| r.u_cal_cm2_s_k),
-        cfg.control.u_lower_cal_cm2_s_k,
-        cfg.control.u_upper_cal_cm2_s_k,
+        InputRefs {
+            lower: cfg.control.u_lower_cal_cm2_s_k,
+            upper: cfg.control.u_upper_cal_cm2_s_k,
+            design: model.u_physical(1.0),
+            // The core's U before its first command is U^d: its `u_changes` counts from there.
+            initial: Some(model.u_physical(1.0)),
+        },
     ));
     control.push(Panel::new(
         "switching function",
@@ -212,11 +257,14 @@ pub fn draw(rows: &[Row], cfg: &ControllerConfig, title: &str, out: &Path) -> Re
             Series::level("0", Role::Bound, 0.0, &t_hat),
         ],
     ));
-    control.push(Panel::new(
-        "fail-safe",
-        "1: fail-safe",
-        vec![Series::new("fail-safe", Role::Input, pts(&|r| f64::from(u8::from(r.fail_safe))))],
-    ));
+    control.push(Panel {
+        y_range: Some((-0.05, 1.05)),
+        ..Panel::new(
+            "fail-safe",
+            "1: fail-safe",
+            vec![Series::new("fail-safe", Role::Input, pts(&|r| f64::from(u8::from(r.fail_safe))))],
+        )
+    });
     let g = &cfg.innovation_gate;
     let t0k = model.scales.t0;
     // The gate: NIS = r² / (P₂₂ + R) ≤ threshold, in K: |r| ≤ T0 √(threshold (P₂₂ + R)).
@@ -263,19 +311,19 @@ pub fn draw(rows: &[Row], cfg: &ControllerConfig, title: &str, out: &Path) -> Re
             "µs",
             vec![
                 Series::new("wakeup latency", Role::Estimate, pts(&|r| r.wakeup_latency_us)),
-                Series::new("ticks that missed", Role::True, missed),
+                Series::new("ticks that missed", Role::Event, missed),
             ],
         ),
         Panel::new(
             format!("starts skipped ({} in all)", rows.iter().map(|r| r.skipped).sum::<u64>()),
             "starts",
-            vec![Series::new("skipped after the tick", Role::True, skipped)],
+            vec![Series::new("skipped after the tick", Role::Event, skipped)],
         ),
     ];
     let mut written = Vec::new();
     for (name, panels) in [("control", control), ("estimator", estimator), ("timing", timing)] {
         let p = out.join(format!("{name}.svg"));
-        write_svg(&p, "wall time since the first tick (s)", &panels)?;
+        write_svg(&p, &x_label, &panels)?;
         written.push(p);
     }
     Ok(written)
@@ -297,7 +345,7 @@ pub fn run(
         };
         let rows = read_telemetry_rows(input)?;
         let title = input.file_name().map_or("run".into(), |n| n.to_string_lossy().into_owned());
-        let files = draw(&rows, &cfg, &title, out)?;
+        let files = draw(&rows, &cfg, &title, None, out)?;
         return Ok((files, format!("{} telemetry rows", rows.len())));
     }
     let files = crate::offline::replay::resolve(&[input.to_path_buf()])?;
@@ -316,8 +364,17 @@ pub fn run(
         );
     }
     let rows: Vec<Row> = o.ticks.iter().map(|r| Row::of(r, &cfg)).collect();
-    let title = format!("run {}", l.header.run_id);
-    let drawn = draw(&rows, &cfg, &title, out)?;
+    // The run id is the recorder's start, unix ns, taken as the core started: the first
+    // tick's clock time is that plus the tick's offset from the core's start.
+    let started = l.header.run_id.parse::<u64>().ok();
+    let first =
+        o.ticks.first().map(|r| r.timing.scheduled_ns.saturating_sub(l.header.core_start_ns));
+    let first_unix = started.zip(first).map(|(s, d)| s + d);
+    let title = match first_unix {
+        Some(ns) => format!("controller run of {} UTC", &utc(ns)[..19]),
+        None => format!("run {}", l.header.run_id),
+    };
+    let drawn = draw(&rows, &cfg, &title, first_unix, out)?;
     let mut note = format!("{} ticks replayed", rows.len());
     if !o.exact() {
         note += &format!(

@@ -323,6 +323,7 @@ pub fn configs_for(case: &CaseSpec, dir: &Path) -> Result<CaseConfigs> {
         u_max_cal_cm2_s_k: case.control.u_upper_cal_cm2_s_k,
         record_path: Some(dir.join("plant.csv")),
         summary_path: Some(dir.join("plant-summary.json")),
+        stats_interval_s: PlantConfig::default().stats_interval_s,
         key_file: None,
         faults: h.faults.clone(),
         log: crate::runtime::service::LogSpec::default(),
