@@ -468,10 +468,14 @@ fn telemetry_rows_read_back_by_name() {
     for (row, t) in rows.iter().zip(pair.ticks()) {
         let r = &t.record;
         assert_eq!((row.tick, row.sample_seq), (r.tick, r.sample.map(|s| s.seq)));
-        assert_eq!(row.temperature_hat_k, model.temperature(r.estimate.x[1]));
+        // The estimate is written from the first sample on; before it, the cell is empty.
+        let t_hat = r.sample.map(|_| model.temperature(r.estimate.x[1]));
+        assert_eq!(row.temperature_hat_k, t_hat);
         assert_eq!(row.u_cal_cm2_s_k, r.u_cal_cm2_s_k);
-        if let Some(s) = r.sample {
-            assert_eq!((row.plant_time_s, row.y_k), (s.plant_time_s, s.temperature_k));
-        }
+        let s = r.sample;
+        assert_eq!(
+            (row.plant_time_s, row.y_k),
+            (s.map(|s| s.plant_time_s), s.map(|s| s.temperature_k))
+        );
     }
 }

@@ -128,10 +128,27 @@ fn a_controller_without_a_plant_says_so_and_invents_no_estimate() {
                  "stats_path": stats }),
     );
     let log = d.join("controller.log");
-    let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &log);
+    // systemd's notification socket, played by the test: the STATUS= lines.
+    let notify_path = d.join("notify");
+    let notify = std::os::unix::net::UnixDatagram::bind(&notify_path).unwrap();
+    notify.set_nonblocking(true).unwrap();
+    let args = ["controller", "--config", ctrl_cfg.to_str().unwrap()];
+    let env = [("NOTIFY_SOCKET", notify_path.to_str().unwrap())];
+    let ctrl = Daemon(
+        cstrctl::hil::spawn_with_fd_env(Path::new(EXE), &args, &ctrl_fd, &log, &env).unwrap(),
+    );
     let says = format!("no sample from {plant_addr} for 5 s (none since start)");
     wait_for(&log, &says, Duration::from_secs(30));
     ctrl.stop();
+    let mut status = Vec::new();
+    let mut buf = [0u8; 4096];
+    while let Ok(n) = notify.recv(&mut buf) {
+        let m = String::from_utf8_lossy(&buf[..n]).into_owned();
+        status.extend(m.lines().filter_map(|l| l.strip_prefix("STATUS=")).map(String::from));
+    }
+    let no_sample = format!("T̂ none yet: no sample from {plant_addr} for ");
+    assert!(status.iter().any(|l| l.contains(&no_sample)), "STATUS= lines: {status:?}");
+    assert!(status.iter().all(|l| !l.contains("460.9") && !l.contains("NaN")), "{status:?}");
     let text = std::fs::read_to_string(&log).unwrap();
     let l = lines_with(&text, &says);
     assert_eq!(l.len(), 1, "rate-limited: once in the first minute:\n{text}");
