@@ -157,7 +157,10 @@ pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, Conf
 /// serde_json's message, with the character it stopped at named when its own words describe
 /// what it expected rather than what it found: a doubled comma is "key must be a string".
 fn syntax_message(e: &serde_json::Error, text: &str) -> String {
-    if !e.is_syntax() || e.line() == 0 {
+    // The one message that names what serde_json expected where a person needs to see what
+    // it found (`"a": 1,,`; `{,`); its other messages say what was there ("expected value").
+    let expected_only = e.to_string().starts_with("key must be a string");
+    if !e.is_syntax() || e.line() == 0 || !expected_only {
         return e.to_string();
     }
     // serde_json counts columns in bytes, 1-based, and points at the offending character.
@@ -994,6 +997,11 @@ mod tests {
         // A syntax error serde_json already words by what it found keeps its own words.
         let s = parse_json::<serde_json::Value>("c.json", "{\"a\": 1").unwrap_err().to_string();
         assert!(s.contains("EOF while parsing") && !s.contains("unexpected '"), "{s}");
+        let s = parse_json::<serde_json::Value>("c.json", "{\"a\": NaN}").unwrap_err().to_string();
+        assert!(
+            s.contains("expected value at line 1 column 7") && !s.contains("unexpected '"),
+            "{s}"
+        );
     }
 
     #[test]
