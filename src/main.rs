@@ -269,8 +269,8 @@ fn command(command: Command) -> Result<ExitCode> {
             runtime.block_on(cstrctl::runtime::controller::run(setup, socket, rx, log, hooks))?;
         }
         Command::CheckConfig { file, kind } => {
-            let text = std::fs::read_to_string(&file)
-                .with_context(|| format!("cannot read {}", file.display()))?;
+            // The daemons' wording for a file they cannot read (`ConfigError::Io`).
+            let text = cstrctl::runtime::files::read_file(&file)?;
             let kind = kind.unwrap_or_else(|| guess_kind(&text));
             let name = file.display().to_string();
             // Through the same path as the daemons' start-up (and the controller's SIGHUP).

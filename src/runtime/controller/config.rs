@@ -195,6 +195,30 @@ impl ControllerConfig {
         self.filter.validate(&mut v, "filter.", false);
         self.control.validate(&mut v, "control.");
         v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
+        // The samples' wall period is the plant's (its sample_period_s / time_scale), not known
+        // here; the loop looks for a sample once a tick, so a timeout under one tick fires
+        // between any two samples. (At run time a timeout under the samples' measured wall
+        // period is warned about: `human::SampleCadence`.)
+        if !v.failed("period_us") && self.sample_timeout_ms.saturating_mul(1000) < self.period_us {
+            v.fail(
+                "sample_timeout_ms",
+                self.sample_timeout_ms,
+                format!(
+                    "at least one tick, period_us = {} µs (and above the plant's wall sample \
+                     period, its sample_period_s / time_scale), or the loop goes fail-safe \
+                     between samples",
+                    self.period_us
+                ),
+            );
+        }
+        if self.listen == Endpoint::Addr(self.plant) {
+            v.fail(
+                "listen",
+                self.plant,
+                "an address other than `plant`'s: listen is this controller's socket, plant \
+                 the plant's (the controller would command itself)",
+            );
+        }
         v.int_range("plant_command_timeout_ms", self.plant_command_timeout_ms, 0, 3_600_000);
         v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
         v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
