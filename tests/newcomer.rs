@@ -164,7 +164,9 @@ fn a_controller_without_a_plant_says_so_and_invents_no_estimate() {
     assert!(!text.contains("temperature_hat_k"), "an estimate logged:\n{text}");
     // The structured stats event (every counter, 14-digit floats) is the journal's; not here.
     assert!(!text.contains("loop stats") && !text.contains("wakeup_p999_us"), "{text}");
-    let r: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();
+    let r = std::fs::read_to_string(&stats)
+        .unwrap_or_else(|e| panic!("{}: {e}; the log:\n{text}", stats.display()));
+    let r: Value = serde_json::from_str(&r).unwrap();
     assert_eq!(r["samples_ok"], 0, "{r}");
     assert_eq!(r["law"]["u_changes_per_minute"], Value::Null, "{r}");
 }

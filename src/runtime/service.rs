@@ -159,9 +159,50 @@ fn journald_layer() -> std::io::Result<tracing_journald::Layer> {
 }
 
 /// Send notifications to systemd (a no-op without `NOTIFY_SOCKET`); failures are logged.
+/// Never blocks: `sd_notify::notify` sends on a blocking socket, and a manager that does not
+/// read (its queue full) would hold the daemon's main task, shutdown included. A notification
+/// that does not fit is dropped and said once.
 pub fn notify(states: &[NotifyState]) {
-    if let Err(e) = sd_notify::notify(false, states) {
-        tracing::warn!(error = %e, "sd_notify failed");
+    let Some(path) = std::env::var_os("NOTIFY_SOCKET") else { return };
+    let mut msg = String::new();
+    for s in states {
+        use std::fmt::Write as _;
+        let _ = writeln!(msg, "{s}");
+    }
+    match send_notification(&path, msg.as_bytes()) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+            static SAID: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+            if !SAID.swap(true, Ordering::Relaxed) {
+                tracing::warn!(
+                    "sd_notify: the service manager's queue is full; notifications are dropped \
+                     until it reads again"
+                );
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "sd_notify failed"),
+    }
+}
+
+/// One datagram to the notification socket `path` (a file, or `@name` in the abstract
+/// namespace), without waiting for room.
+fn send_notification(path: &std::ffi::OsStr, msg: &[u8]) -> std::io::Result<()> {
+    use std::os::unix::ffi::OsStrExt;
+    use std::os::unix::net::UnixDatagram;
+    let sock = UnixDatagram::unbound()?;
+    sock.set_nonblocking(true)?;
+    let n = match path.as_bytes().strip_prefix(b"@") {
+        Some(name) => {
+            use std::os::linux::net::SocketAddrExt;
+            let addr = std::os::unix::net::SocketAddr::from_abstract_name(name)?;
+            sock.send_to_addr(msg, &addr)?
+        }
+        None => sock.send_to(msg, path)?,
+    };
+    if n == msg.len() {
+        Ok(())
+    } else {
+        Err(std::io::Error::new(std::io::ErrorKind::WriteZero, "incomplete notification"))
     }
 }
 
@@ -222,6 +263,27 @@ impl Watchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_notification_socket_nobody_reads_never_blocks_the_sender() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("notify");
+        let manager = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+        // Far more than a unix datagram queue holds (net.unix.max_dgram_qlen, 10 by default):
+        // a blocking send would hang here.
+        let mut full = false;
+        for _ in 0..1000 {
+            match send_notification(path.as_os_str(), b"STATUS=test\n") {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => full = true,
+                Err(e) => panic!("{e}"),
+            }
+        }
+        assert!(full, "the queue never filled");
+        let mut buf = [0u8; 64];
+        let n = manager.recv(&mut buf).unwrap();
+        assert_eq!(&buf[..n], b"STATUS=test\n");
+    }
 
     #[test]
     fn the_syslog_identifier_comes_from_the_environment_when_set() {
