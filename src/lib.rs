@@ -5,7 +5,7 @@
 //! coefficient that makes the estimated distance from the desired state fall fastest.
 //!
 //! # Layout
-//! Four layers, each using only the ones below it (`tests/layers.rs` checks this):
+//! Four layers, each using only the ones below it (`tests/it/layers.rs` checks this):
 //! - [`core`]: the pure code: model, integrators, filter, law, noise, deadline bookkeeping,
 //!   sessions, the wire protocol, the settings' schema, and the controller's and the plant's
 //!   cores. No sockets, clocks, threads or files.

@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn groups_match_the_parameters_file() {
-        // docs/MODEL.md, "Dimensionless groups" (tests/model_doc.rs checks the whole table).
+        // docs/MODEL.md, "Dimensionless groups" (tests/it/model_doc.rs checks the whole table).
         let m = cstr();
         for (got, want, tol) in [
             (m.phi, 0.023476, 1e-6),

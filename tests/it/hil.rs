@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
+use crate::support::{EXE, serial, shipped_filter};
 use cstrctl::core::plant::PlantMode;
 use cstrctl::hil::{spawn_with_fd, spawn_with_fd_env, terminate};
 use cstrctl::runtime::controller::TestHooks;
@@ -13,19 +14,8 @@ use cstrctl::runtime::net::bind_loopback_inheritable;
 use cstrctl::runtime::plant::RecordRow;
 use serde_json::{Value, json};
 
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
-
-/// The tests here run real-time processes; run them one at a time so that they do not load
-/// the 2-core machine for each other (outcomes, not timings, are asserted, but a loop starved
-/// of CPU for long enough does control worse).
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 fn reference() -> Value {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/hil-reference.json");
+    let p = crate::support::repo_file("tests/data/hil-reference.json");
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
@@ -60,9 +50,9 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
     // paper-control, its filtered case with the shipped filter (see `run_converged`: the
     // paper's filter, P faded, cannot come back from a host stall that upset the plant, and
     // made this fail now and then; the paper's own figures are checked in simulated time,
-    // tests/paper.rs). The ISE bound against the paper filter's sim ISE is loose enough for
+    // tests/it/paper.rs). The ISE bound against the paper filter's sim ISE is loose enough for
     // either (`cstrctl sim --scenario tuned-control --seed 1`: 0.000778 paper, 0.000768 shipped).
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scenarios/paper-control.json");
+    let path = crate::support::repo_file("config/scenarios/paper-control.json");
     let mut sc: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     for c in sc["cases"].as_array_mut().unwrap() {
         if c["name"] == "filtered" {
@@ -184,13 +174,6 @@ fn loss_duplicates_and_reordering_are_counted_and_the_loop_converges() {
     );
 }
 
-/// The `filter` section of the shipped controller config.
-fn shipped_filter() -> Value {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    v["filter"].clone()
-}
-
 /// A controller config with the shipped filter (see `run_converged`) and `extra`.
 fn controller_config(dir: &Path, plant: std::net::SocketAddr, extra: Value) -> PathBuf {
     let mut cfg = json!({
@@ -245,7 +228,7 @@ fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
     let _serial = serial();
     // Period 20 ms, deadline 15 ms; every 10th tick takes 50 ms more: that tick misses its
     // deadline and the two starts at +20 and +40 ms pass while it runs (missed cycles). The
-    // exact counts are checked on the virtual clock (tests/closed_loop.rs, the test of the
+    // exact counts are checked on the virtual clock (tests/it/closed_loop.rs, the test of the
     // same name); with real processes a host stall of this VM (up to 80 ms seen in CI) adds
     // a miss of its own, so here every injected delay must show, and little else.
     let dir = tempfile::tempdir().unwrap();

@@ -1,25 +1,21 @@
 //! Faults and fail-safes of the whole loop, in simulated time: the plant's and the
 //! controller's cores on the in-memory closed loop (`cstrctl::runtime::closed_loop`), configured as
-//! `cstrctl hil` configures the two processes. The real-process versions in tests/hil.rs
+//! `cstrctl hil` configures the two processes. The real-process versions in tests/it/hil.rs
 //! assert what wall-clock timing allows (bounds, "at least"); here every count is exact,
 //! derived from the spec, and a run takes milliseconds.
 
+use crate::support::key;
 use cstrctl::core::control::ControlMode;
 use cstrctl::core::controller::FailSafeReasons;
 use cstrctl::core::faults::{Fate, Faults};
 use cstrctl::core::plant::PlantMode;
-use cstrctl::core::protocol::{Key, Mode, Reject};
+use cstrctl::core::protocol::{Mode, Reject};
 use cstrctl::offline::scenario::{CaseSpec, HilSpec, configs_for};
 use cstrctl::runtime::closed_loop::{ExecDelay, Pair, PairSpec, Stall};
 use cstrctl::runtime::controller::{ControllerConfig, TestHooks};
 use cstrctl::runtime::plant::PlantConfig;
 
 const MS: u64 = 1_000_000;
-
-// Counts per thread: the allocation test below measures its own thread only.
-#[global_allocator]
-static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
-    cstrctl::runtime::alloc_count::CountingAllocator;
 
 /// The configs `cstrctl hil` runs a filtered case of `duration_s` with: ×100, a sample and a
 /// tick every 1 ms of wall time.
@@ -46,10 +42,6 @@ fn final_error_k(pair: &Pair) -> f64 {
         .map(|s| (m.temperature(s.x[1]) - m.scales.t_d).abs())
         .collect();
     errs.iter().sum::<f64>() / errs.len() as f64
-}
-
-fn key() -> Key {
-    Key::new(b"a 32-byte key for the tests here").unwrap()
 }
 
 #[test]
@@ -127,7 +119,7 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_converges_and_is_rep
     assert!(!same(run(&other).ticks(), pair.ticks()));
 }
 
-/// A controller with a 20 ms period and a 15 ms deadline (as in tests/hil.rs), and a ×100
+/// A controller with a 20 ms period and a 15 ms deadline (as in tests/it/hil.rs), and a ×100
 /// plant for `duration_s`.
 fn slow_controller(duration_s: f64) -> (PlantConfig, ControllerConfig) {
     let plant =
@@ -285,7 +277,7 @@ fn no_samples_for_the_timeout_goes_fail_safe_and_the_plant_cools_until_they_retu
     assert!(err <= 1.0, "final error {err} K");
 }
 
-/// As tests/hil.rs's killed controller, with the outage exact: the controller is gone from
+/// As tests/it/hil.rs's killed controller, with the outage exact: the controller is gone from
 /// 3.0 to 3.1 s of wall time (300 to 310 s of plant time), the plant's timeout is 50 ms.
 #[test]
 fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_control() {

@@ -1,5 +1,5 @@
 //! Live floods against real processes on 127.0.0.1 (issue #5, "Bad input"): garbage,
-//! malformed, replayed and forged datagrams while the loop runs. Like tests/hil.rs, nothing
+//! malformed, replayed and forged datagrams while the loop runs. Like tests/it/hil.rs, nothing
 //! here asserts a wall-clock latency: counts and control outcomes only.
 //!
 //! Two parts, because a datagram from a foreign address is refused as `source` before its
@@ -20,23 +20,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use crate::support::{EXE, KEY_HEX, key_bytes, serial};
 use cstrctl::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
 use cstrctl::hil::terminate;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
 const T_DESIRED_K: f64 = 460.91;
 const U_MAX: f64 = 1.5e-3;
-const KEY_HEX: &str = "8f1e0c3a5b7d9e2f4a6c8e0b2d4f6a8c1e3b5d7f9a2c4e6b8d0f2a4c6e8b0d2f";
-
-/// Real-time processes: one test at a time, so they do not load the 2-core machine for each
-/// other (outcomes, not timings, are asserted, but a loop starved of CPU controls worse).
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// A daemon started by a test, killed if the test panics before it stops it (an orphaned
 /// controller would run until someone sends it SIGTERM).
@@ -148,11 +139,7 @@ fn seal(body: &[u8], key: Option<&Key>) -> Vec<u8> {
         return b;
     }
     b[6] |= 1;
-    let raw: Vec<u8> = (0..KEY_HEX.len())
-        .step_by(2)
-        .map(|i| u8::from_str_radix(&KEY_HEX[i..i + 2], 16).unwrap())
-        .collect();
-    let mut m = <Hmac<sha2::Sha256> as Mac>::new_from_slice(&raw).unwrap();
+    let mut m = <Hmac<sha2::Sha256> as Mac>::new_from_slice(&key_bytes()).unwrap();
     m.update(&b);
     b.extend_from_slice(&m.finalize().into_bytes());
     b
@@ -411,7 +398,7 @@ fn warnings_about_authentication(log: &Path) -> usize {
 fn play_the_plant(keyed: bool) {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let k = Key::from_file_contents(KEY_HEX.as_bytes()).unwrap();
+    let k = crate::support::key();
     let key = keyed.then_some(&k);
     let (plant_fd, plant_addr): (OwnedFd, SocketAddr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
@@ -733,7 +720,7 @@ fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_poi
     }
 
     // The flooded loop reaches and holds the set point. (The quiet runs are only the
-    // baseline of the deadline accounting; their control is tests/hil.rs's business.) Held
+    // baseline of the deadline accounting; their control is tests/it/hil.rs's business.) Held
     // means most of the last 100 s within 1 K: on a loaded machine the flood can stall the
     // loop for 100 ms or more (10 s of plant time at ×100) with the last U held, and the
     // recovery from that (20 s here, once) is not a failure to control.

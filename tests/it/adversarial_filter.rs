@@ -3,13 +3,11 @@
 //! a step is taken or refused, the estimate stays finite, and the law's output stays in
 //! bounds.
 
+use crate::support::{core_filter_specs, model};
 use cstrctl::core::config::{ControlSpec, FilterSpec, P0Spec};
 use cstrctl::core::estimator::Estimator;
 use nalgebra::Vector2;
 use proptest::prelude::*;
-
-mod support;
-use support::{core_filter_specs, model};
 
 /// How the next sample's plant time relates to the plant's clock.
 #[derive(Debug, Clone, Copy)]

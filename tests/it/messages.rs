@@ -2,11 +2,10 @@
 //! column, no knock-on errors, and no config made of defaults alone. Through the binary, as a
 //! user meets them.
 
+use crate::support::EXE;
 use std::net::UdpSocket;
 use std::path::Path;
 use std::process::Command;
-
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
 
 /// Runs `cstrctl ARGS`, which must fail; returns its stderr.
 fn fails(args: &[&str]) -> String {

@@ -379,7 +379,8 @@ fn load(kind: Kind, file: &str, text: &str) -> Result<Value, ConfigError> {
 
 /// The shipped files, each with its parser.
 fn shipped() -> Vec<(String, Kind, Value)> {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config");
+    let dir = crate::support::repo_file("config");
+    let dir = dir.display();
     let mut files = vec![
         (format!("{dir}/controller.json"), Kind::Controller),
         (format!("{dir}/plant.json"), Kind::Plant),

@@ -8,15 +8,10 @@ use cstrctl::core::estimator::Estimator;
 use cstrctl::core::filter::FilterForm;
 use cstrctl::core::integrate::IntegratorConfig;
 use cstrctl::core::model::cstr::CstrPhysical;
-use cstrctl::core::protocol::Key;
 use cstrctl::runtime::closed_loop::ExecDelay;
 use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{AlignSpec, ControllerConfig, build_loop};
 use nalgebra::Vector2;
-
-#[global_allocator]
-static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
-    cstrctl::runtime::alloc_count::CountingAllocator;
 
 fn allocs() -> u64 {
     cstrctl::runtime::alloc_count::thread_allocations()
@@ -43,8 +38,8 @@ fn filter_and_control_steps_do_not_allocate() {
     .collect();
     // And the shipped filter: the discrete update with R estimated from the residuals,
     // process noise (a re-factorisation per sample) and the consistency monitor.
-    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    specs.push(ControllerConfig::load(std::path::Path::new(shipped)).unwrap().filter);
+    let shipped = crate::support::repo_file("config/controller.json");
+    specs.push(ControllerConfig::load(&shipped).unwrap().filter);
     for spec in specs {
         let mut est = Estimator::new(&spec, model, Vector2::zeros(), 0.1).unwrap();
         let mut u = 1.0;
@@ -106,7 +101,7 @@ fn codec_and_deadline_bookkeeping_do_not_allocate() {
 /// first tick, the figure the daemon reports as `rt_thread_allocations`.
 #[test]
 fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
-    let key = Key::new(b"a 32-byte key for the tests here").unwrap();
+    let key = crate::support::key();
     let cfg = ControllerConfig {
         align: AlignSpec { enabled: true, ..AlignSpec::default() },
         stats_interval_s: 0.05,

@@ -1,22 +1,15 @@
 //! The robust estimator with real processes (the same in simulated time, exactly:
-//! tests/robust.rs): a controller stopped by SIGSTOP for 50 ms mid-run catches up and
+//! tests/it/robust.rs): a controller stopped by SIGSTOP for 50 ms mid-run catches up and
 //! recovers; a biased estimate is found by the consistency monitor, which logs it once at
 //! warning with the fields an operator filters on.
 
 use std::path::Path;
 use std::time::Duration;
 
+use crate::support::{EXE, shipped_filter};
 use cstrctl::hil::{spawn_with_fd, terminate};
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
-
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
-
-fn shipped_filter() -> Value {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
-    v["filter"].clone()
-}
 
 /// (t_s, temperature_k) of the plant's record.
 fn temperatures(path: &Path) -> Vec<(f64, f64)> {
@@ -98,6 +91,7 @@ fn error_after(rec: &[(f64, f64)], from_s: f64) -> (f64, usize) {
 
 #[test]
 fn a_controller_stopped_for_50_ms_catches_up_and_recovers() {
+    let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();
     // About 300 s of plant time in: stop the controller for 50 ms (5 s of plant time).
     let (s, log, rec) = run_pair(dir.path(), 600.0, json!({}), json!({}), |pid| {
@@ -124,6 +118,7 @@ fn a_controller_stopped_for_50_ms_catches_up_and_recovers() {
 /// warning, with `filter_event="inflation"` (FILTER_EVENT in the journal) and the kind.
 #[test]
 fn a_biased_estimate_is_found_logged_once_and_corrected() {
+    let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();
     let mut filter = shipped_filter();
     filter["initial_state"] = json!({ "concentration_mol_cm3": 1.531e-7, "temperature_k": 475.91 });
@@ -150,6 +145,7 @@ fn a_biased_estimate_is_found_logged_once_and_corrected() {
 /// 250 s (`plant.parameter_steps`), the controller (k estimated) tracks it.
 #[test]
 fn the_drift_scenario_runs_hardware_in_the_loop() {
+    let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();
     let o = std::process::Command::new(EXE)
         .args(["hil", "--scenario", "drift", "--out"])
@@ -162,7 +158,7 @@ fn the_drift_scenario_runs_hardware_in_the_loop() {
             .unwrap();
     let c = s["cases"].as_array().unwrap().iter().find(|c| c["name"] == "filtered").unwrap();
     // k̂ from the controller's telemetry, averaged over 330–350 s of plant time (80–100 s
-    // after the step), as tests/robust.rs does in simulated time.
+    // after the step), as tests/it/robust.rs does in simulated time.
     let text = std::fs::read_to_string(dir.path().join("filtered/telemetry.csv")).unwrap();
     let mut lines = text.lines();
     let head: Vec<&str> = lines.next().unwrap().split(',').collect();

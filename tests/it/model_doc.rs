@@ -1,4 +1,4 @@
-//! docs/MODEL.md against the code: the tables marked `<!-- checked by tests/model_doc.rs: … -->`
+//! docs/MODEL.md against the code: the tables marked `<!-- checked by tests/it/model_doc.rs: … -->`
 //! (the physical parameter set, the dimensionless groups, the steady states with their
 //! eigenvalues) must say what `CstrPhysical::default()`, `groups()` and `steady_states()`
 //! compute, to the digits printed.
@@ -8,12 +8,12 @@ use cstrctl::core::model::cstr::{Cstr, CstrPhysical};
 use nalgebra::SVector;
 
 fn model_md() -> String {
-    std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/MODEL.md")).unwrap()
+    std::fs::read_to_string(crate::support::repo_file("docs/MODEL.md")).unwrap()
 }
 
 /// The body rows of the table after the marker `name`, as cells (trimmed).
 fn table(doc: &str, name: &str) -> Vec<Vec<String>> {
-    let marker = format!("<!-- checked by tests/model_doc.rs: {name} -->");
+    let marker = format!("<!-- checked by tests/it/model_doc.rs: {name} -->");
     let start = doc.find(&marker).unwrap_or_else(|| panic!("docs/MODEL.md: no {marker}"));
     let rows: Vec<Vec<String>> = doc[start + marker.len()..]
         .lines()

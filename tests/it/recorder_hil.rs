@@ -6,9 +6,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+use crate::support::EXE;
 use serde_json::json;
-
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
 
 fn run(args: &[&str]) -> Output {
     Command::new(EXE).args(args).output().unwrap()
@@ -24,6 +23,7 @@ fn p(path: &Path) -> &str {
 
 #[test]
 fn a_hil_run_with_faults_is_recorded_and_replays_bit_for_bit() {
+    let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();
     let scenario = dir.path().join("scenario.json");
     let s = json!({ "name": "recorded", "cases": [{

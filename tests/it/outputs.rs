@@ -5,13 +5,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::support::{EXE, repo};
 use serde_json::{Value, json};
-
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
-
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// A shipped config with its sockets moved off 9100/9101 (the tests run beside other users of
 /// those ports: its own to a free port, its peer to the discard port) and `extra` set.
@@ -29,6 +24,7 @@ fn shipped(name: &str, dir: &Path, extra: Value) -> std::path::PathBuf {
 
 #[test]
 fn the_shipped_configs_write_under_out_in_the_working_directory() {
+    let _serial = crate::support::serial();
     let cwd = tempfile::tempdir().unwrap();
     let etc = tempfile::tempdir().unwrap();
     let plant = shipped(

@@ -1,7 +1,7 @@
 //! The install sections of README.md and systemd/README.md, run as written as far as a machine
 //! without systemd as PID 1 allows.
 //!
-//! Each block marked `<!-- install: … tests/install.rs -->` is taken line by line:
+//! Each block marked `<!-- install: … tests/it/install.rs -->` is taken line by line:
 //!
 //! * `install …` runs as written (through `sh`, from the repository root), except that each
 //!   absolute path under `/etc/` or `/usr/` is moved into a fresh temporary root, and
@@ -29,14 +29,10 @@ use std::os::unix::fs::PermissionsExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use crate::support::{EXE, repo};
 use serde_json::Value;
 
 const MARKER: &str = "<!-- install:";
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
-
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// The lines of the marked ```sh blocks of `doc`, comments and blank lines dropped.
 fn install_lines(doc: &str) -> Vec<String> {

@@ -104,7 +104,7 @@ const UNITS: [Unit; 4] = [
 ];
 
 fn units_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd")
+    crate::support::repo().join("systemd")
 }
 
 fn read_unit(unit: Unit) -> String {
@@ -364,7 +364,7 @@ fn units_keep_the_settings_the_daemon_relies_on() {
 /// directory, and the working directory is the state directory (checked above).
 #[test]
 fn the_controller_units_record_into_their_state_directory() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let root = crate::support::repo();
     for (unit, shipped) in
         [(UNITS[0], "config/controller.json"), (UNITS[2], "config/reactor2.json")]
     {

@@ -4,11 +4,6 @@
 use cstrctl::offline::scenario::Scenario;
 use cstrctl::offline::sim::{Record, run_case};
 
-// Counts per thread: the allocation test below measures its own thread only.
-#[global_allocator]
-static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
-    cstrctl::runtime::alloc_count::CountingAllocator;
-
 /// FNV-1a over the bits of every field of every record that the law and the filter decide.
 fn digest(records: &[Record]) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -29,7 +24,7 @@ fn digest(records: &[Record]) -> String {
     format!("{h:016x}")
 }
 
-const DIGESTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/paper-mode-digests.json");
+const DIGESTS: &str = "tests/data/paper-mode-digests.json";
 
 /// Every case of the paper scenarios, at seeds 1 and 2: the same records, bit for bit, as
 /// before the actuator limits existed (the digests in the data file were written by the
@@ -53,11 +48,17 @@ fn the_paper_mode_is_unchanged_bit_for_bit() {
             "source": "written by `PAPER_MODE_DIGESTS=write cargo test --release --test law the_paper_mode` at commit 6631a6d (before the actuator limits); FNV-1a over the bits of every sim record",
             "digests": got,
         });
-        std::fs::write(DIGESTS, serde_json::to_string_pretty(&doc).unwrap() + "\n").unwrap();
+        std::fs::write(
+            crate::support::repo_file(DIGESTS),
+            serde_json::to_string_pretty(&doc).unwrap() + "\n",
+        )
+        .unwrap();
         return;
     }
-    let want: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(DIGESTS).expect("digest file")).unwrap();
+    let want: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(crate::support::repo_file(DIGESTS)).expect("digest file"),
+    )
+    .unwrap();
     let want = want["digests"].as_object().expect("digests");
     assert_eq!(want.len(), got.len(), "cases: {:?} vs {:?}", want.keys(), got.keys());
     for (k, v) in want {
@@ -121,10 +122,8 @@ fn a_closed_loop_run_honours_the_rate_limit() {
 
 /// The law the shipped controller configs use.
 fn shipped_law() -> cstrctl::core::config::ControlSpec {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path))
-        .unwrap()
-        .control
+    let path = crate::support::repo_file("config/controller.json");
+    cstrctl::runtime::controller::ControllerConfig::load(&path).unwrap().control
 }
 
 /// The shipped configs, the units' configs and `cstrctl hil`'s default scenario run one law.
@@ -135,16 +134,15 @@ fn the_shipped_configs_and_hil_agree_on_the_law() {
     };
     let want = law(&shipped_law());
     assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/reactor2.json");
-    let r2 =
-        cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(path)).unwrap();
+    let path = crate::support::repo_file("config/reactor2.json");
+    let r2 = cstrctl::runtime::controller::ControllerConfig::load(&path).unwrap();
     assert_eq!(law(&r2.control), want, "config/reactor2.json");
     for c in Scenario::load("shipped-law").unwrap().cases {
         assert_eq!(law(&c.control), want, "shipped-law case {}", c.name);
     }
     // The trade-off's check of the shipped law with the shipped filter runs the shipped filter.
-    let shipped = cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(
-        concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json"),
+    let shipped = cstrctl::runtime::controller::ControllerConfig::load(&crate::support::repo_file(
+        "config/controller.json",
     ))
     .unwrap();
     let t = Scenario::load("law-tradeoff").unwrap();

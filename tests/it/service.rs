@@ -7,18 +7,9 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use crate::support::{EXE, serial};
 use cstrctl::core::protocol::{self, Mode};
 use serde_json::{Value, json};
-
-mod support;
-
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
-
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 fn write_config(path: &Path, plant: &str, extra: Value) {
     let mut cfg = json!({ "listen": "127.0.0.1:0", "plant": plant, "log": { "target": "stderr" } });
@@ -181,7 +172,7 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
 }
 
 /// Why the journald harness cannot run here, if it cannot: the checks of
-/// `tests/support/with-journald`, made first so that the reason is the test's own message.
+/// `tests/it/support/with-journald`, made first so that the reason is the test's own message.
 fn journald_harness_missing() -> Option<String> {
     // SAFETY: geteuid has no preconditions.
     let uid = unsafe { libc::geteuid() };
@@ -206,7 +197,7 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
     const TEST: &str = "the_daemon_logs_natively_to_journald";
     let _s = serial();
     if let Some(reason) = journald_harness_missing() {
-        if support::cannot_run(TEST, &reason) {
+        if crate::support::cannot_run(TEST, &reason) {
             return;
         }
     }
@@ -222,7 +213,7 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
         "{EXE} controller --config {} & pid=$!; sleep 1.5; kill -TERM $pid; wait $pid",
         cfg.display()
     );
-    let out = Command::new(support::with_journald())
+    let out = Command::new(crate::support::with_journald())
         .arg(&jdir)
         .args(["sh", "-c", &script])
         .output()
@@ -231,7 +222,7 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
     if out.status.code() == Some(77) {
         // The harness found something missing that the checks above did not (e.g. a
         // container that refuses unshare).
-        if support::cannot_run(TEST, stderr.trim()) {
+        if crate::support::cannot_run(TEST, stderr.trim()) {
             return;
         }
     }

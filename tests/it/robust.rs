@@ -126,9 +126,8 @@ fn a_biased_start_is_detected_and_the_estimate_converges() {
 fn hil_with_shipped_filter(
     duration_s: f64,
 ) -> (cstrctl::runtime::plant::PlantConfig, cstrctl::runtime::controller::ControllerConfig) {
-    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/config/controller.json");
-    let shipped =
-        cstrctl::runtime::controller::ControllerConfig::load(std::path::Path::new(p)).unwrap();
+    let p = crate::support::repo_file("config/controller.json");
+    let shipped = cstrctl::runtime::controller::ControllerConfig::load(&p).unwrap();
     let case = cstrctl::offline::scenario::CaseSpec {
         name: "case".into(),
         mode: cstrctl::core::control::ControlMode::Filtered,
@@ -184,11 +183,9 @@ fn a_stall_is_counted_caught_up_and_the_loop_recovers() {
 /// shipped controller configs run, not a copy that drifts from it.
 #[test]
 fn the_main_job_and_the_shipped_configs_run_one_filter() {
-    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/config");
+    let dir = crate::support::repo_file("config");
     let shipped = |f: &str| {
-        cstrctl::runtime::controller::ControllerConfig::load(&std::path::Path::new(dir).join(f))
-            .unwrap()
-            .filter
+        cstrctl::runtime::controller::ControllerConfig::load(&dir.join(f)).unwrap().filter
     };
     let want = shipped("controller.json");
     assert_eq!(shipped("reactor2.json"), want);

@@ -32,7 +32,7 @@ const IMPURE: [&str; 12] = [
 ];
 
 fn src() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("src")
+    crate::support::repo().join("src")
 }
 
 fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {

@@ -7,11 +7,9 @@ use cstrctl::offline::sim::{CaseSummary, run_case};
 use serde_json::Value;
 
 fn reference() -> Value {
-    let text = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/tests/data/paper-reference.json"
-    ))
-    .expect("reference data");
+    let text =
+        std::fs::read_to_string(crate::support::repo_file("tests/data/paper-reference.json"))
+            .expect("reference data");
     serde_json::from_str(&text).expect("reference JSON")
 }
 

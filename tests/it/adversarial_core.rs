@@ -17,16 +17,10 @@ use cstrctl::runtime::controller::ControllerConfig;
 use nalgebra::Vector2;
 use proptest::prelude::*;
 
-mod support;
+use crate::support::{core_filter_specs, key, key_bytes, model};
 use proptest::test_runner::TestCaseError;
-use support::{core_filter_specs, model};
 
 const PLANT: ([u8; 4], u16) = ([127, 0, 0, 1], 9101);
-const KEY_HEX: &str = "000102030405060708090a0b0c0d0e0f101112131415161718191a1b1c1d1e1f";
-
-fn key() -> Key {
-    Key::from_file_contents(KEY_HEX.as_bytes()).unwrap()
-}
 
 /// A core built from a controller config the way `controller::run` builds it.
 fn core_of(cfg: &ControllerConfig, key: Option<Key>) -> ControllerCore {
@@ -66,14 +60,10 @@ fn seal(body: &[u8]) -> Vec<u8> {
     use hmac::{Hmac, Mac};
     let mut b = body[..40].to_vec();
     b[6] |= 1;
-    let mut m = <Hmac<sha2::Sha256> as Mac>::new_from_slice(&hex(KEY_HEX)).unwrap();
+    let mut m = <Hmac<sha2::Sha256> as Mac>::new_from_slice(&key_bytes()).unwrap();
     m.update(&b);
     b.extend_from_slice(&m.finalize().into_bytes());
     b
-}
-
-fn hex(s: &str) -> Vec<u8> {
-    (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
 }
 
 fn counts(c: &ControllerCore) -> [u64; Reject::COUNT] {

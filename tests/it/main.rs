@@ -1,0 +1,36 @@
+//! The integration tests, as one test binary (ripgrep's `tests/` is the model): one build and
+//! link instead of one per file, and one place (`support`) for what the files share.
+//!
+//! `cargo test --release --test it hil::` runs one module's tests, `--test it -- --list`
+//! names them all.
+
+// Counts allocations per thread (`cstrctl::runtime::alloc_count`), so the tests that count
+// their own thread's allocations (no_alloc, closed_loop, law) are not disturbed by the tests
+// that run beside them on the harness's other threads.
+#[global_allocator]
+static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
+    cstrctl::runtime::alloc_count::CountingAllocator;
+
+mod support;
+
+mod adversarial_config;
+mod adversarial_core;
+mod adversarial_filter;
+mod closed_loop;
+mod flood;
+mod hil;
+mod hil_estimator;
+mod install;
+mod law;
+mod layers;
+mod messages;
+mod model_doc;
+mod no_alloc;
+mod outputs;
+mod paper;
+mod recorder;
+mod recorder_hil;
+mod robust;
+mod service;
+mod systemd_units;
+mod tuned;
