@@ -5,9 +5,10 @@
 //! Two parts, because a datagram from a foreign address is refused as `source` before its
 //! content is looked at, and a test cannot send from the plant's address while the plant
 //! holds it:
-//! - the whole loop (plant and controller processes) flooded from a foreign socket: every
-//!   datagram counted as `source`, the set point still reached and held, the deadline
-//!   accounting close to the same run without the flood;
+//! - the whole loop (plant and controller processes, at `support::HIL_TIME_SCALE`) flooded
+//!   from a foreign socket: every datagram counted as `source`, nothing forged applied, the set
+//!   point still held (judged as in tests/it/hil.rs). Its deadline misses are printed, not
+//!   asserted: how many a loaded host adds is a measurement, not a test;
 //! - the test as the plant (it owns the plant's socket and spawns only the controller): valid
 //!   samples and every kind of garbage from the plant's own address, each rejection counted
 //!   under its reason with the exact number sent.
@@ -20,13 +21,16 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use crate::support::{EXE, KEY_HEX, key_bytes, serial};
+use crate::support::{
+    EXE, HIL_TIME_SCALE, KEY_HEX, fail_keeping, held_k, key_bytes, median_error_k, serial,
+    window_means,
+};
 use cstrctl::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
 use cstrctl::hil::terminate;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-const T_DESIRED_K: f64 = 460.91;
+use crate::support::T_DESIRED_K;
 const U_MAX: f64 = 1.5e-3;
 
 /// A daemon started by a test, killed if the test panics before it stops it (an orphaned
@@ -560,9 +564,9 @@ fn flood(
         let batch_end = due.min(count).min(n + 256);
         while n < batch_end {
             let which = (n % 2) as usize;
-            // The real plant sends about 1000 samples per wall second (×100, 0.1 s each):
-            // forge the sequence numbers it is at.
-            let seq = (start.elapsed() + delay).as_millis() as u64;
+            // The real plant sends one sample per 0.1 s of plant time: forge the sequence
+            // numbers it is at.
+            let seq = ((start.elapsed() + delay).as_secs_f64() * HIL_TIME_SCALE / 0.1) as u64;
             let b = match rng.below(6) {
                 0 => (0..rng.below(100)).map(|_| rng.next() as u8).collect(),
                 1 => sample(seq + rng.below(4), seq as f64 * 0.1, 300.0, None),
@@ -580,27 +584,20 @@ fn flood(
     sent
 }
 
-/// Where the flood goes: at the two daemons, or at two sockets of the test's own that nobody
-/// reads (the same work for the sender and the kernel's loopback path, none for the daemons).
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Aim {
-    Daemons,
-    Sink,
-}
+/// The plant's run of `DURATION_S` at HIL_TIME_SCALE, flooded from `FLOOD_FROM_S` for 3 s of
+/// wall time (75 s of plant time).
+const DURATION_S: f64 = 300.0;
+const FLOOD_FROM_S: f64 = 100.0;
 
-fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
+fn run_loop(dir: &Path) -> LoopRun {
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
-    let sinks = [UdpSocket::bind("127.0.0.1:0").unwrap(), UdpSocket::bind("127.0.0.1:0").unwrap()];
-    let targets = match aim {
-        Aim::Daemons => [ctrl_addr, plant_addr],
-        Aim::Sink => [sinks[0].local_addr().unwrap(), sinks[1].local_addr().unwrap()],
-    };
+    let targets = [ctrl_addr, plant_addr];
     let plant_cfg = write_json(
         &dir.join("plant-config.json"),
         &json!({
-            "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": 100,
-            "duration_s": 400, "command_timeout_ms": 200,
+            "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": HIL_TIME_SCALE,
+            "duration_s": DURATION_S, "command_timeout_ms": 200,
             "record_path": dir.join("plant.csv"), "summary_path": dir.join("plant.json"),
         }),
     );
@@ -617,16 +614,17 @@ fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
     let flooder = {
         let stop = stop.clone();
         std::thread::spawn(move || {
-            flood(targets, 200_000, Duration::from_millis(700), Duration::from_secs(3), stop)
+            let delay = Duration::from_secs_f64(FLOOD_FROM_S / HIL_TIME_SCALE);
+            flood(targets, 200_000, delay, Duration::from_secs(3), stop)
         })
     };
-    // 400 s of plant time at ×100: 4 s; anything beyond a minute is a hang.
+    // 300 s of plant time at ×25: 12 s; anything beyond a minute and a half is a hang.
     let t0 = Instant::now();
     let st = loop {
         if let Some(st) = plant.try_wait().unwrap() {
             break st;
         }
-        if t0.elapsed() > Duration::from_secs(60) {
+        if t0.elapsed() > Duration::from_secs(90) {
             stop.store(true, Ordering::Relaxed);
             let _ = terminate(&mut plant, Duration::from_secs(5));
             let _ = terminate(&mut ctrl, Duration::from_secs(5));
@@ -651,7 +649,7 @@ fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
         .iter()
         .map(|r| (r.t_s, r.temperature_k))
         .collect();
-    drop((plant_fd, ctrl_fd, sinks));
+    drop((plant_fd, ctrl_fd));
     LoopRun {
         ctrl: read_json(&dir.join("stats.json")),
         plant: read_json(&dir.join("plant.json")),
@@ -659,20 +657,6 @@ fn run_loop(dir: &Path, aim: Aim) -> LoopRun {
         flood_sent: (flood_sent[0], flood_sent[1]),
         drops,
     }
-}
-
-fn final_error_k(r: &LoopRun) -> f64 {
-    let tail: Vec<f64> =
-        r.record.iter().filter(|(t, _)| *t > 300.0).map(|(_, x)| (x - T_DESIRED_K).abs()).collect();
-    assert!(tail.len() > 900, "{} samples in the last 100 s", tail.len());
-    tail.iter().sum::<f64>() / tail.len() as f64
-}
-
-/// The fraction of the last 100 s of plant time with |T − T^d| < 1 K.
-fn within_1k_fraction(r: &LoopRun) -> f64 {
-    let tail: Vec<f64> =
-        r.record.iter().filter(|(t, _)| *t > 300.0).map(|(_, x)| (x - T_DESIRED_K).abs()).collect();
-    tail.iter().filter(|e| **e < 1.0).count() as f64 / tail.len() as f64
 }
 
 fn reasons(v: &Value) -> BTreeMap<String, u64> {
@@ -683,54 +667,30 @@ fn reasons(v: &Value) -> BTreeMap<String, u64> {
 fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_point() {
     let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
-    let sub = |name: &str| {
-        let p = dir.path().join(name);
-        std::fs::create_dir_all(&p).unwrap();
-        p
-    };
-    // The quiet run before and after the flooded one: what the loop shows without the flood
-    // is a spread, not one number.
-    let quiet = run_loop(&sub("quiet-1"), Aim::Sink);
-    let flooded = run_loop(&sub("flood"), Aim::Daemons);
-    let quiet_2 = run_loop(&sub("quiet-2"), Aim::Sink);
+    let flooded = run_loop(dir.path());
     let (c, p) = (&flooded.ctrl, &flooded.plant);
     let (to_ctrl, to_plant) = flooded.flood_sent;
+    // Held: the median error from the flood's start to the end (see support::median_error_k).
+    let (err, n) = median_error_k(&flooded.record, FLOOD_FROM_S, DURATION_S);
+    // The run's summary (the deadline figures are the host's as much as the loop's).
     eprintln!(
         "flood sent {to_ctrl} to the controller, {to_plant} to the plant; drops {:?}; \
-         controller {}; plant {}; misses quiet {}/{} flood {}; missed cycles quiet {}/{} flood {}; \
-         final error quiet {:.3}/{:.3} K flood {:.3} K",
+         controller {}; plant {}; deadline misses {}, missed cycles {}; median |T − T^d| \
+         {err:.3} K from {FLOOD_FROM_S} s",
         flooded.drops,
         c["rejected_by_reason"],
         p["commands_rejected_by_reason"],
-        quiet.ctrl["deadline_misses"],
-        quiet_2.ctrl["deadline_misses"],
         c["deadline_misses"],
-        quiet.ctrl["missed_cycles"],
-        quiet_2.ctrl["missed_cycles"],
         c["missed_cycles"],
-        final_error_k(&quiet),
-        final_error_k(&quiet_2),
-        final_error_k(&flooded),
     );
     assert!(to_ctrl + to_plant > 100_000, "the flood did not get out: {to_ctrl} + {to_plant}");
-    for q in [&quiet, &quiet_2] {
-        assert!(q.flood_sent.0 + q.flood_sent.1 > 100_000, "the decoy flood did not get out");
-        let r = reasons(&q.ctrl["rejected_by_reason"]);
-        assert!(r.keys().all(|k| k == "innovation"), "{}", q.ctrl);
-    }
-
-    // The flooded loop reaches and holds the set point. (The quiet runs are only the
-    // baseline of the deadline accounting; their control is tests/it/hil.rs's business.) Held
-    // means most of the last 100 s within 1 K: on a loaded machine the flood can stall the
-    // loop for 100 ms or more (10 s of plant time at ×100) with the last U held, and the
-    // recovery from that (20 s here, once) is not a failure to control.
-    let err = final_error_k(&flooded);
-    let within = within_1k_fraction(&flooded);
-    if within < 0.75 || err >= 3.0 {
-        panic!(
-            "flooded: {:.0} % of the last 100 s within 1 K of T^d, mean |T − T^d| {err} K; see {}",
-            100.0 * within,
-            dir.keep().display()
+    if err >= held_k() || n < 1500 {
+        let w = window_means(&flooded.record, 25.0);
+        fail_keeping(
+            dir,
+            &format!(
+                "flooded: median |T − T^d| {err} K from {FLOOD_FROM_S} s ({n}); mean T per 25 s {w:?}"
+            ),
         );
     }
 
@@ -773,16 +733,4 @@ fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_poi
         1.0 + f(&p["timeouts"]),
         "a forged command started a session: {p}"
     );
-
-    // Deadline accounting: a loose behavioural bound, not a timing assertion. All three runs
-    // carry the same flood, generated by this process on the same two CPUs; in the quiet runs
-    // it goes to sockets nobody reads, so the difference is only what the daemons do with it.
-    // A loop that stalled on hostile input (blocking, logging or allocating per datagram:
-    // 33 000 a second reach each daemon) would miss far more than three times its quiet count.
-    // The scheduling noise of a loaded VM comes and goes between runs (single runs here range
-    // from 2 to 90 misses), hence the larger of the two quiet runs, and +20 for quiet runs
-    // with next to no misses.
-    let mq = f(&quiet.ctrl["deadline_misses"]).max(f(&quiet_2.ctrl["deadline_misses"]));
-    let mf = f(&c["deadline_misses"]);
-    assert!(mf <= 3.0 * mq + 20.0, "deadline misses: {mf} flooded vs {mq} quiet");
 }

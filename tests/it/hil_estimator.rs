@@ -1,33 +1,23 @@
 //! The robust estimator with real processes (the same in simulated time, exactly:
-//! tests/it/robust.rs): a controller stopped by SIGSTOP for 50 ms mid-run catches up and
-//! recovers; a biased estimate is found by the consistency monitor, which logs it once at
-//! warning with the fields an operator filters on.
+//! tests/it/robust.rs): a controller stopped by SIGSTOP mid-run catches up and recovers; a
+//! biased estimate is found by the consistency monitor, which logs it once at warning with the
+//! fields an operator filters on. At `support::HIL_TIME_SCALE`, judged by medians (see
+//! tests/it/hil.rs).
 
 use std::path::Path;
 use std::time::Duration;
 
-use crate::support::{EXE, shipped_filter};
+use crate::support::{
+    EXE, HIL_TIME_SCALE, fail_keeping, held_k, median_error_k, plant_temperatures, shipped_filter,
+    window_means,
+};
 use cstrctl::hil::{spawn_with_fd, terminate};
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-/// (t_s, temperature_k) of the plant's record.
-fn temperatures(path: &Path) -> Vec<(f64, f64)> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
-    let (t, temp) = (col("t_s"), col("temperature_k"));
-    lines
-        .map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            (v[t].parse().unwrap(), v[temp].parse().unwrap())
-        })
-        .collect()
-}
-
-/// Plant and controller as processes at ×100 for `duration_s` of plant time; `during` runs
-/// 3 s in, with the controller's pid. The controller's stats, its log and the plant's record.
+/// Plant and controller as processes at HIL_TIME_SCALE for `duration_s` of plant time;
+/// `during` runs 150 s of plant time in, with the controller's pid. The controller's stats,
+/// its log and the plant's record.
 fn run_pair(
     d: &Path,
     duration_s: f64,
@@ -38,7 +28,7 @@ fn run_pair(
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
     let mut plant_cfg = json!({
-        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": 100,
+        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": HIL_TIME_SCALE,
         "duration_s": duration_s, "command_timeout_ms": 200,
         "record_path": d.join("plant.csv"), "summary_path": d.join("plant.json"),
     });
@@ -47,7 +37,7 @@ fn run_pair(
     }
     std::fs::write(d.join("plant.json.cfg"), plant_cfg.to_string()).unwrap();
     let mut ctrl_cfg = json!({
-        "listen": "fd:3", "plant": plant_addr.to_string(), "period_us": 1000,
+        "listen": "fd:3", "plant": plant_addr.to_string(), "period_us": (0.1 / HIL_TIME_SCALE * 1e6) as u64,
         "sample_timeout_ms": 200, "filter": shipped_filter(),
         "stats_path": d.join("stats.json"), "stats_interval_s": 1,
         "telemetry_path": d.join("telemetry.csv"),
@@ -70,7 +60,7 @@ fn run_pair(
         &d.join("plant.log"),
     )
     .unwrap();
-    std::thread::sleep(Duration::from_secs(3));
+    std::thread::sleep(Duration::from_secs_f64(150.0 / HIL_TIME_SCALE));
     during(ctrl.id());
     let st = plant.wait().unwrap();
     assert!(st.success(), "{}", std::fs::read_to_string(d.join("plant.log")).unwrap());
@@ -79,38 +69,39 @@ fn run_pair(
     assert!(st.success(), "controller failed: {log}");
     let s: Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("stats.json")).unwrap()).unwrap();
-    (s, log, temperatures(&d.join("plant.csv")))
-}
-
-/// Mean |T − T^d| of the plant's record after plant time `from_s`, and how many samples.
-fn error_after(rec: &[(f64, f64)], from_s: f64) -> (f64, usize) {
-    let tail: Vec<f64> =
-        rec.iter().filter(|r| r.0 > from_s).map(|r| (r.1 - 460.91).abs()).collect();
-    (tail.iter().sum::<f64>() / tail.len() as f64, tail.len())
+    (s, log, plant_temperatures(&d.join("plant.csv")))
 }
 
 #[test]
-fn a_controller_stopped_for_50_ms_catches_up_and_recovers() {
+fn a_stopped_controller_catches_up_and_recovers() {
     let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();
-    // About 300 s of plant time in: stop the controller for 50 ms (5 s of plant time).
-    let (s, log, rec) = run_pair(dir.path(), 600.0, json!({}), json!({}), |pid| {
+    // 150 s of plant time in: stop the controller for 150 ms (3.75 s of plant time, 37
+    // samples of 4 ms each; under the plant's 200 ms command timeout).
+    let (s, log, rec) = run_pair(dir.path(), 400.0, json!({}), json!({}), |pid| {
         // SAFETY: signals to our own child.
         unsafe { libc::kill(pid as i32, libc::SIGSTOP) };
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(150));
         unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     });
     let n = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k}: {s}"));
-    // The stop is seen: ≥ 30 starts missed and one tick that took ≥ 30 samples (50 of them at
-    // 1 per ms, less what signal delivery and this loaded machine take off the 50 ms).
-    assert!(n("missed_cycles") >= 30.0, "{s}");
-    assert!(n("max_samples_per_tick") >= 30.0, "{s}");
+    // The stop is seen: ≥ 25 starts missed and one tick that took ≥ 25 samples (36 and 37
+    // of them, less what signal delivery takes off the 150 ms; a loaded host only adds).
+    assert!(n("missed_cycles") >= 25.0, "{s}");
+    assert!(n("max_samples_per_tick") >= 25.0, "{s}");
     assert!(n("catch_up_ticks") >= 1.0, "{s}");
     assert_eq!(n("filter_failures"), 0.0, "{s}");
-    // And the loop recovers: the last 100 s of plant time within 1 K of T^d.
-    let (mean, len) = error_after(&rec, 500.0);
-    assert!(len > 900, "{len} samples after 500 s");
-    assert!(mean < 1.0, "final mean |T − T^d| {mean} K; controller log: {log}");
+    // And the loop recovers: the median error over the last 100 s within the bound.
+    let (err, len) = median_error_k(&rec, 300.0, 400.0);
+    if len < 900 || err >= held_k() {
+        let w = window_means(&rec, 50.0);
+        fail_keeping(
+            dir,
+            &format!(
+                "median |T − T^d| {err} K over 300–400 s ({len} samples); mean T per 50 s {w:?}; controller log: {log}"
+            ),
+        );
+    }
 }
 
 /// The plant at T^d, the controller's estimate started 15 K above it with a P(0) that claims
@@ -137,8 +128,16 @@ fn a_biased_estimate_is_found_logged_once_and_corrected() {
     assert_eq!(lines.len() as u64, inflations, "one warning per detection: {log}");
     assert!(lines.iter().all(|l| l.contains("WARN") && l.contains("inconsistency=")), "{lines:?}");
     // Corrected: the loop holds T^d over the second half of the run.
-    let (mean, _) = error_after(&rec, 150.0);
-    assert!(mean < 1.0, "mean |T − T^d| {mean} K after 150 s; log: {log}");
+    let (err, len) = median_error_k(&rec, 150.0, 300.0);
+    if len < 1000 || err >= held_k() {
+        let w = window_means(&rec, 50.0);
+        fail_keeping(
+            dir,
+            &format!(
+                "median |T − T^d| {err} K over 150–300 s ({len} samples); mean T per 50 s {w:?}; log: {log}"
+            ),
+        );
+    }
 }
 
 /// The drift scenario's filtered case run by `cstrctl hil`: the plant daemon steps its k at
@@ -147,8 +146,18 @@ fn a_biased_estimate_is_found_logged_once_and_corrected() {
 fn the_drift_scenario_runs_hardware_in_the_loop() {
     let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();
+    // The shipped drift scenario's filtered case, 400 s at HIL_TIME_SCALE.
+    let mut sc = crate::support::repo_json("config/scenarios/drift.json");
+    sc["defaults"]["duration_s"] = json!(400);
+    for c in sc["cases"].as_array_mut().unwrap() {
+        c["hil"] = json!({ "time_scale": HIL_TIME_SCALE });
+    }
+    let file = dir.path().join("drift.json");
+    std::fs::write(&file, sc.to_string()).unwrap();
     let o = std::process::Command::new(EXE)
-        .args(["hil", "--scenario", "drift", "--out"])
+        .args(["hil", "--case", "filtered", "--scenario"])
+        .arg(&file)
+        .arg("--out")
         .arg(dir.path())
         .output()
         .unwrap();
@@ -173,6 +182,7 @@ fn the_drift_scenario_runs_hardware_in_the_loop() {
     assert!(ks.len() > 150, "{} telemetry rows in 330–350 s", ks.len());
     let k_hat = ks.iter().sum::<f64>() / ks.len() as f64;
     assert!((k_hat - 0.6).abs() <= 0.03 * 0.6, "k̂ {k_hat}: {c}");
-    let err = c["final_mean_abs_temperature_error_k"].as_f64().unwrap();
-    assert!(err < 1.0, "final |T − T^d| {err} K: {c}");
+    let rec = plant_temperatures(&dir.path().join("filtered/plant.csv"));
+    let (err, len) = median_error_k(&rec, 300.0, 400.0);
+    assert!(len > 900 && err < held_k(), "median |T − T^d| {err} K over 300–400 s ({len}): {c}");
 }

@@ -88,8 +88,10 @@ fn ready_status_watchdog_and_stopping_arrive_and_a_stalled_loop_stops_the_pings(
     let (at, longest) = gaps.iter().cloned().fold((0.0, 0.0), |a, g| if g.1 > a.1 { g } else { a });
     assert!(longest >= 1.0, "no pause in the pings while the loop stalled: {pings:?}");
     assert!(pings.iter().any(|&p| p < at) && pings.iter().any(|&p| p > at + longest), "{pings:?}");
+    // Only the stall silenced them for a second or more (the pings are every 100 ms; what a
+    // loaded host delays them by is far less).
     let others = gaps.iter().filter(|g| g.0 != at).map(|g| g.1).fold(0.0, f64::max);
-    assert!(others < longest / 2.0, "pings also paused without a stall: {gaps:?}");
+    assert!(others < 1.0, "pings also paused without a stall: {gaps:?}");
     let mut err = String::new();
     std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
     assert!(
@@ -119,6 +121,31 @@ fn last_u(sock: &UdpSocket) -> f64 {
     c.last().unwrap().0
 }
 
+/// Wait (up to 20 s: a hang, not a slow host) until `ok` holds of the newest command's U.
+fn wait_for_u(sock: &UdpSocket, what: &str, ok: impl Fn(f64) -> bool) {
+    let t0 = Instant::now();
+    loop {
+        let u = last_u(sock);
+        if ok(u) {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "{what}: U is still {u}");
+    }
+}
+
+/// Wait (up to 20 s) until the file at `log` contains `text`.
+fn wait_for_log(log: &Path, text: &str) -> String {
+    let t0 = Instant::now();
+    loop {
+        let s = std::fs::read_to_string(log).unwrap_or_default();
+        if s.contains(text) {
+            return s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "no {text:?} in the log: {s}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 #[test]
 fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     let _s = serial();
@@ -137,13 +164,14 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
         .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(500));
-    assert_eq!(last_u(&plant), 1.5e-3);
+    // Each step waits for its outcome (the log line, the commanded U), not for a fixed time.
+    let log = dir.path().join("log");
+    wait_for_log(&log, "controller loop running");
+    wait_for_u(&plant, "at start", |u| u == 1.5e-3);
     // A good file: applied.
     write_config(&cfg, &addr, bounds(1.0e-3));
     signal(&child, libc::SIGHUP);
-    std::thread::sleep(Duration::from_millis(300));
-    assert_eq!(last_u(&plant), 1.0e-3);
+    wait_for_u(&plant, "after a good reload", |u| u == 1.0e-3);
     // A bad file (out of range): logged, the running configuration kept.
     std::fs::write(
         &cfg,
@@ -151,14 +179,14 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     )
     .unwrap();
     signal(&child, libc::SIGHUP);
-    std::thread::sleep(Duration::from_millis(300));
+    wait_for_log(&log, "keeping the running one");
     assert_eq!(last_u(&plant), 1.0e-3);
     // A change that cannot be made at run time: refused, named.
     let mut v = bounds(0.5e-3);
     v["period_us"] = json!(2000);
     write_config(&cfg, &addr, v);
     signal(&child, libc::SIGHUP);
-    std::thread::sleep(Duration::from_millis(300));
+    wait_for_log(&log, "cannot change at run time: period_us");
     assert_eq!(last_u(&plant), 1.0e-3);
     signal(&child, libc::SIGTERM);
     let st = wait_exit(&mut child, Duration::from_secs(10));
@@ -277,10 +305,15 @@ fn a_full_disk_or_unwritable_telemetry_path_loses_rows_not_control() {
             .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
             .spawn()
             .unwrap();
-        // Commands keep coming while telemetry fails (a 64 KiB buffer fills in ~0.3 s).
-        std::thread::sleep(Duration::from_millis(800));
-        let n = commands(&plant, Duration::from_millis(300)).len();
-        assert!(n > 100, "{path}: only {n} commands in 0.3 s");
+        // Commands keep coming after telemetry failed (once its 64 KiB buffer filled: after
+        // some hundreds of ticks, however long a loaded host takes to run them).
+        wait_for_log(&dir.path().join("log"), "telemetry write failed; control continues");
+        let t0 = Instant::now();
+        let mut n = 0;
+        while n < 100 && t0.elapsed() < Duration::from_secs(20) {
+            n += commands(&plant, Duration::from_millis(100)).len();
+        }
+        assert!(n >= 100, "{path}: only {n} commands in 20 s after the failure");
         signal(&child, libc::SIGTERM);
         assert!(wait_exit(&mut child, Duration::from_secs(10)).success(), "{path}");
         let r: Value = serde_json::from_str(&std::fs::read_to_string(&stats).unwrap()).unwrap();

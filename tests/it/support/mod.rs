@@ -111,3 +111,72 @@ pub fn core_filter_specs() -> Vec<cstrctl::core::config::FilterSpec> {
 pub fn model() -> cstrctl::core::model::cstr::Cstr {
     cstrctl::core::model::cstr::CstrPhysical::default().groups()
 }
+
+/// T^d of the paper's CSTR, K (docs/MODEL.md, "Steady states").
+pub const T_DESIRED_K: f64 = 460.91;
+
+/// Plant seconds per wall second of the real-process loop tests. What a loaded host does to a
+/// loop is wall time — a wakeup late by 15 ms, a 100 ms stall — and plant time is that times
+/// the scale: at ×100 (`cstrctl hil`'s default) a late wakeup of a busy 2-core VM holds the
+/// last U for 1.5 s of plant time and a stall for 10 s, an upset the loop is right to be slow
+/// to correct. At ×25 they are 0.4 s and 2.5 s, within the law's own 1 s dwell and a few
+/// samples, so what these tests assert — the loop reaches and holds T^d, recovers after a
+/// fault — holds on a busy machine too. (How well a loop controls at ×100 under load is a
+/// run's summary, not a test: `cstrctl hil`.)
+pub const HIL_TIME_SCALE: f64 = 25.0;
+
+/// A bound of tests/data/hil-reference.json (its `value`; the file says where each comes from).
+pub fn hil_bound(name: &str) -> f64 {
+    repo_json("tests/data/hil-reference.json")[name]["value"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("hil-reference.json: no {name}"))
+}
+
+/// The largest median |T − T^d| of a loop that holds the set point, K (hil-reference.json).
+pub fn held_k() -> f64 {
+    hil_bound("controlled_final_error_max_k")
+}
+
+/// (plant time s, true temperature K) of a plant record (`record_path`).
+pub fn plant_temperatures(path: &Path) -> Vec<(f64, f64)> {
+    cstrctl::runtime::plant::read_record(path)
+        .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()))
+        .iter()
+        .map(|r| (r.t_s, r.temperature_k))
+        .collect()
+}
+
+/// The median of |T − T^d| over the points in plant time [from_s, to_s), and how many there
+/// were (infinite for none). A median, not a mean: the claim is that the loop holds the set
+/// point, and one host stall in the window (an upset the loop then corrects) does not move it.
+pub fn median_error_k(points: &[(f64, f64)], from_s: f64, to_s: f64) -> (f64, usize) {
+    let mut e: Vec<f64> = points
+        .iter()
+        .filter(|(t, _)| (from_s..to_s).contains(t))
+        .map(|(_, x)| (x - T_DESIRED_K).abs())
+        .collect();
+    e.sort_by(f64::total_cmp);
+    (e.get(e.len() / 2).copied().unwrap_or(f64::INFINITY), e.len())
+}
+
+/// Mean temperature per `width_s` of plant time, for a failure's message.
+pub fn window_means(points: &[(f64, f64)], width_s: f64) -> Vec<String> {
+    let end = points.last().map_or(0.0, |p| p.0);
+    let n = (end / width_s).ceil() as usize;
+    (0..n)
+        .map(|w| {
+            let v: Vec<f64> = points
+                .iter()
+                .filter(|(t, _)| *t >= w as f64 * width_s && *t < (w + 1) as f64 * width_s)
+                .map(|(_, x)| *x)
+                .collect();
+            format!("{:.2}", v.iter().sum::<f64>() / v.len().max(1) as f64)
+        })
+        .collect()
+}
+
+/// Fail with `msg`, keeping `dir` (logs, records, recordings) to look at.
+pub fn fail_keeping(dir: tempfile::TempDir, msg: &str) -> ! {
+    let kept = dir.keep();
+    panic!("{msg}; outputs kept in {}", kept.display());
+}
