@@ -116,13 +116,12 @@ pub fn model() -> cstrctl::core::model::cstr::Cstr {
 pub const T_DESIRED_K: f64 = 460.91;
 
 /// Plant seconds per wall second of the real-process loop tests. What a loaded host does to a
-/// loop is wall time — a wakeup late by 15 ms, a 100 ms stall — and plant time is that times
-/// the scale: at ×100 (`cstrctl hil`'s default) a late wakeup of a busy 2-core VM holds the
-/// last U for 1.5 s of plant time and a stall for 10 s, an upset the loop is right to be slow
-/// to correct. At ×25 they are 0.4 s and 2.5 s, within the law's own 1 s dwell and a few
-/// samples, so what these tests assert — the loop reaches and holds T^d, recovers after a
-/// fault — holds on a busy machine too. (How well a loop controls at ×100 under load is a
-/// run's summary, not a test: `cstrctl hil`.)
+/// loop is in wall time (late wakeups, stalls) and the plant sees it times the scale: at ×100
+/// (`cstrctl hil`'s default) a 100 ms stall holds the last U for 10 s of plant time, an upset
+/// the loop is right to be slow to correct. At ×25 it is 2.5 s, near the law's own 1 s dwell,
+/// so what these tests assert — the loop reaches and holds T^d, recovers after a fault —
+/// holds on a busy machine too (docs/PERFORMANCE.md, "The tests under load"). How well a loop
+/// controls at ×100 on a busy host is a run's summary (`cstrctl hil`), not a test.
 pub const HIL_TIME_SCALE: f64 = 25.0;
 
 /// A bound of tests/data/hil-reference.json (its `value`; the file says where each comes from).
