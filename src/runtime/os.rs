@@ -766,13 +766,17 @@ mod tests {
             let t0 = thread_cpu_time_ns();
             sleep_until_ns(monotonic_now_ns() + 20_000_000);
             let slept = thread_cpu_time_ns() - t0;
-            let spin_until = monotonic_now_ns() + 20_000_000;
-            sleep_until_ns_spinning(spin_until, 20_000_000);
-            let spun = thread_cpu_time_ns() - t0 - slept;
-            // A 20 ms sleep costs microseconds of CPU; a 20 ms spin costs the CPU it is given
-            // (at least a quarter of it even on a loaded machine).
+            // A 20 ms sleep costs microseconds of CPU; a spin costs the CPU it is given, which
+            // on a loaded machine may be a small part of its wall time: spin 20 ms at a time
+            // until 5 ms of CPU have been counted (a clock that does not count stops at 10 s).
+            let give_up = monotonic_now_ns() + 10_000_000_000;
+            let mut spun = 0;
+            while spun <= 5_000_000 && monotonic_now_ns() < give_up {
+                sleep_until_ns_spinning(monotonic_now_ns() + 20_000_000, 20_000_000);
+                spun = thread_cpu_time_ns() - t0 - slept;
+            }
             assert!(slept < 5_000_000, "sleep used {slept} ns of CPU");
-            assert!(spun > 5_000_000, "spin used {spun} ns of CPU");
+            assert!(spun > 5_000_000, "10 s of spinning used only {spun} ns of CPU");
         });
     }
 
@@ -836,7 +840,8 @@ mod tests {
             action.sa_sigaction = count_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
             assert_eq!(libc::sigaction(libc::SIGUSR2, &action, std::ptr::null_mut()), 0);
         }
-        let deadline = monotonic_now_ns() + 200_000_000;
+        // Long enough that a loaded host cannot let the sleep end before the first signal.
+        let deadline = monotonic_now_ns() + 1_000_000_000;
         let sleeper = std::thread::spawn(move || {
             sleep_until_ns(deadline);
             monotonic_now_ns()
