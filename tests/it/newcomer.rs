@@ -14,15 +14,7 @@ use cstrctl::runtime::controller::ControllerSetup;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
-const KEY_HEX: &str = "8f1e0c3a5b7d9e2f4a6c8e0b2d4f6a8c1e3b5d7f9a2c4e6b8d0f2a4c6e8b0d2f";
-
-/// Real-time processes: one test at a time on the 2-core machine.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
+use crate::support::{EXE, KEY_HEX, serial};
 
 /// A daemon, killed if the test panics before it stops it.
 struct Daemon(std::process::Child);

@@ -1,0 +1,181 @@
+//! What the integration tests share: the binary under test, the repository's root and its
+//! shipped files, the serial lock of the real-process tests, the test key, and skipping.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, MutexGuard};
+
+use serde_json::Value;
+
+/// The `cstrctl` binary this test build goes with.
+pub const EXE: &str = env!("CARGO_BIN_EXE_cstrctl");
+
+/// The repository's root (the checkout or CI's copy of it).
+pub fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A file of the repository, by its path from the root (`config/controller.json`).
+pub fn repo_file(rel: &str) -> PathBuf {
+    repo().join(rel)
+}
+
+/// A JSON file of the repository, parsed.
+pub fn repo_json(rel: &str) -> Value {
+    let p = repo_file(rel);
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The shipped controller config (`config/controller.json`).
+pub fn shipped_controller() -> Value {
+    repo_json("config/controller.json")
+}
+
+/// The `filter` section of the shipped controller config: what a service runs.
+pub fn shipped_filter() -> Value {
+    shipped_controller()["filter"].clone()
+}
+
+/// The one lock of every test that starts daemons or other real-time processes. All the
+/// tests are one binary whose test threads run side by side: two real-time loops at once
+/// would load the 2-core machine for each other. (Outcomes, not timings, are asserted, and
+/// with bounds a host stall cannot break; the lock keeps the machine's load what the tests'
+/// figures were made with, and the runs' outputs comparable.)
+pub fn serial() -> MutexGuard<'static, ()> {
+    static SERIAL: Mutex<()> = Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The HMAC key of the tests, as the 64 hex digits of a key file.
+pub const KEY_HEX: &str = "8f1e0c3a5b7d9e2f4a6c8e0b2d4f6a8c1e3b5d7f9a2c4e6b8d0f2a4c6e8b0d2f";
+
+/// The raw 32 bytes of [`KEY_HEX`].
+pub fn key_bytes() -> Vec<u8> {
+    (0..KEY_HEX.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&KEY_HEX[i..i + 2], 16).unwrap())
+        .collect()
+}
+
+/// [`KEY_HEX`] as the protocol's key.
+pub fn key() -> cstrctl::core::protocol::Key {
+    cstrctl::core::protocol::Key::from_file_contents(KEY_HEX.as_bytes()).unwrap()
+}
+
+/// True on CI: `CI` is set to anything but an empty string, `0` or `false` (GitHub Actions,
+/// GitLab and `.ci/run` set `CI=true`).
+pub fn on_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| !matches!(v.trim(), "" | "0" | "false"))
+}
+
+/// A test that cannot run here: on CI it fails with `reason`; elsewhere it says so loudly on
+/// stderr and the caller returns (the test then passes without having checked anything).
+#[must_use = "return from the test when this gives true"]
+pub fn cannot_run(test: &str, reason: &str) -> bool {
+    assert!(!on_ci(), "{test}: cannot run on CI (CI is set, so this is a failure): {reason}");
+    eprintln!(
+        "\n*** SKIPPED {test}: {reason}\n*** (this test is never skipped when CI is set; \
+         see README, \"What the tests need\")\n"
+    );
+    true
+}
+
+/// The repository's own journald harness (see the script's header).
+pub fn with_journald() -> PathBuf {
+    repo_file("tests/it/support/with-journald")
+}
+
+/// The filter set-ups the adversarial core and filter suites run: both forms, and k estimated with a full P(0).
+pub fn core_filter_specs() -> Vec<cstrctl::core::config::FilterSpec> {
+    use cstrctl::core::config::{FilterSpec, P0Spec};
+    use cstrctl::core::filter::FilterForm;
+    vec![
+        FilterSpec::default(),
+        FilterSpec { form: FilterForm::ContinuousDiscrete, ..FilterSpec::default() },
+        FilterSpec {
+            estimate: vec!["k".into()],
+            p0: P0Spec::Matrix(vec![
+                vec![1.0, -1.0, -1.0],
+                vec![-1.0, 12.0, -2.0],
+                vec![-1.0, -2.0, 25.0],
+            ]),
+            m: 5.0,
+            ..FilterSpec::default()
+        },
+    ]
+}
+
+/// The CSTR of the default physical parameters (the paper's).
+pub fn model() -> cstrctl::core::model::cstr::Cstr {
+    cstrctl::core::model::cstr::CstrPhysical::default().groups()
+}
+
+/// T^d of the paper's CSTR, K (docs/MODEL.md, "Steady states").
+pub const T_DESIRED_K: f64 = 460.91;
+
+/// Plant seconds per wall second of the real-process loop tests. What a loaded host does to a
+/// loop is in wall time (late wakeups, stalls) and the plant sees it times the scale: at ×100
+/// (`cstrctl hil`'s default) a 100 ms stall holds the last U for 10 s of plant time, an upset
+/// the loop is right to be slow to correct. At ×25 it is 2.5 s, near the law's own 1 s dwell,
+/// so what these tests assert — the loop reaches and holds T^d, recovers after a fault —
+/// holds on a busy machine too (docs/PERFORMANCE.md, "The tests under load"). How well a loop
+/// controls at ×100 on a busy host is a run's summary (`cstrctl hil`), not a test.
+pub const HIL_TIME_SCALE: f64 = 25.0;
+
+/// A bound of tests/data/hil-reference.json (its `value`; the file says where each comes from).
+pub fn hil_bound(name: &str) -> f64 {
+    repo_json("tests/data/hil-reference.json")[name]["value"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("hil-reference.json: no {name}"))
+}
+
+/// The largest median |T − T^d| of a loop that holds the set point, K (hil-reference.json).
+pub fn held_k() -> f64 {
+    hil_bound("controlled_final_error_max_k")
+}
+
+/// (plant time s, true temperature K) of a plant record (`record_path`).
+pub fn plant_temperatures(path: &Path) -> Vec<(f64, f64)> {
+    cstrctl::runtime::plant::read_record(path)
+        .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()))
+        .iter()
+        .map(|r| (r.t_s, r.temperature_k))
+        .collect()
+}
+
+/// The median of |T − T^d| over the points in plant time [from_s, to_s), and how many there
+/// were (infinite for none). A median, not a mean: the claim is that the loop holds the set
+/// point, and one host stall in the window (an upset the loop then corrects) does not move it.
+pub fn median_error_k(points: &[(f64, f64)], from_s: f64, to_s: f64) -> (f64, usize) {
+    let mut e: Vec<f64> = points
+        .iter()
+        .filter(|(t, _)| (from_s..to_s).contains(t))
+        .map(|(_, x)| (x - T_DESIRED_K).abs())
+        .collect();
+    e.sort_by(f64::total_cmp);
+    (e.get(e.len() / 2).copied().unwrap_or(f64::INFINITY), e.len())
+}
+
+/// Mean temperature per `width_s` of plant time, for a failure's message.
+pub fn window_means(points: &[(f64, f64)], width_s: f64) -> Vec<String> {
+    let end = points.last().map_or(0.0, |p| p.0);
+    let n = (end / width_s).ceil() as usize;
+    (0..n)
+        .map(|w| {
+            let v: Vec<f64> = points
+                .iter()
+                .filter(|(t, _)| *t >= w as f64 * width_s && *t < (w + 1) as f64 * width_s)
+                .map(|(_, x)| *x)
+                .collect();
+            format!("{:.2}", v.iter().sum::<f64>() / v.len().max(1) as f64)
+        })
+        .collect()
+}
+
+/// Fail with `msg`, keeping `dir` (logs, records, recordings) to look at.
+pub fn fail_keeping(dir: tempfile::TempDir, msg: &str) -> ! {
+    let kept = dir.keep();
+    panic!("{msg}; outputs kept in {}", kept.display());
+}
