@@ -318,7 +318,7 @@ pub async fn run(
     let now = os::monotonic_now_ns();
     let core = setup.core(key.clone(), now);
     let mut seen = CoreCounters::default();
-    let mut operator = operator::Operator::new(&cfg, now);
+    let mut operator = operator::Operator::new(cfg, now);
     let mut stats = Stats::new(
         model,
         &cfg.filter.estimate,
