@@ -236,8 +236,17 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
     let model = case.plant.physical.groups();
     let record = read_plant_record(&dir.join("plant.csv"), &model)?;
     let points: Vec<Point> = record.iter().map(|r| r.0).collect();
-    let control =
+    let mut control =
         metrics::control_figures(&points, model.scales.residence_time_s, model.scales.t_d);
+    // The plant's record starts after the controller's first command: changes of U are
+    // counted from U^d, where the plant starts, by the one rule the figures and the
+    // controller's `u_changes` use.
+    let us: Vec<(f64, f64)> = points.iter().map(|p| (p.t_s, p.u)).collect();
+    control.switches = crate::offline::plot::u_changes(Some(model.u_physical(1.0)), &us) as u64;
+    let span_s = points.last().zip(points.first()).map_or(0.0, |(l, f)| l.t_s - f.t_s);
+    if span_s > 0.0 {
+        control.switches_per_minute = control.switches as f64 * 60.0 / span_s;
+    }
     let plant: PlantSummary = read_json(&dir.join("plant-summary.json"))?;
     let controller: Report = read_json(&dir.join("controller-stats.json"))?;
     let timing = Timing {
