@@ -1029,10 +1029,9 @@ mod tests {
 
     /// After a stall the plant sends its queued samples in a burst, and the command sent at
     /// the end of the stall reaches it only after them: every sample before the switch is
-    /// integrated with the old U, not only the first. (Before, the first sample consumed the
-    /// switch and the rest were integrated with the new U: in a HIL run a 10 ms stall with
-    /// maximum cooling in force took T 2.3 K down while T̂ rose, and the paper's filter,
-    /// its P faded, stayed wrong.)
+    /// integrated with the old U, not only the first: integrating the rest with the new U
+    /// puts the filter's input off for the whole burst, which a filter with a faded P does
+    /// not recover from (docs/ESTIMATOR.md, "Catch-up after a stall").
     #[test]
     fn a_switch_after_queued_samples_applies_to_all_samples_before_it() {
         let ms = 1_000_000u64;
@@ -1074,8 +1073,8 @@ mod tests {
     /// A stall of the controller longer than the plant's command timeout: the plant applied
     /// its own fail-safe U meanwhile, unseen by the filter. The next sample restarts P from
     /// P(0) around the estimate (counted once per gap); gaps within the timeout change
-    /// nothing. Before this, a 66 ms host stall in a HIL run left the paper's filter (no
-    /// monitor, P faded) 11 K off the plant for good.
+    /// nothing. Without the restart the paper's filter (no monitor, P faded) stays off the
+    /// plant for good (docs/ESTIMATOR.md, "A stall longer than the plant's command timeout").
     #[test]
     fn a_command_gap_beyond_the_plants_timeout_restarts_the_covariance() {
         let ms = 1_000_000;

@@ -92,8 +92,8 @@ impl NoiseSource {
 /// samples after (weight 1/min(k, W)); for the first 30 samples (W if shorter), R is the
 /// configured initial one. Both terms are positive and of the size of R, so the estimate is positive and a
 /// transient with a large P cannot swamp it. (The innovation form, ⟨ν²⟩ − ⟨h_x P⁻ h_xᵀ⟩,
-/// subtracts two terms of the size of P: with the service's P(0) they were 1000 times R
-/// under error model II, and their difference took the estimate to its floor for minutes.)
+/// subtracts two terms of the size of P, which with a large P(0) can dwarf R, so their
+/// difference can hold the estimate at its floor for minutes: docs/ESTIMATOR.md.)
 /// While P⁻ is large against R̂ the residual carries little information and R̂ moves
 /// slowly; once P⁻ ≪ R̂ it converges to R (+2 P⁻, a conservative bias). Fixed size,
 /// nothing allocated: one multiply-add per sample.

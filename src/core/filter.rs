@@ -35,15 +35,14 @@
 //! h, P ← S Sᵀ + Qn h is re-factored by a semi-definite Cholesky ([`psd_factor`]); that costs
 //! one n×n factorisation per sample when Qn ≠ 0 and nothing when it is off.
 //!
-//! What was tried before: integrating P itself (the paper's equations as written),
-//! symmetrising after each step and raising round-off-sized negative diagonal elements to a
-//! floor. With the paper's rank-one P = v vᵀ and no process noise, a component of v that
-//! crosses zero leaves its diagonal element at −1e-9 or so; the floor repaired most of those,
-//! and the rest (6 of 40 seeds of paper-control) failed the filter, cost a re-initialisation
-//! and 2 s of fail-safe cooling. A Joseph-form update alone would not help the continuous
-//! form, whose P never sees a discrete update. An eigenvalue clip after each step would, but
-//! hides the error rather than removing it and costs a symmetric eigen-decomposition per
-//! sample. The factored form costs the same matrix products as Eq. (17) (P = S Sᵀ, then
+//! Why not P itself (the paper's equations as written), symmetrised after each step with
+//! round-off-sized negative diagonal elements raised to a floor: with the paper's rank-one
+//! P = v vᵀ and no process noise, a component of v that crosses zero leaves its diagonal
+//! element a hair below zero, and what the floor misses fails the filter, at the cost of a
+//! re-initialisation and fail-safe cooling (docs/ESTIMATOR.md, "Square-root covariance", has
+//! the figures). A Joseph-form update alone would not help the continuous form, whose P
+//! never sees a discrete update. An eigenvalue clip after each step would, but hides the
+//! error rather than removing it and costs a symmetric eigen-decomposition per sample. The factored form costs the same matrix products as Eq. (17) (P = S Sᵀ, then
 //! (f_x + ½ P A) S instead of f_x P, its transpose and P A P): docs/PERFORMANCE.md has the
 //! figures.
 //!
@@ -53,7 +52,7 @@
 //! ([`FilterError`]) when it yields a non-finite value, a covariance that has blown up
 //! (trace P above `p_max`) or collapsed (a diagonal element underflowed to zero), or an
 //! estimate outside the model's domain. A negative eigenvalue cannot occur: that is what
-//! the factor buys, and why round-off is no longer a failure. No NaN is ever returned as an
+//! the factor buys, and why round-off is not a failure. No NaN is ever returned as an
 //! estimate.
 
 use nalgebra::{SMatrix, SVector};
@@ -653,7 +652,7 @@ mod tests {
         let x = plant.integrate(|_, x| m.f(x, &u), 0.0, Vector2::new(0.030668, -0.057143), 2.0);
         let x = x.unwrap();
         // Without process noise the gain fades with P (the paper's remark on P → 0), so the
-        // last fraction of a kelvin is slow to go: 0.09 K left at 200 s here.
+        // last fraction of a kelvin is slow to go: the bound leaves room for it.
         assert!((m.temperature(s.x[1]) - m.temperature(x[1])).abs() < 0.2);
         assert!((s.x[0] - x[0]).abs() < 1e-3, "{} vs {}", s.x, x);
         assert!(check(&s, 1e6).is_ok());
@@ -661,8 +660,9 @@ mod tests {
     }
 
     /// The failure of the unfactored form: the paper's rank-one P(0), no process noise, error
-    /// model I. Integrating P itself, 6 of seeds 1..40 of paper-control refused a step here
-    /// when a diagonal element crossed below zero; P = S Sᵀ cannot.
+    /// model I. Integrating P itself, round-off takes a diagonal element below zero where a
+    /// component of v crosses zero, and the step is refused (docs/ESTIMATOR.md, "Square-root
+    /// covariance"); P = S Sᵀ cannot.
     #[test]
     fn the_papers_singular_p0_runs_on_noisy_samples_without_a_refused_step() {
         let m = cstr();

@@ -381,7 +381,7 @@ pub fn run(
 mod tests {
     #[test]
     fn clock_times_read_as_the_journal_prints_them() {
-        // 1797481460.278 s: the run id of the plot (date -u -d @1797481460).
+        // A run id in Unix ns, as the recorder names its files (`date -u -d @1797481460`).
         assert_eq!(super::utc(1_797_481_460_278_069_759), "2026-12-17 04:24:20.278");
         assert_eq!(super::utc(0), "1970-01-01 00:00:00.000");
         assert_eq!(super::utc(951_782_400_000_000_000), "2000-02-29 00:00:00.000");

@@ -10,7 +10,7 @@
 //! (no innovation gate, plausibility limits at their widest, and a failed filter recovers
 //! after one good sample: the command of the failing sample's tick is still fail-safe, where
 //! the paper's scheme has no fail-safe at all; the daemon's default of 20 samples, 2 s of
-//! maximum cooling, moves the filtered ISE at seed 2 from 0.00084 to 0.00130). Still the
+//! maximum cooling after each fail-safe, would move the figures: docs/ESTIMATOR.md). Still the
 //! daemon's: fail-safe before the first sample, and the filter integrating with the command
 //! actually sent.
 //!

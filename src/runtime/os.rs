@@ -122,7 +122,8 @@ pub const CPU_DMA_LATENCY: &str = "/dev/cpu_dma_latency";
 /// Asks the kernel to keep every CPU's idle-state exit latency at or below `us` µs (PM QoS,
 /// [`CPU_DMA_LATENCY`]), for as long as the returned file stays open: the request ends when
 /// it is closed, also when the process dies. 0 keeps idle CPUs out of every idle state with an
-/// exit latency (on this VM they poll instead of halting; the host sees them busy). It is
+/// exit latency (a VM's idle vCPUs then poll instead of halting, so the host sees them busy:
+/// docs/PERFORMANCE.md). It is
 /// machine-wide, as cyclictest's own default. The request is the 32-bit binary value the
 /// device takes.
 pub fn hold_cpu_dma_latency(us: u32) -> Result<std::fs::File, RtError> {

@@ -220,7 +220,7 @@ pub fn watchdog_interval() -> Option<Duration> {
 
 /// When [`Watchdog::poll`] runs: every `interval / 2`, the first one half an interval after
 /// start. Not at once, as `tokio::time::interval` would: the loop's heartbeat has had no time
-/// to move then, and the poll took the running loop for a stalled one (a false `err`).
+/// to move then, and the poll would take the running loop for a stalled one (a false `err`).
 pub fn watchdog_polls(interval: Duration) -> tokio::time::Interval {
     let every = interval / 2;
     let mut polls = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
@@ -297,8 +297,8 @@ mod tests {
         assert_eq!(id(None), None);
     }
 
-    // The false stall alarm at start (issue 19): the first poll came at once, before the loop's
-    // first deadline. An hour's interval: no host stall can make the first poll due here.
+    // A poll at once would come before the loop's first deadline and raise a false stall alarm
+    // at start. An hour's interval: no host stall can make the first poll due here.
     #[tokio::test]
     async fn the_first_watchdog_poll_waits_half_an_interval() {
         let mut polls = watchdog_polls(Duration::from_secs(7200));

@@ -641,9 +641,9 @@ fn an_unknown_key_in_a_shipped_file_is_rejected_naming_its_path() {
 
 /// `deny_unknown_fields` does not reach the unit variants of an internally tagged enum
 /// (serde-rs/serde#2123) nor an untagged struct variant, so unit variants there must not be
-/// used: `{"model": "I", "sigma": 0.5}` (meant: model II with σ = 0.5) silently ran error
-/// model I, and a misplaced key inside `filter.initial_state` was dropped (found by this
-/// suite, fixed in src/core/noise.rs and src/core/config.rs).
+/// used: `{"model": "I", "sigma": 0.5}` (meant: model II with σ = 0.5) would silently run
+/// error model I, and a misplaced key inside `filter.initial_state` would be dropped
+/// (src/core/noise.rs and src/core/config.rs avoid both).
 #[test]
 fn an_unknown_key_in_a_tagged_or_untagged_enum_is_rejected() {
     for text in [
@@ -663,9 +663,9 @@ fn an_unknown_key_in_a_tagged_or_untagged_enum_is_rejected() {
     }
 }
 
-/// A config file must be one JSON value. Without `Deserializer::end`, whatever follows the
-/// first value was ignored: two concatenated configs ran with the first, and `{…} garbage`
-/// loaded (found by this suite, fixed in `config::parse_json`).
+/// A config file must be one JSON value. Without `Deserializer::end` (in `config::parse_json`),
+/// whatever follows the first value is ignored: two concatenated configs would run with the
+/// first, and `{…} garbage` would load.
 #[test]
 fn trailing_input_after_the_config_is_rejected() {
     for text in [r#"{"period_us": 1000} {"period_us": 5}"#, r#"{} garbage"#, "[] ]"] {
@@ -675,8 +675,8 @@ fn trailing_input_after_the_config_is_rejected() {
 
 /// Integer fields at their largest value. The controller's validation computes bounds from
 /// `period_us` (`10 * period_us` for `deadline_us`, `period_us * 9 / 10` for
-/// `align.max_wait_us`, src/runtime/controller/mod.rs `validate`); they overflowed (a debug build
-/// panicked) until they saturated. Found by this suite.
+/// `align.max_wait_us`, src/runtime/controller/mod.rs `validate`); they must saturate, not
+/// overflow (a debug build would panic).
 #[test]
 fn the_largest_integers_are_refused_without_overflow() {
     let max = u64::MAX;
@@ -732,9 +732,9 @@ fn a_cpu_dma_latency_out_of_range_is_refused_by_name() {
 }
 
 /// A scenario's `hil.controller` and `hil.plant` overrides, and `hil.faults`, are checked when
-/// the scenario is parsed, naming the file and the field. (They were read only when
-/// `cstrctl hil` generated the configs, after the earlier cases had run, with an error that
-/// named neither; found by this suite, fixed with `scenario::check_case`.)
+/// the scenario is parsed (`scenario::check_case`), naming the file and the field: read only
+/// when `cstrctl hil` generates the configs, they would fail after the earlier cases had run,
+/// with an error that named neither.
 #[test]
 fn invalid_hil_overrides_are_rejected_when_the_scenario_is_parsed() {
     for (case, field) in [

@@ -385,10 +385,10 @@ proptest! {
 /// replayed by anyone who saw it (it verifies under the key, which does not change within a
 /// session). `SessionWindow::check` (src/core/session.rs) takes a sequence number below 16 after a
 /// highest of at least 64 for a restarted plant and opens a new session, and its straggler
-/// rule refuses what is far ahead of the new count: without more, that was every genuine
-/// sample from then on, and the controller stayed fail-safe until the plant restarted (found
-/// by this suite; fixed by following the old stream after a few stragglers). The genuine
-/// stream must go on.
+/// rule refuses what is far ahead of the new count: without more, that would be every genuine
+/// sample from then on, and the controller would stay fail-safe until the plant restarted;
+/// so the window follows the old stream again after a few stragglers. The genuine stream
+/// must go on.
 #[test]
 fn a_late_copy_of_an_early_sample_does_not_lock_out_the_genuine_stream() {
     let k = key();
@@ -466,10 +466,10 @@ fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
 
 /// The law works in u = U/U^d, and (U*/U^d)·U^d can be one ulp above U* (U* = 1.125e-3 with
 /// U^d = 5e-4 gives 1.1250000000000001e-3). A plant whose `u_max_cal_cm2_s_k` is the
-/// controller's U*, as `scenario::configs_for` sets it, then refused every maximum-cooling command
-/// as `implausible` (found by this suite; fixed by clamping the command to the configured
-/// bounds in `poll_command`). Every bound from 5e-6 to 1e-2 in steps of 5e-6: the command is
-/// inside it and a plant with that limit applies it.
+/// controller's U*, as `scenario::configs_for` sets it, would then refuse every maximum-cooling
+/// command as `implausible`, so `poll_command` clamps the command to the configured bounds.
+/// Every bound from 5e-6 to 1e-2 in steps of 5e-6: the command is inside it and a plant with
+/// that limit applies it.
 #[test]
 fn the_commanded_u_never_exceeds_the_configured_bounds() {
     let m = model();

@@ -54,9 +54,9 @@ fn filtered_and_deterministic_loops_reach_the_set_point_and_unfiltered_does_not(
     let r = reference();
     let dir = tempfile::tempdir().unwrap();
     // paper-control, its filtered case with the shipped filter (see `run_converged`: the
-    // paper's filter, P faded, cannot come back from a host stall that upset the plant, and
-    // made this fail now and then; the paper's own figures are checked in simulated time,
-    // tests/it/paper.rs), 300 s at HIL_TIME_SCALE. How close the real loop's ISE comes to
+    // paper's filter, P faded, cannot come back from a host stall that upset the plant; the
+    // paper's own figures are checked in simulated time, tests/it/paper.rs), 300 s at
+    // HIL_TIME_SCALE. How close the real loop's ISE comes to
     // sim's is a figure of the run (summary.json), not asserted: a stall in the first
     // seconds' transient moves it.
     let path = crate::support::repo_file("config/scenarios/paper-control.json");
@@ -134,8 +134,8 @@ fn run_one(dir: &Path, spec: Value) -> Value {
 ///
 /// These tests are about the loop (faults, alignment, spinning), so they run the filter a
 /// service runs, the shipped one: the paper's filter (no process noise, no monitor, P faded
-/// after a few minutes) cannot come back from a host stall that put its input off, and made
-/// them fail now and then on this VM (docs/ESTIMATOR.md).
+/// after a few minutes) cannot come back from a host stall that put its input off, which
+/// any loaded host can cause (docs/ESTIMATOR.md).
 fn run_converged(dir: &Path, name: &str, mut hil: Value) -> Value {
     hil["time_scale"] = json!(HIL_TIME_SCALE);
     let c = run_one(

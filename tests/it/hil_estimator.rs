@@ -85,8 +85,8 @@ fn a_stopped_controller_catches_up_and_recovers() {
         unsafe { libc::kill(pid as i32, libc::SIGCONT) };
     });
     let n = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k}: {s}"));
-    // The stop is seen: ≥ 25 starts missed and one tick that took ≥ 25 samples (36 and 37
-    // of them, less what signal delivery takes off the 150 ms; a loaded host only adds).
+    // The stop is seen: ≥ 25 starts missed and one tick that took ≥ 25 samples (150 ms is
+    // 37 samples of 4 ms, less what signal delivery takes off it; a loaded host only adds).
     assert!(n("missed_cycles") >= 25.0, "{s}");
     assert!(n("max_samples_per_tick") >= 25.0, "{s}");
     assert!(n("catch_up_ticks") >= 1.0, "{s}");
@@ -183,7 +183,7 @@ fn the_drift_scenario_runs_hardware_in_the_loop() {
     let k_hat = ks.iter().sum::<f64>() / ks.len() as f64;
     // Tracked: past the midpoint of the old and the new k, within 10 %. (The 3 % of
     // tests/it/robust.rs is the same noise on the virtual clock; a real loop's timing changes
-    // its trajectory run to run, and one loaded run gave 0.577.)
+    // its trajectory run to run, more so on a loaded host: docs/PERFORMANCE.md.)
     assert!((k_hat - 0.6).abs() <= 0.1 * 0.6, "k̂ {k_hat}: {c}");
     let rec = plant_temperatures(&dir.path().join("filtered/plant.csv"));
     let (err, len) = median_error_k(&rec, 300.0, 400.0);

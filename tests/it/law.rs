@@ -1,4 +1,4 @@
-//! The actuator-friendly law (issue 13, part 1): the paper's mode unchanged bit-for-bit, the
+//! The actuator-friendly law: the paper's mode unchanged bit-for-bit, the
 //! actuator limits honoured in a closed-loop run, and the shipped default's goal figure.
 
 use cstrctl::offline::scenario::Scenario;

@@ -1,4 +1,4 @@
-//! What a new user meets (issue 20): the daemons say in words what is wrong — a key on one
+//! What a new user meets: the daemons say in words what is wrong — a key on one
 //! side only, no plant, a sample timeout shorter than the samples' period — invent no
 //! estimate before the first sample, print no NaN, and check-config refuses contradictions
 //! with the fields named. Outcomes only: every wait below is a bound for something to have

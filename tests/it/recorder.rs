@@ -365,9 +365,10 @@ fn recorder_settings_out_of_range_are_refused_by_name() {
 }
 
 /// A recording made by `cstrctl hil` (a 35 s case at ×20 with a key and dropped, duplicated and
-/// reordered samples) with the code before the recorder was split into its format, queue,
-/// files and writer (commit 4a1d814): every later build must still read it and replay it bit
-/// for bit. Its key is beside it.
+/// reordered samples) by an earlier build of the recorder (docs/CONFIG.md, "`cstrctl replay`
+/// and `cstrctl plot`"): every later build must still read it and replay it bit for bit, so
+/// a change of the format or the core that breaks old recordings fails here. Its key is
+/// beside it.
 const OLD_RECORDING: &str = "tests/data/recording-before-split.cstrrec";
 
 fn old_recording(other: Option<ControllerConfig>) -> replay::Outcome {

@@ -40,7 +40,7 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 
 /// The drift scenario: k steps 0.5 → 0.6 at 250 s; the filter with k augmented and process
 /// noise on k tracks it. k̂ (mean over 330–350 s, 80–100 s after the step) within 3 % of
-/// 0.6 and the temperature (mean |T − T^d| over 300–350 s) within 1 K, on every seed tried.
+/// 0.6 and the temperature (mean |T − T^d| over 300–350 s) within 1 K, at seeds 1–4.
 #[test]
 fn a_drifting_plant_parameter_is_tracked() {
     let s = Scenario::load("drift").unwrap();

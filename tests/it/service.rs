@@ -262,8 +262,8 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
             jdir.join("journal").to_str().unwrap(),
             "-o",
             "json",
-            // The units' identifier, as `journalctl -t` finds it (it was `cstrctl`, the
-            // program's name, whatever the unit said: issue 19).
+            // The units' identifier, as `journalctl -t` finds it (not `cstrctl`, the
+            // program's name, which native entries carry unless the unit's is passed on).
             "-t",
             "cstrctl-controller@reactor9",
         ])

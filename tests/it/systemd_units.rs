@@ -328,7 +328,7 @@ fn units_keep_the_settings_the_daemon_relies_on() {
         expect(values("DynamicUser") == ["yes"], "DynamicUser=yes");
         expect(values("Restart") == ["on-failure"], "Restart=on-failure");
         // The daemon's native journal entries take their identifier from the environment;
-        // SyslogIdentifier= alone reaches only its stdout/stderr (issue 19).
+        // SyslogIdentifier= alone reaches only its stdout/stderr.
         let ident = values("SyslogIdentifier");
         let env = format!("CSTRCTL_SYSLOG_IDENTIFIER={}", ident.first().unwrap_or(&"?"));
         expect(ident.len() == 1, "one SyslogIdentifier=");

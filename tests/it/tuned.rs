@@ -126,7 +126,7 @@ fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
 /// best hand-tuned EKF under error model I and within 2× under model II, with no filter
 /// failure. The EKF figures (0.227 K and 0.00545 K, the best of a grid of R, Q and P(0)
 /// settings of filterpy's ExtendedKalmanFilter on the same measurement sequences) are those
-/// of docs/PERFORMANCE.md, "5. Against a reference EKF" (bench/ekf_compare.py, 2026-12-15).
+/// of docs/PERFORMANCE.md, "5. Against a reference EKF" (bench/ekf_compare.py).
 #[test]
 fn the_shipped_estimator_matches_the_best_hand_tuned_ekf() {
     const BEST_EKF_K: [(&str, f64, f64); 2] = [("model-I", 0.227, 1.1), ("model-II", 0.00545, 2.0)];

@@ -66,7 +66,8 @@ pub struct Report {
     /// Longest run of consecutive misses.
     pub longest_miss_run: u64,
     /// Ticks that found no new sample: most of them at a loop faster than the samples (a
-    /// 1 kHz loop on 10 Hz samples: 99 %), nothing amiss. (Formerly `stale_ticks`.)
+    /// 1 kHz loop on 10 Hz samples: 99 %), nothing amiss. (`stale_ticks` in older summaries:
+    /// the alias reads them.)
     #[serde(alias = "stale_ticks")]
     pub ticks_without_new_sample: u64,
     /// Samples accepted.
