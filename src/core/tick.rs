@@ -2,8 +2,8 @@
 //! deadline bookkeeping and the phase aligner in one object that takes every reading as an
 //! argument. The daemon's real-time loop (`runtime::controller::rt_loop`) and the in-memory
 //! closed loop (`runtime::closed_loop`) drive the same object, each with its own clock and
-//! datagrams, so every tick-level rule (fail-safe on misses, missed cycles, alignment to the
-//! samples) is tested once, here, on simulated time.
+//! datagrams, so every tick-level rule (deadline misses and missed cycles, waiting for and
+//! aligning to the samples) is tested once, here, on simulated time.
 //!
 //! One tick, as a driver runs it (quinn-proto's shape: the driver does the I/O, the object
 //! decides):

@@ -17,7 +17,8 @@
 //! - [`plant`]: the plant simulator daemon.
 //! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock.
 //! - [`recorder`]: the flight recorder: the real-time end (a wait-free queue), the writer
-//!   thread, and the file format it writes and reads.
+//!   thread and the files (names, listing, reading); the format itself is
+//!   `core::recording`.
 
 pub mod alloc_count;
 pub mod clock;

@@ -122,6 +122,12 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_converges_and_is_rep
 
 /// A controller with a 20 ms period and a 15 ms deadline (as in tests/it/hil.rs), and a ×100
 /// plant for `duration_s`.
+/// The pair of `p` and `c`'s cores (unkeyed, started at 0) on `spec`.
+fn pair_of(p: &PlantConfig, c: &ControllerConfig, spec: PairSpec) -> Pair {
+    let core = ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0);
+    Pair::new(p.core(None, 0), core, spec).unwrap()
+}
+
 fn slow_controller(duration_s: f64) -> (PlantConfig, ControllerConfig) {
     let plant =
         PlantConfig { time_scale: 100.0, duration_s: Some(duration_s), ..PlantConfig::default() };
@@ -144,12 +150,7 @@ fn injected_compute_delays_give_exact_miss_and_missed_cycle_counts() {
         ..TestHooks::default()
     };
     let spec = PairSpec::from_configs(&p, &c, None).with_hooks(&hooks);
-    let mut pair = Pair::new(
-        p.core(None, 0),
-        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
-        spec,
-    )
-    .unwrap();
+    let mut pair = pair_of(&p, &c, spec);
     pair.run_to(3000 * MS);
     let d = pair.deadlines();
     let injected = (d.ticks - 1) / 10 + 1;
@@ -172,12 +173,7 @@ fn a_stopped_controller_counts_the_cycles_it_missed() {
     let (p, c) = slow_controller(300.0);
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.stalls.push(Stall { from_ns: 1000 * MS, until_ns: 2000 * MS });
-    let mut pair = Pair::new(
-        p.core(None, 0),
-        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
-        spec,
-    )
-    .unwrap();
+    let mut pair = pair_of(&p, &c, spec);
     pair.run_to(3000 * MS);
     let d = pair.deadlines();
     assert_eq!((d.missed_cycles, d.deadline_misses), (49, 1));
@@ -200,12 +196,7 @@ fn a_50_ms_stall_at_300_s_delivers_its_samples_in_one_tick_and_control_goes_on()
     let (p, c) = hil_configs(500.0, Faults::default());
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3050 * MS });
-    let mut pair = Pair::new(
-        p.core(None, 0),
-        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
-        spec,
-    )
-    .unwrap();
+    let mut pair = pair_of(&p, &c, spec);
     pair.run_to_end();
     let late: Vec<_> = pair.ticks().iter().filter(|t| t.record.outcome.missed).collect();
     assert_eq!(late.len(), 1);
@@ -233,12 +224,7 @@ fn ten_deadline_misses_in_a_row_go_fail_safe_until_a_tick_is_on_time() {
         every_n: 1,
         delay_ns: 1_500_000,
     });
-    let mut pair = Pair::new(
-        p.core(None, 0),
-        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
-        spec,
-    )
-    .unwrap();
+    let mut pair = pair_of(&p, &c, spec);
     pair.run_to_end();
     let fail_safe: Vec<u64> = pair
         .ticks()
@@ -271,12 +257,7 @@ fn no_samples_for_the_timeout_goes_fail_safe_and_the_plant_cools_until_they_retu
     let (p, c) = hil_configs(500.0, Faults::default());
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.uplink.outages.push((3000 * MS, 3300 * MS));
-    let mut pair = Pair::new(
-        p.core(None, 0),
-        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
-        spec,
-    )
-    .unwrap();
+    let mut pair = pair_of(&p, &c, spec);
     pair.run_to_end();
     assert_eq!(pair.uplink().lost_to_outages, 300);
     let fail_safe: Vec<u64> = pair
@@ -313,12 +294,7 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     p.command_timeout_ms = 50;
     let mut spec = PairSpec::from_configs(&p, &c, None);
     spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3100 * MS });
-    let mut pair = Pair::new(
-        p.core(None, 0),
-        ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0),
-        spec,
-    )
-    .unwrap();
+    let mut pair = pair_of(&p, &c, spec);
     pair.run_to(3100 * MS - 1);
     pair.restart_controller(
         ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 3100 * MS),
