@@ -286,6 +286,13 @@ impl Tick {
         now.0.saturating_sub(age)
     }
 
+    /// Whether the grid is aligned to the samples (config `align`): only then can
+    /// [`Self::alignment_wait`] answer a wait, so a driver without it need not read its
+    /// clocks for the question.
+    pub fn is_aligned(&self) -> bool {
+        self.aligner.is_some()
+    }
+
     /// With alignment on, and this tick's own sample not in yet: the instant until which to
     /// wait for a datagram (then hand it to [`Self::handle_datagram`] and ask again; a wait
     /// that ends with none ends the asking). None: go on to [`Self::poll_command`].

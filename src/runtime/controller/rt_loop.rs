@@ -224,7 +224,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                 }
             }
             self.drain(&mut buf, woke, &mut counters);
-            loop {
+            while self.tick.is_aligned() {
                 let (now, unix) = self.now();
                 let Some(until) = self.tick.alignment_wait(now, unix) else { break };
                 if !self.socket.wait_readable_until(until.0) {
