@@ -36,6 +36,7 @@ pub mod filter;
 pub mod integrate;
 pub mod model;
 pub mod noise;
+pub mod operator;
 pub mod plant;
 pub mod protocol;
 pub mod recording;

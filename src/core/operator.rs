@@ -1,0 +1,447 @@
+//! What an operator may ask of the running controller, checked before it reaches the loop.
+//!
+//! A request from the control socket (or a scenario's schedule) is validated here, on the
+//! non-real-time side, against the model and the configured limits: a set point must have a
+//! steady state whose U^d lies inside the bounds of U, and inside the operator's limits; a
+//! manual U inside the bounds. What passes is an [`OperatorCommand`], plain `Copy` data that
+//! goes to the real-time thread through the same wait-free queue kind as SIGHUP's
+//! reconfiguration. The loop applies it between ticks and reports what is in force in its
+//! snapshots ([`OperatorView`]).
+//!
+//! The set point's steady state (c^d, U^d at T^d) comes from the model's steady-state
+//! equations, so that x^d and u^d of the law (Eq. 26) stay consistent with each other:
+//! f1 = 0 gives c/c0 = 1/(1 + r(T)) and f2 = 0 then gives u = U/U^d in closed form.
+
+use nalgebra::Vector2;
+
+use crate::core::model::cstr::Cstr;
+
+/// A steady state of the model at a given temperature: the law's x^d and u^d.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SteadyPoint {
+    /// T^d, K.
+    pub temperature_k: f64,
+    /// c^d, mol/cm³.
+    pub concentration_mol_cm3: f64,
+    /// U^d, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// x^d, dimensionless (relative to the model's design point).
+    pub x: Vector2<f64>,
+    /// u^d = U^d / U^d(design), dimensionless.
+    pub u: f64,
+}
+
+/// The steady state of `model` at temperature `t_k`, with its U^d; None where there is none
+/// (the coolant at or above T, or a U^d that is negative or not finite). Closed form, no
+/// allocation: the loop calls it at each step of a ramp.
+pub fn steady_state_at(model: &Cstr, t_k: f64) -> Option<SteadyPoint> {
+    let s = &model.scales;
+    let x2 = (t_k - s.t_d) / s.t0;
+    let tt = x2 + model.psi;
+    if !t_k.is_finite() || tt <= model.psi_c {
+        return None;
+    }
+    let r = (model.theta - model.e0 / tt).exp();
+    let c = 1.0 / (1.0 + r);
+    let u = (1.0 - tt - model.l * c * r) / (model.k * (tt - model.psi_c));
+    if !u.is_finite() || u < 0.0 {
+        return None;
+    }
+    let x = Vector2::new(c - model.phi, x2);
+    Some(SteadyPoint {
+        temperature_k: t_k,
+        concentration_mol_cm3: model.concentration(x[0]),
+        u_cal_cm2_s_k: model.u_physical(u),
+        x,
+        u,
+    })
+}
+
+/// The limits an operator's request is checked against (config `operator` and `control`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorLimits {
+    /// Least set point accepted, K (`operator.setpoint_min_k`).
+    pub setpoint_min_k: f64,
+    /// Greatest set point accepted, K (`operator.setpoint_max_k`).
+    pub setpoint_max_k: f64,
+    /// Fastest ramp accepted, K/min (`operator.max_ramp_k_per_min`).
+    pub max_ramp_k_per_min: f64,
+    /// The bounds of U, cal/(cm² s K) (`control.u_lower_…`, `control.u_upper_…`).
+    pub u_bounds_cal_cm2_s_k: (f64, f64),
+}
+
+/// A request, as a client sends it (before validation).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Request {
+    /// A new desired temperature, K; with a ramp in K per minute (None: a step).
+    Setpoint { temperature_k: f64, ramp_k_per_min: Option<f64> },
+    /// The operator's U, cal/(cm² s K).
+    Manual { u_cal_cm2_s_k: f64 },
+    /// Back to the law, bumpless.
+    Auto,
+    /// Restart the estimator from P(0) around the current estimate.
+    ResetFilter,
+    /// Acknowledge the alarms (and a trip whose cause has cleared).
+    Ack,
+}
+
+/// A validated request, for the loop: `Copy`, no allocation. `id` numbers the commands of one
+/// run (from 1), so a client can tell from a snapshot when its command is in force.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorCommand {
+    /// Sequence number, from 1 per run.
+    pub id: u64,
+    /// What to do.
+    pub action: Action,
+}
+
+/// What a validated command does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Action {
+    /// Move the set point to `target` (its steady state), at `ramp_k_per_min` (0: at once).
+    Setpoint { target: SteadyPoint, ramp_k_per_min: f64 },
+    /// Hold U at this value (inside the bounds), cal/(cm² s K).
+    Manual { u_cal_cm2_s_k: f64 },
+    /// Back to the law.
+    Auto,
+    /// Restart the estimator's covariance around the current estimate.
+    ResetFilter,
+    /// Acknowledge.
+    Ack,
+}
+
+/// Why a request was refused, in words an operator can act on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Refusal {
+    /// Not a finite number.
+    NotFinite { what: &'static str },
+    /// Outside `operator.setpoint_min_k`..`setpoint_max_k`.
+    OutsideLimits { temperature_k: f64, min_k: f64, max_k: f64 },
+    /// The model has no steady state at this temperature (with a U ≥ 0); `reachable_k` as
+    /// below.
+    NoSteadyState { temperature_k: f64, reachable_k: Option<(f64, f64)> },
+    /// Its steady state needs a U^d outside the bounds; `reachable_k` is the range of set points
+    /// (within the operator's limits) whose U^d lies inside them, if any.
+    UOutsideBounds {
+        temperature_k: f64,
+        u_cal_cm2_s_k: f64,
+        bounds: (f64, f64),
+        reachable_k: Option<(f64, f64)>,
+    },
+    /// A ramp that is not positive or faster than `operator.max_ramp_k_per_min`.
+    Ramp { k_per_min: f64, max_k_per_min: f64 },
+    /// A manual U outside the bounds.
+    ManualOutsideBounds { u_cal_cm2_s_k: f64, bounds: (f64, f64) },
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            Refusal::NotFinite { what } => write!(f, "{what} must be a finite number"),
+            Refusal::OutsideLimits { temperature_k, min_k, max_k } => write!(
+                f,
+                "set point {temperature_k} K is outside the operator limits {min_k}..{max_k} K \
+                 (operator.setpoint_min_k, operator.setpoint_max_k)"
+            ),
+            Refusal::NoSteadyState { temperature_k, reachable_k } => {
+                write!(
+                    f,
+                    "the reactor has no steady state at {temperature_k} K (it would need a \
+                     negative U, or the coolant is not below it)"
+                )?;
+                write_reachable(f, reachable_k)
+            }
+            Refusal::UOutsideBounds { temperature_k, u_cal_cm2_s_k, bounds, reachable_k } => {
+                write!(
+                    f,
+                    "holding {temperature_k} K needs U^d = {u_cal_cm2_s_k:.4e} cal/(cm² s K), \
+                     outside the bounds {:.4e}..{:.4e}",
+                    bounds.0, bounds.1
+                )?;
+                write_reachable(f, reachable_k)
+            }
+            Refusal::Ramp { k_per_min, max_k_per_min } => write!(
+                f,
+                "ramp {k_per_min} K/min: must be > 0 and at most {max_k_per_min} K/min \
+                 (operator.max_ramp_k_per_min)"
+            ),
+            Refusal::ManualOutsideBounds { u_cal_cm2_s_k, bounds } => write!(
+                f,
+                "manual U {u_cal_cm2_s_k:e} is outside the bounds of U {:e}..{:e} cal/(cm² s K) \
+                 (control.u_lower_cal_cm2_s_k, control.u_upper_cal_cm2_s_k)",
+                bounds.0, bounds.1
+            ),
+        }
+    }
+}
+
+fn write_reachable(
+    f: &mut std::fmt::Formatter<'_>,
+    reachable_k: Option<(f64, f64)>,
+) -> std::fmt::Result {
+    match reachable_k {
+        Some((lo, hi)) => write!(f, "; set points from {lo:.2} to {hi:.2} K can be held"),
+        None => write!(f, "; no set point within the operator limits can be held"),
+    }
+}
+
+impl std::error::Error for Refusal {}
+
+/// The range of set points within the operator's limits whose steady state's U^d lies inside
+/// the bounds: the widest contiguous run on a 0.01 K grid, refined to 1e-6 K at both ends.
+/// None: there is none. (Off the real-time thread: a scan of the limits.)
+pub fn reachable_range(model: &Cstr, limits: &OperatorLimits) -> Option<(f64, f64)> {
+    let (lo_u, hi_u) = limits.u_bounds_cal_cm2_s_k;
+    let ok = |t: f64| {
+        steady_state_at(model, t).is_some_and(|p| (lo_u..=hi_u).contains(&p.u_cal_cm2_s_k))
+    };
+    let (a, b) = (limits.setpoint_min_k, limits.setpoint_max_k);
+    if !(a.is_finite() && b.is_finite() && a <= b) {
+        return None;
+    }
+    let n = (((b - a) / 0.01).ceil() as usize).clamp(1, 1_000_000);
+    let at = |i: usize| if i >= n { b } else { a + (b - a) * i as f64 / n as f64 };
+    let (mut best, mut run): (Option<(usize, usize)>, Option<usize>) = (None, None);
+    for i in 0..=n {
+        match (ok(at(i)), run) {
+            (true, None) => run = Some(i),
+            (false, Some(s)) => {
+                if best.is_none_or(|(x, y)| i - 1 - s > y - x) {
+                    best = Some((s, i - 1));
+                }
+                run = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(s) = run
+        && best.is_none_or(|(x, y)| n - s > y - x)
+    {
+        best = Some((s, n));
+    }
+    let (i, j) = best?;
+    // Bisect each end between the last point inside and the first outside.
+    let refine = |mut inside: f64, mut outside: f64| {
+        for _ in 0..60 {
+            let m = 0.5 * (inside + outside);
+            if ok(m) {
+                inside = m;
+            } else {
+                outside = m;
+            }
+        }
+        inside
+    };
+    let lo = if i == 0 { a } else { refine(at(i), at(i - 1)) };
+    let hi = if j == n { b } else { refine(at(j), at(j + 1)) };
+    Some((lo, hi))
+}
+
+/// Check `req` against the model and the limits; the command the loop applies, numbered `id`.
+pub fn validate(
+    req: Request,
+    model: &Cstr,
+    limits: &OperatorLimits,
+    id: u64,
+) -> Result<OperatorCommand, Refusal> {
+    let action = match req {
+        Request::Setpoint { temperature_k, ramp_k_per_min } => {
+            if !temperature_k.is_finite() {
+                return Err(Refusal::NotFinite { what: "the set point" });
+            }
+            if !(limits.setpoint_min_k..=limits.setpoint_max_k).contains(&temperature_k) {
+                return Err(Refusal::OutsideLimits {
+                    temperature_k,
+                    min_k: limits.setpoint_min_k,
+                    max_k: limits.setpoint_max_k,
+                });
+            }
+            let ramp = match ramp_k_per_min {
+                None => 0.0,
+                Some(r) if r.is_finite() && r > 0.0 && r <= limits.max_ramp_k_per_min => r,
+                Some(r) => {
+                    return Err(Refusal::Ramp {
+                        k_per_min: r,
+                        max_k_per_min: limits.max_ramp_k_per_min,
+                    });
+                }
+            };
+            let target =
+                steady_state_at(model, temperature_k).ok_or_else(|| Refusal::NoSteadyState {
+                    temperature_k,
+                    reachable_k: reachable_range(model, limits),
+                })?;
+            let (lo, hi) = limits.u_bounds_cal_cm2_s_k;
+            if !(lo..=hi).contains(&target.u_cal_cm2_s_k) {
+                return Err(Refusal::UOutsideBounds {
+                    temperature_k,
+                    u_cal_cm2_s_k: target.u_cal_cm2_s_k,
+                    bounds: (lo, hi),
+                    reachable_k: reachable_range(model, limits),
+                });
+            }
+            Action::Setpoint { target, ramp_k_per_min: ramp }
+        }
+        Request::Manual { u_cal_cm2_s_k } => {
+            if !u_cal_cm2_s_k.is_finite() {
+                return Err(Refusal::NotFinite { what: "the manual U" });
+            }
+            let bounds = limits.u_bounds_cal_cm2_s_k;
+            if !(bounds.0..=bounds.1).contains(&u_cal_cm2_s_k) {
+                return Err(Refusal::ManualOutsideBounds { u_cal_cm2_s_k, bounds });
+            }
+            Action::Manual { u_cal_cm2_s_k }
+        }
+        Request::Auto => Action::Auto,
+        Request::ResetFilter => Action::ResetFilter,
+        Request::Ack => Action::Ack,
+    };
+    Ok(OperatorCommand { id, action })
+}
+
+/// Who drives U.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Authority {
+    /// The law (the default).
+    #[default]
+    Auto,
+    /// The operator's U.
+    Manual,
+}
+
+impl Authority {
+    /// Name as in `status` and the journal.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Authority::Auto => "auto",
+            Authority::Manual => "manual",
+        }
+    }
+}
+
+/// The set point in force, and where a ramp is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SetpointView {
+    /// Where the set point is going, K.
+    pub target_k: f64,
+    /// The set point the law uses now, K (= `target_k` when no ramp is in progress).
+    pub current_k: f64,
+    /// The ramp's rate, K/min (0: none in progress).
+    pub ramp_k_per_min: f64,
+    /// c^d at `current_k`, mol/cm³.
+    pub c_d_mol_cm3: f64,
+    /// U^d at `current_k`, cal/(cm² s K).
+    pub u_d_cal_cm2_s_k: f64,
+}
+
+/// What the operator set is in force: part of every snapshot of the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorView {
+    /// Auto or manual.
+    pub authority: Authority,
+    /// The manual U, cal/(cm² s K) (NaN in auto).
+    pub manual_u_cal_cm2_s_k: f64,
+    /// The set point.
+    pub setpoint: SetpointView,
+    /// The id of the last operator command applied (0: none yet).
+    pub last_applied_id: u64,
+    /// Operator commands applied.
+    pub applied: u64,
+    /// Filter restarts asked by an operator.
+    pub filter_resets: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::model::cstr::CstrPhysical;
+
+    fn limits() -> OperatorLimits {
+        OperatorLimits {
+            setpoint_min_k: 400.0,
+            setpoint_max_k: 520.0,
+            max_ramp_k_per_min: 60.0,
+            u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+        }
+    }
+
+    #[test]
+    fn the_design_point_is_its_own_steady_state() {
+        // docs/MODEL.md: T^d = 460.91 K, c^d = 1.531e-7 mol/cm³ at U^d = 5e-4 (reconstructed to
+        // four figures, so the residual is of that order).
+        let phys = CstrPhysical::default();
+        let m = phys.groups();
+        let p = steady_state_at(&m, phys.desired_temperature_k).unwrap();
+        assert!((p.concentration_mol_cm3 / phys.desired_concentration_mol_cm3 - 1.0).abs() < 1e-3);
+        assert!((p.u_cal_cm2_s_k / phys.design_u_cal_cm2_s_k - 1.0).abs() < 1e-3, "{p:?}");
+        assert!(p.x.norm() < 1e-4 && (p.u - 1.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_steady_point_zeroes_the_model_drift_with_its_input() {
+        use crate::core::model::Model;
+        use nalgebra::Vector1;
+        let m = CstrPhysical::default().groups();
+        for t in [420.0, 450.0, 470.0, 500.0] {
+            let p = steady_state_at(&m, t).unwrap();
+            let f = m.drift(&p.x) + m.input_matrix(&p.x) * Vector1::new(p.u);
+            assert!(f.norm() < 1e-12, "{t} K: f = {f:?}");
+        }
+        // At or below the coolant (350 K) there is none.
+        assert_eq!(steady_state_at(&m, 350.0), None);
+        assert_eq!(steady_state_at(&m, f64::NAN), None);
+    }
+
+    #[test]
+    fn requests_outside_what_the_reactor_or_the_operator_allows_are_refused_with_the_reason() {
+        let m = CstrPhysical::default().groups();
+        let l = limits();
+        let ok = validate(
+            Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(5.0) },
+            &m,
+            &l,
+            7,
+        )
+        .unwrap();
+        assert_eq!(ok.id, 7);
+        let Action::Setpoint { target, ramp_k_per_min } = ok.action else { panic!() };
+        assert_eq!((target.temperature_k, ramp_k_per_min), (450.0, 5.0));
+        let refuse = |r| validate(r, &m, &l, 1).unwrap_err();
+        assert!(matches!(
+            refuse(Request::Setpoint { temperature_k: 600.0, ramp_k_per_min: None }),
+            Refusal::OutsideLimits { .. }
+        ));
+        assert!(matches!(
+            refuse(Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(0.0) }),
+            Refusal::Ramp { .. }
+        ));
+        assert!(matches!(
+            refuse(Request::Manual { u_cal_cm2_s_k: 2e-3 }),
+            Refusal::ManualOutsideBounds { .. }
+        ));
+        // Held only with a U ≥ 0 between the two roots of f2's numerator (≈ 400 and 520 K):
+        // outside them no steady state; inside, bounds of U narrower than the steady states'
+        // U^d refuse the ends, each refusal with the range that can be held.
+        let wide = OperatorLimits { setpoint_min_k: 351.0, setpoint_max_k: 700.0, ..l };
+        let all = reachable_range(&m, &wide).unwrap();
+        assert!(all.0 > 390.0 && all.0 < 450.0 && all.1 > 470.0 && all.1 < 530.0, "{all:?}");
+        let e = refuse_in(&m, &wide, all.1 + 1.0);
+        assert!(matches!(e, Refusal::NoSteadyState { reachable_k: Some(_), .. }), "{e:?}");
+        let narrow = OperatorLimits { u_bounds_cal_cm2_s_k: (4e-4, 6e-4), ..wide };
+        let r = reachable_range(&m, &narrow).unwrap();
+        assert!(r.0 > all.0 && r.1 < all.1 && r.0 < 460.91 && r.1 > 460.91, "{r:?}");
+        for t in [r.0 - 0.5, r.1 + 0.5] {
+            let e = refuse_in(&m, &narrow, t);
+            assert!(matches!(e, Refusal::UOutsideBounds { reachable_k: Some(_), .. }), "{e:?}");
+            assert!(e.to_string().contains("can be held"), "{e}");
+        }
+        for t in [r.0 + 1e-3, r.1 - 1e-3] {
+            let p = steady_state_at(&m, t).unwrap();
+            assert!((4e-4..=6e-4).contains(&p.u_cal_cm2_s_k), "{t}: {p:?}");
+        }
+    }
+
+    fn refuse_in(m: &Cstr, l: &OperatorLimits, t: f64) -> Refusal {
+        validate(Request::Setpoint { temperature_k: t, ramp_k_per_min: None }, m, l, 1).unwrap_err()
+    }
+}
