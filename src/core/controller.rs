@@ -185,6 +185,10 @@ pub struct CoreCounters {
     /// Gaps between commands longer than the plant's command timeout (each restarted the
     /// filter's covariance at the next sample: `plant_command_timeout_ns`).
     pub command_gaps: u64,
+    /// Samples whose send stamp (`sent_unix_ns`) disagreed with the controller's own
+    /// observation of when it came (not a Unix clock, or a wrong one): their stamp was not used
+    /// for the input timing (protocol v1; docs/PROTOCOL.md, "What sent_unix_ns is used for").
+    pub implausible_stamps: u64,
     /// Commands produced.
     pub commands: u64,
     /// Commands whose U differs from the previous command's: changes of U at the actuator
@@ -214,6 +218,12 @@ pub struct LawFigures {
 }
 
 impl CoreCounters {
+    /// A count that moves when something about the plant's side of the wire is to be logged
+    /// at once: the first implausible send stamp (logged once).
+    pub fn wire_events(&self) -> u64 {
+        self.implausible_stamps.min(1)
+    }
+
     /// The law's figures so far (NaN before two samples).
     pub fn law_figures(&self) -> LawFigures {
         let t = self.law_time_s;
@@ -355,39 +365,115 @@ impl InputTimeline {
         }
         self.u_sent = u;
     }
+
+    /// A command leaves now and reaches the plant at `arrival_s`: the plant applies commands
+    /// in order, so a pending switch took effect by then at the latest. A switch estimated
+    /// ahead of it (a bad estimate) is pulled back, so no pending switch outlives the commands
+    /// after it.
+    fn bound_pending(&mut self, arrival_s: Option<f64>) {
+        if let (Some((_, at)), Some(a)) = (&mut self.switch, arrival_s)
+            && a < *at
+        {
+            *at = a;
+        }
+    }
 }
 
+/// How far a sample's send stamp may say it was sent before the controller received it,
+/// beyond what the controller itself saw (wall ns): the network's delay and a queue behind a
+/// stall fit in it; a clock that is not a Unix clock, or is wrong by more, does not.
+pub const STAMP_MAX_AGE_NS: u64 = 1_000_000_000;
+/// How far a sample's send stamp may say it was sent after the controller received it (wall
+/// ns): two hosts' clocks disagree by that much at most when both are synchronised.
+pub const STAMP_MAX_SKEW_NS: u64 = 20_000_000;
+
 /// The plant's stream of samples in this session: its replay window, its first and last
-/// accepted samples.
+/// accepted samples, and what tells when a command reaches the plant (protocol v1: the plant
+/// does not say; docs/PROTOCOL.md, "What sent_unix_ns is used for").
 #[derive(Debug, Clone)]
 struct SampleStream {
     window: SessionWindow,
     /// A session's first sample has been accepted.
     started: bool,
     last: Option<LastSample>,
-    /// The first sample of the session: (plant time, send stamp), to convert wall to plant
-    /// time.
+    /// (plant time, send stamp) of the first sample of this session whose stamp agreed with
+    /// the controller's own observation; None after one that did not. The plant's rate on its
+    /// own clock, which is exact where the receipt times carry the loop's jitter.
     anchor: Option<(f64, u64)>,
     /// The last accepted sample's send stamp (unix ns).
     last_sent_unix_ns: u64,
+    /// (plant time, monotonic receipt) of the session's first sample: the plant's rate as the
+    /// controller sees it, on its own clock.
+    observed_anchor: Option<(f64, u64)>,
+    /// The last accepted sample's receipt (monotonic ns, the controller's).
+    last_received_ns: u64,
+    /// The last sample's stamp checked against its receipt (at the poll after it): Some(true)
+    /// it agreed, Some(false) it did not; None: not checked yet.
+    stamp_ok: Option<bool>,
 }
 
 impl SampleStream {
-    /// Plant seconds per wall nanosecond, from the send stamps of this session's samples
-    /// (the plant's own clock: no clock of ours enters).
-    fn plant_seconds_per_ns(&self) -> Option<f64> {
+    /// A new session's first sample, received at `now_ns`.
+    fn start_session(&mut self, t_s: f64, now_ns: u64) {
+        self.started = true;
+        self.anchor = None;
+        self.observed_anchor = Some((t_s, now_ns));
+    }
+
+    /// Check the last sample's stamp, once, at the poll at `now_ns` / `now_unix_ns` (the
+    /// controller's two clocks read together): the age its stamp gives must lie within
+    /// [`STAMP_MAX_SKEW_NS`] below and [`STAMP_MAX_AGE_NS`] above the age the controller saw
+    /// (from its receipt: the sample was sent before it was received). True when it did not
+    /// agree (counted by the caller).
+    fn check_stamp(&mut self, now_ns: u64, now_unix_ns: u64) -> bool {
+        let Some(l) = self.last else { return false };
+        if self.stamp_ok.is_some() {
+            return false;
+        }
+        let seen = i128::from(now_ns.saturating_sub(self.last_received_ns));
+        let stamped = i128::from(now_unix_ns) - i128::from(self.last_sent_unix_ns);
+        let ok = stamped >= seen - i128::from(STAMP_MAX_SKEW_NS)
+            && stamped <= seen + i128::from(STAMP_MAX_AGE_NS);
+        self.stamp_ok = Some(ok);
+        if !ok {
+            self.anchor = None;
+        } else if self.anchor.is_none() {
+            self.anchor = Some((l.plant_time_s, self.last_sent_unix_ns));
+        }
+        !ok
+    }
+
+    /// Plant seconds per wall nanosecond from the send stamps since the anchor (both checked).
+    fn stamped_rate(&self) -> Option<f64> {
         let (t0, u0) = self.anchor?;
         let l = self.last?;
         let wall = self.last_sent_unix_ns.checked_sub(u0)?;
         (wall > 0 && l.plant_time_s > t0).then(|| (l.plant_time_s - t0) / wall as f64)
     }
 
-    /// The plant time at which a command sent at `now_unix_ns` reaches the plant: the last
-    /// sample's plant time plus (now − its send stamp) in plant seconds.
-    fn arrival_s(&self, now_unix_ns: u64) -> Option<f64> {
-        let (l, rate) = (self.last?, self.plant_seconds_per_ns()?);
-        let delay_s = now_unix_ns.saturating_sub(self.last_sent_unix_ns) as f64 * rate;
-        Some(l.plant_time_s + delay_s)
+    /// Plant seconds per monotonic nanosecond of the controller, from the receipts.
+    fn observed_rate(&self) -> Option<f64> {
+        let (t0, r0) = self.observed_anchor?;
+        let l = self.last?;
+        let wall = self.last_received_ns.checked_sub(r0)?;
+        (wall > 0 && l.plant_time_s > t0).then(|| (l.plant_time_s - t0) / wall as f64)
+    }
+
+    /// The plant time at which a command sent at `now_ns` / `now_unix_ns` reaches the plant:
+    /// the last sample's plant time plus the time since it was sent, in plant seconds. Since
+    /// it was sent by its stamp when that agreed with the receipt; else since its receipt
+    /// (the receipt is later than the send by up to a tick: the switch is put that much
+    /// early).
+    fn arrival_s(&self, now_ns: u64, now_unix_ns: u64) -> Option<f64> {
+        let l = self.last?;
+        if self.stamp_ok == Some(true)
+            && let Some(rate) = self.stamped_rate()
+        {
+            let delay_s = now_unix_ns.saturating_sub(self.last_sent_unix_ns) as f64 * rate;
+            return Some(l.plant_time_s + delay_s);
+        }
+        let rate = self.observed_rate()?;
+        Some(l.plant_time_s + now_ns.saturating_sub(self.last_received_ns) as f64 * rate)
     }
 }
 
@@ -504,6 +590,9 @@ impl ControllerCore {
                 last: None,
                 anchor: None,
                 last_sent_unix_ns: 0,
+                observed_anchor: None,
+                last_received_ns: 0,
+                stamp_ok: None,
             },
             input: InputTimeline::new(),
             health: Health {
@@ -595,9 +684,8 @@ impl ControllerCore {
             // A new session (the first, or the plant started over): the filter starts from
             // its prior at the first sample's plant time.
             self.est.reset_to_prior(sample.plant_time_s);
-            self.stream.started = true;
+            self.stream.start_session(sample.plant_time_s, now_ns);
             self.counters.sessions += 1;
-            self.stream.anchor = Some((sample.plant_time_s, sample.sent_unix_ns));
             self.input.switch = None;
             self.law.actuator.restart_clock();
         }
@@ -661,6 +749,8 @@ impl ControllerCore {
         self.samples_since_poll += 1;
         self.health.last_valid_ns = Some(now_ns);
         self.stream.last_sent_unix_ns = sample.sent_unix_ns;
+        self.stream.last_received_ns = now_ns;
+        self.stream.stamp_ok = None;
         self.stream.last = Some(LastSample {
             seq: sample.seq,
             plant_time_s: sample.plant_time_s,
@@ -703,7 +793,7 @@ impl ControllerCore {
         consecutive_misses: u64,
     ) -> Command {
         let cmd = self.decide(now_ns, consecutive_misses);
-        self.note_sent(cmd.u_cal_cm2_s_k, now_unix_ns);
+        self.note_sent(cmd.u_cal_cm2_s_k, now_ns, now_unix_ns);
         cmd
     }
 
@@ -719,7 +809,7 @@ impl ControllerCore {
         applied_u_cal_cm2_s_k: f64,
     ) -> Command {
         let cmd = self.decide(now_ns, consecutive_misses);
-        self.note_sent(applied_u_cal_cm2_s_k, now_unix_ns);
+        self.note_sent(applied_u_cal_cm2_s_k, now_ns, now_unix_ns);
         cmd
     }
 
@@ -764,11 +854,16 @@ impl ControllerCore {
 
     /// The plant was sent `u_phys` at `now_unix_ns`: a change of U splits the interval after
     /// the last sample (see [`Self::poll_command`]).
-    fn note_sent(&mut self, u_phys: f64, now_unix_ns: u64) {
+    fn note_sent(&mut self, u_phys: f64, now_ns: u64, now_unix_ns: u64) {
+        if self.stream.check_stamp(now_ns, now_unix_ns) {
+            self.counters.implausible_stamps += 1;
+        }
+        let arrival = self.stream.arrival_s(now_ns, now_unix_ns);
+        self.input.bound_pending(arrival);
         let u_new = self.model.u_of(u_phys);
         if u_new != self.input.u_sent {
             self.counters.u_changes += 1;
-            self.input.switch_to(u_new, self.stream.arrival_s(now_unix_ns));
+            self.input.switch_to(u_new, arrival);
         }
     }
 
@@ -1101,6 +1196,52 @@ mod tests {
         assert_eq!(gaps, 0, "80 ms is within a 100 ms timeout");
         assert!(after <= faded * 1.01, "P22 {faded:e} → {after:e}: untouched");
         assert_eq!(run(0).0, 0, "0: the timeout is not known, nothing is assumed");
+    }
+
+    /// A plant stamping its monotonic clock (issue 22.1): its stamps are far from the
+    /// controller's wall clock, so a delay taken from them puts the first switch days ahead,
+    /// where it stayed pending and every later change of U was integrated as the U before it.
+    /// The stamps are refused (counted) and the receipts give the timing: each interval is
+    /// integrated with the U of the command sent at its start.
+    #[test]
+    fn a_pending_switch_never_blocks_the_later_ones() {
+        let ms = 1_000_000u64;
+        let unix0 = 1_700_000_000_000_000_000u64;
+        let mut c = core(ControlMode::Unfiltered);
+        let mut want = 0.0;
+        let mut last_u = None;
+        for k in 0..100u64 {
+            let mut b = [0u8; MAX_DATAGRAM];
+            let s = Sample {
+                seq: k,
+                plant_time_s: k as f64 * 0.1,
+                temperature_k: if k % 2 == 0 { 470.0 } else { 450.0 },
+                sent_unix_ns: k * ms,
+            };
+            let n = encode_sample(&s, None, &mut b);
+            c.handle_datagram(&b[..n], PLANT.into(), k * ms).unwrap();
+            if let Some(u) = last_u {
+                want += u * 0.1;
+            }
+            let cmd = c.poll_command(MonoNs(k * ms), UnixNs(unix0 + k * ms), 0);
+            last_u = Some(cmd.u_cal_cm2_s_k);
+        }
+        assert_eq!(c.counters().u_changes, 100, "the law changes U at every sample");
+        let got = c.counters().u_integral;
+        assert!((got - want).abs() < 1e-12, "∫U dt {got:e}, want {want:e}");
+        assert_eq!(c.counters().implausible_stamps, 100);
+    }
+
+    /// A switch estimated beyond the plant time its later commands reach the plant at is
+    /// pulled back to that: the plant applies commands in order.
+    #[test]
+    fn a_pending_switch_is_bounded_by_the_arrival_of_the_next_command() {
+        let mut t = InputTimeline::new();
+        t.switch_to(2.0, Some(1e9));
+        t.bound_pending(Some(5.0));
+        t.bound_pending(Some(7.0));
+        assert_eq!(t.interval_until(6.0), (1.0, 5.0));
+        assert_eq!(t.interval_until(7.0), (2.0, f64::NEG_INFINITY));
     }
 
     #[test]

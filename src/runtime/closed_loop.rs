@@ -204,6 +204,15 @@ pub struct PairSpec {
     pub controller_addr: SocketAddr,
     /// The key both sides sign with; None: unauthenticated.
     pub key: Option<Key>,
+    /// The plant's send stamp (`sent_unix_ns`) of a sample made at monotonic `ns`: by default
+    /// the virtual wall clock, [`unix_stamp`]; a test scripts a wrong one (a monotonic clock,
+    /// a clock wrong for a while).
+    pub plant_stamp: fn(u64) -> u64,
+}
+
+/// The plant's send stamp on the virtual wall clock: [`UNIX_OFFSET_NS`] plus monotonic ns.
+pub fn unix_stamp(ns: u64) -> u64 {
+    UNIX_OFFSET_NS + ns
 }
 
 impl PairSpec {
@@ -233,6 +242,7 @@ impl PairSpec {
             plant_addr: controller.plant,
             controller_addr: plant.controller,
             key,
+            plant_stamp: unix_stamp,
         }
     }
 
@@ -469,7 +479,7 @@ impl Pair {
         let t_k = k as f64 * self.spec.sample_period_s;
         self.plant.poll_timeout(t, t_k.min(self.plant_time_at(t)));
         self.plant.advance_to(t_k);
-        let sample = self.plant.make_sample(t, UNIX_OFFSET_NS + t);
+        let sample = self.plant.make_sample(t, (self.spec.plant_stamp)(t));
         let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
         d.len = protocol::encode_sample(&sample, self.spec.key.as_ref(), &mut d.buf);
         self.plant.mark_sent(sample.seq, t);

@@ -20,6 +20,7 @@ mod closed_loop;
 mod flood;
 mod hil;
 mod hil_estimator;
+mod input_timing;
 mod install;
 mod law;
 mod layers;

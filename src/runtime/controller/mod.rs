@@ -133,6 +133,16 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
              own fail-safe U meanwhile; the filter's covariance restarted"
         );
     }
+    if c.implausible_stamps > 0 && seen.implausible_stamps == 0 {
+        tracing::warn!(
+            clock_event = "implausible_stamps",
+            implausible_stamps = c.implausible_stamps,
+            "the plant's send stamps (sent_unix_ns) disagree with when its samples arrive (not \
+             a Unix clock, or a wrong one): when a change of U reaches the plant is taken from \
+             this controller's own receipts instead, and the stamps only while they agree \
+             (logged once)"
+        );
+    }
     *seen = *c;
 }
 

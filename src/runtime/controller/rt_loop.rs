@@ -261,8 +261,10 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             let periodic = self.snapshot_every > 0 && tick % self.snapshot_every == 0;
             let mode_changed = reasons != last_reasons;
             let c = self.tick.core().counters();
-            // Each of these is logged at once (FILTER_EVENT=restart, inflation, command_gap).
-            let filter_events = c.filter_failures + c.consistency_inflations + c.command_gaps;
+            // Each of these is logged at once (FILTER_EVENT=restart, inflation, command_gap;
+            // the first implausible send stamp, the peer's wire events: `wire_events`).
+            let filter_events =
+                c.filter_failures + c.consistency_inflations + c.command_gaps + c.wire_events();
             let filter_event = filter_events != last_filter_events;
             if periodic || mode_changed || filter_event {
                 last_reasons = reasons;
