@@ -10,7 +10,10 @@ use crate::core::control::{Actuator, BangBang, ControlMode};
 use crate::core::estimator::{Estimate, Estimator};
 use crate::core::model::Model;
 use crate::core::model::cstr::Cstr;
-use crate::core::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
+use crate::core::protocol::{
+    self, Command, Key, MAX_DATAGRAM, Mode, Negotiation, PlantState, Plausibility, ReadBack,
+    Reject, RejectCounts, Sample, VersionSetting,
+};
 use crate::core::session::SessionWindow;
 use crate::core::time::{MonoNs, UnixNs};
 
@@ -139,6 +142,11 @@ pub struct CoreSettings {
     /// a while, which the filter cannot know: it restarts from its estimate with P(0) at the
     /// next sample, so that the measurements, not the wrong input, steer it back.
     pub plant_command_timeout_ns: u64,
+    /// `protocol.version`: which version it speaks and accepts.
+    pub version: VersionSetting,
+    /// Sent in every version-2 command: the plant goes to its fail-safe U if no further
+    /// command comes within this (monotonic ns; 0: its own timeout alone).
+    pub plant_fail_safe_after_ns: u64,
 }
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
@@ -189,6 +197,17 @@ pub struct CoreCounters {
     /// observation of when it came (not a Unix clock, or a wrong one): their stamp was not used
     /// for the input timing (protocol v1; docs/PROTOCOL.md, "What sent_unix_ns is used for").
     pub implausible_stamps: u64,
+    /// The version of the plant's last accepted sample (None: none yet).
+    pub peer_version: Option<u8>,
+    /// Samples that carried the plant's read-back (version 2).
+    pub readback_samples: u64,
+    /// What the plant last said it does with U (version 2; None: never said).
+    pub plant_state: Option<PlantState>,
+    /// Changes of `plant_state` (the first report included).
+    pub plant_mode_changes: u64,
+    /// Read-backs in which the plant, following commands, applied a U other than the one of
+    /// the command it names (an actuator fault an operator must see).
+    pub actuator_mismatches: u64,
     /// Commands produced.
     pub commands: u64,
     /// Commands whose U differs from the previous command's: changes of U at the actuator
@@ -219,9 +238,13 @@ pub struct LawFigures {
 
 impl CoreCounters {
     /// A count that moves when something about the plant's side of the wire is to be logged
-    /// at once: the first implausible send stamp (logged once).
+    /// at once: the first implausible send stamp, the version the plant speaks, a change of
+    /// the plant's mode, the first actuator mismatch.
     pub fn wire_events(&self) -> u64 {
         self.implausible_stamps.min(1)
+            + u64::from(self.peer_version.unwrap_or(0))
+            + self.plant_mode_changes
+            + self.actuator_mismatches.min(1)
     }
 
     /// The law's figures so far (NaN before two samples).
@@ -564,7 +587,14 @@ pub struct ControllerCore {
     last_inconsistency: Option<crate::core::consistency::Inconsistency>,
     cmd_seq: u64,
     counters: CoreCounters,
+    negotiation: Negotiation,
+    /// (seq, U) of the recent commands, by seq modulo the length: what a read-back's
+    /// `applied_seq` is checked against.
+    sent_u: [(u64, f64); SENT_RING],
 }
+
+/// Commands remembered for the actuator check (a read-back names a recent one).
+const SENT_RING: usize = 128;
 
 impl ControllerCore {
     /// A core started at monotonic time `now_ns`, in fail-safe until the first valid sample.
@@ -579,6 +609,7 @@ impl ControllerCore {
             ControlMode::OpenLoop => model.u_of(s.open_loop_u_cal_cm2_s_k),
             _ => law.u_desired[0],
         };
+        let s_version = s.version;
         ControllerCore {
             s,
             est,
@@ -607,6 +638,8 @@ impl ControllerCore {
             last_inconsistency: None,
             cmd_seq: 0,
             counters: CoreCounters::default(),
+            negotiation: Negotiation::new(s_version),
+            sent_u: [(u64::MAX, 0.0); SENT_RING],
         }
     }
 
@@ -628,12 +661,37 @@ impl ControllerCore {
         if src != self.s.plant {
             return Err(Reject::Source);
         }
-        let sample = protocol::decode_sample(buf, self.s.key.as_ref())?;
+        let frame = protocol::decode_frame(buf, self.s.key.as_ref())?;
+        self.negotiation.check(frame.version)?;
+        let protocol::Message::Sample(sample) = frame.message else {
+            return Err(Reject::WrongKind);
+        };
         protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
         self.sequence(&sample)?;
         self.gate(&sample)?;
-        self.use_sample(&sample, now_ns);
+        self.use_sample(&sample, frame.readback.as_ref(), now_ns);
+        self.negotiation.accepted(frame.version);
+        self.counters.peer_version = Some(frame.version);
         Ok(())
+    }
+
+    /// A version-2 sample's read-back: the plant's mode, and the U it applied against the U
+    /// of the command it names.
+    fn note_readback(&mut self, r: &ReadBack) {
+        self.counters.readback_samples += 1;
+        if self.counters.plant_state != Some(r.plant_state) {
+            self.counters.plant_state = Some(r.plant_state);
+            self.counters.plant_mode_changes += 1;
+        }
+        let (seq, u) = self.sent_u[(r.applied_seq % SENT_RING as u64) as usize];
+        // Following commands, the plant applies the commanded U exactly (the f64 travels
+        // bit for bit); in its own modes it applies its own U.
+        if r.plant_state == PlantState::Commanded
+            && seq == r.applied_seq
+            && u.to_bits() != r.u_cal_cm2_s_k.to_bits()
+        {
+            self.counters.actuator_mismatches += 1;
+        }
     }
 
     /// The innovation test (see [`InnovationGate`]); not applied to a session's first sample.
@@ -676,7 +734,7 @@ impl ControllerCore {
         Ok(())
     }
 
-    fn use_sample(&mut self, sample: &Sample, now_ns: u64) {
+    fn use_sample(&mut self, sample: &Sample, readback: Option<&ReadBack>, now_ns: u64) {
         let y = self.model.x2_of_temperature(sample.temperature_k);
         // The previous sample of this session (None at a session's first).
         let previous = self.stream.last.filter(|_| self.stream.started);
@@ -689,8 +747,21 @@ impl ControllerCore {
             self.input.switch = None;
             self.law.actuator.restart_clock();
         }
-        let (u_before, switch_at) = self.input.interval_until(sample.plant_time_s);
-        let u_sent = self.input.u_sent;
+        let (mut u_before, mut switch_at) = self.input.interval_until(sample.plant_time_s);
+        let mut u_sent = self.input.u_sent;
+        if let Some(r) = readback {
+            // Version 2: the plant says what it applied; nothing is inferred.
+            self.note_readback(r);
+            self.input.switch = None;
+            self.input.unknown = false;
+            u_sent = self.model.u_of(r.u_cal_cm2_s_k);
+            let since_start = previous.is_none_or(|p| r.u_since_s > p.plant_time_s);
+            (u_before, switch_at) = if since_start {
+                (self.model.u_of(r.u_start_cal_cm2_s_k), r.u_since_s)
+            } else {
+                (u_sent, f64::NEG_INFINITY)
+            };
+        }
         if std::mem::take(&mut self.input.unknown) && previous.is_some() {
             // The plant went its own way during the gap (`CoreSettings::
             // plant_command_timeout_ns`): keep the estimate, forget the confidence.
@@ -816,7 +887,12 @@ impl ControllerCore {
     /// The health update and the command of this tick (the input timeline not yet told).
     fn decide(&mut self, now_ns: u64, consecutive_misses: u64) -> Command {
         if self.input.command_at(now_ns, self.s.plant_command_timeout_ns) {
-            self.counters.command_gaps += 1;
+            if self.negotiation.peer() == Some(protocol::VERSION_2) {
+                // The plant's read-back will say what it applied over the gap.
+                self.input.unknown = false;
+            } else {
+                self.counters.command_gaps += 1;
+            }
         }
         if self.samples_since_poll > 1 {
             self.counters.catch_up_ticks += 1;
@@ -855,6 +931,7 @@ impl ControllerCore {
     /// The plant was sent `u_phys` at `now_unix_ns`: a change of U splits the interval after
     /// the last sample (see [`Self::poll_command`]).
     fn note_sent(&mut self, u_phys: f64, now_ns: u64, now_unix_ns: u64) {
+        self.sent_u[(self.cmd_seq % SENT_RING as u64) as usize] = (self.cmd_seq, u_phys);
         if self.stream.check_stamp(now_ns, now_unix_ns) {
             self.counters.implausible_stamps += 1;
         }
@@ -865,6 +942,18 @@ impl ControllerCore {
             self.counters.u_changes += 1;
             self.input.switch_to(u_new, arrival);
         }
+    }
+
+    /// Encode `cmd` into `out` in the version this controller speaks now (version 2 with the
+    /// plant's fail-safe deadline), signed with `key`; the datagram's length.
+    pub fn encode_command(
+        &self,
+        cmd: &Command,
+        key: Option<&Key>,
+        out: &mut [u8; MAX_DATAGRAM],
+    ) -> usize {
+        let v = self.negotiation.speak();
+        protocol::encode_command_as(v, cmd, self.s.plant_fail_safe_after_ns, key, out)
     }
 
     /// The command to send on shutdown: fail-safe, so the plant goes safe at once.
@@ -977,6 +1066,8 @@ mod tests {
             plausibility: Plausibility { temperature_min_k: 250.0, temperature_max_k: 800.0 },
             sample_timeout_ns: 500_000_000,
             plant_command_timeout_ns: 0,
+            version: VersionSetting::V1,
+            plant_fail_safe_after_ns: 0,
             max_consecutive_misses: 5,
             filter_recovery_samples: 3,
             filter_max_failures: 1,

@@ -11,7 +11,8 @@ use crate::core::model::Model;
 use crate::core::model::cstr::Cstr;
 use crate::core::noise::Noise;
 use crate::core::protocol::{
-    self, Command, CommandLimits, Key, Mode, Reject, RejectCounts, Sample,
+    self, Command, CommandLimits, Key, MAX_DATAGRAM, Mode, Negotiation, PlantState, ReadBack,
+    Reject, RejectCounts, Sample, VersionSetting,
 };
 use crate::core::session::SessionWindow;
 
@@ -56,6 +57,8 @@ pub struct PlantSettings {
     pub initial_u_cal_cm2_s_k: f64,
     /// Largest RK4 step, plant seconds.
     pub max_step_s: f64,
+    /// `protocol.version`: which version it speaks and accepts.
+    pub version: VersionSetting,
 }
 
 /// Counters of the plant.
@@ -71,6 +74,9 @@ pub struct PlantCounters {
     pub timeouts: u64,
     /// Controller sessions seen (its sequence numbers started over).
     pub sessions: u64,
+    /// Commands that set a deadline for the fail-safe (version 2's `fail_safe_after_ns`)
+    /// shorter than the plant's own timeout.
+    pub deadlines_set: u64,
 }
 
 const RTT_SLOTS: usize = 4096;
@@ -94,11 +100,22 @@ pub struct PlantCore {
     /// Parameter steps still to come: (plant time, parameter index, value), in time order.
     steps: Vec<(f64, usize, f64)>,
     next_step: usize,
+    negotiation: Negotiation,
+    /// U at the previous sample (the start of the next sample's interval).
+    u_start: f64,
+    /// Plant time since which U has been `u_phys`.
+    u_since_s: f64,
+    /// The last command's deadline for the fail-safe, ns (0: none).
+    deadline_ns: u64,
+    /// The read-back of the last sample made.
+    readback: ReadBack,
 }
 
 impl PlantCore {
     /// A plant in state (c, T) = `x0` (dimensionless) at plant time 0, started at `now_ns`.
     pub fn new(s: PlantSettings, model: Cstr, x0: Vector2<f64>, noise: Noise, now_ns: u64) -> Self {
+        let u0 = s.initial_u_cal_cm2_s_k;
+        let version = s.version;
         PlantCore {
             u_phys: s.initial_u_cal_cm2_s_k,
             s,
@@ -115,6 +132,17 @@ impl PlantCore {
             counters: PlantCounters::default(),
             steps: Vec::new(),
             next_step: 0,
+            negotiation: Negotiation::new(version),
+            u_start: u0,
+            u_since_s: 0.0,
+            deadline_ns: 0,
+            readback: ReadBack {
+                applied_seq: 0,
+                u_cal_cm2_s_k: u0,
+                u_since_s: 0.0,
+                u_start_cal_cm2_s_k: u0,
+                plant_state: PlantState::Initial,
+            },
         }
     }
 
@@ -196,18 +224,27 @@ impl PlantCore {
         if src != self.s.controller {
             return Err(Reject::Source);
         }
-        let cmd = protocol::decode_command(buf, self.s.key.as_ref())?;
+        let frame = protocol::decode_frame(buf, self.s.key.as_ref())?;
+        self.negotiation.check(frame.version)?;
+        let protocol::Message::Command(cmd) = frame.message else {
+            return Err(Reject::WrongKind);
+        };
         protocol::check_command(&cmd, &self.s.limits)?;
         // A restarted controller counts from 1 again: a new session (`crate::core::session`).
         self.window.check(cmd.seq, false)?;
         self.counters.sessions = self.window.sessions();
+        self.negotiation.accepted(frame.version);
         self.apply(&cmd, now_ns, t_s);
+        self.deadline_ns = frame.fail_safe_after_ns;
+        if self.deadline_ns > 0 && self.deadline_ns < self.s.command_timeout_ns {
+            self.counters.deadlines_set += 1;
+        }
         Ok(self.round_trip(cmd.reply_to, now_ns))
     }
 
     fn apply(&mut self, cmd: &Command, now_ns: u64, t_s: f64) {
         self.advance_to(t_s);
-        self.u_phys = cmd.u_cal_cm2_s_k;
+        self.set_u(cmd.u_cal_cm2_s_k);
         self.mode = PlantMode::Commanded;
         self.last_cmd_ns = now_ns;
         self.last_cmd_seq = Some(cmd.seq);
@@ -227,14 +264,32 @@ impl PlantCore {
         }
     }
 
+    /// U becomes `u` from the current plant time on (the read-back notes a change).
+    fn set_u(&mut self, u: f64) {
+        if u.to_bits() != self.u_phys.to_bits() {
+            self.u_since_s = self.t_s;
+        }
+        self.u_phys = u;
+    }
+
+    /// The command timeout in force: the plant's own, or the last command's deadline when
+    /// that is shorter (never longer: the plant's own limit stands).
+    fn timeout_ns(&self) -> u64 {
+        match self.deadline_ns {
+            0 => self.s.command_timeout_ns,
+            d => d.min(self.s.command_timeout_ns),
+        }
+    }
+
     /// Check the command timeout at `now_ns`; true if the plant just went fail-safe.
     pub fn poll_timeout(&mut self, now_ns: u64, t_s: f64) -> bool {
         if self.mode != PlantMode::TimedOut
-            && now_ns.saturating_sub(self.last_cmd_ns) > self.s.command_timeout_ns
+            && now_ns.saturating_sub(self.last_cmd_ns) > self.timeout_ns()
         {
             self.advance_to(t_s);
             self.mode = PlantMode::TimedOut;
-            self.u_phys = self.s.fail_safe_u_cal_cm2_s_k;
+            self.set_u(self.s.fail_safe_u_cal_cm2_s_k);
+            self.deadline_ns = 0;
             self.counters.timeouts += 1;
             // A controller that comes back starts a new session.
             self.window.reset();
@@ -257,7 +312,44 @@ impl PlantCore {
         };
         self.sent[(self.seq % RTT_SLOTS as u64) as usize] = (self.seq, sent_ns, false);
         self.seq += 1;
+        self.readback = ReadBack {
+            applied_seq: self.last_cmd_seq.unwrap_or(0),
+            u_cal_cm2_s_k: self.u_phys,
+            u_since_s: self.u_since_s,
+            u_start_cal_cm2_s_k: self.u_start,
+            plant_state: match self.mode {
+                PlantMode::Initial => PlantState::Initial,
+                PlantMode::Commanded => PlantState::Commanded,
+                PlantMode::TimedOut => PlantState::FailSafe,
+            },
+        };
+        self.u_start = self.u_phys;
         s
+    }
+
+    /// The read-back of the last sample made (what version 2 sends with it).
+    pub fn readback(&self) -> ReadBack {
+        self.readback
+    }
+
+    /// Encode sample `s` (the last made) into `out` in the version this plant speaks now,
+    /// signed with `key`; the datagram's length.
+    pub fn encode_sample(
+        &self,
+        s: &Sample,
+        key: Option<&Key>,
+        out: &mut [u8; MAX_DATAGRAM],
+    ) -> usize {
+        if self.negotiation.speak() == protocol::VERSION_2 {
+            protocol::encode_sample_v2(s, &self.readback, key, out)
+        } else {
+            protocol::encode_sample(s, key, out)
+        }
+    }
+
+    /// The version of the controller's last accepted command (None: none yet).
+    pub fn peer_version(&self) -> Option<u8> {
+        self.negotiation.peer()
     }
 
     /// Re-stamp when sample `seq` was sent (monotonic ns), for its round trip.
@@ -323,6 +415,7 @@ mod tests {
             fail_safe_u_cal_cm2_s_k: 1.5e-3,
             initial_u_cal_cm2_s_k: 5e-4,
             max_step_s: 0.025,
+            version: VersionSetting::V1,
         };
         let x0 = m.to_state(3.531e-7, 440.91);
         PlantCore::new(s, m, x0, Noise::new(NoiseModel::None {}, m.psi, 350.0, 1), 0)
@@ -416,5 +509,69 @@ mod tests {
         // A restarted controller (seq from 1 again) takes over.
         cmd(&mut p, 1, 0, 0.0, 2_000_000_100, 2.0).unwrap();
         assert_eq!(p.mode(), PlantMode::Commanded);
+    }
+
+    /// Version 2's read-back: the U at the previous sample, the U now and since when, the
+    /// command applied and the mode; a command's deadline shortens the timeout, never
+    /// lengthens it.
+    #[test]
+    fn the_read_back_says_what_was_applied_over_the_interval() {
+        let mut p = plant();
+        p.s.version = VersionSetting::Auto;
+        p.negotiation = Negotiation::new(VersionSetting::Auto);
+        p.make_sample(0, 0);
+        let rb = p.readback();
+        assert_eq!(
+            (rb.plant_state, rb.applied_seq, rb.u_cal_cm2_s_k),
+            (PlantState::Initial, 0, 5e-4)
+        );
+        p.advance_to(0.1);
+        p.make_sample(1, 0);
+        // A command part-way through the next interval.
+        let mut b = [0u8; MAX_DATAGRAM];
+        let c = Command { seq: 1, reply_to: 1, u_cal_cm2_s_k: 1e-3, mode: Mode::Normal };
+        let n = protocol::encode_command_v2(&c, 50_000_000, None, &mut b);
+        p.handle_datagram(&b[..n], CTRL.into(), 10, 0.13).unwrap();
+        assert_eq!(p.peer_version(), Some(2));
+        p.advance_to(0.2);
+        p.make_sample(20, 0);
+        let rb = p.readback();
+        assert_eq!(rb.u_start_cal_cm2_s_k, 5e-4);
+        assert_eq!((rb.u_since_s, rb.u_cal_cm2_s_k), (0.13, 1e-3));
+        assert_eq!((rb.plant_state, rb.applied_seq), (PlantState::Commanded, 1));
+        // The next interval: no change.
+        p.advance_to(0.3);
+        p.make_sample(30, 0);
+        assert_eq!(p.readback().u_start_cal_cm2_s_k, 1e-3);
+        assert_eq!(p.readback().u_since_s, 0.13);
+        // 50 ms without a command (not the plant's 1 s): its fail-safe, from then on.
+        assert!(!p.poll_timeout(50_000_010, 0.35));
+        assert!(p.poll_timeout(50_000_011, 0.35));
+        p.advance_to(0.4);
+        p.make_sample(40, 0);
+        let rb = p.readback();
+        assert_eq!(
+            (rb.plant_state, rb.u_since_s, rb.u_cal_cm2_s_k),
+            (PlantState::FailSafe, 0.35, 1.5e-3)
+        );
+        assert_eq!(p.counters().deadlines_set, 1);
+        // In auto it speaks what the controller spoke: version 2 here.
+        let mut out = [0u8; MAX_DATAGRAM];
+        let s = Sample { seq: 4, plant_time_s: 0.4, temperature_k: 450.0, sent_unix_ns: 0 };
+        assert_eq!(p.encode_sample(&s, None, &mut out), protocol::V2_LEN);
+    }
+
+    #[test]
+    fn a_plant_set_to_version_2_refuses_version_1_commands_and_one_set_to_1_version_2() {
+        let mut p = plant();
+        p.negotiation = Negotiation::new(VersionSetting::V2);
+        assert_eq!(cmd(&mut p, 1, 0, 1e-3, 10, 0.0), Err(Reject::OldVersion));
+        assert_eq!(p.counters().rejected.get(Reject::OldVersion), 1);
+        let mut p = plant();
+        let mut b = [0u8; MAX_DATAGRAM];
+        let c = Command { seq: 1, reply_to: 0, u_cal_cm2_s_k: 1e-3, mode: Mode::Normal };
+        let n = protocol::encode_command_v2(&c, 0, None, &mut b);
+        assert_eq!(p.handle_datagram(&b[..n], CTRL.into(), 10, 0.0), Err(Reject::Version));
+        assert_eq!(p.u(), 5e-4);
     }
 }

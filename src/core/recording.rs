@@ -699,8 +699,8 @@ mod tests {
 
     /// docs/CONFIG.md gives the queue's memory per event.
     #[test]
-    fn an_event_is_at_most_208_bytes() {
+    fn an_event_is_at_most_248_bytes() {
         let n = std::mem::size_of::<RecEvent>();
-        assert!(n <= 208 && n > 160, "{n}");
+        assert!(n <= 248 && n > 200, "{n}");
     }
 }

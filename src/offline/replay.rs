@@ -217,9 +217,9 @@ fn describe(bytes: &[u8], key: Option<&Key>) -> String {
     }
 }
 
-fn encode(cmd: &Command, key: Option<&Key>) -> Vec<u8> {
+fn encode(core: &ControllerCore, cmd: &Command, key: Option<&Key>) -> Vec<u8> {
     let mut out = [0u8; MAX_DATAGRAM];
-    let n = protocol::encode_command(cmd, key, &mut out);
+    let n = core.encode_command(cmd, key, &mut out);
     out[..n].to_vec()
 }
 
@@ -296,7 +296,7 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                         UnixNs(p.unix_ns),
                         p.consecutive_misses,
                     );
-                    let bytes = encode(&cmd, key.as_ref());
+                    let bytes = encode(&core, &cmd, key.as_ref());
                     out.commands += 1;
                     if bytes != p.bytes() {
                         out.mismatch = Some(Mismatch {
@@ -326,7 +326,7 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                 Record::Event(ev) => {
                     // The final command (the decoder makes no other kind of event record).
                     let cmd = core.shutdown_command();
-                    let bytes = encode(&cmd, key.as_ref());
+                    let bytes = encode(&core, &cmd, key.as_ref());
                     out.commands += 1;
                     if bytes != ev.bytes() {
                         out.mismatch = Some(Mismatch {

@@ -40,7 +40,7 @@ use crate::core::estimator::Estimate;
 pub use crate::core::faults::{ExecDelay, Stall};
 use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults, TestHooks, TimingFaults};
 use crate::core::plant::{PlantCore, PlantMode};
-use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
+use crate::core::protocol::{Command, Key, MAX_DATAGRAM};
 use crate::core::tick::{Align, Tick, TickCounters, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::controller::{ControllerConfig, ControllerSetup};
@@ -481,7 +481,7 @@ impl Pair {
         self.plant.advance_to(t_k);
         let sample = self.plant.make_sample(t, (self.spec.plant_stamp)(t));
         let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
-        d.len = protocol::encode_sample(&sample, self.spec.key.as_ref(), &mut d.buf);
+        d.len = self.plant.encode_sample(&sample, self.spec.key.as_ref(), &mut d.buf);
         self.plant.mark_sent(sample.seq, t);
         let fate = self.uplink.send(t, d);
         let x = self.plant.state();
@@ -543,7 +543,7 @@ impl Pair {
         let sent = t.saturating_add(self.spec.exec_ns).saturating_add(extra);
         let cmd = self.tick.poll_command(MonoNs(sent), UnixNs(UNIX_OFFSET_NS + sent));
         let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
-        d.len = protocol::encode_command(&cmd, self.spec.key.as_ref(), &mut d.buf);
+        d.len = self.tick.core().encode_command(&cmd, self.spec.key.as_ref(), &mut d.buf);
         self.downlink.send(sent, d);
         let record = self.tick.finish_tick(&cmd, MonoNs(sent));
         self.ticks.push(TickLog { record, command: cmd, counters: *self.tick.core().counters() });

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::core::config::{ConfigError, PlantSpec, Validator, parse_json, require_fields};
 use crate::core::faults::FaultQueue;
 use crate::core::noise::{Noise, NoiseModel};
-use crate::core::protocol::{self, CommandLimits, Key, MAX_DATAGRAM};
+use crate::core::protocol::{CommandLimits, Key, MAX_DATAGRAM};
 use crate::runtime::files::read_file;
 use crate::runtime::net::{self, Endpoint};
 use crate::runtime::os;
@@ -68,6 +68,8 @@ pub struct PlantConfig {
     pub key_file: Option<PathBuf>,
     /// Faults injected into the sample stream.
     pub faults: Faults,
+    /// The wire protocol: `version` 1, 2 or `"auto"` (docs/PROTOCOL.md).
+    pub protocol: crate::core::protocol::ProtocolSpec,
     /// Logging.
     pub log: crate::runtime::service::LogSpec,
     /// Real-time options of the plant's thread (same fields as the controller's `rt`; the
@@ -96,6 +98,7 @@ impl Default for PlantConfig {
             stats_interval_s: 10.0,
             key_file: None,
             faults: Faults::default(),
+            protocol: crate::core::protocol::ProtocolSpec::default(),
             log: crate::runtime::service::LogSpec::default(),
             rt: crate::runtime::os::RtSpec {
                 prefault_stack_kib: 0,
@@ -197,6 +200,7 @@ impl PlantConfig {
             fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
             initial_u_cal_cm2_s_k: self.initial_u_cal_cm2_s_k,
             max_step_s: self.sample_period_s / f64::from(self.plant.substeps.max(1)),
+            version: self.protocol.version,
         }
     }
 
@@ -321,6 +325,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let stats_every_ns = (cfg.stats_interval_s * 1e9) as u64;
     let mut next_stats_ns = start + stats_every_ns;
     let mut k: u64 = 0;
+    let mut peer_version = None;
     loop {
         if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
             break;
@@ -370,7 +375,16 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         }
         let sample = core.make_sample(now, os::realtime_now_unix_ns());
         let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
-        p.len = protocol::encode_sample(&sample, key.as_ref(), &mut p.buf);
+        p.len = core.encode_sample(&sample, key.as_ref(), &mut p.buf);
+        if core.peer_version() != peer_version {
+            peer_version = core.peer_version();
+            tracing::info!(
+                peer_version = peer_version.unwrap_or(0),
+                protocol_version = cfg.protocol.version.describe(),
+                "the controller speaks protocol version {}",
+                peer_version.unwrap_or(0)
+            );
+        }
         // The round trip starts when the datagram leaves, not before the plant's own work.
         core.mark_sent(sample.seq, os::monotonic_now_ns());
         let went = faults

@@ -117,7 +117,7 @@ fn every_reason_the_core_returns_is_counted_once_per_rejection() {
             (with(101, &|b| b.resize(73, 0)), PLANT.into(), Err(Reject::Length)),
             (Vec::new(), PLANT.into(), Err(Reject::Length)),
             (with(101, &|b| b[0] = b'X'), PLANT.into(), Err(Reject::Magic)),
-            (with(101, &|b| b[4] = 2), PLANT.into(), Err(Reject::Version)),
+            (with(101, &|b| b[4] = 3), PLANT.into(), Err(Reject::Version)),
             (with(101, &|b| b[5] = 3), PLANT.into(), Err(Reject::Kind)),
             (with(101, &|b| b[7] = 0x80), PLANT.into(), Err(Reject::Flags)),
             // The tag flag disagrees with the length: truncated tag, trailing junk.
@@ -193,7 +193,9 @@ fn every_reason_the_core_returns_is_counted_once_per_rejection() {
         assert_eq!(c.counters().rejected.total(), errors);
         assert_eq!(c.counters().sessions, 1, "no rejected datagram started a session");
     }
-    let mut all: Vec<&str> = Reject::ALL.iter().map(|r| r.as_str()).collect();
+    // `old_version` needs a core set to version 2: tests/it/protocol_v2.rs.
+    let mut all: Vec<&str> =
+        Reject::ALL.iter().filter(|r| **r != Reject::OldVersion).map(|r| r.as_str()).collect();
     all.sort_unstable();
     let got: Vec<&str> = seen.keys().copied().collect();
     assert_eq!(got, all, "every reason reached");
@@ -500,6 +502,7 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
                 fail_safe_u_cal_cm2_s_k: upper,
                 initial_u_cal_cm2_s_k: 0.0,
                 max_step_s: 0.025,
+                version: Default::default(),
             },
             m,
             m.to_state(3.531e-7, 460.91),

@@ -271,7 +271,7 @@ fn garbage(g: Garbage, last: u64, gated: u64, key: Option<&Key>, rng: &mut Rng) 
         }
         Garbage::Version => {
             let mut b = base();
-            b[4] = rng.pick(&[0u8, 2, 3, 0x7F, 0xFF]);
+            b[4] = rng.pick(&[0u8, 4, 3, 0x7F, 0xFF]);
             b
         }
         Garbage::Kind => {

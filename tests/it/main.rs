@@ -30,6 +30,8 @@ mod newcomer;
 mod no_alloc;
 mod outputs;
 mod paper;
+mod peer;
+mod protocol_v2;
 mod recorder;
 mod recorder_hil;
 mod robust;

@@ -4,7 +4,7 @@
 use hmac::{Hmac, Mac};
 use sha2::Sha256;
 
-use super::{DATAGRAM_LEN, Reject, TAG_LEN};
+use super::{Reject, TAG_LEN};
 
 type HmacSha256 = Hmac<Sha256>;
 
@@ -107,13 +107,13 @@ impl Key {
         self.len == 0
     }
 
-    pub(super) fn tag(&self, body: &[u8; DATAGRAM_LEN]) -> [u8; TAG_LEN] {
+    pub(super) fn tag(&self, body: &[u8]) -> [u8; TAG_LEN] {
         let mut mac = self.mac.clone();
         mac.update(body);
         mac.finalize().into_bytes().into()
     }
 
-    pub(super) fn verify(&self, body: &[u8; DATAGRAM_LEN], tag: &[u8]) -> Result<(), Reject> {
+    pub(super) fn verify(&self, body: &[u8], tag: &[u8]) -> Result<(), Reject> {
         let mut mac = self.mac.clone();
         mac.update(body);
         // Constant-time comparison, so the tag cannot be guessed byte by byte from timing.

@@ -1,8 +1,9 @@
-//! Wire protocol between the controller and the plant simulator.
+//! Wire protocol between the controller and the plant simulator, versions 1 and 2.
 //!
 //! One UDP datagram carries one message. Every multi-byte field is little-endian and every `f64`
-//! is IEEE-754 binary64. A datagram is a fixed 40-byte body, optionally followed by a 32-byte
-//! HMAC-SHA256 tag over the body (flag bit 0 says the tag is there):
+//! is IEEE-754 binary64. A datagram is a fixed body (40 bytes in version 1, 80 in version 2),
+//! optionally followed by a 32-byte HMAC-SHA256 tag over the body (flag bit 0 says the tag is
+//! there). Version 1:
 //!
 //! ```text
 //! 0..4   magic "CSTR"      4 version = 1     5 kind: 1 = sample, 2 = command
@@ -11,6 +12,17 @@
 //! command: 16..24 reply_to (u64)      24..32 u_cal_cm2_s_k (f64)  32 mode (u8)  33..40 zero
 //! 40..72 HMAC-SHA256(key, bytes 0..40), only when flag bit 0 is set
 //! ```
+//!
+//! Version 2 (byte 4 = 2) keeps bytes 0..40 as they are and adds, before the tag:
+//!
+//! ```text
+//! sample : 40..48 applied_seq (u64)  48..56 u_now (f64)  56..64 u_since_s (f64)
+//!          64..72 u_start (f64)      72 plant_mode (u8)  73..80 zero
+//! command: 40..48 fail_safe_after_ns (u64)  48..80 zero
+//! 80..112 HMAC-SHA256(key, bytes 0..80), only when flag bit 0 is set
+//! ```
+//!
+//! [`version`] holds the receiver's choice between them (`protocol.version`: 1, 2 or auto).
 //!
 //! The full specification, written for someone implementing a peer in another language, is in
 //! `docs/PROTOCOL.md`.
@@ -26,34 +38,43 @@
 //! - this file: the codec (layout, [`encode`], [`decode`]);
 //! - [`key`]: the HMAC-SHA256 key and key files;
 //! - [`reject`]: why a datagram was not acted on, the counts, and the receivers' own checks;
-//! - [`replay`]: the anti-replay window.
+//! - [`replay`]: the anti-replay window;
+//! - [`version`]: which version to speak and accept.
 
 #![forbid(unsafe_code)]
 
 pub mod key;
 pub mod reject;
 pub mod replay;
+pub mod version;
 
 pub use key::{Key, KeyError, MAX_KEY_LEN};
 pub use reject::{
     CommandLimits, Plausibility, Reject, RejectCounts, check_command, check_sample_plausible,
 };
 pub use replay::ReplayWindow;
+pub use version::{Negotiation, ProtocolSpec, VersionSetting};
 
-/// Length of a datagram without a tag.
+/// Length of a version-1 datagram without a tag.
 pub const DATAGRAM_LEN: usize = 40;
-/// Length of a datagram with the HMAC-SHA256 tag appended.
+/// Length of a version-1 datagram with the HMAC-SHA256 tag appended.
 pub const TAGGED_LEN: usize = 72;
+/// Length of a version-2 datagram without a tag.
+pub const V2_LEN: usize = 80;
+/// Length of a version-2 datagram with the tag.
+pub const V2_TAGGED_LEN: usize = V2_LEN + TAG_LEN;
 /// The largest datagram the protocol defines; receive buffers need one more byte to detect
 /// oversize datagrams (a datagram longer than the buffer is silently truncated by the OS).
-pub const MAX_DATAGRAM: usize = 72;
+pub const MAX_DATAGRAM: usize = V2_TAGGED_LEN;
 /// Length of the HMAC-SHA256 tag.
 pub const TAG_LEN: usize = TAGGED_LEN - DATAGRAM_LEN;
 
 /// Bytes 0..4 of every datagram.
 pub const MAGIC: [u8; 4] = *b"CSTR";
-/// The only protocol version this module speaks.
+/// Protocol version 1 (byte 4).
 pub const VERSION: u8 = 1;
+/// Protocol version 2: the sample carries the plant's read-back (byte 4).
+pub const VERSION_2: u8 = 2;
 /// `kind` byte of a sample (plant → controller).
 pub const KIND_SAMPLE: u8 = 1;
 /// `kind` byte of a command (controller → plant).
@@ -63,6 +84,70 @@ pub const FLAG_TAG: u16 = 1;
 
 const MODE_NORMAL: u8 = 0;
 const MODE_FAIL_SAFE: u8 = 1;
+
+/// What the plant is doing with U, as its version-2 sample says (byte 72).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PlantState {
+    /// 0: applying its initial U; no command applied yet.
+    Initial,
+    /// 1: following commands: U is the one of command `applied_seq`.
+    Commanded,
+    /// 2: its own fail-safe U, after no command for its command timeout.
+    FailSafe,
+    /// 3: holding the last commanded U after it lost the link (a plant that holds rather than
+    /// going fail-safe; `cstrctl plant` does not).
+    Held,
+}
+
+impl PlantState {
+    /// The byte on the wire.
+    pub const fn byte(self) -> u8 {
+        match self {
+            PlantState::Initial => 0,
+            PlantState::Commanded => 1,
+            PlantState::FailSafe => 2,
+            PlantState::Held => 3,
+        }
+    }
+
+    /// Its name in logs (`PLANT_MODE=`).
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            PlantState::Initial => "initial",
+            PlantState::Commanded => "commanded",
+            PlantState::FailSafe => "fail-safe",
+            PlantState::Held => "held",
+        }
+    }
+
+    fn from_byte(b: u8) -> Option<Self> {
+        Some(match b {
+            0 => PlantState::Initial,
+            1 => PlantState::Commanded,
+            2 => PlantState::FailSafe,
+            3 => PlantState::Held,
+            _ => return None,
+        })
+    }
+}
+
+/// What the plant applied over the interval that ends at a version-2 sample: from its previous
+/// sample (plant time `t0`) to this one (`t1`) U was `u_start` until `u_since_s`, then `u_now`
+/// (`u_since_s <= t0`: `u_now` throughout).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReadBack {
+    /// `seq` of the command whose U is applied (0 with no command applied).
+    pub applied_seq: u64,
+    /// U applied at the sample, cal/(cm² s K); finite, not negative.
+    pub u_cal_cm2_s_k: f64,
+    /// Plant time since which `u_now` has been applied unchanged, s; finite, not after the
+    /// sample.
+    pub u_since_s: f64,
+    /// U applied at the plant's previous sample (the start of the interval), cal/(cm² s K).
+    pub u_start_cal_cm2_s_k: f64,
+    /// Why that U.
+    pub plant_state: PlantState,
+}
 
 /// A temperature measurement from the plant (kind 1).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -108,32 +193,56 @@ pub enum Message {
     Command(Command),
 }
 
-fn header(kind: u8, seq: u64) -> [u8; DATAGRAM_LEN] {
-    let mut body = [0u8; DATAGRAM_LEN];
+/// The body of either version: 80 bytes, of which version 1 uses the first 40.
+type Body = [u8; V2_LEN];
+
+fn header(version: u8, kind: u8, seq: u64) -> Body {
+    let mut body = [0u8; V2_LEN];
     body[0..4].copy_from_slice(&MAGIC);
-    body[4] = VERSION;
+    body[4] = version;
     body[5] = kind;
     // Flags stay 0 here; `seal` sets the tag bit, because the tag covers the flags too.
     body[8..16].copy_from_slice(&seq.to_le_bytes());
     body
 }
 
-/// Writes `body` (plus flag and tag when keyed) into `out` and returns the datagram length.
-fn seal(mut body: [u8; DATAGRAM_LEN], key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
+/// Writes the first `len` bytes of `body` (plus flag and tag when keyed) into `out` and returns
+/// the datagram length.
+fn seal(mut body: Body, len: usize, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
     // Zero the tail so that a caller who sends the whole buffer by mistake leaks nothing stale.
     out.fill(0);
     match key {
         None => {
-            out[..DATAGRAM_LEN].copy_from_slice(&body);
-            DATAGRAM_LEN
+            out[..len].copy_from_slice(&body[..len]);
+            len
         }
         Some(key) => {
             body[6..8].copy_from_slice(&FLAG_TAG.to_le_bytes());
-            out[..DATAGRAM_LEN].copy_from_slice(&body);
-            out[DATAGRAM_LEN..TAGGED_LEN].copy_from_slice(&key.tag(&body));
-            TAGGED_LEN
+            out[..len].copy_from_slice(&body[..len]);
+            out[len..len + TAG_LEN].copy_from_slice(&key.tag(&body[..len]));
+            len + TAG_LEN
         }
     }
+}
+
+fn sample_body(version: u8, s: &Sample) -> Body {
+    let mut body = header(version, KIND_SAMPLE, s.seq);
+    body[16..24].copy_from_slice(&s.plant_time_s.to_le_bytes());
+    body[24..32].copy_from_slice(&s.temperature_k.to_le_bytes());
+    body[32..40].copy_from_slice(&s.sent_unix_ns.to_le_bytes());
+    body
+}
+
+fn command_body(version: u8, c: &Command) -> Body {
+    let mut body = header(version, KIND_COMMAND, c.seq);
+    body[16..24].copy_from_slice(&c.reply_to.to_le_bytes());
+    body[24..32].copy_from_slice(&c.u_cal_cm2_s_k.to_le_bytes());
+    body[32] = match c.mode {
+        Mode::Normal => MODE_NORMAL,
+        Mode::FailSafe => MODE_FAIL_SAFE,
+    };
+    // Bytes 33..40 are reserved and stay zero.
+    body
 }
 
 /// Encodes a sample into `out`, tagged when `key` is given; returns the datagram length (40 or 72).
@@ -142,25 +251,59 @@ fn seal(mut body: [u8; DATAGRAM_LEN], key: Option<&Key>, out: &mut [u8; MAX_DATA
 /// receiver will reject it. Validate with [`decode`]'s rules (or the caller's limits) before
 /// sending if that matters.
 pub fn encode_sample(s: &Sample, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
-    let mut body = header(KIND_SAMPLE, s.seq);
-    body[16..24].copy_from_slice(&s.plant_time_s.to_le_bytes());
-    body[24..32].copy_from_slice(&s.temperature_k.to_le_bytes());
-    body[32..40].copy_from_slice(&s.sent_unix_ns.to_le_bytes());
-    seal(body, key, out)
+    seal(sample_body(VERSION, s), DATAGRAM_LEN, key, out)
+}
+
+/// Encodes a version-2 sample, with the plant's read-back; returns the datagram length (80 or
+/// 112). Like [`encode_sample`], it does not validate.
+pub fn encode_sample_v2(
+    s: &Sample,
+    rb: &ReadBack,
+    key: Option<&Key>,
+    out: &mut [u8; MAX_DATAGRAM],
+) -> usize {
+    let mut body = sample_body(VERSION_2, s);
+    body[40..48].copy_from_slice(&rb.applied_seq.to_le_bytes());
+    body[48..56].copy_from_slice(&rb.u_cal_cm2_s_k.to_le_bytes());
+    body[56..64].copy_from_slice(&rb.u_since_s.to_le_bytes());
+    body[64..72].copy_from_slice(&rb.u_start_cal_cm2_s_k.to_le_bytes());
+    body[72] = rb.plant_state.byte();
+    seal(body, V2_LEN, key, out)
 }
 
 /// Encodes a command into `out`, tagged when `key` is given; returns the datagram length (40 or
 /// 72). Like [`encode_sample`], it does not validate; use [`check_command`] before sending.
 pub fn encode_command(c: &Command, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> usize {
-    let mut body = header(KIND_COMMAND, c.seq);
-    body[16..24].copy_from_slice(&c.reply_to.to_le_bytes());
-    body[24..32].copy_from_slice(&c.u_cal_cm2_s_k.to_le_bytes());
-    body[32] = match c.mode {
-        Mode::Normal => MODE_NORMAL,
-        Mode::FailSafe => MODE_FAIL_SAFE,
-    };
-    // Bytes 33..40 are reserved and stay zero.
-    seal(body, key, out)
+    seal(command_body(VERSION, c), DATAGRAM_LEN, key, out)
+}
+
+/// Encodes a version-2 command: the plant is to go to its fail-safe U if no further command
+/// comes within `fail_safe_after_ns` of this one (0: its own command timeout alone). Returns
+/// the datagram length (80 or 112).
+pub fn encode_command_v2(
+    c: &Command,
+    fail_safe_after_ns: u64,
+    key: Option<&Key>,
+    out: &mut [u8; MAX_DATAGRAM],
+) -> usize {
+    let mut body = command_body(VERSION_2, c);
+    body[40..48].copy_from_slice(&fail_safe_after_ns.to_le_bytes());
+    seal(body, V2_LEN, key, out)
+}
+
+/// Encodes a command in `version` (1 or 2; anything else is 1).
+pub fn encode_command_as(
+    version: u8,
+    c: &Command,
+    fail_safe_after_ns: u64,
+    key: Option<&Key>,
+    out: &mut [u8; MAX_DATAGRAM],
+) -> usize {
+    if version == VERSION_2 {
+        encode_command_v2(c, fail_safe_after_ns, key, out)
+    } else {
+        encode_command(c, key, out)
+    }
 }
 
 /// Encodes either kind of message; see [`encode_sample`] and [`encode_command`].
@@ -171,15 +314,34 @@ pub fn encode(m: &Message, key: Option<&Key>, out: &mut [u8; MAX_DATAGRAM]) -> u
     }
 }
 
-fn u64_at(body: &[u8; DATAGRAM_LEN], at: usize) -> u64 {
+fn u64_at(body: &[u8], at: usize) -> u64 {
     let mut b = [0u8; 8];
-    // Only called with constant offsets ≤ 32, so the range is always inside the 40-byte body.
+    // Only called with constant offsets inside the body its version has (checked first).
     b.copy_from_slice(&body[at..at + 8]);
     u64::from_le_bytes(b)
 }
 
-fn f64_at(body: &[u8; DATAGRAM_LEN], at: usize) -> f64 {
+fn f64_at(body: &[u8], at: usize) -> f64 {
     f64::from_bits(u64_at(body, at))
+}
+
+/// A decoded datagram with what its version adds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Frame {
+    /// Its version, 1 or 2.
+    pub version: u8,
+    /// The message.
+    pub message: Message,
+    /// A version-2 sample's read-back.
+    pub readback: Option<ReadBack>,
+    /// A version-2 command's `fail_safe_after_ns` (0: none; always 0 in version 1).
+    pub fail_safe_after_ns: u64,
+}
+
+/// Decodes and validates one datagram of either version, dropping what version 2 adds (see
+/// [`decode_frame`]).
+pub fn decode(buf: &[u8], key: Option<&Key>) -> Result<Message, Reject> {
+    decode_frame(buf, key).map(|f| f.message)
 }
 
 /// Decodes and validates one datagram.
@@ -187,47 +349,51 @@ fn f64_at(body: &[u8; DATAGRAM_LEN], at: usize) -> f64 {
 /// Checks run in this order, and the first failure is the reason returned, so that the reason is
 /// the most specific one available:
 ///
-/// 1. length is 40 or 72, else [`Reject::Length`];
-/// 2. magic, version, kind ([`Reject::Magic`], [`Reject::Version`], [`Reject::Kind`]);
+/// 1. length is 40, 72, 80 or 112, else [`Reject::Length`];
+/// 2. magic, version (1 or 2), kind ([`Reject::Magic`], [`Reject::Version`], [`Reject::Kind`]);
 /// 3. no flag bit other than bit 0 ([`Reject::Flags`]);
-/// 4. flag bit 0 agrees with the length, else [`Reject::Length`] — a 72-byte datagram without the
-///    flag, or a 40-byte one with it, is the wrong length for the header it carries (a truncated
-///    tag or trailing junk), so it is a length error, not an unknown flag;
+/// 4. the length agrees with the version (40 or 72 for 1, 80 or 112 for 2) and flag bit 0 with
+///    it, else [`Reject::Length`] — a datagram with a truncated tag or trailing junk is the wrong
+///    length for the header it carries, so it is a length error, not an unknown flag;
 /// 5. the tag: with a key, untagged is [`Reject::TagMissing`] and a tag that fails constant-time
 ///    verification is [`Reject::TagInvalid`]; without a key, tagged is [`Reject::TagUnexpected`].
 ///    The tag is checked before any field so that nothing from an unauthenticated datagram is
 ///    interpreted (and a forged datagram cannot probe the field checks);
 /// 6. fields: for a command the reserved bytes ([`Reject::Reserved`]) and the mode
-///    ([`Reject::Mode`]); then for both kinds finiteness ([`Reject::NonFinite`]) and sign
-///    ([`Reject::OutOfRange`]: negative plant time or negative U; `-0.0` is not negative).
+///    ([`Reject::Mode`]); for a version-2 sample its reserved bytes and its plant mode
+///    ([`Reject::Mode`]); then for both kinds finiteness ([`Reject::NonFinite`]) and range
+///    ([`Reject::OutOfRange`]: negative plant time or negative U; `-0.0` is not negative; a
+///    read-back's `u_since_s` after its sample).
 ///
 /// `key` says what this receiver requires: `Some` means only correctly tagged datagrams are
-/// accepted, `None` means only untagged ones are.
-pub fn decode(buf: &[u8], key: Option<&Key>) -> Result<Message, Reject> {
-    if buf.len() != DATAGRAM_LEN && buf.len() != TAGGED_LEN {
+/// accepted, `None` means only untagged ones are. Which versions a receiver accepts is its
+/// own policy ([`Negotiation`]).
+pub fn decode_frame(buf: &[u8], key: Option<&Key>) -> Result<Frame, Reject> {
+    if ![DATAGRAM_LEN, TAGGED_LEN, V2_LEN, V2_TAGGED_LEN].contains(&buf.len()) {
         return Err(Reject::Length);
     }
-    let Some((body, tag)) = buf.split_first_chunk::<DATAGRAM_LEN>() else {
-        return Err(Reject::Length);
-    };
-    if body[0..4] != MAGIC {
+    if buf[0..4] != MAGIC {
         return Err(Reject::Magic);
     }
-    if body[4] != VERSION {
-        return Err(Reject::Version);
-    }
-    let kind = body[5];
+    let version = buf[4];
+    let body_len = match version {
+        VERSION => DATAGRAM_LEN,
+        VERSION_2 => V2_LEN,
+        _ => return Err(Reject::Version),
+    };
+    let kind = buf[5];
     if kind != KIND_SAMPLE && kind != KIND_COMMAND {
         return Err(Reject::Kind);
     }
-    let flags = u16::from_le_bytes([body[6], body[7]]);
+    let flags = u16::from_le_bytes([buf[6], buf[7]]);
     if flags & !FLAG_TAG != 0 {
         return Err(Reject::Flags);
     }
     let tagged = flags & FLAG_TAG != 0;
-    if tagged != (tag.len() == TAG_LEN) {
+    if buf.len() != body_len + if tagged { TAG_LEN } else { 0 } {
         return Err(Reject::Length);
     }
+    let (body, tag) = buf.split_at(body_len);
     match (key, tagged) {
         (Some(_), false) => return Err(Reject::TagMissing),
         (None, true) => return Err(Reject::TagUnexpected),
@@ -236,23 +402,65 @@ pub fn decode(buf: &[u8], key: Option<&Key>) -> Result<Message, Reject> {
     }
 
     let seq = u64_at(body, 8);
+    let mut frame = Frame {
+        version,
+        message: Message::Sample(Sample {
+            seq,
+            plant_time_s: 0.0,
+            temperature_k: 0.0,
+            sent_unix_ns: 0,
+        }),
+        readback: None,
+        fail_safe_after_ns: 0,
+    };
     if kind == KIND_SAMPLE {
+        let readback = if version == VERSION_2 {
+            if body[73..80].iter().any(|&b| b != 0) {
+                return Err(Reject::Reserved);
+            }
+            let Some(plant_state) = PlantState::from_byte(body[72]) else {
+                return Err(Reject::Mode);
+            };
+            Some(ReadBack {
+                applied_seq: u64_at(body, 40),
+                u_cal_cm2_s_k: f64_at(body, 48),
+                u_since_s: f64_at(body, 56),
+                u_start_cal_cm2_s_k: f64_at(body, 64),
+                plant_state,
+            })
+        } else {
+            None
+        };
         let plant_time_s = f64_at(body, 16);
         let temperature_k = f64_at(body, 24);
-        if !plant_time_s.is_finite() || !temperature_k.is_finite() {
+        let finite = |r: &ReadBack| {
+            r.u_cal_cm2_s_k.is_finite()
+                && r.u_since_s.is_finite()
+                && r.u_start_cal_cm2_s_k.is_finite()
+        };
+        if !plant_time_s.is_finite()
+            || !temperature_k.is_finite()
+            || !readback.is_none_or(|r| finite(&r))
+        {
             return Err(Reject::NonFinite);
         }
-        if plant_time_s < 0.0 {
+        let in_range = |r: &ReadBack| {
+            r.u_cal_cm2_s_k >= 0.0 && r.u_start_cal_cm2_s_k >= 0.0 && r.u_since_s <= plant_time_s
+        };
+        if plant_time_s < 0.0 || !readback.is_none_or(|r| in_range(&r)) {
             return Err(Reject::OutOfRange);
         }
-        Ok(Message::Sample(Sample {
+        frame.message = Message::Sample(Sample {
             seq,
             plant_time_s,
             temperature_k,
             sent_unix_ns: u64_at(body, 32),
-        }))
+        });
+        frame.readback = readback;
     } else {
-        if body[33..40].iter().any(|&b| b != 0) {
+        if body[33..40].iter().any(|&b| b != 0)
+            || (version == VERSION_2 && body[48..80].iter().any(|&b| b != 0))
+        {
             return Err(Reject::Reserved);
         }
         let mode = match body[32] {
@@ -267,8 +475,13 @@ pub fn decode(buf: &[u8], key: Option<&Key>) -> Result<Message, Reject> {
         if u_cal_cm2_s_k < 0.0 {
             return Err(Reject::OutOfRange);
         }
-        Ok(Message::Command(Command { seq, reply_to: u64_at(body, 16), u_cal_cm2_s_k, mode }))
+        frame.message =
+            Message::Command(Command { seq, reply_to: u64_at(body, 16), u_cal_cm2_s_k, mode });
+        if version == VERSION_2 {
+            frame.fail_safe_after_ns = u64_at(body, 40);
+        }
     }
+    Ok(frame)
 }
 
 /// [`decode`] for a receiver of samples (the controller): a valid command is
@@ -431,7 +644,7 @@ mod tests {
             (0, b'X', Reject::Magic),
             (3, b'r', Reject::Magic),
             (4, 0, Reject::Version),
-            (4, 2, Reject::Version),
+            (4, 3, Reject::Version),
             (5, 0, Reject::Kind),
             (5, 3, Reject::Kind),
             (6, 0b10, Reject::Flags),
@@ -789,5 +1002,152 @@ mod tests {
             }
         }
 
+    }
+
+    // Version 2, computed with Python 3's struct and hmac modules, not with this code:
+    //   s = struct.pack('<4sBBHQddQQdddB7s', b'CSTR', 2, 1, 0, 42, 12.5, 350.25,
+    //                   1700000000123456789, 7, 0.0125, 12.45, 0.0005, 1, bytes(7))
+    //   (and with flags 1, + hmac.new(key, s, hashlib.sha256).digest())
+    //   c = struct.pack('<4sBBHQQdB7sQ32s', b'CSTR', 2, 2, 1, 7, 42, 0.0125, 0, bytes(7),
+    //                   250_000_000, bytes(32)); c += hmac.new(key, c, hashlib.sha256).digest()
+    const V2_SAMPLE_UNTAGGED_HEX: &str = "43535452020100002a0000000000000000000000000029400000000000e4\
+                                          754015cd853dfe9c971707000000000000009a9999999999893f666666\
+                                          6666e62840fca9f1d24d62403f0100000000000000";
+    const V2_SAMPLE_TAGGED_HEX: &str = "43535452020101002a0000000000000000000000000029400000000000e475\
+                                        4015cd853dfe9c971707000000000000009a9999999999893f6666666666e6\
+                                        2840fca9f1d24d62403f0100000000000000ed1eaa840deedf9ba3cf6121be\
+                                        a2a06af2e910ca6fc9df93b90f1a685ea0f88f";
+    const V2_COMMAND_TAGGED_HEX: &str = "435354520202010007000000000000002a000000000000009a99999999998\
+                                         93f000000000000000080b2e60e0000000000000000000000000000000000\
+                                         00000000000000000000000000000000000000c264237437b876b7f049a2b\
+                                         8c48795450e66389fde538010abc6bd11b03bac4e";
+
+    fn readback() -> ReadBack {
+        ReadBack {
+            applied_seq: 7,
+            u_cal_cm2_s_k: 0.0125,
+            u_since_s: 12.45,
+            u_start_cal_cm2_s_k: 0.0005,
+            plant_state: PlantState::Commanded,
+        }
+    }
+
+    fn enc_v2_sample(key: Option<&Key>) -> Vec<u8> {
+        let mut out = [0u8; MAX_DATAGRAM];
+        let n = encode_sample_v2(&sample(), &readback(), key, &mut out);
+        out[..n].to_vec()
+    }
+
+    fn enc_v2_command(key: Option<&Key>) -> Vec<u8> {
+        let mut out = [0u8; MAX_DATAGRAM];
+        let n = encode_command_v2(&command(), 250_000_000, key, &mut out);
+        out[..n].to_vec()
+    }
+
+    #[test]
+    fn v2_test_vectors_match_python() {
+        let k = key();
+        assert_eq!(enc_v2_sample(None), hex(V2_SAMPLE_UNTAGGED_HEX));
+        assert_eq!(enc_v2_sample(Some(&k)), hex(V2_SAMPLE_TAGGED_HEX));
+        assert_eq!(enc_v2_command(Some(&k)), hex(V2_COMMAND_TAGGED_HEX));
+        let want = Frame {
+            version: 2,
+            message: Message::Sample(sample()),
+            readback: Some(readback()),
+            fail_safe_after_ns: 0,
+        };
+        assert_eq!(decode_frame(&hex(V2_SAMPLE_UNTAGGED_HEX), None), Ok(want));
+        assert_eq!(decode_frame(&hex(V2_SAMPLE_TAGGED_HEX), Some(&k)), Ok(want));
+        assert_eq!(
+            decode_frame(&hex(V2_COMMAND_TAGGED_HEX), Some(&k)),
+            Ok(Frame {
+                version: 2,
+                message: Message::Command(command()),
+                readback: None,
+                fail_safe_after_ns: 250_000_000,
+            })
+        );
+        // Version 1 decodes to the same frame without what version 2 adds.
+        assert_eq!(
+            decode_frame(&hex(SAMPLE_UNTAGGED_HEX), None),
+            Ok(Frame { version: 1, readback: None, ..want })
+        );
+        // The v1 bytes are the first 40 of the v2 body but for the version byte.
+        let (v1, v2) = (hex(SAMPLE_UNTAGGED_HEX), hex(V2_SAMPLE_UNTAGGED_HEX));
+        assert_eq!((&v1[..4], &v1[5..40]), (&v2[..4], &v2[5..40]));
+    }
+
+    #[test]
+    fn v2_rejections_name_what_was_wrong() {
+        let good = enc_v2_sample(None);
+        let with = |at: usize, v: u8| {
+            let mut b = good.clone();
+            b[at] = v;
+            decode_frame(&b, None)
+        };
+        assert_eq!(with(72, 4), Err(Reject::Mode), "plant mode 4");
+        assert_eq!(with(79, 1), Err(Reject::Reserved));
+        // A v2 header on a v1 length and the reverse: the wrong length for the version.
+        assert_eq!(decode_frame(&good[..DATAGRAM_LEN], None), Err(Reject::Length));
+        let mut v1_long = good.clone();
+        v1_long[4] = 1;
+        assert_eq!(decode_frame(&v1_long, None), Err(Reject::Length));
+        for n in [41, 79, 81, 111, 113] {
+            let mut b = good.clone();
+            b.resize(n, 0);
+            assert_eq!(decode_frame(&b, None), Err(Reject::Length), "len {n}");
+        }
+        let field = |at: usize, x: f64| {
+            let mut b = good.clone();
+            b[at..at + 8].copy_from_slice(&x.to_le_bytes());
+            decode_frame(&b, None)
+        };
+        assert_eq!(field(48, f64::NAN), Err(Reject::NonFinite));
+        assert_eq!(field(56, f64::INFINITY), Err(Reject::NonFinite));
+        assert_eq!(field(64, -1e-3), Err(Reject::OutOfRange));
+        assert_eq!(field(48, -1e-3), Err(Reject::OutOfRange));
+        assert_eq!(field(56, 12.6), Err(Reject::OutOfRange), "a change after the sample");
+        let cmd = enc_v2_command(None);
+        let mut b = cmd.clone();
+        b[60] = 1;
+        assert_eq!(decode_frame(&b, None), Err(Reject::Reserved));
+        // A tag over a v2 body covers all 80 bytes: any one changed fails.
+        let k = key();
+        let tagged = enc_v2_sample(Some(&k));
+        for at in [8, 40, 72, 79] {
+            let mut b = tagged.clone();
+            b[at] ^= 1;
+            assert_eq!(decode_frame(&b, Some(&k)), Err(Reject::TagInvalid), "byte {at}");
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn v2_round_trips_and_never_panics(
+            seq: u64, t in 0.0..1e6f64, temp in 200.0..900.0f64, sent: u64, applied: u64,
+            u in 0.0..1.0f64, back in 0.0..1e3f64, u0 in 0.0..1.0f64, m in 0u8..4,
+            cut in 0usize..=MAX_DATAGRAM, flip in 0usize..MAX_DATAGRAM, keyed: bool,
+        ) {
+            let k = key();
+            let key = keyed.then_some(&k);
+            let s = Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns: sent };
+            let rb = ReadBack {
+                applied_seq: applied,
+                u_cal_cm2_s_k: u,
+                u_since_s: t - back,
+                u_start_cal_cm2_s_k: u0,
+                plant_state: PlantState::from_byte(m).unwrap(),
+            };
+            let mut out = [0u8; MAX_DATAGRAM];
+            let n = encode_sample_v2(&s, &rb, key, &mut out);
+            let f = decode_frame(&out[..n], key).unwrap();
+            prop_assert_eq!(f.message, Message::Sample(s));
+            prop_assert_eq!(f.readback, Some(rb));
+            // Anything cut or flipped decodes or is refused, never panics.
+            let mut b = out;
+            b[flip] ^= 0x5a;
+            let _ = decode_frame(&b[..cut.min(n)], key);
+            let _ = decode_frame(&b[..n], key);
+        }
     }
 }

@@ -12,8 +12,11 @@ use super::{Command, Sample};
 /// names.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, thiserror::Error)]
 pub enum Reject {
-    /// Not 40 or 72 bytes long, or the length disagrees with flag bit 0.
-    #[error("datagram length is not 40 or 72 bytes or disagrees with the tag flag")]
+    /// Not one of the lengths of docs/PROTOCOL.md (40 or 72 bytes in version 1, 80 or 112
+    /// in version 2), or the length disagrees with the version or flag bit 0.
+    #[error(
+        "datagram length is not 40, 72, 80 or 112 bytes or disagrees with the version or the tag flag"
+    )]
     Length,
     /// Bytes 0..4 are not `CSTR`.
     #[error("bad magic")]
@@ -66,11 +69,15 @@ pub enum Reject {
     /// Older than the newest message already applied.
     #[error("stale message")]
     Stale,
+    /// A version-1 datagram while the receiver is configured for version 2 only
+    /// (`protocol.version: 2`): never silently downgraded.
+    #[error("protocol version 1 refused (protocol.version is 2)")]
+    OldVersion,
 }
 
 impl Reject {
     /// Number of variants.
-    pub const COUNT: usize = 18;
+    pub const COUNT: usize = 19;
 
     /// Every variant, in declaration order, so that `ALL[r.index()] == r`.
     pub const ALL: [Reject; Reject::COUNT] = [
@@ -92,6 +99,7 @@ impl Reject {
         Reject::Innovation,
         Reject::Replay,
         Reject::Stale,
+        Reject::OldVersion,
     ];
 
     /// Position in [`Reject::ALL`], for table lookups.
@@ -121,6 +129,7 @@ impl Reject {
             Reject::Innovation => "innovation",
             Reject::Replay => "replay",
             Reject::Stale => "stale",
+            Reject::OldVersion => "old_version",
         }
     }
 }

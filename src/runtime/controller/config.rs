@@ -105,6 +105,12 @@ pub struct ControllerConfig {
     /// sent the plant fail-safe on its own, so the filter restarts its covariance at the next
     /// sample (`core::controller::CoreSettings::plant_command_timeout_ns`). 0: not known.
     pub plant_command_timeout_ms: u64,
+    /// Sent in every version-2 command: the plant is to go fail-safe when no further command
+    /// comes within this, ms (0: its own `command_timeout_ms` alone; a plant never waits
+    /// longer than its own).
+    pub plant_fail_safe_after_ms: u64,
+    /// The wire protocol: `version` 1, 2 or `"auto"` (docs/PROTOCOL.md).
+    pub protocol: crate::core::protocol::ProtocolSpec,
     /// This many consecutive deadline misses: fail-safe (0: never).
     pub max_consecutive_misses: u64,
     /// Good samples after a filter failure before leaving fail-safe.
@@ -155,6 +161,8 @@ impl Default for ControllerConfig {
             control: ControlSpec::default(),
             sample_timeout_ms: 500,
             plant_command_timeout_ms: 1000,
+            plant_fail_safe_after_ms: 0,
+            protocol: crate::core::protocol::ProtocolSpec::default(),
             max_consecutive_misses: 10,
             filter_recovery_samples: 20,
             fail_safe_u_cal_cm2_s_k: None,
@@ -220,6 +228,7 @@ impl ControllerConfig {
             );
         }
         v.int_range("plant_command_timeout_ms", self.plant_command_timeout_ms, 0, 3_600_000);
+        v.int_range("plant_fail_safe_after_ms", self.plant_fail_safe_after_ms, 0, 3_600_000);
         v.int_range("max_consecutive_misses", self.max_consecutive_misses, 0, 1_000_000);
         v.int_range("filter_recovery_samples", u64::from(self.filter_recovery_samples), 1, 100_000);
         if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
@@ -335,6 +344,8 @@ impl ControllerSetup {
             },
             sample_timeout_ns: c.sample_timeout_ms * 1_000_000,
             plant_command_timeout_ns: c.plant_command_timeout_ms * 1_000_000,
+            version: c.protocol.version,
+            plant_fail_safe_after_ns: c.plant_fail_safe_after_ms * 1_000_000,
             max_consecutive_misses: c.max_consecutive_misses,
             filter_recovery_samples: c.filter_recovery_samples,
             filter_max_failures: c.filter.failures.max_failures,

@@ -33,7 +33,7 @@ use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
 pub use crate::core::faults::TestHooks;
 use crate::core::model::cstr::Cstr;
-use crate::core::protocol::Key;
+use crate::core::protocol::{Key, PlantState};
 use crate::core::tick::Tick;
 use crate::runtime::clock::{Faulty, FaultySocket, OsClock};
 pub use crate::runtime::os::RtSpec;
@@ -131,6 +131,41 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
             temperature_hat_k = model.temperature(s.estimate.x[1]),
             "no command for longer than the plant's command timeout: the plant applied its \
              own fail-safe U meanwhile; the filter's covariance restarted"
+        );
+    }
+    if c.peer_version != seen.peer_version {
+        tracing::info!(
+            peer_version = c.peer_version.unwrap_or(0),
+            "the plant speaks protocol version {}",
+            c.peer_version.unwrap_or(0)
+        );
+    }
+    if c.plant_state != seen.plant_state
+        && let Some(m) = c.plant_state
+    {
+        let own = matches!(m, PlantState::FailSafe | PlantState::Held);
+        if own {
+            tracing::warn!(
+                plant_mode = m.as_str(),
+                plant_mode_changes = c.plant_mode_changes,
+                "the plant reports it applies its own U ({}), not this controller's commands",
+                m.as_str()
+            );
+        } else {
+            tracing::info!(
+                plant_mode = m.as_str(),
+                plant_mode_changes = c.plant_mode_changes,
+                "the plant reports mode {}",
+                m.as_str()
+            );
+        }
+    }
+    if c.actuator_mismatches > 0 && seen.actuator_mismatches == 0 {
+        tracing::error!(
+            actuator_event = "mismatch",
+            actuator_mismatches = c.actuator_mismatches,
+            "actuator fault: the plant reports applying a U other than the one this controller \
+             commanded (read-back of protocol version 2; logged once, counted in the stats)"
         );
     }
     if c.implausible_stamps > 0 && seen.implausible_stamps == 0 {

@@ -19,7 +19,7 @@ pub use crate::core::controller::Reconfig;
 use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
 use crate::core::deadline::DeadlineStats;
 use crate::core::estimator::Estimate;
-use crate::core::protocol::{self, Key, MAX_DATAGRAM};
+use crate::core::protocol::{Key, MAX_DATAGRAM};
 pub use crate::core::tick::{Tick, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
 pub use crate::runtime::clock::Clock;
@@ -236,7 +236,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             let (poll, poll_unix) = self.now();
             let misses = self.tick.consecutive_misses();
             let cmd = self.tick.poll_command(poll, poll_unix);
-            let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
+            let n = self.tick.core().encode_command(&cmd, self.key.as_ref(), &mut out);
             if self.socket.send_to(&out[..n], self.plant).is_err() {
                 counters.send_errors += 1;
             }
@@ -284,7 +284,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         }
         if self.final_fail_safe {
             let cmd = self.tick.core_mut().shutdown_command();
-            let n = protocol::encode_command(&cmd, self.key.as_ref(), &mut out);
+            let n = self.tick.core().encode_command(&cmd, self.key.as_ref(), &mut out);
             if let Some(rec) = self.recorder.as_mut() {
                 let mut ev = RecEvent::new(EventKind::Shutdown, self.tick.ticks());
                 ev.set_bytes(&out[..n]);
@@ -410,7 +410,7 @@ mod tests {
                     temperature_k: 460.0,
                     sent_unix_ns: clock.unix_at(at),
                 };
-                let n = protocol::encode_sample(&s, None, &mut buf);
+                let n = crate::core::protocol::encode_sample(&s, None, &mut buf);
                 socket.deliver(at, cfg.plant, &buf[..n]);
             }
         });

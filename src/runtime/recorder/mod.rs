@@ -64,7 +64,7 @@ pub struct RecorderSpec {
     pub max_file_bytes: u64,
     /// Files kept in `dir` (the oldest beyond are deleted).
     pub max_files: u32,
-    /// Capacity of the queue from the real-time thread, events (each at most 208 bytes).
+    /// Capacity of the queue from the real-time thread, events (each at most 248 bytes).
     pub queue_capacity: usize,
 }
 

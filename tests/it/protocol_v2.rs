@@ -1,0 +1,199 @@
+//! Protocol version 2 on the in-memory loop (`Pair`, the real codec both ways): the versions
+//! interoperate as `protocol.version` says, and the filter integrates each interval with the
+//! U the plant reports it applied. Each event below is run under both versions against the
+//! same run without it (same seed): under version 2 the estimate's error after it is no
+//! larger than without it; under version 1 (the U inferred) it is.
+
+use cstrctl::core::control::ControlMode;
+use cstrctl::core::faults::Faults;
+use cstrctl::core::protocol::{PlantState, Reject, VersionSetting};
+use cstrctl::offline::scenario::{CaseSpec, HilSpec, configs_for};
+use cstrctl::runtime::closed_loop::{Pair, PairSpec, Stall};
+use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup};
+use cstrctl::runtime::plant::PlantConfig;
+
+const MS: u64 = 1_000_000;
+
+use VersionSetting::{Auto, V1, V2};
+
+/// The configs `cstrctl hil` runs a filtered case of `duration_s` with (×100, a sample and a
+/// tick every 1 ms of wall time, the plant's command timeout 200 ms), the plant speaking
+/// `plant` and the controller `ctl`.
+fn configs(
+    duration_s: f64,
+    faults: Faults,
+    plant: VersionSetting,
+    ctl: VersionSetting,
+) -> (PlantConfig, ControllerConfig) {
+    let case = CaseSpec {
+        name: "case".into(),
+        mode: ControlMode::Filtered,
+        duration_s,
+        hil: HilSpec { faults, ..HilSpec::default() },
+        ..CaseSpec::default()
+    };
+    let mut c = configs_for(&case, std::path::Path::new(".")).unwrap();
+    c.plant.protocol.version = plant;
+    c.controller.protocol.version = ctl;
+    (c.plant, c.controller)
+}
+
+fn pair(p: &PlantConfig, c: &ControllerConfig, spec: PairSpec) -> Pair {
+    let core = ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0);
+    Pair::new(p.core(None, 0), core, spec).unwrap()
+}
+
+fn run(
+    duration_s: f64,
+    faults: Faults,
+    (pv, cv): (VersionSetting, VersionSetting),
+    edit: impl FnOnce(&mut PairSpec),
+) -> Pair {
+    let (p, c) = configs(duration_s, faults, pv, cv);
+    let mut spec = PairSpec::from_configs(&p, &c, None);
+    edit(&mut spec);
+    let mut pair = pair(&p, &c, spec);
+    pair.run_to_end();
+    pair
+}
+
+/// Mean |T − T^d| over the plant's last 100 s, K.
+fn final_error_k(pair: &Pair) -> f64 {
+    let m = pair.plant().model();
+    let t_end = pair.samples().last().unwrap().t_s;
+    let e: Vec<f64> = pair
+        .samples()
+        .iter()
+        .filter(|s| s.t_s >= t_end - 100.0)
+        .map(|s| (m.temperature(s.x[1]) - m.scales.t_d).abs())
+        .collect();
+    e.iter().sum::<f64>() / e.len() as f64
+}
+
+/// Mean |T̂ − T| over the accepted samples with plant time in `[from, to)`, K (T the plant's
+/// true temperature at the sample).
+fn estimate_error_k(pair: &Pair, from: f64, to: f64) -> f64 {
+    let m = pair.plant().model();
+    let e: Vec<f64> = pair
+        .accepted()
+        .iter()
+        .filter(|a| a.t_s >= from && a.t_s < to)
+        .map(|a| {
+            let s = pair.samples().iter().find(|s| s.seq == a.seq).unwrap();
+            (m.temperature(a.estimate.x[1]) - m.temperature(s.x[1])).abs()
+        })
+        .collect();
+    assert!(!e.is_empty(), "no sample in [{from}, {to})");
+    e.iter().sum::<f64>() / e.len() as f64
+}
+
+#[test]
+fn the_versions_interoperate_as_configured() {
+    // (plant, controller) → the version the controller hears, and whether it had read-backs.
+    for (pv, cv, want) in [
+        (V1, V1, 1),
+        (V2, V2, 2),
+        (Auto, Auto, 2),
+        (V1, Auto, 1),
+        (Auto, V1, 1),
+        (V2, Auto, 2),
+        (Auto, V2, 2),
+    ] {
+        let pair = run(300.0, Faults::default(), (pv, cv), |_| {});
+        let k = pair.controller().counters();
+        let name = format!("plant {pv:?}, controller {cv:?}");
+        assert_eq!(k.peer_version, Some(want), "{name}");
+        assert_eq!(pair.plant().peer_version(), Some(want), "{name}");
+        assert_eq!(k.readback_samples > 0, want == 2, "{name}");
+        let err = final_error_k(&pair);
+        assert!(err <= 1.0, "{name}: final error {err} K");
+        // An auto side's first datagram may be the version the other does not speak: at
+        // most the first is refused, as `version`.
+        let refused = k.rejected.total() + pair.plant().counters().rejected.total();
+        assert!(refused <= 1, "{name}: {refused} refused");
+        assert_eq!(k.rejected.get(Reject::OldVersion), 0, "{name}");
+        if want == 2 {
+            assert_eq!(k.plant_state, Some(PlantState::Commanded), "{name}");
+            assert_eq!(k.actuator_mismatches, 0, "{name}");
+        }
+    }
+}
+
+#[test]
+fn with_version_2_configured_a_version_1_peer_is_refused_never_followed() {
+    let pair = run(20.0, Faults::default(), (V1, V2), |_| {});
+    let k = pair.controller().counters();
+    assert_eq!(k.samples_ok, 0);
+    assert_eq!(k.rejected.get(Reject::OldVersion), 201, "every sample, as old_version");
+    // And the v1 plant refuses the v2 commands as an unknown version: it cools on its own.
+    let pc = pair.plant().counters();
+    assert_eq!(pc.commands_ok, 0);
+    assert_eq!(pc.rejected.get(Reject::Version), pair.ticks().len() as u64);
+    let pair = run(20.0, Faults::default(), (V2, V1), |_| {});
+    assert_eq!(pair.controller().counters().rejected.get(Reject::Version), 201);
+    assert_eq!(pair.plant().counters().rejected.get(Reject::OldVersion), pair.ticks().len() as u64);
+}
+
+#[test]
+fn an_auto_controller_with_a_version_1_plant_is_bit_identical_to_a_version_1_controller() {
+    let a = run(300.0, Faults::default(), (V1, Auto), |s| s.first_tick_ns = 700_000);
+    let b = run(300.0, Faults::default(), (V1, V1), |s| s.first_tick_ns = 700_000);
+    let cmds = |p: &Pair| p.ticks().iter().map(|t| t.command).collect::<Vec<_>>();
+    assert!(cmds(&a) == cmds(&b), "the same commands");
+    assert_eq!(a.controller().estimate(), b.controller().estimate());
+}
+
+/// The event's runs: (no event, v1, v2) estimate errors over `[from, to)` and the pairs.
+fn compare(
+    name: &str,
+    faults: Faults,
+    event: impl Fn(&mut PairSpec),
+    (from, to): (f64, f64),
+) -> (f64, f64, f64, f64, Pair, Pair) {
+    let base1 = run(500.0, Faults::default(), (V1, V1), |_| {});
+    let base2 = run(500.0, Faults::default(), (V2, V2), |_| {});
+    let v1 = run(500.0, faults.clone(), (V1, V1), &event);
+    let v2 = run(500.0, faults, (V2, V2), &event);
+    let e = |p: &Pair| estimate_error_k(p, from, to);
+    let (b1, b2, e1, e2) = (e(&base1), e(&base2), e(&v1), e(&v2));
+    eprintln!("{name}: no event v1 {b1:.4} K, v2 {b2:.4} K; with it v1 {e1:.4} K, v2 {e2:.4} K");
+    (b1, b2, e1, e2, v1, v2)
+}
+
+#[test]
+fn a_stall_past_the_plants_command_timeout_is_seen_in_the_read_back() {
+    // 1 s of the controller stopped at 300 s of plant time: the plant goes to its own
+    // fail-safe U after 200 ms and says so.
+    let stall = |s: &mut PairSpec| s.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 4000 * MS });
+    let (_b1, b2, e1, e2, v1, v2) = compare("stall", Faults::default(), stall, (400.0, 450.0));
+    assert!(e2 <= b2 + 0.05, "v2 {e2} K after the stall, {b2} K without");
+    assert!(e1 > e2, "v1 {e1} K, v2 {e2} K");
+    assert_eq!(v2.controller().counters().command_gaps, 0, "no covariance restart under v2");
+    assert_eq!(v1.controller().counters().command_gaps, 1);
+    assert!(v2.controller().counters().plant_mode_changes >= 3, "commanded → fail-safe → back");
+    assert!(v2.plant().counters().timeouts >= 1);
+}
+
+#[test]
+fn a_switch_within_a_burst_of_queued_samples_is_integrated_where_it_happened() {
+    // 50 ms stalls (within the timeouts) every 10 s from 300 s: queued samples, and the
+    // commands after them.
+    let stalls = |s: &mut PairSpec| {
+        for k in 0..10u64 {
+            let at = (3000 + 100 * k) * MS;
+            s.stalls.push(Stall { from_ns: at, until_ns: at + 50 * MS });
+        }
+    };
+    let (_b1, b2, e1, e2, _, _) = compare("bursts", Faults::default(), stalls, (300.0, 450.0));
+    assert!(e2 <= b2 + 0.05, "v2 {e2} K, {b2} K without");
+    assert!(e1 >= e2, "v1 {e1} K, v2 {e2} K");
+}
+
+#[test]
+fn duplicated_and_reordered_samples_leave_the_estimate_as_without() {
+    let faults = Faults { duplicate_every_n: 7, reorder_every_n: 11, ..Faults::default() };
+    let (_b1, b2, _e1, e2, _, v2) = compare("dup+reorder", faults, |_| {}, (300.0, 450.0));
+    assert!(e2 <= b2 + 0.05, "v2 {e2} K, {b2} K without");
+    let r = &v2.controller().counters().rejected;
+    assert!(r.get(Reject::Replay) > 0 && r.get(Reject::Stale) > 0);
+}
