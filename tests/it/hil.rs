@@ -454,3 +454,33 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
     );
     assert!(f(&ctl["samples_duplicate"]) >= f(&p["faults_duplicated"]), "{ctl}");
 }
+
+/// Mixed protocol versions as two real processes: a version-1 plant with a controller on
+/// `auto` (which speaks version 2), and the reverse. Each converges like the main job, says
+/// which version its peer speaks, and at most the first datagram or two of the `auto` side
+/// are refused by the version-1 side (as `version`).
+#[test]
+fn mixed_protocol_versions_converge_with_the_newer_side_on_auto() {
+    let _serial = serial();
+    for (name, ctl, plant) in
+        [("v1-plant", json!("auto"), json!(1)), ("v1-controller", json!(1), json!("auto"))]
+    {
+        let dir = tempfile::tempdir().unwrap();
+        let c = run_converged(
+            dir.path(),
+            name,
+            json!({ "controller": { "protocol": { "version": ctl } },
+                    "plant": { "protocol": { "version": plant } } }),
+        );
+        let case_dir = dir.path().join("out").join(name);
+        let ctl_log = std::fs::read_to_string(case_dir.join("controller.log")).unwrap();
+        let plant_log = std::fs::read_to_string(case_dir.join("plant.log")).unwrap();
+        assert!(ctl_log.contains("the plant speaks protocol version 1"), "{name}: {ctl_log}");
+        assert!(plant_log.contains("the controller speaks protocol version 1"), "{name}");
+        let (p, k) = (&c["plant"], &c["controller"]);
+        let n = |v: &Value| v.as_f64().unwrap_or(0.0);
+        let version = n(&p["commands_rejected_by_reason"]["version"])
+            + n(&k["rejected_by_reason"]["version"]);
+        assert!(version <= 2.0, "{name}: {version} refused as version: {p} {k}");
+    }
+}

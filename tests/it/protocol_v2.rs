@@ -197,3 +197,89 @@ fn duplicated_and_reordered_samples_leave_the_estimate_as_without() {
     let r = &v2.controller().counters().rejected;
     assert!(r.get(Reject::Replay) > 0 && r.get(Reject::Stale) > 0);
 }
+
+/// The daemon's loop on a virtual clock, set to version 2, fed 2000 signed version-2 samples
+/// whose read-back changes U mid-interval and goes fail-safe and back; recorded through the real writer: the read-back is in the
+/// recording (the datagrams' bytes), and the replay is bit for bit.
+#[test]
+fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
+    use cstrctl::core::faults::TimingFaults;
+    use cstrctl::core::protocol::{self, Key, ReadBack, Sample};
+    use cstrctl::offline::replay::{self, Options};
+    use cstrctl::runtime::clock::FaultySocket;
+    use cstrctl::runtime::controller::build_loop;
+    use cstrctl::runtime::controller::virtual_rt::VirtualClock;
+    use cstrctl::runtime::recorder::{self, RecorderSpec, WriterSetup};
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    const KEY: &[u8] = b"a 32-byte key for the tests here";
+    let ticks = 2000u64;
+    let dir = tempfile::tempdir().unwrap();
+    let key = Key::new(KEY).unwrap();
+    let cfg = ControllerConfig {
+        recorder: RecorderSpec { enabled: true, dir: dir.path().join("rec"), ..Default::default() },
+        protocol: cstrctl::core::protocol::ProtocolSpec { version: V2 },
+        ..ControllerConfig::default()
+    };
+    let (clock, mut socket) = VirtualClock::with_socket(0);
+    let mut buf = [0u8; protocol::MAX_DATAGRAM];
+    for k in 0..ticks + 100 {
+        let at = k * MS + 300_000;
+        let t = k as f64 * 0.1;
+        let s = Sample {
+            seq: k,
+            plant_time_s: t,
+            temperature_k: 460.0 + 8.0 * (k as f64 * 0.01).sin(),
+            sent_unix_ns: clock.unix_at(at),
+        };
+        // U changes 40 ms of plant time before every 50th sample.
+        let (a, b) = if (k / 50) % 2 == 0 { (5e-4, 1e-3) } else { (1e-3, 5e-4) };
+        let (u_start, u_now) = if k % 50 == 0 { (a, b) } else { (b, b) };
+        let rb = ReadBack {
+            applied_seq: k.saturating_sub(1),
+            u_cal_cm2_s_k: u_now,
+            u_since_s: if k % 50 == 0 { t - 0.04 } else { t - 4.0 },
+            u_start_cal_cm2_s_k: u_start,
+            plant_state: if (700..760).contains(&k) {
+                protocol::PlantState::FailSafe
+            } else {
+                protocol::PlantState::Commanded
+            },
+        };
+        let n = protocol::encode_sample_v2(&s, &rb, Some(&key), &mut buf);
+        socket.deliver(at, cfg.plant, &buf[..n]);
+    }
+    let socket = FaultySocket::new(socket, clock.clone(), TimingFaults::default());
+    let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+    let core = controller.core(Some(key.clone()), 0);
+    let (mut rt_loop, _ends) = build_loop(&controller, clock, socket, Some(key.clone()), core);
+    rt_loop.socket.stop_after(ticks, rt_loop.stop.clone());
+    let (tx, rx) = recorder::queue(cfg.recorder.queue_capacity);
+    rt_loop.recorder = Some(tx);
+    let (_json_tx, json_rx) = std::sync::mpsc::channel();
+    let stop = Arc::new(AtomicBool::new(false));
+    let setup = WriterSetup {
+        spec: cfg.recorder.clone(),
+        run_id: "00000000000000000002".into(),
+        core_start_ns: 0,
+        key_fingerprint: Some(recorder::key_fingerprint(&key)),
+        config: serde_json::to_value(&cfg).unwrap(),
+    };
+    let writer = recorder::spawn_writer(setup, rx, json_rx, stop.clone()).unwrap();
+    let exit = rt_loop.run();
+    stop.store(true, Ordering::Release);
+    let w = writer.join().unwrap();
+    assert_eq!((w.events_lost, &w.error), (0, &None));
+    let c = exit.snapshot.core;
+    assert_eq!(c.peer_version, Some(2));
+    assert!(c.readback_samples >= ticks - 1, "{c:?}");
+    assert!(c.plant_mode_changes >= 3, "commanded, fail-safe, commanded: {c:?}");
+    let files = recorder::list_files(&dir.path().join("rec")).unwrap();
+    let l = replay::load(&files).unwrap();
+    let o = replay::replay(&l, Options { key: Some(key), other: None, keep_ticks: false }).unwrap();
+    assert!(o.exact(), "{}", replay::text(&o, None));
+    assert_eq!(o.commands, ticks + 1);
+    // The recorded datagrams are the version-2 ones, read-back and all.
+    assert!(o.datagrams >= ticks, "{}", o.datagrams);
+}
