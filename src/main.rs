@@ -128,6 +128,25 @@ enum Command {
         #[arg(long)]
         key: Option<PathBuf>,
     },
+    /// Ask a running controller through its control socket (docs/OPERATING.md): its status,
+    /// a new set point, manual U and back to auto, a filter restart, an acknowledgement.
+    /// Exits 0 when done, 1 with the controller's reason when refused, 3 when it cannot be
+    /// reached.
+    Ctl {
+        /// The control socket (default: the shipped unit's,
+        /// /run/cstrctl-controller/control.sock).
+        #[arg(long, conflicts_with = "instance", global = true)]
+        socket: Option<PathBuf>,
+        /// The controller instance NAME (cstrctl-controller@NAME): its socket
+        /// /run/cstrctl-controller@NAME/control.sock.
+        #[arg(long, global = true)]
+        instance: Option<String>,
+        /// Print the controller's reply as JSON (one line) instead of for a person.
+        #[arg(long, global = true)]
+        json: bool,
+        #[command(subcommand)]
+        command: CtlCommand,
+    },
     /// Draw a daemon run: from a recording (replayed for the estimates) or a telemetry CSV.
     Plot {
         /// A recording file or directory, or a telemetry CSV (`.csv`).
@@ -142,6 +161,38 @@ enum Command {
         #[arg(long)]
         key: Option<PathBuf>,
     },
+}
+
+#[derive(Subcommand)]
+enum CtlCommand {
+    /// One screen: mode, T measured, T̂, ĉ, U, β, set point and ramp, the filter's health,
+    /// deadline misses, samples, uptime, recorder.
+    Status {
+        /// Refresh every SECONDS (default 2) until interrupted.
+        #[arg(long, value_name = "SECONDS", num_args = 0..=1, default_missing_value = "2")]
+        watch: Option<f64>,
+    },
+    /// A new desired temperature T^d, K; the controller derives c^d and U^d from the model and
+    /// refuses a set point it cannot hold, with the range it can.
+    Setpoint {
+        /// T^d, K.
+        temperature_k: f64,
+        /// Move the set point at this rate, K per minute (default: a step).
+        #[arg(long, value_name = "K_PER_MIN")]
+        ramp: Option<f64>,
+    },
+    /// Hold U at this value, cal/(cm² s K) (inside the configured bounds); the filter keeps
+    /// estimating with it.
+    Manual {
+        /// U, cal/(cm² s K).
+        u: f64,
+    },
+    /// Back to the law, bumpless (from the U in force).
+    Auto,
+    /// Restart the estimator from P(0) around the current estimate.
+    ResetFilter,
+    /// Acknowledge the alarms.
+    Ack,
 }
 
 fn main() -> ExitCode {
@@ -304,6 +355,23 @@ fn command(command: Command) -> Result<ExitCode> {
             if !ok {
                 return Ok(ExitCode::FAILURE);
             }
+        }
+        Command::Ctl { socket, instance, json, command } => {
+            use cstrctl::runtime::controller::ctl::{self, WireRequest};
+            let path = socket.unwrap_or_else(|| {
+                ctl::unit_runtime_dir(instance.as_deref()).join(ctl::SOCKET_NAME)
+            });
+            let (req, watch) = match command {
+                CtlCommand::Status { watch } => (WireRequest::Status, watch),
+                CtlCommand::Setpoint { temperature_k, ramp } => {
+                    (WireRequest::Setpoint { temperature_k, ramp_k_per_min: ramp }, None)
+                }
+                CtlCommand::Manual { u } => (WireRequest::Manual { u_cal_cm2_s_k: u }, None),
+                CtlCommand::Auto => (WireRequest::Auto, None),
+                CtlCommand::ResetFilter => (WireRequest::ResetFilter, None),
+                CtlCommand::Ack => (WireRequest::Ack, None),
+            };
+            return Ok(ExitCode::from(ctl::run_client(&path, req, json, watch)));
         }
         Command::Plot { input, out, config, key } => {
             let (files, note) =

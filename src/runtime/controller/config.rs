@@ -139,6 +139,8 @@ pub struct ControllerConfig {
     /// The flight recorder (`crate::runtime::recorder`): every input of the core and every command,
     /// for `cstrctl replay` and `cstrctl plot`.
     pub recorder: crate::runtime::recorder::RecorderSpec,
+    /// The operator's control socket (`super::ctl`, docs/OPERATING.md).
+    pub control_socket: super::ctl::ControlSocketSpec,
 }
 
 impl Default for ControllerConfig {
@@ -171,6 +173,7 @@ impl Default for ControllerConfig {
             key_file: None,
             log: crate::runtime::service::LogSpec::default(),
             recorder: crate::runtime::recorder::RecorderSpec::default(),
+            control_socket: super::ctl::ControlSocketSpec::default(),
         }
     }
 }
@@ -249,6 +252,7 @@ impl ControllerConfig {
         v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
         self.log.validate(&mut v);
         self.recorder.validate(&mut v);
+        self.control_socket.validate(&mut v);
         v.finish(file)
     }
 

@@ -5,6 +5,7 @@
 //! out; tested in simulated time.
 //!
 //! - [`config`]: the configuration file and the setup validated from it, once.
+//! - [`ctl`]: the operator's control socket (server and client) and its wire format.
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
 //! - [`operator`]: the lines for a person: the rounded stats line, STATUS=, warnings in words.
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
@@ -12,6 +13,7 @@
 //!   virtual clock of `runtime::clock`).
 
 pub mod config;
+pub mod ctl;
 pub mod operator;
 pub mod rt_loop;
 pub mod stats;
@@ -33,6 +35,7 @@ use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
 pub use crate::core::faults::TestHooks;
 use crate::core::model::cstr::Cstr;
+use crate::core::operator::OperatorCommand;
 use crate::core::protocol::Key;
 use crate::core::tick::Tick;
 use crate::runtime::clock::{Faulty, FaultySocket, OsClock};
@@ -333,6 +336,21 @@ pub async fn run(
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
     let mut recording = start_recorder(cfg, key.as_ref(), now)?;
+    let runtime_dir = std::env::var_os("RUNTIME_DIRECTORY").map(std::path::PathBuf::from);
+    // systemd may list several directories, colon-separated: the first is the unit's own.
+    let runtime_dir = runtime_dir
+        .as_deref()
+        .and_then(|d| d.to_str().and_then(|s| s.split(':').next()).map(std::path::PathBuf::from));
+    let ctl_bound = match cfg.control_socket.resolve(runtime_dir.as_deref()) {
+        Some(path) => Some(ctl::bind(&cfg.control_socket, &path)?),
+        None => {
+            tracing::info!(
+                "control socket off: no control_socket.path and no $RUNTIME_DIRECTORY \
+                 (docs/OPERATING.md)"
+            );
+            None
+        }
+    };
     let (thread, ends, ready_rx) = match hooks {
         None => {
             let (mut rt_loop, ends) = build_loop(&setup, OsClock, socket, key, core);
@@ -366,6 +384,22 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
+    // JOIN(opcore): the loop's end of this queue is `LoopEnds.operator`'s consumer; until it
+    // is merged the commands are queued here and never applied (replies say so).
+    let (operator_tx, _operator_rx) = rtrb::RingBuffer::<OperatorCommand>::new(16);
+    let (mut feed, board) = ctl::Feed::new();
+    let ctl_server = ctl_bound.map(|b| {
+        let path = b.path.clone();
+        tracing::info!(
+            path = %path.display(),
+            mode = format!("{:04o}", b.mode),
+            group = cfg.control_socket.group.as_deref().unwrap_or(""),
+            "control socket listening"
+        );
+        let shared = Arc::new(ctl::Shared::new(&setup, operator_tx, board, b.access.clone()));
+        let task = tokio::spawn(ctl::serve(b, shared.clone(), cfg.control_socket.max_connections));
+        (path, shared, task)
+    });
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let wd_interval = crate::runtime::service::watchdog_interval();
@@ -381,14 +415,19 @@ pub async fn run(
                 None | Some(Event::Shutdown) => break,
                 Some(Event::Reload(r)) => {
                     match reload(&setup, *r, &mut reconf_tx, recording.as_ref(), &log) {
-                        Ok(new) => setup = new,
+                        Ok(new) => {
+                            if let Some((_, shared, _)) = &ctl_server {
+                                shared.set_limits(ctl::operator_limits(&new));
+                            }
+                            setup = new;
+                        }
                         Err(e) => tracing::error!(error = %e, "SIGHUP: configuration not reloaded, keeping the running one"),
                     }
                 }
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator, &mut feed);
                 if thread.is_finished() {
                     break;
                 }
@@ -399,13 +438,17 @@ pub async fn run(
         sd_notify::NotifyState::Stopping,
         sd_notify::NotifyState::Status("stopping"),
     ]);
+    if let Some((path, _, task)) = ctl_server {
+        task.abort();
+        let _ = std::fs::remove_file(&path);
+    }
     stop.store(true, Ordering::Relaxed);
     let exit = tokio::task::spawn_blocking(move || thread.join())
         .await
         .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
         .map_err(|_| anyhow!("the real-time thread panicked"))?
         .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
-    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator);
+    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator, &mut feed);
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
@@ -521,9 +564,11 @@ fn drain(
     model: &Cstr,
     seen: &mut CoreCounters,
     operator: &mut operator::Operator,
+    feed: &mut ctl::Feed,
 ) {
     while let Ok(r) = rec.pop() {
         stats.on_record(&r);
+        feed.on_record(&r);
         if let Some(w) = operator.on_record(&r) {
             tracing::warn!(sample_timeout = true, "{w}");
         }
@@ -550,8 +595,10 @@ fn drain(
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
+        feed.on_snapshot(&s, now);
         newest = Some(s);
     }
+    feed.publish(now);
     if let Some(w) = operator.silence(now) {
         tracing::warn!(no_samples = true, "{w}");
         if let Some(s) = &newest {

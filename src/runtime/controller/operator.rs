@@ -152,3 +152,101 @@ impl Operator {
         )
     }
 }
+
+/// `cstrctl ctl status` for a person: one screen, figures rounded as in the stats line.
+pub fn status_screen(s: &super::ctl::StatusReport) -> String {
+    use std::fmt::Write as _;
+    let opt = |x: Option<f64>, n: usize| x.map_or("—".to_string(), |v| sig(v, n));
+    let mut o = String::new();
+    let up = s.uptime_s;
+    let _ = writeln!(
+        o,
+        "cstrctl controller, pid {}, up {} ({} ticks)",
+        s.pid,
+        if up >= 3600.0 {
+            format!("{} h {:02} min", (up / 3600.0) as u64, ((up % 3600.0) / 60.0) as u64)
+        } else {
+            format!("{} s", sig(up, 3))
+        },
+        s.ticks
+    );
+    let mode = if s.mode == "fail-safe" {
+        format!("FAIL-SAFE ({})", s.fail_safe_reasons.join(", "))
+    } else {
+        s.mode.clone()
+    };
+    let _ = writeln!(o, "mode         {mode} (law on the {} state)", s.control_mode);
+    match (s.temperature_measured_k, s.plant_time_s) {
+        (Some(t), Some(p)) => {
+            let _ = writeln!(o, "T measured   {} K at plant time {} s", sig(t, 5), sig(p, 6));
+        }
+        _ => {
+            let _ = writeln!(o, "T measured   — (no sample yet)");
+        }
+    }
+    let params: String =
+        s.params.iter().map(|p| format!(", {}̂ {}", p.name, sig(p.value, 4))).collect();
+    let _ = writeln!(
+        o,
+        "estimate     T̂ {} K, ĉ {} mol/cm³{params}",
+        opt(s.temperature_hat_k, 5),
+        opt(s.c_hat_mol_cm3, 4)
+    );
+    let manual =
+        s.manual_u_cal_cm2_s_k.map_or(String::new(), |u| format!(" (manual U {})", sig(u, 4)));
+    let _ = writeln!(
+        o,
+        "U in force   {} cal/(cm² s K){manual}, β {}",
+        opt(s.u_cal_cm2_s_k, 4),
+        opt(s.beta, 3)
+    );
+    let sp = &s.setpoint;
+    let ramp = if sp.ramp_k_per_min > 0.0 && sp.current_k != sp.target_k {
+        format!(", ramping to {} K at {} K/min", sig(sp.target_k, 5), sig(sp.ramp_k_per_min, 3))
+    } else {
+        String::new()
+    };
+    let _ = writeln!(
+        o,
+        "set point    T^d {} K{ramp} (c^d {} mol/cm³, U^d {} cal/(cm² s K))",
+        sig(sp.current_k, 5),
+        sig(sp.c_d_mol_cm3, 4),
+        sig(sp.u_d_cal_cm2_s_k, 4)
+    );
+    let f = &s.filter;
+    let window = match f.nis_window_mean {
+        Some(n) => format!("NIS window mean {} (z {})", sig(n, 3), opt(f.z_window_mean, 2)),
+        None => "no consistency monitor".into(),
+    };
+    let _ = writeln!(
+        o,
+        "filter       {window}; inflations {}, failures {} (fail-safes {}), gate restarts {}, \
+         operator resets {}",
+        f.inflations, f.failures, f.failure_fail_safes, f.gate_restarts, f.operator_resets
+    );
+    let _ = writeln!(
+        o,
+        "deadlines    {} misses, {} in the last minute",
+        s.deadline_misses, s.deadline_misses_last_minute
+    );
+    let _ = writeln!(o, "samples      {} ok, {} rejected", s.samples_ok, s.samples_rejected);
+    let r = &s.recorder;
+    let _ = writeln!(
+        o,
+        "recorder     {}",
+        if r.enabled {
+            format!("on, {} ({} events lost)", r.dir, r.events_lost)
+        } else {
+            "off".into()
+        }
+    );
+    let _ = writeln!(
+        o,
+        "operator     {} commands applied (last id {})",
+        s.operator_commands_applied, s.last_applied_id
+    );
+    if let Some(a) = s.snapshot_age_s.filter(|a| *a > 1.0) {
+        let _ = writeln!(o, "(counters from a snapshot {} s old)", sig(a, 2));
+    }
+    o
+}
