@@ -17,6 +17,7 @@ mod adversarial_config;
 mod adversarial_core;
 mod adversarial_filter;
 mod closed_loop;
+mod ctl;
 mod flood;
 mod hil;
 mod hil_estimator;

@@ -51,6 +51,8 @@ struct Unit {
     credential: &'static str,
     /// `StateDirectory=`, also the working directory (relative paths in the config land there).
     state: &'static str,
+    /// `RuntimeDirectory=`, where a controller serves its control socket (None: a plant).
+    runtime: Option<&'static str>,
 }
 
 impl Unit {
@@ -79,6 +81,7 @@ const UNITS: [Unit; 4] = [
         config: "/etc/cstrctl/controller.json",
         credential: "cstrctl.key:/etc/cstrctl/cstrctl.key",
         state: "cstrctl",
+        runtime: Some("cstrctl-controller"),
     },
     Unit {
         file: "cstrctl-plant.service",
@@ -86,6 +89,7 @@ const UNITS: [Unit; 4] = [
         config: "/etc/cstrctl/plant.json",
         credential: "cstrctl.key:/etc/cstrctl/cstrctl.key",
         state: "cstrctl-plant",
+        runtime: None,
     },
     Unit {
         file: "cstrctl-controller@.service",
@@ -93,6 +97,7 @@ const UNITS: [Unit; 4] = [
         config: "/etc/cstrctl/%i.json",
         credential: "cstrctl.key:/etc/cstrctl/%i.key",
         state: "cstrctl-%i",
+        runtime: Some("cstrctl-controller@%i"),
     },
     Unit {
         file: "cstrctl-plant@.service",
@@ -100,6 +105,7 @@ const UNITS: [Unit; 4] = [
         config: "/etc/cstrctl/plant-%i.json",
         credential: "cstrctl.key:/etc/cstrctl/%i.key",
         state: "cstrctl-plant-%i",
+        runtime: None,
     },
 ];
 
@@ -385,5 +391,41 @@ fn the_controller_units_record_into_their_state_directory() {
             cfg.recorder.dir.is_relative(),
             "{shipped}: recorder.dir must be relative (into the state directory)"
         );
+    }
+}
+
+/// The controllers serve their control socket in their own runtime directory, closed to
+/// others (0750), where `cstrctl ctl` (and `--instance NAME`) looks for it; the shipped
+/// configs leave `control_socket.path` unset, so the daemon takes `$RUNTIME_DIRECTORY`.
+#[test]
+fn the_controller_units_serve_the_control_socket_where_the_client_looks() {
+    use cstrctl::runtime::controller::ctl;
+    let root = crate::support::repo();
+    for (unit, shipped) in
+        [(UNITS[0], "config/controller.json"), (UNITS[2], "config/reactor2.json")]
+    {
+        let settings = service_settings(&read_unit(unit));
+        let values = |key: &str| -> Vec<String> {
+            settings.iter().filter(|(k, _)| k == key).map(|(_, v)| v.clone()).collect()
+        };
+        let rd = unit.runtime.unwrap();
+        assert_eq!(values("RuntimeDirectory"), [rd], "{}", unit.file);
+        assert_eq!(values("RuntimeDirectoryMode"), ["0750"], "{}", unit.file);
+        let instance = unit.is_template().then_some(INSTANCE);
+        let expanded = rd.replace("%i", INSTANCE);
+        assert_eq!(
+            ctl::unit_runtime_dir(instance),
+            Path::new("/run").join(expanded),
+            "{}: the client's default path",
+            unit.file
+        );
+        let cfg = cstrctl::runtime::controller::ControllerSetup::load(&root.join(shipped))
+            .unwrap()
+            .into_config();
+        assert!(cfg.control_socket.enabled && cfg.control_socket.path.is_none(), "{shipped}");
+    }
+    for unit in [UNITS[1], UNITS[3]] {
+        let settings = service_settings(&read_unit(unit));
+        assert!(!settings.iter().any(|(k, _)| k == "RuntimeDirectory"), "{}", unit.file);
     }
 }

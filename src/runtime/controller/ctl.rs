@@ -829,9 +829,17 @@ async fn connection(stream: tokio::net::UnixStream, shared: &Shared) {
     };
     let (r, mut w) = stream.into_split();
     let idle = shared.idle;
+    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
     let role = match authorize(&peer, &shared.access, groups_of) {
         Ok(role) => role,
         Err(reason) => {
+            // Take the request (briefly) before replying, so that the client, still writing
+            // it, reads the reason instead of a broken pipe.
+            let _ = tokio::time::timeout(
+                Duration::from_secs(1),
+                read_line_capped(&mut reader, MAX_REQUEST_BYTES),
+            )
+            .await;
             shared.refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!(
                 operator_refused = "access",
@@ -844,7 +852,6 @@ async fn connection(stream: tokio::net::UnixStream, shared: &Shared) {
             return;
         }
     };
-    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
     loop {
         let line = match tokio::time::timeout(
             idle,
@@ -1188,11 +1195,16 @@ pub fn call_raw(path: &Path, line: &[u8], timeout: Duration) -> Result<Reply, Ca
     s.set_read_timeout(Some(timeout)).map_err(|e| io_err(path, e))?;
     s.set_write_timeout(Some(timeout)).map_err(|e| io_err(path, e))?;
     let mut w = &s;
-    w.write_all(line).map_err(|e| io_err(path, e))?;
+    // A refused request may be answered and closed before all of it is written: the reply
+    // is read all the same.
+    let written = w.write_all(line);
     let mut text = String::new();
-    BufReader::new(&s).read_line(&mut text).map_err(|e| io_err(path, e))?;
+    let read = BufReader::new(&s).read_line(&mut text);
     if text.is_empty() {
-        return Err(io_err(path, "the controller closed the connection without a reply"));
+        return Err(match (written, read) {
+            (Err(e), _) | (_, Err(e)) => io_err(path, e),
+            _ => io_err(path, "the controller closed the connection without a reply"),
+        });
     }
     serde_json::from_str(&text).map_err(|e| io_err(path, format!("not a reply ({e}): {text}")))
 }

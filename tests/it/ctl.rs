@@ -1,0 +1,417 @@
+//! The control socket against a real controller and plant (issue 21): `cstrctl ctl status` as
+//! the socket's owner; refused, malformed and oversize requests answered with the reason and
+//! nothing changed; a peer of another uid refused; a flood of `status` and a client that never
+//! reads leave the loop running without an allocation on its thread; set points, ramps and
+//! manual/auto through the socket, the plant following. Outcomes only: every wait is a bound
+//! for something to happen at all, and deadline misses are printed, never asserted.
+
+use std::io::{Read, Write};
+use std::os::fd::OwnedFd;
+use std::os::unix::fs::PermissionsExt;
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use cstrctl::hil::terminate;
+use cstrctl::runtime::controller::ctl::{self, ErrorKind, Reply, StatusReport, WireRequest};
+use cstrctl::runtime::net::bind_loopback_inheritable;
+use serde_json::{Value, json};
+
+use crate::support::{EXE, HIL_TIME_SCALE, T_DESIRED_K, cannot_run, serial};
+
+/// A daemon, killed if the test panics before it stops it.
+struct Daemon(std::process::Child);
+
+impl Daemon {
+    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
+        let args = [what, "--config", config.to_str().unwrap()];
+        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
+    }
+
+    fn running(&mut self) -> bool {
+        matches!(self.0.try_wait(), Ok(None))
+    }
+
+    fn stop(mut self) {
+        terminate(&mut self.0, Duration::from_secs(10)).unwrap();
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if self.running() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// A plant and its controller in `dir`, the controller serving `dir/control.sock`.
+struct Pair {
+    ctrl: Daemon,
+    plant: Daemon,
+    socket: PathBuf,
+    dir: PathBuf,
+}
+
+fn write_json(p: &Path, v: &Value) -> PathBuf {
+    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
+    p.to_path_buf()
+}
+
+impl Pair {
+    fn start(dir: &Path, controller_extra: Value) -> Pair {
+        let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+        let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+        let socket = dir.join("control.sock");
+        let plant_cfg = write_json(
+            &dir.join("plant.json"),
+            &json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(),
+                     "time_scale": HIL_TIME_SCALE, "record_path": dir.join("plant.csv") }),
+        );
+        let mut c = json!({ "listen": "fd:3", "plant": plant_addr.to_string(),
+                            "stats_interval_s": 1, "stats_path": dir.join("stats.json"),
+                            "control_socket": { "path": socket } });
+        for (k, v) in controller_extra.as_object().unwrap() {
+            c[k] = v.clone();
+        }
+        let ctrl_cfg = write_json(&dir.join("controller.json"), &c);
+        let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &dir.join("controller.log"));
+        let plant = Daemon::start("plant", &plant_cfg, &plant_fd, &dir.join("plant.log"));
+        let pair = Pair { ctrl, plant, socket, dir: dir.to_path_buf() };
+        pair.wait_status("the first sample", Duration::from_secs(30), |s| s.samples_ok > 0);
+        pair
+    }
+
+    fn status(&self) -> StatusReport {
+        let r = call(&self.socket, &WireRequest::Status);
+        assert!(r.ok, "{r:?}");
+        *r.status.unwrap()
+    }
+
+    /// Wait (at most `limit`, a bound for a hang) until a status satisfies `ok`.
+    fn wait_status(
+        &self,
+        what: &str,
+        limit: Duration,
+        ok: impl Fn(&StatusReport) -> bool,
+    ) -> StatusReport {
+        let t0 = Instant::now();
+        loop {
+            if let Ok(r) = ctl::call(&self.socket, &WireRequest::Status, Duration::from_secs(5))
+                && let Some(s) = r.status
+                && ok(&s)
+            {
+                return *s;
+            }
+            assert!(t0.elapsed() < limit, "{what}: not within {limit:?}; {}", self.log());
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.join("controller.log")).unwrap_or_default()
+    }
+
+    fn stop(self) -> String {
+        self.plant.stop();
+        self.ctrl.stop();
+        std::fs::read_to_string(self.dir.join("controller.log")).unwrap()
+    }
+}
+
+fn call(socket: &Path, req: &WireRequest) -> Reply {
+    ctl::call(socket, req, Duration::from_secs(10)).unwrap()
+}
+
+fn ctl_cli(socket: &Path, args: &[&str]) -> Output {
+    Command::new(EXE)
+        .args(["ctl", "--socket", socket.to_str().unwrap()])
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// What an operator command changes is the loop's (JOIN(opcore)): until the loop applies
+/// operator commands and reports them in its snapshots, a command's reply says it was not
+/// confirmed, and the tests of what a command does cannot run.
+fn loop_applies_commands(socket: &Path, test: &str) -> bool {
+    let r = call(socket, &WireRequest::Ack);
+    if r.error == Some(ErrorKind::NotConfirmed) {
+        eprintln!(
+            "\n*** SKIPPED {test}: this build's loop does not apply operator commands yet \
+             (ctl::operator_view: JOIN(opcore)); the reply was: {}\n",
+            r.message.unwrap_or_default()
+        );
+        return false;
+    }
+    assert!(r.ok, "ack: {r:?}");
+    true
+}
+
+#[test]
+fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(dir.path(), json!({}));
+    let mode = std::fs::metadata(&pair.socket).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "no group configured: the owner only");
+
+    let o = ctl_cli(&pair.socket, &["status"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    for field in [
+        "mode ",
+        "T measured",
+        "T̂ ",
+        "ĉ ",
+        "U in force",
+        "β ",
+        "set point",
+        "T^d 460.91 K",
+        "filter ",
+        "deadlines ",
+        "samples ",
+        "recorder ",
+        " up ",
+    ] {
+        assert!(out.contains(field), "no {field:?} in:\n{out}");
+    }
+    assert!(!out.contains("NaN"), "{out}");
+    let o = ctl_cli(&pair.socket, &["--json", "status"]);
+    let r: Reply = serde_json::from_slice(&o.stdout).unwrap();
+    let s = r.status.unwrap();
+    assert!(r.ok && s.samples_ok > 0 && s.temperature_hat_k.is_some(), "{s:?}");
+    assert_eq!(s.setpoint.target_k, T_DESIRED_K);
+    assert_eq!((s.mode.as_str(), s.operator_commands_applied), ("auto", 0));
+
+    // A set point the reactor cannot hold: refused with the reason and the range it can.
+    let o = ctl_cli(&pair.socket, &["setpoint", "600"]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{err}");
+    assert!(err.contains("no steady state at 600 K") && err.contains("can be held"), "{err}");
+    assert!(err.contains("set points from 4") && err.contains(" to 5"), "the range: {err}");
+    let o = ctl_cli(&pair.socket, &["manual", "0.01"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).1.contains("outside the bounds of U"), "{}", text(&o).1);
+
+    // Malformed: one reply naming what is wrong, and the connection stays usable.
+    let mut c = UnixStream::connect(&pair.socket).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut lines = std::io::BufReader::new(c.try_clone().unwrap());
+    let mut reply = |c: &mut UnixStream, line: &[u8]| -> Reply {
+        c.write_all(line).unwrap();
+        let mut t = String::new();
+        std::io::BufRead::read_line(&mut lines, &mut t).unwrap();
+        serde_json::from_str(&t).unwrap_or_else(|e| panic!("{e}: {t:?}"))
+    };
+    for bad in [
+        &b"status\n"[..],
+        b"{\"cmd\":\"setpoint\"}\n",
+        b"{\"cmd\":\"setpoint\",\"temperature_k\":\"hot\"}\n",
+        b"{\"cmd\":\"manual\",\"u_cal_cm2_s_k\":1e-4,\"also\":1}\n",
+        b"\xff\n",
+    ] {
+        let r = reply(&mut c, bad);
+        assert_eq!(r.error, Some(ErrorKind::Malformed), "{r:?}");
+        assert!(r.message.unwrap().contains("nothing changed"));
+    }
+    assert!(reply(&mut c, b"{\"cmd\":\"status\"}\n").ok);
+    // Oversize: refused and the connection closed.
+    let mut big = vec![b' '; ctl::MAX_REQUEST_BYTES + 10];
+    big.push(b'\n');
+    let r = reply(&mut c, &big);
+    assert_eq!(r.error, Some(ErrorKind::Oversize), "{r:?}");
+    let mut rest = Vec::new();
+    let _ = c.read_to_end(&mut rest);
+    assert!(rest.is_empty(), "closed after an oversize request");
+
+    let s = pair.status();
+    assert_eq!((s.operator_commands_applied, s.setpoint.target_k), (0, T_DESIRED_K), "{s:?}");
+    assert_eq!(s.mode, "auto");
+    let log = pair.stop();
+    for says in [
+        "operator command setpoint refused: the reactor has no steady state at 600 K",
+        "control socket: malformed request",
+        "longer than 4096 bytes",
+    ] {
+        assert!(log.lines().any(|l| l.contains(says) && l.contains("WARN")), "{says}:\n{log}");
+    }
+    assert!(!dir.path().join("control.sock").exists(), "the socket file is removed at exit");
+}
+
+#[test]
+fn a_peer_of_another_uid_is_refused() {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0
+        && cannot_run(
+            "ctl::a_peer_of_another_uid_is_refused",
+            "needs root (to run a client as nobody)",
+        )
+    {
+        return;
+    }
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o755)).unwrap();
+    // The client as nobody needs a binary it can reach.
+    let exe = d.join("cstrctl");
+    std::fs::copy(EXE, &exe).unwrap();
+    let pair = Pair::start(d, json!({}));
+    let as_nobody = || {
+        Command::new("setpriv")
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+            .arg(&exe)
+            .args(["ctl", "--socket", pair.socket.to_str().unwrap(), "status"])
+            .output()
+            .unwrap()
+    };
+    // First line: the socket's mode (0600) keeps others out.
+    let o = as_nobody();
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32), "{out}{err}");
+    assert!(err.contains("permission denied") && err.contains("control_socket.group"), "{err}");
+    // Second line: with the file opened to all by hand, the peer check still refuses.
+    std::fs::set_permissions(&pair.socket, std::fs::Permissions::from_mode(0o666)).unwrap();
+    let o = as_nobody();
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{out}{err}");
+    assert!(err.contains("uid 65534") && err.contains("may not use the control socket"), "{err}");
+    assert!(out.is_empty(), "no status for a refused peer: {out}");
+    let log = pair.stop();
+    assert!(
+        log.lines().any(|l| l.contains("WARN")
+            && l.contains("operator_refused=\"access\"")
+            && l.contains("peer_uid=65534")),
+        "{log}"
+    );
+}
+
+#[test]
+fn a_flood_of_status_and_a_client_that_never_reads_leave_the_loop_running_without_allocating() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(
+        dir.path(),
+        json!({ "control_socket": {
+        "path": dir.path().join("control.sock"), "idle_timeout_s": 2 } }),
+    );
+    let before = pair.status();
+    // One that connects and never sends, one that sends and never reads its replies.
+    let _silent = UnixStream::connect(&pair.socket).unwrap();
+    let mut deaf = UnixStream::connect(&pair.socket).unwrap();
+    deaf.set_write_timeout(Some(Duration::from_secs(5))).unwrap();
+    let deaf_thread = std::thread::spawn(move || {
+        let req = b"{\"cmd\":\"status\"}\n".repeat(64);
+        let mut sent = 0usize;
+        while deaf.write_all(&req).is_ok() && sent < 200_000 {
+            sent += 64;
+        }
+        sent
+    });
+    // 1,000 status requests a second for 5 s, each on a connection of its own.
+    let (mut ok, mut failed) = (0u32, 0u32);
+    let t0 = Instant::now();
+    for i in 0..5000u32 {
+        let due = Duration::from_micros(u64::from(i) * 1000);
+        if let Some(w) = due.checked_sub(t0.elapsed()) {
+            std::thread::sleep(w);
+        }
+        match ctl::call(&pair.socket, &WireRequest::Status, Duration::from_secs(5)) {
+            Ok(r) if r.ok => ok += 1,
+            _ => failed += 1,
+        }
+    }
+    let flood_s = t0.elapsed().as_secs_f64();
+    let deaf_sent = deaf_thread.join().unwrap();
+    let after = pair.wait_status("samples after the flood", Duration::from_secs(20), |s| {
+        s.samples_ok > before.samples_ok + 10
+    });
+    eprintln!(
+        "flood: {ok} status replies, {failed} failed, in {flood_s:.1} s; a client that never \
+         read sent {deaf_sent} requests before the server closed it; deadline misses {} → {} \
+         ({} in the last minute); samples {} → {}",
+        before.deadline_misses,
+        after.deadline_misses,
+        after.deadline_misses_last_minute,
+        before.samples_ok,
+        after.samples_ok
+    );
+    // Connections beyond max_connections are refused with a reply, never queued: under a
+    // loaded host a few requests may be refused so, never most.
+    assert!(ok > 4500, "{ok} of 5000 answered, {failed} not");
+    assert_eq!(after.allocations_after_first_tick, Some(0), "{after:?}");
+    assert_eq!(after.mode, "auto", "{after:?}");
+    let mut pair = pair;
+    assert!(pair.ctrl.running(), "the controller is running");
+    pair.stop();
+}
+
+#[test]
+fn a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(dir.path(), json!({}));
+    let test = "ctl::a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless";
+    if !loop_applies_commands(&pair.socket, test) {
+        pair.stop();
+        return;
+    }
+    // Settle at the design point, then step to 450 K: T^d changes and the plant follows.
+    let plant_t = |s: &StatusReport| s.plant_time_s.unwrap_or(0.0);
+    pair.wait_status("plant time 150 s", Duration::from_secs(60), |s| plant_t(s) > 150.0);
+    let r =
+        call(&pair.socket, &WireRequest::Setpoint { temperature_k: 450.0, ramp_k_per_min: None });
+    assert!(r.ok, "{r:?}");
+    assert!(
+        r.before.as_deref().unwrap().contains("460.91")
+            && r.after.as_deref().unwrap().contains("450"),
+        "{r:?}"
+    );
+    let s = pair.status();
+    assert_eq!((s.setpoint.target_k, s.setpoint.current_k), (450.0, 450.0), "{s:?}");
+    let t_step = plant_t(&s);
+    pair.wait_status("T̂ near 450 K", Duration::from_secs(60), |s| {
+        plant_t(s) > t_step + 60.0 && s.temperature_hat_k.is_some_and(|t| (t - 450.0).abs() < 2.0)
+    });
+    // Manual, then auto: the U in force at the instant of auto is the manual one.
+    let u_manual = 7e-4;
+    let r = call(&pair.socket, &WireRequest::Manual { u_cal_cm2_s_k: u_manual });
+    assert!(r.ok, "{r:?}");
+    let s = pair.wait_status("manual U in force", Duration::from_secs(10), |s| s.mode == "manual");
+    assert_eq!(s.u_cal_cm2_s_k, Some(u_manual), "{s:?}");
+    let r = call(&pair.socket, &WireRequest::Auto);
+    assert!(r.ok, "{r:?}");
+    assert!(
+        r.before.as_deref().unwrap().contains("manual")
+            && r.after.as_deref().unwrap().contains("auto"),
+        "{r:?}"
+    );
+    // Bumpless at the instant of auto is the loop's rule, tested on simulated time beside it;
+    // here: auto is in force and the journal has every command.
+    let s = pair.status();
+    assert_eq!(s.mode, "auto");
+    let log = pair.stop();
+    for cmd in ["setpoint", "manual", "auto"] {
+        let l = format!("operator_command=\"{cmd}\"");
+        assert!(
+            log.lines().any(|x| x.contains(&l) && x.contains("peer_uid=") && x.contains("before=")),
+            "{cmd}:\n{log}"
+        );
+    }
+    // The plant's record: near 450 K after the step's settling.
+    let t = crate::support::plant_temperatures(&dir.path().join("plant.csv"));
+    let late: Vec<f64> = t.iter().filter(|(p, _)| *p > t_step + 60.0).map(|(_, x)| *x).collect();
+    assert!(!late.is_empty());
+    let mean = late.iter().sum::<f64>() / late.len() as f64;
+    assert!((mean - 450.0).abs() < 3.0, "plant mean {mean} K after the step");
+}
