@@ -15,9 +15,11 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail};
 use serde::Serialize;
 
+use crate::core::operator::Request;
 use crate::offline::metrics::{self, ControlFigures, Point};
 use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
 use crate::offline::scenario::{CaseConfigs, CaseSpec, Scenario, configs_for};
+use crate::runtime::controller::ctl::{self, Reply, WireRequest};
 use crate::runtime::controller::stats::Report;
 use crate::runtime::net;
 use crate::runtime::plant::PlantSummary;
@@ -72,6 +74,70 @@ pub struct HilCase {
     pub controller: Report,
     /// The replay of the controller's flight recording (None: not recording).
     pub replay: Option<crate::offline::replay::Check>,
+    /// The scenario's operator commands, as sent through the control socket.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub operator: Vec<SentCommand>,
+}
+
+/// An operator command of a case's schedule, sent through the controller's control socket.
+#[derive(Debug, Clone, Serialize)]
+pub struct SentCommand {
+    /// When the schedule says, plant time s.
+    pub at_s: f64,
+    /// The plant time of the newest sample when it was sent, s.
+    pub sent_at_plant_s: f64,
+    /// The request, as on the wire.
+    pub request: WireRequest,
+    /// The controller's reply.
+    pub reply: Reply,
+}
+
+/// A case's operator schedule: (plant time s, request), in time order.
+///
+/// JOIN(opcore): the typed schedule opcore adds to the scenario (`operator: [{"at_s": …}]`);
+/// until it is merged a case has none.
+pub fn operator_schedule(case: &CaseSpec) -> Vec<(f64, Request)> {
+    let _ = case;
+    Vec::new()
+}
+
+/// Send `schedule` through the control socket at `socket` as the plant's time (the newest
+/// sample's, from `status`) reaches each entry; until every entry is sent or `stop` is set.
+/// A request whose reply is an error is recorded with it; the run goes on.
+pub fn send_schedule(
+    socket: &Path,
+    schedule: &[(f64, Request)],
+    stop: &std::sync::atomic::AtomicBool,
+) -> Vec<SentCommand> {
+    let mut sent = Vec::new();
+    let mut next = schedule.iter().peekable();
+    let wait = Duration::from_secs(5);
+    while next.peek().is_some() && !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let plant_s = ctl::call(socket, &WireRequest::Status, wait)
+            .ok()
+            .and_then(|r| r.status)
+            .and_then(|s| s.plant_time_s);
+        while let (Some(t), Some(&&(at_s, req))) = (plant_s, next.peek()) {
+            if t < at_s {
+                break;
+            }
+            next.next();
+            let request = WireRequest::from(req);
+            let reply = ctl::call(socket, &request, wait).unwrap_or_else(|e| Reply {
+                ok: false,
+                command: Some(request.name().into()),
+                error: None,
+                message: Some(e.to_string()),
+                id: None,
+                before: None,
+                after: None,
+                status: None,
+            });
+            sent.push(SentCommand { at_s, sent_at_plant_s: t, request, reply });
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    sent
 }
 
 /// Write 32 random bytes from the OS, hex-encoded (the form an operator pastes from `openssl
@@ -161,6 +227,8 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
     let (ctrl_fd, ctrl_addr) = net::bind_loopback_inheritable()?;
     cfgs.plant.controller = ctrl_addr;
     cfgs.controller.plant = plant_addr;
+    let socket = dir.join(ctl::SOCKET_NAME);
+    cfgs.controller.control_socket.path = Some(socket.clone());
     let plant_path = dir.join("plant.json");
     let ctrl_path = dir.join("controller.json");
     std::fs::write(&plant_path, serde_json::to_string_pretty(&cfgs.plant)? + "\n")?;
@@ -178,6 +246,16 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
         }
     };
     drop((plant_fd, ctrl_fd));
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let schedule = operator_schedule(case);
+    let sender = (!schedule.is_empty()).then(|| {
+        let (socket, stop) = (socket.clone(), stop.clone());
+        std::thread::spawn(move || send_schedule(&socket, &schedule, &stop))
+    });
+    let finish_sender = |sender: Option<std::thread::JoinHandle<Vec<SentCommand>>>| {
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        sender.map(|t| t.join().unwrap_or_default()).unwrap_or_default()
+    };
     let limit = Duration::from_secs_f64(case.duration_s / case.hil.time_scale + 60.0);
     let t0 = Instant::now();
     let plant_status = loop {
@@ -186,6 +264,7 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
         }
         if let Some(s) = ctrl.try_wait()? {
             let _ = terminate(&mut plant, Duration::from_secs(5));
+            finish_sender(sender);
             bail!(
                 "the controller exited early ({s}); see {}",
                 dir.join("controller.log").display()
@@ -194,10 +273,12 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
         if t0.elapsed() > limit {
             let _ = terminate(&mut plant, Duration::from_secs(5));
             let _ = terminate(&mut ctrl, Duration::from_secs(5));
+            finish_sender(sender);
             bail!("case {} did not finish within {limit:?}", case.name);
         }
         std::thread::sleep(Duration::from_millis(20));
     };
+    let operator = finish_sender(sender);
     let ctrl_status = terminate(&mut ctrl, Duration::from_secs(10))?;
     if !plant_status.success() {
         bail!("the plant failed ({plant_status}); see {}", dir.join("plant.log").display());
@@ -208,7 +289,9 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
             dir.join("controller.log").display()
         );
     }
-    summarize_case(case, &cfgs, dir)
+    let mut summary = summarize_case(case, &cfgs, dir)?;
+    summary.operator = operator;
+    Ok(summary)
 }
 
 /// The plant's record as metric points.
@@ -287,6 +370,7 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         plant,
         controller,
         replay,
+        operator: Vec::new(),
     })
 }
 

@@ -415,3 +415,33 @@ fn a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless() {
     let mean = late.iter().sum::<f64>() / late.len() as f64;
     assert!((mean - 450.0).abs() < 3.0, "plant mean {mean} K after the step");
 }
+
+#[test]
+fn hil_sends_a_schedule_through_the_socket_at_the_plant_time() {
+    use cstrctl::core::operator::Request;
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(dir.path(), json!({}));
+    let now = pair.status().plant_time_s.unwrap();
+    let schedule = [
+        (now + 10.0, Request::Setpoint { temperature_k: 455.0, ramp_k_per_min: Some(30.0) }),
+        (now + 20.0, Request::Manual { u_cal_cm2_s_k: 2e-3 }),
+    ];
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let sent = cstrctl::hil::send_schedule(&pair.socket, &schedule, &stop);
+    pair.stop();
+    assert_eq!(sent.len(), 2, "{sent:?}");
+    for (s, (at, req)) in sent.iter().zip(&schedule) {
+        assert_eq!(s.request, WireRequest::from(*req));
+        // Sent once the plant's time had reached it (polled every 20 ms of wall time: at ×25,
+        // half a plant second; a loaded host may add more, never less).
+        assert!(s.at_s == *at && s.sent_at_plant_s >= *at, "{s:?}");
+    }
+    // The set point passed validation (applied, or queued for a loop that does not apply it
+    // yet); the manual U outside the bounds was refused with the reason.
+    let r = &sent[0].reply;
+    assert!(r.ok || r.error == Some(ErrorKind::NotConfirmed), "{r:?}");
+    let r = &sent[1].reply;
+    assert_eq!(r.error, Some(ErrorKind::Refused), "{r:?}");
+    assert!(r.message.as_deref().unwrap().contains("outside the bounds of U"), "{r:?}");
+}
