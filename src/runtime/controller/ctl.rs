@@ -1351,7 +1351,7 @@ mod tests {
                 }
             }
             assert_eq!(lines, ["abc", "{\"x\":1}", "last"]);
-            let long = vec![b'a'; 100];
+            let long = [b'a'; 100];
             let mut r = tokio::io::BufReader::with_capacity(16, &long[..]);
             assert!(matches!(read_line_capped(&mut r, 64).await.unwrap(), Some(Line::TooLong)));
             let mut exact = [b'b'; 65];
