@@ -650,12 +650,19 @@ pub fn bind(spec: &ControlSocketSpec, path: &Path) -> Result<Bound> {
     listener.set_nonblocking(true)?;
     let mode = if access.group.is_some() { 0o660 } else { 0o600 };
     if let Some((name, gid)) = &access.group {
-        std::os::unix::fs::chown(path, None, Some(*gid)).with_context(|| {
-            format!(
-                "control_socket.group {name}: cannot give {shown} to the group (the daemon must \
-                 be a member: Group= or SupplementaryGroups= in its unit)"
-            )
-        })?;
+        // The file takes the daemon's group: under the shipped units (`Group=` in a drop-in)
+        // that is the one, and chown(2) is refused there anyway (SystemCallFilter=~@privileged).
+        use std::os::unix::fs::MetadataExt;
+        let has = std::fs::metadata(path).map(|m| m.gid()).ok();
+        if has != Some(*gid) {
+            std::os::unix::fs::chown(path, None, Some(*gid)).with_context(|| {
+                format!(
+                    "control_socket.group {name}: cannot give {shown} to the group: the daemon \
+                     must run with it as its group (Group={name} in its unit; \
+                     docs/OPERATING.md)"
+                )
+            })?;
+        }
     }
     std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
         .with_context(|| format!("control_socket.path {shown}: cannot set its mode"))?;
