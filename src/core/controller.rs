@@ -10,6 +10,9 @@ use crate::core::control::{Actuator, BangBang, ControlMode};
 use crate::core::estimator::{Estimate, Estimator};
 use crate::core::model::Model;
 use crate::core::model::cstr::Cstr;
+use crate::core::operator::{
+    Action, Authority, OperatorCommand, OperatorView, SetpointState, SteadyPoint,
+};
 use crate::core::protocol::{self, Command, Key, Mode, Plausibility, Reject, RejectCounts, Sample};
 use crate::core::session::SessionWindow;
 use crate::core::time::{MonoNs, UnixNs};
@@ -439,6 +442,26 @@ struct LawState {
     singular: bool,
 }
 
+impl LawState {
+    /// The law's x^d and u^d (Eq. 26, and U^d of the singular interval) at `p`.
+    fn aim(&mut self, p: &SteadyPoint) {
+        self.law.x_desired = p.x;
+        self.law.u_desired = Vector1::new(p.u);
+    }
+}
+
+/// What the operator has set: who drives U, the set point, and the commands applied.
+#[derive(Debug, Clone, Copy)]
+struct Operated {
+    authority: Authority,
+    /// The manual U, cal/(cm² s K) (NaN in auto).
+    manual_u_cal_cm2_s_k: f64,
+    setpoint: SetpointState,
+    last_applied_id: u64,
+    applied: u64,
+    filter_resets: u64,
+}
+
 impl CoreCounters {
     /// The law's accounting over the interval from `t0` to `t1` between two samples: the
     /// plant applied `u_before` (dimensionless) up to `split`, then `u_after`.
@@ -478,6 +501,7 @@ pub struct ControllerCore {
     last_inconsistency: Option<crate::core::consistency::Inconsistency>,
     cmd_seq: u64,
     counters: CoreCounters,
+    op: Operated,
 }
 
 impl ControllerCore {
@@ -518,6 +542,14 @@ impl ControllerCore {
             last_inconsistency: None,
             cmd_seq: 0,
             counters: CoreCounters::default(),
+            op: Operated {
+                authority: Authority::Auto,
+                manual_u_cal_cm2_s_k: f64::NAN,
+                setpoint: SetpointState::design(&model),
+                last_applied_id: 0,
+                applied: 0,
+                filter_resets: 0,
+            },
         }
     }
 
@@ -667,6 +699,9 @@ impl ControllerCore {
             temperature_k: sample.temperature_k,
             innovation_k: innovation * self.model.scales.t0,
         });
+        if self.op.setpoint.advance(&self.model, sample.plant_time_s) {
+            self.law.aim(&self.op.setpoint.current);
+        }
         let law = &mut self.law;
         let (beta, u, singular) = match self.s.mode {
             ControlMode::OpenLoop | ControlMode::Deterministic => {
@@ -743,8 +778,16 @@ impl ControllerCore {
         let t_s = last.map_or(0.0, |l| l.plant_time_s);
         let law = &mut self.law;
         let (u_phys, mode) = if self.health.reasons.is_empty() {
-            let u = law.actuator.step(&law.law.limits, law.u, t_s);
-            (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
+            if self.op.authority == Authority::Manual {
+                // The operator's U at once, past the actuator limits as fail-safe goes; the
+                // limits go on from it when the law takes over again.
+                let u_man = self.op.manual_u_cal_cm2_s_k.clamp(lo, hi);
+                law.actuator.force(self.model.u_of(u_man), t_s);
+                (u_man, Mode::Normal)
+            } else {
+                let u = law.actuator.step(&law.law.limits, law.u, t_s);
+                (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
+            }
         } else {
             // Fail-safe goes past the limits at once: safety before the actuator's wear.
             let u_fs = self.s.fail_safe_u_cal_cm2_s_k;
@@ -834,9 +877,79 @@ impl ControllerCore {
     /// next sample (the law) or the next command (the U and the limits).
     pub fn reconfigure(&mut self, r: &Reconfig) {
         self.law.law = r.law;
+        // The configured law has the design point; the operator's set point stays in force.
+        self.law.aim(&self.op.setpoint.current);
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
         self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
         self.s.u_bounds_cal_cm2_s_k = r.u_bounds_cal_cm2_s_k;
+    }
+}
+
+impl ControllerCore {
+    /// Start at set point `p` (config `operator.setpoint_k`) instead of the design point, as
+    /// if it had always been the law's: no command is counted.
+    pub fn start_at_setpoint(&mut self, p: SteadyPoint) {
+        self.op.setpoint.aim(p, 0.0, None);
+        self.law.aim(&p);
+    }
+
+    /// Apply an operator's command (validated: `core::operator::validate`), between ticks at
+    /// monotonic `now`. No allocation.
+    ///
+    /// Who sends U, in order: fail-safe (any reason) overrides everything, a manual U
+    /// included; then the operator's manual U; then the law. A set point moves the law's x^d
+    /// and u^d at once (the law's output changes at the next sample) or, with a ramp, at each
+    /// sample. `Auto` is bumpless: the actuator goes on from the U in force, which the law
+    /// holds until its next sample, and the law's own `min_dwell_s` counts from the instant
+    /// of `auto`.
+    pub fn operate(&mut self, cmd: &OperatorCommand, now: MonoNs) {
+        let t_s = self.stream.last.map(|l| l.plant_time_s);
+        match cmd.action {
+            Action::Setpoint { target, ramp_k_per_min } => {
+                self.op.setpoint.aim(target, ramp_k_per_min, t_s);
+                self.law.aim(&self.op.setpoint.current);
+            }
+            Action::Manual { u_cal_cm2_s_k } => {
+                self.op.authority = Authority::Manual;
+                self.op.manual_u_cal_cm2_s_k = u_cal_cm2_s_k;
+            }
+            Action::Auto => {
+                if self.op.authority == Authority::Manual {
+                    self.op.authority = Authority::Auto;
+                    self.op.manual_u_cal_cm2_s_k = f64::NAN;
+                    let law = &mut self.law;
+                    law.u = law.actuator.level;
+                    law.actuator.target = law.actuator.level;
+                    law.actuator.moved_at_s = t_s.unwrap_or(f64::NEG_INFINITY);
+                }
+            }
+            Action::ResetFilter => {
+                self.est.reset_keep_estimate(self.est.time_s());
+                self.op.filter_resets += 1;
+            }
+            // Nothing in this core is acknowledged yet: the command is only counted.
+            Action::Ack => {}
+        }
+        let _ = now;
+        self.op.last_applied_id = cmd.id;
+        self.op.applied += 1;
+    }
+
+    /// What the operator has set, for the snapshots.
+    pub fn operator_view(&self) -> OperatorView {
+        OperatorView {
+            authority: self.op.authority,
+            manual_u_cal_cm2_s_k: self.op.manual_u_cal_cm2_s_k,
+            setpoint: self.op.setpoint.view(),
+            last_applied_id: self.op.last_applied_id,
+            applied: self.op.applied,
+            filter_resets: self.op.filter_resets,
+        }
+    }
+
+    /// U of the last command sent, cal/(cm² s K) (U^d before the first).
+    pub fn u_in_force(&self) -> f64 {
+        self.model.u_physical(self.input.u_sent)
     }
 }
 
@@ -1276,6 +1389,174 @@ mod tests {
         let r = crate::runtime::controller::stats::LawReport::from(f);
         assert_eq!(r.singular_time_fraction, Some(0.0));
         assert_eq!(r.u_changes_per_minute, Some(f.u_changes_per_minute));
+    }
+
+    fn op(c: &mut ControllerCore, id: u64, req: crate::core::operator::Request) {
+        let limits = crate::core::operator::OperatorLimits {
+            setpoint_min_k: 400.0,
+            setpoint_max_k: 520.0,
+            max_ramp_k_per_min: 600.0,
+            u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+        };
+        let m = *c.model();
+        let cmd = crate::core::operator::validate(req, &m, &limits, id).unwrap();
+        c.operate(&cmd, MonoNs(0));
+    }
+
+    #[test]
+    fn a_set_point_moves_the_laws_desired_state_and_input_to_its_steady_state() {
+        use crate::core::operator::{Request, steady_state_at};
+        let mut c = core(ControlMode::Filtered);
+        let design = c.law.law;
+        feed(&mut c, 0, 0.0, 460.91, 0).unwrap();
+        op(&mut c, 1, Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: None });
+        let p = steady_state_at(c.model(), 450.0).unwrap();
+        assert_eq!((c.law.law.x_desired, c.law.law.u_desired[0]), (p.x, p.u));
+        assert_eq!(
+            (c.law.law.q, c.law.law.lower, c.law.law.upper),
+            (design.q, design.lower, design.upper)
+        );
+        let v = c.operator_view();
+        assert_eq!(
+            (v.setpoint.target_k, v.setpoint.current_k, v.setpoint.ramp_k_per_min),
+            (450.0, 450.0, 0.0)
+        );
+        assert_eq!((v.last_applied_id, v.applied), (1, 1));
+        assert_eq!(v.setpoint.u_d_cal_cm2_s_k, p.u_cal_cm2_s_k);
+        // A SIGHUP's law keeps the operator's set point.
+        let r = Reconfig {
+            law: design,
+            snapshot_every: 1,
+            open_loop_u_cal_cm2_s_k: 5e-4,
+            fail_safe_u_cal_cm2_s_k: 1.5e-3,
+            u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+        };
+        c.reconfigure(&r);
+        assert_eq!(c.law.law.x_desired, p.x);
+        // At 460.91 K the estimate is now 10.91 K above x^d: most cooling.
+        feed(&mut c, 1, 0.1, 460.91, 1).unwrap();
+        assert_eq!(c.poll_command(MonoNs(2), UnixNs(0), 0).u_cal_cm2_s_k, 1.5e-3);
+    }
+
+    #[test]
+    fn a_ramp_moves_the_set_point_at_its_rate_in_plant_time_through_steady_states() {
+        use crate::core::model::Model;
+        use crate::core::operator::Request;
+        let mut c = core(ControlMode::Filtered);
+        feed(&mut c, 0, 10.0, 460.91, 0).unwrap();
+        // 6 K/min = 0.01 K per 0.1 s sample.
+        op(&mut c, 1, Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(6.0) });
+        assert_eq!(c.operator_view().setpoint.current_k, 460.91, "moves from the next sample");
+        for k in 1..=100u64 {
+            feed(&mut c, k, 10.0 + k as f64 * 0.1, 460.91, k).unwrap();
+            let v = c.operator_view().setpoint;
+            let want = 460.91 - 0.01 * k as f64;
+            assert!((v.current_k - want).abs() < 1e-9, "sample {k}: {} vs {want}", v.current_k);
+            assert_eq!((v.target_k, v.ramp_k_per_min), (450.0, 6.0));
+            // x^d and u^d a steady state of the model, at each step.
+            let (x, u) = (c.law.law.x_desired, c.law.law.u_desired);
+            let f = c.model().drift(&x) + c.model().input_matrix(&x) * u;
+            assert!(f.norm() < 1e-12, "{f:?}");
+        }
+        // 10.91 K at 6 K/min: 109.1 s; the last step lands on the target exactly.
+        for k in 101..=1100u64 {
+            feed(&mut c, k, 10.0 + k as f64 * 0.1, 460.91, k).unwrap();
+        }
+        let v = c.operator_view().setpoint;
+        assert_eq!((v.current_k, v.ramp_k_per_min), (450.0, 0.0));
+    }
+
+    #[test]
+    fn a_manual_u_is_sent_and_integrated_by_the_filter_and_fail_safe_overrides_it() {
+        use crate::core::operator::Request;
+        let mut c = core(ControlMode::Filtered);
+        feed(&mut c, 0, 0.0, 460.91, 0).unwrap();
+        op(&mut c, 1, Request::Manual { u_cal_cm2_s_k: 2e-4 });
+        assert_eq!(c.operator_view().authority, Authority::Manual);
+        let before = c.counters().u_integral;
+        for k in 1..=10u64 {
+            assert_eq!(c.poll_command(MonoNs(k), UnixNs(0), 0).u_cal_cm2_s_k, 2e-4);
+            feed(&mut c, k, k as f64 * 0.1, 480.0, k).unwrap();
+        }
+        // The filter's input (and the law's accounting) is the U sent: 1 s of 2e-4.
+        assert!((c.counters().u_integral - before - 2e-4).abs() < 1e-15);
+        // Deadline misses: fail-safe, manual or not; then manual again.
+        assert_eq!(c.poll_command(MonoNs(20), UnixNs(0), 5).u_cal_cm2_s_k, 1.5e-3);
+        assert_eq!(c.poll_command(MonoNs(21), UnixNs(0), 0).u_cal_cm2_s_k, 2e-4);
+        // Outside the bounds a manual U is refused before it reaches the core.
+        let l = crate::core::operator::OperatorLimits {
+            setpoint_min_k: 400.0,
+            setpoint_max_k: 520.0,
+            max_ramp_k_per_min: 60.0,
+            u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+        };
+        assert!(
+            crate::core::operator::validate(
+                Request::Manual { u_cal_cm2_s_k: 2e-3 },
+                c.model(),
+                &l,
+                2
+            )
+            .is_err()
+        );
+    }
+
+    /// Bumpless transfer: at `auto` U stays what it was, and the law's first change comes no
+    /// sooner than its dwell after the instant of `auto`.
+    #[test]
+    fn auto_is_bumpless_no_change_at_the_instant_and_none_before_the_dwell() {
+        use crate::core::operator::Request;
+        let mut c = core(ControlMode::Unfiltered);
+        c.law.law.limits.min_dwell_s = 2.0;
+        // The unfiltered law asks for 0 or 1.5e-3 at every sample (470 K / 450 K in turn).
+        let temp = |k: u64| if k % 2 == 0 { 470.0 } else { 450.0 };
+        let mut k = 0u64;
+        let step = |c: &mut ControllerCore, k: &mut u64| {
+            feed(c, *k, *k as f64 * 0.1, temp(*k), *k).unwrap();
+            let u = c.poll_command(MonoNs(*k), UnixNs(0), 0).u_cal_cm2_s_k;
+            *k += 1;
+            u
+        };
+        for _ in 0..30 {
+            step(&mut c, &mut k);
+        }
+        op(&mut c, 1, Request::Manual { u_cal_cm2_s_k: 7e-4 });
+        for _ in 0..30 {
+            assert_eq!(step(&mut c, &mut k), 7e-4);
+        }
+        let auto_at_s = c.last_sample().unwrap().plant_time_s;
+        op(&mut c, 2, Request::Auto);
+        assert_eq!(c.operator_view().authority, Authority::Auto);
+        // The instant of auto: the next command, before any new sample, is the U in force.
+        assert_eq!(c.poll_command(MonoNs(k), UnixNs(0), 0).u_cal_cm2_s_k, 7e-4);
+        let mut first_change = None;
+        for _ in 0..60 {
+            let t = k as f64 * 0.1;
+            let u = step(&mut c, &mut k);
+            if u != 7e-4 && first_change.is_none() {
+                first_change = Some(t);
+            }
+        }
+        let at = first_change.expect("the law takes over");
+        assert!(at - auto_at_s >= 2.0 - 1e-9, "first change {at} s, auto at {auto_at_s} s");
+        assert!(at - auto_at_s < 2.2, "and once the dwell is over: {at} s");
+    }
+
+    #[test]
+    fn an_operators_filter_reset_restarts_the_covariance_around_the_estimate_and_is_counted() {
+        use crate::core::operator::Request;
+        let mut c = core(ControlMode::Filtered);
+        for k in 0..2000 {
+            feed(&mut c, k, k as f64 * 0.1, 460.91, k).unwrap();
+        }
+        let before = c.estimate();
+        op(&mut c, 1, Request::ResetFilter);
+        let after = c.estimate();
+        assert_eq!(after.x, before.x);
+        assert!(after.p_diag[1] > 100.0 * before.p_diag[1], "{before:?} → {after:?}");
+        assert_eq!(c.operator_view().filter_resets, 1);
+        op(&mut c, 2, Request::Ack);
+        assert_eq!((c.operator_view().applied, c.operator_view().last_applied_id), (2, 2));
     }
 
     #[test]

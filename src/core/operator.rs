@@ -351,6 +351,150 @@ pub struct OperatorView {
     pub filter_resets: u64,
 }
 
+/// The set point in force and the ramp towards a new one, in plant time: what the law's x^d
+/// and u^d are taken from. Pure and `Copy`; the core advances it at each accepted sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SetpointState {
+    /// Where the set point is going.
+    pub target: SteadyPoint,
+    /// The set point the law uses now.
+    pub current: SteadyPoint,
+    /// The ramp's rate, K/min (0: no ramp in progress).
+    pub ramp_k_per_min: f64,
+    /// Plant time the ramp was last advanced to (None: from the next sample on).
+    pub ramp_at_s: Option<f64>,
+}
+
+impl SetpointState {
+    /// The model's own design point (x^d = 0, u^d = 1): the set point of a core no operator
+    /// has moved, which leaves the law exactly as configured.
+    pub fn design(model: &Cstr) -> Self {
+        let s = &model.scales;
+        let p = SteadyPoint {
+            temperature_k: s.t_d,
+            concentration_mol_cm3: s.c_d,
+            u_cal_cm2_s_k: s.u_d,
+            x: Vector2::zeros(),
+            u: 1.0,
+        };
+        SetpointState { target: p, current: p, ramp_k_per_min: 0.0, ramp_at_s: None }
+    }
+
+    /// A new target, reached at once (`ramp_k_per_min` 0) or at that rate from plant time
+    /// `now_s` (the last sample's; None: from the next sample's).
+    pub fn aim(&mut self, target: SteadyPoint, ramp_k_per_min: f64, now_s: Option<f64>) {
+        self.target = target;
+        if ramp_k_per_min > 0.0 && target.temperature_k != self.current.temperature_k {
+            self.ramp_k_per_min = ramp_k_per_min;
+            self.ramp_at_s = now_s;
+        } else {
+            self.current = target;
+            self.ramp_k_per_min = 0.0;
+            self.ramp_at_s = None;
+        }
+    }
+
+    /// Advance a ramp to plant time `t_s` (a sample's); true when the set point moved. The
+    /// steady state is recomputed at each step, so x^d and u^d stay a consistent pair; a
+    /// step where the model has none (not met between two set points that can be held)
+    /// keeps the last one. A plant time that goes back (a new session) restarts the step.
+    pub fn advance(&mut self, model: &Cstr, t_s: f64) -> bool {
+        if self.ramp_k_per_min <= 0.0 {
+            return false;
+        }
+        let dt = self.ramp_at_s.map_or(0.0, |a| (t_s - a).max(0.0));
+        self.ramp_at_s = Some(t_s);
+        let (from, to) = (self.current.temperature_k, self.target.temperature_k);
+        let step = self.ramp_k_per_min / 60.0 * dt;
+        if step >= (to - from).abs() {
+            self.current = self.target;
+            self.ramp_k_per_min = 0.0;
+            self.ramp_at_s = None;
+            return true;
+        }
+        if step <= 0.0 {
+            return false;
+        }
+        match steady_state_at(model, from + step.copysign(to - from)) {
+            Some(p) => {
+                self.current = p;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// As an operator sees it.
+    pub fn view(&self) -> SetpointView {
+        SetpointView {
+            target_k: self.target.temperature_k,
+            current_k: self.current.temperature_k,
+            ramp_k_per_min: self.ramp_k_per_min,
+            c_d_mol_cm3: self.current.concentration_mol_cm3,
+            u_d_cal_cm2_s_k: self.current.u_cal_cm2_s_k,
+        }
+    }
+}
+
+/// The fixed-size record of an applied command in the flight recorder: id (u64 LE), the
+/// action's tag (u8), then its values (f64 LE): a set point's temperature and ramp, or a
+/// manual U. A set point is recorded by its temperature: a replay derives the same steady
+/// state from the same model ([`steady_state_at`] is deterministic).
+pub const COMMAND_BYTES: usize = 8 + 1 + 16;
+
+impl OperatorCommand {
+    /// Its record (see [`COMMAND_BYTES`]).
+    pub fn to_bytes(&self) -> [u8; COMMAND_BYTES] {
+        let mut b = [0u8; COMMAND_BYTES];
+        b[..8].copy_from_slice(&self.id.to_le_bytes());
+        let (tag, a, c) = match self.action {
+            Action::Setpoint { target, ramp_k_per_min } => {
+                (1, target.temperature_k, ramp_k_per_min)
+            }
+            Action::Manual { u_cal_cm2_s_k } => (2, u_cal_cm2_s_k, 0.0),
+            Action::Auto => (3, 0.0, 0.0),
+            Action::ResetFilter => (4, 0.0, 0.0),
+            Action::Ack => (5, 0.0, 0.0),
+        };
+        b[8] = tag;
+        b[9..17].copy_from_slice(&a.to_le_bytes());
+        b[17..25].copy_from_slice(&c.to_le_bytes());
+        b
+    }
+
+    /// The command of a record, a set point's steady state from `model`; None: not a record
+    /// of one (a wrong length or tag, or a set point with no steady state in `model`).
+    pub fn from_bytes(b: &[u8], model: &Cstr) -> Option<OperatorCommand> {
+        if b.len() != COMMAND_BYTES {
+            return None;
+        }
+        let f = |i: usize| f64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
+        let id = u64::from_le_bytes(b[..8].try_into().expect("8 bytes"));
+        let action = match b[8] {
+            1 => Action::Setpoint { target: steady_state_at(model, f(9))?, ramp_k_per_min: f(17) },
+            2 => Action::Manual { u_cal_cm2_s_k: f(9) },
+            3 => Action::Auto,
+            4 => Action::ResetFilter,
+            5 => Action::Ack,
+            _ => return None,
+        };
+        Some(OperatorCommand { id, action })
+    }
+}
+
+impl Action {
+    /// Its name, as in the journal and the recorder's listing.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Action::Setpoint { .. } => "setpoint",
+            Action::Manual { .. } => "manual",
+            Action::Auto => "auto",
+            Action::ResetFilter => "reset-filter",
+            Action::Ack => "ack",
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
