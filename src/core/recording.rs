@@ -46,6 +46,9 @@ pub enum EventKind {
     Reconfig,
     /// The final fail-safe command.
     Shutdown,
+    /// An operator's command applied at the start of a tick (`core::operator`): its bytes
+    /// are `OperatorCommand::to_bytes`.
+    Operator,
 }
 
 /// One event of the real-time loop: fixed size, no heap. Pushed by the loop, written by the
@@ -60,7 +63,7 @@ pub struct RecEvent {
     /// The tick.
     pub tick: u64,
     /// Datagram: the receive time handed to the core; Poll: `now_ns` of `poll_command`;
-    /// Reconfig: the tick's wakeup.
+    /// Reconfig and Operator: the tick's wakeup.
     pub now_ns: u64,
     /// Poll: `now_unix_ns` of `poll_command`.
     pub unix_ns: u64,
@@ -84,7 +87,8 @@ pub struct RecEvent {
     pub src: SocketAddr,
     /// Bytes used of `bytes`.
     pub len: u8,
-    /// Datagram: its bytes; Poll and Shutdown: the command's.
+    /// Datagram: its bytes; Poll and Shutdown: the command's; Operator: the operator's
+    /// command's.
     pub bytes: [u8; MAX_BYTES],
 }
 
@@ -203,6 +207,9 @@ const T_RECONFIG: u8 = 4;
 const T_LOST: u8 = 5;
 const T_SHUTDOWN: u8 = 6;
 const T_END: u8 = 7;
+/// Added in version 1 without a change of version: a reader of before never met one, and
+/// the old kinds are unchanged.
+const T_OPERATOR: u8 = 8;
 
 fn put_varint(out: &mut Vec<u8>, mut v: u64) {
     while v >= 0x80 {
@@ -339,6 +346,12 @@ impl Encoder {
             EventKind::Shutdown => {
                 out.push(T_SHUTDOWN);
                 put_varint(out, ev.tick);
+                put_bytes(out, ev.bytes());
+            }
+            EventKind::Operator => {
+                out.push(T_OPERATOR);
+                put_varint(out, ev.tick);
+                self.d.put_time(out, ev.now_ns);
                 put_bytes(out, ev.bytes());
             }
         }
@@ -489,6 +502,12 @@ impl Decoder {
             }
             T_SHUTDOWN => {
                 let mut ev = self.event(EventKind::Shutdown, c.varint()?);
+                Self::bytes_into(&mut ev, c.bytes()?)?;
+                Record::Event(ev)
+            }
+            T_OPERATOR => {
+                let mut ev = self.event(EventKind::Operator, c.varint()?);
+                ev.now_ns = self.time(&mut c)?;
                 Self::bytes_into(&mut ev, c.bytes()?)?;
                 Record::Event(ev)
             }
@@ -644,8 +663,11 @@ mod tests {
         let mut reconfig = RecEvent::new(EventKind::Reconfig, 8);
         (reconfig.seq, reconfig.now_ns) = (13, 1_000_500_000);
         let mut shutdown = RecEvent::new(EventKind::Shutdown, 9);
-        shutdown.seq = 14;
+        shutdown.seq = 15;
         shutdown.set_bytes(&[5; 48]);
+        let mut operator = RecEvent::new(EventKind::Operator, 9);
+        (operator.seq, operator.now_ns) = (14, 1_000_600_000);
+        operator.set_bytes(&[7; 25]);
         let config = serde_json::json!({ "control": { "min_dwell_s": 1.0 } });
         // Twice the same events: the second pair is encoded against the first's deltas.
         let events = [
@@ -653,6 +675,7 @@ mod tests {
             (poll(11), None),
             (datagram(12), None),
             (reconfig, Some(config.clone())),
+            (operator, None),
             (shutdown, None),
             (poll(20), None),
         ];
@@ -660,14 +683,14 @@ mod tests {
         let (records, error) = decode_file(&bytes);
         assert_eq!(error, None);
         let mut want = vec![Record::Header(Box::new(header(10)))];
-        for (ev, config) in &events[..5] {
+        for (ev, config) in &events[..6] {
             want.push(match config {
                 Some(c) => Record::Reconfig { event: Box::new(*ev), config: c.clone() },
                 None => Record::Event(Box::new(*ev)),
             });
         }
-        want.push(Record::Lost { count: 5 });
-        want.push(Record::Event(Box::new(events[5].0)));
+        want.push(Record::Lost { count: 4 });
+        want.push(Record::Event(Box::new(events[6].0)));
         want.push(Record::End { continued: false });
         let got: Vec<Record> = records.iter().map(|(_, r)| r.clone()).collect();
         assert_eq!(got, want);

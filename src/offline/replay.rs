@@ -10,6 +10,7 @@ use anyhow::{Context, Result, anyhow, bail};
 
 use crate::core::controller::ControllerCore;
 use crate::core::deadline::{TickOutcome, TickTiming};
+use crate::core::operator::OperatorCommand;
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode};
 use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::controller::rt_loop::TickRecord;
@@ -144,6 +145,8 @@ pub struct Outcome {
     pub identical: u64,
     /// Run-time changes applied.
     pub reconfigs: u64,
+    /// Operator commands applied (set points, manual and auto, filter resets, acks).
+    pub operator_commands: u64,
     /// The last tick replayed.
     pub last_tick: Option<u64>,
     /// The first command that differs (the replay stops there).
@@ -321,6 +324,27 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                             cmd.u_cal_cm2_s_k,
                         );
                         acc.add(&core, &cmd, o, &oc, &model);
+                    }
+                }
+                Record::Event(ev) if ev.kind == EventKind::Operator => {
+                    // An input like a datagram: applied at the recorded tick, before its
+                    // datagrams, as the loop applied it.
+                    let Some(cmd) = OperatorCommand::from_bytes(ev.bytes(), core.model()) else {
+                        out.stopped = Some(format!(
+                            "{}: at byte {off}: an operator command this cstrctl cannot read \
+                             ({} bytes)",
+                            f.path.display(),
+                            ev.bytes().len()
+                        ));
+                        break 'files;
+                    };
+                    out.last_tick = Some(ev.tick);
+                    core.operate(&cmd, MonoNs(ev.now_ns));
+                    out.operator_commands += 1;
+                    if let Some((o, _)) = other.as_mut() {
+                        if let Some(c) = OperatorCommand::from_bytes(ev.bytes(), o.model()) {
+                            o.operate(&c, MonoNs(ev.now_ns));
+                        }
                     }
                 }
                 Record::Event(ev) => {

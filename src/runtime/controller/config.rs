@@ -16,6 +16,7 @@ use crate::core::control::{BangBang, ControlMode};
 use crate::core::controller::{ControllerCore, CoreSettings, InnovationGate, Reconfig};
 use crate::core::estimator::Estimator;
 use crate::core::model::cstr::{Cstr, CstrPhysical};
+use crate::core::operator::{OperatorLimits, SteadyPoint};
 use crate::core::protocol::{Key, Plausibility};
 use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
@@ -77,6 +78,75 @@ impl Default for PlausibilitySpec {
     }
 }
 
+/// What an operator may ask (config `operator`; see `core::operator`): the limits a set point
+/// or a ramp is checked against, and the set point to start at.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OperatorSpec {
+    /// Least set point accepted, K.
+    pub setpoint_min_k: f64,
+    /// Greatest set point accepted, K.
+    pub setpoint_max_k: f64,
+    /// Fastest ramp accepted, K per minute.
+    pub max_ramp_k_per_min: f64,
+    /// The set point to start at, K, checked like an operator's (None: the design point,
+    /// `physical.desired_temperature_k`).
+    pub setpoint_k: Option<f64>,
+}
+
+impl Default for OperatorSpec {
+    fn default() -> Self {
+        OperatorSpec {
+            setpoint_min_k: 430.0,
+            setpoint_max_k: 490.0,
+            max_ramp_k_per_min: 60.0,
+            setpoint_k: None,
+        }
+    }
+}
+
+/// Least and greatest `operator.setpoint_min_k` / `setpoint_max_k`, K.
+pub const SETPOINT_RANGE_K: (f64, f64) = (1.0, 5000.0);
+/// Greatest `operator.max_ramp_k_per_min`.
+pub const MAX_RAMP_K_PER_MIN: f64 = 6000.0;
+/// How far (relative) the model's steady state at T^d may be from the configured c^d and U^d
+/// (`physical`): the shipped design point is reconstructed to four figures (docs/MODEL.md), so
+/// its own residual is of order 1e-4.
+pub const DESIGN_POINT_TOLERANCE: f64 = 1e-2;
+
+/// Whether `physical`'s design point (T^d, c^d, U^d) is a steady state of its model within
+/// [`DESIGN_POINT_TOLERANCE`]; if not, why, with the values that are.
+pub fn check_design_point(physical: &CstrPhysical) -> Result<(), String> {
+    let model = physical.groups();
+    let t = physical.desired_temperature_k;
+    let Some(p) = crate::core::operator::steady_state_at(&model, t) else {
+        return Err(format!(
+            "the model has no steady state at T^d = {t} K (it would need a negative U, or the \
+             coolant is not below it)"
+        ));
+    };
+    let (c_d, u_d) = (physical.desired_concentration_mol_cm3, physical.design_u_cal_cm2_s_k);
+    let dc = p.concentration_mol_cm3 / c_d - 1.0;
+    // p.u is U/U^d at that steady state: 1 when U^d holds T^d.
+    let du = p.u - 1.0;
+    if dc.abs() <= DESIGN_POINT_TOLERANCE && du.abs() <= DESIGN_POINT_TOLERANCE {
+        return Ok(());
+    }
+    Err(format!(
+        "T^d = {t} K, c^d = {c_d:e} mol/cm³ and U^d = {u_d:e} cal/(cm² s K) are not a steady \
+         state of the model (within {} %): at {t} K it holds c = {:.4e} mol/cm³ with U = {:.4e} \
+         cal/(cm² s K). To run at {t} K keep the design point and set operator.setpoint_k = \
+         {t}; or move the design point consistently: desired_concentration_mol_cm3 = {:.4e}, \
+         design_u_cal_cm2_s_k = {:.4e} and heat_removal_group = {:.4} (k is proportional to U^d)",
+        DESIGN_POINT_TOLERANCE * 100.0,
+        p.concentration_mol_cm3,
+        p.u_cal_cm2_s_k,
+        p.concentration_mol_cm3,
+        p.u_cal_cm2_s_k,
+        physical.heat_removal_group * p.u,
+    ))
+}
+
 /// The controller's configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -119,8 +189,12 @@ pub struct ControllerConfig {
     pub rt: RtSpec,
     /// Phase alignment of the ticks to the samples.
     pub align: AlignSpec,
+    /// What an operator may ask, and the set point to start at.
+    pub operator: OperatorSpec,
     /// Periodic stats report, s.
     pub stats_interval_s: f64,
+    /// A status snapshot (what `cstrctl ctl status` serves) at least this often, ms of ticks.
+    pub status_interval_ms: u64,
     /// Final stats as JSON, written on exit.
     pub stats_path: Option<PathBuf>,
     /// Per-tick telemetry CSV.
@@ -162,7 +236,9 @@ impl Default for ControllerConfig {
             innovation_gate: GateSpec::default(),
             rt: RtSpec::default(),
             align: AlignSpec::default(),
+            operator: OperatorSpec::default(),
             stats_interval_s: 10.0,
+            status_interval_ms: 100,
             stats_path: None,
             telemetry_path: None,
             telemetry_decimation: 1,
@@ -190,6 +266,11 @@ impl ControllerConfig {
             if !(value.is_finite() && value > 0.0) {
                 v.fail(&format!("physical.{name}"), value, "a finite number > 0");
             }
+        }
+        if !self.physical.positive_fields().iter().any(|(n, _)| v.failed(&format!("physical.{n}")))
+            && let Err(why) = check_design_point(&self.physical)
+        {
+            v.fail("physical.desired_temperature_k", self.physical.desired_temperature_k, why);
         }
         v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
         self.filter.validate(&mut v, "filter.", false);
@@ -243,13 +324,63 @@ impl ControllerConfig {
                 self.period_us.saturating_mul(9) / 10,
             );
         }
+        self.validate_operator(&mut v);
         v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
+        v.int_range("status_interval_ms", self.status_interval_ms, 1, 60_000);
         v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
         v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
         v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
         self.log.validate(&mut v);
         self.recorder.validate(&mut v);
         v.finish(file)
+    }
+
+    fn validate_operator(&self, v: &mut Validator) {
+        let o = &self.operator;
+        let (lo, hi) = SETPOINT_RANGE_K;
+        v.range("operator.setpoint_min_k", o.setpoint_min_k, lo, hi);
+        v.range("operator.setpoint_max_k", o.setpoint_max_k, o.setpoint_min_k.max(lo), hi);
+        v.range_open_low(
+            "operator.max_ramp_k_per_min",
+            o.max_ramp_k_per_min,
+            0.0,
+            MAX_RAMP_K_PER_MIN,
+        );
+        let failed = [
+            "operator.setpoint_min_k",
+            "operator.setpoint_max_k",
+            "control.u_lower_cal_cm2_s_k",
+            "control.u_upper_cal_cm2_s_k",
+        ]
+        .iter()
+        .any(|f| v.failed(f));
+        if let Some(t) = o.setpoint_k
+            && !failed
+        {
+            let req =
+                crate::core::operator::Request::Setpoint { temperature_k: t, ramp_k_per_min: None };
+            if let Err(why) = crate::core::operator::validate(
+                req,
+                &self.physical.groups(),
+                &self.operator_limits(),
+                0,
+            ) {
+                v.fail("operator.setpoint_k", t, why.to_string());
+            }
+        }
+    }
+
+    /// The limits an operator's request is checked against.
+    pub fn operator_limits(&self) -> OperatorLimits {
+        OperatorLimits {
+            setpoint_min_k: self.operator.setpoint_min_k,
+            setpoint_max_k: self.operator.setpoint_max_k,
+            max_ramp_k_per_min: self.operator.max_ramp_k_per_min,
+            u_bounds_cal_cm2_s_k: (
+                self.control.u_lower_cal_cm2_s_k,
+                self.control.u_upper_cal_cm2_s_k,
+            ),
+        }
     }
 
     /// The deadline, µs.
@@ -266,6 +397,11 @@ impl ControllerConfig {
     fn snapshot_every(&self) -> u64 {
         ((self.stats_interval_s * 1e6) / self.period_us as f64).round().max(1.0) as u64
     }
+
+    /// Ticks between status snapshots (at least one).
+    pub fn status_every(&self) -> u64 {
+        (self.status_interval_ms.saturating_mul(1000) / self.period_us.max(1)).max(1)
+    }
 }
 
 /// A controller configuration, validated, and the run-time values it describes, built once:
@@ -281,6 +417,8 @@ pub struct ControllerSetup {
     reconfig: Reconfig,
     rt: RtOptions,
     align: Option<Align>,
+    /// `operator.setpoint_k`'s steady state (None: the design point).
+    setpoint: Option<SteadyPoint>,
 }
 
 impl ControllerSetup {
@@ -360,7 +498,9 @@ impl ControllerSetup {
             max_wait_ns: c.align.max_wait_us * 1000,
         });
         let rt = c.rt.options();
-        Ok(ControllerSetup { config, model, settings, estimator, reconfig, rt, align })
+        let setpoint =
+            c.operator.setpoint_k.and_then(|t| crate::core::operator::steady_state_at(&model, t));
+        Ok(ControllerSetup { config, model, settings, estimator, reconfig, rt, align, setpoint })
     }
 
     /// The configuration (validated, defaults filled in): what the recorder writes and
@@ -408,13 +548,23 @@ impl ControllerSetup {
     /// The core this configuration runs, with `key` for the samples, started at monotonic
     /// `now_ns`.
     pub fn core(&self, key: Option<Key>, now_ns: u64) -> ControllerCore {
-        ControllerCore::new(
+        let mut core = ControllerCore::new(
             self.core_settings(key),
             self.estimator.clone(),
             self.reconfig.law,
             self.model,
             now_ns,
-        )
+        );
+        if let Some(p) = self.setpoint {
+            core.start_at_setpoint(p);
+        }
+        core
+    }
+
+    /// The limits an operator's request is checked against (`operator`, and the bounds of U
+    /// in force: SIGHUP may change them).
+    pub fn operator_limits(&self) -> OperatorLimits {
+        self.config.operator_limits()
     }
 
     /// Check that `new` differs from this one only in what can change at run time
@@ -583,6 +733,61 @@ mod tests {
             a.estimate(),
             ControllerSetup::parse("c.json", MINIMAL).unwrap().core(None, 5).estimate()
         );
+    }
+
+    /// The issue's defect: T^d moved to 450 K with c^d and U^d left at the 460.91 K design
+    /// point was accepted, and the loop ended 1.88 K off. Refused now, naming a consistent
+    /// design point (which is accepted) and the set point that does the job.
+    #[test]
+    fn an_inconsistent_design_point_is_refused_naming_the_consistent_one() {
+        let base = running().into_config();
+        check_design_point(&base.physical).unwrap();
+        let mut cfg = base.clone();
+        cfg.physical.desired_temperature_k = 450.0;
+        let e = ControllerSetup::new("c.json", cfg.clone()).unwrap_err().to_string();
+        assert!(e.contains("field `physical.desired_temperature_k`"), "{e}");
+        assert!(e.contains("operator.setpoint_k = 450"), "{e}");
+        let p = crate::core::operator::steady_state_at(&cfg.physical.groups(), 450.0).unwrap();
+        cfg.physical.desired_concentration_mol_cm3 = p.concentration_mol_cm3;
+        cfg.physical.design_u_cal_cm2_s_k = p.u_cal_cm2_s_k;
+        cfg.physical.heat_removal_group *= p.u;
+        for v in [p.concentration_mol_cm3, p.u_cal_cm2_s_k] {
+            assert!(e.contains(&format!("{v:.4e}")), "{v:.4e} named in {e}");
+        }
+        ControllerSetup::new("c.json", cfg).unwrap();
+        // The model's own physics (k/U^d) is unchanged by such a move: same steady state.
+        let m = base.physical.groups();
+        let q = crate::core::operator::steady_state_at(&m, 450.0).unwrap();
+        assert!((q.u_cal_cm2_s_k / p.u_cal_cm2_s_k - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_initial_set_point_is_checked_like_a_command_and_the_core_starts_at_it() {
+        let mut cfg = running().into_config();
+        cfg.operator.setpoint_k = Some(450.0);
+        let s = setup(cfg.clone());
+        let core = s.core(None, 0);
+        let v = core.operator_view();
+        assert_eq!((v.setpoint.current_k, v.setpoint.target_k, v.applied), (450.0, 450.0, 0));
+        cfg.operator.setpoint_k = Some(495.0);
+        let e = ControllerSetup::new("c.json", cfg.clone()).unwrap_err().to_string();
+        assert!(e.contains("field `operator.setpoint_k`") && e.contains("430..490"), "{e}");
+        cfg.operator = OperatorSpec {
+            setpoint_min_k: 500.0,
+            setpoint_max_k: 450.0,
+            max_ramp_k_per_min: 0.0,
+            setpoint_k: None,
+        };
+        let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
+        assert!(e.contains("field `operator.setpoint_max_k`") && e.contains("[500, 5000]"), "{e}");
+        assert!(
+            e.contains("field `operator.max_ramp_k_per_min`") && e.contains("(0, 6000]"),
+            "{e}"
+        );
+        // No set point configured: the design point, the law exactly as configured.
+        let s = running();
+        assert_eq!(s.core(None, 0).operator_view().setpoint.current_k, 460.91);
+        assert_eq!(s.operator_limits().u_bounds_cal_cm2_s_k, (0.0, 1.5e-3));
     }
 
     #[test]

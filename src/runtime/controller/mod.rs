@@ -210,6 +210,9 @@ pub struct LoopEnds {
     pub snapshots: rtrb::Consumer<Snapshot>,
     /// Run-time changes to the loop.
     pub reconfig: rtrb::Producer<rt_loop::Reconfig>,
+    /// Operator commands to the loop (validated: `core::operator::validate`), applied
+    /// between ticks; the next snapshot shows the last one applied.
+    pub operator: rtrb::Producer<rt_loop::OperatorCommand>,
     /// Set to stop the loop.
     pub stop: Arc<AtomicBool>,
     /// Ticks completed.
@@ -231,6 +234,7 @@ pub fn build_loop<C: Clock, E: Datagrams>(
     let (rec_tx, rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
     let (snap_tx, snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
     let (reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
+    let (op_tx, op_rx) = rtrb::RingBuffer::<rt_loop::OperatorCommand>::new(64);
     let stop = Arc::new(AtomicBool::new(false));
     let heartbeat = Arc::new(AtomicU64::new(0));
     let rt_loop = RtLoop {
@@ -252,13 +256,21 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         heartbeat: heartbeat.clone(),
         final_fail_safe: true,
         reconfig: reconf_rx,
+        operator: op_rx,
+        status_every: cfg.status_every(),
         spin_ns: cfg.rt.spin_us * 1000,
         started_ns: now,
         cpu_at_start_ns: 0,
         recorder: None,
     };
-    let ends =
-        LoopEnds { records: rec_rx, snapshots: snap_rx, reconfig: reconf_tx, stop, heartbeat };
+    let ends = LoopEnds {
+        records: rec_rx,
+        snapshots: snap_rx,
+        reconfig: reconf_tx,
+        operator: op_tx,
+        stop,
+        heartbeat,
+    };
     (rt_loop, ends)
 }
 
@@ -355,6 +367,7 @@ pub async fn run(
         records: mut rec_rx,
         snapshots: mut snap_rx,
         reconfig: mut reconf_tx,
+        operator: _operator_tx,
         stop,
         heartbeat,
     } = ends;

@@ -19,6 +19,7 @@ pub use crate::core::controller::Reconfig;
 use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
 use crate::core::deadline::DeadlineStats;
 use crate::core::estimator::Estimate;
+pub use crate::core::operator::{OperatorCommand, OperatorView};
 use crate::core::protocol::{self, Key, MAX_DATAGRAM};
 pub use crate::core::tick::{Tick, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
@@ -75,6 +76,9 @@ pub struct Snapshot {
     pub reasons: u8,
     /// The periodic report (interval counters reset with it).
     pub periodic: bool,
+    /// A status snapshot: at least every `status_interval_ms`, and after operator commands
+    /// were applied; for the operator's `status`, not logged as stats.
+    pub status: bool,
     /// The mode changed at this tick.
     pub mode_changed: bool,
     /// The filter failed or its consistency monitor fired since the previous snapshot.
@@ -85,6 +89,12 @@ pub struct Snapshot {
     pub sample: Option<LastSample>,
     /// The estimate now.
     pub estimate: Estimate,
+    /// What the operator has set (authority, set point, the last command applied).
+    pub operator: OperatorView,
+    /// U of the last command sent, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// β of the law at the last sample (NaN before one, and in open loop).
+    pub beta: f64,
 }
 
 /// Everything the loop needs, moved into its thread.
@@ -114,6 +124,10 @@ pub struct RtLoop<C: Clock, E: Datagrams> {
     pub final_fail_safe: bool,
     /// Run-time changes from the non-real-time side.
     pub reconfig: rtrb::Consumer<Reconfig>,
+    /// Operator commands (validated) from the non-real-time side.
+    pub operator: rtrb::Consumer<OperatorCommand>,
+    /// Ticks between status snapshots (config `status_interval_ms`; 0: none).
+    pub status_every: u64,
     /// Wake this long before each start and spin to it (0: sleep to the start).
     pub spin_ns: u64,
     /// Monotonic time when the loop started (set by `run`).
@@ -160,11 +174,15 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             looped: *counters,
             reasons: core.reasons().bits(),
             periodic,
+            status: false,
             mode_changed,
             filter_event: false,
             consistency: core.consistency(),
             sample: core.last_sample(),
             estimate: core.estimate(),
+            operator: core.operator_view(),
+            u_cal_cm2_s_k: core.u_in_force(),
+            beta: core.law_output().0,
         }
     }
 
@@ -223,6 +241,18 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                     rec.push(ev);
                 }
             }
+            // Every command waiting, in order, before this tick's samples.
+            let mut operated = false;
+            while let Ok(cmd) = self.operator.pop() {
+                self.tick.core_mut().operate(&cmd, woke);
+                operated = true;
+                if let Some(rec) = self.recorder.as_mut() {
+                    let mut ev = RecEvent::new(EventKind::Operator, self.tick.ticks());
+                    ev.now_ns = woke.0;
+                    ev.set_bytes(&cmd.to_bytes());
+                    rec.push(ev);
+                }
+            }
             self.drain(&mut buf, woke, &mut counters);
             while self.tick.is_aligned() {
                 let (now, unix) = self.now();
@@ -264,11 +294,12 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             // Each of these is logged at once (FILTER_EVENT=restart, inflation, command_gap).
             let filter_events = c.filter_failures + c.consistency_inflations + c.command_gaps;
             let filter_event = filter_events != last_filter_events;
-            if periodic || mode_changed || filter_event {
+            let status = operated || (self.status_every > 0 && tick % self.status_every == 0);
+            if periodic || mode_changed || filter_event || status {
                 last_reasons = reasons;
                 last_filter_events = filter_events;
                 let mut snap = self.snapshot(periodic, mode_changed, &mut counters);
-                snap.filter_event = filter_event;
+                (snap.filter_event, snap.status) = (filter_event, status);
                 if self.snapshots.push(snap).is_err() {
                     counters.snapshots_dropped += 1;
                 }
@@ -334,6 +365,43 @@ mod tests {
 
     fn slow_config() -> ControllerConfig {
         ControllerConfig { period_us: 20_000, deadline_us: Some(15_000), ..Default::default() }
+    }
+
+    /// Operator commands come through their queue between ticks, each recorded; the snapshot
+    /// after the tick shows the last one applied, and status snapshots come every
+    /// `status_interval_ms` of ticks without being periodic stats.
+    #[test]
+    fn operator_commands_are_applied_between_ticks_and_shown_in_a_status_snapshot() {
+        use crate::core::operator::{Action, Authority};
+        let cfg = ControllerConfig::default();
+        let (clock, mut socket) = VirtualClock::with_socket(0);
+        socket.deliver_sample_stream(&clock, cfg.plant, None, 400);
+        let setup = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+        let core = setup.core(None, 0);
+        let (mut rt_loop, mut ends) = build_loop(&setup, clock, socket, None, core);
+        let manual = |id| OperatorCommand { id, action: Action::Manual { u_cal_cm2_s_k: 3e-4 } };
+        // Tick k starts at (k + 1) ms: handed over in tick 49's receive, applied at tick 50.
+        let at = 49 * MS + 400 * US;
+        rt_loop.socket.script_operator(ends.operator, [(at, manual(1)), (at, manual(2))]);
+        rt_loop.socket.stop_after(250, ends.stop.clone());
+        let (tx, mut rx) = crate::runtime::recorder::queue(1 << 12);
+        rt_loop.recorder = Some(tx);
+        let exit = rt_loop.run();
+        let snaps: Vec<Snapshot> = std::iter::from_fn(|| ends.snapshots.pop().ok()).collect();
+        let status: Vec<u64> = snaps.iter().filter(|s| s.status).map(|s| s.ticks).collect();
+        // 100 ms of 1 ms ticks, and the tick that applied the commands (the 51st).
+        assert_eq!(status, [51, 100, 200]);
+        assert!(snaps.iter().all(|s| !s.periodic));
+        let after = snaps.iter().find(|s| s.ticks == 51).unwrap();
+        assert_eq!((after.operator.last_applied_id, after.operator.applied), (2, 2));
+        assert_eq!(after.operator.authority, Authority::Manual);
+        assert_eq!(after.u_cal_cm2_s_k, 3e-4);
+        let events: Vec<RecEvent> = std::iter::from_fn(|| rx.pop()).collect();
+        let ops: Vec<&RecEvent> = events.iter().filter(|e| e.kind == EventKind::Operator).collect();
+        assert_eq!(ops.len(), 2);
+        assert!(ops.iter().all(|e| e.tick == 50));
+        assert_eq!(ops[1].bytes(), manual(2).to_bytes());
+        assert_eq!(exit.core.operator_view().last_applied_id, 2);
     }
 
     #[test]

@@ -13,6 +13,7 @@ use std::rc::Rc;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use crate::core::operator::OperatorCommand;
 use crate::core::protocol::MAX_DATAGRAM;
 pub use crate::runtime::clock::VirtualClock;
 use crate::runtime::net::Datagrams;
@@ -28,6 +29,7 @@ impl VirtualClock {
             sent: Vec::new(),
             sends: 0,
             stop_after: None,
+            operator: None,
         };
         (clock, socket)
     }
@@ -63,6 +65,9 @@ pub struct VirtualSocket {
     sent: Vec<Sent>,
     sends: u64,
     stop_after: Option<(u64, Arc<AtomicBool>)>,
+    /// The control socket of a test: commands handed to the loop's queue once the time
+    /// reaches theirs (looked at on each receive, so the loop applies one at the next tick).
+    operator: Option<(rtrb::Producer<OperatorCommand>, VecDeque<(u64, OperatorCommand)>)>,
 }
 
 impl VirtualSocket {
@@ -105,6 +110,16 @@ impl VirtualSocket {
         self.stop_after = Some((n, stop));
     }
 
+    /// Hand `cmds` ((time ns, command), in time order) to the loop's operator queue `tx` at
+    /// their times, as a client of the control socket would.
+    pub fn script_operator(
+        &mut self,
+        tx: rtrb::Producer<OperatorCommand>,
+        cmds: impl IntoIterator<Item = (u64, OperatorCommand)>,
+    ) {
+        self.operator = Some((tx, cmds.into_iter().collect()));
+    }
+
     /// The datagrams sent so far.
     pub fn sent(&self) -> &[Sent] {
         &self.sent
@@ -118,6 +133,15 @@ impl VirtualSocket {
 
 impl Datagrams for VirtualSocket {
     fn recv_from(&mut self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)> {
+        if let Some((tx, cmds)) = self.operator.as_mut() {
+            // A full queue keeps the rest for a later receive, as a client would retry.
+            while let Some(&(at, c)) = cmds.front() {
+                if at > self.now.get() || tx.push(c).is_err() {
+                    break;
+                }
+                cmds.pop_front();
+            }
+        }
         match self.inbox.front() {
             Some(a) if a.at_ns <= self.now.get() => {
                 let a = self.inbox.pop_front().expect("a front");
