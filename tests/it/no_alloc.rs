@@ -98,7 +98,7 @@ fn codec_and_deadline_bookkeeping_do_not_allocate() {
 
 /// `RtLoop::run` itself, as the daemon builds it (aligned, signed both ways, a delayed tick
 /// now and then): receive, `handle_datagram`, `poll_command`, encode, send, deadline
-/// accounting, records, snapshots and the flight recorder's events. The loop counts its own thread's allocations after its
+/// accounting, records, snapshots, operator commands and the flight recorder's events. The loop counts its own thread's allocations after its
 /// first tick, the figure the daemon reports as `rt_thread_allocations`.
 #[test]
 fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
@@ -116,8 +116,25 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     let socket = FaultySocket::new(socket, clock.clone(), TimingFaults { delays, stalls: vec![] });
     let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
     let core = controller.core(Some(key.clone()), 0);
-    let (mut rt_loop, _ends) = build_loop(&controller, clock, socket, Some(key), core);
+    let (mut rt_loop, ends) = build_loop(&controller, clock, socket, Some(key), core);
     rt_loop.socket.stop_after(2000, rt_loop.stop.clone());
+    // And an operator's commands through their queue: a ramp of the set point (a steady
+    // state per sample), a manual period, auto, a filter reset.
+    use cstrctl::core::operator::{Request, validate};
+    let (model, limits) = (controller.model(), controller.operator_limits());
+    let ms = 1_000_000;
+    let ops = [
+        (300 * ms, Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(60.0) }),
+        (900 * ms, Request::Manual { u_cal_cm2_s_k: 3e-4 }),
+        (1200 * ms, Request::Auto),
+        (1500 * ms, Request::ResetFilter),
+    ];
+    let cmds: Vec<_> = ops
+        .iter()
+        .enumerate()
+        .map(|(i, &(at, r))| (at, validate(r, &model, &limits, i as u64 + 1).unwrap()))
+        .collect();
+    rt_loop.socket.script_operator(ends.operator, cmds);
     // With the flight recorder's real-time end: every datagram, poll and the final command
     // pushed (the queue, preallocated, holds them all; no writer drains it here).
     let (tx, rx) = cstrctl::runtime::recorder::queue(8192);
@@ -129,6 +146,7 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     assert!(s.core.samples_ok > 1900 && s.lifetime.deadline_misses > 0, "{s:?}");
     assert_eq!(s.looped.allocations_after_first_tick, Some(0), "{s:?}");
     assert_eq!(s.looped.recorder_events_lost, 0);
+    assert_eq!(s.operator.applied, 4);
     assert!(rx.len() > 4000, "{} events recorded", rx.len());
     // Nor did its first tick, nor the final fail-safe command.
     assert_eq!(allocs() - before, 0);

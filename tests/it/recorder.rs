@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use cstrctl::core::faults::{ExecDelay, TimingFaults};
+use cstrctl::core::operator::{self, Request};
 use cstrctl::core::protocol::{self, Key, Sample};
 use cstrctl::offline::replay::{self, Options};
 use cstrctl::runtime::clock::FaultySocket;
@@ -33,8 +34,15 @@ struct Run {
 /// dropped, every 11th duplicated, every 13th swapped with the next), signed with `KEY`, every
 /// 97th command 3 ms late, a stranger's datagram every 50 ms, the control law changed at run
 /// time if `reload`; recorded with `spec` (its dir replaced by a temporary one) through the
-/// real writer, which runs beside the loop if `drain`, else only after it.
-fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
+/// real writer, which runs beside the loop if `drain`, else only after it; the operator's
+/// requests `ops` (at monotonic ns) validated and handed to the loop at their times.
+fn record(
+    ticks: u64,
+    spec: RecorderSpec,
+    reload: bool,
+    drain: bool,
+    ops: &[(u64, Request)],
+) -> Run {
     let dir = tempfile::tempdir().unwrap();
     let key = Key::new(KEY).unwrap();
     let cfg = ControllerConfig {
@@ -80,6 +88,11 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
     let core = controller.core(Some(key.clone()), 0);
     let (mut rt_loop, mut ends) = build_loop(&controller, clock, socket, Some(key.clone()), core);
     rt_loop.socket.stop_after(ticks, rt_loop.stop.clone());
+    let (model, limits) = (controller.model(), controller.operator_limits());
+    let cmds = ops.iter().enumerate().map(|(i, &(at, req))| {
+        (at, operator::validate(req, &model, &limits, i as u64 + 1).unwrap())
+    });
+    rt_loop.socket.script_operator(ends.operator, cmds.collect::<Vec<_>>());
     let (tx, rx) = recorder::queue(cfg.recorder.queue_capacity);
     rt_loop.recorder = Some(tx);
     let (reconf_json_tx, reconf_json_rx) = std::sync::mpsc::channel();
@@ -138,7 +151,7 @@ fn replay_files(files: &[PathBuf], other: Option<ControllerConfig>) -> replay::O
 
 #[test]
 fn a_faulty_run_with_a_reload_replays_bit_for_bit() {
-    let run = record(3000, RecorderSpec::default(), true, true);
+    let run = record(3000, RecorderSpec::default(), true, true, &[]);
     assert_eq!((run.lost, run.writer.events_lost, &run.writer.error), (0, 0, &None));
     let files = files_of(&run);
     assert_eq!(files.len(), 1);
@@ -151,9 +164,54 @@ fn a_faulty_run_with_a_reload_replays_bit_for_bit() {
     assert!(o.datagrams > 2700, "{}", o.datagrams);
 }
 
+/// Operator commands are inputs: a run with a set-point step, a ramp, a manual period, the
+/// return to auto, a filter reset and an ack replays bit for bit, each applied at its
+/// recorded tick; without them the replay parts from the recording where the first one
+/// applied.
+#[test]
+fn a_run_with_set_points_a_ramp_and_a_manual_period_replays_bit_for_bit() {
+    const MS: u64 = 1_000_000;
+    let ops = [
+        (400 * MS, Request::Setpoint { temperature_k: 455.0, ramp_k_per_min: None }),
+        // 60 K/min of plant time: 10 K in 10 s of plant time, 100 ms of these ticks.
+        (1000 * MS, Request::Setpoint { temperature_k: 465.0, ramp_k_per_min: Some(60.0) }),
+        (1500 * MS, Request::Manual { u_cal_cm2_s_k: 3e-4 }),
+        (1900 * MS, Request::Auto),
+        (2300 * MS, Request::ResetFilter),
+        (2400 * MS, Request::Ack),
+    ];
+    let run = record(3000, RecorderSpec::default(), true, true, &ops);
+    assert_eq!((run.lost, run.writer.events_lost, &run.writer.error), (0, 0, &None));
+    let files = files_of(&run);
+    let o = replay_files(&files, None);
+    assert!(o.exact(), "{}", replay::text(&o, None));
+    assert_eq!((o.commands, o.identical, o.reconfigs, o.operator_commands), (3001, 3001, 1, 6));
+    // The same recording without its operator records: the commands part from the recorded
+    // ones right after the first set point.
+    let mut l = replay::load(&files).unwrap();
+    let first_op = l.files[0]
+        .records
+        .iter()
+        .find_map(|(_, r)| match r {
+            recorder::Record::Event(e) if e.kind == recorder::EventKind::Operator => Some(e.tick),
+            _ => None,
+        })
+        .unwrap();
+    for f in &mut l.files {
+        f.records.retain(|(_, r)| {
+            !matches!(r, recorder::Record::Event(e) if e.kind == recorder::EventKind::Operator)
+        });
+    }
+    let o = replay::replay(&l, Options { key: Some(Key::new(KEY).unwrap()), ..Default::default() })
+        .unwrap();
+    let m = o.mismatch.expect("the operator's commands changed the commands");
+    // At the first sample after it (the law's output changes per sample), or the next.
+    assert!((first_op..first_op + 3).contains(&m.tick), "at tick {}, op at {first_op}", m.tick);
+}
+
 #[test]
 fn a_different_core_is_caught_at_the_first_tick_that_differs() {
-    let run = record(2000, RecorderSpec::default(), false, true);
+    let run = record(2000, RecorderSpec::default(), false, true, &[]);
     let mut l = replay::load(&files_of(&run)).unwrap();
     // The same recording replayed as if the core had another ε: named where it first tells.
     l.header.config["control"]["singular_epsilon"] = serde_json::json!(0.002);
@@ -170,7 +228,7 @@ fn a_different_core_is_caught_at_the_first_tick_that_differs() {
 
 #[test]
 fn the_wrong_key_or_none_is_refused_by_its_fingerprint() {
-    let run = record(200, RecorderSpec::default(), false, true);
+    let run = record(200, RecorderSpec::default(), false, true, &[]);
     let l = replay::load(&files_of(&run)).unwrap();
     let e = replay::replay(&l, Options::default()).unwrap_err().to_string();
     assert!(e.contains("give it with --key"), "{e}");
@@ -184,7 +242,7 @@ fn the_wrong_key_or_none_is_refused_by_its_fingerprint() {
 #[test]
 fn a_rotated_recording_replays_across_its_files_and_a_mid_run_file_is_refused() {
     let spec = RecorderSpec { max_file_bytes: 1 << 16, max_files: 100, ..Default::default() };
-    let run = record(4000, spec, false, true);
+    let run = record(4000, spec, false, true, &[]);
     let files = files_of(&run);
     assert!(files.len() >= 3, "{files:?}");
     // Each file within its limit.
@@ -214,7 +272,7 @@ fn a_rotated_recording_replays_across_its_files_and_a_mid_run_file_is_refused() 
 #[test]
 fn rotation_keeps_at_most_max_files_and_a_recording_without_its_start_is_refused() {
     let spec = RecorderSpec { max_file_bytes: 1 << 16, max_files: 2, ..Default::default() };
-    let run = record(4000, spec, false, true);
+    let run = record(4000, spec, false, true, &[]);
     let files = files_of(&run);
     assert_eq!(files.len(), 2, "{files:?}");
     assert!(run.writer.files_deleted >= 1);
@@ -235,7 +293,7 @@ fn copy_with(src: &Path, f: impl FnOnce(&mut Vec<u8>)) -> PathBuf {
 
 #[test]
 fn a_flipped_byte_is_named_by_its_record_offset_and_the_replay_goes_up_to_it() {
-    let run = record(2000, RecorderSpec::default(), false, true);
+    let run = record(2000, RecorderSpec::default(), false, true, &[]);
     let good = &files_of(&run)[0];
     let len = std::fs::metadata(good).unwrap().len() as usize;
     let flip_at = len / 2;
@@ -257,7 +315,7 @@ fn a_flipped_byte_is_named_by_its_record_offset_and_the_replay_goes_up_to_it() {
 
 #[test]
 fn a_truncated_file_is_named_at_its_last_record_and_the_replay_goes_up_to_it() {
-    let run = record(2000, RecorderSpec::default(), false, true);
+    let run = record(2000, RecorderSpec::default(), false, true, &[]);
     let good = &files_of(&run)[0];
     let full = replay::load(std::slice::from_ref(good)).unwrap();
     // Cut inside the 100th record from the end.
@@ -281,7 +339,7 @@ fn a_truncated_file_is_named_at_its_last_record_and_the_replay_goes_up_to_it() {
 #[test]
 fn a_full_queue_loses_events_counts_them_and_the_replay_stops_there() {
     let spec = RecorderSpec { queue_capacity: 1000, ..Default::default() };
-    let run = record(2000, spec, false, false);
+    let run = record(2000, spec, false, false, &[]);
     assert!(run.lost > 0);
     assert_eq!(run.writer.events_lost, run.lost);
     let o = replay_files(&files_of(&run), None);
@@ -292,7 +350,7 @@ fn a_full_queue_loses_events_counts_them_and_the_replay_stops_there() {
 
 #[test]
 fn other_settings_give_a_labelled_open_loop_difference() {
-    let run = record(3000, RecorderSpec::default(), false, true);
+    let run = record(3000, RecorderSpec::default(), false, true, &[]);
     let other = ControllerConfig {
         control: cstrctl::core::config::ControlSpec {
             singular_epsilon: 0.002,
@@ -323,7 +381,7 @@ fn other_settings_give_a_labelled_open_loop_difference() {
 
 #[test]
 fn plot_draws_a_recording_and_a_telemetry_file() {
-    let run = record(1500, RecorderSpec::default(), false, true);
+    let run = record(1500, RecorderSpec::default(), false, true, &[]);
     let out = run.dir.path().join("plot");
     let key = run.dir.path().join("key");
     std::fs::write(&key, KEY).unwrap();
