@@ -226,6 +226,10 @@ pub fn read_plant_record(
                 x: [x[0], x[1]],
                 temperature_k: r.temperature_k,
                 u: r.u_cal_cm2_s_k,
+                // The plant's record has no set point: the design point's (a schedule's set
+                // points are not applied in hil yet).
+                setpoint_k: model.scales.t_d,
+                x_desired: [0.0; 2],
             };
             (p, r.measured_temperature_k, r.plant_mode.as_str().to_string())
         })
@@ -236,8 +240,7 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
     let model = case.plant.physical.groups();
     let record = read_plant_record(&dir.join("plant.csv"), &model)?;
     let points: Vec<Point> = record.iter().map(|r| r.0).collect();
-    let mut control =
-        metrics::control_figures(&points, model.scales.residence_time_s, model.scales.t_d);
+    let mut control = metrics::control_figures(&points, model.scales.residence_time_s);
     // The plant's record starts after the controller's first command: changes of U are
     // counted from U^d, where the plant starts, by the one rule the figures and the
     // controller's `u_changes` use.

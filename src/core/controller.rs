@@ -947,6 +947,11 @@ impl ControllerCore {
         }
     }
 
+    /// The set point the law uses now (its steady state: x^d, u^d).
+    pub fn setpoint(&self) -> SteadyPoint {
+        self.op.setpoint.current
+    }
+
     /// U of the last command sent, cal/(cm² s K) (U^d before the first).
     pub fn u_in_force(&self) -> f64 {
         self.model.u_physical(self.input.u_sent)

@@ -19,18 +19,20 @@ use std::path::Path;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
+use crate::core::config::FieldError;
 use crate::core::config::{
     ConfigError, ControlSpec, FilterSpec, PlantSpec, Validator, parse_json, parse_value,
 };
 use crate::core::control::ControlMode;
 use crate::core::noise::NoiseModel;
+use crate::core::operator::{OperatorCommand, Request};
 use crate::runtime::controller::ControllerConfig;
 use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
 use crate::runtime::plant::{Faults, PlantConfig};
 
 /// The built-in scenarios: (name, JSON text).
-pub const BUILTIN: [(&str, &str); 8] = [
+pub const BUILTIN: [(&str, &str); 9] = [
     ("paper-estimation", include_str!("../../config/scenarios/paper-estimation.json")),
     ("paper-parameter", include_str!("../../config/scenarios/paper-parameter.json")),
     ("paper-control", include_str!("../../config/scenarios/paper-control.json")),
@@ -39,6 +41,7 @@ pub const BUILTIN: [(&str, &str); 8] = [
     ("shipped-law", include_str!("../../config/scenarios/shipped-law.json")),
     ("estimation-benchmark", include_str!("../../config/scenarios/estimation-benchmark.json")),
     ("tuned-control", include_str!("../../config/scenarios/tuned-control.json")),
+    ("setpoint-change", include_str!("../../config/scenarios/setpoint-change.json")),
 ];
 
 /// One simulated run.
@@ -68,6 +71,152 @@ pub struct CaseSpec {
     pub filter: FilterSpec,
     /// Settings of a hardware-in-the-loop run of this case (`cstrctl hil`; ignored by `sim`).
     pub hil: HilSpec,
+    /// The operator's actions, by plant time (`sim` and `sweep` apply them in the loop; see
+    /// [`schedule`]).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub operator: Vec<OperatorStep>,
+}
+
+/// One action of a case's operator schedule (scenario field `operator`): at plant time `at_s`,
+/// exactly one of a set point (with an optional ramp), a manual U, `auto`, `reset_filter` or
+/// `ack`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OperatorStep {
+    /// Plant time, s.
+    pub at_s: f64,
+    /// A new set point, K.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub setpoint_k: Option<f64>,
+    /// Its ramp, K per minute (with `setpoint_k` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ramp_k_per_min: Option<f64>,
+    /// A manual U, cal/(cm² s K).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub manual_u: Option<f64>,
+    /// Back to the law.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub auto: bool,
+    /// Restart the filter's covariance.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reset_filter: bool,
+    /// Acknowledge.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub ack: bool,
+}
+
+impl OperatorStep {
+    /// Its request; the error says what is wrong with the step's fields.
+    pub fn request(&self) -> Result<Request, &'static str> {
+        let n = [
+            self.setpoint_k.is_some(),
+            self.manual_u.is_some(),
+            self.auto,
+            self.reset_filter,
+            self.ack,
+        ]
+        .iter()
+        .filter(|b| **b)
+        .count();
+        if n != 1 {
+            return Err("exactly one of setpoint_k, manual_u, auto, reset_filter, ack");
+        }
+        if self.ramp_k_per_min.is_some() && self.setpoint_k.is_none() {
+            return Err("ramp_k_per_min only with setpoint_k");
+        }
+        Ok(match (self.setpoint_k, self.manual_u) {
+            (Some(t), _) => {
+                Request::Setpoint { temperature_k: t, ramp_k_per_min: self.ramp_k_per_min }
+            }
+            (_, Some(u)) => Request::Manual { u_cal_cm2_s_k: u },
+            _ if self.auto => Request::Auto,
+            _ if self.reset_filter => Request::ResetFilter,
+            _ => Request::Ack,
+        })
+    }
+}
+
+/// One validated action of a schedule: a request at a plant time (what `hil` hands to the
+/// control socket) and the command the loop applies (what `sim` hands to the core).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScheduledCommand {
+    /// Plant time, s.
+    pub at_s: f64,
+    /// The request, as a client sends it.
+    pub request: Request,
+    /// Validated, numbered from 1.
+    pub command: OperatorCommand,
+}
+
+/// The operator schedule of `case`, validated against the model and the limits of the
+/// controller it runs (`operator`, `control`): a field error per bad step, naming it.
+pub fn schedule(case: &CaseSpec) -> Result<Vec<ScheduledCommand>, Vec<FieldError>> {
+    if case.operator.is_empty() {
+        return Ok(Vec::new());
+    }
+    let limits = match configs_for(case, Path::new(".")) {
+        Ok(c) => c.controller.operator_limits(),
+        Err(e) => {
+            let value = "(the case's controller)".to_string();
+            return Err(vec![FieldError {
+                field: "operator".into(),
+                value,
+                allowed: e.to_string(),
+            }]);
+        }
+    };
+    let model = case.plant.physical.groups();
+    let mut out = Vec::with_capacity(case.operator.len());
+    let mut errors = Vec::new();
+    let mut last = 0.0;
+    for (i, step) in case.operator.iter().enumerate() {
+        let field = |f: &str| format!("operator[{i}].{f}");
+        if !(step.at_s.is_finite() && step.at_s >= last && step.at_s <= case.duration_s) {
+            errors.push(FieldError {
+                field: field("at_s"),
+                value: step.at_s.to_string(),
+                allowed: format!(
+                    "a plant time from {last} (the step before) to duration_s = {} s",
+                    case.duration_s
+                ),
+            });
+            continue;
+        }
+        last = step.at_s;
+        let request = match step.request() {
+            Ok(r) => r,
+            Err(allowed) => {
+                let value = serde_json::to_string(step).unwrap_or_default();
+                errors.push(FieldError {
+                    field: format!("operator[{i}]"),
+                    value,
+                    allowed: allowed.into(),
+                });
+                continue;
+            }
+        };
+        match crate::core::operator::validate(request, &model, &limits, i as u64 + 1) {
+            Ok(command) => out.push(ScheduledCommand { at_s: step.at_s, request, command }),
+            Err(why) => {
+                let (name, value) = match request {
+                    Request::Manual { u_cal_cm2_s_k } => ("manual_u", u_cal_cm2_s_k),
+                    Request::Setpoint { ramp_k_per_min: Some(r), .. }
+                        if matches!(why, crate::core::operator::Refusal::Ramp { .. }) =>
+                    {
+                        ("ramp_k_per_min", r)
+                    }
+                    Request::Setpoint { temperature_k, .. } => ("setpoint_k", temperature_k),
+                    _ => ("at_s", step.at_s),
+                };
+                errors.push(FieldError {
+                    field: field(name),
+                    value: value.to_string(),
+                    allowed: why.to_string(),
+                });
+            }
+        }
+    }
+    if errors.is_empty() { Ok(out) } else { Err(errors) }
 }
 
 impl Default for CaseSpec {
@@ -85,6 +234,7 @@ impl Default for CaseSpec {
             control: ControlSpec::default(),
             filter: FilterSpec::default(),
             hil: HilSpec::default(),
+            operator: Vec::new(),
         }
     }
 }
@@ -182,6 +332,13 @@ impl Scenario {
             // included) must be valid too: found now, not when `cstrctl hil` starts.
             for e in if v.errors.len() == before { check_case(&spec) } else { Vec::new() } {
                 v.fail(&format!("{prefix}{}", e.field), e.value, e.allowed);
+            }
+            if v.errors.len() == before
+                && let Err(errors) = schedule(&spec)
+            {
+                for e in errors {
+                    v.fail(&format!("{prefix}{}", e.field), e.value, e.allowed);
+                }
             }
             if cases.iter().any(|c: &CaseSpec| c.name == spec.name) {
                 v.fail(
@@ -474,6 +631,49 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("cases[1].name"), "{e}");
+        for (steps, field, allowed) in [
+            (
+                r#"[{"at_s": 10, "setpoint_k": 450, "auto": true}]"#,
+                "cases[0].operator[0]",
+                "exactly one of",
+            ),
+            (
+                r#"[{"at_s": 10, "auto": true, "ramp_k_per_min": 1}]"#,
+                "cases[0].operator[0]",
+                "only with setpoint_k",
+            ),
+            (
+                r#"[{"at_s": 20, "auto": true}, {"at_s": 10, "auto": true}]"#,
+                "cases[0].operator[1].at_s",
+                "from 20",
+            ),
+            (r#"[{"at_s": 600, "auto": true}]"#, "cases[0].operator[0].at_s", "duration_s = 500"),
+            (
+                r#"[{"at_s": 1, "setpoint_k": 495}]"#,
+                "cases[0].operator[0].setpoint_k",
+                "operator limits 430..490",
+            ),
+            (
+                r#"[{"at_s": 1, "setpoint_k": 450, "ramp_k_per_min": 1e4}]"#,
+                "cases[0].operator[0].ramp_k_per_min",
+                "at most 60",
+            ),
+            (
+                r#"[{"at_s": 1, "manual_u": 2e-3}]"#,
+                "cases[0].operator[0].manual_u",
+                "outside the bounds",
+            ),
+            (
+                r#"[{"at_s": 1, "setpont_k": 450}]"#,
+                "cases[0].operator",
+                "unknown field `setpont_k`",
+            ),
+        ] {
+            let text =
+                format!(r#"{{"name": "t", "cases": [{{"name": "a", "operator": {steps}}}]}}"#);
+            let e = Scenario::parse("bad.json", &text).unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains(allowed), "{steps}: {e}");
+        }
         let e = Scenario::load("no-such-scenario").unwrap_err().to_string();
         assert!(e.contains("paper-control"), "{e}");
     }

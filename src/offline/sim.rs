@@ -50,6 +50,14 @@ pub struct Record {
     pub u: f64,
     /// The filter refused this sample (and was re-initialised).
     pub filter_failed: bool,
+    /// The set point in force at this sample, K.
+    pub setpoint_k: f64,
+    /// Its x^d, dimensionless.
+    pub x_desired: [f64; 2],
+    /// U was the operator's (manual) from this sample to the next.
+    pub manual: bool,
+    /// U was fail-safe from this sample to the next.
+    pub fail_safe: bool,
 }
 
 /// Estimation figures (for every case: the filter runs in every mode).
@@ -116,6 +124,10 @@ pub struct CaseSummary {
     /// Moves of U started, requests held by the minimum dwell, and commands cut short by
     /// the rate limit (`control.min_dwell_s`, `control.rate_limit_cal_cm2_s_k_per_s`).
     pub actuator: crate::core::control::ActuatorCounts,
+    /// Per set-point change of the case's operator schedule: the settling time after it
+    /// (`metrics::settling_after`), s; None: it never settled before the next.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub setpoint_settling_s: Vec<Option<f64>>,
 }
 
 /// A finished case.
@@ -158,8 +170,12 @@ pub fn pair_for(spec: &CaseSpec) -> Result<Pair, ConfigError> {
         * pair.sample_period_ns as f64)
         .round() as u64;
     let core = ControllerSetup::in_process(&format!("case {}", spec.name), ctl)?.core(None, 0);
-    Pair::new(plant.core(None, 0), core, pair)
-        .map_err(|e| invalid("sample_period_s", e.to_string(), "at least 1 ns of wall time"))
+    let schedule = scenario::schedule(spec)
+        .map_err(|errors| ConfigError::Invalid { file: format!("case {}", spec.name), errors })?;
+    let mut pair = Pair::new(plant.core(None, 0), core, pair)
+        .map_err(|e| invalid("sample_period_s", e.to_string(), "at least 1 ns of wall time"))?;
+    pair.schedule_operator(schedule.iter().map(|c| (c.at_s, c.command)));
+    Ok(pair)
 }
 
 /// Run one case.
@@ -200,6 +216,11 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
             // The command of the tick that took the sample: U from then to the next one.
             u: pair.ticks()[a.tick as usize].command.u_cal_cm2_s_k,
             filter_failed: a.filter_failed,
+            setpoint_k: a.setpoint_k,
+            x_desired: a.x_desired,
+            manual: a.manual,
+            fail_safe: pair.ticks()[a.tick as usize].command.mode
+                == crate::core::protocol::Mode::FailSafe,
         });
     }
     let failures = pair.controller().counters().filter_failures;
@@ -225,10 +246,20 @@ fn rms(v: impl Iterator<Item = f64>) -> f64 {
 fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> CaseSummary {
     let points: Vec<Point> = records
         .iter()
-        .map(|r| Point { t_s: r.t_s, x: r.x, temperature_k: m.temperature(r.x[1]), u: r.u })
+        .map(|r| Point {
+            t_s: r.t_s,
+            x: r.x,
+            temperature_k: m.temperature(r.x[1]),
+            u: r.u,
+            setpoint_k: r.setpoint_k,
+            x_desired: r.x_desired,
+        })
         .collect();
     let tau_s = m.seconds_per_time_unit();
-    let control = metrics::control_figures(&points, tau_s, m.scales.t_d);
+    let control = metrics::control_figures(&points, tau_s);
+    let changes: Vec<f64> =
+        spec.operator.iter().filter(|o| o.setpoint_k.is_some()).map(|o| o.at_s).collect();
+    let setpoint_settling_s = metrics::settling_after(&points, &changes);
     let t_end = records.last().map_or(0.0, |r| r.t_s);
     let last = |r: &&Record| r.t_s >= t_end - metrics::FINAL_WINDOW_S;
     let t_err = |r: &Record| (m.temperature(r.estimate.x[1]) - m.temperature(r.x[1])).abs();
@@ -281,5 +312,6 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
         first_inflation_s: None,
         singular_time_fraction: f64::NAN,
         actuator: Default::default(),
+        setpoint_settling_s,
     }
 }

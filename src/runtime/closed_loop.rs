@@ -39,6 +39,7 @@ use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule};
 use crate::core::estimator::Estimate;
 pub use crate::core::faults::{ExecDelay, Stall};
 use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults, TestHooks, TimingFaults};
+use crate::core::operator::{Authority, OperatorCommand};
 use crate::core::plant::{PlantCore, PlantMode};
 use crate::core::protocol::{self, Command, Key, MAX_DATAGRAM};
 use crate::core::tick::{Align, Tick, TickCounters, TickRecord};
@@ -296,6 +297,23 @@ pub struct AcceptedRecord {
     pub u_law: f64,
     /// The filter failed on it (and was re-initialised).
     pub filter_failed: bool,
+    /// The set point the law used at it, K.
+    pub setpoint_k: f64,
+    /// Its x^d (dimensionless).
+    pub x_desired: [f64; 2],
+    /// U was the operator's (manual) when it came.
+    pub manual: bool,
+}
+
+/// An operator's command the pair applied.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatedRecord {
+    /// The tick at whose start it was applied.
+    pub tick: u64,
+    /// The plant time then, s.
+    pub t_s: f64,
+    /// The command.
+    pub command: OperatorCommand,
 }
 
 /// One tick of the controller.
@@ -327,6 +345,9 @@ pub struct Pair {
     accepted: Vec<AcceptedRecord>,
     ticks: Vec<TickLog>,
     round_trips_ns: Vec<u64>,
+    /// Operator commands still to apply, by plant time.
+    operator: VecDeque<(f64, OperatorCommand)>,
+    operated: Vec<OperatedRecord>,
 }
 
 enum Event {
@@ -370,6 +391,8 @@ impl Pair {
             accepted: Vec::with_capacity(cap),
             ticks: Vec::with_capacity(ticks_cap.min(1 << 24)),
             round_trips_ns: Vec::with_capacity(cap),
+            operator: VecDeque::new(),
+            operated: Vec::new(),
             spec,
         })
     }
@@ -491,7 +514,10 @@ impl Pair {
     /// The tick's part at `t`: its start, or its resumption while it waits for its sample.
     fn run_tick(&mut self, t: u64) {
         match self.waiting.take() {
-            None => self.tick.begin(MonoNs(t)),
+            None => {
+                self.tick.begin(MonoNs(t));
+                self.apply_operator(t);
+            }
             // The wait ended without a datagram: on to the command, as the real loop does.
             Some(until) if self.uplink.next_arrival().is_none_or(|a| a > until) => {
                 return self.send_command(t);
@@ -502,6 +528,17 @@ impl Pair {
         match self.tick.alignment_wait(MonoNs(t), UnixNs(UNIX_OFFSET_NS + t)) {
             Some(until) => self.waiting = Some(until.0),
             None => self.send_command(t),
+        }
+    }
+
+    /// Every operator command due by the plant time at `t`, applied between ticks as the
+    /// daemon's loop applies what its queue holds.
+    fn apply_operator(&mut self, t: u64) {
+        let t_s = self.plant_time_at(t);
+        while let Some(&(at_s, command)) = self.operator.front().filter(|(at, _)| *at <= t_s) {
+            self.operator.pop_front();
+            self.tick.core_mut().operate(&command, MonoNs(t));
+            self.operated.push(OperatedRecord { tick: self.tick.ticks(), t_s: at_s, command });
         }
     }
 
@@ -522,6 +559,9 @@ impl Pair {
                     beta,
                     u_law,
                     filter_failed: c.counters().filter_failures > failures,
+                    setpoint_k: c.setpoint().temperature_k,
+                    x_desired: [c.setpoint().x[0], c.setpoint().x[1]],
+                    manual: c.operator_view().authority == Authority::Manual,
                 });
             }
         }
@@ -537,6 +577,18 @@ impl Pair {
         self.downlink.send(sent, d);
         let record = self.tick.finish_tick(&cmd, MonoNs(sent));
         self.ticks.push(TickLog { record, command: cmd, counters: *self.tick.core().counters() });
+    }
+
+    /// Apply `cmds` ((plant time s, command), in time order) at the first tick at or after
+    /// each one's plant time, through the core's `operate` (the commands validated, as the
+    /// control socket validates a request).
+    pub fn schedule_operator(&mut self, cmds: impl IntoIterator<Item = (f64, OperatorCommand)>) {
+        self.operator.extend(cmds);
+    }
+
+    /// The operator commands applied so far.
+    pub fn operated(&self) -> &[OperatedRecord] {
+        &self.operated
     }
 
     /// Replace the controller by `core` (a restarted daemon: its sequence numbers start over)
