@@ -421,6 +421,18 @@ pub fn run(exe: &Path, s: &Scenario, out: &Path) -> Result<(Vec<HilCase>, PathBu
             "hil: case {} ({} s of plant time at ×{})",
             case.name, case.duration_s, case.hil.time_scale
         );
+        if !case.operator.is_empty() {
+            // The schedule (`scenario::schedule`, typed and validated) goes to the daemon
+            // through its control socket, which is not wired here yet: run the case without
+            // it rather than report figures of set points that never applied as if they had.
+            eprintln!(
+                "hil: WARNING: case {} has an operator schedule of {} actions; hil does not \
+                 send them yet (no control socket client here): the case runs WITHOUT them, \
+                 on its design point",
+                case.name,
+                case.operator.len()
+            );
+        }
         let r = run_case(exe, case, &out.join(&case.name))
             .with_context(|| format!("case {}", case.name))?;
         results.push(r);

@@ -460,6 +460,11 @@ struct Operated {
     last_applied_id: u64,
     applied: u64,
     filter_resets: u64,
+    /// U of the last command sent, cal/(cm² s K), exactly as sent.
+    last_sent_u: f64,
+    /// After `auto`: the actuator's level then and the U sent with it, sent again while the
+    /// level holds (u·U^d need not give back the very U sent: no bump of an ulp either).
+    bumpless: Option<(f64, f64)>,
 }
 
 impl CoreCounters {
@@ -549,6 +554,8 @@ impl ControllerCore {
                 last_applied_id: 0,
                 applied: 0,
                 filter_resets: 0,
+                last_sent_u: model.scales.u_d,
+                bumpless: None,
             },
         }
     }
@@ -786,7 +793,13 @@ impl ControllerCore {
                 (u_man, Mode::Normal)
             } else {
                 let u = law.actuator.step(&law.law.limits, law.u, t_s);
-                (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
+                match self.op.bumpless {
+                    Some((level, sent)) if level == u => (sent, Mode::Normal),
+                    _ => {
+                        self.op.bumpless = None;
+                        (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
+                    }
+                }
             }
         } else {
             // Fail-safe goes past the limits at once: safety before the actuator's wear.
@@ -808,6 +821,7 @@ impl ControllerCore {
     /// The plant was sent `u_phys` at `now_unix_ns`: a change of U splits the interval after
     /// the last sample (see [`Self::poll_command`]).
     fn note_sent(&mut self, u_phys: f64, now_unix_ns: u64) {
+        self.op.last_sent_u = u_phys;
         let u_new = self.model.u_of(u_phys);
         if u_new != self.input.u_sent {
             self.counters.u_changes += 1;
@@ -921,6 +935,7 @@ impl ControllerCore {
                     law.u = law.actuator.level;
                     law.actuator.target = law.actuator.level;
                     law.actuator.moved_at_s = t_s.unwrap_or(f64::NEG_INFINITY);
+                    self.op.bumpless = Some((law.actuator.level, self.op.last_sent_u));
                 }
             }
             Action::ResetFilter => {
@@ -954,7 +969,7 @@ impl ControllerCore {
 
     /// U of the last command sent, cal/(cm² s K) (U^d before the first).
     pub fn u_in_force(&self) -> f64 {
-        self.model.u_physical(self.input.u_sent)
+        self.op.last_sent_u
     }
 }
 
@@ -1525,20 +1540,21 @@ mod tests {
         for _ in 0..30 {
             step(&mut c, &mut k);
         }
-        op(&mut c, 1, Request::Manual { u_cal_cm2_s_k: 7e-4 });
+        // 6e-4 / U^d · U^d is not 6e-4 to the ulp: what is sent after auto must be.
+        op(&mut c, 1, Request::Manual { u_cal_cm2_s_k: 6e-4 });
         for _ in 0..30 {
-            assert_eq!(step(&mut c, &mut k), 7e-4);
+            assert_eq!(step(&mut c, &mut k), 6e-4);
         }
         let auto_at_s = c.last_sample().unwrap().plant_time_s;
         op(&mut c, 2, Request::Auto);
         assert_eq!(c.operator_view().authority, Authority::Auto);
         // The instant of auto: the next command, before any new sample, is the U in force.
-        assert_eq!(c.poll_command(MonoNs(k), UnixNs(0), 0).u_cal_cm2_s_k, 7e-4);
+        assert_eq!(c.poll_command(MonoNs(k), UnixNs(0), 0).u_cal_cm2_s_k, 6e-4);
         let mut first_change = None;
         for _ in 0..60 {
             let t = k as f64 * 0.1;
             let u = step(&mut c, &mut k);
-            if u != 7e-4 && first_change.is_none() {
+            if u != 6e-4 && first_change.is_none() {
                 first_change = Some(t);
             }
         }

@@ -134,6 +134,36 @@ mod tests {
         }
     }
 
+    /// Against the set point in force: an error that is the set point's own is none, and each
+    /// change's settling counts from the change to the last exit from the band before the next.
+    #[test]
+    fn ise_and_settling_are_against_the_set_point_in_force() {
+        let pts: Vec<Point> = (0..=300)
+            .map(|i| {
+                let t = i as f64;
+                // The set point steps to 450 K at 100 s and back at 200 s; T follows 10 s late.
+                let sp = |t: f64| if (100.0..200.0).contains(&t) { 450.0 } else { 460.0 };
+                let temp = sp(t - 10.0);
+                let xd = (sp(t) - 460.0) / 350.0;
+                Point {
+                    t_s: t,
+                    x: [0.0, (temp - 460.0) / 350.0],
+                    temperature_k: temp,
+                    u: 1.0,
+                    setpoint_k: sp(t),
+                    x_desired: [0.0, xd],
+                }
+            })
+            .collect();
+        let f = control_figures(&pts, 100.0);
+        // 10 s off by 10 K twice: 2 · (10/350)² · 10 s / 100 s per unit τ.
+        let want = 2.0 * (10.0_f64 / 350.0).powi(2) * 10.0 / 100.0;
+        assert!((f.ise - want).abs() < 1e-12, "{} vs {want}", f.ise);
+        assert_eq!(f.final_mean_abs_temperature_error_k, 0.0);
+        assert_eq!(settling_after(&pts, &[100.0, 200.0]), vec![Some(10.0), Some(10.0)]);
+        assert_eq!(settling_after(&pts, &[100.0, 105.0]), vec![None, Some(5.0)]);
+    }
+
     #[test]
     fn ise_of_a_constant_error_is_error_squared_times_duration_in_tau() {
         let pts: Vec<Point> = (0..=100).map(|i| pt(i as f64, 0.1, 1.0)).collect();

@@ -130,8 +130,21 @@ fn case_panels(run: &CaseRun) -> Vec<Panel> {
     let s = &m.scales;
     let true_t = series("true T", Role::True, run, |r| m.temperature(r.x[1]));
     let true_c = series("true c", Role::True, run, |r| m.concentration(r.x[0]));
-    let t_d = Series::level(format!("T^d = {} K", s.t_d), Role::SetPoint, s.t_d, &true_t.points);
-    let c_d = Series::level(format!("c^d = {:.3e}", s.c_d), Role::SetPoint, s.c_d, &true_c.points);
+    // With an operator schedule the set point in force, a step at each change (a ramp as
+    // the slope it is); else the design point's level.
+    let (t_d, c_d) = if run.spec.operator.is_empty() {
+        (
+            Series::level(format!("T^d = {} K", s.t_d), Role::SetPoint, s.t_d, &true_t.points),
+            Series::level(format!("c^d = {:.3e}", s.c_d), Role::SetPoint, s.c_d, &true_c.points),
+        )
+    } else {
+        (
+            series("T^d (set point in force)", Role::SetPoint, run, |r| r.setpoint_k),
+            series("c^d (its steady state)", Role::SetPoint, run, |r| {
+                m.concentration(r.x_desired[0])
+            }),
+        )
+    };
     let mut panels = crate::offline::plot::with_close_up(Panel::new(
         format!(
             "{}: temperature ({} mode, noise {})",
@@ -168,6 +181,21 @@ fn case_panels(run: &CaseRun) -> Vec<Panel> {
             initial: None,
         },
     ));
+    if run.records.iter().any(|r| r.manual || r.fail_safe) {
+        // Who sent U: the periods an operator held it, and the fail-safe ones.
+        let mode = series("0 law, 1 manual, 2 fail-safe", Role::Input, run, |r| {
+            if r.fail_safe {
+                2.0
+            } else if r.manual {
+                1.0
+            } else {
+                0.0
+            }
+        });
+        let mut p = Panel::new("who sent U", "mode", vec![mode]);
+        (p.y_range, p.height) = (Some((-0.2, 2.2)), 120);
+        panels.push(p);
+    }
     for (j, name) in run.spec.filter.estimate.iter().enumerate() {
         let truth = run.summary.estimation.parameters.get(name).map_or(f64::NAN, |p| p.true_value);
         let est =
@@ -209,6 +237,21 @@ fn comparison_panels(runs: &[CaseRun]) -> Vec<Panel> {
     let mut k = Vec::new();
     let mut truths = std::collections::BTreeMap::new();
     for (index, run) in runs.iter().enumerate() {
+        if run.records.iter().any(|r| r.manual || r.fail_safe) {
+            // Who sent U: the periods an operator held it, and the fail-safe ones.
+            let mode = series("0 law, 1 manual, 2 fail-safe", Role::Input, run, |r| {
+                if r.fail_safe {
+                    2.0
+                } else if r.manual {
+                    1.0
+                } else {
+                    0.0
+                }
+            });
+            let mut p = Panel::new("who sent U", "mode", vec![mode]);
+            (p.y_range, p.height) = (Some((-0.2, 2.2)), 120);
+            panels.push(p);
+        }
         for (j, name) in run.spec.filter.estimate.iter().enumerate() {
             let role = Role::Case { index, estimate: true };
             k.push(series(&format!("{} {name}", run.spec.name), role, run, |r| {

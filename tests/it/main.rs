@@ -27,6 +27,7 @@ mod messages;
 mod model_doc;
 mod newcomer;
 mod no_alloc;
+mod operating;
 mod outputs;
 mod paper;
 mod recorder;
