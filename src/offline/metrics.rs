@@ -161,7 +161,8 @@ mod tests {
         assert!((f.ise - want).abs() < 1e-12, "{} vs {want}", f.ise);
         assert_eq!(f.final_mean_abs_temperature_error_k, 0.0);
         assert_eq!(settling_after(&pts, &[100.0, 200.0]), vec![Some(10.0), Some(10.0)]);
-        assert_eq!(settling_after(&pts, &[100.0, 105.0]), vec![None, Some(5.0)]);
+        // A change at 105 s has the step back at 200 s in its span: it settles at 210 s.
+        assert_eq!(settling_after(&pts, &[100.0, 105.0]), vec![None, Some(105.0)]);
     }
 
     #[test]
