@@ -159,7 +159,8 @@ mod tests {
         // 10 s off by 10 K twice: 2 · (10/350)² · 10 s / 100 s per unit τ.
         let want = 2.0 * (10.0_f64 / 350.0).powi(2) * 10.0 / 100.0;
         assert!((f.ise - want).abs() < 1e-12, "{} vs {want}", f.ise);
-        assert_eq!(f.final_mean_abs_temperature_error_k, 0.0);
+        // The last 100 s (200..=300 s, 101 points) hold the 10 late points of the step back.
+        assert!((f.final_mean_abs_temperature_error_k - 100.0 / 101.0).abs() < 1e-12);
         assert_eq!(settling_after(&pts, &[100.0, 200.0]), vec![Some(10.0), Some(10.0)]);
         // A change at 105 s has the step back at 200 s in its span: it settles at 210 s.
         assert_eq!(settling_after(&pts, &[100.0, 105.0]), vec![None, Some(105.0)]);
