@@ -67,8 +67,11 @@ pub struct VirtualSocket {
     stop_after: Option<(u64, Arc<AtomicBool>)>,
     /// The control socket of a test: commands handed to the loop's queue once the time
     /// reaches theirs (looked at on each receive, so the loop applies one at the next tick).
-    operator: Option<(rtrb::Producer<OperatorCommand>, VecDeque<(u64, OperatorCommand)>)>,
+    operator: Option<OperatorScript>,
 }
+
+/// The loop's operator queue and the commands still to hand it, by time (ns).
+type OperatorScript = (rtrb::Producer<OperatorCommand>, VecDeque<(u64, OperatorCommand)>);
 
 impl VirtualSocket {
     /// Deliver `bytes` from `from` at `at_ns` (the arrivals must come in time order).
