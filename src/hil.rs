@@ -309,6 +309,10 @@ pub fn read_plant_record(
                 x: [x[0], x[1]],
                 temperature_k: r.temperature_k,
                 u: r.u_cal_cm2_s_k,
+                // The plant's record has no set point: the design point's (a schedule's set
+                // points are not applied in hil yet).
+                setpoint_k: model.scales.t_d,
+                x_desired: [0.0; 2],
             };
             (p, r.measured_temperature_k, r.plant_mode.as_str().to_string())
         })
@@ -319,8 +323,7 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
     let model = case.plant.physical.groups();
     let record = read_plant_record(&dir.join("plant.csv"), &model)?;
     let points: Vec<Point> = record.iter().map(|r| r.0).collect();
-    let mut control =
-        metrics::control_figures(&points, model.scales.residence_time_s, model.scales.t_d);
+    let mut control = metrics::control_figures(&points, model.scales.residence_time_s);
     // The plant's record starts after the controller's first command: changes of U are
     // counted from U^d, where the plant starts, by the one rule the figures and the
     // controller's `u_changes` use.
@@ -502,6 +505,18 @@ pub fn run(exe: &Path, s: &Scenario, out: &Path) -> Result<(Vec<HilCase>, PathBu
             "hil: case {} ({} s of plant time at ×{})",
             case.name, case.duration_s, case.hil.time_scale
         );
+        if !case.operator.is_empty() {
+            // The schedule (`scenario::schedule`, typed and validated) goes to the daemon
+            // through its control socket, which is not wired here yet: run the case without
+            // it rather than report figures of set points that never applied as if they had.
+            eprintln!(
+                "hil: WARNING: case {} has an operator schedule of {} actions; hil does not \
+                 send them yet (no control socket client here): the case runs WITHOUT them, \
+                 on its design point",
+                case.name,
+                case.operator.len()
+            );
+        }
         let r = run_case(exe, case, &out.join(&case.name))
             .with_context(|| format!("case {}", case.name))?;
         results.push(r);
