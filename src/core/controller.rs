@@ -6,6 +6,7 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
+use crate::core::alarms::{AlarmView, Alarms, AlarmsSpec, FilterHealth};
 use crate::core::control::{Actuator, BangBang, ControlMode};
 use crate::core::estimator::{Estimate, Estimator};
 use crate::core::model::Model;
@@ -139,6 +140,8 @@ pub struct CoreSettings {
     /// a while, which the filter cannot know: it restarts from its estimate with P(0) at the
     /// next sample, so that the measurements, not the wrong input, steer it back.
     pub plant_command_timeout_ns: u64,
+    /// The alarms and the trip (`core::alarms`; off: none).
+    pub alarms: AlarmsSpec,
 }
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
@@ -478,6 +481,9 @@ pub struct ControllerCore {
     last_inconsistency: Option<crate::core::consistency::Inconsistency>,
     cmd_seq: u64,
     counters: CoreCounters,
+    alarms: Alarms,
+    /// Monotonic time of the last acknowledgement that changed an alarm.
+    acked_at_ns: Option<u64>,
 }
 
 impl ControllerCore {
@@ -494,7 +500,6 @@ impl ControllerCore {
             _ => law.u_desired[0],
         };
         ControllerCore {
-            s,
             est,
             model,
             law: LawState { law, actuator: Actuator::new(1.0), u, beta: f64::NAN, singular: false },
@@ -518,6 +523,9 @@ impl ControllerCore {
             last_inconsistency: None,
             cmd_seq: 0,
             counters: CoreCounters::default(),
+            alarms: Alarms::new(&s.alarms),
+            acked_at_ns: None,
+            s,
         }
     }
 
@@ -542,9 +550,22 @@ impl ControllerCore {
         let sample = protocol::decode_sample(buf, self.s.key.as_ref())?;
         protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
         self.sequence(&sample)?;
-        self.gate(&sample)?;
-        self.use_sample(&sample, now_ns);
-        Ok(())
+        // The measured alarms see every sample of the session; the gate has no say in them.
+        self.alarms.handle_measurement(sample.plant_time_s, sample.temperature_k);
+        let gated = self.gate(&sample);
+        if gated.is_ok() {
+            self.use_sample(&sample, now_ns);
+        }
+        if self.alarms.enabled() {
+            let t_hat_k = self.model.temperature(self.est.estimate().x[1]);
+            let c = &self.counters;
+            let filter = FilterHealth {
+                events: c.filter_failures + c.consistency_inflations + c.gate_restarts,
+                fail_safe: self.health.recovering > 0,
+            };
+            self.alarms.handle_estimate(sample.plant_time_s, t_hat_k, filter);
+        }
+        gated
     }
 
     /// The innovation test (see [`InnovationGate`]); not applied to a session's first sample.
@@ -742,7 +763,13 @@ impl ControllerCore {
         // The actuator limits run on the plant time of the sample the command answers.
         let t_s = last.map_or(0.0, |l| l.plant_time_s);
         let law = &mut self.law;
-        let (u_phys, mode) = if self.health.reasons.is_empty() {
+        let (u_phys, mode) = if self.alarms.tripped() {
+            // The trip overrides everything: the law, the fail-safe U (configurable, maybe
+            // less than the most cooling) and the operator. For an exothermic runaway the
+            // safe side is the most cooling there is (core::alarms, docs/ALARMS.md).
+            law.actuator.force(self.model.u_of(hi), t_s);
+            (hi, Mode::FailSafe)
+        } else if self.health.reasons.is_empty() {
             let u = law.actuator.step(&law.law.limits, law.u, t_s);
             (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
         } else {
@@ -782,6 +809,30 @@ impl ControllerCore {
             u_cal_cm2_s_k: self.s.fail_safe_u_cal_cm2_s_k,
             mode: Mode::FailSafe,
         }
+    }
+
+    /// Acknowledge every alarm at monotonic `now` (ISA-18.2: an active alarm becomes
+    /// acknowledged, one returned to normal goes back to normal, and a latched trip whose
+    /// temperature is back below its limit less the deadband is released). The number of
+    /// alarms it changed.
+    pub fn acknowledge(&mut self, MonoNs(now_ns): MonoNs) -> usize {
+        // The alarms run on plant time: the ack takes effect at the last sample's.
+        let t_s = self.stream.last.map_or(0.0, |l| l.plant_time_s);
+        let n = self.alarms.acknowledge(t_s);
+        if n > 0 {
+            self.acked_at_ns = Some(now_ns);
+        }
+        n
+    }
+
+    /// The alarms now, and the monotonic time of the last acknowledgement that changed one.
+    pub fn alarms(&self) -> (AlarmView, Option<u64>) {
+        (self.alarms.view(), self.acked_at_ns)
+    }
+
+    /// The reactor is tripped: the command is the most cooling (see [`Self::acknowledge`]).
+    pub fn tripped(&self) -> bool {
+        self.alarms.tripped()
     }
 
     /// Why the core is fail-safe (empty: normal).
@@ -890,6 +941,7 @@ mod tests {
             open_loop_u_cal_cm2_s_k: 5e-4,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
             gate: None,
+            alarms: AlarmsSpec::default(),
         };
         ControllerCore::new(s, est, law, model, 0)
     }
@@ -1276,6 +1328,50 @@ mod tests {
         let r = crate::runtime::controller::stats::LawReport::from(f);
         assert_eq!(r.singular_time_fraction, Some(0.0));
         assert_eq!(r.u_changes_per_minute, Some(f.u_changes_per_minute));
+    }
+
+    /// The trip comes before everything: the open-loop U, a fail-safe U configured below the
+    /// most cooling, and the law; it holds the upper bound of U (as reconfigured) until an
+    /// acknowledgement with the temperature clear, then the command is what it was before.
+    #[test]
+    fn the_trip_forces_the_upper_bound_of_u_over_open_loop_and_fail_safe_until_released() {
+        let mut c = core(ControlMode::OpenLoop);
+        c.s.fail_safe_u_cal_cm2_s_k = 5e-4;
+        c.alarms = Alarms::new(&AlarmsSpec { enabled: true, ..AlarmsSpec::default() });
+        let ms = 1_000_000;
+        let mut k = 0u64;
+        let run = |c: &mut ControllerCore, k: &mut u64, temp: f64, n: u64| {
+            let mut cmd = None;
+            for _ in 0..n {
+                feed(c, *k, *k as f64 * 0.1, temp, *k * ms).unwrap();
+                cmd = Some(c.poll_command(MonoNs(*k * ms + 1), UnixNs(0), 0));
+                *k += 1;
+            }
+            cmd.unwrap()
+        };
+        let cmd = run(&mut c, &mut k, 460.0, 50);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::Normal, 5e-4), "open loop at U^d");
+        // Hot: the estimate follows the measurement above 480 K, and the trip holds U*.
+        let cmd = run(&mut c, &mut k, 520.0, 300);
+        assert!(c.tripped(), "T̂ {}", c.model.temperature(c.estimate().x[1]));
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
+        // Fail-safe (deadline misses) with its U below the most cooling: still U*.
+        let cmd = c.poll_command(MonoNs(k * ms + 2), UnixNs(0), 10);
+        assert_eq!((c.reasons().is_empty(), cmd.u_cal_cm2_s_k), (false, 1.5e-3));
+        // An ack while hot does not release it; nor does the temperature coming back alone.
+        c.acknowledge(MonoNs(k * ms + 3));
+        let cmd = run(&mut c, &mut k, 460.0, 600);
+        assert!(c.tripped());
+        assert_eq!(cmd.u_cal_cm2_s_k, 1.5e-3);
+        // A reconfigured upper bound is the trip's U from the next command.
+        c.s.u_bounds_cal_cm2_s_k.1 = 1.2e-3;
+        assert_eq!(run(&mut c, &mut k, 460.0, 1).u_cal_cm2_s_k, 1.2e-3);
+        // Acknowledged clear: released, open loop again.
+        assert!(c.acknowledge(MonoNs(k * ms + 4)) >= 1);
+        assert!(!c.tripped());
+        assert_eq!(c.alarms().1, Some(k * ms + 4));
+        let cmd = run(&mut c, &mut k, 460.0, 1);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::Normal, 5e-4));
     }
 
     #[test]

@@ -560,6 +560,12 @@ impl Pair {
         self.tick.core()
     }
 
+    /// The controller, to act on it between events as the daemon's loop does between ticks
+    /// (an operator's acknowledgement: `ControllerCore::acknowledge`).
+    pub fn controller_mut(&mut self) -> &mut ControllerCore {
+        self.tick.core_mut()
+    }
+
     /// The controller's tick counters (stale ticks, waits for a sample, shifts of the grid).
     pub fn tick_counters(&self) -> TickCounters {
         self.tick.counters()

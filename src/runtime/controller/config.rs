@@ -115,6 +115,9 @@ pub struct ControllerConfig {
     pub plausibility: PlausibilitySpec,
     /// Outlier rejection on the innovation.
     pub innovation_gate: GateSpec,
+    /// Alarms on T, T̂ and the filter's health, and the high-high trip (docs/ALARMS.md); off
+    /// when absent.
+    pub alarms: crate::core::alarms::AlarmsSpec,
     /// Real-time options of the loop thread.
     pub rt: RtSpec,
     /// Phase alignment of the ticks to the samples.
@@ -160,6 +163,7 @@ impl Default for ControllerConfig {
             fail_safe_u_cal_cm2_s_k: None,
             plausibility: PlausibilitySpec::default(),
             innovation_gate: GateSpec::default(),
+            alarms: crate::core::alarms::AlarmsSpec::default(),
             rt: RtSpec::default(),
             align: AlignSpec::default(),
             stats_interval_s: 10.0,
@@ -232,6 +236,27 @@ impl ControllerConfig {
         v.range_open_low("innovation_gate.noise_sd_k", g.noise_sd_k, 0.0, 1000.0);
         v.range_open_low("innovation_gate.threshold", g.threshold, 0.0, 1e6);
         v.int_range("innovation_gate.max_consecutive", u64::from(g.max_consecutive), 1, 1_000_000);
+        self.alarms.validate(&mut v, "alarms.");
+        if self.alarms.enabled {
+            // A measured limit outside the plausible range is never seen: such samples are
+            // refused before any alarm looks at them.
+            use crate::core::alarms::AlarmId;
+            for id in AlarmId::ALL.into_iter().filter(|id| id.is_measured()) {
+                let l = self.alarms.limit(id).map_or(f64::NAN, |l| l.limit_k);
+                if self.alarms.limit(id).is_some_and(|l| l.enabled)
+                    && !(p.temperature_min_k..=p.temperature_max_k).contains(&l)
+                {
+                    v.fail(
+                        &format!("alarms.{}.limit_k", id.name()),
+                        l,
+                        format!(
+                            "within the plausible temperatures [{}, {}] K (plausibility)",
+                            p.temperature_min_k, p.temperature_max_k
+                        ),
+                    );
+                }
+            }
+        }
         self.rt.validate(&mut v);
         v.int_range("rt.spin_us", self.rt.spin_us, 0, self.period_us / 2);
         if self.align.enabled {
@@ -347,6 +372,7 @@ impl ControllerSetup {
                 threshold: c.innovation_gate.threshold,
                 max_consecutive: c.innovation_gate.max_consecutive,
             }),
+            alarms: c.alarms,
         };
         let reconfig = Reconfig {
             law,

@@ -29,6 +29,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 
+use crate::core::alarms::{AlarmEntry, AlarmState, AlarmView, Priority};
 use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
 pub use crate::core::faults::TestHooks;
@@ -90,6 +91,8 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, operator: &operator::Operator) 
         singular_time_fraction = law.singular_time_fraction,
         dwell_holds = s.core.actuator.dwell_holds,
         rate_limited = s.core.actuator.rate_limited,
+        alarms_standing = s.alarms.standing(),
+        tripped = s.alarms.tripped(),
         "loop stats"
     );
     // The line a person reads; the event above is for `journalctl -o json` and filters.
@@ -134,6 +137,79 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
         );
     }
     *seen = *c;
+}
+
+/// Every alarm whose state changed since `seen`, once, at its priority's level (an
+/// acknowledgement at info): `ALARM=`, `ALARM_STATE=` (ISA-18.2), `ALARM_PRIORITY=`, the value
+/// and the limit. An operator filters on `ALARM` or `-p warning`.
+fn log_alarm_changes(s: &Snapshot, seen: &mut AlarmView) {
+    for e in s.alarms.entries() {
+        let before = seen.get(e.id).state;
+        if e.state == before {
+            continue;
+        }
+        let acked = e.state == AlarmState::Acknowledged
+            || (e.state == AlarmState::Normal
+                && matches!(before, AlarmState::ReturnedUnacknowledged | AlarmState::Latched));
+        let text = alarm_words(e, before, acked);
+        let finite = |v: f64| v.is_finite().then_some(v);
+        macro_rules! alarm_line {
+            ($level:ident) => {
+                tracing::$level!(
+                    alarm = e.id.name(),
+                    alarm_state = e.state.as_str(),
+                    alarm_previous_state = before.as_str(),
+                    alarm_priority = e.priority.as_str(),
+                    alarm_value_k =
+                        finite(e.value_k).map(|v| crate::runtime::human::round_to(v, 2)),
+                    alarm_limit_k = finite(e.limit_k),
+                    alarm_plant_time_s =
+                        finite(e.changed_at_s).map(|t| crate::runtime::human::round_to(t, 3)),
+                    tripped = s.alarms.tripped(),
+                    filter_failures = s.core.filter_failures,
+                    consistency_inflations = s.core.consistency_inflations,
+                    gate_restarts = s.core.gate_restarts,
+                    "{text}"
+                )
+            };
+        }
+        match (acked, e.priority) {
+            (true, _) | (false, Priority::Low) => alarm_line!(info),
+            (false, Priority::Medium | Priority::High) => alarm_line!(warn),
+            (false, Priority::Critical) => alarm_line!(error),
+        }
+    }
+    *seen = s.alarms;
+}
+
+/// What an alarm's change means, for the operator reading the journal.
+fn alarm_words(e: &AlarmEntry, before: AlarmState, acked: bool) -> String {
+    let what = e.id.describe();
+    let (v, l) = (e.value_k, e.limit_k);
+    let value = if v.is_finite() { format!(" ({v:.1} K, limit {l} K)") } else { String::new() };
+    let symbol = if e.id.is_measured() { "T measured (median)" } else { "T̂" };
+    match (e.state, e.id.is_trip()) {
+        (AlarmState::Unacknowledged, true) => format!(
+            "TRIP: {what}: {symbol} {v:.1} K above the trip limit {l} K; maximum cooling forced \
+             over the law, manual and fail-safe, until acknowledged with the temperature back \
+             below the limit less the deadband"
+        ),
+        (AlarmState::Unacknowledged, false) => format!("alarm: {what}{value}"),
+        (AlarmState::Latched, _) => format!(
+            "trip cause cleared: {what}{value}; the trip still holds maximum cooling until \
+             acknowledged"
+        ),
+        (AlarmState::Normal, true) if before == AlarmState::Latched => {
+            format!("trip released by acknowledgement: {what}; the controller is back in control")
+        }
+        (AlarmState::Acknowledged, true) => format!(
+            "trip acknowledged: {what}; it holds maximum cooling until the temperature is back \
+             below the limit less the deadband and it is acknowledged again"
+        ),
+        (AlarmState::Acknowledged, false) => format!("alarm acknowledged: {what}"),
+        _ if acked => format!("alarm acknowledged: {what}, back to normal"),
+        _ => format!("alarm cleared: {what}{value}"),
+    }
 }
 
 fn log_mode_change(s: &Snapshot) {
@@ -318,6 +394,7 @@ pub async fn run(
     let now = os::monotonic_now_ns();
     let core = setup.core(key.clone(), now);
     let mut seen = CoreCounters::default();
+    let mut seen_alarms = AlarmView::default();
     let mut operator = operator::Operator::new(cfg, now);
     let mut stats = Stats::new(
         model,
@@ -388,7 +465,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator);
                 if thread.is_finished() {
                     break;
                 }
@@ -405,7 +482,14 @@ pub async fn run(
         .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
         .map_err(|_| anyhow!("the real-time thread panicked"))?
         .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
-    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator);
+    drain(
+        &mut rec_rx,
+        &mut snap_rx,
+        &mut stats,
+        &model,
+        (&mut seen, &mut seen_alarms),
+        &mut operator,
+    );
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
@@ -519,7 +603,7 @@ fn drain(
     snaps: &mut rtrb::Consumer<Snapshot>,
     stats: &mut Stats,
     model: &Cstr,
-    seen: &mut CoreCounters,
+    (seen, seen_alarms): (&mut CoreCounters, &mut AlarmView),
     operator: &mut operator::Operator,
 ) {
     while let Ok(r) = rec.pop() {
@@ -543,10 +627,13 @@ fn drain(
         if s.mode_changed {
             log_mode_change(&s);
         }
+        if s.alarm_event {
+            log_alarm_changes(&s, seen_alarms);
+        }
         if s.periodic {
             log_snapshot(&s, stats, operator);
         }
-        if s.periodic || s.mode_changed {
+        if s.periodic || s.mode_changed || s.alarm_event {
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }

@@ -78,10 +78,17 @@ impl Operator {
     }
 
     fn mode(s: &Snapshot) -> String {
-        if s.reasons == 0 {
+        let mode = if s.alarms.tripped() {
+            "TRIPPED (maximum cooling until acknowledged)".into()
+        } else if s.reasons == 0 {
             "normal".into()
         } else {
             format!("FAIL-SAFE ({})", FailSafeReasons::from_bits(s.reasons).describe())
+        };
+        match s.alarms.standing() {
+            0 => mode,
+            1 => format!("{mode}, 1 alarm standing"),
+            n => format!("{mode}, {n} alarms standing"),
         }
     }
 

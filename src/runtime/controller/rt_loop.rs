@@ -14,6 +14,7 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
+use crate::core::alarms::AlarmView;
 use crate::core::consistency::{Inconsistency, WindowStats};
 pub use crate::core::controller::Reconfig;
 use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
@@ -79,6 +80,10 @@ pub struct Snapshot {
     pub mode_changed: bool,
     /// The filter failed or its consistency monitor fired since the previous snapshot.
     pub filter_event: bool,
+    /// An alarm changed state since the previous snapshot.
+    pub alarm_event: bool,
+    /// The alarms and the trip.
+    pub alarms: AlarmView,
     /// The consistency monitor's last window and detection (None: no monitor).
     pub consistency: Option<(WindowStats, Option<Inconsistency>)>,
     /// The newest accepted sample.
@@ -162,6 +167,8 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             periodic,
             mode_changed,
             filter_event: false,
+            alarm_event: false,
+            alarms: core.alarms().0,
             consistency: core.consistency(),
             sample: core.last_sample(),
             estimate: core.estimate(),
@@ -207,6 +214,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         let mut counters = LoopCounters::default();
         let mut last_reasons = self.tick.core().reasons().bits();
         let mut last_filter_events = 0u64;
+        let mut last_alarm_changes = 0u64;
         let mut allocs_at_first_tick: Option<u64> = None;
         while !self.stop.load(Ordering::Relaxed) {
             if !self.clock.sleep_until_ns(self.tick.next_wakeup().0, self.spin_ns) {
@@ -264,11 +272,16 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             // Each of these is logged at once (FILTER_EVENT=restart, inflation, command_gap).
             let filter_events = c.filter_failures + c.consistency_inflations + c.command_gaps;
             let filter_event = filter_events != last_filter_events;
-            if periodic || mode_changed || filter_event {
+            // Each raise, clear and acknowledgement is logged at once (ALARM=).
+            let alarm_changes = self.tick.core().alarms().0.changes();
+            let alarm_event = alarm_changes != last_alarm_changes;
+            if periodic || mode_changed || filter_event || alarm_event {
                 last_reasons = reasons;
                 last_filter_events = filter_events;
+                last_alarm_changes = alarm_changes;
                 let mut snap = self.snapshot(periodic, mode_changed, &mut counters);
                 snap.filter_event = filter_event;
+                snap.alarm_event = alarm_event;
                 if self.snapshots.push(snap).is_err() {
                     counters.snapshots_dropped += 1;
                 }

@@ -1,0 +1,1017 @@
+//! Alarms on the reactor's temperature and the filter's health, and the high-high trip.
+//!
+//! Pure, like the rest of the core: every evaluation takes the plant time of the sample it
+//! answers (plant seconds), so delays run on the plant's clock and the state machine is tested
+//! in simulated time. Nothing here allocates: the median window is a fixed array.
+//!
+//! **The alarms** (config `alarms`, docs/ALARMS.md):
+//!
+//! | name | on | raised when |
+//! |---|---|---|
+//! | `measured_high`, `measured_low` | the raw measurement, median of the last N samples | above / below the limit |
+//! | `estimate_high`, `estimate_low` | T̂, the filter's estimate | above / below the limit |
+//! | `measured_high_high`, `estimate_high_high` | as above | above the trip limit: the **trip** |
+//! | `filter_inconsistent` | the core's filter events | a covariance inflation, a refused filter step or a gate restart within `hold_s` |
+//! | `filter_fail_safe` | the core's health | the loop is fail-safe because the filter is not trusted (restarted, recovering) |
+//!
+//! A limit alarm is raised once its value has been past the limit for `on_delay_s` and cleared
+//! once it has been back by more than `deadband_k` for `off_delay_s`; a value inside the
+//! deadband restarts both delays, so noise about the limit cannot chatter it. The measured
+//! alarms see a median, not the samples: under error model I a single sample is ±46 K
+//! (docs/MODEL.md), and a median needs half its window past the limit, which one wild sample
+//! never is. They are blind until the window is full (N samples of a session).
+//!
+//! **States** (ISA-18.2's alarm state model, states A–E): `NORM` (normal), `UNACK` (active,
+//! unacknowledged), `ACKED` (active, acknowledged), `RTNUN` (returned to normal,
+//! unacknowledged) and, for the trips, `LATCHED` (returned to normal, still latched). An
+//! acknowledgement moves `UNACK` → `ACKED`, `RTNUN` → `NORM` and `LATCHED` → `NORM`. Shelving,
+//! suppression by design and out-of-service (states F–H) are not implemented: every
+//! configured alarm is always annunciated.
+//!
+//! **The trip** holds while either high-high alarm is not `NORM`: the command is maximum
+//! cooling (the upper bound of U), whatever the law, the fail-safe U or the operator asked
+//! (`ControllerCore::decide`). A trip alarm latches: when its temperature is back below the
+//! limit less the deadband it goes to `LATCHED`, not `RTNUN`, and only an acknowledgement given
+//! then releases it. An acknowledgement while the temperature is still high acknowledges the
+//! alarm (`ACKED`) but does not pre-arm the release: the operator acknowledges again once it
+//! is clear, as a trip's reset is done on a plant seen to be safe.
+
+use serde::{Deserialize, Serialize};
+
+use crate::core::config::Validator;
+
+/// The most samples the measured alarms' median may span (`alarms.measured_median_samples`).
+pub const MAX_MEDIAN_SAMPLES: usize = 255;
+
+/// One alarm of the controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AlarmId {
+    /// The measured temperature (its median) above `alarms.measured_high.limit_k`.
+    MeasuredHigh,
+    /// The measured temperature (its median) below `alarms.measured_low.limit_k`.
+    MeasuredLow,
+    /// T̂ above `alarms.estimate_high.limit_k`.
+    EstimateHigh,
+    /// T̂ below `alarms.estimate_low.limit_k`.
+    EstimateLow,
+    /// The measured temperature (its median) above the trip limit: trips.
+    MeasuredHighHigh,
+    /// T̂ above the trip limit: trips.
+    EstimateHighHigh,
+    /// The filter was found inconsistent, refused a step or was restarted by the gate.
+    FilterInconsistent,
+    /// The loop is fail-safe because the filter is not trusted.
+    FilterFailSafe,
+}
+
+/// Which way a limit alarm looks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Direction {
+    High,
+    Low,
+    /// A condition, not a limit (the filter's alarms).
+    Condition,
+}
+
+impl AlarmId {
+    /// How many alarms there are.
+    pub const COUNT: usize = 8;
+
+    /// Every alarm, in the order they are listed (the trips first, then by what they watch).
+    pub const ALL: [AlarmId; AlarmId::COUNT] = [
+        AlarmId::EstimateHighHigh,
+        AlarmId::MeasuredHighHigh,
+        AlarmId::EstimateHigh,
+        AlarmId::EstimateLow,
+        AlarmId::MeasuredHigh,
+        AlarmId::MeasuredLow,
+        AlarmId::FilterFailSafe,
+        AlarmId::FilterInconsistent,
+    ];
+
+    /// Its name: the config key under `alarms`, `ALARM=` in the journal.
+    pub fn name(self) -> &'static str {
+        match self {
+            AlarmId::MeasuredHigh => "measured_high",
+            AlarmId::MeasuredLow => "measured_low",
+            AlarmId::EstimateHigh => "estimate_high",
+            AlarmId::EstimateLow => "estimate_low",
+            AlarmId::MeasuredHighHigh => "measured_high_high",
+            AlarmId::EstimateHighHigh => "estimate_high_high",
+            AlarmId::FilterInconsistent => "filter_inconsistent",
+            AlarmId::FilterFailSafe => "filter_fail_safe",
+        }
+    }
+
+    /// What it means, in words an operator reads.
+    pub fn describe(self) -> &'static str {
+        match self {
+            AlarmId::MeasuredHigh => "measured temperature high",
+            AlarmId::MeasuredLow => "measured temperature low",
+            AlarmId::EstimateHigh => "estimated temperature high",
+            AlarmId::EstimateLow => "estimated temperature low",
+            AlarmId::MeasuredHighHigh => "measured temperature high-high",
+            AlarmId::EstimateHighHigh => "estimated temperature high-high",
+            AlarmId::FilterInconsistent => "filter inconsistent with the measurements",
+            AlarmId::FilterFailSafe => "fail-safe: the filter is not trusted",
+        }
+    }
+
+    /// It trips the reactor (latching, maximum cooling).
+    pub fn is_trip(self) -> bool {
+        matches!(self, AlarmId::MeasuredHighHigh | AlarmId::EstimateHighHigh)
+    }
+
+    /// It watches the raw measurement (through the median), not the estimate.
+    pub fn is_measured(self) -> bool {
+        matches!(self, AlarmId::MeasuredHigh | AlarmId::MeasuredLow | AlarmId::MeasuredHighHigh)
+    }
+
+    fn direction(self) -> Direction {
+        match self {
+            AlarmId::MeasuredHigh
+            | AlarmId::EstimateHigh
+            | AlarmId::MeasuredHighHigh
+            | AlarmId::EstimateHighHigh => Direction::High,
+            AlarmId::MeasuredLow | AlarmId::EstimateLow => Direction::Low,
+            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe => Direction::Condition,
+        }
+    }
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// An alarm's state (ISA-18.2, states A–E; see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AlarmState {
+    /// A: not active, nothing to acknowledge.
+    #[default]
+    Normal,
+    /// B: active, not yet acknowledged.
+    Unacknowledged,
+    /// C: active, acknowledged.
+    Acknowledged,
+    /// D: no longer active, not yet acknowledged.
+    ReturnedUnacknowledged,
+    /// E: a trip whose cause has cleared, held until acknowledged.
+    Latched,
+}
+
+impl AlarmState {
+    /// Its short name: `ALARM_STATE=` in the journal, `status`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AlarmState::Normal => "NORM",
+            AlarmState::Unacknowledged => "UNACK",
+            AlarmState::Acknowledged => "ACKED",
+            AlarmState::ReturnedUnacknowledged => "RTNUN",
+            AlarmState::Latched => "LATCHED",
+        }
+    }
+
+    /// Its condition holds (the alarm is active).
+    pub fn is_active(self) -> bool {
+        matches!(self, AlarmState::Unacknowledged | AlarmState::Acknowledged)
+    }
+
+    /// An acknowledgement would change it.
+    pub fn awaits_ack(self) -> bool {
+        matches!(
+            self,
+            AlarmState::Unacknowledged | AlarmState::ReturnedUnacknowledged | AlarmState::Latched
+        )
+    }
+
+    /// The state after the (debounced) condition became `active`.
+    fn on_condition(self, active: bool, latching: bool) -> AlarmState {
+        use AlarmState::*;
+        match (self, active) {
+            (Normal | ReturnedUnacknowledged | Latched, true) => Unacknowledged,
+            (Unacknowledged, false) if latching => Latched,
+            (Unacknowledged, false) => ReturnedUnacknowledged,
+            (Acknowledged, false) if latching => Latched,
+            (Acknowledged, false) => Normal,
+            (s, _) => s,
+        }
+    }
+
+    /// The state after an acknowledgement.
+    fn on_ack(self) -> AlarmState {
+        match self {
+            AlarmState::Unacknowledged => AlarmState::Acknowledged,
+            AlarmState::ReturnedUnacknowledged | AlarmState::Latched => AlarmState::Normal,
+            s => s,
+        }
+    }
+}
+
+/// An alarm's priority (ISA-18.2: a few levels, set by how soon and how much it matters); the
+/// journal's level follows it (`critical`: error; `high`, `medium`: warning; `low`: info).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Priority {
+    /// For awareness.
+    Low,
+    /// Act within minutes.
+    Medium,
+    /// Act now.
+    High,
+    /// The trips: the controller has acted already.
+    Critical,
+}
+
+impl Priority {
+    /// Its name (config, `ALARM_PRIORITY=`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Priority::Low => "low",
+            Priority::Medium => "medium",
+            Priority::High => "high",
+            Priority::Critical => "critical",
+        }
+    }
+}
+
+/// A limit alarm on a temperature (config `alarms.estimate_high` and the like).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitSpec {
+    /// Annunciate it.
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// The limit, K.
+    pub limit_k: f64,
+    /// The value must be back past the limit by this much to clear, K.
+    #[serde(default = "default_deadband_k")]
+    pub deadband_k: f64,
+    /// Past the limit this long (plant time) before it is raised, s.
+    #[serde(default = "default_delay_s")]
+    pub on_delay_s: f64,
+    /// Back past limit and deadband this long before it clears, s.
+    #[serde(default = "default_delay_s")]
+    pub off_delay_s: f64,
+    /// Its priority (a trip's is always `critical`; this field is not read for one).
+    #[serde(default = "default_priority")]
+    pub priority: Priority,
+}
+
+/// An alarm on the filter's health (config `alarms.filter_inconsistent`,
+/// `alarms.filter_fail_safe`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConditionSpec {
+    /// Annunciate it.
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// It clears this long (plant time) after its condition last held, s.
+    #[serde(default = "default_hold_s")]
+    pub hold_s: f64,
+    /// Its priority.
+    pub priority: Priority,
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_deadband_k() -> f64 {
+    2.0
+}
+fn default_delay_s() -> f64 {
+    5.0
+}
+fn default_priority() -> Priority {
+    Priority::High
+}
+fn default_hold_s() -> f64 {
+    60.0
+}
+
+impl LimitSpec {
+    fn new(limit_k: f64, deadband_k: f64, on_delay_s: f64, off_delay_s: f64, p: Priority) -> Self {
+        LimitSpec { enabled: true, limit_k, deadband_k, on_delay_s, off_delay_s, priority: p }
+    }
+}
+
+/// The alarms and the trip (config `alarms`; docs/ALARMS.md). Without the section, or with
+/// `enabled: false`, there are none and the loop runs as before them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlarmsSpec {
+    /// Evaluate the alarms (and the trip) at all.
+    pub enabled: bool,
+    /// The measured alarms see the median of this many samples (odd, 1..=255).
+    pub measured_median_samples: u32,
+    /// T̂ high-high: the trip on the estimate.
+    pub estimate_high_high: LimitSpec,
+    /// The measured temperature high-high: the trip on the measurement.
+    pub measured_high_high: LimitSpec,
+    /// T̂ high.
+    pub estimate_high: LimitSpec,
+    /// T̂ low.
+    pub estimate_low: LimitSpec,
+    /// The measured temperature high.
+    pub measured_high: LimitSpec,
+    /// The measured temperature low.
+    pub measured_low: LimitSpec,
+    /// The loop is fail-safe for the filter.
+    pub filter_fail_safe: ConditionSpec,
+    /// The filter inflated, refused a step or was restarted.
+    pub filter_inconsistent: ConditionSpec,
+}
+
+impl Default for AlarmsSpec {
+    /// Off, with the values the shipped configs turn on (for the 460.91 K design point under
+    /// error model I; docs/ALARMS.md, "Choosing the limits").
+    fn default() -> Self {
+        use Priority::*;
+        AlarmsSpec {
+            enabled: false,
+            measured_median_samples: 255,
+            estimate_high_high: LimitSpec::new(480.0, 5.0, 1.0, 5.0, Critical),
+            measured_high_high: LimitSpec::new(500.0, 5.0, 1.0, 5.0, Critical),
+            estimate_high: LimitSpec::new(470.0, 2.0, 5.0, 5.0, High),
+            estimate_low: LimitSpec::new(430.0, 2.0, 5.0, 5.0, Medium),
+            measured_high: LimitSpec::new(490.0, 2.0, 10.0, 10.0, Medium),
+            measured_low: LimitSpec::new(430.0, 2.0, 10.0, 10.0, Low),
+            filter_fail_safe: ConditionSpec { enabled: true, hold_s: 0.0, priority: High },
+            filter_inconsistent: ConditionSpec { enabled: true, hold_s: 60.0, priority: Low },
+        }
+    }
+}
+
+impl AlarmsSpec {
+    /// The limit settings of alarm `id` (None for the filter's).
+    pub fn limit(&self, id: AlarmId) -> Option<&LimitSpec> {
+        match id {
+            AlarmId::MeasuredHigh => Some(&self.measured_high),
+            AlarmId::MeasuredLow => Some(&self.measured_low),
+            AlarmId::EstimateHigh => Some(&self.estimate_high),
+            AlarmId::EstimateLow => Some(&self.estimate_low),
+            AlarmId::MeasuredHighHigh => Some(&self.measured_high_high),
+            AlarmId::EstimateHighHigh => Some(&self.estimate_high_high),
+            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe => None,
+        }
+    }
+
+    fn condition(&self, id: AlarmId) -> Option<&ConditionSpec> {
+        match id {
+            AlarmId::FilterInconsistent => Some(&self.filter_inconsistent),
+            AlarmId::FilterFailSafe => Some(&self.filter_fail_safe),
+            _ => None,
+        }
+    }
+
+    /// Check every field; names start with `prefix` (`alarms.`).
+    pub fn validate(&self, v: &mut Validator, prefix: &str) {
+        if !self.enabled {
+            return;
+        }
+        let n = self.measured_median_samples;
+        if !(1..=MAX_MEDIAN_SAMPLES as u32).contains(&n) || n % 2 == 0 {
+            v.fail(
+                &format!("{prefix}measured_median_samples"),
+                n,
+                format!("an odd integer in [1, {MAX_MEDIAN_SAMPLES}]"),
+            );
+        }
+        for id in AlarmId::ALL {
+            let field = |f: &str| format!("{prefix}{}.{f}", id.name());
+            if let Some(l) = self.limit(id) {
+                v.range(&field("limit_k"), l.limit_k, 1.0, 5000.0);
+                v.range(&field("deadband_k"), l.deadband_k, 0.0, 100.0);
+                v.range(&field("on_delay_s"), l.on_delay_s, 0.0, 3600.0);
+                v.range(&field("off_delay_s"), l.off_delay_s, 0.0, 3600.0);
+                if id.is_trip() && l.priority != Priority::Critical {
+                    v.fail(&field("priority"), l.priority.as_str(), "\"critical\" (a trip)");
+                }
+            } else if let Some(c) = self.condition(id) {
+                v.range(&field("hold_s"), c.hold_s, 0.0, 3600.0);
+            }
+        }
+        // Low below high below high-high on each signal, or the alarms contradict each other
+        // (a high-high that trips before its high warns).
+        for (lo, hi, hh) in [
+            (AlarmId::EstimateLow, AlarmId::EstimateHigh, AlarmId::EstimateHighHigh),
+            (AlarmId::MeasuredLow, AlarmId::MeasuredHigh, AlarmId::MeasuredHighHigh),
+        ] {
+            let (l, h, x) = (self.limit(lo), self.limit(hi), self.limit(hh));
+            let (Some(l), Some(h), Some(x)) = (l, h, x) else { continue };
+            if l.enabled && h.enabled && l.limit_k >= h.limit_k {
+                v.fail(
+                    &format!("{prefix}{}.limit_k", lo.name()),
+                    l.limit_k,
+                    format!("below {prefix}{}.limit_k ({} K)", hi.name(), h.limit_k),
+                );
+            }
+            if h.enabled && x.enabled && h.limit_k >= x.limit_k {
+                v.fail(
+                    &format!("{prefix}{}.limit_k", hh.name()),
+                    x.limit_k,
+                    format!("above {prefix}{}.limit_k ({} K)", hi.name(), h.limit_k),
+                );
+            }
+        }
+    }
+}
+
+/// A condition held for a delay: the debounced `active`, and since when (plant time) the
+/// opposite has held without a break.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct Debounce {
+    active: bool,
+    pending_since: Option<f64>,
+}
+
+impl Debounce {
+    /// The condition at `t_s`: Some(true) raise, Some(false) clear, None neither (inside the
+    /// deadband, or no value: both delays start over). True when `active` changed.
+    fn update(&mut self, t_s: f64, want: Option<bool>, on_delay_s: f64, off_delay_s: f64) -> bool {
+        match want {
+            Some(w) if w != self.active => {
+                let since = *self.pending_since.get_or_insert(t_s);
+                let delay = if w { on_delay_s } else { off_delay_s };
+                if t_s - since >= delay {
+                    self.active = w;
+                    self.pending_since = None;
+                    return true;
+                }
+                false
+            }
+            _ => {
+                self.pending_since = None;
+                false
+            }
+        }
+    }
+}
+
+/// What the snapshot carries of one alarm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AlarmEntry {
+    /// Which.
+    pub id: AlarmId,
+    /// Configured (and `alarms.enabled`).
+    pub enabled: bool,
+    /// Its state.
+    pub state: AlarmState,
+    /// Its priority.
+    pub priority: Priority,
+    /// Its limit, K (NaN for the filter's alarms).
+    pub limit_k: f64,
+    /// The value that made its last change, K (NaN before one, and for the filter's alarms).
+    pub value_k: f64,
+    /// Plant time of its last change, s (NaN before one).
+    pub changed_at_s: f64,
+}
+
+/// The alarms as the loop reports them (`Copy`, for the snapshot).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AlarmView {
+    entries: [AlarmEntry; AlarmId::COUNT],
+    tripped: bool,
+    changes: u64,
+}
+
+impl Default for AlarmView {
+    fn default() -> Self {
+        Alarms::new(&AlarmsSpec::default()).view()
+    }
+}
+
+impl AlarmView {
+    /// The reactor is tripped: maximum cooling, until both high-high alarms are `NORM`.
+    pub fn tripped(&self) -> bool {
+        self.tripped
+    }
+
+    /// State changes so far (a new one: a snapshot to log).
+    pub fn changes(&self) -> u64 {
+        self.changes
+    }
+
+    /// Alarm `id`.
+    pub fn get(&self, id: AlarmId) -> &AlarmEntry {
+        &self.entries[id.index()]
+    }
+
+    /// The configured alarms, in the order of [`AlarmId::ALL`].
+    pub fn entries(&self) -> impl Iterator<Item = &AlarmEntry> + '_ {
+        AlarmId::ALL.into_iter().map(|id| self.get(id)).filter(|e| e.enabled)
+    }
+
+    /// (name, state, priority) of each configured alarm, for `status` and logs.
+    pub fn iter(&self) -> impl Iterator<Item = (&'static str, AlarmState, Priority)> + '_ {
+        self.entries().map(|e| (e.id.name(), e.state, e.priority))
+    }
+
+    /// Configured alarms not in `NORM`.
+    pub fn standing(&self) -> usize {
+        self.entries().filter(|e| e.state != AlarmState::Normal).count()
+    }
+}
+
+/// What the filter's alarms are judged from, at a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FilterHealth {
+    /// Covariance inflations, refused filter steps and gate restarts so far (monotonic).
+    pub events: u64,
+    /// The loop is fail-safe because of the filter.
+    pub fail_safe: bool,
+}
+
+/// The median of the last N measurements, in a fixed ring.
+#[derive(Debug, Clone)]
+struct MedianWindow {
+    ring: [f64; MAX_MEDIAN_SAMPLES],
+    n: usize,
+    len: usize,
+    head: usize,
+}
+
+impl MedianWindow {
+    fn new(n: usize) -> Self {
+        let n = n.clamp(1, MAX_MEDIAN_SAMPLES);
+        MedianWindow { ring: [0.0; MAX_MEDIAN_SAMPLES], n, len: 0, head: 0 }
+    }
+
+    fn clear(&mut self) {
+        (self.len, self.head) = (0, 0);
+    }
+
+    /// Take `x`; the median once the window is full.
+    fn push(&mut self, x: f64) -> Option<f64> {
+        self.ring[self.head] = x;
+        self.head = (self.head + 1) % self.n;
+        self.len = (self.len + 1).min(self.n);
+        if self.len < self.n {
+            return None;
+        }
+        let mut w = [0.0; MAX_MEDIAN_SAMPLES];
+        let w = &mut w[..self.n];
+        w.copy_from_slice(&self.ring[..self.n]);
+        let mid = self.n / 2;
+        let (_, m, _) = w.select_nth_unstable_by(mid, f64::total_cmp);
+        Some(*m)
+    }
+}
+
+/// One alarm's settings and state.
+#[derive(Debug, Clone, Copy)]
+struct Alarm {
+    entry: AlarmEntry,
+    deadband_k: f64,
+    on_delay_s: f64,
+    off_delay_s: f64,
+    debounce: Debounce,
+}
+
+impl Alarm {
+    fn new(id: AlarmId, spec: &AlarmsSpec) -> Self {
+        let (enabled, priority, limit_k, deadband_k, on_delay_s, off_delay_s) =
+            match (spec.limit(id), spec.condition(id)) {
+                (Some(l), _) => {
+                    let p = if id.is_trip() { Priority::Critical } else { l.priority };
+                    (l.enabled, p, l.limit_k, l.deadband_k, l.on_delay_s, l.off_delay_s)
+                }
+                (None, Some(c)) => (c.enabled, c.priority, f64::NAN, 0.0, 0.0, c.hold_s),
+                (None, None) => unreachable!("every alarm is a limit or a condition"),
+            };
+        Alarm {
+            entry: AlarmEntry {
+                id,
+                enabled: enabled && spec.enabled,
+                state: AlarmState::Normal,
+                priority,
+                limit_k,
+                value_k: f64::NAN,
+                changed_at_s: f64::NAN,
+            },
+            deadband_k,
+            on_delay_s,
+            off_delay_s,
+            debounce: Debounce::default(),
+        }
+    }
+
+    /// The raise/clear condition of a limit alarm at `value`.
+    fn limit_condition(&self, value: f64) -> Option<bool> {
+        let (l, d) = (self.entry.limit_k, self.deadband_k);
+        match self.entry.id.direction() {
+            Direction::High if value > l => Some(true),
+            Direction::High if value < l - d => Some(false),
+            Direction::Low if value < l => Some(true),
+            Direction::Low if value > l + d => Some(false),
+            _ => None,
+        }
+    }
+
+    /// The condition `want` at `t_s` with `value`; true when the state changed.
+    fn step(&mut self, t_s: f64, want: Option<bool>, value: f64) -> bool {
+        if !self.entry.enabled
+            || !self.debounce.update(t_s, want, self.on_delay_s, self.off_delay_s)
+        {
+            return false;
+        }
+        let next = self.entry.state.on_condition(self.debounce.active, self.entry.id.is_trip());
+        self.set(next, t_s, value)
+    }
+
+    fn set(&mut self, next: AlarmState, t_s: f64, value: f64) -> bool {
+        if next == self.entry.state {
+            return false;
+        }
+        self.entry.state = next;
+        self.entry.changed_at_s = t_s;
+        self.entry.value_k = value;
+        true
+    }
+}
+
+/// The controller's alarms: their settings, states and the median of the measurements.
+#[derive(Debug, Clone)]
+pub struct Alarms {
+    alarms: [Alarm; AlarmId::COUNT],
+    median: MedianWindow,
+    /// Plant time of the last evaluation (a new session starts plant time over).
+    last_t_s: f64,
+    /// [`FilterHealth::events`] at the last evaluation.
+    filter_events: u64,
+    /// The latest median of the measurements, K (NaN until the window is full).
+    median_k: f64,
+    changes: u64,
+}
+
+impl Alarms {
+    /// The alarms `spec` describes (validated), all `NORM`.
+    pub fn new(spec: &AlarmsSpec) -> Self {
+        let alarms = AlarmId::ALL.map(|id| Alarm::new(id, spec));
+        // Indexed by AlarmId::index, not in the order of ALL.
+        let mut by_index = alarms;
+        for a in alarms {
+            by_index[a.entry.id.index()] = a;
+        }
+        Alarms {
+            alarms: by_index,
+            median: MedianWindow::new(spec.measured_median_samples as usize),
+            last_t_s: f64::NEG_INFINITY,
+            filter_events: 0,
+            median_k: f64::NAN,
+            changes: 0,
+        }
+    }
+
+    /// Any alarm is configured.
+    pub fn enabled(&self) -> bool {
+        self.alarms.iter().any(|a| a.entry.enabled)
+    }
+
+    /// Plant time went back (a new session): delays and the median start over; states stay.
+    fn clock(&mut self, t_s: f64) {
+        if t_s < self.last_t_s {
+            self.median.clear();
+            self.median_k = f64::NAN;
+            for a in &mut self.alarms {
+                a.debounce.pending_since = None;
+            }
+        }
+        self.last_t_s = t_s;
+    }
+
+    fn step(&mut self, id: AlarmId, t_s: f64, want: Option<bool>, value: f64) {
+        if self.alarms[id.index()].step(t_s, want, value) {
+            self.changes += 1;
+        }
+    }
+
+    fn step_limit(&mut self, id: AlarmId, t_s: f64, value: f64) {
+        let want = self.alarms[id.index()].limit_condition(value);
+        self.step(id, t_s, want, value);
+    }
+
+    /// A measured temperature at plant time `t_s` (every sample that passed the codec, the
+    /// plausibility check and the sequence check: the filter's gate has no say here).
+    pub fn handle_measurement(&mut self, t_s: f64, temperature_k: f64) {
+        if !self.enabled() {
+            return;
+        }
+        self.clock(t_s);
+        let Some(m) = self.median.push(temperature_k) else { return };
+        self.median_k = m;
+        for id in [AlarmId::MeasuredHighHigh, AlarmId::MeasuredHigh, AlarmId::MeasuredLow] {
+            self.step_limit(id, t_s, m);
+        }
+    }
+
+    /// The estimate T̂ and the filter's health after the sample at plant time `t_s`.
+    pub fn handle_estimate(&mut self, t_s: f64, t_hat_k: f64, filter: FilterHealth) {
+        if !self.enabled() {
+            return;
+        }
+        self.clock(t_s);
+        for id in [AlarmId::EstimateHighHigh, AlarmId::EstimateHigh, AlarmId::EstimateLow] {
+            self.step_limit(id, t_s, t_hat_k);
+        }
+        let new_events = filter.events > self.filter_events;
+        self.filter_events = filter.events;
+        self.step(AlarmId::FilterInconsistent, t_s, Some(new_events), f64::NAN);
+        self.step(AlarmId::FilterFailSafe, t_s, Some(filter.fail_safe), f64::NAN);
+    }
+
+    /// Acknowledge every alarm (ISA-18.2: `UNACK` → `ACKED`, `RTNUN` → `NORM`, a `LATCHED`
+    /// trip released); `t_s` is the plant time it takes effect at. The number changed.
+    pub fn acknowledge(&mut self, t_s: f64) -> usize {
+        let mut n = 0;
+        for a in &mut self.alarms {
+            let next = a.entry.state.on_ack();
+            let value = a.entry.value_k;
+            if a.set(next, t_s, value) {
+                n += 1;
+            }
+        }
+        self.changes += n as u64;
+        n
+    }
+
+    /// The reactor is tripped (see the module docs).
+    pub fn tripped(&self) -> bool {
+        self.alarms.iter().any(|a| a.entry.id.is_trip() && a.entry.state != AlarmState::Normal)
+    }
+
+    /// The latest median of the measurements, K (NaN until its window is full).
+    pub fn measured_median_k(&self) -> f64 {
+        self.median_k
+    }
+
+    /// What the snapshot carries.
+    pub fn view(&self) -> AlarmView {
+        AlarmView {
+            entries: self.alarms.map(|a| a.entry),
+            tripped: self.tripped(),
+            changes: self.changes,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use AlarmState::*;
+
+    fn on() -> AlarmsSpec {
+        AlarmsSpec { enabled: true, measured_median_samples: 5, ..AlarmsSpec::default() }
+    }
+
+    fn state(a: &Alarms, id: AlarmId) -> AlarmState {
+        a.view().get(id).state
+    }
+
+    /// T̂ at `t_k` every 0.1 s from `from_s` for `secs`, filter healthy.
+    fn hold(a: &mut Alarms, from_s: f64, secs: f64, t_k: f64) -> f64 {
+        let n = (secs * 10.0).round() as u64;
+        for k in 0..n {
+            a.handle_estimate(from_s + k as f64 * 0.1, t_k, FilterHealth::default());
+        }
+        from_s + n as f64 * 0.1
+    }
+
+    #[test]
+    fn an_alarm_is_raised_after_its_on_delay_and_cleared_past_its_deadband_after_its_off_delay() {
+        let mut a = Alarms::new(&on());
+        let id = AlarmId::EstimateHigh; // 470 K, deadband 2 K, 5 s both ways
+        // 4.9 s above: not yet. The delay counts from the first sample above (t = 0).
+        let t = hold(&mut a, 0.0, 5.0, 471.0);
+        assert_eq!(state(&a, id), Normal);
+        a.handle_estimate(t, 471.0, FilterHealth::default());
+        assert_eq!(state(&a, id), Unacknowledged);
+        assert_eq!(a.view().get(id).value_k, 471.0);
+        assert_eq!(a.view().get(id).changed_at_s, t);
+        // Inside the deadband (468..470 K) it never clears, however long.
+        let t = hold(&mut a, t + 0.1, 100.0, 469.0);
+        assert_eq!(state(&a, id), Unacknowledged);
+        // Below 468 K for 5 s: returned to normal, unacknowledged.
+        let t = hold(&mut a, t, 5.0, 467.0);
+        assert_eq!(state(&a, id), Unacknowledged);
+        a.handle_estimate(t, 467.0, FilterHealth::default());
+        assert_eq!(state(&a, id), ReturnedUnacknowledged);
+        assert_eq!(a.view().changes(), 2);
+    }
+
+    #[test]
+    fn noise_about_the_limit_restarts_the_delays_and_does_not_chatter() {
+        let mut a = Alarms::new(&on());
+        // Alternating 471 / 469 K (above, inside the deadband) every 0.1 s for 10 min: never
+        // 5 s above without a break, so never raised.
+        for k in 0..6000u64 {
+            let v = if k % 2 == 0 { 471.0 } else { 469.0 };
+            a.handle_estimate(k as f64 * 0.1, v, FilterHealth::default());
+        }
+        assert_eq!(state(&a, AlarmId::EstimateHigh), Normal);
+        // Raised, then 471 / 467 K alternating: each sample inside or past the limit
+        // restarts the off-delay, so it stays raised: one raise, no clear.
+        let t = hold(&mut a, 600.0, 6.0, 471.0);
+        for k in 0..600u64 {
+            let v = if k % 2 == 0 { 471.0 } else { 467.0 };
+            a.handle_estimate(t + k as f64 * 0.1, v, FilterHealth::default());
+        }
+        assert_eq!(state(&a, AlarmId::EstimateHigh), Unacknowledged);
+        assert_eq!(a.view().changes(), 1);
+    }
+
+    #[test]
+    fn acknowledgement_follows_isa_18_2() {
+        let mut a = Alarms::new(&on());
+        let id = AlarmId::EstimateHigh;
+        // Active, acknowledged, then back to normal: NORM without a second ack.
+        let t = hold(&mut a, 0.0, 6.0, 475.0);
+        assert_eq!(state(&a, id), Unacknowledged);
+        assert_eq!(a.acknowledge(t), 1);
+        assert_eq!(state(&a, id), Acknowledged);
+        assert_eq!(a.acknowledge(t), 0, "nothing left to acknowledge");
+        let t = hold(&mut a, t, 6.0, 460.0);
+        assert_eq!(state(&a, id), Normal);
+        // Active and back unacknowledged: RTNUN, and the ack makes it NORM.
+        let t = hold(&mut a, t, 6.0, 475.0);
+        let t = hold(&mut a, t, 6.0, 460.0);
+        assert_eq!(state(&a, id), ReturnedUnacknowledged);
+        // RTNUN that comes back before the ack is active and unacknowledged again.
+        let t = hold(&mut a, t, 6.0, 475.0);
+        assert_eq!(state(&a, id), Unacknowledged);
+        let t = hold(&mut a, t, 6.0, 460.0);
+        a.acknowledge(t);
+        assert_eq!(state(&a, id), Normal);
+        assert!(!a.tripped(), "a high alarm does not trip");
+    }
+
+    #[test]
+    fn a_trip_latches_until_acknowledged_once_clear() {
+        let mut a = Alarms::new(&on());
+        let id = AlarmId::EstimateHighHigh; // 480 K, deadband 5 K, 1 s on, 5 s off
+        let t = hold(&mut a, 0.0, 1.5, 485.0);
+        assert_eq!(state(&a, id), Unacknowledged);
+        assert!(a.tripped());
+        // An acknowledgement while still hot acknowledges, and the trip holds.
+        a.acknowledge(t);
+        assert_eq!(state(&a, id), Acknowledged);
+        assert!(a.tripped());
+        // Below the limit but inside the deadband (475..480 K): still active.
+        let t = hold(&mut a, t, 60.0, 477.0);
+        assert_eq!(state(&a, id), Acknowledged);
+        // Clear (below 475 K for 5 s): latched, not released by the earlier ack.
+        let t = hold(&mut a, t, 5.5, 470.0);
+        assert_eq!(state(&a, id), Latched);
+        assert!(a.tripped());
+        let t = hold(&mut a, t, 600.0, 460.0);
+        assert!(a.tripped(), "a latched trip does not release by itself");
+        // The ack given now, with the cause gone, releases it.
+        a.acknowledge(t);
+        assert_eq!(state(&a, id), Normal);
+        assert!(!a.tripped());
+        // A trip that comes back while latched is active again.
+        let t = hold(&mut a, t, 1.5, 485.0);
+        let t = hold(&mut a, t, 5.5, 460.0);
+        assert_eq!(state(&a, id), Latched);
+        let _ = hold(&mut a, t, 1.5, 485.0);
+        assert_eq!(state(&a, id), Unacknowledged);
+    }
+
+    #[test]
+    fn the_measured_alarms_see_a_median_that_ignores_single_wild_samples() {
+        let mut a = Alarms::new(&on()); // median of 5; measured_high_high at 500 K, 1 s
+        let mut t = 0.0;
+        // Every other sample 900 K (two in five at most): the median stays at 460 K.
+        for k in 0..200u64 {
+            a.handle_measurement(t, if k % 5 < 2 { 900.0 } else { 460.0 });
+            t += 0.1;
+        }
+        assert!(!a.tripped());
+        assert_eq!(a.measured_median_k(), 460.0);
+        // Three in five above: the median is above, and after 1 s it trips.
+        for k in 0..20u64 {
+            a.handle_measurement(t, if k % 5 < 3 { 510.0 } else { 460.0 });
+            t += 0.1;
+        }
+        assert!(a.tripped());
+        assert_eq!(state(&a, AlarmId::MeasuredHighHigh), Unacknowledged);
+        // The median window must fill before the measured alarms see anything.
+        let mut b = Alarms::new(&on());
+        for k in 0..4 {
+            b.handle_measurement(k as f64, 900.0);
+            assert!(b.measured_median_k().is_nan());
+        }
+    }
+
+    #[test]
+    fn the_filter_alarms_follow_its_events_and_its_fail_safe() {
+        let mut a = Alarms::new(&on());
+        let f = |events, fail_safe| FilterHealth { events, fail_safe };
+        a.handle_estimate(0.0, 460.0, f(0, false));
+        assert_eq!(a.view().standing(), 0);
+        // An inflation: raised at once, cleared 60 s after the last one.
+        a.handle_estimate(0.1, 460.0, f(1, true));
+        assert_eq!(state(&a, AlarmId::FilterInconsistent), Unacknowledged);
+        assert_eq!(state(&a, AlarmId::FilterFailSafe), Unacknowledged);
+        a.handle_estimate(0.2, 460.0, f(1, false));
+        assert_eq!(state(&a, AlarmId::FilterFailSafe), ReturnedUnacknowledged);
+        // Another at 30 s: the hold starts over from the first sample after it (30.1 s).
+        // (At 90.1 s exactly the hold's end is a matter of rounding: not asserted.)
+        for k in 3..=902u64 {
+            let t = k as f64 * 0.1;
+            a.handle_estimate(t, 460.0, f(if k >= 300 { 2 } else { 1 }, false));
+            let want = if k <= 900 { Unacknowledged } else { ReturnedUnacknowledged };
+            if k != 901 {
+                assert_eq!(state(&a, AlarmId::FilterInconsistent), want, "at {t} s");
+            }
+        }
+    }
+
+    #[test]
+    fn a_new_session_restarts_the_delays_and_the_median() {
+        let mut a = Alarms::new(&on());
+        let t = hold(&mut a, 100.0, 4.0, 475.0);
+        assert_eq!(state(&a, AlarmId::EstimateHigh), Normal);
+        // Plant time starts over at 0: the 4 s above before it do not count.
+        let _ = hold(&mut a, 0.0, 4.0, 475.0);
+        assert_eq!(state(&a, AlarmId::EstimateHigh), Normal);
+        assert!(t > 0.0);
+        for k in 0..5 {
+            a.handle_measurement(200.0 + k as f64, 460.0);
+        }
+        assert_eq!(a.measured_median_k(), 460.0);
+        a.handle_measurement(0.0, 460.0);
+        assert!(a.measured_median_k().is_nan(), "the window starts over");
+    }
+
+    #[test]
+    fn disabled_alarms_do_nothing_and_are_not_listed() {
+        let mut a = Alarms::new(&AlarmsSpec::default());
+        let _ = hold(&mut a, 0.0, 60.0, 600.0);
+        assert!(!a.tripped());
+        assert_eq!(a.view().iter().count(), 0);
+        let mut spec = on();
+        spec.measured_high.enabled = false;
+        let v = Alarms::new(&spec).view();
+        let names: Vec<_> = v.iter().map(|(n, _, _)| n).collect();
+        assert_eq!(
+            names,
+            [
+                "estimate_high_high",
+                "measured_high_high",
+                "estimate_high",
+                "estimate_low",
+                "measured_low",
+                "filter_fail_safe",
+                "filter_inconsistent"
+            ]
+        );
+        assert_eq!(v.get(AlarmId::EstimateHighHigh).priority, Priority::Critical);
+    }
+
+    #[test]
+    fn validation_names_the_field_and_what_is_allowed() {
+        let check = |s: AlarmsSpec| {
+            let mut v = Validator::default();
+            s.validate(&mut v, "alarms.");
+            v.errors.into_iter().map(|e| (e.field, e.allowed)).collect::<Vec<_>>()
+        };
+        assert!(check(on()).is_empty());
+        assert!(check(AlarmsSpec { enabled: true, ..AlarmsSpec::default() }).is_empty());
+        let mut s = on();
+        s.measured_median_samples = 64;
+        s.estimate_high_high.limit_k = 465.0;
+        s.estimate_low.deadband_k = -1.0;
+        s.filter_inconsistent.hold_s = f64::NAN;
+        s.measured_high_high.priority = Priority::Low;
+        let e = check(s);
+        let fields: Vec<&str> = e.iter().map(|(f, _)| f.as_str()).collect();
+        assert_eq!(
+            fields,
+            [
+                "alarms.measured_median_samples",
+                "alarms.measured_high_high.priority",
+                "alarms.estimate_low.deadband_k",
+                "alarms.filter_inconsistent.hold_s",
+                "alarms.estimate_high_high.limit_k",
+            ]
+        );
+        assert_eq!(e[0].1, "an odd integer in [1, 255]");
+        assert_eq!(e[4].1, "above alarms.estimate_high.limit_k (470 K)");
+        // Off: nothing is checked, as nothing is used.
+        assert!(check(AlarmsSpec { enabled: false, ..s }).is_empty());
+    }
+
+    #[test]
+    fn a_partial_section_takes_the_defaults_of_the_rest() {
+        let s: AlarmsSpec = serde_json::from_str(
+            r#"{ "enabled": true, "estimate_high": { "limit_k": 475, "priority": "medium" } }"#,
+        )
+        .unwrap();
+        assert_eq!(s.estimate_high, LimitSpec::new(475.0, 2.0, 5.0, 5.0, Priority::Medium));
+        assert_eq!(s.estimate_high_high, AlarmsSpec::default().estimate_high_high);
+        let e = serde_json::from_str::<AlarmsSpec>(r#"{ "estimate_high": { "limit": 1 } }"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown field `limit`"), "{e}");
+    }
+}
