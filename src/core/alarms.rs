@@ -472,6 +472,7 @@ pub struct AlarmView {
     entries: [AlarmEntry; AlarmId::COUNT],
     tripped: bool,
     changes: u64,
+    measured_median_k: f64,
 }
 
 impl Default for AlarmView {
@@ -489,6 +490,12 @@ impl AlarmView {
     /// State changes so far (a new one: a snapshot to log).
     pub fn changes(&self) -> u64 {
         self.changes
+    }
+
+    /// The median of the last `alarms.measured_median_samples` measurements, K: what the
+    /// measured alarms see (NaN until its window is full, and with the alarms off).
+    pub fn measured_median_k(&self) -> f64 {
+        self.measured_median_k
     }
 
     /// Alarm `id`.
@@ -750,6 +757,7 @@ impl Alarms {
             entries: self.alarms.map(|a| a.entry),
             tripped: self.tripped(),
             changes: self.changes,
+            measured_median_k: self.median_k,
         }
     }
 }

@@ -16,6 +16,7 @@ mod support;
 mod adversarial_config;
 mod adversarial_core;
 mod adversarial_filter;
+mod alarms;
 mod closed_loop;
 mod flood;
 mod hil;
