@@ -329,10 +329,10 @@ impl Default for AlarmsSpec {
         AlarmsSpec {
             enabled: false,
             measured_median_samples: 255,
-            estimate_high_high: LimitSpec::new(480.0, 5.0, 1.0, 5.0, Critical),
+            estimate_high_high: LimitSpec::new(480.0, 5.0, 3.0, 5.0, Critical),
             measured_high_high: LimitSpec::new(500.0, 5.0, 1.0, 5.0, Critical),
             estimate_high: LimitSpec::new(470.0, 2.0, 5.0, 5.0, High),
-            estimate_low: LimitSpec::new(430.0, 2.0, 5.0, 5.0, Medium),
+            estimate_low: LimitSpec::new(430.0, 2.0, 20.0, 5.0, Medium),
             measured_high: LimitSpec::new(490.0, 2.0, 10.0, 10.0, Medium),
             measured_low: LimitSpec::new(430.0, 2.0, 10.0, 10.0, Low),
             filter_fail_safe: ConditionSpec { enabled: true, hold_s: 0.0, priority: High },
@@ -855,8 +855,8 @@ mod tests {
     #[test]
     fn a_trip_latches_until_acknowledged_once_clear() {
         let mut a = Alarms::new(&on());
-        let id = AlarmId::EstimateHighHigh; // 480 K, deadband 5 K, 1 s on, 5 s off
-        let t = hold(&mut a, 0.0, 1.5, 485.0);
+        let id = AlarmId::EstimateHighHigh; // 480 K, deadband 5 K, 3 s on, 5 s off
+        let t = hold(&mut a, 0.0, 3.5, 485.0);
         assert_eq!(state(&a, id), Unacknowledged);
         assert!(a.tripped());
         // An acknowledgement while still hot acknowledges, and the trip holds.
@@ -877,10 +877,10 @@ mod tests {
         assert_eq!(state(&a, id), Normal);
         assert!(!a.tripped());
         // A trip that comes back while latched is active again.
-        let t = hold(&mut a, t, 1.5, 485.0);
+        let t = hold(&mut a, t, 3.5, 485.0);
         let t = hold(&mut a, t, 5.5, 460.0);
         assert_eq!(state(&a, id), Latched);
-        let _ = hold(&mut a, t, 1.5, 485.0);
+        let _ = hold(&mut a, t, 3.5, 485.0);
         assert_eq!(state(&a, id), Unacknowledged);
     }
 

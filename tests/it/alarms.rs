@@ -49,6 +49,27 @@ fn the_shipped_configuration_raises_no_alarm_over_normal_runs() {
     }
 }
 
+/// The start-ups: the plant starts at 440.91 K (the paper's initial state), the filter at
+/// T^d with its P(0), and T̂ swings widely before it settles: over 3,000 seeds of 120 s, from
+/// 386 K to 504 K, for at most 1.4 s above 480 K and 9.1 s below 430 K (docs/ALARMS.md). The
+/// on-delays of the estimate's trip (3 s) and low alarm (20 s) ride over that; seed 2062 is
+/// the start-up that stays above 480 K longest.
+#[test]
+fn the_shipped_configuration_raises_no_alarm_at_start_up() {
+    for seed in (1..=150).chain([2062]) {
+        let (p, c) = shipped(120.0, seed);
+        let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+        pair.run_to_end();
+        let (view, _) = pair.controller().alarms();
+        assert_eq!(
+            view.changes(),
+            0,
+            "seed {seed}: {:?}",
+            view.entries().filter(|e| e.changed_at_s.is_finite()).collect::<Vec<_>>()
+        );
+    }
+}
+
 /// The runaway: the heat-transfer group k falls from 0.5 to 0.2 at 100 s (fouling) while the
 /// controller holds U at U^d (open loop, as an operator's fixed manual U would). At U^d the
 /// fouled reactor heats up to a steady state at 491 K; the most
