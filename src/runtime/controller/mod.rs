@@ -173,13 +173,23 @@ fn log_alarm_changes(s: &Snapshot, seen: &mut AlarmView) {
                 )
             };
         }
-        match (acked, e.priority) {
-            (true, _) | (false, Priority::Low) => alarm_line!(info),
-            (false, Priority::Medium | Priority::High) => alarm_line!(warn),
-            (false, Priority::Critical) => alarm_line!(error),
+        match alarm_level(acked, e.priority) {
+            tracing::Level::ERROR => alarm_line!(error),
+            tracing::Level::WARN => alarm_line!(warn),
+            _ => alarm_line!(info),
         }
     }
     *seen = s.alarms;
+}
+
+/// The journal's level of an alarm's change: its priority's for a raise or a clear (so that
+/// `-p warning` shows both ends of every alarm that matters), info for an acknowledgement.
+fn alarm_level(acked: bool, p: Priority) -> tracing::Level {
+    match (acked, p) {
+        (false, Priority::Critical) => tracing::Level::ERROR,
+        (false, Priority::High | Priority::Medium) => tracing::Level::WARN,
+        _ => tracing::Level::INFO,
+    }
 }
 
 /// What an alarm's change means, for the operator reading the journal.
@@ -645,5 +655,51 @@ fn drain(
             let status = operator.status(s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::alarms::{AlarmId, Alarms, AlarmsSpec, FilterHealth};
+
+    #[test]
+    fn an_alarms_changes_read_in_an_operators_words_at_its_prioritys_level() {
+        let mut a = Alarms::new(&AlarmsSpec { enabled: true, ..AlarmsSpec::default() });
+        for k in 0..60 {
+            a.handle_estimate(k as f64 * 0.1, 490.0, FilterHealth::default());
+        }
+        let v = a.view();
+        let trip = v.get(AlarmId::EstimateHighHigh);
+        let text = alarm_words(trip, AlarmState::Normal, false);
+        assert!(
+            text.starts_with("TRIP: estimated temperature high-high: T̂ 490.0 K above the trip limit 480 K; maximum cooling forced"),
+            "{text}"
+        );
+        assert_eq!(alarm_level(false, trip.priority), tracing::Level::ERROR);
+        let high = v.get(AlarmId::EstimateHigh);
+        assert_eq!(
+            alarm_words(high, AlarmState::Normal, false),
+            "alarm: estimated temperature high (490.0 K, limit 470 K)"
+        );
+        assert_eq!(alarm_level(false, high.priority), tracing::Level::WARN);
+        assert_eq!(alarm_level(true, high.priority), tracing::Level::INFO);
+        assert_eq!(alarm_level(false, Priority::Low), tracing::Level::INFO);
+        for k in 60..250 {
+            a.handle_estimate(k as f64 * 0.1, 460.0, FilterHealth::default());
+        }
+        let latched = a.view();
+        let trip = latched.get(AlarmId::EstimateHighHigh);
+        assert_eq!(trip.state, AlarmState::Latched);
+        let text = alarm_words(trip, AlarmState::Unacknowledged, false);
+        assert!(text.starts_with("trip cause cleared: estimated temperature high-high"), "{text}");
+        assert!(text.ends_with("the trip still holds maximum cooling until acknowledged"));
+        a.acknowledge(25.0);
+        let trip = *a.view().get(AlarmId::EstimateHighHigh);
+        assert_eq!(
+            alarm_words(&trip, AlarmState::Latched, true),
+            "trip released by acknowledgement: estimated temperature high-high; the controller \
+             is back in control"
+        );
     }
 }
