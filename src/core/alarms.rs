@@ -234,58 +234,110 @@ impl Priority {
     }
 }
 
-/// A limit alarm on a temperature (config `alarms.estimate_high` and the like).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// A limit alarm on a temperature (config `alarms.estimate_high` and the like). A key left
+/// out of a given object takes that alarm's default ([`AlarmsSpec::default`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct LimitSpec {
     /// Annunciate it.
-    #[serde(default = "yes")]
     pub enabled: bool,
     /// The limit, K.
     pub limit_k: f64,
     /// The value must be back past the limit by this much to clear, K.
-    #[serde(default = "default_deadband_k")]
     pub deadband_k: f64,
     /// Past the limit this long (plant time) before it is raised, s.
-    #[serde(default = "default_delay_s")]
     pub on_delay_s: f64,
     /// Back past limit and deadband this long before it clears, s.
-    #[serde(default = "default_delay_s")]
     pub off_delay_s: f64,
-    /// Its priority (a trip's is always `critical`; this field is not read for one).
-    #[serde(default = "default_priority")]
+    /// Its priority (a trip's must be `critical`).
     pub priority: Priority,
 }
 
 /// An alarm on the filter's health (config `alarms.filter_inconsistent`,
-/// `alarms.filter_fail_safe`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// `alarms.filter_fail_safe`); a key left out takes that alarm's default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ConditionSpec {
     /// Annunciate it.
-    #[serde(default = "yes")]
     pub enabled: bool,
     /// It clears this long (plant time) after its condition last held, s.
-    #[serde(default = "default_hold_s")]
     pub hold_s: f64,
     /// Its priority.
     pub priority: Priority,
 }
 
-fn yes() -> bool {
-    true
+/// The file's `alarms` section as written: every key may be left out, and takes the default
+/// of its own alarm (a field default of serde's could not tell `estimate_high` from
+/// `estimate_high_high`).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AlarmsFile {
+    enabled: Option<bool>,
+    measured_median_samples: Option<u32>,
+    estimate_high_high: Option<LimitFile>,
+    measured_high_high: Option<LimitFile>,
+    estimate_high: Option<LimitFile>,
+    estimate_low: Option<LimitFile>,
+    measured_high: Option<LimitFile>,
+    measured_low: Option<LimitFile>,
+    filter_fail_safe: Option<ConditionFile>,
+    filter_inconsistent: Option<ConditionFile>,
 }
-fn default_deadband_k() -> f64 {
-    2.0
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LimitFile {
+    enabled: Option<bool>,
+    limit_k: Option<f64>,
+    deadband_k: Option<f64>,
+    on_delay_s: Option<f64>,
+    off_delay_s: Option<f64>,
+    priority: Option<Priority>,
 }
-fn default_delay_s() -> f64 {
-    5.0
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ConditionFile {
+    enabled: Option<bool>,
+    hold_s: Option<f64>,
+    priority: Option<Priority>,
 }
-fn default_priority() -> Priority {
-    Priority::High
+
+fn limit_over(f: Option<LimitFile>, d: LimitSpec) -> LimitSpec {
+    let Some(f) = f else { return d };
+    LimitSpec {
+        enabled: f.enabled.unwrap_or(d.enabled),
+        limit_k: f.limit_k.unwrap_or(d.limit_k),
+        deadband_k: f.deadband_k.unwrap_or(d.deadband_k),
+        on_delay_s: f.on_delay_s.unwrap_or(d.on_delay_s),
+        off_delay_s: f.off_delay_s.unwrap_or(d.off_delay_s),
+        priority: f.priority.unwrap_or(d.priority),
+    }
 }
-fn default_hold_s() -> f64 {
-    60.0
+
+fn condition_over(f: Option<ConditionFile>, d: ConditionSpec) -> ConditionSpec {
+    let Some(f) = f else { return d };
+    ConditionSpec {
+        enabled: f.enabled.unwrap_or(d.enabled),
+        hold_s: f.hold_s.unwrap_or(d.hold_s),
+        priority: f.priority.unwrap_or(d.priority),
+    }
+}
+
+impl From<AlarmsFile> for AlarmsSpec {
+    fn from(f: AlarmsFile) -> Self {
+        let d = AlarmsSpec::default();
+        AlarmsSpec {
+            enabled: f.enabled.unwrap_or(d.enabled),
+            measured_median_samples: f.measured_median_samples.unwrap_or(d.measured_median_samples),
+            estimate_high_high: limit_over(f.estimate_high_high, d.estimate_high_high),
+            measured_high_high: limit_over(f.measured_high_high, d.measured_high_high),
+            estimate_high: limit_over(f.estimate_high, d.estimate_high),
+            estimate_low: limit_over(f.estimate_low, d.estimate_low),
+            measured_high: limit_over(f.measured_high, d.measured_high),
+            measured_low: limit_over(f.measured_low, d.measured_low),
+            filter_fail_safe: condition_over(f.filter_fail_safe, d.filter_fail_safe),
+            filter_inconsistent: condition_over(f.filter_inconsistent, d.filter_inconsistent),
+        }
+    }
 }
 
 impl LimitSpec {
@@ -295,9 +347,10 @@ impl LimitSpec {
 }
 
 /// The alarms and the trip (config `alarms`; docs/ALARMS.md). Without the section, or with
-/// `enabled: false`, there are none and the loop runs as before them.
+/// `enabled: false`, there are none and the loop runs as before them. Any key left out takes
+/// its default here.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(from = "AlarmsFile")]
 pub struct AlarmsSpec {
     /// Evaluate the alarms (and the trip) at all.
     pub enabled: bool,
@@ -1012,11 +1065,17 @@ mod tests {
     #[test]
     fn a_partial_section_takes_the_defaults_of_the_rest() {
         let s: AlarmsSpec = serde_json::from_str(
-            r#"{ "enabled": true, "estimate_high": { "limit_k": 475, "priority": "medium" } }"#,
+            r#"{ "enabled": true, "estimate_high": { "limit_k": 475, "priority": "medium" },
+                 "estimate_high_high": { "on_delay_s": 2 } }"#,
         )
         .unwrap();
+        let d = AlarmsSpec::default();
         assert_eq!(s.estimate_high, LimitSpec::new(475.0, 2.0, 5.0, 5.0, Priority::Medium));
-        assert_eq!(s.estimate_high_high, AlarmsSpec::default().estimate_high_high);
+        // Each alarm's own defaults: the trip's deadband is 5 K, not the high alarm's 2 K.
+        assert_eq!(s.estimate_high_high, LimitSpec { on_delay_s: 2.0, ..d.estimate_high_high });
+        assert_eq!(s.measured_low, d.measured_low);
+        let back: AlarmsSpec = serde_json::from_value(serde_json::to_value(s).unwrap()).unwrap();
+        assert_eq!(back, s, "reads back unchanged (the recorder's config)");
         let e = serde_json::from_str::<AlarmsSpec>(r#"{ "estimate_high": { "limit": 1 } }"#)
             .unwrap_err()
             .to_string();

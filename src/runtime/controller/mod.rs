@@ -84,7 +84,13 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, operator: &operator::Operator) 
         c_hat_mol_cm3 = est.map(|e| e.1),
         last_sample_temperature_k = s.sample.map(|l| l.temperature_k),
         last_sample_plant_time_s = s.sample.map(|l| crate::runtime::human::round_to(l.plant_time_s, 6)),
-        mode = if s.reasons == 0 { "normal" } else { "fail-safe" },
+        mode = if s.alarms.tripped() {
+            "tripped"
+        } else if s.reasons == 0 {
+            "normal"
+        } else {
+            "fail-safe"
+        },
         u_changes = s.core.u_changes,
         u_changes_per_minute = law.u_changes_per_minute,
         mean_u_cal_cm2_s_k = law.mean_u_cal_cm2_s_k,
