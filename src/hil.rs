@@ -92,13 +92,14 @@ pub struct SentCommand {
     pub reply: Reply,
 }
 
-/// A case's operator schedule: (plant time s, request), in time order.
-///
-/// JOIN(opcore): the typed schedule opcore adds to the scenario (`operator: [{"at_s": …}]`);
-/// until it is merged a case has none.
-pub fn operator_schedule(case: &CaseSpec) -> Vec<(f64, Request)> {
-    let _ = case;
-    Vec::new()
+/// A case's operator schedule: (plant time s, request), in time order, validated
+/// (`scenario::schedule`); an error names the bad step.
+pub fn operator_schedule(case: &CaseSpec) -> Result<Vec<(f64, Request)>> {
+    let steps = crate::offline::scenario::schedule(case).map_err(|errs| {
+        let words: Vec<String> = errs.iter().map(|e| e.to_string()).collect();
+        anyhow!("case {}: operator schedule: {}", case.name, words.join("; "))
+    })?;
+    Ok(steps.into_iter().map(|s| (s.at_s, s.request)).collect())
 }
 
 /// Send `schedule` through the control socket at `socket` as the plant's time (the newest
@@ -220,6 +221,7 @@ pub fn terminate(child: &mut Child, grace: Duration) -> Result<std::process::Exi
 pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut cfgs = configs_for(case, dir)?;
+    let schedule = operator_schedule(case)?;
     if case.hil.key {
         write_random_key(&dir.join(crate::offline::scenario::KEY_FILE))?;
     }
@@ -247,7 +249,6 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
     };
     drop((plant_fd, ctrl_fd));
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let schedule = operator_schedule(case);
     let sender = (!schedule.is_empty()).then(|| {
         let (socket, stop) = (socket.clone(), stop.clone());
         std::thread::spawn(move || send_schedule(&socket, &schedule, &stop))
@@ -505,18 +506,6 @@ pub fn run(exe: &Path, s: &Scenario, out: &Path) -> Result<(Vec<HilCase>, PathBu
             "hil: case {} ({} s of plant time at ×{})",
             case.name, case.duration_s, case.hil.time_scale
         );
-        if !case.operator.is_empty() {
-            // The schedule (`scenario::schedule`, typed and validated) goes to the daemon
-            // through its control socket, which is not wired here yet: run the case without
-            // it rather than report figures of set points that never applied as if they had.
-            eprintln!(
-                "hil: WARNING: case {} has an operator schedule of {} actions; hil does not \
-                 send them yet (no control socket client here): the case runs WITHOUT them, \
-                 on its design point",
-                case.name,
-                case.operator.len()
-            );
-        }
         let r = run_case(exe, case, &out.join(&case.name))
             .with_context(|| format!("case {}", case.name))?;
         results.push(r);

@@ -6,6 +6,7 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
+use crate::core::alarms::{AlarmView, Alarms, AlarmsSpec, FilterHealth};
 use crate::core::control::{Actuator, BangBang, ControlMode};
 use crate::core::estimator::{Estimate, Estimator};
 use crate::core::model::Model;
@@ -150,6 +151,8 @@ pub struct CoreSettings {
     /// Sent in every version-2 command: the plant goes to its fail-safe U if no further
     /// command comes within this (monotonic ns; 0: its own timeout alone).
     pub plant_fail_safe_after_ns: u64,
+    /// The alarms and the trip (`core::alarms`; off: none).
+    pub alarms: AlarmsSpec,
 }
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
@@ -620,6 +623,9 @@ pub struct ControllerCore {
     /// `applied_seq` is checked against.
     sent_u: [(u64, f64); SENT_RING],
     op: Operated,
+    alarms: Alarms,
+    /// Monotonic time of the last acknowledgement that changed an alarm.
+    acked_at_ns: Option<u64>,
 }
 
 /// Commands remembered for the actuator check (a read-back names a recent one).
@@ -640,7 +646,6 @@ impl ControllerCore {
         };
         let s_version = s.version;
         ControllerCore {
-            s,
             est,
             model,
             law: LawState { law, actuator: Actuator::new(1.0), u, beta: f64::NAN, singular: false },
@@ -679,6 +684,9 @@ impl ControllerCore {
                 last_sent_u: model.scales.u_d,
                 bumpless: None,
             },
+            alarms: Alarms::new(&s.alarms),
+            acked_at_ns: None,
+            s,
         }
     }
 
@@ -707,11 +715,24 @@ impl ControllerCore {
         };
         protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
         self.sequence(&sample)?;
-        self.gate(&sample)?;
-        self.use_sample(&sample, frame.readback.as_ref(), now_ns);
-        self.negotiation.accepted(frame.version);
-        self.counters.peer_version = Some(frame.version);
-        Ok(())
+        // The measured alarms see every sample of the session; the gate has no say in them.
+        self.alarms.handle_measurement(sample.plant_time_s, sample.temperature_k);
+        let gated = self.gate(&sample);
+        if gated.is_ok() {
+            self.use_sample(&sample, frame.readback.as_ref(), now_ns);
+            self.negotiation.accepted(frame.version);
+            self.counters.peer_version = Some(frame.version);
+        }
+        if self.alarms.enabled() {
+            let t_hat_k = self.model.temperature(self.est.estimate().x[1]);
+            let c = &self.counters;
+            let filter = FilterHealth {
+                events: c.filter_failures + c.consistency_inflations + c.gate_restarts,
+                fail_safe: self.health.recovering > 0,
+            };
+            self.alarms.handle_estimate(sample.plant_time_s, t_hat_k, filter);
+        }
+        gated
     }
 
     /// A version-2 sample's read-back: the plant's mode, and the U it applied against the U
@@ -950,7 +971,13 @@ impl ControllerCore {
         // The actuator limits run on the plant time of the sample the command answers.
         let t_s = last.map_or(0.0, |l| l.plant_time_s);
         let law = &mut self.law;
-        let (u_phys, mode) = if self.health.reasons.is_empty() {
+        let (u_phys, mode) = if self.alarms.tripped() {
+            // The trip overrides everything: the law, the fail-safe U (configurable, maybe
+            // less than the most cooling) and the operator. For an exothermic runaway the
+            // safe side is the most cooling there is (core::alarms, docs/ALARMS.md).
+            law.actuator.force(self.model.u_of(hi), t_s);
+            (hi, Mode::FailSafe)
+        } else if self.health.reasons.is_empty() {
             if self.op.authority == Authority::Manual {
                 // The operator's U at once, past the actuator limits as fail-safe goes; the
                 // limits go on from it when the law takes over again.
@@ -1023,6 +1050,30 @@ impl ControllerCore {
             u_cal_cm2_s_k: self.s.fail_safe_u_cal_cm2_s_k,
             mode: Mode::FailSafe,
         }
+    }
+
+    /// Acknowledge every alarm at monotonic `now` (ISA-18.2: an active alarm becomes
+    /// acknowledged, one returned to normal goes back to normal, and a latched trip whose
+    /// temperature is back below its limit less the deadband is released). The number of
+    /// alarms it changed.
+    pub fn acknowledge(&mut self, MonoNs(now_ns): MonoNs) -> usize {
+        // The alarms run on plant time: the ack takes effect at the last sample's.
+        let t_s = self.stream.last.map_or(0.0, |l| l.plant_time_s);
+        let n = self.alarms.acknowledge(t_s);
+        if n > 0 {
+            self.acked_at_ns = Some(now_ns);
+        }
+        n
+    }
+
+    /// The alarms now, and the monotonic time of the last acknowledgement that changed one.
+    pub fn alarms(&self) -> (AlarmView, Option<u64>) {
+        (self.alarms.view(), self.acked_at_ns)
+    }
+
+    /// The reactor is tripped: the command is the most cooling (see [`Self::acknowledge`]).
+    pub fn tripped(&self) -> bool {
+        self.alarms.tripped()
     }
 
     /// Why the core is fail-safe (empty: normal).
@@ -1126,10 +1177,10 @@ impl ControllerCore {
                 self.est.reset_keep_estimate(self.est.time_s());
                 self.op.filter_resets += 1;
             }
-            // Nothing in this core is acknowledged yet: the command is only counted.
-            Action::Ack => {}
+            Action::Ack => {
+                self.acknowledge(now);
+            }
         }
-        let _ = now;
         self.op.last_applied_id = cmd.id;
         self.op.applied += 1;
     }
@@ -1209,6 +1260,7 @@ mod tests {
             open_loop_u_cal_cm2_s_k: 5e-4,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
             gate: None,
+            alarms: AlarmsSpec::default(),
         };
         ControllerCore::new(s, est, law, model, 0)
     }
@@ -1810,6 +1862,48 @@ mod tests {
         assert_eq!(c.operator_view().filter_resets, 1);
         op(&mut c, 2, Request::Ack);
         assert_eq!((c.operator_view().applied, c.operator_view().last_applied_id), (2, 2));
+    /// The trip comes before everything: the open-loop U, a fail-safe U configured below the
+    /// most cooling, and the law; it holds the upper bound of U (as reconfigured) until an
+    /// acknowledgement with the temperature clear, then the command is what it was before.
+    #[test]
+    fn the_trip_forces_the_upper_bound_of_u_over_open_loop_and_fail_safe_until_released() {
+        let mut c = core(ControlMode::OpenLoop);
+        c.s.fail_safe_u_cal_cm2_s_k = 5e-4;
+        c.alarms = Alarms::new(&AlarmsSpec { enabled: true, ..AlarmsSpec::default() });
+        let ms = 1_000_000;
+        let mut k = 0u64;
+        let run = |c: &mut ControllerCore, k: &mut u64, temp: f64, n: u64| {
+            let mut cmd = None;
+            for _ in 0..n {
+                feed(c, *k, *k as f64 * 0.1, temp, *k * ms).unwrap();
+                cmd = Some(c.poll_command(MonoNs(*k * ms + 1), UnixNs(0), 0));
+                *k += 1;
+            }
+            cmd.unwrap()
+        };
+        let cmd = run(&mut c, &mut k, 460.0, 50);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::Normal, 5e-4), "open loop at U^d");
+        // Hot: the estimate follows the measurement above 480 K, and the trip holds U*.
+        let cmd = run(&mut c, &mut k, 520.0, 300);
+        assert!(c.tripped(), "T̂ {}", c.model.temperature(c.estimate().x[1]));
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::FailSafe, 1.5e-3));
+        // Fail-safe (deadline misses) with its U below the most cooling: still U*.
+        let cmd = c.poll_command(MonoNs(k * ms + 2), UnixNs(0), 10);
+        assert_eq!((c.reasons().is_empty(), cmd.u_cal_cm2_s_k), (false, 1.5e-3));
+        // An ack while hot does not release it; nor does the temperature coming back alone.
+        c.acknowledge(MonoNs(k * ms + 3));
+        let cmd = run(&mut c, &mut k, 460.0, 600);
+        assert!(c.tripped());
+        assert_eq!(cmd.u_cal_cm2_s_k, 1.5e-3);
+        // A reconfigured upper bound is the trip's U from the next command.
+        c.s.u_bounds_cal_cm2_s_k.1 = 1.2e-3;
+        assert_eq!(run(&mut c, &mut k, 460.0, 1).u_cal_cm2_s_k, 1.2e-3);
+        // Acknowledged clear: released, open loop again.
+        assert!(c.acknowledge(MonoNs(k * ms + 4)) >= 1);
+        assert!(!c.tripped());
+        assert_eq!(c.alarms().1, Some(k * ms + 4));
+        let cmd = run(&mut c, &mut k, 460.0, 1);
+        assert_eq!((cmd.mode, cmd.u_cal_cm2_s_k), (Mode::Normal, 5e-4));
     }
 
     #[test]

@@ -140,23 +140,6 @@ fn text(o: &Output) -> (String, String) {
     )
 }
 
-/// What an operator command changes is the loop's (JOIN(opcore)): until the loop applies
-/// operator commands and reports them in its snapshots, a command's reply says it was not
-/// confirmed, and the tests of what a command does cannot run.
-fn loop_applies_commands(socket: &Path, test: &str) -> bool {
-    let r = call(socket, &WireRequest::Ack);
-    if r.error == Some(ErrorKind::NotConfirmed) {
-        eprintln!(
-            "\n*** SKIPPED {test}: this build's loop does not apply operator commands yet \
-             (ctl::operator_view: JOIN(opcore)); the reply was: {}\n",
-            r.message.unwrap_or_default()
-        );
-        return false;
-    }
-    assert!(r.ok, "ack: {r:?}");
-    true
-}
-
 #[test]
 fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing() {
     let _s = serial();
@@ -361,11 +344,6 @@ fn a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
     let pair = Pair::start(dir.path(), json!({}));
-    let test = "ctl::a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless";
-    if !loop_applies_commands(&pair.socket, test) {
-        pair.stop();
-        return;
-    }
     // Settle at the design point, then step to 450 K: T^d changes and the plant follows.
     let plant_t = |s: &StatusReport| s.plant_time_s.unwrap_or(0.0);
     pair.wait_status("plant time 150 s", Duration::from_secs(60), |s| plant_t(s) > 150.0);

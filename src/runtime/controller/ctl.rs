@@ -118,29 +118,14 @@ impl ControlSocketSpec {
     }
 }
 
-/// The limits a request is validated against.
-///
-/// JOIN(opcore): replace the body with `setup.operator_limits()` when the `operator` config
-/// section is merged. Until then the set point may be anywhere in the plausible range of
-/// temperatures, at most 60 K/min, with the configured bounds of U.
+/// The limits a request is validated against (config `operator` and `control`).
 pub fn operator_limits(setup: &ControllerSetup) -> OperatorLimits {
-    let c = setup.config();
-    OperatorLimits {
-        setpoint_min_k: c.plausibility.temperature_min_k,
-        setpoint_max_k: c.plausibility.temperature_max_k,
-        max_ramp_k_per_min: 60.0,
-        u_bounds_cal_cm2_s_k: (c.control.u_lower_cal_cm2_s_k, c.control.u_upper_cal_cm2_s_k),
-    }
+    setup.operator_limits()
 }
 
 /// The operator view a snapshot carries.
-///
-/// JOIN(opcore): `Some(s.operator)` once `Snapshot.operator` is merged. Until then the loop
-/// applies no operator command, so no snapshot shows one applied (a command's reply times
-/// out, saying so) and `status` shows the configured set point and `auto`.
 pub fn operator_view(s: &Snapshot) -> Option<OperatorView> {
-    let _ = s;
-    None
+    Some(s.operator)
 }
 
 // ---------------------------------------------------------------------------------------

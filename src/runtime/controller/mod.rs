@@ -31,6 +31,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 
+use crate::core::alarms::{AlarmEntry, AlarmState, AlarmView, Priority};
 use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
 pub use crate::core::faults::TestHooks;
@@ -86,13 +87,21 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, operator: &operator::Operator) 
         c_hat_mol_cm3 = est.map(|e| e.1),
         last_sample_temperature_k = s.sample.map(|l| l.temperature_k),
         last_sample_plant_time_s = s.sample.map(|l| crate::runtime::human::round_to(l.plant_time_s, 6)),
-        mode = if s.reasons == 0 { "normal" } else { "fail-safe" },
+        mode = if s.alarms.tripped() {
+            "tripped"
+        } else if s.reasons == 0 {
+            "normal"
+        } else {
+            "fail-safe"
+        },
         u_changes = s.core.u_changes,
         u_changes_per_minute = law.u_changes_per_minute,
         mean_u_cal_cm2_s_k = law.mean_u_cal_cm2_s_k,
         singular_time_fraction = law.singular_time_fraction,
         dwell_holds = s.core.actuator.dwell_holds,
         rate_limited = s.core.actuator.rate_limited,
+        alarms_standing = s.alarms.standing(),
+        tripped = s.alarms.tripped(),
         "loop stats"
     );
     // The line a person reads; the event above is for `journalctl -o json` and filters.
@@ -182,6 +191,89 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
         );
     }
     *seen = *c;
+}
+
+/// Every alarm whose state changed since `seen`, once, at its priority's level (an
+/// acknowledgement at info): `ALARM=`, `ALARM_STATE=` (ISA-18.2), `ALARM_PRIORITY=`, the value
+/// and the limit. An operator filters on `ALARM` or `-p warning`.
+fn log_alarm_changes(s: &Snapshot, seen: &mut AlarmView) {
+    for e in s.alarms.entries() {
+        let before = seen.get(e.id).state;
+        if e.state == before {
+            continue;
+        }
+        let acked = e.state == AlarmState::Acknowledged
+            || (e.state == AlarmState::Normal
+                && matches!(before, AlarmState::ReturnedUnacknowledged | AlarmState::Latched));
+        let text = alarm_words(e, before, acked);
+        let finite = |v: f64| v.is_finite().then_some(v);
+        macro_rules! alarm_line {
+            ($level:ident) => {
+                tracing::$level!(
+                    alarm = e.id.name(),
+                    alarm_state = e.state.as_str(),
+                    alarm_previous_state = before.as_str(),
+                    alarm_priority = e.priority.as_str(),
+                    alarm_value_k =
+                        finite(e.value_k).map(|v| crate::runtime::human::round_to(v, 2)),
+                    alarm_limit_k = finite(e.limit_k),
+                    alarm_plant_time_s =
+                        finite(e.changed_at_s).map(|t| crate::runtime::human::round_to(t, 3)),
+                    tripped = s.alarms.tripped(),
+                    filter_failures = s.core.filter_failures,
+                    consistency_inflations = s.core.consistency_inflations,
+                    gate_restarts = s.core.gate_restarts,
+                    "{text}"
+                )
+            };
+        }
+        match alarm_level(acked, e.priority) {
+            tracing::Level::ERROR => alarm_line!(error),
+            tracing::Level::WARN => alarm_line!(warn),
+            _ => alarm_line!(info),
+        }
+    }
+    *seen = s.alarms;
+}
+
+/// The journal's level of an alarm's change: its priority's for a raise or a clear (so that
+/// `-p warning` shows both ends of every alarm that matters), info for an acknowledgement.
+fn alarm_level(acked: bool, p: Priority) -> tracing::Level {
+    match (acked, p) {
+        (false, Priority::Critical) => tracing::Level::ERROR,
+        (false, Priority::High | Priority::Medium) => tracing::Level::WARN,
+        _ => tracing::Level::INFO,
+    }
+}
+
+/// What an alarm's change means, for the operator reading the journal.
+fn alarm_words(e: &AlarmEntry, before: AlarmState, acked: bool) -> String {
+    let what = e.id.describe();
+    let (v, l) = (e.value_k, e.limit_k);
+    let value = if v.is_finite() { format!(" ({v:.1} K, limit {l} K)") } else { String::new() };
+    let symbol = if e.id.is_measured() { "T measured (median)" } else { "T̂" };
+    match (e.state, e.id.is_trip()) {
+        (AlarmState::Unacknowledged, true) => format!(
+            "TRIP: {what}: {symbol} {v:.1} K above the trip limit {l} K; maximum cooling forced \
+             over the law, manual and fail-safe, until acknowledged with the temperature back \
+             below the limit less the deadband"
+        ),
+        (AlarmState::Unacknowledged, false) => format!("alarm: {what}{value}"),
+        (AlarmState::Latched, _) => format!(
+            "trip cause cleared: {what}{value}; the trip still holds maximum cooling until \
+             acknowledged"
+        ),
+        (AlarmState::Normal, true) if before == AlarmState::Latched => {
+            format!("trip released by acknowledgement: {what}; the controller is back in control")
+        }
+        (AlarmState::Acknowledged, true) => format!(
+            "trip acknowledged: {what}; it holds maximum cooling until the temperature is back \
+             below the limit less the deadband and it is acknowledged again"
+        ),
+        (AlarmState::Acknowledged, false) => format!("alarm acknowledged: {what}"),
+        _ if acked => format!("alarm acknowledged: {what}, back to normal"),
+        _ => format!("alarm cleared: {what}{value}"),
+    }
 }
 
 fn log_mode_change(s: &Snapshot) {
@@ -378,6 +470,7 @@ pub async fn run(
     let now = os::monotonic_now_ns();
     let core = setup.core(key.clone(), now);
     let mut seen = CoreCounters::default();
+    let mut seen_alarms = AlarmView::default();
     let mut operator = operator::Operator::new(cfg, now);
     let mut stats = Stats::new(
         model,
@@ -430,7 +523,7 @@ pub async fn run(
         records: mut rec_rx,
         snapshots: mut snap_rx,
         reconfig: mut reconf_tx,
-        operator: _operator_tx,
+        operator: operator_tx,
         stop,
         heartbeat,
     } = ends;
@@ -442,9 +535,6 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
-    // JOIN(opcore): the loop's end of this queue is `LoopEnds.operator`'s consumer; until it
-    // is merged the commands are queued here and never applied (replies say so).
-    let (operator_tx, _operator_rx) = rtrb::RingBuffer::<OperatorCommand>::new(16);
     let (mut feed, board) = ctl::Feed::new();
     let ctl_server = ctl_bound.map(|b| {
         let path = b.path.clone();
@@ -485,7 +575,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator, &mut feed);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut feed);
                 if thread.is_finished() {
                     break;
                 }
@@ -506,7 +596,15 @@ pub async fn run(
         .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
         .map_err(|_| anyhow!("the real-time thread panicked"))?
         .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
-    drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, &mut seen, &mut operator, &mut feed);
+    drain(
+        &mut rec_rx,
+        &mut snap_rx,
+        &mut stats,
+        &model,
+        (&mut seen, &mut seen_alarms),
+        &mut operator,
+        &mut feed,
+    );
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
@@ -620,7 +718,7 @@ fn drain(
     snaps: &mut rtrb::Consumer<Snapshot>,
     stats: &mut Stats,
     model: &Cstr,
-    seen: &mut CoreCounters,
+    (seen, seen_alarms): (&mut CoreCounters, &mut AlarmView),
     operator: &mut operator::Operator,
     feed: &mut ctl::Feed,
 ) {
@@ -646,10 +744,13 @@ fn drain(
         if s.mode_changed {
             log_mode_change(&s);
         }
+        if s.alarm_event {
+            log_alarm_changes(&s, seen_alarms);
+        }
         if s.periodic {
             log_snapshot(&s, stats, operator);
         }
-        if s.periodic || s.mode_changed {
+        if s.periodic || s.mode_changed || s.alarm_event {
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
@@ -663,5 +764,51 @@ fn drain(
             let status = operator.status(s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::alarms::{AlarmId, Alarms, AlarmsSpec, FilterHealth};
+
+    #[test]
+    fn an_alarms_changes_read_in_an_operators_words_at_its_prioritys_level() {
+        let mut a = Alarms::new(&AlarmsSpec { enabled: true, ..AlarmsSpec::default() });
+        for k in 0..60 {
+            a.handle_estimate(k as f64 * 0.1, 490.0, FilterHealth::default());
+        }
+        let v = a.view();
+        let trip = v.get(AlarmId::EstimateHighHigh);
+        let text = alarm_words(trip, AlarmState::Normal, false);
+        assert!(
+            text.starts_with("TRIP: estimated temperature high-high: T̂ 490.0 K above the trip limit 480 K; maximum cooling forced"),
+            "{text}"
+        );
+        assert_eq!(alarm_level(false, trip.priority), tracing::Level::ERROR);
+        let high = v.get(AlarmId::EstimateHigh);
+        assert_eq!(
+            alarm_words(high, AlarmState::Normal, false),
+            "alarm: estimated temperature high (490.0 K, limit 470 K)"
+        );
+        assert_eq!(alarm_level(false, high.priority), tracing::Level::WARN);
+        assert_eq!(alarm_level(true, high.priority), tracing::Level::INFO);
+        assert_eq!(alarm_level(false, Priority::Low), tracing::Level::INFO);
+        for k in 60..250 {
+            a.handle_estimate(k as f64 * 0.1, 460.0, FilterHealth::default());
+        }
+        let latched = a.view();
+        let trip = latched.get(AlarmId::EstimateHighHigh);
+        assert_eq!(trip.state, AlarmState::Latched);
+        let text = alarm_words(trip, AlarmState::Unacknowledged, false);
+        assert!(text.starts_with("trip cause cleared: estimated temperature high-high"), "{text}");
+        assert!(text.ends_with("the trip still holds maximum cooling until acknowledged"));
+        a.acknowledge(25.0);
+        let trip = *a.view().get(AlarmId::EstimateHighHigh);
+        assert_eq!(
+            alarm_words(&trip, AlarmState::Latched, true),
+            "trip released by acknowledgement: estimated temperature high-high; the controller \
+             is back in control"
+        );
     }
 }
