@@ -1862,6 +1862,8 @@ mod tests {
         assert_eq!(c.operator_view().filter_resets, 1);
         op(&mut c, 2, Request::Ack);
         assert_eq!((c.operator_view().applied, c.operator_view().last_applied_id), (2, 2));
+    }
+
     /// The trip comes before everything: the open-loop U, a fail-safe U configured below the
     /// most cooling, and the law; it holds the upper bound of U (as reconfigured) until an
     /// acknowledgement with the temperature clear, then the command is what it was before.

@@ -36,7 +36,6 @@ use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
 pub use crate::core::faults::TestHooks;
 use crate::core::model::cstr::Cstr;
-use crate::core::operator::OperatorCommand;
 use crate::core::protocol::{Key, PlantState};
 use crate::core::tick::Tick;
 use crate::runtime::clock::{Faulty, FaultySocket, OsClock};
