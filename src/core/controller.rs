@@ -159,7 +159,8 @@ pub struct InnovationGate {
     pub max_consecutive: u32,
 }
 
-/// Counters of the core (all monotonic over the process lifetime).
+/// Counters of the core (monotonic over the process lifetime, but the law's figures, which
+/// are the current plant session's).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CoreCounters {
     /// Samples accepted and fed to the filter.
@@ -192,14 +193,17 @@ pub struct CoreCounters {
     pub u_changes: u64,
     /// What the actuator limits did (`control.min_dwell_s`, `control.rate_limit_…`).
     pub actuator: crate::core::control::ActuatorCounts,
-    /// Plant time between consecutive accepted samples of a session, summed, s: the time the
-    /// figures below are over.
+    /// Plant time between consecutive accepted samples of the current session, summed, s:
+    /// the time the figures below are over.
     pub law_time_s: f64,
     /// ∫ U dt over `law_time_s`, with the U the plant was sent, cal/(cm² s K)·s.
     pub u_integral: f64,
     /// The part of `law_time_s` that followed a sample at which the law was singular
     /// (|β| ≤ ε: U = U^d), s.
     pub singular_time_s: f64,
+    /// Changes of U over the figures' span: `u_changes` since the current plant session
+    /// started (the first session: since the start).
+    pub law_u_changes: u64,
 }
 
 /// Per-run figures of the law, from [`CoreCounters`].
@@ -214,15 +218,23 @@ pub struct LawFigures {
 }
 
 impl CoreCounters {
-    /// The law's figures so far (NaN before two samples).
+    /// The law's figures in the current plant session (NaN before two samples).
     pub fn law_figures(&self) -> LawFigures {
         let t = self.law_time_s;
         let per = |x: f64| if t > 0.0 { x / t } else { f64::NAN };
         LawFigures {
-            u_changes_per_minute: per(self.u_changes as f64 * 60.0),
+            u_changes_per_minute: per(self.law_u_changes as f64 * 60.0),
             mean_u_cal_cm2_s_k: per(self.u_integral),
             singular_time_fraction: per(self.singular_time_s),
         }
+    }
+
+    /// A new plant session: the law's figures start over.
+    fn restart_law_figures(&mut self) {
+        self.law_time_s = 0.0;
+        self.u_integral = 0.0;
+        self.singular_time_s = 0.0;
+        self.law_u_changes = 0;
     }
 }
 
@@ -541,7 +553,7 @@ impl ControllerCore {
         }
         let sample = protocol::decode_sample(buf, self.s.key.as_ref())?;
         protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
-        self.sequence(&sample)?;
+        self.sequence(&sample, now_ns)?;
         self.gate(&sample)?;
         self.use_sample(&sample, now_ns);
         Ok(())
@@ -576,11 +588,27 @@ impl ControllerCore {
     }
 
     /// Duplicates, replays and late samples are refused; a sender that started over is a new
-    /// session: the filter starts afresh (`crate::core::session`).
-    fn sequence(&mut self, sample: &Sample) -> Result<(), Reject> {
+    /// session: the filter starts afresh (`crate::core::session`), unless the session start is
+    /// older than what was accepted (`OldSession`). A sample further ahead of the last one
+    /// used than any plant could run is implausible, and leaves the window as it was.
+    fn sequence(&mut self, sample: &Sample, now_ns: u64) -> Result<(), Reject> {
         let st = &mut self.stream;
-        let older = st.last.is_some_and(|l| sample.plant_time_s < l.plant_time_s);
-        if st.window.check(sample.seq, older)? {
+        // Not after the sample in force is stale (PROTOCOL.md): an equal plant time too.
+        let older = st.last.is_some_and(|l| sample.plant_time_s <= l.plant_time_s);
+        let mut window = st.window;
+        let r = window.check(sample.seq, older, Some(sample.sent_unix_ns));
+        if r == Ok(false)
+            && let (Some(l), Some(at)) = (st.last, self.health.last_valid_ns)
+            && !protocol::plant_time_jump_plausible(
+                l.plant_time_s,
+                sample.plant_time_s,
+                now_ns.saturating_sub(at),
+            )
+        {
+            return Err(Reject::Implausible);
+        }
+        st.window = window;
+        if r? {
             st.started = false;
             st.last = None;
         }
@@ -596,6 +624,11 @@ impl ControllerCore {
             // its prior at the first sample's plant time.
             self.est.reset_to_prior(sample.plant_time_s);
             self.stream.started = true;
+            if self.counters.sessions > 0 {
+                // The law's figures are the session's: a plant that started over, or an absurd
+                // time of an earlier session, says nothing about this one.
+                self.counters.restart_law_figures();
+            }
             self.counters.sessions += 1;
             self.stream.anchor = Some((sample.plant_time_s, sample.sent_unix_ns));
             self.input.switch = None;
@@ -768,6 +801,7 @@ impl ControllerCore {
         let u_new = self.model.u_of(u_phys);
         if u_new != self.input.u_sent {
             self.counters.u_changes += 1;
+            self.counters.law_u_changes += 1;
             self.input.switch_to(u_new, self.stream.arrival_s(now_unix_ns));
         }
     }
@@ -862,7 +896,7 @@ mod tests {
     use super::*;
     use crate::core::config::FilterSpec;
     use crate::core::model::cstr::CstrPhysical;
-    use crate::core::protocol::{MAX_DATAGRAM, encode_sample};
+    use crate::core::protocol::{Key, MAX_DATAGRAM, encode_sample};
 
     const PLANT: ([u8; 4], u16) = ([127, 0, 0, 1], 9001);
 
@@ -894,18 +928,24 @@ mod tests {
         ControllerCore::new(s, est, law, model, 0)
     }
 
-    fn dgram(seq: u64, t: f64, temp: f64) -> ([u8; MAX_DATAGRAM], usize) {
+    /// A sample stamped `sent_unix_ns` (the plant's wall clock: a restarted plant's is later).
+    fn dgram_at(seq: u64, t: f64, temp: f64, sent_unix_ns: u64) -> ([u8; MAX_DATAGRAM], usize) {
         let mut b = [0u8; MAX_DATAGRAM];
         let n = encode_sample(
-            &Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns: 0 },
+            &Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns },
             None,
             &mut b,
         );
         (b, n)
     }
 
+    fn dgram(seq: u64, t: f64, temp: f64) -> ([u8; MAX_DATAGRAM], usize) {
+        dgram_at(seq, t, temp, 0)
+    }
+
+    /// A sample received at `now`, stamped by a plant whose wall clock reads `now` too.
     fn feed(c: &mut ControllerCore, seq: u64, t: f64, temp: f64, now: u64) -> Result<(), Reject> {
-        let (b, n) = dgram(seq, t, temp);
+        let (b, n) = dgram_at(seq, t, temp, now);
         c.handle_datagram(&b[..n], PLANT.into(), now)
     }
 
@@ -1016,14 +1056,16 @@ mod tests {
         assert_eq!(c.poll_command(MonoNs(2), UnixNs(0), 5).mode, Mode::FailSafe);
         assert_eq!(c.reasons().describe(), "deadline_misses");
         assert_eq!(c.poll_command(MonoNs(3), UnixNs(0), 0).mode, Mode::Normal);
-        // A gap the filter cannot bridge (> max_gap_s = 60 s) is a filter failure.
-        feed(&mut c, 1, 100.0, 460.0, 4).unwrap();
+        // A gap the filter cannot bridge (> max_gap_s = 60 s) is a filter failure. (10 ms
+        // later: a plant could have run that far by then, so it is not implausible.)
+        let ms = 1_000_000;
+        feed(&mut c, 1, 100.0, 460.0, 10 * ms).unwrap();
         assert_eq!(c.counters().filter_failures, 1);
-        assert_eq!(c.poll_command(MonoNs(5), UnixNs(0), 0).mode, Mode::FailSafe);
+        assert_eq!(c.poll_command(MonoNs(10 * ms + 1), UnixNs(0), 0).mode, Mode::FailSafe);
         for k in 2..5 {
-            feed(&mut c, k, 100.0 + k as f64 * 0.1, 460.0, 5 + k).unwrap();
+            feed(&mut c, k, 100.0 + k as f64 * 0.1, 460.0, 10 * ms + k).unwrap();
         }
-        assert_eq!(c.poll_command(MonoNs(20), UnixNs(0), 0).mode, Mode::Normal);
+        assert_eq!(c.poll_command(MonoNs(11 * ms), UnixNs(0), 0).mode, Mode::Normal);
         assert!(c.estimate().x.iter().all(|v| v.is_finite()));
     }
 
@@ -1293,5 +1335,86 @@ mod tests {
             0.0,
             "too cold → no cooling"
         );
+    }
+    /// Issue 22, point 2: with a key, a captured first sample of an earlier session, sent
+    /// again, opened a new session and restarted the filter. Its send stamp is older than the
+    /// newest accepted: refused as `old_session`, and nothing of the live session changes. A
+    /// genuine restart (a later stamp) still opens one.
+    #[test]
+    fn a_replayed_session_start_is_refused_and_a_genuine_restart_is_not() {
+        let mut c = core(ControlMode::Filtered);
+        let key = Key::new(b"an operator's 32-byte secret key").unwrap();
+        c.s.key = Some(key.clone());
+        let sealed = |seq: u64, t: f64, temp: f64, stamp: u64| {
+            let mut b = [0u8; MAX_DATAGRAM];
+            let s = Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns: stamp };
+            let n = encode_sample(&s, Some(&key), &mut b);
+            b[..n].to_vec()
+        };
+        let first = sealed(3, 0.3, 440.0, 1_000);
+        c.handle_datagram(&first, PLANT.into(), 0).unwrap();
+        for k in 4..100 {
+            c.handle_datagram(&sealed(k, k as f64 * 0.1, 460.0, 1_000 + k), PLANT.into(), k)
+                .unwrap();
+        }
+        let (est, last) = (c.estimate(), c.last_sample());
+        assert_eq!(c.handle_datagram(&first, PLANT.into(), 100), Err(Reject::OldSession));
+        assert_eq!(c.counters().rejected.get(Reject::OldSession), 1);
+        assert_eq!((c.counters().sessions, c.estimate(), c.last_sample()), (1, est, last));
+        // The live stream goes on as before, not refused as stragglers.
+        c.handle_datagram(&sealed(100, 10.0, 460.0, 1_100), PLANT.into(), 101).unwrap();
+        // A restarted plant: seq and plant time from 0, its clock later.
+        c.handle_datagram(&sealed(0, 0.0, 440.0, 5_000), PLANT.into(), 200).unwrap();
+        assert_eq!(c.counters().sessions, 2);
+        // A clock that stepped back: refused, counted, and the session in force goes on.
+        for k in 1..100 {
+            c.handle_datagram(&sealed(k, k as f64 * 0.1, 460.0, 5_000 + k), PLANT.into(), 200 + k)
+                .unwrap();
+        }
+        assert_eq!(
+            c.handle_datagram(&sealed(0, 0.0, 440.0, 10), PLANT.into(), 400),
+            Err(Reject::OldSession)
+        );
+        assert_eq!(c.counters().sessions, 2);
+    }
+
+    /// Issue 22, point 6: one sample at plant time 1e300 left the law's figures wrong for the
+    /// life of the process (mean U 4.4e-301). Absurd times and jumps are implausible, and a new
+    /// session starts the figures over.
+    #[test]
+    fn absurd_plant_times_are_implausible_and_a_new_session_starts_the_figures_over() {
+        let mut c = core(ControlMode::Filtered);
+        let ms = 1_000_000;
+        for k in 0..100 {
+            feed(&mut c, k, k as f64 * 0.1, 460.0, k * ms).unwrap();
+        }
+        assert_eq!(feed(&mut c, 100, 1e300, 460.0, 100 * ms), Err(Reject::Implausible));
+        assert_eq!(feed(&mut c, 100, 2e9, 460.0, 100 * ms), Err(Reject::Implausible));
+        // 61 s ahead after 1 ms: no plant runs that fast (10⁴ × 1 ms = 10 s, + 60 s).
+        assert_eq!(feed(&mut c, 100, 9.9 + 71.0, 460.0, 100 * ms), Err(Reject::Implausible));
+        assert_eq!(c.counters().rejected.get(Reject::Implausible), 3);
+        // The refused ones did not move the window: the next live sample is taken.
+        feed(&mut c, 100, 10.0, 460.0, 100 * ms).unwrap();
+        let f = c.counters().law_figures();
+        assert!((c.counters().law_time_s - 10.0).abs() < 1e-9, "{f:?}");
+        // A restarted plant, later: the figures are its session's alone.
+        for k in 0..11 {
+            feed(&mut c, k, 1.0 + k as f64 * 0.1, 460.0, (200 + k) * ms).unwrap();
+        }
+        assert_eq!(c.counters().sessions, 2);
+        assert!((c.counters().law_time_s - 1.0).abs() < 1e-9, "{:?}", c.counters());
+        assert!(c.counters().law_figures().mean_u_cal_cm2_s_k.is_finite());
+    }
+
+    /// Issue 22, point 7: a fresh seq at the plant time of the sample in force was accepted;
+    /// PROTOCOL.md says a sample not after it is stale.
+    #[test]
+    fn a_sample_at_the_same_plant_time_is_stale() {
+        let mut c = core(ControlMode::Filtered);
+        feed(&mut c, 0, 0.0, 460.0, 0).unwrap();
+        feed(&mut c, 1, 0.1, 460.0, 1).unwrap();
+        assert_eq!(feed(&mut c, 2, 0.1, 460.0, 2), Err(Reject::Stale));
+        assert_eq!(c.counters().samples_ok, 2);
+        feed(&mut c, 3, 0.2, 460.0, 3).unwrap();
     }
 }

@@ -199,7 +199,12 @@ impl PlantCore {
         let cmd = protocol::decode_command(buf, self.s.key.as_ref())?;
         protocol::check_command(&cmd, &self.s.limits)?;
         // A restarted controller counts from 1 again: a new session (`crate::core::session`).
-        self.window.check(cmd.seq, false)?;
+        // Its anchor is the sample it answers, by this plant's own count: a genuine restart
+        // answers a sample newer than any the old session answered; a replayed session start
+        // answers an old one. A `reply_to` this plant never sent (one of an earlier run of
+        // the plant, or 0 before any sample) anchors nothing.
+        let anchor = (cmd.reply_to < self.seq).then_some(cmd.reply_to);
+        self.window.check(cmd.seq, false, anchor)?;
         self.counters.sessions = self.window.sessions();
         self.apply(&cmd, now_ns, t_s);
         Ok(self.round_trip(cmd.reply_to, now_ns))
@@ -416,5 +421,30 @@ mod tests {
         // A restarted controller (seq from 1 again) takes over.
         cmd(&mut p, 1, 0, 0.0, 2_000_000_100, 2.0).unwrap();
         assert_eq!(p.mode(), PlantMode::Commanded);
+    }
+    /// Issue 22, point 2, the plant's side: a captured first command of an earlier controller
+    /// session, sent again, opened a new session and was applied. Its `reply_to` names an old
+    /// sample: refused as `old_session`, U unchanged. A restarted controller answering a fresh
+    /// sample takes over; one that has no sample yet (reply_to 0) waits until it has.
+    #[test]
+    fn a_replayed_first_command_is_refused_and_a_restarted_controller_takes_over() {
+        let mut p = plant();
+        for k in 0..10 {
+            p.make_sample(k, 0);
+        }
+        assert!(cmd(&mut p, 1, 0, 1.5e-3, 10, 0.0).is_ok(), "the first session needs no anchor");
+        for seq in 2..100 {
+            let reply_to = (seq / 10).min(9);
+            cmd(&mut p, seq, reply_to, 1.0e-3, 10 + seq, 0.0).unwrap();
+        }
+        assert_eq!(cmd(&mut p, 1, 0, 1.5e-3, 200, 0.0), Err(Reject::OldSession));
+        assert_eq!(cmd(&mut p, 5, 2, 0.0, 201, 0.0), Err(Reject::OldSession), "an old answer");
+        assert_eq!((p.u(), p.counters().sessions), (1.0e-3, 1));
+        assert_eq!(p.counters().rejected.get(Reject::OldSession), 2);
+        // A restarted controller: its first commands have no sample to answer yet.
+        p.make_sample(300, 0);
+        assert_eq!(cmd(&mut p, 1, 0, 1.5e-3, 300, 0.0), Err(Reject::OldSession));
+        assert_eq!(cmd(&mut p, 2, 10, 5e-4, 301, 0.0), Ok(Some(1)));
+        assert_eq!((p.u(), p.counters().sessions), (5e-4, 2));
     }
 }

@@ -28,17 +28,14 @@ fn core_of(cfg: &ControllerConfig, key: Option<Key>) -> ControllerCore {
 }
 
 fn sample_bytes(seq: u64, t: f64, temp: f64, key: Option<&Key>) -> Vec<u8> {
+    sample_bytes_at(seq, t, temp, seq.wrapping_add(1_000_000_000), key)
+}
+
+/// A sample stamped `sent_unix_ns` (a restarted plant's clock reads later than before).
+fn sample_bytes_at(seq: u64, t: f64, temp: f64, sent_unix_ns: u64, key: Option<&Key>) -> Vec<u8> {
     let mut b = [0u8; MAX_DATAGRAM];
-    let n = protocol::encode_sample(
-        &Sample {
-            seq,
-            plant_time_s: t,
-            temperature_k: temp,
-            sent_unix_ns: seq.wrapping_add(1_000_000_000),
-        },
-        key,
-        &mut b,
-    );
+    let s = Sample { seq, plant_time_s: t, temperature_k: temp, sent_unix_ns };
+    let n = protocol::encode_sample(&s, key, &mut b);
     b[..n].to_vec()
 }
 
@@ -137,6 +134,12 @@ fn every_reason_the_core_returns_is_counted_once_per_rejection() {
             (good(101), PLANT.into(), Err(Reject::Replay)),
             (good(20), PLANT.into(), Err(Reject::Replay)),
             (good(103), PLANT.into(), Ok(())),
+            // An early sample again, posing as a restarted plant: its stamp is older than the
+            // newest accepted (issue 22).
+            (good(3), PLANT.into(), Err(Reject::OldSession)),
+            // Further ahead than any plant runs in the time since the last sample.
+            (sample_bytes(104, 10.3 + 1e5, 460.91, kk), PLANT.into(), Err(Reject::Implausible)),
+            (sample_bytes(104, 10.3, 460.91, kk), PLANT.into(), Err(Reject::Stale)),
         ];
         // Reserved and mode are command fields; behind a key they are reached only with a
         // valid tag, so build them with the encoder and patch before sealing.
@@ -319,7 +322,8 @@ proptest! {
                     (sample_bytes(seq.saturating_sub(back), (t + dt).max(0.0), 460.0, kk),
                      PLANT.into())
                 }
-                Op::Restart => (sample_bytes(0, 0.0, 460.0, kk), PLANT.into()),
+                // Its clock later than every stamp of `Next` (1e9 + seq).
+                Op::Restart => (sample_bytes_at(0, 0.0, 460.0, 1 << 62 | now, kk), PLANT.into()),
                 Op::Poke { at, val } => {
                     let mut b = sample_bytes(seq, t + 0.1, 460.0, kk);
                     b[at] = val;
@@ -443,17 +447,17 @@ fn stragglers_of_the_old_session_do_not_lock_out_a_restarted_plant() {
         now += ms;
         c.handle_datagram(&b, PLANT.into(), now).unwrap();
     }
-    // The plant restarts: seq and plant time from 0.
+    // The plant restarts: seq and plant time from 0, its clock on.
     for seq in 0..30u64 {
         now += ms;
-        let b = sample_bytes(seq, seq as f64 * 0.1, 460.91, Some(&k));
+        let b = sample_bytes_at(seq, seq as f64 * 0.1, 460.91, 2_000_000_000 + seq, Some(&k));
         c.handle_datagram(&b, PLANT.into(), now).unwrap();
     }
     let late: Vec<_> = old.iter().map(|b| c.handle_datagram(b, PLANT.into(), now)).collect();
     let mut accepted = 0;
     for seq in 30..130u64 {
         now += ms;
-        let b = sample_bytes(seq, seq as f64 * 0.1, 460.91, Some(&k));
+        let b = sample_bytes_at(seq, seq as f64 * 0.1, 460.91, 2_000_000_000 + seq, Some(&k));
         accepted += u64::from(c.handle_datagram(&b, PLANT.into(), now).is_ok());
     }
     assert!(
@@ -529,3 +533,167 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Issue 22: replayed session starts, both directions, and the clock of a sample stream.
+
+/// What the network does to an authenticated stream between plant and controller.
+#[derive(Debug, Clone)]
+enum SessionOp {
+    /// The plant's next sample, `dt` plant seconds on.
+    Live { dt: f64 },
+    /// The plant restarts: seq and plant time from 0, its wall clock later than before.
+    Restart,
+    /// The `i`-th datagram captured so far, sent again (modulo how many there are).
+    Replay(usize),
+    /// The controller's next command, answering the newest sample it has.
+    Command,
+    /// The controller restarts: its commands count from 1 again, and answer no sample until
+    /// it has one.
+    ControllerRestart,
+    /// The `i`-th command captured so far, sent again to the plant.
+    ReplayCommand(usize),
+}
+
+fn session_op() -> impl Strategy<Value = SessionOp> {
+    prop_oneof![
+        12 => prop_oneof![4 => Just(0.1), 1 => 0.0..1.0].prop_map(|dt| SessionOp::Live { dt }),
+        1 => Just(SessionOp::Restart),
+        4 => any::<usize>().prop_map(SessionOp::Replay),
+        6 => Just(SessionOp::Command),
+        1 => Just(SessionOp::ControllerRestart),
+        3 => any::<usize>().prop_map(SessionOp::ReplayCommand),
+    ]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    /// With a key, whatever an attacker replays of what it captured, in either direction:
+    /// no replayed datagram is used twice, none opens a session (the sessions counted are
+    /// the genuine restarts' at most), a refused one leaves the estimate as it was, and every
+    /// refusal is counted once. Genuine restarts after a long enough session are followed.
+    #[test]
+    fn prop_replayed_datagrams_never_open_a_session_or_count_twice(
+        ops in proptest::collection::vec(session_op(), 1..400),
+    ) {
+        let k = key();
+        let cfg = ControllerConfig::default();
+        let mut c = core_of(&cfg, Some(k.clone()));
+        let ctrl: SocketAddr = ([127, 0, 0, 1], 9100).into();
+        let m = model();
+        let plant_settings = PlantSettings {
+            controller: ctrl,
+            key: Some(k.clone()),
+            limits: CommandLimits { u_min: 0.0, u_max: 1.5e-3 },
+            command_timeout_ns: u64::MAX / 4,
+            fail_safe_u_cal_cm2_s_k: 1.5e-3,
+            initial_u_cal_cm2_s_k: 5e-4,
+            max_step_s: 0.025,
+        };
+        let new_plant = || {
+            PlantCore::new(
+                plant_settings.clone(),
+                m,
+                m.to_state(3.531e-7, 460.91),
+                cstrctl::core::noise::Noise::new(
+                    cstrctl::core::noise::NoiseModel::default(), m.psi, 350.0, 1),
+                0,
+            )
+        };
+        let mut p = new_plant();
+        let (mut seq, mut t, mut wall) = (0u64, 0.0f64, 1_000_000_000u64);
+        let mut captured: Vec<Vec<u8>> = Vec::new();
+        let mut commands: Vec<Vec<u8>> = Vec::new();
+        let (mut restarts, mut ctrl_restarts) = (0u64, 0u64);
+        let mut cmd_seq = 0u64;
+        let mut now = 0u64;
+        let mut errors = 0u64;
+        for op in ops {
+            now += 1_000_000;
+            wall += 1_000_000;
+            match op {
+                SessionOp::Live { dt } => {
+                    t += dt;
+                    let b = sample_bytes_at(seq, t, 460.91, wall, Some(&k));
+                    seq += 1;
+                    captured.push(b.clone());
+                    errors += u64::from(feed_checked(&mut c, &b, PLANT.into(), now)?.is_err());
+                }
+                SessionOp::Restart => {
+                    restarts += 1;
+                    (seq, t) = (0, 0.0);
+                    let b = sample_bytes_at(seq, t, 460.91, wall, Some(&k));
+                    seq += 1;
+                    captured.push(b.clone());
+                    errors += u64::from(feed_checked(&mut c, &b, PLANT.into(), now)?.is_err());
+                }
+                SessionOp::Replay(i) if !captured.is_empty() => {
+                    let b = captured[i % captured.len()].clone();
+                    let (sessions, est) = (c.counters().sessions, c.estimate());
+                    let r = feed_checked(&mut c, &b, PLANT.into(), now)?;
+                    prop_assert!(r.is_err(), "a replayed sample was accepted");
+                    prop_assert_eq!(c.counters().sessions, sessions);
+                    prop_assert_eq!(c.estimate(), est);
+                    errors += 1;
+                }
+                SessionOp::Replay(_) => {}
+                SessionOp::Command => {
+                    cmd_seq += 1;
+                    let reply_to = c.last_sample().map_or(0, |l| l.seq);
+                    let cmd = Command { seq: cmd_seq, reply_to, u_cal_cm2_s_k: 1e-3, mode: Mode::Normal };
+                    let mut b = [0u8; MAX_DATAGRAM];
+                    let n = protocol::encode_command(&cmd, Some(&k), &mut b);
+                    commands.push(b[..n].to_vec());
+                    let _ = p.handle_datagram(&b[..n], ctrl, now, t);
+                }
+                SessionOp::ControllerRestart => {
+                    ctrl_restarts += 1;
+                    cmd_seq = 0;
+                }
+                SessionOp::ReplayCommand(i) if !commands.is_empty() => {
+                    let b = commands[i % commands.len()].clone();
+                    let (sessions, u) = (p.counters().sessions, p.u());
+                    prop_assert!(p.handle_datagram(&b, ctrl, now, t).is_err(), "a replayed command was applied");
+                    prop_assert_eq!((p.counters().sessions, p.u()), (sessions, u));
+                }
+                SessionOp::ReplayCommand(_) => {}
+            }
+            // The plant's own count of samples, which its commands' `reply_to` refer to.
+            let _ = p.make_sample(now, wall);
+        }
+        prop_assert!(c.counters().sessions <= restarts + 1, "{} sessions, {} restarts", c.counters().sessions, restarts);
+        prop_assert!(p.counters().sessions <= ctrl_restarts + 1);
+        prop_assert_eq!(c.counters().rejected.total(), errors);
+    }
+}
+
+/// Issue 22, point 2 at the level of the whole core, with a key: the captured first sample of
+/// the session in force (seq 3, as in the attack run), sent again after 100 s. It used to open
+/// a new session and restart the filter from its prior (a +5.37 K excursion at will).
+#[test]
+fn a_replayed_session_start_does_not_restart_the_filter() {
+    let k = key();
+    let mut c = core_of(&ControllerConfig::default(), Some(k.clone()));
+    let ms = 1_000_000;
+    let wall = |seq: u64| 1_700_000_000_000_000_000 + seq * 100 * ms;
+    let first = sample_bytes_at(3, 0.3, 460.91, wall(3), Some(&k));
+    c.handle_datagram(&first, PLANT.into(), 0).unwrap();
+    for seq in 4..1000u64 {
+        let b = sample_bytes_at(seq, seq as f64 * 0.1, 460.91, wall(seq), Some(&k));
+        c.handle_datagram(&b, PLANT.into(), seq * ms).unwrap();
+    }
+    let est = c.estimate();
+    assert_eq!(c.handle_datagram(&first, PLANT.into(), 1000 * ms), Err(Reject::OldSession));
+    assert_eq!((c.counters().sessions, c.estimate()), (1, est), "the filter did not restart");
+    // The live stream is followed without a pause.
+    for seq in 1000..1010u64 {
+        let b = sample_bytes_at(seq, seq as f64 * 0.1, 460.91, wall(seq), Some(&k));
+        c.handle_datagram(&b, PLANT.into(), (seq + 1) * ms).unwrap();
+    }
+    // A plant whose clock stepped back across its restart is refused the same way (the
+    // daemon logs it once, in words); one whose clock went on is a new session.
+    let stepped_back = sample_bytes_at(0, 0.0, 460.91, wall(500), Some(&k));
+    assert_eq!(c.handle_datagram(&stepped_back, PLANT.into(), 1011 * ms), Err(Reject::OldSession));
+    let restarted = sample_bytes_at(0, 0.0, 460.91, wall(2000), Some(&k));
+    c.handle_datagram(&restarted, PLANT.into(), 1012 * ms).unwrap();
+    assert_eq!(c.counters().sessions, 2);
+}

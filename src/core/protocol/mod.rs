@@ -36,7 +36,8 @@ pub mod replay;
 
 pub use key::{Key, KeyError, MAX_KEY_LEN};
 pub use reject::{
-    CommandLimits, Plausibility, Reject, RejectCounts, check_command, check_sample_plausible,
+    CommandLimits, PLANT_TIME_JUMP_FLOOR_S, PLANT_TIME_MAX_S, PLANT_TIME_SCALE_MAX, Plausibility,
+    Reject, RejectCounts, check_command, check_sample_plausible, plant_time_jump_plausible,
 };
 pub use replay::ReplayWindow;
 

@@ -66,11 +66,16 @@ pub enum Reject {
     /// Older than the newest message already applied.
     #[error("stale message")]
     Stale,
+    /// It would open a new session, but its anchor (a sample's `sent_unix_ns`, a command's
+    /// `reply_to`) is not after the newest one accepted: a replayed session start, or a
+    /// restarted peer whose clock stepped back (`core::session`, docs/SECURITY.md).
+    #[error("session start older than the newest datagram accepted")]
+    OldSession,
 }
 
 impl Reject {
     /// Number of variants.
-    pub const COUNT: usize = 18;
+    pub const COUNT: usize = 19;
 
     /// Every variant, in declaration order, so that `ALL[r.index()] == r`.
     pub const ALL: [Reject; Reject::COUNT] = [
@@ -92,6 +97,7 @@ impl Reject {
         Reject::Innovation,
         Reject::Replay,
         Reject::Stale,
+        Reject::OldSession,
     ];
 
     /// Position in [`Reject::ALL`], for table lookups.
@@ -121,6 +127,7 @@ impl Reject {
             Reject::Innovation => "innovation",
             Reject::Replay => "replay",
             Reject::Stale => "stale",
+            Reject::OldSession => "old_session",
         }
     }
 }
@@ -169,11 +176,35 @@ pub struct Plausibility {
     pub temperature_max_k: f64,
 }
 
-/// [`Reject::Implausible`] unless `temperature_min_k <= temperature_k <= temperature_max_k`.
+/// The latest plant time a sample may carry, s (about 31.7 years): beyond it no plant has run,
+/// and a filter's or a law's sums over time would be ruled by one absurd value.
+pub const PLANT_TIME_MAX_S: f64 = 1e9;
+
+/// The fastest plant: plant seconds per wall second (the plant's `time_scale` is at most this).
+pub const PLANT_TIME_SCALE_MAX: f64 = 1e4;
+
+/// The plant time a sample may lie ahead of the last one used, s, beyond what the fastest
+/// plant runs in the receiver's own time since then: the sender's stalls and the receiver's
+/// scheduling are well inside it.
+pub const PLANT_TIME_JUMP_FLOOR_S: f64 = 60.0;
+
+/// Whether plant time `t_s` can follow `last_s`, `elapsed_ns` of the receiver's monotonic clock
+/// after it was used: no further ahead than the fastest plant runs in that time, plus
+/// [`PLANT_TIME_JUMP_FLOOR_S`]. A sample beyond is [`Reject::Implausible`]; the receiver's own
+/// clock bounds it, no clock of the sender's.
+pub fn plant_time_jump_plausible(last_s: f64, t_s: f64, elapsed_ns: u64) -> bool {
+    t_s - last_s <= PLANT_TIME_JUMP_FLOOR_S + elapsed_ns as f64 * 1e-9 * PLANT_TIME_SCALE_MAX
+}
+
+/// [`Reject::Implausible`] unless `temperature_min_k <= temperature_k <= temperature_max_k`
+/// and `plant_time_s <= PLANT_TIME_MAX_S`.
 ///
 /// Written as a positive test so that a NaN anywhere (value or bounds) is rejected, never passed.
 pub fn check_sample_plausible(s: &Sample, p: &Plausibility) -> Result<(), Reject> {
-    if s.temperature_k >= p.temperature_min_k && s.temperature_k <= p.temperature_max_k {
+    if s.temperature_k >= p.temperature_min_k
+        && s.temperature_k <= p.temperature_max_k
+        && s.plant_time_s <= PLANT_TIME_MAX_S
+    {
         Ok(())
     } else {
         Err(Reject::Implausible)
