@@ -324,11 +324,15 @@ fn command(command: Command) -> Result<ExitCode> {
 /// polls a flag that signal-hook sets; tokio's signals would need a runtime in the plant for
 /// the signals alone (and are built on signal-hook's registry anyway). The controller's
 /// events go from signal-hook's iterator into the channel its tokio side selects on.
+///
+/// The file is read off this thread (`reload_reader`): a read that hangs can never keep a
+/// SIGTERM waiting.
 fn controller_signals(config: PathBuf) -> Result<tokio::sync::mpsc::Receiver<Event>> {
     use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
     let mut signals = signal_hook::iterator::Signals::new([SIGTERM, SIGINT, SIGHUP])
         .context("installing signal handlers")?;
     let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let reload = reload_reader(config.clone(), tx.clone())?;
     std::thread::Builder::new()
         .name("cstrctl-signals".into())
         .spawn(move || {
@@ -336,7 +340,10 @@ fn controller_signals(config: PathBuf) -> Result<tokio::sync::mpsc::Receiver<Eve
                 let ev = match sig {
                     SIGHUP => {
                         tracing::info!(config = %config.display(), "SIGHUP: re-reading the configuration");
-                        Event::Reload(Box::new(ControllerSetup::load(&config)))
+                        if reload.try_send(()).is_err() {
+                            tracing::warn!("SIGHUP: the previous reload is still being read; this one is folded into it");
+                        }
+                        continue;
                     }
                     SIGTERM => {
                         tracing::info!("SIGTERM: shutting down");
@@ -355,4 +362,54 @@ fn controller_signals(config: PathBuf) -> Result<tokio::sync::mpsc::Receiver<Eve
         })
         .context("cannot start the signal thread")?;
     Ok(rx)
+}
+
+/// How long a reload's read of the configuration may take before it is given up.
+const RELOAD_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// The thread that reads `config` for each SIGHUP (a request on the returned sender; one may
+/// wait while another is read) and hands the result to the daemon as an `Event::Reload`. Each
+/// read runs on a thread of its own and is given up after `RELOAD_TIMEOUT` (a hung file
+/// system); the next waits until that read has ended, so a stuck file costs one thread.
+fn reload_reader(
+    config: PathBuf,
+    tx: tokio::sync::mpsc::Sender<Event>,
+) -> Result<std::sync::mpsc::SyncSender<()>> {
+    let (req_tx, req_rx) = std::sync::mpsc::sync_channel::<()>(1);
+    std::thread::Builder::new()
+        .name("cstrctl-reload".into())
+        .spawn(move || {
+            while req_rx.recv().is_ok() {
+                let (done_tx, done_rx) = std::sync::mpsc::channel();
+                let path = config.clone();
+                let spawned = std::thread::Builder::new()
+                    .name("cstrctl-reload-read".into())
+                    .spawn(move || drop(done_tx.send(ControllerSetup::load(&path))));
+                let io_error = |cause| cstrctl::core::config::ConfigError::Io {
+                    file: config.display().to_string(),
+                    cause,
+                };
+                let (result, stuck) = match spawned {
+                    Err(e) => (Err(io_error(e)), false),
+                    Ok(_) => match done_rx.recv_timeout(RELOAD_TIMEOUT) {
+                        Ok(r) => (r, false),
+                        Err(_) => {
+                            let e = std::io::Error::new(
+                                std::io::ErrorKind::TimedOut,
+                                format!("not read within {} s", RELOAD_TIMEOUT.as_secs()),
+                            );
+                            (Err(io_error(e)), true)
+                        }
+                    },
+                };
+                if tx.blocking_send(Event::Reload(Box::new(result))).is_err() {
+                    break;
+                }
+                if stuck {
+                    let _ = done_rx.recv();
+                }
+            }
+        })
+        .context("cannot start the reload thread")?;
+    Ok(req_tx)
 }

@@ -109,6 +109,25 @@ impl KeyNotice {
     }
 }
 
+/// Why a session start was refused as `old_session`, in words, for the first one (later ones
+/// are counted in the stats, `rejected_by_reason`).
+pub fn old_session_notice(side: Side) -> &'static str {
+    match side {
+        Side::Controller => {
+            "a sample that would start a new plant session is stamped (sent_unix_ns) no later \
+             than the newest sample already accepted: refused as a replayed session start \
+             (old_session). If the plant really restarted, its clock stepped back: restart \
+             this controller to follow it (docs/SECURITY.md)"
+        }
+        Side::Plant => {
+            "a command that would start a new controller session answers (reply_to) no newer \
+             sample than the old session did: refused as a replayed session start \
+             (old_session). A restarted controller is followed once it answers a sample sent \
+             after its start, at the latest after command_timeout_ms (docs/SECURITY.md)"
+        }
+    }
+}
+
 /// A rate-limited "no sample from ADDR for N s": first after [`Silence::FIRST_S`] without
 /// one, then every [`Silence::EVERY_S`] while none comes; a sample starts it over.
 #[derive(Debug, Clone)]

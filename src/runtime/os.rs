@@ -634,6 +634,10 @@ impl Default for RtSpec {
     }
 }
 
+/// The most CPUs `rt.cpu_affinity` may name, and the bound of their numbers (glibc's
+/// `CPU_SETSIZE`, the set `sched_setaffinity` is given).
+pub const MAX_CPUS: usize = 1024;
+
 impl RtSpec {
     /// Check every field (named `rt.…`).
     pub fn validate(&self, v: &mut Validator) {
@@ -644,8 +648,22 @@ impl RtSpec {
             v.int_range("rt.timer_slack_ns", ns, 1, u64::from(u32::MAX));
         }
         if let Some(cpus) = &self.cpu_affinity {
+            // The length first: nothing proportional to a huge list is done before it is
+            // refused.
+            let allowed = format!(
+                "null or a non-empty list of at most {MAX_CPUS} distinct CPU numbers below {MAX_CPUS}"
+            );
             if cpus.is_empty() {
-                v.fail("rt.cpu_affinity", "[]", "null or a non-empty list of CPU numbers");
+                v.fail("rt.cpu_affinity", "[]", allowed);
+            } else if cpus.len() > MAX_CPUS {
+                v.fail("rt.cpu_affinity", format!("a list of {} CPUs", cpus.len()), allowed);
+            } else if let Some(c) = cpus.iter().find(|&&c| c >= MAX_CPUS) {
+                v.fail("rt.cpu_affinity", format!("CPU {c}"), allowed);
+            } else {
+                let mut seen = [false; MAX_CPUS];
+                if let Some(c) = cpus.iter().find(|&&c| std::mem::replace(&mut seen[c], true)) {
+                    v.fail("rt.cpu_affinity", format!("CPU {c} twice"), allowed);
+                }
             }
         }
         v.int_range("rt.prefault_stack_kib", self.prefault_stack_kib as u64, 0, 8192);

@@ -6,7 +6,6 @@
 //! plant time of its arrival first. Faults (loss, duplication, reordering, delay) can be
 //! injected into the sample stream for tests.
 
-use std::io::BufWriter;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -165,7 +164,11 @@ impl PlantConfig {
             v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
         }
         v.int_range("command_timeout_ms", self.command_timeout_ms, 1, 3_600_000);
-        v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
+        v.path("record_path", self.record_path.as_deref());
+        v.path("summary_path", self.summary_path.as_deref());
+        v.path("key_file", self.key_file.as_deref());
+        // A line of stats every 0.1 s at most: a tiny interval floods the log.
+        v.range("stats_interval_s", self.stats_interval_s, 0.1, 86_400.0);
         if self.listen == Endpoint::Addr(self.controller) {
             v.fail(
                 "listen",
@@ -281,12 +284,21 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow::anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let start = os::monotonic_now_ns() + 5_000_000;
     let mut core = cfg.core(key.clone(), start);
+    // Both outputs are opened now (a previous run's kept as NAME.1): a path that cannot be
+    // written stops the start, not the end.
     let mut record = match &cfg.record_path {
         Some(p) => {
-            let f = crate::runtime::files::create_output(p)
-                .with_context(|| format!("cannot create record {}", p.display()))?;
-            Some(csv::Writer::from_writer(BufWriter::new(f)))
+            let f = crate::runtime::files::create_run_output(p)
+                .with_context(|| format!("record_path {}: cannot create", p.display()))?;
+            Some(csv::Writer::from_writer(f))
         }
+        None => None,
+    };
+    let summary_file = match &cfg.summary_path {
+        Some(p) => Some(
+            crate::runtime::files::create_run_output(p)
+                .with_context(|| format!("summary_path {}: cannot create", p.display()))?,
+        ),
         None => None,
     };
     let period_ns = cfg.sample_period_ns();
@@ -321,6 +333,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let stats_every_ns = (cfg.stats_interval_s * 1e9) as u64;
     let mut next_stats_ns = start + stats_every_ns;
     let mut k: u64 = 0;
+    let mut said_old_session = false;
     loop {
         if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
             break;
@@ -339,8 +352,17 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
                 while let Ok((n, src)) = socket.recv_from(&mut buf) {
                     let now = os::monotonic_now_ns();
                     let t = plant_time_at(now).min(k as f64 * cfg.sample_period_s);
+                    let was = core.mode();
                     if let Ok(Some(r)) = core.handle_datagram(&buf[..n], src, now, t) {
                         rtt.saturating_record(r.max(1));
+                    }
+                    if was == PlantMode::TimedOut && core.mode() == PlantMode::Commanded {
+                        tracing::warn!(
+                            u_cal_cm2_s_k = core.u(),
+                            plant_time_s = crate::runtime::human::round_to(t, 6),
+                            controller_sessions = core.counters().sessions,
+                            "a command again: plant leaves its fail-safe U"
+                        );
                     }
                 }
             }
@@ -363,6 +385,12 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             key_notice.check(&core.counters().rejected, core.counters().commands_ok)
         {
             tracing::warn!(key_mismatch = reason, "{w}");
+        }
+        let old_sessions = core.counters().rejected.get(protocol::Reject::OldSession);
+        if old_sessions > 0 && !said_old_session {
+            said_old_session = true;
+            let w = crate::runtime::human::old_session_notice(crate::runtime::human::Side::Plant);
+            tracing::warn!(old_session = old_sessions, "{w}");
         }
         if now >= next_stats_ns {
             next_stats_ns = now + stats_every_ns;
@@ -388,6 +416,9 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
                 last_command_seq: core.last_command_seq(),
                 sent: u8::from(went),
             })
+            // Each row goes out whole, in one write, as it is made: a killed plant leaves
+            // every row before it complete.
+            .and_then(|()| w.flush().map_err(csv::Error::from))
             .context("writing the plant record")?;
         }
         k += 1;
@@ -424,8 +455,9 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         final_mode: core.mode().as_str().to_string(),
         time_scale: cfg.time_scale,
     };
-    if let Some(p) = &cfg.summary_path {
-        crate::runtime::files::write_output(p, &(serde_json::to_string_pretty(&summary)? + "\n"))
+    if let (Some(p), Some(mut f)) = (&cfg.summary_path, summary_file) {
+        use std::io::Write as _;
+        f.write_all((serde_json::to_string_pretty(&summary)? + "\n").as_bytes())
             .with_context(|| format!("cannot write summary {}", p.display()))?;
     }
     tracing::info!(
@@ -480,10 +512,14 @@ pub struct RecordRow {
     pub sent: u8,
 }
 
-/// Read a plant record written by [`run`].
+/// Read a plant record written by [`run`]. A last row without its line end (a plant killed
+/// while writing it, or a full disk) is left out.
 pub fn read_record(path: &Path) -> Result<Vec<RecordRow>> {
-    let mut r =
-        csv::Reader::from_path(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut bytes =
+        std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    bytes.truncate(whole);
+    let mut r = csv::Reader::from_reader(bytes.as_slice());
     r.deserialize()
         .enumerate()
         .map(|(i, row)| row.with_context(|| format!("{}: row {}", path.display(), i + 1)))

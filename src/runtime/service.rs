@@ -46,7 +46,20 @@ impl Default for LogSpec {
 impl LogSpec {
     /// Check the level parses.
     pub fn validate(&self, v: &mut crate::core::config::Validator) {
-        if EnvFilter::try_new(&self.level).is_err() {
+        // The form first, before the filter parser sees text of any length.
+        let form_ok = !self.level.is_empty()
+            && self.level.len() <= MAX_LEVEL_LEN
+            && self.level.bytes().all(|b| b.is_ascii_alphanumeric() || b"_:=,.-[]{}".contains(&b));
+        if !form_ok {
+            v.fail(
+                "log.level",
+                format!("{:?}", self.level),
+                format!(
+                    "a tracing filter such as \"info\" or \"cstrctl=debug,warn\": 1 to \
+                     {MAX_LEVEL_LEN} characters, letters, digits and _:=,.-[]{{}}"
+                ),
+            );
+        } else if EnvFilter::try_new(&self.level).is_err() {
             v.fail(
                 "log.level",
                 format!("{:?}", self.level),
@@ -55,6 +68,9 @@ impl LogSpec {
         }
     }
 }
+
+/// The longest `log.level`: a filter with a directive per module of this crate fits.
+pub const MAX_LEVEL_LEN: usize = 256;
 
 /// Changes the log filter at run time (SIGHUP).
 #[derive(Debug, Clone)]

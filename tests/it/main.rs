@@ -18,6 +18,7 @@ mod adversarial_core;
 mod adversarial_filter;
 mod closed_loop;
 mod flood;
+mod hardening;
 mod hil;
 mod hil_estimator;
 mod install;

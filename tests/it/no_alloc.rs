@@ -105,7 +105,7 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     let key = crate::support::key();
     let cfg = ControllerConfig {
         align: AlignSpec { enabled: true, ..AlignSpec::default() },
-        stats_interval_s: 0.05,
+        stats_interval_s: 0.1,
         ..ControllerConfig::default()
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);

@@ -39,7 +39,7 @@ fn record(ticks: u64, spec: RecorderSpec, reload: bool, drain: bool) -> Run {
     let key = Key::new(KEY).unwrap();
     let cfg = ControllerConfig {
         recorder: RecorderSpec { enabled: true, dir: dir.path().join("rec"), ..spec },
-        stats_interval_s: 0.05,
+        stats_interval_s: 0.1,
         ..ControllerConfig::default()
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);

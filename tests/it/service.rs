@@ -291,9 +291,11 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
 }
 
 #[test]
-fn a_full_disk_or_unwritable_telemetry_path_loses_rows_not_control() {
+fn a_full_disk_under_the_telemetry_loses_rows_not_control() {
     let _s = serial();
-    for path in ["/dev/full", "/proc/no-such-dir/telemetry.csv"] {
+    // (A path that cannot be created at all stops the start since issue 22:
+    // tests/it/hardening.rs.)
+    for path in ["/dev/full"] {
         let dir = tempfile::tempdir().unwrap();
         let plant = UdpSocket::bind("127.0.0.1:0").unwrap();
         plant.set_read_timeout(Some(Duration::from_millis(20))).unwrap();

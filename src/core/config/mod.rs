@@ -73,6 +73,18 @@ pub enum ConfigError {
     },
 }
 
+/// The most characters of a value (or of a parser's message quoting one) an error echoes.
+pub const MAX_ECHO_CHARS: usize = 120;
+
+/// `text` as an error may quote it: at most [`MAX_ECHO_CHARS`] characters, and when cut, how
+/// long it was (a 50 MB value must not become a 50 MB log line).
+pub fn echo(text: &str) -> String {
+    match text.char_indices().nth(MAX_ECHO_CHARS) {
+        None => text.to_string(),
+        Some((cut, _)) => format!("{}… ({} bytes in all)", &text[..cut], text.len()),
+    }
+}
+
 /// Collects field errors during validation.
 #[derive(Debug, Default)]
 pub struct Validator {
@@ -94,11 +106,11 @@ impl Validator {
         self.errors.iter().any(|e| e.field == full)
     }
 
-    /// Record an error.
+    /// Record an error (the value quoted at most [`MAX_ECHO_CHARS`] long).
     pub fn fail(&mut self, field: &str, value: impl fmt::Display, allowed: impl Into<String>) {
         self.errors.push(FieldError {
             field: format!("{}{}", self.prefix, field),
-            value: value.to_string(),
+            value: echo(&value.to_string()),
             allowed: allowed.into(),
         });
     }
@@ -121,6 +133,20 @@ impl Validator {
     pub fn int_range(&mut self, field: &str, v: u64, lo: u64, hi: u64) {
         if !(lo..=hi).contains(&v) {
             self.fail(field, v, format!("an integer in [{lo}, {hi}]"));
+        }
+    }
+
+    /// Require a usable file path, if one is given: not empty, at most `PATH_MAX` (4096)
+    /// bytes, without a NUL.
+    pub fn path(&mut self, field: &str, p: Option<&std::path::Path>) {
+        let Some(p) = p else { return };
+        let bytes = p.as_os_str().as_encoded_bytes();
+        if bytes.is_empty() || bytes.len() > 4096 || bytes.contains(&0) {
+            self.fail(
+                field,
+                format!("{:?}", p.display().to_string()),
+                "a file path of 1 to 4096 bytes without NUL",
+            );
         }
     }
 
@@ -150,15 +176,15 @@ pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, Conf
         let no_field = inner.is_eof() || (inner.is_syntax() && between_fields);
         ConfigError::Parse {
             file: file.to_string(),
-            path: (!no_field).then_some(path),
-            message: syntax_message(&inner, text),
+            path: (!no_field).then_some(echo(&path)),
+            message: echo(&syntax_message(&inner, text)),
         }
     })?;
     // Anything after the first JSON value (a second object, a stray brace) is an error too.
     de.end().map_err(|e| ConfigError::Parse {
         file: file.to_string(),
         path: None,
-        message: format!("after the configuration: {e}"),
+        message: echo(&format!("after the configuration: {e}")),
     })?;
     Ok(v)
 }
@@ -225,8 +251,8 @@ pub fn parse_value<T: DeserializeOwned>(
 ) -> Result<T, ConfigError> {
     serde_path_to_error::deserialize(v).map_err(|e| ConfigError::Parse {
         file: file.to_string(),
-        path: Some(format!("{prefix}{}", e.path())),
-        message: e.into_inner().to_string(),
+        path: Some(echo(&format!("{prefix}{}", e.path()))),
+        message: echo(&e.into_inner().to_string()),
     })
 }
 #[cfg(test)]
@@ -245,6 +271,31 @@ mod tests {
         assert!(
             s.contains("expected value at line 1 column 7") && !s.contains("unexpected '"),
             "{s}"
+        );
+    }
+
+    /// Issue 22, point 5: a 50 MB `listen` made a 52 MB log line. What an error quotes is cut.
+    #[test]
+    fn an_error_quotes_at_most_a_short_piece_of_a_huge_value() {
+        let huge = "9".repeat(5_000_000);
+        // serde quotes an unknown variant whole.
+        let text = format!("{{\"mode\": \"{huge}\"}}");
+        type Modes = std::collections::BTreeMap<String, crate::core::control::ControlMode>;
+        let e = parse_json::<Modes>("c.json", &text).unwrap_err().to_string();
+        assert!(
+            e.len() < 400 && e.contains("bytes in all"),
+            "{} bytes: {}",
+            e.len(),
+            &e[..e.len().min(400)]
+        );
+        let mut v = Validator::default();
+        v.fail("log.level", &huge, "a short filter");
+        let e = v.finish("c.json").unwrap_err().to_string();
+        assert!(e.len() < 400 && e.contains("(5000000 bytes in all)"), "{e}");
+        assert_eq!(echo("ünïcode"), "ünïcode");
+        assert_eq!(
+            echo(&"é".repeat(200)).chars().take_while(|&c| c == 'é').count(),
+            MAX_ECHO_CHARS
         );
     }
 

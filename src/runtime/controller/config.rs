@@ -243,7 +243,11 @@ impl ControllerConfig {
                 self.period_us.saturating_mul(9) / 10,
             );
         }
-        v.range_open_low("stats_interval_s", self.stats_interval_s, 0.0, 86_400.0);
+        // A line of stats every 0.1 s at most: a tiny interval floods the log.
+        v.range("stats_interval_s", self.stats_interval_s, 0.1, 86_400.0);
+        v.path("stats_path", self.stats_path.as_deref());
+        v.path("telemetry_path", self.telemetry_path.as_deref());
+        v.path("key_file", self.key_file.as_deref());
         v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
         v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
         v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);

@@ -319,6 +319,14 @@ pub async fn run(
     let core = setup.core(key.clone(), now);
     let mut seen = CoreCounters::default();
     let mut operator = operator::Operator::new(cfg, now);
+    // Every output is opened now: a path that cannot be written stops the start, not the end.
+    let stats_file = match &cfg.stats_path {
+        Some(p) => Some(
+            crate::runtime::files::create_run_output(p)
+                .with_context(|| format!("stats_path {}: cannot create", p.display()))?,
+        ),
+        None => None,
+    };
     let mut stats = Stats::new(
         model,
         &cfg.filter.estimate,
@@ -411,9 +419,12 @@ pub async fn run(
     }
     let mut report = stats.report(&exit.snapshot);
     if let Some(rec) = recording {
-        report.recorder = Some(close_recorder(rec).await?);
+        let w = close_recorder(rec).await?;
+        // The writer's count includes what it drained after the loop's last snapshot.
+        report.recorder_events_lost = w.events_lost;
+        report.recorder = Some(w);
     }
-    finish(setup.config(), &report)?;
+    finish(setup.config(), stats_file, &report)?;
     Ok(report)
 }
 
@@ -492,13 +503,19 @@ async fn close_recorder(rec: Recording) -> Result<crate::runtime::recorder::Writ
     Ok(w)
 }
 
-/// Write the final report to `stats_path` and log its summary.
-fn finish(cfg: &ControllerConfig, report: &Report) -> Result<()> {
-    if let Some(path) = &cfg.stats_path {
-        let text = serde_json::to_string_pretty(report)? + "\n";
-        crate::runtime::files::write_output(path, &text)
-            .with_context(|| format!("cannot write stats to {}", path.display()))?;
-    }
+/// Write the final report to `stats_path` (opened at start as `file`) and log its summary,
+/// also when the write fails.
+fn finish(cfg: &ControllerConfig, file: Option<std::fs::File>, report: &Report) -> Result<()> {
+    use std::io::Write as _;
+    let written = match (&cfg.stats_path, file) {
+        (Some(path), Some(mut f)) => {
+            let text = serde_json::to_string_pretty(report)? + "\n";
+            f.write_all(text.as_bytes())
+                .and_then(|()| f.sync_data())
+                .with_context(|| format!("cannot write stats to {}", path.display()))
+        }
+        _ => Ok(()),
+    };
     tracing::info!(
         ticks = report.ticks,
         deadline_misses = report.deadline_misses,
@@ -511,8 +528,11 @@ fn finish(cfg: &ControllerConfig, report: &Report) -> Result<()> {
         telemetry_rows = report.telemetry_rows,
         "controller stopped"
     );
-    Ok(())
+    written
 }
+
+/// The first `old_session` refusal has been put in words (once per process).
+static SAID_OLD_SESSION: AtomicBool = AtomicBool::new(false);
 
 fn drain(
     rec: &mut rtrb::Consumer<TickRecord>,
@@ -536,6 +556,12 @@ fn drain(
     while let Ok(s) = snaps.pop() {
         if let Some((reason, w)) = operator.key_mismatch(&s) {
             tracing::warn!(key_mismatch = reason, "{w}");
+        }
+        let old_sessions = s.core.rejected.get(crate::core::protocol::Reject::OldSession);
+        if old_sessions > 0 && !SAID_OLD_SESSION.swap(true, Ordering::Relaxed) {
+            let w =
+                crate::runtime::human::old_session_notice(crate::runtime::human::Side::Controller);
+            tracing::warn!(old_session = old_sessions, "{w}");
         }
         if s.filter_event {
             log_filter_events(&s, seen, model);

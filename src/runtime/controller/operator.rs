@@ -116,7 +116,7 @@ impl Operator {
         format!(
             "{}: {est}; U {} (U^d {}) cal/(cm² s K), β {}; changes of U {} ({rate}); \
              samples {} ok, {} rejected{}; ticks {}, deadline misses {} ({} this interval), \
-             wakeup p99 {} µs",
+             wakeup p99 {} µs{}",
             Self::mode(s),
             sig(self.last_u, 3),
             sig(self.u_design, 3),
@@ -129,6 +129,10 @@ impl Operator {
             s.lifetime.deadline_misses,
             s.interval.deadline_misses,
             sig(wakeup_p99_us, 3),
+            match s.looped.recorder_events_lost {
+                0 => String::new(),
+                n => format!("; recording: {n} events lost"),
+            },
         )
     }
 

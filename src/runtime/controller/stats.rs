@@ -198,8 +198,10 @@ pub struct Stats {
 }
 
 impl Stats {
-    /// New, with an optional telemetry CSV (created now; if it cannot be, the rows are lost
-    /// and counted, and [`Stats::take_telemetry_error`] says why).
+    /// New, with an optional telemetry CSV, created now (a previous run's kept:
+    /// `files::create_run_output`); one that cannot be created is an error now, not a run
+    /// without telemetry. A write that fails later loses rows, counted, and
+    /// [`Stats::take_telemetry_error`] says why.
     pub fn new(
         model: Cstr,
         params: &[String],
@@ -211,9 +213,7 @@ impl Stats {
             None => None,
             Some((path, decimation)) => {
                 let header = TelemetryRow::header(params);
-                // An unwritable path does not stop the controller: telemetry is lost (and
-                // counted), control is not.
-                let opened = crate::runtime::files::create_output(path).and_then(|f| {
+                let opened = crate::runtime::files::create_run_output(path).and_then(|f| {
                     let mut out = csv::WriterBuilder::new()
                         .has_headers(false)
                         .from_writer(BufWriter::with_capacity(1 << 16, f));
@@ -222,7 +222,10 @@ impl Stats {
                 });
                 let (out, error) = match opened {
                     Ok(out) => (Some(out), None),
-                    Err(e) => (None, Some(format!("{}: {e}", path.display()))),
+                    Err(e) => {
+                        let m = format!("telemetry_path {}: cannot create: {e}", path.display());
+                        return Err(std::io::Error::new(e.kind(), m));
+                    }
                 };
                 Some(Telemetry {
                     path: path.to_path_buf(),

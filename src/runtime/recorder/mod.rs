@@ -85,6 +85,8 @@ impl RecorderSpec {
     pub fn validate(&self, v: &mut Validator) {
         if self.dir.as_os_str().is_empty() {
             v.fail("recorder.dir", "\"\"", "a directory path");
+        } else {
+            v.path("recorder.dir", Some(&self.dir));
         }
         v.int_range("recorder.max_file_bytes", self.max_file_bytes, 1 << 16, 1 << 40);
         v.int_range("recorder.max_files", u64::from(self.max_files), 1, 100_000);

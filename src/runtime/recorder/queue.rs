@@ -19,6 +19,9 @@ pub struct RecorderTx {
     /// `next_seq`, published for the writer: losses at the very end leave no gap before a
     /// later event, so the writer compares its count with this one when it closes.
     pushed: Arc<AtomicU64>,
+    /// Events the writer took from the queue but could not write (a full disk), published by
+    /// it: with `lost`, every event that is in no file.
+    dropped: Arc<AtomicU64>,
 }
 
 /// The writer's end of the queue.
@@ -26,6 +29,7 @@ pub struct RecorderTx {
 pub struct RecorderRx {
     rx: rtrb::Consumer<RecEvent>,
     pushed: Arc<AtomicU64>,
+    dropped: Arc<AtomicU64>,
 }
 
 impl RecorderTx {
@@ -50,9 +54,10 @@ impl RecorderTx {
         self.push(ev);
     }
 
-    /// Events lost to a full queue.
+    /// Events in no file: lost to a full queue, or taken by the writer and not written (the
+    /// figure of the writer's report, `events_lost`, once it has seen them all).
     pub fn lost(&self) -> u64 {
-        self.lost
+        self.lost + self.dropped.load(Ordering::Relaxed)
     }
 }
 
@@ -76,11 +81,20 @@ impl RecorderRx {
     pub(super) fn pushed(&self) -> u64 {
         self.pushed.load(Ordering::Acquire)
     }
+
+    /// `n` events taken and not written.
+    pub(super) fn count_dropped(&self, n: u64) {
+        self.dropped.fetch_add(n, Ordering::Relaxed);
+    }
 }
 
 /// A queue of `capacity` events: the real-time end and the writer's.
 pub fn queue(capacity: usize) -> (RecorderTx, RecorderRx) {
     let (tx, rx) = rtrb::RingBuffer::new(capacity);
     let pushed = Arc::new(AtomicU64::new(0));
-    (RecorderTx { tx, next_seq: 0, lost: 0, pushed: pushed.clone() }, RecorderRx { rx, pushed })
+    let dropped = Arc::new(AtomicU64::new(0));
+    (
+        RecorderTx { tx, next_seq: 0, lost: 0, pushed: pushed.clone(), dropped: dropped.clone() },
+        RecorderRx { rx, pushed, dropped },
+    )
 }

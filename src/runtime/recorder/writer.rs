@@ -6,7 +6,7 @@ use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
@@ -28,13 +28,17 @@ pub struct WriterReport {
     pub files_started: u64,
     /// Old files deleted by rotation.
     pub files_deleted: u64,
-    /// Events the real-time side lost (gaps seen by the writer).
+    /// Events in no file: lost to a full queue (gaps seen by the writer), or taken while
+    /// recording was stopped (a full disk). The loop's `recorder_events_lost` is this figure.
     pub events_lost: u64,
     /// The first file of this run.
     pub first_file: Option<PathBuf>,
-    /// Why recording stopped early, if it did.
+    /// Why recording stopped, the last time it did (it may have resumed in a new file since).
     pub error: Option<String>,
 }
+
+/// How often a stopped recording tries to start its next file.
+const RETRY: Duration = Duration::from_secs(1);
 
 /// What the writer needs to start.
 #[derive(Debug, Clone)]
@@ -151,19 +155,83 @@ impl Writer {
         Ok(())
     }
 
+    /// The events lost to a full queue before `ev` (counted), and `ev` is the last seen.
+    fn take_gap(&mut self, ev: &RecEvent) -> u64 {
+        let gap = ev.seq.wrapping_sub(self.next_seq);
+        self.report.events_lost += gap;
+        self.next_seq = ev.seq + 1;
+        gap
+    }
+
+    /// Recording cannot go on: say so at once, and drop the file (its last record may be torn;
+    /// readers stop at the first bad frame).
+    fn fail(&mut self, e: &std::io::Error) {
+        let dir = self.setup.spec.dir.display().to_string();
+        self.report.error = Some(format!("{dir}: {e}"));
+        tracing::error!(
+            error = %e,
+            dir,
+            events_lost = self.report.events_lost,
+            "recording stopped: events are lost (and counted) until it can write again, then \
+             it goes on in a new file"
+        );
+        self.file = None;
+    }
+
+    /// `ev` taken from the queue while recording is stopped: counted as lost. A change's
+    /// configuration is still taken from its channel, so that the next file's header has the
+    /// configuration in force and the next change pairs with its own.
+    fn drop_event(
+        &mut self,
+        ev: &RecEvent,
+        rx: &RecorderRx,
+        reconfigs: &std::sync::mpsc::Receiver<serde_json::Value>,
+    ) -> u64 {
+        let gap = self.take_gap(ev);
+        self.report.events_lost += 1;
+        rx.count_dropped(1);
+        if ev.kind == EventKind::Reconfig
+            && let Ok(c) = reconfigs.recv_timeout(Duration::from_secs(5))
+        {
+            self.config = c;
+        }
+        gap + 1
+    }
+
+    /// Start the next file after a failure, its first record the count of `lost` events
+    /// since. A file that cannot be started is removed, and the same index tried next time.
+    fn resume(&mut self, lost: u64) -> std::io::Result<PathBuf> {
+        self.index += 1;
+        let path = self.setup.spec.dir.join(file_name(&self.setup.run_id, self.index));
+        let r = self.open(self.next_seq).and_then(|()| {
+            if lost > 0 {
+                self.lost(lost)?;
+            }
+            self.file.as_mut().expect("open").out.flush()
+        });
+        match r {
+            Ok(()) => Ok(path),
+            Err(e) => {
+                if let Some(f) = self.file.take() {
+                    // Not flushed again on drop: the file goes anyway.
+                    drop(f.out.into_parts());
+                }
+                let _ = std::fs::remove_file(&path);
+                self.index -= 1;
+                Err(e)
+            }
+        }
+    }
+
     fn write_event(
         &mut self,
         ev: &RecEvent,
         reconfigs: &std::sync::mpsc::Receiver<serde_json::Value>,
     ) -> std::io::Result<()> {
-        if ev.seq != self.next_seq {
-            let count = ev.seq.wrapping_sub(self.next_seq);
-            self.report.events_lost += count;
-            if self.file.is_some() {
-                self.lost(count)?;
-            }
+        let gap = self.take_gap(ev);
+        if gap > 0 && self.file.is_some() {
+            self.lost(gap)?;
         }
-        self.next_seq = ev.seq + 1;
         let reconfig = if ev.kind == EventKind::Reconfig {
             // Sent by the non-real-time side before or right after it handed the change to
             // the loop: wait for it a little.
@@ -196,8 +264,9 @@ impl Writer {
 
 /// The writer's thread: drains `rx` into files under `setup.spec.dir` until `stop` is set and
 /// the queue is empty. `reconfigs` brings the configuration of each run-time change, in the
-/// order they were handed to the loop. An I/O error stops the recording (the queue is still
-/// drained, so the loop never notices) and is reported.
+/// order they were handed to the loop. An I/O error stops the recording at once (logged; the
+/// queue is still drained, so the loop never notices, and what it drains is counted lost);
+/// every [`RETRY`] the next file is tried, and recording goes on there once it can be written.
 pub fn spawn_writer(
     setup: WriterSetup,
     mut rx: RecorderRx,
@@ -219,28 +288,49 @@ pub fn spawn_writer(
     // at start-up, not a silent loss.
     w.open(0)?;
     std::thread::Builder::new().name("cstrctl-recorder".into()).spawn(move || {
-        let mut failed = false;
+        // While recording is stopped: when it was last tried, and the events lost since it
+        // last wrote.
+        let mut failed: Option<Instant> = None;
+        let mut lost_since = 0;
         loop {
             let stopping = stop.load(Ordering::Acquire);
             let mut any = false;
             while let Some(ev) = rx.pop() {
                 any = true;
-                if !failed {
-                    if let Err(e) = w.write_event(&ev, &reconfigs) {
-                        w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
-                        tracing::error!(error = %e, dir = %w.setup.spec.dir.display(), "recording stopped");
-                        failed = true;
-                        w.file = None;
+                if failed.is_some() {
+                    lost_since += w.drop_event(&ev, &rx, &reconfigs);
+                } else if let Err(e) = w.write_event(&ev, &reconfigs) {
+                    // The event being written is lost with the file's unflushed tail.
+                    w.report.events_lost += 1;
+                    rx.count_dropped(1);
+                    w.fail(&e);
+                    failed = Some(Instant::now());
+                    lost_since = 1;
+                }
+            }
+            if any && failed.is_none() {
+                if let Some(f) = w.file.as_mut() {
+                    if let Err(e) = f.out.flush() {
+                        w.fail(&e);
+                        failed = Some(Instant::now());
+                        lost_since = 0;
                     }
                 }
             }
-            if any && !failed {
-                if let Some(f) = w.file.as_mut() {
-                    if let Err(e) = f.out.flush() {
-                        w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
-                        failed = true;
-                        w.file = None;
-                    }
+            if let Some(at) = failed
+                && !stopping
+                && at.elapsed() >= RETRY
+            {
+                failed = Some(Instant::now());
+                if let Ok(path) = w.resume(lost_since) {
+                    tracing::warn!(
+                        file = %path.display(),
+                        events_lost = w.report.events_lost,
+                        lost_while_stopped = lost_since,
+                        "recording resumed in a new file"
+                    );
+                    failed = None;
+                    lost_since = 0;
                 }
             }
             if stopping && rx.is_empty() {
@@ -255,16 +345,16 @@ pub fn spawn_writer(
         if total > w.next_seq {
             let count = total - w.next_seq;
             w.report.events_lost += count;
-            if !failed {
+            if failed.is_none() {
                 if let Err(e) = w.lost(count) {
-                    w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
-                    failed = true;
+                    w.fail(&e);
+                    failed = Some(Instant::now());
                 }
             }
         }
-        if !failed {
+        if failed.is_none() {
             if let Err(e) = w.close(false) {
-                w.report.error = Some(format!("{}: {e}", w.setup.spec.dir.display()));
+                w.fail(&e);
             }
         }
         w.report
