@@ -190,10 +190,8 @@ fn oversized_files_devices_and_unbounded_values_are_refused_early_and_quoted_sho
 fn the_recorder_on_a_full_disk_says_so_counts_one_figure_and_resumes_in_a_new_file() {
     const TEST: &str = "the_recorder_on_a_full_disk";
     // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0 {
-        if cannot_run(TEST, "needs root to mount a small tmpfs") {
-            return;
-        }
+    if unsafe { libc::geteuid() } != 0 && cannot_run(TEST, "needs root to mount a small tmpfs") {
+        return;
     }
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
@@ -222,7 +220,7 @@ fn the_recorder_on_a_full_disk_says_so_counts_one_figure_and_resumes_in_a_new_fi
         assert_eq!(unsafe { libc::statvfs(c.as_ptr(), st.as_mut_ptr()) }, 0);
         // SAFETY: initialised by the successful call.
         let st = unsafe { st.assume_init() };
-        st.f_bavail as u64 * st.f_frsize as u64
+        st.f_bavail * st.f_frsize
     };
     std::fs::write(&filler, vec![1u8; (free() - (96 << 10)) as usize]).unwrap();
     let plant = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -252,7 +250,7 @@ fn the_recorder_on_a_full_disk_says_so_counts_one_figure_and_resumes_in_a_new_fi
             .lines()
             .filter_map(|l| l.split("recording: ").nth(1))
             .filter_map(|v| v.strip_suffix(" events lost")?.parse::<u64>().ok())
-            .last();
+            .next_back();
         if let Some(n) = n.filter(|&n| n > 0) {
             break n;
         }
