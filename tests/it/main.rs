@@ -20,6 +20,7 @@ mod alarms;
 mod closed_loop;
 mod ctl;
 mod flood;
+mod hardening;
 mod hil;
 mod hil_estimator;
 mod input_timing;

@@ -73,6 +73,11 @@ pub enum Reject {
     /// (`protocol.version: 2`): never silently downgraded.
     #[error("protocol version 1 refused (protocol.version is 2)")]
     OldVersion,
+    /// It would open a new session, but its anchor (a sample's `sent_unix_ns`, a command's
+    /// `reply_to`) is not after the newest one accepted: a replayed session start, or a
+    /// restarted peer whose clock stepped back (`core::session`, docs/SECURITY.md).
+    #[error("session start older than the newest datagram accepted")]
+    OldSession,
 }
 
 impl Reject {
@@ -100,6 +105,7 @@ impl Reject {
         Reject::Replay,
         Reject::Stale,
         Reject::OldVersion,
+        Reject::OldSession,
     ];
 
     /// Position in [`Reject::ALL`], for table lookups.
@@ -130,6 +136,7 @@ impl Reject {
             Reject::Replay => "replay",
             Reject::Stale => "stale",
             Reject::OldVersion => "old_version",
+            Reject::OldSession => "old_session",
         }
     }
 }
@@ -178,11 +185,35 @@ pub struct Plausibility {
     pub temperature_max_k: f64,
 }
 
-/// [`Reject::Implausible`] unless `temperature_min_k <= temperature_k <= temperature_max_k`.
+/// The latest plant time a sample may carry, s (about 31.7 years): beyond it no plant has run,
+/// and a filter's or a law's sums over time would be ruled by one absurd value.
+pub const PLANT_TIME_MAX_S: f64 = 1e9;
+
+/// The fastest plant: plant seconds per wall second (the plant's `time_scale` is at most this).
+pub const PLANT_TIME_SCALE_MAX: f64 = 1e4;
+
+/// The plant time a sample may lie ahead of the last one used, s, beyond what the fastest
+/// plant runs in the receiver's own time since then: the sender's stalls and the receiver's
+/// scheduling are well inside it.
+pub const PLANT_TIME_JUMP_FLOOR_S: f64 = 60.0;
+
+/// Whether plant time `t_s` can follow `last_s`, `elapsed_ns` of the receiver's monotonic clock
+/// after it was used: no further ahead than the fastest plant runs in that time, plus
+/// [`PLANT_TIME_JUMP_FLOOR_S`]. A sample beyond is [`Reject::Implausible`]; the receiver's own
+/// clock bounds it, no clock of the sender's.
+pub fn plant_time_jump_plausible(last_s: f64, t_s: f64, elapsed_ns: u64) -> bool {
+    t_s - last_s <= PLANT_TIME_JUMP_FLOOR_S + elapsed_ns as f64 * 1e-9 * PLANT_TIME_SCALE_MAX
+}
+
+/// [`Reject::Implausible`] unless `temperature_min_k <= temperature_k <= temperature_max_k`
+/// and `plant_time_s <= PLANT_TIME_MAX_S`.
 ///
 /// Written as a positive test so that a NaN anywhere (value or bounds) is rejected, never passed.
 pub fn check_sample_plausible(s: &Sample, p: &Plausibility) -> Result<(), Reject> {
-    if s.temperature_k >= p.temperature_min_k && s.temperature_k <= p.temperature_max_k {
+    if s.temperature_k >= p.temperature_min_k
+        && s.temperature_k <= p.temperature_max_k
+        && s.plant_time_s <= PLANT_TIME_MAX_S
+    {
         Ok(())
     } else {
         Err(Reject::Implausible)
