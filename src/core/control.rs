@@ -65,11 +65,17 @@ pub struct ActuatorLimits {
     pub min_dwell_s: f64,
     /// Largest change of the input per plant second, in the law's units (infinite: none).
     pub rate_per_s: f64,
+    /// |β| at or above which a request for a bound goes past the dwell (infinite: never).
+    pub dwell_yield_beta: f64,
 }
 
 impl ActuatorLimits {
     /// No limit: the paper's law.
-    pub const NONE: ActuatorLimits = ActuatorLimits { min_dwell_s: 0.0, rate_per_s: f64::INFINITY };
+    pub const NONE: ActuatorLimits = ActuatorLimits {
+        min_dwell_s: 0.0,
+        rate_per_s: f64::INFINITY,
+        dwell_yield_beta: f64::INFINITY,
+    };
 
     /// Whether every limit is off.
     pub fn is_none(&self) -> bool {
@@ -124,8 +130,17 @@ impl Actuator {
 
     /// The input at plant time `t_s` when the law asks for `wanted`.
     pub fn step(&mut self, limits: &ActuatorLimits, wanted: f64, t_s: f64) -> f64 {
+        self.step_at(limits, wanted, f64::NAN, t_s)
+    }
+
+    /// As [`Actuator::step`], with the β the law's request came from: a request made at
+    /// |β| ≥ `dwell_yield_beta` is not held by the dwell.
+    pub fn step_at(&mut self, limits: &ActuatorLimits, wanted: f64, beta: f64, t_s: f64) -> f64 {
         if wanted != self.target {
-            if t_s - self.moved_at_s >= limits.min_dwell_s || limits.min_dwell_s <= 0.0 {
+            if t_s - self.moved_at_s >= limits.min_dwell_s
+                || limits.min_dwell_s <= 0.0
+                || beta.abs() >= limits.dwell_yield_beta
+            {
                 self.target = wanted;
                 self.moved_at_s = t_s;
                 self.counts.moves += 1;
@@ -266,7 +281,7 @@ mod tests {
 
     #[test]
     fn the_dwell_holds_a_level_until_it_has_passed() {
-        let lim = ActuatorLimits { min_dwell_s: 1.0, rate_per_s: f64::INFINITY };
+        let lim = ActuatorLimits { min_dwell_s: 1.0, ..ActuatorLimits::NONE };
         let mut a = Actuator::new(1.0);
         // The law alternates every 0.1 s; the input may change once per second.
         let mut changes = Vec::new();
@@ -288,8 +303,24 @@ mod tests {
     }
 
     #[test]
+    fn the_dwell_yields_to_a_large_beta_only() {
+        let lim =
+            ActuatorLimits { min_dwell_s: 1.0, dwell_yield_beta: 0.3, ..ActuatorLimits::NONE };
+        let mut a = Actuator::new(1.0);
+        assert_eq!(a.step_at(&lim, 3.0, -0.5, 0.0), 3.0);
+        // Within the dwell: a request at |β| < 0.3 is held, one at |β| ≥ 0.3 goes through.
+        assert_eq!(a.step_at(&lim, 0.0, 0.29, 0.1), 3.0);
+        assert_eq!(a.step_at(&lim, 0.0, 0.3, 0.2), 0.0);
+        // The yielded move restarts the dwell; a small β (or none: NaN) is held again.
+        assert_eq!(a.step_at(&lim, 1.0, 0.01, 0.3), 0.0);
+        assert_eq!(a.step(&lim, 1.0, 1.1), 0.0);
+        assert_eq!(a.step(&lim, 1.0, 1.2), 1.0);
+        assert_eq!(a.counts, ActuatorCounts { moves: 3, dwell_holds: 3, rate_limited: 0 });
+    }
+
+    #[test]
     fn the_rate_limit_ramps_in_plant_time() {
-        let lim = ActuatorLimits { min_dwell_s: 0.0, rate_per_s: 0.5 };
+        let lim = ActuatorLimits { rate_per_s: 0.5, ..ActuatorLimits::NONE };
         let mut a = Actuator::new(1.0);
         assert_eq!(a.step(&lim, 3.0, 10.0), 1.0, "no time has passed at the first step");
         assert_eq!(a.step(&lim, 3.0, 11.0), 1.5);
@@ -304,7 +335,7 @@ mod tests {
 
     #[test]
     fn a_forced_level_restarts_the_dwell() {
-        let lim = ActuatorLimits { min_dwell_s: 5.0, rate_per_s: f64::INFINITY };
+        let lim = ActuatorLimits { min_dwell_s: 5.0, ..ActuatorLimits::NONE };
         let mut a = Actuator::new(1.0);
         assert_eq!(a.step(&lim, 0.0, 0.0), 0.0);
         a.force(3.0, 10.0);

@@ -743,7 +743,7 @@ impl ControllerCore {
         let t_s = last.map_or(0.0, |l| l.plant_time_s);
         let law = &mut self.law;
         let (u_phys, mode) = if self.health.reasons.is_empty() {
-            let u = law.actuator.step(&law.law.limits, law.u, t_s);
+            let u = law.actuator.step_at(&law.law.limits, law.u, law.beta, t_s);
             (self.model.u_physical(u).clamp(lo, hi), Mode::Normal)
         } else {
             // Fail-safe goes past the limits at once: safety before the actuator's wear.

@@ -99,6 +99,8 @@ pub struct LawSettings {
     pub singular_epsilon: f64,
     /// `control.min_dwell_s`.
     pub min_dwell_s: f64,
+    /// `control.dwell_yield_beta`.
+    pub dwell_yield_beta: Option<f64>,
     /// `control.rate_limit_cal_cm2_s_k_per_s`.
     pub rate_limit_cal_cm2_s_k_per_s: Option<f64>,
 }
@@ -111,6 +113,7 @@ fn paper_law_case(
     let paper = crate::core::config::ControlSpec {
         singular_epsilon: 0.0,
         min_dwell_s: 0.0,
+        dwell_yield_beta: None,
         rate_limit_cal_cm2_s_k_per_s: None,
         ..c.control.clone()
     };
@@ -219,6 +222,7 @@ pub fn run(
                 law: LawSettings {
                     singular_epsilon: c.control.singular_epsilon,
                     min_dwell_s: c.control.min_dwell_s,
+                    dwell_yield_beta: c.control.dwell_yield_beta,
                     rate_limit_cal_cm2_s_k_per_s: c.control.rate_limit_cal_cm2_s_k_per_s,
                 },
                 paper_law_case: paper_law_case(&s.cases, c).map(|b| s.cases[b].name.clone()),
@@ -309,7 +313,10 @@ pub fn law_table(w: &Sweep) -> String {
             c.mode,
             c.noise,
             c.law.singular_epsilon,
-            c.law.min_dwell_s,
+            match c.law.dwell_yield_beta {
+                Some(b) => format!("{} (yields at \\|β\\| ≥ {b:e})", c.law.min_dwell_s),
+                None => format!("{}", c.law.min_dwell_s),
+            },
             c.law.rate_limit_cal_cm2_s_k_per_s.map_or("-".into(), |r| format!("{r:e}")),
             c.ise.median,
             ratio(&c.ise_ratio_to_deterministic),

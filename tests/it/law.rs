@@ -130,7 +130,7 @@ fn shipped_law() -> cstrctl::core::config::ControlSpec {
 #[test]
 fn the_shipped_configs_and_hil_agree_on_the_law() {
     let law = |c: &cstrctl::core::config::ControlSpec| {
-        (c.singular_epsilon, c.min_dwell_s, c.rate_limit_cal_cm2_s_k_per_s)
+        (c.singular_epsilon, c.min_dwell_s, c.dwell_yield_beta, c.rate_limit_cal_cm2_s_k_per_s)
     };
     let want = law(&shipped_law());
     assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
@@ -149,7 +149,7 @@ fn the_shipped_configs_and_hil_agree_on_the_law() {
     let t = Scenario::load("law-tradeoff").unwrap();
     let with_filter: Vec<_> =
         t.cases.iter().filter(|c| c.name.contains("shipped-filter")).collect();
-    assert_eq!(with_filter.len(), 4);
+    assert_eq!(with_filter.len(), 6);
     for c in with_filter {
         assert_eq!(c.filter, shipped.filter, "{}", c.name);
         if c.name.ends_with("shipped-law") {
@@ -158,7 +158,7 @@ fn the_shipped_configs_and_hil_agree_on_the_law() {
     }
     for name in ["paper-control", "paper-estimation", "paper-parameter"] {
         for c in Scenario::load(name).unwrap().cases {
-            assert_eq!(law(&c.control), (0.0, 0.0, None), "{name} keeps the paper's law");
+            assert_eq!(law(&c.control), (0.0, 0.0, None, None), "{name} keeps the paper's law");
         }
     }
 }
@@ -211,4 +211,37 @@ fn the_limited_law_allocates_nothing_per_tick() {
     assert!(a.dwell_holds > 0 && a.rate_limited > 0, "{a:?}");
     assert!(pair.ticks().len() > 4000);
     assert_eq!(after - before, 0, "allocations over {} ticks", pair.ticks().len() - 100);
+}
+
+/// Issue 25's bound for the shipped law with the shipped filter (law-tradeoff's
+/// `*-shipped-filter-*` cases), against the paper's law with that filter on the same seeds:
+/// median ISE ratio ≤ 1.02, p90 ≤ 1.05, ≥ 100× fewer changes of U (median), no filter
+/// failure. Seeds 1..60 here to stay within CI time; docs/CONTROL.md has the 200-seed run
+/// (I: 1.002 / 1.040, 1043×; II: 1.001 / 1.001, 3174×). Without the dwell's yield (the
+/// `*-eps2e-3-dwell1` cases, the law shipped before) the p90 under error model I is 1.25.
+#[test]
+fn the_shipped_law_has_no_tail_with_the_shipped_filter() {
+    let mut s = Scenario::load("law-tradeoff").unwrap();
+    s.cases.retain(|c| c.name.contains("shipped-filter"));
+    let w = cstrctl::offline::sweep::run(&s, 1..=60, 2).unwrap();
+    let case = |n: &str| w.cases.iter().find(|c| c.name == n).expect(n);
+    for m in ["I", "II"] {
+        let c = case(&format!("{m}-shipped-filter-shipped-law"));
+        assert_eq!(
+            c.paper_law_case.as_deref(),
+            Some(format!("{m}-shipped-filter-paper-law").as_str())
+        );
+        let r = c.ise_ratio_to_paper_law.unwrap();
+        let fewer = c.fewer_switches_than_paper_law.unwrap().median;
+        eprintln!(
+            "model {m}: ISE / paper law {:.4} (p90 {:.4}), {fewer:.0}× fewer",
+            r.median, r.p90
+        );
+        assert!(r.median <= 1.02 && r.p90 <= 1.05, "model {m}: {r:?}");
+        assert!(fewer >= 100.0, "model {m}: only {fewer}× fewer changes of U");
+        assert_eq!(c.runs_with_failures, 0, "model {m}");
+    }
+    // The tail that the yield removes is there without it (the check can fail).
+    let old = case("I-shipped-filter-eps2e-3-dwell1").ise_ratio_to_paper_law.unwrap();
+    assert!(old.p90 > 1.1, "{old:?}");
 }

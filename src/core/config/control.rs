@@ -18,6 +18,8 @@ pub struct ControlSpec {
     pub singular_epsilon: f64,
     /// Least plant time between the starts of two moves of U, s (0: none, the paper's law).
     pub min_dwell_s: f64,
+    /// |β| at or above which the law's request for a bound goes past the dwell (None: never).
+    pub dwell_yield_beta: Option<f64>,
     /// Largest change of U per plant second, cal/(cm² s K) per s (None: none, the paper's law).
     pub rate_limit_cal_cm2_s_k_per_s: Option<f64>,
     /// U held in open-loop mode.
@@ -39,6 +41,7 @@ impl Default for ControlSpec {
             u_upper_cal_cm2_s_k: 1.5e-3,
             singular_epsilon: 0.0,
             min_dwell_s: 0.0,
+            dwell_yield_beta: None,
             rate_limit_cal_cm2_s_k_per_s: None,
             open_loop_u_cal_cm2_s_k: 5e-4,
         }
@@ -61,6 +64,7 @@ impl ControlSpec {
             singular_epsilon: self.singular_epsilon,
             limits: crate::core::control::ActuatorLimits {
                 min_dwell_s: self.min_dwell_s,
+                dwell_yield_beta: self.dwell_yield_beta.unwrap_or(f64::INFINITY),
                 // u = U / U^d, so a rate of U is one of u scaled the same way.
                 rate_per_s: self
                     .rate_limit_cal_cm2_s_k_per_s
@@ -105,6 +109,9 @@ impl ControlSpec {
         }
         v.range(&format!("{prefix}singular_epsilon"), self.singular_epsilon, 0.0, 1e3);
         v.range(&format!("{prefix}min_dwell_s"), self.min_dwell_s, 0.0, MAX_DWELL_S);
+        if let Some(b) = self.dwell_yield_beta {
+            v.range_open_low(&format!("{prefix}dwell_yield_beta"), b, 0.0, 1e3);
+        }
         if let Some(r) = self.rate_limit_cal_cm2_s_k_per_s {
             v.range_open_low(
                 &format!("{prefix}rate_limit_cal_cm2_s_k_per_s"),
@@ -142,6 +149,8 @@ mod tests {
                 "control.rate_limit_cal_cm2_s_k_per_s",
                 "(0, 10]",
             ),
+            (r#"{"dwell_yield_beta": 0}"#, "control.dwell_yield_beta", "(0, 1000]"),
+            (r#"{"dwell_yield_beta": -1}"#, "control.dwell_yield_beta", "(0, 1000]"),
         ] {
             let spec: ControlSpec = parse_json("c.json", json).unwrap();
             let mut v = Validator::default();
@@ -150,13 +159,18 @@ mod tests {
             assert!(s.contains(&format!("field `{field}`")) && s.contains(allowed), "{s}");
         }
         let spec: ControlSpec =
-            parse_json("c.json", r#"{"min_dwell_s": 2, "rate_limit_cal_cm2_s_k_per_s": 1e-4}"#)
+            parse_json("c.json", r#"{"min_dwell_s": 2, "rate_limit_cal_cm2_s_k_per_s": 1e-4, "dwell_yield_beta": 0.003}"#)
                 .unwrap();
         let mut v = Validator::default();
         spec.validate(&mut v, "control.");
         assert!(v.errors.is_empty(), "{:?}", v.errors);
         let law = spec.law(&CstrPhysical::default().groups());
         assert_eq!(law.limits.min_dwell_s, 2.0);
+        assert_eq!(law.limits.dwell_yield_beta, 0.003);
+        assert_eq!(
+            ControlSpec::default().law(&CstrPhysical::default().groups()).limits.dwell_yield_beta,
+            f64::INFINITY
+        );
         // U^d = 5e-4: 1e-4 of U per second is 0.2 of u per second.
         assert!((law.limits.rate_per_s - 0.2).abs() < 1e-12, "{}", law.limits.rate_per_s);
     }
