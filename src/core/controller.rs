@@ -1018,7 +1018,7 @@ impl ControllerCore {
                 law.actuator.force(self.model.u_of(u_man), t_s);
                 (u_man, Mode::Normal)
             } else {
-                let u = law.actuator.step(&law.law.limits, law.u, t_s);
+                let u = law.actuator.step_at(&law.law.limits, law.u, law.beta, t_s);
                 match self.op.bumpless {
                     Some((level, sent)) if level == u => (sent, Mode::Normal),
                     _ => {
