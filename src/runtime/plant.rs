@@ -391,7 +391,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         {
             tracing::warn!(key_mismatch = reason, "{w}");
         }
-        let old_sessions = core.counters().rejected.get(protocol::Reject::OldSession);
+        let old_sessions = core.counters().rejected.get(crate::core::protocol::Reject::OldSession);
         if old_sessions > 0 && !said_old_session {
             said_old_session = true;
             let w = crate::runtime::human::old_session_notice(crate::runtime::human::Side::Plant);

@@ -591,6 +591,7 @@ proptest! {
             fail_safe_u_cal_cm2_s_k: 1.5e-3,
             initial_u_cal_cm2_s_k: 5e-4,
             max_step_s: 0.025,
+            version: Default::default(),
         };
         let new_plant = || {
             PlantCore::new(

@@ -82,7 +82,7 @@ pub enum Reject {
 
 impl Reject {
     /// Number of variants.
-    pub const COUNT: usize = 19;
+    pub const COUNT: usize = 20;
 
     /// Every variant, in declaration order, so that `ALL[r.index()] == r`.
     pub const ALL: [Reject; Reject::COUNT] = [
