@@ -100,6 +100,23 @@ pub struct Report {
     /// filter's covariance: `plant_command_timeout_ms`).
     #[serde(default)]
     pub command_gaps: u64,
+    /// Samples whose send stamp disagreed with their receipt: not used for the input timing
+    /// (protocol v1; docs/PROTOCOL.md, "What sent_unix_ns is used for").
+    #[serde(default)]
+    pub implausible_stamps: u64,
+    /// The protocol version of the plant's last accepted sample (null: none yet).
+    #[serde(default)]
+    pub peer_version: Option<u8>,
+    /// Samples that carried the plant's read-back (version 2).
+    #[serde(default)]
+    pub readback_samples: u64,
+    /// Changes of the mode the plant reports (version 2; the first report included).
+    #[serde(default)]
+    pub plant_mode_changes: u64,
+    /// Read-backs whose applied U was not the named command's while the plant followed
+    /// commands (an actuator fault).
+    #[serde(default)]
+    pub actuator_mismatches: u64,
     /// Commands sent.
     pub commands: u64,
     /// Receive errors.
@@ -338,6 +355,11 @@ impl Stats {
             mode_changes: c.mode_changes,
             gate_restarts: c.gate_restarts,
             command_gaps: c.command_gaps,
+            implausible_stamps: c.implausible_stamps,
+            peer_version: c.peer_version,
+            readback_samples: c.readback_samples,
+            plant_mode_changes: c.plant_mode_changes,
+            actuator_mismatches: c.actuator_mismatches,
             commands: c.commands,
             recv_errors: snap.looped.recv_errors,
             send_errors: snap.looped.send_errors,
