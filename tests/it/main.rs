@@ -36,5 +36,6 @@ mod recorder;
 mod recorder_hil;
 mod robust;
 mod service;
+mod stall_v2;
 mod systemd_units;
 mod tuned;
