@@ -278,7 +278,19 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
     let stats = find("loop stats")
         .unwrap_or_else(|| panic!("no stats entry among {} entries", entries.len()));
     assert_eq!(stats["PRIORITY"], "6", "periodic stats are info");
-    for field in ["TICKS", "DEADLINE_MISSES", "MISSED_CYCLES", "WAKEUP_P99_US", "MODE"] {
+    // The version-2 counters too (PEER_VERSION is left out until a sample is heard).
+    for field in [
+        "TICKS",
+        "DEADLINE_MISSES",
+        "MISSED_CYCLES",
+        "WAKEUP_P99_US",
+        "MODE",
+        "COMMAND_GAPS",
+        "IMPLAUSIBLE_STAMPS",
+        "READBACK_SAMPLES",
+        "PLANT_MODE_CHANGES",
+        "ACTUATOR_MISMATCHES",
+    ] {
         assert!(stats.get(field).is_some(), "stats entry without {field}: {stats}");
     }
     // With no plant, the daemon is fail-safe from the start: that is a warning.
