@@ -144,7 +144,10 @@ fn text(o: &Output) -> (String, String) {
 fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
-    let pair = Pair::start(dir.path(), json!({}));
+    // Operator limits wider than the reactor can hold (the shipped 430..490 K lie inside what
+    // it can): the refusal below is the reactor's, with the range it can hold.
+    let limits = json!({ "operator": { "setpoint_min_k": 351.0, "setpoint_max_k": 700.0 } });
+    let pair = Pair::start(dir.path(), limits);
     let mode = std::fs::metadata(&pair.socket).unwrap().permissions().mode() & 0o777;
     assert_eq!(mode, 0o600, "no group configured: the owner only");
 
