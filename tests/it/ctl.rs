@@ -166,6 +166,7 @@ fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing()
         "filter ",
         "deadlines ",
         "samples ",
+        "alarms       none standing",
         "recorder ",
         " up ",
     ] {
@@ -178,6 +179,7 @@ fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing()
     assert!(r.ok && s.samples_ok > 0 && s.temperature_hat_k.is_some(), "{s:?}");
     assert_eq!(s.setpoint.target_k, T_DESIRED_K);
     assert_eq!((s.mode.as_str(), s.operator_commands_applied), ("auto", 0));
+    assert!(!s.tripped && s.alarms.is_empty(), "{s:?}");
 
     // A set point the reactor cannot hold: refused with the reason and the range it can.
     let o = ctl_cli(&pair.socket, &["setpoint", "600"]);

@@ -325,6 +325,17 @@ pub struct ParamStatus {
     pub value: f64,
 }
 
+/// An alarm not in `NORM`, in a status (docs/ALARMS.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AlarmStatus {
+    /// Its name (`ALARM=` in the journal).
+    pub name: String,
+    /// Its ISA-18.2 state: `UNACK`, `ACKED`, `RTNUN` or `LATCHED`.
+    pub state: String,
+    /// Its priority.
+    pub priority: String,
+}
+
 /// The flight recorder in a status.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecorderStatus {
@@ -343,6 +354,12 @@ pub struct StatusReport {
     pub mode: String,
     /// Why fail-safe (empty otherwise).
     pub fail_safe_reasons: Vec<String>,
+    /// The high-high trip holds U at its upper bound (over every mode).
+    #[serde(default)]
+    pub tripped: bool,
+    /// The alarms not in `NORM` (none configured, or all normal: empty).
+    #[serde(default)]
+    pub alarms: Vec<AlarmStatus>,
     /// The configured law's input: `filtered`, `unfiltered` or `open-loop`.
     pub control_mode: String,
     /// The newest accepted sample's temperature, K (None: no sample yet).
@@ -1083,9 +1100,20 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
     };
     let core = snap.map(|s| s.core).unwrap_or_default();
     let est = estimate.filter(|_| sample.is_some());
+    let alarms = snap.map(|s| s.alarms).unwrap_or_default();
     StatusReport {
         mode: mode.into(),
         fail_safe_reasons: r.iter().map(|x| x.as_str().to_string()).collect(),
+        tripped: alarms.tripped(),
+        alarms: alarms
+            .iter()
+            .filter(|(_, state, _)| *state != crate::core::alarms::AlarmState::Normal)
+            .map(|(name, state, priority)| AlarmStatus {
+                name: name.into(),
+                state: state.as_str().into(),
+                priority: priority.as_str().into(),
+            })
+            .collect(),
         control_mode: info.control_mode.into(),
         temperature_measured_k: sample.map(|l| l.temperature_k),
         plant_time_s: sample.map(|l| l.plant_time_s),

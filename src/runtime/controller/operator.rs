@@ -241,6 +241,14 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         s.deadline_misses, s.deadline_misses_last_minute
     );
     let _ = writeln!(o, "samples      {} ok, {} rejected", s.samples_ok, s.samples_rejected);
+    let standing: Vec<String> =
+        s.alarms.iter().map(|a| format!("{} {} ({})", a.name, a.state, a.priority)).collect();
+    let _ = writeln!(
+        o,
+        "alarms       {}{}",
+        if s.tripped { "TRIPPED: maximum cooling until acknowledged and clear; " } else { "" },
+        if standing.is_empty() { "none standing".to_string() } else { standing.join(", ") }
+    );
     let r = &s.recorder;
     let _ = writeln!(
         o,
