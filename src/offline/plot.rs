@@ -91,6 +91,67 @@ impl Panel {
     }
 }
 
+/// Who held the actuator over a shaded period of a figure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BandKind {
+    /// An operator's manual U.
+    Manual,
+    /// The fail-safe U (the controller's own, whoever was in authority).
+    FailSafe,
+}
+
+impl BandKind {
+    fn color(self) -> RGBColor {
+        match self {
+            // Okabe–Ito sky blue and yellow: apart from every curve's colour when translucent.
+            BandKind::Manual => RGBColor(86, 180, 233),
+            BandKind::FailSafe => RGBColor(230, 159, 0),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            BandKind::Manual => "manual U (operator)",
+            BandKind::FailSafe => "fail-safe U",
+        }
+    }
+}
+
+/// A period shaded across every panel of a figure, from `t0` to `t1` on the x axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Band {
+    /// Start, x units.
+    pub t0: f64,
+    /// End, x units.
+    pub t1: f64,
+    /// What it shades.
+    pub kind: BandKind,
+}
+
+/// The bands of `kind` over a run: each maximal stretch of points whose flag is set, from its
+/// first point to the next point after it (or its last, at the end) — the mode held until the
+/// next tick, as a step plot holds U.
+pub fn bands(kind: BandKind, points: &[(f64, bool)]) -> Vec<Band> {
+    let mut out = Vec::new();
+    let mut start: Option<f64> = None;
+    let mut last = f64::NAN;
+    for &(t, on) in points.iter().filter(|p| p.0.is_finite()) {
+        match (start, on) {
+            (None, true) => start = Some(t),
+            (Some(t0), false) => {
+                out.push(Band { t0, t1: t, kind });
+                start = None;
+            }
+            _ => {}
+        }
+        last = t;
+    }
+    if let Some(t0) = start {
+        out.push(Band { t0, t1: last, kind });
+    }
+    out
+}
+
 /// Drawing failed (an I/O error writing the file, mostly).
 #[derive(Debug, thiserror::Error)]
 #[error("cannot draw {path}: {message}")]
@@ -167,6 +228,24 @@ fn steps(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
     }
     out.dedup();
     out
+}
+
+/// The points of `s` as drawn: the input and set points as steps (a set point holds until the
+/// operator moves it; a ramp becomes fine steps), the measurement thinned, curves decimated.
+fn drawn(s: &Series) -> Vec<(f64, f64)> {
+    match s.role {
+        Role::Input => steps(&s.points),
+        Role::SetPoint => {
+            let held = steps(&s.points);
+            if held.len() > MAX_POINTS { decimate(&held) } else { held }
+        }
+        Role::Event => s.points.clone(),
+        Role::Measured => {
+            let stride = s.points.len().div_ceil(MAX_MEASURED_POINTS).max(1);
+            s.points.iter().copied().step_by(stride).collect()
+        }
+        _ => decimate(&s.points),
+    }
 }
 
 /// A power of ten to divide the axis values by, so that the tick labels stay short (a
@@ -275,12 +354,23 @@ fn layer(role: Role) -> u8 {
     }
 }
 
-/// The legend column beside one panel: each series' glyph and name, in the panel's order.
+/// How opaque a band's fill is: light enough that every curve over it stays legible.
+const BAND_ALPHA: f64 = 0.22;
+
+/// The legend column beside one panel: each series' glyph and name, in the panel's order,
+/// then a swatch per kind of band in `bands`.
 fn draw_legend<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     series: &[Series],
+    bands: &[BandKind],
 ) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     let font = ("sans-serif", 13).into_font().color(&BLACK);
+    for (j, kind) in bands.iter().enumerate() {
+        let y = 40 + 20 * (series.len() + j) as i32;
+        let fill = kind.color().mix(BAND_ALPHA * 2.0).filled();
+        area.draw(&Rectangle::new([(6, y - 6), (28, y + 6)], fill))?;
+        area.draw(&Text::new(kind.name(), (36, y - 7), font.clone()))?;
+    }
     for (i, s) in series.iter().enumerate() {
         let y = 40 + 20 * i as i32;
         let style = style_of(s.role);
@@ -310,6 +400,24 @@ fn draw_legend<DB: DrawingBackend>(
 
 /// Write a figure of stacked panels to `path`.
 pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), PlotError> {
+    write_svg_with_bands(path, x_label, panels, &[])
+}
+
+/// Write a figure of stacked panels to `path`, `bands` shaded behind the curves of every panel
+/// (so a manual or fail-safe period reads down the whole figure) and named in the first
+/// panel's legend.
+pub fn write_svg_with_bands(
+    path: &Path,
+    x_label: &str,
+    panels: &[Panel],
+    bands: &[Band],
+) -> Result<(), PlotError> {
+    let mut kinds: Vec<BandKind> = Vec::new();
+    for b in bands {
+        if !kinds.contains(&b.kind) {
+            kinds.push(b.kind);
+        }
+    }
     let err = |e: &dyn std::fmt::Display| PlotError {
         path: path.display().to_string(),
         message: e.to_string(),
@@ -325,26 +433,12 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (lo, hi)| (a.min(lo), b.max(hi)));
     let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
     let mut top = 0i32;
-    for panel in panels {
+    for (index, panel) in panels.iter().enumerate() {
         let area = root.clone().shrink((0, top), (WIDTH, panel.height));
         top += panel.height as i32;
         let (plot_area, legend_area) = area.split_horizontally(WIDTH - LEGEND_WIDTH);
-        let mut lines: Vec<(&Series, Vec<(f64, f64)>)> = panel
-            .series
-            .iter()
-            .map(|s| {
-                let pts = match s.role {
-                    Role::Input => steps(&s.points),
-                    Role::Event => s.points.clone(),
-                    Role::Measured => {
-                        let stride = s.points.len().div_ceil(MAX_MEASURED_POINTS).max(1);
-                        s.points.iter().copied().step_by(stride).collect()
-                    }
-                    _ => decimate(&s.points),
-                };
-                (s, pts)
-            })
-            .collect();
+        let mut lines: Vec<(&Series, Vec<(f64, f64)>)> =
+            panel.series.iter().map(|s| (s, drawn(s))).collect();
         lines.sort_by_key(|(s, _)| layer(s.role));
         let (y0, y1) = y_extent(&lines, panel.y_range);
         let exp = axis_exponent(y0, y1);
@@ -380,6 +474,11 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
             .bold_line_style(RGBColor(235, 235, 235))
             .draw()
             .map_err(|e| err(&e))?;
+        let shaded = bands.iter().filter(|b| b.t1 >= b.t0).map(|b| {
+            let fill = b.kind.color().mix(BAND_ALPHA).filled();
+            Rectangle::new([(b.t0.max(x0), sy0), (b.t1.min(x1), sy1)], fill)
+        });
+        chart.draw_series(shaded).map_err(|e| err(&e))?;
         for (s, pts) in &lines {
             let style = style_of(s.role);
             let scaled = |&(x, y): &(f64, f64)| (x, y * scale);
@@ -411,7 +510,8 @@ pub fn write_svg(path: &Path, x_label: &str, panels: &[Panel]) -> Result<(), Plo
                 }
             }
         }
-        draw_legend(&legend_area, &panel.series).map_err(|e| err(&e))?;
+        let legend_bands = if index == 0 { &kinds[..] } else { &[] };
+        draw_legend(&legend_area, &panel.series, legend_bands).map_err(|e| err(&e))?;
     }
     root.present().map_err(|e| err(&e))?;
     Ok(())

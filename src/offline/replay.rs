@@ -158,6 +158,9 @@ pub struct Outcome {
     pub no_end: bool,
     /// Per tick, the record the daemon's telemetry would have had (when asked for).
     pub ticks: Vec<TickRecord>,
+    /// Per tick (parallel to `ticks`), the operator's settings in force after it: the set
+    /// point and auto or manual, as the recorded operator commands left them.
+    pub operator: Vec<crate::core::operator::OperatorView>,
     /// The comparison with another configuration (when asked for).
     pub open_loop: Option<OpenLoop>,
 }
@@ -313,6 +316,7 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                     out.identical += 1;
                     if opts.keep_ticks {
                         out.ticks.push(tick_record(&core, &cmd, p));
+                        out.operator.push(core.operator_view());
                     }
                     if let Some((o, acc)) = other.as_mut() {
                         // The plant applied the recorded command (`cmd`, checked identical

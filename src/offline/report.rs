@@ -7,7 +7,9 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::offline::plot::{Panel, Role, Series, input_panels, write_svg};
+use crate::offline::plot::{
+    Band, BandKind, Panel, Role, Series, bands, input_panels, write_svg, write_svg_with_bands,
+};
 use crate::offline::sim::{CaseRun, CaseSummary};
 
 #[derive(Serialize)]
@@ -32,10 +34,11 @@ pub fn write_sim_outputs(
         .with_context(|| format!("cannot write {}", path.display()))?;
     for run in runs {
         write_csv(&dir.join(format!("trajectory-{}.csv", run.spec.name)), run)?;
-        write_svg(
+        write_svg_with_bands(
             &dir.join(format!("{}.svg", run.spec.name)),
             "plant time (s)",
             &case_panels(run),
+            &case_bands(run),
         )?;
     }
     if runs.len() > 1 {
@@ -125,6 +128,16 @@ fn series(
     Series::new(name, role, run.records.iter().map(|r| (r.t_s, f(r))).collect())
 }
 
+/// The manual and fail-safe periods of a case, shaded across its figure (who sent U).
+fn case_bands(run: &CaseRun) -> Vec<Band> {
+    let flag = |f: fn(&crate::offline::sim::Record) -> bool| {
+        run.records.iter().map(|r| (r.t_s, f(r))).collect::<Vec<_>>()
+    };
+    let mut b = bands(BandKind::Manual, &flag(|r| r.manual));
+    b.extend(bands(BandKind::FailSafe, &flag(|r| r.fail_safe)));
+    b
+}
+
 fn case_panels(run: &CaseRun) -> Vec<Panel> {
     let m = run.model;
     let s = &m.scales;
@@ -181,21 +194,6 @@ fn case_panels(run: &CaseRun) -> Vec<Panel> {
             initial: None,
         },
     ));
-    if run.records.iter().any(|r| r.manual || r.fail_safe) {
-        // Who sent U: the periods an operator held it, and the fail-safe ones.
-        let mode = series("0 law, 1 manual, 2 fail-safe", Role::Input, run, |r| {
-            if r.fail_safe {
-                2.0
-            } else if r.manual {
-                1.0
-            } else {
-                0.0
-            }
-        });
-        let mut p = Panel::new("who sent U", "mode", vec![mode]);
-        (p.y_range, p.height) = (Some((-0.2, 2.2)), 120);
-        panels.push(p);
-    }
     for (j, name) in run.spec.filter.estimate.iter().enumerate() {
         let truth = run.summary.estimation.parameters.get(name).map_or(f64::NAN, |p| p.true_value);
         let est =

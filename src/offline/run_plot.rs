@@ -11,8 +11,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow, bail};
 
+use crate::core::operator::{Authority, OperatorView};
 use crate::core::protocol::Mode;
-use crate::offline::plot::{InputRefs, Panel, Role, Series, input_panels, write_svg};
+use crate::offline::plot::{
+    BandKind, InputRefs, Panel, Role, Series, bands, input_panels, write_svg, write_svg_with_bands,
+};
 use crate::runtime::controller::rt_loop::TickRecord;
 use crate::runtime::controller::{ControllerConfig, ControllerSetup};
 
@@ -47,6 +50,12 @@ pub struct Row {
     pub u_cal_cm2_s_k: f64,
     /// Fail-safe.
     pub fail_safe: bool,
+    /// The set point in force, K (NaN: not known, the config's is drawn).
+    pub setpoint_k: f64,
+    /// Its steady-state concentration c^d, mol/cm³ (NaN: not known).
+    pub c_d_mol_cm3: f64,
+    /// An operator held U (manual).
+    pub manual: bool,
 }
 
 impl Row {
@@ -69,6 +78,19 @@ impl Row {
             beta: r.beta,
             u_cal_cm2_s_k: r.u_cal_cm2_s_k,
             fail_safe: r.mode != Mode::Normal,
+            setpoint_k: f64::NAN,
+            c_d_mol_cm3: f64::NAN,
+            manual: false,
+        }
+    }
+
+    /// This row with the operator's settings in force at its tick.
+    pub fn with_operator(self, v: &OperatorView) -> Row {
+        Row {
+            setpoint_k: v.setpoint.current_k,
+            c_d_mol_cm3: v.setpoint.c_d_mol_cm3,
+            manual: v.authority == Authority::Manual,
+            ..self
         }
     }
 }
@@ -150,6 +172,10 @@ pub fn read_telemetry_rows(path: &Path) -> Result<Vec<Row>> {
             beta: f(beta)?,
             u_cal_cm2_s_k: f(u)?,
             fail_safe: rec.get(mode) != Some("normal"),
+            // The telemetry has no operator columns: the config's set point is drawn.
+            setpoint_k: f64::NAN,
+            c_d_mol_cm3: f64::NAN,
+            manual: false,
         });
     }
     if rows.is_empty() {
@@ -210,22 +236,32 @@ pub fn draw(
     let c_hat = pts(&|r| r.c_hat_mol_cm3);
     let td = model.temperature(cfg.control.law(&model).x_desired[1]);
     let cd = model.concentration(cfg.control.law(&model).x_desired[0]);
+    // The set point in force at each tick when the replay knows it (drawn as a step at each
+    // operator change), else the config's, level.
+    let (td_series, cd_series) = if rows.iter().any(|r| r.setpoint_k.is_finite()) {
+        (
+            Series::new("T^d (set point in force)", Role::SetPoint, pts(&|r| r.setpoint_k)),
+            Series::new("c^d (its steady state)", Role::SetPoint, pts(&|r| r.c_d_mol_cm3)),
+        )
+    } else {
+        (
+            Series::level(format!("T^d = {td:.2} K"), Role::SetPoint, td, &t_hat),
+            Series::level("c^d", Role::SetPoint, cd, &c_hat),
+        )
+    };
     let mut control = crate::offline::plot::with_close_up(Panel::new(
         format!("{title}: temperature"),
         "T (K)",
         vec![
             Series::new("y (measured)", Role::Measured, fresh_pts(&|r| r.y_k)),
             Series::new("T̂ (estimate)", Role::Estimate, t_hat.clone()),
-            Series::level(format!("T^d = {td:.2} K"), Role::SetPoint, td, &t_hat),
+            td_series,
         ],
     ));
     control.extend([Panel::new(
         "concentration",
         "c (mol/cm³)",
-        vec![
-            Series::new("ĉ (estimate)", Role::Estimate, c_hat.clone()),
-            Series::level("c^d", Role::SetPoint, cd, &c_hat),
-        ],
+        vec![Series::new("ĉ (estimate)", Role::Estimate, c_hat.clone()), cd_series],
     )]);
     control.extend(input_panels(
         "U commanded",
@@ -309,8 +345,19 @@ pub fn draw(
             vec![Series::new("skipped after the tick", Role::Event, skipped)],
         ),
     ];
+    // Manual periods from the operator's view, fail-safe ones from the commands' mode: shaded
+    // across the control figure.
+    let mut shaded =
+        bands(BandKind::Manual, &rows.iter().map(|r| (t(r), r.manual)).collect::<Vec<_>>());
+    shaded.extend(bands(
+        BandKind::FailSafe,
+        &rows.iter().map(|r| (t(r), r.fail_safe)).collect::<Vec<_>>(),
+    ));
     let mut written = Vec::new();
-    for (name, panels) in [("control", control), ("estimator", estimator), ("timing", timing)] {
+    let p = out.join("control.svg");
+    write_svg_with_bands(&p, &x_label, &control, &shaded)?;
+    written.push(p);
+    for (name, panels) in [("estimator", estimator), ("timing", timing)] {
         let p = out.join(format!("{name}.svg"));
         write_svg(&p, &x_label, &panels)?;
         written.push(p);
@@ -352,7 +399,8 @@ pub fn run(
             o.stopped.map_or(String::new(), |s| format!(" ({s})"))
         );
     }
-    let rows: Vec<Row> = o.ticks.iter().map(|r| Row::of(r, &cfg)).collect();
+    let rows: Vec<Row> =
+        o.ticks.iter().zip(&o.operator).map(|(r, v)| Row::of(r, &cfg).with_operator(v)).collect();
     // The run id is the recorder's start, unix ns, taken as the core started: the first
     // tick's clock time is that plus the tick's offset from the core's start.
     let started = l.header.run_id.parse::<u64>().ok();
