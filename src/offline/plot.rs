@@ -681,8 +681,50 @@ pub fn input_panels(title: &str, points: &[(f64, f64)], refs: InputRefs) -> Vec<
     vec![u_panel, rate_panel]
 }
 
+/// Test helpers reading a figure back: also used by the `cstrctl plot` tests.
+#[cfg(test)]
+pub(crate) mod svg_probe {
+    fn attr(el: &str, name: &str) -> Option<String> {
+        let at = el.find(&format!(" {name}=\""))? + name.len() + 3;
+        Some(el[at..].split('"').next()?.to_string())
+    }
+
+    /// The (x, width) of each `<rect>` of `fill` (a band or its legend swatch).
+    pub(crate) fn svg_rects(svg: &str, fill: &str) -> Vec<(f64, f64)> {
+        svg.split("<rect")
+            .skip(1)
+            .filter(|el| attr(el, "fill").as_deref() == Some(fill))
+            .filter_map(|el| Some((attr(el, "x")?.parse().ok()?, attr(el, "width")?.parse().ok()?)))
+            .collect()
+    }
+
+    /// A dash of a set point (black, 2 px: no other line is) that is vertical and not a point:
+    /// the set point drawn as a step.
+    pub(crate) fn has_vertical_set_point_dash(svg: &str) -> bool {
+        svg.split("<polyline").skip(1).any(|el| {
+            if attr(el, "stroke").as_deref() != Some("#000000")
+                || attr(el, "stroke-width").as_deref() != Some("2")
+            {
+                return false;
+            }
+            let pts: Vec<(i64, i64)> = attr(el, "points")
+                .unwrap_or_default()
+                .split_whitespace()
+                .filter_map(|p| {
+                    let (x, y) = p.split_once(',')?;
+                    Some((x.parse().ok()?, y.parse().ok()?))
+                })
+                .collect();
+            pts.len() >= 2
+                && pts.iter().all(|p| p.0 == pts[0].0)
+                && pts.iter().any(|p| (p.1 - pts[0].1).abs() >= 3)
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    use super::svg_probe::{has_vertical_set_point_dash, svg_rects};
     use super::*;
 
     #[test]
@@ -762,6 +804,39 @@ mod tests {
         assert!(v[1].series.iter().all(|s| s.role != Role::Measured));
         let p = Panel::new("T", "K", vec![Series::new("T", Role::True, t)]);
         assert_eq!(with_close_up(p).len(), 1);
+    }
+
+    #[test]
+    fn bands_shade_every_panel_and_set_points_are_steps() {
+        // Manual at points 20..30, fail-safe from 90 to the end.
+        let flags = |r: std::ops::Range<i32>| {
+            (0..100).map(|i| (i as f64, r.contains(&i))).collect::<Vec<_>>()
+        };
+        let manual = bands(BandKind::Manual, &flags(20..30));
+        assert_eq!(manual, vec![Band { t0: 20.0, t1: 30.0, kind: BandKind::Manual }]);
+        let fail = bands(BandKind::FailSafe, &flags(90..200));
+        assert_eq!(fail, vec![Band { t0: 90.0, t1: 99.0, kind: BandKind::FailSafe }]);
+        assert!(bands(BandKind::Manual, &flags(0..0)).is_empty());
+        // A set point known at three times only: a step at 50, not a slope from 0 to 100.
+        let sp =
+            Series::new("T^d", Role::SetPoint, vec![(0.0, 460.0), (50.0, 450.0), (100.0, 450.0)]);
+        assert_eq!(drawn(&sp), vec![(0.0, 460.0), (50.0, 460.0), (50.0, 450.0), (100.0, 450.0)]);
+        let t = Series::new("T", Role::True, vec![(0.0, 455.0), (100.0, 455.0)]);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.svg");
+        let panels = [Panel::new("a", "K", vec![sp, t.clone()]), Panel::new("b", "K", vec![t])];
+        let all: Vec<Band> = manual.iter().chain(&fail).copied().collect();
+        write_svg_with_bands(&path, "t", &panels, &all).unwrap();
+        let svg = std::fs::read_to_string(&path).unwrap();
+        // One translucent rectangle per band and panel, and a swatch each in the first legend.
+        let rects = |fill: &str| svg_rects(&svg, fill);
+        assert_eq!(rects("#56B4E9").len(), 3, "{svg}");
+        assert_eq!(rects("#E69F00").len(), 3, "{svg}");
+        assert!(svg.contains("manual U (operator)") && svg.contains("fail-safe U"));
+        // The manual band spans t 20..30 of 0..100: a tenth of the plot's width.
+        let (w_band, w_fail) = (rects("#56B4E9")[0].1, rects("#E69F00")[0].1);
+        assert!((w_fail / w_band - 0.9).abs() < 0.05, "{w_band} {w_fail}");
+        assert!(has_vertical_set_point_dash(&svg), "no vertical step in the set point");
     }
 
     #[test]

@@ -5,6 +5,8 @@
 use cstrctl::offline::scenario::{OperatorStep, Scenario};
 use cstrctl::offline::sim::{CaseRun, run_case};
 
+use crate::support::{svg_has_vertical_set_point_dash, svg_rects};
+
 fn percentile(mut v: Vec<f64>, p: f64) -> f64 {
     v.sort_by(f64::total_cmp);
     let i = ((v.len() - 1) as f64 * p).round() as usize;
@@ -123,4 +125,44 @@ fn a_ramp_and_a_manual_period_in_a_scenario() {
     let last = r.summary.setpoint_settling_s[0].expect("settles on 450 K");
     eprintln!("ramp to 450 K: within 1 K {last:.1} s after the ramp began");
     assert!(last < 300.0);
+}
+
+/// Issue 21 points 4–5: a case's figure draws the set point in force as a step and shades the
+/// manual period across its panels (in place of a "who sent U" panel).
+#[test]
+fn a_case_figure_draws_the_set_point_step_and_shades_manual() {
+    let s = Scenario::load("setpoint-change").unwrap();
+    let mut c = s.cases.iter().find(|c| c.name == "shipped-law").unwrap().clone();
+    c.operator = vec![
+        OperatorStep { at_s: 250.0, setpoint_k: Some(450.0), ..c_step() },
+        OperatorStep { at_s: 420.0, manual_u: Some(6e-4), ..c_step() },
+        OperatorStep { at_s: 440.0, auto: true, ..c_step() },
+    ];
+    let r = run_case(&c).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    cstrctl::offline::report::write_sim_outputs(dir.path(), "t", "", std::slice::from_ref(&r))
+        .unwrap();
+    let svg = std::fs::read_to_string(dir.path().join(format!("{}.svg", c.name))).unwrap();
+    assert!(svg.contains("T^d (set point in force)") && svg.contains("manual U (operator)"));
+    assert!(!svg.contains("who sent U"), "the bands replace the mode panel");
+    assert!(svg_has_vertical_set_point_dash(&svg), "the set point is not drawn as a step");
+    // 20 s of manual in the run's plant time, a band of that share of the 673 px plot area in
+    // every panel (T, c, U and its rate if chattering), and the legend's swatch.
+    let span = r.records.last().unwrap().t_s - r.records[0].t_s;
+    let want = 20.0 / span * 673.0;
+    let all = svg_rects(&svg, "#56B4E9");
+    let bands: Vec<&(f64, f64)> = all.iter().filter(|b| (b.1 - want).abs() < 2.0).collect();
+    assert!(bands.len() >= 3 && bands.len() + 1 == all.len(), "want {want}: {all:?}");
+}
+
+fn c_step() -> OperatorStep {
+    OperatorStep {
+        at_s: 0.0,
+        setpoint_k: None,
+        ramp_k_per_min: None,
+        manual_u: None,
+        auto: false,
+        reset_filter: false,
+        ack: false,
+    }
 }

@@ -16,6 +16,8 @@ use cstrctl::runtime::controller::virtual_rt::VirtualClock;
 use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup, build_loop};
 use cstrctl::runtime::recorder::{self, RecorderSpec, WriterReport, WriterSetup};
 
+use crate::support::{svg_has_vertical_set_point_dash, svg_rects};
+
 const KEY: &[u8] = b"a 32-byte key for the tests here";
 
 /// The plant's temperature as a slow swing with a deterministic wiggle.
@@ -402,6 +404,37 @@ fn plot_draws_a_recording_and_a_telemetry_file() {
     std::fs::write(&csv, "a,b\n1,2\n").unwrap();
     let e = cstrctl::offline::run_plot::run(&csv, &out, None, None).unwrap_err().to_string();
     assert!(e.contains("no column \"scheduled_ns\""), "{e}");
+}
+
+/// Issue 21 point 4: a recording with a set-point change and a manual period is drawn with the
+/// set point in force as a step and the manual period shaded in every panel of control.svg.
+#[test]
+fn plot_draws_the_set_point_in_force_and_shades_the_manual_period() {
+    const MS: u64 = 1_000_000;
+    let ops = [
+        (400 * MS, Request::Setpoint { temperature_k: 455.0, ramp_k_per_min: None }),
+        (1000 * MS, Request::Manual { u_cal_cm2_s_k: 3e-4 }),
+        (1400 * MS, Request::Auto),
+    ];
+    let run = record(2000, RecorderSpec::default(), false, true, &ops);
+    let out = run.dir.path().join("plot");
+    let key = run.dir.path().join("key");
+    std::fs::write(&key, KEY).unwrap();
+    cstrctl::offline::run_plot::run(&run.dir.path().join("rec"), &out, None, Some(&key)).unwrap();
+    let svg = std::fs::read_to_string(out.join("control.svg")).unwrap();
+    assert!(svg.contains("T^d (set point in force)") && svg.contains("manual U (operator)"));
+    assert!(svg_has_vertical_set_point_dash(&svg), "the set point is not drawn as a step");
+    // One band per panel (T, its close-up if any, c, U (one or two panels), β, fail-safe) and
+    // the legend's swatch; each band 0.4 s of the 2 s run wide, at 1.0 s.
+    // A band in every panel (T and its close-up if any, c, U, β, fail-safe) and the legend's
+    // swatch (twice as opaque); each band at 1.0–1.4 s of the 2 s run, in the 673 px of the
+    // plot area (78 to 751 px), the same in every panel.
+    let all = svg_rects(&svg, "#56B4E9");
+    let bands: Vec<(f64, f64)> =
+        all.iter().copied().filter(|b| b.1 > 0.15 * 673.0 && b.1 < 0.25 * 673.0).collect();
+    assert!(bands.len() >= 5 && bands.len() + 1 == all.len(), "{all:?}");
+    assert!(bands.iter().all(|b| *b == bands[0]), "{bands:?}");
+    assert!((bands[0].0 - (78.0 + 0.5 * 673.0)).abs() < 0.02 * 673.0, "{bands:?}");
 }
 
 #[test]

@@ -179,3 +179,43 @@ pub fn fail_keeping(dir: tempfile::TempDir, msg: &str) -> ! {
     let kept = dir.keep();
     panic!("{msg}; outputs kept in {}", kept.display());
 }
+
+fn svg_attr(el: &str, name: &str) -> Option<String> {
+    let at = el.find(&format!(" {name}=\""))? + name.len() + 3;
+    Some(el[at..].split('"').next()?.to_string())
+}
+
+/// The (x, width) of each `<rect>` of `fill` in an SVG figure: a shaded band of
+/// `cstrctl::offline::plot` (manual "#56B4E9", fail-safe "#E69F00") or its legend swatch.
+pub fn svg_rects(svg: &str, fill: &str) -> Vec<(f64, f64)> {
+    svg.split("<rect")
+        .skip(1)
+        .filter(|el| svg_attr(el, "fill").as_deref() == Some(fill))
+        .filter_map(|el| {
+            Some((svg_attr(el, "x")?.parse().ok()?, svg_attr(el, "width")?.parse().ok()?))
+        })
+        .collect()
+}
+
+/// The figure has a vertical dash of a set point (black, 2 px wide: no other line is): a set
+/// point drawn as a step.
+pub fn svg_has_vertical_set_point_dash(svg: &str) -> bool {
+    svg.split("<polyline").skip(1).any(|el| {
+        if svg_attr(el, "stroke").as_deref() != Some("#000000")
+            || svg_attr(el, "stroke-width").as_deref() != Some("2")
+        {
+            return false;
+        }
+        let pts: Vec<(i64, i64)> = svg_attr(el, "points")
+            .unwrap_or_default()
+            .split_whitespace()
+            .filter_map(|p| {
+                let (x, y) = p.split_once(',')?;
+                Some((x.parse().ok()?, y.parse().ok()?))
+            })
+            .collect();
+        pts.len() >= 2
+            && pts.iter().all(|p| p.0 == pts[0].0)
+            && pts.iter().any(|p| (p.1 - pts[0].1).abs() >= 3)
+    })
+}
