@@ -457,8 +457,10 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_still_converges() {
 
 /// Mixed protocol versions as two real processes: a version-1 plant with a controller on
 /// `auto` (which speaks version 2), and the reverse. Each converges like the main job, says
-/// which version its peer speaks, and at most the first datagram or two of the `auto` side
-/// are refused by the version-1 side (as `version`).
+/// which version its peer speaks, and only the `auto` side's datagrams sent before it first
+/// heard its peer are refused by the version-1 side (as `version`). How many those are
+/// depends on how the two processes' start-ups interleave on a loaded machine (3 seen at
+/// load 15), so the bound is a small share of the run, not a count of datagrams.
 #[test]
 fn mixed_protocol_versions_converge_with_the_newer_side_on_auto() {
     let _serial = serial();
@@ -481,6 +483,7 @@ fn mixed_protocol_versions_converge_with_the_newer_side_on_auto() {
         let n = |v: &Value| v.as_f64().unwrap_or(0.0);
         let version = n(&p["commands_rejected_by_reason"]["version"])
             + n(&k["rejected_by_reason"]["version"]);
-        assert!(version <= 2.0, "{name}: {version} refused as version: {p} {k}");
+        let sent = n(&p["datagrams_sent"]).max(n(&k["commands"]));
+        assert!(version <= 0.01 * sent, "{name}: {version} refused as version: {p} {k}");
     }
 }
