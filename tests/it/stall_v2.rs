@@ -8,7 +8,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use crate::support::{EXE, HIL_TIME_SCALE, T_DESIRED_K, serial, shipped_filter};
+use crate::support::{EXE, T_DESIRED_K, serial, shipped_filter};
 use cstrctl::core::plant::PlantMode;
 use cstrctl::hil::{spawn_with_fd, terminate};
 use cstrctl::offline::metrics::SETTLING_BAND_K;
@@ -16,8 +16,16 @@ use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
 /// The plant's command timeout (wall), ms: `cstrctl hil`'s default. The 300 ms and 2 s stops
-/// pass it, so the plant goes to its own fail-safe U and says so in the read-back.
+/// pass it, so the plant goes to its own fail-safe U and says so in the read-back; the shorter
+/// ones do not.
 const COMMAND_TIMEOUT_MS: u64 = 200;
+
+/// Plant seconds per wall second: slower than the other HIL tests' `HIL_TIME_SCALE` (25). At
+/// ×25 a scheduling delay of 60 ms of either process on a busy machine holds U at a bound for
+/// 1.5 s of plant time, which moves T by 1 K (0.6 K/s at a bound) and reads as not settled
+/// long after the stop (CI saw it at 465 s). At ×5 that takes a 300 ms delay, past the
+/// plant's command timeout, which would show as a second plant timeout.
+const TIME_SCALE: f64 = 5.0;
 
 /// Plant time of the stop and the end of the run, s.
 const STOP_AT_S: f64 = 300.0;
@@ -35,6 +43,9 @@ struct Outcome {
     plant: Value,
     fail_safe_rows: usize,
     command_gap_logged: bool,
+    /// T, the U applied and the plant's mode every 5 s of plant time from 5 s before the
+    /// stop, and the controller's lines after it: what a failure's message shows.
+    trace: String,
     dir: tempfile::TempDir,
 }
 
@@ -44,11 +55,12 @@ fn run_case(stop_ms: u64) -> Outcome {
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
     // The plant's fail-safe U is U^d (the open-loop steady state at T^d), not maximum cooling:
-    // the 2 s stop is 50 s of plant time at HIL_TIME_SCALE, and maximum cooling for that long
-    // quenches this reactor past re-ignition (hil.rs, the killed controller's test), which no
-    // controller can undo. What is tested is that the filter sees the change of U.
+    // maximum cooling held for tens of seconds of plant time quenches this reactor past
+    // re-ignition (hil.rs, the killed controller's test), which no controller can undo, and the
+    // stop should be tested at any time scale. What is tested is that the filter sees the
+    // change of U.
     let plant_cfg = json!({
-        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": HIL_TIME_SCALE,
+        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": TIME_SCALE,
         "duration_s": DURATION_S, "command_timeout_ms": COMMAND_TIMEOUT_MS,
         "fail_safe_u_cal_cm2_s_k": 5e-4, "protocol": { "version": 2 },
         "record_path": d.join("plant.csv"), "summary_path": d.join("plant.json"),
@@ -56,7 +68,7 @@ fn run_case(stop_ms: u64) -> Outcome {
     std::fs::write(d.join("plant-config.json"), plant_cfg.to_string()).unwrap();
     let ctl_cfg = json!({
         "listen": "fd:3", "plant": plant_addr.to_string(),
-        "period_us": (0.1 / HIL_TIME_SCALE * 1e6) as u64,
+        "period_us": (0.1 / TIME_SCALE * 1e6) as u64,
         "sample_timeout_ms": 200, "plant_command_timeout_ms": COMMAND_TIMEOUT_MS,
         "protocol": { "version": 2 }, "filter": shipped_filter(),
         "stats_path": d.join("stats.json"), "stats_interval_s": 1.0,
@@ -76,7 +88,7 @@ fn run_case(stop_ms: u64) -> Outcome {
         &d.join("plant.log"),
     )
     .unwrap();
-    std::thread::sleep(Duration::from_secs_f64(STOP_AT_S / HIL_TIME_SCALE));
+    std::thread::sleep(Duration::from_secs_f64(STOP_AT_S / TIME_SCALE));
     let pid = ctrl.id() as libc::pid_t;
     // SAFETY: signals to our own child.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
@@ -106,6 +118,18 @@ fn run_case(stop_ms: u64) -> Outcome {
     };
     let command_gap_logged =
         log.lines().any(|l| l.contains("filter_event") && l.contains("command_gap"));
+    let mut trace: String = rec
+        .iter()
+        .filter(|r| r.t_s >= STOP_AT_S - 5.0 && (r.t_s * 10.0).round() as u64 % 50 == 0)
+        .map(|r| {
+            format!(
+                "{:.0}s {:.2}K {:.1e} {:?}; ",
+                r.t_s, r.temperature_k, r.u_cal_cm2_s_k, r.plant_mode
+            )
+        })
+        .collect();
+    let human = log.lines().filter(|l| l.contains("cstrctl::human") || l.contains("WARN"));
+    trace.extend(human.skip(10).map(|l| format!("\n{}", l.chars().take(260).collect::<String>())));
     Outcome {
         stop_ms,
         final_error_k,
@@ -114,6 +138,7 @@ fn run_case(stop_ms: u64) -> Outcome {
         plant,
         fail_safe_rows,
         command_gap_logged,
+        trace,
         dir,
     }
 }
@@ -121,7 +146,7 @@ fn run_case(stop_ms: u64) -> Outcome {
 #[test]
 fn a_stopped_version_2_controller_settles_again_without_a_covariance_restart() {
     let _serial = serial();
-    // In parallel: five pairs of processes for 20 s of wall time rather than 100 s.
+    // In parallel: five pairs of processes for 100 s of wall time rather than 500 s.
     let runs: Vec<_> = [30u64, 50, 100, 300, 2000]
         .into_iter()
         .map(|ms| std::thread::spawn(move || run_case(ms)))
@@ -172,8 +197,8 @@ fn a_stopped_version_2_controller_settles_again_without_a_covariance_restart() {
         }
     }
     if let Some((ms, _)) = failures.first() {
-        let msg = format!("{failures:?}");
         let o = outcomes.into_iter().find(|o| o.stop_ms == *ms).unwrap();
+        let msg = format!("{failures:?}\nthe {ms} ms run: {}\n{}", o.stats, o.trace);
         crate::support::fail_keeping(o.dir, &msg);
     }
 }
