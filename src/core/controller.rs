@@ -206,6 +206,9 @@ pub struct CoreCounters {
     pub implausible_stamps: u64,
     /// The version of the plant's last accepted sample (None: none yet).
     pub peer_version: Option<u8>,
+    /// Commands produced before the plant's first accepted sample: on `auto` these go out in
+    /// version 2, and a version-1 plant refuses them (as `version`); no later one.
+    pub commands_before_peer: u64,
     /// Samples that carried the plant's read-back (version 2).
     pub readback_samples: u64,
     /// What the plant last said it does with U (version 2; None: never said).
@@ -1035,6 +1038,7 @@ impl ControllerCore {
         };
         self.cmd_seq += 1;
         self.counters.commands += 1;
+        self.counters.commands_before_peer += u64::from(self.negotiation.peer().is_none());
         self.counters.actuator = law.actuator.counts;
         Command {
             seq: self.cmd_seq,
@@ -1078,6 +1082,7 @@ impl ControllerCore {
     pub fn shutdown_command(&mut self) -> Command {
         self.cmd_seq += 1;
         self.counters.commands += 1;
+        self.counters.commands_before_peer += u64::from(self.negotiation.peer().is_none());
         Command {
             seq: self.cmd_seq,
             reply_to: self.stream.last.map_or(0, |l| l.seq),

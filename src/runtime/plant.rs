@@ -231,6 +231,10 @@ pub struct PlantSummary {
     pub samples: u64,
     /// Datagrams sent (after faults).
     pub datagrams_sent: u64,
+    /// Samples made before the controller's first accepted command (on `auto`: in version 2,
+    /// which a version-1 controller refuses).
+    #[serde(default)]
+    pub samples_before_peer: u64,
     /// Samples dropped by fault injection.
     pub faults_dropped: u64,
     /// Samples duplicated.
@@ -311,6 +315,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let mut rtt = crate::runtime::stats::latency_histogram();
     let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
     let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
+    let mut samples_before_peer = 0u64;
     let mut buf = [0u8; MAX_DATAGRAM + 1];
     let send = |socket: &UdpSocket, b: &[u8], sent: &mut u64, errors: &mut u64| {
         if socket.send_to(b, cfg.controller).is_ok() {
@@ -404,6 +409,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
         let sample = core.make_sample(now, os::realtime_now_unix_ns());
         let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
         p.len = core.encode_sample(&sample, key.as_ref(), &mut p.buf);
+        samples_before_peer += u64::from(core.peer_version().is_none());
         if core.peer_version() != peer_version {
             peer_version = core.peer_version();
             tracing::info!(
@@ -446,6 +452,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let summary = PlantSummary {
         samples: k,
         datagrams_sent: sent,
+        samples_before_peer,
         faults_dropped: fc.dropped,
         faults_duplicated: fc.duplicated,
         faults_reordered: fc.reordered,

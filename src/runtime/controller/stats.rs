@@ -107,6 +107,10 @@ pub struct Report {
     /// The protocol version of the plant's last accepted sample (null: none yet).
     #[serde(default)]
     pub peer_version: Option<u8>,
+    /// Commands sent before the plant's first accepted sample (on `auto`: in version 2, which a
+    /// version-1 plant refuses).
+    #[serde(default)]
+    pub commands_before_peer: u64,
     /// Samples that carried the plant's read-back (version 2).
     #[serde(default)]
     pub readback_samples: u64,
@@ -360,6 +364,7 @@ impl Stats {
             command_gaps: c.command_gaps,
             implausible_stamps: c.implausible_stamps,
             peer_version: c.peer_version,
+            commands_before_peer: c.commands_before_peer,
             readback_samples: c.readback_samples,
             plant_mode_changes: c.plant_mode_changes,
             actuator_mismatches: c.actuator_mismatches,
