@@ -74,6 +74,10 @@ pub struct HilCase {
     pub controller: Report,
     /// The replay of the controller's flight recording (None: not recording).
     pub replay: Option<crate::offline::replay::Check>,
+    /// Per accepted set-point change of the operator schedule: the settling time after it, as
+    /// `sim` reports it (`metrics::settling_after`), s; None: it never settled before the next.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub setpoint_settling_s: Vec<Option<f64>>,
     /// The scenario's operator commands, as sent through the control socket.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub operator: Vec<SentCommand>,
@@ -290,9 +294,7 @@ pub fn run_case(exe: &Path, case: &CaseSpec, dir: &Path) -> Result<HilCase> {
             dir.join("controller.log").display()
         );
     }
-    let mut summary = summarize_case(case, &cfgs, dir)?;
-    summary.operator = operator;
-    Ok(summary)
+    summarize_case(case, &cfgs, dir, operator)
 }
 
 /// The plant's record as metric points.
@@ -310,8 +312,8 @@ pub fn read_plant_record(
                 x: [x[0], x[1]],
                 temperature_k: r.temperature_k,
                 u: r.u_cal_cm2_s_k,
-                // The plant's record has no set point: the design point's (a schedule's set
-                // points are not applied in hil yet).
+                // The plant's record has no set point: the design point's, moved by
+                // `apply_setpoints` where a schedule changed it.
                 setpoint_k: model.scales.t_d,
                 x_desired: [0.0; 2],
             };
@@ -320,11 +322,53 @@ pub fn read_plant_record(
         .collect())
 }
 
-fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<HilCase> {
+/// Give each point of the plant's record the set point in force: the design point until the
+/// first accepted `setpoint` command, then each from the plant time it was sent at, ramped by
+/// the rule the core follows (`SetpointState`, advanced at each sample). The loop applies a
+/// command at its next tick, so the set point here leads the controller's by at most a sample.
+pub fn apply_setpoints(
+    record: &mut [(Point, f64, String)],
+    commands: &[SentCommand],
+    model: &crate::core::model::cstr::Cstr,
+) {
+    use crate::core::operator::{SetpointState, steady_state_at};
+    let mut steps = commands
+        .iter()
+        .filter(|c| c.reply.ok)
+        .filter_map(|c| match c.request {
+            WireRequest::Setpoint { temperature_k, ramp_k_per_min } => {
+                Some((c.sent_at_plant_s, steady_state_at(model, temperature_k)?, ramp_k_per_min))
+            }
+            _ => None,
+        })
+        .peekable();
+    let mut sp = SetpointState::design(model);
+    for (p, _, _) in record.iter_mut() {
+        while let Some((_, target, ramp)) = steps.next_if(|s| s.0 <= p.t_s) {
+            sp.aim(target, ramp.unwrap_or(0.0), Some(p.t_s));
+        }
+        sp.advance(model, p.t_s);
+        p.setpoint_k = sp.current.temperature_k;
+        p.x_desired = [sp.current.x[0], sp.current.x[1]];
+    }
+}
+
+fn summarize_case(
+    case: &CaseSpec,
+    cfgs: &CaseConfigs,
+    dir: &Path,
+    operator: Vec<SentCommand>,
+) -> Result<HilCase> {
     let model = case.plant.physical.groups();
-    let record = read_plant_record(&dir.join("plant.csv"), &model)?;
+    let mut record = read_plant_record(&dir.join("plant.csv"), &model)?;
+    apply_setpoints(&mut record, &operator, &model);
     let points: Vec<Point> = record.iter().map(|r| r.0).collect();
     let mut control = metrics::control_figures(&points, model.scales.residence_time_s);
+    let changes: Vec<f64> = operator
+        .iter()
+        .filter(|c| c.reply.ok && matches!(c.request, WireRequest::Setpoint { .. }))
+        .map(|c| c.sent_at_plant_s)
+        .collect();
     // The plant's record starts after the controller's first command: changes of U are
     // counted from U^d, where the plant starts, by the one rule the figures and the
     // controller's `u_changes` use.
@@ -374,7 +418,8 @@ fn summarize_case(case: &CaseSpec, cfgs: &CaseConfigs, dir: &Path) -> Result<Hil
         plant,
         controller,
         replay,
-        operator: Vec::new(),
+        setpoint_settling_s: metrics::settling_after(&points, &changes),
+        operator,
     })
 }
 
@@ -565,5 +610,70 @@ pub fn table(cases: &[HilCase]) -> String {
             t.round_trip_us.p50,
         );
     }
+    for c in cases.iter().filter(|c| !c.setpoint_settling_s.is_empty()) {
+        let each: Vec<String> = c
+            .setpoint_settling_s
+            .iter()
+            .map(|t| t.map_or("never".into(), |x| format!("{x:.1} s")))
+            .collect();
+        let _ =
+            writeln!(s, "{}: settled after each set-point change in {}", c.name, each.join(", "));
+    }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::model::cstr::Cstr;
+
+    fn sent(at_s: f64, request: WireRequest, ok: bool) -> SentCommand {
+        let reply = serde_json::from_value(serde_json::json!({ "ok": ok })).unwrap();
+        SentCommand { at_s, sent_at_plant_s: at_s, request, reply }
+    }
+
+    fn record(model: &Cstr, until_s: f64) -> Vec<(Point, f64, String)> {
+        (0..=(until_s * 10.0) as usize)
+            .map(|k| {
+                let t_s = k as f64 * 0.1;
+                let p = Point {
+                    t_s,
+                    x: [0.0; 2],
+                    temperature_k: model.scales.t_d,
+                    u: 0.0,
+                    setpoint_k: model.scales.t_d,
+                    x_desired: [0.0; 2],
+                };
+                (p, 0.0, String::new())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_set_point_in_force_follows_the_accepted_commands_and_their_ramps() {
+        let model = crate::core::model::cstr::CstrPhysical::default().groups();
+        let t_d = model.scales.t_d;
+        let mut rec = record(&model, 100.0);
+        let set =
+            |t: f64, r: Option<f64>| WireRequest::Setpoint { temperature_k: t, ramp_k_per_min: r };
+        let commands = [
+            sent(10.0, set(450.0, None), true),
+            // Refused: no change.
+            sent(20.0, set(480.0, None), false),
+            sent(30.0, WireRequest::Auto, true),
+            // 6 K/min from 450 K back to T^d (10.91 K): 109.1 s, past the record's end.
+            sent(50.0, set(t_d, Some(6.0)), true),
+        ];
+        apply_setpoints(&mut rec, &commands, &model);
+        let at = |t: f64| rec.iter().find(|r| (r.0.t_s - t).abs() < 1e-9).unwrap().0;
+        assert_eq!(at(9.9).setpoint_k, t_d);
+        assert_eq!(at(9.9).x_desired, [0.0; 2]);
+        assert_eq!(at(10.0).setpoint_k, 450.0);
+        let x = crate::core::operator::steady_state_at(&model, 450.0).unwrap().x;
+        assert_eq!(at(40.0).x_desired, [x[0], x[1]]);
+        assert_eq!(at(40.0).setpoint_k, 450.0);
+        // 50 s of a 6 K/min ramp: 5 K up, within a sample's step of 0.01 K.
+        assert!((at(100.0).setpoint_k - 455.0).abs() < 0.011, "{:?}", at(100.0));
+        assert!(at(100.0).setpoint_k > at(75.0).setpoint_k && at(75.0).setpoint_k > 450.0);
+    }
 }

@@ -504,3 +504,39 @@ fn mixed_protocol_versions_converge_with_the_newer_side_on_auto() {
         assert!(ok > 2000.0, "{name}: {ok} accepted: {p} {k}");
     }
 }
+
+/// `cstrctl hil --scenario setpoint-change`: the figures are against the set point in force
+/// (the schedule's commands as the controller accepted them), as `sim`'s are, so the two
+/// agree: both changes settle, and the ISE is near the in-process run's of the same case.
+/// Against the design point alone, the 150 s at 450 K would count as a 10.9 K error.
+#[test]
+fn a_hil_run_with_set_point_changes_is_measured_against_the_set_point_in_force() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let run = |cmd: &str| {
+        let mut c = Command::new(EXE);
+        c.args([cmd, "--scenario", "setpoint-change", "--out"]).arg(d.join(cmd));
+        if cmd == "hil" {
+            c.args(["--case", "shipped-law"]);
+        }
+        let out = c.output().unwrap();
+        assert!(out.status.success(), "{cmd}: {}", String::from_utf8_lossy(&out.stderr));
+        let s: Value = serde_json::from_str(
+            &std::fs::read_to_string(d.join(cmd).join("summary.json")).unwrap(),
+        )
+        .unwrap();
+        let cases = s["cases"].as_array().unwrap();
+        cases.iter().find(|c| c["name"] == "shipped-law").unwrap().clone()
+    };
+    let (hil, sim) = (run("hil"), run("sim"));
+    let settled = hil["setpoint_settling_s"].as_array().unwrap();
+    assert_eq!(settled.len(), 2, "{hil}");
+    assert!(settled.iter().all(|t| t.as_f64().is_some_and(|t| t < 100.0)), "{settled:?}");
+    // Real processes are not the simulation (noise seeds and timing differ: 0.00099 against
+    // 0.00093 measured on 2026-12-17), but within a factor of 2 of it; the design point's
+    // error over 250–400 s alone would be far above.
+    let (h, s) = (f(&hil["ise"]), f(&sim["ise"]));
+    assert!(h < 2.0 * s && h > 0.5 * s, "hil ISE {h}, sim ISE {s}");
+    assert!(f(&hil["final_mean_abs_temperature_error_k"]) < 1.0, "{hil}");
+}
