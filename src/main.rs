@@ -304,7 +304,16 @@ fn command(command: Command) -> Result<ExitCode> {
                 signal_hook::flag::register(sig, stop.clone())
                     .context("installing signal handlers")?;
             }
-            cstrctl::runtime::plant::run(&cfg, socket, stop)?;
+            // Bound before the plant starts: an address in use stops the start.
+            let publish = match cstrctl::runtime::http::bind(&cfg.http)? {
+                Some(bound) => {
+                    let (tx, rx) = cstrctl::runtime::plant::publisher();
+                    plant_http(bound, cstrctl::runtime::http::Router::plant(rx, cfg.clone()))?;
+                    Some(tx)
+                }
+                None => None,
+            };
+            cstrctl::runtime::plant::run(&cfg, socket, stop, publish)?;
         }
         Command::Controller { config } => {
             let setup = ControllerSetup::load(&config)?;
@@ -317,7 +326,15 @@ fn command(command: Command) -> Result<ExitCode> {
                 .build()
                 .context("cannot start the tokio runtime")?;
             let rx = controller_signals(config)?;
-            runtime.block_on(cstrctl::runtime::controller::run(setup, socket, rx, log, hooks))?;
+            let (publisher, published) = cstrctl::runtime::controller::Publisher::new();
+            if let Some(bound) = cstrctl::runtime::http::bind(&cfg.http)? {
+                let router = cstrctl::runtime::http::Router::controller(published, setup.clone());
+                // Ends with the runtime, after the controller has stopped.
+                runtime.spawn(cstrctl::runtime::http::serve(bound, Arc::new(router)));
+            }
+            runtime.block_on(cstrctl::runtime::controller::run(
+                setup, socket, rx, log, hooks, publisher,
+            ))?;
         }
         Command::CheckConfig { file, kind } => {
             // The daemons' wording for a file they cannot read (`ConfigError::Io`).
@@ -383,6 +400,23 @@ fn command(command: Command) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Serve the plant's HTTP endpoint on a thread of its own with a tokio runtime of its own: the
+/// plant's loop is synchronous and must not wait for a client.
+fn plant_http(
+    bound: cstrctl::runtime::http::Bound,
+    router: cstrctl::runtime::http::Router,
+) -> Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the tokio runtime of the HTTP endpoint")?;
+    std::thread::Builder::new()
+        .name("cstrctl-http".into())
+        .spawn(move || runtime.block_on(cstrctl::runtime::http::serve(bound, Arc::new(router))))
+        .context("cannot start the HTTP endpoint's thread")?;
+    Ok(())
 }
 
 /// The controller's signals as daemon events, from a thread of their own: SIGTERM and SIGINT

@@ -15,6 +15,7 @@
 //! - [`alloc_count`]: the counting allocator that shows the loop allocates nothing.
 //! - [`controller`]: the controller daemon: config, real-time loop, stats.
 //! - [`plant`]: the plant simulator daemon.
+//! - [`http`]: both daemons' HTTP endpoint (`/metrics`), off the real-time thread.
 //! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock.
 //! - [`recorder`]: the flight recorder: the real-time end (a wait-free queue), the writer
 //!   thread and the files (names, listing, reading); the format itself is
@@ -25,6 +26,7 @@ pub mod clock;
 pub mod closed_loop;
 pub mod controller;
 pub mod files;
+pub mod http;
 pub mod human;
 pub mod net;
 pub mod os;

@@ -59,6 +59,68 @@ impl std::fmt::Display for Endpoint {
     }
 }
 
+/// Config `http` of either daemon: the HTTP endpoint (`runtime::http`: `/metrics`, and the
+/// routes added there). Off unless `listen` is set (docs/CONFIG.md says why).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HttpSpec {
+    /// `IP:port` to serve on; null: no endpoint.
+    pub listen: Option<SocketAddr>,
+    /// The `reactor` label of every metric: which reactor this daemon belongs to.
+    pub reactor: String,
+    /// Connections served at once; one more is closed at once with a 503.
+    pub max_connections: usize,
+    /// A request's header must have arrived this long after its first byte, or after the
+    /// connection opened, s.
+    pub header_timeout_s: f64,
+    /// A connection on which nothing could be read or written for this long is closed, s:
+    /// an idle keep-alive, a client that does not read its reply, a stream that stalls.
+    pub idle_timeout_s: f64,
+    /// Requests on one connection before it is closed (keep-alive bounded).
+    pub max_requests_per_connection: u64,
+}
+
+impl Default for HttpSpec {
+    fn default() -> Self {
+        HttpSpec {
+            listen: None,
+            reactor: "default".into(),
+            max_connections: 16,
+            header_timeout_s: 5.0,
+            idle_timeout_s: 30.0,
+            max_requests_per_connection: 1000,
+        }
+    }
+}
+
+impl HttpSpec {
+    /// Check the fields.
+    pub fn validate(&self, v: &mut crate::core::config::Validator) {
+        if let Some(a) = self.listen
+            && a.port() == 0
+            && !a.ip().is_loopback()
+        {
+            v.fail("http.listen", a, "an IP:port with a port (0 only on a loopback address)");
+        }
+        let r = &self.reactor;
+        if r.is_empty()
+            || r.len() > 64
+            || !r.chars().all(|c| c.is_ascii_alphanumeric() || "-_.@".contains(c))
+        {
+            v.fail("http.reactor", r, "1 to 64 characters of A-Z, a-z, 0-9, -, _, . and @");
+        }
+        v.int_range("http.max_connections", self.max_connections as u64, 1, 1024);
+        v.range("http.header_timeout_s", self.header_timeout_s, 0.1, 60.0);
+        v.range("http.idle_timeout_s", self.idle_timeout_s, 0.1, 3600.0);
+        v.int_range(
+            "http.max_requests_per_connection",
+            self.max_requests_per_connection,
+            1,
+            1_000_000,
+        );
+    }
+}
+
 /// A socket could not be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {

@@ -74,6 +74,8 @@ pub struct PlantConfig {
     /// Real-time options of the plant's thread (same fields as the controller's `rt`; the
     /// plant's own timing drives the sample stream a HIL run measures).
     pub rt: crate::runtime::os::RtSpec,
+    /// The HTTP endpoint (`/metrics`; `runtime::http`, docs/OPERATING.md); off by default.
+    pub http: crate::runtime::net::HttpSpec,
 }
 
 impl Default for PlantConfig {
@@ -103,6 +105,7 @@ impl Default for PlantConfig {
                 prefault_stack_kib: 0,
                 ..crate::runtime::os::RtSpec::default()
             },
+            http: crate::runtime::net::HttpSpec::default(),
         }
     }
 }
@@ -183,6 +186,7 @@ impl PlantConfig {
         self.faults.validate(&mut v, "faults.");
         self.log.validate(&mut v);
         self.rt.validate(&mut v);
+        self.http.validate(&mut v);
         if self.rt.spin_us != 0 {
             v.fail("rt.spin_us", self.rt.spin_us, "0 (only the controller's loop spins)");
         }
@@ -267,6 +271,63 @@ pub struct PlantSummary {
     pub time_scale: f64,
 }
 
+/// The plant's state and counters for observers off its loop (the HTTP endpoint,
+/// `runtime::http`): `Copy`, pushed once per sample through a wait-free queue.
+#[derive(Debug, Clone, Copy)]
+pub struct PlantView {
+    /// The core's counters.
+    pub counters: crate::core::plant::PlantCounters,
+    /// Samples produced (before faults).
+    pub samples: u64,
+    /// Datagrams sent (after faults).
+    pub datagrams_sent: u64,
+    /// Send errors.
+    pub send_errors: u64,
+    /// Samples sent later than their slot by more than one period.
+    pub late_samples: u64,
+    /// Plant time, s.
+    pub plant_time_s: f64,
+    /// True temperature, K.
+    pub temperature_k: f64,
+    /// True concentration, mol/cm³.
+    pub c_mol_cm3: f64,
+    /// The temperature last sent (with its noise), K.
+    pub measured_temperature_k: f64,
+    /// U in force, cal/(cm² s K).
+    pub u_cal_cm2_s_k: f64,
+    /// Why that U.
+    pub mode: PlantMode,
+    /// Sample sent → first command answering it received.
+    pub round_trip: crate::runtime::stats::Buckets,
+}
+
+/// The plant loop's end of the observers' queue ([`publisher`]).
+#[derive(Debug)]
+pub struct PlantPublisher(rtrb::Producer<PlantView>);
+
+/// The observers' end: the newest [`PlantView`] the plant pushed.
+#[derive(Debug)]
+pub struct PlantPublished(std::sync::Mutex<(rtrb::Consumer<PlantView>, Option<PlantView>)>);
+
+/// A queue from the plant's loop to observers.
+pub fn publisher() -> (PlantPublisher, PlantPublished) {
+    // A few slots: an observer reads only the newest; a full queue skips a push, never waits.
+    let (tx, rx) = rtrb::RingBuffer::new(8);
+    (PlantPublisher(tx), PlantPublished(std::sync::Mutex::new((rx, None))))
+}
+
+impl PlantPublished {
+    /// The newest view (None before the first sample).
+    pub fn newest(&self) -> Option<PlantView> {
+        let mut g = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let (rx, newest) = &mut *g;
+        while let Ok(v) = rx.pop() {
+            *newest = Some(v);
+        }
+        *newest
+    }
+}
+
 /// One encoded sample (held back or delayed by the fault injector).
 #[derive(Debug, Clone, Copy)]
 struct Pending {
@@ -275,7 +336,13 @@ struct Pending {
 }
 
 /// Run the plant on a bound socket until the duration is reached or `stop` is set.
-pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Result<PlantSummary> {
+/// `publish`: where observers (the HTTP endpoint) get the plant's state, once per sample.
+pub fn run(
+    cfg: &PlantConfig,
+    socket: UdpSocket,
+    stop: Arc<AtomicBool>,
+    mut publish: Option<PlantPublisher>,
+) -> Result<PlantSummary> {
     let model = cfg.plant.physical.groups();
     let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
     let applied = cfg
@@ -309,6 +376,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
     let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
     let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
     let mut rtt = crate::runtime::stats::latency_histogram();
+    let mut rtt_buckets = crate::runtime::stats::Buckets::default();
     let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
     let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
     let mut buf = [0u8; MAX_DATAGRAM + 1];
@@ -360,6 +428,7 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
                     let was = core.mode();
                     if let Ok(Some(r)) = core.handle_datagram(&buf[..n], src, now, t) {
                         rtt.saturating_record(r.max(1));
+                        rtt_buckets.record(r.max(1));
                     }
                     if was == PlantMode::TimedOut && core.mode() == PlantMode::Commanded {
                         tracing::warn!(
@@ -434,6 +503,24 @@ pub fn run(cfg: &PlantConfig, socket: UdpSocket, stop: Arc<AtomicBool>) -> Resul
             // every row before it complete.
             .and_then(|()| w.flush().map_err(csv::Error::from))
             .context("writing the plant record")?;
+        }
+        if let Some(p) = &mut publish {
+            let x = core.state();
+            // A full queue (no observer reading) skips this one.
+            let _ = p.0.push(PlantView {
+                counters: *core.counters(),
+                samples: k + 1,
+                datagrams_sent: sent,
+                send_errors,
+                late_samples: late,
+                plant_time_s: t_k,
+                temperature_k: model.temperature(x[1]),
+                c_mol_cm3: model.concentration(x[0]),
+                measured_temperature_k: sample.temperature_k,
+                u_cal_cm2_s_k: core.u(),
+                mode: core.mode(),
+                round_trip: rtt_buckets,
+            });
         }
         k += 1;
     }

@@ -224,6 +224,8 @@ pub struct ControllerConfig {
     pub recorder: crate::runtime::recorder::RecorderSpec,
     /// The operator's control socket (`super::ctl`, docs/OPERATING.md).
     pub control_socket: super::ctl::ControlSocketSpec,
+    /// The HTTP endpoint (`/metrics`; `runtime::http`, docs/OPERATING.md); off by default.
+    pub http: crate::runtime::net::HttpSpec,
 }
 
 impl Default for ControllerConfig {
@@ -262,6 +264,7 @@ impl Default for ControllerConfig {
             log: crate::runtime::service::LogSpec::default(),
             recorder: crate::runtime::recorder::RecorderSpec::default(),
             control_socket: super::ctl::ControlSocketSpec::default(),
+            http: crate::runtime::net::HttpSpec::default(),
         }
     }
 }
@@ -374,6 +377,7 @@ impl ControllerConfig {
         self.log.validate(&mut v);
         self.recorder.validate(&mut v);
         self.control_socket.validate(&mut v);
+        self.http.validate(&mut v);
         v.finish(file)
     }
 

@@ -346,6 +346,56 @@ fn start_recorder(
     Ok(Some(Recording { tx: Some(tx), reconfigs: reconf_tx, stop, thread }))
 }
 
+/// Latency histograms of every tick record the tokio side drained (those the loop's queue had
+/// room for: the same records as the stats file's percentiles).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Latencies {
+    /// Wakeup latency: how late the loop woke after its scheduled start.
+    pub wakeup: crate::runtime::stats::Buckets,
+    /// Execution time of a tick.
+    pub exec: crate::runtime::stats::Buckets,
+}
+
+/// What the tokio side shows to observers off the loop (the HTTP endpoint, `runtime::http`):
+/// only what the drain of the queues already took, so an observer never reaches the loop.
+#[derive(Debug, Clone)]
+pub struct Published {
+    /// The control socket's board: the newest snapshot and tick record.
+    pub board: tokio::sync::watch::Receiver<ctl::Board>,
+    /// Latency histograms since the start.
+    pub latency: tokio::sync::watch::Receiver<Latencies>,
+}
+
+/// The drain's end of [`Published`]; [`run`] takes it.
+#[derive(Debug)]
+pub struct Publisher {
+    feed: ctl::Feed,
+    board: tokio::sync::watch::Receiver<ctl::Board>,
+    latency_tx: tokio::sync::watch::Sender<Latencies>,
+    latency: Latencies,
+}
+
+impl Publisher {
+    /// A publisher, and the view an observer reads.
+    pub fn new() -> (Publisher, Published) {
+        let (feed, board) = ctl::Feed::new();
+        let (latency_tx, latency) = tokio::sync::watch::channel(Latencies::default());
+        let p = Publisher { feed, board: board.clone(), latency_tx, latency: Latencies::default() };
+        (p, Published { board, latency })
+    }
+
+    fn on_record(&mut self, r: &TickRecord) {
+        self.feed.on_record(r);
+        self.latency.wakeup.record(r.outcome.wakeup_latency_ns.max(1));
+        self.latency.exec.record(r.outcome.exec_ns.max(1));
+    }
+
+    fn publish(&mut self, now_ns: u64) {
+        self.feed.publish(now_ns);
+        self.latency_tx.send_replace(self.latency);
+    }
+}
+
 /// The other ends of a loop's queues and flags.
 #[derive(Debug)]
 pub struct LoopEnds {
@@ -467,6 +517,7 @@ pub async fn run(
     mut events: tokio::sync::mpsc::Receiver<Event>,
     log: crate::runtime::service::LogHandle,
     hooks: Option<TestHooks>,
+    mut publisher: Publisher,
 ) -> Result<Report> {
     let mut setup = setup;
     let cfg = setup.config();
@@ -548,7 +599,7 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
-    let (mut feed, board) = ctl::Feed::new();
+    let board = publisher.board.clone();
     let ctl_server = ctl_bound.map(|b| {
         let path = b.path.clone();
         tracing::info!(
@@ -588,7 +639,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut feed);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut publisher);
                 if thread.is_finished() {
                     break;
                 }
@@ -616,7 +667,7 @@ pub async fn run(
         &model,
         (&mut seen, &mut seen_alarms),
         &mut operator,
-        &mut feed,
+        &mut publisher,
     );
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
@@ -745,11 +796,11 @@ fn drain(
     model: &Cstr,
     (seen, seen_alarms): (&mut CoreCounters, &mut AlarmView),
     operator: &mut operator::Operator,
-    feed: &mut ctl::Feed,
+    publisher: &mut Publisher,
 ) {
     while let Ok(r) = rec.pop() {
         stats.on_record(&r);
-        feed.on_record(&r);
+        publisher.on_record(&r);
         if let Some(w) = operator.on_record(&r) {
             tracing::warn!(sample_timeout = true, "{w}");
         }
@@ -785,10 +836,10 @@ fn drain(
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
-        feed.on_snapshot(&s, now);
+        publisher.feed.on_snapshot(&s, now);
         newest = Some(s);
     }
-    feed.publish(now);
+    publisher.publish(now);
     if let Some(w) = operator.silence(now) {
         tracing::warn!(no_samples = true, "{w}");
         if let Some(s) = &newest {
