@@ -314,6 +314,7 @@ fn start_recorder(
     cfg: &ControllerConfig,
     key: Option<&Key>,
     core_start_ns: u64,
+    bytes: Arc<AtomicU64>,
 ) -> Result<Option<Recording>> {
     if !cfg.recorder.enabled {
         return Ok(None);
@@ -335,8 +336,9 @@ fn start_recorder(
         config,
     };
     let dir = cfg.recorder.dir.display().to_string();
-    let thread = crate::runtime::recorder::spawn_writer(setup, rx, reconf_rx, stop.clone())
-        .with_context(|| format!("recorder.dir {dir}: cannot start recording"))?;
+    let thread =
+        crate::runtime::recorder::spawn_writer_counted(setup, rx, reconf_rx, stop.clone(), bytes)
+            .with_context(|| format!("recorder.dir {dir}: cannot start recording"))?;
     tracing::info!(
         dir,
         max_file_bytes = cfg.recorder.max_file_bytes,
@@ -346,14 +348,17 @@ fn start_recorder(
     Ok(Some(Recording { tx: Some(tx), reconfigs: reconf_tx, stop, thread }))
 }
 
-/// Latency histograms of every tick record the tokio side drained (those the loop's queue had
-/// room for: the same records as the stats file's percentiles).
+/// What the tokio side counts from every tick record it drained (those the loop's queue had
+/// room for: the records the stats file's percentiles come from).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct Latencies {
+pub struct Tallies {
     /// Wakeup latency: how late the loop woke after its scheduled start.
     pub wakeup: crate::runtime::stats::Buckets,
     /// Execution time of a tick.
     pub exec: crate::runtime::stats::Buckets,
+    /// Entries into each fail-safe reason (`FailSafeReason::ALL`'s order), the start's
+    /// `no_samples` included: a reason's bit rising from one record to the next.
+    pub fail_safe_entries: [u64; FailSafeReason::ALL.len()],
 }
 
 /// What the tokio side shows to observers off the loop (the HTTP endpoint, `runtime::http`):
@@ -362,8 +367,10 @@ pub struct Latencies {
 pub struct Published {
     /// The control socket's board: the newest snapshot and tick record.
     pub board: tokio::sync::watch::Receiver<ctl::Board>,
-    /// Latency histograms since the start.
-    pub latency: tokio::sync::watch::Receiver<Latencies>,
+    /// Counts from the tick records since the start.
+    pub tallies: tokio::sync::watch::Receiver<Tallies>,
+    /// Bytes the flight recorder has written (0 without one).
+    pub recorder_bytes: Arc<AtomicU64>,
 }
 
 /// The drain's end of [`Published`]; [`run`] takes it.
@@ -371,28 +378,47 @@ pub struct Published {
 pub struct Publisher {
     feed: ctl::Feed,
     board: tokio::sync::watch::Receiver<ctl::Board>,
-    latency_tx: tokio::sync::watch::Sender<Latencies>,
-    latency: Latencies,
+    tallies_tx: tokio::sync::watch::Sender<Tallies>,
+    tallies: Tallies,
+    reasons: u8,
+    recorder_bytes: Arc<AtomicU64>,
 }
 
 impl Publisher {
     /// A publisher, and the view an observer reads.
     pub fn new() -> (Publisher, Published) {
         let (feed, board) = ctl::Feed::new();
-        let (latency_tx, latency) = tokio::sync::watch::channel(Latencies::default());
-        let p = Publisher { feed, board: board.clone(), latency_tx, latency: Latencies::default() };
-        (p, Published { board, latency })
+        let (tallies_tx, tallies) = tokio::sync::watch::channel(Tallies::default());
+        let recorder_bytes = Arc::new(AtomicU64::new(0));
+        let p = Publisher {
+            feed,
+            board: board.clone(),
+            tallies_tx,
+            tallies: Tallies::default(),
+            reasons: 0,
+            recorder_bytes: recorder_bytes.clone(),
+        };
+        (p, Published { board, tallies, recorder_bytes })
     }
 
     fn on_record(&mut self, r: &TickRecord) {
         self.feed.on_record(r);
-        self.latency.wakeup.record(r.outcome.wakeup_latency_ns.max(1));
-        self.latency.exec.record(r.outcome.exec_ns.max(1));
+        let t = &mut self.tallies;
+        t.wakeup.record(r.outcome.wakeup_latency_ns.max(1));
+        t.exec.record(r.outcome.exec_ns.max(1));
+        let (was, now) =
+            (FailSafeReasons::from_bits(self.reasons), FailSafeReasons::from_bits(r.reasons));
+        for (i, reason) in FailSafeReason::ALL.into_iter().enumerate() {
+            if now.contains(reason) && !was.contains(reason) {
+                t.fail_safe_entries[i] += 1;
+            }
+        }
+        self.reasons = r.reasons;
     }
 
     fn publish(&mut self, now_ns: u64) {
         self.feed.publish(now_ns);
-        self.latency_tx.send_replace(self.latency);
+        self.tallies_tx.send_replace(self.tallies);
     }
 }
 
@@ -549,7 +575,7 @@ pub async fn run(
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
-    let mut recording = start_recorder(cfg, key.as_ref(), now)?;
+    let mut recording = start_recorder(cfg, key.as_ref(), now, publisher.recorder_bytes.clone())?;
     let runtime_dir = std::env::var_os("RUNTIME_DIRECTORY").map(std::path::PathBuf::from);
     // systemd may list several directories, colon-separated: the first is the unit's own.
     let runtime_dir = runtime_dir

@@ -268,6 +268,20 @@ pub async fn serve(bound: Bound, router: Arc<Router>) {
     tracing::info!(listen = %addr, reactor = router.reactor, "http endpoint listening");
     let slots = Arc::new(tokio::sync::Semaphore::new(spec.max_connections));
     let mut conns = tokio::task::JoinSet::new();
+    if let Source::Plant(_) = &router.source {
+        // The plant's queue holds a few views: taken often, so a push finds room and the
+        // newest is at most this old.
+        let router = router.clone();
+        conns.spawn(async move {
+            let mut every = tokio::time::interval(Duration::from_millis(50));
+            loop {
+                every.tick().await;
+                if let Source::Plant(p) = &router.source {
+                    p.published.newest();
+                }
+            }
+        });
+    }
     let idle = Duration::from_secs_f64(spec.idle_timeout_s);
     let mut builder = hyper::server::conn::http1::Builder::new();
     builder
@@ -276,7 +290,7 @@ pub async fn serve(bound: Bound, router: Arc<Router>) {
         .max_buf_size(MAX_HEADER_BYTES.max(8192))
         .max_headers(MAX_HEADERS)
         .keep_alive(true);
-    let refused = AtomicU64::new(0);
+    let mut refused = 0u64;
     loop {
         // Finished connections are reaped here, so the set stays as large as what is open.
         while conns.try_join_next().is_some() {}
@@ -295,10 +309,10 @@ pub async fn serve(bound: Bound, router: Arc<Router>) {
                 b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\n\
                   content-length: 21\r\nconnection: close\r\n\r\ntoo many connections\n",
             );
-            let n = refused.fetch_add(1, Ordering::Relaxed);
-            if n == 0 || (n + 1).is_power_of_two() {
+            refused += 1;
+            if refused.is_power_of_two() {
                 tracing::warn!(
-                    refused = n + 1,
+                    refused,
                     max_connections = spec.max_connections,
                     "http: connection refused, too many open"
                 );

@@ -50,7 +50,7 @@ pub use files::{
     read_file,
 };
 pub use queue::{RecorderRx, RecorderTx, queue};
-pub use writer::{WriterReport, WriterSetup, spawn_writer};
+pub use writer::{WriterReport, WriterSetup, spawn_writer, spawn_writer_counted};
 
 /// The recorder's configuration (config `recorder`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

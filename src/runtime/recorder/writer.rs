@@ -5,7 +5,7 @@
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -71,6 +71,8 @@ struct Writer {
     config: serde_json::Value,
     payload: Vec<u8>,
     framed: Vec<u8>,
+    /// `report.bytes_written`, for readers while it runs (the HTTP endpoint's metrics).
+    bytes_counter: Arc<AtomicU64>,
 }
 
 impl Writer {
@@ -133,6 +135,7 @@ impl Writer {
         let n = FRAME_LEN + payload.len() as u64;
         f.bytes += n;
         self.report.bytes_written += n;
+        self.bytes_counter.store(self.report.bytes_written, Ordering::Relaxed);
         self.report.records_written += 1;
         Ok(())
     }
@@ -269,9 +272,20 @@ impl Writer {
 /// every [`RETRY`] the next file is tried, and recording goes on there once it can be written.
 pub fn spawn_writer(
     setup: WriterSetup,
+    rx: RecorderRx,
+    reconfigs: std::sync::mpsc::Receiver<serde_json::Value>,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<std::thread::JoinHandle<WriterReport>> {
+    spawn_writer_counted(setup, rx, reconfigs, stop, Arc::default())
+}
+
+/// [`spawn_writer`], keeping `bytes` at the bytes written so far while it runs.
+pub fn spawn_writer_counted(
+    setup: WriterSetup,
     mut rx: RecorderRx,
     reconfigs: std::sync::mpsc::Receiver<serde_json::Value>,
     stop: Arc<AtomicBool>,
+    bytes: Arc<AtomicU64>,
 ) -> std::io::Result<std::thread::JoinHandle<WriterReport>> {
     let config = setup.config.clone();
     let mut w = Writer {
@@ -283,6 +297,7 @@ pub fn spawn_writer(
         config,
         payload: Vec::with_capacity(256),
         framed: Vec::with_capacity(512),
+        bytes_counter: bytes,
     };
     // The first file is opened here, so that a directory that cannot be written is an error
     // at start-up, not a silent loss.
