@@ -28,6 +28,7 @@ mod install;
 mod law;
 mod layers;
 mod messages;
+mod metrics;
 mod model_doc;
 mod newcomer;
 mod no_alloc;

@@ -132,15 +132,13 @@ struct BuildInfo;
 
 impl Collector for BuildInfo {
     fn encode(&self, mut e: DescriptorEncoder) -> fmt::Result {
-        let g = ConstGauge::new(1i64);
         let mut m = e.encode_descriptor(
-            "build_info",
+            "build",
             "The running cstrctl's version (always 1)",
             None,
-            MetricType::Gauge,
+            MetricType::Info,
         )?;
-        g.encode(m.encode_family(&[("version", env!("CARGO_PKG_VERSION"))])?)?;
-        Ok(())
+        m.encode_info(&[("version", env!("CARGO_PKG_VERSION"))])
     }
 }
 
