@@ -129,6 +129,9 @@ struct Installed {
     listen: String,
     peer: String,
     state: String,
+    /// The HTTP endpoint's address (config `http.listen`; None: off) and its `reactor` label.
+    http: Option<String>,
+    reactor: String,
 }
 
 /// The settings `key=` of the `[Service]` section, `%i` expanded.
@@ -183,6 +186,8 @@ fn inspect(doc: &str, root: &Path, unit: &str) -> Installed {
         listen: effective["listen"].as_str().unwrap().to_owned(),
         peer: effective[peer_field].as_str().unwrap().to_owned(),
         state: state.clone(),
+        http: effective["http"]["listen"].as_str().map(str::to_owned),
+        reactor: effective["http"]["reactor"].as_str().unwrap().to_owned(),
     }
 }
 
@@ -213,6 +218,10 @@ fn reactors(units: &[Installed]) -> Result<usize, String> {
     if listens.len() != units.len() {
         return Err("two daemons bind one address".into());
     }
+    let http: Vec<&str> = units.iter().filter_map(|u| u.http.as_deref()).collect();
+    if http.iter().collect::<BTreeSet<_>>().len() != http.len() {
+        return Err("two daemons serve HTTP on one address".into());
+    }
     let states: BTreeSet<&str> = units.iter().map(|u| u.state.as_str()).collect();
     if states.len() != units.len() {
         return Err("two units share a state directory".into());
@@ -233,6 +242,14 @@ fn reactors(units: &[Installed]) -> Result<usize, String> {
         if c.peer != p.listen || p.peer != c.listen {
             return Err(format!("{} and {} do not point at each other", c.unit, p.unit));
         }
+        if c.reactor != p.reactor {
+            return Err(format!("{} and {} label their metrics apart", c.unit, p.unit));
+        }
+    }
+    let labels: BTreeSet<&str> =
+        pairs.values().filter_map(|p| p.0).map(|c| c.reactor.as_str()).collect();
+    if labels.len() != pairs.len() {
+        return Err("two reactors' metrics carry one `reactor` label".into());
     }
     Ok(pairs.len())
 }
