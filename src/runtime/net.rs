@@ -250,6 +250,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn an_http_section_out_of_range_is_refused_naming_the_field_and_the_range() {
+        let check = |h: HttpSpec| {
+            let mut v = crate::core::config::Validator::default();
+            h.validate(&mut v);
+            v.finish("c.json").err().map(|e| e.to_string())
+        };
+        assert_eq!(check(HttpSpec::default()), None);
+        let on = HttpSpec { listen: Some(([127, 0, 0, 1], 0).into()), ..HttpSpec::default() };
+        assert_eq!(check(on), None, "port 0 on loopback: the kernel's choice (tests)");
+        let e = check(HttpSpec { listen: Some(([0, 0, 0, 0], 0).into()), ..HttpSpec::default() });
+        assert!(e.unwrap().contains("http.listen"));
+        let e = check(HttpSpec { reactor: "a b".into(), ..HttpSpec::default() }).unwrap();
+        assert!(e.contains("http.reactor") && e.contains("1 to 64 characters"), "{e}");
+        let e = check(HttpSpec { max_connections: 0, ..HttpSpec::default() }).unwrap();
+        assert!(e.contains("http.max_connections") && e.contains("[1, 1024]"), "{e}");
+        let e = check(HttpSpec { idle_timeout_s: f64::NAN, ..HttpSpec::default() }).unwrap();
+        assert!(e.contains("http.idle_timeout_s") && e.contains("[0.1, 3600]"), "{e}");
+        let e = check(HttpSpec { header_timeout_s: 0.0, ..HttpSpec::default() }).unwrap();
+        assert!(e.contains("http.header_timeout_s"), "{e}");
+    }
+
+    #[test]
     fn endpoints_parse_and_print() {
         assert_eq!(
             "127.0.0.1:9".parse::<Endpoint>(),
