@@ -174,10 +174,10 @@ pub struct PlantSource {
 /// Whose endpoint this is.
 #[derive(Debug)]
 pub enum Source {
-    /// `cstrctl controller`'s.
-    Controller(ControllerSource),
+    /// `cstrctl controller`'s (both boxed: large, and of unlike sizes).
+    Controller(Box<ControllerSource>),
     /// `cstrctl plant`'s.
-    Plant(PlantSource),
+    Plant(Box<PlantSource>),
 }
 
 /// The paths of an endpoint and what answers them.
@@ -193,13 +193,14 @@ impl Router {
     /// The controller's endpoint.
     pub fn controller(published: Published, setup: ControllerSetup) -> Router {
         let reactor = setup.config().http.reactor.clone();
-        Router { source: Source::Controller(ControllerSource { published, setup }), reactor }
+        let source = Source::Controller(Box::new(ControllerSource { published, setup }));
+        Router { source, reactor }
     }
 
     /// The plant's endpoint.
     pub fn plant(published: PlantPublished, config: PlantConfig) -> Router {
         let reactor = config.http.reactor.clone();
-        Router { source: Source::Plant(PlantSource { published, config }), reactor }
+        Router { source: Source::Plant(Box::new(PlantSource { published, config })), reactor }
     }
 
     /// The reply to a `GET` (or `HEAD`) of `req.path`.
