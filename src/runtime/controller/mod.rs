@@ -314,6 +314,7 @@ fn start_recorder(
     cfg: &ControllerConfig,
     key: Option<&Key>,
     core_start_ns: u64,
+    bytes: Arc<AtomicU64>,
 ) -> Result<Option<Recording>> {
     if !cfg.recorder.enabled {
         return Ok(None);
@@ -335,8 +336,9 @@ fn start_recorder(
         config,
     };
     let dir = cfg.recorder.dir.display().to_string();
-    let thread = crate::runtime::recorder::spawn_writer(setup, rx, reconf_rx, stop.clone())
-        .with_context(|| format!("recorder.dir {dir}: cannot start recording"))?;
+    let thread =
+        crate::runtime::recorder::spawn_writer_counted(setup, rx, reconf_rx, stop.clone(), bytes)
+            .with_context(|| format!("recorder.dir {dir}: cannot start recording"))?;
     tracing::info!(
         dir,
         max_file_bytes = cfg.recorder.max_file_bytes,
@@ -344,6 +346,80 @@ fn start_recorder(
         "recording"
     );
     Ok(Some(Recording { tx: Some(tx), reconfigs: reconf_tx, stop, thread }))
+}
+
+/// What the tokio side counts from every tick record it drained (those the loop's queue had
+/// room for: the records the stats file's percentiles come from).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Tallies {
+    /// Wakeup latency: how late the loop woke after its scheduled start.
+    pub wakeup: crate::runtime::stats::Buckets,
+    /// Execution time of a tick.
+    pub exec: crate::runtime::stats::Buckets,
+    /// Entries into each fail-safe reason (`FailSafeReason::ALL`'s order), the start's
+    /// `no_samples` included: a reason's bit rising from one record to the next.
+    pub fail_safe_entries: [u64; FailSafeReason::ALL.len()],
+}
+
+/// What the tokio side shows to observers off the loop (the HTTP endpoint, `runtime::http`):
+/// only what the drain of the queues already took, so an observer never reaches the loop.
+#[derive(Debug, Clone)]
+pub struct Published {
+    /// The control socket's board: the newest snapshot and tick record.
+    pub board: tokio::sync::watch::Receiver<ctl::Board>,
+    /// Counts from the tick records since the start.
+    pub tallies: tokio::sync::watch::Receiver<Tallies>,
+    /// Bytes the flight recorder has written (0 without one).
+    pub recorder_bytes: Arc<AtomicU64>,
+}
+
+/// The drain's end of [`Published`]; [`run`] takes it.
+#[derive(Debug)]
+pub struct Publisher {
+    feed: ctl::Feed,
+    board: tokio::sync::watch::Receiver<ctl::Board>,
+    tallies_tx: tokio::sync::watch::Sender<Tallies>,
+    tallies: Tallies,
+    reasons: u8,
+    recorder_bytes: Arc<AtomicU64>,
+}
+
+impl Publisher {
+    /// A publisher, and the view an observer reads.
+    pub fn new() -> (Publisher, Published) {
+        let (feed, board) = ctl::Feed::new();
+        let (tallies_tx, tallies) = tokio::sync::watch::channel(Tallies::default());
+        let recorder_bytes = Arc::new(AtomicU64::new(0));
+        let p = Publisher {
+            feed,
+            board: board.clone(),
+            tallies_tx,
+            tallies: Tallies::default(),
+            reasons: 0,
+            recorder_bytes: recorder_bytes.clone(),
+        };
+        (p, Published { board, tallies, recorder_bytes })
+    }
+
+    fn on_record(&mut self, r: &TickRecord) {
+        self.feed.on_record(r);
+        let t = &mut self.tallies;
+        t.wakeup.record(r.outcome.wakeup_latency_ns.max(1));
+        t.exec.record(r.outcome.exec_ns.max(1));
+        let (was, now) =
+            (FailSafeReasons::from_bits(self.reasons), FailSafeReasons::from_bits(r.reasons));
+        for (i, reason) in FailSafeReason::ALL.into_iter().enumerate() {
+            if now.contains(reason) && !was.contains(reason) {
+                t.fail_safe_entries[i] += 1;
+            }
+        }
+        self.reasons = r.reasons;
+    }
+
+    fn publish(&mut self, now_ns: u64) {
+        self.feed.publish(now_ns);
+        self.tallies_tx.send_replace(self.tallies);
+    }
 }
 
 /// The other ends of a loop's queues and flags.
@@ -467,6 +543,7 @@ pub async fn run(
     mut events: tokio::sync::mpsc::Receiver<Event>,
     log: crate::runtime::service::LogHandle,
     hooks: Option<TestHooks>,
+    mut publisher: Publisher,
 ) -> Result<Report> {
     let mut setup = setup;
     let cfg = setup.config();
@@ -498,7 +575,7 @@ pub async fn run(
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
-    let mut recording = start_recorder(cfg, key.as_ref(), now)?;
+    let mut recording = start_recorder(cfg, key.as_ref(), now, publisher.recorder_bytes.clone())?;
     let runtime_dir = std::env::var_os("RUNTIME_DIRECTORY").map(std::path::PathBuf::from);
     // systemd may list several directories, colon-separated: the first is the unit's own.
     let runtime_dir = runtime_dir
@@ -548,7 +625,7 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
-    let (mut feed, board) = ctl::Feed::new();
+    let board = publisher.board.clone();
     let ctl_server = ctl_bound.map(|b| {
         let path = b.path.clone();
         tracing::info!(
@@ -588,7 +665,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut feed);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut publisher);
                 if thread.is_finished() {
                     break;
                 }
@@ -616,7 +693,7 @@ pub async fn run(
         &model,
         (&mut seen, &mut seen_alarms),
         &mut operator,
-        &mut feed,
+        &mut publisher,
     );
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
@@ -745,11 +822,11 @@ fn drain(
     model: &Cstr,
     (seen, seen_alarms): (&mut CoreCounters, &mut AlarmView),
     operator: &mut operator::Operator,
-    feed: &mut ctl::Feed,
+    publisher: &mut Publisher,
 ) {
     while let Ok(r) = rec.pop() {
         stats.on_record(&r);
-        feed.on_record(&r);
+        publisher.on_record(&r);
         if let Some(w) = operator.on_record(&r) {
             tracing::warn!(sample_timeout = true, "{w}");
         }
@@ -785,10 +862,10 @@ fn drain(
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
-        feed.on_snapshot(&s, now);
+        publisher.feed.on_snapshot(&s, now);
         newest = Some(s);
     }
-    feed.publish(now);
+    publisher.publish(now);
     if let Some(w) = operator.silence(now) {
         tracing::warn!(no_samples = true, "{w}");
         if let Some(s) = &newest {
