@@ -706,16 +706,7 @@ impl Shared {
         access: Access,
     ) -> Shared {
         let cfg = setup.config();
-        let model = setup.model();
-        let law = setup.law();
-        let t_d = model.temperature(law.x_desired[1]);
-        let setpoint = SetpointStatus {
-            target_k: t_d,
-            current_k: t_d,
-            ramp_k_per_min: 0.0,
-            c_d_mol_cm3: model.concentration(law.x_desired[0]),
-            u_d_cal_cm2_s_k: model.u_physical(law.u_desired[0]),
-        };
+        let StatusSource { model, info } = StatusSource::new(setup);
         Shared {
             model,
             limits: Mutex::new(operator_limits(setup)),
@@ -723,13 +714,7 @@ impl Shared {
             board,
             access,
             idle: Duration::from_secs_f64(cfg.control_socket.idle_timeout_s),
-            info: Info {
-                control_mode: cfg.mode.as_str(),
-                params: cfg.filter.estimate.clone(),
-                recorder_enabled: cfg.recorder.enabled,
-                recorder_dir: cfg.recorder.dir.display().to_string(),
-                setpoint,
-            },
+            info,
             refused: AtomicU64::new(0),
         }
     }
@@ -741,6 +726,50 @@ impl Shared {
 
     fn status(&self, b: &Board) -> StatusReport {
         status_report(b, &self.model, &self.info)
+    }
+}
+
+/// What a status is made of besides the board: the model and the run's fixed facts. The
+/// control socket's `status` and the trend page (`runtime::http::trend`) both make theirs
+/// with it, so the two cannot differ.
+#[derive(Debug, Clone)]
+pub(crate) struct StatusSource {
+    model: Cstr,
+    info: Info,
+}
+
+impl StatusSource {
+    /// For the loop `setup` runs.
+    pub(crate) fn new(setup: &ControllerSetup) -> StatusSource {
+        let cfg = setup.config();
+        let model = setup.model();
+        let law = setup.law();
+        let t_d = model.temperature(law.x_desired[1]);
+        let setpoint = SetpointStatus {
+            target_k: t_d,
+            current_k: t_d,
+            ramp_k_per_min: 0.0,
+            c_d_mol_cm3: model.concentration(law.x_desired[0]),
+            u_d_cal_cm2_s_k: model.u_physical(law.u_desired[0]),
+        };
+        let info = Info {
+            control_mode: cfg.mode.as_str(),
+            params: cfg.filter.estimate.clone(),
+            recorder_enabled: cfg.recorder.enabled,
+            recorder_dir: cfg.recorder.dir.display().to_string(),
+            setpoint,
+        };
+        StatusSource { model, info }
+    }
+
+    /// The status of board `b`.
+    pub(crate) fn report(&self, b: &Board) -> StatusReport {
+        status_report(b, &self.model, &self.info)
+    }
+
+    /// The configured set point, K (until the loop reports one).
+    pub(crate) fn setpoint_k(&self) -> f64 {
+        self.info.setpoint.current_k
     }
 }
 
