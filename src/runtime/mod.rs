@@ -17,6 +17,8 @@
 //! - [`plant`]: the plant simulator daemon.
 //! - [`http`]: both daemons' HTTP endpoint (`/metrics`), off the real-time thread.
 //! - [`closed_loop`]: the plant's and the controller's cores on one virtual clock.
+//! - [`trend`]: the last ten minutes of the controller's loop for the trend page, downsampled
+//!   on the tokio side, and its server-sent events (the page itself: `http::trend`).
 //! - [`recorder`]: the flight recorder: the real-time end (a wait-free queue), the writer
 //!   thread and the files (names, listing, reading); the format itself is
 //!   `core::recording`.
@@ -34,3 +36,4 @@ pub mod plant;
 pub mod recorder;
 pub mod service;
 pub mod stats;
+pub mod trend;

@@ -42,4 +42,5 @@ mod robust;
 mod service;
 mod stall_v2;
 mod systemd_units;
+mod trend_page;
 mod tuned;

@@ -364,6 +364,8 @@ pub struct Published {
     pub board: tokio::sync::watch::Receiver<ctl::Board>,
     /// Latency histograms since the start.
     pub latency: tokio::sync::watch::Receiver<Latencies>,
+    /// The trend page's last ten minutes (fed when the endpoint is on).
+    pub trend: crate::runtime::trend::Trend,
 }
 
 /// The drain's end of [`Published`]; [`run`] takes it.
@@ -373,6 +375,9 @@ pub struct Publisher {
     board: tokio::sync::watch::Receiver<ctl::Board>,
     latency_tx: tokio::sync::watch::Sender<Latencies>,
     latency: Latencies,
+    trend: crate::runtime::trend::Trend,
+    /// None until [`Publisher::start_trend`]: nobody can see the page without the endpoint.
+    trend_feed: Option<TrendFeed>,
 }
 
 impl Publisher {
@@ -380,11 +385,34 @@ impl Publisher {
     pub fn new() -> (Publisher, Published) {
         let (feed, board) = ctl::Feed::new();
         let (latency_tx, latency) = tokio::sync::watch::channel(Latencies::default());
-        let p = Publisher { feed, board: board.clone(), latency_tx, latency: Latencies::default() };
-        (p, Published { board, latency })
+        let trend = crate::runtime::trend::Trend::new();
+        let p = Publisher {
+            feed,
+            board: board.clone(),
+            latency_tx,
+            latency: Latencies::default(),
+            trend: trend.clone(),
+            trend_feed: None,
+        };
+        (p, Published { board, latency, trend })
+    }
+
+    /// Feed the trend page from here on, for the loop `setup` runs.
+    pub fn start_trend(&mut self, setup: &ControllerSetup) {
+        self.trend_feed = Some(TrendFeed::new(setup, self.trend.clone(), self.board.clone()));
+    }
+
+    fn on_snapshot(&mut self, s: &Snapshot, now_ns: u64) {
+        self.feed.on_snapshot(s, now_ns);
+        if let Some(t) = &mut self.trend_feed {
+            t.feeder.handle_setpoint(s.operator.setpoint.current_k);
+        }
     }
 
     fn on_record(&mut self, r: &TickRecord) {
+        if let Some(t) = &mut self.trend_feed {
+            t.feeder.handle_record(r);
+        }
         self.feed.on_record(r);
         self.latency.wakeup.record(r.outcome.wakeup_latency_ns.max(1));
         self.latency.exec.record(r.outcome.exec_ns.max(1));
@@ -393,6 +421,42 @@ impl Publisher {
     fn publish(&mut self, now_ns: u64) {
         self.feed.publish(now_ns);
         self.latency_tx.send_replace(self.latency);
+        if let Some(t) = &mut self.trend_feed {
+            t.publish(now_ns);
+        }
+    }
+}
+
+/// The trend page's end of the drain (`runtime::trend`): its downsampler, and what its status
+/// is made of (the control socket's board and `status_report`, so that the page and `cstrctl
+/// ctl status` show the same fields).
+#[derive(Debug)]
+struct TrendFeed {
+    feeder: crate::runtime::trend::Feeder,
+    status: ctl::StatusSource,
+    board: tokio::sync::watch::Receiver<ctl::Board>,
+}
+
+impl TrendFeed {
+    /// A feed of `trend` for the loop `setup` runs, its status read from `board`.
+    fn new(
+        setup: &ControllerSetup,
+        trend: crate::runtime::trend::Trend,
+        board: tokio::sync::watch::Receiver<ctl::Board>,
+    ) -> TrendFeed {
+        use crate::runtime::trend::{Buckets, Feeder};
+        let status = ctl::StatusSource::new(setup);
+        let offset = os::realtime_now_unix_ns() as i128 - os::monotonic_now_ns() as i128;
+        let buckets = Buckets::new(setup.model(), status.setpoint_k(), offset);
+        TrendFeed { feeder: Feeder::new(trend, buckets), status, board }
+    }
+
+    /// After the board was published at monotonic `now_ns`.
+    fn publish(&mut self, now_ns: u64) {
+        let (status, board) = (&self.status, &self.board);
+        self.feeder.publish(now_ns, || {
+            serde_json::to_string(&status.report(&board.borrow())).unwrap_or_default()
+        });
     }
 }
 
@@ -600,6 +664,9 @@ pub async fn run(
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
     let board = publisher.board.clone();
+    if cfg.http.listen.is_some() {
+        publisher.start_trend(&setup);
+    }
     let ctl_server = ctl_bound.map(|b| {
         let path = b.path.clone();
         tracing::info!(
@@ -836,7 +903,7 @@ fn drain(
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
         }
-        publisher.feed.on_snapshot(&s, now);
+        publisher.on_snapshot(&s, now);
         newest = Some(s);
     }
     publisher.publish(now);

@@ -24,6 +24,7 @@
 
 mod io;
 pub mod metrics;
+pub mod trend;
 
 use std::convert::Infallible;
 use std::net::SocketAddr;
@@ -208,6 +209,11 @@ impl Router {
             ("/metrics", _) => metrics::reply(self, req),
             // ---- Routes: add an arm here, e.g.
             // ("/trend", Source::Controller(c)) => trend::page(req, c),
+            // The trend page (trend.rs), the controller's only.
+            ("/" | "/trend", Source::Controller(_)) => trend::page(),
+            ("/trend/data", Source::Controller(c)) => trend::data(c),
+            ("/trend/events", Source::Controller(c)) => trend::events(req, c),
+            (p, Source::Controller(_)) if p.starts_with("/trend/assets/") => trend::file(req),
             _ => Reply::text(StatusCode::NOT_FOUND, "not found"),
         }
     }

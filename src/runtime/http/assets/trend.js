@@ -155,7 +155,17 @@
     document.getElementById("conn").textContent = st;
   }
 
+  // `?events=N`: close the stream after N updates and say so (data-state="done"). For a
+  // headless browser's --dump-dom, whose virtual time stands still while a stream is open.
+  const limit = Number(new URLSearchParams(location.search).get("events")) || 0;
   const es = new EventSource("trend/events");
+  function counted() {
+    if (limit > 0 && Number(box.dataset.updates) >= limit) {
+      es.close();
+      draw();
+      state("done");
+    }
+  }
   es.addEventListener("reset", (e) => {
     const d = JSON.parse(e.data);
     rows = [];
@@ -165,12 +175,14 @@
     mark();
     state("live");
     draw();
+    counted();
   });
   es.addEventListener("points", (e) => {
     const d = JSON.parse(e.data);
     take(d.points);
     setStatus(d.status);
     mark();
+    counted();
   });
   es.onerror = () => state(es.readyState === EventSource.CLOSED ? "closed" : "reconnecting");
   // Redrawn twice a second, not per event: ten events a second of three charts would cost the

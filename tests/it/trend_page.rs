@@ -1,0 +1,345 @@
+//! The live trend page (issue 24, part 3) in a real browser against a running HIL pair: headless
+//! Chromium opens the page, lets its script take the server-sent events, and the DOM it leaves
+//! (the chart container's data-* attributes) is read twice, seconds apart: more points, a newer
+//! last point, a measured temperature the plant really sent and an estimate near the plant's
+//! true temperature. And the must-hold of the endpoint for the page's stream: beside clients that
+//! never read their events the loop keeps ticking and the endpoint keeps serving.
+//! Outcomes only: every wait is a bound for something to happen at all.
+//!
+//! Needs Debian's `chromium` (skipped loudly without it, except under CI, where `.ci/run`
+//! installs it). The page's chart library is embedded in the binary, so nothing else.
+
+use std::collections::HashMap;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::os::fd::OwnedFd;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cstrctl::hil::terminate;
+use cstrctl::runtime::net::bind_loopback_inheritable;
+use serde_json::{Value, json};
+
+use crate::support::{EXE, HIL_TIME_SCALE, cannot_run, serial};
+
+/// A daemon, killed if the test panics before it stops it.
+struct Daemon(std::process::Child);
+
+impl Daemon {
+    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
+        let args = [what, "--config", config.to_str().unwrap()];
+        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
+    }
+
+    fn stop(mut self) {
+        terminate(&mut self.0, Duration::from_secs(10)).unwrap();
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if matches!(self.0.try_wait(), Ok(None)) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// A plant and its controller in `dir`, the controller's HTTP endpoint on a free loopback
+/// port.
+struct Pair {
+    ctrl: Daemon,
+    plant: Daemon,
+    http: SocketAddr,
+    dir: PathBuf,
+}
+
+fn write_json(p: &Path, v: &Value) -> PathBuf {
+    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
+    p.to_path_buf()
+}
+
+impl Pair {
+    fn start(dir: &Path, http: Value) -> Pair {
+        let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+        let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+        let plant_cfg = write_json(
+            &dir.join("plant.json"),
+            &json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(),
+                     "time_scale": HIL_TIME_SCALE, "record_path": dir.join("plant.csv") }),
+        );
+        let mut h = json!({ "listen": "127.0.0.1:0" });
+        for (k, v) in http.as_object().unwrap() {
+            h[k] = v.clone();
+        }
+        let ctrl_cfg = write_json(
+            &dir.join("controller.json"),
+            &json!({ "listen": "fd:3", "plant": plant_addr.to_string(), "stats_interval_s": 1,
+                     "stats_path": dir.join("stats.json"), "http": h }),
+        );
+        let log = dir.join("controller.log");
+        let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &log);
+        let plant = Daemon::start("plant", &plant_cfg, &plant_fd, &dir.join("plant.log"));
+        let http = wait_for("the endpoint's address in the log", Duration::from_secs(30), || {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let line = text.lines().find(|l| l.contains("http endpoint listening"))?;
+            let addr = line.split("listen=").nth(1)?.split_whitespace().next()?;
+            addr.parse().ok()
+        });
+        Pair { ctrl, plant, http, dir: dir.to_path_buf() }
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.join("controller.log")).unwrap_or_default()
+    }
+
+    /// `/trend/data`: the ring and the status.
+    fn data(&self) -> Value {
+        let (status, body) = get(self.http, "/trend/data");
+        assert_eq!(status, 200, "{body}");
+        serde_json::from_str(&body).unwrap_or_else(|e| panic!("{e}: {body}"))
+    }
+
+    fn stop(self) -> (Value, String) {
+        self.plant.stop();
+        self.ctrl.stop();
+        let stats = std::fs::read_to_string(self.dir.join("stats.json")).unwrap();
+        let log = std::fs::read_to_string(self.dir.join("controller.log")).unwrap_or_default();
+        (serde_json::from_str(&stats).unwrap(), log)
+    }
+}
+
+/// Poll `f` every 100 ms until it gives a value; at most `limit` (a bound for a hang).
+fn wait_for<T>(what: &str, limit: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(t0.elapsed() < limit, "{what}: not within {limit:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A GET of `path` on its own connection: the status and the body (whole replies have a
+/// content-length; `Connection: close` ends the rest).
+fn get(addr: SocketAddr, path: &str) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n").unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).unwrap();
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
+    let status = head.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    (status, body.to_string())
+}
+
+/// The browser, if installed.
+fn chromium() -> Option<PathBuf> {
+    let path = std::env::var_os("PATH")?;
+    std::env::split_paths(&path).map(|d| d.join("chromium")).find(|p| p.is_file())
+}
+
+/// Open `url` in headless Chromium (a private profile in `profile`), let the page run, and
+/// give back the data-* attributes of its chart container. The page closes its stream after
+/// the events its URL asks for (`?events=N`): a headless browser's virtual time stands still
+/// while a stream is open, and `--dump-dom` waits for it.
+fn dom_read(browser: &Path, url: &str, profile: &Path) -> HashMap<String, String> {
+    let mut child = Command::new(browser)
+        .args([
+            "--headless=new",
+            // Root in a container has no user namespace for the sandbox.
+            "--no-sandbox",
+            "--disable-gpu",
+            "--no-first-run",
+            "--disable-extensions",
+            &format!("--user-data-dir={}", profile.display()),
+            "--virtual-time-budget=10000",
+            "--dump-dom",
+            url,
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut out = child.stdout.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = out.read_to_string(&mut s);
+        s
+    });
+    let t0 = Instant::now();
+    while matches!(child.try_wait(), Ok(None)) {
+        if t0.elapsed() > Duration::from_secs(90) {
+            let _ = child.kill();
+            panic!("chromium did not finish {url} within 90 s");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let dom = reader.join().unwrap();
+    let start = dom.find("<section id=\"trend\"").unwrap_or_else(|| panic!("no chart in:\n{dom}"));
+    let tag = &dom[start..start + dom[start..].find('>').unwrap()];
+    let mut attrs = HashMap::new();
+    let mut rest = tag;
+    while let Some(i) = rest.find(" data-") {
+        rest = &rest[i + 6..];
+        let (name, after) = rest.split_once("=\"").unwrap();
+        let (value, after) = after.split_once('"').unwrap();
+        attrs.insert(name.to_string(), value.to_string());
+        rest = after;
+    }
+    attrs
+}
+
+fn num(attrs: &HashMap<String, String>, name: &str) -> f64 {
+    attrs.get(name).and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{name}: {attrs:?}"))
+}
+
+/// How far T̂ may be from the plant's true T at the same sample, K: about ten times the
+/// shipped estimator's median RMS error under error model I (0.359 K over 50–500 s,
+/// docs/PERFORMANCE.md), so that a page showing the wrong series fails and the filter's own
+/// error does not.
+const ESTIMATE_NEAR_K: f64 = 3.0;
+
+#[test]
+fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
+    let Some(browser) = chromium() else {
+        if cannot_run("trend_page", "no chromium on PATH (apt-get install chromium)") {
+            return;
+        }
+        unreachable!()
+    };
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(dir.path(), json!({}));
+    // Past the filter's first 50 s of plant time (2 s of wall at ×25), where its error is
+    // the transient's, not the estimator's.
+    wait_for("50 s of plant time on the page", Duration::from_secs(60), || {
+        let d = pair.data();
+        (d["status"]["plant_time_s"].as_f64()? > 50.0).then_some(())
+    });
+    let url = format!("http://{}/trend?events=10", pair.http);
+    let profile = tempfile::tempdir().unwrap();
+    let first = dom_read(&browser, &url, profile.path());
+    std::thread::sleep(Duration::from_secs(3));
+    let second = dom_read(&browser, &url, profile.path());
+    let record = cstrctl::runtime::plant::read_record(&pair.dir.join("plant.csv")).unwrap();
+    let log = pair.log();
+    let (stats, _) = pair.stop();
+
+    for read in [&first, &second] {
+        assert_eq!(read["state"], "done", "the page took its events: {read:?}\n{log}");
+        assert_eq!(read["resets"], "1", "one reset, then updates: {read:?}");
+        assert!(num(read, "updates") >= 10.0, "{read:?}");
+        assert_eq!(read["mode"], "auto", "{read:?}");
+        assert!(num(read, "last-setpoint") == crate::support::T_DESIRED_K, "{read:?}");
+    }
+    assert!(num(&second, "points") > num(&first, "points"), "more points: {first:?} {second:?}");
+    assert!(num(&second, "last-time") > num(&first, "last-time"), "{first:?} {second:?}");
+    // The last measured point is a temperature the plant sent (its record, exactly: the
+    // values go through JSON and JavaScript as shortest round-trip decimals), a later one in
+    // the second read; and T̂ is near the plant's true temperature at that sample.
+    let row_of = |read: &HashMap<String, String>| {
+        let t = num(read, "last-t");
+        let i = record
+            .iter()
+            .rposition(|r| r.measured_temperature_k == t)
+            .unwrap_or_else(|| panic!("the page's last T {t} K is no sample the plant sent"));
+        let t_hat = num(read, "last-t-hat");
+        let truth = record[i].temperature_k;
+        assert!(
+            (t_hat - truth).abs() < ESTIMATE_NEAR_K,
+            "T̂ {t_hat} K on the page, the plant's T {truth} K at that sample (t = {} s)",
+            record[i].t_s
+        );
+        i
+    };
+    let (a, b) = (row_of(&first), row_of(&second));
+    assert!(b > a, "the second read's last sample is later: rows {a} and {b}");
+    assert_ne!(first["last-t"], second["last-t"]);
+    for read in [&first, &second] {
+        let u = num(read, "last-u");
+        assert!((0.0..=0.0015).contains(&u), "U within the shipped bounds: {u}");
+    }
+    assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
+}
+
+#[test]
+fn beside_clients_that_never_read_their_events_the_loop_keeps_ticking_and_serving() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(dir.path(), json!({ "max_connections": 16 }));
+    wait_for("points in the ring", Duration::from_secs(30), || {
+        (pair.data()["points"].as_array()?.len() > 20).then_some(())
+    });
+    let before = pair.data()["status"].clone();
+    // Twelve clients that ask for the events and never read: a small receive buffer, so their
+    // connections back up soon.
+    let deaf: Vec<socket2::Socket> = (0..12)
+        .map(|_| {
+            let s =
+                socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+            s.set_recv_buffer_size(2048).unwrap();
+            s.connect(&pair.http.into()).unwrap();
+            let req = format!("GET /trend/events HTTP/1.1\r\nHost: {}\r\n\r\n", pair.http);
+            let mut w: &socket2::Socket = &s;
+            w.write_all(req.as_bytes()).unwrap();
+            s
+        })
+        .collect();
+    // The endpoint keeps answering beside them and the loop keeps ticking and taking samples,
+    // for 200 s of plant time (8 s of wall at ×25). (`clients` of /trend/data counts the
+    // event streams open.) The kernel takes what they do not read, up to its bound on a
+    // socket's send buffer; a stream whose connection then stands still is closed by the
+    // server's idle bound, one that falls behind the channel is dropped (`runtime::trend`'s
+    // tests); here they are stuck, and must cost the loop nothing.
+    let clients = |d: &Value| d["clients"].as_u64().unwrap();
+    let serving = || {
+        let (code, metrics) = get(pair.http, "/metrics");
+        assert_eq!(code, 200, "{metrics}");
+        pair.data()
+    };
+    wait_for("the twelve streams open", Duration::from_secs(30), || {
+        (clients(&serving()) >= 12).then_some(())
+    });
+    let plant_time = |s: &Value| s["plant_time_s"].as_f64().unwrap();
+    let after = wait_for("200 s of plant time beside them", Duration::from_secs(120), || {
+        let s = serving()["status"].clone();
+        (plant_time(&s) > plant_time(&before) + 200.0).then_some(s)
+    });
+    let ticks = |s: &Value| s["ticks"].as_u64().unwrap();
+    let ok = |s: &Value| s["samples_ok"].as_u64().unwrap();
+    assert!(ticks(&after) > ticks(&before) && ok(&after) > ok(&before), "{before}\n{after}");
+    assert!(clients(&serving()) >= 12, "still open");
+    // Gone with their clients.
+    drop(deaf);
+    wait_for("the streams of the clients gone", Duration::from_secs(60), || {
+        (clients(&serving()) == 0).then_some(())
+    });
+    // A reading client then gets its reset and its updates.
+    let mut s = TcpStream::connect(pair.http).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    write!(s, "GET /trend/events HTTP/1.1\r\nHost: {}\r\n\r\n", pair.http).unwrap();
+    let mut got = Vec::new();
+    let mut buf = vec![0u8; 4096];
+    while !String::from_utf8_lossy(&got).contains("event: points") {
+        let n = s.read(&mut buf).unwrap();
+        assert!(n > 0, "{}", String::from_utf8_lossy(&got));
+        got.extend_from_slice(&buf[..n]);
+    }
+    let text = String::from_utf8_lossy(&got);
+    assert!(text.starts_with("HTTP/1.1 200") && text.contains("event: reset"), "{text}");
+    assert!(text.to_ascii_lowercase().contains("content-type: text/event-stream"), "{text}");
+    let (stats, log) = pair.stop();
+    let ticks_total = stats["ticks"].as_u64().unwrap();
+    assert!(ticks_total > ticks(&after), "{stats}");
+    assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
+    eprintln!(
+        "trend_page: {} deadline misses in {} ticks beside 12 clients that never read \
+         (printed, not asserted)",
+        stats["deadline_misses"], ticks_total
+    );
+    assert!(!log.contains("panicked"), "{log}");
+}
