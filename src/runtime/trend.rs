@@ -135,14 +135,12 @@ impl Buckets {
         let fresh = r.new_samples > 0;
         let unix_ms = ((woke as i128 + self.mono_to_unix_ns) / 1_000_000) as i64;
         let est = sample.map(|_| self.model.temperature(r.estimate.x[1]));
-        let sign = r.beta.is_finite().then(|| {
-            if r.beta > 0.0 {
-                1
-            } else if r.beta < 0.0 {
-                -1
-            } else {
-                0
-            }
+        let sign = r.beta.is_finite().then_some(if r.beta > 0.0 {
+            1
+        } else if r.beta < 0.0 {
+            -1
+        } else {
+            0
         });
         let setpoint_k = self.setpoint_k;
         let o = self.open.get_or_insert(Open {
