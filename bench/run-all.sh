@@ -2,12 +2,8 @@
 # bench/run-all.sh: every benchmark of docs/PERFORMANCE.md, in one run (about 20 minutes on
 # the 2-vCPU VM, plus the first build).
 #
-<<<<<<< HEAD
-#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint] [ekf]
-#                    (default: the four timing parts, in order; ekf only when named)
-=======
-#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint] [loops]   (default: all five, in order)
->>>>>>> loops
+#   bench/run-all.sh [filter] [loop] [roundtrip] [footprint] [loops] [ekf]
+#                    (default: the five timing parts, in order; ekf only when named)
 #
 #   filter     the filter's cost per sample interval (Criterion: benches/filter.rs and
 #              benches/filter_scaling.rs, medians from target/criterion/*/new/estimates.json)
@@ -17,15 +13,12 @@
 #   loop       bench/loop.sh       wakeup latency and deadline misses against cyclictest
 #   roundtrip  bench/roundtrip.sh  the plant's round trip against a UDP echo floor, ±alignment
 #   footprint  bench/footprint.sh  allocations, memory, CPU time; instructions per interval
-<<<<<<< HEAD
+#   loops      bench/loops.sh      N = 1…16 controller/plant pairs at 1 kHz, other and fifo, against
+#                                  cyclictest in the same run: misses, wakeup p99, CPU per loop
 #   ekf        bench/ekf_compare.py the estimator's accuracy against filterpy's EKF on the same
 #              measurements (paper-estimation, seeds 1..20; about 5 minutes; numpy, scipy and
 #              filterpy pip-installed from bench/requirements.txt if missing). Not timing, so
 #              not in the default set.
-=======
-#   loops      bench/loops.sh      N = 1…16 controller/plant pairs at 1 kHz, other and fifo, against
-#                                  cyclictest in the same run: misses, wakeup p99, CPU per loop
->>>>>>> loops
 #
 # Raw outputs under out/bench/ (one directory per part, each with a summary.json); the whole
 # console output is also kept in out/bench/run-all.log. Nothing leaves 127.0.0.1, except the
@@ -36,11 +29,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 PARTS=("$@")
 ((${#PARTS[@]})) || PARTS=(filter loop roundtrip footprint loops)
 for p in "${PARTS[@]}"; do
-<<<<<<< HEAD
-  case $p in filter|loop|roundtrip|footprint|ekf) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
-=======
-  case $p in filter|loop|roundtrip|footprint|loops) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
->>>>>>> loops
+  case $p in filter|loop|roundtrip|footprint|loops|ekf) ;; *) echo "run-all.sh: unknown part $p" >&2; exit 2 ;; esac
 done
 mkdir -p out/bench
 exec > >(tee out/bench/run-all.log) 2>&1
