@@ -6,46 +6,17 @@
 //! for something to happen at all, and deadline misses are printed, never asserted.
 
 use std::io::{Read, Write};
-use std::os::fd::OwnedFd;
 use std::os::unix::fs::PermissionsExt;
 use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use cstrctl::hil::terminate;
 use cstrctl::runtime::controller::ctl::{self, ErrorKind, Reply, StatusReport, WireRequest};
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{EXE, HIL_TIME_SCALE, T_DESIRED_K, cannot_run, serial};
-
-/// A daemon, killed if the test panics before it stops it.
-struct Daemon(std::process::Child);
-
-impl Daemon {
-    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
-        let args = [what, "--config", config.to_str().unwrap()];
-        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
-    }
-
-    fn running(&mut self) -> bool {
-        matches!(self.0.try_wait(), Ok(None))
-    }
-
-    fn stop(mut self) {
-        terminate(&mut self.0, Duration::from_secs(10)).unwrap();
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if self.running() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
+use crate::support::{Daemon, EXE, HIL_TIME_SCALE, T_DESIRED_K, cannot_run, serial, write_json};
 
 /// A plant and its controller in `dir`, the controller serving `dir/control.sock`.
 struct Pair {
@@ -53,11 +24,6 @@ struct Pair {
     plant: Daemon,
     socket: PathBuf,
     dir: PathBuf,
-}
-
-fn write_json(p: &Path, v: &Value) -> PathBuf {
-    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
-    p.to_path_buf()
 }
 
 impl Pair {

@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 
 use crate::support::{
     EXE, HIL_TIME_SCALE, KEY_HEX, fail_keeping, held_k, key_bytes, median_error_k, serial,
-    window_means,
+    window_means, write_json,
 };
 use cstrctl::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
 use cstrctl::hil::terminate;
@@ -73,11 +73,6 @@ fn f(v: &Value) -> f64 {
 fn read_json(p: &Path) -> Value {
     let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
     serde_json::from_str(&text).unwrap()
-}
-
-fn write_json(p: &Path, v: &Value) -> PathBuf {
-    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
-    p.to_path_buf()
 }
 
 /// Datagrams the kernel dropped on the loopback UDP socket bound to `port` because its

@@ -15,7 +15,6 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
-use std::os::fd::OwnedFd;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -24,7 +23,9 @@ use cstrctl::hil::terminate;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{EXE, HIL_TIME_SCALE, cannot_run, repo_json, serial, shipped_controller};
+use crate::support::{
+    Daemon, HIL_TIME_SCALE, cannot_run, repo_json, serial, shipped_controller, write_json,
+};
 
 const PROMETHEUS: &str = "/usr/bin/prometheus";
 const REACTOR: &str = "it";
@@ -89,29 +90,6 @@ fn encode(q: &str) -> String {
 // ---------------------------------------------------------------------------------------
 // The daemons.
 
-/// A daemon, killed if the test panics before it stops it.
-struct Daemon(Child);
-
-impl Daemon {
-    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
-        let args = [what, "--config", config.to_str().unwrap()];
-        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
-    }
-
-    fn stop(mut self) {
-        terminate(&mut self.0, Duration::from_secs(10)).unwrap();
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if matches!(self.0.try_wait(), Ok(None)) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
 /// A plant and its controller in `dir`, both serving HTTP on a port of their own choosing.
 struct Pair {
     ctrl: Daemon,
@@ -119,11 +97,6 @@ struct Pair {
     dir: PathBuf,
     ctrl_http: SocketAddr,
     plant_http: SocketAddr,
-}
-
-fn write_json(p: &Path, v: &Value) -> PathBuf {
-    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
-    p.to_path_buf()
 }
 
 /// The address a daemon logged that its endpoint listens on (port 0 in the config: the

@@ -4,45 +4,15 @@
 //! with the fields named. Outcomes only: every wait below is a bound for something to have
 //! happened at all, never a timing asserted.
 
-use std::os::fd::OwnedFd;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use cstrctl::hil::terminate;
 use cstrctl::runtime::controller::ControllerSetup;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{EXE, KEY_HEX, serial};
-
-/// A daemon, killed if the test panics before it stops it.
-struct Daemon(std::process::Child);
-
-impl Daemon {
-    fn start(what: &str, config: &Path, fd: &OwnedFd, log: &Path) -> Daemon {
-        let args = [what, "--config", config.to_str().unwrap()];
-        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
-    }
-
-    fn stop(mut self) {
-        terminate(&mut self.0, Duration::from_secs(10)).unwrap();
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if matches!(self.0.try_wait(), Ok(None)) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-}
-
-fn write_json(p: &Path, v: &Value) -> PathBuf {
-    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
-    p.to_path_buf()
-}
+use crate::support::{Daemon, EXE, KEY_HEX, serial, write_json};
 
 fn write_key(dir: &Path) -> PathBuf {
     use std::os::unix::fs::PermissionsExt;

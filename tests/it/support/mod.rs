@@ -219,3 +219,41 @@ pub fn svg_has_vertical_set_point_dash(svg: &str) -> bool {
             && pts.iter().any(|p| (p.1 - pts[0].1).abs() >= 3)
     })
 }
+
+/// A daemon (`cstrctl controller` / `cstrctl plant`) started on an inherited socket, killed if
+/// the test panics before it stops it.
+#[derive(Debug)]
+pub struct Daemon(pub std::process::Child);
+
+impl Daemon {
+    /// `cstrctl WHAT --config CONFIG` with `fd` as its fd 3, its output into `log`.
+    pub fn start(what: &str, config: &Path, fd: &std::os::fd::OwnedFd, log: &Path) -> Daemon {
+        let args = [what, "--config", config.to_str().unwrap()];
+        Daemon(cstrctl::hil::spawn_with_fd(Path::new(EXE), &args, fd, log).unwrap())
+    }
+
+    /// Whether it still runs.
+    pub fn running(&mut self) -> bool {
+        matches!(self.0.try_wait(), Ok(None))
+    }
+
+    /// SIGTERM, and wait for it (10 s at the most).
+    pub fn stop(mut self) {
+        cstrctl::hil::terminate(&mut self.0, std::time::Duration::from_secs(10)).unwrap();
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if self.running() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+/// Write `v` to `p` as JSON; `p`.
+pub fn write_json(p: &Path, v: &serde_json::Value) -> PathBuf {
+    std::fs::write(p, serde_json::to_string_pretty(v).unwrap()).unwrap();
+    p.to_path_buf()
+}
