@@ -42,6 +42,8 @@ pub struct Estimator {
     r: f64,
     /// T0, K (R in kelvin for reports).
     t0_k: f64,
+    /// Gates Qn on the innovations' whiteness (`filter.process_noise_gate`; None: Qn always).
+    gate: Option<ProcessNoiseGate>,
 }
 
 /// The consistency monitor and the measurement variance it normalises with.
@@ -65,12 +67,17 @@ enum NoiseSource {
 }
 
 impl NoiseSource {
-    /// R for a sample about to be used, at the estimate x̂2 before it (None: unchanged).
-    fn variance(&self, x2: f64) -> Option<f64> {
+    /// R for a sample about to be used, at the estimate x̂2 before it and its variance P22
+    /// (None: unchanged). A relative noise is evaluated at E[(x2 + offset)²] = (x̂2 +
+    /// offset)² + P22, not at x̂2 alone: near T^d (error model II) x̂2 ≈ 0 would declare a
+    /// nearly exact sensor and the filter would trust one sample absolutely while it does
+    /// not yet know x2 (docs/ESTIMATOR.md).
+    fn variance(&self, x2: f64, p22: f64) -> Option<f64> {
         match *self {
             NoiseSource::Fixed => None,
             NoiseSource::Declared { var, rel, offset, min, max } => {
-                Some((var + (rel * (x2 + offset)).powi(2)).clamp(min, max))
+                let rel2 = if rel == 0.0 { 0.0 } else { rel * rel * ((x2 + offset).powi(2) + p22) };
+                Some((var + rel2).clamp(min, max))
             }
             NoiseSource::Adaptive(a) => Some(a.r),
         }
@@ -140,6 +147,79 @@ impl AdaptiveR {
     /// the sensor that comes now).
     fn restart(&mut self) {
         *self = AdaptiveR::new(self.initial, self.window, self.min, self.max);
+    }
+}
+
+/// Process noise only while the model does not fit: the lag-1 autocorrelation ρ of the
+/// normalised innovations z = ν/√(h_x P⁻ h_xᵀ + R), estimated over an exponential window
+/// (weight 1/min(k, W)), scales Qn by clamp((ρ − ρ0)/ρ0, 0, 1) for the next interval.
+/// Innovations of a filter whose model fits are white (ρ ≈ 0 ± 1/√W), so Qn stays off and
+/// P keeps shrinking, which is what a least-squares fit of an exact model wants; a model
+/// error (a parameter that stepped, an input the filter did not see) makes consecutive
+/// innovations alike, ρ rises and Qn comes back as a floor under P. Off (scale 0) for the
+/// first 30 samples. One multiply-add per moment per sample, nothing allocated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProcessNoiseGate {
+    window: u64,
+    rho0: f64,
+    n: u64,
+    prev: f64,
+    lag1: f64,
+    lag0: f64,
+    scale: f64,
+    /// Samples left with all of Qn after a consistency inflation.
+    hold: u64,
+}
+
+impl ProcessNoiseGate {
+    /// Window `window` samples, threshold `rho0` ∈ (0, 0.5].
+    pub fn new(window: u64, rho0: f64) -> Self {
+        ProcessNoiseGate {
+            window: window.max(1),
+            rho0,
+            n: 0,
+            prev: 0.0,
+            lag1: 0.0,
+            lag0: 0.0,
+            scale: 0.0,
+            hold: 0,
+        }
+    }
+
+    /// Fold in one normalised innovation; returns the share of Qn for the next interval.
+    pub fn observe(&mut self, z: f64) -> f64 {
+        if !z.is_finite() {
+            return self.scale;
+        }
+        self.n += 1;
+        let w = self.n.min(self.window) as f64;
+        if self.n > 1 {
+            self.lag1 += (z * self.prev - self.lag1) / w;
+        }
+        self.lag0 += (z * z - self.lag0) / w;
+        self.prev = z;
+        if self.hold > 0 {
+            self.hold -= 1;
+            self.scale = 1.0;
+        } else if self.n >= WARMUP && self.lag0 > 0.0 {
+            let rho = self.lag1 / self.lag0;
+            self.scale = ((rho - self.rho0) / self.rho0).clamp(0.0, 1.0);
+        }
+        self.scale
+    }
+
+    /// The consistency monitor found the filter inconsistent: all of Qn for the next
+    /// window (a bias under a large noise barely correlates consecutive innovations, so ρ
+    /// alone would not see it; the monitor's CUSUM does).
+    pub fn open(&mut self) -> f64 {
+        self.hold = self.window;
+        self.scale = 1.0;
+        self.scale
+    }
+
+    /// The share of Qn in force.
+    pub fn scale(&self) -> f64 {
+        self.scale
     }
 }
 
@@ -374,10 +454,18 @@ impl Estimator {
                 },
             },
         };
-        let mut est = Estimator { dim, monitor, inflations: 0, noise, r: 0.0, t0_k: t0 };
+        let gate = spec
+            .process_noise_gate
+            .as_ref()
+            .map(|g| ProcessNoiseGate::new(u64::from(g.window_samples), g.autocorrelation));
+        let mut est = Estimator { dim, monitor, inflations: 0, noise, r: 0.0, t0_k: t0, gate };
+        if let Some(g) = &est.gate {
+            let scale = g.scale();
+            each!(mut est, i => i.filter.set_process_noise_scale(scale));
+        }
         est.r = est
             .noise
-            .variance(x0[1])
+            .variance(x0[1], each!(est, i => i.prior.p_diag()[1]))
             .unwrap_or_else(|| each!(est, i => i.filter.settings().r[(0, 0)]));
         Ok(est)
     }
@@ -419,8 +507,8 @@ impl Estimator {
         u_after: f64,
         y: f64,
     ) -> Result<SampleOutcome, FilterError> {
-        let x2 = each!(self, i => i.filter.state().x[1]);
-        if let Some(r) = self.noise.variance(x2) {
+        let (x2, p22) = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
+        if let Some(r) = self.noise.variance(x2, p22) {
             each!(mut self, i => i.filter.set_measurement_variance(&Vector1::new(r)))?;
             self.r = r;
         }
@@ -438,6 +526,10 @@ impl Estimator {
             // h = x2: the residual and h_x P⁺ h_xᵀ at the updated estimate.
             let post = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
             a.observe(y[0] - post.0, post.1);
+        }
+        if let Some(g) = &mut self.gate {
+            let scale = g.observe(r / (hph + self.r).sqrt());
+            each!(mut self, i => i.filter.set_process_noise_scale(scale));
         }
         Ok(self.observe(r, hph))
     }
@@ -465,6 +557,10 @@ impl Estimator {
             if ok {
                 self.inflations += 1;
             }
+            if let Some(g) = &mut self.gate {
+                let scale = g.open();
+                each!(mut self, i => i.filter.set_process_noise_scale(scale));
+            }
         }
         SampleOutcome { innovation: r, nis, inflated: found }
     }
@@ -491,6 +587,10 @@ impl Estimator {
     pub fn reset_to_prior(&mut self, t_s: f64) {
         if let NoiseSource::Adaptive(a) = &mut self.noise {
             a.restart();
+        }
+        if let Some(g) = &mut self.gate {
+            *g = ProcessNoiseGate::new(g.window, g.rho0);
+            each!(mut self, i => i.filter.set_process_noise_scale(0.0));
         }
         each!(mut self, i => {
             let t = t_s / i.tau_s;

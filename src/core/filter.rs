@@ -198,6 +198,9 @@ pub struct Filter<Mdl, const NX: usize, const NU: usize, const NY: usize> {
     settings: FilterSettings<NX, NY>,
     /// Qn ≠ 0 (its splitting step is skipped otherwise).
     has_process_noise: bool,
+    /// The share of Qn applied, [0, 1] ([`Filter::set_process_noise_scale`]; 1 unless a
+    /// caller gates it).
+    qn_scale: f64,
     integrator: Integrator,
     state: FilterState<NX>,
     t: f64,
@@ -251,6 +254,7 @@ where
             model,
             integrator: Integrator::new(settings.integrator),
             has_process_noise: settings.process_noise.iter().any(|q| *q != 0.0),
+            qn_scale: 1.0,
             settings,
             state: FilterState::from_covariance(x0, &p0)?,
             t: t0,
@@ -304,6 +308,13 @@ where
         self.settings = settings;
         self.integrator = Integrator::new(settings.integrator);
         Ok(())
+    }
+
+    /// Apply `scale` × Qn over the intervals to come (clamped to [0, 1]; 0 skips the
+    /// splitting step): a process noise that is on only while the innovations say the
+    /// model does not fit (`estimator::ProcessNoiseGate`).
+    pub fn set_process_noise_scale(&mut self, scale: f64) {
+        self.qn_scale = if scale.is_finite() { scale.clamp(0.0, 1.0) } else { 1.0 };
     }
 
     /// Set the measurement noise of the samples to come, R (diagonal) per sample: the
@@ -438,9 +449,9 @@ where
         for i in 0..chunks as u64 {
             let a = t0 + h * i as f64;
             s = integ.integrate(rhs, a, s, a + h).map_err(FilterError::Integration)?;
-            if self.has_process_noise {
+            if self.has_process_noise && self.qn_scale > 0.0 {
                 // Lie splitting: the Qn term of Eq. (17) over this piece, P ← S Sᵀ + Qn h.
-                let p = s.p() + self.settings.process_noise * h;
+                let p = s.p() + self.settings.process_noise * (h * self.qn_scale);
                 s.s = psd_factor(&p).map_err(|_| FilterError::NonFinite)?;
             }
         }

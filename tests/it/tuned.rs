@@ -3,8 +3,10 @@
 //! for the service. In simulated time, seeded, exact.
 
 use cstrctl::core::config::{
-    AdaptiveNoiseSpec, FilterSpec, MeasurementNoiseSpec, P0Sd, P0Spec, Validator,
+    AdaptiveNoiseSpec, FilterSpec, MeasurementNoiseSpec, P0Sd, P0Spec, ProcessNoiseGateSpec,
+    Validator,
 };
+use cstrctl::core::estimator::ProcessNoiseGate;
 use cstrctl::core::filter::FilterForm;
 use cstrctl::core::noise::NoiseModel;
 use cstrctl::offline::scenario::{CaseSpec, Scenario};
@@ -89,8 +91,9 @@ fn a_declared_sigma_is_used_as_given() {
     }
 }
 
-/// A multiplicative declared noise follows the estimate: error model II's 5 % of |T − T^d|
-/// gives a σ that shrinks as the estimate nears T^d, down to `min_sd_k`.
+/// A multiplicative declared noise follows the estimate and its uncertainty: error model
+/// II's 5 % of |T − T^d|, taken at E[(T − T^d)²], gives a σ that shrinks as the estimate
+/// nears T^d and P falls, down to `min_sd_k`.
 #[test]
 fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
     let spec = FilterSpec {
@@ -106,11 +109,13 @@ fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
         CaseSpec { noise: NoiseModel::ModelII { sigma: 0.5 }, ..gaussian_case(spec, 0.0, 1) };
     let run = sim::run_case(&case).unwrap();
     let m = run.model;
-    // R is set from the estimate before each sample; a record holds the estimate after its
-    // sample, so each σ is compared with the previous record's estimate.
+    // R is set from the estimate before each sample and its variance (E[(T − T^d)²] =
+    // (T̂ − T^d)² + P22 T0²); a record holds the estimate after its sample, so each σ is
+    // compared with the previous record's estimate.
     for w in run.records.windows(2) {
         let dt_hat = (m.temperature(w[0].estimate.x[1]) - m.scales.t_d).abs();
-        let want = (0.05 * dt_hat).max(0.2);
+        let var_k2 = w[0].estimate.p_diag[1] * m.scales.t0 * m.scales.t0;
+        let want = (0.05 * (dt_hat * dt_hat + var_k2).sqrt()).max(0.2);
         assert!(
             (w[1].estimate.measurement_sd_k - want).abs() < 1e-9 * want.max(1.0),
             "t = {} s: σ {} K, want {want} K",
@@ -226,6 +231,19 @@ fn measurement_noise_settings_are_validated() {
         ..shipped_filter()
     });
     has(&e, "filter.measurement_noise.adaptive.window_samples", "10");
+    // The process-noise gate: only with a process noise to gate, and in range.
+    let e = errors(&FilterSpec {
+        process_noise: vec![],
+        process_noise_gate: Some(ProcessNoiseGateSpec::default()),
+        ..shipped_filter()
+    });
+    has(&e, "filter.process_noise_gate", "non-zero filter.process_noise");
+    let e = errors(&FilterSpec {
+        process_noise_gate: Some(ProcessNoiseGateSpec { window_samples: 3, autocorrelation: 0.7 }),
+        ..shipped_filter()
+    });
+    has(&e, "filter.process_noise_gate.window_samples", "10");
+    has(&e, "filter.process_noise_gate.autocorrelation", "0.5");
     // P(0) as standard deviations: one per estimated parameter.
     let e = errors(&FilterSpec {
         estimate: vec!["k".into()],
@@ -253,4 +271,72 @@ fn the_shipped_p0_is_not_singular() {
     assert!(eig.iter().all(|e| *e > 0.0), "{p}");
     assert!((p[(1, 1)].sqrt() * m.scales.t0 - sd.temperature_sd_k).abs() < 1e-9);
     assert!(matches!(f.form, FilterForm::ContinuousDiscrete));
+}
+
+/// Standard normal deviates from a fixed seed (SplitMix64 and Box–Muller): the gate's tests
+/// need a known white sequence, not a particular generator.
+fn normals(seed: u64, n: usize) -> Vec<f64> {
+    let mut state = seed;
+    let mut next = move || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    (0..n)
+        .map(|_| {
+            let (a, b) = (next().max(f64::MIN_POSITIVE), next());
+            (-2.0 * a.ln()).sqrt() * (std::f64::consts::TAU * b).cos()
+        })
+        .collect()
+}
+
+/// The process-noise gate is shut while the innovations are white (a model that fits) and
+/// opens when consecutive innovations are alike (a model error), fully at twice the
+/// threshold; a consistency inflation opens it for one window whatever ρ says.
+#[test]
+fn the_process_noise_gate_opens_on_correlated_innovations_only() {
+    for seed in 1..=5 {
+        let mut g = ProcessNoiseGate::new(300, 0.2);
+        let z = normals(seed, 20_000);
+        let open = z.iter().filter(|z| g.observe(**z) > 0.0).count();
+        // ρ of white noise over 300 samples has σ ≈ 0.06: above 0.2 (3.5 σ) rarely.
+        assert!(open < 200, "seed {seed}: open on {open} of 20000 white samples");
+        // AR(1) with ρ = 0.6: all of Qn once the window has seen it.
+        let mut prev = 0.0;
+        let mut last = 0.0;
+        for (k, e) in normals(seed + 100, 2000).iter().enumerate() {
+            prev = 0.6 * prev + 0.8 * e;
+            last = g.observe(prev);
+            if k >= 1000 {
+                assert_eq!(last, 1.0, "seed {seed}, sample {k}: correlated, scale {last}");
+            }
+        }
+        assert_eq!(last, 1.0);
+        // An inflation holds it open for the window, then ρ decides again.
+        let mut g = ProcessNoiseGate::new(300, 0.2);
+        let w = normals(seed + 200, 2000);
+        for z in &w[..1000] {
+            g.observe(*z);
+        }
+        assert_eq!(g.open(), 1.0);
+        let held = w[1000..1300].iter().filter(|z| g.observe(**z) == 1.0).count();
+        assert_eq!(held, 300, "seed {seed}");
+        let after = w[1300..].iter().filter(|z| g.observe(**z) > 0.0).count();
+        assert!(after < 50, "seed {seed}: {after} of 700 open after the hold");
+    }
+}
+
+/// Shut from the start: for its first 30 samples the gate has no estimate of ρ and applies
+/// no process noise; a non-finite innovation changes nothing.
+#[test]
+fn the_process_noise_gate_starts_shut() {
+    let mut g = ProcessNoiseGate::new(300, 0.2);
+    for k in 0..29 {
+        assert_eq!(g.observe(1.0), 0.0, "sample {k}");
+    }
+    assert_eq!(g.observe(f64::NAN), 0.0);
+    // 30 equal innovations are perfectly alike: ρ = 1 − 1/30, far above 0.2.
+    assert_eq!(g.observe(1.0), 1.0);
 }

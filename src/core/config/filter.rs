@@ -121,6 +121,9 @@ pub struct FilterSpec {
     pub measurement_noise: Option<MeasurementNoiseSpec>,
     /// Diagonal of the fictitious process noise added to P' (one per element of z); empty: off.
     pub process_noise: Vec<f64>,
+    /// Apply `process_noise` only while the innovations are correlated (a model that does
+    /// not fit); null: always (`filter.process_noise_gate`, `estimator::ProcessNoiseGate`).
+    pub process_noise_gate: Option<ProcessNoiseGateSpec>,
     /// The integrator of the filter equations.
     pub integrator: IntegratorConfig,
     /// Longest single integration interval, plant seconds (longer gaps are split).
@@ -199,6 +202,25 @@ impl Default for AdaptiveNoiseSpec {
     }
 }
 
+/// The process-noise gate (config `filter.process_noise_gate`; see
+/// `crate::core::estimator::ProcessNoiseGate`): Qn scaled by how far the lag-1
+/// autocorrelation ρ of the normalised innovations exceeds `autocorrelation`, from 0 at
+/// ρ ≤ ρ0 to all of it at ρ ≥ 2ρ0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProcessNoiseGateSpec {
+    /// Length of the exponential window over which ρ is estimated, samples, 10..=100000.
+    pub window_samples: u32,
+    /// ρ0, the autocorrelation below which no process noise is applied, (0, 0.5].
+    pub autocorrelation: f64,
+}
+
+impl Default for ProcessNoiseGateSpec {
+    fn default() -> Self {
+        ProcessNoiseGateSpec { window_samples: 300, autocorrelation: 0.2 }
+    }
+}
+
 /// The filter-consistency monitor (config `filter.consistency`; see `crate::core::consistency`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -268,6 +290,7 @@ impl Default for FilterSpec {
             r: None,
             measurement_noise: None,
             process_noise: Vec::new(),
+            process_noise_gate: None,
             integrator: IntegratorConfig::Rk4 { substeps: 1 },
             max_step_s: 1.0,
             max_gap_s: 60.0,
@@ -416,6 +439,18 @@ impl FilterSpec {
         }
         for (i, q) in self.process_noise.iter().enumerate() {
             v.range(&format!("{prefix}process_noise[{i}]"), *q, 0.0, 1e6);
+        }
+        if let Some(g) = &self.process_noise_gate {
+            let p = format!("{prefix}process_noise_gate.");
+            if self.process_noise.iter().all(|q| *q == 0.0) {
+                v.fail(
+                    &format!("{prefix}process_noise_gate"),
+                    "given without process noise",
+                    "only with a non-zero filter.process_noise (it gates it)",
+                );
+            }
+            v.int_range(&format!("{p}window_samples"), u64::from(g.window_samples), 10, 100_000);
+            v.range_open_low(&format!("{p}autocorrelation"), g.autocorrelation, 0.0, 0.5);
         }
         match self.integrator {
             IntegratorConfig::Rk4 { substeps } => {

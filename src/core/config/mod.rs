@@ -17,7 +17,7 @@ use serde::de::DeserializeOwned;
 pub use self::control::{ControlSpec, MAX_DWELL_S, MAX_RATE_CAL_CM2_S_K_PER_S, U_MAX_CAL_CM2_S_K};
 pub use self::filter::{
     AdaptiveNoiseSpec, ConsistencySpec, FailureSpec, FilterSpec, InitialEstimate, InitialState,
-    MeasurementNoiseSpec, P0Sd, P0Spec, RelativeTo,
+    MeasurementNoiseSpec, P0Sd, P0Spec, ProcessNoiseGateSpec, RelativeTo,
 };
 pub use self::plant::{ParameterStep, PlantSpec};
 
