@@ -127,14 +127,18 @@ fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
 }
 
 /// The benchmark the issue sets: on `estimation-benchmark` (the shipped settings, no
-/// per-case tuning) over seeds 1..20, the median RMS |T̂ − T| over 50–500 s within 1.1× the
-/// best hand-tuned EKF under error model I and within 2× under model II, with no filter
-/// failure. The EKF figures (0.227 K and 0.00545 K, the best of a grid of R, Q and P(0)
-/// settings of filterpy's ExtendedKalmanFilter on the same measurement sequences) are those
-/// of docs/PERFORMANCE.md, "5. Against a reference EKF" (bench/ekf_compare.py).
+/// per-case tuning) over seeds 1..20, the median RMS |T̂ − T| over 50–500 s at or below the
+/// best hand-tuned EKF under error model I and within 1.5× under model II, with no filter
+/// failure; with error model II's noise declared (5 % of |T − T^d|, no adaptive R), at or
+/// below the EKF. The EKF figures (0.227 K and 0.00545 K over seeds 1..20, the best of a
+/// grid of R, Q and P(0) settings of filterpy's ExtendedKalmanFilter on the same measurement
+/// sequences) are those of docs/PERFORMANCE.md, "5. Against a reference EKF"
+/// (bench/ekf_compare.py). Measured here: 0.202 K (0.89×), 0.00766 K (1.41×) and declared
+/// 0.00493 K (0.905×); over seeds 1..50 against that run's EKF: 0.91×, 1.26× and 0.86×
+/// (docs/ESTIMATOR.md, "Past the best EKF").
 #[test]
 fn the_shipped_estimator_matches_the_best_hand_tuned_ekf() {
-    const BEST_EKF_K: [(&str, f64, f64); 2] = [("model-I", 0.227, 1.1), ("model-II", 0.00545, 2.0)];
+    const BEST_EKF_K: [(&str, f64, f64); 2] = [("model-I", 0.227, 1.0), ("model-II", 0.00545, 1.5)];
     let s = Scenario::load("estimation-benchmark").unwrap();
     let w = sweep::run(&s, 1..=20, 2).unwrap();
     for (name, ekf, factor) in BEST_EKF_K {
@@ -143,6 +147,18 @@ fn the_shipped_estimator_matches_the_best_hand_tuned_ekf() {
         let rms = c.rms_estimation_error_k.median;
         assert!(rms <= factor * ekf, "{name}: median RMS {rms} K against {factor} × {ekf} K");
     }
+    let mut declared = s.clone();
+    declared.cases.retain(|c| c.name == "model-II");
+    declared.cases[0].filter.measurement_noise = Some(MeasurementNoiseSpec {
+        relative: Some(0.05),
+        relative_to: cstrctl::core::config::RelativeTo::Desired,
+        min_sd_k: 0.01,
+        ..MeasurementNoiseSpec::default()
+    });
+    let d = sweep::run(&declared, 1..=20, 2).unwrap();
+    assert_eq!(d.cases[0].filter_failures, 0);
+    let rms = d.cases[0].rms_estimation_error_k.median;
+    assert!(rms <= 0.00545, "model II, noise declared: median RMS {rms} K against 0.00545 K");
     // And the paper's settings on the same samples are what the comparison starts from
     // (issue: 0.352 K and 0.468 K): the shipped ones are better under both models.
     let p = sweep::run(&Scenario::load("paper-estimation").unwrap(), 1..=20, 2).unwrap();
