@@ -547,9 +547,21 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
         ..ControllerConfig::default()
     })
     .unwrap();
+    // And `filter.process_noise_gate` (null: Qn always).
+    let with_gate = serde_json::to_value(ControllerConfig {
+        filter: cstrctl::core::config::FilterSpec {
+            process_noise_gate: Some(Default::default()),
+            ..Default::default()
+        },
+        ..ControllerConfig::default()
+    })
+    .unwrap();
     let defaults = |kind, p: &[Seg]| match kind {
         Kind::Controller if path_str(p).starts_with("filter.consistency.") => {
             with_consistency.clone()
+        }
+        Kind::Controller if path_str(p).starts_with("filter.process_noise_gate.") => {
+            with_gate.clone()
         }
         Kind::Controller if path_str(p).starts_with("filter.measurement_noise.") => {
             with_noise.clone()
