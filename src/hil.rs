@@ -322,6 +322,18 @@ pub fn read_plant_record(
         .collect())
 }
 
+/// The set-point commands the controller accepted: (plant time sent at s, T^d K, ramp K/min).
+fn accepted_setpoints(
+    commands: &[SentCommand],
+) -> impl Iterator<Item = (f64, f64, Option<f64>)> + '_ {
+    commands.iter().filter(|c| c.reply.ok).filter_map(|c| match c.request {
+        WireRequest::Setpoint { temperature_k, ramp_k_per_min } => {
+            Some((c.sent_at_plant_s, temperature_k, ramp_k_per_min))
+        }
+        _ => None,
+    })
+}
+
 /// Give each point of the plant's record the set point in force: the design point until the
 /// first accepted `setpoint` command, then each from the plant time it was sent at, ramped by
 /// the rule the core follows (`SetpointState`, advanced at each sample). The loop applies a
@@ -332,15 +344,8 @@ pub fn apply_setpoints(
     model: &crate::core::model::cstr::Cstr,
 ) {
     use crate::core::operator::{SetpointState, steady_state_at};
-    let mut steps = commands
-        .iter()
-        .filter(|c| c.reply.ok)
-        .filter_map(|c| match c.request {
-            WireRequest::Setpoint { temperature_k, ramp_k_per_min } => {
-                Some((c.sent_at_plant_s, steady_state_at(model, temperature_k)?, ramp_k_per_min))
-            }
-            _ => None,
-        })
+    let mut steps = accepted_setpoints(commands)
+        .filter_map(|(at_s, t_k, ramp)| Some((at_s, steady_state_at(model, t_k)?, ramp)))
         .peekable();
     let mut sp = SetpointState::design(model);
     for (p, _, _) in record.iter_mut() {
@@ -364,11 +369,7 @@ fn summarize_case(
     apply_setpoints(&mut record, &operator, &model);
     let points: Vec<Point> = record.iter().map(|r| r.0).collect();
     let mut control = metrics::control_figures(&points, model.scales.residence_time_s);
-    let changes: Vec<f64> = operator
-        .iter()
-        .filter(|c| c.reply.ok && matches!(c.request, WireRequest::Setpoint { .. }))
-        .map(|c| c.sent_at_plant_s)
-        .collect();
+    let changes: Vec<f64> = accepted_setpoints(&operator).map(|c| c.0).collect();
     // The plant's record starts after the controller's first command: changes of U are
     // counted from U^d, where the plant starts, by the one rule the figures and the
     // controller's `u_changes` use.
