@@ -39,7 +39,8 @@ impl Inconsistency {
     }
 }
 
-/// The statistics of the last full window, for telemetry and logs.
+/// The statistics of the last full window, for telemetry and logs (`filled` false: no window
+/// has filled yet, and the means are not figures).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct WindowStats {
     /// Σ z² / W (1 for a consistent filter).
@@ -48,6 +49,8 @@ pub struct WindowStats {
     pub mean_z: f64,
     /// The larger of the two CUSUM statistics (alarm at h).
     pub cusum: f64,
+    /// A window has filled since the monitor started.
+    pub filled: bool,
 }
 
 /// Page's two-sided CUSUM on the normalised innovation.
@@ -154,8 +157,12 @@ impl ConsistencyMonitor {
             return None;
         }
         let wf = w as f64;
-        self.last =
-            WindowStats { mean_nis: self.sum_z2 / wf, mean_z: self.sum_z / wf.sqrt(), cusum };
+        self.last = WindowStats {
+            mean_nis: self.sum_z2 / wf,
+            mean_z: self.sum_z / wf.sqrt(),
+            cusum,
+            filled: true,
+        };
         self.exceeded = if self.sum_z2 > self.nis_bound { self.exceeded + 1 } else { 0 };
         if self.exceeded < self.persist {
             return None;
@@ -261,6 +268,22 @@ mod tests {
         let s: f64 = 0.0173; // (σ/T0)² of error model I at T^d
         let fired = (0..200_000).filter(|_| m.observe(z() * s.sqrt(), s).is_some()).count();
         assert_eq!(fired, 0);
+    }
+
+    #[test]
+    fn the_window_is_no_figure_until_it_has_filled() {
+        let mut m = ConsistencyMonitor::new(300, 1e-5, 30, CUSUM);
+        let mut z = normal_stream(3);
+        for _ in 0..299 {
+            m.observe(z(), 1.0);
+        }
+        assert!(!m.last().filled, "299 of 300 samples: {:?}", m.last());
+        m.observe(z(), 1.0);
+        let w = m.last();
+        assert!(w.filled && (w.mean_nis - 1.0).abs() < 0.3, "{w:?}");
+        // A reset forgets the window, not the last full one's figures.
+        m.clear();
+        assert_eq!(m.last(), w);
     }
 
     #[test]

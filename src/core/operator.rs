@@ -167,7 +167,7 @@ impl std::fmt::Display for Refusal {
             ),
             Refusal::ManualOutsideBounds { u_cal_cm2_s_k, bounds } => write!(
                 f,
-                "manual U {u_cal_cm2_s_k:e} is outside the bounds of U {:e}..{:e} cal/(cm² s K) \
+                "manual U {u_cal_cm2_s_k} cal/(cm² s K) is outside the bounds of U {}..{} \
                  (control.u_lower_cal_cm2_s_k, control.u_upper_cal_cm2_s_k)",
                 bounds.0, bounds.1
             ),

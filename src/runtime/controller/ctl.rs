@@ -299,8 +299,11 @@ impl From<SetpointView> for SetpointStatus {
 /// The filter's health in a status.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct FilterStatus {
-    /// The consistency monitor's window: mean NIS (1 for a consistent filter); None: no
-    /// monitor.
+    /// The filter has a consistency monitor (`filter.consistency`).
+    #[serde(default)]
+    pub consistency_monitor: bool,
+    /// The monitor's last full window: mean NIS (1 for a consistent filter); None: no
+    /// monitor, or no window has filled yet.
     pub nis_window_mean: Option<f64>,
     /// Its mean normalised innovation.
     pub z_window_mean: Option<f64>,
@@ -1107,7 +1110,18 @@ fn change_values(req: &WireRequest, s: &StatusReport) -> String {
         },
         WireRequest::ResetFilter => format!("operator filter resets {}", s.filter.operator_resets),
         WireRequest::Ack | WireRequest::Status => {
-            format!("{} operator commands applied", s.operator_commands_applied)
+            // What an acknowledgement changes: the standing alarms' states and the trip.
+            let mut t = if s.alarms.is_empty() {
+                "alarms: none standing".to_string()
+            } else {
+                let each: Vec<String> =
+                    s.alarms.iter().map(|a| format!("{} {}", a.name, a.state)).collect();
+                format!("alarms: {}", each.join(", "))
+            };
+            if s.tripped {
+                t.push_str("; trip latched");
+            }
+            t
         }
     }
 }
@@ -1130,6 +1144,7 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
     let core = snap.map(|s| s.core).unwrap_or_default();
     let est = estimate.filter(|_| sample.is_some());
     let alarms = snap.map(|s| s.alarms).unwrap_or_default();
+    let window = snap.and_then(|s| s.consistency).map(|c| c.0).filter(|w| w.filled);
     StatusReport {
         mode: mode.into(),
         fail_safe_reasons: r.iter().map(|x| x.as_str().to_string()).collect(),
@@ -1164,8 +1179,9 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
             .filter(|v| v.authority == Authority::Manual)
             .map(|v| v.manual_u_cal_cm2_s_k),
         filter: FilterStatus {
-            nis_window_mean: snap.and_then(|s| s.consistency).map(|c| c.0.mean_nis),
-            z_window_mean: snap.and_then(|s| s.consistency).map(|c| c.0.mean_z),
+            consistency_monitor: snap.is_some_and(|s| s.consistency.is_some()),
+            nis_window_mean: window.map(|w| w.mean_nis),
+            z_window_mean: window.map(|w| w.mean_z),
             inflations: core.consistency_inflations,
             failures: core.filter_failures,
             failure_fail_safes: core.filter_fail_safes,

@@ -225,9 +225,10 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         sig(sp.u_d_cal_cm2_s_k, 4)
     );
     let f = &s.filter;
-    let window = match f.nis_window_mean {
-        Some(n) => format!("NIS window mean {} (z {})", sig(n, 3), opt(f.z_window_mean, 2)),
-        None => "no consistency monitor".into(),
+    let window = match (f.nis_window_mean, f.consistency_monitor) {
+        (Some(n), _) => format!("NIS window mean {} (z {})", sig(n, 3), opt(f.z_window_mean, 2)),
+        (None, true) => "NIS window filling".into(),
+        (None, false) => "no consistency monitor".into(),
     };
     let _ = writeln!(
         o,

@@ -295,7 +295,7 @@ impl Collector for ControllerScrape {
             e,
             "filter_nis_window_mean",
             "Mean normalised innovation squared over the consistency window (about 1 when consistent)",
-            s.consistency.map(|w| w.0.mean_nis),
+            s.consistency.filter(|w| w.0.filled).map(|w| w.0.mean_nis),
         )?;
         let sample = record.and_then(|r| r.sample).or(s.sample);
         gauge(

@@ -116,7 +116,9 @@
       (sp.ramp_k_per_min ? ", ramp " + num(sp.ramp_k_per_min, 2, "K/min") + " to " +
         num(sp.target_k, 2, "K") : "")]);
     const f = s.filter;
-    out.push(["filter", "NIS window " + num(f.nis_window_mean, 2) + ", " + f.inflations +
+    const nis = f.nis_window_mean !== null ? "NIS window " + num(f.nis_window_mean, 2)
+      : f.consistency_monitor ? "NIS window filling" : "no consistency monitor";
+    out.push(["filter", nis + ", " + f.inflations +
       " inflations, " + f.failures + " failures, " + f.gate_restarts + " gate restarts",
       f.failures > 0]);
     out.push(["deadline misses", s.deadline_misses + " total, " + s.deadline_misses_last_minute +
