@@ -179,6 +179,9 @@ pub struct InnovationGate {
 pub struct CoreCounters {
     /// Samples accepted and fed to the filter.
     pub samples_ok: u64,
+    /// Entries into each fail-safe reason, in [`FailSafeReason::ALL`]'s order: the reason
+    /// rising at a tick's health update (the start's `no_samples` counts as one).
+    pub fail_safe_entries: [u64; FailSafeReason::ALL.len()],
     /// Datagrams rejected, by reason.
     pub rejected: RejectCounts,
     /// Filter failures (each followed by a re-initialisation from the last good estimate).
@@ -686,7 +689,11 @@ impl ControllerCore {
             samples_since_poll: 0,
             last_inconsistency: None,
             cmd_seq: 0,
-            counters: CoreCounters::default(),
+            counters: CoreCounters {
+                fail_safe_entries: FailSafeReason::ALL
+                    .map(|r| u64::from(r == FailSafeReason::NoSamples)),
+                ..CoreCounters::default()
+            },
             negotiation: Negotiation::new(s_version),
             sent_u: [(u64::MAX, 0.0); SENT_RING],
             op: Operated {
@@ -999,8 +1006,13 @@ impl ControllerCore {
         self.counters.max_samples_per_tick =
             self.counters.max_samples_per_tick.max(self.samples_since_poll);
         self.samples_since_poll = 0;
+        let before = self.health.reasons;
         if self.health.update(now_ns, consecutive_misses, &self.s) {
             self.counters.mode_changes += 1;
+        }
+        let now = self.health.reasons;
+        for (n, r) in self.counters.fail_safe_entries.iter_mut().zip(FailSafeReason::ALL) {
+            *n += u64::from(now.contains(r) && !before.contains(r));
         }
         let (lo, hi) = self.s.u_bounds_cal_cm2_s_k;
         let last = self.stream.last;
@@ -1422,6 +1434,28 @@ mod tests {
             feed(&mut c, k, k as f64 * 0.1, 460.0, 300 + k).unwrap();
         }
         assert_eq!(c.counters().sessions, 2);
+    }
+
+    #[test]
+    fn each_entry_into_a_fail_safe_reason_is_counted_once() {
+        let mut c = core(ControlMode::Filtered);
+        let entries = |c: &ControllerCore| c.counters().fail_safe_entries;
+        // The start holds no_samples: one entry, however many ticks it lasts.
+        c.poll_command(MonoNs(1), UnixNs(0), 0);
+        c.poll_command(MonoNs(2), UnixNs(0), 0);
+        assert_eq!(entries(&c), [1, 0, 0]);
+        feed(&mut c, 0, 0.0, 460.0, 3).unwrap();
+        c.poll_command(MonoNs(4), UnixNs(0), 0);
+        // Deadline misses in a row, twice, with a good tick between.
+        for k in 0..2 {
+            c.poll_command(MonoNs(5 + 3 * k), UnixNs(0), 5);
+            c.poll_command(MonoNs(6 + 3 * k), UnixNs(0), 5);
+            c.poll_command(MonoNs(7 + 3 * k), UnixNs(0), 0);
+        }
+        let i = FailSafeReason::ALL.iter().position(|r| *r == FailSafeReason::DeadlineMisses);
+        let mut want = [1, 0, 0];
+        want[i.unwrap()] += 2;
+        assert_eq!(entries(&c), want);
     }
 
     #[test]

@@ -356,9 +356,6 @@ pub struct Tallies {
     pub wakeup: crate::runtime::stats::Buckets,
     /// Execution time of a tick.
     pub exec: crate::runtime::stats::Buckets,
-    /// Entries into each fail-safe reason (`FailSafeReason::ALL`'s order), the start's
-    /// `no_samples` included: a reason's bit rising from one record to the next.
-    pub fail_safe_entries: [u64; FailSafeReason::ALL.len()],
 }
 
 /// What the tokio side shows to observers off the loop (the HTTP endpoint, `runtime::http`):
@@ -382,7 +379,6 @@ pub struct Publisher {
     board: tokio::sync::watch::Receiver<ctl::Board>,
     tallies_tx: tokio::sync::watch::Sender<Tallies>,
     tallies: Tallies,
-    reasons: u8,
     recorder_bytes: Arc<AtomicU64>,
     trend: crate::runtime::trend::Trend,
     /// None until [`Publisher::start_trend`]: nobody can see the page without the endpoint.
@@ -401,7 +397,6 @@ impl Publisher {
             board: board.clone(),
             tallies_tx,
             tallies: Tallies::default(),
-            reasons: 0,
             recorder_bytes: recorder_bytes.clone(),
             trend: trend.clone(),
             trend_feed: None,
@@ -429,14 +424,6 @@ impl Publisher {
         let t = &mut self.tallies;
         t.wakeup.record(r.outcome.wakeup_latency_ns.max(1));
         t.exec.record(r.outcome.exec_ns.max(1));
-        let (was, now) =
-            (FailSafeReasons::from_bits(self.reasons), FailSafeReasons::from_bits(r.reasons));
-        for (i, reason) in FailSafeReason::ALL.into_iter().enumerate() {
-            if now.contains(reason) && !was.contains(reason) {
-                t.fail_safe_entries[i] += 1;
-            }
-        }
-        self.reasons = r.reasons;
     }
 
     fn publish(&mut self, now_ns: u64) {

@@ -225,7 +225,7 @@ impl Collector for ControllerScrape {
             ("fail_safe_entries", "Entries into fail-safe, by reason", "reason"),
             FailSafeReason::ALL
                 .iter()
-                .zip(self.tallies.fail_safe_entries)
+                .zip(c.fail_safe_entries)
                 .map(|(r, n)| (r.as_str(), n as f64)),
         )?;
         labelled(
