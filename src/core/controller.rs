@@ -1162,6 +1162,20 @@ impl ControllerCore {
         self.stream.last_sent_unix_ns
     }
 
+    /// When the last accepted sample left the plant, on the monotonic clock, at `now_ns`
+    /// (`now_unix_ns` read with it): its send stamp less its age on our wall clock while that
+    /// age agrees with the receipt's (the bounds of the input timing's check); None when it
+    /// does not: the receipt cannot stand in, since a sample drained at a tick's start was
+    /// received then whenever it was sent. A stamp from the future reads as now.
+    pub fn last_sample_sent_mono_ns(&self, now_ns: u64, now_unix_ns: u64) -> Option<u64> {
+        let s = &self.stream;
+        let seen = i128::from(now_ns.saturating_sub(s.last_received_ns));
+        let stamped = i128::from(now_unix_ns) - i128::from(s.last_sent_unix_ns);
+        let agrees = stamped >= seen - i128::from(STAMP_MAX_SKEW_NS)
+            && stamped <= seen + i128::from(STAMP_MAX_AGE_NS);
+        agrees.then(|| now_ns.saturating_sub(u64::try_from(stamped.max(0)).unwrap_or(u64::MAX)))
+    }
+
     /// β and u (dimensionless) of the law at the last sample.
     pub fn law_output(&self) -> (f64, f64) {
         (self.law.beta, self.law.u)

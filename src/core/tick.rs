@@ -278,12 +278,10 @@ impl Tick {
         r
     }
 
-    /// When the newest accepted sample left the plant, on the monotonic clock: its send stamp
-    /// (the plant's wall clock) less its age on ours, from one reading of each clock. A stamp
-    /// from the future reads as now.
-    fn sample_sent_mono_ns(&self, now: MonoNs, unix: UnixNs) -> u64 {
-        let age = unix.0.saturating_sub(self.core.last_sample_sent_unix_ns());
-        now.0.saturating_sub(age)
+    /// When the newest accepted sample left the plant, on the monotonic clock (None: its stamp
+    /// disagrees with its receipt; [`ControllerCore::last_sample_sent_mono_ns`]).
+    fn sample_sent_mono_ns(&self, now: MonoNs, unix: UnixNs) -> Option<u64> {
+        self.core.last_sample_sent_mono_ns(now.0, unix.0)
     }
 
     /// Whether the grid is aligned to the samples (config `align`): only then can
@@ -304,8 +302,12 @@ impl Tick {
         }
         let c = &self.current;
         let until = al.wait_until_ns(c.woke_ns);
-        let has =
-            al.has_its_sample(c.accepted, self.sample_sent_mono_ns(now, unix), c.scheduled_ns);
+        // A stamp that disagrees with its receipt cannot place the sample: the aligner stands
+        // aside (no wait, no shift) rather than follow it.
+        let has = match self.sample_sent_mono_ns(now, unix) {
+            Some(sent) => al.has_its_sample(c.accepted, sent, c.scheduled_ns),
+            None => true,
+        };
         (!has && now.0 < until).then_some(MonoNs(until))
     }
 
@@ -314,7 +316,7 @@ impl Tick {
     pub fn poll_command(&mut self, now: MonoNs, unix: UnixNs) -> Command {
         if self.current.accepted > 0 {
             let sent = self.sample_sent_mono_ns(now, unix);
-            if let Some(al) = self.aligner.as_mut() {
+            if let (Some(al), Some(sent)) = (self.aligner.as_mut(), sent) {
                 al.on_sample(sent);
             }
         } else {
@@ -639,5 +641,42 @@ mod tests {
         }
         let c = t.counters();
         assert_eq!((c.realignments, c.waited_for_sample, c.stale_ticks), (1, 39, 0));
+    }
+
+    /// Issue 22, point 1: the aligner read the send stamp unchecked, so a plant stamping its
+    /// monotonic clock, or a wall clock an hour off, set the grid's phase from garbage (here:
+    /// stamps that put every sample 250 µs after the starts, as in the test above, while each
+    /// arrived before its tick's start). A stamp that disagrees with the receipt is not used: the
+    /// tick answers the sample it has, without waiting, and the grid stays.
+    #[test]
+    fn a_send_stamp_that_disagrees_with_the_receipt_does_not_steer_the_grid() {
+        let align = Align { lead_ns: 50 * US, max_wait_ns: 300 * US };
+        let plant = ControllerConfig::default().plant;
+        let mut buf = [0u8; MAX_DATAGRAM];
+        for off_ns in [0, UNIX0 - 3_600_000 * MS] {
+            let mut t = tick(MS, MS, MS, Some(align));
+            for k in 1..40u64 {
+                let at = k * MS - 100 * US;
+                let s = Sample {
+                    seq: k,
+                    plant_time_s: k as f64 * 0.1,
+                    temperature_k: 460.0,
+                    sent_unix_ns: off_ns + k * MS + 250 * US,
+                };
+                let n = protocol::encode_sample(&s, None, &mut buf);
+                let woke = t.next_wakeup().0;
+                assert_eq!(woke, k * MS, "sample {k}");
+                // It arrived before the start and is drained at it.
+                assert!(at < woke);
+                t.begin(MonoNs(woke));
+                t.handle_datagram(&buf[..n], plant, MonoNs(woke)).unwrap();
+                assert_eq!(t.alignment_wait(MonoNs(woke), UnixNs(UNIX0 + woke)), None);
+                let cmd = t.poll_command(MonoNs(woke), UnixNs(UNIX0 + woke));
+                let r = t.finish_tick(&cmd, MonoNs(woke));
+                assert_eq!(r.sample.unwrap().seq, k);
+            }
+            let c = t.counters();
+            assert_eq!((c.realignments, c.waited_for_sample, c.stale_ticks), (0, 0, 0));
+        }
     }
 }
