@@ -54,6 +54,13 @@ pub const MAX_HEADERS: usize = 64;
 /// The content type of a line of text.
 pub const TEXT: &str = "text/plain; charset=utf-8";
 
+/// Each connection's kernel send buffer, bytes (the kernel doubles it). Autotuned, it grows
+/// to megabytes, and an event stream nobody reads backed up only after minutes, holding one
+/// of `max_connections` all the while; bounded, it backs up within seconds and the stream's
+/// lag bound drops it (docs/PERFORMANCE.md, section 12). A larger reply is written as the
+/// client takes it.
+pub const SEND_BUFFER_BYTES: usize = 16 * 1024;
+
 // ---------------------------------------------------------------------------------------
 // Requests and replies.
 
@@ -327,6 +334,7 @@ pub async fn serve(bound: Bound, router: Arc<Router>) {
             continue;
         };
         let _ = stream.set_nodelay(true);
+        let _ = socket2::SockRef::from(&stream).set_send_buffer_size(SEND_BUFFER_BYTES);
         let io = hyper_util::rt::TokioIo::new(io::Timed::new(stream, idle));
         let router = router.clone();
         let requests = Arc::new(AtomicU64::new(0));
