@@ -386,6 +386,14 @@ impl InputTimeline {
         }
     }
 
+    /// A new plant session: the plant started over, and applies its start-up U (taken to be
+    /// U^d, as at the core's start) until a command sent to it reaches it. The commands of the
+    /// old session, the last one and a pending switch, went to the plant that stopped.
+    fn start_session(&mut self) {
+        self.u_sent = InputTimeline::new().u_sent;
+        self.switch = None;
+    }
+
     /// A command at `now_ns`; true when it follows the previous one by more than
     /// `timeout_ns` (0: not known), which leaves the input over the gap unknown.
     fn command_at(&mut self, now_ns: u64, timeout_ns: u64) -> bool {
@@ -840,7 +848,7 @@ impl ControllerCore {
                 self.counters.restart_law_figures();
             }
             self.counters.sessions += 1;
-            self.input.switch = None;
+            self.input.start_session();
             self.law.actuator.restart_clock();
         }
         let (mut u_before, mut switch_at) = self.input.interval_until(sample.plant_time_s);
@@ -1486,6 +1494,31 @@ mod tests {
         let got = c.counters().u_integral - before;
         let want = 5e-4 * 1.0 + 1.5e-3 * 0.1;
         assert!((got - want).abs() < 1e-12, "∫U dt over the burst {got:e}, want {want:e}");
+    }
+
+    /// A restarted plant applies its start-up U until a command of the new session reaches
+    /// it. Version 1 took the U it last sent to the old plant to be in force: with samples of
+    /// the new session queued before the first command answering them (the controller late
+    /// at the restart), the filter integrated them with the old session's U.
+    #[test]
+    fn a_new_session_starts_from_the_plants_start_up_u_not_the_old_sessions() {
+        let ms = 1_000_000u64;
+        let mut c = core(ControlMode::OpenLoop);
+        for k in 0..100u64 {
+            feed(&mut c, k, k as f64 * 0.1, 460.0, k * ms).unwrap();
+            c.poll_command(MonoNs(k * ms), UnixNs(k * ms), 0);
+        }
+        // The old session's last command: fail-safe on deadline misses, not U^d.
+        let cmd = c.poll_command(MonoNs(100 * ms), UnixNs(100 * ms), 5);
+        assert_eq!(cmd.u_cal_cm2_s_k, 1.5e-3);
+        // The plant restarts; three of its samples arrive before the next command.
+        for k in 0..3u64 {
+            feed(&mut c, k, k as f64 * 0.1, 460.0, 200 * ms + k * ms).unwrap();
+        }
+        assert_eq!(c.counters().sessions, 2);
+        // The session's figures: 0 → 0.2 s at the start-up U^d (5e-4), not at 1.5e-3.
+        let got = c.counters().u_integral;
+        assert!((got - 5e-4 * 0.2).abs() < 1e-15, "∫U dt {got:e}");
     }
 
     /// A stall of the controller longer than the plant's command timeout: the plant applied

@@ -40,7 +40,7 @@ use crate::core::estimator::Estimate;
 pub use crate::core::faults::{ExecDelay, Stall};
 use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults, TestHooks, TimingFaults};
 use crate::core::operator::{Authority, OperatorCommand};
-use crate::core::plant::{PlantCore, PlantMode};
+use crate::core::plant::{PlantCore, PlantCounters, PlantMode};
 use crate::core::protocol::{Command, Key, MAX_DATAGRAM};
 use crate::core::tick::{Align, Tick, TickCounters, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
@@ -76,6 +76,8 @@ pub struct Link {
     offered: u64,
     lost_to_outages: u64,
     delivered: u64,
+    /// The fault counts of earlier fault queues (a restarted sender's).
+    faults_before: FaultCounts,
 }
 
 /// Counts of one link.
@@ -111,7 +113,17 @@ impl Link {
             offered: 0,
             lost_to_outages: 0,
             delivered: 0,
+            faults_before: FaultCounts::default(),
         }
+    }
+
+    /// The sender restarted: its fault injector starts over (`faults`, datagram 0 the next
+    /// sent), and what it still held back (delayed or reordered datagrams, in the dead
+    /// process's memory) is lost; datagrams already on the wire arrive.
+    pub fn restart_sender(&mut self, faults: &Faults) {
+        self.faults_before = add_counts(self.faults_before, self.faults.counts());
+        self.faults = FaultQueue::new(faults);
+        self.offered = 0;
     }
 
     fn arrive(in_flight: &mut VecDeque<(u64, Datagram)>, at: u64, d: Datagram) {
@@ -165,10 +177,21 @@ impl Link {
     /// Its counts.
     pub fn counts(&self) -> LinkCounts {
         LinkCounts {
-            faults: self.faults.counts(),
+            faults: add_counts(self.faults_before, self.faults.counts()),
             lost_to_outages: self.lost_to_outages,
             delivered: self.delivered,
         }
+    }
+}
+
+fn add_counts(a: FaultCounts, b: FaultCounts) -> FaultCounts {
+    FaultCounts {
+        offered: a.offered + b.offered,
+        sent: a.sent + b.sent,
+        dropped: a.dropped + b.dropped,
+        duplicated: a.duplicated + b.duplicated,
+        reordered: a.reordered + b.reordered,
+        delayed: a.delayed + b.delayed,
     }
 }
 
@@ -337,11 +360,32 @@ pub struct TickLog {
     pub counters: CoreCounters,
 }
 
+/// A restart of the plant ([`Pair::restart_plant`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlantRestart {
+    /// When the old plant stopped, ns.
+    pub stopped_ns: u64,
+    /// When the new one started (its sample 0 made, at plant time 0), ns.
+    pub started_ns: u64,
+    /// The new plant's first sample in [`Pair::samples`] (those before are the old plants').
+    pub first_sample: usize,
+    /// The first of [`Pair::accepted`] drained after the new plant's first sample was made
+    /// (the old plant's that were still on their way when it stopped come before).
+    pub first_accepted: usize,
+    /// The old plant's counters when it stopped.
+    pub counters: PlantCounters,
+    /// Commands that arrived while no plant ran (lost, as at a closed port).
+    pub commands_lost: u64,
+}
+
 /// The plant and the controller on one virtual clock.
 #[derive(Debug)]
 pub struct Pair {
     spec: PairSpec,
     plant: PlantCore,
+    /// When the plant in `plant` started (its sample 0), ns: 0 until a restart.
+    plant_start_ns: u64,
+    restarts: Vec<PlantRestart>,
     tick: Tick,
     /// The controller's stalls and execution delays, on its grid from `first_tick_ns`.
     timing: TimingFaults,
@@ -395,6 +439,8 @@ impl Pair {
             uplink: Link::new(&spec.uplink),
             downlink: Link::new(&spec.downlink),
             plant,
+            plant_start_ns: 0,
+            restarts: Vec::new(),
             now_ns: 0,
             next_sample: 0,
             samples: Vec::with_capacity(cap),
@@ -422,6 +468,7 @@ impl Pair {
 
     /// Plant time at monotonic `ns`: exact on the sample grid, linear between its points.
     fn plant_time_at(&self, ns: u64) -> f64 {
+        let ns = ns.saturating_sub(self.plant_start_ns);
         let p = self.spec.sample_period_ns;
         let k = ns / p;
         k as f64 * self.spec.sample_period_s
@@ -433,7 +480,7 @@ impl Pair {
         if self.spec.last_sample.is_some_and(|n| k > n) {
             return None;
         }
-        Some(k.saturating_mul(self.spec.sample_period_ns))
+        Some(self.plant_start_ns.saturating_add(k.saturating_mul(self.spec.sample_period_ns)))
     }
 
     /// When the tick runs next: the next one's wakeup (its start, or the end of a stall that
@@ -477,7 +524,8 @@ impl Pair {
     /// last sample: return at once; use [`Pair::run_to`]).
     pub fn run_to_end(&mut self) {
         if let Some(n) = self.spec.last_sample {
-            let last = n.saturating_mul(self.spec.sample_period_ns);
+            let last =
+                self.plant_start_ns.saturating_add(n.saturating_mul(self.spec.sample_period_ns));
             while self.sample_due().is_some() || self.tick.next_wakeup().0 <= last {
                 let end = self.tick_due();
                 self.run_to(end);
@@ -486,6 +534,15 @@ impl Pair {
     }
 
     fn deliver_commands(&mut self, t: u64) {
+        if t < self.plant_start_ns {
+            // No plant runs: nobody reads the port.
+            while self.downlink.recv(t).is_some() {
+                if let Some(r) = self.restarts.last_mut() {
+                    r.commands_lost += 1;
+                }
+            }
+            return;
+        }
         let cap = self.next_sample as f64 * self.spec.sample_period_s;
         let t_s = self.plant_time_at(t).min(cap);
         while let Some(d) = self.downlink.recv(t) {
@@ -499,6 +556,11 @@ impl Pair {
 
     fn make_sample(&mut self, t: u64) {
         let k = self.next_sample;
+        if k == 0
+            && let Some(r) = self.restarts.last_mut()
+        {
+            r.first_accepted = self.accepted.len();
+        }
         let t_k = k as f64 * self.spec.sample_period_s;
         self.plant.poll_timeout(t, t_k.min(self.plant_time_at(t)));
         self.plant.advance_to(t_k);
@@ -605,6 +667,38 @@ impl Pair {
     /// from now on; the schedule and deadline counters start over with it, at the next start.
     pub fn restart_controller(&mut self, core: ControllerCore) {
         self.tick.restart_core(core, MonoNs(self.now_ns));
+    }
+
+    /// Restart the plant, as a restarted `cstrctl plant` (its process stopped, a new one run
+    /// from the same configuration): the plant stops now (after every event at now) and a new
+    /// one, `start(started_ns)`, starts `downtime_ns` later, at `started_ns`; build it as the
+    /// daemon does at its start, `PlantConfig::core(key, started_ns)`: seq and plant time
+    /// from 0, the reactor in the configuration's initial state, its start-up U, its noise
+    /// seeded again. It makes its sample 0 at `started_ns` and runs `last_sample` samples of
+    /// its own; its send stamps read the same wall clock, so later than the old plant's.
+    /// Commands that arrive meanwhile are lost; the plant's fault injector starts over and
+    /// what it held back is lost; samples already on the uplink arrive. The controller ticks
+    /// on. [`Pair::plant`] is the new plant from now on, and plant time (that of
+    /// [`Pair::schedule_operator`] too) its own; [`Pair::restarts`] records this.
+    pub fn restart_plant(&mut self, downtime_ns: u64, start: impl FnOnce(u64) -> PlantCore) {
+        let started_ns = self.now_ns.saturating_add(downtime_ns);
+        let old = std::mem::replace(&mut self.plant, start(started_ns));
+        self.restarts.push(PlantRestart {
+            stopped_ns: self.now_ns,
+            started_ns,
+            first_sample: self.samples.len(),
+            first_accepted: self.accepted.len(),
+            counters: *old.counters(),
+            commands_lost: 0,
+        });
+        self.plant_start_ns = started_ns;
+        self.next_sample = 0;
+        self.uplink.restart_sender(&self.spec.uplink.faults);
+    }
+
+    /// The plant's restarts so far.
+    pub fn restarts(&self) -> &[PlantRestart] {
+        &self.restarts
     }
 
     /// The virtual clock, ns.
@@ -809,6 +903,35 @@ mod tests {
             assert_eq!(l.record.timing.sent_ns - l.record.timing.scheduled_ns, 50_000);
         }
         assert_eq!(aligned.deadlines().missed_cycles, 0);
+    }
+
+    #[test]
+    fn a_restarted_plant_counts_from_0_after_its_downtime_and_loses_what_came_meanwhile() {
+        // 101 samples before the restart: a new session is told from stragglers of the old
+        // one by a seq at least 64 below the highest (`core::session`).
+        let (p, c) = configs(10.0);
+        let mut pair = Pair::from_configs(&p, &c, None).unwrap();
+        pair.run_to(100_000_000);
+        pair.restart_plant(3_000_000, |at| p.core(None, at));
+        pair.run_to_end();
+        let r = pair.restarts()[0];
+        assert_eq!((r.stopped_ns, r.started_ns, r.first_sample), (100_000_000, 103_000_000, 101));
+        assert_eq!(r.counters.commands_ok, 101);
+        // The ticks at 101 and 102 ms found no plant; the one at 100 ms reached the old one.
+        assert_eq!(r.commands_lost, 2);
+        let new = &pair.samples()[r.first_sample..];
+        assert_eq!(new.len(), 101, "its own 10 s");
+        for (k, s) in new.iter().enumerate() {
+            assert_eq!(
+                (s.seq, s.sent_ns, s.t_s),
+                (k as u64, 103_000_000 + k as u64 * 1_000_000, k as f64 * 0.1)
+            );
+        }
+        assert_eq!(new[0].x, pair.samples()[0].x, "from the initial state");
+        assert_eq!(new[0].plant_mode, PlantMode::Initial);
+        assert_eq!(pair.plant().counters().commands_ok, 101);
+        assert_eq!(pair.controller().counters().sessions, 2);
+        assert_eq!(pair.accepted()[r.first_accepted].seq, 0);
     }
 
     #[test]

@@ -283,3 +283,104 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
     // The recorded datagrams are the version-2 ones, read-back and all.
     assert!(o.datagrams >= ticks, "{}", o.datagrams);
 }
+
+/// Mean |T̂ − T| over the accepted samples of plant `run` (0 the first, 1 the one after the
+/// first restart) with plant time in `[from, to)`, K.
+fn run_error_k(pair: &Pair, run: usize, from: f64, to: f64) -> f64 {
+    let r = pair.restarts();
+    let (s0, a0) = match run {
+        0 => (0, 0),
+        n => (r[n - 1].first_sample, r[n - 1].first_accepted),
+    };
+    let (s1, a1) = match r.get(run) {
+        Some(n) => (n.first_sample, n.first_accepted),
+        None => (pair.samples().len(), pair.accepted().len()),
+    };
+    let m = pair.plant().model();
+    let samples = &pair.samples()[s0..s1];
+    let e: Vec<f64> = pair.accepted()[a0..a1]
+        .iter()
+        .filter(|a| a.t_s >= from && a.t_s < to)
+        .map(|a| {
+            let s = samples.iter().find(|s| s.seq == a.seq).unwrap();
+            (m.temperature(a.estimate.x[1]) - m.temperature(s.x[1])).abs()
+        })
+        .collect();
+    assert!(!e.is_empty(), "no sample of run {run} in [{from}, {to})");
+    e.iter().sum::<f64>() / e.len() as f64
+}
+
+/// A plant restart at 300 s of plant time: `cstrctl plant` stopped and run again from the same
+/// configuration after 1 s (10 s of plant time at ×100 unplanted: no plant runs), as
+/// `PlantConfig::core` builds it at its start, so its seq and plant time start over from 0, the
+/// reactor from the initial state, the same seed's noise, and U at its start-up 5e-4 (U^d)
+/// until the first command of the new session reaches it. The controller ticks on: fail-safe
+/// (1.5e-3) for the missing samples, those commands lost with no plant to read them. Measured
+/// over the new plant's 50 → 500 s against the run without a restart over its own 50 → 500 s.
+///
+/// What a restart could cost version 1: it takes the U it last sent (the old session's
+/// fail-safe 1.5e-3) to be in force, where the new plant applies 5e-4. In the plain restart
+/// that never reaches the filter: the filter starts from its prior at the session's first
+/// sample, and the command answering it, sent before the next sample, replaces the old U in
+/// the input timeline (its switch not split, the session's rate not yet known, just as at the
+/// first session's start). It did when samples of the new session queue before that command
+/// (the controller 50 ms late as the plant came back): the first five intervals were integrated
+/// with the old U, 0.2066 K over 50 → 500 s against 0.2022 K without the restart (the figures
+/// in docs/PROTOCOL.md). The core now starts each session's input timeline from the start-up
+/// U, as at its own start; so both versions, late or not, give the run without a restart bit
+/// for bit: no tolerance.
+#[test]
+fn a_plant_restart_starts_a_new_session_as_the_first_one_started() {
+    let (restart_ns, down_ns) = (3000 * MS, 1000 * MS);
+    let started_ns = restart_ns + down_ns;
+    for late_ns in [0, 50 * MS] {
+        for v in [V1, V2] {
+            let (p, c) = configs(500.0, Faults::default(), v, v);
+            let spec = PairSpec::from_configs(&p, &c, None);
+            let late = |spec: &PairSpec, at: u64| {
+                let mut s = spec.clone();
+                if late_ns > 0 {
+                    s.stalls.push(Stall { from_ns: at, until_ns: at + late_ns });
+                }
+                s
+            };
+            let mut base = pair(&p, &c, late(&spec, 0));
+            base.run_to_end();
+            let mut r = pair(&p, &c, late(&spec, started_ns));
+            r.run_to(restart_ns);
+            r.restart_plant(down_ns, |at| p.core(None, at));
+            r.run_to_end();
+            let name = format!("{v:?}, controller {} ms late", late_ns / MS);
+            // The old session's last command is not the new plant's start-up U.
+            let before = r.ticks().iter().rev().find(|t| t.record.timing.sent_ns < started_ns);
+            let old_u = before.unwrap().command.u_cal_cm2_s_k;
+            assert_eq!(old_u, c.fail_safe_u(), "{name}: fail-safe meanwhile");
+            assert_ne!(old_u, p.initial_u_cal_cm2_s_k, "{name}");
+            let restart = r.restarts()[0];
+            // The ticks between the stop and the start: their commands found no plant.
+            assert_eq!(restart.commands_lost, down_ns / MS - 1, "{name}");
+            let k = r.controller().counters();
+            assert_eq!(k.sessions, 2, "{name}");
+            if v == V2 {
+                assert_eq!(k.command_gaps, 0, "{name}: no covariance restart under v2");
+            }
+            // The new plant follows the new session: every command sent after its start is
+            // applied (the first answers its sample 0), none refused.
+            let pc = r.plant().counters();
+            let sent_after = r.ticks().iter().filter(|t| t.record.timing.sent_ns >= started_ns);
+            assert_eq!(pc.commands_ok, sent_after.count() as u64, "{name}");
+            assert_eq!((pc.rejected.total(), pc.sessions), (0, 1), "{name}");
+            let first = r.ticks().iter().find(|t| t.record.timing.sent_ns >= started_ns).unwrap();
+            // It answers the new plant's newest sample (late: the 50 queued meanwhile drained).
+            assert_eq!(first.command.reply_to, late_ns / MS, "{name}: anchored by reply_to");
+            let (b, e) = (run_error_k(&base, 0, 50.0, 500.0), run_error_k(&r, 1, 50.0, 500.0));
+            eprintln!("restart, {name}: no event {b:.4} K, with it {e:.4} K");
+            assert_eq!(e, b, "{name}: |T̂ − T| after the restart, without it");
+            let seen = |a: &[cstrctl::runtime::closed_loop::AcceptedRecord]| {
+                a.iter().map(|a| (a.seq, a.t_s, a.estimate, a.u_law)).collect::<Vec<_>>()
+            };
+            let new = seen(&r.accepted()[restart.first_accepted..]);
+            assert!(new == seen(base.accepted()), "{name}: the new session is the run without it");
+        }
+    }
+}
