@@ -30,6 +30,9 @@
 //! running meanwhile); add the tick's execution time ([`ExecDelay`]), poll the command, encode
 //! and send it, and finish the tick (deadline, missed cycles, a shift of the grid). The spin
 //! wakeups of the real loop are not modelled.
+//!
+//! Either daemon can be restarted mid-run ([`Pair::restart_controller`],
+//! [`Pair::restart_plant`]): a new core, as the daemon builds it at its start.
 
 use std::collections::VecDeque;
 use std::net::SocketAddr;

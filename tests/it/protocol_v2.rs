@@ -310,25 +310,23 @@ fn run_error_k(pair: &Pair, run: usize, from: f64, to: f64) -> f64 {
     e.iter().sum::<f64>() / e.len() as f64
 }
 
-/// A plant restart at 300 s of plant time: `cstrctl plant` stopped and run again from the same
-/// configuration after 1 s (10 s of plant time at ×100 unplanted: no plant runs), as
-/// `PlantConfig::core` builds it at its start, so its seq and plant time start over from 0, the
-/// reactor from the initial state, the same seed's noise, and U at its start-up 5e-4 (U^d)
-/// until the first command of the new session reaches it. The controller ticks on: fail-safe
-/// (1.5e-3) for the missing samples, those commands lost with no plant to read them. Measured
-/// over the new plant's 50 → 500 s against the run without a restart over its own 50 → 500 s.
+/// A plant restart at 300 s of plant time: `cstrctl plant` stopped and, 1 s later, run again
+/// from the same configuration, its core built as `PlantConfig::core` builds it at its start:
+/// seq and plant time from 0, the reactor from the initial state, the same seed's noise, U at
+/// its start-up 5e-4 (U^d) until the first command of the new session reaches it. The
+/// controller ticks on, fail-safe for the missing samples; those commands find no plant.
+/// Measured over the new plant's 50 → 500 s against the run without a restart over its own.
 ///
-/// What a restart could cost version 1: it takes the U it last sent (the old session's
-/// fail-safe 1.5e-3) to be in force, where the new plant applies 5e-4. In the plain restart
-/// that never reaches the filter: the filter starts from its prior at the session's first
-/// sample, and the command answering it, sent before the next sample, replaces the old U in
-/// the input timeline (its switch not split, the session's rate not yet known, just as at the
-/// first session's start). It did when samples of the new session queue before that command
-/// (the controller 50 ms late as the plant came back): the first five intervals were integrated
-/// with the old U, 0.2066 K over 50 → 500 s against 0.2022 K without the restart (the figures
-/// in docs/PROTOCOL.md). The core now starts each session's input timeline from the start-up
-/// U, as at its own start; so both versions, late or not, give the run without a restart bit
-/// for bit: no tolerance.
+/// What the restart could cost version 1: it assumes the U in force, and took it to be the one
+/// it last sent, to the old plant (the fail-safe U), where the new plant applies its start-up
+/// U. In time for the new plant's first sample that never reached the filter: the filter starts
+/// from its prior at a session's first sample, and the command answering it replaces that U
+/// before the next interval is integrated. Late (the controller stalled 50 ms as the plant came
+/// back, 50 samples queued before that command) it integrated them with the old U, and the new
+/// session's error differed from the run without it (docs/PROTOCOL.md, "What the read-back
+/// changes, measured"). The core now starts a session's input from the start-up U, as at its
+/// own start: both versions, late or not, give the run without the restart bit for bit (the
+/// same seed's noise, the filter from the same prior), so no tolerance.
 #[test]
 fn a_plant_restart_starts_a_new_session_as_the_first_one_started() {
     let (restart_ns, down_ns) = (3000 * MS, 1000 * MS);
