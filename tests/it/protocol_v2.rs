@@ -363,7 +363,7 @@ fn a_plant_restart_starts_a_new_session_as_the_first_one_started() {
                 assert_eq!(k.command_gaps, 0, "{name}: no covariance restart under v2");
             }
             // The new plant follows the new session: every command sent after its start is
-            // applied (the first answers its sample 0), none refused.
+            // applied, none refused.
             let pc = r.plant().counters();
             let sent_after = r.ticks().iter().filter(|t| t.record.timing.sent_ns >= started_ns);
             assert_eq!(pc.commands_ok, sent_after.count() as u64, "{name}");
