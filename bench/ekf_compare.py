@@ -378,6 +378,8 @@ def settings(opts):
     for r in R_GRID:
         for q in Q_GRID:
             for p0 in P0_GRID:
+                if opts.only and (r, q, p0) not in opts.only:
+                    continue
                 out.append({"filter": "EKF", "R": r, "Q": q, "P0": p0})
                 if opts.ukf:
                     for a in ALPHAS:
@@ -454,6 +456,22 @@ def parse_seeds(text):
         raise argparse.ArgumentTypeError(f"--seeds {text!r}: want A..B (A <= B) or a,b,c")
 
 
+def parse_setting(text):
+    """R:Q:P0, e.g. true-mean:0:2*I (one grid point, for --only)."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 3 or parts[0] not in R_GRID or parts[2] not in P0_GRID:
+            raise ValueError
+        q = float(parts[1])
+        if q not in Q_GRID:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--only {text!r}: want R:Q:P0 with R in {{{', '.join(R_GRID)}}}, Q in "
+            f"{{{', '.join(f'{v:g}' for v in Q_GRID)}}}, P0 in {{{', '.join(P0_GRID)}}}")
+    return parts[0], q, parts[2]
+
+
 def median(vals):
     return float(np.median(np.array(vals, dtype=float))) if vals else math.nan
 
@@ -502,6 +520,13 @@ def aggregate(results, opts):
             ok = [s for s in sets if s["filter"] == f and s["failures"] == 0]
             if ok:
                 c[f"best_{f.lower()}"] = min(ok, key=lambda s: s["median_rms_k"]["50-500 s"])
+        if "best_ekf" in c:
+            w = "50-500 s"
+            per = [r["cstrctl"]["rms_k"][w] / p[w]
+                   for r, p in zip(rs, c["best_ekf"]["per_seed_rms_k"])]
+            c["cstrctl_over_best_ekf"] = {
+                "ratio_of_medians": c["cstrctl"]["median_rms_k"][w] / c["best_ekf"]["median_rms_k"][w],
+                "median_of_per_seed_ratios": median(per), "per_seed": per}
         same = [s for s in sets if s["filter"] == "EKF" and s["R"] == "50" and s["Q"] == 0.0
                 and s["P0"] == "2*ones"]
         if same:
@@ -552,7 +577,9 @@ def print_tables(agg, opts, meta):
                 f"{w} median {q[w]['median']:.3f} (range {q[w]['min']:.3f}–{q[w]['max']:.3f})"
                 for w in WINDOWS))
         if b:
-            parts.append(f"cstrctl / best EKF: {cs / b['median_rms_k']['50-500 s']:.2f}")
+            q = c["cstrctl_over_best_ekf"]
+            parts.append(f"cstrctl / best EKF: {q['ratio_of_medians']:.3f} (of the medians; "
+                         f"the median of the per-seed ratios {q['median_of_per_seed_ratios']:.3f})")
         print(f"- {case}: " + "; ".join(parts))
         failing = [st for st in c["settings"] if st["failures"]]
         if failing and not opts.all:
@@ -624,6 +651,10 @@ def main():
                     help="worker processes (default 2)")
     ap.add_argument("--all", action="store_true", help="print every setting, not only the best")
     ap.add_argument("--ukf", action="store_true", help="also the UKF (about 3x longer)")
+    ap.add_argument("--only", type=parse_setting, action="append", metavar="R:Q:P0",
+                    help="run only these grid points (repeatable), e.g. --only 50:0:2*I --only "
+                         "true-mean:0:2*I, the best of the full grid on estimation-benchmark "
+                         "(docs/PERFORMANCE.md); the best EKF is then the best of these")
     ap.add_argument("--r-floor-k", type=float, default=0.01,
                     help="model II's state-dependent R: the noise sd floor, K (default 0.01)")
     ap.add_argument("--sigma-ii", type=float, default=0.5,
@@ -698,6 +729,7 @@ def main():
         "versions": {"python": sys.version.split()[0], "numpy": np.__version__,
                      "scipy": scipy.__version__, "filterpy": filterpy.__version__},
         "grid": {"R": list(R_GRID), "R_paper": R_PAPER, "Q": list(Q_GRID), "P0": list(P0_GRID),
+                 "only": [list(o) for o in opts.only] if opts.only else None,
                  "ukf_alphas": list(ALPHAS) if opts.ukf else None},
         "definitions": {
             "rms_windows": "50 <= t <= 500 s and 0 <= t < 50 s of plant time",

@@ -97,7 +97,10 @@ impl NoiseSource {
 ///
 /// with ⟨·⟩ the running mean over the first W samples and an exponential window of W
 /// samples after (weight 1/min(k, W)); for the first 30 samples (W if shorter), R is the
-/// configured initial one. Both terms are positive and of the size of R, so the estimate is positive and a
+/// configured initial one. With a [`StartR`], R is at most its bound until the window has
+/// filled (the first W samples): the initial R is a guess and the filling window carries the
+/// start's transient, and both err large, which under a small noise throws away the first
+/// samples, where the state's slow component is learnt (docs/ESTIMATOR.md). Both terms are positive and of the size of R, so the estimate is positive and a
 /// transient with a large P cannot swamp it. (The innovation form, ⟨ν²⟩ − ⟨h_x P⁻ h_xᵀ⟩,
 /// subtracts two terms of the size of P, which with a large P(0) can dwarf R, so their
 /// difference can hold the estimate at its floor for minutes: docs/ESTIMATOR.md.)
@@ -113,6 +116,70 @@ pub struct AdaptiveR {
     window: u64,
     min: f64,
     max: f64,
+    /// An upper bound on R from the samples themselves while the window fills (None: off).
+    start: Option<StartR>,
+}
+
+/// An upper confidence bound on R from the measurements alone, for the start of a run: the
+/// plant's temperature moves smoothly (its second difference over one sample interval is
+/// far below any sensor noise here), so the second difference d_k = y_k − 2 y_{k−1} +
+/// y_{k−2} is noise, of variance 6 R for a white noise of slowly varying R, and R̂ = Σ d²/(6 m)
+/// over the m differences so far. The bound is R̂ ν/χ²_ν(1 − confidence), with ν the
+/// effective degrees of freedom of Σ d²: consecutive differences are correlated (−2/3 at lag
+/// 1, 1/6 at lag 2), so ν < m. A bound, not the estimate itself: a few samples may say that
+/// the noise is smaller than assumed, and only as far as they are sure of it, so a large
+/// noise (where a small R would make the start overconfident) keeps the R it had.
+/// Fixed size, nothing allocated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StartR {
+    /// Φ⁻¹(1 − confidence) (negative).
+    z: f64,
+    prev: [f64; 2],
+    seen: u64,
+    sum_d2: f64,
+}
+
+impl StartR {
+    /// A bound at one-sided `confidence` ∈ (0.5, 1).
+    pub fn new(confidence: f64) -> Self {
+        StartR {
+            z: crate::core::consistency::normal_quantile(1.0 - confidence),
+            prev: [0.0; 2],
+            seen: 0,
+            sum_d2: 0.0,
+        }
+    }
+
+    /// Fold in a sample `y` (dimensionless).
+    pub fn observe(&mut self, y: f64) {
+        if !y.is_finite() {
+            return;
+        }
+        if self.seen >= 2 {
+            let d = y - 2.0 * self.prev[0] + self.prev[1];
+            self.sum_d2 += d * d;
+        }
+        self.prev = [y, self.prev[0]];
+        self.seen += 1;
+    }
+
+    /// The upper confidence bound on R from the samples so far (infinite with too few).
+    pub fn bound(&self) -> f64 {
+        if self.seen < 3 {
+            return f64::INFINITY;
+        }
+        let m = (self.seen - 2) as f64;
+        // ν = 2 (E Σd²)²/Var Σd² for white Gaussian noise, with Var Σd² = 2 (6R)² (m +
+        // 2 (m − 1) (2/3)² + 2 (m − 2) (1/6)²).
+        let nu = m * m / (m + 8.0 / 9.0 * (m - 1.0) + (m - 2.0).max(0.0) / 18.0);
+        // Wilson–Hilferty: χ²_ν(p)/ν ≈ (1 − v + z √v)³, v = 2/(9ν); ≤ 0: too few to bound.
+        let v = 2.0 / (9.0 * nu);
+        let base = 1.0 - v + self.z * v.sqrt();
+        if base <= 0.0 {
+            return f64::INFINITY;
+        }
+        self.sum_d2 / (6.0 * m) / (base * base * base)
+    }
 }
 
 /// Samples before the first estimate replaces the initial R.
@@ -122,7 +189,34 @@ impl AdaptiveR {
     /// Start from R = `initial`, window `window` samples, bounds [`min`, `max`] (all
     /// dimensionless variances).
     pub fn new(initial: f64, window: u64, min: f64, max: f64) -> Self {
-        AdaptiveR { r: initial, initial, mean: 0.0, n: 0, window: window.max(1), min, max }
+        AdaptiveR {
+            r: initial,
+            initial,
+            mean: 0.0,
+            n: 0,
+            window: window.max(1),
+            min,
+            max,
+            start: None,
+        }
+    }
+
+    /// As [`AdaptiveR::new`], and while the window fills R is at most `start`'s bound.
+    pub fn with_start(mut self, start: StartR) -> Self {
+        self.start = Some(start);
+        self
+    }
+
+    /// The sample `y` (dimensionless) is about to be used: while the window fills, R for it
+    /// is at most the start's bound (which includes `y`).
+    pub fn before_sample(&mut self, y: f64) {
+        let Some(st) = &mut self.start else { return };
+        if self.n >= self.window {
+            return;
+        }
+        st.observe(y);
+        let r = if self.n < WARMUP.min(self.window) { self.initial } else { self.mean };
+        self.r = r.min(st.bound()).clamp(self.min, self.max);
     }
 
     /// Fold in one accepted sample's post-fit residual ε and h_x P⁺ h_xᵀ.
@@ -146,7 +240,9 @@ impl AdaptiveR {
     /// Start over from `initial` (a new plant session: the residuals so far say nothing of
     /// the sensor that comes now).
     fn restart(&mut self) {
-        *self = AdaptiveR::new(self.initial, self.window, self.min, self.max);
+        let start = self.start.map(|st| StartR { z: st.z, ..StartR::new(0.5) });
+        *self =
+            AdaptiveR { start, ..AdaptiveR::new(self.initial, self.window, self.min, self.max) };
     }
 }
 
@@ -436,12 +532,18 @@ impl Estimator {
         let noise = match &spec.measurement_noise {
             None => NoiseSource::Fixed,
             Some(mn) => match &mn.adaptive {
-                Some(a) => NoiseSource::Adaptive(AdaptiveR::new(
-                    var(a.initial_sd_k),
-                    u64::from(a.window_samples),
-                    var(mn.min_sd_k),
-                    var(mn.max_sd_k),
-                )),
+                Some(a) => {
+                    let ar = AdaptiveR::new(
+                        var(a.initial_sd_k),
+                        u64::from(a.window_samples),
+                        var(mn.min_sd_k),
+                        var(mn.max_sd_k),
+                    );
+                    NoiseSource::Adaptive(match a.start_confidence {
+                        None => ar,
+                        Some(c) => ar.with_start(StartR::new(c)),
+                    })
+                }
                 None => NoiseSource::Declared {
                     var: var(mn.sd_k.unwrap_or(0.0)),
                     rel: mn.relative.unwrap_or(0.0),
@@ -508,6 +610,9 @@ impl Estimator {
         y: f64,
     ) -> Result<SampleOutcome, FilterError> {
         let (x2, p22) = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
+        if let NoiseSource::Adaptive(a) = &mut self.noise {
+            a.before_sample(y);
+        }
         if let Some(r) = self.noise.variance(x2, p22) {
             each!(mut self, i => i.filter.set_measurement_variance(&Vector1::new(r)))?;
             self.r = r;
@@ -653,4 +758,119 @@ fn snapshot<const N: usize>(s: &FilterState<N>) -> Estimate {
     let d = s.p_diag();
     e.p_diag[..N].copy_from_slice(d.as_slice());
     e
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    /// A smooth temperature (dimensionless): 20 K approached over ~5 s, as the plant's start,
+    /// sampled every 0.1 s, plus white noise of σ `sd` (dimensionless).
+    fn samples(seed: u64, sd: f64, n: usize) -> Vec<f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|k| {
+                let t = k as f64 * 0.1;
+                let x = -20.0 / 350.0 * (-t / 5.0).exp();
+                let e: f64 = StandardNormal.sample(&mut rng);
+                x + sd * e
+            })
+            .collect()
+    }
+
+    /// The bound holds at its confidence: over 4000 runs, after 30 and 100 samples it is
+    /// below the true R in about 1 − confidence of them, never more than 1.5 times as often
+    /// (with ν = m, as if the differences were independent, it would be below R in 4.5 % of
+    /// runs at 99 %), after 10 samples less often (conservative); and its median is within a
+    /// factor 1.05–2.5 of R at 100 samples.
+    #[test]
+    fn the_start_bound_covers_the_noise_at_its_confidence() {
+        let sd = 1.0 / 350.0;
+        let r = sd * sd;
+        for (n, confidence) in [(10, 0.99), (30, 0.99), (100, 0.99), (30, 0.9), (100, 0.9)] {
+            let mut below = 0;
+            let mut ratios = Vec::new();
+            for seed in 0..4000 {
+                let mut st = StartR::new(confidence);
+                for y in samples(seed, sd, n) {
+                    st.observe(y);
+                }
+                let b = st.bound();
+                below += usize::from(b < r);
+                ratios.push(b / r);
+            }
+            let miss = below as f64 / 4000.0;
+            let alpha = 1.0 - confidence;
+            assert!(
+                miss <= 1.5 * alpha + 0.003 && (miss >= 0.3 * alpha || n < 30),
+                "{n} samples at {confidence}: below R in {miss:.4} of runs"
+            );
+            if n == 100 {
+                ratios.sort_by(f64::total_cmp);
+                let med = ratios[2000];
+                assert!((1.05..=2.5).contains(&med), "{n} samples: median bound {med:.3} R");
+            }
+        }
+        // Too few samples to say anything: no bound.
+        let mut st = StartR::new(0.99);
+        st.observe(0.0);
+        st.observe(0.01);
+        assert_eq!(st.bound(), f64::INFINITY);
+        st.observe(0.0);
+        assert_eq!(st.bound(), f64::INFINITY, "one difference, ν = 1: no bound at 99 %");
+    }
+
+    /// The adaptive R with the start bound: under a noise far below the configured initial σ
+    /// (1 K against 50 K) R falls to the noise's size within the first 30 samples, where it
+    /// would otherwise stay at 50 K; under a noise near the initial σ (46 K) R is never
+    /// lowered below the truth by more than the bound's sampling error; and once the window
+    /// has filled R is the residual estimate alone.
+    #[test]
+    fn the_adaptive_r_starts_from_the_samples_when_they_say_so() {
+        let var = |k: f64| (k / 350.0).powi(2);
+        let fresh =
+            || AdaptiveR::new(var(50.0), 100, var(0.1), var(500.0)).with_start(StartR::new(0.99));
+        let mut a = fresh();
+        let mut plain = AdaptiveR::new(var(50.0), 100, var(0.1), var(500.0));
+        let ys = samples(7, 1.0 / 350.0, 200);
+        for (k, &y) in ys.iter().enumerate() {
+            a.before_sample(y);
+            plain.before_sample(y);
+            if k == 29 {
+                let sd = a.r().sqrt() * 350.0;
+                assert!((1.0..3.0).contains(&sd), "σ at sample 30: {sd:.3} K");
+                assert_eq!(plain.r(), var(50.0));
+            }
+            if k >= 100 {
+                assert_eq!(a.r(), plain.r(), "sample {k}: the window alone");
+            }
+            // Residuals of a filter that follows the samples: the noise itself.
+            let e = y - (-20.0 / 350.0 * (-(k as f64) * 0.1 / 5.0).exp());
+            a.observe(e, 0.0);
+            plain.observe(e, 0.0);
+        }
+        for seed in 0..200 {
+            let mut a = fresh();
+            for (k, &y) in samples(seed, 46.0 / 350.0, 30).iter().enumerate() {
+                a.before_sample(y);
+                assert!(a.r() <= var(50.0) + 1e-15);
+                assert!(
+                    a.r() >= var(46.0) * 0.5,
+                    "seed {seed}, sample {k}: σ {} K",
+                    a.r().sqrt() * 350.0
+                );
+            }
+        }
+        // A new session starts the bound over.
+        let mut a = fresh();
+        for &y in &ys[..50] {
+            a.before_sample(y);
+            a.observe(0.0, var(1.0));
+        }
+        a.restart();
+        a.before_sample(0.5);
+        assert_eq!(a.r(), var(50.0));
+    }
 }

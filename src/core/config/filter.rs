@@ -194,11 +194,16 @@ pub struct AdaptiveNoiseSpec {
     pub initial_sd_k: f64,
     /// Length of the exponential window, samples, 10..=100000.
     pub window_samples: u32,
+    /// While the window fills, R is at most an upper confidence bound, at this one-sided
+    /// confidence, on the noise's variance from the second differences of the samples so
+    /// far, (0.5, 0.9999]; null: off (`initial_sd_k`, then the filling window, as before;
+    /// `estimator::StartR`).
+    pub start_confidence: Option<f64>,
 }
 
 impl Default for AdaptiveNoiseSpec {
     fn default() -> Self {
-        AdaptiveNoiseSpec { initial_sd_k: 50.0, window_samples: 150 }
+        AdaptiveNoiseSpec { initial_sd_k: 50.0, window_samples: 150, start_confidence: None }
     }
 }
 
@@ -340,6 +345,9 @@ impl MeasurementNoiseSpec {
                     10,
                     100_000,
                 );
+                if let Some(c) = a.start_confidence {
+                    v.range_open_low(&format!("{p}adaptive.start_confidence"), c, 0.5, 0.9999);
+                }
             }
             None if self.sd_k.is_none() && self.relative.is_none() => v.fail(
                 &format!("{p}sd_k"),
@@ -595,5 +603,34 @@ mod tests {
         assert!(s.contains("field `filter.m` = -1: allowed: a number in (0, 1000000000]"), "{s}");
         assert!(s.contains("filter.estimate[1]"), "{s}");
         assert!(s.contains("filter.p0") && s.contains("4×4"), "{s}");
+    }
+
+    #[test]
+    fn the_start_confidence_is_checked_and_defaults_to_off() {
+        let json = |c: &str| {
+            format!(
+                r#"{{"form": "continuous-discrete", "measurement_noise": {{"adaptive":
+                    {{"initial_sd_k": 50, "start_confidence": {c}}}}}}}"#
+            )
+        };
+        for bad in ["0.5", "1", "0.3"] {
+            let spec: FilterSpec = parse_json("f.json", &json(bad)).unwrap();
+            let mut v = Validator::default();
+            spec.validate(&mut v, "filter.", true);
+            let s = v.finish("f.json").unwrap_err().to_string();
+            assert!(
+                s.contains("field `filter.measurement_noise.adaptive.start_confidence`")
+                    && s.contains("(0.5, 0.9999]"),
+                "{s}"
+            );
+        }
+        let spec: FilterSpec = parse_json("f.json", &json("0.99")).unwrap();
+        let mut v = Validator::default();
+        spec.validate(&mut v, "filter.", true);
+        assert!(v.errors.is_empty(), "{:?}", v.errors);
+        // Absent (an older config or recording): off, the behaviour before.
+        let old: AdaptiveNoiseSpec =
+            parse_json("f.json", r#"{"initial_sd_k": 50, "window_samples": 100}"#).unwrap();
+        assert_eq!(old.start_confidence, None);
     }
 }
