@@ -241,12 +241,17 @@ fn measurement_noise_settings_are_validated() {
     has(&e, "filter.measurement_noise.relative", "[0, 1]");
     let e = errors(&FilterSpec {
         measurement_noise: Some(MeasurementNoiseSpec {
-            adaptive: Some(AdaptiveNoiseSpec { initial_sd_k: 50.0, window_samples: 3 }),
+            adaptive: Some(AdaptiveNoiseSpec {
+                initial_sd_k: 50.0,
+                window_samples: 3,
+                start_confidence: Some(1.5),
+            }),
             ..MeasurementNoiseSpec::default()
         }),
         ..shipped_filter()
     });
     has(&e, "filter.measurement_noise.adaptive.window_samples", "10");
+    has(&e, "filter.measurement_noise.adaptive.start_confidence", "(0.5, 0.9999]");
     // The process-noise gate: only with a process noise to gate, and in range.
     let e = errors(&FilterSpec {
         process_noise: vec![],
