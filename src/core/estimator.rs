@@ -98,9 +98,10 @@ impl NoiseSource {
 /// with ⟨·⟩ the running mean over the first W samples and an exponential window of W
 /// samples after (weight 1/min(k, W)); for the first 30 samples (W if shorter), R is the
 /// configured initial one. With a [`StartR`], R is at most its bound until the window has
-/// filled (the first W samples): the initial R is a guess and the filling window carries the
-/// start's transient, and both err large, which under a small noise throws away the first
-/// samples, where the state's slow component is learnt (docs/ESTIMATOR.md). Both terms are positive and of the size of R, so the estimate is positive and a
+/// filled (the first W samples): the initial R is a guess and the filling window carries
+/// the start's transient, both err large, and under a small noise that throws away the
+/// first samples, where the state's slow component is learnt (docs/ESTIMATOR.md).
+/// Both terms are positive and of the size of R, so the estimate is positive and a
 /// transient with a large P cannot swamp it. (The innovation form, ⟨ν²⟩ − ⟨h_x P⁻ h_xᵀ⟩,
 /// subtracts two terms of the size of P, which with a large P(0) can dwarf R, so their
 /// difference can hold the estimate at its floor for minutes: docs/ESTIMATOR.md.)
@@ -240,7 +241,7 @@ impl AdaptiveR {
     /// Start over from `initial` (a new plant session: the residuals so far say nothing of
     /// the sensor that comes now).
     fn restart(&mut self) {
-        let start = self.start.map(|st| StartR { z: st.z, ..StartR::new(0.5) });
+        let start = self.start.map(|st| StartR { prev: [0.0; 2], seen: 0, sum_d2: 0.0, ..st });
         *self =
             AdaptiveR { start, ..AdaptiveR::new(self.initial, self.window, self.min, self.max) };
     }
