@@ -166,25 +166,31 @@ fn the_drift_scenario_runs_hardware_in_the_loop() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
             .unwrap();
     let c = s["cases"].as_array().unwrap().iter().find(|c| c["name"] == "filtered").unwrap();
-    // k̂ from the controller's telemetry, averaged over 330–350 s of plant time (80–100 s
-    // after the step), as tests/it/robust.rs does in simulated time.
+    // k̂ from the controller's telemetry, averaged over 200–250 s (before the step) and
+    // 330–350 s of plant time (80–100 s after it).
     let text = std::fs::read_to_string(dir.path().join("filtered/telemetry.csv")).unwrap();
     let mut lines = text.lines();
     let head: Vec<&str> = lines.next().unwrap().split(',').collect();
     let col =
         |n: &str| head.iter().position(|h| *h == n).unwrap_or_else(|| panic!("{n}: {head:?}"));
     let (t, k) = (col("plant_time_s"), col("k_hat"));
-    let ks: Vec<f64> = lines
+    let rows: Vec<(f64, f64)> = lines
         .map(|l| l.split(',').collect::<Vec<_>>())
-        .filter(|v| v[t].parse::<f64>().is_ok_and(|t| (330.0..=350.0).contains(&t)))
-        .map(|v| v[k].parse().unwrap())
+        .filter_map(|v| Some((v[t].parse().ok()?, v[k].parse().ok()?)))
         .collect();
-    assert!(ks.len() > 150, "{} telemetry rows in 330–350 s", ks.len());
-    let k_hat = ks.iter().sum::<f64>() / ks.len() as f64;
-    // Tracked: past the midpoint of the old and the new k, within 10 %. (The 3 % of
-    // tests/it/robust.rs is the same noise on the virtual clock; a real loop's timing changes
-    // its trajectory run to run, more so on a loaded host: docs/PERFORMANCE.md.)
-    assert!((k_hat - 0.6).abs() <= 0.1 * 0.6, "k̂ {k_hat}: {c}");
+    let mean_k = |from: f64, to: f64| {
+        let ks: Vec<f64> =
+            rows.iter().filter(|(t, _)| (from..=to).contains(t)).map(|r| r.1).collect();
+        assert!(ks.len() > 150, "{} telemetry rows in {from}–{to} s", ks.len());
+        ks.iter().sum::<f64>() / ks.len() as f64
+    };
+    let (before, after) = (mean_k(200.0, 250.0), mean_k(330.0, 350.0));
+    // Tracked across processes: k̂ has moved a quarter of the step 0.5 → 0.6 or more, and
+    // not past it by half. How closely it tracks (within 3 %) is tests/it/robust.rs's, on the
+    // virtual clock: a real loop's timing changes the trajectory from run to run, and on a
+    // loaded host (the CI runs the suite beside stress-ng) a stalled controller's command
+    // gaps slow the estimate's turn: a bound on how close it comes fails now and then.
+    assert!(after - before >= 0.025 && after <= 0.65, "k̂ {before} before, {after} after: {c}");
     let rec = plant_temperatures(&dir.path().join("filtered/plant.csv"));
     let (err, len) = median_error_k(&rec, 300.0, 400.0);
     assert!(len > 900 && err < held_k(), "median |T − T^d| {err} K over 300–400 s ({len}): {c}");
