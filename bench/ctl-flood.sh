@@ -4,6 +4,7 @@
 # (docs/PERFORMANCE.md, "The control socket under a flood").
 #
 #   bench/ctl-flood.sh [PAIRS] [OUT]     (default 3 pairs, out/bench/ctl-flood)
+#   HIL_ARGS="--fifo-priority 80" bench/ctl-flood.sh 6   (the loop under SCHED_FIFO; root)
 #
 # Each pair runs a plain case and a flooded one (bench/ctl_flood.py: 1,000 status requests a
 # second, one connection each, plus a client that never sends and one that never reads; it
@@ -23,7 +24,7 @@ run() { # NAME FLOOD(0|1)
     python3 bench/ctl_flood.py "$dir/filtered/control.sock" --duration 4 > "$dir.flood.json" &
     flood=$!
   fi
-  "$exe" hil --out "$dir" > "$dir.table" 2> "$dir.log"
+  "$exe" hil ${HIL_ARGS:-} --out "$dir" > "$dir.table" 2> "$dir.log"
   if [ -n "$flood" ]; then wait "$flood" || true; fi
   python3 - "$dir" "$2" <<'PY'
 import json, sys, os
