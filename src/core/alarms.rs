@@ -469,6 +469,64 @@ impl AlarmsSpec {
     }
 }
 
+/// One field that differs between two `alarms` sections ([`AlarmsSpec::differences`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpecChange {
+    /// Its name below `alarms.`, e.g. `estimate_high.limit_k`.
+    pub field: String,
+    /// The running value and the new one, as the file writes them.
+    pub before: String,
+    /// The new value.
+    pub after: String,
+    /// A SIGHUP may change it ([`Alarms::reconfigure`]); else only a restart can.
+    pub reloadable: bool,
+}
+
+impl AlarmsSpec {
+    /// What differs from `self` in `new`, in the order of [`AlarmId::ALL`]. Limits, deadbands, delays and
+    /// priorities may change at run time; which alarms exist (`enabled`, each alarm's
+    /// `enabled`) and the median's length only at a restart: turning an alarm or the trip
+    /// on or off is a change of the protection itself, and a new median would start empty.
+    pub fn differences(&self, new: &AlarmsSpec) -> Vec<SpecChange> {
+        let mut out = Vec::new();
+        let mut diff = |field: String, a: String, b: String, reloadable: bool| {
+            if a != b {
+                out.push(SpecChange { field, before: a, after: b, reloadable });
+            }
+        };
+        diff("enabled".into(), self.enabled.to_string(), new.enabled.to_string(), false);
+        diff(
+            "measured_median_samples".into(),
+            self.measured_median_samples.to_string(),
+            new.measured_median_samples.to_string(),
+            false,
+        );
+        for id in AlarmId::ALL {
+            let f = |name: &str| format!("{}.{name}", id.name());
+            match (self.limit(id), new.limit(id), self.condition(id), new.condition(id)) {
+                (Some(a), Some(b), _, _) => {
+                    diff(f("enabled"), a.enabled.to_string(), b.enabled.to_string(), false);
+                    diff(f("limit_k"), a.limit_k.to_string(), b.limit_k.to_string(), true);
+                    diff(f("deadband_k"), a.deadband_k.to_string(), b.deadband_k.to_string(), true);
+                    diff(f("on_delay_s"), a.on_delay_s.to_string(), b.on_delay_s.to_string(), true);
+                    let (x, y) = (a.off_delay_s.to_string(), b.off_delay_s.to_string());
+                    diff(f("off_delay_s"), x, y, true);
+                    let (x, y) = (a.priority.as_str().to_string(), b.priority.as_str().to_string());
+                    diff(f("priority"), x, y, true);
+                }
+                (_, _, Some(a), Some(b)) => {
+                    diff(f("enabled"), a.enabled.to_string(), b.enabled.to_string(), false);
+                    diff(f("hold_s"), a.hold_s.to_string(), b.hold_s.to_string(), true);
+                    let (x, y) = (a.priority.as_str().to_string(), b.priority.as_str().to_string());
+                    diff(f("priority"), x, y, true);
+                }
+                _ => {}
+            }
+        }
+        out
+    }
+}
+
 /// A condition held for a delay: the debounced `active`, and since when (plant time) the
 /// opposite has held without a break.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -722,6 +780,23 @@ impl Alarms {
         }
     }
 
+    /// Take the limits, deadbands, delays and priorities of `spec` (a SIGHUP's, validated)
+    /// from the next sample on. Every state stays, a latched trip included, and so do the
+    /// delays under way: each sample's condition is read against the limits in force, so a
+    /// value already past a lowered limit has been past it at least as long as its pending
+    /// delay says. Which alarms exist and the median's length stay as started
+    /// ([`AlarmsSpec::differences`]). No allocation.
+    pub fn reconfigure(&mut self, spec: &AlarmsSpec) {
+        for a in &mut self.alarms {
+            let new = Alarm::new(a.entry.id, spec);
+            a.entry.priority = new.entry.priority;
+            a.entry.limit_k = new.entry.limit_k;
+            a.deadband_k = new.deadband_k;
+            a.on_delay_s = new.on_delay_s;
+            a.off_delay_s = new.off_delay_s;
+        }
+    }
+
     /// Any alarm is configured.
     pub fn enabled(&self) -> bool {
         self.alarms.iter().any(|a| a.entry.enabled)
@@ -857,6 +932,81 @@ mod tests {
         a.handle_estimate(t, 467.0, FilterHealth::default());
         assert_eq!(state(&a, id), ReturnedUnacknowledged);
         assert_eq!(a.view().changes(), 2);
+    }
+
+    /// A SIGHUP's limits take effect from the next sample; the states and the delays under way
+    /// stay, a latched trip included; which alarms exist does not change.
+    #[test]
+    fn new_limits_apply_from_the_next_sample_and_every_state_stays() {
+        let mut a = Alarms::new(&on());
+        let (hi, hh) = (AlarmId::EstimateHigh, AlarmId::EstimateHighHigh);
+        // 466 K for 3 s: below the 470 K limit.
+        let t = hold(&mut a, 0.0, 3.0, 466.0);
+        assert_eq!(state(&a, hi), Normal);
+        let mut lower = on();
+        lower.estimate_high.limit_k = 465.0;
+        lower.estimate_high.priority = Priority::Medium;
+        lower.estimate_low.enabled = false;
+        a.reconfigure(&lower);
+        let e = *a.view().get(hi);
+        assert_eq!((e.limit_k, e.priority, e.state), (465.0, Priority::Medium, Normal));
+        assert!(a.view().get(AlarmId::EstimateLow).enabled, "enabled stays as started");
+        // Past the new limit: raised after its 5 s on-delay, counted from the first sample
+        // after the change (the value was not past the old limit before).
+        let t2 = hold(&mut a, t, 5.0, 466.0);
+        assert_eq!(state(&a, hi), Normal);
+        a.handle_estimate(t2, 466.0, FilterHealth::default());
+        assert_eq!(state(&a, hi), Unacknowledged);
+        assert_eq!(a.view().get(hi).changed_at_s, t2);
+        // A tripped, acknowledged reactor: a higher trip limit does not release the latch; the
+        // trip clears against the new limit and its deadband, then waits for its ack.
+        let mut a = Alarms::new(&on());
+        let t = hold(&mut a, 0.0, 3.5, 485.0);
+        a.acknowledge(t);
+        let mut higher = on();
+        higher.estimate_high_high.limit_k = 490.0;
+        a.reconfigure(&higher);
+        assert!(a.tripped());
+        assert_eq!(state(&a, hh), Acknowledged);
+        // 484 K is clear of 490 − 5 K: after the 5 s off-delay the trip is latched, not gone.
+        let t = hold(&mut a, t, 5.5, 484.0);
+        assert_eq!(state(&a, hh), Latched);
+        assert!(a.tripped());
+        a.acknowledge(t);
+        assert!(!a.tripped());
+        // The same spec again changes nothing (a replayed reconfiguration).
+        let seen = |a: &Alarms| -> Vec<_> {
+            a.view().entries().map(|e| (e.state, e.priority, e.limit_k.to_bits())).collect()
+        };
+        let before = seen(&a);
+        a.reconfigure(&higher);
+        assert_eq!(seen(&a), before);
+    }
+
+    #[test]
+    fn the_differences_of_two_sections_say_which_a_reload_may_change() {
+        let a = on();
+        assert!(a.differences(&a).is_empty());
+        let mut b = on();
+        b.estimate_high.limit_k = 465.0;
+        b.filter_inconsistent.hold_s = 30.0;
+        b.measured_median_samples = 7;
+        b.estimate_high_high.enabled = false;
+        let d: Vec<(String, String, String, bool)> = a
+            .differences(&b)
+            .into_iter()
+            .map(|c| (c.field, c.before, c.after, c.reloadable))
+            .collect();
+        let want = [
+            ("measured_median_samples", "5", "7", false),
+            ("estimate_high_high.enabled", "true", "false", false),
+            ("estimate_high.limit_k", "470", "465", true),
+            ("filter_inconsistent.hold_s", "60", "30", true),
+        ];
+        assert_eq!(
+            d,
+            want.map(|(f, x, y, r)| (f.to_string(), x.to_string(), y.to_string(), r)).to_vec()
+        );
     }
 
     #[test]

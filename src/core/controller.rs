@@ -1195,9 +1195,11 @@ impl ControllerCore {
     }
 
     /// Apply run-time changes (SIGHUP): the law (with its actuator limits, which go on from
-    /// the actuator's present state), and the open-loop and fail-safe U. Takes effect at the
-    /// next sample (the law) or the next command (the U and the limits).
+    /// the actuator's present state), the open-loop and fail-safe U, and the alarms' limits.
+    /// Takes effect at the next sample (the law, the alarms) or the next command (the U and
+    /// the limits).
     pub fn reconfigure(&mut self, r: &Reconfig) {
+        self.alarms.reconfigure(&r.alarms);
         self.law.law = r.law;
         // The configured law has the design point; the operator's set point stays in force.
         self.law.aim(&self.op.setpoint.current);
@@ -1296,6 +1298,8 @@ pub struct Reconfig {
     pub fail_safe_u_cal_cm2_s_k: f64,
     /// Bounds of U.
     pub u_bounds_cal_cm2_s_k: (f64, f64),
+    /// The alarms' limits, deadbands, delays and priorities ([`Alarms::reconfigure`]).
+    pub alarms: AlarmsSpec,
 }
 
 #[cfg(test)]
@@ -1862,6 +1866,7 @@ mod tests {
             open_loop_u_cal_cm2_s_k: 5e-4,
             fail_safe_u_cal_cm2_s_k: 1.5e-3,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+            alarms: AlarmsSpec::default(),
         };
         c.reconfigure(&r);
         assert_eq!(c.law.law.x_desired, p.x);
@@ -1990,6 +1995,41 @@ mod tests {
         assert_eq!(c.operator_view().filter_resets, 1);
         op(&mut c, 2, Request::Ack);
         assert_eq!((c.operator_view().applied, c.operator_view().last_applied_id), (2, 2));
+    }
+
+    /// A SIGHUP's alarm limits reach the core's alarms (the loop and replay both call
+    /// `reconfigure`): a trip limit lowered below the temperature in force trips the reactor
+    /// after its on-delay.
+    #[test]
+    fn a_reconfiguration_moves_the_alarms_limits() {
+        use crate::core::alarms::AlarmId;
+        let mut c = core(ControlMode::OpenLoop);
+        let on = AlarmsSpec { enabled: true, ..AlarmsSpec::default() };
+        c.alarms = Alarms::new(&on);
+        let ms = 1_000_000;
+        for k in 0..100u64 {
+            feed(&mut c, k, k as f64 * 0.1, 470.0, k * ms).unwrap();
+            c.poll_command(MonoNs(k * ms + 1), UnixNs(0), 0);
+        }
+        assert!(!c.tripped());
+        let mut lower = on;
+        lower.estimate_high_high.limit_k = 465.0;
+        lower.estimate_high.limit_k = 462.0;
+        let r = Reconfig {
+            law: c.law.law,
+            snapshot_every: 1,
+            open_loop_u_cal_cm2_s_k: c.s.open_loop_u_cal_cm2_s_k,
+            fail_safe_u_cal_cm2_s_k: c.s.fail_safe_u_cal_cm2_s_k,
+            u_bounds_cal_cm2_s_k: c.s.u_bounds_cal_cm2_s_k,
+            alarms: lower,
+        };
+        c.reconfigure(&r);
+        assert_eq!(c.alarms().0.get(AlarmId::EstimateHighHigh).limit_k, 465.0);
+        for k in 100..140u64 {
+            feed(&mut c, k, k as f64 * 0.1, 470.0, k * ms).unwrap();
+            c.poll_command(MonoNs(k * ms + 1), UnixNs(0), 0);
+        }
+        assert!(c.tripped(), "T̂ {}", c.model.temperature(c.estimate().x[1]));
     }
 
     /// The trip comes before everything: the open-loop U, a fail-safe U configured below the

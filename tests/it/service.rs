@@ -157,7 +157,12 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     plant.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
     let addr = plant.local_addr().unwrap().to_string();
     let cfg = dir.path().join("c.json");
-    let bounds = |upper: f64| json!({ "control": { "u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": upper } });
+    let bounds = |upper: f64| {
+        json!({
+            "control": { "u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": upper },
+            "alarms": { "enabled": true },
+        })
+    };
     write_config(&cfg, &addr, bounds(1.5e-3));
     let mut child = Command::new(EXE)
         .args(["controller", "--config", cfg.to_str().unwrap()])
@@ -188,6 +193,17 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     signal(&child, libc::SIGHUP);
     wait_for_log(&log, "cannot change at run time: period_us");
     assert_eq!(last_u(&plant), 1.0e-3);
+    // An alarm's limit moves, and the reload line says from what to what; turning the trip
+    // off is refused by name.
+    let mut v = bounds(1.0e-3);
+    v["alarms"]["estimate_high"] = json!({ "limit_k": 465 });
+    write_config(&cfg, &addr, v.clone());
+    signal(&child, libc::SIGHUP);
+    wait_for_log(&log, "alarms.estimate_high.limit_k 470 → 465");
+    v["alarms"]["estimate_high_high"] = json!({ "enabled": false });
+    write_config(&cfg, &addr, v);
+    signal(&child, libc::SIGHUP);
+    wait_for_log(&log, "cannot change at run time: alarms.estimate_high_high.enabled");
     signal(&child, libc::SIGTERM);
     let st = wait_exit(&mut child, Duration::from_secs(10));
     assert!(st.success());

@@ -541,6 +541,7 @@ impl ControllerSetup {
             open_loop_u_cal_cm2_s_k: c.control.open_loop_u_cal_cm2_s_k,
             fail_safe_u_cal_cm2_s_k: c.fail_safe_u(),
             u_bounds_cal_cm2_s_k: u_bounds,
+            alarms: c.alarms,
         };
         let align = c.align.enabled.then_some(Align {
             lead_ns: c.align.lead_us * 1000,
@@ -628,6 +629,17 @@ impl ControllerSetup {
                 if va == vb || k == "stats_interval_s" || k == "control" {
                     continue;
                 }
+                if k == "alarms" {
+                    // Its limits may change; which alarms exist may not.
+                    let fixed = self.config.alarms.differences(&new.config.alarms);
+                    fields.extend(
+                        fixed
+                            .into_iter()
+                            .filter(|c| !c.reloadable)
+                            .map(|c| format!("alarms.{}", c.field)),
+                    );
+                    continue;
+                }
                 if k == "log" && va.get("target") == vb.get("target") {
                     continue;
                 }
@@ -639,7 +651,12 @@ impl ControllerSetup {
 }
 
 /// The fields SIGHUP may change; anything else needs a restart.
-pub const RELOADABLE: [&str; 3] = ["log.level", "stats_interval_s", "control"];
+pub const RELOADABLE: [&str; 4] = [
+    "log.level",
+    "stats_interval_s",
+    "control",
+    "the alarms' limits, deadbands, delays and priorities",
+];
 
 /// Why a SIGHUP did not change the running configuration (it keeps running unchanged).
 #[derive(Debug, thiserror::Error)]
@@ -691,8 +708,8 @@ mod tests {
         }
         assert_eq!(
             e.to_string(),
-            "cannot change at run time: period_us (only log.level, stats_interval_s, control \
-             can; restart to apply the rest)"
+            "cannot change at run time: period_us (only log.level, stats_interval_s, control, \
+             the alarms' limits, deadbands, delays and priorities can; restart to apply the rest)"
         );
         // The log's target is fixed too; its level is not. Every fixed field is named.
         let mut cfg = old.config().clone();
@@ -722,6 +739,38 @@ mod tests {
         assert_eq!(r.snapshot_every, 2000);
         assert_eq!(r.law, new.config().control.law(&new.model()));
         assert_ne!(r.law, *old.law());
+    }
+
+    /// An operator moves an alarm's limit with SIGHUP; turning an alarm, the trip or the
+    /// alarms on or off, or a new median length, needs a restart and is refused by name.
+    #[test]
+    fn a_reload_may_move_the_alarms_limits_but_not_which_alarms_exist() {
+        let mut cfg = running().into_config();
+        cfg.alarms.enabled = true;
+        let old = setup(cfg.clone());
+        let mut moved = cfg.clone();
+        moved.alarms.estimate_high.limit_k = 465.0;
+        moved.alarms.estimate_high_high.on_delay_s = 1.0;
+        moved.alarms.filter_inconsistent.hold_s = 30.0;
+        let new = setup(moved);
+        old.check_reload(&new).unwrap();
+        let r = new.reconfig();
+        assert_eq!(r.alarms.estimate_high.limit_k, 465.0);
+        assert_eq!(r.alarms, new.config().alarms);
+        let mut fixed = cfg.clone();
+        fixed.alarms.estimate_high_high.enabled = false;
+        fixed.alarms.measured_median_samples = 101;
+        fixed.alarms.estimate_low.limit_k = 425.0;
+        let Err(ReloadError::NotReloadable { fields }) = old.check_reload(&setup(fixed)) else {
+            panic!("accepted")
+        };
+        assert_eq!(fields, ["alarms.measured_median_samples", "alarms.estimate_high_high.enabled"]);
+        let mut off = cfg;
+        off.alarms.enabled = false;
+        let Err(ReloadError::NotReloadable { fields }) = old.check_reload(&setup(off)) else {
+            panic!("accepted")
+        };
+        assert_eq!(fields, ["alarms.enabled"]);
     }
 
     #[test]

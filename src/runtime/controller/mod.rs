@@ -802,11 +802,20 @@ fn reload(
     }
     let cfg = new.config();
     log.set_level(&cfg.log.level).map_err(ReloadError::LogLevel)?;
+    // What an operator changed in the alarms, before → after, so the journal says it once.
+    let alarms: Vec<String> = running
+        .config()
+        .alarms
+        .differences(&cfg.alarms)
+        .into_iter()
+        .map(|c| format!("alarms.{} {} → {}", c.field, c.before, c.after))
+        .collect();
     tracing::info!(
         log_level = cfg.log.level.as_str(),
         stats_interval_s = cfg.stats_interval_s,
         u_lower_cal_cm2_s_k = cfg.control.u_lower_cal_cm2_s_k,
         u_upper_cal_cm2_s_k = cfg.control.u_upper_cal_cm2_s_k,
+        alarms_changed = (!alarms.is_empty()).then(|| alarms.join(", ")),
         "SIGHUP: configuration reloaded"
     );
     Ok(new)
