@@ -17,6 +17,8 @@ use cstrctl::core::model::Model;
 use cstrctl::core::model::augmented::Augmented;
 use cstrctl::core::model::cstr::{CstrPhysical, param};
 use nalgebra::{SMatrix, SVector, Vector1, Vector2};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
 
 fn settings<const N: usize>(integrator: IntegratorConfig) -> FilterSettings<N, 1> {
     FilterSettings {
@@ -89,16 +91,34 @@ fn shipped_estimator(c: &mut Criterion) {
     with_k.process_noise.push(1e-7);
     with_k.consistency =
         with_k.consistency.map(|c| cstrctl::core::config::ConsistencySpec { inflate_p: None, ..c });
-    for (name, spec) in
-        [("estimator sample shipped n=2", shipped), ("estimator sample shipped n=3", with_k)]
-    {
-        let mut e = cstrctl::core::estimator::Estimator::new(&spec, m, Vector2::zeros(), 0.1)
+    // Two inputs about the design point (x = 0), ±0.1 (±35 K): a hashed sequence whose
+    // consecutive values are strongly correlated (a sawtooth; the innovations are too, so the
+    // process-noise gate, where configured, is open and Qn applied at every sample: the most
+    // work a sample can take), and white noise of the same spread (σ 0.1/√3), as a sensor
+    // gives (the gate shut).
+    let sawtooth = || -> Box<dyn FnMut(u64) -> f64> {
+        Box::new(|k: u64| 0.1 * (((k.wrapping_mul(2654435761) >> 8) % 2001) as f64 / 1000.0 - 1.0))
+    };
+    let white = || -> Box<dyn FnMut(u64) -> f64> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        Box::new(move |_| {
+            0.1 / 3f64.sqrt() * Distribution::<f64>::sample(&StandardNormal, &mut rng)
+        })
+    };
+    let cases = [
+        ("estimator sample shipped n=2", &shipped, sawtooth()),
+        ("estimator sample shipped n=3", &with_k, sawtooth()),
+        ("estimator sample shipped white noise n=2", &shipped, white()),
+        ("estimator sample shipped white noise n=3", &with_k, white()),
+    ];
+    for (name, spec, mut input) in cases {
+        let mut e = cstrctl::core::estimator::Estimator::new(spec, m, Vector2::zeros(), 0.1)
             .expect("a valid filter spec");
         let mut k = 0u64;
         c.bench_function(name, |b| {
             b.iter(|| {
                 k += 1;
-                let y = 0.1 * (((k.wrapping_mul(2654435761) >> 8) % 2001) as f64 / 1000.0 - 1.0);
+                let y = input(k);
                 let t = k as f64 * 0.1;
                 if e.handle_sample(t, 1.0, black_box(y)).is_err() {
                     e.reset_keep_estimate(t);
