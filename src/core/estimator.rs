@@ -210,6 +210,7 @@ impl AdaptiveR {
 
     /// The sample `y` (dimensionless) is about to be used: while the window fills, R for it
     /// is at most the start's bound (which includes `y`).
+    #[inline]
     pub fn before_sample(&mut self, y: f64) {
         let Some(st) = &mut self.start else { return };
         if self.n >= self.window {
@@ -258,6 +259,8 @@ impl AdaptiveR {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ProcessNoiseGate {
     window: u64,
+    /// 1/window: the means' weight once the window has filled.
+    inv_window: f64,
     rho0: f64,
     n: u64,
     prev: f64,
@@ -271,8 +274,10 @@ pub struct ProcessNoiseGate {
 impl ProcessNoiseGate {
     /// Window `window` samples, threshold `rho0` ∈ (0, 0.5].
     pub fn new(window: u64, rho0: f64) -> Self {
+        let window = window.max(1);
         ProcessNoiseGate {
-            window: window.max(1),
+            window,
+            inv_window: 1.0 / window as f64,
             rho0,
             n: 0,
             prev: 0.0,
@@ -288,19 +293,22 @@ impl ProcessNoiseGate {
         if !z.is_finite() {
             return self.scale;
         }
+        // Few divisions: the update is a serial chain the next interval's Qn step waits for.
         self.n += 1;
-        let w = self.n.min(self.window) as f64;
+        let inv_w = if self.n < self.window { 1.0 / self.n as f64 } else { self.inv_window };
         if self.n > 1 {
-            self.lag1 += (z * self.prev - self.lag1) / w;
+            self.lag1 += (z * self.prev - self.lag1) * inv_w;
         }
-        self.lag0 += (z * z - self.lag0) / w;
+        self.lag0 += (z * z - self.lag0) * inv_w;
         self.prev = z;
         if self.hold > 0 {
             self.hold -= 1;
             self.scale = 1.0;
         } else if self.n >= WARMUP && self.lag0 > 0.0 {
-            let rho = self.lag1 / self.lag0;
-            self.scale = ((rho - self.rho0) / self.rho0).clamp(0.0, 1.0);
+            // (ρ − ρ0)/ρ0 with ρ = lag1/lag0, and no division while it is ≤ 0.
+            let floor = self.rho0 * self.lag0;
+            let excess = self.lag1 - floor;
+            self.scale = if excess > 0.0 { (excess / floor).min(1.0) } else { 0.0 };
         }
         self.scale
     }
@@ -634,8 +642,12 @@ impl Estimator {
             a.observe(y[0] - post.0, post.1);
         }
         if let Some(g) = &mut self.gate {
+            // The filter holds the gate's scale (set wherever the gate's changes).
+            let before = g.scale();
             let scale = g.observe(r / (hph + self.r).sqrt());
-            each!(mut self, i => i.filter.set_process_noise_scale(scale));
+            if scale != before {
+                each!(mut self, i => i.filter.set_process_noise_scale(scale));
+            }
         }
         Ok(self.observe(r, hph))
     }
@@ -779,6 +791,52 @@ mod tests {
                 x + sd * e
             })
             .collect()
+    }
+
+    /// The gate's scale is (ρ − ρ0)/ρ0 clamped to [0, 1], ρ the lag-1 autocorrelation of the
+    /// normalised innovations over an exponential window (weight 1/min(k, W)), off for the
+    /// first 30 samples, all of Qn for a window after `open`: against that definition written
+    /// out with divisions, on white innovations (shut), an AR(1) of φ 0.25 (partly open) and
+    /// of φ 0.6 (open).
+    #[test]
+    fn the_gate_opens_by_the_innovations_lag_1_autocorrelation() {
+        let (w, rho0) = (300u64, 0.2);
+        for (phi, seed) in [(0.0, 1u64), (0.25, 2), (0.6, 3)] {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let mut g = ProcessNoiseGate::new(w, rho0);
+            let (mut lag0, mut lag1, mut prev, mut z) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+            let mut scales = Vec::new();
+            for k in 1..=3000u64 {
+                let e: f64 = StandardNormal.sample(&mut rng);
+                z = phi * z + e;
+                let wk = k.min(w) as f64;
+                if k > 1 {
+                    lag1 += (z * prev - lag1) / wk;
+                }
+                lag0 += (z * z - lag0) / wk;
+                prev = z;
+                let want =
+                    if k < WARMUP { 0.0 } else { ((lag1 / lag0 - rho0) / rho0).clamp(0.0, 1.0) };
+                let got = g.observe(z);
+                assert!((got - want).abs() < 1e-9, "φ {phi}, sample {k}: {got} against {want}");
+                scales.push(got);
+            }
+            let late = &scales[1000..];
+            let mean = late.iter().sum::<f64>() / late.len() as f64;
+            match phi {
+                0.0 => assert!(mean < 0.05, "white: {mean}"),
+                0.25 => assert!((0.05..0.6).contains(&mean), "φ 0.25: {mean}"),
+                _ => assert!(mean > 0.99, "φ 0.6: {mean}"),
+            }
+        }
+        // An inflation opens it for a window, whatever ρ says (here −1: alternating signs).
+        let mut g = ProcessNoiseGate::new(w, rho0);
+        assert_eq!(g.open(), 1.0);
+        let alt = |k: u64| if k % 2 == 0 { 1.0 } else { -1.0 };
+        for k in 0..w {
+            assert_eq!(g.observe(alt(k)), 1.0);
+        }
+        assert_eq!(g.observe(alt(w)), 0.0);
     }
 
     /// The bound holds at its confidence: over 4000 runs, after 30 and 100 samples it is
