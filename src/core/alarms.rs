@@ -488,37 +488,32 @@ impl AlarmsSpec {
     /// `enabled`) and the median's length only at a restart: turning an alarm or the trip
     /// on or off is a change of the protection itself, and a new median would start empty.
     pub fn differences(&self, new: &AlarmsSpec) -> Vec<SpecChange> {
+        use std::fmt::Display;
         let mut out = Vec::new();
-        let mut diff = |field: String, a: String, b: String, reloadable: bool| {
-            if a != b {
-                out.push(SpecChange { field, before: a, after: b, reloadable });
+        let mut diff = |field: String, a: &dyn Display, b: &dyn Display, reloadable: bool| {
+            let (before, after) = (a.to_string(), b.to_string());
+            if before != after {
+                out.push(SpecChange { field, before, after, reloadable });
             }
         };
-        diff("enabled".into(), self.enabled.to_string(), new.enabled.to_string(), false);
-        diff(
-            "measured_median_samples".into(),
-            self.measured_median_samples.to_string(),
-            new.measured_median_samples.to_string(),
-            false,
-        );
+        diff("enabled".into(), &self.enabled, &new.enabled, false);
+        let (a, b) = (self.measured_median_samples, new.measured_median_samples);
+        diff("measured_median_samples".into(), &a, &b, false);
         for id in AlarmId::ALL {
             let f = |name: &str| format!("{}.{name}", id.name());
             match (self.limit(id), new.limit(id), self.condition(id), new.condition(id)) {
                 (Some(a), Some(b), _, _) => {
-                    diff(f("enabled"), a.enabled.to_string(), b.enabled.to_string(), false);
-                    diff(f("limit_k"), a.limit_k.to_string(), b.limit_k.to_string(), true);
-                    diff(f("deadband_k"), a.deadband_k.to_string(), b.deadband_k.to_string(), true);
-                    diff(f("on_delay_s"), a.on_delay_s.to_string(), b.on_delay_s.to_string(), true);
-                    let (x, y) = (a.off_delay_s.to_string(), b.off_delay_s.to_string());
-                    diff(f("off_delay_s"), x, y, true);
-                    let (x, y) = (a.priority.as_str().to_string(), b.priority.as_str().to_string());
-                    diff(f("priority"), x, y, true);
+                    diff(f("enabled"), &a.enabled, &b.enabled, false);
+                    diff(f("limit_k"), &a.limit_k, &b.limit_k, true);
+                    diff(f("deadband_k"), &a.deadband_k, &b.deadband_k, true);
+                    diff(f("on_delay_s"), &a.on_delay_s, &b.on_delay_s, true);
+                    diff(f("off_delay_s"), &a.off_delay_s, &b.off_delay_s, true);
+                    diff(f("priority"), &a.priority.as_str(), &b.priority.as_str(), true);
                 }
                 (_, _, Some(a), Some(b)) => {
-                    diff(f("enabled"), a.enabled.to_string(), b.enabled.to_string(), false);
-                    diff(f("hold_s"), a.hold_s.to_string(), b.hold_s.to_string(), true);
-                    let (x, y) = (a.priority.as_str().to_string(), b.priority.as_str().to_string());
-                    diff(f("priority"), x, y, true);
+                    diff(f("enabled"), &a.enabled, &b.enabled, false);
+                    diff(f("hold_s"), &a.hold_s, &b.hold_s, true);
+                    diff(f("priority"), &a.priority.as_str(), &b.priority.as_str(), true);
                 }
                 _ => {}
             }
