@@ -71,6 +71,8 @@ pub struct ConsistencyMonitor {
     sum_z: f64,
     sum_z2: f64,
     nis_bound: f64,
+    /// √W, for the mean z of a full window (once, not at every sample).
+    sqrt_w: f64,
     persist: u32,
     exceeded: u32,
     cusum: Cusum,
@@ -92,6 +94,7 @@ impl ConsistencyMonitor {
             sum_z: 0.0,
             sum_z2: 0.0,
             nis_bound: chi2_quantile(1.0 - alpha, w as f64),
+            sqrt_w: (w as f64).sqrt(),
             persist: persist.max(1),
             exceeded: 0,
             cusum,
@@ -120,7 +123,13 @@ impl ConsistencyMonitor {
     /// Take one innovation r with its variance s (> 0). A non-finite z (s = 0, r = ∞) counts
     /// as a very large one, so a filter whose innovations overflow is flagged, not skipped.
     pub fn observe(&mut self, r: f64, s: f64) -> Option<Inconsistency> {
-        let mut z = r / s.sqrt();
+        self.observe_normalised(r / s.sqrt(), r)
+    }
+
+    /// As [`ConsistencyMonitor::observe`], with z = r/√s already at hand (the estimator's
+    /// process-noise gate takes the same z).
+    #[inline]
+    pub fn observe_normalised(&mut self, mut z: f64, r: f64) -> Option<Inconsistency> {
         if !z.is_finite() {
             z = if r.is_sign_negative() { -1e6 } else { 1e6 };
         }
@@ -159,7 +168,7 @@ impl ConsistencyMonitor {
         let wf = w as f64;
         self.last = WindowStats {
             mean_nis: self.sum_z2 / wf,
-            mean_z: self.sum_z / wf.sqrt(),
+            mean_z: self.sum_z / self.sqrt_w,
             cusum,
             filled: true,
         };

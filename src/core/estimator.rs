@@ -9,6 +9,7 @@ use nalgebra::{SMatrix, Vector1, Vector2};
 use crate::core::config::{FieldError, FilterSpec, InitialEstimate, P0Spec, RelativeTo, Validator};
 use crate::core::consistency::{ConsistencyMonitor, Cusum, Inconsistency, WindowStats};
 use crate::core::filter::{Filter, FilterError, FilterSettings, FilterState, InputProfile};
+use crate::core::model::Model;
 use crate::core::model::augmented::{Augmented, Parametric};
 use crate::core::model::cstr::Cstr;
 
@@ -72,10 +73,11 @@ impl NoiseSource {
     /// offset)² + P22, not at x̂2 alone: near T^d (error model II) x̂2 ≈ 0 would declare a
     /// nearly exact sensor and the filter would trust one sample absolutely while it does
     /// not yet know x2 (docs/ESTIMATOR.md).
-    fn variance(&self, x2: f64, p22: f64) -> Option<f64> {
+    fn variance(&self, x2_p22: impl FnOnce() -> (f64, f64)) -> Option<f64> {
         match *self {
             NoiseSource::Fixed => None,
             NoiseSource::Declared { var, rel, offset, min, max } => {
+                let (x2, p22) = x2_p22();
                 let rel2 = if rel == 0.0 { 0.0 } else { rel * rel * ((x2 + offset).powi(2) + p22) };
                 Some((var + rel2).clamp(min, max))
             }
@@ -210,12 +212,17 @@ impl AdaptiveR {
 
     /// The sample `y` (dimensionless) is about to be used: while the window fills, R for it
     /// is at most the start's bound (which includes `y`).
-    #[inline]
+    #[inline(always)]
     pub fn before_sample(&mut self, y: f64) {
-        let Some(st) = &mut self.start else { return };
-        if self.n >= self.window {
-            return;
+        // Only while the window fills: the rest out of line, off every later sample's path.
+        if self.n < self.window {
+            self.before_sample_filling(y);
         }
+    }
+
+    #[inline(never)]
+    fn before_sample_filling(&mut self, y: f64) {
+        let Some(st) = &mut self.start else { return };
         st.observe(y);
         let r = if self.n < WARMUP.min(self.window) { self.initial } else { self.mean };
         self.r = r.min(st.bound()).clamp(self.min, self.max);
@@ -448,6 +455,63 @@ fn p0_matrix<const N: usize>(p0: &P0Spec, model: &Cstr) -> SMatrix<f64, N, N> {
     SMatrix::from_fn(|i, j| m[(i, j)])
 }
 
+/// What one sample's step needs of the estimator besides the filter (borrowed apart from
+/// it so that [`SampleStep::run`] is written once for every dimension).
+struct SampleStep<'a> {
+    noise: &'a mut NoiseSource,
+    /// The R of the last sample ([`Estimator`]'s).
+    r: &'a mut f64,
+    gate: Option<&'a mut ProcessNoiseGate>,
+    /// The monitor takes z = r/√(hph + R) too.
+    want_z: bool,
+}
+
+impl SampleStep<'_> {
+    /// The noise for the sample, the filter's step, the adaptive R's and the gate's updates;
+    /// returns the innovation, h_x P h_xᵀ, and z = r/√(hph + R) where the gate or the
+    /// monitor takes it (computed once for both).
+    fn run<Mdl: Model<N, 1, 1>, const N: usize>(
+        &mut self,
+        i: &mut Inner<Mdl, N>,
+        t_s: f64,
+        (u_before, switch_at_s, u_after): (f64, f64, f64),
+        y: f64,
+    ) -> Result<(f64, f64, Option<f64>), FilterError> {
+        if let NoiseSource::Adaptive(a) = self.noise {
+            a.before_sample(y);
+        }
+        let state = i.filter.state();
+        if let Some(r) = self.noise.variance(|| (state.x[1], state.s.row(1).norm_squared())) {
+            i.filter.set_measurement_variance(&Vector1::new(r))?;
+            *self.r = r;
+        }
+        let y = Vector1::new(y);
+        let u = InputProfile {
+            before: Vector1::new(u_before),
+            // No division for the usual no switch (−∞, the same after it).
+            switch_at: if switch_at_s.is_finite() { switch_at_s / i.tau_s } else { switch_at_s },
+            after: Vector1::new(u_after),
+        };
+        let up = i.filter.handle_sample_with(t_s / i.tau_s, &u, &y)?;
+        let (r, hph) = (up.innovation[0], up.hph[(0, 0)]);
+        if let NoiseSource::Adaptive(a) = self.noise {
+            // h = x2: the residual and h_x P⁺ h_xᵀ at the updated estimate.
+            let post = i.filter.state();
+            a.observe(y[0] - post.x[1], post.s.row(1).norm_squared());
+        }
+        let z_own = (self.gate.is_some() || self.want_z).then(|| r / (hph + *self.r).sqrt());
+        if let (Some(g), Some(z)) = (self.gate.as_deref_mut(), z_own) {
+            // The filter holds the gate's scale (set wherever the gate's changes).
+            let before = g.scale();
+            let scale = g.observe(z);
+            if scale != before {
+                i.filter.set_process_noise_scale(scale);
+            }
+        }
+        Ok((r, hph, z_own))
+    }
+}
+
 impl Estimator {
     /// Build from a validated spec. `model` is the filter's model of the plant (with the
     /// nominal parameters); `true_x0` is used for `initial_state: "true"`.
@@ -576,7 +640,7 @@ impl Estimator {
         }
         est.r = est
             .noise
-            .variance(x0[1], each!(est, i => i.prior.p_diag()[1]))
+            .variance(|| (x0[1], each!(est, i => i.prior.p_diag()[1])))
             .unwrap_or_else(|| each!(est, i => i.filter.settings().r[(0, 0)]));
         Ok(est)
     }
@@ -618,38 +682,18 @@ impl Estimator {
         u_after: f64,
         y: f64,
     ) -> Result<SampleOutcome, FilterError> {
-        let (x2, p22) = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
-        if let NoiseSource::Adaptive(a) = &mut self.noise {
-            a.before_sample(y);
-        }
-        if let Some(r) = self.noise.variance(x2, p22) {
-            each!(mut self, i => i.filter.set_measurement_variance(&Vector1::new(r)))?;
-            self.r = r;
-        }
-        let y = Vector1::new(y);
-        let up = each!(mut self, i => {
-            let u = InputProfile {
-                before: Vector1::new(u_before),
-                switch_at: switch_at_s / i.tau_s,
-                after: Vector1::new(u_after),
-            };
-            i.filter.handle_sample_with(t_s / i.tau_s, &u, &y)
-        })?;
-        let (r, hph) = (up.innovation[0], up.hph[(0, 0)]);
-        if let NoiseSource::Adaptive(a) = &mut self.noise {
-            // h = x2: the residual and h_x P⁺ h_xᵀ at the updated estimate.
-            let post = each!(self, i => (i.filter.state().x[1], i.filter.state().p_diag()[1]));
-            a.observe(y[0] - post.0, post.1);
-        }
-        if let Some(g) = &mut self.gate {
-            // The filter holds the gate's scale (set wherever the gate's changes).
-            let before = g.scale();
-            let scale = g.observe(r / (hph + self.r).sqrt());
-            if scale != before {
-                each!(mut self, i => i.filter.set_process_noise_scale(scale));
-            }
-        }
-        Ok(self.observe(r, hph))
+        // The monitor normalises with the filter's own R unless it was given a σ.
+        let monitor_own_r = matches!(&self.monitor, Some(m) if m.r.is_none());
+        let mut step = SampleStep {
+            noise: &mut self.noise,
+            r: &mut self.r,
+            gate: self.gate.as_mut(),
+            want_z: monitor_own_r,
+        };
+        let input = (u_before, switch_at_s, u_after);
+        // One dispatch on the dimension for the whole sample.
+        let (r, hph, z_own) = each!(mut self, i => step.run(i, t_s, input, y))?;
+        Ok(self.observe(r, hph, z_own))
     }
 
     /// Count a sample the innovation gate refused into the consistency window: a filter
@@ -657,16 +701,22 @@ impl Estimator {
     /// there to see. Returns the detection, if this sample completed one (P inflated).
     pub fn observe_refused(&mut self, y: f64) -> Option<Inconsistency> {
         let e = self.estimate();
-        self.observe(y - e.x[1], e.p_diag[1]).inflated
+        self.observe(y - e.x[1], e.p_diag[1], None).inflated
     }
 
-    fn observe(&mut self, r: f64, hph: f64) -> SampleOutcome {
+    /// Feed the monitor the innovation `r` with h_x P h_xᵀ = `hph`; `z_own`: r/√(hph + R)
+    /// with the filter's R, when the caller has it.
+    #[inline]
+    fn observe(&mut self, r: f64, hph: f64, z_own: Option<f64>) -> SampleOutcome {
         let Some(m) = &mut self.monitor else {
             return SampleOutcome { innovation: r, nis: f64::NAN, inflated: None };
         };
         let s = hph + m.r.unwrap_or(self.r);
         let nis = r * r / s;
-        let found = m.test.observe(r, s);
+        let found = match (m.r, z_own) {
+            (None, Some(z)) => m.test.observe_normalised(z, r),
+            _ => m.test.observe(r, s),
+        };
         if found.is_some() {
             // The inflation is validated positive semi-definite at construction, and S Sᵀ is,
             // so the sum is: the factorisation cannot fail but on non-finite values, which

@@ -442,8 +442,14 @@ where
         if span <= 0.0 {
             return Ok(s0);
         }
-        let chunks = (span / self.settings.max_step).ceil().max(1.0);
-        let h = span / chunks;
+        // One chunk, the usual case, without the division and the ceil: span ≤ max_step
+        // makes span / max_step ≤ 1, so the general branch would give one chunk of span.
+        let (chunks, h) = if span <= self.settings.max_step {
+            (1.0, span)
+        } else {
+            let chunks = (span / self.settings.max_step).ceil().max(1.0);
+            (chunks, span / chunks)
+        };
         let mut s = s0;
         let rhs = |_t: f64, s: &FilterState<NX>| self.rhs(s, u, y);
         for i in 0..chunks as u64 {
@@ -452,7 +458,8 @@ where
             if self.has_process_noise && self.qn_scale > 0.0 {
                 // Lie splitting: the Qn term of Eq. (17) over this piece, P ← S Sᵀ + Qn h.
                 let p = s.p() + self.settings.process_noise * (h * self.qn_scale);
-                s.s = psd_factor(&p).map_err(|_| FilterError::NonFinite)?;
+                // S Sᵀ is symmetric exactly and Qn was checked symmetric when it was set.
+                s.s = factor(&p, false).map_err(|_| FilterError::NonFinite)?;
             }
         }
         Ok(s)
@@ -468,8 +475,7 @@ where
         y: Option<&SVector<f64, NY>>,
     ) -> FilterState<NX> {
         let x = &s.x;
-        let mut G = self.model.jacobian(x, u);
-        let mut dx = self.model.f(x, u);
+        let (mut dx, mut G) = self.model.f_and_jacobian(x, u);
         if let Some(y) = y {
             let P = s.p();
             let H = self.model.h_x(x);
@@ -514,8 +520,8 @@ where
             let k = s.s * a / sigma2;
             let gamma = 1.0 / (1.0 + (rj / sigma2).sqrt());
             // The residual at the prior's linearisation (EKF), corrected for the components
-            // already folded in.
-            let resid = r0[j] - (h * (s.x - prior.x))[0];
+            // already folded in (none before the first).
+            let resid = if j == 0 { r0[j] } else { r0[j] - (h * (s.x - prior.x))[0] };
             s.x += k * resid;
             s.s -= k * a.transpose() * gamma;
         }
@@ -528,6 +534,16 @@ where
 /// negative beyond round-off, or zero with a non-zero column below it (P indefinite), or P
 /// is not finite or not symmetric.
 pub fn psd_factor<const N: usize>(p: &SMatrix<f64, N, N>) -> Result<SMatrix<f64, N, N>, usize> {
+    factor(p, true)
+}
+
+/// [`psd_factor`], with the symmetry check only when `check_symmetry` (a P symmetric by
+/// construction skips it on the per-sample path; the lower triangle is what is factored).
+#[inline(always)]
+fn factor<const N: usize>(
+    p: &SMatrix<f64, N, N>,
+    check_symmetry: bool,
+) -> Result<SMatrix<f64, N, N>, usize> {
     let scale = (0..N).map(|i| p[(i, i)].abs()).fold(0.0, f64::max);
     let tol = 1e-12 * scale;
     let mut l = SMatrix::<f64, N, N>::zeros();
@@ -559,7 +575,7 @@ pub fn psd_factor<const N: usize>(p: &SMatrix<f64, N, N>) -> Result<SMatrix<f64,
         let ljj = d.sqrt();
         l[(j, j)] = ljj;
         for i in j + 1..N {
-            if (p[(i, j)] - p[(j, i)]).abs() > 1e-9 * scale {
+            if check_symmetry && (p[(i, j)] - p[(j, i)]).abs() > 1e-9 * scale {
                 return Err(j);
             }
             let mut v = p[(i, j)];

@@ -138,6 +138,24 @@ where
         j
     }
 
+    fn f_and_jacobian(
+        &self,
+        z: &SVector<f64, NX>,
+        u: &SVector<f64, NU>,
+    ) -> (SVector<f64, NX>, SMatrix<f64, NX, NX>) {
+        // One split for both (the filter asks for them at every stage of every step); the
+        // figures are those of `f` and `jacobian`: the parameters' rows of f are zero.
+        let (m, x) = self.split(z);
+        let mut f = SVector::<f64, NX>::zeros();
+        f.fixed_rows_mut::<NB>(0).copy_from(&m.f(&x, u));
+        let mut j = SMatrix::<f64, NX, NX>::zeros();
+        j.fixed_view_mut::<NB, NB>(0, 0).copy_from(&m.jacobian(&x, u));
+        for (c, &p) in self.params().iter().enumerate() {
+            j.fixed_view_mut::<NB, 1>(0, NB + c).copy_from(&m.df_dparam(&x, u, p));
+        }
+        (f, j)
+    }
+
     fn h(&self, z: &SVector<f64, NX>) -> SVector<f64, NY> {
         let (m, x) = self.split(z);
         m.h(&x)
@@ -197,6 +215,26 @@ mod tests {
         // Parameters are constant: their rows of f are zero.
         let f = Model::<5, 1, 1>::f(&a, &z, &u);
         assert_eq!([f[2], f[3], f[4]], [0.0; 3]);
+    }
+
+    #[test]
+    fn f_and_jacobian_together_are_f_and_jacobian_bit_for_bit() {
+        // The filter's right-hand side uses the one-split form: it must not move a figure.
+        let base = CstrPhysical::default().groups();
+        let a3 = Augmented::<_, 2, 3>::new(base, &[param::K]).unwrap();
+        let a5 = Augmented::<_, 2, 5>::new(base, &[param::L, param::THETA, param::E0]).unwrap();
+        for (x1, x2, u) in [(0.03, -0.05, 2.0), (-0.2, 0.4, 0.0), (0.5, -0.3, -1.5)] {
+            let u = SVector::<f64, 1>::new(u);
+            let mut z = a3.augment(&SVector::<f64, 2>::new(x1, x2));
+            z[2] = 0.3;
+            let (f, j) = Model::<3, 1, 1>::f_and_jacobian(&a3, &z, &u);
+            assert_eq!(f.map(f64::to_bits), Model::<3, 1, 1>::f(&a3, &z, &u).map(f64::to_bits));
+            assert_eq!(j.map(f64::to_bits), a3.jacobian(&z, &u).map(f64::to_bits));
+            let z = a5.augment(&SVector::<f64, 2>::new(x1, x2));
+            let (f, j) = Model::<5, 1, 1>::f_and_jacobian(&a5, &z, &u);
+            assert_eq!(f.map(f64::to_bits), Model::<5, 1, 1>::f(&a5, &z, &u).map(f64::to_bits));
+            assert_eq!(j.map(f64::to_bits), a5.jacobian(&z, &u).map(f64::to_bits));
+        }
     }
 
     #[test]

@@ -30,6 +30,16 @@ pub trait Model<const NX: usize, const NU: usize, const NY: usize> {
     /// f_x = ∂f/∂x at (x, u), analytic.
     fn jacobian(&self, x: &SVector<f64, NX>, u: &SVector<f64, NU>) -> SMatrix<f64, NX, NX>;
 
+    /// f and f_x together, as the filter's right-hand side wants them: a model whose two
+    /// share work (the augmented one's split) does it once.
+    fn f_and_jacobian(
+        &self,
+        x: &SVector<f64, NX>,
+        u: &SVector<f64, NU>,
+    ) -> (SVector<f64, NX>, SMatrix<f64, NX, NX>) {
+        (self.f(x, u), self.jacobian(x, u))
+    }
+
     /// h(x): the noise-free measurement (paper Eq. 2).
     fn h(&self, x: &SVector<f64, NX>) -> SVector<f64, NY>;
 
