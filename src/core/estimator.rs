@@ -481,7 +481,7 @@ impl SampleStep<'_> {
             a.before_sample(y);
         }
         let state = i.filter.state();
-        if let Some(r) = self.noise.variance(|| (state.x[1], state.s.row(1).norm_squared())) {
+        if let Some(r) = self.noise.variance(|| (state.x[1], state.p_diag()[1])) {
             i.filter.set_measurement_variance(&Vector1::new(r))?;
             *self.r = r;
         }
@@ -497,7 +497,7 @@ impl SampleStep<'_> {
         if let NoiseSource::Adaptive(a) = self.noise {
             // h = x2: the residual and h_x P⁺ h_xᵀ at the updated estimate.
             let post = i.filter.state();
-            a.observe(y[0] - post.x[1], post.s.row(1).norm_squared());
+            a.observe(y[0] - post.x[1], post.p_diag()[1]);
         }
         let z_own = (self.gate.is_some() || self.want_z).then(|| r / (hph + *self.r).sqrt());
         if let (Some(g), Some(z)) = (self.gate.as_deref_mut(), z_own) {
