@@ -207,10 +207,12 @@ pub struct CoreCounters {
     /// observation of when it came (not a Unix clock, or a wrong one): their stamp was not used
     /// for the input timing (protocol v1; docs/PROTOCOL.md, "What sent_unix_ns is used for").
     pub implausible_stamps: u64,
-    /// The version of the plant's last accepted sample (None: none yet).
+    /// The version the plant was found to speak (None: not yet; `Negotiation::settled`:
+    /// the version of its samples once it has held for a few of them).
     pub peer_version: Option<u8>,
-    /// Commands produced before the plant's first accepted sample: on `auto` these go out in
-    /// version 2, and a version-1 plant refuses them (as `version`); no later one.
+    /// Commands produced before the plant's version was known (before its first accepted
+    /// sample, and after a new session's): on `auto` these go out in version 2, and a
+    /// version-1 plant refuses them (as `version`); no later one.
     pub commands_before_peer: u64,
     /// Samples that carried the plant's read-back (version 2).
     pub readback_samples: u64,
@@ -745,13 +747,15 @@ impl ControllerCore {
         };
         protocol::check_sample_plausible(&sample, &self.s.plausibility)?;
         self.sequence(&sample, now_ns)?;
+        // The sample is authentic and of the session: the plant speaks its version, whatever
+        // the innovation gate says of its measurement.
+        self.negotiation.accepted(frame.version);
+        self.counters.peer_version = self.negotiation.settled();
         // The measured alarms see every sample of the session; the gate has no say in them.
         self.alarms.handle_measurement(sample.plant_time_s, sample.temperature_k);
         let gated = self.gate(&sample);
         if gated.is_ok() {
             self.use_sample(&sample, frame.readback.as_ref(), now_ns);
-            self.negotiation.accepted(frame.version);
-            self.counters.peer_version = Some(frame.version);
         }
         if self.alarms.enabled() {
             let t_hat_k = self.model.temperature(self.est.estimate().x[1]);
@@ -836,6 +840,8 @@ impl ControllerCore {
         if r? {
             st.started = false;
             st.last = None;
+            // A plant that started over may speak another version.
+            self.negotiation.reset();
         }
         Ok(())
     }
@@ -1058,7 +1064,7 @@ impl ControllerCore {
         };
         self.cmd_seq += 1;
         self.counters.commands += 1;
-        self.counters.commands_before_peer += u64::from(self.negotiation.peer().is_none());
+        self.counters.commands_before_peer += u64::from(!self.negotiation.knows_peer());
         self.counters.actuator = law.actuator.counts;
         Command {
             seq: self.cmd_seq,
@@ -1102,7 +1108,7 @@ impl ControllerCore {
     pub fn shutdown_command(&mut self) -> Command {
         self.cmd_seq += 1;
         self.counters.commands += 1;
-        self.counters.commands_before_peer += u64::from(self.negotiation.peer().is_none());
+        self.counters.commands_before_peer += u64::from(!self.negotiation.knows_peer());
         Command {
             seq: self.cmd_seq,
             reply_to: self.stream.last.map_or(0, |l| l.seq),

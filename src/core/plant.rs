@@ -109,6 +109,8 @@ pub struct PlantCore {
     deadline_ns: u64,
     /// The read-back of the last sample made.
     readback: ReadBack,
+    /// The version the last sample made goes out in.
+    sample_version: u8,
 }
 
 impl PlantCore {
@@ -132,7 +134,7 @@ impl PlantCore {
             counters: PlantCounters::default(),
             steps: Vec::new(),
             next_step: 0,
-            negotiation: Negotiation::new(version),
+            negotiation: Negotiation::looking(version),
             u_start: u0,
             u_since_s: 0.0,
             deadline_ns: 0,
@@ -143,6 +145,7 @@ impl PlantCore {
                 u_start_cal_cm2_s_k: u0,
                 plant_state: PlantState::Initial,
             },
+            sample_version: protocol::VERSION_2,
         }
     }
 
@@ -237,6 +240,10 @@ impl PlantCore {
         // the plant, or 0 before any sample) anchors nothing.
         let anchor = (cmd.reply_to < self.seq).then_some(cmd.reply_to);
         self.window.check(cmd.seq, false, anchor)?;
+        if self.window.sessions() != self.counters.sessions {
+            // A controller that started over may speak another version.
+            self.negotiation.reset();
+        }
         self.counters.sessions = self.window.sessions();
         self.negotiation.accepted(frame.version);
         self.apply(&cmd, now_ns, t_s);
@@ -296,8 +303,10 @@ impl PlantCore {
             self.set_u(self.s.fail_safe_u_cal_cm2_s_k);
             self.deadline_ns = 0;
             self.counters.timeouts += 1;
-            // A controller that comes back starts a new session.
+            // A controller that comes back starts a new session, and may speak another
+            // version: looked for again (docs/PROTOCOL.md).
             self.window.reset();
+            self.negotiation.reset();
             self.last_cmd_seq = None;
             true
         } else {
@@ -329,6 +338,8 @@ impl PlantCore {
             },
         };
         self.u_start = self.u_phys;
+        self.sample_version = self.negotiation.speak();
+        self.negotiation.sent(self.sample_version);
         s
     }
 
@@ -337,24 +348,30 @@ impl PlantCore {
         self.readback
     }
 
-    /// Encode sample `s` (the last made) into `out` in the version this plant speaks now,
-    /// signed with `key`; the datagram's length.
+    /// Encode sample `s` (the last made) into `out` in the version chosen for it when it was
+    /// made, signed with `key`; the datagram's length.
     pub fn encode_sample(
         &self,
         s: &Sample,
         key: Option<&Key>,
         out: &mut [u8; MAX_DATAGRAM],
     ) -> usize {
-        if self.negotiation.speak() == protocol::VERSION_2 {
+        if self.sample_version == protocol::VERSION_2 {
             protocol::encode_sample_v2(s, &self.readback, key, out)
         } else {
             protocol::encode_sample(s, key, out)
         }
     }
 
-    /// The version of the controller's last accepted command (None: none yet).
+    /// The version the controller was found to speak (None: not yet;
+    /// [`Negotiation::settled`]).
     pub fn peer_version(&self) -> Option<u8> {
-        self.negotiation.peer()
+        self.negotiation.settled()
+    }
+
+    /// How the versions stand with the controller.
+    pub fn negotiation(&self) -> &Negotiation {
+        &self.negotiation
     }
 
     /// Re-stamp when sample `seq` was sent (monotonic ns), for its round trip.
@@ -523,7 +540,7 @@ mod tests {
     fn the_read_back_says_what_was_applied_over_the_interval() {
         let mut p = plant();
         p.s.version = VersionSetting::Auto;
-        p.negotiation = Negotiation::new(VersionSetting::Auto);
+        p.negotiation = Negotiation::looking(VersionSetting::Auto);
         p.make_sample(0, 0);
         let rb = p.readback();
         assert_eq!(
@@ -537,7 +554,7 @@ mod tests {
         let c = Command { seq: 1, reply_to: 1, u_cal_cm2_s_k: 1e-3, mode: Mode::Normal };
         let n = protocol::encode_command_v2(&c, 50_000_000, None, &mut b);
         p.handle_datagram(&b[..n], CTRL.into(), 10, 0.13).unwrap();
-        assert_eq!(p.peer_version(), Some(2));
+        assert_eq!(p.negotiation().peer(), Some(2), "heard: version 2 (reported after 3)");
         p.advance_to(0.2);
         p.make_sample(20, 0);
         let rb = p.readback();

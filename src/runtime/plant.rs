@@ -235,8 +235,9 @@ pub struct PlantSummary {
     pub samples: u64,
     /// Datagrams sent (after faults).
     pub datagrams_sent: u64,
-    /// Samples made before the controller's first accepted command (on `auto`: in version 2,
-    /// which a version-1 controller refuses).
+    /// Samples made before the controller's version was known (on `auto`: version 2 and,
+    /// after docs/PROTOCOL.md's looking, both; a version-1 controller refuses the version-2
+    /// ones).
     #[serde(default)]
     pub samples_before_peer: u64,
     /// Samples dropped by fault injection.
@@ -478,14 +479,24 @@ pub fn run(
         let sample = core.make_sample(now, os::realtime_now_unix_ns());
         let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
         p.len = core.encode_sample(&sample, key.as_ref(), &mut p.buf);
-        samples_before_peer += u64::from(core.peer_version().is_none());
-        if core.peer_version() != peer_version {
-            peer_version = core.peer_version();
+        samples_before_peer += u64::from(!core.negotiation().knows_peer());
+        if let Some(v) = core.peer_version()
+            && Some(v) != peer_version
+        {
+            peer_version = Some(v);
+            let how = if core.negotiation().looked() {
+                format!(
+                    " (it answered none of the first {} samples in version 2: found by \
+                     sending version 1 as well)",
+                    crate::core::protocol::PROBE_AFTER
+                )
+            } else {
+                String::new()
+            };
             tracing::info!(
-                peer_version = peer_version.unwrap_or(0),
+                peer_version = v,
                 protocol_version = cfg.protocol.version.describe(),
-                "the controller speaks protocol version {}",
-                peer_version.unwrap_or(0)
+                "the controller speaks protocol version {v}{how}"
             );
         }
         // The round trip starts when the datagram leaves, not before the plant's own work.

@@ -54,7 +54,7 @@ pub use reject::{
     Reject, RejectCounts, check_command, check_sample_plausible, plant_time_jump_plausible,
 };
 pub use replay::ReplayWindow;
-pub use version::{Negotiation, ProtocolSpec, VersionSetting};
+pub use version::{CONFIRM, Negotiation, PROBE_AFTER, ProtocolSpec, SETTLE, VersionSetting};
 
 /// Length of a version-1 datagram without a tag.
 pub const DATAGRAM_LEN: usize = 40;
