@@ -119,6 +119,38 @@ fn the_versions_interoperate_as_configured() {
     }
 }
 
+/// Issue 34, point 1, both sides of the rule: the controller comes up 150 ms (15 s of plant
+/// time, within the plant's 200 ms command timeout) after the plant, which by then looks for
+/// its peer in both versions (docs/PROTOCOL.md, "Versions and how peers agree", step 2). An `auto` controller hears version 1 and 2 from
+/// it and answers 2, so both settle version 2 (the read-back in use, the plant followed); a
+/// version-1 plant is heard in 1 at once by the `auto` controller, which never looks; an
+/// `auto` plant and a version-1 controller that sends every tick settle 1.
+#[test]
+fn a_controller_that_comes_up_after_a_looking_plant_settles_the_version_the_plant_reads() {
+    let late = |s: &mut PairSpec| s.stalls.push(Stall { from_ns: 0, until_ns: 150 * MS });
+    for (pv, cv, want) in [(Auto, Auto, 2), (V1, Auto, 1), (Auto, V1, 1), (Auto, V2, 2)] {
+        let pair = run(300.0, Faults::default(), (pv, cv), late);
+        let k = pair.controller().counters();
+        let name = format!("plant {pv:?}, controller {cv:?}");
+        assert_eq!(k.peer_version, Some(want), "{name}");
+        assert_eq!(pair.plant().peer_version(), Some(want), "{name}");
+        assert!(pair.plant().negotiation().knows_peer(), "{name}");
+        if want == 2 {
+            assert!(k.readback_samples > 0, "{name}");
+            assert_eq!(k.plant_state, Some(PlantState::Commanded), "{name}");
+        }
+        // The plant was looking when the controller came up: the version-1 samples among the
+        // queued ones reached it (used, without a read-back; refused by a version-2 one).
+        match (pv, cv) {
+            (Auto, Auto) => assert!(k.samples_ok > k.readback_samples, "{name}: {k:?}"),
+            (Auto, V2) => assert!(k.rejected.get(Reject::OldVersion) > 0, "{name}"),
+            _ => {}
+        }
+        let err = final_error_k(&pair);
+        assert!(err <= 1.0, "{name}: final error {err} K");
+    }
+}
+
 #[test]
 fn with_version_2_configured_a_version_1_peer_is_refused_never_followed() {
     let pair = run(20.0, Faults::default(), (V1, V2), |_| {});
