@@ -128,10 +128,13 @@ pub fn old_session_notice(side: Side) -> &'static str {
     }
 }
 
-/// A rate-limited "no sample from ADDR for N s": first after [`Silence::FIRST_S`] without
-/// one, then every [`Silence::EVERY_S`] while none comes; a sample starts it over.
+/// A rate-limited "no sample from ADDR for N s" (the plant's: "no command …"): first after
+/// [`Silence::FIRST_S`] without one, then every [`Silence::EVERY_S`] while none comes; a
+/// sample starts it over.
 #[derive(Debug, Clone)]
 pub struct Silence {
+    /// What does not come: "sample", "command".
+    what: &'static str,
     from: SocketAddr,
     /// Since when there is no sample, monotonic ns.
     since_ns: u64,
@@ -148,7 +151,13 @@ impl Silence {
 
     /// Watching samples from `from`, started at `now_ns`.
     pub fn new(from: SocketAddr, now_ns: u64) -> Self {
-        Silence { from, since_ns: now_ns, ever: false, next_warn_ns: now_ns + Self::FIRST_S * NS }
+        Self::of("sample", from, now_ns)
+    }
+
+    /// Watching `what` (a noun: "command") from `from`, started at `now_ns`.
+    pub fn of(what: &'static str, from: SocketAddr, now_ns: u64) -> Self {
+        let next_warn_ns = now_ns + Self::FIRST_S * NS;
+        Silence { what, from, since_ns: now_ns, ever: false, next_warn_ns }
     }
 
     /// A sample arrived at `now_ns`.
@@ -175,7 +184,8 @@ impl Silence {
     /// "no sample from ADDR for N s" (and whether there ever was one).
     pub fn describe(&self, now_ns: u64) -> String {
         format!(
-            "no sample from {} for {} s{}",
+            "no {} from {} for {} s{}",
+            self.what,
             self.from,
             self.silent_s(now_ns),
             if self.ever { "" } else { " (none since start)" }

@@ -413,6 +413,10 @@ pub fn run(
     let mut k: u64 = 0;
     let mut peer_version = None;
     let mut said_old_session = false;
+    // Whether a command was ever applied: before the first, the fail-safe U after the timeout
+    // is the start-up's (info); after it, a controller that stopped (warning).
+    let mut commanded_before = false;
+    let mut silence = crate::runtime::human::Silence::of("command", cfg.controller, start);
     loop {
         if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
             break;
@@ -432,17 +436,34 @@ pub fn run(
                     let now = os::monotonic_now_ns();
                     let t = plant_time_at(now).min(k as f64 * cfg.sample_period_s);
                     let was = core.mode();
+                    let ok_before = core.counters().commands_ok;
                     if let Ok(Some(r)) = core.handle_datagram(&buf[..n], src, now, t) {
                         rtt.saturating_record(r.max(1));
                         rtt_buckets.record(r.max(1));
                     }
-                    if was == PlantMode::TimedOut && core.mode() == PlantMode::Commanded {
-                        tracing::warn!(
-                            u_cal_cm2_s_k = core.u(),
-                            plant_time_s = crate::runtime::human::round_to(t, 6),
-                            controller_sessions = core.counters().sessions,
-                            "a command again: plant leaves its fail-safe U"
-                        );
+                    if core.counters().commands_ok > ok_before {
+                        silence.on_sample(now);
+                    }
+                    if was != PlantMode::Commanded && core.mode() == PlantMode::Commanded {
+                        let plant_time_s = crate::runtime::human::round_to(t, 6);
+                        let sessions = core.counters().sessions;
+                        if commanded_before {
+                            tracing::warn!(
+                                u_cal_cm2_s_k = core.u(),
+                                plant_time_s,
+                                controller_sessions = sessions,
+                                "a command again: plant leaves its fail-safe U"
+                            );
+                        } else {
+                            // The start-up: the controller's first command, a normal state.
+                            tracing::info!(
+                                u_cal_cm2_s_k = core.u(),
+                                plant_time_s,
+                                controller_sessions = sessions,
+                                "the controller's first command: plant follows its commands"
+                            );
+                        }
+                        commanded_before = true;
                     }
                 }
             }
@@ -453,12 +474,29 @@ pub fn run(
         }
         let t_k = k as f64 * cfg.sample_period_s;
         if core.poll_timeout(now, t_k.min(plant_time_at(now))) {
-            tracing::warn!(
-                timeout_ms = cfg.command_timeout_ms,
-                fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
-                plant_time_s = crate::runtime::human::round_to(t_k, 6),
-                "no command within the timeout: plant at its fail-safe U"
-            );
+            let plant_time_s = crate::runtime::human::round_to(t_k, 6);
+            if commanded_before {
+                tracing::warn!(
+                    timeout_ms = cfg.command_timeout_ms,
+                    fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
+                    plant_time_s,
+                    "no command within the timeout: plant at its fail-safe U"
+                );
+            } else {
+                // No controller yet: what a plant started first (as README says) does, not a
+                // fault. A controller that does not come is warned of below (`silence`).
+                tracing::info!(
+                    timeout_ms = cfg.command_timeout_ms,
+                    fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
+                    plant_time_s,
+                    "no command yet from the controller at {}: plant at its fail-safe U until \
+                     the first",
+                    cfg.controller
+                );
+            }
+        }
+        if let Some(w) = silence.poll(now) {
+            tracing::warn!(controller = %cfg.controller, "{w}");
         }
         core.advance_to(t_k);
         if let Some((reason, w)) =

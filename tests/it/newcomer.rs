@@ -245,3 +245,95 @@ fn check_config_refuses_contradictions_naming_the_fields() {
         "{e}"
     );
 }
+
+/// The shipped configs, their ports our own (`fd:3` and the peer's), their outputs under `d`,
+/// their HTTP endpoints off: (plant config, controller config, plant socket, controller
+/// socket).
+fn shipped_pair(d: &Path) -> (PathBuf, PathBuf, std::os::fd::OwnedFd, std::os::fd::OwnedFd) {
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let mut p = crate::support::repo_json("config/plant.json");
+    let mut c = crate::support::shipped_controller();
+    for (k, v) in [
+        ("listen", json!("fd:3")),
+        ("controller", json!(ctrl_addr.to_string())),
+        ("record_path", json!(d.join("plant.csv"))),
+        ("summary_path", json!(d.join("plant-summary.json"))),
+        ("http", json!({ "listen": null })),
+        ("log", json!({ "target": "stderr" })),
+    ] {
+        p[k] = v;
+    }
+    for (k, v) in [
+        ("listen", json!("fd:3")),
+        ("plant", json!(plant_addr.to_string())),
+        ("stats_path", json!(d.join("stats.json"))),
+        ("http", json!({ "listen": null })),
+        ("log", json!({ "target": "stderr" })),
+        ("control_socket", json!({ "path": d.join("control.sock") })),
+    ] {
+        c[k] = v;
+    }
+    c["recorder"]["dir"] = json!(d.join("recordings"));
+    let pc = write_json(&d.join("plant.json"), &p);
+    let cc = write_json(&d.join("controller.json"), &c);
+    (pc, cc, plant_fd, ctrl_fd)
+}
+
+/// Issue 34, point 4: started as README says — the plant first, the controller after it (here
+/// 1.5 s: past the plant's 1 s command timeout) — each daemon warned at every start: the plant
+/// `no command within the timeout`, the controller `fail-safe until the first valid sample`
+/// and `the plant reports it applies its own U (fail-safe)`. A warning seen at every start is
+/// one an operator learns to ignore: the start-up is a normal state now, said at info. The one
+/// warning left is a choice of the shipped configs, not a state: the link has no key.
+#[test]
+fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (pc, cc, plant_fd, ctrl_fd) = shipped_pair(d);
+    let (plant_log, ctrl_log) = (d.join("plant.log"), d.join("controller.log"));
+    let plant = Daemon::start("plant", &pc, &plant_fd, &plant_log);
+    wait_for(&plant_log, "no command yet from the controller", Duration::from_secs(20));
+    std::thread::sleep(Duration::from_millis(500));
+    let ctrl = Daemon::start("controller", &cc, &ctrl_fd, &ctrl_log);
+    let text = wait_for(&plant_log, "the controller's first command", Duration::from_secs(20));
+    assert!(text.contains("the controller's first command"), "{text}");
+    wait_for(&ctrl_log, "the plant reports mode commanded", Duration::from_secs(20));
+    ctrl.stop();
+    plant.stop();
+    for log in [&plant_log, &ctrl_log] {
+        let text = std::fs::read_to_string(log).unwrap();
+        let warned: Vec<&str> = text
+            .lines()
+            .filter(|l| l.contains(" WARN ") || l.contains(" ERROR "))
+            .filter(|l| !l.contains("no key configured"))
+            .collect();
+        assert!(warned.is_empty(), "{}: warned at a normal start: {warned:#?}", log.display());
+        assert_eq!(lines_with(&text, "no key configured").len(), 1, "{text}");
+    }
+    let ctl_text = std::fs::read_to_string(&ctrl_log).unwrap();
+    for says in [
+        "waiting for the first sample from",
+        "the plant applies its own U (fail-safe) until this controller's commands reach it",
+    ] {
+        assert_eq!(lines_with(&ctl_text, says).len(), 1, "{says}:\n{ctl_text}");
+    }
+}
+
+/// And the fault a start can have: the controller does not come. The plant says so at
+/// warning after 5 s, as the controller says of a plant that does not come.
+#[test]
+fn a_plant_whose_controller_does_not_come_says_so_at_warning() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (pc, _, plant_fd, _ctrl_fd) = shipped_pair(d);
+    let log = d.join("plant.log");
+    let plant = Daemon::start("plant", &pc, &plant_fd, &log);
+    let text = wait_for(&log, "(none since start)", Duration::from_secs(30));
+    plant.stop();
+    let l = lines_with(&text, "for 5 s (none since start)");
+    assert_eq!(l.len(), 1, "{text}");
+    assert!(l[0].contains(" WARN ") && l[0].contains("no command from 127.0.0.1:"), "{}", l[0]);
+}

@@ -161,7 +161,18 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
         && let Some(m) = c.plant_state
     {
         let own = matches!(m, PlantState::FailSafe | PlantState::Held);
-        if own {
+        // The plant's own U before this controller's commands reach it (a plant started
+        // first, or one that restarted) is the start-up; a plant that stops following them
+        // is a fault.
+        let was_following = seen.plant_state == Some(PlantState::Commanded);
+        if own && !was_following {
+            tracing::info!(
+                plant_mode = m.as_str(),
+                plant_mode_changes = c.plant_mode_changes,
+                "the plant applies its own U ({}) until this controller's commands reach it",
+                m.as_str()
+            );
+        } else if own {
             tracing::warn!(
                 plant_mode = m.as_str(),
                 plant_mode_changes = c.plant_mode_changes,
@@ -771,11 +782,14 @@ fn log_running(cfg: &ControllerConfig, local: Option<SocketAddr>, applied: &str)
         cpu_dma_latency_us = cfg.rt.cpu_dma_latency_us,
         "controller loop running"
     );
-    tracing::warn!(
+    // The start-up, not a fault (info): a plant that does not come is warned of after 5 s
+    // ("no sample from …", `human::Silence`).
+    tracing::info!(
         mode = "fail-safe",
         fail_safe_reasons = FailSafeReasons::from(FailSafeReason::NoSamples).describe(),
         fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
-        "fail-safe until the first valid sample"
+        "waiting for the first sample from {}: fail-safe U until then",
+        cfg.plant
     );
     crate::runtime::service::notify(&[
         sd_notify::NotifyState::Ready,
