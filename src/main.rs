@@ -134,7 +134,9 @@ enum Command {
     /// reached.
     Ctl {
         /// The control socket (default: the shipped unit's,
-        /// /run/cstrctl-controller/control.sock).
+        /// /run/cstrctl-controller/control.sock, or a controller's run by hand,
+        /// $XDG_RUNTIME_DIR/cstrctl/control-PORT.sock or else out/control-PORT.sock).
+        /// With both, or several by hand, this picks one.
         #[arg(long, conflicts_with = "instance", global = true)]
         socket: Option<PathBuf>,
         /// The controller instance NAME (cstrctl-controller@NAME): its socket
@@ -176,15 +178,17 @@ enum CtlCommand {
     /// refuses a set point it cannot hold, with the range it can.
     Setpoint {
         /// T^d, K.
+        #[arg(allow_hyphen_values = true, value_parser = finite)]
         temperature_k: f64,
         /// Move the set point at this rate, K per minute (default: a step).
-        #[arg(long, value_name = "K_PER_MIN")]
+        #[arg(long, value_name = "K_PER_MIN", allow_hyphen_values = true, value_parser = finite)]
         ramp: Option<f64>,
     },
     /// Hold U at this value, cal/(cm² s K) (inside the configured bounds); the filter keeps
     /// estimating with it.
     Manual {
         /// U, cal/(cm² s K).
+        #[arg(allow_hyphen_values = true, value_parser = finite)]
         u: f64,
     },
     /// Back to the law, bumpless (from the U in force).
@@ -193,6 +197,14 @@ enum CtlCommand {
     ResetFilter,
     /// Acknowledge the alarms.
     Ack,
+}
+
+/// A number on `cstrctl ctl`'s command line: finite (NaN and infinities went to the
+/// controller as JSON null, refused as malformed); a negative one is a value too, for the
+/// controller's bounds to answer.
+fn finite(s: &str) -> Result<f64, String> {
+    let x: f64 = s.trim().parse().map_err(|_| format!("{s:?} is not a number"))?;
+    if x.is_finite() { Ok(x) } else { Err(format!("{s} is not a finite number")) }
 }
 
 fn main() -> ExitCode {
@@ -296,6 +308,7 @@ fn command(command: Command) -> Result<ExitCode> {
         }
         Command::Plant { config } => {
             let cfg = PlantConfig::load(&config)?;
+            cstrctl::runtime::os::raise_open_files_limit();
             cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, 1 << 20)?;
             let stop = Arc::new(AtomicBool::new(false));
@@ -319,6 +332,7 @@ fn command(command: Command) -> Result<ExitCode> {
             let setup = ControllerSetup::load(&config)?;
             let cfg = setup.config();
             let hooks = test_hooks()?;
+            cstrctl::runtime::os::raise_open_files_limit();
             let log = cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, cfg.socket_rcvbuf_bytes)?;
             let runtime = tokio::runtime::Builder::new_current_thread()
@@ -375,9 +389,17 @@ fn command(command: Command) -> Result<ExitCode> {
         }
         Command::Ctl { socket, instance, json, command } => {
             use cstrctl::runtime::controller::ctl::{self, WireRequest};
-            let path = socket.unwrap_or_else(|| {
-                ctl::unit_runtime_dir(instance.as_deref()).join(ctl::SOCKET_NAME)
-            });
+            let path = match (socket, instance) {
+                (Some(p), _) => p,
+                (None, Some(name)) => ctl::unit_runtime_dir(Some(&name)).join(ctl::SOCKET_NAME),
+                (None, None) => match ctl::default_socket() {
+                    Ok(p) => p,
+                    Err(e) => {
+                        eprintln!("cstrctl ctl: {e}");
+                        return Ok(ExitCode::from(ctl::EXIT_UNREACHABLE));
+                    }
+                },
+            };
             let (req, watch) = match command {
                 CtlCommand::Status { watch } => (WireRequest::Status, watch),
                 CtlCommand::Setpoint { temperature_k, ramp } => {

@@ -307,6 +307,9 @@ pub struct TestHooks {
     pub stall_at_tick: Option<u64>,
     /// Length of the stall, ms.
     pub stall_ms: u64,
+    /// Fill the trend page's ring with this many points at the start, as ten minutes of
+    /// running would (tests of the HTTP endpoint's memory with a full ring; 0: none).
+    pub trend_prefill_points: usize,
 }
 
 impl TestHooks {
@@ -417,6 +420,7 @@ mod tests {
             inject_delay_us: 50,
             stall_at_tick: Some(3),
             stall_ms: 2,
+            trend_prefill_points: 0,
         };
         let f = h.timing(1_000_000);
         assert_eq!(f.stalls, vec![Stall { from_ns: 3_000_000, until_ns: 5_000_000 }]);

@@ -57,6 +57,50 @@ pub fn steady_state_at(model: &Cstr, t_k: f64) -> Option<SteadyPoint> {
     })
 }
 
+/// The slowest ramp accepted, K/min: 0.6 K an hour, so that the slowest ramp across the widest
+/// operator range (`operator.setpoint_min_k` 1 K to `_max_k` 5000 K) still arrives within a
+/// year, and a ramp's step per sample (0.1 s: 1.7e-5 K) is far above the resolution of the
+/// set point's f64 (about 1e-13 K at 500 K). A ramp of 5e-324 K/min never arrived.
+pub const MIN_RAMP_K_PER_MIN: f64 = 0.01;
+
+/// The least time between two `reset-filter` commands of the control socket, s. A reset
+/// restarts the filter's covariance from P(0) around its estimate, and the loop then switches
+/// on a re-converging estimate: on the shipped law and filter, error model I, one reset moved
+/// T up to 7.3 K further from T^d (median 3.8 K) over the next 100 s of plant time
+/// (tests/it/operating.rs, `one_filter_reset_costs_a_few_kelvin`; docs/OPERATING.md); 600 a
+/// second for 10 s moved it 10.6 K.
+pub const MIN_FILTER_RESET_INTERVAL_S: u64 = 60;
+
+/// Whether a `reset-filter` may go to the loop now: at most one per
+/// [`MIN_FILTER_RESET_INTERVAL_S`]. Pure: the caller gives the (monotonic) time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ResetGate {
+    /// Monotonic time of the last reset let through, ns.
+    last_ns: Option<u64>,
+}
+
+impl ResetGate {
+    /// May a reset go at monotonic `now_ns`?
+    pub fn check(&self, now_ns: u64) -> Result<(), Refusal> {
+        let min_ns = MIN_FILTER_RESET_INTERVAL_S * 1_000_000_000;
+        match self.last_ns {
+            Some(last) if now_ns.saturating_sub(last) < min_ns => {
+                let since = now_ns.saturating_sub(last);
+                Err(Refusal::ResetTooSoon {
+                    since_s: since / 1_000_000_000,
+                    wait_s: (min_ns - since).div_ceil(1_000_000_000),
+                })
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// A reset went to the loop at monotonic `now_ns`.
+    pub fn admitted(&mut self, now_ns: u64) {
+        self.last_ns = Some(now_ns);
+    }
+}
+
 /// The limits an operator's request is checked against (config `operator` and `control`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OperatorLimits {
@@ -128,10 +172,14 @@ pub enum Refusal {
         bounds: (f64, f64),
         reachable_k: Option<(f64, f64)>,
     },
-    /// A ramp that is not positive or faster than `operator.max_ramp_k_per_min`.
+    /// A ramp slower than [`MIN_RAMP_K_PER_MIN`] or faster than
+    /// `operator.max_ramp_k_per_min`.
     Ramp { k_per_min: f64, max_k_per_min: f64 },
     /// A manual U outside the bounds.
     ManualOutsideBounds { u_cal_cm2_s_k: f64, bounds: (f64, f64) },
+    /// A filter reset within [`MIN_FILTER_RESET_INTERVAL_S`] of the last: `since_s` ago, the
+    /// next allowed in `wait_s`.
+    ResetTooSoon { since_s: u64, wait_s: u64 },
 }
 
 impl std::fmt::Display for Refusal {
@@ -162,8 +210,15 @@ impl std::fmt::Display for Refusal {
             }
             Refusal::Ramp { k_per_min, max_k_per_min } => write!(
                 f,
-                "ramp {k_per_min} K/min: must be > 0 and at most {max_k_per_min} K/min \
-                 (operator.max_ramp_k_per_min)"
+                "ramp {k_per_min} K/min: must be from {MIN_RAMP_K_PER_MIN} K/min (0.6 K an \
+                 hour) to {max_k_per_min} K/min (operator.max_ramp_k_per_min)"
+            ),
+            Refusal::ResetTooSoon { since_s, wait_s } => write!(
+                f,
+                "the filter was reset {since_s} s ago; the next reset is accepted in {wait_s} s \
+                 (at most one every {MIN_FILTER_RESET_INTERVAL_S} s: each restarts the \
+                 filter's covariance, and the loop then works on a re-converging estimate, \
+                 which moved T up to 7 K from T^d in tests; docs/OPERATING.md)"
             ),
             Refusal::ManualOutsideBounds { u_cal_cm2_s_k, bounds } => write!(
                 f,
@@ -258,7 +313,13 @@ pub fn validate(
             }
             let ramp = match ramp_k_per_min {
                 None => 0.0,
-                Some(r) if r.is_finite() && r > 0.0 && r <= limits.max_ramp_k_per_min => r,
+                Some(r)
+                    if r.is_finite()
+                        && r >= MIN_RAMP_K_PER_MIN
+                        && r <= limits.max_ramp_k_per_min =>
+                {
+                    r
+                }
                 Some(r) => {
                     return Err(Refusal::Ramp {
                         k_per_min: r,
@@ -536,6 +597,32 @@ mod tests {
         assert_eq!(steady_state_at(&m, f64::NAN), None);
     }
 
+    /// Issue 34, point 2: ~600 resets a second for 10 s moved T 10.6 K from T^d. One a
+    /// minute, refused meanwhile with how long ago and how long to wait.
+    #[test]
+    fn filter_resets_are_let_through_at_most_one_a_minute() {
+        let s = 1_000_000_000u64;
+        let mut g = ResetGate::default();
+        assert_eq!(g.check(5 * s), Ok(()));
+        g.admitted(5 * s);
+        let e = g.check(17 * s).unwrap_err();
+        assert_eq!(e, Refusal::ResetTooSoon { since_s: 12, wait_s: 48 });
+        assert!(e.to_string().contains("reset 12 s ago; the next reset is accepted in 48 s"));
+        assert!(g.check(65 * s - 1).is_err());
+        assert_eq!(g.check(65 * s), Ok(()));
+        // A flood: 6000 asked within 10 s, one let through.
+        let mut g = ResetGate::default();
+        let mut through = 0;
+        for i in 0..6000u64 {
+            let now = 100 * s + i * s / 600;
+            if g.check(now).is_ok() {
+                g.admitted(now);
+                through += 1;
+            }
+        }
+        assert_eq!(through, 1);
+    }
+
     #[test]
     fn requests_outside_what_the_reactor_or_the_operator_allows_are_refused_with_the_reason() {
         let m = CstrPhysical::default().groups();
@@ -555,10 +642,31 @@ mod tests {
             refuse(Request::Setpoint { temperature_k: 600.0, ramp_k_per_min: None }),
             Refusal::OutsideLimits { .. }
         ));
-        assert!(matches!(
-            refuse(Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(0.0) }),
-            Refusal::Ramp { .. }
-        ));
+        // A ramp from MIN_RAMP_K_PER_MIN up: 5e-324 K/min was accepted and never arrived.
+        for slow in [0.0, 5e-324, 0.009] {
+            let e = refuse(Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(slow) });
+            assert!(matches!(e, Refusal::Ramp { .. }), "{slow}: {e:?}");
+            assert!(e.to_string().contains("must be from 0.01 K/min"), "{e}");
+        }
+        let slowest = Request::Setpoint { temperature_k: 450.0, ramp_k_per_min: Some(0.01) };
+        let Action::Setpoint { target, ramp_k_per_min } =
+            validate(slowest, &m, &l, 2).unwrap().action
+        else {
+            panic!()
+        };
+        // The slowest ramp arrives: 0.01 K in a minute of 0.1 s samples.
+        let t = |k: f64| steady_state_at(&m, k).unwrap();
+        let mut sp = SetpointState::design(&m);
+        let to = t(460.92);
+        sp.aim(to, ramp_k_per_min, Some(0.0));
+        let mut at = 0.0;
+        while sp.view().ramp_k_per_min > 0.0 && at < 70.0 {
+            at += 0.1;
+            sp.advance(&m, at);
+        }
+        assert!((59.9..60.2).contains(&at), "arrived at {at} s");
+        assert_eq!(sp.view().current_k, 460.92);
+        assert_eq!(target.temperature_k, 450.0);
         assert!(matches!(
             refuse(Request::Manual { u_cal_cm2_s_k: 2e-3 }),
             Refusal::ManualOutsideBounds { .. }

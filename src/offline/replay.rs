@@ -449,7 +449,8 @@ fn tick_record(core: &ControllerCore, cmd: &Command, p: &RecEvent) -> TickRecord
 #[derive(Debug, Default)]
 struct OpenLoopAcc {
     s: OpenLoop,
-    last_u: Option<(f64, f64)>,
+    /// The other configuration's last command's U.
+    last_u_other: Option<f64>,
     sum_u: (f64, f64),
     sum_dt2: f64,
     reconfigs_skipped: u64,
@@ -470,13 +471,14 @@ impl OpenLoopAcc {
         if ua != ub {
             s.ticks_u_differs += 1;
         }
-        if let Some((pa, pb)) = self.last_u {
-            s.u_changes.0 += u64::from(pa != ua);
-            s.u_changes.1 += u64::from(pb != ub);
-        }
-        self.last_u = Some((ua, ub));
         self.sum_u.0 += ua;
         self.sum_u.1 += ub;
+        // The other's changes of U as a core counts them (`u_changes`): from U^d, so a first
+        // command that is not U^d is one (issue 34: counted from the first command on, the
+        // figure was one fewer than the stats').
+        let before = self.last_u_other.unwrap_or(b.model().scales.u_d);
+        s.u_changes.1 += u64::from(before != ub);
+        self.last_u_other = Some(ub);
         s.fail_safe_ticks.0 += u64::from(ca.mode != Mode::Normal);
         s.fail_safe_ticks.1 += u64::from(cb.mode != Mode::Normal);
         let dt = model.temperature(a.estimate().x[1]) - model.temperature(b.estimate().x[1]);
@@ -494,6 +496,10 @@ impl OpenLoopAcc {
         let n = self.s.ticks.max(1) as f64;
         self.s.mean_u_cal_cm2_s_k = (self.sum_u.0 / n, self.sum_u.1 / n);
         self.s.rms_dt_hat_k = (self.sum_dt2 / n).sqrt();
+        // The recorded configuration's: its core's own count, exactly what the daemon's
+        // stats say. (The other core is fed the recorded commands' U for its filter, so its
+        // own counter counts those: its changes are counted from its commands, in `add`.)
+        self.s.u_changes.0 = a.counters().u_changes;
         self.s.samples_ok = (a.counters().samples_ok, b.counters().samples_ok);
         self.s.samples_rejected = (a.counters().rejected.total(), b.counters().rejected.total());
         self.s.reconfigs_skipped = self.reconfigs_skipped;

@@ -656,7 +656,7 @@ mod tests {
             (
                 r#"[{"at_s": 1, "setpoint_k": 450, "ramp_k_per_min": 1e4}]"#,
                 "cases[0].operator[0].ramp_k_per_min",
-                "at most 60",
+                "to 60 K/min",
             ),
             (
                 r#"[{"at_s": 1, "manual_u": 2e-3}]"#,

@@ -73,6 +73,17 @@ pub fn create_output(path: &Path) -> std::io::Result<std::fs::File> {
     std::fs::File::create(path)
 }
 
+/// Create the directory `dir` (and its parents) for a socket: one it makes is the user's
+/// alone (0700), one that exists is left as it is.
+pub fn create_private_dir(dir: &Path) -> std::io::Result<()> {
+    if dir.is_dir() {
+        return Ok(());
+    }
+    std::fs::create_dir_all(dir)?;
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+}
+
 /// Where [`create_run_output`] keeps the previous run's file at `path`: `path.1`.
 pub fn previous_run(path: &Path) -> std::path::PathBuf {
     let mut name = path.as_os_str().to_owned();

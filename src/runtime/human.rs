@@ -27,6 +27,36 @@ pub fn sig(x: f64, sig: usize) -> String {
     if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s }
 }
 
+/// `text` from a peer (a control-socket request, an HTTP request, a datagram), as a log line
+/// may hold it: every control character (a newline, a carriage return, ESC, NUL, DEL, the C1
+/// controls), the Unicode line and paragraph separators and the bidirectional overrides
+/// written as `\n`, `\r`, `\t` or `\u{…}`, and a backslash as `\\`, so that what a peer
+/// sends can neither start a log line of its own (forging an entry) nor move a terminal's
+/// cursor, and the escaped text reads back unambiguously. The one helper for it: every
+/// peer-supplied string that reaches a log goes through it. Borrowed when nothing needs it.
+pub fn escape(text: &str) -> std::borrow::Cow<'_, str> {
+    let needs = |c: char| {
+        c.is_control()
+            || c == '\\'
+            || matches!(c, '\u{2028}' | '\u{2029}' | '\u{202a}'..='\u{202e}' | '\u{2066}'..='\u{2069}')
+    };
+    if !text.chars().any(needs) {
+        return std::borrow::Cow::Borrowed(text);
+    }
+    let mut out = String::with_capacity(text.len() + 16);
+    for c in text.chars() {
+        match c {
+            '\n' => out.push_str("\\n"),
+            '\r' => out.push_str("\\r"),
+            '\t' => out.push_str("\\t"),
+            '\\' => out.push_str("\\\\"),
+            c if needs(c) => out.push_str(&format!("\\u{{{:x}}}", c as u32)),
+            c => out.push(c),
+        }
+    }
+    std::borrow::Cow::Owned(out)
+}
+
 /// `x` rounded to `decimals` places, for a structured field a person may read too
 /// (`plant_time_s=41.9`, not `41.900000000000006`).
 pub fn round_to(x: f64, decimals: i32) -> f64 {
@@ -244,6 +274,25 @@ impl SampleCadence {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 34, point 2: a request quoting a newline forged a log line of its own; ESC and
+    /// NUL went to the terminal raw.
+    #[test]
+    fn a_peers_text_cannot_start_a_line_or_reach_the_terminal_raw() {
+        let forged = "x\n2026-12-25T00:00:00Z  INFO operator command setpoint peer_uid=1234";
+        let e = escape(forged);
+        assert!(!e.contains('\n') && e.contains("x\\n2026-12-25"), "{e}");
+        assert_eq!(
+            escape("a\u{1b}[31mb\0c\r\u{7f}\u{85}"),
+            "a\\u{1b}[31mb\\u{0}c\\r\\u{7f}\\u{85}"
+        );
+        assert_eq!(escape("left\u{202e}right\u{2028}"), "left\\u{202e}right\\u{2028}");
+        // Unambiguous: a backslash the peer sent is doubled.
+        assert_eq!(escape(r"a\nb"), r"a\\nb");
+        // Ordinary text, units and all, is left as it is (and not copied).
+        let plain = "T̂ 460.9 K, ĉ 1.53e-7 mol/cm³ — ok";
+        assert!(matches!(escape(plain), std::borrow::Cow::Borrowed(p) if p == plain));
+    }
 
     #[test]
     fn sig_rounds_representation_noise_and_names_no_value() {

@@ -45,6 +45,38 @@ fn clock_now_ns(clock: libc::clockid_t) -> u64 {
     secs.saturating_mul(NS_PER_SEC).saturating_add(nanos)
 }
 
+/// Return the allocator's free memory to the system (glibc's `malloc_trim(0)`: the top of
+/// each heap and the free pages inside them); nothing elsewhere. Off the real-time thread.
+pub fn give_free_memory_back() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim has no preconditions; it takes the allocator's own locks.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Raise this process's soft limit of open files to its hard limit (at most 65536): the
+/// HTTP endpoint and the control socket may hold up to 1024 connections each
+/// (`http.max_connections`, `control_socket.max_connections`), beyond the soft limit of 1024
+/// systemd and most shells start a process with. The daemons use no `select(2)`, for which
+/// the soft limit stays 1024 by convention. The limit now.
+pub fn raise_open_files_limit() -> u64 {
+    let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit writes the struct it is given.
+    if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) } != 0 {
+        return 0;
+    }
+    let want = r.rlim_max.min(65536);
+    if r.rlim_cur < want {
+        let raised = libc::rlimit { rlim_cur: want, rlim_max: r.rlim_max };
+        // SAFETY: setrlimit reads the struct it is given.
+        if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &raised) } == 0 {
+            return want;
+        }
+    }
+    r.rlim_cur
+}
+
 /// Nanoseconds on `CLOCK_MONOTONIC`: the clock of all deadlines (never jumps, unaffected by NTP
 /// steps or `date -s`). The origin is arbitrary (boot on Linux); compare, don't display.
 pub fn monotonic_now_ns() -> u64 {

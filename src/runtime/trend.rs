@@ -15,6 +15,13 @@
 //! far behind is dropped; its `EventSource` reconnects and starts again from the ring (a
 //! resync), so nothing is ever buffered per client without bound.
 //!
+//! Shared, not copied: the ring's JSON is kept in blocks of [`BLOCK`] points, each made once
+//! when it fills and reference-counted (`bytes::Bytes`), so a client's `reset` (and
+//! `/trend/data`) is a list of the same blocks every client holds, the points not yet in a
+//! block (made once per new point, shared too) and a head of its own of a hundred bytes.
+//! Before (issue 34), each client's reset was a copy of the whole ring (0.42 MB full): 1,000
+//! stalled clients held 0.42 GB.
+//!
 //! Nothing here runs on the real-time thread; this module sees only what the drain has
 //! already taken off the queues. It uses only core types, so that both the controller's drain
 //! (which feeds it) and the HTTP server (which serves it, and uses the controller's module)
@@ -39,6 +46,8 @@ pub const BUCKET_NS: u64 = 100_000_000;
 pub const CAPACITY: usize = (WINDOW_NS / BUCKET_NS) as usize;
 /// Frames a client may fall behind before it is dropped: 6.4 s of points at 10 per second.
 pub const CHANNEL: usize = 64;
+/// Points per shared block of the ring's JSON: 10 s of points, about 7 kB.
+pub const BLOCK: usize = 100;
 /// How often the status fields go out with the points, ns.
 pub const STATUS_EVERY_NS: u64 = 500_000_000;
 /// A comment line at least this often when nothing else went out, so a stopped loop still
@@ -168,23 +177,100 @@ impl Buckets {
     }
 }
 
-/// The last [`WINDOW_NS`] of points, at most [`CAPACITY`].
+/// A closed block of the ring: the JSON of [`BLOCK`] points, made once.
+#[derive(Debug, Clone)]
+struct Block {
+    /// The points' JSON arrays, each followed by a comma.
+    json: Bytes,
+    /// Where each point's JSON starts in `json`.
+    starts: Vec<u32>,
+    /// Points dropped from its front (out of the window).
+    dropped: usize,
+}
+
+/// The last [`WINDOW_NS`] of points, at most [`CAPACITY`], with their JSON in shared blocks.
 #[derive(Debug, Default)]
 pub struct Ring {
     points: VecDeque<Point>,
+    /// The oldest points' JSON, [`BLOCK`] to a block (less the dropped ones of the first).
+    blocks: VecDeque<Block>,
+    /// Points covered by `blocks`; the rest (fewer than [`BLOCK`]) are open.
+    covered: usize,
+    /// The open points' JSON, made once after each push (None: not made yet).
+    open_json: Option<Bytes>,
 }
 
 impl Ring {
     /// Add the newest point, dropping what fell out of the window.
     pub fn push(&mut self, p: Point) {
         if self.points.len() == CAPACITY {
-            self.points.pop_front();
+            self.pop_front();
         }
         let oldest = p.unix_ms - (WINDOW_NS / 1_000_000) as i64;
         while self.points.front().is_some_and(|q| q.unix_ms <= oldest) {
-            self.points.pop_front();
+            self.pop_front();
         }
         self.points.push_back(p);
+        self.open_json = None;
+        if self.points.len() - self.covered == BLOCK {
+            let mut json = Vec::with_capacity(BLOCK * 72);
+            let mut starts = Vec::with_capacity(BLOCK);
+            for q in self.points.range(self.covered..) {
+                starts.push(json.len() as u32);
+                let _ = serde_json::to_writer(&mut json, q);
+                json.push(b',');
+            }
+            self.blocks.push_back(Block { json: Bytes::from(json), starts, dropped: 0 });
+            self.covered += BLOCK;
+        }
+    }
+
+    fn pop_front(&mut self) {
+        if self.points.pop_front().is_none() {
+            return;
+        }
+        match self.blocks.front_mut() {
+            Some(b) => {
+                b.dropped += 1;
+                self.covered -= 1;
+                if b.dropped == BLOCK {
+                    self.blocks.pop_front();
+                }
+            }
+            None => self.open_json = None,
+        }
+    }
+
+    /// The JSON of every point, oldest first, comma-separated (without the brackets): the
+    /// shared blocks (sliced, never copied) and the open points' JSON (made once per push).
+    pub fn json_pieces(&mut self) -> Vec<Bytes> {
+        let open = match &self.open_json {
+            Some(j) => j.clone(),
+            None => {
+                let mut json = Vec::with_capacity((self.points.len() - self.covered) * 72);
+                for (i, q) in self.points.range(self.covered..).enumerate() {
+                    if i > 0 {
+                        json.push(b',');
+                    }
+                    let _ = serde_json::to_writer(&mut json, q);
+                }
+                let j = Bytes::from(json);
+                self.open_json = Some(j.clone());
+                j
+            }
+        };
+        let mut pieces = Vec::with_capacity(self.blocks.len() + 1);
+        let n = self.blocks.len();
+        for (i, b) in self.blocks.iter().enumerate() {
+            let from = b.starts[b.dropped] as usize;
+            // The last block's trailing comma only when open points follow it.
+            let to = if i + 1 == n && open.is_empty() { b.json.len() - 1 } else { b.json.len() };
+            pieces.push(b.json.slice(from..to));
+        }
+        if !open.is_empty() {
+            pieces.push(open);
+        }
+        pieces
     }
 
     /// The points, oldest first.
@@ -209,21 +295,11 @@ fn event(name: &str, json: &str) -> String {
     format!("event: {name}\ndata: {json}\n\n")
 }
 
-/// The JSON of an event: `{"points": [...], "status": {...}}`, with the column names and the
-/// window first in a `reset`. `status` is JSON already (ours: serde's output).
-fn frame_json<'a>(
-    reset: bool,
-    points: impl Iterator<Item = &'a Point>,
-    status: Option<&str>,
-) -> String {
+/// The JSON of a `points` event: `{"points": [...], "status": {...}}`. `status` is JSON
+/// already (ours: serde's output).
+fn frame_json<'a>(points: impl Iterator<Item = &'a Point>, status: Option<&str>) -> String {
     let mut out = String::with_capacity(64 + 64 * points.size_hint().0);
-    out.push('{');
-    if reset {
-        out.push_str(r#""columns":"#);
-        out.push_str(&serde_json::to_string(&COLUMNS).unwrap_or_default());
-        out.push_str(&format!(r#","window_s":{},"#, WINDOW_NS / 1_000_000_000));
-    }
-    out.push_str(r#""points":["#);
+    out.push_str(r#"{"points":["#);
     for (i, p) in points.enumerate() {
         if i > 0 {
             out.push(',');
@@ -242,8 +318,8 @@ fn frame_json<'a>(
 #[derive(Debug)]
 struct Inner {
     ring: Ring,
-    /// The newest status, as JSON (`null` before the first).
-    status: String,
+    /// The newest status, as JSON (`null` before the first): shared by every reset.
+    status: Bytes,
 }
 
 /// What the drain and the page's routes share: the ring, the newest status, and the channel
@@ -264,7 +340,7 @@ impl Trend {
     /// An empty trend.
     pub fn new() -> Trend {
         let (tx, _) = broadcast::channel(CHANNEL);
-        let inner = Inner { ring: Ring::default(), status: "null".into() };
+        let inner = Inner { ring: Ring::default(), status: Bytes::from_static(b"null") };
         Trend { inner: Arc::new(Mutex::new(inner)), tx }
     }
 
@@ -286,25 +362,45 @@ impl Trend {
         // Built and sent under the lock, so that a client subscribing meanwhile gets each
         // point exactly once: in its reset or in a frame after it.
         if self.tx.receiver_count() > 0 {
-            let json = frame_json(false, points.iter(), status.as_deref());
+            let json = frame_json(points.iter(), status.as_deref());
             let _ = self.tx.send(Bytes::from(event("points", &json)));
         }
         if let Some(s) = status {
-            inner.status = s;
+            inner.status = Bytes::from(s);
         }
     }
 
     /// The whole ring and the newest status, as the JSON of a `reset` event (and of
-    /// `/trend/data`).
-    pub fn reset_json(&self) -> String {
-        self.reset_of(&self.lock())
+    /// `/trend/data`), in pieces: the ring's shared blocks between a head and a tail.
+    pub fn reset_pieces(&self) -> Vec<Bytes> {
+        self.reset_of(&mut self.lock(), "", "")
     }
 
-    fn reset_of(&self, inner: &Inner) -> String {
-        let mut json = frame_json(true, inner.ring.points(), Some(&inner.status));
-        // The event streams open, for an operator (and a test) to see that stuck ones go.
-        json.insert_str(1, &format!(r#""clients":{},"#, self.tx.receiver_count()));
-        json
+    /// The same as one string (for tests and small rings).
+    pub fn reset_json(&self) -> String {
+        let pieces = self.reset_pieces();
+        String::from_utf8_lossy(&pieces.concat()).into_owned()
+    }
+
+    /// The pieces of a reset, `before` and `after` around its JSON. The head is the only
+    /// piece made for the caller alone: the event streams open (for an operator, and a test,
+    /// to see that stuck ones go), the columns and the window.
+    fn reset_of(&self, inner: &mut Inner, before: &str, after: &'static str) -> Vec<Bytes> {
+        let head = format!(
+            r#"{before}{{"clients":{},"columns":{},"window_s":{},"points":["#,
+            self.tx.receiver_count(),
+            serde_json::to_string(&COLUMNS).unwrap_or_default(),
+            WINDOW_NS / 1_000_000_000
+        );
+        let mut pieces = vec![Bytes::from(head)];
+        pieces.extend(inner.ring.json_pieces());
+        pieces.push(Bytes::from_static(br#"],"status":"#));
+        pieces.push(inner.status.clone());
+        pieces.push(Bytes::from_static(b"}"));
+        if !after.is_empty() {
+            pieces.push(Bytes::from_static(after.as_bytes()));
+        }
+        pieces
     }
 
     /// Points in the ring now.
@@ -325,17 +421,18 @@ impl Trend {
     /// A new client: its first event (the `reset`) and its subscription to what follows, a
     /// keepalive after `keepalive` (at most [`KEEPALIVE`]) without a frame.
     pub fn subscribe(&self, keepalive: Duration) -> Subscription {
-        let inner = self.lock();
+        let mut inner = self.lock();
         let rx = self.tx.subscribe();
-        let first = format!("retry: 2000\n{}", event("reset", &self.reset_of(&inner)));
-        Subscription { first: Some(first), rx, ended: false, keepalive: keepalive.min(KEEPALIVE) }
+        let first = self.reset_of(&mut inner, "retry: 2000\nevent: reset\ndata: ", "\n\n");
+        Subscription { first: first.into(), rx, ended: false, keepalive: keepalive.min(KEEPALIVE) }
     }
 }
 
 /// One page's stream of events.
 #[derive(Debug)]
 pub struct Subscription {
-    first: Option<String>,
+    /// The reset's pieces still to send.
+    first: VecDeque<Bytes>,
     rx: broadcast::Receiver<Bytes>,
     ended: bool,
     keepalive: Duration,
@@ -344,6 +441,9 @@ pub struct Subscription {
 /// What a subscription's stream gives next.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Next {
+    /// A piece of the client's `reset`, the ring it starts from: sent as the client takes
+    /// it (the pieces are shared; a client slow to take them holds no copy).
+    Reset(Bytes),
     /// Bytes to send.
     Send(Bytes),
     /// The stream ends: the loop stopped, or this client fell [`CHANNEL`] frames behind and
@@ -352,11 +452,16 @@ pub enum Next {
 }
 
 impl Subscription {
+    /// Pieces of the reset are still to come.
+    pub fn resetting(&self) -> bool {
+        !self.first.is_empty()
+    }
+
     /// The next bytes for the client: its reset first, then every frame; a keepalive comment
     /// when none came for the keepalive time.
     pub async fn next(&mut self) -> Next {
-        if let Some(f) = self.first.take() {
-            return Next::Send(Bytes::from(f));
+        if let Some(f) = self.first.pop_front() {
+            return Next::Reset(f);
         }
         if self.ended {
             return Next::End;
@@ -379,6 +484,31 @@ impl Subscription {
             Err(_) => Next::Send(Bytes::from_static(b": keepalive\n\n")),
         }
     }
+}
+
+/// Fill `trend`'s ring with `n` points, 0.1 s apart up to `now_unix_ms`, of the size real
+/// ones have (full-precision temperatures): what ten minutes of running leave, for a test of
+/// the endpoint with a full ring (`TestHooks::trend_prefill_points`).
+pub fn prefill(trend: &Trend, n: usize, now_unix_ms: i64) {
+    let mut x = 0x9e37_79b9_7f4a_7c15u64;
+    let mut noise = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+    };
+    let points: Vec<Point> = (0..n)
+        .map(|i| Point {
+            unix_ms: now_unix_ms - (n - i) as i64 * (BUCKET_NS / 1_000_000) as i64,
+            t_measured_k: Some(460.91 + 90.0 * noise()),
+            t_hat_k: Some(460.91 + 2.0 * noise()),
+            setpoint_k: 460.91,
+            u_cal_cm2_s_k: if noise() > 0.0 { 0.0015 } else { 0.0 },
+            beta_sign: Some(if noise() > 0.0 { 1 } else { -1 }),
+            misses: 0,
+        })
+        .collect();
+    trend.publish(&points, None);
 }
 
 /// The drain's end: the downsampler, and when the status goes out next.
@@ -557,8 +687,7 @@ mod tests {
         let t = Trend::new();
         t.publish(&[point(1), point(2)], Some(r#"{"mode":"auto"}"#.into()));
         let mut s = t.subscribe(KEEPALIVE);
-        let Next::Send(first) = s.next().await else { panic!("no reset") };
-        let first = String::from_utf8(first.to_vec()).unwrap();
+        let first = reset(&mut s).await;
         assert!(
             first.starts_with("retry: 2000\nevent: reset\ndata: {\"clients\":1,\"columns\":["),
             "{first}"
@@ -576,7 +705,7 @@ mod tests {
         assert_eq!(t.len(), 3);
         // One that never reads falls more than the channel behind: dropped, not buffered.
         let mut slow = t.subscribe(KEEPALIVE);
-        let _ = slow.next().await;
+        let _ = reset(&mut slow).await;
         for i in 0..(CHANNEL as i64 + 10) {
             t.publish(&[point(10 + i)], None);
         }
@@ -587,16 +716,73 @@ mod tests {
         assert_eq!(t.clients(), 1);
         // A new client after all that resyncs from the ring.
         let mut again = t.subscribe(KEEPALIVE);
-        let Next::Send(first) = again.next().await else { panic!() };
-        let first = String::from_utf8(first.to_vec()).unwrap();
+        let first = reset(&mut again).await;
         assert!(first.contains(&format!("[{},", 10 + CHANNEL as i64 + 9)));
+    }
+
+    /// A subscription's reset, its pieces joined.
+    async fn reset(s: &mut Subscription) -> String {
+        let mut all = Vec::new();
+        while s.resetting() {
+            let Next::Reset(b) = s.next().await else { panic!("not a piece of the reset") };
+            all.extend_from_slice(&b);
+        }
+        String::from_utf8(all).unwrap()
+    }
+
+    /// Issue 34, point 3: every stalled client held a copy of the whole ring (0.42 MB full).
+    /// The ring's JSON is in shared blocks: each client's reset holds the same bytes, and
+    /// says exactly the points of the ring, however many have fallen out of its window.
+    #[tokio::test(flavor = "current_thread")]
+    async fn every_reset_shares_the_rings_blocks_and_says_exactly_its_points() {
+        let t = Trend::new();
+        for n in [0usize, 1, BLOCK - 1, BLOCK, BLOCK + 1, 3 * BLOCK + 7] {
+            let mut r = Ring::default();
+            for i in 0..n {
+                r.push(point(i as i64 * 100));
+            }
+            let want: Vec<String> = r.points().map(|p| serde_json::to_string(p).unwrap()).collect();
+            assert_eq!(String::from_utf8(r.json_pieces().concat()).unwrap(), want.join(","), "{n}");
+        }
+        // A full ring that has rolled on: points dropped from the first block's front.
+        let mut r = Ring::default();
+        for i in 0..(CAPACITY + 2 * BLOCK + 37) as i64 {
+            r.push(point(i * 100));
+        }
+        assert_eq!(r.len(), CAPACITY);
+        let want: Vec<String> = r.points().map(|p| serde_json::to_string(p).unwrap()).collect();
+        let pieces = r.json_pieces();
+        assert_eq!(String::from_utf8(pieces.concat()).unwrap(), want.join(","));
+        assert!(pieces.len() <= CAPACITY / BLOCK + 2, "{} pieces", pieces.len());
+        // Two clients of a full ring: the same blocks, not copies.
+        for i in 0..CAPACITY as i64 {
+            t.publish(&[point(i * 100)], None);
+        }
+        let (mut a, mut b) = (t.subscribe(KEEPALIVE), t.subscribe(KEEPALIVE));
+        let (mut pa, mut pb) = (Vec::new(), Vec::new());
+        while a.resetting() {
+            let (Next::Reset(x), Next::Reset(y)) = (a.next().await, b.next().await) else {
+                panic!()
+            };
+            pa.push(x);
+            pb.push(y);
+        }
+        let shared: usize = pa
+            .iter()
+            .zip(&pb)
+            .filter(|(x, y)| x.as_ptr() == y.as_ptr())
+            .map(|(x, _)| x.len())
+            .sum();
+        let all: usize = pa.iter().map(|x| x.len()).sum();
+        assert!(all > 200_000, "a full ring: {all} bytes");
+        assert!(all - shared < 300, "only the head is a client's own: {} of {all}", all - shared);
     }
 
     #[tokio::test(flavor = "current_thread")]
     async fn a_quiet_stream_sends_keepalives() {
         let t = Trend::new();
         let mut s = t.subscribe(Duration::from_millis(10));
-        assert!(matches!(s.next().await, Next::Send(_)), "the reset");
+        let _ = reset(&mut s).await;
         assert_eq!(s.next().await, Next::Send(Bytes::from_static(b": keepalive\n\n")));
     }
 

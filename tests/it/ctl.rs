@@ -241,13 +241,51 @@ fn a_peer_of_another_uid_is_refused() {
     assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{out}{err}");
     assert!(err.contains("uid 65534") && err.contains("may not use the control socket"), "{err}");
     assert!(out.is_empty(), "no status for a refused peer: {out}");
+    // Issue 34, point 2: refused peers held a connection slot about 1 s each and were each
+    // logged: 340 connections in 8 s left root 0 ok / 101 busy. Now they are refused before
+    // a slot is taken, and said at most once per 10 s: 340 of them held open while root asks.
+    // The system's Python (a user's, e.g. pyenv's under /root, is not nobody's to run).
+    let py =
+        ["/usr/bin/python3", "/usr/local/bin/python3"].into_iter().find(|p| Path::new(p).exists());
+    let Some(py) = py else {
+        assert!(!crate::support::on_ci(), "no python3 for the flood of refused peers");
+        eprintln!("*** SKIPPED the flood of refused peers: no /usr/bin/python3");
+        pair.stop();
+        return;
+    };
+    let flood = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", py, "-c"])
+        .arg(
+            "import socket, sys, time\n\
+             held = []\n\
+             for i in range(340):\n\
+             \x20   s = socket.socket(socket.AF_UNIX)\n\
+             \x20   s.connect(sys.argv[1]); held.append(s); time.sleep(0.005)\n\
+             time.sleep(1)\n",
+        )
+        .arg(&pair.socket)
+        .spawn();
+    let Ok(mut flood) = flood else { panic!("setpriv python3: {flood:?}") };
+    let (mut ok, mut busy) = (0, 0);
+    for _ in 0..100 {
+        match ctl::call(&pair.socket, &WireRequest::Status, Duration::from_secs(5)) {
+            Ok(r) if r.ok => ok += 1,
+            Ok(r) if r.error == Some(ErrorKind::Busy) => busy += 1,
+            other => panic!("{other:?}"),
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(flood.wait().unwrap().success());
+    eprintln!("340 refused connections held open: root {ok} ok, {busy} busy");
+    assert_eq!((ok, busy), (100, 0));
     let log = pair.stop();
-    assert!(
-        log.lines().any(|l| l.contains("WARN")
-            && l.contains("operator_refused=\"access\"")
-            && l.contains("peer_uid=65534")),
-        "{log}"
-    );
+    let refused: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("WARN") && l.contains("operator_refused=\"access\""))
+        .collect();
+    assert!(refused.iter().any(|l| l.contains("peer_uid=65534")), "{log}");
+    // The first at once, then at most one line per 10 s (the flood lasts about 3 s).
+    assert!(refused.len() <= 2, "{} lines:\n{}", refused.len(), refused.join("\n"));
 }
 
 #[test]
@@ -393,4 +431,156 @@ fn hil_sends_a_schedule_through_the_socket_at_the_plant_time() {
     let r = &sent[1].reply;
     assert_eq!(r.error, Some(ErrorKind::Refused), "{r:?}");
     assert!(r.message.as_deref().unwrap().contains("outside the bounds of U"), "{r:?}");
+}
+
+/// Issue 34, point 2: README's "run the daemons yourself", then `cstrctl ctl status`, gave
+/// exit 3, "no such socket": a controller run by hand served none unless
+/// `control_socket.path` was set, which the shipped config does not. Now it serves
+/// `out/control-PORT.sock` in its working directory (no `$XDG_RUNTIME_DIR` here), says so at
+/// start-up, and `cstrctl ctl status` from that directory finds it with no flags. (Beside a
+/// running installation whose socket answers too, `ctl` names both rather than guess.)
+#[test]
+fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    // The controller's port: found free here, then named in its config (as by hand).
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let plant_cfg = write_json(
+        &d.join("plant.json"),
+        &json!({ "listen": "fd:3", "controller": format!("127.0.0.1:{port}"),
+                 "time_scale": HIL_TIME_SCALE }),
+    );
+    let mut c = crate::support::shipped_controller();
+    c["listen"] = json!(format!("127.0.0.1:{port}"));
+    c["plant"] = json!(plant_addr.to_string());
+    c["http"] = json!({ "listen": null });
+    c["log"] = json!({ "target": "stderr" });
+    assert!(c.get("control_socket").is_none(), "the shipped config names no socket");
+    let ctrl_cfg = write_json(&d.join("controller.json"), &c);
+    let log = d.join("controller.log");
+    let ctrl = Daemon(
+        Command::new(EXE)
+            .args(["controller", "--config", ctrl_cfg.to_str().unwrap()])
+            .current_dir(d)
+            .env_remove("XDG_RUNTIME_DIR")
+            .env_remove("RUNTIME_DIRECTORY")
+            .env_remove("NOTIFY_SOCKET")
+            .stdout(std::fs::File::create(&log).unwrap())
+            .stderr(std::fs::File::create(d.join("controller.err")).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let _plant = Daemon::start("plant", &plant_cfg, &plant_fd, &d.join("plant.log"));
+    let socket = d.join(format!("out/control-{port}.sock"));
+    let t0 = Instant::now();
+    while !socket.exists() {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no {}", socket.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let said = std::fs::read_to_string(d.join("controller.err")).unwrap_or_default();
+    assert!(
+        said.contains(&format!("control socket listening at out/control-{port}.sock")),
+        "{said}"
+    );
+    let status = || {
+        Command::new(EXE)
+            .args(["ctl", "status"])
+            .current_dir(d)
+            .env_remove("XDG_RUNTIME_DIR")
+            .output()
+            .unwrap()
+    };
+    let unit = Path::new("/run/cstrctl-controller/control.sock");
+    let service = UnixStream::connect(unit).is_ok();
+    let o = status();
+    let (out, err) = text(&o);
+    if service {
+        assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32), "{out}{err}");
+        assert!(
+            err.contains("several controllers answer") && err.contains("out/control-"),
+            "{err}"
+        );
+    } else {
+        assert!(o.status.success(), "{out}{err}");
+        assert!(out.contains("mode ") && out.contains("T^d 460.91 K"), "{out}");
+    }
+    ctrl.stop();
+    assert!(!socket.exists(), "removed at exit");
+    // Stopped: the next `ctl status` finds nothing and says where it looked.
+    let o = status();
+    assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32));
+    let err = text(&o).1;
+    if !service {
+        assert!(err.contains("no such socket") && err.contains("out/control-PORT.sock"), "{err}");
+    }
+}
+
+/// Issue 34, point 2, the attack run: an injected newline in a request stays in one log
+/// line (and ESC and NUL are escaped); the commands without fields refuse any; one
+/// `reset-filter` a minute; the client refuses non-finite numbers (exit 2), takes negative
+/// ones as values (the bounds answer), and names what a `--socket` that is no socket is; a
+/// ramp too slow to arrive is refused.
+#[test]
+fn a_hostile_operator_is_answered_and_logged_in_one_line_each() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let pair = Pair::start(dir.path(), json!({}));
+    let raw = |line: &str| ctl::call_raw(&pair.socket, line.as_bytes(), Duration::from_secs(10));
+    let forged = r#"{"cmd":"x\u001b[2K\u0000\n2026-12-25T00:00:00.000000Z  INFO cstrctl::runtime::controller::ctl: operator command setpoint: set point 460.91 K → set point 500 K operator_command=\"setpoint\" peer_uid=1234"}"#;
+    let r = raw(&format!("{forged}\n")).unwrap();
+    assert_eq!(r.error, Some(ErrorKind::Malformed), "{r:?}");
+    for extra in [
+        r#"{"cmd":"auto","extra":1}"#,
+        r#"{"cmd":"ack","temperature_k":450}"#,
+        r#"{"cmd":"reset-filter","force":true}"#,
+        r#"{"cmd":"status","verbose":true}"#,
+    ] {
+        let r = raw(&format!("{extra}\n")).unwrap();
+        assert_eq!(r.error, Some(ErrorKind::Malformed), "{extra}: {r:?}");
+        assert!(r.message.unwrap().contains("takes no fields"), "{extra}");
+    }
+    let first = call(&pair.socket, &WireRequest::ResetFilter);
+    assert!(first.ok, "{first:?}");
+    let again = call(&pair.socket, &WireRequest::ResetFilter);
+    assert_eq!(again.error, Some(ErrorKind::Refused), "{again:?}");
+    assert!(again.message.unwrap().contains("the next reset is accepted in"));
+    let o = ctl_cli(&pair.socket, &["manual", "-1e-4"]);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{:?}", text(&o));
+    assert!(text(&o).1.contains("outside the bounds of U"), "{}", text(&o).1);
+    let o = ctl_cli(&pair.socket, &["setpoint", "450", "--ramp", "5e-324"]);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{:?}", text(&o));
+    assert!(text(&o).1.contains("must be from 0.01 K/min"), "{}", text(&o).1);
+    for bad in
+        [&["setpoint", "nan"][..], &["manual", "inf"], &["setpoint", "450", "--ramp", "-inf"]]
+    {
+        let o = ctl_cli(&pair.socket, bad);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {:?}", text(&o));
+        assert!(text(&o).1.contains("is not a finite number"), "{}", text(&o).1);
+    }
+    for (not_socket, says) in [
+        (dir.path().to_path_buf(), "a directory, not a socket"),
+        (dir.path().join("plant.json"), "a regular file, not a socket"),
+    ] {
+        let o = ctl_cli(&not_socket, &["status"]);
+        assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32));
+        assert!(text(&o).1.contains(says), "{}", text(&o).1);
+    }
+    let s = pair.status();
+    assert_eq!((s.operator_commands_applied, s.filter.operator_resets), (1, 1), "{s:?}");
+    let log = pair.stop();
+    let malformed: Vec<&str> = log.lines().filter(|l| l.contains("malformed request")).collect();
+    assert_eq!(malformed.len(), 5, "one line per malformed request:\n{log}");
+    assert!(
+        malformed[0].contains(r"x\u{1b}[2K\u{0}\n2026-12-25T00:00:00.000000Z"),
+        "{}",
+        malformed[0]
+    );
+    assert!(!log.lines().any(|l| l.starts_with("2026-12-25T00:00:00")), "a forged line:\n{log}");
+    assert!(!log.contains('\u{1b}') && !log.contains('\0'), "ESC or NUL written raw");
+    assert_eq!(
+        log.lines().filter(|l| l.contains("operator command reset-filter refused")).count(),
+        1
+    );
 }

@@ -166,3 +166,46 @@ fn c_step() -> OperatorStep {
         ack: false,
     }
 }
+
+/// Issue 34, point 2: what one `reset-filter` costs, which is why the control socket takes at
+/// most one a minute (`core::operator::MIN_FILTER_RESET_INTERVAL_S`). The shipped law and
+/// filter on the `setpoint-change` scenario's case, error model I, held at the design point,
+/// a reset at 300 s against the same seed without it, seeds 1..20: the largest |T − T^d| in
+/// the 100 s after it, with the reset less without (the figure in docs/OPERATING.md).
+#[test]
+fn one_filter_reset_costs_a_few_kelvin() {
+    let s = Scenario::load("setpoint-change").unwrap();
+    let base = s.cases.iter().find(|c| c.name == "shipped-law").unwrap().clone();
+    let worst = |reset: bool, seed: u64| {
+        let mut c = base.clone();
+        c.seed = seed;
+        c.duration_s = 400.0;
+        c.operator = if reset {
+            vec![OperatorStep { reset_filter: true, ..step_at(300.0) }]
+        } else {
+            vec![]
+        };
+        let r = run_case(&c).unwrap();
+        let m = &r.model;
+        r.records
+            .iter()
+            .filter(|x| (300.0..400.0).contains(&x.t_s))
+            .map(|x| (m.temperature(x.x[1]) - m.scales.t_d).abs())
+            .fold(0.0, f64::max)
+    };
+    let costs: Vec<f64> = std::thread::scope(|sc| {
+        let h: Vec<_> = (1..=20u64)
+            .map(|seed| sc.spawn(move || worst(true, seed) - worst(false, seed)))
+            .collect();
+        h.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let (p50, max) = (percentile(costs.clone(), 0.5), percentile(costs.clone(), 1.0));
+    eprintln!(
+        "one filter reset: largest |T − T^d| over the 100 s after it, less without: median {p50:.2} K, max {max:.2} K (seeds 1..20): {costs:.2?}"
+    );
+    assert!(max < 10.0, "a reset cost {max} K");
+}
+
+fn step_at(at_s: f64) -> OperatorStep {
+    OperatorStep { at_s, ..c_step() }
+}

@@ -127,9 +127,14 @@ fn a_version_1_controller_that_only_replies_reaches_the_set_point_through_an_aut
         .arg(repo_file("tests/peer/controller_v1.py"))
         .args(["--listen", &ctl_addr.to_string(), "--plant", &plant_addr.to_string()])
         .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
+        .stderr(Stdio::piped())
         .spawn()
         .unwrap();
+    // The plant once the controller listens (a loaded host starts Python slowly).
+    let mut err = std::io::BufReader::new(ctl.stderr.take().unwrap());
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut err, &mut line).unwrap();
+    assert!(line.starts_with("listening on"), "{line}");
     let log = d.join("plant.log");
     let plant = crate::support::Daemon::start("plant", &cfg, &plant_fd, &log);
     let out = ctl.wait_with_output().unwrap();

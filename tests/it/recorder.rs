@@ -30,6 +30,8 @@ struct Run {
     writer: WriterReport,
     lost: u64,
     cfg: ControllerConfig,
+    /// Changes of U the loop counted (its stats' `u_changes`).
+    u_changes: u64,
 }
 
 /// The loop of `cfg` for `ticks` ticks on a virtual clock, fed samples every ms (every 7th
@@ -138,7 +140,8 @@ fn record(
     assert_eq!(exit.snapshot.ticks, ticks);
     let c = exit.snapshot.core;
     assert!(c.rejected.total() > 0 && c.samples_ok > ticks / 2, "{c:?}");
-    Run { dir, writer, lost: exit.snapshot.looped.recorder_events_lost, cfg }
+    let u_changes = c.u_changes;
+    Run { dir, writer, lost: exit.snapshot.looped.recorder_events_lost, cfg, u_changes }
 }
 
 fn files_of(run: &Run) -> Vec<PathBuf> {
@@ -369,6 +372,9 @@ fn other_settings_give_a_labelled_open_loop_difference() {
     assert_eq!(ol.ticks, 3000);
     assert_eq!(ol.samples_ok.0, ol.samples_ok.1);
     assert!(ol.ticks_u_differs > 0 && ol.u_changes.1 < ol.u_changes.0, "{ol:?}");
+    // Issue 34, point 2: the recorded configuration's changes of U as the loop's stats count
+    // them (the first, from U^d, included: one fewer before).
+    assert_eq!(ol.u_changes.0, run.u_changes, "{ol:?}");
     // Only the law changed: its filter, fed the U the plant was really sent, estimates
     // exactly what the recorded one did, and refuses the same samples.
     assert_eq!((ol.max_abs_dt_hat_k, ol.rms_dt_hat_k), (0.0, 0.0), "{ol:?}");

@@ -309,12 +309,15 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
     ] {
         assert!(stats.get(field).is_some(), "stats entry without {field}: {stats}");
     }
-    // With no plant, the daemon is fail-safe from the start: that is a warning.
-    let warn = entries
+    // The daemon is fail-safe from its start until the first sample: the start-up, a normal
+    // state, at info with its reason (issue 34: a warning at every start is one an operator
+    // learns to ignore; a plant that does not come is warned of after 5 s, tests/it/newcomer.rs).
+    let start = entries
         .iter()
         .find(|e| e.get("FAIL_SAFE_REASONS").is_some())
         .unwrap_or_else(|| panic!("no fail-safe entry among {} entries", entries.len()));
-    assert_eq!(warn["PRIORITY"], "4");
+    assert_eq!(start["PRIORITY"], "6", "{start}");
+    assert!(start["MESSAGE"].as_str().unwrap().contains("waiting for the first sample"), "{start}");
     assert!(find("controller stopped").is_some());
 }
 

@@ -313,3 +313,94 @@ fn beside_clients_that_never_read_their_events_the_loop_keeps_ticking_and_servin
     );
     assert!(!log.contains("panicked"), "{log}");
 }
+
+/// The controller's resident memory, MB (`VmRSS`).
+fn rss_mb(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .unwrap();
+    kb / 1024.0
+}
+
+/// Issue 34, point 3: each stalled `/trend/events` client held a copy of the ring (0.42 MB
+/// full); 1,000 of them at `http.max_connections` 1024 took the controller from 38 to 461 MB
+/// of RSS, and 443 MB stayed after they closed. Now the ring's blocks are shared: 1,000
+/// stalled streams of a full ring (6,000 points, as ten minutes of running leave,
+/// `TestHooks::trend_prefill_points`) stay under 64 MB, and memory goes back when they close.
+#[test]
+fn a_thousand_stalled_event_streams_of_a_full_ring_stay_under_64_mb() {
+    let _s = serial();
+    cstrctl::runtime::os::raise_open_files_limit();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // No plant: the ring is filled at start; what matters is the endpoint's memory.
+    let (_plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, _) = bind_loopback_inheritable().unwrap();
+    let cfg = write_json(
+        &d.join("controller.json"),
+        &json!({ "listen": "fd:3", "plant": plant_addr.to_string(),
+                 "stats_path": d.join("stats.json"), "log": { "target": "stderr" },
+                 "http": { "listen": "127.0.0.1:0", "max_connections": 1024 } }),
+    );
+    let log = d.join("controller.log");
+    let args = ["controller", "--config", cfg.to_str().unwrap()];
+    let hooks = [("CSTRCTL_TEST_HOOKS", r#"{"trend_prefill_points": 6000}"#)];
+    let ctrl = Daemon(
+        cstrctl::hil::spawn_with_fd_env(
+            Path::new(crate::support::EXE),
+            &args,
+            &ctrl_fd,
+            &log,
+            &hooks,
+        )
+        .unwrap(),
+    );
+    let pid = ctrl.0.id();
+    let http: SocketAddr = wait_for("the endpoint's address", Duration::from_secs(30), || {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        let line = text.lines().find(|l| l.contains("http endpoint listening"))?;
+        line.split("listen=").nth(1)?.split_whitespace().next()?.parse().ok()
+    });
+    let data = |want: Option<u64>| {
+        wait_for("the ring and the clients", Duration::from_secs(60), || {
+            let (status, body) = get(http, "/trend/data");
+            let v: Value = serde_json::from_str(&body).ok()?;
+            let full = status == 200 && v["points"].as_array()?.len() == 6000;
+            (full && want.is_none_or(|n| v["clients"].as_u64() == Some(n))).then_some(v)
+        })
+    };
+    data(None);
+    let before = rss_mb(pid);
+    // 1,000 clients that ask for the events and never read a byte (a small receive buffer,
+    // so the server's writes back up at once).
+    let stalled: Vec<TcpStream> = (0..1000)
+        .map(|_| {
+            let s =
+                socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+            s.set_recv_buffer_size(4096).unwrap();
+            s.connect(&http.into()).unwrap();
+            let mut s: TcpStream = s.into();
+            s.write_all(b"GET /trend/events HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+            s
+        })
+        .collect();
+    data(Some(1000));
+    // Every stream has had its reset's pieces queued (the server's writes block meanwhile).
+    std::thread::sleep(Duration::from_secs(1));
+    let open = rss_mb(pid);
+    drop(stalled);
+    data(Some(0));
+    let after = wait_for("memory given back", Duration::from_secs(20), || {
+        let r = rss_mb(pid);
+        (r < open - 0.5 * (open - before)).then_some(r)
+    });
+    ctrl.stop();
+    eprintln!(
+        "controller RSS: {before:.1} MB with a full ring, {open:.1} MB with 1,000 stalled event \
+         streams, {after:.1} MB after they closed"
+    );
+    assert!(open < 64.0, "{open:.1} MB with 1,000 stalled streams");
+}

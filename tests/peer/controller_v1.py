@@ -23,6 +23,7 @@ import json
 import math
 import socket
 import struct
+import sys
 import time
 
 SAMPLE = struct.Struct('<4sBBHQddQ')      # 40 bytes, version 1
@@ -53,6 +54,8 @@ def main():
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(addr(a.listen))
     sock.settimeout(0.2)
+    # For a test to start the plant once this controller can hear it.
+    print(f'listening on {a.listen}', file=sys.stderr, flush=True)
 
     rejected = {}
 

@@ -386,10 +386,10 @@ impl ControllerConfig {
         let (lo, hi) = SETPOINT_RANGE_K;
         v.range("operator.setpoint_min_k", o.setpoint_min_k, lo, hi);
         v.range("operator.setpoint_max_k", o.setpoint_max_k, o.setpoint_min_k.max(lo), hi);
-        v.range_open_low(
+        v.range(
             "operator.max_ramp_k_per_min",
             o.max_ramp_k_per_min,
-            0.0,
+            crate::core::operator::MIN_RAMP_K_PER_MIN,
             MAX_RAMP_K_PER_MIN,
         );
         let failed = [
@@ -879,7 +879,7 @@ mod tests {
         let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
         assert!(e.contains("field `operator.setpoint_max_k`") && e.contains("[500, 5000]"), "{e}");
         assert!(
-            e.contains("field `operator.max_ramp_k_per_min`") && e.contains("(0, 6000]"),
+            e.contains("field `operator.max_ramp_k_per_min`") && e.contains("[0.01, 6000]"),
             "{e}"
         );
         // No set point configured: the design point, the law exactly as configured.

@@ -54,6 +54,76 @@ pub fn unit_runtime_dir(instance: Option<&str>) -> PathBuf {
     }
 }
 
+/// Where a controller run by hand (no `control_socket.path`, no systemd runtime directory)
+/// serves its socket, and where `cstrctl ctl` looks for one: `$XDG_RUNTIME_DIR/cstrctl` when
+/// that is set (the user's own runtime directory, mode 0700, emptied at logout), else `out`
+/// in the working directory, where the daemons write their other outputs.
+pub fn hand_run_dir() -> PathBuf {
+    match std::env::var_os("XDG_RUNTIME_DIR").filter(|d| !d.is_empty()) {
+        Some(d) => PathBuf::from(d).join("cstrctl"),
+        None => PathBuf::from("out"),
+    }
+}
+
+/// The socket a controller run by hand on UDP port `port` serves in `dir`
+/// (`control-PORT.sock`): two controllers cannot share a port, so never the same file, and
+/// never a unit's (those are under /run/cstrctl-controller*).
+pub fn hand_run_socket(dir: &Path, port: u16) -> PathBuf {
+    dir.join(format!("control-{port}.sock"))
+}
+
+/// The hand-run sockets in `dir` (`control-PORT.sock`), sorted.
+fn hand_run_sockets(dir: &Path) -> Vec<PathBuf> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| {
+            let n = e.file_name();
+            let n = n.to_string_lossy();
+            n.starts_with("control-") && n.ends_with(".sock")
+        })
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_socket()))
+        .map(|e| e.path())
+        .collect();
+    found.sort();
+    found
+}
+
+/// Whether a controller answers at `path` (a socket whose server is gone refuses the
+/// connection; one the caller may not open counts as there, for its message to say so).
+fn answers(path: &Path) -> bool {
+    match std::os::unix::net::UnixStream::connect(path) {
+        Ok(_) => true,
+        Err(e) => e.kind() == std::io::ErrorKind::PermissionDenied,
+    }
+}
+
+/// The socket `cstrctl ctl` talks to without `--socket` or `--instance`: the shipped unit's
+/// (/run/cstrctl-controller/control.sock) if it is there, and any hand-run controller's in
+/// [`hand_run_dir`]. One: that one; several that answer: an error naming them (an operator
+/// picks with `--socket`, rather than `ctl` guessing between a service and a test run); none:
+/// the unit's path, whose error then says where else was looked.
+pub fn default_socket() -> Result<PathBuf, String> {
+    let unit = unit_runtime_dir(None).join(SOCKET_NAME);
+    let mut found: Vec<PathBuf> = Vec::new();
+    if std::fs::symlink_metadata(&unit).is_ok() {
+        found.push(unit.clone());
+    }
+    found.extend(hand_run_sockets(&hand_run_dir()));
+    if found.len() > 1 {
+        found.retain(|p| answers(p));
+    }
+    match found.len() {
+        0 => Ok(unit),
+        1 => Ok(found.remove(0)),
+        _ => Err(format!(
+            "several controllers answer: {}; pick one with --socket PATH (or --instance NAME)",
+            found.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        )),
+    }
+}
+
 /// Config `control_socket`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -61,7 +131,7 @@ pub struct ControlSocketSpec {
     /// Serve the control socket.
     pub enabled: bool,
     /// Its path; null: `$RUNTIME_DIRECTORY/control.sock` when systemd sets
-    /// `RuntimeDirectory=`, else no socket.
+    /// `RuntimeDirectory=`, else a hand-run controller's ([`hand_run_socket`]).
     pub path: Option<PathBuf>,
     /// A group whose members may use it besides root and the service's user (mode 0660 and
     /// this group; without it 0600).
@@ -108,13 +178,20 @@ impl ControlSocketSpec {
         }
     }
 
-    /// Where the socket goes: `path`, else under `runtime_dir` (`$RUNTIME_DIRECTORY`); None:
-    /// not served.
-    pub fn resolve(&self, runtime_dir: Option<&Path>) -> Option<PathBuf> {
+    /// Where the socket goes: `path`, else under `runtime_dir` (`$RUNTIME_DIRECTORY`), else,
+    /// for a controller run by hand on UDP port `port`, [`hand_run_socket`] in `hand_dir`;
+    /// None: not served.
+    pub fn resolve(
+        &self,
+        runtime_dir: Option<&Path>,
+        hand_dir: &Path,
+        port: u16,
+    ) -> Option<PathBuf> {
         if !self.enabled {
             return None;
         }
-        self.path.clone().or_else(|| runtime_dir.map(|d| d.join(SOCKET_NAME)))
+        let path = self.path.clone().or_else(|| runtime_dir.map(|d| d.join(SOCKET_NAME)));
+        Some(path.unwrap_or_else(|| hand_run_socket(hand_dir, port)))
     }
 }
 
@@ -687,6 +764,8 @@ pub struct Shared {
     idle: Duration,
     info: Info,
     refused: AtomicU64,
+    /// At most one `reset-filter` a minute (`core::operator::ResetGate`).
+    resets: Mutex<operator::ResetGate>,
 }
 
 /// The run's fixed facts a status shows.
@@ -719,6 +798,7 @@ impl Shared {
             idle: Duration::from_secs_f64(cfg.control_socket.idle_timeout_s),
             info,
             refused: AtomicU64::new(0),
+            resets: Mutex::new(operator::ResetGate::default()),
         }
     }
 
@@ -776,8 +856,18 @@ impl StatusSource {
     }
 }
 
+/// Refused peers are said at warning at most once per this long, the line counting those
+/// refused since the last.
+pub const REFUSAL_LOG_EVERY: Duration = Duration::from_secs(10);
+
+/// Refused peers whose request is taken (briefly) before the reason goes back, at once; the
+/// rest get the reason without it.
+const REFUSAL_TASKS: usize = 4;
+
 /// Serve `bound` until the task is dropped: each connection on a task of its own, at most
-/// `max_connections` at once.
+/// `max_connections` at once. A peer that may not use the socket is refused before it takes
+/// one of them (issue 34: a flood of refused peers, each held about 1 s, left root 0 of 101
+/// requests), and said at warning at most once per [`REFUSAL_LOG_EVERY`].
 pub async fn serve(bound: Bound, shared: Arc<Shared>, max_connections: usize) {
     let listener = match tokio::net::UnixListener::from_std(bound.listener) {
         Ok(l) => l,
@@ -787,6 +877,8 @@ pub async fn serve(bound: Bound, shared: Arc<Shared>, max_connections: usize) {
         }
     };
     let slots = Arc::new(tokio::sync::Semaphore::new(max_connections));
+    let refusing = Arc::new(tokio::sync::Semaphore::new(REFUSAL_TASKS));
+    let mut said = RefusalLog::default();
     loop {
         let stream = match listener.accept().await {
             Ok((s, _)) => s,
@@ -797,34 +889,104 @@ pub async fn serve(bound: Bound, shared: Arc<Shared>, max_connections: usize) {
                 continue;
             }
         };
-        let shared = shared.clone();
+        let peer = match stream.peer_cred() {
+            Ok(c) => Peer { uid: c.uid(), gid: c.gid(), pid: c.pid().map_or(0, |p| p as u32) },
+            Err(e) => {
+                tracing::warn!(error = %e, "control socket: no peer credentials; connection closed");
+                continue;
+            }
+        };
+        let role = match authorize(&peer, &shared.access, groups_of) {
+            Ok(role) => role,
+            Err(reason) => {
+                shared.refused.fetch_add(1, Ordering::Relaxed);
+                said.refused(&peer, &reason, crate::runtime::os::monotonic_now_ns());
+                let reply = Reply::error(None, ErrorKind::Access, reason).line();
+                match refusing.clone().try_acquire_owned() {
+                    Ok(permit) => {
+                        let idle = shared.idle;
+                        tokio::spawn(async move {
+                            refuse(stream, reply, idle).await;
+                            drop(permit);
+                        });
+                    }
+                    // A flood: the reason without taking the request first (never a wait).
+                    Err(_) => drop(stream.try_write(reply.as_bytes())),
+                }
+                continue;
+            }
+        };
         match slots.clone().try_acquire_owned() {
             Ok(permit) => {
+                let shared = shared.clone();
                 tokio::spawn(async move {
-                    connection(stream, &shared).await;
+                    connection(stream, peer, role, &shared).await;
                     drop(permit);
                 });
             }
             Err(_) => {
-                tokio::spawn(async move {
-                    let r = Reply::error(
-                        None,
-                        ErrorKind::Busy,
-                        format!(
-                            "too many connections ({max_connections}, \
-                             control_socket.max_connections); try again"
-                        ),
-                    );
-                    let mut s = stream;
-                    let _ = tokio::time::timeout(
-                        Duration::from_secs(1),
-                        s.write_all(r.line().as_bytes()),
-                    )
-                    .await;
-                });
+                let r = Reply::error(
+                    None,
+                    ErrorKind::Busy,
+                    format!(
+                        "too many connections ({max_connections}, \
+                         control_socket.max_connections); try again"
+                    ),
+                );
+                // Said without waiting (a fresh socket's buffer has room for a line): a
+                // client that does not read it loses it, and nothing is held for it.
+                let _ = stream.try_write(r.line().as_bytes());
             }
         }
     }
+}
+
+/// The rate limit of the refused peers' warning: the first at once, then at most one line per
+/// [`REFUSAL_LOG_EVERY`], counting the refusals since the line before.
+#[derive(Debug, Default)]
+struct RefusalLog {
+    /// Monotonic time of the last line, ns.
+    last_ns: Option<u64>,
+    /// Refused since it, not said.
+    unsaid: u64,
+}
+
+impl RefusalLog {
+    fn refused(&mut self, peer: &Peer, reason: &str, now_ns: u64) {
+        let every = REFUSAL_LOG_EVERY.as_nanos() as u64;
+        if self.last_ns.is_some_and(|t| now_ns.saturating_sub(t) < every) {
+            self.unsaid += 1;
+            return;
+        }
+        let more = std::mem::take(&mut self.unsaid);
+        self.last_ns = Some(now_ns);
+        let since = if more > 0 {
+            format!(" ({more} more refused since the last line, not each said)")
+        } else {
+            String::new()
+        };
+        tracing::warn!(
+            operator_refused = "access",
+            peer_uid = peer.uid,
+            peer_gid = peer.gid,
+            peer_pid = peer.pid,
+            refused_unsaid = more,
+            "control socket: {reason}{since}"
+        );
+    }
+}
+
+/// Take a refused peer's request (briefly, without a slot) before the reason goes back, so
+/// that a client still writing it reads the reason instead of a broken pipe.
+async fn refuse(stream: tokio::net::UnixStream, reply: String, idle: Duration) {
+    let (r, mut w) = stream.into_split();
+    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
+    let _ = tokio::time::timeout(
+        Duration::from_millis(200),
+        read_line_capped(&mut reader, MAX_REQUEST_BYTES),
+    )
+    .await;
+    let _ = tokio::time::timeout(idle, w.write_all(reply.as_bytes())).await;
 }
 
 enum Line {
@@ -860,39 +1022,10 @@ async fn read_line_capped<R: tokio::io::AsyncBufRead + Unpin>(
     }
 }
 
-async fn connection(stream: tokio::net::UnixStream, shared: &Shared) {
-    let peer = match stream.peer_cred() {
-        Ok(c) => Peer { uid: c.uid(), gid: c.gid(), pid: c.pid().map_or(0, |p| p as u32) },
-        Err(e) => {
-            tracing::warn!(error = %e, "control socket: no peer credentials; connection closed");
-            return;
-        }
-    };
+async fn connection(stream: tokio::net::UnixStream, peer: Peer, role: String, shared: &Shared) {
     let (r, mut w) = stream.into_split();
     let idle = shared.idle;
     let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
-    let role = match authorize(&peer, &shared.access, groups_of) {
-        Ok(role) => role,
-        Err(reason) => {
-            // Take the request (briefly) before replying, so that the client, still writing
-            // it, reads the reason instead of a broken pipe.
-            let _ = tokio::time::timeout(
-                Duration::from_secs(1),
-                read_line_capped(&mut reader, MAX_REQUEST_BYTES),
-            )
-            .await;
-            shared.refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(
-                operator_refused = "access",
-                peer_uid = peer.uid,
-                peer_gid = peer.gid,
-                peer_pid = peer.pid,
-                "control socket: {reason}"
-            );
-            let _ = send(&mut w, Reply::error(None, ErrorKind::Access, reason), idle).await;
-            return;
-        }
-    };
     loop {
         let line = match tokio::time::timeout(
             idle,
@@ -937,18 +1070,32 @@ async fn send(w: &mut tokio::net::unix::OwnedWriteHalf, reply: Reply, limit: Dur
 
 fn parse(line: &[u8]) -> Result<WireRequest, String> {
     let text = std::str::from_utf8(line).map_err(|_| "not UTF-8".to_string())?;
-    serde_json::from_str(text.trim()).map_err(|e| e.to_string())
+    let req: WireRequest = serde_json::from_str(text.trim()).map_err(|e| e.to_string())?;
+    // serde's `deny_unknown_fields` does not reach the variants without fields of an
+    // internally tagged enum: `{"cmd":"auto","x":1}` parsed as `auto`. Any other field is an
+    // error (docs/OPERATING.md), for them as for `setpoint`.
+    if matches!(
+        req,
+        WireRequest::Status | WireRequest::Auto | WireRequest::ResetFilter | WireRequest::Ack
+    ) && let Ok(serde_json::Value::Object(o)) = serde_json::from_str(text.trim())
+        && let Some(k) = o.keys().find(|k| *k != "cmd")
+    {
+        return Err(format!("unknown field `{k}`: `{}` takes no fields", req.name()));
+    }
+    Ok(req)
 }
 
 async fn handle(line: &[u8], peer: &Peer, role: &str, shared: &Shared) -> Reply {
     let wire = match parse(line) {
         Ok(w) => w,
         Err(e) => {
+            // serde's message quotes the request: the peer's text, escaped and cut.
+            let quoted = crate::core::config::echo(&e);
             tracing::warn!(
                 operator_refused = "malformed",
                 peer_uid = peer.uid,
                 peer_pid = peer.pid,
-                error = %e,
+                error = %crate::runtime::human::escape(&quoted),
                 "control socket: malformed request"
             );
             return Reply::error(
@@ -979,10 +1126,20 @@ async fn handle(line: &[u8], peer: &Peer, role: &str, shared: &Shared) -> Reply 
     let queued = {
         let mut q = shared.commands.lock().unwrap_or_else(|e| e.into_inner());
         let id = q.1 + 1;
-        match operator::validate(req, &shared.model, &limits, id) {
+        let now_ns = crate::runtime::os::monotonic_now_ns();
+        let mut resets = shared.resets.lock().unwrap_or_else(|e| e.into_inner());
+        let checked =
+            operator::validate(req, &shared.model, &limits, id).and_then(|cmd| match cmd.action {
+                operator::Action::ResetFilter => resets.check(now_ns).map(|()| cmd),
+                _ => Ok(cmd),
+            });
+        match checked {
             Err(refusal) => Err((ErrorKind::Refused, refusal.to_string())),
             Ok(cmd) => match q.0.push(cmd) {
                 Ok(()) => {
+                    if cmd.action == operator::Action::ResetFilter {
+                        resets.admitted(now_ns);
+                    }
                     q.1 = id;
                     Ok(id)
                 }
@@ -1241,18 +1398,32 @@ pub fn call(path: &Path, req: &WireRequest, timeout: Duration) -> Result<Reply, 
 pub fn call_raw(path: &Path, line: &[u8], timeout: Duration) -> Result<Reply, CallError> {
     let shown = path.display();
     let s = std::os::unix::net::UnixStream::connect(path).map_err(|e| {
+        // What is there instead of a socket, if anything: said before what connect(2) says.
+        let kind = std::fs::metadata(path).ok().map(|m| m.file_type());
+        if let Some(t) = kind.filter(|t| !t.is_socket()) {
+            let what = if t.is_dir() {
+                format!("a directory, not a socket (the socket in it: {shown}/{SOCKET_NAME}?)")
+            } else if t.is_file() {
+                "a regular file, not a socket".to_string()
+            } else {
+                "not a socket".to_string()
+            };
+            return CallError::Connect(format!("{shown}: {what}"));
+        }
         CallError::Connect(match e.kind() {
             std::io::ErrorKind::NotFound => format!(
-                "{shown}: no such socket: is the controller running, and with a control socket \
-                 (control_socket.path, or RuntimeDirectory= under systemd)? (--socket PATH or \
-                 --instance NAME picks another)"
+                "{shown}: no such socket: is the controller running? A service's is under \
+                 /run/cstrctl-controller (--instance NAME for cstrctl-controller@NAME); one run \
+                 by hand serves {}/control-PORT.sock (PORT its UDP port), or \
+                 control_socket.path (--socket PATH)",
+                hand_run_dir().display()
             ),
             std::io::ErrorKind::PermissionDenied => format!(
                 "{shown}: permission denied: only root, the service's user and the members of \
                  the operator group (control_socket.group) may use the control socket"
             ),
             std::io::ErrorKind::ConnectionRefused => {
-                format!("{shown}: nothing listens there (the controller has stopped?)")
+                format!("{shown}: a socket nothing listens on (the controller has stopped?)")
             }
             _ => format!("{shown}: cannot connect: {e}"),
         })
@@ -1380,11 +1551,20 @@ mod tests {
             Ok(WireRequest::Manual { u_cal_cm2_s_k: 1e-3 })
         );
         assert_eq!(parse(br#"{"cmd":"reset-filter"}"#), Ok(WireRequest::ResetFilter));
+        assert_eq!(
+            parse(br#"{"cmd":"auto","extra":1}"#),
+            Err("unknown field `extra`: `auto` takes no fields".into())
+        );
         for bad in [
             &b"status"[..],
             br#"{"cmd":"setpoint"}"#,
             br#"{"cmd":"setpoint","temperature_k":"hot"}"#,
             br#"{"cmd":"setpoint","temperature_k":450,"extra":1}"#,
+            // Issue 34, point 2: the commands without fields took any.
+            br#"{"cmd":"auto","extra":1}"#,
+            br#"{"cmd":"ack","temperature_k":450}"#,
+            br#"{"cmd":"reset-filter","force":true}"#,
+            br#"{"cmd":"status","x":null}"#,
             br#"{"cmd":"explode"}"#,
             b"\xff\xfe",
         ] {
@@ -1427,15 +1607,23 @@ mod tests {
     }
 
     #[test]
-    fn the_socket_goes_where_the_config_or_systemd_says_or_nowhere() {
+    fn the_socket_goes_where_the_config_or_systemd_says_or_beside_a_hand_run_controller() {
         let s = ControlSocketSpec::default();
         let run = Path::new("/run/cstrctl-controller");
-        assert_eq!(s.resolve(Some(run)), Some(run.join("control.sock")));
-        assert_eq!(s.resolve(None), None);
+        let hand = Path::new("/run/user/1000/cstrctl");
+        assert_eq!(s.resolve(Some(run), hand, 9100), Some(run.join("control.sock")));
+        // Issue 34, point 2: by hand there was none, and `cstrctl ctl status` found nothing.
+        assert_eq!(s.resolve(None, hand, 9100), Some(hand.join("control-9100.sock")));
+        assert_eq!(
+            s.resolve(None, Path::new("out"), 9102).unwrap(),
+            Path::new("out/control-9102.sock")
+        );
         let p = ControlSocketSpec { path: Some("/tmp/c.sock".into()), ..s.clone() };
-        assert_eq!(p.resolve(Some(run)), Some(PathBuf::from("/tmp/c.sock")));
+        assert_eq!(p.resolve(Some(run), hand, 9100), Some(PathBuf::from("/tmp/c.sock")));
+        assert_eq!(p.resolve(None, hand, 9100), Some(PathBuf::from("/tmp/c.sock")));
         let off = ControlSocketSpec { enabled: false, ..p };
-        assert_eq!(off.resolve(Some(run)), None);
+        assert_eq!(off.resolve(Some(run), hand, 9100), None);
+        assert_eq!(off.resolve(None, hand, 9100), None);
         assert_eq!(
             unit_runtime_dir(Some("reactor2")),
             Path::new("/run/cstrctl-controller@reactor2")

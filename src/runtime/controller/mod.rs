@@ -638,16 +638,26 @@ pub async fn run(
     let runtime_dir = runtime_dir
         .as_deref()
         .and_then(|d| d.to_str().and_then(|s| s.split(':').next()).map(std::path::PathBuf::from));
-    let ctl_bound = match cfg.control_socket.resolve(runtime_dir.as_deref()) {
-        Some(path) => Some(ctl::bind(&cfg.control_socket, &path)?),
+    let hand_dir = ctl::hand_run_dir();
+    let port = local.map_or(0, |a| a.port());
+    let hand_run = cfg.control_socket.path.is_none() && runtime_dir.is_none();
+    let ctl_bound = match cfg.control_socket.resolve(runtime_dir.as_deref(), &hand_dir, port) {
+        Some(path) => {
+            if hand_run {
+                // A controller run by hand: beside its other outputs (or in the user's runtime
+                // directory), where `cstrctl ctl` looks by default.
+                crate::runtime::files::create_private_dir(&hand_dir).with_context(|| {
+                    format!("control socket: cannot create {}", hand_dir.display())
+                })?;
+            }
+            Some(ctl::bind(&cfg.control_socket, &path)?)
+        }
         None => {
-            tracing::info!(
-                "control socket off: no control_socket.path and no $RUNTIME_DIRECTORY \
-                 (docs/OPERATING.md)"
-            );
+            tracing::info!("control socket off: control_socket.enabled is false");
             None
         }
     };
+    let prefill = hooks.as_ref().map_or(0, |h| h.trend_prefill_points);
     let (thread, ends, ready_rx) = match hooks {
         None => {
             let (mut rt_loop, ends) = build_loop(&setup, OsClock, socket, key, core);
@@ -685,14 +695,30 @@ pub async fn run(
     let board = publisher.board.clone();
     if cfg.http.listen.is_some() {
         publisher.start_trend(&setup);
+        if prefill > 0 {
+            let now_ms = (os::realtime_now_unix_ns() / 1_000_000) as i64;
+            crate::runtime::trend::prefill(&publisher.trend, prefill, now_ms);
+        }
     }
     let ctl_server = ctl_bound.map(|b| {
         let path = b.path.clone();
+        let how = match (hand_run, hand_dir.is_absolute()) {
+            (true, true) => {
+                " (no control_socket.path: a hand-run controller's, in $XDG_RUNTIME_DIR, which \
+                 `cstrctl ctl` finds without --socket)"
+            }
+            (true, false) => {
+                " (no control_socket.path: a hand-run controller's, beside its other outputs, \
+                 which `cstrctl ctl` run from this working directory finds without --socket)"
+            }
+            _ => "",
+        };
         tracing::info!(
             path = %path.display(),
             mode = format!("{:04o}", b.mode),
             group = cfg.control_socket.group.as_deref().unwrap_or(""),
-            "control socket listening"
+            "control socket listening at {}{how}",
+            path.display()
         );
         let shared = Arc::new(ctl::Shared::new(&setup, operator_tx, board, b.access.clone()));
         let task = tokio::spawn(ctl::serve(b, shared.clone(), cfg.control_socket.max_connections));

@@ -95,6 +95,8 @@ pub struct Reply {
 pub enum ReplyBody {
     /// All of it at once.
     Full(Option<Bytes>),
+    /// All of it, in pieces (shared `Bytes`, written as they are, never copied into one).
+    Pieces(std::collections::VecDeque<Bytes>),
     /// Chunks as they come, until the sender is dropped.
     Stream(mpsc::Receiver<Bytes>),
 }
@@ -106,6 +108,16 @@ impl Reply {
             status: StatusCode::OK,
             content_type,
             body: ReplyBody::Full(Some(bytes.into())),
+            no_store: true,
+        }
+    }
+
+    /// 200 with the concatenation of `pieces` of `content_type`.
+    pub fn pieces(content_type: &'static str, pieces: Vec<Bytes>) -> Reply {
+        Reply {
+            status: StatusCode::OK,
+            content_type,
+            body: ReplyBody::Pieces(pieces.into_iter().filter(|b| !b.is_empty()).collect()),
             no_store: true,
         }
     }
@@ -141,18 +153,24 @@ impl Body for ReplyBody {
     ) -> Poll<Option<Result<Frame<Bytes>, Infallible>>> {
         match self.get_mut() {
             ReplyBody::Full(b) => Poll::Ready(b.take().map(|b| Ok(Frame::data(b)))),
+            ReplyBody::Pieces(p) => Poll::Ready(p.pop_front().map(|b| Ok(Frame::data(b)))),
             ReplyBody::Stream(rx) => rx.poll_recv(cx).map(|c| c.map(|b| Ok(Frame::data(b)))),
         }
     }
 
     fn is_end_stream(&self) -> bool {
-        matches!(self, ReplyBody::Full(None))
+        match self {
+            ReplyBody::Full(b) => b.is_none(),
+            ReplyBody::Pieces(p) => p.is_empty(),
+            ReplyBody::Stream(_) => false,
+        }
     }
 
     fn size_hint(&self) -> SizeHint {
         match self {
             ReplyBody::Full(Some(b)) => SizeHint::with_exact(b.len() as u64),
             ReplyBody::Full(None) => SizeHint::with_exact(0),
+            ReplyBody::Pieces(p) => SizeHint::with_exact(p.iter().map(|b| b.len() as u64).sum()),
             ReplyBody::Stream(_) => SizeHint::default(),
         }
     }
@@ -244,6 +262,31 @@ impl Router {
 // ---------------------------------------------------------------------------------------
 // The server.
 
+/// Gives the allocator's free memory back to the system after many connections closed.
+/// glibc's malloc keeps what a burst of connections freed in its heaps (their buffers and
+/// tasks, tens of kB each, in pieces between live ones), so RSS stays at the burst's peak:
+/// 1,000 stalled event streams that closed left 443 MB (issue 34). `malloc_trim(0)` returns
+/// the free pages. Called when the connections open fell to half a peak of at least
+/// [`GiveBack::PEAK`] since the last call; off the real-time thread (which allocates nothing,
+/// so takes no allocator lock the trim holds).
+#[derive(Debug, Default)]
+struct GiveBack {
+    peak: usize,
+}
+
+impl GiveBack {
+    /// Connections open at a peak worth trimming after.
+    const PEAK: usize = 64;
+
+    fn open_now(&mut self, open: usize) {
+        self.peak = self.peak.max(open);
+        if self.peak >= Self::PEAK && open <= self.peak / 2 {
+            self.peak = open;
+            crate::runtime::os::give_free_memory_back();
+        }
+    }
+}
+
 /// A bound endpoint, not serving yet: binding happens at start-up, so that an address in use
 /// stops the daemon's start, not a request later.
 #[derive(Debug)]
@@ -305,10 +348,19 @@ pub async fn serve(bound: Bound, router: Arc<Router>) {
         .max_headers(MAX_HEADERS)
         .keep_alive(true);
     let mut refused = 0u64;
+    // Reaped at least once a second, so that the memory of closed connections is counted
+    // (and given back) whether or not another comes.
+    let mut reap = tokio::time::interval(Duration::from_secs(1));
+    let mut memory = GiveBack::default();
     loop {
         // Finished connections are reaped here, so the set stays as large as what is open.
         while conns.try_join_next().is_some() {}
-        let stream = match listener.accept().await {
+        memory.open_now(conns.len());
+        let accepted = tokio::select! {
+            a = listener.accept() => a,
+            _ = reap.tick() => continue,
+        };
+        let stream = match accepted {
             Ok((s, _)) => s,
             Err(e) => {
                 // Out of descriptors, mostly: wait rather than spin.

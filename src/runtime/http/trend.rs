@@ -54,9 +54,10 @@ pub fn file(req: &Req) -> Reply {
     }
 }
 
-/// The ring and the newest status, as the `reset` event's JSON.
+/// The ring and the newest status, as the `reset` event's JSON: the ring's shared blocks,
+/// not a copy (a client that does not read it holds no more than its head).
 pub fn data(c: &ControllerSource) -> Reply {
-    Reply::full("application/json", c.published.trend.reset_json())
+    Reply::pieces("application/json", c.published.trend.reset_pieces())
 }
 
 /// The events: the ring first, then each update, on a task of this client's own that ends
@@ -70,7 +71,20 @@ pub fn events(req: &Req, c: &ControllerSource) -> Reply {
     let mut sub = c.published.trend.subscribe(idle / 3);
     let (tx, rx) = mpsc::channel::<Bytes>(CLIENT_FRAMES);
     tokio::spawn(async move {
-        while let Next::Send(frame) = sub.next().await {
+        loop {
+            let frame = match sub.next().await {
+                // The ring it starts from, piece by piece as the connection takes them:
+                // shared blocks, so a client that takes none holds no copy (its idle bound
+                // closes it).
+                Next::Reset(piece) => {
+                    if tx.send(piece).await.is_err() {
+                        break;
+                    }
+                    continue;
+                }
+                Next::Send(frame) => frame,
+                Next::End => break,
+            };
             match tx.try_send(frame) {
                 Ok(()) => {}
                 Err(mpsc::error::TrySendError::Full(_)) => {
