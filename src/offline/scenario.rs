@@ -75,6 +75,21 @@ pub struct CaseSpec {
     /// [`schedule`]).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub operator: Vec<OperatorStep>,
+    /// J*: the least ISE any law could reach from this case's initial state knowing the true
+    /// state, and where the figure comes from (`bench/jstar.py`); `sweep` reports each run's
+    /// ISE over it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub optimal_ise: Option<OptimalIse>,
+}
+
+/// A case's J* (scenario field `optimal_ise`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimalIse {
+    /// J*, dimensionless (the ISE of src/offline/metrics.rs).
+    pub value: f64,
+    /// The command that computed it, and how it was checked.
+    pub source: String,
 }
 
 /// One action of a case's operator schedule (scenario field `operator`): at plant time `at_s`,
@@ -235,6 +250,7 @@ impl Default for CaseSpec {
             filter: FilterSpec::default(),
             hil: HilSpec::default(),
             operator: Vec::new(),
+            optimal_ise: None,
         }
     }
 }
@@ -276,6 +292,16 @@ impl CaseSpec {
         self.control.validate(v, &format!("{prefix}control."));
         self.filter.validate(v, &format!("{prefix}filter."), true);
         self.hil.validate(v, &format!("{prefix}hil."));
+        if let Some(o) = &self.optimal_ise {
+            v.range_open_low(&format!("{prefix}optimal_ise.value"), o.value, 0.0, 1e6);
+            if o.source.trim().is_empty() {
+                v.fail(
+                    &format!("{prefix}optimal_ise.source"),
+                    "\"\"",
+                    "where the figure comes from",
+                );
+            }
+        }
     }
 }
 

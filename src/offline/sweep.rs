@@ -62,6 +62,8 @@ pub struct CaseSweep {
     pub ise: Spread,
     /// ISE over the deterministic case's ISE of the same seed (None: no deterministic case).
     pub ise_ratio_to_deterministic: Option<Spread>,
+    /// ISE over the case's J* (`optimal_ise`; None: the case carries none).
+    pub ise_ratio_to_optimum: Option<Spread>,
     /// Mean |T − T^d| over the last 100 s, K.
     pub final_abs_temperature_error_k: Spread,
     /// Mean |T̂ − T| over the last 100 s, K.
@@ -204,6 +206,10 @@ pub fn run(
                             .collect::<Vec<_>>(),
                     )
                 }),
+                ise_ratio_to_optimum: c
+                    .optimal_ise
+                    .as_ref()
+                    .map(|o| Spread::of(&col(&|r| r.control.ise / o.value))),
                 final_abs_temperature_error_k: Spread::of(&col(&|r| {
                     r.control.final_mean_abs_temperature_error_k
                 })),
@@ -260,7 +266,7 @@ pub fn write(dir: &Path, w: &Sweep) -> anyhow::Result<PathBuf> {
 /// The sweep as a table.
 pub fn table(w: &Sweep) -> String {
     let mut out = format!(
-        "{} over seeds {}..={} (median / p90 / max)\n{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20} {:>23} {:>17}\n",
+        "{} over seeds {}..={} (median / p90 / max)\n{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20} {:>20} {:>23} {:>17}\n",
         w.scenario,
         w.seeds.0,
         w.seeds.1,
@@ -270,6 +276,7 @@ pub fn table(w: &Sweep) -> String {
         "inflations",
         "ISE",
         "ISE / deterministic",
+        "ISE / J*",
         "final |ΔT| K",
         "final |T̂−T| K",
         "RMS T̂−T 50 s– K",
@@ -278,13 +285,14 @@ pub fn table(w: &Sweep) -> String {
     let s3 = |s: &Spread, p: usize| format!("{:.p$} {:.p$} {:.p$}", s.median, s.p90, s.max);
     for c in &w.cases {
         out += &format!(
-            "{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20} {:>23} {:>17}\n",
+            "{:<22} {:>5} {:>9} {:>11} {:>26} {:>22} {:>20} {:>20} {:>20} {:>23} {:>17}\n",
             c.name,
             c.runs,
             c.filter_failures,
             c.consistency_inflations,
             s3(&c.ise, 6),
             c.ise_ratio_to_deterministic.as_ref().map_or("-".into(), |s| s3(s, 3)),
+            c.ise_ratio_to_optimum.as_ref().map_or("-".into(), |s| s3(s, 3)),
             s3(&c.final_abs_temperature_error_k, 2),
             s3(&c.final_estimation_error_k, 2),
             s3(&c.rms_estimation_error_k, 4),
@@ -299,8 +307,8 @@ pub fn table(w: &Sweep) -> String {
 pub fn law_table(w: &Sweep) -> String {
     let mut out = format!(
         "{} over seeds {}..={}: medians (p90 of the ISE ratios in brackets)\n\n\
-         | case | mode | noise | ε | dwell s | rate limit | ISE | ISE / deterministic | ISE / paper law | switches | moves | switches/min | fewer switches × | settle s | singular % | mean U |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+         | case | mode | noise | ε | dwell s | rate limit | ISE | ISE / deterministic | ISE / J* | ISE / paper law | switches | moves | switches/min | fewer switches × | settle s | singular % | mean U |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
         w.scenario, w.seeds.0, w.seeds.1
     );
     let ratio = |s: &Option<Spread>| {
@@ -308,7 +316,7 @@ pub fn law_table(w: &Sweep) -> String {
     };
     for c in &w.cases {
         out += &format!(
-            "| {} | {} | {} | {:e} | {} | {} | {:.6} | {} | {} | {} | {} | {:.1} | {} | {} | {:.0} | {:.3e} |\n",
+            "| {} | {} | {} | {:e} | {} | {} | {:.6} | {} | {} | {} | {} | {} | {:.1} | {} | {} | {:.0} | {:.3e} |\n",
             c.name,
             c.mode,
             c.noise,
@@ -320,6 +328,7 @@ pub fn law_table(w: &Sweep) -> String {
             c.law.rate_limit_cal_cm2_s_k_per_s.map_or("-".into(), |r| format!("{r:e}")),
             c.ise.median,
             ratio(&c.ise_ratio_to_deterministic),
+            ratio(&c.ise_ratio_to_optimum),
             ratio(&c.ise_ratio_to_paper_law),
             c.switches.median,
             c.moves.median,
