@@ -153,6 +153,8 @@ pub struct CoreSettings {
     pub plant_fail_safe_after_ns: u64,
     /// The alarms and the trip (`core::alarms`; off: none).
     pub alarms: AlarmsSpec,
+    /// The law's caution while the estimate is in doubt (`control.caution`; None: off).
+    pub caution: Option<crate::core::caution::CautionSettings>,
 }
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
@@ -228,6 +230,8 @@ pub struct CoreCounters {
     pub u_changes: u64,
     /// What the actuator limits did (`control.min_dwell_s`, `control.rate_limit_…`).
     pub actuator: crate::core::control::ActuatorCounts,
+    /// What the law's caution did (`control.caution`; zero without it).
+    pub caution: crate::core::caution::CautionCounts,
     /// Plant time between consecutive accepted samples of the current session, summed, s:
     /// the time the figures below are over.
     pub law_time_s: f64,
@@ -578,6 +582,7 @@ struct LawState {
     beta: f64,
     /// The law took its singular branch at the last sample.
     singular: bool,
+    caution: Option<Box<crate::core::caution::Caution>>,
 }
 
 impl LawState {
@@ -674,7 +679,14 @@ impl ControllerCore {
         ControllerCore {
             est,
             model,
-            law: LawState { law, actuator: Actuator::new(1.0), u, beta: f64::NAN, singular: false },
+            law: LawState {
+                law,
+                actuator: Actuator::new(1.0),
+                u,
+                beta: f64::NAN,
+                singular: false,
+                caution: s.caution.map(|c| Box::new(crate::core::caution::Caution::new(c))),
+            },
             stream: SampleStream {
                 window: SessionWindow::new(),
                 started: false,
@@ -848,6 +860,9 @@ impl ControllerCore {
             // A new session (the first, or the plant started over): the filter starts from
             // its prior at the first sample's plant time.
             self.est.reset_to_prior(sample.plant_time_s);
+            if let Some(c) = &mut self.law.caution {
+                c.start(sample.plant_time_s);
+            }
             self.stream.start_session(sample.plant_time_s, now_ns);
             if self.counters.sessions > 0 {
                 // The law's figures are the session's: a plant that started over, or an absurd
@@ -949,8 +964,17 @@ impl ControllerCore {
             }
             ControlMode::Filtered => {
                 let e = self.est.estimate();
-                let (b, u) =
+                let (b, mut u) =
                     law.law.compute(&self.est.control_model(), &Vector2::new(e.x[0], e.x[1]));
+                if let Some(c) = law.caution.as_deref_mut().filter(|c| c.in_start()) {
+                    // Not certainty-equivalent while the start's estimate is in doubt of its
+                    // side (after the start: nothing computed, the law as it is).
+                    let x = Vector2::new(e.x[0], e.x[1]);
+                    let p = self.est.state_covariance();
+                    let t = sample.plant_time_s;
+                    u[0] = c.decide(&self.est.control_model(), &law.law, t, &x, &p, u[0]);
+                    self.counters.caution = c.counts;
+                }
                 (b[0], u[0], law.law.is_singular(&b, 0))
             }
             ControlMode::Unfiltered => {
@@ -1338,6 +1362,7 @@ mod tests {
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
             gate: None,
             alarms: AlarmsSpec::default(),
+            caution: None,
         };
         ControllerCore::new(s, est, law, model, 0)
     }
@@ -1460,6 +1485,50 @@ mod tests {
             feed(&mut c, k, k as f64 * 0.1, 460.0, 300 + k).unwrap();
         }
         assert_eq!(c.counters().sessions, 2);
+    }
+
+    /// The law's caution on the core, in simulated time: a session's first sample 20 K above
+    /// T^d leaves the estimate (σ about 29 K) in doubt of its side, so the law's cooling is
+    /// turned into heating where the same core without the caution cools at once; once the
+    /// samples have said it, the law cools; a plant restart is a new session, whose start is
+    /// in doubt again (the caution keeps no state of its own: it reads P).
+    #[test]
+    fn the_caution_heats_a_doubtful_start_and_again_after_a_plant_restart() {
+        let spec: FilterSpec = crate::core::config::parse_json(
+            "f.json",
+            r#"{"form": "continuous-discrete", "initial_state": "desired",
+                "p0": {"concentration_sd_mol_cm3": 2e-7, "temperature_sd_k": 35}, "r": 0.0204}"#,
+        )
+        .unwrap();
+        let model = CstrPhysical::default().groups();
+        let control = crate::core::config::ControlSpec {
+            singular_epsilon: 0.002,
+            caution: Some(crate::core::config::CautionSpec::default()),
+            ..Default::default()
+        };
+        let mut c = core_with(ControlMode::Filtered, &spec);
+        c.law.law = control.law(&model);
+        let mut plain = c.clone();
+        c.law.caution = control
+            .caution
+            .map(|k| Box::new(crate::core::caution::Caution::new(k.settings(100.0))));
+        let first = |c: &mut ControllerCore, seq: u64, now: u64| {
+            feed(c, seq, seq as f64 * 0.1, 480.91, now).unwrap();
+            c.poll_command(MonoNs(now), UnixNs(now), 0).u_cal_cm2_s_k
+        };
+        assert_eq!(first(&mut plain, 0, 1_000), 1.5e-3, "certainty-equivalent: cool");
+        assert_eq!(first(&mut c, 0, 1_000), 0.0, "in doubt: heat");
+        assert_eq!(c.counters().caution.turned, 1);
+        let mut u = f64::NAN;
+        for k in 1..100 {
+            u = first(&mut c, k, 1_000 + k * 100_000_000);
+        }
+        assert_eq!(u, 1.5e-3, "the samples say hot: the law's cooling");
+        let turned = c.counters().caution.turned;
+        // The plant starts over: the estimate from its prior, in doubt again.
+        assert_eq!(first(&mut c, 0, 20_000_000_000), 0.0);
+        assert_eq!(c.counters().sessions, 2);
+        assert_eq!(c.counters().caution.turned, turned + 1);
     }
 
     #[test]

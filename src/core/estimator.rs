@@ -782,6 +782,15 @@ impl Estimator {
         }
     }
 
+    /// The covariance of the state's estimate (x1, x2: P's upper-left block).
+    pub fn state_covariance(&self) -> nalgebra::Matrix2<f64> {
+        each!(self, i => {
+            let s = &i.filter.state().s;
+            let (r0, r1) = (s.row(0), s.row(1));
+            nalgebra::Matrix2::new(r0.dot(&r0), r0.dot(&r1), r0.dot(&r1), r1.dot(&r1))
+        })
+    }
+
     /// The current estimate.
     pub fn estimate(&self) -> Estimate {
         let e = each!(self, i => snapshot(i.filter.state()));

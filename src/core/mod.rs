@@ -28,6 +28,7 @@
 //! - [`plant`]: the plant simulator's core: commands in, samples out.
 
 pub mod alarms;
+pub mod caution;
 pub mod config;
 pub mod consistency;
 pub mod control;

@@ -290,6 +290,13 @@ impl CaseSpec {
         }
         self.plant.validate(v, &format!("{prefix}plant."));
         self.control.validate(v, &format!("{prefix}control."));
+        if self.control.caution.is_some() {
+            crate::core::config::CautionSpec::check_filter(
+                v,
+                &format!("{prefix}control.caution"),
+                &self.filter,
+            );
+        }
         self.filter.validate(v, &format!("{prefix}filter."), true);
         self.hil.validate(v, &format!("{prefix}hil."));
         if let Some(o) = &self.optimal_ise {

@@ -124,6 +124,9 @@ pub struct CaseSummary {
     /// Moves of U started, requests held by the minimum dwell, and commands cut short by
     /// the rate limit (`control.min_dwell_s`, `control.rate_limit_cal_cm2_s_k_per_s`).
     pub actuator: crate::core::control::ActuatorCounts,
+    /// Samples at which the law's caution was computed and at which it sent the other bound
+    /// (`control.caution`; zero without it).
+    pub caution: crate::core::caution::CautionCounts,
     /// Per set-point change of the case's operator schedule: the settling time after it
     /// (`metrics::settling_after`), s; None: it never settled before the next.
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -229,6 +232,7 @@ pub fn run_case(spec: &CaseSpec) -> Result<CaseRun, ConfigError> {
     summary.consistency_inflations = counters.consistency_inflations;
     summary.singular_time_fraction = counters.law_figures().singular_time_fraction;
     summary.actuator = counters.actuator;
+    summary.caution = counters.caution;
     summary.first_inflation_s = pair
         .ticks()
         .iter()
@@ -312,6 +316,7 @@ fn summarize(spec: &CaseSpec, m: &Cstr, records: &[Record], failures: u64) -> Ca
         first_inflation_s: None,
         singular_time_fraction: f64::NAN,
         actuator: Default::default(),
+        caution: Default::default(),
         setpoint_settling_s,
     }
 }

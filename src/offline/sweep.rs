@@ -117,6 +117,7 @@ fn paper_law_case(
         min_dwell_s: 0.0,
         dwell_yield_beta: None,
         rate_limit_cal_cm2_s_k_per_s: None,
+        caution: None,
         ..c.control.clone()
     };
     cases.iter().position(|b| {

@@ -547,6 +547,15 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
         ..ControllerConfig::default()
     })
     .unwrap();
+    // And `control.caution` (null: the paper's certainty-equivalent law).
+    let with_caution = serde_json::to_value(ControllerConfig {
+        control: cstrctl::core::config::ControlSpec {
+            caution: Some(Default::default()),
+            ..Default::default()
+        },
+        ..ControllerConfig::default()
+    })
+    .unwrap();
     // And `filter.process_noise_gate` (null: Qn always).
     let with_gate = serde_json::to_value(ControllerConfig {
         filter: cstrctl::core::config::FilterSpec {
@@ -566,6 +575,7 @@ fn a_deleted_key_in_a_shipped_file_takes_its_default_or_is_named() {
         Kind::Controller if path_str(p).starts_with("filter.measurement_noise.") => {
             with_noise.clone()
         }
+        Kind::Controller if path_str(p).starts_with("control.caution.") => with_caution.clone(),
         Kind::Controller => serde_json::to_value(ControllerConfig::default()).unwrap(),
         Kind::Plant => serde_json::to_value(PlantConfig::default()).unwrap(),
         Kind::Scenario => Value::Null,

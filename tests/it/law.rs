@@ -130,10 +130,17 @@ fn shipped_law() -> cstrctl::core::config::ControlSpec {
 #[test]
 fn the_shipped_configs_and_hil_agree_on_the_law() {
     let law = |c: &cstrctl::core::config::ControlSpec| {
-        (c.singular_epsilon, c.min_dwell_s, c.dwell_yield_beta, c.rate_limit_cal_cm2_s_k_per_s)
+        (
+            c.singular_epsilon,
+            c.min_dwell_s,
+            c.dwell_yield_beta,
+            c.rate_limit_cal_cm2_s_k_per_s,
+            c.caution,
+        )
     };
     let want = law(&shipped_law());
     assert!(want.0 > 0.0 && want.1 > 0.0, "the shipped law is not the paper's: {want:?}");
+    assert!(want.4.is_some(), "the shipped law has the caution (docs/CONTROL.md, The start)");
     let path = crate::support::repo_file("config/reactor2.json");
     let r2 = cstrctl::runtime::controller::ControllerSetup::load(&path).unwrap().into_config();
     assert_eq!(law(&r2.control), want, "config/reactor2.json");
@@ -158,7 +165,11 @@ fn the_shipped_configs_and_hil_agree_on_the_law() {
     }
     for name in ["paper-control", "paper-estimation", "paper-parameter"] {
         for c in Scenario::load(name).unwrap().cases {
-            assert_eq!(law(&c.control), (0.0, 0.0, None, None), "{name} keeps the paper's law");
+            assert_eq!(
+                law(&c.control),
+                (0.0, 0.0, None, None, None),
+                "{name} keeps the paper's law"
+            );
         }
     }
 }
@@ -179,9 +190,12 @@ fn the_shipped_law_meets_the_goal() {
             let mut c = paper_control_filtered(model_ii);
             c.seed = seed;
             let paper = run_case(&c).unwrap().summary;
+            // (Without its caution: that needs a filter whose P is a covariance, not the
+            // paper's M; the law's actuator limits are what this goal is about.)
             c.control = cstrctl::core::config::ControlSpec {
                 u_lower_cal_cm2_s_k: c.control.u_lower_cal_cm2_s_k,
                 u_upper_cal_cm2_s_k: c.control.u_upper_cal_cm2_s_k,
+                caution: None,
                 ..shipped_law()
             };
             let shipped = run_case(&c).unwrap().summary;
@@ -244,4 +258,41 @@ fn the_shipped_law_has_no_tail_with_the_shipped_filter() {
     // The tail that the yield removes is there without it (the check can fail).
     let old = case("I-shipped-filter-eps2e-3-dwell1").ise_ratio_to_paper_law.unwrap();
     assert!(old.p90 > 1.1, "{old:?}");
+}
+
+/// Issue 36's must-hold for the shipped law and filter (shipped-law, `cstrctl sweep --seeds
+/// 1..200`): under error model I the ISE over J* (the scenario's `optimal_ise`, from
+/// bench/jstar.py) at most 1.02 median, 1.10 at p90 and 1.5 at worst (1.033 / 1.237 / 2.17
+/// before the caution), under model II at most 1.002 median and p90; no filter failure; the
+/// changes of U of the same order as before (3 / 5 / 10 median / p90 / max).
+fn shipped_law_against_j_star(seeds: std::ops::RangeInclusive<u64>, worst: f64) {
+    let s = Scenario::load("shipped-law").unwrap();
+    let w = cstrctl::offline::sweep::run(&s, seeds, 2).unwrap();
+    for c in &w.cases {
+        let r = c.ise_ratio_to_optimum.expect("shipped-law carries its J*");
+        eprintln!(
+            "{}: ISE / J* {:.4} / {:.4} / {:.4}, changes of U {} / {} / {}",
+            c.name, r.median, r.p90, r.max, c.switches.median, c.switches.p90, c.switches.max
+        );
+        assert_eq!(c.filter_failures, 0, "{}", c.name);
+        assert!(c.switches.median <= 4.0 && c.switches.max <= 20.0, "{}: {:?}", c.name, c.switches);
+        if c.noise == "II" {
+            assert!(r.median <= 1.002 && r.p90 <= 1.002, "{}: {r:?}", c.name);
+        } else {
+            assert!(r.median <= 1.02 && r.p90 <= 1.10 && r.max <= worst, "{}: {r:?}", c.name);
+        }
+    }
+}
+
+/// The must-hold on seeds 1..40 (what CI's time allows in the fast tier).
+#[test]
+fn the_shipped_start_is_near_the_optimum() {
+    shipped_law_against_j_star(1..=40, 1.5);
+}
+
+/// The must-hold on the issue's seeds 1..200.
+#[test]
+#[ignore = "full tier: 400 closed-loop runs of 500 s (about 10 s of CPU)"]
+fn the_shipped_start_is_near_the_optimum_over_200_seeds() {
+    shipped_law_against_j_star(1..=200, 1.5);
 }

@@ -66,6 +66,32 @@ fn filter_and_control_steps_do_not_allocate() {
     }
 }
 
+/// The law's caution (the shipped `control.caution`) at its most work: an estimate in doubt
+/// of its side at every call (8 rollouts of the law and their adjoints), and at rest.
+#[test]
+fn the_laws_caution_does_not_allocate() {
+    let model = CstrPhysical::default().groups();
+    let shipped = crate::support::repo_file("config/controller.json");
+    let control = ControllerSetup::load(&shipped).unwrap().into_config().control;
+    let law = control.law(&model);
+    let spec = control.caution.expect("the shipped law has the caution");
+    let mut c = cstrctl::core::caution::Caution::new(spec.settings(100.0));
+    let p = nalgebra::Matrix2::new(1e-3, 0.0, 0.0, (29.0f64 / 350.0).powi(2));
+    c.start(0.0);
+    let decide = |k: u64, c: &mut cstrctl::core::caution::Caution| {
+        let x = Vector2::new(0.0, (k % 41) as f64 / 350.0 - 20.0 / 350.0);
+        let (_, u) = law.compute(&model, &x);
+        c.decide(&model, &law, 0.1, &x, &p, u[0])
+    };
+    decide(0, &mut c);
+    let before = allocs();
+    for k in 1..500 {
+        decide(k, &mut c);
+    }
+    assert_eq!(allocs() - before, 0);
+    assert!(c.counts.evaluated > 400, "{:?}", c.counts);
+}
+
 #[test]
 fn codec_and_deadline_bookkeeping_do_not_allocate() {
     use cstrctl::core::deadline::{DeadlineTracker, Schedule, TickTiming};
@@ -106,6 +132,16 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     let cfg = ControllerConfig {
         align: AlignSpec { enabled: true, ..AlignSpec::default() },
         stats_interval_s: 0.1,
+        // The shipped law's caution on the same thread (with the shipped filter: it reads P).
+        filter: ControllerSetup::load(&crate::support::repo_file("config/controller.json"))
+            .unwrap()
+            .into_config()
+            .filter,
+        control: cstrctl::core::config::ControlSpec {
+            singular_epsilon: 0.002,
+            caution: Some(cstrctl::core::config::CautionSpec::default()),
+            ..Default::default()
+        },
         ..ControllerConfig::default()
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);
@@ -150,4 +186,7 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     assert!(rx.len() > 4000, "{} events recorded", rx.len());
     // Nor did its first tick, nor the final fail-safe command.
     assert_eq!(allocs() - before, 0);
+    // The caution's start ran on the loop's thread (and ended, the estimate sure of its side:
+    // the samples are at T^d + 0..6 K; its evaluations are the test above).
+    assert_eq!((s.core.caution.starts, s.core.caution.sure), (1, 1), "{:?}", s.core.caution);
 }

@@ -24,6 +24,62 @@ pub struct ControlSpec {
     pub rate_limit_cal_cm2_s_k_per_s: Option<f64>,
     /// U held in open-loop mode.
     pub open_loop_u_cal_cm2_s_k: f64,
+    /// Caution while the estimate is in doubt of its side of the set point (None: off, the
+    /// paper's certainty-equivalent law; `core::caution`, docs/CONTROL.md "The start").
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub caution: Option<CautionSpec>,
+}
+
+/// `control.caution`: the law's bound turned by the expected switching function of the
+/// optimal return over the estimate's distribution (`core::caution`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CautionSpec {
+    /// Plant time the law's rollout from each point of the estimate's distribution covers, s.
+    pub horizon_s: f64,
+    /// The rollout's step, plant s.
+    pub step_s: f64,
+    /// Least probability that the estimate is on the wrong side of the set point at which
+    /// the caution is computed (below it: the law as it is).
+    pub min_doubt: f64,
+    /// σ of the quadrature over the filter's σ of T̂ (1: the filter's own).
+    pub spread: f64,
+    /// Longest start, plant s from a session's first sample.
+    pub window_s: f64,
+}
+
+impl Default for CautionSpec {
+    /// The shipped settings (docs/CONTROL.md, "The start").
+    fn default() -> Self {
+        CautionSpec { horizon_s: 60.0, step_s: 0.5, min_doubt: 1e-3, spread: 1.25, window_s: 60.0 }
+    }
+}
+
+impl CautionSpec {
+    /// The caution reads the filter's P as the estimate's covariance: with the paper's M
+    /// (R = 1/(M Δτ), some 3000 times error model I's variance) it is not one, and a P that
+    /// stays wide keeps the start in doubt (a law that heats whatever it sees). Needs an R
+    /// that is the sensor's: `filter.r`, or `filter.measurement_noise`.
+    pub fn check_filter(v: &mut Validator, field: &str, filter: &super::FilterSpec) {
+        if filter.r.is_none() && filter.measurement_noise.is_none() {
+            v.fail(
+                field,
+                "set with the paper's M",
+                "only with filter.measurement_noise or filter.r (a P that is the estimate's covariance)",
+            );
+        }
+    }
+
+    /// The core's settings, in the model's time (`tau_s`: plant seconds per unit).
+    pub fn settings(&self, tau_s: f64) -> crate::core::caution::CautionSettings {
+        crate::core::caution::CautionSettings {
+            steps: (self.horizon_s / self.step_s).round() as usize,
+            step: self.step_s / tau_s,
+            min_doubt: self.min_doubt,
+            spread: self.spread,
+            window_s: self.window_s,
+        }
+    }
 }
 
 /// Longest `control.min_dwell_s` accepted, s (an hour: longer is no feedback at all).
@@ -44,6 +100,7 @@ impl Default for ControlSpec {
             dwell_yield_beta: None,
             rate_limit_cal_cm2_s_k_per_s: None,
             open_loop_u_cal_cm2_s_k: 5e-4,
+            caution: None,
         }
     }
 }
@@ -126,6 +183,21 @@ impl ControlSpec {
             0.0,
             U_MAX_CAL_CM2_S_K,
         );
+        if let Some(c) = &self.caution {
+            let p = format!("{prefix}caution.");
+            v.range(&format!("{p}step_s"), c.step_s, 0.01, 10.0);
+            let max_h = crate::core::caution::MAX_STEPS as f64 * c.step_s.clamp(0.01, 10.0);
+            v.range_open_low(&format!("{p}horizon_s"), c.horizon_s, 0.0, max_h);
+            if !v.failed(&format!("{p}step_s"))
+                && !v.failed(&format!("{p}horizon_s"))
+                && c.horizon_s < c.step_s
+            {
+                v.fail(&format!("{p}horizon_s"), c.horizon_s, format!("≥ step_s ({})", c.step_s));
+            }
+            v.range_open_low(&format!("{p}min_doubt"), c.min_doubt, 0.0, 0.5);
+            v.range(&format!("{p}spread"), c.spread, 0.5, 4.0);
+            v.range_open_low(&format!("{p}window_s"), c.window_s, 0.0, 3600.0);
+        }
     }
 }
 #[cfg(test)]

@@ -14,7 +14,9 @@ use std::fmt;
 
 use serde::de::DeserializeOwned;
 
-pub use self::control::{ControlSpec, MAX_DWELL_S, MAX_RATE_CAL_CM2_S_K_PER_S, U_MAX_CAL_CM2_S_K};
+pub use self::control::{
+    CautionSpec, ControlSpec, MAX_DWELL_S, MAX_RATE_CAL_CM2_S_K_PER_S, U_MAX_CAL_CM2_S_K,
+};
 pub use self::filter::{
     AdaptiveNoiseSpec, ConsistencySpec, FailureSpec, FilterSpec, InitialEstimate, InitialState,
     MeasurementNoiseSpec, P0Sd, P0Spec, ProcessNoiseGateSpec, RelativeTo,

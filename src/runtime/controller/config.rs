@@ -293,6 +293,9 @@ impl ControllerConfig {
         v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
         self.filter.validate(&mut v, "filter.", false);
         self.control.validate(&mut v, "control.");
+        if self.control.caution.is_some() {
+            crate::core::config::CautionSpec::check_filter(&mut v, "control.caution", &self.filter);
+        }
         v.int_range("sample_timeout_ms", self.sample_timeout_ms, 1, 3_600_000);
         // The samples' wall period is the plant's (its sample_period_s / time_scale), not known
         // here; the loop looks for a sample once a tick, so a timeout under one tick fires
@@ -534,6 +537,7 @@ impl ControllerSetup {
                 max_consecutive: c.innovation_gate.max_consecutive,
             }),
             alarms: c.alarms,
+            caution: c.control.caution.map(|k| k.settings(model.scales.residence_time_s)),
         };
         let reconfig = Reconfig {
             law,
@@ -626,6 +630,11 @@ impl ControllerSetup {
         if let (Some(a), Some(b)) = (a.as_object(), b.as_object()) {
             for (k, va) in a {
                 let vb = b.get(k).unwrap_or(&serde_json::Value::Null);
+                if k == "control" && va.get("caution") != vb.get("caution") {
+                    // The caution's buffers are allocated with the core, off the loop's thread.
+                    fields.push("control.caution".to_string());
+                    continue;
+                }
                 if va == vb || k == "stats_interval_s" || k == "control" {
                     continue;
                 }
@@ -654,7 +663,7 @@ impl ControllerSetup {
 pub const RELOADABLE: [&str; 4] = [
     "log.level",
     "stats_interval_s",
-    "control",
+    "control but control.caution",
     "the alarms' limits, deadbands, delays and priorities",
 ];
 
@@ -708,8 +717,9 @@ mod tests {
         }
         assert_eq!(
             e.to_string(),
-            "cannot change at run time: period_us (only log.level, stats_interval_s, control, \
-             the alarms' limits, deadbands, delays and priorities can; restart to apply the rest)"
+            "cannot change at run time: period_us (only log.level, stats_interval_s, control but \
+             control.caution, the alarms' limits, deadbands, delays and priorities can; restart \
+             to apply the rest)"
         );
         // The log's target is fixed too; its level is not. Every fixed field is named.
         let mut cfg = old.config().clone();
