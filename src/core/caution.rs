@@ -298,10 +298,18 @@ mod tests {
         assert_eq!(c.decide(&m, &l, 1.0, &at(10.0), &p(29.0), u[0]), 0.0);
         assert_eq!(c.decide(&m, &l, 1.0, &at(40.0), &p(29.0), 3.0), 3.0);
         assert_eq!(c.decide(&m, &l, 1.0, &at(-10.0), &p(29.0), 0.0), 0.0);
-        assert_eq!(c.counts, CautionCounts { evaluated: 3, turned: 1 });
-        // The same +10 K once the estimate is sure of its side (σ 2 K): the law, not computed.
+        assert_eq!(c.counts, CautionCounts { evaluated: 3, turned: 1, starts: 1, sure: 0 });
+        // The same +10 K once the estimate is sure of its side (σ 2 K): the law, not
+        // computed, and the start is over: from then on the law's bound stands whatever P.
         assert_eq!(c.decide(&m, &l, 1.0, &at(10.0), &p(2.0), 3.0), 3.0);
+        assert_eq!((c.counts.evaluated, c.counts.sure, c.in_start()), (3, 1, false));
+        assert_eq!(c.decide(&m, &l, 1.1, &at(10.0), &p(29.0), 3.0), 3.0);
         assert_eq!(c.counts.evaluated, 3);
+        // A new session starts it again; past its window it ends by itself.
+        c.start(100.0);
+        assert_eq!(c.decide(&m, &l, 100.0, &at(10.0), &p(29.0), 3.0), 0.0);
+        assert_eq!(c.decide(&m, &l, 161.0, &at(10.0), &p(29.0), 3.0), 3.0);
+        assert!(!c.in_start());
     }
 
     /// The caution changes nothing but a bound the law asks for while in doubt: U^d on the
@@ -319,7 +327,7 @@ mod tests {
             q[(1, 1)] = bad;
             assert_eq!(c.decide(&m, &l, 1.0, &Vector2::new(0.0, 0.03), &q, 3.0), 3.0);
         }
-        assert_eq!(c.counts, CautionCounts::default());
+        assert_eq!((c.counts.evaluated, c.counts.turned), (0, 0));
     }
 
     /// The costate is the gradient of the rollout's cost with U held as the law chose it:

@@ -186,13 +186,10 @@ impl ControlSpec {
         if let Some(c) = &self.caution {
             let p = format!("{prefix}caution.");
             v.range(&format!("{p}step_s"), c.step_s, 0.01, 10.0);
-            let max_h = crate::core::caution::MAX_STEPS as f64 * c.step_s.clamp(0.01, 10.0);
-            v.range_open_low(&format!("{p}horizon_s"), c.horizon_s, 0.0, max_h);
-            if !v.failed(&format!("{p}step_s"))
-                && !v.failed(&format!("{p}horizon_s"))
-                && c.horizon_s < c.step_s
-            {
-                v.fail(&format!("{p}horizon_s"), c.horizon_s, format!("≥ step_s ({})", c.step_s));
+            // The horizon in steps of a valid step_s (a bad one is named alone).
+            if !v.failed(&format!("{p}step_s")) {
+                let max_h = crate::core::caution::MAX_STEPS as f64 * c.step_s;
+                v.range(&format!("{p}horizon_s"), c.horizon_s, c.step_s, max_h);
             }
             v.range_open_low(&format!("{p}min_doubt"), c.min_doubt, 0.0, 0.5);
             v.range(&format!("{p}spread"), c.spread, 0.5, 4.0);
@@ -223,6 +220,10 @@ mod tests {
             ),
             (r#"{"dwell_yield_beta": 0}"#, "control.dwell_yield_beta", "(0, 1000]"),
             (r#"{"dwell_yield_beta": -1}"#, "control.dwell_yield_beta", "(0, 1000]"),
+            (r#"{"caution": {"spread": 9}}"#, "control.caution.spread", "[0.5, 4]"),
+            (r#"{"caution": {"step_s": 0}}"#, "control.caution.step_s", "[0.01, 10]"),
+            (r#"{"caution": {"horizon_s": 1000}}"#, "control.caution.horizon_s", "[0.5, 200]"),
+            (r#"{"caution": {"min_doubt": 0}}"#, "control.caution.min_doubt", "(0, 0.5]"),
         ] {
             let spec: ControlSpec = parse_json("c.json", json).unwrap();
             let mut v = Validator::default();
