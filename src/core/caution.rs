@@ -191,7 +191,9 @@ impl Caution {
         u_law: f64,
     ) -> f64 {
         let Some(t0) = self.start_s else { return u_law };
-        if !(t_s - t0 <= self.settings.window_s) {
+        // (A NaN time ends the start too.)
+        let within = t_s - t0 <= self.settings.window_s;
+        if !within {
             self.start_s = None;
             return u_law;
         }
