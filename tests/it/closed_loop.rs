@@ -296,6 +296,16 @@ fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_con
     spec.stalls.push(Stall { from_ns: 3000 * MS, until_ns: 3100 * MS });
     let mut pair = pair_of(&p, &c, spec);
     pair.run_to(3100 * MS - 1);
+    // The set point held before the kill: over the 100 s of plant time before it.
+    let m = *pair.plant().model();
+    let before: Vec<f64> = pair
+        .samples()
+        .iter()
+        .filter(|s| (200.0..300.0).contains(&s.t_s))
+        .map(|s| (m.temperature(s.x[1]) - m.scales.t_d).abs())
+        .collect();
+    let err = before.iter().sum::<f64>() / before.len() as f64;
+    assert!(before.len() == 1000 && err <= 1.0, "{err} K over 200–300 s, before the kill");
     pair.restart_controller(
         ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 3100 * MS),
     );

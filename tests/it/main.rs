@@ -41,7 +41,6 @@ mod recorder;
 mod recorder_hil;
 mod robust;
 mod service;
-mod stall_v2;
 mod systemd_units;
 mod trend_page;
 mod tuned;

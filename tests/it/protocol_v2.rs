@@ -382,3 +382,77 @@ fn a_plant_restart_starts_a_new_session_as_the_first_one_started() {
         }
     }
 }
+
+/// The configs of the real-process stop test this replaces (tests/it/README.md, "What moved"):
+/// `cstrctl hil`'s plant and controller at ×5 (a sample and a tick every 20 ms of wall time),
+/// both on version 2, the plant's command timeout 200 ms, its fail-safe U = U^d (5e-4: the
+/// maximum cooling held for tens of seconds of plant time quenches the reactor past
+/// re-ignition, see closed_loop.rs's killed controller), the shipped filter.
+fn stop_configs() -> (PlantConfig, ControllerConfig) {
+    let shipped = crate::support::repo_file("config/controller.json");
+    let shipped = ControllerSetup::load(&shipped).unwrap().into_config();
+    let case = CaseSpec {
+        name: "case".into(),
+        mode: ControlMode::Filtered,
+        duration_s: 500.0,
+        filter: shipped.filter,
+        hil: HilSpec { time_scale: 5.0, ..HilSpec::default() },
+        ..CaseSpec::default()
+    };
+    let mut c = configs_for(&case, std::path::Path::new(".")).unwrap();
+    c.plant.fail_safe_u_cal_cm2_s_k = Some(5e-4);
+    c.plant.protocol.version = V2;
+    c.controller.protocol.version = V2;
+    (c.plant, c.controller)
+}
+
+/// Issue 23's must-hold, exact: the controller stopped for 30, 50, 100, 300 ms and 2 s at
+/// 300 s of plant time, both sides on version 2. In every run the loop is settled again
+/// (|T − T^d| below the settling band from then on) by 400 s and over the last 100 s, and no
+/// covariance restart is counted: the filter integrates the U the plant reports, its
+/// fail-safe included. The stops past the plant's 200 ms timeout send it to its fail-safe U
+/// once, and the controller hears it (commanded → fail-safe → commanded); the shorter ones
+/// do not.
+#[test]
+fn a_stopped_version_2_controller_settles_again_without_a_covariance_restart() {
+    use cstrctl::core::plant::PlantMode;
+    use cstrctl::offline::metrics::SETTLING_BAND_K;
+    let (p, c) = stop_configs();
+    assert_eq!((p.time_scale, c.period_us, p.command_timeout_ms), (5.0, 20_000, 200));
+    // 300 s of plant time at ×5: 60 s of wall time.
+    let stop_at_ns = 60_000 * MS;
+    for stop_ms in [30u64, 50, 100, 300, 2000] {
+        let mut spec = PairSpec::from_configs(&p, &c, None);
+        spec.stalls.push(Stall { from_ns: stop_at_ns, until_ns: stop_at_ns + stop_ms * MS });
+        let mut pair = pair(&p, &c, spec);
+        pair.run_to_end();
+        let name = format!("stop {stop_ms} ms");
+        let m = pair.plant().model();
+        let err = |s: &cstrctl::runtime::closed_loop::SampleRecord| {
+            (m.temperature(s.x[1]) - m.scales.t_d).abs()
+        };
+        let final_error = final_error_k(&pair);
+        assert!(final_error <= SETTLING_BAND_K, "{name}: final |T − T^d| {final_error} K");
+        // The settling time as `cstrctl hil` defines it (offline::metrics), over the run from
+        // the stop on: the first sample after the last one outside the band.
+        let after: Vec<_> = pair.samples().iter().filter(|s| s.t_s >= 300.0).collect();
+        let settled_at = match after.iter().rposition(|s| err(s) >= SETTLING_BAND_K) {
+            None => after.first().map(|s| s.t_s),
+            Some(i) => after.get(i + 1).map(|s| s.t_s),
+        };
+        assert!(settled_at.is_some_and(|t| t <= 400.0), "{name}: settled at {settled_at:?} s");
+        let k = pair.controller().counters();
+        assert_eq!(k.command_gaps, 0, "{name}: a covariance restart");
+        assert_eq!(k.peer_version, Some(2), "{name}");
+        assert!(k.readback_samples > 0, "{name}: no version-2 read-back");
+        let fail_safe = pair.samples().iter().filter(|s| s.plant_mode == PlantMode::TimedOut);
+        let (timeouts, fail_safe) = (pair.plant().counters().timeouts, fail_safe.count());
+        if stop_ms > 200 {
+            assert_eq!(timeouts, 1, "{name}: the plant's timeout");
+            assert!(fail_safe > 0, "{name}: no sample made at the plant's fail-safe U");
+            assert!(k.plant_mode_changes >= 3, "{name}: plant mode changes {k:?}");
+        } else {
+            assert_eq!((timeouts, fail_safe), (0, 0), "{name}: within the plant's timeout");
+        }
+    }
+}
