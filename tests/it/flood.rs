@@ -22,7 +22,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crate::support::{
-    EXE, HIL_TIME_SCALE, KEY_HEX, fail_keeping, held_k, key_bytes, median_error_k, serial,
+    EXE, HIL_TIME_SCALE, KEY_HEX, beside, fail_keeping, held_k, key_bytes, median_error_k, serial,
     window_means, write_json,
 };
 use cstrctl::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
@@ -504,14 +504,16 @@ fn play_the_plant(keyed: bool) {
 }
 
 #[test]
+#[ignore = "full tier: 24,000 datagrams paced against a controller"]
 fn garbage_from_the_plant_address_is_counted_by_reason_exactly() {
-    let _serial = serial();
+    let _turn = beside();
     play_the_plant(false);
 }
 
 #[test]
+#[ignore = "full tier: 24,000 datagrams paced against a controller"]
 fn garbage_from_the_plant_address_with_a_key_is_counted_by_reason_exactly() {
-    let _serial = serial();
+    let _turn = beside();
     play_the_plant(true);
 }
 
@@ -659,6 +661,7 @@ fn reasons(v: &Value) -> BTreeMap<String, u64> {
 }
 
 #[test]
+#[ignore = "full tier: a flood of 200,000 datagrams beside 300 s of plant time, 12 s"]
 fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_point() {
     let _serial = serial();
     let dir = tempfile::tempdir().unwrap();

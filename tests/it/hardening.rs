@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::support::{EXE, cannot_run, serial};
+use crate::support::{EXE, beside, cannot_run};
 use cstrctl::core::protocol::{self, Mode};
 use serde_json::{Value, json};
 
@@ -107,8 +107,9 @@ fn check_config(path: &Path) -> (bool, String) {
 /// final fail-safe command); `/dev/zero` grew the daemon to 2 GB. Now both are refused in
 /// words, and a SIGTERM after them stops the daemon with its fail-safe command.
 #[test]
+#[ignore = "full tier: a daemon reloading a FIFO and a device"]
 fn a_fifo_or_a_device_at_the_config_path_is_refused_and_never_holds_up_shutdown() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let plant = UdpSocket::bind("127.0.0.1:0").unwrap();
     let cfg = dir.path().join("c.json");
@@ -187,13 +188,14 @@ fn oversized_files_devices_and_unbounded_values_are_refused_early_and_quoted_sho
 /// new file when space returns. On a small tmpfs of its own (root only; skipped loudly
 /// elsewhere, never on CI).
 #[test]
+#[ignore = "full tier: a daemon recording onto a tmpfs it fills, 3 s"]
 fn the_recorder_on_a_full_disk_says_so_counts_one_figure_and_resumes_in_a_new_file() {
     const TEST: &str = "the_recorder_on_a_full_disk";
     // SAFETY: geteuid has no preconditions.
     if unsafe { libc::geteuid() } != 0 && cannot_run(TEST, "needs root to mount a small tmpfs") {
         return;
     }
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let mnt = dir.path().join("small");
     std::fs::create_dir(&mnt).unwrap();
@@ -278,7 +280,7 @@ fn the_recorder_on_a_full_disk_says_so_counts_one_figure_and_resumes_in_a_new_fi
 /// was accepted at start. Both now stop the start, naming the field.
 #[test]
 fn an_unwritable_stats_or_telemetry_path_stops_the_start_naming_the_field() {
-    let _s = serial();
+    // (No turn: the daemon stops at its start, before its loop.)
     let dir = tempfile::tempdir().unwrap();
     // A path under a regular file: unwritable for root too.
     let file = dir.path().join("a-file");
@@ -313,8 +315,9 @@ fn plant_config(dir: &Path, controller: &str, extra: Value) -> PathBuf {
 /// one left a half-written last row. The previous run's files are kept as NAME.1, and every
 /// row is written whole (and a reader leaves out a torn one).
 #[test]
+#[ignore = "full tier: three plants run and one killed"]
 fn a_restarted_plant_keeps_the_previous_record_and_a_killed_one_leaves_whole_rows() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let cfg = plant_config(d, "127.0.0.1:9", json!({ "duration_s": 20.0 }));
@@ -357,8 +360,9 @@ fn a_restarted_plant_keeps_the_previous_record_and_a_killed_one_leaves_whole_row
 
 /// Point 8, the plant's log: it said when it entered its fail-safe, never when it left it.
 #[test]
+#[ignore = "full tier: a plant through its fail-safe and back"]
 fn the_plant_logs_leaving_its_fail_safe() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let ctrl = UdpSocket::bind("127.0.0.1:0").unwrap();

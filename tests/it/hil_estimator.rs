@@ -73,8 +73,9 @@ fn run_pair(
 }
 
 #[test]
+#[ignore = "full tier: 400 s of plant time as two processes, 16 s"]
 fn a_stopped_controller_catches_up_and_recovers() {
-    let _serial = crate::support::serial();
+    let _turn = crate::support::beside();
     let dir = tempfile::tempdir().unwrap();
     // 150 s of plant time in: stop the controller for 150 ms (3.75 s of plant time, 37
     // samples of 4 ms each; under the plant's 200 ms command timeout).
@@ -108,8 +109,9 @@ fn a_stopped_controller_catches_up_and_recovers() {
 /// ±0.35 K: the monitor finds the bias, inflates P, and says so once per detection at
 /// warning, with `filter_event="inflation"` (FILTER_EVENT in the journal) and the kind.
 #[test]
+#[ignore = "full tier: 300 s of plant time as two processes, 12 s"]
 fn a_biased_estimate_is_found_logged_once_and_corrected() {
-    let _serial = crate::support::serial();
+    let _turn = crate::support::beside();
     let dir = tempfile::tempdir().unwrap();
     let mut filter = shipped_filter();
     filter["initial_state"] = json!({ "concentration_mol_cm3": 1.531e-7, "temperature_k": 475.91 });
@@ -143,8 +145,9 @@ fn a_biased_estimate_is_found_logged_once_and_corrected() {
 /// The drift scenario's filtered case run by `cstrctl hil`: the plant daemon steps its k at
 /// 250 s (`plant.parameter_steps`), the controller (k estimated) tracks it.
 #[test]
+#[ignore = "full tier: 400 s of plant time as two processes, 16 s"]
 fn the_drift_scenario_runs_hardware_in_the_loop() {
-    let _serial = crate::support::serial();
+    let _turn = crate::support::beside();
     let dir = tempfile::tempdir().unwrap();
     // The shipped drift scenario's filtered case, 400 s at HIL_TIME_SCALE.
     let mut sc = crate::support::repo_json("config/scenarios/drift.json");

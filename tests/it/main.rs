@@ -2,7 +2,9 @@
 //! link instead of one per file, and one place (`support`) for what the files share.
 //!
 //! `cargo test --release --test it hil::` runs one module's tests, `--test it -- --list`
-//! names them all.
+//! names them all. The fast tier is the default; the full tier's tests are
+//! `#[ignore = "full tier: …"]` and run with `-- --include-ignored` (tests/README.md: what
+//! goes where, and why `#[ignore]` rather than test groups or a second binary).
 
 // Counts allocations per thread (`cstrctl::runtime::alloc_count`), so the tests that count
 // their own thread's allocations (no_alloc, closed_loop, law) are not disturbed by the tests

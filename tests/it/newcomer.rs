@@ -12,7 +12,7 @@ use cstrctl::runtime::controller::ControllerSetup;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{Daemon, EXE, KEY_HEX, serial, write_json};
+use crate::support::{Daemon, EXE, KEY_HEX, beside, write_json};
 
 fn write_key(dir: &Path) -> PathBuf {
     use std::os::unix::fs::PermissionsExt;
@@ -40,8 +40,9 @@ fn lines_with<'a>(text: &'a str, what: &str) -> Vec<&'a str> {
 }
 
 #[test]
+#[ignore = "full tier: two daemons' warnings over a few stats intervals"]
 fn a_key_on_one_side_only_is_said_once_at_warning_on_both_sides() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
@@ -76,8 +77,9 @@ fn a_key_on_one_side_only_is_said_once_at_warning_on_both_sides() {
 }
 
 #[test]
+#[ignore = "full tier: a controller without a plant for 5 s"]
 fn a_controller_without_a_plant_says_so_and_invents_no_estimate() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     // The plant's address is bound (so nothing else answers there) and silent.
@@ -134,8 +136,9 @@ fn a_controller_without_a_plant_says_so_and_invents_no_estimate() {
 }
 
 #[test]
+#[ignore = "full tier: two daemons' warnings"]
 fn a_sample_timeout_under_the_samples_period_is_said_and_the_plant_reports_periodically() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();

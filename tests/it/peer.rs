@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use serde_json::{Value, json};
 
-use crate::support::{EXE, KEY_HEX, cannot_run, repo_file, serial};
+use crate::support::{EXE, KEY_HEX, beside, cannot_run, repo_file};
 use cstrctl::hil::terminate;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 
@@ -27,7 +27,7 @@ fn a_plant_written_from_the_protocol_document_speaks_version_2_with_the_controll
         }
         unreachable!()
     };
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     // The plant's port: bound here to find a free one, then handed to Python by number.

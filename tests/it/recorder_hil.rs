@@ -22,6 +22,7 @@ fn p(path: &Path) -> &str {
 }
 
 #[test]
+#[ignore = "full tier: a hil run as processes at ×100 and its replays"]
 fn a_hil_run_with_faults_is_recorded_and_replays_bit_for_bit() {
     let _serial = crate::support::serial();
     let dir = tempfile::tempdir().unwrap();

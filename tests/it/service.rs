@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::support::{EXE, serial};
+use crate::support::{EXE, beside, serial};
 use cstrctl::core::protocol::{self, Mode};
 use serde_json::{Value, json};
 
@@ -36,6 +36,7 @@ fn wait_exit(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
 }
 
 #[test]
+#[ignore = "full tier: 5 s of a daemon's notifications, nearest to timing: alone"]
 fn ready_status_watchdog_and_stopping_arrive_and_a_stalled_loop_stops_the_pings() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
@@ -148,7 +149,7 @@ fn wait_for_log(log: &Path, text: &str) -> String {
 
 #[test]
 fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     // The test is the plant: it receives the commands. With no samples the controller is
     // fail-safe and commands its fail-safe U, which defaults to the control's upper bound:
@@ -239,7 +240,7 @@ fn journald_harness_missing() -> Option<String> {
 #[test]
 fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() {
     const TEST: &str = "the_daemon_logs_natively_to_journald";
-    let _s = serial();
+    let _s = beside();
     if let Some(reason) = journald_harness_missing() {
         if crate::support::cannot_run(TEST, &reason) {
             return;
@@ -319,8 +320,9 @@ fn the_daemon_logs_natively_to_journald_with_fields_and_meaningful_priorities() 
 }
 
 #[test]
+#[ignore = "full tier: a daemon writing its telemetry to /dev/full"]
 fn a_full_disk_under_the_telemetry_loses_rows_not_control() {
-    let _s = serial();
+    let _s = beside();
     // (A path that cannot be created at all stops the start since issue 22:
     // tests/it/hardening.rs.)
     for path in ["/dev/full"] {

@@ -1,10 +1,10 @@
 //! What the integration tests share: the binary under test, the repository's root and its
-//! shipped files, the serial lock of the real-process tests, the test key, and skipping.
+//! shipped files, the turns of the real-process tests, the test key, and skipping.
 
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Condvar, Mutex};
 
 use serde_json::Value;
 
@@ -38,14 +38,91 @@ pub fn shipped_filter() -> Value {
     shipped_controller()["filter"].clone()
 }
 
-/// The one lock of every test that starts daemons or other real-time processes. All the
-/// tests are one binary whose test threads run side by side: two real-time loops at once
-/// would load the 2-core machine for each other. (Outcomes, not timings, are asserted, and
-/// with bounds a host stall cannot break; the lock keeps the machine's load what the tests'
-/// figures were made with, and the runs' outputs comparable.)
-pub fn serial() -> MutexGuard<'static, ()> {
-    static SERIAL: Mutex<()> = Mutex::new(());
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+/// How the tests that start daemons (or other real-time processes: Prometheus, Chromium, a
+/// peer) share the machine. All the tests are one binary whose test threads run side by side,
+/// and two real-time loops at once load the 2-core machine for each other; so every such test
+/// takes one of two turns, and nothing else:
+///
+/// - [`serial`]: alone among them. For the tests that load the machine themselves (floods,
+///   Prometheus, a browser, the 1 kHz loops of `cstrctl hil` at ×100) or whose checks are
+///   nearest to timing (the watchdog's pings).
+/// - [`beside`]: beside at most one other `beside` test, never beside a `serial` one. For a
+///   pair of daemons at `HIL_TIME_SCALE` (a tick every 4 ms, a few per cent of a core) or
+///   idle ones, whose assertions are outcomes with bounds a host stall cannot break (counts
+///   that a stall can only add to, medians of the plant's temperature). Such a test sees no
+///   more load beside another than beside an in-process test on the other test thread, which
+///   takes a whole core and needs no turn, or beside `stress-ng --cpu 2` on CI.
+///
+/// A new test that starts a daemon takes one of them; `serial` when in doubt.
+pub fn serial() -> Turn {
+    Turn::take(true)
+}
+
+/// See [`serial`].
+pub fn beside() -> Turn {
+    Turn::take(false)
+}
+
+/// At most this many `beside` tests at once.
+const BESIDE: usize = 2;
+
+#[derive(Debug, Default)]
+struct Turns {
+    serial: bool,
+    beside: usize,
+    /// `serial` tests waiting: no new `beside` turn starts before them.
+    waiting: usize,
+}
+
+static TURNS: Mutex<Turns> = Mutex::new(Turns { serial: false, beside: 0, waiting: 0 });
+static TURN_FREED: Condvar = Condvar::new();
+
+/// A test's turn among the real-process tests ([`serial`], [`beside`]), until dropped.
+#[derive(Debug)]
+#[must_use = "the turn ends when this is dropped"]
+pub struct Turn {
+    serial: bool,
+}
+
+impl Turn {
+    fn take(serial: bool) -> Turn {
+        // A controller started without `control_socket.path` serves its control socket in
+        // $RUNTIME_DIRECTORY, as under its unit: run from a unit's environment, a test's
+        // controller would take the installation's path.
+        assert!(
+            std::env::var_os("RUNTIME_DIRECTORY").is_none(),
+            "RUNTIME_DIRECTORY is set: the daemons these tests start would serve their control \
+             sockets there (a running installation's path); run the tests without it"
+        );
+        let lock = || TURNS.lock().unwrap_or_else(|e| e.into_inner());
+        let mut t = lock();
+        if serial {
+            t.waiting += 1;
+            while t.serial || t.beside > 0 {
+                t = TURN_FREED.wait(t).unwrap_or_else(|e| e.into_inner());
+            }
+            t.waiting -= 1;
+            t.serial = true;
+        } else {
+            while t.serial || t.waiting > 0 || t.beside >= BESIDE {
+                t = TURN_FREED.wait(t).unwrap_or_else(|e| e.into_inner());
+            }
+            t.beside += 1;
+        }
+        Turn { serial }
+    }
+}
+
+impl Drop for Turn {
+    fn drop(&mut self) {
+        let mut t = TURNS.lock().unwrap_or_else(|e| e.into_inner());
+        if self.serial {
+            t.serial = false;
+        } else {
+            t.beside -= 1;
+        }
+        TURN_FREED.notify_all();
+    }
 }
 
 /// The HMAC key of the tests, as the 64 hex digits of a key file.
