@@ -313,6 +313,14 @@ pub struct PlantPublisher(rtrb::Producer<PlantView>);
 #[derive(Debug)]
 pub struct PlantPublished(std::sync::Mutex<(rtrb::Consumer<PlantView>, Option<PlantView>)>);
 
+impl PlantPublisher {
+    /// Offer `view` to the observers; a full queue (no observer reading) skips it, never
+    /// waits. (The plant's loop, once per sample; a test, with a view of its own.)
+    pub fn publish(&mut self, view: PlantView) {
+        let _ = self.0.push(view);
+    }
+}
+
 /// A queue from the plant's loop to observers.
 pub fn publisher() -> (PlantPublisher, PlantPublished) {
     // A few slots: an observer reads only the newest; a full queue skips a push, never waits.
@@ -512,8 +520,7 @@ pub fn run(
         }
         if let Some(p) = &mut publish {
             let x = core.state();
-            // A full queue (no observer reading) skips this one.
-            let _ = p.0.push(PlantView {
+            p.publish(PlantView {
                 counters: *core.counters(),
                 samples: k + 1,
                 datagrams_sent: sent,

@@ -25,6 +25,7 @@ mod flood;
 mod hardening;
 mod hil;
 mod hil_estimator;
+mod http;
 mod input_timing;
 mod install;
 mod law;

@@ -35,14 +35,14 @@ const REACTOR: &str = "it";
 
 /// A reply: status, head (lower-cased), body.
 #[derive(Debug)]
-struct Http {
-    status: u16,
-    head: String,
-    body: String,
+pub(crate) struct Http {
+    pub(crate) status: u16,
+    pub(crate) head: String,
+    pub(crate) body: String,
 }
 
 /// Send `raw` to `addr` and read the reply to the end (the request asks to close).
-fn exchange(addr: SocketAddr, raw: &[u8]) -> std::io::Result<Http> {
+pub(crate) fn exchange(addr: SocketAddr, raw: &[u8]) -> std::io::Result<Http> {
     let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(5))?;
     s.set_read_timeout(Some(Duration::from_secs(20)))?;
     s.write_all(raw)?;
@@ -59,14 +59,14 @@ fn exchange(addr: SocketAddr, raw: &[u8]) -> std::io::Result<Http> {
     Ok(Http { status, head: head.to_ascii_lowercase(), body: body.to_string() })
 }
 
-fn get(addr: SocketAddr, path: &str) -> Http {
+pub(crate) fn get(addr: SocketAddr, path: &str) -> Http {
     let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
     exchange(addr, req.as_bytes()).unwrap_or_else(|e| panic!("GET {path} from {addr}: {e}"))
 }
 
 /// The value of the series `name{…labels}` (labels as written in the text, without the
 /// `reactor` one) in a `/metrics` text.
-fn value(text: &str, series: &str) -> Option<f64> {
+pub(crate) fn value(text: &str, series: &str) -> Option<f64> {
     let (name, labels) = series.split_once('{').unwrap_or((series, ""));
     let labels = labels.trim_end_matches('}');
     text.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
@@ -279,7 +279,7 @@ impl Prometheus {
 }
 
 /// Every series a controller exports (histograms by their parts), with the shipped settings.
-const CONTROLLER_SERIES: [&str; 42] = [
+pub(crate) const CONTROLLER_SERIES: [&str; 42] = [
     "cstrctl_build_info",
     "cstrctl_ticks_total",
     "cstrctl_deadline_misses_total",
@@ -325,7 +325,7 @@ const CONTROLLER_SERIES: [&str; 42] = [
 ];
 
 /// Every series a plant simulator exports.
-const PLANT_SERIES: [&str; 18] = [
+pub(crate) const PLANT_SERIES: [&str; 18] = [
     "cstrctl_plant_samples_total",
     "cstrctl_plant_datagrams_sent_total",
     "cstrctl_plant_send_errors_total",
@@ -360,31 +360,30 @@ fn dashboard_queries() -> Vec<(String, String)> {
     out
 }
 
-#[test]
-fn prometheus_scrapes_every_metric_monotonic_and_as_the_stats_files_say() {
+/// A pair of daemons in `dir` and a Prometheus scraping both; None (said, or failed on CI)
+/// without Prometheus.
+fn scraped_pair(dir: &Path, test: &str) -> Option<(Pair, Prometheus)> {
     if !Path::new(PROMETHEUS).exists() {
         let _ = cannot_run(
-            "metrics::prometheus_scrapes_every_metric",
+            test,
             "no /usr/bin/prometheus (Debian's package `prometheus`; .ci/run installs it)",
         );
-        return;
+        return None;
     }
-    let _s = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let pair = Pair::start(dir.path(), json!({}));
-    let prom_dir = dir.path().join("prometheus");
+    let pair = Pair::start(dir, json!({}));
+    let prom_dir = dir.join("prometheus");
     std::fs::create_dir_all(&prom_dir).unwrap();
     let prom = Prometheus::start(
         &prom_dir,
         &[("cstrctl-controller", pair.ctrl_http), ("cstrctl-plant", pair.plant_http)],
     );
-    // A few scrapes of both, each of them up.
     prom.wait("both targets up", "sum(up)", |v| v == 2.0);
-    for job in ["cstrctl_ticks_total", "cstrctl_plant_samples_total"] {
-        let q = format!("count_over_time({job}{{reactor=\"{REACTOR}\"}}[1m])");
-        prom.wait(&format!("5 scrapes of {job}"), &q, |v| v >= 5.0);
-    }
+    Some((pair, prom))
+}
 
+/// Prometheus has every series of both daemons, each daemon's build, a series per reason of
+/// rejection, one mode at a time and the estimate and U in range.
+fn check_every_series(prom: &Prometheus) {
     for name in CONTROLLER_SERIES.iter().chain(PLANT_SERIES.iter()) {
         let r = prom.query(&format!("{name}{{reactor=\"{REACTOR}\"}}"));
         assert!(!r.is_empty(), "no series {name} in Prometheus");
@@ -401,6 +400,47 @@ fn prometheus_scrapes_every_metric_monotonic_and_as_the_stats_files_say() {
     assert!((350.0..600.0).contains(&t), "T̂ {t} K");
     let u = prom.scalar("cstrctl_heat_transfer_coefficient_watts_per_square_meter_kelvin");
     assert!((0.0..=0.0015 * 4.184e4 + 1e-9).contains(&u), "U {u} W/(m² K) within the bounds");
+}
+
+/// The fast tier's Prometheus scrape: a real Prometheus scrapes both daemons and has every
+/// series the endpoint exports. What each series says is the in-process test's
+/// (tests/it/http.rs); the full tier's test below adds monotonic counters, the dashboard's
+/// queries and the values against the stats files.
+#[test]
+fn prometheus_scrapes_every_series_of_both_daemons() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let Some((pair, prom)) = scraped_pair(dir.path(), "metrics::prometheus_scrapes_every_series")
+    else {
+        return;
+    };
+    // Each series once it was scraped (the consistency window's mean, say, after its first
+    // 300 samples).
+    for name in CONTROLLER_SERIES.iter().chain(PLANT_SERIES.iter()) {
+        let q = format!("count({name}{{reactor=\"{REACTOR}\"}})");
+        prom.wait(&format!("a scrape with {name}"), &q, |v| v >= 1.0);
+    }
+    check_every_series(&prom);
+    let Pair { ctrl, plant, .. } = pair;
+    plant.stop();
+    ctrl.stop();
+}
+
+#[test]
+#[ignore = "full tier: a minute of Prometheus's scrapes beside the daemons, 13 s"]
+fn prometheus_scrapes_every_metric_monotonic_and_as_the_stats_files_say() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let Some((pair, prom)) = scraped_pair(dir.path(), "metrics::prometheus_scrapes_every_metric")
+    else {
+        return;
+    };
+    // A few scrapes of both.
+    for job in ["cstrctl_ticks_total", "cstrctl_plant_samples_total"] {
+        let q = format!("count_over_time({job}{{reactor=\"{REACTOR}\"}}[1m])");
+        prom.wait(&format!("5 scrapes of {job}"), &q, |v| v >= 5.0);
+    }
+    check_every_series(&prom);
 
     // Monotonic: every sample of every counter (and histogram count) in the last minute.
     for (sel, least) in
@@ -532,7 +572,7 @@ fn prometheus_scrapes_every_metric_monotonic_and_as_the_stats_files_say() {
 }
 
 /// Answer what is not a GET of a known path, and the request that is too large.
-fn check_refusals(addr: SocketAddr) {
+pub(crate) fn check_refusals(addr: SocketAddr) {
     for m in ["POST", "PUT", "DELETE", "PATCH"] {
         let raw = format!(
             "{m} /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
@@ -565,19 +605,12 @@ fn check_refusals(addr: SocketAddr) {
     );
 }
 
-#[test]
-fn the_endpoint_refuses_bad_requests_and_outlasts_silent_slow_and_flooding_clients() {
-    let _s = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let http = json!({ "max_connections": 8, "header_timeout_s": 1, "idle_timeout_s": 2 });
-    let pair = Pair::start(dir.path(), http);
-    let addr = pair.ctrl_http;
-    check_refusals(addr);
-    check_refusals(pair.plant_http);
-    let before = pair.metrics();
-    let ticks0 = value(&before, "cstrctl_ticks_total").unwrap();
-    let samples0 = value(&before, "cstrctl_samples_accepted_total").unwrap();
-
+/// An endpoint on `addr` with `max_connections` 8, `header_timeout_s` 1 and `idle_timeout_s` 2
+/// outlasts clients that never send, one that reads a byte a second, and a flood: its answers
+/// (the flood's count by status, the slow client's requests sent and replies read).
+pub(crate) fn outlast_silent_slow_and_flooding_clients(
+    addr: SocketAddr,
+) -> (std::collections::BTreeMap<u16, u32>, u32, usize) {
     // Silent: all 8 slots taken by clients that never send; one more is told 503 at once; the
     // silent ones are closed after the header timeout, and the slots serve again.
     let silent: Vec<TcpStream> = (0..8).map(|_| TcpStream::connect(addr).unwrap()).collect();
@@ -672,6 +705,25 @@ fn the_endpoint_refuses_bad_requests_and_outlasts_silent_slow_and_flooding_clien
     }
     assert!(by_status.keys().all(|s| [200, 503].contains(s)), "{by_status:?}");
     assert!(by_status.get(&200).copied().unwrap_or(0) >= 500, "{by_status:?}");
+
+    (by_status, sent, replies)
+}
+
+#[test]
+#[ignore = "full tier: floods and slow clients beside the daemons' loop, 6 s"]
+fn the_endpoint_refuses_bad_requests_and_outlasts_silent_slow_and_flooding_clients() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let http = json!({ "max_connections": 8, "header_timeout_s": 1, "idle_timeout_s": 2 });
+    let pair = Pair::start(dir.path(), http);
+    let addr = pair.ctrl_http;
+    check_refusals(addr);
+    check_refusals(pair.plant_http);
+    let before = pair.metrics();
+    let ticks0 = value(&before, "cstrctl_ticks_total").unwrap();
+    let samples0 = value(&before, "cstrctl_samples_accepted_total").unwrap();
+
+    let (by_status, sent, replies) = outlast_silent_slow_and_flooding_clients(addr);
 
     // The loop kept ticking and answering samples all along.
     let after = pair.metrics();
