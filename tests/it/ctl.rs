@@ -1,9 +1,14 @@
-//! The control socket against a real controller and plant (issue 21): `cstrctl ctl status` as
-//! the socket's owner; refused, malformed and oversize requests answered with the reason and
-//! nothing changed; a peer of another uid refused; a flood of `status` and a client that never
-//! reads leave the loop running without an allocation on its thread; set points, ramps and
-//! manual/auto through the socket, the plant following. Outcomes only: every wait is a bound
-//! for something to happen at all, and deadline misses are printed, never asserted.
+//! The control socket (issue 21): `cstrctl ctl status` as the socket's owner; refused,
+//! malformed and oversize requests answered with the reason and nothing changed; a peer of
+//! another uid refused; set points, ramps and manual/auto through the socket; `cstrctl hil`'s
+//! schedule sent through it at the plant's time. Outcomes only: every wait is a bound for
+//! something to happen at all, and deadline misses are printed, never asserted.
+//!
+//! Twice: in-process (the fast tier: the server, `ctl::serve`, on a socket of this test's
+//! tempdir, in front of the daemon's own loop, `build_loop` on the OS clock, fed by a thread
+//! of this test playing the plant, its board drained as the daemon drains it), and against
+//! real daemons (the full tier: what only the process shows as well, its journal lines, the
+//! socket file removed at exit, a flood of clients beside its loop, a plant that follows).
 
 use std::io::{Read, Write};
 use std::os::unix::fs::PermissionsExt;
@@ -12,11 +17,376 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use cstrctl::runtime::controller::ctl::{self, ErrorKind, Reply, StatusReport, WireRequest};
+use cstrctl::runtime::controller::{ControllerSetup, LoopEnds, build_loop};
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{Daemon, EXE, HIL_TIME_SCALE, T_DESIRED_K, cannot_run, serial, write_json};
+use crate::support::{
+    Daemon, EXE, HIL_TIME_SCALE, T_DESIRED_K, beside, cannot_run, serial, write_json,
+};
+
+/// The control socket served in this process at `dir/control.sock`, in front of the daemon's
+/// loop, until dropped.
+struct InProcess {
+    socket: PathBuf,
+    /// A real-time loop at 1 kHz and its plant, as a pair of daemons would be: a turn.
+    _turn: crate::support::Turn,
+    stop: Arc<AtomicBool>,
+    loop_stop: Arc<AtomicBool>,
+    server_stop: Option<tokio::sync::oneshot::Sender<()>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl InProcess {
+    /// The controller of config fields `extra` (its `plant` this test's, its control socket
+    /// in `dir`): its loop on the OS clock and a socket of its own, a plant played by a thread
+    /// here (a sample every millisecond, 0.1 s of plant time each, near T^d), the records and
+    /// snapshots drained into the socket's board every 20 ms as the daemon does
+    /// (`ctl::Feed`), and `ctl::serve` on a tokio runtime of its own; once the board shows a
+    /// sample taken.
+    fn start(dir: &Path, extra: Value) -> InProcess {
+        use cstrctl::core::protocol::{self, Sample};
+        use cstrctl::runtime::os;
+        let turn = beside();
+        let plant = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let socket = dir.join("control.sock");
+        let mut c = json!({ "listen": "127.0.0.1:0", "plant": plant.local_addr().unwrap().to_string(),
+                            "control_socket": { "path": socket } });
+        for (k, v) in extra.as_object().unwrap() {
+            c[k] = v.clone();
+        }
+        let setup = ControllerSetup::parse("c.json", &c.to_string()).unwrap();
+        let cfg = setup.config().clone();
+        let udp = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        udp.set_nonblocking(true).unwrap();
+        let to = udp.local_addr().unwrap();
+        let core = setup.core(None, os::monotonic_now_ns());
+        let (rt_loop, ends) = build_loop(&setup, cstrctl::runtime::clock::OsClock, udp, None, core);
+        let LoopEnds { mut records, mut snapshots, operator, stop: loop_stop, .. } = ends;
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut threads = vec![std::thread::spawn(move || {
+            rt_loop.run();
+        })];
+        let plays = stop.clone();
+        threads.push(std::thread::spawn(move || {
+            let mut buf = [0u8; protocol::MAX_DATAGRAM];
+            let t0 = std::time::Instant::now();
+            let mut k = 0u64;
+            while !plays.load(Ordering::Relaxed) {
+                let s = Sample {
+                    seq: k,
+                    plant_time_s: k as f64 * 0.1,
+                    temperature_k: T_DESIRED_K + 0.3 * (k as f64 * 0.7).sin(),
+                    sent_unix_ns: os::realtime_now_unix_ns(),
+                };
+                let n = protocol::encode_sample(&s, None, &mut buf);
+                let _ = plant.send_to(&buf[..n], to);
+                k += 1;
+                // On the millisecond grid (a late thread catches up rather than drifts).
+                let due = Duration::from_millis(k);
+                if let Some(w) = due.checked_sub(t0.elapsed()) {
+                    std::thread::sleep(w);
+                }
+            }
+        }));
+        let (mut feed, board) = ctl::Feed::new();
+        let drains = stop.clone();
+        threads.push(std::thread::spawn(move || {
+            while !drains.load(Ordering::Relaxed) {
+                let now = os::monotonic_now_ns();
+                while let Ok(r) = records.pop() {
+                    feed.on_record(&r);
+                }
+                while let Ok(s) = snapshots.pop() {
+                    feed.on_snapshot(&s, now);
+                }
+                feed.publish(now);
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }));
+        let access = ctl::Access::of_this_process(None).unwrap();
+        let shared = Arc::new(ctl::Shared::new(&setup, operator, board, access));
+        let bound = ctl::bind(&cfg.control_socket, &socket).unwrap();
+        let max = cfg.control_socket.max_connections;
+        let (server_stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        threads.push(std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            rt.block_on(async move {
+                tokio::select! {
+                    _ = ctl::serve(bound, shared, max) => {}
+                    _ = stopped => {}
+                }
+            });
+        }));
+        let s = InProcess {
+            socket,
+            _turn: turn,
+            stop,
+            loop_stop,
+            server_stop: Some(server_stop),
+            threads,
+        };
+        s.wait_status("the first sample", |s| s.samples_ok > 0);
+        s
+    }
+
+    fn status(&self) -> StatusReport {
+        let r = call(&self.socket, &WireRequest::Status);
+        assert!(r.ok, "{r:?}");
+        *r.status.unwrap()
+    }
+
+    /// Wait (at most 30 s, a bound for a hang) until a status satisfies `ok`.
+    fn wait_status(&self, what: &str, ok: impl Fn(&StatusReport) -> bool) -> StatusReport {
+        let t0 = Instant::now();
+        loop {
+            if let Ok(r) = ctl::call(&self.socket, &WireRequest::Status, Duration::from_secs(5))
+                && let Some(s) = r.status
+                && ok(&s)
+            {
+                return *s;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "{what}: not within 30 s");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for InProcess {
+    fn drop(&mut self) {
+        let _ = self.server_stop.take().map(|s| s.send(()));
+        self.stop.store(true, Ordering::Relaxed);
+        self.loop_stop.store(true, Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Operator limits wider than the reactor can hold (the shipped 430..490 K lie inside what
+/// it can): the refusal of 600 K is the reactor's, with the range it can hold.
+fn wide_limits() -> Value {
+    json!({ "operator": { "setpoint_min_k": 351.0, "setpoint_max_k": 700.0 } })
+}
+
+/// `cstrctl ctl status` (the human screen and `--json`) as the socket's owner, on a socket of
+/// mode 0600 (no group configured).
+fn check_status(socket: &Path) {
+    let mode = std::fs::metadata(socket).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600, "no group configured: the owner only");
+    let o = ctl_cli(socket, &["status"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    for field in [
+        "mode ",
+        "T measured",
+        "T̂ ",
+        "ĉ ",
+        "U in force",
+        "β ",
+        "set point",
+        "T^d 460.91 K",
+        "filter ",
+        "deadlines ",
+        "samples ",
+        "alarms       none standing",
+        "recorder ",
+        " up ",
+    ] {
+        assert!(out.contains(field), "no {field:?} in:\n{out}");
+    }
+    assert!(!out.contains("NaN"), "{out}");
+    let o = ctl_cli(socket, &["--json", "status"]);
+    let r: Reply = serde_json::from_slice(&o.stdout).unwrap();
+    let s = r.status.unwrap();
+    assert!(r.ok && s.samples_ok > 0 && s.temperature_hat_k.is_some(), "{s:?}");
+    assert_eq!(s.setpoint.target_k, T_DESIRED_K);
+    assert_eq!((s.mode.as_str(), s.operator_commands_applied), ("auto", 0));
+    assert!(!s.tripped && s.alarms.is_empty(), "{s:?}");
+}
+
+/// A set point the reactor cannot hold, a manual U out of bounds, malformed lines and an
+/// oversize one: each answered with the reason, nothing changed.
+fn check_refusals(socket: &Path) {
+    let o = ctl_cli(socket, &["setpoint", "600"]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{err}");
+    assert!(err.contains("no steady state at 600 K") && err.contains("can be held"), "{err}");
+    assert!(err.contains("set points from 4") && err.contains(" to 5"), "the range: {err}");
+    let o = ctl_cli(socket, &["manual", "0.01"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).1.contains("outside the bounds of U"), "{}", text(&o).1);
+
+    // Malformed: one reply naming what is wrong, and the connection stays usable.
+    let mut c = UnixStream::connect(socket).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut lines = std::io::BufReader::new(c.try_clone().unwrap());
+    let mut reply = |c: &mut UnixStream, line: &[u8]| -> Reply {
+        c.write_all(line).unwrap();
+        let mut t = String::new();
+        std::io::BufRead::read_line(&mut lines, &mut t).unwrap();
+        serde_json::from_str(&t).unwrap_or_else(|e| panic!("{e}: {t:?}"))
+    };
+    for bad in [
+        &b"status\n"[..],
+        b"{\"cmd\":\"setpoint\"}\n",
+        b"{\"cmd\":\"setpoint\",\"temperature_k\":\"hot\"}\n",
+        b"{\"cmd\":\"manual\",\"u_cal_cm2_s_k\":1e-4,\"also\":1}\n",
+        b"\xff\n",
+    ] {
+        let r = reply(&mut c, bad);
+        assert_eq!(r.error, Some(ErrorKind::Malformed), "{r:?}");
+        assert!(r.message.unwrap().contains("nothing changed"));
+    }
+    assert!(reply(&mut c, b"{\"cmd\":\"status\"}\n").ok);
+    // Oversize: refused and the connection closed.
+    let mut big = vec![b' '; ctl::MAX_REQUEST_BYTES + 10];
+    big.push(b'\n');
+    let r = reply(&mut c, &big);
+    assert_eq!(r.error, Some(ErrorKind::Oversize), "{r:?}");
+    let mut rest = Vec::new();
+    let _ = c.read_to_end(&mut rest);
+    assert!(rest.is_empty(), "closed after an oversize request");
+}
+
+#[test]
+fn in_process_status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let served = InProcess::start(dir.path(), wide_limits());
+    check_status(&served.socket);
+    check_refusals(&served.socket);
+    let s = served.status();
+    assert_eq!((s.operator_commands_applied, s.setpoint.target_k), (0, T_DESIRED_K), "{s:?}");
+    assert_eq!(s.mode, "auto");
+}
+
+#[test]
+fn in_process_a_set_point_and_manual_then_auto_are_applied_and_confirmed() {
+    let dir = tempfile::tempdir().unwrap();
+    let served = InProcess::start(dir.path(), json!({}));
+    let r =
+        call(&served.socket, &WireRequest::Setpoint { temperature_k: 450.0, ramp_k_per_min: None });
+    assert!(r.ok, "{r:?}");
+    assert!(
+        r.before.as_deref().unwrap().contains("460.91")
+            && r.after.as_deref().unwrap().contains("450"),
+        "{r:?}"
+    );
+    assert!(r.id == Some(1) && r.message.as_deref().unwrap().contains(" → "), "{r:?}");
+    let s = served.status();
+    assert_eq!((s.setpoint.target_k, s.setpoint.current_k), (450.0, 450.0), "{s:?}");
+    assert_eq!(s.operator_commands_applied, 1);
+    // A ramp (in plant time: 0.06 K/min is 0.1 K per second of wall at ×100): the target
+    // at once, the set point on its way.
+    let ramp = WireRequest::Setpoint { temperature_k: 455.0, ramp_k_per_min: Some(0.06) };
+    let r = call(&served.socket, &ramp);
+    assert!(r.ok && r.after.as_deref().unwrap().contains("ramping to 455 K"), "{r:?}");
+    let s = served.status();
+    assert_eq!(s.setpoint.target_k, 455.0, "{s:?}");
+    assert!(s.setpoint.current_k >= 450.0 && s.setpoint.current_k < 455.0, "{s:?}");
+    // Manual, then auto, each confirmed by the loop, before and after in words.
+    let u_manual = 7e-4;
+    let r = call(&served.socket, &WireRequest::Manual { u_cal_cm2_s_k: u_manual });
+    assert!(r.ok, "{r:?}");
+    let s = served.wait_status("manual U in force", |s| s.mode == "manual");
+    assert_eq!(s.u_cal_cm2_s_k, Some(u_manual), "{s:?}");
+    let r = call(&served.socket, &WireRequest::Auto);
+    assert!(r.ok, "{r:?}");
+    assert!(
+        r.before.as_deref().unwrap().contains("manual")
+            && r.after.as_deref().unwrap().contains("auto"),
+        "{r:?}"
+    );
+    let s = served.status();
+    assert_eq!((s.mode.as_str(), s.operator_commands_applied, s.last_applied_id), ("auto", 4, 4));
+}
+
+#[test]
+fn in_process_hil_sends_a_schedule_through_the_socket_at_the_plant_time() {
+    use cstrctl::core::operator::Request;
+    let dir = tempfile::tempdir().unwrap();
+    let served = InProcess::start(dir.path(), json!({}));
+    let now = served.status().plant_time_s.unwrap();
+    let schedule = [
+        (now + 10.0, Request::Setpoint { temperature_k: 455.0, ramp_k_per_min: Some(30.0) }),
+        (now + 20.0, Request::Manual { u_cal_cm2_s_k: 2e-3 }),
+    ];
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let sent = cstrctl::hil::send_schedule(&served.socket, &schedule, &stop);
+    check_schedule(&sent, &schedule);
+}
+
+/// What `hil::send_schedule` sent for `schedule`: each request once the plant's time had
+/// reached it (polled every 20 ms of wall time; a loaded host may add more, never less); the
+/// set point passed validation, the manual U outside the bounds was refused with the reason.
+fn check_schedule(
+    sent: &[cstrctl::hil::SentCommand],
+    schedule: &[(f64, cstrctl::core::operator::Request)],
+) {
+    assert_eq!(sent.len(), 2, "{sent:?}");
+    for (s, (at, req)) in sent.iter().zip(schedule) {
+        assert_eq!(s.request, WireRequest::from(*req));
+        assert!(s.at_s == *at && s.sent_at_plant_s >= *at, "{s:?}");
+    }
+    // Applied, or queued for a loop that does not apply it yet.
+    let r = &sent[0].reply;
+    assert!(r.ok || r.error == Some(ErrorKind::NotConfirmed), "{r:?}");
+    let r = &sent[1].reply;
+    assert_eq!(r.error, Some(ErrorKind::Refused), "{r:?}");
+    assert!(r.message.as_deref().unwrap().contains("outside the bounds of U"), "{r:?}");
+}
+
+/// A client run as nobody against `socket` (in `dir`, whose binary it can reach): refused
+/// first by the socket's mode (0600), then, with the file opened to all by hand, by the peer
+/// check. None when not root (said, or a failure on CI).
+fn check_a_peer_of_another_uid_is_refused(dir: &Path, socket: &Path) -> Option<()> {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0
+        && cannot_run(
+            "ctl::a_peer_of_another_uid_is_refused",
+            "needs root (to run a client as nobody)",
+        )
+    {
+        return None;
+    }
+    let exe = dir.join("cstrctl");
+    std::fs::copy(EXE, &exe).unwrap();
+    let as_nobody = || {
+        Command::new("setpriv")
+            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
+            .arg(&exe)
+            .args(["ctl", "--socket", socket.to_str().unwrap(), "status"])
+            .output()
+            .unwrap()
+    };
+    let o = as_nobody();
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32), "{out}{err}");
+    assert!(err.contains("permission denied") && err.contains("control_socket.group"), "{err}");
+    std::fs::set_permissions(socket, std::fs::Permissions::from_mode(0o666)).unwrap();
+    let o = as_nobody();
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{out}{err}");
+    assert!(err.contains("uid 65534") && err.contains("may not use the control socket"), "{err}");
+    assert!(out.is_empty(), "no status for a refused peer: {out}");
+    Some(())
+}
+
+#[test]
+fn in_process_a_peer_of_another_uid_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let served = InProcess::start(d, json!({}));
+    let _ = check_a_peer_of_another_uid_is_refused(d, &served.socket);
+}
+
+// ---------------------------------------------------------------------------------------
+// Against real daemons (the full tier).
 
 /// A plant and its controller in `dir`, the controller serving `dir/control.sock`.
 struct Pair {
@@ -107,87 +477,13 @@ fn text(o: &Output) -> (String, String) {
 }
 
 #[test]
+#[ignore = "full tier: the in-process test's requests against real daemons, with their journal"]
 fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
-    // Operator limits wider than the reactor can hold (the shipped 430..490 K lie inside what
-    // it can): the refusal below is the reactor's, with the range it can hold.
-    let limits = json!({ "operator": { "setpoint_min_k": 351.0, "setpoint_max_k": 700.0 } });
-    let pair = Pair::start(dir.path(), limits);
-    let mode = std::fs::metadata(&pair.socket).unwrap().permissions().mode() & 0o777;
-    assert_eq!(mode, 0o600, "no group configured: the owner only");
-
-    let o = ctl_cli(&pair.socket, &["status"]);
-    let (out, err) = text(&o);
-    assert!(o.status.success(), "{out}{err}");
-    for field in [
-        "mode ",
-        "T measured",
-        "T̂ ",
-        "ĉ ",
-        "U in force",
-        "β ",
-        "set point",
-        "T^d 460.91 K",
-        "filter ",
-        "deadlines ",
-        "samples ",
-        "alarms       none standing",
-        "recorder ",
-        " up ",
-    ] {
-        assert!(out.contains(field), "no {field:?} in:\n{out}");
-    }
-    assert!(!out.contains("NaN"), "{out}");
-    let o = ctl_cli(&pair.socket, &["--json", "status"]);
-    let r: Reply = serde_json::from_slice(&o.stdout).unwrap();
-    let s = r.status.unwrap();
-    assert!(r.ok && s.samples_ok > 0 && s.temperature_hat_k.is_some(), "{s:?}");
-    assert_eq!(s.setpoint.target_k, T_DESIRED_K);
-    assert_eq!((s.mode.as_str(), s.operator_commands_applied), ("auto", 0));
-    assert!(!s.tripped && s.alarms.is_empty(), "{s:?}");
-
-    // A set point the reactor cannot hold: refused with the reason and the range it can.
-    let o = ctl_cli(&pair.socket, &["setpoint", "600"]);
-    let (_, err) = text(&o);
-    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{err}");
-    assert!(err.contains("no steady state at 600 K") && err.contains("can be held"), "{err}");
-    assert!(err.contains("set points from 4") && err.contains(" to 5"), "the range: {err}");
-    let o = ctl_cli(&pair.socket, &["manual", "0.01"]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(text(&o).1.contains("outside the bounds of U"), "{}", text(&o).1);
-
-    // Malformed: one reply naming what is wrong, and the connection stays usable.
-    let mut c = UnixStream::connect(&pair.socket).unwrap();
-    c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    let mut lines = std::io::BufReader::new(c.try_clone().unwrap());
-    let mut reply = |c: &mut UnixStream, line: &[u8]| -> Reply {
-        c.write_all(line).unwrap();
-        let mut t = String::new();
-        std::io::BufRead::read_line(&mut lines, &mut t).unwrap();
-        serde_json::from_str(&t).unwrap_or_else(|e| panic!("{e}: {t:?}"))
-    };
-    for bad in [
-        &b"status\n"[..],
-        b"{\"cmd\":\"setpoint\"}\n",
-        b"{\"cmd\":\"setpoint\",\"temperature_k\":\"hot\"}\n",
-        b"{\"cmd\":\"manual\",\"u_cal_cm2_s_k\":1e-4,\"also\":1}\n",
-        b"\xff\n",
-    ] {
-        let r = reply(&mut c, bad);
-        assert_eq!(r.error, Some(ErrorKind::Malformed), "{r:?}");
-        assert!(r.message.unwrap().contains("nothing changed"));
-    }
-    assert!(reply(&mut c, b"{\"cmd\":\"status\"}\n").ok);
-    // Oversize: refused and the connection closed.
-    let mut big = vec![b' '; ctl::MAX_REQUEST_BYTES + 10];
-    big.push(b'\n');
-    let r = reply(&mut c, &big);
-    assert_eq!(r.error, Some(ErrorKind::Oversize), "{r:?}");
-    let mut rest = Vec::new();
-    let _ = c.read_to_end(&mut rest);
-    assert!(rest.is_empty(), "closed after an oversize request");
-
+    let pair = Pair::start(dir.path(), wide_limits());
+    check_status(&pair.socket);
+    check_refusals(&pair.socket);
     let s = pair.status();
     assert_eq!((s.operator_commands_applied, s.setpoint.target_k), (0, T_DESIRED_K), "{s:?}");
     assert_eq!(s.mode, "auto");
@@ -203,44 +499,16 @@ fn status_works_for_the_owner_and_bad_requests_are_answered_and_change_nothing()
 }
 
 #[test]
+#[ignore = "full tier: the in-process test's peer against a real daemon, with its journal"]
 fn a_peer_of_another_uid_is_refused() {
-    // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0
-        && cannot_run(
-            "ctl::a_peer_of_another_uid_is_refused",
-            "needs root (to run a client as nobody)",
-        )
-    {
-        return;
-    }
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o755)).unwrap();
-    // The client as nobody needs a binary it can reach.
-    let exe = d.join("cstrctl");
-    std::fs::copy(EXE, &exe).unwrap();
     let pair = Pair::start(d, json!({}));
-    let as_nobody = || {
-        Command::new("setpriv")
-            .args(["--reuid=65534", "--regid=65534", "--clear-groups"])
-            .arg(&exe)
-            .args(["ctl", "--socket", pair.socket.to_str().unwrap(), "status"])
-            .output()
-            .unwrap()
-    };
-    // First line: the socket's mode (0600) keeps others out.
-    let o = as_nobody();
-    let (out, err) = text(&o);
-    assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32), "{out}{err}");
-    assert!(err.contains("permission denied") && err.contains("control_socket.group"), "{err}");
-    // Second line: with the file opened to all by hand, the peer check still refuses.
-    std::fs::set_permissions(&pair.socket, std::fs::Permissions::from_mode(0o666)).unwrap();
-    let o = as_nobody();
-    let (out, err) = text(&o);
-    assert_eq!(o.status.code(), Some(ctl::EXIT_REFUSED as i32), "{out}{err}");
-    assert!(err.contains("uid 65534") && err.contains("may not use the control socket"), "{err}");
-    assert!(out.is_empty(), "no status for a refused peer: {out}");
+    if check_a_peer_of_another_uid_is_refused(d, &pair.socket).is_none() {
+        return;
+    }
     let log = pair.stop();
     assert!(
         log.lines().any(|l| l.contains("WARN")
@@ -251,6 +519,7 @@ fn a_peer_of_another_uid_is_refused() {
 }
 
 #[test]
+#[ignore = "full tier: 5000 status requests in 5 s beside the daemons' loop"]
 fn a_flood_of_status_and_a_client_that_never_reads_leave_the_loop_running_without_allocating() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
@@ -311,8 +580,9 @@ fn a_flood_of_status_and_a_client_that_never_reads_leave_the_loop_running_withou
 }
 
 #[test]
+#[ignore = "full tier: the plant follows a step of the set point, 9 s"]
 fn a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let pair = Pair::start(dir.path(), json!({}));
     // Settle at the design point, then step to 450 K: T^d changes and the plant follows.
@@ -366,9 +636,10 @@ fn a_set_point_moves_the_plant_and_manual_then_auto_is_bumpless() {
 }
 
 #[test]
+#[ignore = "full tier: the in-process test's schedule against real daemons"]
 fn hil_sends_a_schedule_through_the_socket_at_the_plant_time() {
     use cstrctl::core::operator::Request;
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let pair = Pair::start(dir.path(), json!({}));
     let now = pair.status().plant_time_s.unwrap();
@@ -379,18 +650,5 @@ fn hil_sends_a_schedule_through_the_socket_at_the_plant_time() {
     let stop = std::sync::atomic::AtomicBool::new(false);
     let sent = cstrctl::hil::send_schedule(&pair.socket, &schedule, &stop);
     pair.stop();
-    assert_eq!(sent.len(), 2, "{sent:?}");
-    for (s, (at, req)) in sent.iter().zip(&schedule) {
-        assert_eq!(s.request, WireRequest::from(*req));
-        // Sent once the plant's time had reached it (polled every 20 ms of wall time: at ×25,
-        // half a plant second; a loaded host may add more, never less).
-        assert!(s.at_s == *at && s.sent_at_plant_s >= *at, "{s:?}");
-    }
-    // The set point passed validation (applied, or queued for a loop that does not apply it
-    // yet); the manual U outside the bounds was refused with the reason.
-    let r = &sent[0].reply;
-    assert!(r.ok || r.error == Some(ErrorKind::NotConfirmed), "{r:?}");
-    let r = &sent[1].reply;
-    assert_eq!(r.error, Some(ErrorKind::Refused), "{r:?}");
-    assert!(r.message.as_deref().unwrap().contains("outside the bounds of U"), "{r:?}");
+    check_schedule(&sent, &schedule);
 }
