@@ -19,7 +19,9 @@ use std::time::{Duration, Instant};
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{Daemon, HIL_TIME_SCALE, cannot_run, serial, write_json};
+use crate::support::{
+    Daemon, HIL_TIME_SCALE, beside, cannot_run, serial, shipped_filter, write_json,
+};
 
 /// A plant and its controller in `dir`, the controller's HTTP endpoint on a free loopback
 /// port.
@@ -46,7 +48,8 @@ impl Pair {
         let ctrl_cfg = write_json(
             &dir.join("controller.json"),
             &json!({ "listen": "fd:3", "plant": plant_addr.to_string(), "stats_interval_s": 1,
-                     "stats_path": dir.join("stats.json"), "http": h }),
+                     "stats_path": dir.join("stats.json"), "http": h,
+                     "telemetry_path": dir.join("telemetry.csv"), "filter": shipped_filter() }),
         );
         let log = dir.join("controller.log");
         let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &log);
@@ -58,10 +61,6 @@ impl Pair {
             addr.parse().ok()
         });
         Pair { ctrl, plant, http, dir: dir.to_path_buf() }
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(self.dir.join("controller.log")).unwrap_or_default()
     }
 
     /// `/trend/data`: the ring and the status.
@@ -170,75 +169,141 @@ fn num(attrs: &HashMap<String, String>, name: &str) -> f64 {
 /// How far T̂ may be from the plant's true T at the same sample, K: about ten times the
 /// shipped estimator's median RMS error under error model I (0.359 K over 50–500 s,
 /// docs/PERFORMANCE.md), so that a page showing the wrong series fails and the filter's own
-/// error does not.
+/// error does not. (The controller runs the shipped filter for it: the paper's, P faded,
+/// stays kelvins off after a host stall upset the plant, and failed this now and then.)
 const ESTIMATE_NEAR_K: f64 = 3.0;
 
-#[test]
-fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
+/// The browser, and the pair of daemons in `dir` past the filter's first 50 s of plant time
+/// (2 s of wall at ×25), where its error is the transient's, not the estimator's; None (said,
+/// or failed on CI) without a browser.
+fn browser_and_pair(dir: &Path) -> Option<(PathBuf, Pair)> {
     let Some(browser) = chromium() else {
         if cannot_run("trend_page", "no chromium on PATH (apt-get install chromium)") {
-            return;
+            return None;
         }
         unreachable!()
     };
-    let _s = serial();
-    let dir = tempfile::tempdir().unwrap();
-    let pair = Pair::start(dir.path(), json!({}));
-    // Past the filter's first 50 s of plant time (2 s of wall at ×25), where its error is
-    // the transient's, not the estimator's.
+    let pair = Pair::start(dir, json!({}));
     wait_for("50 s of plant time on the page", Duration::from_secs(60), || {
         let d = pair.data();
         (d["status"]["plant_time_s"].as_f64()? > 50.0).then_some(())
     });
+    Some((browser, pair))
+}
+
+/// What a read of the page must show after `events` events: it took them (one reset, then
+/// updates), the set point, the last measured point a temperature the plant sent (its record,
+/// exactly: the values go through JSON and JavaScript as shortest round-trip decimals), the
+/// last T̂ one the controller computed (its telemetry, exactly), and U within the shipped
+/// bounds. The row of the plant's record it showed.
+fn check_read(
+    read: &HashMap<String, String>,
+    events: f64,
+    record: &[cstrctl::runtime::plant::RecordRow],
+    telemetry: &[cstrctl::runtime::controller::stats::TelemetryRow<'static>],
+    log: &str,
+) -> usize {
+    assert_eq!(read["state"], "done", "the page took its events: {read:?}\n{log}");
+    assert_eq!(read["resets"], "1", "one reset, then updates: {read:?}");
+    assert!(num(read, "updates") >= events, "{read:?}");
+    assert!(num(read, "last-setpoint") == crate::support::T_DESIRED_K, "{read:?}");
+    let t = num(read, "last-t");
+    let i = record
+        .iter()
+        .rposition(|r| r.measured_temperature_k == t)
+        .unwrap_or_else(|| panic!("the page's last T {t} K is no sample the plant sent"));
+    let t_hat = num(read, "last-t-hat");
+    assert!(
+        telemetry.iter().any(|r| r.temperature_hat_k == Some(t_hat)),
+        "the page's last T̂ {t_hat} K is no estimate the controller made"
+    );
+    let u = num(read, "last-u");
+    assert!((0.0..=0.0015).contains(&u), "U within the shipped bounds: {u}");
+    i
+}
+
+/// The loop held the set point when the page was read: auto, and T̂ near the plant's true
+/// temperature at the sample the page showed last (`row` of its record).
+fn check_control(
+    read: &HashMap<String, String>,
+    record: &[cstrctl::runtime::plant::RecordRow],
+    row: usize,
+) {
+    assert_eq!(read["mode"], "auto", "{read:?}");
+    let t_hat = num(read, "last-t-hat");
+    let truth = record[row].temperature_k;
+    assert!(
+        (t_hat - truth).abs() < ESTIMATE_NEAR_K,
+        "T̂ {t_hat} K on the page, the plant's T {truth} K at that sample (t = {} s)",
+        record[row].t_s
+    );
+}
+
+/// The plant's record and the controller's telemetry, once both daemons stopped; and their
+/// stats and the controller's log.
+fn stop_and_read(
+    pair: Pair,
+) -> (
+    Vec<cstrctl::runtime::plant::RecordRow>,
+    Vec<cstrctl::runtime::controller::stats::TelemetryRow<'static>>,
+    Value,
+    String,
+) {
+    let dir = pair.dir.clone();
+    let (stats, log) = pair.stop();
+    let record = cstrctl::runtime::plant::read_record(&dir.join("plant.csv")).unwrap();
+    let telemetry =
+        cstrctl::runtime::controller::stats::read_telemetry(&dir.join("telemetry.csv")).unwrap();
+    (record, telemetry, stats, log)
+}
+
+/// The fast tier's Chromium read: the page, opened once in a real browser, takes its events
+/// and shows what the plant and the controller did. (Whether the loop held the set point
+/// meanwhile is the full tier's test below and the HIL tests': a host loaded past what the
+/// loop can bear sends it fail-safe, rightly, and the page then shows that.)
+#[test]
+fn the_page_in_a_browser_shows_the_plant_and_the_estimate() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let Some((browser, pair)) = browser_and_pair(dir.path()) else { return };
+    let url = format!("http://{}/trend?events=5", pair.http);
+    let profile = tempfile::tempdir().unwrap();
+    let read = dom_read(&browser, &url, profile.path());
+    let (record, telemetry, stats, log) = stop_and_read(pair);
+    check_read(&read, 5.0, &record, &telemetry, &log);
+    assert!(["auto", "fail-safe"].contains(&read["mode"].as_str()), "{read:?}");
+    assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
+}
+
+/// Two reads seconds apart: the values move with the plant, and the loop held the set point.
+#[test]
+#[ignore = "full tier: two browser reads of a running pair, 15 s"]
+fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
+    let _s = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let Some((browser, pair)) = browser_and_pair(dir.path()) else { return };
     let url = format!("http://{}/trend?events=10", pair.http);
     let profile = tempfile::tempdir().unwrap();
     let first = dom_read(&browser, &url, profile.path());
     std::thread::sleep(Duration::from_secs(3));
     let second = dom_read(&browser, &url, profile.path());
-    let record = cstrctl::runtime::plant::read_record(&pair.dir.join("plant.csv")).unwrap();
-    let log = pair.log();
-    let (stats, _) = pair.stop();
-
-    for read in [&first, &second] {
-        assert_eq!(read["state"], "done", "the page took its events: {read:?}\n{log}");
-        assert_eq!(read["resets"], "1", "one reset, then updates: {read:?}");
-        assert!(num(read, "updates") >= 10.0, "{read:?}");
-        assert_eq!(read["mode"], "auto", "{read:?}");
-        assert!(num(read, "last-setpoint") == crate::support::T_DESIRED_K, "{read:?}");
-    }
+    let (record, telemetry, stats, log) = stop_and_read(pair);
+    let a = check_read(&first, 10.0, &record, &telemetry, &log);
+    let b = check_read(&second, 10.0, &record, &telemetry, &log);
+    check_control(&first, &record, a);
+    check_control(&second, &record, b);
     assert!(num(&second, "points") > num(&first, "points"), "more points: {first:?} {second:?}");
     assert!(num(&second, "last-time") > num(&first, "last-time"), "{first:?} {second:?}");
-    // The last measured point is a temperature the plant sent (its record, exactly: the
-    // values go through JSON and JavaScript as shortest round-trip decimals), a later one in
-    // the second read; and T̂ is near the plant's true temperature at that sample.
-    let row_of = |read: &HashMap<String, String>| {
-        let t = num(read, "last-t");
-        let i = record
-            .iter()
-            .rposition(|r| r.measured_temperature_k == t)
-            .unwrap_or_else(|| panic!("the page's last T {t} K is no sample the plant sent"));
-        let t_hat = num(read, "last-t-hat");
-        let truth = record[i].temperature_k;
-        assert!(
-            (t_hat - truth).abs() < ESTIMATE_NEAR_K,
-            "T̂ {t_hat} K on the page, the plant's T {truth} K at that sample (t = {} s)",
-            record[i].t_s
-        );
-        i
-    };
-    let (a, b) = (row_of(&first), row_of(&second));
+    // The second read's last sample is a later one.
     assert!(b > a, "the second read's last sample is later: rows {a} and {b}");
     assert_ne!(first["last-t"], second["last-t"]);
-    for read in [&first, &second] {
-        let u = num(read, "last-u");
-        assert!((0.0..=0.0015).contains(&u), "U within the shipped bounds: {u}");
-    }
     assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
 }
 
 #[test]
+#[ignore = "full tier: 200 s of plant time beside twelve clients that never read, 10 s"]
 fn beside_clients_that_never_read_their_events_the_loop_keeps_ticking_and_serving() {
-    let _s = serial();
+    let _s = beside();
     let dir = tempfile::tempdir().unwrap();
     let pair = Pair::start(dir.path(), json!({ "max_connections": 16 }));
     wait_for("points in the ring", Duration::from_secs(30), || {
