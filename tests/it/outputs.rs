@@ -8,12 +8,19 @@ use std::time::{Duration, Instant};
 use crate::support::{EXE, repo};
 use serde_json::{Value, json};
 
-/// A shipped config with its sockets moved off 9100/9101 (the tests run beside other users of
-/// those ports: its own to a free port, its peer to the discard port) and `extra` set.
+/// A shipped config with only its addresses rewritten (the tests run beside a running
+/// installation, which holds the shipped ones): its UDP socket and its HTTP endpoint on ports
+/// of the kernel's choosing, its peer the discard port; and `extra` set. (The controller's
+/// control socket is off: the shipped config leaves its path to $RUNTIME_DIRECTORY, which a
+/// test never has, `support::Turn`.)
 fn shipped(name: &str, dir: &Path, extra: Value) -> std::path::PathBuf {
     let text = std::fs::read_to_string(repo().join("config").join(name)).unwrap();
     let mut v: Value = serde_json::from_str(&text).unwrap();
     v["listen"] = json!("127.0.0.1:0");
+    let peer = if v.get("plant").is_some() { "plant" } else { "controller" };
+    v[peer] = json!("127.0.0.1:9");
+    assert!(v["http"]["listen"].is_string(), "{name}: the shipped endpoint moved: {v}");
+    v["http"]["listen"] = json!("127.0.0.1:0");
     for (k, x) in extra.as_object().unwrap() {
         v[k] = x.clone();
     }
@@ -24,14 +31,10 @@ fn shipped(name: &str, dir: &Path, extra: Value) -> std::path::PathBuf {
 
 #[test]
 fn the_shipped_configs_write_under_out_in_the_working_directory() {
-    let _serial = crate::support::serial();
+    let _turn = crate::support::beside();
     let cwd = tempfile::tempdir().unwrap();
     let etc = tempfile::tempdir().unwrap();
-    let plant = shipped(
-        "plant.json",
-        etc.path(),
-        json!({ "controller": "127.0.0.1:9", "duration_s": 2, "time_scale": 10 }),
-    );
+    let plant = shipped("plant.json", etc.path(), json!({ "duration_s": 2, "time_scale": 10 }));
     let out = Command::new(EXE)
         .args(["plant", "--config", plant.to_str().unwrap()])
         .current_dir(cwd.path())
@@ -41,11 +44,7 @@ fn the_shipped_configs_write_under_out_in_the_working_directory() {
     for f in ["out/plant.csv", "out/plant-summary.json"] {
         assert!(cwd.path().join(f).is_file(), "the plant did not write {f}");
     }
-    let ctl = shipped(
-        "controller.json",
-        etc.path(),
-        json!({ "plant": "127.0.0.1:9", "log": { "target": "stderr" } }),
-    );
+    let ctl = shipped("controller.json", etc.path(), json!({ "log": { "target": "stderr" } }));
     let mut child = Command::new(EXE)
         .args(["controller", "--config", ctl.to_str().unwrap()])
         .current_dir(cwd.path())
