@@ -552,8 +552,10 @@ fn flood(
     let start = Instant::now();
     let mut n = 0u64;
     // Steady, not bursty: at most 256 datagrams per wake-up (a descheduled flooder does not
-    // catch up with one burst of thousands), and none after `span` plus 10 %.
-    while n < count && start.elapsed() < span.mul_f64(1.1) {
+    // catch up with one burst of thousands), and none after 2.5 `span`s: a flooder starved by
+    // a loaded host (a third of a CPU at load 23, 65,000 sent in `span` + 10 %) floods for
+    // longer rather than less, still within the run.
+    while n < count && start.elapsed() < span.mul_f64(2.5) {
         if stop.load(Ordering::Relaxed) {
             break;
         }
@@ -582,7 +584,7 @@ fn flood(
 }
 
 /// The plant's run of `DURATION_S` at HIL_TIME_SCALE, flooded from `FLOOD_FROM_S` for 3 s of
-/// wall time (75 s of plant time).
+/// wall time (75 s of plant time; up to 7.5 s, 187 s, if the flooder is starved: `flood`).
 const DURATION_S: f64 = 300.0;
 const FLOOD_FROM_S: f64 = 100.0;
 
