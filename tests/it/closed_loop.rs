@@ -1,8 +1,10 @@
 //! Faults and fail-safes of the whole loop, in simulated time: the plant's and the
 //! controller's cores on the in-memory closed loop (`cstrctl::runtime::closed_loop`), configured as
-//! `cstrctl hil` configures the two processes. The real-process versions in tests/it/hil.rs
-//! assert what wall-clock timing allows (bounds, "at least"); here every count is exact,
-//! derived from the spec, and a run takes milliseconds.
+//! `cstrctl hil` configures the two processes. The real-process smoke tests in tests/it/hil.rs
+//! (everything wired in one run, one SIGSTOP) assert what wall-clock timing allows (bounds,
+//! "at least"); here every count is exact, derived from the spec, and a run takes
+//! milliseconds. (These tests had real-process twins in hil.rs until issue 31, each of whose
+//! checks is here.)
 
 use crate::support::key;
 use cstrctl::core::control::ControlMode;
@@ -120,14 +122,13 @@ fn twenty_percent_loss_with_duplicates_reordering_and_delay_converges_and_is_rep
     assert!(!same(run(&other).ticks(), pair.ticks()));
 }
 
-/// A controller with a 20 ms period and a 15 ms deadline (as in tests/it/hil.rs), and a ×100
-/// plant for `duration_s`.
 /// The pair of `p` and `c`'s cores (unkeyed, started at 0) on `spec`.
 fn pair_of(p: &PlantConfig, c: &ControllerConfig, spec: PairSpec) -> Pair {
     let core = ControllerSetup::new("c.json", c.clone()).unwrap().core(None, 0);
     Pair::new(p.core(None, 0), core, spec).unwrap()
 }
 
+/// A controller with a 20 ms period and a 15 ms deadline, and a ×100 plant for `duration_s`.
 fn slow_controller(duration_s: f64) -> (PlantConfig, ControllerConfig) {
     let plant =
         PlantConfig { time_scale: 100.0, duration_s: Some(duration_s), ..PlantConfig::default() };
@@ -286,8 +287,9 @@ fn no_samples_for_the_timeout_goes_fail_safe_and_the_plant_cools_until_they_retu
     assert!(err <= 1.0, "final error {err} K");
 }
 
-/// As tests/it/hil.rs's killed controller, with the outage exact: the controller is gone from
-/// 3.0 to 3.1 s of wall time (300 to 310 s of plant time), the plant's timeout is 50 ms.
+/// A controller killed and restarted (the real-process test of hil.rs until issue 31, with the
+/// outage exact): the controller is gone from 3.0 to 3.1 s of wall time (300 to 310 s of
+/// plant time), the plant's timeout is 50 ms.
 #[test]
 fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_control() {
     let (mut p, c) = hil_configs(700.0, Faults::default());

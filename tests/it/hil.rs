@@ -300,8 +300,8 @@ fn a_controller_stopped_by_sigstop_is_counted_caught_up_and_heard_as_the_plants_
     let d = dir.path();
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
-    // The plant's fail-safe U is U^d, not maximum cooling (which, held long, quenches the
-    // reactor: closed_loop.rs, the killed controller): the stop is tested, not a quench.
+    // The plant's fail-safe U is U^d, not maximum cooling (which, held for tens of seconds of
+    // plant time, quenches the reactor past re-ignition): the stop is tested, not a quench.
     let plant_cfg = json!({
         "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": HIL_TIME_SCALE,
         "duration_s": 200, "command_timeout_ms": 200, "fail_safe_u_cal_cm2_s_k": 5e-4,

@@ -383,11 +383,12 @@ fn a_plant_restart_starts_a_new_session_as_the_first_one_started() {
     }
 }
 
-/// The configs of the real-process stop test this replaces (tests/it/README.md, "What moved"):
+/// The configs of the real-process stop test this replaces (stall_v2.rs, until issue 31):
 /// `cstrctl hil`'s plant and controller at ×5 (a sample and a tick every 20 ms of wall time),
 /// both on version 2, the plant's command timeout 200 ms, its fail-safe U = U^d (5e-4: the
 /// maximum cooling held for tens of seconds of plant time quenches the reactor past
-/// re-ignition, see closed_loop.rs's killed controller), the shipped filter.
+/// re-ignition: from T^d it crosses the unstable 414 K steady state after about 40 s), the
+/// shipped filter.
 fn stop_configs() -> (PlantConfig, ControllerConfig) {
     let shipped = crate::support::repo_file("config/controller.json");
     let shipped = ControllerSetup::load(&shipped).unwrap().into_config();

@@ -66,7 +66,7 @@ pub fn beside() -> Turn {
 /// At most this many `beside` tests at once.
 const BESIDE: usize = 2;
 
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Turns {
     serial: bool,
     beside: usize,
@@ -94,8 +94,7 @@ impl Turn {
             "RUNTIME_DIRECTORY is set: the daemons these tests start would serve their control \
              sockets there (a running installation's path); run the tests without it"
         );
-        let lock = || TURNS.lock().unwrap_or_else(|e| e.into_inner());
-        let mut t = lock();
+        let mut t = TURNS.lock().unwrap_or_else(|e| e.into_inner());
         if serial {
             t.waiting += 1;
             while t.serial || t.beside > 0 {
