@@ -457,6 +457,11 @@ impl Subscription {
         !self.first.is_empty()
     }
 
+    /// The bytes of the reset still to come.
+    pub fn reset_bytes(&self) -> u64 {
+        self.first.iter().map(|b| b.len() as u64).sum()
+    }
+
     /// The next bytes for the client: its reset first, then every frame; a keepalive comment
     /// when none came for the keepalive time.
     pub async fn next(&mut self) -> Next {
@@ -718,6 +723,122 @@ mod tests {
         let mut again = t.subscribe(KEEPALIVE);
         let first = reset(&mut again).await;
         assert!(first.contains(&format!("[{},", 10 + CHANNEL as i64 + 9)));
+    }
+
+    /// The ring and the reset as they were before issue 34 (831b5a0's `Ring::push`,
+    /// `frame_json` and `reset_of`, verbatim but for their names): one copy of the whole
+    /// ring's JSON per reset. The reference the shared blocks must equal byte for byte.
+    mod before_issue_34 {
+        use super::super::{CAPACITY, COLUMNS, Point, WINDOW_NS};
+        use std::collections::VecDeque;
+
+        pub fn push(points: &mut VecDeque<Point>, p: Point) {
+            if points.len() == CAPACITY {
+                points.pop_front();
+            }
+            let oldest = p.unix_ms - (WINDOW_NS / 1_000_000) as i64;
+            while points.front().is_some_and(|q| q.unix_ms <= oldest) {
+                points.pop_front();
+            }
+            points.push_back(p);
+        }
+
+        fn frame_json<'a>(
+            reset: bool,
+            points: impl Iterator<Item = &'a Point>,
+            status: Option<&str>,
+        ) -> String {
+            let mut out = String::with_capacity(64 + 64 * points.size_hint().0);
+            out.push('{');
+            if reset {
+                out.push_str(r#""columns":"#);
+                out.push_str(&serde_json::to_string(&COLUMNS).unwrap_or_default());
+                out.push_str(&format!(r#","window_s":{},"#, WINDOW_NS / 1_000_000_000));
+            }
+            out.push_str(r#""points":["#);
+            for (i, p) in points.enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                out.push_str(&serde_json::to_string(p).unwrap_or_default());
+            }
+            out.push(']');
+            if let Some(s) = status {
+                out.push_str(r#","status":"#);
+                out.push_str(s);
+            }
+            out.push('}');
+            out
+        }
+
+        pub fn reset_json(points: &VecDeque<Point>, status: &str, clients: usize) -> String {
+            let mut json = frame_json(true, points.iter(), Some(status));
+            json.insert_str(1, &format!(r#""clients":{clients},"#));
+            json
+        }
+    }
+
+    /// Issue 34, point 3: a reset made of the ring's shared blocks is the JSON the old copy
+    /// was, byte for byte, through every way the ring changes: filling, a block closing, the
+    /// window rolling on point by point, a gap that drops part of a block or several, one
+    /// that drops everything; points of every shape (no sample, full-precision floats, no
+    /// β); with and without a status. As `/trend/data` and as the events' first event.
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_reset_of_shared_blocks_is_the_old_copys_json_byte_for_byte() {
+        let t = Trend::new();
+        let mut old = VecDeque::new();
+        let mut status = "null".to_string();
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut noise = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut now = 1_766_620_800_000i64;
+        let mut checked = 0;
+        for i in 0..(CAPACITY + 3 * BLOCK + 450) {
+            now += match i {
+                // A gap of 4 min: the oldest 2,400 points go, whole blocks and part of one.
+                7000 => 240_000 + 37,
+                // One past the window: everything goes.
+                7200 => 600_001,
+                _ => 100,
+            };
+            let p = Point {
+                unix_ms: now,
+                t_measured_k: (i % 7 != 3).then(|| 460.91 + 90.0 * noise()),
+                t_hat_k: (i > 5).then(|| 460.91 + 2.0 * noise()),
+                setpoint_k: if i < 5000 { 460.91 } else { 470.0 + noise() },
+                u_cal_cm2_s_k: if noise() > 0.0 { 0.0015 } else { 1.234_567_890_123e-4 },
+                beta_sign: match i % 5 {
+                    0 => None,
+                    1 | 2 => Some(1),
+                    _ => Some(-1),
+                },
+                misses: (i % 11 == 0) as u32 * 3,
+            };
+            let st = (i % 13 == 0).then(|| format!(r#"{{"mode":"auto","i":{i}}}"#));
+            t.publish(&[p], st.clone());
+            before_issue_34::push(&mut old, p);
+            if let Some(s) = st {
+                status = s;
+            }
+            let near_change = [BLOCK, CAPACITY, 7000, 7200].iter().any(|c| i.abs_diff(*c) < 3);
+            if i < 2 * BLOCK + 5 || near_change || i % 97 == 0 {
+                let want = before_issue_34::reset_json(&old, &status, 0);
+                assert_eq!(t.reset_json(), want, "as /trend/data after {i} points");
+                let mut s = t.subscribe(KEEPALIVE);
+                let want = format!(
+                    "retry: 2000\nevent: reset\ndata: {}\n\n",
+                    before_issue_34::reset_json(&old, &status, 1)
+                );
+                assert_eq!(reset(&mut s).await, want, "as the first event after {i} points");
+                checked += 1;
+            }
+        }
+        assert_eq!(t.len(), old.len());
+        assert!(checked > 250, "{checked}");
     }
 
     /// A subscription's reset, its pieces joined.

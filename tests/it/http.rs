@@ -468,3 +468,54 @@ fn the_plants_endpoint_serves_its_views_and_refuses_alike() {
     };
     assert_eq!(value(&body, "cstrctl_plant_mode{mode=\"initial\""), Some(1.0));
 }
+
+/// Issue 34, point 3: the ring's reset (`/trend/data`, and `/trend/events`' first event) is
+/// shared memory, the ring's blocks as they were when it was asked for; a client that reads it
+/// a little at a time makes progress, so the idle bound never closes it, and it would keep
+/// blocks the ring has long dropped. It must take its reset within `http::TAKE_WITHIN`:
+/// here at 10 kB/s (a full ring's 0.46 MB would take 46 s), each is closed after that bound
+/// with less than its reset, while a client that reads gets the whole ring.
+#[test]
+#[ignore = "full tier: two readers too slow for the ring's reset, closed after 30 s"]
+fn a_client_too_slow_to_take_the_rings_reset_is_closed_after_the_bound() {
+    use std::io::{Read, Write};
+    use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+    let (_, board, tallies, _, _) = loop_run(500, 600);
+    let p = published(board, tallies);
+    let now_ms = SystemTime::now().duration_since(UNIX_EPOCH).unwrap().as_millis() as i64;
+    cstrctl::runtime::trend::prefill(&p.trend, cstrctl::runtime::trend::CAPACITY, now_ms);
+    let reset_len = p.trend.reset_json().len();
+    assert!(reset_len > 400_000, "a full ring: {reset_len} bytes");
+    let served =
+        Served::start(Router::controller(p, setup()), HttpSpec { idle_timeout_s: 10.0, ..spec() });
+    let addr = served.addr;
+    let slow = |path: &'static str| {
+        std::thread::spawn(move || {
+            let s =
+                socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+            s.set_recv_buffer_size(4096).unwrap();
+            s.connect(&addr.into()).unwrap();
+            let mut s: std::net::TcpStream = s.into();
+            s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+            let t0 = Instant::now();
+            write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+            let (mut got, mut buf) = (0usize, [0u8; 1024]);
+            while let Ok(n @ 1..) = s.read(&mut buf) {
+                got += n;
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            (path, got, t0.elapsed())
+        })
+    };
+    let readers = [slow("/trend/data"), slow("/trend/events")];
+    // One that reads: the whole ring, at once.
+    let r = get(addr, "/trend/data");
+    assert_eq!((r.status, r.body.len()), (200, reset_len), "{}", r.head);
+    for reader in readers {
+        let (path, got, took) = reader.join().unwrap();
+        eprintln!("{path}: closed after {took:?} with {got} of the reset's {reset_len} bytes");
+        assert!(got < reset_len, "{path}: {got} bytes");
+        assert!(took >= http::TAKE_WITHIN, "{path}: closed after {took:?}");
+        assert!(took < http::TAKE_WITHIN + Duration::from_secs(30), "{path}: {took:?}");
+    }
+}

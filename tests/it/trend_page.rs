@@ -2,7 +2,8 @@
 //! Chromium opens the page, lets its script take the server-sent events, and the DOM it leaves
 //! (the chart container's data-* attributes) is read twice, seconds apart: more points, a newer
 //! last point, a measured temperature the plant really sent and an estimate near the plant's
-//! true temperature. And the must-hold of the endpoint for the page's stream: beside clients that
+//! true temperature; and each chart's drawn layout (its own data-*: plot area, ranges, ticks),
+//! for the scales and the shared time axis of issue 34. And the must-hold of the endpoint for the page's stream: beside clients that
 //! never read their events the loop keeps ticking and the endpoint keeps serving.
 //! Outcomes only: every wait is a bound for something to happen at all.
 //!
@@ -148,18 +149,79 @@ fn dom_read(browser: &Path, url: &str, profile: &Path) -> HashMap<String, String
         std::thread::sleep(Duration::from_millis(100));
     }
     let dom = reader.join().unwrap();
-    let start = dom.find("<section id=\"trend\"").unwrap_or_else(|| panic!("no chart in:\n{dom}"));
-    let tag = &dom[start..start + dom[start..].find('>').unwrap()];
+    let mut attrs = tag_attrs(&dom, "<section id=\"trend\"", "")
+        .unwrap_or_else(|| panic!("no chart in:\n{dom}"));
+    // Each chart's drawn layout, as `chart-t.plot-x` etc.
+    for chart in CHARTS {
+        let prefix = format!("{chart}.");
+        let found = tag_attrs(&dom, &format!("<div id=\"{chart}\""), &prefix);
+        attrs.extend(found.unwrap_or_else(|| panic!("no {chart} in:\n{dom}")));
+    }
+    attrs
+}
+
+/// The page's charts, top to bottom: T̂ and the set point on their own scale, the
+/// measurements (optional), U, the sign of β, the deadline misses.
+const CHARTS: [&str; 5] = ["chart-t", "chart-y", "chart-u", "chart-b", "chart-m"];
+
+/// The data-* attributes of the tag that starts with `start` in `dom`, their names prefixed.
+fn tag_attrs(dom: &str, start: &str, prefix: &str) -> Option<HashMap<String, String>> {
+    let from = dom.find(start)?;
+    let tag = &dom[from..from + dom[from..].find('>')?];
     let mut attrs = HashMap::new();
     let mut rest = tag;
     while let Some(i) = rest.find(" data-") {
         rest = &rest[i + 6..];
-        let (name, after) = rest.split_once("=\"").unwrap();
-        let (value, after) = after.split_once('"').unwrap();
-        attrs.insert(name.to_string(), value.to_string());
+        let (name, after) = rest.split_once("=\"")?;
+        let (value, after) = after.split_once('"')?;
+        attrs.insert(format!("{prefix}{name}"), value.to_string());
         rest = after;
     }
-    attrs
+    Some(attrs)
+}
+
+/// Issue 34, point 4: what the charts' layout must show. T̂ and the set point on a scale of
+/// their own (the measurements' ±50 K noise set it to 300–650 K, where T̂ against T^d at
+/// 1–10 K was a few pixels): a chart of only those two whose range holds the last of each,
+/// narrower than the measurements' (when shown; optional, `?measured=0` hides them). Every
+/// chart shown on the same ten minutes, ending at the newest point, in a plot area of the
+/// same left edge and width, the newest point at the same x (the β chart's was narrower, the
+/// same instant at another x). β's axis labelled −, 0 and + (it had "0" only); U at least
+/// four ticks (it had two).
+fn check_layout(read: &HashMap<String, String>, measured: bool) {
+    let at = |chart: &str, name: &str| num(read, &format!("{chart}.{name}"));
+    let shown: Vec<&str> =
+        CHARTS.into_iter().filter(|c| read[&format!("{c}.shown")] == "true").collect();
+    let want: Vec<&str> = CHARTS.into_iter().filter(|c| measured || *c != "chart-y").collect();
+    assert_eq!(shown, want, "{read:?}");
+    assert_eq!(read["measured"], if measured { "shown" } else { "hidden" });
+    let last = num(read, "last-time");
+    for c in &shown {
+        for name in ["plot-x", "plot-w", "x-of-last", "x-from", "x-to"] {
+            assert_eq!(at(c, name), at("chart-t", name), "{c}'s {name}: {read:?}");
+        }
+        assert!(at(c, "plot-w") > 100.0, "{c}: {read:?}");
+    }
+    assert_eq!(at("chart-t", "x-to"), last, "the charts end at the newest point: {read:?}");
+    assert_eq!(at("chart-t", "x-to") - at("chart-t", "x-from"), 600_000.0, "ten minutes");
+    assert_eq!(read["chart-t.series"], "T̂|set point", "{read:?}");
+    let (lo, hi) = (at("chart-t", "y-from"), at("chart-t", "y-to"));
+    for v in [num(read, "last-t-hat"), num(read, "last-setpoint")] {
+        assert!(lo < v && v < hi, "{v} K outside T̂'s scale {lo}–{hi} K");
+    }
+    assert!(read["chart-t.y-ticks"].split(' ').count() >= 4, "{read:?}");
+    if measured {
+        assert_eq!(read["chart-y.series"], "T measured|T̂", "{read:?}");
+        let span = at("chart-y", "y-to") - at("chart-y", "y-from");
+        assert!(
+            hi - lo < span,
+            "T̂'s scale {lo}–{hi} K no narrower than the measurements' {span} K"
+        );
+    }
+    assert_eq!(read["chart-b.y-ticks"], "− 0 +", "{read:?}");
+    assert_eq!(read["chart-b.series"], "sign of β");
+    let u_ticks: Vec<&str> = read["chart-u.y-ticks"].split(' ').collect();
+    assert!(u_ticks.len() >= 4, "U's ticks: {u_ticks:?}");
 }
 
 fn num(attrs: &HashMap<String, String>, name: &str) -> f64 {
@@ -282,6 +344,7 @@ fn the_page_in_a_browser_shows_the_plant_and_the_estimate() {
     let read = dom_read(&browser, &url, profile.path());
     let (record, telemetry, stats, log) = stop_and_read(pair);
     check_read(&read, 5.0, &record, &telemetry, &log);
+    check_layout(&read, true);
     assert!(["auto", "fail-safe"].contains(&read["mode"].as_str()), "{read:?}");
     assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
 }
@@ -297,8 +360,11 @@ fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
     let profile = tempfile::tempdir().unwrap();
     let first = dom_read(&browser, &url, profile.path());
     std::thread::sleep(Duration::from_secs(3));
-    let second = dom_read(&browser, &url, profile.path());
+    // The second without the measurements' chart (the toggle's state from the URL).
+    let second = dom_read(&browser, &format!("{url}&measured=0"), profile.path());
     let (record, telemetry, stats, log) = stop_and_read(pair);
+    check_layout(&first, true);
+    check_layout(&second, false);
     let a = check_read(&first, 10.0, &record, &telemetry, &log);
     let b = check_read(&second, 10.0, &record, &telemetry, &log);
     check_control(&first, &record, &telemetry);
@@ -406,7 +472,10 @@ fn rss_mb(pid: u32) -> f64 {
 /// of RSS, and 443 MB stayed after they closed. Now the ring's blocks are shared: 1,000
 /// stalled streams of a full ring (6,000 points, as ten minutes of running leave,
 /// `TestHooks::trend_prefill_points`) stay under 64 MB, and memory goes back when they close.
+/// Stalled: connected, the request sent, nothing ever read. (This process's open-files limit
+/// is raised for its 1,000 sockets; the controller raises its own.)
 #[test]
+#[ignore = "full tier: 1,000 connections to a controller with a full ring, 10 s"]
 fn a_thousand_stalled_event_streams_of_a_full_ring_stay_under_64_mb() {
     let _s = serial();
     cstrctl::runtime::os::raise_open_files_limit();

@@ -54,6 +54,12 @@ pub const MAX_HEADERS: usize = 64;
 /// The content type of a line of text.
 pub const TEXT: &str = "text/plain; charset=utf-8";
 
+/// How long a client has to take a reply's due bytes ([`Reply::due_bytes`]: the trend ring's
+/// shared blocks, 0.46 MB full) before its connection is closed: a slow link's 15 kB/s. So
+/// the blocks held outside the ring are at most those the ring made in this time, however
+/// slowly its clients read (docs/PERFORMANCE.md, section 12).
+pub const TAKE_WITHIN: Duration = Duration::from_secs(30);
+
 /// Each connection's kernel send buffer, bytes (the kernel doubles it). Autotuned, it grows
 /// to megabytes, and an event stream nobody reads backed up only after minutes, holding one
 /// of `max_connections` all the while; bounded, it backs up within seconds and the stream's
@@ -88,6 +94,9 @@ pub struct Reply {
     pub body: ReplyBody,
     /// `Cache-Control: no-store` (live data; off for a static asset).
     pub no_store: bool,
+    /// The first bytes of the reply (its head counts too) the client must take within
+    /// [`TAKE_WITHIN`], or its connection is closed: a reply that holds shared memory.
+    pub due_bytes: Option<u64>,
 }
 
 /// A reply's body.
@@ -109,22 +118,32 @@ impl Reply {
             content_type,
             body: ReplyBody::Full(Some(bytes.into())),
             no_store: true,
+            due_bytes: None,
         }
     }
 
-    /// 200 with the concatenation of `pieces` of `content_type`.
+    /// 200 with the concatenation of `pieces` of `content_type` (shared memory: all of it
+    /// due within [`TAKE_WITHIN`]).
     pub fn pieces(content_type: &'static str, pieces: Vec<Bytes>) -> Reply {
+        let len = pieces.iter().map(|b| b.len() as u64).sum();
         Reply {
             status: StatusCode::OK,
             content_type,
             body: ReplyBody::Pieces(pieces.into_iter().filter(|b| !b.is_empty()).collect()),
             no_store: true,
+            due_bytes: Some(len),
         }
     }
 
     /// 200 streaming what `rx` receives, as `content_type`.
     pub fn stream(content_type: &'static str, rx: mpsc::Receiver<Bytes>) -> Reply {
-        Reply { status: StatusCode::OK, content_type, body: ReplyBody::Stream(rx), no_store: true }
+        Reply {
+            status: StatusCode::OK,
+            content_type,
+            body: ReplyBody::Stream(rx),
+            no_store: true,
+            due_bytes: None,
+        }
     }
 
     /// `status` with a line of text.
@@ -387,12 +406,17 @@ pub async fn serve(bound: Bound, router: Arc<Router>) {
         };
         let _ = stream.set_nodelay(true);
         let _ = socket2::SockRef::from(&stream).set_send_buffer_size(SEND_BUFFER_BYTES);
-        let io = hyper_util::rt::TokioIo::new(io::Timed::new(stream, idle));
+        let due = io::Due::default();
+        let io = hyper_util::rt::TokioIo::new(io::Timed::new(stream, idle, due.clone()));
         let router = router.clone();
         let requests = Arc::new(AtomicU64::new(0));
         let max_requests = spec.max_requests_per_connection;
         let service = hyper::service::service_fn(move |req: Request<Incoming>| {
-            let mut r = router.handle(&req).into_response();
+            let reply = router.handle(&req);
+            if let Some(n) = reply.due_bytes.filter(|_| req.method() != Method::HEAD) {
+                due.set(tokio::time::Instant::now() + TAKE_WITHIN, n);
+            }
+            let mut r = reply.into_response();
             if requests.fetch_add(1, Ordering::Relaxed) + 1 >= max_requests {
                 r.headers_mut().insert(CONNECTION, HeaderValue::from_static("close"));
             }

@@ -69,13 +69,14 @@ pub fn events(req: &Req, c: &ControllerSource) -> Reply {
     // Something goes out well within the server's idle bound, or it closes the stream.
     let idle = Duration::from_secs_f64(c.setup.config().http.idle_timeout_s);
     let mut sub = c.published.trend.subscribe(idle / 3);
+    let reset_bytes = sub.reset_bytes();
     let (tx, rx) = mpsc::channel::<Bytes>(CLIENT_FRAMES);
     tokio::spawn(async move {
         loop {
             let frame = match sub.next().await {
                 // The ring it starts from, piece by piece as the connection takes them:
                 // shared blocks, so a client that takes none holds no copy (its idle bound
-                // closes it).
+                // closes it, and one that takes them too slowly, `TAKE_WITHIN`).
                 Next::Reset(piece) => {
                     if tx.send(piece).await.is_err() {
                         break;
@@ -98,7 +99,8 @@ pub fn events(req: &Req, c: &ControllerSource) -> Reply {
             }
         }
     });
-    Reply::stream(EVENT_STREAM, rx)
+    // Its reset is shared memory: taken within the bound, or the connection closes.
+    Reply { due_bytes: Some(reset_bytes), ..Reply::stream(EVENT_STREAM, rx) }
 }
 
 #[cfg(test)]

@@ -1,7 +1,9 @@
 // The live trend page: a `reset` event brings the server's ring (the last ten minutes), each
-// `points` event the buckets closed since, and now and then the status fields. The values
-// plotted last are also written to the chart container's data-* attributes, for tests and
-// scripts that read the DOM.
+// `points` event the buckets closed since, and now and then the status fields. T̂ and the set
+// point have a chart of their own, on their own scale; the measurements (optional) another.
+// The values plotted last are also written to the chart container's data-* attributes, and
+// each chart's drawn layout (plot area, ranges, ticks) to its own, for tests and scripts that
+// read the DOM.
 "use strict";
 (function () {
   const WINDOW_MS = 600000;
@@ -44,33 +46,149 @@
     d.misses = String(rows.reduce((n, r) => n + r[C.misses], 0));
   }
 
-  function series(cols) {
-    return rows.map((r) => [new Date(r[C.t])].concat(cols.map((c) => r[c])));
+  function series(cols, scale) {
+    const k = scale || 1;
+    return rows.map((r) => [new Date(r[C.t])].concat(
+      cols.map((c) => (r[c] === null ? null : r[c] * k))));
+  }
+
+  // The extent of `cols` over the rows (nulls left out); null when there is none.
+  function extent(cols, scale) {
+    let lo = Infinity, hi = -Infinity;
+    for (const r of rows) {
+      for (const c of cols) {
+        if (r[c] !== null) {
+          lo = Math.min(lo, r[c] * (scale || 1));
+          hi = Math.max(hi, r[c] * (scale || 1));
+        }
+      }
+    }
+    return lo <= hi ? [lo, hi] : null;
+  }
+
+  // [lo, hi] padded by a tenth of its span each side, and at least `minSpan` wide.
+  function padded(e, minSpan) {
+    if (e === null) return null;
+    const mid = (e[0] + e[1]) / 2;
+    const half = Math.max((e[1] - e[0]) * 0.6, minSpan / 2);
+    return [mid - half, mid + half];
+  }
+
+  // Ticks at a step of 1, 2, 2.5 or 5 × 10^k, about one per 24 px (at least four), labelled
+  // with the digits the step needs: the default ticker gave U two ticks.
+  function niceTicks(min, max, pixels) {
+    const want = Math.max(5, Math.floor(pixels / 24));
+    const raw = (max - min) / want;
+    if (!(raw > 0) || !isFinite(raw)) return [{ v: min, label: String(min) }];
+    const mag = Math.pow(10, Math.floor(Math.log10(raw)));
+    const m = [1, 2, 2.5, 5, 10].find((f) => f * mag >= raw);
+    const step = m * mag;
+    const digits = Math.max(0, -Math.floor(Math.log10(step) + 1e-9) + (m === 2.5 ? 1 : 0));
+    const out = [];
+    for (let v = Math.ceil(min / step - 1e-9) * step; v <= max + step * 1e-9; v += step) {
+      const x = Math.abs(v) < step * 1e-9 ? 0 : v;
+      out.push({ v: x, label: x.toFixed(digits) });
+    }
+    return out;
+  }
+
+  // The sign of β has three values: each its own tick, labelled.
+  const SIGN_TICKS = [{ v: -1, label: "−" }, { v: 0, label: "0" }, { v: 1, label: "+" }];
+
+  // What each chart plots: its container, columns, scale, and the y range it takes.
+  const SPEC = {
+    t: { el: "chart-t", cols: [C.hat, C.sp], labels: ["T̂", "set point"],
+      colors: ["#d84315", "#2e7d32"], ylabel: "K",
+      // T̂ and T^d only: the measurements' ±50 K noise would make their 1–10 K a few pixels.
+      range: () => padded(extent([C.hat, C.sp]), 2) },
+    y: { el: "chart-y", cols: [C.meas, C.hat], labels: ["T measured", "T̂"],
+      colors: ["#90a4ae", "#d84315"], ylabel: "K",
+      range: () => padded(extent([C.meas, C.hat]), 2) },
+    u: { el: "chart-u", cols: [C.u], scale: 1000, labels: ["U"], colors: ["#1565c0"],
+      ylabel: "10⁻³", step: true, fill: true,
+      range: () => { const e = extent([C.u], 1000); return e && padded([Math.min(0, e[0]), e[1]], 0.1); } },
+    b: { el: "chart-b", cols: [C.sign], labels: ["sign of β"], colors: ["#6a1b9a"],
+      ylabel: "β", step: true, range: () => [-1.5, 1.5], ticks: () => SIGN_TICKS },
+    m: { el: "chart-m", cols: [C.misses], labels: ["misses"], colors: ["#c62828"],
+      ylabel: "n", step: true, fill: true,
+      range: () => { const e = extent([C.misses]); return [0, Math.max(1, e ? e[1] : 0) * 1.15]; } },
+  };
+
+  // The measurements' chart is optional: `?measured=0` starts it hidden.
+  const params = new URLSearchParams(location.search);
+  const toggle = document.getElementById("show-measured");
+  toggle.checked = params.get("measured") !== "0";
+
+  function shown(k) {
+    return k !== "y" || toggle.checked;
+  }
+
+  // Every chart shows the same ten minutes, to the newest point, in a plot area of the same
+  // left edge and width (the same y-label and tick-label widths, no second axis): the same
+  // instant is at the same x in all of them.
+  function window_() {
+    const last = rows[rows.length - 1][C.t];
+    return [last - WINDOW_MS, last];
+  }
+
+  // The y ticks each chart drew last.
+  const drawnTicks = {};
+
+  function options(k) {
+    const sp = SPEC[k];
+    const o = {
+      file: series(sp.cols, sp.scale),
+      labels: ["time"].concat(sp.labels),
+      colors: sp.colors,
+      legend: "always", labelsSeparateLines: false, animatedZooms: false,
+      connectSeparatedPoints: false, ylabel: sp.ylabel, yLabelWidth: 18, rightGap: 12,
+      dateWindow: window_(), valueRange: sp.range(), stepPlot: !!sp.step, fillGraph: !!sp.fill,
+      axes: { y: { axisLabelWidth: 56, pixelsPerLabel: 24,
+        ticker: (min, max, pixels) => {
+          drawnTicks[k] = sp.ticks ? sp.ticks() : niceTicks(min, max, pixels);
+          return drawnTicks[k];
+        } },
+        x: { axisLabelWidth: 60 } },
+      drawCallback: (g) => layout(k, g),
+    };
+    if (k === "t") o.series = { "set point": { stepPlot: true, strokePattern: [6, 3] } };
+    if (k === "y") o.series = { "T measured": { strokeWidth: 0, drawPoints: true, pointSize: 1.5 } };
+    return o;
+  }
+
+  // The drawn layout on each chart's container, for tests and scripts that read the DOM:
+  // the plot area (x, width, px), the time and value shown, the x of the newest point, the
+  // y ticks' labels and the series.
+  function layout(k, g) {
+    const d = document.getElementById(SPEC[k].el).dataset;
+    const a = g.getArea();
+    const x = g.xAxisRange(), y = g.yAxisRange();
+    const r = SPEC[k].range();
+    const ticks = drawnTicks[k] || [];
+    d.plotX = String(a.x);
+    d.plotW = String(a.w);
+    d.xFrom = String(x[0]);
+    d.xTo = String(x[1]);
+    d.yFrom = String(y[0]);
+    d.yTo = String(y[1]);
+    d.yTicks = ticks.map((t) => t.label).join(" ");
+    d.xOfLast = rows.length ? String(g.toDomXCoord(rows[rows.length - 1][C.t])) : "";
+    d.shown = String(shown(k));
+    d.range = r ? r.join(" ") : "";
+    d.series = g.getLabels().slice(1).join("|");
+  }
+
+  function create(k) {
+    const o = options(k);
+    return new Dygraph(document.getElementById(SPEC[k].el), o.file, o);
   }
 
   function make() {
-    const common = { legend: "always", labelsSeparateLines: false, axisLabelWidth: 70,
-      connectSeparatedPoints: false, animatedZooms: false };
-    const t = new Dygraph(document.getElementById("chart-t"), series([C.meas, C.hat, C.sp]),
-      Object.assign({}, common, {
-        labels: ["time", "T measured", "T̂", "set point"],
-        colors: ["#90a4ae", "#d84315", "#2e7d32"],
-        series: { "T measured": { strokeWidth: 0, drawPoints: true, pointSize: 1.5 },
-          "set point": { stepPlot: true, strokePattern: [6, 3] } },
-        ylabel: "K",
-      }));
-    const u = new Dygraph(document.getElementById("chart-u"), series([C.u]),
-      Object.assign({}, common, {
-        labels: ["time", "U"], colors: ["#1565c0"], stepPlot: true, fillGraph: true,
-        ylabel: "cal/(cm² s K)",
-      }));
-    const b = new Dygraph(document.getElementById("chart-b"), series([C.sign, C.misses]),
-      Object.assign({}, common, {
-        labels: ["time", "sign of β", "misses"], colors: ["#6a1b9a", "#c62828"], stepPlot: true,
-        series: { misses: { axis: "y2", fillGraph: true } },
-        axes: { y: { valueRange: [-1.2, 1.2] }, y2: { independentTicks: true } },
-      }));
-    return { t, u, b };
+    const out = {};
+    for (const k of Object.keys(SPEC)) {
+      if (shown(k)) out[k] = create(k);
+    }
+    return out;
   }
 
   function draw() {
@@ -80,10 +198,25 @@
       charts = make();
       return;
     }
-    charts.t.updateOptions({ file: series([C.meas, C.hat, C.sp]) });
-    charts.u.updateOptions({ file: series([C.u]) });
-    charts.b.updateOptions({ file: series([C.sign, C.misses]) });
+    for (const k of Object.keys(SPEC)) {
+      if (!shown(k)) continue;
+      if (charts[k]) charts[k].updateOptions(options(k));
+      else charts[k] = create(k);
+    }
   }
+
+  function showMeasured() {
+    const on = toggle.checked;
+    box.dataset.measured = on ? "shown" : "hidden";
+    for (const el of document.querySelectorAll(".chart.measured")) el.hidden = !on;
+    document.getElementById("chart-y").dataset.shown = String(on);
+    // Drawn while hidden it would have no size: drawn again at its size now.
+    if (on && charts && charts.y) charts.y.resize();
+    dirty = true;
+    draw();
+  }
+  toggle.addEventListener("change", showMeasured);
+  showMeasured();
 
   function num(v, digits, unit) {
     if (v === null || v === undefined) return "—";
@@ -159,7 +292,7 @@
 
   // `?events=N`: close the stream after N updates and say so (data-state="done"). For a
   // headless browser's --dump-dom, whose virtual time stands still while a stream is open.
-  const limit = Number(new URLSearchParams(location.search).get("events")) || 0;
+  const limit = Number(params.get("events")) || 0;
   const es = new EventSource("trend/events");
   function counted() {
     if (limit > 0 && Number(box.dataset.updates) >= limit) {
