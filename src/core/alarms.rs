@@ -13,6 +13,8 @@
 //! | `measured_high_high`, `estimate_high_high` | as above | above the trip limit: the **trip** |
 //! | `filter_inconsistent` | the core's filter events | a covariance inflation, a refused filter step or a gate restart within `hold_s` |
 //! | `filter_fail_safe` | the core's health | the loop is fail-safe because the filter is not trusted (restarted, recovering) |
+//! | `extinguished` | x̂ against the model's point of no return | the estimate is past the separatrix of the least cooling (`model::ignition`): no U in range re-ignites the reactor |
+//! | `state_unknown` | the controller's start | the state saved before a restart could not be restored: the **trip** from the start |
 //!
 //! A limit alarm is raised once its value has been past the limit for `on_delay_s` and cleared
 //! once it has been back by more than `deadband_k` for `off_delay_s`; a value inside the
@@ -62,6 +64,11 @@ pub enum AlarmId {
     FilterInconsistent,
     /// The loop is fail-safe because the filter is not trusted.
     FilterFailSafe,
+    /// The estimate is past the point of no return: no U in range re-ignites the reactor.
+    Extinguished,
+    /// The state saved before a restart (trips, the operator's mode) could not be restored:
+    /// trips from the start (`Alarms::raise_state_unknown`).
+    StateUnknown,
 }
 
 /// Which way a limit alarm looks.
@@ -75,12 +82,14 @@ enum Direction {
 
 impl AlarmId {
     /// How many alarms there are.
-    pub const COUNT: usize = 8;
+    pub const COUNT: usize = 10;
 
     /// Every alarm, in the order they are listed (the trips first, then by what they watch).
     pub const ALL: [AlarmId; AlarmId::COUNT] = [
         AlarmId::EstimateHighHigh,
         AlarmId::MeasuredHighHigh,
+        AlarmId::StateUnknown,
+        AlarmId::Extinguished,
         AlarmId::EstimateHigh,
         AlarmId::EstimateLow,
         AlarmId::MeasuredHigh,
@@ -100,6 +109,8 @@ impl AlarmId {
             AlarmId::EstimateHighHigh => "estimate_high_high",
             AlarmId::FilterInconsistent => "filter_inconsistent",
             AlarmId::FilterFailSafe => "filter_fail_safe",
+            AlarmId::Extinguished => "extinguished",
+            AlarmId::StateUnknown => "state_unknown",
         }
     }
 
@@ -114,12 +125,23 @@ impl AlarmId {
             AlarmId::EstimateHighHigh => "estimated temperature high-high",
             AlarmId::FilterInconsistent => "filter inconsistent with the measurements",
             AlarmId::FilterFailSafe => "fail-safe: the filter is not trusted",
+            AlarmId::Extinguished => {
+                "reactor extinguished: the estimate is past the point of no return, no U in \
+                 range re-ignites it"
+            }
+            AlarmId::StateUnknown => {
+                "state at start unknown: the trips and the mode saved before the restart could \
+                 not be restored"
+            }
         }
     }
 
     /// It trips the reactor (latching, maximum cooling).
     pub fn is_trip(self) -> bool {
-        matches!(self, AlarmId::MeasuredHighHigh | AlarmId::EstimateHighHigh)
+        matches!(
+            self,
+            AlarmId::MeasuredHighHigh | AlarmId::EstimateHighHigh | AlarmId::StateUnknown
+        )
     }
 
     /// It watches the raw measurement (through the median), not the estimate.
@@ -134,12 +156,20 @@ impl AlarmId {
             | AlarmId::MeasuredHighHigh
             | AlarmId::EstimateHighHigh => Direction::High,
             AlarmId::MeasuredLow | AlarmId::EstimateLow => Direction::Low,
-            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe => Direction::Condition,
+            AlarmId::FilterInconsistent
+            | AlarmId::FilterFailSafe
+            | AlarmId::Extinguished
+            | AlarmId::StateUnknown => Direction::Condition,
         }
     }
 
     fn index(self) -> usize {
         self as usize
+    }
+
+    /// The alarm of `name` (its config key, `ALARM=`).
+    pub fn from_name(name: &str) -> Option<AlarmId> {
+        AlarmId::ALL.into_iter().find(|id| id.name() == name)
     }
 }
 
@@ -169,6 +199,14 @@ impl AlarmState {
             AlarmState::ReturnedUnacknowledged => "RTNUN",
             AlarmState::Latched => "LATCHED",
         }
+    }
+
+    /// The state of its short name.
+    pub fn from_name(name: &str) -> Option<AlarmState> {
+        use AlarmState::*;
+        [Normal, Unacknowledged, Acknowledged, ReturnedUnacknowledged, Latched]
+            .into_iter()
+            .find(|s| s.as_str() == name)
     }
 
     /// Its condition holds (the alarm is active).
@@ -264,6 +302,20 @@ pub struct ConditionSpec {
     pub priority: Priority,
 }
 
+/// An alarm on a condition with delays both ways (config `alarms.extinguished`); a key left
+/// out takes that alarm's default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DelaySpec {
+    /// Annunciate it.
+    pub enabled: bool,
+    /// Its condition must hold this long (plant time) to raise it, s.
+    pub on_delay_s: f64,
+    /// And be gone this long to clear it, s.
+    pub off_delay_s: f64,
+    /// Its priority.
+    pub priority: Priority,
+}
+
 /// The file's `alarms` section as written: every key may be left out, and takes the default
 /// of its own alarm (a field default of serde's could not tell `estimate_high` from
 /// `estimate_high_high`).
@@ -280,6 +332,26 @@ struct AlarmsFile {
     measured_low: Option<LimitFile>,
     filter_fail_safe: Option<ConditionFile>,
     filter_inconsistent: Option<ConditionFile>,
+    extinguished: Option<DelayFile>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DelayFile {
+    enabled: Option<bool>,
+    on_delay_s: Option<f64>,
+    off_delay_s: Option<f64>,
+    priority: Option<Priority>,
+}
+
+fn delay_over(f: Option<DelayFile>, d: DelaySpec) -> DelaySpec {
+    let Some(f) = f else { return d };
+    DelaySpec {
+        enabled: f.enabled.unwrap_or(d.enabled),
+        on_delay_s: f.on_delay_s.unwrap_or(d.on_delay_s),
+        off_delay_s: f.off_delay_s.unwrap_or(d.off_delay_s),
+        priority: f.priority.unwrap_or(d.priority),
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -336,6 +408,7 @@ impl From<AlarmsFile> for AlarmsSpec {
             measured_low: limit_over(f.measured_low, d.measured_low),
             filter_fail_safe: condition_over(f.filter_fail_safe, d.filter_fail_safe),
             filter_inconsistent: condition_over(f.filter_inconsistent, d.filter_inconsistent),
+            extinguished: delay_over(f.extinguished, d.extinguished),
         }
     }
 }
@@ -372,6 +445,8 @@ pub struct AlarmsSpec {
     pub filter_fail_safe: ConditionSpec,
     /// The filter inflated, refused a step or was restarted.
     pub filter_inconsistent: ConditionSpec,
+    /// The estimate is past the point of no return (docs/ALARMS.md, "Extinguished").
+    pub extinguished: DelaySpec,
 }
 
 impl Default for AlarmsSpec {
@@ -390,6 +465,12 @@ impl Default for AlarmsSpec {
             measured_low: LimitSpec::new(430.0, 2.0, 10.0, 10.0, Low),
             filter_fail_safe: ConditionSpec { enabled: true, hold_s: 0.0, priority: High },
             filter_inconsistent: ConditionSpec { enabled: true, hold_s: 60.0, priority: Low },
+            extinguished: DelaySpec {
+                enabled: true,
+                on_delay_s: 20.0,
+                off_delay_s: 5.0,
+                priority: Critical,
+            },
         }
     }
 }
@@ -404,7 +485,10 @@ impl AlarmsSpec {
             AlarmId::EstimateLow => Some(&self.estimate_low),
             AlarmId::MeasuredHighHigh => Some(&self.measured_high_high),
             AlarmId::EstimateHighHigh => Some(&self.estimate_high_high),
-            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe => None,
+            AlarmId::FilterInconsistent
+            | AlarmId::FilterFailSafe
+            | AlarmId::Extinguished
+            | AlarmId::StateUnknown => None,
         }
     }
 
@@ -441,6 +525,10 @@ impl AlarmsSpec {
                 }
             } else if let Some(c) = self.condition(id) {
                 v.range(&field("hold_s"), c.hold_s, 0.0, 3600.0);
+            } else if id == AlarmId::Extinguished {
+                let e = &self.extinguished;
+                v.range(&field("on_delay_s"), e.on_delay_s, 0.0, 3600.0);
+                v.range(&field("off_delay_s"), e.off_delay_s, 0.0, 3600.0);
             }
         }
         // Low below high below high-high on each signal, or the alarms contradict each other
@@ -513,6 +601,13 @@ impl AlarmsSpec {
                 (_, _, Some(a), Some(b)) => {
                     diff(f("enabled"), &a.enabled, &b.enabled, false);
                     diff(f("hold_s"), &a.hold_s, &b.hold_s, true);
+                    diff(f("priority"), &a.priority.as_str(), &b.priority.as_str(), true);
+                }
+                _ if id == AlarmId::Extinguished => {
+                    let (a, b) = (&self.extinguished, &new.extinguished);
+                    diff(f("enabled"), &a.enabled, &b.enabled, false);
+                    diff(f("on_delay_s"), &a.on_delay_s, &b.on_delay_s, true);
+                    diff(f("off_delay_s"), &a.off_delay_s, &b.off_delay_s, true);
                     diff(f("priority"), &a.priority.as_str(), &b.priority.as_str(), true);
                 }
                 _ => {}
@@ -623,6 +718,11 @@ impl AlarmView {
     pub fn standing(&self) -> usize {
         self.entries().filter(|e| e.state != AlarmState::Normal).count()
     }
+
+    /// Every alarm's state, in the order of [`AlarmId::ALL`] (what a restart restores).
+    pub fn states(&self) -> [AlarmState; AlarmId::COUNT] {
+        AlarmId::ALL.map(|id| self.get(id).state)
+    }
 }
 
 /// What the filter's alarms are judged from, at a sample.
@@ -689,7 +789,13 @@ impl Alarm {
                     (l.enabled, p, l.limit_k, l.deadband_k, l.on_delay_s, l.off_delay_s)
                 }
                 (None, Some(c)) => (c.enabled, c.priority, f64::NAN, 0.0, 0.0, c.hold_s),
-                (None, None) => unreachable!("every alarm is a limit or a condition"),
+                (None, None) if id == AlarmId::Extinguished => {
+                    let e = &spec.extinguished;
+                    (e.enabled, e.priority, f64::NAN, 0.0, e.on_delay_s, e.off_delay_s)
+                }
+                // state_unknown: not configured on its own (there whenever the alarms are),
+                // critical as a trip is; its condition clears at once (`handle_reactor`).
+                (None, None) => (true, Priority::Critical, f64::NAN, 0.0, 0.0, 0.0),
             };
         Alarm {
             entry: AlarmEntry {
@@ -849,6 +955,49 @@ impl Alarms {
         self.step(AlarmId::FilterFailSafe, t_s, Some(filter.fail_safe), f64::NAN);
     }
 
+    /// The reactor as the model sees it after the sample at plant time `t_s` (after
+    /// [`Self::handle_estimate`]): `extinguished`, the estimate (T̂ `t_hat_k`) is past the
+    /// point of no return (`model::ignition`); and a `state_unknown` trip raised at the start
+    /// latches at the first sample (its cause, a start without the saved state, is over once
+    /// the controller sees the reactor; the trip holds until acknowledged).
+    pub fn handle_reactor(&mut self, t_s: f64, t_hat_k: f64, extinguished: bool) {
+        if !self.enabled() {
+            return;
+        }
+        self.step(AlarmId::Extinguished, t_s, Some(extinguished), t_hat_k);
+        self.step(AlarmId::StateUnknown, t_s, Some(false), f64::NAN);
+    }
+
+    /// The state saved before a restart could not be restored: `state_unknown` is raised
+    /// (unacknowledged, a trip: maximum cooling until it is acknowledged once latched) at
+    /// plant time `t_s`. Nothing without the alarms (false).
+    pub fn raise_state_unknown(&mut self, t_s: f64) -> bool {
+        if !self.enabled() {
+            return false;
+        }
+        let a = &mut self.alarms[AlarmId::StateUnknown.index()];
+        a.debounce = Debounce { active: true, pending_since: None };
+        if a.set(AlarmState::Unacknowledged, t_s, f64::NAN) {
+            self.changes += 1;
+        }
+        true
+    }
+
+    /// Take the states saved before a restart (`states[i]` for [`AlarmId::ALL`]`[i]`), as
+    /// they were: an active one active (it clears through its off-delay like any other), a
+    /// latched trip latched. Not counted as changes (nothing happened in this run); the
+    /// values and times of the changes are this run's (NaN). Alarms not configured stay out.
+    pub fn restore(&mut self, states: &[AlarmState; AlarmId::COUNT]) {
+        for (id, st) in AlarmId::ALL.into_iter().zip(states) {
+            let a = &mut self.alarms[id.index()];
+            if !a.entry.enabled {
+                continue;
+            }
+            a.entry.state = *st;
+            a.debounce = Debounce { active: st.is_active(), pending_since: None };
+        }
+    }
+
     /// Acknowledge every alarm (ISA-18.2: `UNACK` → `ACKED`, `RTNUN` → `NORM`, a `LATCHED`
     /// trip released); `t_s` is the plant time it takes effect at. The number changed.
     pub fn acknowledge(&mut self, t_s: f64) -> usize {
@@ -872,6 +1021,11 @@ impl Alarms {
     /// The latest median of the measurements, K (NaN until its window is full).
     pub fn measured_median_k(&self) -> f64 {
         self.median_k
+    }
+
+    /// Every alarm's state, in the order of [`AlarmId::ALL`] (what a restart restores).
+    pub fn states(&self) -> [AlarmState; AlarmId::COUNT] {
+        AlarmId::ALL.map(|id| self.alarms[id.index()].entry.state)
     }
 
     /// What the snapshot carries.
@@ -1082,6 +1236,91 @@ mod tests {
         assert_eq!(state(&a, id), Unacknowledged);
     }
 
+    /// `extinguished` follows the model's verdict on the estimate with its delays; critical,
+    /// but no trip (there is nothing left to cool).
+    #[test]
+    fn extinguished_follows_the_point_of_no_return_with_its_delays_and_does_not_trip() {
+        let mut a = Alarms::new(&on());
+        let id = AlarmId::Extinguished; // 20 s on, 5 s off
+        for k in 0..200u64 {
+            a.handle_reactor(k as f64 * 0.1, 405.0, true);
+        }
+        assert_eq!(state(&a, id), Normal, "19.9 s: not yet");
+        a.handle_reactor(20.0, 405.0, true);
+        assert_eq!(state(&a, id), Unacknowledged);
+        assert_eq!(a.view().get(id).priority, Priority::Critical);
+        assert_eq!(a.view().get(id).value_k, 405.0);
+        assert!(!a.tripped());
+        // A plant started over: no longer past it; cleared after 5 s.
+        for k in 0..=50u64 {
+            a.handle_reactor(20.1 + k as f64 * 0.1, 440.0, false);
+        }
+        assert_eq!(state(&a, id), ReturnedUnacknowledged);
+        // Off: not evaluated.
+        let mut spec = on();
+        spec.extinguished.enabled = false;
+        let mut b = Alarms::new(&spec);
+        for k in 0..300u64 {
+            b.handle_reactor(k as f64 * 0.1, 405.0, true);
+        }
+        assert_eq!(b.view().standing(), 0);
+    }
+
+    /// A start without the saved state: `state_unknown` trips at once; at the first sample
+    /// its cause is over and it latches; an acknowledgement then releases it. One given
+    /// before the first sample acknowledges it and the latch still waits for another.
+    #[test]
+    fn a_start_without_the_saved_state_trips_until_acknowledged_once_latched() {
+        let id = AlarmId::StateUnknown;
+        let mut a = Alarms::new(&on());
+        assert!(a.raise_state_unknown(0.0));
+        assert!(a.tripped());
+        assert_eq!((state(&a, id), a.view().changes()), (Unacknowledged, 1));
+        a.acknowledge(0.0);
+        assert_eq!(state(&a, id), Acknowledged);
+        a.handle_estimate(0.0, 460.0, FilterHealth::default());
+        a.handle_reactor(0.0, 460.0, false);
+        assert_eq!(state(&a, id), Latched);
+        assert!(a.tripped());
+        a.acknowledge(0.1);
+        assert!(!a.tripped());
+        // Without the alarms there is no such trip to start in.
+        let mut off = Alarms::new(&AlarmsSpec::default());
+        assert!(!off.raise_state_unknown(0.0));
+        assert!(!off.tripped());
+    }
+
+    /// Saved states come back as they were: an active trip clears through its off-delay to
+    /// `LATCHED` and waits for its acknowledgement; a latched one is released by one; an
+    /// alarm not configured now stays out. Not counted as changes of this run.
+    #[test]
+    fn restored_states_go_on_as_they_were() {
+        let mut saved = [Normal; AlarmId::COUNT];
+        let at = |id| AlarmId::ALL.iter().position(|a| *a == id).unwrap();
+        saved[at(AlarmId::EstimateHighHigh)] = Acknowledged;
+        saved[at(AlarmId::MeasuredHighHigh)] = Latched;
+        saved[at(AlarmId::EstimateHigh)] = ReturnedUnacknowledged;
+        saved[at(AlarmId::MeasuredLow)] = Unacknowledged;
+        let mut spec = on();
+        spec.measured_low.enabled = false;
+        let mut a = Alarms::new(&spec);
+        a.restore(&saved);
+        assert!(a.tripped());
+        assert_eq!(a.view().changes(), 0);
+        assert_eq!(state(&a, AlarmId::MeasuredLow), Normal, "not configured");
+        let mut want = saved;
+        want[at(AlarmId::MeasuredLow)] = Normal;
+        assert_eq!(a.states(), want);
+        assert_eq!(a.view().states(), want);
+        // T̂ clear of the trip: after its 5 s off-delay the acknowledged trip is latched.
+        let t = hold(&mut a, 0.0, 5.5, 460.0);
+        assert_eq!(state(&a, AlarmId::EstimateHighHigh), Latched);
+        assert!(a.tripped());
+        a.acknowledge(t);
+        assert!(!a.tripped());
+        assert_eq!(a.view().standing(), 0);
+    }
+
     #[test]
     fn the_measured_alarms_see_a_median_that_ignores_single_wild_samples() {
         let mut a = Alarms::new(&on()); // median of 5; measured_high_high at 500 K, 1 s
@@ -1164,6 +1403,8 @@ mod tests {
             [
                 "estimate_high_high",
                 "measured_high_high",
+                "state_unknown",
+                "extinguished",
                 "estimate_high",
                 "estimate_low",
                 "measured_low",

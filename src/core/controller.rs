@@ -11,9 +11,11 @@ use crate::core::control::{Actuator, BangBang, ControlMode};
 use crate::core::estimator::{Estimate, Estimator};
 use crate::core::model::Model;
 use crate::core::model::cstr::Cstr;
+use crate::core::model::ignition::Separatrix;
 use crate::core::operator::{
     Action, Authority, OperatorCommand, OperatorView, SetpointState, SteadyPoint,
 };
+use crate::core::persisted::Persisted;
 use crate::core::protocol::{
     self, Command, Key, MAX_DATAGRAM, Mode, Negotiation, PlantState, Plausibility, ReadBack,
     Reject, RejectCounts, Sample, VersionSetting,
@@ -153,6 +155,9 @@ pub struct CoreSettings {
     pub plant_fail_safe_after_ns: u64,
     /// The alarms and the trip (`core::alarms`; off: none).
     pub alarms: AlarmsSpec,
+    /// The point of no return of the least cooling (`model::ignition`): the `extinguished`
+    /// alarm's test (None: no saddle at the lower bound of U, no such point).
+    pub separatrix: Option<Separatrix>,
 }
 
 /// Outlier rejection by the normalised innovation squared, NIS = r² / (H P Hᵀ + R), against a
@@ -652,6 +657,10 @@ pub struct ControllerCore {
     alarms: Alarms,
     /// Monotonic time of the last acknowledgement that changed an alarm.
     acked_at_ns: Option<u64>,
+    /// The trip's U, cal/(cm² s K): the upper bound of U at the start, fixed for the run (a
+    /// reload may not weaken the safe state: `ControllerSetup::check_reload`, and the core
+    /// keeps it whatever a reconfiguration says).
+    trip_u_cal_cm2_s_k: f64,
 }
 
 /// Commands remembered for the actuator check (a read-back names a recent one).
@@ -716,6 +725,7 @@ impl ControllerCore {
             },
             alarms: Alarms::new(&s.alarms),
             acked_at_ns: None,
+            trip_u_cal_cm2_s_k: s.u_bounds_cal_cm2_s_k.1,
             s,
         }
     }
@@ -761,6 +771,9 @@ impl ControllerCore {
                 fail_safe: self.health.recovering > 0,
             };
             self.alarms.handle_estimate(sample.plant_time_s, t_hat_k, filter);
+            let x = self.est.estimate().x;
+            let past = self.s.separatrix.is_some_and(|p| p.extinguished(&Vector2::new(x[0], x[1])));
+            self.alarms.handle_reactor(sample.plant_time_s, t_hat_k, past);
         }
         gated
     }
@@ -1031,8 +1044,9 @@ impl ControllerCore {
             // The trip overrides everything: the law, the fail-safe U (configurable, maybe
             // less than the most cooling) and the operator. For an exothermic runaway the
             // safe side is the most cooling there is (core::alarms, docs/ALARMS.md).
-            law.actuator.force(self.model.u_of(hi), t_s);
-            (hi, Mode::FailSafe)
+            let u_trip = self.trip_u_cal_cm2_s_k;
+            law.actuator.force(self.model.u_of(u_trip), t_s);
+            (u_trip, Mode::FailSafe)
         } else if self.health.reasons.is_empty() {
             if self.op.authority == Authority::Manual {
                 // The operator's U at once, past the actuator limits as fail-safe goes; the
@@ -1195,17 +1209,58 @@ impl ControllerCore {
     }
 
     /// Apply run-time changes (SIGHUP): the law (with its actuator limits, which go on from
-    /// the actuator's present state), the open-loop and fail-safe U, and the alarms' limits.
-    /// Takes effect at the next sample (the law, the alarms) or the next command (the U and
-    /// the limits).
+    /// the actuator's present state), the open-loop U, the bounds of U and the point of no
+    /// return they give, and the alarms' limits. Takes effect at the next sample (the law, the
+    /// alarms) or the next command (the U and the limits). The safe state is not changed: the
+    /// trip's U and the fail-safe U stay as the core started (a reload that would change
+    /// them is refused before it comes here).
     pub fn reconfigure(&mut self, r: &Reconfig) {
         self.alarms.reconfigure(&r.alarms);
         self.law.law = r.law;
         // The configured law has the design point; the operator's set point stays in force.
         self.law.aim(&self.op.setpoint.current);
         self.s.open_loop_u_cal_cm2_s_k = r.open_loop_u_cal_cm2_s_k;
-        self.s.fail_safe_u_cal_cm2_s_k = r.fail_safe_u_cal_cm2_s_k;
         self.s.u_bounds_cal_cm2_s_k = r.u_bounds_cal_cm2_s_k;
+        self.s.separatrix = r.separatrix;
+    }
+
+    /// The trip's U and the fail-safe U, cal/(cm² s K): fixed for the run.
+    pub fn safe_state_u(&self) -> (f64, f64) {
+        (self.trip_u_cal_cm2_s_k, self.s.fail_safe_u_cal_cm2_s_k)
+    }
+
+    /// The point of no return the `extinguished` alarm tests against (None: none).
+    pub fn separatrix(&self) -> Option<&Separatrix> {
+        self.s.separatrix.as_ref()
+    }
+
+    /// Start from the state saved before a restart (`core::persisted`; the set points and the
+    /// manual U checked against the configuration by the caller): every alarm's state, auto
+    /// or manual with its U, the set point and a ramp in progress (which goes on from the
+    /// point it had reached, from the next sample). Before the first tick; no allocation.
+    pub fn restore(&mut self, p: &Persisted) {
+        self.alarms.restore(&p.alarms);
+        if p.authority == Authority::Manual && p.manual_u_cal_cm2_s_k.is_finite() {
+            self.op.authority = Authority::Manual;
+            self.op.manual_u_cal_cm2_s_k = p.manual_u_cal_cm2_s_k;
+        }
+        let at = |t: f64| crate::core::operator::steady_state_at(&self.model, t);
+        if let (Some(target), Some(current)) = (at(p.setpoint_target_k), at(p.setpoint_current_k)) {
+            self.op.setpoint.target = target;
+            self.op.setpoint.current = current;
+            self.op.setpoint.ramp_k_per_min =
+                if target.temperature_k == current.temperature_k { 0.0 } else { p.ramp_k_per_min };
+            self.op.setpoint.ramp_at_s = None;
+            self.law.aim(&current);
+        }
+    }
+
+    /// The saved state could not be restored (in full or in part): start with the
+    /// `state_unknown` trip, maximum cooling until it is acknowledged (`core::alarms`). False
+    /// when the alarms are off (there is no trip to start in).
+    pub fn raise_state_unknown(&mut self) -> bool {
+        let t_s = self.stream.last.map_or(0.0, |l| l.plant_time_s);
+        self.alarms.raise_state_unknown(t_s)
     }
 }
 
@@ -1294,12 +1349,12 @@ pub struct Reconfig {
     pub snapshot_every: u64,
     /// U in open-loop mode.
     pub open_loop_u_cal_cm2_s_k: f64,
-    /// U in fail-safe mode.
-    pub fail_safe_u_cal_cm2_s_k: f64,
-    /// Bounds of U.
+    /// Bounds of U (the upper one, the trip's U, unchanged: `ControllerSetup::check_reload`).
     pub u_bounds_cal_cm2_s_k: (f64, f64),
     /// The alarms' limits, deadbands, delays and priorities ([`Alarms::reconfigure`]).
     pub alarms: AlarmsSpec,
+    /// The point of no return of the new lower bound of U.
+    pub separatrix: Option<Separatrix>,
 }
 
 #[cfg(test)]
@@ -1338,6 +1393,7 @@ mod tests {
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
             gate: None,
             alarms: AlarmsSpec::default(),
+            separatrix: Separatrix::new(&model, 0.0),
         };
         ControllerCore::new(s, est, law, model, 0)
     }
@@ -1833,6 +1889,7 @@ mod tests {
             setpoint_max_k: 520.0,
             max_ramp_k_per_min: 600.0,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+            clearances: Default::default(),
         };
         let m = *c.model();
         let cmd = crate::core::operator::validate(req, &m, &limits, id).unwrap();
@@ -1864,9 +1921,9 @@ mod tests {
             law: design,
             snapshot_every: 1,
             open_loop_u_cal_cm2_s_k: 5e-4,
-            fail_safe_u_cal_cm2_s_k: 1.5e-3,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
             alarms: AlarmsSpec::default(),
+            separatrix: None,
         };
         c.reconfigure(&r);
         assert_eq!(c.law.law.x_desired, p.x);
@@ -1926,6 +1983,7 @@ mod tests {
             setpoint_max_k: 520.0,
             max_ramp_k_per_min: 60.0,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+            clearances: Default::default(),
         };
         assert!(
             crate::core::operator::validate(
@@ -2019,9 +2077,9 @@ mod tests {
             law: c.law.law,
             snapshot_every: 1,
             open_loop_u_cal_cm2_s_k: c.s.open_loop_u_cal_cm2_s_k,
-            fail_safe_u_cal_cm2_s_k: c.s.fail_safe_u_cal_cm2_s_k,
             u_bounds_cal_cm2_s_k: c.s.u_bounds_cal_cm2_s_k,
             alarms: lower,
+            separatrix: c.s.separatrix,
         };
         c.reconfigure(&r);
         assert_eq!(c.alarms().0.get(AlarmId::EstimateHighHigh).limit_k, 465.0);
@@ -2065,9 +2123,21 @@ mod tests {
         let cmd = run(&mut c, &mut k, 460.0, 600);
         assert!(c.tripped());
         assert_eq!(cmd.u_cal_cm2_s_k, 1.5e-3);
-        // A reconfigured upper bound is the trip's U from the next command.
-        c.s.u_bounds_cal_cm2_s_k.1 = 1.2e-3;
-        assert_eq!(run(&mut c, &mut k, 460.0, 1).u_cal_cm2_s_k, 1.2e-3);
+        // The trip's U is fixed for the run: a reconfiguration that lowers the upper bound of U
+        // (which a reload refuses before it gets here) leaves it at the most cooling.
+        let mut r = Reconfig {
+            law: c.law.law,
+            snapshot_every: 1,
+            open_loop_u_cal_cm2_s_k: c.s.open_loop_u_cal_cm2_s_k,
+            u_bounds_cal_cm2_s_k: (0.0, 0.0),
+            alarms: AlarmsSpec { enabled: true, ..AlarmsSpec::default() },
+            separatrix: c.s.separatrix,
+        };
+        c.reconfigure(&r);
+        assert_eq!(run(&mut c, &mut k, 460.0, 1).u_cal_cm2_s_k, 1.5e-3);
+        assert_eq!(c.safe_state_u(), (1.5e-3, 5e-4));
+        r.u_bounds_cal_cm2_s_k = (0.0, 1.5e-3);
+        c.reconfigure(&r);
         // Acknowledged clear: released, open loop again.
         assert!(c.acknowledge(MonoNs(k * ms + 4)) >= 1);
         assert!(!c.tripped());

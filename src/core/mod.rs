@@ -40,6 +40,7 @@ pub mod integrate;
 pub mod model;
 pub mod noise;
 pub mod operator;
+pub mod persisted;
 pub mod plant;
 pub mod protocol;
 pub mod recording;

@@ -11,9 +11,17 @@
 //! The set point's steady state (c^d, U^d at T^d) comes from the model's steady-state
 //! equations, so that x^d and u^d of the law (Eq. 26) stay consistent with each other:
 //! f1 = 0 gives c/c0 = 1/(1 + r(T)) and f2 = 0 then gives u = U/U^d in closed form.
+//!
+//! A set point must also keep clear of the alarm limits ([`Clearances`]): held there, the law's
+//! own excursion (its overshoot after a change, its ripple once settled) and the spread of the
+//! signal an alarm watches (T̂, or the median of the measurements) must not reach a limit,
+//! by the margins measured for the shipped loop (docs/ALARMS.md, "Set points and the alarm
+//! limits"). The configuration's set-point range is checked against them at load and at
+//! SIGHUP, and every operator's set point here.
 
 use nalgebra::Vector2;
 
+use crate::core::alarms::{AlarmId, AlarmsSpec};
 use crate::core::model::cstr::Cstr;
 
 /// A steady state of the model at a given temperature: the law's x^d and u^d.
@@ -57,6 +65,118 @@ pub fn steady_state_at(model: &Cstr, t_k: f64) -> Option<SteadyPoint> {
     })
 }
 
+/// How far a held set point must stay from one alarm's limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clearance {
+    /// The alarm (a limit alarm on T̂ or on the median of the measurements).
+    pub alarm: AlarmId,
+    /// Its limit, K.
+    pub limit_k: f64,
+    /// The margin a set point keeps from it, K.
+    pub margin_k: f64,
+    /// The margin's config field.
+    pub margin_field: &'static str,
+}
+
+impl Clearance {
+    /// A high alarm (the set point stays below it), or a low one.
+    pub fn is_high(&self) -> bool {
+        matches!(
+            self.alarm,
+            AlarmId::EstimateHigh
+                | AlarmId::EstimateHighHigh
+                | AlarmId::MeasuredHigh
+                | AlarmId::MeasuredHighHigh
+        )
+    }
+
+    /// The farthest set point it allows: the limit less the margin (a high alarm), or plus.
+    pub fn setpoint_k(&self) -> f64 {
+        if self.is_high() { self.limit_k - self.margin_k } else { self.limit_k + self.margin_k }
+    }
+
+    /// `t_k` keeps clear of it.
+    pub fn allows(&self, t_k: f64) -> bool {
+        if self.is_high() { t_k <= self.setpoint_k() } else { t_k >= self.setpoint_k() }
+    }
+
+    /// `alarms.estimate_high.limit_k (470 K) less operator.estimate_margin_k (5 K)`.
+    pub fn describe(&self) -> String {
+        format!(
+            "alarms.{}.limit_k ({} K) {} {} ({} K)",
+            self.alarm.name(),
+            self.limit_k,
+            if self.is_high() { "less" } else { "plus" },
+            self.margin_field,
+            self.margin_k
+        )
+    }
+}
+
+/// The alarm limits a held set point keeps clear of, each with its margin: the configured
+/// (enabled) limit alarms on T̂ (margin `operator.estimate_margin_k`) and on the median of the
+/// measurements (`operator.measured_margin_k`). `Copy`, for the control socket's limits.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Clearances {
+    list: [Option<Clearance>; 6],
+}
+
+impl Clearances {
+    /// Those of `alarms` (none when the alarms are off), with the two margins, K.
+    pub fn of(alarms: &AlarmsSpec, estimate_margin_k: f64, measured_margin_k: f64) -> Clearances {
+        let mut list = [None; 6];
+        if alarms.enabled {
+            let ids = [
+                AlarmId::EstimateHighHigh,
+                AlarmId::EstimateHigh,
+                AlarmId::MeasuredHighHigh,
+                AlarmId::MeasuredHigh,
+                AlarmId::EstimateLow,
+                AlarmId::MeasuredLow,
+            ];
+            for (slot, id) in list.iter_mut().zip(ids) {
+                let Some(l) = alarms.limit(id).filter(|l| l.enabled) else { continue };
+                let (margin_k, margin_field) = if id.is_measured() {
+                    (measured_margin_k, "operator.measured_margin_k")
+                } else {
+                    (estimate_margin_k, "operator.estimate_margin_k")
+                };
+                *slot = Some(Clearance { alarm: id, limit_k: l.limit_k, margin_k, margin_field });
+            }
+        }
+        Clearances { list }
+    }
+
+    /// Every clearance.
+    pub fn iter(&self) -> impl Iterator<Item = &Clearance> + '_ {
+        self.list.iter().flatten()
+    }
+
+    /// The clearances `t_k` does not keep, the tightest first.
+    pub fn violated(&self, t_k: f64) -> Vec<Clearance> {
+        let mut v: Vec<Clearance> = self.iter().filter(|c| !c.allows(t_k)).copied().collect();
+        v.sort_by(|a, b| {
+            let gap = |c: &Clearance| (t_k - c.setpoint_k()).abs();
+            gap(b).total_cmp(&gap(a))
+        });
+        v
+    }
+
+    /// The set points they allow: from the highest low limit plus its margin to the lowest
+    /// high limit less its margin (±∞ where there is none).
+    pub fn band(&self) -> (f64, f64) {
+        let (mut lo, mut hi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for c in self.iter() {
+            if c.is_high() {
+                hi = hi.min(c.setpoint_k());
+            } else {
+                lo = lo.max(c.setpoint_k());
+            }
+        }
+        (lo, hi)
+    }
+}
+
 /// The limits an operator's request is checked against (config `operator` and `control`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OperatorLimits {
@@ -68,6 +188,8 @@ pub struct OperatorLimits {
     pub max_ramp_k_per_min: f64,
     /// The bounds of U, cal/(cm² s K) (`control.u_lower_…`, `control.u_upper_…`).
     pub u_bounds_cal_cm2_s_k: (f64, f64),
+    /// The alarm limits a held set point keeps clear of.
+    pub clearances: Clearances,
 }
 
 /// A request, as a client sends it (before validation).
@@ -132,6 +254,9 @@ pub enum Refusal {
     Ramp { k_per_min: f64, max_k_per_min: f64 },
     /// A manual U outside the bounds.
     ManualOutsideBounds { u_cal_cm2_s_k: f64, bounds: (f64, f64) },
+    /// Held there, the loop's excursion and the spread of what an alarm watches would reach
+    /// the alarm's limit: `clearance` is the one it misses by most; `reachable_k` as above.
+    TooCloseToAlarm { temperature_k: f64, clearance: Clearance, reachable_k: Option<(f64, f64)> },
 }
 
 impl std::fmt::Display for Refusal {
@@ -171,6 +296,22 @@ impl std::fmt::Display for Refusal {
                  (control.u_lower_cal_cm2_s_k, control.u_upper_cal_cm2_s_k)",
                 bounds.0, bounds.1
             ),
+            Refusal::TooCloseToAlarm { temperature_k, clearance: c, reachable_k } => {
+                write!(
+                    f,
+                    "set point {temperature_k} K is too close to alarms.{}.limit_k = {} K: a \
+                     set point stays {} K {} it ({}: the law's excursion and the spread of \
+                     what the alarm watches, docs/ALARMS.md), so {} {} K",
+                    c.alarm.name(),
+                    c.limit_k,
+                    c.margin_k,
+                    if c.is_high() { "below" } else { "above" },
+                    c.margin_field,
+                    if c.is_high() { "at most" } else { "at least" },
+                    c.setpoint_k()
+                )?;
+                write_reachable(f, reachable_k)
+            }
         }
     }
 }
@@ -187,15 +328,17 @@ fn write_reachable(
 
 impl std::error::Error for Refusal {}
 
-/// The range of set points within the operator's limits whose steady state's U^d lies inside
-/// the bounds: the widest contiguous run on a 0.01 K grid, refined to 1e-6 K at both ends.
-/// None: there is none. (Off the real-time thread: a scan of the limits.)
+/// The range of set points within the operator's limits and clear of the alarm limits whose
+/// steady state's U^d lies inside the bounds: the widest contiguous run on a 0.01 K grid,
+/// refined to 1e-6 K at both ends. None: there is none. (Off the real-time thread: a scan of
+/// the limits.)
 pub fn reachable_range(model: &Cstr, limits: &OperatorLimits) -> Option<(f64, f64)> {
     let (lo_u, hi_u) = limits.u_bounds_cal_cm2_s_k;
     let ok = |t: f64| {
         steady_state_at(model, t).is_some_and(|p| (lo_u..=hi_u).contains(&p.u_cal_cm2_s_k))
     };
-    let (a, b) = (limits.setpoint_min_k, limits.setpoint_max_k);
+    let (band_lo, band_hi) = limits.clearances.band();
+    let (a, b) = (limits.setpoint_min_k.max(band_lo), limits.setpoint_max_k.min(band_hi));
     if !(a.is_finite() && b.is_finite() && a <= b) {
         return None;
     }
@@ -254,6 +397,13 @@ pub fn validate(
                     temperature_k,
                     min_k: limits.setpoint_min_k,
                     max_k: limits.setpoint_max_k,
+                });
+            }
+            if let Some(&clearance) = limits.clearances.violated(temperature_k).first() {
+                return Err(Refusal::TooCloseToAlarm {
+                    temperature_k,
+                    clearance,
+                    reachable_k: reachable_range(model, limits),
                 });
             }
             let ramp = match ramp_k_per_min {
@@ -506,6 +656,7 @@ mod tests {
             setpoint_max_k: 520.0,
             max_ramp_k_per_min: 60.0,
             u_bounds_cal_cm2_s_k: (0.0, 1.5e-3),
+            clearances: Clearances::default(),
         }
     }
 
@@ -583,6 +734,57 @@ mod tests {
             let p = steady_state_at(&m, t).unwrap();
             assert!((4e-4..=6e-4).contains(&p.u_cal_cm2_s_k), "{t}: {p:?}");
         }
+    }
+
+    /// A set point whose loop would reach an alarm limit is refused naming the limit, the
+    /// margin and what can be held; the range that can be held is the band the clearances
+    /// leave inside the operator's limits.
+    #[test]
+    fn a_set_point_too_close_to_an_alarm_limit_is_refused_naming_the_limit_and_the_margin() {
+        let m = CstrPhysical::default().groups();
+        let alarms = AlarmsSpec { enabled: true, ..AlarmsSpec::default() };
+        let c = Clearances::of(&alarms, 5.0, 18.0);
+        // Highs: T̂ 470 − 5, 480 − 5; median 490 − 18, 500 − 18. Lows: T̂ 430 + 5, median 430 + 18.
+        assert_eq!(c.band(), (448.0, 465.0));
+        assert_eq!(c.iter().count(), 6);
+        let l = OperatorLimits { clearances: c, ..limits() };
+        let e = refuse_in(&m, &l, 485.0);
+        let Refusal::TooCloseToAlarm { clearance, reachable_k: Some(r), .. } = e else {
+            panic!("{e:?}")
+        };
+        assert_eq!(clearance.alarm, AlarmId::EstimateHigh, "the tightest first");
+        assert!((r.0 - 448.0).abs() < 1e-6 && (r.1 - 465.0).abs() < 1e-6, "{r:?}");
+        let text = e.to_string();
+        assert!(
+            text.starts_with(
+                "set point 485 K is too close to alarms.estimate_high.limit_k = 470 K: a set \
+                 point stays 5 K below it (operator.estimate_margin_k"
+            ) && text.ends_with("so at most 465 K; set points from 448.00 to 465.00 K can be held"),
+            "{text}"
+        );
+        // The tightest first: 470 − 5, 490 − 18, 480 − 5, 500 − 18.
+        let v: Vec<AlarmId> = c.violated(485.0).iter().map(|c| c.alarm).collect();
+        assert_eq!(
+            v,
+            [
+                AlarmId::EstimateHigh,
+                AlarmId::MeasuredHigh,
+                AlarmId::EstimateHighHigh,
+                AlarmId::MeasuredHighHigh
+            ]
+        );
+        let low = refuse_in(&m, &l, 440.0).to_string();
+        assert!(
+            low.contains("alarms.measured_low.limit_k = 430 K") && low.contains("at least 448 K"),
+            "{low}"
+        );
+        for t in [448.0, 460.91, 465.0] {
+            validate(Request::Setpoint { temperature_k: t, ramp_k_per_min: None }, &m, &l, 1)
+                .unwrap();
+        }
+        // Alarms off: nothing to keep clear of.
+        let off = Clearances::of(&AlarmsSpec::default(), 5.0, 18.0);
+        assert_eq!(off.band(), (f64::NEG_INFINITY, f64::INFINITY));
     }
 
     fn refuse_in(m: &Cstr, l: &OperatorLimits, t: f64) -> Refusal {

@@ -163,6 +163,11 @@ pub struct Header {
     /// The controller configuration the core was built with (file 0), or in force when the
     /// file started (later files).
     pub config: serde_json::Value,
+    /// What the core was started from before its first tick: the state saved before a restart
+    /// and whether it could be restored (`core::persisted`); absent in recordings made without
+    /// a state file, and in those made before it existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restored: Option<crate::core::persisted::Restored>,
 }
 
 /// A fingerprint of `key`: the first 16 bytes, hex, of its tag on a fixed sample. It tells
@@ -629,6 +634,7 @@ mod tests {
             core_start_ns: 5,
             key_fingerprint: None,
             config: serde_json::json!({ "period_us": 1000 }),
+            restored: None,
         }
     }
 

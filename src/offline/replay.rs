@@ -163,6 +163,9 @@ pub struct Outcome {
     pub operator: Vec<crate::core::operator::OperatorView>,
     /// The comparison with another configuration (when asked for).
     pub open_loop: Option<OpenLoop>,
+    /// What the daemon started from, as its recording says (the saved state restored, or why
+    /// it started with the `state_unknown` trip); the replay starts from the same.
+    pub restored: Option<String>,
 }
 
 impl Outcome {
@@ -251,6 +254,16 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
             .map(|s| s.core(key.clone(), h.core_start_ns))
     };
     let mut core = build(&cfg)?;
+    // The state the daemon restored before its first tick, as its header records it.
+    let start_from = |core: &mut ControllerCore, c: &ControllerConfig| -> Result<()> {
+        if let Some(r) = &h.restored {
+            let setup = ControllerSetup::in_process("the recorded configuration", c.clone())?;
+            let plan = crate::runtime::controller::state::replayed(&setup, r);
+            crate::runtime::controller::state::apply(core, &plan);
+        }
+        Ok(())
+    };
+    start_from(&mut core, &cfg)?;
     let model = cfg.physical.groups();
     let mut other: Option<(ControllerCore, OpenLoopAcc)> = match &opts.other {
         None => None,
@@ -258,11 +271,24 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
             // The plant the recording came from is the source to accept, whatever the other
             // file names.
             let o = ControllerConfig { plant: cfg.plant, ..o.clone() };
-            Some((build(&o)?, OpenLoopAcc::default()))
+            let mut oc = build(&o)?;
+            start_from(&mut oc, &o)?;
+            Some((oc, OpenLoopAcc::default()))
         }
     };
-    let mut out =
-        Outcome { files: l.files.iter().map(|f| f.path.clone()).collect(), ..Default::default() };
+    let restored = h.restored.as_ref().map(|r| match (&r.unknown, &r.state) {
+        (Some(why), _) => format!("started with the state_unknown trip: {why}"),
+        (None, Some(f)) => match f.state() {
+            Ok(p) => format!("restored: {}", p.describe()),
+            Err(e) => format!("restored from a state this cstrctl reads as: {e}"),
+        },
+        (None, None) => "no saved state (a first start)".to_string(),
+    });
+    let mut out = Outcome {
+        files: l.files.iter().map(|f| f.path.clone()).collect(),
+        restored,
+        ..Default::default()
+    };
     let mut ended = false;
     'files: for (i, f) in l.files.iter().enumerate() {
         if ended {
@@ -506,6 +532,9 @@ pub fn text(o: &Outcome, key: Option<&Key>) -> String {
     let mut s = String::new();
     let files: Vec<String> = o.files.iter().map(|f| f.display().to_string()).collect();
     let _ = writeln!(s, "replayed {} file(s): {}", files.len(), files.join(", "));
+    if let Some(r) = &o.restored {
+        let _ = writeln!(s, "start: {r}");
+    }
     let _ = writeln!(
         s,
         "{} datagrams fed, {} run-time changes applied, {} commands compared, {} identical{}",

@@ -651,7 +651,7 @@ mod tests {
             (
                 r#"[{"at_s": 1, "setpoint_k": 495}]"#,
                 "cases[0].operator[0].setpoint_k",
-                "operator limits 430..490",
+                "operator limits 448..465",
             ),
             (
                 r#"[{"at_s": 1, "setpoint_k": 450, "ramp_k_per_min": 1e4}]"#,

@@ -34,6 +34,19 @@ pub fn round_to(x: f64, decimals: i32) -> f64 {
     (x * f).round() / f
 }
 
+/// A span of seconds in words: `38 s`, `3 min 12 s`, `1 h 05 min`.
+pub fn duration_words(secs: f64) -> String {
+    if !secs.is_finite() || secs < 0.0 {
+        return "—".into();
+    }
+    let s = secs.round() as u64;
+    match s {
+        0..60 => format!("{s} s"),
+        60..3600 => format!("{} min {:02} s", s / 60, s % 60),
+        _ => format!("{} h {:02} min", s / 3600, (s % 3600) / 60),
+    }
+}
+
 /// Which daemon is speaking, for the wording of [`KeyNotice`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Side {

@@ -265,6 +265,7 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
         core_start_ns: 0,
         key_fingerprint: Some(recorder::key_fingerprint(&key)),
         config: serde_json::to_value(&cfg).unwrap(),
+        restored: None,
     };
     let writer = recorder::spawn_writer(setup, rx, json_rx, stop.clone()).unwrap();
     let exit = rt_loop.run();

@@ -105,6 +105,7 @@ fn record(
         core_start_ns: 0,
         key_fingerprint: Some(recorder::key_fingerprint(&key)),
         config: serde_json::to_value(&cfg).unwrap(),
+        restored: None,
     };
     // Without `drain` the writer starts after the loop: a small queue overflows.
     let mut pending = Some((setup, rx, reconf_json_rx));

@@ -11,6 +11,7 @@
 pub mod augmented;
 pub mod cascade;
 pub mod cstr;
+pub mod ignition;
 
 use nalgebra::{SMatrix, SVector};
 

@@ -16,7 +16,8 @@ use crate::core::control::{BangBang, ControlMode};
 use crate::core::controller::{ControllerCore, CoreSettings, InnovationGate, Reconfig};
 use crate::core::estimator::Estimator;
 use crate::core::model::cstr::{Cstr, CstrPhysical};
-use crate::core::operator::{OperatorLimits, SteadyPoint};
+use crate::core::model::ignition::Separatrix;
+use crate::core::operator::{Clearances, OperatorLimits, OperatorView, SteadyPoint};
 use crate::core::protocol::{Key, Plausibility};
 use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
@@ -79,7 +80,8 @@ impl Default for PlausibilitySpec {
 }
 
 /// What an operator may ask (config `operator`; see `core::operator`): the limits a set point
-/// or a ramp is checked against, and the set point to start at.
+/// or a ramp is checked against, the margins it keeps from the alarm limits, and the set
+/// point to start at.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OperatorSpec {
@@ -92,15 +94,29 @@ pub struct OperatorSpec {
     /// The set point to start at, K, checked like an operator's (None: the design point,
     /// `physical.desired_temperature_k`).
     pub setpoint_k: Option<f64>,
+    /// How far a set point stays from the limits of the alarms on T̂ (`estimate_*`), K: the
+    /// law's excursion and T̂'s spread there (docs/ALARMS.md, "Set points and the alarm
+    /// limits").
+    pub estimate_margin_k: f64,
+    /// How far it stays from the limits of the alarms on the median of the measurements
+    /// (`measured_*`), K: the law's excursion and the median's spread.
+    pub measured_margin_k: f64,
 }
+
+/// `operator.estimate_margin_k`'s default, K: measured (docs/ALARMS.md).
+pub const ESTIMATE_MARGIN_K: f64 = 5.0;
+/// `operator.measured_margin_k`'s default, K: measured (docs/ALARMS.md).
+pub const MEASURED_MARGIN_K: f64 = 18.0;
 
 impl Default for OperatorSpec {
     fn default() -> Self {
         OperatorSpec {
-            setpoint_min_k: 430.0,
-            setpoint_max_k: 490.0,
+            setpoint_min_k: 448.0,
+            setpoint_max_k: 465.0,
             max_ramp_k_per_min: 60.0,
             setpoint_k: None,
+            estimate_margin_k: ESTIMATE_MARGIN_K,
+            measured_margin_k: MEASURED_MARGIN_K,
         }
     }
 }
@@ -226,6 +242,10 @@ pub struct ControllerConfig {
     pub control_socket: super::ctl::ControlSocketSpec,
     /// The HTTP endpoint (`/metrics`; `runtime::http`, docs/OPERATING.md); off by default.
     pub http: crate::runtime::net::HttpSpec,
+    /// Where the trips and the operator's mode are saved to survive a restart
+    /// (`super::state`, docs/OPERATING.md, "Restarts"); null: `$STATE_DIRECTORY/
+    /// controller-state.json` when systemd sets `StateDirectory=`, else nowhere.
+    pub state_path: Option<PathBuf>,
 }
 
 impl Default for ControllerConfig {
@@ -265,6 +285,7 @@ impl Default for ControllerConfig {
             recorder: crate::runtime::recorder::RecorderSpec::default(),
             control_socket: super::ctl::ControlSocketSpec::default(),
             http: crate::runtime::net::HttpSpec::default(),
+            state_path: None,
         }
     }
 }
@@ -371,6 +392,7 @@ impl ControllerConfig {
         v.path("stats_path", self.stats_path.as_deref());
         v.path("telemetry_path", self.telemetry_path.as_deref());
         v.path("key_file", self.key_file.as_deref());
+        v.path("state_path", self.state_path.as_deref());
         v.int_range("telemetry_decimation", self.telemetry_decimation, 1, 1_000_000);
         v.int_range("queue_capacity", self.queue_capacity as u64, 16, 1 << 24);
         v.int_range("socket_rcvbuf_bytes", self.socket_rcvbuf_bytes as u64, 0, 1 << 28);
@@ -392,28 +414,80 @@ impl ControllerConfig {
             0.0,
             MAX_RAMP_K_PER_MIN,
         );
+        v.range("operator.estimate_margin_k", o.estimate_margin_k, 0.0, 100.0);
+        v.range("operator.measured_margin_k", o.measured_margin_k, 0.0, 100.0);
         let failed = [
             "operator.setpoint_min_k",
             "operator.setpoint_max_k",
+            "operator.estimate_margin_k",
+            "operator.measured_margin_k",
             "control.u_lower_cal_cm2_s_k",
             "control.u_upper_cal_cm2_s_k",
         ]
         .iter()
-        .any(|f| v.failed(f));
-        if let Some(t) = o.setpoint_k
-            && !failed
-        {
-            let req =
-                crate::core::operator::Request::Setpoint { temperature_k: t, ramp_k_per_min: None };
-            if let Err(why) = crate::core::operator::validate(
-                req,
-                &self.physical.groups(),
-                &self.operator_limits(),
-                0,
-            ) {
-                v.fail("operator.setpoint_k", t, why.to_string());
+        .any(|f| v.failed(f))
+            || crate::core::alarms::AlarmId::ALL
+                .iter()
+                .any(|id| v.failed(&format!("alarms.{}.limit_k", id.name())));
+        if failed {
+            return;
+        }
+        // The range against the alarm limits: held anywhere in it, the loop keeps clear of
+        // every limit by its margin.
+        let clear = self.clearances();
+        for (field, t) in [
+            ("operator.setpoint_min_k", o.setpoint_min_k),
+            ("operator.setpoint_max_k", o.setpoint_max_k),
+        ] {
+            let missed = clear.violated(t);
+            let Some(first) = missed.first() else { continue };
+            let each: Vec<String> = missed.iter().map(|c| c.describe()).collect();
+            v.fail(
+                field,
+                t,
+                format!(
+                    "{} {} K: a set point keeps clear of {} (held there, the law's excursion \
+                     and the spread of what each alarm watches; docs/ALARMS.md, \"Set points and \
+                     the alarm limits\")",
+                    if first.is_high() { "at most" } else { "at least" },
+                    first.setpoint_k(),
+                    each.join(", ")
+                ),
+            );
+        }
+        if v.failed("operator.setpoint_min_k") || v.failed("operator.setpoint_max_k") {
+            return;
+        }
+        let start = o.setpoint_k.unwrap_or(self.physical.desired_temperature_k);
+        let req =
+            crate::core::operator::Request::Setpoint { temperature_k: start, ramp_k_per_min: None };
+        if let Err(why) = crate::core::operator::validate(
+            req,
+            &self.physical.groups(),
+            &self.operator_limits(),
+            0,
+        ) {
+            match o.setpoint_k {
+                Some(t) => v.fail("operator.setpoint_k", t, why.to_string()),
+                None => v.fail(
+                    "operator.setpoint_k",
+                    "null",
+                    format!(
+                        "a set point to start at that can be held (null starts at the design \
+                         point, physical.desired_temperature_k = {start} K: {why})"
+                    ),
+                ),
             }
         }
+    }
+
+    /// The alarm limits a held set point keeps clear of (`core::operator::Clearances`).
+    pub fn clearances(&self) -> Clearances {
+        Clearances::of(
+            &self.alarms,
+            self.operator.estimate_margin_k,
+            self.operator.measured_margin_k,
+        )
     }
 
     /// The limits an operator's request is checked against.
@@ -426,6 +500,7 @@ impl ControllerConfig {
                 self.control.u_lower_cal_cm2_s_k,
                 self.control.u_upper_cal_cm2_s_k,
             ),
+            clearances: self.clearances(),
         }
     }
 
@@ -534,14 +609,15 @@ impl ControllerSetup {
                 max_consecutive: c.innovation_gate.max_consecutive,
             }),
             alarms: c.alarms,
+            separatrix: Separatrix::new(&model, model.u_of(u_bounds.0)),
         };
         let reconfig = Reconfig {
             law,
             snapshot_every: c.snapshot_every(),
             open_loop_u_cal_cm2_s_k: c.control.open_loop_u_cal_cm2_s_k,
-            fail_safe_u_cal_cm2_s_k: c.fail_safe_u(),
             u_bounds_cal_cm2_s_k: u_bounds,
             alarms: c.alarms,
+            separatrix: settings.separatrix,
         };
         let align = c.align.enabled.then_some(Align {
             lead_ns: c.align.lead_us * 1000,
@@ -618,7 +694,9 @@ impl ControllerSetup {
     }
 
     /// Check that `new` differs from this one only in what can change at run time
-    /// ([`RELOADABLE`]); the error names the fields that cannot.
+    /// ([`RELOADABLE`]); the error names the fields that cannot. The safe state is fixed for
+    /// the run: the upper bound of U is the trip's U (and, with `fail_safe_u_cal_cm2_s_k`
+    /// null, the fail-safe U), so it is refused by name as turning the trip off is.
     pub fn check_reload(&self, new: &ControllerSetup) -> Result<(), ReloadError> {
         let a = serde_json::to_value(&self.config).unwrap_or_default();
         let b = serde_json::to_value(&new.config).unwrap_or_default();
@@ -646,7 +724,51 @@ impl ControllerSetup {
                 fields.push(if k == "log" { "log.target".to_string() } else { k.clone() });
             }
         }
+        let (old_u, new_u) =
+            (self.config.control.u_upper_cal_cm2_s_k, new.config.control.u_upper_cal_cm2_s_k);
+        if old_u.to_bits() != new_u.to_bits() {
+            let fail_safe = if self.config.fail_safe_u_cal_cm2_s_k.is_none() {
+                " and, with fail_safe_u_cal_cm2_s_k null, the fail-safe U"
+            } else {
+                ""
+            };
+            fields.push(format!(
+                "control.u_upper_cal_cm2_s_k ({old_u} → {new_u}: the trip's U{fail_safe}, fixed \
+                 for the run)"
+            ));
+        }
         if fields.is_empty() { Ok(()) } else { Err(ReloadError::NotReloadable { fields }) }
+    }
+
+    /// Check that what an operator has put in force (`op`, from the newest snapshot) is
+    /// allowed by this configuration: the set point (its target and where a ramp is) and a
+    /// manual U. A reload that would leave the loop holding what the new limits refuse is
+    /// refused as a whole.
+    pub fn check_in_force(&self, op: &OperatorView) -> Result<(), ReloadError> {
+        let model = self.model;
+        let limits = self.operator_limits();
+        let sp = &op.setpoint;
+        for t in [sp.target_k, sp.current_k] {
+            let req =
+                crate::core::operator::Request::Setpoint { temperature_k: t, ramp_k_per_min: None };
+            if let Err(why) = crate::core::operator::validate(req, &model, &limits, 0) {
+                return Err(ReloadError::InForce {
+                    what: format!("the set point in force, {t} K"),
+                    why: why.to_string(),
+                });
+            }
+        }
+        if op.authority == crate::core::operator::Authority::Manual {
+            let u = op.manual_u_cal_cm2_s_k;
+            let req = crate::core::operator::Request::Manual { u_cal_cm2_s_k: u };
+            if let Err(why) = crate::core::operator::validate(req, &model, &limits, 0) {
+                return Err(ReloadError::InForce {
+                    what: format!("the manual U in force, {u}"),
+                    why: why.to_string(),
+                });
+            }
+        }
+        Ok(())
     }
 }
 
@@ -654,7 +776,7 @@ impl ControllerSetup {
 pub const RELOADABLE: [&str; 4] = [
     "log.level",
     "stats_interval_s",
-    "control",
+    "control but its u_upper_cal_cm2_s_k",
     "the alarms' limits, deadbands, delays and priorities",
 ];
 
@@ -673,6 +795,16 @@ pub enum ReloadError {
     NotReloadable {
         /// The fields.
         fields: Vec<String>,
+    },
+    /// The new limits refuse what an operator has in force.
+    #[error(
+        "{what} would not be allowed by the new configuration ({why}): move it first, or restart"
+    )]
+    InForce {
+        /// What (the set point in force, the manual U).
+        what: String,
+        /// Why the new limits refuse it.
+        why: String,
     },
     /// The loop's queue of changes is full.
     #[error("the loop has not taken the previous reload yet; try again")]
@@ -708,8 +840,9 @@ mod tests {
         }
         assert_eq!(
             e.to_string(),
-            "cannot change at run time: period_us (only log.level, stats_interval_s, control, \
-             the alarms' limits, deadbands, delays and priorities can; restart to apply the rest)"
+            "cannot change at run time: period_us (only log.level, stats_interval_s, control but \
+             its u_upper_cal_cm2_s_k, the alarms' limits, deadbands, delays and priorities can; \
+             restart to apply the rest)"
         );
         // The log's target is fixed too; its level is not. Every fixed field is named.
         let mut cfg = old.config().clone();
@@ -728,17 +861,64 @@ mod tests {
         let mut cfg = old.config().clone();
         cfg.log.level = "debug".into();
         cfg.stats_interval_s = 2.0;
-        cfg.control.u_upper_cal_cm2_s_k = 1e-3;
+        cfg.control.u_lower_cal_cm2_s_k = 1e-4;
         let new = setup(cfg);
         old.check_reload(&new).unwrap();
         let r = new.reconfig();
-        assert_eq!(r.u_bounds_cal_cm2_s_k, (0.0, 1e-3));
-        // No fail_safe_u given: the upper bound, as it is now.
-        assert_eq!(r.fail_safe_u_cal_cm2_s_k, 1e-3);
+        assert_eq!(r.u_bounds_cal_cm2_s_k, (1e-4, 1.5e-3));
+        // The point of no return moves with the least cooling.
+        assert_ne!(r.separatrix, old.reconfig().separatrix);
+        assert!(r.separatrix.is_some());
         // 2 s of 1 ms ticks.
         assert_eq!(r.snapshot_every, 2000);
         assert_eq!(r.law, new.config().control.law(&new.model()));
         assert_ne!(r.law, *old.law());
+    }
+
+    /// The issue's attack: `control.u_upper_cal_cm2_s_k: 0` reloaded while tripped would have
+    /// sent the trip's U (and a null fail-safe U) to no cooling. The safe state is fixed for the
+    /// run: any change of the upper bound is refused by name, with what it would have changed.
+    #[test]
+    fn a_reload_may_not_move_the_trips_or_the_fail_safes_u() {
+        let old = running();
+        // No cooling at all is refused before the comparison: no set point can be held.
+        let mut cfg = old.config().clone();
+        cfg.control.u_upper_cal_cm2_s_k = 0.0;
+        let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
+        assert!(e.contains("outside the bounds 0.0000e0..0.0000e0"), "{e}");
+        for u in [6e-4, 1e-3, 2e-3] {
+            let mut cfg = old.config().clone();
+            cfg.control.u_upper_cal_cm2_s_k = u;
+            let new = setup(cfg);
+            let Err(ReloadError::NotReloadable { fields }) = old.check_reload(&new) else {
+                panic!("accepted u_upper {u}")
+            };
+            assert_eq!(fields.len(), 1);
+            assert!(
+                fields[0].starts_with(&format!("control.u_upper_cal_cm2_s_k (0.0015 → {u}: the trip's U and, with fail_safe_u_cal_cm2_s_k null, the fail-safe U, fixed for the run)")),
+                "{fields:?}"
+            );
+        }
+        // An explicit fail-safe U is fixed as a top-level field; with it the upper bound is
+        // the trip's U alone.
+        let mut cfg = old.config().clone();
+        cfg.fail_safe_u_cal_cm2_s_k = Some(1.5e-3);
+        let explicit = setup(cfg.clone());
+        let Err(ReloadError::NotReloadable { fields }) = old.check_reload(&explicit) else {
+            panic!("accepted")
+        };
+        assert_eq!(fields, ["fail_safe_u_cal_cm2_s_k"]);
+        cfg.control.u_upper_cal_cm2_s_k = 1e-3;
+        let lower = setup(cfg.clone());
+        let Err(ReloadError::NotReloadable { fields }) = explicit.check_reload(&lower) else {
+            panic!("accepted")
+        };
+        assert_eq!(
+            fields,
+            ["control.u_upper_cal_cm2_s_k (0.0015 → 0.001: the trip's U, fixed for the run)"]
+        );
+        let e = explicit.check_reload(&lower).unwrap_err().to_string();
+        assert!(e.starts_with("cannot change at run time: control.u_upper_cal_cm2_s_k"), "{e}");
     }
 
     /// An operator moves an alarm's limit with SIGHUP; turning an alarm, the trip or the
@@ -749,13 +929,13 @@ mod tests {
         cfg.alarms.enabled = true;
         let old = setup(cfg.clone());
         let mut moved = cfg.clone();
-        moved.alarms.estimate_high.limit_k = 465.0;
+        moved.alarms.estimate_high.limit_k = 472.0;
         moved.alarms.estimate_high_high.on_delay_s = 1.0;
         moved.alarms.filter_inconsistent.hold_s = 30.0;
         let new = setup(moved);
         old.check_reload(&new).unwrap();
         let r = new.reconfig();
-        assert_eq!(r.alarms.estimate_high.limit_k, 465.0);
+        assert_eq!(r.alarms.estimate_high.limit_k, 472.0);
         assert_eq!(r.alarms, new.config().alarms);
         let mut fixed = cfg.clone();
         fixed.alarms.estimate_high_high.enabled = false;
@@ -808,7 +988,7 @@ mod tests {
         assert_eq!(c.sample_timeout_ns, 700_000_000);
         assert_eq!(c.plant_command_timeout_ns, 0);
         assert_eq!(c.fail_safe_u_cal_cm2_s_k, 1e-3);
-        assert_eq!(s.reconfig().fail_safe_u_cal_cm2_s_k, 1e-3);
+        assert_eq!(s.core(None, 0).safe_state_u(), (1.5e-3, 1e-3));
         assert!(c.key.is_none());
         // The gate's R is its σ over the model's temperature scale, squared.
         let g = c.gate.unwrap();
@@ -869,12 +1049,13 @@ mod tests {
         assert_eq!((v.setpoint.current_k, v.setpoint.target_k, v.applied), (450.0, 450.0, 0));
         cfg.operator.setpoint_k = Some(495.0);
         let e = ControllerSetup::new("c.json", cfg.clone()).unwrap_err().to_string();
-        assert!(e.contains("field `operator.setpoint_k`") && e.contains("430..490"), "{e}");
+        assert!(e.contains("field `operator.setpoint_k`") && e.contains("448..465"), "{e}");
         cfg.operator = OperatorSpec {
             setpoint_min_k: 500.0,
             setpoint_max_k: 450.0,
             max_ramp_k_per_min: 0.0,
             setpoint_k: None,
+            ..OperatorSpec::default()
         };
         let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
         assert!(e.contains("field `operator.setpoint_max_k`") && e.contains("[500, 5000]"), "{e}");
@@ -886,6 +1067,55 @@ mod tests {
         let s = running();
         assert_eq!(s.core(None, 0).operator_view().setpoint.current_k, 460.91);
         assert_eq!(s.operator_limits().u_bounds_cal_cm2_s_k, (0.0, 1.5e-3));
+    }
+
+    /// The issue's case: `operator.setpoint_max_k: 500` with the trip at 480 K was accepted.
+    /// Held at 500 K the loop is past every high limit; refused naming each limit it reaches
+    /// with its margin, and the farthest set point allowed. The low end alike; with the alarms
+    /// off there is nothing to reach.
+    #[test]
+    fn a_set_point_range_that_reaches_an_alarm_limit_is_refused_naming_limits_and_margins() {
+        let shipped = ControllerSetup::load(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("config/controller.json"),
+        )
+        .unwrap()
+        .into_config();
+        let mut cfg = shipped.clone();
+        cfg.operator.setpoint_max_k = 500.0;
+        let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
+        for want in [
+            "field `operator.setpoint_max_k` = 500: allowed: at most 465 K",
+            "alarms.estimate_high.limit_k (470 K) less operator.estimate_margin_k (5 K)",
+            "alarms.estimate_high_high.limit_k (480 K) less operator.estimate_margin_k (5 K)",
+            "alarms.measured_high.limit_k (490 K) less operator.measured_margin_k (18 K)",
+            "alarms.measured_high_high.limit_k (500 K) less operator.measured_margin_k (18 K)",
+        ] {
+            assert!(e.contains(want), "{want} in {e}");
+        }
+        let mut cfg = shipped.clone();
+        cfg.operator.setpoint_min_k = 440.0;
+        let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
+        assert!(
+            e.contains("field `operator.setpoint_min_k` = 440: allowed: at least 448 K: a set point keeps clear of alarms.measured_low.limit_k (430 K) plus operator.measured_margin_k (18 K)"),
+            "{e}"
+        );
+        // A trip lowered into the range is refused as well: the same check, from the other end.
+        let mut cfg = shipped.clone();
+        cfg.alarms.estimate_high_high.limit_k = 468.0;
+        cfg.alarms.estimate_high.limit_k = 466.0;
+        let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
+        assert!(e.contains("field `operator.setpoint_max_k` = 465: allowed: at most 461 K"), "{e}");
+        // The design point is the start when no set point is given: it must keep clear too.
+        let mut cfg = shipped.clone();
+        cfg.alarms.estimate_high.limit_k = 462.0;
+        cfg.operator.setpoint_max_k = 457.0;
+        let e = ControllerSetup::new("c.json", cfg).unwrap_err().to_string();
+        assert!(e.contains("field `operator.setpoint_k` = null: allowed: a set point to start at that can be held (null starts at the design point"), "{e}");
+        // Alarms off: the range may be as wide as the reactor allows.
+        let mut cfg = shipped;
+        cfg.alarms.enabled = false;
+        (cfg.operator.setpoint_min_k, cfg.operator.setpoint_max_k) = (430.0, 490.0);
+        ControllerSetup::new("c.json", cfg).unwrap();
     }
 
     #[test]

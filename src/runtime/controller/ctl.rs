@@ -35,6 +35,7 @@ use crate::core::operator::{
 
 use super::ControllerSetup;
 use super::rt_loop::{Snapshot, TickRecord};
+use super::state::SaveStatus;
 
 /// The longest request line accepted, bytes (its newline not counted).
 pub const MAX_REQUEST_BYTES: usize = 4096;
@@ -216,6 +217,8 @@ pub enum ErrorKind {
     Busy,
     /// Queued, but the loop did not show it applied within [`APPLY_WAIT`].
     NotConfirmed,
+    /// Applied, but the state file could not be written: a restart would not restore it.
+    NotSaved,
 }
 
 /// A reply line.
@@ -350,10 +353,25 @@ pub struct RecorderStatus {
     pub events_lost: u64,
 }
 
+/// What survives a restart, in a status (docs/OPERATING.md, "Restarts").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateStatus {
+    /// The state file.
+    pub path: String,
+    /// What this run restored from it at its start, in words (None: nothing: a first start).
+    pub restored: Option<String>,
+    /// Why the saved state could not be (wholly) restored: the run started with the
+    /// `state_unknown` trip.
+    pub unknown: Option<String>,
+    /// The last write failed (its error): a restart now would not restore the state in force.
+    pub save_error: Option<String>,
+}
+
 /// What `status` answers: one screen for a person, or `--json` for a script.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StatusReport {
-    /// `auto`, `manual` or `fail-safe`.
+    /// Where U comes from: `tripped` (the trip's maximum cooling over everything),
+    /// `fail-safe`, `manual` or `auto`.
     pub mode: String,
     /// Why fail-safe (empty otherwise).
     pub fail_safe_reasons: Vec<String>,
@@ -363,6 +381,14 @@ pub struct StatusReport {
     /// The alarms not in `NORM` (none configured, or all normal: empty).
     #[serde(default)]
     pub alarms: Vec<AlarmStatus>,
+    /// While tripped: plant seconds until the model, held at the trip's U from the estimate,
+    /// passes the point of no return (0: past it; None: not tripped, or not within an hour):
+    /// the operator's time to act (`model::ignition`, docs/ALARMS.md).
+    #[serde(default)]
+    pub time_to_extinction_s: Option<f64>,
+    /// The state file (None: none kept: a restart forgets the trips and the mode).
+    #[serde(default)]
+    pub state: Option<StateStatus>,
     /// The configured law's input: `filtered`, `unfiltered` or `open-loop`.
     pub control_mode: String,
     /// The newest accepted sample's temperature, K (None: no sample yet).
@@ -430,6 +456,8 @@ pub struct Board {
     pub misses_last_minute: u64,
     /// Deadline misses in all the tick records drained.
     pub misses_total: u64,
+    /// How saving the state stands, as of the newest snapshot.
+    pub save: SaveStatus,
 }
 
 /// Feeds the [`Board`] from the drain of the queues, and counts the last minute's misses.
@@ -466,6 +494,11 @@ impl Feed {
         while self.window.len() > 1 && self.window[1].0 + 60_000_000_000 <= t {
             self.window.pop_front();
         }
+    }
+
+    /// How saving the state stands after the write for the next snapshot (if one was due).
+    pub fn set_save(&mut self, save: SaveStatus) {
+        self.board.save = save;
     }
 
     /// Take a snapshot drained at monotonic `now_ns`.
@@ -689,6 +722,17 @@ pub struct Shared {
     refused: AtomicU64,
 }
 
+/// What a run's start restored, for its status (`super::state`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RestartInfo {
+    /// The state file (None: none kept).
+    pub path: Option<String>,
+    /// What was restored, in words.
+    pub restored: Option<String>,
+    /// Why not (wholly): the run started with the `state_unknown` trip.
+    pub unknown: Option<String>,
+}
+
 /// The run's fixed facts a status shows.
 #[derive(Debug, Clone)]
 struct Info {
@@ -698,18 +742,25 @@ struct Info {
     recorder_dir: String,
     /// The configured set point (until the loop reports one).
     setpoint: SetpointStatus,
+    /// The point of no return, and the trip's U (dimensionless): the time to act.
+    separatrix: Option<crate::core::model::ignition::Separatrix>,
+    trip_u: f64,
+    /// What the start restored.
+    restart: RestartInfo,
 }
 
 impl Shared {
-    /// For the loop `setup` runs, its command queue's end `commands`, the board `board`.
+    /// For the loop `setup` runs, started from `restart`, its command queue's end `commands`,
+    /// the board `board`.
     pub fn new(
         setup: &ControllerSetup,
+        restart: RestartInfo,
         commands: rtrb::Producer<OperatorCommand>,
         board: tokio::sync::watch::Receiver<Board>,
         access: Access,
     ) -> Shared {
         let cfg = setup.config();
-        let StatusSource { model, info } = StatusSource::new(setup);
+        let StatusSource { model, info } = StatusSource::new(setup, restart);
         Shared {
             model,
             limits: Mutex::new(operator_limits(setup)),
@@ -742,8 +793,8 @@ pub(crate) struct StatusSource {
 }
 
 impl StatusSource {
-    /// For the loop `setup` runs.
-    pub(crate) fn new(setup: &ControllerSetup) -> StatusSource {
+    /// For the loop `setup` runs, started from `restart`.
+    pub(crate) fn new(setup: &ControllerSetup, restart: RestartInfo) -> StatusSource {
         let cfg = setup.config();
         let model = setup.model();
         let law = setup.law();
@@ -761,6 +812,9 @@ impl StatusSource {
             recorder_enabled: cfg.recorder.enabled,
             recorder_dir: cfg.recorder.dir.display().to_string(),
             setpoint,
+            separatrix: setup.core_settings(None).separatrix,
+            trip_u: model.u_of(cfg.control.u_upper_cal_cm2_s_k),
+            restart,
         };
         StatusSource { model, info }
     }
@@ -1026,6 +1080,26 @@ async fn handle(line: &[u8], peer: &Peer, role: &str, shared: &Shared) -> Reply 
     .await;
     let before_text = change_values(&wire, &before);
     match applied {
+        Ok(b) if b.save.enabled && b.save.error.is_some() => {
+            let after_text = change_values(&wire, &shared.status(&b));
+            let why = b.save.error.map_or_else(String::new, |k| k.to_string());
+            let msg = format!(
+                "{name} (command {id}) is in force ({before_text} → {after_text}) but the state \
+                 file could not be written ({why}): a restart now would not restore it; see the \
+                 journal and `cstrctl ctl status`"
+            );
+            tracing::error!(
+                operator_command = name,
+                command_id = id,
+                peer_uid = peer.uid,
+                peer_pid = peer.pid,
+                peer_role = role,
+                before = before_text.as_str(),
+                after = after_text.as_str(),
+                "operator command {name}: {before_text} → {after_text}, NOT SAVED ({why})"
+            );
+            Reply { id: Some(id), ..Reply::error(Some(name), ErrorKind::NotSaved, msg) }
+        }
         Ok(b) => {
             let after = shared.status(&b);
             let after_text = change_values(&wire, &after);
@@ -1136,14 +1210,35 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
         (None, None) => (0, None, None),
     };
     let r = FailSafeReasons::from_bits(reasons);
-    let mode = if !r.is_empty() {
+    let alarms = snap.map(|s| s.alarms).unwrap_or_default();
+    let mode = if alarms.tripped() {
+        "tripped"
+    } else if !r.is_empty() {
         "fail-safe"
     } else {
         view.map_or(Authority::Auto, |v| v.authority).as_str()
     };
     let core = snap.map(|s| s.core).unwrap_or_default();
     let est = estimate.filter(|_| sample.is_some());
-    let alarms = snap.map(|s| s.alarms).unwrap_or_default();
+    // The operator's time to act: how long the trip's cooling takes the model, from the
+    // estimate, to the point of no return (a few ms of integration, on this side).
+    let time_to_extinction_s = match (alarms.tripped(), est, info.separatrix.as_ref()) {
+        (true, Some(e), Some(sep)) => crate::core::model::ignition::time_to_extinction(
+            model,
+            sep,
+            nalgebra::Vector2::new(e.x[0], e.x[1]),
+            info.trip_u,
+            3600.0,
+        ),
+        _ => None,
+    };
+    let rs = &info.restart;
+    let state = rs.path.as_ref().map(|path| StateStatus {
+        path: path.clone(),
+        restored: rs.restored.clone(),
+        unknown: rs.unknown.clone(),
+        save_error: b.save.error.map(|k| format!("{path}: cannot write: {k}")),
+    });
     let window = snap.and_then(|s| s.consistency).map(|c| c.0).filter(|w| w.filled);
     StatusReport {
         mode: mode.into(),
@@ -1158,6 +1253,8 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
                 priority: priority.as_str().into(),
             })
             .collect(),
+        time_to_extinction_s,
+        state,
         control_mode: info.control_mode.into(),
         temperature_measured_k: sample.map(|l| l.temperature_k),
         plant_time_s: sample.map(|l| l.plant_time_s),

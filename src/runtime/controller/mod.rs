@@ -16,6 +16,7 @@ pub mod config;
 pub mod ctl;
 pub mod operator;
 pub mod rt_loop;
+pub mod state;
 pub mod stats;
 pub mod virtual_rt;
 
@@ -31,7 +32,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 
-use crate::core::alarms::{AlarmEntry, AlarmState, AlarmView, Priority};
+use crate::core::alarms::{AlarmEntry, AlarmId, AlarmState, AlarmView, Priority};
 use crate::core::config::ConfigError;
 use crate::core::deadline::{DeadlineTracker, Schedule};
 pub use crate::core::faults::TestHooks;
@@ -258,6 +259,14 @@ fn alarm_words(e: &AlarmEntry, before: AlarmState, acked: bool) -> String {
     let value = if v.is_finite() { format!(" ({v:.1} K, limit {l} K)") } else { String::new() };
     let symbol = if e.id.is_measured() { "T measured (median)" } else { "T̂" };
     match (e.state, e.id.is_trip()) {
+        (AlarmState::Unacknowledged, true) if e.id == AlarmId::StateUnknown => format!(
+            "TRIP: {what}: maximum cooling forced over the law, manual and fail-safe from the \
+             start, until acknowledged (docs/OPERATING.md, \"Restarts\")"
+        ),
+        (AlarmState::Unacknowledged, _) if e.id == AlarmId::Extinguished => format!(
+            "ALARM: {what} (T̂ {v:.1} K): the reactor has to be restarted from cold \
+             (docs/ALARMS.md, \"Extinguished\")"
+        ),
         (AlarmState::Unacknowledged, true) => format!(
             "TRIP: {what}: {symbol} {v:.1} K above the trip limit {l} K; maximum cooling forced \
              over the law, manual and fail-safe, until acknowledged with the temperature back \
@@ -314,6 +323,7 @@ fn start_recorder(
     cfg: &ControllerConfig,
     key: Option<&Key>,
     core_start_ns: u64,
+    restored: Option<crate::core::persisted::Restored>,
     bytes: Arc<AtomicU64>,
 ) -> Result<Option<Recording>> {
     if !cfg.recorder.enabled {
@@ -334,6 +344,7 @@ fn start_recorder(
         core_start_ns,
         key_fingerprint: key.map(crate::runtime::recorder::key_fingerprint),
         config,
+        restored,
     };
     let dir = cfg.recorder.dir.display().to_string();
     let thread =
@@ -383,6 +394,8 @@ pub struct Publisher {
     trend: crate::runtime::trend::Trend,
     /// None until [`Publisher::start_trend`]: nobody can see the page without the endpoint.
     trend_feed: Option<TrendFeed>,
+    /// What the start restored (`state`), for the status the page shows.
+    restart: ctl::RestartInfo,
 }
 
 impl Publisher {
@@ -400,13 +413,21 @@ impl Publisher {
             recorder_bytes: recorder_bytes.clone(),
             trend: trend.clone(),
             trend_feed: None,
+            restart: ctl::RestartInfo::default(),
         };
         (p, Published { board, tallies, recorder_bytes, trend })
     }
 
     /// Feed the trend page from here on, for the loop `setup` runs.
     pub fn start_trend(&mut self, setup: &ControllerSetup) {
-        self.trend_feed = Some(TrendFeed::new(setup, self.trend.clone(), self.board.clone()));
+        let restart = self.restart.clone();
+        self.trend_feed =
+            Some(TrendFeed::new(setup, restart, self.trend.clone(), self.board.clone()));
+    }
+
+    /// What the run's start restored, for the statuses it serves.
+    pub fn set_restart(&mut self, restart: ctl::RestartInfo) {
+        self.restart = restart;
     }
 
     fn on_snapshot(&mut self, s: &Snapshot, now_ns: u64) {
@@ -449,11 +470,12 @@ impl TrendFeed {
     /// A feed of `trend` for the loop `setup` runs, its status read from `board`.
     fn new(
         setup: &ControllerSetup,
+        restart: ctl::RestartInfo,
         trend: crate::runtime::trend::Trend,
         board: tokio::sync::watch::Receiver<ctl::Board>,
     ) -> TrendFeed {
         use crate::runtime::trend::{Buckets, Feeder};
-        let status = ctl::StatusSource::new(setup);
+        let status = ctl::StatusSource::new(setup, restart);
         let offset = os::realtime_now_unix_ns() as i128 - os::monotonic_now_ns() as i128;
         let buckets = Buckets::new(setup.model(), status.setpoint_k(), offset);
         TrendFeed { feeder: Feeder::new(trend, buckets), status, board }
@@ -596,9 +618,26 @@ pub async fn run(
     let model = setup.model();
     let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
     let now = os::monotonic_now_ns();
-    let core = setup.core(key.clone(), now);
+    let mut core = setup.core(key.clone(), now);
+    // The state saved before a restart (trips, the operator's mode): a restart is not a reset.
+    let state_path = state::resolve(cfg.state_path.as_deref(), state::state_directory().as_deref());
+    let plan = match &state_path {
+        Some(p) => state::plan(&setup, p, state::read(p)).map_err(|e| anyhow!("{e}"))?,
+        None => state::Plan::default(),
+    };
+    if let Some(s) = &plan.state {
+        core.restore(s);
+    }
+    // The restored states are not this run's changes: the journal says them once, below; a
+    // state_unknown trip raised now is a change, logged as any alarm's.
+    let mut seen_alarms = core.alarms().0;
+    if plan.restored.unknown.is_some() {
+        core.raise_state_unknown();
+    }
+    let restart = log_restart(state_path.as_deref(), &plan);
+    publisher.set_restart(restart.clone());
+    let mut saver = state_path.clone().map(state::Saver::new);
     let mut seen = CoreCounters::default();
-    let mut seen_alarms = AlarmView::default();
     let mut operator = operator::Operator::new(cfg, now);
     // Every output is opened now: a path that cannot be written stops the start, not the end.
     let stats_file = match &cfg.stats_path {
@@ -621,7 +660,13 @@ pub async fn run(
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let prefault = cfg.rt.prefault_stack_kib * 1024;
-    let mut recording = start_recorder(cfg, key.as_ref(), now, publisher.recorder_bytes.clone())?;
+    let mut recording = start_recorder(
+        cfg,
+        key.as_ref(),
+        now,
+        state_path.is_some().then(|| plan.restored.clone()),
+        publisher.recorder_bytes.clone(),
+    )?;
     let runtime_dir = std::env::var_os("RUNTIME_DIRECTORY").map(std::path::PathBuf::from);
     // systemd may list several directories, colon-separated: the first is the unit's own.
     let runtime_dir = runtime_dir
@@ -683,7 +728,13 @@ pub async fn run(
             group = cfg.control_socket.group.as_deref().unwrap_or(""),
             "control socket listening"
         );
-        let shared = Arc::new(ctl::Shared::new(&setup, operator_tx, board, b.access.clone()));
+        let shared = Arc::new(ctl::Shared::new(
+            &setup,
+            restart.clone(),
+            operator_tx,
+            board,
+            b.access.clone(),
+        ));
         let task = tokio::spawn(ctl::serve(b, shared.clone(), cfg.control_socket.max_connections));
         (path, shared, task)
     });
@@ -701,7 +752,8 @@ pub async fn run(
             ev = events.recv() => match ev {
                 None | Some(Event::Shutdown) => break,
                 Some(Event::Reload(r)) => {
-                    match reload(&setup, *r, &mut reconf_tx, recording.as_ref(), &log) {
+                    let in_force = publisher.board.borrow().snapshot.map(|s| s.operator);
+                    match reload(&setup, *r, in_force.as_ref(), &mut reconf_tx, recording.as_ref(), &log) {
                         Ok(new) => {
                             if let Some((_, shared, _)) = &ctl_server {
                                 shared.set_limits(ctl::operator_limits(&new));
@@ -714,7 +766,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut publisher);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut publisher, &mut saver);
                 if thread.is_finished() {
                     break;
                 }
@@ -743,6 +795,7 @@ pub async fn run(
         (&mut seen, &mut seen_alarms),
         &mut operator,
         &mut publisher,
+        &mut saver,
     );
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
@@ -756,6 +809,55 @@ pub async fn run(
     }
     finish(setup.config(), stats_file, &report)?;
     Ok(report)
+}
+
+/// Say what the start restored (`state`): the journal line, and the words `status` shows.
+fn log_restart(path: Option<&std::path::Path>, plan: &state::Plan) -> ctl::RestartInfo {
+    let Some(path) = path else {
+        tracing::warn!(
+            "no state file (no state_path, no $STATE_DIRECTORY): a restart of this controller \
+             forgets its trips and the operator's mode (docs/OPERATING.md, \"Restarts\")"
+        );
+        return ctl::RestartInfo::default();
+    };
+    let shown = path.display().to_string();
+    let restored = plan.state.map(|s| s.describe());
+    match (&plan.restored.unknown, &restored) {
+        (Some(why), _) => tracing::error!(
+            state_path = shown.as_str(),
+            restored = restored.as_deref(),
+            state_unknown = true,
+            tripped = true,
+            "state at start unknown: {why}; started TRIPPED (state_unknown: maximum cooling until \
+             acknowledged){}",
+            restored.as_deref().map_or(String::new(), |r| format!("; restored: {r}"))
+        ),
+        (None, Some(r)) => {
+            let tripped = plan.state.is_some_and(|s| s.tripped());
+            if tripped {
+                tracing::warn!(
+                    state_path = shown.as_str(),
+                    restored = r.as_str(),
+                    tripped,
+                    "restarted from the saved state: {r} (the trip holds maximum cooling until \
+                     acknowledged, as before the restart)"
+                );
+            } else {
+                tracing::info!(
+                    state_path = shown.as_str(),
+                    restored = r.as_str(),
+                    tripped,
+                    "restarted from the saved state: {r}"
+                );
+            }
+        }
+        (None, None) => tracing::info!(
+            state_path = shown.as_str(),
+            "no saved state at {shown}: a first start; trips and the operator's mode are saved \
+             there from now on"
+        ),
+    }
+    ctl::RestartInfo { path: Some(shown), restored, unknown: plan.restored.unknown.clone() }
 }
 
 /// The loop thread is running, its real-time set-up `applied`: say so, and that it is
@@ -789,12 +891,16 @@ fn log_running(cfg: &ControllerConfig, local: Option<SocketAddr>, applied: &str)
 fn reload(
     running: &ControllerSetup,
     new: Result<ControllerSetup, ConfigError>,
+    in_force: Option<&crate::core::operator::OperatorView>,
     reconf_tx: &mut rtrb::Producer<rt_loop::Reconfig>,
     recording: Option<&Recording>,
     log: &crate::runtime::service::LogHandle,
 ) -> Result<ControllerSetup, ReloadError> {
     let new = new?;
     running.check_reload(&new)?;
+    if let Some(op) = in_force {
+        new.check_in_force(op)?;
+    }
     reconf_tx.push(new.reconfig()).map_err(|_| ReloadError::Busy)?;
     if let Some(rec) = recording {
         // The writer pairs it with the loop's event of the change.
@@ -873,6 +979,7 @@ fn finish(cfg: &ControllerConfig, file: Option<std::fs::File>, report: &Report) 
 /// The first `old_session` refusal has been put in words (once per process).
 static SAID_OLD_SESSION: AtomicBool = AtomicBool::new(false);
 
+#[allow(clippy::too_many_arguments)]
 fn drain(
     rec: &mut rtrb::Consumer<TickRecord>,
     snaps: &mut rtrb::Consumer<Snapshot>,
@@ -881,6 +988,7 @@ fn drain(
     (seen, seen_alarms): (&mut CoreCounters, &mut AlarmView),
     operator: &mut operator::Operator,
     publisher: &mut Publisher,
+    saver: &mut Option<state::Saver>,
 ) {
     while let Ok(r) = rec.pop() {
         stats.on_record(&r);
@@ -919,6 +1027,25 @@ fn drain(
         if s.periodic || s.mode_changed || s.alarm_event {
             let status = operator.status(&s, now);
             crate::runtime::service::notify(&[sd_notify::NotifyState::Status(&status)]);
+        }
+        if let Some(sv) = saver.as_mut() {
+            // Saved before the board shows the snapshot: an operator's reply waits for both.
+            let p = crate::core::persisted::Persisted::of(&s.alarms, &s.operator);
+            let failing = sv.status().error.is_some();
+            match sv.save(&p, now, os::realtime_now_unix_ns()) {
+                Some(Err(e)) if !failing => tracing::error!(
+                    state_path = %sv.path().display(),
+                    "trips and mode NOT SAVED: {e}; a restart now would not restore them (tried \
+                     again every second)"
+                ),
+                Some(Ok(())) if failing => tracing::warn!(
+                    state_path = %sv.path().display(),
+                    "trips and mode saved again to {}",
+                    sv.path().display()
+                ),
+                _ => {}
+            }
+            publisher.feed.set_save(sv.status());
         }
         publisher.on_snapshot(&s, now);
         newest = Some(s);

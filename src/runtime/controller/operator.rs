@@ -181,12 +181,10 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         },
         s.ticks
     );
-    let mode = if s.mode == "fail-safe" {
-        format!("FAIL-SAFE ({})", s.fail_safe_reasons.join(", "))
-    } else {
-        s.mode.clone()
-    };
-    let _ = writeln!(o, "mode         {mode} (law on the {} state)", s.control_mode);
+    let _ = writeln!(o, "mode         {} (law on the {} state)", mode_words(s), s.control_mode);
+    if s.tripped {
+        let _ = writeln!(o, "time to act  {}", time_to_act_words(s.time_to_extinction_s));
+    }
     match (s.temperature_measured_k, s.plant_time_s) {
         (Some(t), Some(p)) => {
             let _ = writeln!(o, "T measured   {} K at plant time {} s", sig(t, 5), sig(p, 6));
@@ -250,6 +248,7 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         if s.tripped { "TRIPPED: maximum cooling until acknowledged and clear; " } else { "" },
         if standing.is_empty() { "none standing".to_string() } else { standing.join(", ") }
     );
+    let _ = writeln!(o, "state        {}", state_words(s.state.as_ref()));
     let r = &s.recorder;
     let _ = writeln!(
         o,
@@ -269,4 +268,65 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         let _ = writeln!(o, "(counters from a snapshot {} s old)", sig(a, 2));
     }
     o
+}
+
+/// Where U comes from, the strongest first: `TRIPPED (…)`, `FAIL-SAFE (…)`, `MANUAL (…)`, each
+/// that holds (a manual U stays set under a trip and comes back when it is released), else
+/// `auto`.
+pub fn mode_words(s: &super::ctl::StatusReport) -> String {
+    let mut parts = Vec::new();
+    if s.tripped {
+        parts.push(format!(
+            "TRIPPED (maximum cooling{}, until acknowledged once clear)",
+            s.u_cal_cm2_s_k.map_or(String::new(), |u| format!(", U {}", sig(u, 4)))
+        ));
+    }
+    if !s.fail_safe_reasons.is_empty() {
+        parts.push(format!("FAIL-SAFE ({})", s.fail_safe_reasons.join(", ")));
+    }
+    if let Some(u) = s.manual_u_cal_cm2_s_k {
+        parts.push(format!("MANUAL (U {})", sig(u, 4)));
+    }
+    if parts.is_empty() { "auto".to_string() } else { parts.join(", ") }
+}
+
+/// The operator's time to act while tripped, in words.
+pub fn time_to_act_words(t: Option<f64>) -> String {
+    match t {
+        Some(t) if t <= 0.0 => "none: the estimate is past the point of no return, no U in range \
+                                re-ignites the reactor"
+            .to_string(),
+        Some(t) => format!(
+            "{} of plant time at the trip's U before the reactor passes the point of no return \
+             (from there no U in range re-ignites it)",
+            crate::runtime::human::duration_words(t)
+        ),
+        None => {
+            "the model does not reach the point of no return within 1 h at the trip's U".to_string()
+        }
+    }
+}
+
+/// What survives a restart, in words.
+fn state_words(st: Option<&super::ctl::StateStatus>) -> String {
+    let Some(st) = st else {
+        return "not saved (no state_path, no $STATE_DIRECTORY): a restart forgets the trips and \
+                the mode"
+            .to_string();
+    };
+    let mut t = match &st.save_error {
+        Some(e) => {
+            format!("NOT SAVED: {e}: a restart now would not restore the trips and the mode")
+        }
+        None => format!("saved to {}", st.path),
+    };
+    match (&st.restored, &st.unknown) {
+        (_, Some(why)) => t.push_str(&format!(
+            "; started with the state_unknown trip: {why}{}",
+            st.restored.as_ref().map_or(String::new(), |r| format!(" (restored: {r})"))
+        )),
+        (Some(r), None) => t.push_str(&format!("; restored at start: {r}")),
+        (None, None) => {}
+    }
+    t
 }

@@ -53,6 +53,8 @@ pub struct WriterSetup {
     pub key_fingerprint: Option<String>,
     /// The configuration (JSON) the core was built with.
     pub config: serde_json::Value,
+    /// What the core was started from (the saved state; None: no state file kept).
+    pub restored: Option<crate::core::persisted::Restored>,
 }
 
 struct OpenFile {
@@ -98,6 +100,8 @@ impl Writer {
             core_start_ns: self.setup.core_start_ns,
             key_fingerprint: self.setup.key_fingerprint.clone(),
             config: self.config.clone(),
+            // Every file's header says it; a replay (from file 0) applies it.
+            restored: self.setup.restored.clone(),
         };
         let mut p = Vec::new();
         recording::header_payload(&h, &mut p).map_err(std::io::Error::other)?;

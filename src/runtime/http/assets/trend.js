@@ -99,9 +99,19 @@
 
   function rowsOf(s) {
     const out = [];
-    const mode = s.tripped ? "tripped (maximum cooling until acknowledged)" : s.mode;
-    out.push(["mode", mode + (s.fail_safe_reasons.length ? ": " + s.fail_safe_reasons.join(", ") : ""),
-      s.mode === "fail-safe" || s.tripped]);
+    // Where U comes from, the strongest first, as `cstrctl ctl status` says it.
+    const parts = [];
+    if (s.tripped) parts.push("TRIPPED (maximum cooling until acknowledged once clear)");
+    if (s.fail_safe_reasons.length) parts.push("FAIL-SAFE (" + s.fail_safe_reasons.join(", ") + ")");
+    if (s.manual_u_cal_cm2_s_k !== null) parts.push("MANUAL (U " + num(s.manual_u_cal_cm2_s_k, 3) + ")");
+    out.push(["mode", parts.length ? parts.join(", ") : "auto", s.mode === "fail-safe" || s.tripped]);
+    if (s.tripped) {
+      const t = s.time_to_extinction_s;
+      out.push(["time to act", t === null || t === undefined
+        ? "the model does not reach the point of no return within 1 h at the trip's U"
+        : t <= 0 ? "none: past the point of no return, no U in range re-ignites the reactor"
+          : duration(t) + " of plant time at the trip's U before the point of no return", true]);
+    }
     out.push(["control", s.control_mode]);
     out.push(["T measured", num(s.temperature_measured_k, 2, "K") +
       (s.plant_time_s === null ? "" : " at plant time " + num(s.plant_time_s, 1, "s"))]);
