@@ -716,6 +716,22 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
+    // The loop's first snapshot (before its first tick) on the board before anyone can ask:
+    // a restarted controller's first status already shows the state it restored.
+    let t0 = std::time::Instant::now();
+    while publisher.board.borrow().snapshot.is_none() && t0.elapsed() < Duration::from_secs(1) {
+        drain(
+            &mut rec_rx,
+            &mut snap_rx,
+            &mut stats,
+            &model,
+            (&mut seen, &mut seen_alarms),
+            &mut operator,
+            &mut publisher,
+            &mut saver,
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let board = publisher.board.clone();
     if cfg.http.listen.is_some() {
         publisher.start_trend(&setup);

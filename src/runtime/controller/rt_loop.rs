@@ -234,6 +234,13 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         let mut last_filter_events = 0u64;
         let mut last_alarm_changes = 0u64;
         let mut allocs_at_first_tick: Option<u64> = None;
+        // A status snapshot before the first tick: `status` shows the state the core starts
+        // in (a trip restored after a restart) from its first answer.
+        let mut first = self.snapshot(false, false, &mut counters);
+        first.status = true;
+        if self.snapshots.push(first).is_err() {
+            counters.snapshots_dropped += 1;
+        }
         while !self.stop.load(Ordering::Relaxed) {
             if !self.clock.sleep_until_ns(self.tick.next_wakeup().0, self.spin_ns) {
                 counters.spin_overruns += 1;
@@ -404,8 +411,9 @@ mod tests {
         let exit = rt_loop.run();
         let snaps: Vec<Snapshot> = std::iter::from_fn(|| ends.snapshots.pop().ok()).collect();
         let status: Vec<u64> = snaps.iter().filter(|s| s.status).map(|s| s.ticks).collect();
-        // 100 ms of 1 ms ticks, and the tick that applied the commands (the 51st).
-        assert_eq!(status, [51, 100, 200]);
+        // One before the first tick, then 100 ms of 1 ms ticks, and the tick that applied the
+        // commands (the 51st).
+        assert_eq!(status, [0, 51, 100, 200]);
         assert!(snaps.iter().all(|s| !s.periodic));
         let after = snaps.iter().find(|s| s.ticks == 51).unwrap();
         assert_eq!((after.operator.last_applied_id, after.operator.applied), (2, 2));
