@@ -488,7 +488,10 @@ fn the_commanded_u_never_exceeds_the_configured_bounds() {
         cfg.innovation_gate.enabled = false;
         cfg.control.u_upper_cal_cm2_s_k = upper;
         cfg.control.open_loop_u_cal_cm2_s_k = upper.min(5e-4);
-        let mut c = core_of(&cfg, None);
+        // Below U^d (5e-4) no set point can be held and the daemon's setup refuses the config
+        // (`operator.setpoint_k`); the core's clamp is what is tested here, on every bound.
+        cfg.plant = PLANT.into();
+        let mut c = ControllerSetup::in_process("test", cfg).unwrap().core(None, 0);
         // Too hot: β < 0, maximum cooling (U*).
         for k in 0..30u64 {
             let b = sample_bytes(k, k as f64 * 0.1, 480.0, None);

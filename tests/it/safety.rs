@@ -461,3 +461,41 @@ fn a_controller_started_with_a_corrupt_state_file_trips_and_says_why() {
     assert!(why.contains("state.json: not a state file"), "{why}");
     assert!(live.log("controller-1.log").contains("state at start unknown"));
 }
+
+/// The real-time loop with the alarms on, started from an unreadable state (the
+/// `state_unknown` trip) and fed a reactor past the point of no return (the `extinguished`
+/// test at every sample, the alarm raised after its 20 s): no allocation after its first tick
+/// (`alloc_count`, the figure the daemon reports as `rt_thread_allocations`).
+#[test]
+fn the_loop_with_the_trips_and_the_extinguished_test_allocates_nothing() {
+    let cfg = ControllerConfig {
+        alarms: cstrctl::core::alarms::AlarmsSpec { enabled: true, ..Default::default() },
+        stats_interval_s: 0.1,
+        ..ControllerConfig::default()
+    };
+    let setup = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+    let (clock, mut socket) = VirtualClock::with_socket(0);
+    let mut buf = [0u8; protocol::MAX_DATAGRAM];
+    for k in 0..2100u64 {
+        let at = k * 1_000_000 + 300_000;
+        let s = Sample {
+            seq: k,
+            plant_time_s: k as f64 * 0.1,
+            temperature_k: 390.0,
+            sent_unix_ns: clock.unix_at(at),
+        };
+        let n = protocol::encode_sample(&s, None, &mut buf);
+        socket.deliver(at, cfg.plant, &buf[..n]);
+    }
+    let mut core = setup.core(None, 0);
+    let plan = state::plan(&setup, Path::new("s.json"), Err("unreadable".into())).unwrap();
+    state::apply(&mut core, &plan);
+    let (mut rt_loop, _ends) = build_loop(&setup, clock, socket, None, core);
+    rt_loop.socket.stop_after(2000, rt_loop.stop.clone());
+    let exit = rt_loop.run();
+    let s = exit.snapshot;
+    assert_eq!(s.looped.allocations_after_first_tick, Some(0), "{s:?}");
+    assert!(s.alarms.tripped());
+    assert_eq!(s.alarms.get(AlarmId::StateUnknown).state, AlarmState::Latched);
+    assert_eq!(s.alarms.get(AlarmId::Extinguished).state, AlarmState::Unacknowledged);
+}

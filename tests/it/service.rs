@@ -152,18 +152,19 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     let dir = tempfile::tempdir().unwrap();
     // The test is the plant: it receives the commands. With no samples the controller is
     // fail-safe and commands its fail-safe U, which defaults to the control's upper bound:
-    // a reload of the bounds shows in the commands.
+    // the safe state, fixed for the run, so a reload of that bound is refused and the
+    // commands show it kept (issue 32: a null fail-safe U followed it down before).
     let plant = UdpSocket::bind("127.0.0.1:0").unwrap();
     plant.set_read_timeout(Some(Duration::from_millis(20))).unwrap();
     let addr = plant.local_addr().unwrap().to_string();
     let cfg = dir.path().join("c.json");
-    let bounds = |upper: f64| {
+    let bounds = |lower: f64, upper: f64| {
         json!({
-            "control": { "u_lower_cal_cm2_s_k": 0.0, "u_upper_cal_cm2_s_k": upper },
+            "control": { "u_lower_cal_cm2_s_k": lower, "u_upper_cal_cm2_s_k": upper },
             "alarms": { "enabled": true },
         })
     };
-    write_config(&cfg, &addr, bounds(1.5e-3));
+    write_config(&cfg, &addr, bounds(0.0, 1.5e-3));
     let mut child = Command::new(EXE)
         .args(["controller", "--config", cfg.to_str().unwrap()])
         .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
@@ -173,10 +174,20 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     let log = dir.path().join("log");
     wait_for_log(&log, "controller loop running");
     wait_for_u(&plant, "at start", |u| u == 1.5e-3);
-    // A good file: applied.
-    write_config(&cfg, &addr, bounds(1.0e-3));
+    // A good file: applied (a new lower bound), the fail-safe U as it was.
+    write_config(&cfg, &addr, bounds(1.0e-4, 1.5e-3));
     signal(&child, libc::SIGHUP);
-    wait_for_u(&plant, "after a good reload", |u| u == 1.0e-3);
+    wait_for_log(&log, "u_lower_cal_cm2_s_k=0.0001");
+    assert_eq!(last_u(&plant), 1.5e-3);
+    // Less cooling in the safe state: refused by name, the commands keep the most cooling.
+    write_config(&cfg, &addr, bounds(1.0e-4, 1.0e-3));
+    signal(&child, libc::SIGHUP);
+    wait_for_log(
+        &log,
+        "control.u_upper_cal_cm2_s_k (0.0015 → 0.001: the trip's U and, with \
+         fail_safe_u_cal_cm2_s_k null, the fail-safe U, fixed for the run)",
+    );
+    assert_eq!(last_u(&plant), 1.5e-3);
     // A bad file (out of range): logged, the running configuration kept.
     std::fs::write(
         &cfg,
@@ -184,22 +195,22 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     )
     .unwrap();
     signal(&child, libc::SIGHUP);
-    wait_for_log(&log, "keeping the running one");
-    assert_eq!(last_u(&plant), 1.0e-3);
+    wait_for_log(&log, "filter.m");
+    assert_eq!(last_u(&plant), 1.5e-3);
     // A change that cannot be made at run time: refused, named.
-    let mut v = bounds(0.5e-3);
+    let mut v = bounds(1.0e-4, 1.5e-3);
     v["period_us"] = json!(2000);
     write_config(&cfg, &addr, v);
     signal(&child, libc::SIGHUP);
     wait_for_log(&log, "cannot change at run time: period_us");
-    assert_eq!(last_u(&plant), 1.0e-3);
+    assert_eq!(last_u(&plant), 1.5e-3);
     // An alarm's limit moves, and the reload line says from what to what; turning the trip
     // off is refused by name.
-    let mut v = bounds(1.0e-3);
-    v["alarms"]["estimate_high"] = json!({ "limit_k": 465 });
+    let mut v = bounds(1.0e-4, 1.5e-3);
+    v["alarms"]["estimate_high"] = json!({ "limit_k": 472 });
     write_config(&cfg, &addr, v.clone());
     signal(&child, libc::SIGHUP);
-    wait_for_log(&log, "alarms.estimate_high.limit_k 470 → 465");
+    wait_for_log(&log, "alarms.estimate_high.limit_k 470 → 472");
     v["alarms"]["estimate_high_high"] = json!({ "enabled": false });
     write_config(&cfg, &addr, v);
     signal(&child, libc::SIGHUP);
