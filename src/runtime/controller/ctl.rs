@@ -742,8 +742,9 @@ struct Info {
     recorder_dir: String,
     /// The configured set point (until the loop reports one).
     setpoint: SetpointStatus,
-    /// The point of no return, and the trip's U (dimensionless): the time to act.
-    separatrix: Option<crate::core::model::ignition::Separatrix>,
+    /// The point of no return (a reload of the lower bound of U moves it), and the trip's U
+    /// (dimensionless, fixed for the run): the time to act.
+    separatrix: Arc<Mutex<Option<crate::core::model::ignition::Separatrix>>>,
     trip_u: f64,
     /// What the start restored.
     restart: RestartInfo,
@@ -773,9 +774,12 @@ impl Shared {
         }
     }
 
-    /// The limits after a reload (SIGHUP may change the bounds of U).
-    pub fn set_limits(&self, limits: OperatorLimits) {
-        *self.limits.lock().unwrap_or_else(|e| e.into_inner()) = limits;
+    /// The limits after a reload (SIGHUP may change the bounds of U), and the point of no
+    /// return of its lower bound.
+    pub fn set_limits(&self, setup: &ControllerSetup) {
+        *self.limits.lock().unwrap_or_else(|e| e.into_inner()) = operator_limits(setup);
+        *self.info.separatrix.lock().unwrap_or_else(|e| e.into_inner()) =
+            setup.core_settings(None).separatrix;
     }
 
     fn status(&self, b: &Board) -> StatusReport {
@@ -812,7 +816,7 @@ impl StatusSource {
             recorder_enabled: cfg.recorder.enabled,
             recorder_dir: cfg.recorder.dir.display().to_string(),
             setpoint,
-            separatrix: setup.core_settings(None).separatrix,
+            separatrix: Arc::new(Mutex::new(setup.core_settings(None).separatrix)),
             trip_u: model.u_of(cfg.control.u_upper_cal_cm2_s_k),
             restart,
         };
@@ -822,6 +826,12 @@ impl StatusSource {
     /// The status of board `b`.
     pub(crate) fn report(&self, b: &Board) -> StatusReport {
         status_report(b, &self.model, &self.info)
+    }
+
+    /// The point of no return after a reload of the lower bound of U (`setup`'s).
+    pub(crate) fn reloaded(&self, setup: &ControllerSetup) {
+        *self.info.separatrix.lock().unwrap_or_else(|e| e.into_inner()) =
+            setup.core_settings(None).separatrix;
     }
 
     /// The configured set point, K (until the loop reports one).
@@ -1222,7 +1232,8 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
     let est = estimate.filter(|_| sample.is_some());
     // The operator's time to act: how long the trip's cooling takes the model, from the
     // estimate, to the point of no return (a few ms of integration, on this side).
-    let time_to_extinction_s = match (alarms.tripped(), est, info.separatrix.as_ref()) {
+    let sep = *info.separatrix.lock().unwrap_or_else(|e| e.into_inner());
+    let time_to_extinction_s = match (alarms.tripped(), est, sep.as_ref()) {
         (true, Some(e), Some(sep)) => crate::core::model::ignition::time_to_extinction(
             model,
             sep,

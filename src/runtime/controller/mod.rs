@@ -772,7 +772,10 @@ pub async fn run(
                     match reload(&setup, *r, in_force.as_ref(), &mut reconf_tx, recording.as_ref(), &log) {
                         Ok(new) => {
                             if let Some((_, shared, _)) = &ctl_server {
-                                shared.set_limits(ctl::operator_limits(&new));
+                                shared.set_limits(&new);
+                            }
+                            if let Some(t) = &publisher.trend_feed {
+                                t.status.reloaded(&new);
                             }
                             setup = new;
                         }
