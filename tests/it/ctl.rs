@@ -109,7 +109,13 @@ impl InProcess {
             }
         }));
         let access = ctl::Access::of_this_process(None).unwrap();
-        let shared = Arc::new(ctl::Shared::new(&setup, ctl::RestartInfo::default(), operator, board, access));
+        let shared = Arc::new(ctl::Shared::new(
+            &setup,
+            ctl::RestartInfo::default(),
+            operator,
+            board,
+            access,
+        ));
         let bound = ctl::bind(&cfg.control_socket, &socket).unwrap();
         let max = cfg.control_socket.max_connections;
         let (server_stop, stopped) = tokio::sync::oneshot::channel::<()>();
