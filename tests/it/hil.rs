@@ -476,3 +476,97 @@ fn a_hil_run_with_set_point_changes_is_measured_against_the_set_point_in_force()
         cstrctl::offline::metrics::control_figures(&points, model.scales.residence_time_s).ise;
     assert!(f(&hil["ise"]) < design, "ISE {} against the design point's {design}", hil["ise"]);
 }
+
+/// Maximum cooling (the default fail-safe U) quenches this exothermic reactor: from T^d it
+/// crosses the unstable 414 K steady state after about 40 s of plant time, and then no U ≥ 0
+/// with a 350 K coolant can re-ignite it. The outage here is kept well inside that (a 50 ms
+/// timeout and a restart 100 ms after the kill: a few seconds of plant time at
+/// HIL_TIME_SCALE, and a slow start of the new process on a loaded host adds little), so the
+/// restarted controller has a reactor to bring back.
+#[test]
+#[ignore = "full tier: 400 s of plant time at HIL_TIME_SCALE with a real kill and restart (issue 31 kept it as processes; its exact twin is closed_loop.rs)"]
+fn a_killed_controller_sends_the_plant_fail_safe_and_a_restarted_one_resumes_control() {
+    let _serial = serial();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
+    let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
+    let plant_cfg = json!({
+        "listen": "fd:3", "controller": ctrl_addr.to_string(), "time_scale": HIL_TIME_SCALE,
+        "duration_s": 400, "command_timeout_ms": 50, "record_path": d.join("plant.csv"),
+        "summary_path": d.join("plant.json"),
+    });
+    std::fs::write(d.join("plant-config.json"), plant_cfg.to_string()).unwrap();
+    let period_us = (0.1 / HIL_TIME_SCALE * 1e6) as u64;
+    let cfg = d.join("controller.json");
+    let c = json!({
+        "listen": "fd:3", "plant": plant_addr.to_string(), "stats_path": d.join("stats.json"),
+        "stats_interval_s": 0.5, "filter": shipped_filter(), "sample_timeout_ms": 200,
+        "plant_command_timeout_ms": 50, "period_us": period_us,
+    });
+    std::fs::write(&cfg, serde_json::to_string_pretty(&c).unwrap()).unwrap();
+    let start_ctrl = |log: &str| {
+        spawn_with_fd(
+            Path::new(EXE),
+            &["controller", "--config", cfg.to_str().unwrap()],
+            &ctrl_fd,
+            &d.join(log),
+        )
+        .unwrap()
+    };
+    let mut ctrl = start_ctrl("controller-1.log");
+    let mut plant = spawn_with_fd(
+        Path::new(EXE),
+        &["plant", "--config", d.join("plant-config.json").to_str().unwrap()],
+        &plant_fd,
+        &d.join("plant.log"),
+    )
+    .unwrap();
+    // The kill at about 150 s of plant time.
+    std::thread::sleep(Duration::from_secs_f64(150.0 / HIL_TIME_SCALE));
+    ctrl.kill().unwrap();
+    ctrl.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let mut ctrl = start_ctrl("controller-2.log");
+    let st = plant.wait().unwrap();
+    assert!(st.success(), "{}", std::fs::read_to_string(d.join("plant.log")).unwrap());
+    terminate(&mut ctrl, Duration::from_secs(10)).unwrap();
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("plant.json")).unwrap()).unwrap();
+    // At least the kill's timeout (a stall of the loaded machine may add more) and the two
+    // controller sessions (and one more per such timeout).
+    assert!(f(&summary["timeouts"]) >= 1.0, "{summary}");
+    assert!(f(&summary["controller_sessions"]) >= 2.0, "{summary}");
+    let rec = cstrctl::runtime::plant::read_record(&d.join("plant.csv")).unwrap();
+    let fs: Vec<&RecordRow> = rec.iter().filter(|r| r.plant_mode == PlantMode::TimedOut).collect();
+    assert!(!fs.is_empty(), "the plant never went fail-safe");
+    // While fail-safe, the plant applies its fail-safe U (maximum cooling by default).
+    assert!(fs.iter().all(|r| r.u_cal_cm2_s_k == 1.5e-3));
+    let last_fs = fs.last().unwrap().t_s;
+    assert!(
+        last_fs > 140.0,
+        "the fail-safe came after the kill at ~150 s, not only at {last_fs} s"
+    );
+    let after: Vec<_> = rec.iter().filter(|r| r.t_s > last_fs).collect();
+    assert!(after.iter().all(|r| r.plant_mode == PlantMode::Commanded), "control resumed");
+    // The set point held before the kill, and brought back and held after the restart: the
+    // median error over 100–140 s and over the last 100 s.
+    let temps: Vec<(f64, f64)> = rec.iter().map(|r| (r.t_s, r.temperature_k)).collect();
+    let log2 = std::fs::read_to_string(d.join("controller-2.log")).unwrap_or_default();
+    let warnings: Vec<&str> = log2.lines().filter(|l| !l.contains(" INFO ")).collect();
+    for (from, to, when) in [(100.0, 140.0, "before the kill"), (300.0, 400.0, "after the restart")]
+    {
+        let (err, n) = median_error_k(&temps, from, to);
+        if err >= held_k() || n < 300 {
+            fail_keeping(
+                dir,
+                &format!(
+                    "median |T − T^d| {err} K {when} ({from}–{to} s, {n} samples); mean T per \
+                     50 s: {:?}; plant fail-safe until {last_fs} s; controller warnings: \
+                     {warnings:#?}",
+                    window_means(&temps, 50.0)
+                ),
+            );
+        }
+    }
+}
