@@ -93,6 +93,7 @@ fn loop_run(ticks: u64, samples: u64) -> (Snapshot, Board, Tallies, u64, u64) {
         now_ns: 255 * MS,
         misses_last_minute: 0,
         misses_total: 0,
+        save: Default::default(),
     };
     (s, board, tallies, replays, strangers)
 }
