@@ -287,8 +287,9 @@ fn shipped_pair(d: &Path) -> (PathBuf, PathBuf, std::os::fd::OwnedFd, std::os::f
 /// 1.5 s: past the plant's 1 s command timeout) — each daemon warned at every start: the plant
 /// `no command within the timeout`, the controller `fail-safe until the first valid sample`
 /// and `the plant reports it applies its own U (fail-safe)`. A warning seen at every start is
-/// one an operator learns to ignore: the start-up is a normal state now, said at info. The one
-/// warning left is a choice of the shipped configs, not a state: the link has no key.
+/// one an operator learns to ignore: the start-up is a normal state now, said at info. The
+/// warnings left are choices of the config, not states: the link has no key, and a controller
+/// run by hand keeps no state file.
 #[test]
 fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
     let _s = serial();
@@ -311,10 +312,14 @@ fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
             .lines()
             .filter(|l| l.contains(" WARN ") || l.contains(" ERROR "))
             .filter(|l| !l.contains("no key configured"))
+            // Issue 32's: a controller run by hand without `state_path` keeps no state file,
+            // like the missing key a choice of the config, said once.
+            .filter(|l| !l.contains("no state file"))
             .collect();
         assert!(warned.is_empty(), "{}: warned at a normal start: {warned:#?}", log.display());
         assert_eq!(lines_with(&text, "no key configured").len(), 1, "{text}");
     }
+    assert_eq!(lines_with(&std::fs::read_to_string(&ctrl_log).unwrap(), "no state file").len(), 1);
     let ctl_text = std::fs::read_to_string(&ctrl_log).unwrap();
     for says in [
         "waiting for the first sample from",
