@@ -336,6 +336,77 @@ impl TestHooks {
     }
 }
 
+/// A fault of the plant's actuator or of its read-back (protocol version 2), from plant time
+/// `from_s` on (the plant's config `actuator_fault`): what the controller's read-back check
+/// and its bank of two filters are measured against (`core::actuator`, docs/ALARMS.md,
+/// "actuator"). `stuck` is a real fault, truthfully reported; the others are read-backs that
+/// lie about what the plant applies (a bug such as U in other units, or a holder of the key)
+/// while the plant goes on applying the commands.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ActuatorFault {
+    /// The actuator stays at `u_cal_cm2_s_k` whatever is commanded (commands are still
+    /// accepted and named in the read-back, mode 1), and the read-back says so: a stuck valve.
+    Stuck {
+        /// From this plant time on, s.
+        from_s: f64,
+        /// The U it is stuck at.
+        u_cal_cm2_s_k: f64,
+    },
+    /// The read-back reports `u_cal_cm2_s_k` throughout, in mode 1 (following commands).
+    ReportConstant {
+        /// From this plant time on, s.
+        from_s: f64,
+        /// The U reported.
+        u_cal_cm2_s_k: f64,
+    },
+    /// The read-back reports mode 2 (the plant's own fail-safe) at `u_cal_cm2_s_k`.
+    ReportFailSafe {
+        /// From this plant time on, s.
+        from_s: f64,
+        /// The U reported.
+        u_cal_cm2_s_k: f64,
+    },
+    /// The read-back's U is the applied U times `factor` (U in other units; a large factor
+    /// reports a U out of any bound).
+    ReportScaled {
+        /// From this plant time on, s.
+        from_s: f64,
+        /// The factor.
+        factor: f64,
+    },
+}
+
+impl ActuatorFault {
+    /// When it starts, plant s.
+    pub fn from_s(&self) -> f64 {
+        match *self {
+            ActuatorFault::Stuck { from_s, .. }
+            | ActuatorFault::ReportConstant { from_s, .. }
+            | ActuatorFault::ReportFailSafe { from_s, .. }
+            | ActuatorFault::ReportScaled { from_s, .. } => from_s,
+        }
+    }
+
+    /// Check every field; `prefix` names them (`actuator_fault.`).
+    pub fn validate(&self, v: &mut crate::core::config::Validator, prefix: &str) {
+        v.range(&format!("{prefix}from_s"), self.from_s(), 0.0, 1e9);
+        match *self {
+            ActuatorFault::Stuck { u_cal_cm2_s_k: u, .. } => {
+                v.range(&format!("{prefix}u_cal_cm2_s_k"), u, 0.0, 1.0);
+            }
+            ActuatorFault::ReportConstant { u_cal_cm2_s_k: u, .. }
+            | ActuatorFault::ReportFailSafe { u_cal_cm2_s_k: u, .. } => {
+                // A lie may be out of every bound: that is one of the lies.
+                v.range(&format!("{prefix}u_cal_cm2_s_k"), u, 0.0, 1e308);
+            }
+            ActuatorFault::ReportScaled { factor, .. } => {
+                v.range(&format!("{prefix}factor"), factor, 0.0, 1e308);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -6,6 +6,7 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
+use crate::core::faults::ActuatorFault;
 use crate::core::integrate::rk4_step;
 use crate::core::model::Model;
 use crate::core::model::cstr::Cstr;
@@ -109,6 +110,10 @@ pub struct PlantCore {
     deadline_ns: u64,
     /// The read-back of the last sample made.
     readback: ReadBack,
+    /// A fault of the actuator or of its read-back (`core::faults::ActuatorFault`).
+    actuator_fault: Option<ActuatorFault>,
+    /// The actuator is stuck (an `ActuatorFault::Stuck` that has started): U moves no more.
+    stuck: bool,
 }
 
 impl PlantCore {
@@ -143,6 +148,26 @@ impl PlantCore {
                 u_start_cal_cm2_s_k: u0,
                 plant_state: PlantState::Initial,
             },
+            actuator_fault: None,
+            stuck: false,
+        }
+    }
+
+    /// The actuator or its read-back fails from the fault's plant time on (a stuck valve, or
+    /// a read-back that lies about the U applied; `ActuatorFault`). A start at or before the
+    /// current time applies at once.
+    pub fn with_actuator_fault(mut self, fault: Option<ActuatorFault>) -> Self {
+        self.actuator_fault = fault;
+        self.stuck = false;
+        self.advance_to(self.t_s);
+        self
+    }
+
+    /// The plant time a stuck actuator is still to stick at, if any.
+    fn stuck_due(&self) -> Option<f64> {
+        match self.actuator_fault {
+            Some(ActuatorFault::Stuck { from_s, .. }) if !self.stuck => Some(from_s),
+            _ => None,
         }
     }
 
@@ -169,6 +194,17 @@ impl PlantCore {
     /// Integrate the true plant to plant time `t_s` with the current U held (and the
     /// parameter steps on the way applied at their times).
     pub fn advance_to(&mut self, t_s: f64) {
+        if let Some(at) = self.stuck_due().filter(|&at| at <= t_s) {
+            self.advance_steps_to(at);
+            if let Some(ActuatorFault::Stuck { u_cal_cm2_s_k, .. }) = self.actuator_fault {
+                self.set_u(u_cal_cm2_s_k);
+            }
+            self.stuck = true;
+        }
+        self.advance_steps_to(t_s);
+    }
+
+    fn advance_steps_to(&mut self, t_s: f64) {
         while let Some(&(at, _, _)) = self.steps.get(self.next_step) {
             if at > t_s {
                 break;
@@ -271,6 +307,10 @@ impl PlantCore {
 
     /// U becomes `u` from the current plant time on (the read-back notes a change).
     fn set_u(&mut self, u: f64) {
+        if self.stuck {
+            // A stuck actuator moves for nothing: commands, the timeout's fail-safe.
+            return;
+        }
         if u.to_bits() != self.u_phys.to_bits() {
             self.u_since_s = self.t_s;
         }
@@ -328,6 +368,9 @@ impl PlantCore {
                 PlantMode::TimedOut => PlantState::FailSafe,
             },
         };
+        if let Some(f) = self.actuator_fault.filter(|f| self.t_s >= f.from_s()) {
+            self.readback = lie(self.readback, f, self.t_s);
+        }
         self.u_start = self.u_phys;
         s
     }
@@ -398,6 +441,30 @@ impl PlantCore {
     /// The model.
     pub fn model(&self) -> &Cstr {
         &self.model
+    }
+}
+
+/// What a read-back that lies says instead of `rb` at plant time `t_s` (a stuck actuator
+/// reports the truth).
+fn lie(rb: ReadBack, f: ActuatorFault, t_s: f64) -> ReadBack {
+    let since = f.from_s().min(t_s);
+    match f {
+        ActuatorFault::Stuck { .. } => rb,
+        ActuatorFault::ReportConstant { u_cal_cm2_s_k: u, .. } => {
+            ReadBack { u_cal_cm2_s_k: u, u_start_cal_cm2_s_k: u, u_since_s: since, ..rb }
+        }
+        ActuatorFault::ReportFailSafe { u_cal_cm2_s_k: u, .. } => ReadBack {
+            applied_seq: 0,
+            u_cal_cm2_s_k: u,
+            u_start_cal_cm2_s_k: u,
+            u_since_s: since,
+            plant_state: PlantState::FailSafe,
+        },
+        ActuatorFault::ReportScaled { factor, .. } => ReadBack {
+            u_cal_cm2_s_k: rb.u_cal_cm2_s_k * factor,
+            u_start_cal_cm2_s_k: rb.u_start_cal_cm2_s_k * factor,
+            ..rb
+        },
     }
 }
 
@@ -564,6 +631,52 @@ mod tests {
         let mut out = [0u8; MAX_DATAGRAM];
         let s = Sample { seq: 4, plant_time_s: 0.4, temperature_k: 450.0, sent_unix_ns: 0 };
         assert_eq!(p.encode_sample(&s, None, &mut out), protocol::V2_LEN);
+    }
+
+    /// A stuck actuator holds its U from its time on, whatever is commanded, and its
+    /// read-back says so; a lying read-back changes what is reported, never what is applied.
+    #[test]
+    fn a_stuck_actuator_is_reported_truthfully_and_a_lie_changes_only_the_read_back() {
+        let stuck = ActuatorFault::Stuck { from_s: 0.2, u_cal_cm2_s_k: 1.5e-3 };
+        let mut p = plant().with_actuator_fault(Some(stuck));
+        cmd(&mut p, 1, 0, 1e-3, 10, 0.1).unwrap();
+        assert_eq!(p.u(), 1e-3, "not yet stuck");
+        p.advance_to(0.3);
+        assert_eq!(p.u(), 1.5e-3, "stuck from 0.2 s");
+        cmd(&mut p, 2, 0, 0.0, 20, 0.35).unwrap();
+        assert_eq!(
+            (p.u(), p.last_command_seq()),
+            (1.5e-3, Some(2)),
+            "the command is taken, not applied"
+        );
+        p.make_sample(30, 0);
+        let rb = p.readback();
+        assert_eq!(
+            (rb.u_cal_cm2_s_k, rb.applied_seq, rb.plant_state),
+            (1.5e-3, 2, PlantState::Commanded)
+        );
+        assert_eq!(rb.u_since_s, 0.2);
+        for (lie, want) in [
+            (
+                ActuatorFault::ReportConstant { from_s: 0.0, u_cal_cm2_s_k: 7e-4 },
+                (7e-4, 1, PlantState::Commanded),
+            ),
+            (
+                ActuatorFault::ReportFailSafe { from_s: 0.0, u_cal_cm2_s_k: 0.0 },
+                (0.0, 0, PlantState::FailSafe),
+            ),
+            (
+                ActuatorFault::ReportScaled { from_s: 0.0, factor: 20.0 },
+                (2e-2, 1, PlantState::Commanded),
+            ),
+        ] {
+            let mut p = plant().with_actuator_fault(Some(lie));
+            cmd(&mut p, 1, 0, 1e-3, 10, 0.0).unwrap();
+            p.make_sample(20, 0);
+            let rb = p.readback();
+            assert_eq!((rb.u_cal_cm2_s_k, rb.applied_seq, rb.plant_state), want, "{lie:?}");
+            assert_eq!(p.u(), 1e-3, "{lie:?}: the plant applies the command");
+        }
     }
 
     #[test]

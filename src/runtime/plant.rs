@@ -67,6 +67,9 @@ pub struct PlantConfig {
     pub key_file: Option<PathBuf>,
     /// Faults injected into the sample stream.
     pub faults: Faults,
+    /// A fault of the actuator or of its read-back, for tests of the controller's read-back
+    /// check (`core::faults::ActuatorFault`; null: none).
+    pub actuator_fault: Option<crate::core::faults::ActuatorFault>,
     /// The wire protocol: `version` 1, 2 or `"auto"` (docs/PROTOCOL.md).
     pub protocol: crate::core::protocol::ProtocolSpec,
     /// Logging.
@@ -99,6 +102,7 @@ impl Default for PlantConfig {
             stats_interval_s: 10.0,
             key_file: None,
             faults: Faults::default(),
+            actuator_fault: None,
             protocol: crate::core::protocol::ProtocolSpec::default(),
             log: crate::runtime::service::LogSpec::default(),
             rt: crate::runtime::os::RtSpec {
@@ -170,6 +174,12 @@ impl PlantConfig {
             v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
         }
         v.int_range("command_timeout_ms", self.command_timeout_ms, 1, 3_600_000);
+        if let Some(f) = &self.actuator_fault {
+            f.validate(&mut v, "actuator_fault.");
+            if let crate::core::faults::ActuatorFault::Stuck { u_cal_cm2_s_k: u, .. } = f {
+                v.range("actuator_fault.u_cal_cm2_s_k", *u, u_min, self.u_max_cal_cm2_s_k);
+            }
+        }
         v.path("record_path", self.record_path.as_deref());
         v.path("summary_path", self.summary_path.as_deref());
         v.path("key_file", self.key_file.as_deref());
@@ -220,6 +230,7 @@ impl PlantConfig {
         let noise = Noise::new(self.noise, model.psi, model.scales.t0, self.seed);
         PlantCore::new(self.core_settings(key), model, x0, noise, now_ns)
             .with_parameter_steps(self.plant.steps())
+            .with_actuator_fault(self.actuator_fault)
     }
 
     /// Wall ns between samples.
