@@ -333,8 +333,11 @@ pub struct Frame {
     pub version: u8,
     /// The message.
     pub message: Message,
-    /// A version-2 sample's read-back.
+    /// A version-2 sample's read-back (None in version 1, and when it is refused).
     pub readback: Option<ReadBack>,
+    /// Why a version-2 sample's read-back was refused ([`Reject::NonFinite`],
+    /// [`Reject::OutOfRange`]): the sample itself is valid and used, its read-back not.
+    pub readback_refused: Option<Reject>,
     /// A version-2 command's `fail_safe_after_ns` (0: none; always 0 in version 1).
     pub fail_safe_after_ns: u64,
 }
@@ -363,8 +366,13 @@ pub fn decode(buf: &[u8], key: Option<&Key>) -> Result<Message, Reject> {
 /// 6. fields: for a command the reserved bytes ([`Reject::Reserved`]) and the mode
 ///    ([`Reject::Mode`]); for a version-2 sample its reserved bytes and its plant mode
 ///    ([`Reject::Mode`]); then for both kinds finiteness ([`Reject::NonFinite`]) and range
-///    ([`Reject::OutOfRange`]: negative plant time or negative U; `-0.0` is not negative; a
-///    read-back's `u_since_s` after its sample).
+///    ([`Reject::OutOfRange`]: negative plant time or negative U; `-0.0` is not negative).
+///
+/// A version-2 sample's read-back (`u_now`, `u_since_s`, `u_start`) is checked the same way
+/// (finite; U not negative, `u_since_s` not after the sample) but apart: a read-back that
+/// fails is refused alone, its reason in [`Frame::readback_refused`], and the sample, whose
+/// temperature is a measurement of its own, is decoded (docs/PROTOCOL.md, "Refused
+/// read-backs").
 ///
 /// `key` says what this receiver requires: `Some` means only correctly tagged datagrams are
 /// accepted, `None` means only untagged ones are. Which versions a receiver accepts is its
@@ -412,6 +420,7 @@ pub fn decode_frame(buf: &[u8], key: Option<&Key>) -> Result<Frame, Reject> {
             sent_unix_ns: 0,
         }),
         readback: None,
+        readback_refused: None,
         fail_safe_after_ns: 0,
     };
     if kind == KIND_SAMPLE {
@@ -434,30 +443,33 @@ pub fn decode_frame(buf: &[u8], key: Option<&Key>) -> Result<Frame, Reject> {
         };
         let plant_time_s = f64_at(body, 16);
         let temperature_k = f64_at(body, 24);
+        if !plant_time_s.is_finite() || !temperature_k.is_finite() {
+            return Err(Reject::NonFinite);
+        }
+        if plant_time_s < 0.0 {
+            return Err(Reject::OutOfRange);
+        }
         let finite = |r: &ReadBack| {
             r.u_cal_cm2_s_k.is_finite()
                 && r.u_since_s.is_finite()
                 && r.u_start_cal_cm2_s_k.is_finite()
         };
-        if !plant_time_s.is_finite()
-            || !temperature_k.is_finite()
-            || !readback.is_none_or(|r| finite(&r))
-        {
-            return Err(Reject::NonFinite);
-        }
+        // Written as positive tests: a NaN fails them.
         let in_range = |r: &ReadBack| {
             r.u_cal_cm2_s_k >= 0.0 && r.u_start_cal_cm2_s_k >= 0.0 && r.u_since_s <= plant_time_s
         };
-        if plant_time_s < 0.0 || !readback.is_none_or(|r| in_range(&r)) {
-            return Err(Reject::OutOfRange);
-        }
+        frame.readback_refused = match &readback {
+            Some(r) if !finite(r) => Some(Reject::NonFinite),
+            Some(r) if !in_range(r) => Some(Reject::OutOfRange),
+            _ => None,
+        };
         frame.message = Message::Sample(Sample {
             seq,
             plant_time_s,
             temperature_k,
             sent_unix_ns: u64_at(body, 32),
         });
-        frame.readback = readback;
+        frame.readback = readback.filter(|_| frame.readback_refused.is_none());
     } else {
         if body[33..40].iter().any(|&b| b != 0)
             || (version == VERSION_2 && body[48..80].iter().any(|&b| b != 0))
@@ -1055,6 +1067,7 @@ mod tests {
             version: 2,
             message: Message::Sample(sample()),
             readback: Some(readback()),
+            readback_refused: None,
             fail_safe_after_ns: 0,
         };
         assert_eq!(decode_frame(&hex(V2_SAMPLE_UNTAGGED_HEX), None), Ok(want));
@@ -1065,6 +1078,7 @@ mod tests {
                 version: 2,
                 message: Message::Command(command()),
                 readback: None,
+                readback_refused: None,
                 fail_safe_after_ns: 250_000_000,
             })
         );
@@ -1103,11 +1117,25 @@ mod tests {
             b[at..at + 8].copy_from_slice(&x.to_le_bytes());
             decode_frame(&b, None)
         };
-        assert_eq!(field(48, f64::NAN), Err(Reject::NonFinite));
-        assert_eq!(field(56, f64::INFINITY), Err(Reject::NonFinite));
-        assert_eq!(field(64, -1e-3), Err(Reject::OutOfRange));
-        assert_eq!(field(48, -1e-3), Err(Reject::OutOfRange));
-        assert_eq!(field(56, 12.6), Err(Reject::OutOfRange), "a change after the sample");
+        // A read-back that fails its checks is refused alone, by reason; the sample's
+        // temperature is decoded and used.
+        let sample = decode_frame(&good, None).unwrap().message;
+        for (at, x, why) in [
+            (48, f64::NAN, Reject::NonFinite),
+            (56, f64::INFINITY, Reject::NonFinite),
+            (64, f64::NEG_INFINITY, Reject::NonFinite),
+            (64, -1e-3, Reject::OutOfRange),
+            (48, -1e-3, Reject::OutOfRange),
+            (56, 12.6, Reject::OutOfRange),
+        ] {
+            let f = field(at, x).unwrap();
+            assert_eq!((f.readback, f.readback_refused), (None, Some(why)), "byte {at}: {x}");
+            assert_eq!(f.message, sample, "byte {at}: {x}");
+        }
+        // The sample's own fields refuse the datagram, as in version 1.
+        assert_eq!(field(24, f64::NAN), Err(Reject::NonFinite));
+        assert_eq!(field(16, -0.5), Err(Reject::OutOfRange));
+        assert_eq!(decode_frame(&good, None).unwrap().readback_refused, None);
         let cmd = enc_v2_command(None);
         let mut b = cmd.clone();
         b[60] = 1;
