@@ -13,6 +13,7 @@
 //! | `measured_high_high`, `estimate_high_high` | as above | above the trip limit: the **trip** |
 //! | `filter_inconsistent` | the core's filter events | a covariance inflation, a refused filter step or a gate restart within `hold_s` |
 //! | `filter_fail_safe` | the core's health | the loop is fail-safe because the filter is not trusted (restarted, recovering) |
+//! | `actuator` | the plant's read-back (protocol v2) | it disagreed with the commands for `tolerance_s` (`core::actuator`'s discrepancy time) |
 //!
 //! A limit alarm is raised once its value has been past the limit for `on_delay_s` and cleared
 //! once it has been back by more than `deadband_k` for `off_delay_s`; a value inside the
@@ -62,6 +63,8 @@ pub enum AlarmId {
     FilterInconsistent,
     /// The loop is fail-safe because the filter is not trusted.
     FilterFailSafe,
+    /// The plant's read-back disagrees with the commands (`core::actuator`).
+    Actuator,
 }
 
 /// Which way a limit alarm looks.
@@ -75,7 +78,7 @@ enum Direction {
 
 impl AlarmId {
     /// How many alarms there are.
-    pub const COUNT: usize = 8;
+    pub const COUNT: usize = 9;
 
     /// Every alarm, in the order they are listed (the trips first, then by what they watch).
     pub const ALL: [AlarmId; AlarmId::COUNT] = [
@@ -87,6 +90,7 @@ impl AlarmId {
         AlarmId::MeasuredLow,
         AlarmId::FilterFailSafe,
         AlarmId::FilterInconsistent,
+        AlarmId::Actuator,
     ];
 
     /// Its name: the config key under `alarms`, `ALARM=` in the journal.
@@ -100,6 +104,7 @@ impl AlarmId {
             AlarmId::EstimateHighHigh => "estimate_high_high",
             AlarmId::FilterInconsistent => "filter_inconsistent",
             AlarmId::FilterFailSafe => "filter_fail_safe",
+            AlarmId::Actuator => "actuator",
         }
     }
 
@@ -114,6 +119,7 @@ impl AlarmId {
             AlarmId::EstimateHighHigh => "estimated temperature high-high",
             AlarmId::FilterInconsistent => "filter inconsistent with the measurements",
             AlarmId::FilterFailSafe => "fail-safe: the filter is not trusted",
+            AlarmId::Actuator => "actuator: the plant's read-back disagrees with the commands",
         }
     }
 
@@ -134,7 +140,9 @@ impl AlarmId {
             | AlarmId::MeasuredHighHigh
             | AlarmId::EstimateHighHigh => Direction::High,
             AlarmId::MeasuredLow | AlarmId::EstimateLow => Direction::Low,
-            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe => Direction::Condition,
+            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe | AlarmId::Actuator => {
+                Direction::Condition
+            }
         }
     }
 
@@ -264,6 +272,41 @@ pub struct ConditionSpec {
     pub priority: Priority,
 }
 
+/// The actuator alarm (config `alarms.actuator`): the plant's read-back against the commands
+/// (`core::actuator`); a key left out takes its default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ActuatorSpec {
+    /// Annunciate it.
+    pub enabled: bool,
+    /// Raised once the read-back's discrepancy time has reached this, plant s: the time a
+    /// read-back may disagree with the commands (an agreeing interval pays back a tenth of
+    /// itself, `core::actuator::PAYBACK`).
+    pub tolerance_s: f64,
+    /// It clears this long (plant time) after the discrepancy time is back at 0, s.
+    pub hold_s: f64,
+    /// Its priority.
+    pub priority: Priority,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ActuatorFile {
+    enabled: Option<bool>,
+    tolerance_s: Option<f64>,
+    hold_s: Option<f64>,
+    priority: Option<Priority>,
+}
+
+fn actuator_over(f: Option<ActuatorFile>, d: ActuatorSpec) -> ActuatorSpec {
+    let Some(f) = f else { return d };
+    ActuatorSpec {
+        enabled: f.enabled.unwrap_or(d.enabled),
+        tolerance_s: f.tolerance_s.unwrap_or(d.tolerance_s),
+        hold_s: f.hold_s.unwrap_or(d.hold_s),
+        priority: f.priority.unwrap_or(d.priority),
+    }
+}
+
 /// The file's `alarms` section as written: every key may be left out, and takes the default
 /// of its own alarm (a field default of serde's could not tell `estimate_high` from
 /// `estimate_high_high`).
@@ -280,6 +323,7 @@ struct AlarmsFile {
     measured_low: Option<LimitFile>,
     filter_fail_safe: Option<ConditionFile>,
     filter_inconsistent: Option<ConditionFile>,
+    actuator: Option<ActuatorFile>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -336,6 +380,7 @@ impl From<AlarmsFile> for AlarmsSpec {
             measured_low: limit_over(f.measured_low, d.measured_low),
             filter_fail_safe: condition_over(f.filter_fail_safe, d.filter_fail_safe),
             filter_inconsistent: condition_over(f.filter_inconsistent, d.filter_inconsistent),
+            actuator: actuator_over(f.actuator, d.actuator),
         }
     }
 }
@@ -372,6 +417,8 @@ pub struct AlarmsSpec {
     pub filter_fail_safe: ConditionSpec,
     /// The filter inflated, refused a step or was restarted.
     pub filter_inconsistent: ConditionSpec,
+    /// The plant's read-back disagrees with the commands.
+    pub actuator: ActuatorSpec,
 }
 
 impl Default for AlarmsSpec {
@@ -390,6 +437,7 @@ impl Default for AlarmsSpec {
             measured_low: LimitSpec::new(430.0, 2.0, 10.0, 10.0, Low),
             filter_fail_safe: ConditionSpec { enabled: true, hold_s: 0.0, priority: High },
             filter_inconsistent: ConditionSpec { enabled: true, hold_s: 60.0, priority: Low },
+            actuator: ActuatorSpec { enabled: true, tolerance_s: 1.0, hold_s: 0.0, priority: High },
         }
     }
 }
@@ -404,7 +452,7 @@ impl AlarmsSpec {
             AlarmId::EstimateLow => Some(&self.estimate_low),
             AlarmId::MeasuredHighHigh => Some(&self.measured_high_high),
             AlarmId::EstimateHighHigh => Some(&self.estimate_high_high),
-            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe => None,
+            AlarmId::FilterInconsistent | AlarmId::FilterFailSafe | AlarmId::Actuator => None,
         }
     }
 
@@ -443,6 +491,9 @@ impl AlarmsSpec {
                 v.range(&field("hold_s"), c.hold_s, 0.0, 3600.0);
             }
         }
+        let a = &self.actuator;
+        v.range_open_low(&format!("{prefix}actuator.tolerance_s"), a.tolerance_s, 0.0, 3600.0);
+        v.range(&format!("{prefix}actuator.hold_s"), a.hold_s, 0.0, 3600.0);
         // Low below high below high-high on each signal, or the alarms contradict each other
         // (a high-high that trips before its high warns).
         for (lo, hi, hh) in [
@@ -518,6 +569,11 @@ impl AlarmsSpec {
                 _ => {}
             }
         }
+        let (a, b) = (&self.actuator, &new.actuator);
+        diff("actuator.enabled".into(), &a.enabled, &b.enabled, false);
+        diff("actuator.tolerance_s".into(), &a.tolerance_s, &b.tolerance_s, true);
+        diff("actuator.hold_s".into(), &a.hold_s, &b.hold_s, true);
+        diff("actuator.priority".into(), &a.priority.as_str(), &b.priority.as_str(), true);
         out
     }
 }
@@ -689,6 +745,10 @@ impl Alarm {
                     (l.enabled, p, l.limit_k, l.deadband_k, l.on_delay_s, l.off_delay_s)
                 }
                 (None, Some(c)) => (c.enabled, c.priority, f64::NAN, 0.0, 0.0, c.hold_s),
+                (None, None) if id == AlarmId::Actuator => {
+                    let a = &spec.actuator;
+                    (a.enabled, a.priority, f64::NAN, 0.0, 0.0, a.hold_s)
+                }
                 (None, None) => unreachable!("every alarm is a limit or a condition"),
             };
         Alarm {
@@ -754,6 +814,9 @@ pub struct Alarms {
     /// The latest median of the measurements, K (NaN until the window is full).
     median_k: f64,
     changes: u64,
+    /// `alarms.actuator.tolerance_s` (kept with the alarms off too: the read-back's
+    /// discrepancy time is capped at it, `core::actuator`).
+    actuator_tolerance_s: f64,
 }
 
 impl Alarms {
@@ -772,6 +835,7 @@ impl Alarms {
             filter_events: 0,
             median_k: f64::NAN,
             changes: 0,
+            actuator_tolerance_s: spec.actuator.tolerance_s,
         }
     }
 
@@ -790,6 +854,7 @@ impl Alarms {
             a.on_delay_s = new.on_delay_s;
             a.off_delay_s = new.off_delay_s;
         }
+        self.actuator_tolerance_s = spec.actuator.tolerance_s;
     }
 
     /// Any alarm is configured.
@@ -847,6 +912,30 @@ impl Alarms {
         self.filter_events = filter.events;
         self.step(AlarmId::FilterInconsistent, t_s, Some(new_events), f64::NAN);
         self.step(AlarmId::FilterFailSafe, t_s, Some(filter.fail_safe), f64::NAN);
+    }
+
+    /// The read-back's discrepancy time (`core::actuator`) after the sample at plant time
+    /// `t_s`: the actuator alarm's condition holds once it has reached the tolerance and
+    /// stops once it is back at 0 (between, neither: the alarm stays as it is, and a hold
+    /// under way starts over).
+    pub fn handle_actuator(&mut self, t_s: f64, discrepancy_s: f64) {
+        if !self.enabled() {
+            return;
+        }
+        self.clock(t_s);
+        let want = if discrepancy_s >= self.actuator_tolerance_s {
+            Some(true)
+        } else if discrepancy_s <= 0.0 {
+            Some(false)
+        } else {
+            None
+        };
+        self.step(AlarmId::Actuator, t_s, want, f64::NAN);
+    }
+
+    /// `alarms.actuator.tolerance_s` in force, s.
+    pub fn actuator_tolerance_s(&self) -> f64 {
+        self.actuator_tolerance_s
     }
 
     /// Acknowledge every alarm (ISA-18.2: `UNACK` → `ACKED`, `RTNUN` → `NORM`, a `LATCHED`
@@ -1168,7 +1257,8 @@ mod tests {
                 "estimate_low",
                 "measured_low",
                 "filter_fail_safe",
-                "filter_inconsistent"
+                "filter_inconsistent",
+                "actuator"
             ]
         );
         assert_eq!(v.get(AlarmId::EstimateHighHigh).priority, Priority::Critical);

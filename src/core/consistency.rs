@@ -63,7 +63,7 @@ pub struct Cusum {
 }
 
 /// The sliding-window NIS test and the bias CUSUM.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct ConsistencyMonitor {
     ring: Box<[f64]>,
     head: usize,
@@ -79,6 +79,24 @@ pub struct ConsistencyMonitor {
     g_hi: f64,
     g_lo: f64,
     last: WindowStats,
+}
+
+impl Clone for ConsistencyMonitor {
+    fn clone(&self) -> Self {
+        ConsistencyMonitor { ring: self.ring.clone(), ..*self }
+    }
+
+    /// Into a monitor of the same window without allocating (the bank's second filter is a
+    /// copy of the first, `core::bank`); another window is cloned anew.
+    fn clone_from(&mut self, other: &Self) {
+        if self.ring.len() != other.ring.len() {
+            *self = other.clone();
+            return;
+        }
+        let mut ring = std::mem::take(&mut self.ring);
+        ring.copy_from_slice(&other.ring);
+        *self = ConsistencyMonitor { ring, ..*other };
+    }
 }
 
 impl ConsistencyMonitor {

@@ -6,7 +6,9 @@ use std::net::SocketAddr;
 
 use nalgebra::{Vector1, Vector2};
 
+use crate::core::actuator::{Discrepancy, ReadbackCheck, ReadbackCounts, Verdict};
 use crate::core::alarms::{AlarmView, Alarms, AlarmsSpec, FilterHealth};
+use crate::core::bank::{Bank, BankCounts, Gate, Input};
 use crate::core::control::{Actuator, BangBang, ControlMode};
 use crate::core::estimator::{Estimate, Estimator};
 use crate::core::model::Model;
@@ -221,6 +223,11 @@ pub struct CoreCounters {
     /// Read-backs in which the plant, following commands, applied a U other than the one of
     /// the command it names (an actuator fault an operator must see).
     pub actuator_mismatches: u64,
+    /// The read-back check: refusals by reason, disagreements by kind, the discrepancy time
+    /// (`core::actuator`).
+    pub readback: ReadbackCounts,
+    /// The bank of two filters (`core::bank`): which hypothesis of U the estimate integrates.
+    pub bank: BankCounts,
     /// Commands produced.
     pub commands: u64,
     /// Commands whose U differs from the previous command's: changes of U at the actuator
@@ -255,12 +262,17 @@ pub struct LawFigures {
 impl CoreCounters {
     /// A count that moves when something about the plant's side of the wire is to be logged
     /// at once: the first implausible send stamp, the version the plant speaks, a change of
-    /// the plant's mode, the first actuator mismatch.
+    /// the plant's mode, the first actuator mismatch, a refused read-back, the bank's two
+    /// filters starting and the other taking over (the tokio side limits the rate of the
+    /// lines a peer can drive).
     pub fn wire_events(&self) -> u64 {
         self.implausible_stamps.min(1)
             + u64::from(self.peer_version.unwrap_or(0))
             + self.plant_mode_changes
             + self.actuator_mismatches.min(1)
+            + self.readback.refused_total()
+            + self.bank.episodes
+            + self.bank.switches
     }
 
     /// The law's figures in the current plant session (NaN before two samples).
@@ -385,6 +397,14 @@ impl InputTimeline {
                 }
                 (u_before, at)
             }
+            None => (self.u_sent, f64::NEG_INFINITY),
+        }
+    }
+
+    /// What [`Self::interval_until`] would answer, without moving past the sample.
+    fn peek(&self) -> (f64, f64) {
+        match self.switch {
+            Some((u_before, at)) => (u_before, at),
             None => (self.u_sent, f64::NEG_INFINITY),
         }
     }
@@ -645,17 +665,22 @@ pub struct ControllerCore {
     cmd_seq: u64,
     counters: CoreCounters,
     negotiation: Negotiation,
-    /// (seq, U) of the recent commands, by seq modulo the length: what a read-back's
-    /// `applied_seq` is checked against.
-    sent_u: [(u64, f64); SENT_RING],
+    /// The commands sent, what a version-2 read-back is checked against (`core::actuator`).
+    check: ReadbackCheck,
+    /// The second hypothesis of U, filtered while the read-back disagrees (`core::bank`).
+    bank: Bank,
+    /// The read-back is integrated as it comes, with one filter, as before the bank
+    /// ([`ControllerCore::without_bank`]).
+    trust_readback: bool,
     op: Operated,
     alarms: Alarms,
     /// Monotonic time of the last acknowledgement that changed an alarm.
     acked_at_ns: Option<u64>,
 }
 
-/// Commands remembered for the actuator check (a read-back names a recent one).
-const SENT_RING: usize = 128;
+/// The plant's command timeout the read-back check assumes when it is not configured
+/// (`plant_command_timeout_ms: 0`), ns: the plant's default.
+const DEFAULT_PLANT_TIMEOUT_NS: u64 = 1_000_000_000;
 
 impl ControllerCore {
     /// A core started at monotonic time `now_ns`, in fail-safe until the first valid sample.
@@ -671,6 +696,7 @@ impl ControllerCore {
             _ => law.u_desired[0],
         };
         let s_version = s.version;
+        let bank = Bank::new(&est, model.scales.t0);
         ControllerCore {
             est,
             model,
@@ -703,7 +729,9 @@ impl ControllerCore {
                 ..CoreCounters::default()
             },
             negotiation: Negotiation::new(s_version),
-            sent_u: [(u64::MAX, 0.0); SENT_RING],
+            check: ReadbackCheck::new(),
+            bank,
+            trust_readback: false,
             op: Operated {
                 authority: Authority::Auto,
                 manual_u_cal_cm2_s_k: f64::NAN,
@@ -747,9 +775,12 @@ impl ControllerCore {
         self.sequence(&sample, now_ns)?;
         // The measured alarms see every sample of the session; the gate has no say in them.
         self.alarms.handle_measurement(sample.plant_time_s, sample.temperature_k);
-        let gated = self.gate(&sample);
+        // So does the read-back check (version 2): the read-back is not the temperature.
+        let verdict = (frame.readback.is_some() || frame.readback_refused.is_some())
+            .then(|| self.check_readback(&sample, &frame, now_ns));
+        let gated = self.gate(&sample, frame.readback.as_ref(), verdict);
         if gated.is_ok() {
-            self.use_sample(&sample, frame.readback.as_ref(), now_ns);
+            self.use_sample(&sample, frame.readback.as_ref(), verdict, now_ns);
             self.negotiation.accepted(frame.version);
             self.counters.peer_version = Some(frame.version);
         }
@@ -765,27 +796,67 @@ impl ControllerCore {
         gated
     }
 
-    /// A version-2 sample's read-back: the plant's mode, and the U it applied against the U
-    /// of the command it names.
-    fn note_readback(&mut self, r: &ReadBack) {
-        self.counters.readback_samples += 1;
-        if self.counters.plant_state != Some(r.plant_state) {
-            self.counters.plant_state = Some(r.plant_state);
-            self.counters.plant_mode_changes += 1;
-        }
-        let (seq, u) = self.sent_u[(r.applied_seq % SENT_RING as u64) as usize];
-        // Following commands, the plant applies the commanded U exactly (the f64 travels
-        // bit for bit); in its own modes it applies its own U.
-        if r.plant_state == PlantState::Commanded
-            && seq == r.applied_seq
-            && u.to_bits() != r.u_cal_cm2_s_k.to_bits()
-        {
-            self.counters.actuator_mismatches += 1;
+    /// The plant's command timeout as the read-back check takes it, ns: the configured one,
+    /// or the command's own deadline when shorter (`plant_fail_safe_after_ns`).
+    fn plant_timeout_ns(&self) -> u64 {
+        let t = match self.s.plant_command_timeout_ns {
+            0 => DEFAULT_PLANT_TIMEOUT_NS,
+            t => t,
+        };
+        match self.s.plant_fail_safe_after_ns {
+            0 => t,
+            d => d.min(t),
         }
     }
 
+    /// A version-2 sample's read-back, judged against the commands (`core::actuator`): the
+    /// plant's mode, the verdict, the discrepancy time and the actuator alarm.
+    fn check_readback(&mut self, sample: &Sample, frame: &protocol::Frame, now_ns: u64) -> Verdict {
+        if !self.stream.started {
+            // This sample opens a session (`use_sample` starts the filter's).
+            self.check.start_session();
+        }
+        let rb = frame.readback.as_ref();
+        self.counters.readback_samples += 1;
+        if let Some(r) = rb
+            && self.counters.plant_state != Some(r.plant_state)
+        {
+            self.counters.plant_state = Some(r.plant_state);
+            self.counters.plant_mode_changes += 1;
+        }
+        let grace = self.plant_timeout_ns();
+        // The previous sample of this session: two intervals are the slack of a command's
+        // estimated arrival.
+        let interval = self
+            .stream
+            .last
+            .filter(|_| self.stream.started)
+            .map_or(0.0, |l| sample.plant_time_s - l.plant_time_s);
+        let v = self.check.verdict(
+            rb,
+            frame.readback_refused,
+            (sample.seq, sample.plant_time_s, 2.0 * interval),
+            now_ns,
+            self.s.u_bounds_cal_cm2_s_k,
+            grace,
+        );
+        if v == Verdict::Disagrees(Discrepancy::Value) {
+            self.counters.actuator_mismatches += 1;
+        }
+        let tolerance = self.alarms.actuator_tolerance_s();
+        let d = self.check.account(v, rb, sample.seq, sample.plant_time_s, tolerance);
+        self.counters.readback = self.check.counts();
+        self.alarms.handle_actuator(sample.plant_time_s, d);
+        v
+    }
+
     /// The innovation test (see [`InnovationGate`]); not applied to a session's first sample.
-    fn gate(&mut self, sample: &Sample) -> Result<(), Reject> {
+    fn gate(
+        &mut self,
+        sample: &Sample,
+        readback: Option<&ReadBack>,
+        verdict: Option<Verdict>,
+    ) -> Result<(), Reject> {
         let Some(g) = self.s.gate else { return Ok(()) };
         if !self.stream.started {
             return Ok(());
@@ -798,9 +869,22 @@ impl ControllerCore {
             self.gate.reset();
             return Ok(());
         }
+        // While two filters run, the other takes the sample through its own gate.
+        let mut swapped = false;
+        if self.bank.counts().active {
+            let inputs = self.hypotheses(sample, readback, verdict, false);
+            let bank_gate = self.bank_gate();
+            swapped = self.bank.refused(&mut self.est, sample.plant_time_s, inputs, y, bank_gate);
+            self.counters.bank = self.bank.counts();
+        }
         if let Some(kind) = self.est.observe_refused(y) {
             self.counters.consistency_inflations += 1;
             self.last_inconsistency = Some(kind);
+            self.gate.reset();
+            return Err(Reject::Innovation);
+        }
+        if swapped {
+            // The other hypothesis took over: the refusals were the old driver's.
             self.gate.reset();
             return Err(Reject::Innovation);
         }
@@ -840,7 +924,57 @@ impl ControllerCore {
         Ok(())
     }
 
-    fn use_sample(&mut self, sample: &Sample, readback: Option<&ReadBack>, now_ns: u64) {
+    /// The loop's innovation gate, for the bank's other filter.
+    fn bank_gate(&self) -> Option<Gate> {
+        self.s.gate.map(|g| Gate {
+            r: g.r,
+            threshold: g.threshold,
+            max_consecutive: g.max_consecutive,
+        })
+    }
+
+    /// The two hypotheses' inputs over the interval that ends at `sample` (the commanded
+    /// and the reported: `core::bank`); `consume`: the input timeline moves past the sample
+    /// (it is used), else it is only read (a sample the gate refused).
+    fn hypotheses(
+        &mut self,
+        sample: &Sample,
+        readback: Option<&ReadBack>,
+        verdict: Option<Verdict>,
+        consume: bool,
+    ) -> (Input, Input) {
+        let t_s = sample.plant_time_s;
+        // The commanded hypothesis: what this controller sent, as it reached the plant (the
+        // switch placed by the send stamps, docs/PROTOCOL.md). Version 1 knows no other.
+        let (u_before, switch_at) =
+            if consume { self.input.interval_until(t_s) } else { self.input.peek() };
+        let mut commanded: Input = (u_before, switch_at, self.input.u_sent);
+        let mut reported = commanded;
+        if let Some(r) = readback {
+            // Version 2: the plant says what it applied over the interval.
+            let previous = self.stream.last.filter(|_| self.stream.started);
+            let u_now = self.model.u_of(r.u_cal_cm2_s_k);
+            let since_start = previous.is_none_or(|p| r.u_since_s > p.plant_time_s);
+            reported = if since_start {
+                (self.model.u_of(r.u_start_cal_cm2_s_k), r.u_since_s, u_now)
+            } else {
+                (u_now, f64::NEG_INFINITY, u_now)
+            };
+        }
+        if verdict == Some(Verdict::Excused) {
+            // The plant's own U with cause: the commands say nothing of it.
+            commanded = reported;
+        }
+        (commanded, reported)
+    }
+
+    fn use_sample(
+        &mut self,
+        sample: &Sample,
+        readback: Option<&ReadBack>,
+        verdict: Option<Verdict>,
+        now_ns: u64,
+    ) {
         let y = self.model.x2_of_temperature(sample.temperature_k);
         // The previous sample of this session (None at a session's first).
         let previous = self.stream.last.filter(|_| self.stream.started);
@@ -848,6 +982,7 @@ impl ControllerCore {
             // A new session (the first, or the plant started over): the filter starts from
             // its prior at the first sample's plant time.
             self.est.reset_to_prior(sample.plant_time_s);
+            self.bank.new_session();
             self.stream.start_session(sample.plant_time_s, now_ns);
             if self.counters.sessions > 0 {
                 // The law's figures are the session's: a plant that started over, or an absurd
@@ -858,21 +993,15 @@ impl ControllerCore {
             self.input.start_session();
             self.law.actuator.restart_clock();
         }
-        let (mut u_before, mut switch_at) = self.input.interval_until(sample.plant_time_s);
-        let mut u_sent = self.input.u_sent;
-        if let Some(r) = readback {
-            // Version 2: the plant says what it applied; nothing is inferred.
-            self.note_readback(r);
-            self.input.switch = None;
+        if verdict.is_some() {
+            // Version 2: the plant's read-back says what it applied over a command gap.
             self.input.unknown = false;
-            u_sent = self.model.u_of(r.u_cal_cm2_s_k);
-            let since_start = previous.is_none_or(|p| r.u_since_s > p.plant_time_s);
-            (u_before, switch_at) = if since_start {
-                (self.model.u_of(r.u_start_cal_cm2_s_k), r.u_since_s)
-            } else {
-                (u_sent, f64::NEG_INFINITY)
-            };
         }
+        let (commanded, reported) = self.hypotheses(sample, readback, verdict, true);
+        // Disagreeing (or not yet agreeing for long enough): two hypotheses.
+        let disagree =
+            verdict.is_some() && self.counters.readback.discrepancy_s > 0.0 && !self.trust_readback;
+        let (u_before, switch_at, u_sent) = reported;
         if std::mem::take(&mut self.input.unknown) && previous.is_some() {
             // The plant went its own way during the gap (`CoreSettings::
             // plant_command_timeout_ns`): keep the estimate, forget the confidence.
@@ -892,13 +1021,17 @@ impl ControllerCore {
                 );
             }
         }
-        let innovation = match self.est.handle_sample_switched(
+        let bank_gate = self.bank_gate();
+        let stepped = self.bank.step(
+            &mut self.est,
             sample.plant_time_s,
-            u_before,
-            switch_at,
-            u_sent,
+            (commanded, reported),
             y,
-        ) {
+            disagree,
+            bank_gate,
+        );
+        self.counters.bank = self.bank.counts();
+        let innovation = match stepped {
             Ok(o) => {
                 if let Some(kind) = o.inflated {
                     self.counters.consistency_inflations += 1;
@@ -1072,11 +1205,13 @@ impl ControllerCore {
     /// the last sample (see [`Self::poll_command`]).
     fn note_sent(&mut self, u_phys: f64, now_ns: u64, now_unix_ns: u64) {
         self.op.last_sent_u = u_phys;
-        self.sent_u[(self.cmd_seq % SENT_RING as u64) as usize] = (self.cmd_seq, u_phys);
         if self.stream.check_stamp(now_ns, now_unix_ns) {
             self.counters.implausible_stamps += 1;
         }
         let arrival = self.stream.arrival_s(now_ns, now_unix_ns);
+        let grace = self.plant_timeout_ns();
+        let reaches = arrival.or(self.stream.last.map(|l| l.plant_time_s));
+        self.check.sent(self.cmd_seq, u_phys, now_ns, reaches, grace);
         self.input.bound_pending(arrival);
         let u_new = self.model.u_of(u_phys);
         if u_new != self.input.u_sent {
@@ -1148,6 +1283,22 @@ impl ControllerCore {
     /// The filter's estimate.
     pub fn estimate(&self) -> Estimate {
         self.est.estimate()
+    }
+
+    /// The loop as it was before the bank of two filters (issue 32): one filter, and it
+    /// integrates the U the plant reports whatever the commands were (the read-back is still
+    /// checked, refused when out of bounds and alarmed on). For the measurements that compare
+    /// the bank against it (tests/it/actuator.rs); not a setting.
+    #[doc(hidden)]
+    pub fn without_bank(mut self) -> Self {
+        self.trust_readback = true;
+        self
+    }
+
+    /// The other hypothesis's estimate while the read-back disagrees with the commands and
+    /// two filters run (`core::bank`; None: one filter).
+    pub fn other_estimate(&self) -> Option<Estimate> {
+        self.bank.other().map(Estimator::estimate)
     }
 
     /// The consistency monitor's last full window and its last detection (None: no monitor).
@@ -1250,6 +1401,7 @@ impl ControllerCore {
             }
             Action::ResetFilter => {
                 self.est.reset_keep_estimate(self.est.time_s());
+                self.bank.reset_keep_estimate(self.est.time_s());
                 self.op.filter_resets += 1;
             }
             Action::Ack => {

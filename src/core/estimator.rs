@@ -342,6 +342,9 @@ pub struct SampleOutcome {
     pub innovation: f64,
     /// The normalised innovation squared r²/(h_x P h_xᵀ + R) (NaN without a monitor).
     pub nis: f64,
+    /// The innovation's variance h_x P h_xᵀ + R by the filter's own R (dimensionless): what
+    /// the bank of filters weighs the innovation by (`core::bank`).
+    pub innovation_var: f64,
     /// The consistency monitor fired on this sample, and P was inflated.
     pub inflated: Option<Inconsistency>,
 }
@@ -708,8 +711,9 @@ impl Estimator {
     /// with the filter's R, when the caller has it.
     #[inline]
     fn observe(&mut self, r: f64, hph: f64, z_own: Option<f64>) -> SampleOutcome {
+        let innovation_var = hph + self.r;
         let Some(m) = &mut self.monitor else {
-            return SampleOutcome { innovation: r, nis: f64::NAN, inflated: None };
+            return SampleOutcome { innovation: r, nis: f64::NAN, innovation_var, inflated: None };
         };
         let s = hph + m.r.unwrap_or(self.r);
         let nis = r * r / s;
@@ -730,7 +734,7 @@ impl Estimator {
                 each!(mut self, i => i.filter.set_process_noise_scale(scale));
             }
         }
-        SampleOutcome { innovation: r, nis, inflated: found }
+        SampleOutcome { innovation: r, nis, innovation_var, inflated: found }
     }
 
     /// The measurement noise σ the filter used for the last sample, K (the declared or
@@ -801,6 +805,32 @@ impl Estimator {
     /// Integrator work so far.
     pub fn integrator_stats(&self) -> crate::core::integrate::IntegratorStats {
         each!(self, i => i.filter.integrator_stats())
+    }
+}
+
+impl Estimator {
+    /// Become what `other` is, an estimator of the same configuration (a clone of this one),
+    /// without allocating: the bank's second hypothesis starts from the first's state
+    /// (`core::bank`). Every field is copied (the destructuring names them all, so a new
+    /// field cannot be forgotten); only an estimator of another dimension is cloned anew.
+    pub fn copy_from(&mut self, other: &Estimator) {
+        let Estimator { dim, monitor, inflations, noise, r, t0_k, gate } = other;
+        match (&mut self.dim, dim) {
+            (Dim::N2(a), Dim::N2(b)) => a.0.clone_from(&b.0),
+            (Dim::N3(a), Dim::N3(b)) => a.0.clone_from(&b.0),
+            (Dim::N4(a), Dim::N4(b)) => a.0.clone_from(&b.0),
+            (Dim::N5(a), Dim::N5(b)) => a.0.clone_from(&b.0),
+            (a, b) => *a = b.clone(),
+        }
+        match (&mut self.monitor, monitor) {
+            (Some(a), Some(b)) => {
+                a.test.clone_from(&b.test);
+                a.r = b.r;
+            }
+            (a, b) => *a = b.clone(),
+        }
+        (self.inflations, self.noise, self.r, self.t0_k, self.gate) =
+            (*inflations, *noise, *r, *t0_k, *gate);
     }
 }
 

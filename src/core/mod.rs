@@ -3,8 +3,10 @@
 //! reads a clock, sleeps, spawns or logs, so all of it runs the same on the real-time thread,
 //! in the in-memory closed loop and in unit tests. It uses nothing of the layers above it.
 //!
-//! - [`alarms`]: limit alarms on T and T̂, the filter's health alarms and the high-high
-//!   trip, with ISA-18.2's states.
+//! - [`alarms`]: limit alarms on T and T̂, the filter's health alarms, the actuator alarm
+//!   and the high-high trip, with ISA-18.2's states.
+//! - [`actuator`]: the plant's read-back (protocol v2) judged against the commands.
+//! - [`bank`]: the second hypothesis of U, filtered beside the first while they disagree.
 //! - [`model`]: the process model trait; the CSTR of Eqs. (27)–(31); state augmentation for
 //!   parameter estimation, Eqs. (18)–(19).
 //! - [`integrate`]: allocation-free RK4 and Kutta–Merson integrators.
@@ -27,7 +29,9 @@
 //! - [`time`]: monotonic and Unix instants as distinct types.
 //! - [`plant`]: the plant simulator's core: commands in, samples out.
 
+pub mod actuator;
 pub mod alarms;
+pub mod bank;
 pub mod config;
 pub mod consistency;
 pub mod control;
