@@ -163,6 +163,12 @@ pub struct Outcome {
     pub operator: Vec<crate::core::operator::OperatorView>,
     /// The comparison with another configuration (when asked for).
     pub open_loop: Option<OpenLoop>,
+    /// The replayed core's alarms at the end (their states, ISA-18.2, and when each last
+    /// changed): what the daemon's were, for a replay that is exact.
+    pub final_alarms: Option<crate::core::alarms::AlarmView>,
+    /// The replayed core's counters at the end (the read-back check's and the bank's among
+    /// them).
+    pub final_counters: Option<crate::core::controller::CoreCounters>,
 }
 
 impl Outcome {
@@ -414,6 +420,8 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
         }
     }
     out.open_loop = other.map(|(o, acc)| acc.finish(&core, &o));
+    out.final_alarms = Some(core.alarms().0);
+    out.final_counters = Some(*core.counters());
     Ok(out)
 }
 

@@ -339,6 +339,35 @@ pub struct AlarmStatus {
     pub priority: String,
 }
 
+/// The plant's read-back against the commands in a status (protocol version 2;
+/// docs/ALARMS.md, "actuator").
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActuatorStatus {
+    /// The read-back agrees with the commands (the discrepancy time is 0 and one filter runs).
+    pub agrees: bool,
+    /// The discrepancy time, plant s (the alarm at `alarms.actuator.tolerance_s`).
+    pub discrepancy_s: f64,
+    /// The last verdict other than "agrees": a refusal's reason or a disagreement's kind.
+    pub last: Option<String>,
+    /// The U the estimate integrates: `reported` (the read-back's) or `commanded`.
+    pub estimate_integrates: String,
+    /// Two filters run, one per hypothesis (`core::bank`).
+    pub two_filters: bool,
+    /// The other hypothesis's T̂, K (while two run).
+    pub other_temperature_hat_k: Option<f64>,
+    /// The evidence for the other hypothesis (a log-likelihood ratio; it takes over at
+    /// `evidence_needed`).
+    pub evidence: f64,
+    /// The evidence at which the other takes over.
+    pub evidence_needed: f64,
+    /// Read-backs refused so far.
+    pub refused: u64,
+    /// Read-backs that disagreed so far.
+    pub discrepant: u64,
+    /// Times the other hypothesis took over.
+    pub switches: u64,
+}
+
 /// The flight recorder in a status.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecorderStatus {
@@ -363,6 +392,9 @@ pub struct StatusReport {
     /// The alarms not in `NORM` (none configured, or all normal: empty).
     #[serde(default)]
     pub alarms: Vec<AlarmStatus>,
+    /// The plant's read-back against the commands (None: no version-2 read-back yet).
+    #[serde(default)]
+    pub actuator: Option<ActuatorStatus>,
     /// The configured law's input: `filtered`, `unfiltered` or `open-loop`.
     pub control_mode: String,
     /// The newest accepted sample's temperature, K (None: no sample yet).
@@ -1158,6 +1190,25 @@ fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
                 priority: priority.as_str().into(),
             })
             .collect(),
+        actuator: (core.readback_samples > 0).then(|| {
+            let (rb, bank) = (&core.readback, &core.bank);
+            ActuatorStatus {
+                agrees: rb.discrepancy_s == 0.0 && !bank.active,
+                discrepancy_s: rb.discrepancy_s,
+                last: rb.last.map(|v| v.as_str().to_string()),
+                estimate_integrates: bank.driver.as_str().into(),
+                two_filters: bank.active,
+                other_temperature_hat_k: bank
+                    .active
+                    .then(|| model.temperature(bank.other_x2))
+                    .filter(|t| t.is_finite()),
+                evidence: bank.evidence,
+                evidence_needed: crate::core::bank::EVIDENCE,
+                refused: rb.refused_total(),
+                discrepant: rb.discrepant_total(),
+                switches: bank.switches,
+            }
+        }),
         control_mode: info.control_mode.into(),
         temperature_measured_k: sample.map(|l| l.temperature_k),
         plant_time_s: sample.map(|l| l.plant_time_s),

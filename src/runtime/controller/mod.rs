@@ -8,6 +8,7 @@
 //! - [`ctl`]: the operator's control socket (server and client) and its wire format.
 //! - [`rt_loop`]: the periodic thread (absolute deadlines, no allocation, lock or log).
 //! - [`operator`]: the lines for a person: the rounded stats line, STATUS=, warnings in words.
+//! - [`peer_log`]: the rate of the lines a peer drives, and what was held back.
 //! - [`stats`]: histograms, telemetry CSV and the report, on the non-real-time side.
 //! - [`virtual_rt`]: a virtual socket, to run the loop on scripted time in tests (with the
 //!   virtual clock of `runtime::clock`).
@@ -15,6 +16,7 @@
 pub mod config;
 pub mod ctl;
 pub mod operator;
+pub mod peer_log;
 pub mod rt_loop;
 pub mod stats;
 pub mod virtual_rt;
@@ -79,6 +81,11 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, operator: &operator::Operator) 
         readback_samples = s.core.readback_samples,
         plant_mode_changes = s.core.plant_mode_changes,
         actuator_mismatches = s.core.actuator_mismatches,
+        readback_refused = s.core.readback.refused_total(),
+        readback_discrepant = s.core.readback.discrepant_total(),
+        readback_discrepancy_s = crate::runtime::human::round_to(s.core.readback.discrepancy_s, 3),
+        estimate_integrates = s.core.bank.driver.as_str(),
+        hypothesis_switches = s.core.bank.switches,
         records_dropped = s.looped.records_dropped,
         recorder_events_lost = s.looped.recorder_events_lost,
         wakeup_p50_us = wake.p50,
@@ -116,18 +123,42 @@ fn log_snapshot(s: &Snapshot, stats: &mut Stats, operator: &operator::Operator) 
     }
 }
 
+/// " (and N more since S s ago)" for a line that says what its kind held back (`peer_log`).
+fn held_words(held: u64, since_ns: u64, now_ns: u64, what: &str) -> String {
+    if held == 0 {
+        return String::new();
+    }
+    let ago = now_ns.saturating_sub(since_ns) as f64 * 1e-9;
+    format!(" (and {held} more {what} in the last {} s, not logged one by one)", ago.round())
+}
+
 /// Filter failures and consistency detections since the last call, once each, at warning:
-/// an operator filters on `FILTER_EVENT` (`restart`, `inflation`).
-fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
+/// an operator filters on `FILTER_EVENT` (`restart`, `inflation`). The lines a peer drives
+/// (refused filter steps, the plant's mode, refused and disagreeing read-backs) go through
+/// `peer` at `now_ns` (`peer_log`): a burst, then one per 10 s, each with what was held back.
+fn log_filter_events(
+    s: &Snapshot,
+    seen: &mut CoreCounters,
+    model: &Cstr,
+    peer: &mut peer_log::PeerLog,
+    now_ns: u64,
+) {
+    use peer_log::{Admit, PeerLine};
     let c = &s.core;
-    if c.filter_failures > seen.filter_failures {
+    let mut admit = |kind: PeerLine, n: u64| match peer.admit(kind, n, now_ns) {
+        Admit::Write { held, since_ns } => Some(held_words(held, since_ns, now_ns, kind.what())),
+        Admit::Hold => None,
+    };
+    if c.filter_failures > seen.filter_failures
+        && let Some(more) = admit(PeerLine::FilterRestart, c.filter_failures - seen.filter_failures)
+    {
         tracing::warn!(
             filter_event = "restart",
             filter_failures = c.filter_failures,
             new_failures = c.filter_failures - seen.filter_failures,
             filter_fail_safes = c.filter_fail_safes,
             temperature_hat_k = model.temperature(s.estimate.x[1]),
-            "filter step refused: restarted from the last good estimate"
+            "filter step refused: restarted from the last good estimate{more}"
         );
     }
     if c.consistency_inflations > seen.consistency_inflations {
@@ -159,30 +190,84 @@ fn log_filter_events(s: &Snapshot, seen: &mut CoreCounters, model: &Cstr) {
     }
     if c.plant_state != seen.plant_state
         && let Some(m) = c.plant_state
+        && let Some(more) =
+            admit(PeerLine::PlantMode, c.plant_mode_changes - seen.plant_mode_changes)
     {
         let own = matches!(m, PlantState::FailSafe | PlantState::Held);
         if own {
             tracing::warn!(
                 plant_mode = m.as_str(),
                 plant_mode_changes = c.plant_mode_changes,
-                "the plant reports it applies its own U ({}), not this controller's commands",
+                "the plant reports it applies its own U ({}), not this controller's commands{more}",
                 m.as_str()
             );
         } else {
             tracing::info!(
                 plant_mode = m.as_str(),
                 plant_mode_changes = c.plant_mode_changes,
-                "the plant reports mode {}",
+                "the plant reports mode {}{more}",
                 m.as_str()
             );
         }
     }
-    if c.actuator_mismatches > 0 && seen.actuator_mismatches == 0 {
-        tracing::error!(
-            actuator_event = "mismatch",
-            actuator_mismatches = c.actuator_mismatches,
-            "actuator fault: the plant reports applying a U other than the one this controller \
-             commanded (read-back of protocol version 2; logged once, counted in the stats)"
+    let (rb, was) = (&c.readback, &seen.readback);
+    let refused = rb.refused_total() - was.refused_total();
+    if refused > 0
+        && let Some(more) = admit(PeerLine::ReadbackRefused, refused)
+    {
+        let by: Vec<String> = rb
+            .refused_iter()
+            .zip(was.refused_iter())
+            .filter(|((_, n), (_, m))| n > m)
+            .map(|((name, n), (_, m))| format!("{} {name}", n - m))
+            .collect();
+        tracing::warn!(
+            readback_event = "refused",
+            readback_refused = rb.refused_total(),
+            reasons = by.join(", "),
+            "read-back refused ({}): a U no plant applies (non-finite, negative, or outside the \
+             bounds of U); the sample's temperature is used, with the commanded U{more}",
+            by.join(", ")
+        );
+    }
+    let (bank, was_bank) = (&c.bank, &seen.bank);
+    if bank.episodes > was_bank.episodes
+        && let Some(more) = admit(PeerLine::Readback, bank.episodes - was_bank.episodes)
+    {
+        let why = match rb.last {
+            Some(crate::core::actuator::Verdict::Disagrees(d)) => d.describe(),
+            Some(crate::core::actuator::Verdict::Refused(_)) => "is refused",
+            _ => "disagrees",
+        };
+        tracing::warn!(
+            readback_event = "disagrees",
+            readback_discrepant = rb.discrepant_total(),
+            estimate_integrates = bank.driver.as_str(),
+            "the plant's read-back disagrees with the commands (it {why}): two filters run, one \
+             with the commanded U, one with the reported U; the estimate integrates the {} U \
+             until the temperatures say which is right{more}",
+            bank.driver.as_str()
+        );
+    }
+    if bank.switches > was_bank.switches
+        && let Some(more) = admit(PeerLine::Readback, bank.switches - was_bank.switches)
+    {
+        let what = match bank.driver {
+            crate::core::bank::Hypothesis::Reported => {
+                "the temperatures bear out the U the plant reports: its actuator does not \
+                 follow the commands; the estimate integrates the reported U"
+            }
+            crate::core::bank::Hypothesis::Commanded => {
+                "the temperatures bear out the commanded U: the plant's read-back is wrong; the \
+                 estimate integrates the commanded U"
+            }
+        };
+        tracing::warn!(
+            readback_event = "switch",
+            estimate_integrates = bank.driver.as_str(),
+            hypothesis_switches = bank.switches,
+            temperature_hat_k = model.temperature(s.estimate.x[1]),
+            "{what}{more}"
         );
     }
     if c.implausible_stamps > 0 && seen.implausible_stamps == 0 {
@@ -210,7 +295,10 @@ fn log_alarm_changes(s: &Snapshot, seen: &mut AlarmView) {
         let acked = e.state == AlarmState::Acknowledged
             || (e.state == AlarmState::Normal
                 && matches!(before, AlarmState::ReturnedUnacknowledged | AlarmState::Latched));
-        let text = alarm_words(e, before, acked);
+        let mut text = alarm_words(e, before, acked);
+        if e.id == crate::core::alarms::AlarmId::Actuator && e.state.is_active() && !acked {
+            text.push_str(&actuator_words(&s.core));
+        }
         let finite = |v: f64| v.is_finite().then_some(v);
         macro_rules! alarm_line {
             ($level:ident) => {
@@ -239,6 +327,21 @@ fn log_alarm_changes(s: &Snapshot, seen: &mut AlarmView) {
         }
     }
     *seen = s.alarms;
+}
+
+/// What the actuator alarm's raise adds: how the read-back disagrees, and which U the
+/// estimate integrates.
+fn actuator_words(c: &CoreCounters) -> String {
+    use crate::core::actuator::Verdict;
+    let how = match c.readback.last {
+        Some(Verdict::Disagrees(d)) => format!("the plant {}", d.describe()),
+        Some(Verdict::Refused(r)) => format!("its read-back is refused ({})", r.as_str()),
+        _ => "its read-back disagrees".into(),
+    };
+    format!(
+        " ({how}; the estimate integrates the {} U, decided by the temperatures)",
+        c.bank.driver.as_str()
+    )
 }
 
 /// The journal's level of an alarm's change: its priority's for a raise or a clear (so that
@@ -599,6 +702,7 @@ pub async fn run(
     let core = setup.core(key.clone(), now);
     let mut seen = CoreCounters::default();
     let mut seen_alarms = AlarmView::default();
+    let mut peer = peer_log::PeerLog::new();
     let mut operator = operator::Operator::new(cfg, now);
     // Every output is opened now: a path that cannot be written stops the start, not the end.
     let stats_file = match &cfg.stats_path {
@@ -714,7 +818,7 @@ pub async fn run(
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms), &mut operator, &mut publisher);
+                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms, &mut peer), &mut operator, &mut publisher);
                 if thread.is_finished() {
                     break;
                 }
@@ -740,10 +844,11 @@ pub async fn run(
         &mut snap_rx,
         &mut stats,
         &model,
-        (&mut seen, &mut seen_alarms),
+        (&mut seen, &mut seen_alarms, &mut peer),
         &mut operator,
         &mut publisher,
     );
+    log_held(&mut peer, os::monotonic_now_ns(), true);
     if let Some(e) = stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
@@ -873,12 +978,29 @@ fn finish(cfg: &ControllerConfig, file: Option<std::fs::File>, report: &Report) 
 /// The first `old_session` refusal has been put in words (once per process).
 static SAID_OLD_SESSION: AtomicBool = AtomicBool::new(false);
 
+/// The lines `peer` held back that are due at `now` (`all`: every one, the daemon stops),
+/// each kind in one line with the count.
+fn log_held(peer: &mut peer_log::PeerLog, now: u64, all: bool) {
+    let held: Vec<_> = if all { peer.flush().collect() } else { peer.due(now).collect() };
+    for (kind, n, since) in held {
+        tracing::warn!(
+            suppressed_kind = kind.as_str(),
+            suppressed = n,
+            suppressed_total = peer.held_total(kind),
+            "{n} {} in the last {} s were not logged one by one (the plant drives them; the \
+             counters have them all)",
+            kind.what(),
+            (now.saturating_sub(since) as f64 * 1e-9).round()
+        );
+    }
+}
+
 fn drain(
     rec: &mut rtrb::Consumer<TickRecord>,
     snaps: &mut rtrb::Consumer<Snapshot>,
     stats: &mut Stats,
     model: &Cstr,
-    (seen, seen_alarms): (&mut CoreCounters, &mut AlarmView),
+    (seen, seen_alarms, peer): (&mut CoreCounters, &mut AlarmView, &mut peer_log::PeerLog),
     operator: &mut operator::Operator,
     publisher: &mut Publisher,
 ) {
@@ -905,12 +1027,14 @@ fn drain(
             tracing::warn!(old_session = old_sessions, "{w}");
         }
         if s.filter_event {
-            log_filter_events(&s, seen, model);
+            log_filter_events(&s, seen, model, peer, now);
         }
         if s.mode_changed {
             log_mode_change(&s);
         }
-        if s.alarm_event {
+        // On every snapshot: one whose flag was lost with a snapshot the queue dropped still
+        // brings its alarm's change.
+        if s.alarm_event || s.alarms.changes() != seen_alarms.changes() {
             log_alarm_changes(&s, seen_alarms);
         }
         if s.periodic {
@@ -923,6 +1047,7 @@ fn drain(
         publisher.on_snapshot(&s, now);
         newest = Some(s);
     }
+    log_held(peer, now, false);
     publisher.publish(now);
     if let Some(w) = operator.silence(now) {
         tracing::warn!(no_samples = true, "{w}");

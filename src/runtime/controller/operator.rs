@@ -164,6 +164,34 @@ impl Operator {
     }
 }
 
+/// The `actuator` line of `status`: whether the plant's read-back agrees with the commands,
+/// and while it does not, which U the estimate integrates and how far the evidence is.
+pub fn actuator_words(a: &super::ctl::ActuatorStatus) -> String {
+    let tally = if a.refused + a.discrepant > 0 {
+        format!(" ({} refused, {} disagreed so far)", a.refused, a.discrepant)
+    } else {
+        String::new()
+    };
+    if a.agrees {
+        return format!("read-back agrees with the commands{tally}");
+    }
+    let last = a.last.as_deref().unwrap_or("disagrees");
+    let mut t = format!(
+        "READ-BACK DISAGREES ({last}, {} s); the estimate integrates the {} U",
+        sig(a.discrepancy_s, 2),
+        a.estimate_integrates
+    );
+    if let Some(other) = a.other_temperature_hat_k {
+        t.push_str(&format!(
+            "; with the other, T̂ {} K (evidence {} of {})",
+            sig(other, 5),
+            sig(a.evidence, 2),
+            sig(a.evidence_needed, 2)
+        ));
+    }
+    t + &tally
+}
+
 /// `cstrctl ctl status` for a person: one screen, figures rounded as in the stats line.
 pub fn status_screen(s: &super::ctl::StatusReport) -> String {
     use std::fmt::Write as _;
@@ -250,6 +278,9 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         if s.tripped { "TRIPPED: maximum cooling until acknowledged and clear; " } else { "" },
         if standing.is_empty() { "none standing".to_string() } else { standing.join(", ") }
     );
+    if let Some(a) = &s.actuator {
+        let _ = writeln!(o, "actuator     {}", actuator_words(a));
+    }
     let r = &s.recorder;
     let _ = writeln!(
         o,

@@ -309,14 +309,17 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             let alarm_changes = self.tick.core().alarms().0.changes();
             let alarm_event = alarm_changes != last_alarm_changes;
             if periodic || mode_changed || filter_event || status || alarm_event {
-                last_reasons = reasons;
-                last_filter_events = filter_events;
-                last_alarm_changes = alarm_changes;
                 let mut snap = self.snapshot(periodic, mode_changed, &mut counters);
                 (snap.filter_event, snap.status) = (filter_event, status);
                 snap.alarm_event = alarm_event;
                 if self.snapshots.push(snap).is_err() {
+                    // Pushed again at the next tick: a change of mode, an alarm or an event
+                    // a peer drove is not lost to a full queue, only late.
                     counters.snapshots_dropped += 1;
+                } else {
+                    last_reasons = reasons;
+                    last_filter_events = filter_events;
+                    last_alarm_changes = alarm_changes;
                 }
             }
             self.heartbeat.store(tick, Ordering::Release);

@@ -121,6 +121,21 @@ pub struct Report {
     /// commands (an actuator fault).
     #[serde(default)]
     pub actuator_mismatches: u64,
+    /// Read-backs refused, by reason (non-zero only; docs/PROTOCOL.md, "Refused read-backs").
+    #[serde(default)]
+    pub readback_refused: BTreeMap<String, u64>,
+    /// Read-backs that disagreed with the commands, by kind (non-zero only; docs/ALARMS.md).
+    #[serde(default)]
+    pub readback_discrepant: BTreeMap<String, u64>,
+    /// Times two filters started side by side, one per hypothesis of U (`core::bank`).
+    #[serde(default)]
+    pub hypothesis_episodes: u64,
+    /// Times the other hypothesis took over the estimate.
+    #[serde(default)]
+    pub hypothesis_switches: u64,
+    /// The U the estimate integrated at the end: `reported` or `commanded`.
+    #[serde(default)]
+    pub estimate_integrates: String,
     /// Commands sent.
     pub commands: u64,
     /// Receive errors.
@@ -368,6 +383,11 @@ impl Stats {
             readback_samples: c.readback_samples,
             plant_mode_changes: c.plant_mode_changes,
             actuator_mismatches: c.actuator_mismatches,
+            readback_refused: nonzero(c.readback.refused_iter()),
+            readback_discrepant: nonzero(c.readback.discrepant_iter()),
+            hypothesis_episodes: c.bank.episodes,
+            hypothesis_switches: c.bank.switches,
+            estimate_integrates: c.bank.driver.as_str().into(),
             commands: c.commands,
             recv_errors: snap.looped.recv_errors,
             send_errors: snap.looped.send_errors,
@@ -494,4 +514,9 @@ impl<'a> TelemetryRow<'a> {
 pub fn read_telemetry(path: &Path) -> std::io::Result<Vec<TelemetryRow<'static>>> {
     let mut r = csv::Reader::from_path(path)?;
     r.deserialize().collect::<Result<_, _>>().map_err(std::io::Error::other)
+}
+
+/// The non-zero counts of `it`, by name.
+fn nonzero(it: impl Iterator<Item = (&'static str, u64)>) -> BTreeMap<String, u64> {
+    it.filter(|(_, n)| *n > 0).map(|(k, n)| (k.to_string(), n)).collect()
 }

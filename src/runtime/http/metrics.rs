@@ -22,6 +22,7 @@ use prometheus_client::registry::Registry;
 
 use super::{ControllerSource, PlantSource, Reply, Req, Router, Source};
 use crate::core::alarms::AlarmState;
+use crate::core::bank::Hypothesis;
 use crate::core::controller::{FailSafeReason, FailSafeReasons};
 use crate::core::model::cstr::Cstr;
 use crate::core::operator::Authority;
@@ -254,6 +255,44 @@ impl Collector for ControllerScrape {
             MetricType::Gauge,
             ("alarm_active", "1 while the alarm is not in its normal state", "alarm"),
             s.alarms.iter().map(|(name, state, _)| (name, flag(state != AlarmState::Normal))),
+        )?;
+        let rb = &c.readback;
+        labelled(
+            e,
+            MetricType::Counter,
+            ("readback_refused", "Version-2 read-backs refused, by reason", "reason"),
+            rb.refused_iter().map(|(r, n)| (r, n as f64)),
+        )?;
+        labelled(
+            e,
+            MetricType::Counter,
+            ("readback_discrepant", "Read-backs that disagreed with the commands, by kind", "kind"),
+            rb.discrepant_iter().map(|(k, n)| (k, n as f64)),
+        )?;
+        gauge(
+            e,
+            "readback_discrepancy_seconds",
+            "The read-back's discrepancy time, plant s (the actuator alarm at its tolerance)",
+            Some(rb.discrepancy_s),
+        )?;
+        labelled(
+            e,
+            MetricType::Gauge,
+            ("estimate_hypothesis", "1 for the U the estimate integrates", "hypothesis"),
+            [Hypothesis::Reported, Hypothesis::Commanded]
+                .map(|h| (h.as_str(), flag(h == c.bank.driver))),
+        )?;
+        gauge(
+            e,
+            "estimate_two_filters",
+            "1 while two filters run, one per hypothesis of U (the read-back disagrees)",
+            Some(flag(c.bank.active)),
+        )?;
+        counter(
+            e,
+            "estimate_hypothesis_switches",
+            "Times the other hypothesis of U took over the estimate",
+            c.bank.switches,
         )?;
         counter(
             e,

@@ -126,6 +126,13 @@
     out.push(["samples", s.samples_ok + " ok, " + s.samples_rejected + " rejected"]);
     out.push(["alarms", s.alarms.length ? s.alarms.map((a) => a.name + " " + a.state).join(", ")
       : "none standing", s.alarms.length > 0]);
+    const a = s.actuator;
+    if (a) {
+      out.push(["actuator", a.agrees ? "read-back agrees with the commands"
+        : "read-back disagrees (" + (a.last || "?") + "); estimate on the " +
+          a.estimate_integrates + " U" + (a.other_temperature_hat_k === null ? ""
+            : ", other T̂ " + num(a.other_temperature_hat_k, 2, "K")), !a.agrees]);
+    }
     out.push(["uptime", duration(s.uptime_s) + ", " + s.ticks + " ticks"]);
     out.push(["recorder", s.recorder.enabled ? "recording to " + s.recorder.dir + ", " +
       s.recorder.events_lost + " events lost" : "off", s.recorder.events_lost > 0]);
