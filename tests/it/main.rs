@@ -13,6 +13,7 @@ static ALLOC: cstrctl::runtime::alloc_count::CountingAllocator =
 
 mod support;
 
+mod actuator;
 mod adversarial_config;
 mod adversarial_core;
 mod adversarial_filter;

@@ -279,7 +279,7 @@ impl Prometheus {
 }
 
 /// Every series a controller exports (histograms by their parts), with the shipped settings.
-const CONTROLLER_SERIES: [&str; 42] = [
+const CONTROLLER_SERIES: [&str; 48] = [
     "cstrctl_build_info",
     "cstrctl_ticks_total",
     "cstrctl_deadline_misses_total",
@@ -299,6 +299,12 @@ const CONTROLLER_SERIES: [&str; 42] = [
     "cstrctl_mode",
     "cstrctl_tripped",
     "cstrctl_alarm_active",
+    "cstrctl_readback_refused_total",
+    "cstrctl_readback_discrepant_total",
+    "cstrctl_readback_discrepancy_seconds",
+    "cstrctl_estimate_hypothesis",
+    "cstrctl_estimate_two_filters",
+    "cstrctl_estimate_hypothesis_switches_total",
     "cstrctl_filter_failures_total",
     "cstrctl_filter_fail_safes_total",
     "cstrctl_filter_inflations_total",

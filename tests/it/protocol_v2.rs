@@ -220,6 +220,7 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
     let cfg = ControllerConfig {
         recorder: RecorderSpec { enabled: true, dir: dir.path().join("rec"), ..Default::default() },
         protocol: cstrctl::core::protocol::ProtocolSpec { version: V2 },
+        alarms: cstrctl::core::alarms::AlarmsSpec { enabled: true, ..Default::default() },
         ..ControllerConfig::default()
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);
@@ -282,6 +283,33 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
     assert_eq!(o.commands, ticks + 1);
     // The recorded datagrams are the version-2 ones, read-back and all.
     assert!(o.datagrams >= ticks, "{}", o.datagrams);
+    // These read-backs name commands with U this controller never sent: the actuator alarm
+    // stands and two filters ran; the replay's alarms (states and times) and counters of the
+    // read-back check and the bank are the daemon's, bit for bit.
+    use cstrctl::core::alarms::{AlarmId, AlarmState};
+    let live = exit.core.alarms().0;
+    assert_eq!(live.get(AlarmId::Actuator).state, AlarmState::Unacknowledged);
+    assert!(c.readback.discrepant_total() > 0 && c.bank.samples_two > 0, "{c:?}");
+    let states = |v: &cstrctl::core::alarms::AlarmView| -> Vec<(AlarmState, u64, u64)> {
+        v.entries().map(|e| (e.state, e.changed_at_s.to_bits(), e.value_k.to_bits())).collect()
+    };
+    assert_eq!(states(&o.final_alarms.unwrap()), states(&live));
+    let r = o.final_counters.unwrap();
+    let bits = |k: &cstrctl::core::controller::CoreCounters| {
+        let (rb, b) = (k.readback, k.bank);
+        (
+            rb.refused,
+            rb.discrepant,
+            rb.discrepancy_s.to_bits(),
+            b.episodes,
+            b.switches,
+            b.samples_two,
+            b.driver,
+            b.evidence.to_bits(),
+            b.other_x2.to_bits(),
+        )
+    };
+    assert_eq!(bits(&r), bits(&c));
 }
 
 /// Mean |T̂ − T| over the accepted samples of plant `run` (0 the first, 1 the one after the

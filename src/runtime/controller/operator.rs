@@ -301,3 +301,36 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
     }
     o
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::controller::ctl::ActuatorStatus;
+
+    /// The `actuator` line: agreeing, and disagreeing with the other hypothesis's T̂.
+    #[test]
+    fn the_actuator_line_says_how_the_read_back_disagrees_and_what_the_estimate_follows() {
+        let mut a = ActuatorStatus {
+            agrees: true,
+            discrepancy_s: 0.0,
+            last: None,
+            estimate_integrates: "reported".into(),
+            two_filters: false,
+            other_temperature_hat_k: None,
+            evidence: 0.0,
+            evidence_needed: 12.0,
+            refused: 0,
+            discrepant: 0,
+            switches: 0,
+        };
+        assert_eq!(actuator_words(&a), "read-back agrees with the commands");
+        (a.agrees, a.discrepancy_s, a.last) = (false, 1.0, Some("own_mode".into()));
+        (a.estimate_integrates, a.two_filters) = ("commanded".into(), true);
+        (a.other_temperature_hat_k, a.evidence, a.discrepant) = (Some(452.3149), 0.84, 212);
+        assert_eq!(
+            actuator_words(&a),
+            "READ-BACK DISAGREES (own_mode, 1 s); the estimate integrates the commanded U; with \
+             the other, T̂ 452.31 K (evidence 0.84 of 12) (0 refused, 212 disagreed so far)"
+        );
+    }
+}
