@@ -32,6 +32,7 @@
 pub mod actuator;
 pub mod alarms;
 pub mod bank;
+pub mod caution;
 pub mod config;
 pub mod consistency;
 pub mod control;

@@ -22,7 +22,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use crate::support::{
-    EXE, HIL_TIME_SCALE, KEY_HEX, fail_keeping, held_k, key_bytes, median_error_k, serial,
+    EXE, HIL_TIME_SCALE, KEY_HEX, beside, fail_keeping, held_k, key_bytes, median_error_k, serial,
     window_means, write_json,
 };
 use cstrctl::core::protocol::{self, Command, Key, MAX_DATAGRAM, Mode, Sample};
@@ -504,14 +504,16 @@ fn play_the_plant(keyed: bool) {
 }
 
 #[test]
+#[ignore = "full tier: 24,000 datagrams paced against a controller"]
 fn garbage_from_the_plant_address_is_counted_by_reason_exactly() {
-    let _serial = serial();
+    let _turn = beside();
     play_the_plant(false);
 }
 
 #[test]
+#[ignore = "full tier: 24,000 datagrams paced against a controller"]
 fn garbage_from_the_plant_address_with_a_key_is_counted_by_reason_exactly() {
-    let _serial = serial();
+    let _turn = beside();
     play_the_plant(true);
 }
 
@@ -550,8 +552,10 @@ fn flood(
     let start = Instant::now();
     let mut n = 0u64;
     // Steady, not bursty: at most 256 datagrams per wake-up (a descheduled flooder does not
-    // catch up with one burst of thousands), and none after `span` plus 10 %.
-    while n < count && start.elapsed() < span.mul_f64(1.1) {
+    // catch up with one burst of thousands), and none after 2.5 `span`s: a flooder starved by
+    // a loaded host (a third of a CPU at load 23, 65,000 sent in `span` + 10 %) floods for
+    // longer rather than less, still within the run.
+    while n < count && start.elapsed() < span.mul_f64(2.5) {
         if stop.load(Ordering::Relaxed) {
             break;
         }
@@ -580,7 +584,7 @@ fn flood(
 }
 
 /// The plant's run of `DURATION_S` at HIL_TIME_SCALE, flooded from `FLOOD_FROM_S` for 3 s of
-/// wall time (75 s of plant time).
+/// wall time (75 s of plant time; up to 7.5 s, 187 s, if the flooder is starved: `flood`).
 const DURATION_S: f64 = 300.0;
 const FLOOD_FROM_S: f64 = 100.0;
 
@@ -659,6 +663,7 @@ fn reasons(v: &Value) -> BTreeMap<String, u64> {
 }
 
 #[test]
+#[ignore = "full tier: a flood of 200,000 datagrams beside 300 s of plant time, 12 s"]
 fn a_flood_from_a_foreign_socket_is_counted_and_the_loop_still_holds_the_set_point() {
     let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
