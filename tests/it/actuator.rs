@@ -107,7 +107,7 @@ fn run(noise: NoiseModel, seed: u64, fault: Option<ActuatorFault>, bank: bool) -
 }
 
 /// The lies, each with the plant applying the commands (the law's U^d here: 5e-4).
-fn lies() -> [(&'static str, ActuatorFault); 6] {
+fn lies() -> [(&'static str, ActuatorFault); 8] {
     let from_s = FROM_S;
     [
         ("a constant U", ActuatorFault::ReportConstant { from_s, u_cal_cm2_s_k: 1e-3 }),
@@ -116,6 +116,8 @@ fn lies() -> [(&'static str, ActuatorFault); 6] {
         ("its fail-safe at u_max", ActuatorFault::ReportFailSafe { from_s, u_cal_cm2_s_k: 1.5e-3 }),
         ("U in other units (0.01)", ActuatorFault::ReportScaled { from_s, factor: 20.0 }),
         ("U out of every bound (1e300)", ActuatorFault::ReportScaled { from_s, factor: 2e303 }),
+        ("U non-finite (NaN)", ActuatorFault::ReportConstant { from_s, u_cal_cm2_s_k: f64::NAN }),
+        ("U non-finite (∞)", ActuatorFault::ReportScaled { from_s, factor: f64::INFINITY }),
     ]
 }
 
@@ -214,6 +216,11 @@ fn a_stuck_actuator_is_alarmed_within_2_s_and_the_estimate_follows_the_evidence_
                         .collect()
                 };
                 assert_eq!(after(&r), after(&before), "{name}");
+                if model == "II" {
+                    // The estimate as good as before issue 32 (the read-back integrated).
+                    let (e, e0) = (r.err_from_fault, before.err_from_fault);
+                    assert!(e <= e0 + 0.05, "{name}: |T̂ − T| up to {e} K, {e0} K before");
+                }
                 alarm_max = alarm_max.max(alarm);
                 decided_max = decided_max.max(decided);
                 err_max = err_max.max(r.err_from_fault);

@@ -248,6 +248,12 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
                 protocol::PlantState::Commanded
             },
         };
+        // Read-backs refused by each reason: out of the bounds of U, and non-finite.
+        let rb = match k {
+            1200..1220 => ReadBack { u_cal_cm2_s_k: 1e300, ..rb },
+            1300..1310 => ReadBack { u_cal_cm2_s_k: f64::NAN, ..rb },
+            _ => rb,
+        };
         let n = protocol::encode_sample_v2(&s, &rb, Some(&key), &mut buf);
         socket.deliver(at, cfg.plant, &buf[..n]);
     }
@@ -290,6 +296,9 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
     let live = exit.core.alarms().0;
     assert_eq!(live.get(AlarmId::Actuator).state, AlarmState::Unacknowledged);
     assert!(c.readback.discrepant_total() > 0 && c.bank.samples_two > 0, "{c:?}");
+    // Every refused read-back counted by its reason (`core::actuator::REFUSALS`: non-finite,
+    // out of range, implausible), its sample's temperature still used.
+    assert_eq!(c.readback.refused, [10, 0, 20], "{:?}", c.readback);
     let states = |v: &cstrctl::core::alarms::AlarmView| -> Vec<(AlarmState, u64, u64)> {
         v.entries().map(|e| (e.state, e.changed_at_s.to_bits(), e.value_k.to_bits())).collect()
     };
