@@ -1,5 +1,13 @@
-//! Scratch: the shipped configs on the in-memory loop (protocol auto: version 2), seeds, both
-//! error models, 500 s; a digest of every command and every accepted estimate, per run.
+//! An honest plant's loop, bit for bit: the shipped configs on the in-memory loop (protocol
+//! auto: version 2, the read-back checked), seeds 1..=N (default 200), both error models,
+//! 500 s of plant time; one line per run with a digest of every command (U and mode) and every
+//! accepted estimate (ĉ, T̂, β). The same file built on another commit gives the same lines
+//! when the change leaves an honest plant's loop as it was (issue 32: docs/PERFORMANCE.md,
+//! section 5, "The second hypothesis"):
+//!
+//! ```sh
+//! cargo run --release --example honest_digest -- 200 > after.txt   # and on the other build
+//! ```
 use cstrctl::core::noise::NoiseModel;
 use cstrctl::runtime::closed_loop::Pair;
 use cstrctl::runtime::controller::ControllerSetup;
@@ -16,7 +24,8 @@ fn main() {
             if model == "II" {
                 p.noise = NoiseModel::ModelII { sigma: 0.5 };
             }
-            let c = ControllerSetup::load(&root.join("config/controller.json")).unwrap().into_config();
+            let c =
+                ControllerSetup::load(&root.join("config/controller.json")).unwrap().into_config();
             let mut pair = Pair::from_configs(&p, &c, None).unwrap();
             pair.run_to_end();
             let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -30,7 +39,7 @@ fn main() {
                 a.beta.to_bits().hash(&mut h);
             }
             let k = pair.controller().counters();
-            println!("{model} {seed} {:016x} readback {} samples {}", h.finish(), k.readback_samples, k.samples_ok);
+            println!("{model} {seed} {:016x} samples {}", h.finish(), k.samples_ok);
         }
     }
 }
