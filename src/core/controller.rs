@@ -973,9 +973,13 @@ impl ControllerCore {
                 (u_now, f64::NEG_INFINITY, u_now)
             };
         }
-        if verdict == Some(Verdict::Excused) {
+        match verdict {
             // The plant's own U with cause: the commands say nothing of it.
-            commanded = reported;
+            Some(Verdict::Excused) => commanded = reported,
+            // A refused read-back says nothing of U (1e300 is no hypothesis to filter): the
+            // commands are all there is.
+            Some(Verdict::Refused(_)) => reported = commanded,
+            _ => {}
         }
         (commanded, reported)
     }

@@ -56,6 +56,8 @@ struct Run {
     dev_from_fault: f64,
     tripped: bool,
     switches: u64,
+    /// The other filter's steps refused (`BankCounts::other_failures`).
+    other_failures: u64,
 }
 
 fn run(noise: NoiseModel, seed: u64, fault: Option<ActuatorFault>, bank: bool) -> Run {
@@ -103,6 +105,7 @@ fn run(noise: NoiseModel, seed: u64, fault: Option<ActuatorFault>, bank: bool) -
         .fold(0.0, f64::max);
     r.tripped = tripped;
     r.switches = pair.controller().counters().bank.switches;
+    r.other_failures = pair.controller().counters().bank.other_failures;
     r
 }
 
@@ -139,6 +142,11 @@ fn a_lying_read_back_changes_nothing_the_loop_does_and_raises_the_actuator_alarm
                 assert!(r.err_after_10_s <= 5.0, "{name}: |T̂ − T| {} K", r.err_after_10_s);
                 assert!(r.dev_from_fault <= 2.0, "{name}: |T − T^d| {} K", r.dev_from_fault);
                 assert_eq!(r.switches, 0, "{name}: the estimate went over to the lie");
+                if what.starts_with("U ") {
+                    // Refused (out of the bounds of U, or non-finite): no hypothesis of U, so
+                    // the second filter integrates the commands too and never fails.
+                    assert_eq!(r.other_failures, 0, "{name}");
+                }
                 latest_alarm = latest_alarm.max(alarm);
                 worst.err_after_10_s = worst.err_after_10_s.max(r.err_after_10_s);
                 worst.dev_from_fault = worst.dev_from_fault.max(r.dev_from_fault);
@@ -299,6 +307,7 @@ fn a_real_plant_whose_read_back_is_refused_raises_the_alarm_and_the_lines_are_ra
         .output()
         .unwrap();
     let screen = String::from_utf8_lossy(&out.stdout).into_owned();
+    eprintln!("{screen}");
     assert!(screen.contains("actuator     READ-BACK DISAGREES (implausible"), "{screen}");
     assert!(screen.contains("actuator UNACK (high)"), "{screen}");
     p.stop();

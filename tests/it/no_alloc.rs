@@ -190,3 +190,63 @@ fn the_real_time_loop_allocates_nothing_after_its_first_tick() {
     // the samples are at T^d + 0..6 K; its evaluations are the test above).
     assert_eq!((s.core.caution.starts, s.core.caution.sure), (1, 1), "{:?}", s.core.caution);
 }
+
+/// The read-back's check and the bank of two filters on the loop's own thread (issue 32):
+/// the loop at protocol version 2 fed signed version-2 samples whose read-back names a U
+/// this controller never sent (two filters run), then U 1e300 and NaN (refused by reason),
+/// with the alarms on (the `actuator` alarm raised). Nothing allocates after the first tick.
+#[test]
+fn the_read_backs_check_and_the_bank_allocate_nothing_on_the_loops_thread() {
+    use cstrctl::core::alarms::{AlarmId, AlarmState, AlarmsSpec};
+    use cstrctl::core::protocol::{self, PlantState, ProtocolSpec, ReadBack, Sample};
+    let key = crate::support::key();
+    let cfg = ControllerConfig {
+        protocol: ProtocolSpec { version: cstrctl::core::protocol::VersionSetting::V2 },
+        alarms: AlarmsSpec { enabled: true, ..Default::default() },
+        filter: ControllerSetup::load(&crate::support::repo_file("config/controller.json"))
+            .unwrap()
+            .into_config()
+            .filter,
+        ..ControllerConfig::default()
+    };
+    let (clock, mut socket) = VirtualClock::with_socket(0);
+    let mut buf = [0u8; protocol::MAX_DATAGRAM];
+    let ms = 1_000_000;
+    for k in 0..2100u64 {
+        let at = k * ms + 300_000;
+        let s = Sample {
+            seq: k,
+            plant_time_s: k as f64 * 0.1,
+            temperature_k: 460.0 + 3.0 * (k as f64 * 0.05).sin(),
+            sent_unix_ns: clock.unix_at(at),
+        };
+        let u = match k {
+            1200..1300 => 1e300,
+            1300..1400 => f64::NAN,
+            _ => 7e-4,
+        };
+        let rb = ReadBack {
+            applied_seq: k.saturating_sub(1),
+            u_cal_cm2_s_k: u,
+            u_since_s: 0.0,
+            u_start_cal_cm2_s_k: u,
+            plant_state: PlantState::Commanded,
+        };
+        let n = protocol::encode_sample_v2(&s, &rb, Some(&key), &mut buf);
+        socket.deliver(at, cfg.plant, &buf[..n]);
+    }
+    let socket = FaultySocket::new(socket, clock.clone(), TimingFaults::default());
+    let controller = ControllerSetup::new("c.json", cfg.clone()).unwrap();
+    let core = controller.core(Some(key.clone()), 0);
+    let (mut rt_loop, _ends) = build_loop(&controller, clock, socket, Some(key), core);
+    rt_loop.socket.stop_after(2000, rt_loop.stop.clone());
+    let before = allocs();
+    let exit = rt_loop.run();
+    let s = exit.snapshot;
+    let (rb, bank) = (s.core.readback, s.core.bank);
+    assert!(bank.episodes >= 1 && bank.samples_two > 1000, "{bank:?}");
+    assert!(rb.refused[0] > 50 && rb.refused[2] > 50, "{rb:?}");
+    assert_ne!(exit.core.alarms().0.get(AlarmId::Actuator).state, AlarmState::Normal);
+    assert_eq!(s.looped.allocations_after_first_tick, Some(0), "{s:?}");
+    assert_eq!(allocs() - before, 0);
+}
