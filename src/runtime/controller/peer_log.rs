@@ -198,7 +198,12 @@ mod tests {
         assert_eq!(held_said + d[0].1, 3000 - 6);
         assert_eq!(log.held_total(PeerLine::FilterRestart), 3000 - 6);
         assert!(log.due(40 * S).next().is_none(), "said once");
-        assert_eq!(log.admit(PeerLine::FilterRestart, 7, 40 * S), Admit::Hold);
+        // 28 s of quiet gave the bucket tokens back (one per 10 s): lines again, none held.
+        let again = log.admit(PeerLine::FilterRestart, 1, 40 * S);
+        assert!(matches!(again, Admit::Write { held: 0, .. }), "{again:?}");
+        // Until they are spent; what is held back then is said at the stop.
+        while log.admit(PeerLine::FilterRestart, 1, 40 * S) != Admit::Hold {}
+        assert_eq!(log.admit(PeerLine::FilterRestart, 6, 40 * S), Admit::Hold);
         assert_eq!(log.flush().collect::<Vec<_>>(), [(PeerLine::FilterRestart, 7, 40 * S)]);
         // The kinds are apart: another kind still has its burst.
         assert!(matches!(log.admit(PeerLine::PlantMode, 1, 12 * S), Admit::Write { held: 0, .. }));
