@@ -310,6 +310,8 @@ fn a_real_plant_whose_read_back_is_refused_raises_the_alarm_and_the_lines_are_ra
     eprintln!("{screen}");
     assert!(screen.contains("actuator     READ-BACK DISAGREES (implausible"), "{screen}");
     assert!(screen.contains("actuator UNACK (high)"), "{screen}");
+    let last = ctl::call(&socket, &WireRequest::Status, Duration::from_secs(5)).unwrap();
+    let tripped = last.status.expect("a status").tripped;
     p.stop();
     c.stop();
     let log = log();
@@ -323,11 +325,11 @@ fn a_real_plant_whose_read_back_is_refused_raises_the_alarm_and_the_lines_are_ra
     let n = stats["readback_refused"]["implausible"].as_u64().unwrap_or(0);
     assert!(n > 200, "{n} refusals counted: {stats}");
     assert_eq!(stats["estimate_integrates"], "commanded", "{stats}");
+    // No trip: the lie changed nothing the law acts on (how closely T is held is asserted on
+    // the virtual clock, above: a loaded host's late ticks move T here, lie or not).
+    assert!(!tripped, "tripped: {log}");
     let rec = cstrctl::runtime::plant::read_record(&d.join("plant.csv")).unwrap();
-    // The lie changed nothing the loop did: T held after the start-up (as without it).
-    let late = rec.iter().filter(|r| r.t_s > 50.0).map(|r| (r.temperature_k - 460.91).abs());
-    let worst = late.fold(0.0, f64::max);
-    assert!(worst < 5.0, "|T − T^d| up to {worst} K after 50 s");
+    assert!(rec.iter().any(|r| r.t_s > 50.0), "the plant ran past 50 s");
 }
 
 /// The bank on the real-time path allocates nothing: a stuck actuator under error model II
