@@ -15,6 +15,7 @@
 //! | `filter_fail_safe` | the core's health | the loop is fail-safe because the filter is not trusted (restarted, recovering) |
 //! | `extinguished` | x̂ against the model's point of no return | the estimate is past the separatrix of the least cooling (`model::ignition`): no U in range re-ignites the reactor |
 //! | `state_unknown` | the controller's start | the state saved before a restart could not be restored: the **trip** from the start |
+//! | `actuator` | the plant's read-back (protocol v2) | it disagreed with the commands for `tolerance_s` (`core::actuator`'s discrepancy time) |
 //!
 //! A limit alarm is raised once its value has been past the limit for `on_delay_s` and cleared
 //! once it has been back by more than `deadband_k` for `off_delay_s`; a value inside the
@@ -69,6 +70,8 @@ pub enum AlarmId {
     /// The state saved before a restart (trips, the operator's mode) could not be restored:
     /// trips from the start (`Alarms::raise_state_unknown`).
     StateUnknown,
+    /// The plant's read-back disagrees with the commands (`core::actuator`).
+    Actuator,
 }
 
 /// Which way a limit alarm looks.
@@ -82,7 +85,7 @@ enum Direction {
 
 impl AlarmId {
     /// How many alarms there are.
-    pub const COUNT: usize = 10;
+    pub const COUNT: usize = 11;
 
     /// Every alarm, in the order they are listed (the trips first, then by what they watch).
     pub const ALL: [AlarmId; AlarmId::COUNT] = [
@@ -96,6 +99,7 @@ impl AlarmId {
         AlarmId::MeasuredLow,
         AlarmId::FilterFailSafe,
         AlarmId::FilterInconsistent,
+        AlarmId::Actuator,
     ];
 
     /// Its name: the config key under `alarms`, `ALARM=` in the journal.
@@ -111,6 +115,7 @@ impl AlarmId {
             AlarmId::FilterFailSafe => "filter_fail_safe",
             AlarmId::Extinguished => "extinguished",
             AlarmId::StateUnknown => "state_unknown",
+            AlarmId::Actuator => "actuator",
         }
     }
 
@@ -133,6 +138,7 @@ impl AlarmId {
                 "state at start unknown: the trips and the mode saved before the restart could \
                  not be restored"
             }
+            AlarmId::Actuator => "actuator: the plant's read-back disagrees with the commands",
         }
     }
 
@@ -159,7 +165,8 @@ impl AlarmId {
             AlarmId::FilterInconsistent
             | AlarmId::FilterFailSafe
             | AlarmId::Extinguished
-            | AlarmId::StateUnknown => Direction::Condition,
+            | AlarmId::StateUnknown
+            | AlarmId::Actuator => Direction::Condition,
         }
     }
 
@@ -316,6 +323,41 @@ pub struct DelaySpec {
     pub priority: Priority,
 }
 
+/// The actuator alarm (config `alarms.actuator`): the plant's read-back against the commands
+/// (`core::actuator`); a key left out takes its default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ActuatorSpec {
+    /// Annunciate it.
+    pub enabled: bool,
+    /// Raised once the read-back's discrepancy time has reached this, plant s: the time a
+    /// read-back may disagree with the commands (an agreeing interval pays back a tenth of
+    /// itself, `core::actuator::PAYBACK`).
+    pub tolerance_s: f64,
+    /// It clears this long (plant time) after the discrepancy time is back at 0, s.
+    pub hold_s: f64,
+    /// Its priority.
+    pub priority: Priority,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ActuatorFile {
+    enabled: Option<bool>,
+    tolerance_s: Option<f64>,
+    hold_s: Option<f64>,
+    priority: Option<Priority>,
+}
+
+fn actuator_over(f: Option<ActuatorFile>, d: ActuatorSpec) -> ActuatorSpec {
+    let Some(f) = f else { return d };
+    ActuatorSpec {
+        enabled: f.enabled.unwrap_or(d.enabled),
+        tolerance_s: f.tolerance_s.unwrap_or(d.tolerance_s),
+        hold_s: f.hold_s.unwrap_or(d.hold_s),
+        priority: f.priority.unwrap_or(d.priority),
+    }
+}
+
 /// The file's `alarms` section as written: every key may be left out, and takes the default
 /// of its own alarm (a field default of serde's could not tell `estimate_high` from
 /// `estimate_high_high`).
@@ -332,6 +374,7 @@ struct AlarmsFile {
     measured_low: Option<LimitFile>,
     filter_fail_safe: Option<ConditionFile>,
     filter_inconsistent: Option<ConditionFile>,
+    actuator: Option<ActuatorFile>,
     extinguished: Option<DelayFile>,
 }
 
@@ -409,6 +452,7 @@ impl From<AlarmsFile> for AlarmsSpec {
             filter_fail_safe: condition_over(f.filter_fail_safe, d.filter_fail_safe),
             filter_inconsistent: condition_over(f.filter_inconsistent, d.filter_inconsistent),
             extinguished: delay_over(f.extinguished, d.extinguished),
+            actuator: actuator_over(f.actuator, d.actuator),
         }
     }
 }
@@ -447,6 +491,8 @@ pub struct AlarmsSpec {
     pub filter_inconsistent: ConditionSpec,
     /// The estimate is past the point of no return (docs/ALARMS.md, "Extinguished").
     pub extinguished: DelaySpec,
+    /// The plant's read-back disagrees with the commands.
+    pub actuator: ActuatorSpec,
 }
 
 impl Default for AlarmsSpec {
@@ -471,6 +517,7 @@ impl Default for AlarmsSpec {
                 off_delay_s: 5.0,
                 priority: Critical,
             },
+            actuator: ActuatorSpec { enabled: true, tolerance_s: 1.0, hold_s: 0.0, priority: High },
         }
     }
 }
@@ -488,7 +535,8 @@ impl AlarmsSpec {
             AlarmId::FilterInconsistent
             | AlarmId::FilterFailSafe
             | AlarmId::Extinguished
-            | AlarmId::StateUnknown => None,
+            | AlarmId::StateUnknown
+            | AlarmId::Actuator => None,
         }
     }
 
@@ -531,6 +579,9 @@ impl AlarmsSpec {
                 v.range(&field("off_delay_s"), e.off_delay_s, 0.0, 3600.0);
             }
         }
+        let a = &self.actuator;
+        v.range_open_low(&format!("{prefix}actuator.tolerance_s"), a.tolerance_s, 0.0, 3600.0);
+        v.range(&format!("{prefix}actuator.hold_s"), a.hold_s, 0.0, 3600.0);
         // Low below high below high-high on each signal, or the alarms contradict each other
         // (a high-high that trips before its high warns).
         for (lo, hi, hh) in [
@@ -613,6 +664,11 @@ impl AlarmsSpec {
                 _ => {}
             }
         }
+        let (a, b) = (&self.actuator, &new.actuator);
+        diff("actuator.enabled".into(), &a.enabled, &b.enabled, false);
+        diff("actuator.tolerance_s".into(), &a.tolerance_s, &b.tolerance_s, true);
+        diff("actuator.hold_s".into(), &a.hold_s, &b.hold_s, true);
+        diff("actuator.priority".into(), &a.priority.as_str(), &b.priority.as_str(), true);
         out
     }
 }
@@ -789,6 +845,10 @@ impl Alarm {
                     (l.enabled, p, l.limit_k, l.deadband_k, l.on_delay_s, l.off_delay_s)
                 }
                 (None, Some(c)) => (c.enabled, c.priority, f64::NAN, 0.0, 0.0, c.hold_s),
+                (None, None) if id == AlarmId::Actuator => {
+                    let a = &spec.actuator;
+                    (a.enabled, a.priority, f64::NAN, 0.0, 0.0, a.hold_s)
+                }
                 (None, None) if id == AlarmId::Extinguished => {
                     let e = &spec.extinguished;
                     (e.enabled, e.priority, f64::NAN, 0.0, e.on_delay_s, e.off_delay_s)
@@ -860,6 +920,9 @@ pub struct Alarms {
     /// The latest median of the measurements, K (NaN until the window is full).
     median_k: f64,
     changes: u64,
+    /// `alarms.actuator.tolerance_s` (kept with the alarms off too: the read-back's
+    /// discrepancy time is capped at it, `core::actuator`).
+    actuator_tolerance_s: f64,
 }
 
 impl Alarms {
@@ -878,6 +941,7 @@ impl Alarms {
             filter_events: 0,
             median_k: f64::NAN,
             changes: 0,
+            actuator_tolerance_s: spec.actuator.tolerance_s,
         }
     }
 
@@ -896,6 +960,7 @@ impl Alarms {
             a.on_delay_s = new.on_delay_s;
             a.off_delay_s = new.off_delay_s;
         }
+        self.actuator_tolerance_s = spec.actuator.tolerance_s;
     }
 
     /// Any alarm is configured.
@@ -953,6 +1018,30 @@ impl Alarms {
         self.filter_events = filter.events;
         self.step(AlarmId::FilterInconsistent, t_s, Some(new_events), f64::NAN);
         self.step(AlarmId::FilterFailSafe, t_s, Some(filter.fail_safe), f64::NAN);
+    }
+
+    /// The read-back's discrepancy time (`core::actuator`) after the sample at plant time
+    /// `t_s`: the actuator alarm's condition holds once it has reached the tolerance and
+    /// stops once it is back at 0 (between, neither: the alarm stays as it is, and a hold
+    /// under way starts over).
+    pub fn handle_actuator(&mut self, t_s: f64, discrepancy_s: f64) {
+        if !self.enabled() {
+            return;
+        }
+        self.clock(t_s);
+        let want = if discrepancy_s >= self.actuator_tolerance_s {
+            Some(true)
+        } else if discrepancy_s <= 0.0 {
+            Some(false)
+        } else {
+            None
+        };
+        self.step(AlarmId::Actuator, t_s, want, f64::NAN);
+    }
+
+    /// `alarms.actuator.tolerance_s` in force, s.
+    pub fn actuator_tolerance_s(&self) -> f64 {
+        self.actuator_tolerance_s
     }
 
     /// The reactor as the model sees it after the sample at plant time `t_s` (after
@@ -1409,7 +1498,8 @@ mod tests {
                 "estimate_low",
                 "measured_low",
                 "filter_fail_safe",
-                "filter_inconsistent"
+                "filter_inconsistent",
+                "actuator"
             ]
         );
         assert_eq!(v.get(AlarmId::EstimateHighHigh).priority, Priority::Critical);
