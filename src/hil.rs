@@ -174,7 +174,10 @@ pub fn spawn_with_fd(exe: &Path, args: &[&str], fd: &OwnedFd, log: &Path) -> Res
     spawn_with_fd_env(exe, args, fd, log, &[])
 }
 
-/// As [`spawn_with_fd`], with these variables added to the child's environment.
+/// As [`spawn_with_fd`], with these variables added to the child's environment. The child's
+/// `$XDG_RUNTIME_DIR` is `log`'s directory unless `env` names one: a controller without
+/// `control_socket.path` serves its socket there (`OUT/CASE/cstrctl/control-PORT.sock`), in
+/// the run's directory, not in the user's runtime directory or under the working directory.
 pub fn spawn_with_fd_env(
     exe: &Path,
     args: &[&str],
@@ -182,12 +185,17 @@ pub fn spawn_with_fd_env(
     log: &Path,
     env: &[(&str, &str)],
 ) -> Result<Child> {
+    let run_dir = log.parent().map(Path::to_path_buf);
     let log =
         std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
     let raw = fd.as_raw_fd();
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
-    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM").envs(env.iter().copied());
+    cmd.env_remove("NOTIFY_SOCKET").env_remove("JOURNAL_STREAM");
+    if let Some(dir) = run_dir.as_deref().filter(|d| !d.as_os_str().is_empty()) {
+        cmd.env("XDG_RUNTIME_DIR", std::path::absolute(dir)?);
+    }
+    cmd.envs(env.iter().copied());
     // SAFETY: between fork and exec only async-signal-safe calls: dup2 (which clears
     // FD_CLOEXEC on the new descriptor 3) or, when the socket already is 3, fcntl to clear it.
     unsafe {

@@ -127,9 +127,10 @@ pub fn init_logging(spec: &LogSpec) -> Result<LogHandle> {
     TO_JOURNAL.store(journald.is_some(), Ordering::Relaxed);
     let fmt = journald.is_none().then(|| {
         use tracing_subscriber::Layer as _;
+        let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
         tracing_subscriber::fmt::layer()
-            .with_writer(std::io::stderr)
-            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .with_writer(move || OneLine { to: std::io::stderr(), ansi })
+            .with_ansi(ansi)
             // The structured stats events (every counter, exact) are for the journal's
             // fields; a person on stderr reads their rounded line (`cstrctl::human`).
             .with_filter(tracing_subscriber::filter::filter_fn(|m| m.target() != STATS_TARGET))
@@ -141,6 +142,51 @@ pub fn init_logging(spec: &LogSpec) -> Result<LogHandle> {
         .try_init()
         .map_err(|e| anyhow!("cannot install the logger: {e}"))?;
     Ok(LogHandle(Some(handle)))
+}
+
+/// stderr as the log's lines reach it: each event one line, whatever text it carries. The
+/// peer-supplied text the daemons log is escaped where it is logged (`human::escape`); this is
+/// the second line of defence, for any text that was not: a newline or carriage return inside
+/// an event is written `\n` / `\r`, any other control character (ESC too, unless the log
+/// colours a terminal itself) as `\u{…}`, so that no event can start a line of its own and
+/// forge an entry (issue 34). The fmt layer writes an event with one `write`.
+#[derive(Debug)]
+pub struct OneLine<W> {
+    /// Where the lines go.
+    pub to: W,
+    /// The log colours a terminal (its own ESC sequences pass).
+    pub ansi: bool,
+}
+
+impl<W: std::io::Write> std::io::Write for OneLine<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let (body, end) = match buf.strip_suffix(b"\n") {
+            Some(b) => (b, &b"\n"[..]),
+            None => (buf, &b""[..]),
+        };
+        let text = String::from_utf8_lossy(body);
+        let bad = |c: char| c.is_control() && c != '\t' && !(self.ansi && c == '\u{1b}');
+        if !text.chars().any(bad) {
+            self.to.write_all(buf)?;
+            return Ok(buf.len());
+        }
+        let mut out = String::with_capacity(body.len() + 16);
+        for c in text.chars() {
+            match c {
+                '\n' => out.push_str("\\n"),
+                '\r' => out.push_str("\\r"),
+                c if bad(c) => out.push_str(&format!("\\u{{{:x}}}", c as u32)),
+                c => out.push(c),
+            }
+        }
+        out.push_str(std::str::from_utf8(end).unwrap_or(""));
+        self.to.write_all(out.as_bytes())?;
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.to.flush()
+    }
 }
 
 /// The environment variable that names the journal's `SYSLOG_IDENTIFIER` of every entry. The
@@ -279,6 +325,47 @@ impl Watchdog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 34, point 2: an event carrying a newline (a peer's text not escaped at its
+    /// source) stays one line as the daemons' stderr log formats it, and ESC and NUL are not
+    /// written raw.
+    #[test]
+    fn an_event_with_an_injected_newline_is_one_line_of_the_log() {
+        #[derive(Clone, Default)]
+        struct Buf(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+        impl std::io::Write for Buf {
+            fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+                self.0.lock().unwrap().extend_from_slice(b);
+                Ok(b.len())
+            }
+            fn flush(&mut self) -> std::io::Result<()> {
+                Ok(())
+            }
+        }
+        let buf = Buf::default();
+        let to = buf.clone();
+        let sub = tracing_subscriber::fmt()
+            .with_writer(move || OneLine { to: to.clone(), ansi: false })
+            .with_ansi(false)
+            .finish();
+        let forged = "x\u{1b}[2K\0\n2026-12-25T00:00:00.000000Z  INFO cstrctl: operator command \
+                      setpoint peer_uid=1234\r";
+        tracing::subscriber::with_default(sub, || {
+            tracing::warn!(error = forged, "control socket: malformed request {forged}");
+            tracing::info!("an ordinary line, T̂ 460.9 K\tand a tab");
+        });
+        let out = String::from_utf8(buf.0.lock().unwrap().clone()).unwrap();
+        let lines: Vec<&str> = out.lines().collect();
+        assert_eq!(lines.len(), 2, "{out}");
+        // (tracing's own formatter writes ESC in a message as `\x1b`; the rest is ours.)
+        assert!(lines[0].contains(r"[2K\u{0}\n2026-12-25T00:00:00.000000Z"), "{out}");
+        assert!(!out.contains('\u{1b}') && !out.contains('\0') && !out.contains('\r'), "{out}");
+        assert!(lines[1].ends_with("T̂ 460.9 K\tand a tab"), "{out}");
+        // A terminal's colours pass.
+        let mut o = OneLine { to: Vec::new(), ansi: true };
+        std::io::Write::write_all(&mut o, b"\x1b[33mWARN\x1b[0m a\nb\n").unwrap();
+        assert_eq!(o.to, b"\x1b[33mWARN\x1b[0m a\\nb\n");
+    }
 
     #[test]
     fn a_notification_socket_nobody_reads_never_blocks_the_sender() {

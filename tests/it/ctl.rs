@@ -694,14 +694,19 @@ fn hil_sends_a_schedule_through_the_socket_at_the_plant_time() {
 /// Issue 34, point 2: README's "run the daemons yourself", then `cstrctl ctl status`, gave
 /// exit 3, "no such socket": a controller run by hand served none unless
 /// `control_socket.path` was set, which the shipped config does not. Now it serves
-/// `out/control-PORT.sock` in its working directory (no `$XDG_RUNTIME_DIR` here), says so at
-/// start-up, and `cstrctl ctl status` from that directory finds it with no flags. (Beside a
-/// running installation whose socket answers too, `ctl` names both rather than guess.)
+/// `$XDG_RUNTIME_DIR/cstrctl/control-PORT.sock` (here a tempdir of this test's), says so at
+/// start-up, and `cstrctl ctl status` with the same environment finds it with no flags.
+/// (Beside a running installation whose socket answers too, `ctl` names both rather than
+/// guess.) Without `$XDG_RUNTIME_DIR`, `out/control-PORT.sock` in the working directory: the
+/// same code with another directory (`ctl::hand_run_dir`), checked by the message below.
 #[test]
 fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
+    let xdg = d.join("xdg");
+    std::fs::create_dir(&xdg).unwrap();
+    std::fs::set_permissions(&xdg, std::fs::Permissions::from_mode(0o700)).unwrap();
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
     // The controller's port: found free here, then named in its config (as by hand).
     let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
@@ -717,21 +722,20 @@ fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
     c["log"] = json!({ "target": "stderr" });
     assert!(c.get("control_socket").is_none(), "the shipped config names no socket");
     let ctrl_cfg = write_json(&d.join("controller.json"), &c);
-    let log = d.join("controller.log");
     let ctrl = Daemon(
         Command::new(EXE)
             .args(["controller", "--config", ctrl_cfg.to_str().unwrap()])
             .current_dir(d)
-            .env_remove("XDG_RUNTIME_DIR")
+            .env("XDG_RUNTIME_DIR", &xdg)
             .env_remove("RUNTIME_DIRECTORY")
             .env_remove("NOTIFY_SOCKET")
-            .stdout(std::fs::File::create(&log).unwrap())
+            .stdout(std::process::Stdio::null())
             .stderr(std::fs::File::create(d.join("controller.err")).unwrap())
             .spawn()
             .unwrap(),
     );
     let _plant = Daemon::start("plant", &plant_cfg, &plant_fd, &d.join("plant.log"));
-    let socket = d.join(format!("out/control-{port}.sock"));
+    let socket = xdg.join(format!("cstrctl/control-{port}.sock"));
     let t0 = Instant::now();
     while !socket.exists() {
         assert!(t0.elapsed() < Duration::from_secs(30), "no {}", socket.display());
@@ -739,14 +743,17 @@ fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
     }
     let said = std::fs::read_to_string(d.join("controller.err")).unwrap_or_default();
     assert!(
-        said.contains(&format!("control socket listening at out/control-{port}.sock")),
+        said.contains(&format!("control socket listening at {}", socket.display()))
+            && said.contains("`cstrctl ctl` finds without --socket"),
         "{said}"
     );
+    let mode = std::fs::metadata(xdg.join("cstrctl")).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o700, "the socket's directory is the user's alone");
     let status = || {
         Command::new(EXE)
             .args(["ctl", "status"])
             .current_dir(d)
-            .env_remove("XDG_RUNTIME_DIR")
+            .env("XDG_RUNTIME_DIR", &xdg)
             .output()
             .unwrap()
     };
@@ -757,7 +764,7 @@ fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
     if service {
         assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32), "{out}{err}");
         assert!(
-            err.contains("several controllers answer") && err.contains("out/control-"),
+            err.contains("several controllers answer") && err.contains(&format!("control-{port}")),
             "{err}"
         );
     } else {
@@ -771,7 +778,17 @@ fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
     assert_eq!(o.status.code(), Some(ctl::EXIT_UNREACHABLE as i32));
     let err = text(&o).1;
     if !service {
-        assert!(err.contains("no such socket") && err.contains("out/control-PORT.sock"), "{err}");
+        let looked = format!("{}/control-PORT.sock", xdg.join("cstrctl").display());
+        assert!(err.contains("no such socket") && err.contains(&looked), "{err}");
+    }
+    let o = Command::new(EXE)
+        .args(["ctl", "status"])
+        .current_dir(d)
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    if !service {
+        assert!(text(&o).1.contains("out/control-PORT.sock"), "{:?}", text(&o));
     }
 }
 

@@ -49,6 +49,8 @@ fn spawn(args: &[&str], log: &Path) -> Daemon {
     Daemon(
         Command::new(EXE)
             .args(args)
+            // A controller without control_socket.path serves its socket in the test's dir.
+            .env("XDG_RUNTIME_DIR", log.parent().unwrap())
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(log).unwrap())
             .spawn()

@@ -12,7 +12,7 @@ use cstrctl::runtime::controller::ControllerSetup;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 use serde_json::{Value, json};
 
-use crate::support::{Daemon, EXE, KEY_HEX, beside, write_json};
+use crate::support::{Daemon, EXE, KEY_HEX, beside, serial, write_json};
 
 fn write_key(dir: &Path) -> PathBuf {
     use std::os::unix::fs::PermissionsExt;
@@ -206,6 +206,44 @@ fn a_doubled_comma_is_named_by_check_config() {
     assert!(err.contains("unexpected ',' at line 4 column 21"), "{err}");
 }
 
+/// Issue 34, point 4: an unknown key in the shipped config (a unit left off a name) printed
+/// every top-level field, cut at 613 bytes mid-name, and lost its line and column. Now: the
+/// line and column, the name meant, and where the fields are documented (a section of
+/// docs/CONFIG.md that exists).
+#[test]
+fn an_unknown_key_is_named_with_its_line_the_name_meant_and_where_the_fields_are() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped =
+        std::fs::read_to_string(crate::support::repo_file("config/controller.json")).unwrap();
+    assert!(shipped.contains("\"sample_timeout_ms\""), "the shipped config sets it");
+    let line = shipped.lines().position(|l| l.contains("\"sample_timeout_ms\"")).unwrap() + 1;
+    let p = dir.path().join("controller.json");
+    std::fs::write(&p, shipped.replace("\"sample_timeout_ms\"", "\"sample_timeout\"")).unwrap();
+    let (ok, err) = check_config(&p);
+    assert!(!ok);
+    let err = err.trim();
+    assert!(
+        err.contains(&format!("unknown field `sample_timeout` at line {line} column ")),
+        "{err}"
+    );
+    assert!(err.contains("did you mean `sample_timeout_ms`?"), "{err}");
+    assert!(err.contains("docs/CONFIG.md, \"Controller config\""), "{err}");
+    assert!(!err.contains('…') && err.len() < 300, "{} bytes: {err}", err.len());
+    // In a section: its own heading in docs/CONFIG.md.
+    let doc = std::fs::read_to_string(crate::support::repo_file("docs/CONFIG.md")).unwrap();
+    assert!(doc.contains("\n## Controller config\n"));
+    std::fs::write(
+        &p,
+        shipped.replacen("{", "{\n  \"control_socket\": { \"max_conections\": 4 },", 1),
+    )
+    .unwrap();
+    let (_, err) = check_config(&p);
+    assert!(err.contains("unknown field `max_conections` at line 2 column "), "{err}");
+    assert!(err.contains("did you mean `max_connections`?"), "{err}");
+    assert!(err.contains("docs/CONFIG.md, section `control_socket`"), "{err}");
+    assert!(doc.contains("\n### `control_socket`\n"));
+}
+
 fn controller_errors(extra: Value) -> String {
     let mut v = json!({ "listen": "127.0.0.1:9100", "plant": "127.0.0.1:9101" });
     for (k, x) in extra.as_object().unwrap() {
@@ -290,6 +328,7 @@ fn shipped_pair(d: &Path) -> (PathBuf, PathBuf, std::os::fd::OwnedFd, std::os::f
 /// one an operator learns to ignore: the start-up is a normal state now, said at info. The one
 /// warning left is a choice of the shipped configs, not a state: the link has no key.
 #[test]
+#[ignore = "full tier: two daemons started one after the other, their first stats"]
 fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
@@ -327,6 +366,7 @@ fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
 /// And the fault a start can have: the controller does not come. The plant says so at
 /// warning after 5 s, as the controller says of a plant that does not come.
 #[test]
+#[ignore = "full tier: a plant alone for more than 5 s"]
 fn a_plant_whose_controller_does_not_come_says_so_at_warning() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();

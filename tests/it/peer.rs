@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use serde_json::{Value, json};
 
-use crate::support::{EXE, KEY_HEX, beside, cannot_run, repo_file};
+use crate::support::{EXE, KEY_HEX, beside, cannot_run, repo_file, serial};
 use cstrctl::hil::terminate;
 use cstrctl::runtime::net::bind_loopback_inheritable;
 
@@ -92,6 +92,7 @@ fn a_plant_written_from_the_protocol_document_speaks_version_2_with_the_controll
 /// plant sends version 1 as well after `PROBE_AFTER` unanswered samples, hears the answer,
 /// settles version 1 and says so; the controller's own law takes the reactor to the set point.
 #[test]
+#[ignore = "full tier: a Python controller against the plant until the set point"]
 fn a_version_1_controller_that_only_replies_reaches_the_set_point_through_an_auto_plant() {
     let test = "peer::a_version_1_controller_that_only_replies_reaches_the_set_point_through_an_auto_plant";
     let Some(py) = python3() else {

@@ -48,6 +48,7 @@ fn ready_status_watchdog_and_stopping_arrive_and_a_stalled_loop_stops_the_pings(
     write_config(&cfg, "127.0.0.1:9", json!({ "stats_interval_s": 0.5 }));
     let mut child = Command::new(EXE)
         .args(["controller", "--config", cfg.to_str().unwrap()])
+        .env("XDG_RUNTIME_DIR", dir.path())
         .env("CSTRCTL_TEST_HOOKS", r#"{ "stall_at_tick": 1500, "stall_ms": 1500 }"#)
         .env("NOTIFY_SOCKET", &sock_path)
         .env("WATCHDOG_USEC", "200000")
@@ -167,6 +168,7 @@ fn sighup_applies_a_good_file_and_keeps_the_old_one_on_a_bad_file() {
     write_config(&cfg, &addr, bounds(1.5e-3));
     let mut child = Command::new(EXE)
         .args(["controller", "--config", cfg.to_str().unwrap()])
+        .env("XDG_RUNTIME_DIR", dir.path())
         .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
         .spawn()
         .unwrap();
@@ -341,6 +343,7 @@ fn a_full_disk_under_the_telemetry_loses_rows_not_control() {
         );
         let mut child = Command::new(EXE)
             .args(["controller", "--config", cfg.to_str().unwrap()])
+            .env("XDG_RUNTIME_DIR", dir.path())
             .stderr(std::fs::File::create(dir.path().join("log")).unwrap())
             .spawn()
             .unwrap();

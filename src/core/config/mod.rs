@@ -176,6 +176,17 @@ pub fn parse_json<T: DeserializeOwned>(file: &str, text: &str) -> Result<T, Conf
             e.path().iter().any(|s| matches!(s, serde_path_to_error::Segment::Unknown));
         let inner = e.into_inner();
         let no_field = inner.is_eof() || (inner.is_syntax() && between_fields);
+        let at = (inner.line() > 0).then(|| (inner.line(), inner.column()));
+        let bare = match at {
+            Some((l, c)) => {
+                let s = inner.to_string();
+                s.strip_suffix(&format!(" at line {l} column {c}")).map(str::to_string).unwrap_or(s)
+            }
+            None => inner.to_string(),
+        };
+        if let Some(message) = unknown_field(&bare, &path, at, std::any::type_name::<T>()) {
+            return ConfigError::Parse { file: file.to_string(), path: Some(echo(&path)), message };
+        }
         ConfigError::Parse {
             file: file.to_string(),
             path: (!no_field).then_some(echo(&path)),
@@ -251,11 +262,103 @@ pub fn parse_value<T: DeserializeOwned>(
     prefix: &str,
     v: serde_json::Value,
 ) -> Result<T, ConfigError> {
-    serde_path_to_error::deserialize(v).map_err(|e| ConfigError::Parse {
-        file: file.to_string(),
-        path: Some(echo(&format!("{prefix}{}", e.path()))),
-        message: echo(&e.into_inner().to_string()),
+    serde_path_to_error::deserialize(v).map_err(|e| {
+        let path = format!("{prefix}{}", e.path());
+        let inner = e.into_inner().to_string();
+        let message = unknown_field(&inner, &path, None, std::any::type_name::<T>())
+            .unwrap_or_else(|| echo(&inner));
+        ConfigError::Parse { file: file.to_string(), path: Some(echo(&path)), message }
     })
+}
+
+/// serde's "unknown field `x`, expected one of `a`, `b`, …" for a person: the field, its line
+/// and column, the closest known name, and where the fields are documented, instead of a list
+/// of every field (issue 34: the top level's, cut at 613 bytes mid-name, lost the line and
+/// column). `path` is the field's (`control_socket.pth`), `type_name` the file's type (which
+/// part of docs/CONFIG.md has the top level's fields). None: not an unknown field.
+fn unknown_field(
+    message: &str,
+    path: &str,
+    at: Option<(usize, usize)>,
+    type_name: &str,
+) -> Option<String> {
+    let rest = message.strip_prefix("unknown field `")?;
+    let (name, rest) = rest.split_once('`')?;
+    // The known names, each between backticks after "expected".
+    let known: Vec<&str> = rest.split('`').skip(1).step_by(2).collect();
+    let mut out = format!("unknown field `{}`", echo(name));
+    if let Some((line, column)) = at {
+        out += &format!(" at line {line} column {column}");
+    }
+    match closest(name, &known) {
+        Some(k) => out += &format!(": did you mean `{k}`?"),
+        None if known.is_empty() => out += ": this section takes no fields",
+        None => out += ": no field of that name here",
+    }
+    // The section: the path without the field and without a scenario's `cases[i].`.
+    let parent = path.rsplit_once('.').map_or("", |(p, _)| p);
+    let section: Vec<&str> = parent
+        .split('.')
+        .filter(|s| !s.is_empty() && !s.starts_with("cases["))
+        .map(|s| s.split('[').next().unwrap_or(s))
+        .collect();
+    let top = match type_name.rsplit("::").next().unwrap_or("") {
+        "PlantConfig" => "\"Plant config\"",
+        "RawScenario" | "CaseSpec" => "\"Scenario file\"",
+        _ => "\"Controller config\"",
+    };
+    let where_ = if section.is_empty() {
+        format!("the fields of the top level: docs/CONFIG.md, {top}")
+    } else {
+        format!("the fields of `{0}`: docs/CONFIG.md, section `{0}`", section.join("."))
+    };
+    // A short list is said here too; a long one only in the document.
+    let list = known.iter().map(|k| format!("`{k}`")).collect::<Vec<_>>().join(", ");
+    if !known.is_empty() && known.len() <= 8 && list.len() <= 100 {
+        out += &format!(" (known: {list}; {where_})");
+    } else {
+        out += &format!(" ({where_})");
+    }
+    Some(out)
+}
+
+/// The known name closest to `name`, if one is close enough to be what was meant: the same
+/// but for case and `-`/`_`, one that starts with it or it with one (`sample_timeout` for
+/// `sample_timeout_ms`), or within an edit distance of a third of its length (at least 1).
+fn closest<'a>(name: &str, known: &[&'a str]) -> Option<&'a str> {
+    let norm = |s: &str| s.to_lowercase().replace('-', "_");
+    let n = norm(name);
+    if n.is_empty() {
+        return None;
+    }
+    let score = |k: &str| {
+        let k = norm(k);
+        if k == n {
+            Some(0)
+        } else if n.len() >= 3 && (k.starts_with(&n) || n.starts_with(&k)) {
+            Some(1)
+        } else {
+            let d = edit_distance(&n, &k);
+            (d <= (n.chars().count() / 3).max(1)).then_some(d + 1)
+        }
+    };
+    known.iter().filter_map(|k| score(k).map(|s| (s, *k))).min_by_key(|(s, _)| *s).map(|(_, k)| k)
+}
+
+/// Levenshtein distance, by characters.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let cur = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != *cb)).min(row[j] + 1).min(cur + 1);
+            prev = cur;
+        }
+    }
+    row[b.len()]
 }
 #[cfg(test)]
 mod tests {
@@ -274,6 +377,47 @@ mod tests {
             s.contains("expected value at line 1 column 7") && !s.contains("unexpected '"),
             "{s}"
         );
+    }
+
+    /// Issue 34, point 4: an unknown key printed every field of its section, cut at 613 bytes
+    /// mid-name, without its line and column.
+    #[test]
+    fn an_unknown_field_says_where_it_is_what_was_meant_and_where_the_fields_are() {
+        #[derive(Debug, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        #[allow(dead_code)]
+        struct Inner {
+            path: Option<String>,
+            max_connections: Option<u64>,
+        }
+        #[derive(Debug, serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        #[allow(dead_code)]
+        struct ControllerConfig {
+            sample_timeout_ms: Option<u64>,
+            period_us: Option<u64>,
+            control_socket: Option<Inner>,
+        }
+        let text = "{\n  \"period_us\": 1000,\n  \"sample_timeout\": 500\n}";
+        let e = parse_json::<ControllerConfig>("c.json", text).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "c.json: sample_timeout: unknown field `sample_timeout` at line 3 column 18: did you \
+             mean `sample_timeout_ms`? (known: `sample_timeout_ms`, `period_us`, \
+             `control_socket`; the fields of the top level: docs/CONFIG.md, \"Controller config\")"
+        );
+        let text = "{\"control_socket\": {\"max_conections\": 4}}";
+        let e = parse_json::<ControllerConfig>("c.json", text).unwrap_err().to_string();
+        assert!(e.contains("did you mean `max_connections`?"), "{e}");
+        assert!(e.contains("docs/CONFIG.md, section `control_socket`"), "{e}");
+        assert!(e.contains("at line 1 column 36"), "{e}");
+        // Nothing close: no guess.
+        let e = parse_json::<ControllerConfig>("c.json", "{\"zzz\": 1}").unwrap_err().to_string();
+        assert!(e.contains("`zzz` at line 1 column 6: no field of that name here"), "{e}");
+        assert_eq!(closest("Period-US", &["period_us", "x"]), Some("period_us"));
+        assert_eq!(closest("listne", &["listen", "plant"]), Some("listen"));
+        assert_eq!(closest("mode", &["listen", "plant"]), None);
+        assert_eq!(edit_distance("kitten", "sitting"), 3);
     }
 
     /// Issue 22, point 5: a 50 MB `listen` made a 52 MB log line. What an error quotes is cut.
