@@ -96,8 +96,12 @@ impl Panel {
 pub enum BandKind {
     /// An operator's manual U.
     Manual,
-    /// The fail-safe U (the controller's own, whoever was in authority).
+    /// The fail-safe U (the controller's own: no samples, deadline misses, a failed filter),
+    /// not tripped.
     FailSafe,
+    /// The reactor tripped: the latched trip's most cooling, until an operator releases it
+    /// (docs/ALARMS.md), over the law, the fail-safe and a manual U.
+    Trip,
 }
 
 impl BandKind {
@@ -106,13 +110,16 @@ impl BandKind {
             // Okabe–Ito sky blue and yellow: apart from every curve's colour when translucent.
             BandKind::Manual => RGBColor(86, 180, 233),
             BandKind::FailSafe => RGBColor(230, 159, 0),
+            // Okabe–Ito reddish purple: an alarm's state, apart from the fail-safe's yellow.
+            BandKind::Trip => RGBColor(204, 121, 167),
         }
     }
 
     fn name(self) -> &'static str {
         match self {
             BandKind::Manual => "manual U (operator)",
-            BandKind::FailSafe => "fail-safe U",
+            BandKind::FailSafe => "fail-safe U (controller)",
+            BandKind::Trip => "tripped (most cooling)",
         }
     }
 }

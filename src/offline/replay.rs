@@ -161,6 +161,9 @@ pub struct Outcome {
     /// Per tick (parallel to `ticks`), the operator's settings in force after it: the set
     /// point and auto or manual, as the recorded operator commands left them.
     pub operator: Vec<crate::core::operator::OperatorView>,
+    /// Per tick (parallel to `ticks`), whether the reactor was tripped (the latched trip's
+    /// most cooling, which overrides the law, the fail-safe and the operator).
+    pub tripped: Vec<bool>,
     /// The comparison with another configuration (when asked for).
     pub open_loop: Option<OpenLoop>,
 }
@@ -317,6 +320,7 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
                     if opts.keep_ticks {
                         out.ticks.push(tick_record(&core, &cmd, p));
                         out.operator.push(core.operator_view());
+                        out.tripped.push(core.tripped());
                     }
                     if let Some((o, acc)) = other.as_mut() {
                         // The plant applied the recorded command (`cmd`, checked identical

@@ -48,8 +48,11 @@ pub struct Row {
     pub beta: f64,
     /// U commanded.
     pub u_cal_cm2_s_k: f64,
-    /// Fail-safe.
+    /// Fail-safe (the command's mode; a trip commands it too).
     pub fail_safe: bool,
+    /// Tripped: the latched trip's most cooling (replayed; from a telemetry CSV, a fail-safe
+    /// row without a fail-safe reason, which only a trip commands).
+    pub tripped: bool,
     /// The set point in force, K (NaN: not known, the config's is drawn).
     pub setpoint_k: f64,
     /// Its steady-state concentration c^d, mol/cm³ (NaN: not known).
@@ -78,15 +81,18 @@ impl Row {
             beta: r.beta,
             u_cal_cm2_s_k: r.u_cal_cm2_s_k,
             fail_safe: r.mode != Mode::Normal,
+            tripped: false,
             setpoint_k: f64::NAN,
             c_d_mol_cm3: f64::NAN,
             manual: false,
         }
     }
 
-    /// This row with the operator's settings in force at its tick.
-    pub fn with_operator(self, v: &OperatorView) -> Row {
+    /// This row with the operator's settings in force at its tick, and whether the reactor
+    /// was tripped.
+    pub fn with_operator(self, v: &OperatorView, tripped: bool) -> Row {
         Row {
+            tripped,
             setpoint_k: v.setpoint.current_k,
             c_d_mol_cm3: v.setpoint.c_d_mol_cm3,
             manual: v.authority == Authority::Manual,
@@ -124,6 +130,8 @@ pub fn read_telemetry_rows(path: &Path) -> Result<Vec<Row>> {
     let [sched, wake, missed, skipped, new, seq, y, inn, c, t, beta, u, mode] = cols;
     let (sched, wake, missed, skipped, new, seq, y, inn, c, t, beta, u, mode) =
         (sched?, wake?, missed?, skipped?, new?, seq?, y?, inn?, c?, t?, beta?, u?, mode?);
+    // Older files have no reasons column: a trip is then drawn as fail-safe.
+    let reasons = headers.iter().position(|h| h == "fail_safe_reasons");
     let p_cols: Vec<usize> =
         (0..).map_while(|i| headers.iter().position(|h| h == format!("p{i}{i}"))).collect();
     let mut rows = Vec::new();
@@ -172,6 +180,8 @@ pub fn read_telemetry_rows(path: &Path) -> Result<Vec<Row>> {
             beta: f(beta)?,
             u_cal_cm2_s_k: f(u)?,
             fail_safe: rec.get(mode) != Some("normal"),
+            tripped: rec.get(mode) != Some("normal")
+                && reasons.is_some_and(|k| rec.get(k).is_some_and(str::is_empty)),
             // The telemetry has no operator columns: the config's set point is drawn.
             setpoint_k: f64::NAN,
             c_d_mol_cm3: f64::NAN,
@@ -345,14 +355,13 @@ pub fn draw(
             vec![Series::new("skipped after the tick", Role::Event, skipped)],
         ),
     ];
-    // Manual periods from the operator's view, fail-safe ones from the commands' mode: shaded
-    // across the control figure.
-    let mut shaded =
-        bands(BandKind::Manual, &rows.iter().map(|r| (t(r), r.manual)).collect::<Vec<_>>());
-    shaded.extend(bands(
-        BandKind::FailSafe,
-        &rows.iter().map(|r| (t(r), r.fail_safe)).collect::<Vec<_>>(),
-    ));
+    // Who set U, shaded across the control figure, each tick in one band at most: a trip
+    // (over everything), else the controller's fail-safe (over the operator), else the
+    // operator's manual U (issue 34: a trip was shaded as "fail-safe U").
+    let flag = |f: &dyn Fn(&Row) -> bool| rows.iter().map(|r| (t(r), f(r))).collect::<Vec<_>>();
+    let mut shaded = bands(BandKind::Trip, &flag(&|r| r.tripped));
+    shaded.extend(bands(BandKind::FailSafe, &flag(&|r| r.fail_safe && !r.tripped)));
+    shaded.extend(bands(BandKind::Manual, &flag(&|r| r.manual && !r.fail_safe)));
     let mut written = Vec::new();
     let p = out.join("control.svg");
     write_svg_with_bands(&p, &x_label, &control, &shaded)?;
@@ -399,8 +408,13 @@ pub fn run(
             o.stopped.map_or(String::new(), |s| format!(" ({s})"))
         );
     }
-    let rows: Vec<Row> =
-        o.ticks.iter().zip(&o.operator).map(|(r, v)| Row::of(r, &cfg).with_operator(v)).collect();
+    let rows: Vec<Row> = o
+        .ticks
+        .iter()
+        .zip(&o.operator)
+        .zip(&o.tripped)
+        .map(|((r, v), &tripped)| Row::of(r, &cfg).with_operator(v, tripped))
+        .collect();
     // The run id is the recorder's start, unix ns, taken as the core started: the first
     // tick's clock time is that plus the tick's offset from the core's start.
     let started = l.header.run_id.parse::<u64>().ok();

@@ -385,6 +385,37 @@ fn in_process_a_peer_of_another_uid_is_refused() {
     let _ = check_a_peer_of_another_uid_is_refused(d, &served.socket);
 }
 
+/// Issue 34, point 4: OPERATING.md's `ctl setpoint 600` example ("no steady state at 600 K …")
+/// could not be had with the shipped config, whose operator limits answer first. Both of its
+/// examples are what `cstrctl ctl` prints: the shipped config's, and with the limits wider
+/// than the reactor's that the document names.
+#[test]
+fn operating_md_setpoint_600_examples_are_what_ctl_prints() {
+    let doc = std::fs::read_to_string(crate::support::repo_file("docs/OPERATING.md")).unwrap();
+    let said: Vec<&str> = doc
+        .lines()
+        .skip_while(|l| *l != "$ cstrctl ctl setpoint 600")
+        .collect::<Vec<_>>()
+        .windows(2)
+        .filter(|w| w[0] == "$ cstrctl ctl setpoint 600")
+        .map(|w| w[1])
+        .collect();
+    assert_eq!(said.len(), 2, "two examples of `ctl setpoint 600` in OPERATING.md");
+    assert!(doc.contains(r#""operator": { "setpoint_min_k": 351, "setpoint_max_k": 700 }"#));
+    let mut shipped = crate::support::shipped_controller();
+    let o = shipped.as_object_mut().unwrap();
+    for k in ["listen", "plant"] {
+        o.remove(k);
+    }
+    for (extra, want) in [(shipped, said[0]), (wide_limits(), said[1])] {
+        let dir = tempfile::tempdir().unwrap();
+        let served = InProcess::start(dir.path(), extra);
+        let out = ctl_cli(&served.socket, &["setpoint", "600"]);
+        assert_eq!(out.status.code(), Some(ctl::EXIT_REFUSED as i32));
+        assert_eq!(text(&out).1.trim_end(), want);
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // Against real daemons (the full tier).
 

@@ -1,4 +1,4 @@
-//! The install sections of README.md and systemd/README.md, run as written as far as a machine
+//! The install sections of docs/INSTALL.md and systemd/README.md, run as written as far as a machine
 //! without systemd as PID 1 allows.
 //!
 //! Each block marked `<!-- install: … tests/it/install.rs -->` is taken line by line:
@@ -256,7 +256,7 @@ fn reactors(units: &[Installed]) -> Result<usize, String> {
 
 #[test]
 fn the_readme_install_section_installs_a_reactor_that_works_as_written() {
-    assert!(check_install_section("README.md") >= 1);
+    assert!(check_install_section("docs/INSTALL.md") >= 1);
 }
 
 #[test]

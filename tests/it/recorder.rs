@@ -443,6 +443,62 @@ fn plot_draws_the_set_point_in_force_and_shades_the_manual_period() {
     assert!((bands[0].0 - (78.0 + 0.5 * 673.0)).abs() < 0.02 * 673.0, "{bands:?}");
 }
 
+/// Issue 34, point 4: a trip was shaded as "fail-safe U". A trip, the controller's fail-safe
+/// and an operator's manual U are shaded each in its own colour, with its own legend entry,
+/// each tick in one band at most (a trip over a manual U is a trip). Rows drawn as
+/// `cstrctl plot` draws a replayed run's (`run_plot::draw`): 3 s at 1 kHz, manual 0.3–0.9 s
+/// with a trip from 0.6 s to 1.2 s, fail-safe 1.8–2.1 s.
+#[test]
+fn plot_shades_a_trip_a_fail_safe_and_manual_apart_with_a_legend() {
+    use cstrctl::offline::run_plot::{Row, draw};
+    let ms = |i: u64| i as f64 / 1000.0;
+    let rows: Vec<Row> = (0..3000u64)
+        .map(|i| {
+            let t = ms(i);
+            let tripped = (0.6..1.2).contains(&t);
+            let fail_safe = tripped || (1.8..2.1).contains(&t);
+            Row {
+                scheduled_ns: 1_000_000_000 + i * 1_000_000,
+                wakeup_latency_us: 50.0,
+                missed: false,
+                skipped: 0,
+                new_samples: u32::from(i % 100 == 0),
+                sample_seq: Some(i / 100),
+                y_k: 460.0,
+                innovation_k: 0.1,
+                c_hat_mol_cm3: 1.53e-7,
+                temperature_hat_k: 460.9,
+                p_diag: vec![1e-4, 1e-4],
+                beta: 0.01,
+                u_cal_cm2_s_k: if tripped { 2e-3 } else { 5e-4 },
+                fail_safe,
+                tripped,
+                setpoint_k: f64::NAN,
+                c_d_mol_cm3: f64::NAN,
+                manual: (0.3..0.9).contains(&t),
+            }
+        })
+        .collect();
+    let dir = tempfile::tempdir().unwrap();
+    draw(&rows, &ControllerConfig::default(), "t", None, dir.path()).unwrap();
+    let svg = std::fs::read_to_string(dir.path().join("control.svg")).unwrap();
+    for name in ["tripped (most cooling)", "fail-safe U (controller)", "manual U (operator)"] {
+        assert!(svg.contains(name), "no legend entry {name:?}");
+    }
+    // The plot area is 673 px wide for the 3 s (78 to 751 px); per colour, every panel's band
+    // and one legend swatch.
+    let px = |s: f64| s / 2.999 * 673.0;
+    for (fill, from, width) in
+        [("#CC79A7", 0.6, 0.6), ("#E69F00", 1.8, 0.3), ("#56B4E9", 0.3, 0.3)]
+    {
+        let all = svg_rects(&svg, fill);
+        let bands: Vec<&(f64, f64)> =
+            all.iter().filter(|b| (b.1 - px(width)).abs() < 3.0).collect();
+        assert!(bands.len() >= 4 && bands.len() + 1 == all.len(), "{fill}: {all:?}");
+        assert!(bands.iter().all(|b| (b.0 - (78.0 + px(from))).abs() < 3.0), "{fill}: {bands:?}");
+    }
+}
+
 #[test]
 fn recorder_settings_out_of_range_are_refused_by_name() {
     let text = r#"{ "listen": "127.0.0.1:0", "plant": "127.0.0.1:9",

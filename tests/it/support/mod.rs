@@ -153,7 +153,7 @@ pub fn cannot_run(test: &str, reason: &str) -> bool {
     assert!(!on_ci(), "{test}: cannot run on CI (CI is set, so this is a failure): {reason}");
     eprintln!(
         "\n*** SKIPPED {test}: {reason}\n*** (this test is never skipped when CI is set; \
-         see README, \"What the tests need\")\n"
+         see tests/README.md, \"What the tests need and take\")\n"
     );
     true
 }
