@@ -255,7 +255,7 @@ fn reactors(units: &[Installed]) -> Result<usize, String> {
 }
 
 #[test]
-fn the_readme_install_section_installs_a_reactor_that_works_as_written() {
+fn the_install_docs_section_installs_a_reactor_that_works_as_written() {
     assert!(check_install_section("docs/INSTALL.md") >= 1);
 }
 

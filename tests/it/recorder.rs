@@ -488,8 +488,7 @@ fn plot_shades_a_trip_a_fail_safe_and_manual_apart_with_a_legend() {
     // The plot area is 673 px wide for the 3 s (78 to 751 px); per colour, every panel's band
     // and one legend swatch.
     let px = |s: f64| s / 2.999 * 673.0;
-    for (fill, from, width) in
-        [("#CC79A7", 0.6, 0.6), ("#E69F00", 1.8, 0.3), ("#56B4E9", 0.3, 0.3)]
+    for (fill, from, width) in [("#CC79A7", 0.6, 0.6), ("#E69F00", 1.8, 0.3), ("#56B4E9", 0.3, 0.3)]
     {
         let all = svg_rects(&svg, fill);
         let bands: Vec<&(f64, f64)> =
