@@ -48,6 +48,8 @@ fn the_shipped_configs_write_under_out_in_the_working_directory() {
     let mut child = Command::new(EXE)
         .args(["controller", "--config", ctl.to_str().unwrap()])
         .current_dir(cwd.path())
+        // Its control socket under out/ too, not in the user's runtime directory.
+        .env_remove("XDG_RUNTIME_DIR")
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
