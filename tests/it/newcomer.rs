@@ -326,7 +326,8 @@ fn shipped_pair(d: &Path) -> (PathBuf, PathBuf, std::os::fd::OwnedFd, std::os::f
 /// `no command within the timeout`, the controller `fail-safe until the first valid sample`
 /// and `the plant reports it applies its own U (fail-safe)`. A warning seen at every start is
 /// one an operator learns to ignore: the start-up is a normal state now, said at info. The one
-/// warning left is a choice of the shipped configs, not a state: the link has no key.
+/// warnings left are choices of the shipped configs, not states: the link has no key, and (by
+/// hand, issue 32) no state file keeps the trips across a restart.
 #[test]
 #[ignore = "full tier: two daemons started one after the other, their first stats"]
 fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
@@ -350,6 +351,9 @@ fn a_normal_start_plant_first_warns_of_nothing_but_the_missing_key() {
             .lines()
             .filter(|l| l.contains(" WARN ") || l.contains(" ERROR "))
             .filter(|l| !l.contains("no key configured"))
+            // Issue 32's: a controller run by hand without state_path forgets its trips at a
+            // restart. A choice of the config, as the key is, not a state of the start.
+            .filter(|l| !l.contains("no state file (no state_path"))
             .collect();
         assert!(warned.is_empty(), "{}: warned at a normal start: {warned:#?}", log.display());
         assert_eq!(lines_with(&text, "no key configured").len(), 1, "{text}");
