@@ -169,6 +169,12 @@ pub struct Outcome {
     /// What the daemon started from, as its recording says (the saved state restored, or why
     /// it started with the `state_unknown` trip); the replay starts from the same.
     pub restored: Option<String>,
+    /// The replayed core's alarms at the end (their states, ISA-18.2, and when each last
+    /// changed): what the daemon's were, for a replay that is exact.
+    pub final_alarms: Option<crate::core::alarms::AlarmView>,
+    /// The replayed core's counters at the end (the read-back check's and the bank's among
+    /// them).
+    pub final_counters: Option<crate::core::controller::CoreCounters>,
 }
 
 impl Outcome {
@@ -444,6 +450,8 @@ pub fn replay(l: &Loaded, opts: Options) -> Result<Outcome> {
         }
     }
     out.open_loop = other.map(|(o, acc)| acc.finish(&core, &o));
+    out.final_alarms = Some(core.alarms().0);
+    out.final_counters = Some(*core.counters());
     Ok(out)
 }
 

@@ -252,6 +252,7 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
     let cfg = ControllerConfig {
         recorder: RecorderSpec { enabled: true, dir: dir.path().join("rec"), ..Default::default() },
         protocol: cstrctl::core::protocol::ProtocolSpec { version: V2 },
+        alarms: cstrctl::core::alarms::AlarmsSpec { enabled: true, ..Default::default() },
         ..ControllerConfig::default()
     };
     let (clock, mut socket) = VirtualClock::with_socket(0);
@@ -278,6 +279,12 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
             } else {
                 protocol::PlantState::Commanded
             },
+        };
+        // Read-backs refused by each reason: out of the bounds of U, and non-finite.
+        let rb = match k {
+            1200..1220 => ReadBack { u_cal_cm2_s_k: 1e300, ..rb },
+            1300..1310 => ReadBack { u_cal_cm2_s_k: f64::NAN, ..rb },
+            _ => rb,
         };
         let n = protocol::encode_sample_v2(&s, &rb, Some(&key), &mut buf);
         socket.deliver(at, cfg.plant, &buf[..n]);
@@ -315,6 +322,36 @@ fn a_version_2_run_is_recorded_with_its_read_back_and_replays_bit_for_bit() {
     assert_eq!(o.commands, ticks + 1);
     // The recorded datagrams are the version-2 ones, read-back and all.
     assert!(o.datagrams >= ticks, "{}", o.datagrams);
+    // These read-backs name commands with U this controller never sent: the actuator alarm
+    // stands and two filters ran; the replay's alarms (states and times) and counters of the
+    // read-back check and the bank are the daemon's, bit for bit.
+    use cstrctl::core::alarms::{AlarmId, AlarmState};
+    let live = exit.core.alarms().0;
+    assert_eq!(live.get(AlarmId::Actuator).state, AlarmState::Unacknowledged);
+    assert!(c.readback.discrepant_total() > 0 && c.bank.samples_two > 0, "{c:?}");
+    // Every refused read-back counted by its reason (`core::actuator::REFUSALS`: non-finite,
+    // out of range, implausible), its sample's temperature still used.
+    assert_eq!(c.readback.refused, [10, 0, 20], "{:?}", c.readback);
+    let states = |v: &cstrctl::core::alarms::AlarmView| -> Vec<(AlarmState, u64, u64)> {
+        v.entries().map(|e| (e.state, e.changed_at_s.to_bits(), e.value_k.to_bits())).collect()
+    };
+    assert_eq!(states(&o.final_alarms.unwrap()), states(&live));
+    let r = o.final_counters.unwrap();
+    let bits = |k: &cstrctl::core::controller::CoreCounters| {
+        let (rb, b) = (k.readback, k.bank);
+        (
+            rb.refused,
+            rb.discrepant,
+            rb.discrepancy_s.to_bits(),
+            b.episodes,
+            b.switches,
+            b.samples_two,
+            b.driver,
+            b.evidence.to_bits(),
+            b.other_x2.to_bits(),
+        )
+    };
+    assert_eq!(bits(&r), bits(&c));
 }
 
 /// Mean |T̂ − T| over the accepted samples of plant `run` (0 the first, 1 the one after the

@@ -164,6 +164,34 @@ impl Operator {
     }
 }
 
+/// The `actuator` line of `status`: whether the plant's read-back agrees with the commands,
+/// and while it does not, which U the estimate integrates and how far the evidence is.
+pub fn actuator_words(a: &super::ctl::ActuatorStatus) -> String {
+    let tally = if a.refused + a.discrepant > 0 {
+        format!(" ({} refused, {} disagreed so far)", a.refused, a.discrepant)
+    } else {
+        String::new()
+    };
+    if a.agrees {
+        return format!("read-back agrees with the commands{tally}");
+    }
+    let last = a.last.as_deref().unwrap_or("disagrees");
+    let mut t = format!(
+        "READ-BACK DISAGREES ({last}, {} s); the estimate integrates the {} U",
+        sig(a.discrepancy_s, 2),
+        a.estimate_integrates
+    );
+    if let Some(other) = a.other_temperature_hat_k {
+        t.push_str(&format!(
+            "; with the other, T̂ {} K (evidence {} of {})",
+            sig(other, 5),
+            sig(a.evidence, 2),
+            sig(a.evidence_needed, 2)
+        ));
+    }
+    t + &tally
+}
+
 /// `cstrctl ctl status` for a person: one screen, figures rounded as in the stats line.
 pub fn status_screen(s: &super::ctl::StatusReport) -> String {
     use std::fmt::Write as _;
@@ -249,6 +277,9 @@ pub fn status_screen(s: &super::ctl::StatusReport) -> String {
         if standing.is_empty() { "none standing".to_string() } else { standing.join(", ") }
     );
     let _ = writeln!(o, "state        {}", state_words(s.state.as_ref()));
+    if let Some(a) = &s.actuator {
+        let _ = writeln!(o, "actuator     {}", actuator_words(a));
+    }
     let r = &s.recorder;
     let _ = writeln!(
         o,
@@ -329,4 +360,37 @@ fn state_words(st: Option<&super::ctl::StateStatus>) -> String {
         (None, None) => {}
     }
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::runtime::controller::ctl::ActuatorStatus;
+
+    /// The `actuator` line: agreeing, and disagreeing with the other hypothesis's T̂.
+    #[test]
+    fn the_actuator_line_says_how_the_read_back_disagrees_and_what_the_estimate_follows() {
+        let mut a = ActuatorStatus {
+            agrees: true,
+            discrepancy_s: 0.0,
+            last: None,
+            estimate_integrates: "reported".into(),
+            two_filters: false,
+            other_temperature_hat_k: None,
+            evidence: 0.0,
+            evidence_needed: 12.0,
+            refused: 0,
+            discrepant: 0,
+            switches: 0,
+        };
+        assert_eq!(actuator_words(&a), "read-back agrees with the commands");
+        (a.agrees, a.discrepancy_s, a.last) = (false, 1.0, Some("own_mode".into()));
+        (a.estimate_integrates, a.two_filters) = ("commanded".into(), true);
+        (a.other_temperature_hat_k, a.evidence, a.discrepant) = (Some(452.3149), 0.84, 212);
+        assert_eq!(
+            actuator_words(&a),
+            "READ-BACK DISAGREES (own_mode, 1 s); the estimate integrates the commanded U; with \
+             the other, T̂ 452.31 K (evidence 0.84 of 12) (0 refused, 212 disagreed so far)"
+        );
+    }
 }
