@@ -778,10 +778,17 @@ fn a_controller_run_by_hand_is_found_by_ctl_status_without_flags() {
         assert!(t0.elapsed() < Duration::from_secs(30), "no {}", socket.display());
         std::thread::sleep(Duration::from_millis(50));
     }
-    let said = std::fs::read_to_string(d.join("controller.err")).unwrap_or_default();
+    // The line comes just after the bind: wait for it too.
+    let listening = format!("control socket listening at {}", socket.display());
+    let said = loop {
+        let said = std::fs::read_to_string(d.join("controller.err")).unwrap_or_default();
+        if said.contains(&listening) || t0.elapsed() > Duration::from_secs(30) {
+            break said;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
     assert!(
-        said.contains(&format!("control socket listening at {}", socket.display()))
-            && said.contains("`cstrctl ctl` finds without --socket"),
+        said.contains(&listening) && said.contains("`cstrctl ctl` finds without --socket"),
         "{said}"
     );
     let mode = std::fs::metadata(xdg.join("cstrctl")).unwrap().permissions().mode() & 0o777;
