@@ -381,8 +381,10 @@ pub struct PlantRestart {
     pub commands_lost: u64,
 }
 
-/// The plant and the controller on one virtual clock.
-#[derive(Debug)]
+/// The plant and the controller on one virtual clock. A clone continues exactly as the
+/// original would (everything in it is state, none of it shared): runs that share a start are
+/// simulated once to their parting (tests/it/limits.rs).
+#[derive(Debug, Clone)]
 pub struct Pair {
     spec: PairSpec,
     plant: PlantCore,

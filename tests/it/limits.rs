@@ -87,13 +87,36 @@ fn run(
     duration_s: f64,
     start_k: Option<f64>,
     steps: &[(f64, f64, Option<f64>)],
-    (lo, hi, from_s): (f64, f64, f64),
+    window: (f64, f64, f64),
 ) -> Run {
+    let (pair, c) = start(noise, seed, duration_s, start_k);
+    finish(pair, &c, steps, window)
+}
+
+/// The shipped loop for `duration_s` at the set point `start_k` (None: the design point), not
+/// yet run, and the controller's configuration.
+fn start(
+    noise: NoiseModel,
+    seed: u64,
+    duration_s: f64,
+    start_k: Option<f64>,
+) -> (Pair, ControllerConfig) {
     let (p, mut c) = shipped(duration_s, seed, noise);
     c.operator.setpoint_k = start_k;
+    let pair = Pair::from_configs(&p, &c, None).unwrap();
+    (pair, c)
+}
+
+/// Runs `pair` (made by [`start`] with `c`, and run no further than the plant time of the first
+/// of `steps`) to its end with the operator's set points `steps`, and measures it.
+fn finish(
+    mut pair: Pair,
+    c: &ControllerConfig,
+    steps: &[(f64, f64, Option<f64>)],
+    (lo, hi, from_s): (f64, f64, f64),
+) -> Run {
     let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
     let (model, limits) = (setup.model(), setup.operator_limits());
-    let mut pair = Pair::from_configs(&p, &c, None).unwrap();
     let cmds = steps.iter().enumerate().map(|(i, &(at_s, t, ramp))| {
         let req = Request::Setpoint { temperature_k: t, ramp_k_per_min: ramp };
         let cmd = validate(req, &model, &limits, i as u64 + 1)
@@ -138,6 +161,60 @@ fn run(
     };
     let beyond = Beyond { t: out(&t), t_hat: out(&t_hat), median: out(&median) };
     Run { alarms: pair.controller().alarms().0, beyond }
+}
+
+/// Runs `pair` until its last sample is at plant time `t_s` or later, and no further than the
+/// tick after that sample.
+fn run_to_plant_time(pair: &mut Pair, t_s: f64) {
+    let step = pair.spec().sample_period_ns;
+    while pair.samples().last().is_none_or(|s| s.t_s < t_s) {
+        pair.run_to(pair.now_ns() + step);
+    }
+}
+
+/// A copied pair runs on exactly as the one it was copied from (what the margins' derivation
+/// relies on to simulate a shared start once): a change at 600 s from a copy at 599 s against
+/// the same change scheduled from the start, bit for bit, both error models.
+#[test]
+fn a_copied_pair_continues_exactly_as_the_original() {
+    let (lo, hi, _) = range_points();
+    for noise in noises() {
+        let steps = [(600.0, hi, None)];
+        let whole = {
+            let (mut pair, c) = start(noise, 7, 700.0, Some(lo));
+            let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
+            let (model, limits) = (setup.model(), setup.operator_limits());
+            let req = Request::Setpoint { temperature_k: hi, ramp_k_per_min: None };
+            pair.schedule_operator([(600.0, validate(req, &model, &limits, 1).unwrap())]);
+            pair.run_to_end();
+            pair
+        };
+        let (mut pair, c) = start(noise, 7, 700.0, Some(lo));
+        run_to_plant_time(&mut pair, 599.0);
+        let copy = pair.clone();
+        drop(pair);
+        let r = finish(copy.clone(), &c, &steps, (lo, hi, 600.0));
+        let mut copy = copy;
+        let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
+        let (model, limits) = (setup.model(), setup.operator_limits());
+        let req = Request::Setpoint { temperature_k: hi, ramp_k_per_min: None };
+        copy.schedule_operator([(600.0, validate(req, &model, &limits, 1).unwrap())]);
+        copy.run_to_end();
+        assert!(whole.operated().len() == 1 && copy.operated().len() == 1, "the change applied once");
+        assert_eq!(whole.samples(), copy.samples(), "error model {}", noise.label());
+        assert_eq!(whole.accepted(), copy.accepted(), "error model {}", noise.label());
+        // As text: a tick's counters hold NaN where nothing is measured yet (NaN ≠ NaN), and
+        // `{:?}` writes every other f64 so that it reads back to the same bits.
+        let ticks = |p: &Pair| p.ticks().iter().map(|t| format!("{t:?}")).collect::<Vec<_>>();
+        assert_eq!(ticks(&whole), ticks(&copy), "error model {}", noise.label());
+        assert_eq!(whole.operated(), copy.operated(), "error model {}", noise.label());
+        let w = finish(whole, &c, &[], (lo, hi, 600.0));
+        assert_eq!(
+            format!("{:?}", (w.beyond, w.alarms.changes())),
+            format!("{:?}", (r.beyond, r.alarms.changes())),
+            "measured alike"
+        );
+    }
 }
 
 /// `jobs` on two threads, in order.
@@ -240,34 +317,55 @@ fn every_set_point_the_shipped_config_accepts_held_1_h_raises_no_alarm() {
 /// true T, T̂ and the median did beyond the two set points of each change, from the change to
 /// 600 s after it. The shipped margins must cover T̂ (estimate) and the median (measured).
 #[test]
-#[ignore = "full tier: 1,760 runs of 20 min of plant time (a few minutes on two cores)"]
+#[ignore = "full tier: 1,840 changes, 600 s of plant time each after 280 starts of 600 s (a minute or two on two cores)"]
 fn the_margins_cover_every_change_across_the_range() {
     let (lo, hi, points) = range_points();
     let (_, c) = shipped(1.0, 1, NoiseModel::ModelI {});
     let (me, mm) = (c.operator.estimate_margin_k, c.operator.measured_margin_k);
     let ramp = c.operator.max_ramp_k_per_min;
-    let mut jobs = Vec::new();
-    for noise in noises() {
-        for &a in &points {
-            for &b in &points {
-                if a != b {
-                    for seed in 1..=20u64 {
-                        jobs.push((noise, a, b, None, seed));
-                    }
-                }
+    // The changes from one set point share their first 600 s: each is run once to 599 s and
+    // copied for every change from it (a copy continues exactly as the run it is taken from:
+    // `a_copied_pair_continues_exactly_as_the_original`). The changes, in the order of `jobs`.
+    let changes_from = |a: f64| {
+        let mut v: Vec<(f64, Option<f64>)> =
+            points.iter().filter(|&&b| b != a).map(|&b| (b, None)).collect();
+        for (from, to) in [(lo, hi), (hi, lo)] {
+            if from == a {
+                v.extend([(to, Some(ramp)), (to, Some(ramp / 10.0))]);
             }
         }
-        for (a, b) in [(lo, hi), (hi, lo)] {
-            for r in [ramp, ramp / 10.0] {
-                for seed in 1..=20u64 {
-                    jobs.push((noise, a, b, Some(r), seed));
-                }
+        v
+    };
+    let mut starts = Vec::new();
+    for noise in noises() {
+        for &a in &points {
+            for seed in 1..=20u64 {
+                starts.push((noise, a, seed));
             }
         }
     }
-    let runs = on_two_threads(jobs.clone(), |(noise, a, b, r, seed)| {
-        run(noise, seed, 1200.0, Some(a), &[(600.0, b, r)], (a.min(b), a.max(b), 600.0))
+    let runs: Vec<Vec<Run>> = on_two_threads(starts.clone(), |(noise, a, seed)| {
+        let (mut pair, c) = start(noise, seed, 1200.0, Some(a));
+        run_to_plant_time(&mut pair, 599.0);
+        let changes = changes_from(a);
+        changes
+            .iter()
+            .map(|&(b, r)| {
+                finish(pair.clone(), &c, &[(600.0, b, r)], (a.min(b), a.max(b), 600.0))
+            })
+            .collect()
     });
+    let mut jobs = Vec::new();
+    let mut flat = Vec::new();
+    for ((noise, a, seed), rs) in starts.iter().zip(runs) {
+        for (&(b, r), run) in changes_from(*a).iter().zip(rs) {
+            jobs.push((*noise, *a, b, r, *seed));
+            flat.push(run);
+        }
+    }
+    let n = points.len();
+    assert_eq!(jobs.len(), 2 * 20 * (n * (n - 1) + 4), "every step, 4 ramps, 20 seeds, 2 models");
+    let runs = flat;
     let mut table: Vec<(String, Beyond)> = Vec::new();
     for noise in noises() {
         for kind in ["steps", "ramps"] {
