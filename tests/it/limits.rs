@@ -107,6 +107,22 @@ fn start(
     (pair, c)
 }
 
+/// The operator's set points `steps` (plant time, K, ramp) as the control socket would pass
+/// them, validated against the limits of `c` (each must be accepted).
+fn validated(
+    c: &ControllerConfig,
+    steps: &[(f64, f64, Option<f64>)],
+) -> Vec<(f64, cstrctl::core::operator::OperatorCommand)> {
+    let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
+    let (model, limits) = (setup.model(), setup.operator_limits());
+    let cmd = |i: usize, t: f64, ramp: Option<f64>| {
+        let req = Request::Setpoint { temperature_k: t, ramp_k_per_min: ramp };
+        validate(req, &model, &limits, i as u64 + 1)
+            .unwrap_or_else(|e| panic!("the shipped limits refuse {t} K: {e}"))
+    };
+    steps.iter().enumerate().map(|(i, &(at_s, t, ramp))| (at_s, cmd(i, t, ramp))).collect()
+}
+
 /// Runs `pair` (made by [`start`] with `c`, and run no further than the plant time of the first
 /// of `steps`) to its end with the operator's set points `steps`, and measures it.
 fn finish(
@@ -115,14 +131,7 @@ fn finish(
     steps: &[(f64, f64, Option<f64>)],
     (lo, hi, from_s): (f64, f64, f64),
 ) -> Run {
-    let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
-    let (model, limits) = (setup.model(), setup.operator_limits());
-    let cmds = steps.iter().enumerate().map(|(i, &(at_s, t, ramp))| {
-        let req = Request::Setpoint { temperature_k: t, ramp_k_per_min: ramp };
-        let cmd = validate(req, &model, &limits, i as u64 + 1)
-            .unwrap_or_else(|e| panic!("the shipped limits refuse {t} K: {e}"));
-        (at_s, cmd)
-    });
+    let cmds = validated(c, steps);
     pair.schedule_operator(cmds);
     pair.run_to_end();
     let m = *pair.plant().model();
@@ -179,28 +188,21 @@ fn run_to_plant_time(pair: &mut Pair, t_s: f64) {
 fn a_copied_pair_continues_exactly_as_the_original() {
     let (lo, hi, _) = range_points();
     for noise in noises() {
-        let steps = [(600.0, hi, None)];
-        let whole = {
-            let (mut pair, c) = start(noise, 7, 700.0, Some(lo));
-            let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
-            let (model, limits) = (setup.model(), setup.operator_limits());
-            let req = Request::Setpoint { temperature_k: hi, ramp_k_per_min: None };
-            pair.schedule_operator([(600.0, validate(req, &model, &limits, 1).unwrap())]);
-            pair.run_to_end();
-            pair
-        };
-        let (mut pair, c) = start(noise, 7, 700.0, Some(lo));
+        let (whole, c) = start(noise, 7, 700.0, Some(lo));
+        let change = validated(&c, &[(600.0, hi, None)]);
+        let mut whole = whole;
+        whole.schedule_operator(change.clone());
+        whole.run_to_end();
+        let (mut pair, _) = start(noise, 7, 700.0, Some(lo));
         run_to_plant_time(&mut pair, 599.0);
-        let copy = pair.clone();
+        let mut copy = pair.clone();
         drop(pair);
-        let r = finish(copy.clone(), &c, &steps, (lo, hi, 600.0));
-        let mut copy = copy;
-        let setup = ControllerSetup::new("the shipped controller", c.clone()).unwrap();
-        let (model, limits) = (setup.model(), setup.operator_limits());
-        let req = Request::Setpoint { temperature_k: hi, ramp_k_per_min: None };
-        copy.schedule_operator([(600.0, validate(req, &model, &limits, 1).unwrap())]);
+        copy.schedule_operator(change);
         copy.run_to_end();
-        assert!(whole.operated().len() == 1 && copy.operated().len() == 1, "the change applied once");
+        assert!(
+            whole.operated().len() == 1 && copy.operated().len() == 1,
+            "the change applied once"
+        );
         assert_eq!(whole.samples(), copy.samples(), "error model {}", noise.label());
         assert_eq!(whole.accepted(), copy.accepted(), "error model {}", noise.label());
         // As text: a tick's counters hold NaN where nothing is measured yet (NaN ≠ NaN), and
@@ -208,7 +210,8 @@ fn a_copied_pair_continues_exactly_as_the_original() {
         let ticks = |p: &Pair| p.ticks().iter().map(|t| format!("{t:?}")).collect::<Vec<_>>();
         assert_eq!(ticks(&whole), ticks(&copy), "error model {}", noise.label());
         assert_eq!(whole.operated(), copy.operated(), "error model {}", noise.label());
-        let w = finish(whole, &c, &[], (lo, hi, 600.0));
+        let (w, r) =
+            (finish(whole, &c, &[], (lo, hi, 600.0)), finish(copy, &c, &[], (lo, hi, 600.0)));
         assert_eq!(
             format!("{:?}", (w.beyond, w.alarms.changes())),
             format!("{:?}", (r.beyond, r.alarms.changes())),
@@ -350,9 +353,7 @@ fn the_margins_cover_every_change_across_the_range() {
         let changes = changes_from(a);
         changes
             .iter()
-            .map(|&(b, r)| {
-                finish(pair.clone(), &c, &[(600.0, b, r)], (a.min(b), a.max(b), 600.0))
-            })
+            .map(|&(b, r)| finish(pair.clone(), &c, &[(600.0, b, r)], (a.min(b), a.max(b), 600.0)))
             .collect()
     });
     let mut jobs = Vec::new();
