@@ -22,7 +22,7 @@ snap      /proc figures of every pid in PIDFILE (lines "ROLE INDEX PID") and of 
 point     reads one point's snapshots, cyclictest histogram, telemetry and stats, restricted to
           the window between the two snapshots; writes DIR/point.json and prints one line.
 summary   reads every OUTDIR/*/point.json, writes OUTDIR/summary.json and prints the tables
-          (the last one is the markdown table of docs/PERFORMANCE.md).
+          (the last one is the markdown table of bench/results/2026-12-15-many-loops.md).
 """
 import argparse
 import csv

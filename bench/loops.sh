@@ -32,7 +32,7 @@
 # Per point: out/bench/loops/POINT/ (configs, logs, controller-stats.json,
 # plant-summary.json, telemetry.csv(.gz), cyclictest.hist/.out, snap-start/end.json,
 # point.json, and one line printed); the whole sweep: out/bench/loops/summary.json and a
-# markdown table printed at the end, ready for docs/PERFORMANCE.md, and per layout and policy
+# markdown table printed at the end, ready for a bench/results/ file (docs/PERFORMANCE.md, 7), and per layout and policy
 # the largest N up to which every point "held": the loops' mean misses at most T times
 # cyclictest's late wakeups per thread (at least 1), and their median wakeup p99 at most T
 # times cyclictest's p99 (default T = 2: one loop against cyclictest, bench/loop.sh, spreads

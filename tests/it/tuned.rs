@@ -133,9 +133,9 @@ fn a_relative_noise_follows_the_estimate_down_to_its_floor() {
 /// below the EKF. The EKF figures (0.227 K and 0.00545 K over seeds 1..20, the best of a
 /// grid of R, Q and P(0) settings of filterpy's ExtendedKalmanFilter on the same measurement
 /// sequences) are those of docs/PERFORMANCE.md, "5. Against a reference EKF"
-/// (bench/ekf_compare.py). Measured here: 0.202 K (0.89×), 0.00766 K (1.41×) and declared
-/// 0.00493 K (0.905×); over seeds 1..50 against that run's EKF: 0.91×, 1.26× and 0.86×
-/// (docs/ESTIMATOR.md, "Past the best EKF").
+/// (bench/results/2026-12-15-ekf-compare.md; bench/ekf_compare.py). Measured here: 0.202 K
+/// (0.89×), 0.00766 K (1.41×) and declared 0.00493 K (0.905×); over seeds 1..50 against that
+/// run's EKF: 0.91×, 1.26× and 0.86× (docs/ESTIMATOR.md, "Past the best EKF").
 #[test]
 fn the_shipped_estimator_matches_the_best_hand_tuned_ekf() {
     const BEST_EKF_K: [(&str, f64, f64); 2] = [("model-I", 0.227, 1.0), ("model-II", 0.00545, 1.5)];
