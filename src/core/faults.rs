@@ -221,11 +221,6 @@ impl<T: Copy> FaultQueue<T> {
     pub fn counts(&self) -> FaultCounts {
         self.counts
     }
-
-    /// Whether the stream is left as it is (no fault configured).
-    pub fn is_transparent(&self) -> bool {
-        !self.f.any()
-    }
 }
 
 /// The controller gets no tick starting in `[from_ns, until_ns)`: the tick due first in it

@@ -301,15 +301,6 @@ where
         Ok(())
     }
 
-    /// Replace the settings that may change at run time (weights, noise, integrator).
-    pub fn set_settings(&mut self, settings: FilterSettings<NX, NY>) -> Result<(), FilterError> {
-        psd_factor(&settings.process_noise).map_err(FilterError::NotPsd)?;
-        self.has_process_noise = settings.process_noise.iter().any(|q| *q != 0.0);
-        self.settings = settings;
-        self.integrator = Integrator::new(settings.integrator);
-        Ok(())
-    }
-
     /// Apply `scale` × Qn over the intervals to come (clamped to [0, 1]; 0 skips the
     /// splitting step): a process noise that is on only while the innovations say the
     /// model does not fit (`estimator::ProcessNoiseGate`).
@@ -370,13 +361,6 @@ where
                 Err(e)
             }
         }
-    }
-
-    /// Predict to `t1` with no measurement (for display or a stale tick); the filter's own
-    /// state is unchanged.
-    pub fn predict(&self, t1: f64, u: &SVector<f64, NU>) -> Result<FilterState<NX>, FilterError> {
-        let mut integ = self.integrator;
-        self.integrate_span(&mut integ, self.t, self.state, t1, &InputProfile::constant(*u), None)
     }
 
     fn try_advance(

@@ -105,12 +105,6 @@ pub fn create_run_output(path: &Path) -> std::io::Result<std::fs::File> {
     std::fs::File::create(path)
 }
 
-/// Write `contents` to `path` as [`create_output`] creates it.
-pub fn write_output(path: &Path, contents: &str) -> std::io::Result<()> {
-    use std::io::Write as _;
-    create_output(path)?.write_all(contents.as_bytes())
-}
-
 /// Read a key file (raw bytes or hex), naming the file on error.
 pub fn load_key(path: &Path) -> Result<Key> {
     let bytes =

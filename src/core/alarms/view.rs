@@ -178,14 +178,6 @@ impl AlarmState {
         matches!(self, AlarmState::Unacknowledged | AlarmState::Acknowledged)
     }
 
-    /// An acknowledgement would change it.
-    pub fn awaits_ack(self) -> bool {
-        matches!(
-            self,
-            AlarmState::Unacknowledged | AlarmState::ReturnedUnacknowledged | AlarmState::Latched
-        )
-    }
-
     /// The state after the (debounced) condition became `active`.
     pub(super) fn on_condition(self, active: bool, latching: bool) -> AlarmState {
         use AlarmState::*;

@@ -96,11 +96,6 @@ pub struct Validator {
 }
 
 impl Validator {
-    /// A validator whose field names start with `prefix` (e.g. `cases[2].`).
-    pub fn with_prefix(prefix: impl Into<String>) -> Self {
-        Validator { prefix: prefix.into(), errors: Vec::new() }
-    }
-
     /// Whether `field` (without the prefix) already has an error: a check that derives from
     /// it would only repeat the same fault in other words.
     pub fn failed(&self, field: &str) -> bool {

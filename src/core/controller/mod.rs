@@ -322,11 +322,6 @@ impl ControllerCore {
         self.stream.last
     }
 
-    /// The send stamp (plant's unix ns) of the last accepted sample.
-    pub fn last_sample_sent_unix_ns(&self) -> u64 {
-        self.stream.last_sent_unix_ns
-    }
-
     /// When the last accepted sample left the plant, on the monotonic clock, at `now_ns`
     /// (`now_unix_ns` read with it): its send stamp less its age on our wall clock while that
     /// age agrees with the receipt's (the bounds of the input timing's check); None when it
