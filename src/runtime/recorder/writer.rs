@@ -63,11 +63,41 @@ struct OpenFile {
     enc: recording::Encoder,
 }
 
+/// The file being written, or none: before the first, after a failure (until the next file
+/// starts), after the close.
+enum Out {
+    Closed,
+    Open(OpenFile),
+}
+
+impl Out {
+    /// The open file. None is open only while recording is stopped, and nothing writes then:
+    /// a write that finds none is an error of the recording, not a panic of its thread.
+    fn file(&mut self) -> std::io::Result<&mut OpenFile> {
+        match self {
+            Out::Open(f) => Ok(f),
+            Out::Closed => Err(std::io::Error::other("no recording file is open")),
+        }
+    }
+
+    fn is_open(&self) -> bool {
+        matches!(self, Out::Open(_))
+    }
+
+    /// The open file, if any; closed after.
+    fn take(&mut self) -> Option<OpenFile> {
+        match std::mem::replace(self, Out::Closed) {
+            Out::Open(f) => Some(f),
+            Out::Closed => None,
+        }
+    }
+}
+
 /// The writer: drains the queue into files. Runs on a thread of its own.
 struct Writer {
     setup: WriterSetup,
     index: u32,
-    file: Option<OpenFile>,
+    out: Out,
     report: WriterReport,
     next_seq: u64,
     config: serde_json::Value,
@@ -85,8 +115,11 @@ impl Writer {
         let f = std::fs::OpenOptions::new().write(true).create_new(true).open(&path)?;
         let mut out = BufWriter::with_capacity(1 << 16, f);
         out.write_all(&recording::preamble())?;
-        self.file =
-            Some(OpenFile { out, bytes: FILE_PREAMBLE_LEN, enc: recording::Encoder::default() });
+        self.out = Out::Open(OpenFile {
+            out,
+            bytes: FILE_PREAMBLE_LEN,
+            enc: recording::Encoder::default(),
+        });
         self.report.files_started += 1;
         if self.report.first_file.is_none() {
             self.report.first_file = Some(path);
@@ -108,9 +141,7 @@ impl Writer {
         self.frame(&p)?;
         // The header on disk at once: a daemon that fails right after start leaves a file
         // that says what it was, not an empty one.
-        if let Some(f) = self.file.as_mut() {
-            f.out.flush()?;
-        }
+        self.out.file()?.out.flush()?;
         self.prune()
     }
 
@@ -132,7 +163,7 @@ impl Writer {
     }
 
     fn frame(&mut self, payload: &[u8]) -> std::io::Result<()> {
-        let f = self.file.as_mut().expect("a file is open");
+        let f = self.out.file()?;
         self.framed.clear();
         recording::frame(payload, &mut self.framed);
         f.out.write_all(&self.framed)?;
@@ -151,11 +182,12 @@ impl Writer {
     }
 
     fn close(&mut self, continued: bool) -> std::io::Result<()> {
-        if self.file.is_some() {
+        if self.out.is_open() {
             let mut p = Vec::new();
             recording::end_payload(continued, &mut p);
             self.frame(&p)?;
-            let mut f = self.file.take().expect("open");
+        }
+        if let Some(mut f) = self.out.take() {
             f.out.flush()?;
             f.out.get_ref().sync_data()?;
         }
@@ -182,7 +214,7 @@ impl Writer {
             "recording stopped: events are lost (and counted) until it can write again, then \
              it goes on in a new file"
         );
-        self.file = None;
+        self.out = Out::Closed;
     }
 
     /// `ev` taken from the queue while recording is stopped: counted as lost. A change's
@@ -214,12 +246,12 @@ impl Writer {
             if lost > 0 {
                 self.lost(lost)?;
             }
-            self.file.as_mut().expect("open").out.flush()
+            self.out.file()?.out.flush()
         });
         match r {
             Ok(()) => Ok(path),
             Err(e) => {
-                if let Some(f) = self.file.take() {
+                if let Some(f) = self.out.take() {
                     // Not flushed again on drop: the file goes anyway.
                     drop(f.out.into_parts());
                 }
@@ -236,7 +268,7 @@ impl Writer {
         reconfigs: &std::sync::mpsc::Receiver<serde_json::Value>,
     ) -> std::io::Result<()> {
         let gap = self.take_gap(ev);
-        if gap > 0 && self.file.is_some() {
+        if gap > 0 && self.out.is_open() {
             self.lost(gap)?;
         }
         let reconfig = if ev.kind == EventKind::Reconfig {
@@ -255,13 +287,13 @@ impl Writer {
         let max = self.setup.spec.max_file_bytes;
         // Encode with the current file's deltas; if it would not fit, start the next file
         // and encode again with its fresh state.
-        self.file.as_mut().expect("open").enc.event(ev, reconfig.as_ref(), &mut p);
-        if self.file.as_ref().expect("open").bytes + FRAME_LEN + p.len() as u64 + 10 > max {
+        self.out.file()?.enc.event(ev, reconfig.as_ref(), &mut p);
+        if self.out.file()?.bytes + FRAME_LEN + p.len() as u64 + 10 > max {
             self.close(true)?;
             self.index += 1;
             self.open(ev.seq)?;
             p.clear();
-            self.file.as_mut().expect("open").enc.event(ev, reconfig.as_ref(), &mut p);
+            self.out.file()?.enc.event(ev, reconfig.as_ref(), &mut p);
         }
         let r = self.frame(&p);
         self.payload = p;
@@ -295,7 +327,7 @@ pub fn spawn_writer_counted(
     let mut w = Writer {
         setup,
         index: 0,
-        file: None,
+        out: Out::Closed,
         report: WriterReport::default(),
         next_seq: 0,
         config,
@@ -328,7 +360,7 @@ pub fn spawn_writer_counted(
                 }
             }
             if any && failed.is_none() {
-                if let Some(f) = w.file.as_mut() {
+                if let Out::Open(f) = &mut w.out {
                     if let Err(e) = f.out.flush() {
                         w.fail(&e);
                         failed = Some(Instant::now());
