@@ -1,0 +1,304 @@
+//! The server: bind the socket, accept, check each peer, and read a connection's lines.
+
+use std::os::unix::fs::{FileTypeExt, PermissionsExt};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt};
+
+use super::access::{Access, Peer, authorize, groups_of};
+use super::commands::{Shared, handle};
+use super::spec::ControlSocketSpec;
+use super::wire::{ErrorKind, MAX_REQUEST_BYTES, Reply};
+
+/// A bound control socket, not yet served.
+#[derive(Debug)]
+pub struct Bound {
+    listener: std::os::unix::net::UnixListener,
+    /// Its path.
+    pub path: PathBuf,
+    /// Who may use it.
+    pub access: Access,
+    /// Its file mode.
+    pub mode: u32,
+}
+
+/// Bind the socket at `path` for `spec`: a stale socket file (nothing listening) is
+/// replaced, a live one is an error; mode 0660 with the group, else 0600.
+pub fn bind(spec: &ControlSocketSpec, path: &Path) -> Result<Bound> {
+    let access = Access::of_this_process(spec.group.as_deref())?;
+    let shown = path.display();
+    if let Ok(meta) = std::fs::symlink_metadata(path) {
+        if !meta.file_type().is_socket() {
+            bail!("control_socket.path {shown}: exists and is not a socket");
+        }
+        match std::os::unix::net::UnixStream::connect(path) {
+            Ok(_) => bail!("control_socket.path {shown}: another process serves it already"),
+            Err(_) => std::fs::remove_file(path)
+                .with_context(|| format!("control_socket.path {shown}: cannot remove"))?,
+        }
+    }
+    let listener = std::os::unix::net::UnixListener::bind(path)
+        .with_context(|| format!("control_socket.path {shown}: cannot bind"))?;
+    listener.set_nonblocking(true)?;
+    let mode = if access.group.is_some() { 0o660 } else { 0o600 };
+    if let Some((name, gid)) = &access.group {
+        // The file takes the daemon's group: under the shipped units (`Group=` in a drop-in)
+        // that is the one, and chown(2) is refused there anyway (SystemCallFilter=~@privileged).
+        use std::os::unix::fs::MetadataExt;
+        let has = std::fs::metadata(path).map(|m| m.gid()).ok();
+        if has != Some(*gid) {
+            std::os::unix::fs::chown(path, None, Some(*gid)).with_context(|| {
+                format!(
+                    "control_socket.group {name}: cannot give {shown} to the group: the daemon \
+                     must run with it as its group (Group={name} in its unit; \
+                     docs/OPERATING.md)"
+                )
+            })?;
+        }
+    }
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
+        .with_context(|| format!("control_socket.path {shown}: cannot set its mode"))?;
+    Ok(Bound { listener, path: path.to_path_buf(), access, mode })
+}
+/// Refused peers are said at warning at most once per this long, the line counting those
+/// refused since the last.
+pub const REFUSAL_LOG_EVERY: Duration = Duration::from_secs(10);
+
+/// Refused peers whose request is taken (briefly) before the reason goes back, at once; the
+/// rest get the reason without it.
+const REFUSAL_TASKS: usize = 4;
+
+/// Serve `bound` until the task is dropped: each connection on a task of its own, at most
+/// `max_connections` at once. A peer that may not use the socket is refused before it takes
+/// one of them (issue 34: a flood of refused peers, each held about 1 s, left root 0 of 101
+/// requests), and said at warning at most once per [`REFUSAL_LOG_EVERY`].
+pub async fn serve(bound: Bound, shared: Arc<Shared>, max_connections: usize) {
+    let listener = match tokio::net::UnixListener::from_std(bound.listener) {
+        Ok(l) => l,
+        Err(e) => {
+            tracing::error!(error = %e, "control socket: cannot serve");
+            return;
+        }
+    };
+    let slots = Arc::new(tokio::sync::Semaphore::new(max_connections));
+    let refusing = Arc::new(tokio::sync::Semaphore::new(REFUSAL_TASKS));
+    let mut said = RefusalLog::default();
+    loop {
+        let stream = match listener.accept().await {
+            Ok((s, _)) => s,
+            Err(e) => {
+                // EMFILE and the like: wait instead of spinning on the error.
+                tracing::warn!(error = %e, "control socket: accept failed");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                continue;
+            }
+        };
+        let peer = match stream.peer_cred() {
+            Ok(c) => Peer { uid: c.uid(), gid: c.gid(), pid: c.pid().map_or(0, |p| p as u32) },
+            Err(e) => {
+                tracing::warn!(error = %e, "control socket: no peer credentials; connection closed");
+                continue;
+            }
+        };
+        let role = match authorize(&peer, &shared.access, groups_of) {
+            Ok(role) => role,
+            Err(reason) => {
+                shared.refused.fetch_add(1, Ordering::Relaxed);
+                said.refused(&peer, &reason, crate::runtime::os::monotonic_now_ns());
+                let reply = Reply::error(None, ErrorKind::Access, reason).line();
+                match refusing.clone().try_acquire_owned() {
+                    Ok(permit) => {
+                        let idle = shared.idle;
+                        tokio::spawn(async move {
+                            refuse(stream, reply, idle).await;
+                            drop(permit);
+                        });
+                    }
+                    // A flood: the reason without taking the request first (never a wait).
+                    Err(_) => drop(stream.try_write(reply.as_bytes())),
+                }
+                continue;
+            }
+        };
+        match slots.clone().try_acquire_owned() {
+            Ok(permit) => {
+                let shared = shared.clone();
+                tokio::spawn(async move {
+                    connection(stream, peer, role, &shared).await;
+                    drop(permit);
+                });
+            }
+            Err(_) => {
+                let r = Reply::error(
+                    None,
+                    ErrorKind::Busy,
+                    format!(
+                        "too many connections ({max_connections}, \
+                         control_socket.max_connections); try again"
+                    ),
+                );
+                // Said without waiting (a fresh socket's buffer has room for a line): a
+                // client that does not read it loses it, and nothing is held for it.
+                let _ = stream.try_write(r.line().as_bytes());
+            }
+        }
+    }
+}
+
+/// The rate limit of the refused peers' warning: the first at once, then at most one line per
+/// [`REFUSAL_LOG_EVERY`], counting the refusals since the line before.
+#[derive(Debug, Default)]
+struct RefusalLog {
+    /// Monotonic time of the last line, ns.
+    last_ns: Option<u64>,
+    /// Refused since it, not said.
+    unsaid: u64,
+}
+
+impl RefusalLog {
+    fn refused(&mut self, peer: &Peer, reason: &str, now_ns: u64) {
+        let every = REFUSAL_LOG_EVERY.as_nanos() as u64;
+        if self.last_ns.is_some_and(|t| now_ns.saturating_sub(t) < every) {
+            self.unsaid += 1;
+            return;
+        }
+        let more = std::mem::take(&mut self.unsaid);
+        self.last_ns = Some(now_ns);
+        let since = if more > 0 {
+            format!(" ({more} more refused since the last line, not each said)")
+        } else {
+            String::new()
+        };
+        tracing::warn!(
+            operator_refused = "access",
+            peer_uid = peer.uid,
+            peer_gid = peer.gid,
+            peer_pid = peer.pid,
+            refused_unsaid = more,
+            "control socket: {reason}{since}"
+        );
+    }
+}
+
+/// Take a refused peer's request (briefly, without a slot) before the reason goes back, so
+/// that a client still writing it reads the reason instead of a broken pipe.
+async fn refuse(stream: tokio::net::UnixStream, reply: String, idle: Duration) {
+    let (r, mut w) = stream.into_split();
+    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
+    let _ = tokio::time::timeout(
+        Duration::from_millis(200),
+        read_line_capped(&mut reader, MAX_REQUEST_BYTES),
+    )
+    .await;
+    let _ = tokio::time::timeout(idle, w.write_all(reply.as_bytes())).await;
+}
+
+enum Line {
+    Text(Vec<u8>),
+    TooLong,
+}
+
+/// One line of at most `max` bytes (without its newline); None at the end of the stream.
+async fn read_line_capped<R: tokio::io::AsyncBufRead + Unpin>(
+    r: &mut R,
+    max: usize,
+) -> std::io::Result<Option<Line>> {
+    let mut acc = Vec::new();
+    loop {
+        let buf = r.fill_buf().await?;
+        if buf.is_empty() {
+            return Ok((!acc.is_empty()).then_some(Line::Text(acc)));
+        }
+        if let Some(i) = buf.iter().position(|&b| b == b'\n') {
+            if acc.len() + i > max {
+                return Ok(Some(Line::TooLong));
+            }
+            acc.extend_from_slice(&buf[..i]);
+            r.consume(i + 1);
+            return Ok(Some(Line::Text(acc)));
+        }
+        let n = buf.len();
+        if acc.len() + n > max {
+            return Ok(Some(Line::TooLong));
+        }
+        acc.extend_from_slice(buf);
+        r.consume(n);
+    }
+}
+
+async fn connection(stream: tokio::net::UnixStream, peer: Peer, role: String, shared: &Shared) {
+    let (r, mut w) = stream.into_split();
+    let idle = shared.idle;
+    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
+    loop {
+        let line = match tokio::time::timeout(
+            idle,
+            read_line_capped(&mut reader, MAX_REQUEST_BYTES),
+        )
+        .await
+        {
+            Err(_) | Ok(Err(_)) | Ok(Ok(None)) => return,
+            Ok(Ok(Some(Line::TooLong))) => {
+                tracing::warn!(
+                    operator_refused = "oversize",
+                    peer_uid = peer.uid,
+                    peer_pid = peer.pid,
+                    "control socket: a request longer than {MAX_REQUEST_BYTES} bytes; \
+                     connection closed"
+                );
+                let msg = format!(
+                    "request longer than {MAX_REQUEST_BYTES} bytes: nothing changed, \
+                     connection closed"
+                );
+                let _ = send(&mut w, Reply::error(None, ErrorKind::Oversize, msg), idle).await;
+                return;
+            }
+            Ok(Ok(Some(Line::Text(t)))) => t,
+        };
+        if line.iter().all(u8::is_ascii_whitespace) {
+            continue;
+        }
+        let reply = handle(&line, &peer, &role, shared).await;
+        if !send(&mut w, reply, idle).await {
+            return;
+        }
+    }
+}
+
+/// Write `reply`; false when it could not be written within `limit` (the connection is then
+/// closed: a client that does not read is not waited for).
+async fn send(w: &mut tokio::net::unix::OwnedWriteHalf, reply: Reply, limit: Duration) -> bool {
+    let line = reply.line();
+    matches!(tokio::time::timeout(limit, w.write_all(line.as_bytes())).await, Ok(Ok(())))
+}
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_line_is_capped_and_an_oversize_one_is_told_apart() {
+        let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        rt.block_on(async {
+            let mut ok = tokio::io::BufReader::new(&b"abc\n{\"x\":1}\nlast"[..]);
+            let mut lines = Vec::new();
+            while let Some(l) = read_line_capped(&mut ok, 8).await.unwrap() {
+                match l {
+                    Line::Text(t) => lines.push(String::from_utf8(t).unwrap()),
+                    Line::TooLong => panic!("too long"),
+                }
+            }
+            assert_eq!(lines, ["abc", "{\"x\":1}", "last"]);
+            let long = [b'a'; 100];
+            let mut r = tokio::io::BufReader::with_capacity(16, &long[..]);
+            assert!(matches!(read_line_capped(&mut r, 64).await.unwrap(), Some(Line::TooLong)));
+            let mut exact = [b'b'; 65];
+            exact[64] = b'\n';
+            let mut r = tokio::io::BufReader::with_capacity(16, &exact[..]);
+            assert!(matches!(read_line_capped(&mut r, 64).await.unwrap(), Some(Line::Text(t)) if t.len() == 64));
+        });
+    }
+}
