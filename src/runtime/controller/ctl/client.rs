@@ -161,7 +161,7 @@ pub fn run_client(path: &Path, req: WireRequest, json: bool, watch: Option<f64>)
                 if json {
                     println!("{}", serde_json::to_string(&r).unwrap_or_default());
                 } else if let Some(s) = &r.status {
-                    print!("{}", crate::runtime::controller::operator::status_screen(s));
+                    print!("{}", super::screen::status_screen(s));
                 } else if r.ok {
                     println!("{}", r.message.as_deref().unwrap_or("ok"));
                 }

@@ -21,10 +21,12 @@
 //! - [`server`]: binding the socket, accepting, and reading the lines of a connection.
 //! - [`commands`]: a request's way to the loop and its confirmation.
 //! - [`client`]: `cstrctl ctl`'s end.
+//! - [`screen`]: `cstrctl ctl status` for a person.
 
 pub mod access;
 pub mod client;
 pub mod commands;
+pub mod screen;
 pub mod server;
 pub mod spec;
 pub mod wire;
