@@ -7,7 +7,9 @@ use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
-use tokio::io::{AsyncBufReadExt, AsyncWriteExt};
+use futures_util::StreamExt;
+use tokio::io::AsyncWriteExt;
+use tokio_util::codec::{AnyDelimiterCodec, AnyDelimiterCodecError, FramedRead};
 
 use super::access::{Access, Peer, authorize, groups_of};
 use super::commands::{Shared, handle};
@@ -188,61 +190,26 @@ impl RefusalLog {
 /// that a client still writing it reads the reason instead of a broken pipe.
 async fn refuse(stream: tokio::net::UnixStream, reply: String, idle: Duration) {
     let (r, mut w) = stream.into_split();
-    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
-    let _ = tokio::time::timeout(
-        Duration::from_millis(200),
-        read_line_capped(&mut reader, MAX_REQUEST_BYTES),
-    )
-    .await;
+    let mut lines = request_lines(r, MAX_REQUEST_BYTES);
+    let _ = tokio::time::timeout(Duration::from_millis(200), lines.next()).await;
     let _ = tokio::time::timeout(idle, w.write_all(reply.as_bytes())).await;
 }
 
-enum Line {
-    Text(Vec<u8>),
-    TooLong,
-}
-
-/// One line of at most `max` bytes (without its newline); None at the end of the stream.
-async fn read_line_capped<R: tokio::io::AsyncBufRead + Unpin>(
-    r: &mut R,
-    max: usize,
-) -> std::io::Result<Option<Line>> {
-    let mut acc = Vec::new();
-    loop {
-        let buf = r.fill_buf().await?;
-        if buf.is_empty() {
-            return Ok((!acc.is_empty()).then_some(Line::Text(acc)));
-        }
-        if let Some(i) = buf.iter().position(|&b| b == b'\n') {
-            if acc.len() + i > max {
-                return Ok(Some(Line::TooLong));
-            }
-            acc.extend_from_slice(&buf[..i]);
-            r.consume(i + 1);
-            return Ok(Some(Line::Text(acc)));
-        }
-        let n = buf.len();
-        if acc.len() + n > max {
-            return Ok(Some(Line::TooLong));
-        }
-        acc.extend_from_slice(buf);
-        r.consume(n);
-    }
+/// A connection's request lines, each at most `max` bytes without its newline; the last one
+/// may lack its newline. Split as bytes, not text (`LinesCodec` would end the stream at a
+/// line that is not UTF-8): such a line is a malformed request, answered like any other.
+fn request_lines<R: tokio::io::AsyncRead>(r: R, max: usize) -> FramedRead<R, AnyDelimiterCodec> {
+    FramedRead::new(r, AnyDelimiterCodec::new_with_max_length(b"\n".to_vec(), b"\n".to_vec(), max))
 }
 
 async fn connection(stream: tokio::net::UnixStream, peer: Peer, role: String, shared: &Shared) {
     let (r, mut w) = stream.into_split();
     let idle = shared.idle;
-    let mut reader = tokio::io::BufReader::with_capacity(MAX_REQUEST_BYTES + 1, r);
+    let mut lines = request_lines(r, MAX_REQUEST_BYTES);
     loop {
-        let line = match tokio::time::timeout(
-            idle,
-            read_line_capped(&mut reader, MAX_REQUEST_BYTES),
-        )
-        .await
-        {
-            Err(_) | Ok(Err(_)) | Ok(Ok(None)) => return,
-            Ok(Ok(Some(Line::TooLong))) => {
+        let line = match tokio::time::timeout(idle, lines.next()).await {
+            Err(_) | Ok(None) | Ok(Some(Err(AnyDelimiterCodecError::Io(_)))) => return,
+            Ok(Some(Err(AnyDelimiterCodecError::MaxChunkLengthExceeded))) => {
                 tracing::warn!(
                     operator_refused = "oversize",
                     peer_uid = peer.uid,
@@ -257,7 +224,7 @@ async fn connection(stream: tokio::net::UnixStream, peer: Peer, role: String, sh
                 let _ = send(&mut w, Reply::error(None, ErrorKind::Oversize, msg), idle).await;
                 return;
             }
-            Ok(Ok(Some(Line::Text(t)))) => t,
+            Ok(Some(Ok(t))) => t,
         };
         if line.iter().all(u8::is_ascii_whitespace) {
             continue;
@@ -275,30 +242,36 @@ async fn send(w: &mut tokio::net::unix::OwnedWriteHalf, reply: Reply, limit: Dur
     let line = reply.line();
     matches!(tokio::time::timeout(limit, w.write_all(line.as_bytes())).await, Ok(Ok(())))
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// Every line up to `max` bytes, the last without its newline; bytes that are not UTF-8
+    /// pass as they are (the request's parse says they are malformed); one byte more is an
+    /// error, also before its newline arrives.
     #[test]
     fn a_line_is_capped_and_an_oversize_one_is_told_apart() {
         let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
         rt.block_on(async {
-            let mut ok = tokio::io::BufReader::new(&b"abc\n{\"x\":1}\nlast"[..]);
+            let mut ok = request_lines(&b"abc\n\xff\n{\"x\":1}\nlast"[..], 8);
             let mut lines = Vec::new();
-            while let Some(l) = read_line_capped(&mut ok, 8).await.unwrap() {
-                match l {
-                    Line::Text(t) => lines.push(String::from_utf8(t).unwrap()),
-                    Line::TooLong => panic!("too long"),
-                }
+            while let Some(l) = ok.next().await {
+                lines.push(l.expect("not too long").to_vec());
             }
-            assert_eq!(lines, ["abc", "{\"x\":1}", "last"]);
+            assert_eq!(lines, [&b"abc"[..], b"\xff", b"{\"x\":1}", b"last"]);
+            let too_long = |r: Option<Result<bytes::Bytes, AnyDelimiterCodecError>>| {
+                matches!(r, Some(Err(AnyDelimiterCodecError::MaxChunkLengthExceeded)))
+            };
             let long = [b'a'; 100];
-            let mut r = tokio::io::BufReader::with_capacity(16, &long[..]);
-            assert!(matches!(read_line_capped(&mut r, 64).await.unwrap(), Some(Line::TooLong)));
-            let mut exact = [b'b'; 65];
+            assert!(too_long(request_lines(&long[..], 64).next().await));
+            let mut exact = [b'b'; 66];
             exact[64] = b'\n';
-            let mut r = tokio::io::BufReader::with_capacity(16, &exact[..]);
-            assert!(matches!(read_line_capped(&mut r, 64).await.unwrap(), Some(Line::Text(t)) if t.len() == 64));
+            let mut r = request_lines(&exact[..], 64);
+            assert!(matches!(r.next().await, Some(Ok(t)) if t.len() == 64));
+            let mut over = [b'c'; 66];
+            over[65] = b'\n';
+            assert!(too_long(request_lines(&over[..], 64).next().await));
         });
     }
 }
