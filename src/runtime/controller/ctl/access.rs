@@ -1,7 +1,10 @@
 //! Who may use the control socket: the peer's credentials (SO_PEERCRED) against root, the
 //! service's own user and `control_socket.group`.
 
+use std::ffi::CString;
+
 use anyhow::{Result, anyhow, bail};
+use nix::unistd::{Gid, Group, Uid, User, getgrouplist};
 
 /// The connecting process, from SO_PEERCRED (in this process's user namespace).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -49,8 +52,7 @@ impl Access {
             .ok()
             .and_then(|s| s.trim().parse().ok())
             .unwrap_or(65534);
-        // SAFETY: geteuid has no preconditions.
-        let own_uid = unsafe { libc::geteuid() };
+        let own_uid = nix::unistd::geteuid().as_raw();
         Ok(Access { own_uid, group, namespaced, overflow_uid })
     }
 }
@@ -93,48 +95,31 @@ pub fn authorize(
 }
 
 fn gid_of(name: &str) -> Result<Option<u32>> {
-    let c = std::ffi::CString::new(name).map_err(|_| anyhow!("group name {name:?}"))?;
-    let mut buf = vec![0 as libc::c_char; 16 * 1024];
-    // SAFETY: all-zero is a valid `group` (pointers null), filled in by getgrnam_r.
-    let mut grp: libc::group = unsafe { std::mem::zeroed() };
-    let mut out: *mut libc::group = std::ptr::null_mut();
-    // SAFETY: every pointer is valid for the call; buf's length is passed.
-    let rc =
-        unsafe { libc::getgrnam_r(c.as_ptr(), &mut grp, buf.as_mut_ptr(), buf.len(), &mut out) };
-    if rc != 0 {
-        bail!("control_socket.group {name:?}: {}", std::io::Error::from_raw_os_error(rc));
+    // nix reads a name with a NUL as no group; the config's check refuses one before this.
+    if name.contains('\0') {
+        bail!("group name {name:?}");
     }
-    Ok((!out.is_null()).then_some(grp.gr_gid))
+    match Group::from_name(name) {
+        Ok(g) => Ok(g.map(|g| g.gid.as_raw())),
+        Err(e) => bail!("control_socket.group {name:?}: {}", std::io::Error::from(e)),
+    }
 }
 
 /// The supplementary groups of `uid` (primary `gid`) in the group database; empty when the
 /// uid has no name.
 pub fn groups_of(uid: u32, gid: u32) -> Vec<u32> {
-    let mut buf = vec![0 as libc::c_char; 16 * 1024];
-    // SAFETY: all-zero is a valid `passwd`, filled in by getpwuid_r.
-    let mut pw: libc::passwd = unsafe { std::mem::zeroed() };
-    let mut out: *mut libc::passwd = std::ptr::null_mut();
-    // SAFETY: every pointer is valid for the call; buf's length is passed.
-    let rc = unsafe { libc::getpwuid_r(uid, &mut pw, buf.as_mut_ptr(), buf.len(), &mut out) };
-    if rc != 0 || out.is_null() {
+    let Ok(Some(user)) = User::from_uid(Uid::from_raw(uid)) else {
         return Vec::new();
-    }
-    let mut n: libc::c_int = 64;
-    loop {
-        let mut groups = vec![0 as libc::gid_t; n as usize];
-        let want = n;
-        // SAFETY: pw_name is the NUL-terminated name getpwuid_r wrote into buf; groups has
-        // room for n entries.
-        let rc = unsafe { libc::getgrouplist(pw.pw_name, gid, groups.as_mut_ptr(), &mut n) };
-        if rc >= 0 {
-            groups.truncate(n as usize);
-            return groups;
-        }
-        if n <= want || n > 65536 {
-            return Vec::new();
-        }
+    };
+    let Ok(name) = CString::new(user.name) else {
+        return Vec::new();
+    };
+    match getgrouplist(&name, Gid::from_raw(gid)) {
+        Ok(groups) => groups.into_iter().map(Gid::as_raw).collect(),
+        Err(_) => Vec::new(),
     }
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -172,5 +157,16 @@ mod tests {
         assert!(authorize(&peer(65534, 65534), &a, none).is_err());
         let ns = access(Some(50), true);
         assert!(authorize(&peer(65534, 65534), &ns, none).unwrap().contains("permissions"));
+    }
+
+    /// Against this machine's group database: every Linux system has root's group, 0.
+    #[test]
+    fn groups_are_looked_up_in_the_systems_database() {
+        assert_eq!(gid_of("root").unwrap(), Some(0));
+        assert_eq!(gid_of("cstrctl-no-such-group").unwrap(), None);
+        assert_eq!(gid_of("a\0b").unwrap_err().to_string(), "group name \"a\\0b\"");
+        assert!(groups_of(0, 0).contains(&0));
+        // A uid without a name has no supplementary groups.
+        assert!(groups_of(4_000_000_000, 4_000_000_000).is_empty());
     }
 }
