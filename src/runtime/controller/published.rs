@@ -112,19 +112,19 @@ pub struct RestartInfo {
 
 /// The run's fixed facts a status shows.
 #[derive(Debug, Clone)]
-pub(super) struct Info {
-    pub(super) control_mode: &'static str,
-    pub(super) params: Vec<String>,
-    pub(super) recorder_enabled: bool,
-    pub(super) recorder_dir: String,
+struct Info {
+    control_mode: &'static str,
+    params: Vec<String>,
+    recorder_enabled: bool,
+    recorder_dir: String,
     /// The configured set point (until the loop reports one).
-    pub(super) setpoint: SetpointStatus,
+    setpoint: SetpointStatus,
     /// The point of no return (a reload of the lower bound of U moves it), and the trip's U
     /// (dimensionless, fixed for the run): the time to act.
-    pub(super) separatrix: Arc<Mutex<Option<crate::core::model::ignition::Separatrix>>>,
-    pub(super) trip_u: f64,
+    separatrix: Arc<Mutex<Option<crate::core::model::ignition::Separatrix>>>,
+    trip_u: f64,
     /// What the start restored.
-    pub(super) restart: RestartInfo,
+    restart: RestartInfo,
 }
 
 /// What a status is made of besides the board: the model and the run's fixed facts. The
@@ -132,8 +132,8 @@ pub(super) struct Info {
 /// with it, so the two cannot differ.
 #[derive(Debug, Clone)]
 pub(crate) struct StatusSource {
-    pub(super) model: Cstr,
-    pub(super) info: Info,
+    model: Cstr,
+    info: Info,
 }
 
 impl StatusSource {
@@ -174,13 +174,18 @@ impl StatusSource {
             setup.core_settings(None).separatrix;
     }
 
+    /// The model a status's figures are in (and a command is validated against).
+    pub(crate) fn model(&self) -> &Cstr {
+        &self.model
+    }
+
     /// The configured set point, K (until the loop reports one).
     pub(crate) fn setpoint_k(&self) -> f64 {
         self.info.setpoint.current_k
     }
 }
 
-pub(super) fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
+fn status_report(b: &Board, model: &Cstr, info: &Info) -> StatusReport {
     let snap = b.snapshot;
     let view = snap.and_then(|s| operator_view(&s));
     // The record is newer than the snapshot (one per tick, drained every 20 ms).

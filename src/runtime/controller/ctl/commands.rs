@@ -5,15 +5,12 @@ use std::sync::Mutex;
 use std::sync::atomic::AtomicU64;
 use std::time::Duration;
 
-use crate::core::model::cstr::Cstr;
 use crate::core::operator::{self, OperatorCommand, OperatorLimits};
 
 use super::access::{Access, Peer};
 use super::wire::{ErrorKind, Reply, StatusReport, WireRequest, parse};
 use crate::runtime::controller::config::ControllerSetup;
-use crate::runtime::controller::published::{
-    Board, Info, RestartInfo, StatusSource, operator_view, status_report,
-};
+use crate::runtime::controller::published::{Board, RestartInfo, StatusSource, operator_view};
 
 /// How long a command's reply waits for the loop to show it in force.
 pub const APPLY_WAIT: Duration = Duration::from_secs(2);
@@ -24,7 +21,8 @@ pub fn operator_limits(setup: &ControllerSetup) -> OperatorLimits {
 /// What every connection shares.
 #[derive(Debug)]
 pub struct Shared {
-    model: Cstr,
+    /// The model and the run's facts a status shows (as the trend page's).
+    status: StatusSource,
     limits: Mutex<OperatorLimits>,
     /// The loop's queue of operator commands, and the last id given (ids follow the queue's
     /// order, so both sit under one lock).
@@ -32,7 +30,6 @@ pub struct Shared {
     board: tokio::sync::watch::Receiver<Board>,
     pub(super) access: Access,
     pub(super) idle: Duration,
-    info: Info,
     pub(super) refused: AtomicU64,
     /// At most one `reset-filter` a minute (`core::operator::ResetGate`).
     resets: Mutex<operator::ResetGate>,
@@ -49,15 +46,13 @@ impl Shared {
         access: Access,
     ) -> Shared {
         let cfg = setup.config();
-        let StatusSource { model, info } = StatusSource::new(setup, restart);
         Shared {
-            model,
+            status: StatusSource::new(setup, restart),
             limits: Mutex::new(operator_limits(setup)),
             commands: Mutex::new((commands, 0)),
             board,
             access,
             idle: Duration::from_secs_f64(cfg.control_socket.idle_timeout_s),
-            info,
             refused: AtomicU64::new(0),
             resets: Mutex::new(operator::ResetGate::default()),
         }
@@ -67,12 +62,11 @@ impl Shared {
     /// return of its lower bound.
     pub fn set_limits(&self, setup: &ControllerSetup) {
         *self.limits.lock().unwrap_or_else(|e| e.into_inner()) = operator_limits(setup);
-        *self.info.separatrix.lock().unwrap_or_else(|e| e.into_inner()) =
-            setup.core_settings(None).separatrix;
+        self.status.reloaded(setup);
     }
 
     fn status(&self, b: &Board) -> StatusReport {
-        status_report(b, &self.model, &self.info)
+        self.status.report(b)
     }
 }
 
@@ -119,11 +113,12 @@ pub(super) async fn handle(line: &[u8], peer: &Peer, role: &str, shared: &Shared
         let id = q.1 + 1;
         let now_ns = crate::runtime::os::monotonic_now_ns();
         let mut resets = shared.resets.lock().unwrap_or_else(|e| e.into_inner());
-        let checked =
-            operator::validate(req, &shared.model, &limits, id).and_then(|cmd| match cmd.action {
+        let checked = operator::validate(req, shared.status.model(), &limits, id).and_then(|cmd| {
+            match cmd.action {
                 operator::Action::ResetFilter => resets.check(now_ns).map(|()| cmd),
                 _ => Ok(cmd),
-            });
+            }
+        });
         match checked {
             Err(refusal) => Err((ErrorKind::Refused, refusal.to_string())),
             Ok(cmd) => match q.0.push(cmd) {
