@@ -8,7 +8,7 @@ use std::time::Duration;
 use crate::core::operator::{self, OperatorCommand, OperatorLimits};
 
 use super::access::{Access, Peer};
-use super::wire::{ErrorKind, Reply, StatusReport, WireRequest, parse};
+use super::wire::{ErrorKind, Reply, StatusReport, WireRequest};
 use crate::runtime::controller::config::ControllerSetup;
 use crate::runtime::controller::published::{Board, RestartInfo, StatusSource, operator_view};
 
@@ -70,168 +70,178 @@ impl Shared {
     }
 }
 
-pub(super) async fn handle(line: &[u8], peer: &Peer, role: &str, shared: &Shared) -> Reply {
-    let wire = match parse(line) {
-        Ok(w) => w,
-        Err(e) => {
-            // serde's message quotes the request: the peer's text, escaped and cut.
-            let quoted = crate::core::config::echo(&e);
-            tracing::warn!(
-                operator_refused = "malformed",
-                peer_uid = peer.uid,
-                peer_pid = peer.pid,
-                error = %crate::runtime::human::escape(&quoted),
-                "control socket: malformed request"
-            );
-            return Reply::error(
-                None,
-                ErrorKind::Malformed,
-                format!(
-                    "malformed request ({e}): nothing changed; one JSON object per line, e.g. \
-                     {{\"cmd\":\"setpoint\",\"temperature_k\":450}}"
-                ),
-            );
+/// Who sent a request, for its audit line in the journal. The control socket's peer for now;
+/// another way in (an OPC UA session) is another variant with its own fields.
+#[derive(Debug, Clone, Copy)]
+pub enum Who<'a> {
+    /// A peer of the control socket, and the role [`super::authorize`] gave it.
+    Socket {
+        /// Its credentials.
+        peer: &'a Peer,
+        /// Its role.
+        role: &'a str,
+    },
+}
+
+impl Who<'_> {
+    /// Its uid, gid, pid (where it has them) and role, as the journal's `PEER_*` fields.
+    fn peer(&self) -> (Option<u32>, Option<u32>, Option<u32>, &str) {
+        match self {
+            Who::Socket { peer, role } => (Some(peer.uid), Some(peer.gid), Some(peer.pid), role),
         }
-    };
-    let name = wire.name();
-    let Some(req) = wire.to_request() else {
-        let b = *shared.board.borrow();
-        return Reply {
-            ok: true,
-            command: Some(name.into()),
-            status: Some(Box::new(shared.status(&b))),
-            ..Reply::error(None, ErrorKind::Malformed, "")
-        }
-        .clean();
-    };
-    let limits = *shared.limits.lock().unwrap_or_else(|e| e.into_inner());
-    let before_board = *shared.board.borrow();
-    let before = shared.status(&before_board);
-    // Numbered and queued under one lock, so ids follow the queue's order.
-    let queued = {
-        let mut q = shared.commands.lock().unwrap_or_else(|e| e.into_inner());
-        let id = q.1 + 1;
-        let now_ns = crate::runtime::os::monotonic_now_ns();
-        let mut resets = shared.resets.lock().unwrap_or_else(|e| e.into_inner());
-        let checked = operator::validate(req, shared.status.model(), &limits, id).and_then(|cmd| {
-            match cmd.action {
-                operator::Action::ResetFilter => resets.check(now_ns).map(|()| cmd),
-                _ => Ok(cmd),
-            }
-        });
-        match checked {
-            Err(refusal) => Err((ErrorKind::Refused, refusal.to_string())),
-            Ok(cmd) => match q.0.push(cmd) {
-                Ok(()) => {
-                    if cmd.action == operator::Action::ResetFilter {
-                        resets.admitted(now_ns);
-                    }
-                    q.1 = id;
-                    Ok(id)
-                }
-                Err(_) => Err((
-                    ErrorKind::Busy,
-                    "the loop has not taken the previous commands yet: nothing changed; try \
-                     again"
-                        .to_string(),
-                )),
-            },
-        }
-    };
-    let id = match queued {
-        Ok(id) => id,
-        Err((kind, reason)) => {
-            tracing::warn!(
-                operator_command = name,
-                operator_refused = "refused",
-                peer_uid = peer.uid,
-                peer_gid = peer.gid,
-                peer_pid = peer.pid,
-                peer_role = role,
-                "operator command {name} refused: {reason}"
-            );
-            return Reply::error(Some(name), kind, reason);
-        }
-    };
-    let mut rx = shared.board.clone();
-    let applied = tokio::time::timeout(APPLY_WAIT, async {
-        loop {
-            let b = *rx.borrow_and_update();
-            if b.snapshot.and_then(|s| operator_view(&s)).is_some_and(|v| v.last_applied_id >= id) {
-                return b;
-            }
-            if rx.changed().await.is_err() {
-                // The daemon is stopping: wait out the bound.
-                std::future::pending::<()>().await;
-            }
-        }
-    })
-    .await;
-    let before_text = change_values(&wire, &before);
-    match applied {
-        Ok(b) if b.save.enabled && b.save.error.is_some() => {
-            let after_text = change_values(&wire, &shared.status(&b));
-            let why = b.save.error.map_or_else(String::new, |k| k.to_string());
-            let msg = format!(
-                "{name} (command {id}) is in force ({before_text} → {after_text}) but the state \
-                 file could not be written ({why}): a restart now would not restore it; see the \
-                 journal and `cstrctl ctl status`"
-            );
-            tracing::error!(
-                operator_command = name,
-                command_id = id,
-                peer_uid = peer.uid,
-                peer_pid = peer.pid,
-                peer_role = role,
-                before = before_text.as_str(),
-                after = after_text.as_str(),
-                "operator command {name}: {before_text} → {after_text}, NOT SAVED ({why})"
-            );
-            Reply { id: Some(id), ..Reply::error(Some(name), ErrorKind::NotSaved, msg) }
-        }
-        Ok(b) => {
-            let after = shared.status(&b);
-            let after_text = change_values(&wire, &after);
-            tracing::info!(
-                operator_command = name,
-                command_id = id,
-                peer_uid = peer.uid,
-                peer_gid = peer.gid,
-                peer_pid = peer.pid,
-                peer_role = role,
-                before = before_text.as_str(),
-                after = after_text.as_str(),
-                "operator command {name}: {before_text} → {after_text}"
-            );
-            Reply {
+    }
+}
+
+impl Shared {
+    /// Answer `wire` from `who`: a status from the board; a command validated, numbered and
+    /// queued to the loop, then confirmed from the board (or not within [`APPLY_WAIT`]),
+    /// and logged once with its values before and after. Every way in takes this one path.
+    pub async fn submit(&self, wire: WireRequest, who: &Who<'_>) -> Reply {
+        let shared = self;
+        let name = wire.name();
+        let Some(req) = wire.to_request() else {
+            let b = *shared.board.borrow();
+            return Reply {
                 ok: true,
                 command: Some(name.into()),
-                error: None,
-                message: Some(format!("{name}: {before_text} → {after_text}")),
-                id: Some(id),
-                before: Some(before_text),
-                after: Some(after_text),
-                status: None,
+                status: Some(Box::new(shared.status(&b))),
+                ..Reply::error(None, ErrorKind::Malformed, "")
             }
-        }
-        Err(_) => {
-            let msg = format!(
-                "{name} (command {id}) was queued but the loop did not show it applied within \
-                 {} s; see `cstrctl ctl status`",
-                APPLY_WAIT.as_secs()
+            .clean();
+        };
+        let (peer_uid, peer_gid, peer_pid, role) = who.peer();
+        let limits = *shared.limits.lock().unwrap_or_else(|e| e.into_inner());
+        let before_board = *shared.board.borrow();
+        let before = shared.status(&before_board);
+        // Numbered and queued under one lock, so ids follow the queue's order.
+        let queued = {
+            let mut q = shared.commands.lock().unwrap_or_else(|e| e.into_inner());
+            let id = q.1 + 1;
+            let now_ns = crate::runtime::os::monotonic_now_ns();
+            let mut resets = shared.resets.lock().unwrap_or_else(|e| e.into_inner());
+            let checked = operator::validate(req, shared.status.model(), &limits, id).and_then(
+                |cmd| match cmd.action {
+                    operator::Action::ResetFilter => resets.check(now_ns).map(|()| cmd),
+                    _ => Ok(cmd),
+                },
             );
-            tracing::warn!(
-                operator_command = name,
-                command_id = id,
-                peer_uid = peer.uid,
-                peer_gid = peer.gid,
-                peer_pid = peer.pid,
-                peer_role = role,
-                before = before_text.as_str(),
-                "operator command {name}: queued, not confirmed by the loop within {} s",
-                APPLY_WAIT.as_secs()
-            );
-            Reply { id: Some(id), ..Reply::error(Some(name), ErrorKind::NotConfirmed, msg) }
+            match checked {
+                Err(refusal) => Err((ErrorKind::Refused, refusal.to_string())),
+                Ok(cmd) => match q.0.push(cmd) {
+                    Ok(()) => {
+                        if cmd.action == operator::Action::ResetFilter {
+                            resets.admitted(now_ns);
+                        }
+                        q.1 = id;
+                        Ok(id)
+                    }
+                    Err(_) => Err((
+                        ErrorKind::Busy,
+                        "the loop has not taken the previous commands yet: nothing changed; try \
+                         again"
+                            .to_string(),
+                    )),
+                },
+            }
+        };
+        let id = match queued {
+            Ok(id) => id,
+            Err((kind, reason)) => {
+                tracing::warn!(
+                    operator_command = name,
+                    operator_refused = "refused",
+                    peer_uid,
+                    peer_gid,
+                    peer_pid,
+                    peer_role = role,
+                    "operator command {name} refused: {reason}"
+                );
+                return Reply::error(Some(name), kind, reason);
+            }
+        };
+        let mut rx = shared.board.clone();
+        let applied = tokio::time::timeout(APPLY_WAIT, async {
+            loop {
+                let b = *rx.borrow_and_update();
+                if b.snapshot
+                    .and_then(|s| operator_view(&s))
+                    .is_some_and(|v| v.last_applied_id >= id)
+                {
+                    return b;
+                }
+                if rx.changed().await.is_err() {
+                    // The daemon is stopping: wait out the bound.
+                    std::future::pending::<()>().await;
+                }
+            }
+        })
+        .await;
+        let before_text = change_values(&wire, &before);
+        match applied {
+            Ok(b) if b.save.enabled && b.save.error.is_some() => {
+                let after_text = change_values(&wire, &shared.status(&b));
+                let why = b.save.error.map_or_else(String::new, |k| k.to_string());
+                let msg = format!(
+                    "{name} (command {id}) is in force ({before_text} → {after_text}) but the state \
+                     file could not be written ({why}): a restart now would not restore it; see the \
+                     journal and `cstrctl ctl status`"
+                );
+                tracing::error!(
+                    operator_command = name,
+                    command_id = id,
+                    peer_uid,
+                    peer_pid,
+                    peer_role = role,
+                    before = before_text.as_str(),
+                    after = after_text.as_str(),
+                    "operator command {name}: {before_text} → {after_text}, NOT SAVED ({why})"
+                );
+                Reply { id: Some(id), ..Reply::error(Some(name), ErrorKind::NotSaved, msg) }
+            }
+            Ok(b) => {
+                let after = shared.status(&b);
+                let after_text = change_values(&wire, &after);
+                tracing::info!(
+                    operator_command = name,
+                    command_id = id,
+                    peer_uid,
+                    peer_gid,
+                    peer_pid,
+                    peer_role = role,
+                    before = before_text.as_str(),
+                    after = after_text.as_str(),
+                    "operator command {name}: {before_text} → {after_text}"
+                );
+                Reply {
+                    ok: true,
+                    command: Some(name.into()),
+                    error: None,
+                    message: Some(format!("{name}: {before_text} → {after_text}")),
+                    id: Some(id),
+                    before: Some(before_text),
+                    after: Some(after_text),
+                    status: None,
+                }
+            }
+            Err(_) => {
+                let msg = format!(
+                    "{name} (command {id}) was queued but the loop did not show it applied within \
+                     {} s; see `cstrctl ctl status`",
+                    APPLY_WAIT.as_secs()
+                );
+                tracing::warn!(
+                    operator_command = name,
+                    command_id = id,
+                    peer_uid,
+                    peer_gid,
+                    peer_pid,
+                    peer_role = role,
+                    before = before_text.as_str(),
+                    "operator command {name}: queued, not confirmed by the loop within {} s",
+                    APPLY_WAIT.as_secs()
+                );
+                Reply { id: Some(id), ..Reply::error(Some(name), ErrorKind::NotConfirmed, msg) }
+            }
         }
     }
 }

@@ -35,7 +35,7 @@ pub use self::access::{Access, Peer, authorize, groups_of};
 pub use self::client::{
     CallError, EXIT_REFUSED, EXIT_UNREACHABLE, call, call_raw, default_socket, run_client,
 };
-pub use self::commands::{APPLY_WAIT, Shared, operator_limits};
+pub use self::commands::{APPLY_WAIT, Shared, Who, operator_limits};
 pub use self::server::{Bound, REFUSAL_LOG_EVERY, bind, serve};
 pub use self::spec::{
     ControlSocketSpec, SOCKET_NAME, hand_run_dir, hand_run_socket, unit_runtime_dir,

@@ -12,9 +12,9 @@ use tokio::io::AsyncWriteExt;
 use tokio_util::codec::{AnyDelimiterCodec, AnyDelimiterCodecError, FramedRead};
 
 use super::access::{Access, Peer, authorize, groups_of};
-use super::commands::{Shared, handle};
+use super::commands::{Shared, Who};
 use super::spec::ControlSocketSpec;
-use super::wire::{ErrorKind, MAX_REQUEST_BYTES, Reply};
+use super::wire::{ErrorKind, MAX_REQUEST_BYTES, Reply, parse};
 
 /// A bound control socket, not yet served.
 #[derive(Debug)]
@@ -234,6 +234,34 @@ async fn connection(stream: tokio::net::UnixStream, peer: Peer, role: String, sh
             return;
         }
     }
+}
+
+/// Answer one request line of `peer` (its `role`): a line that is not a request is answered
+/// here; a request goes to [`Shared::submit`].
+async fn handle(line: &[u8], peer: &Peer, role: &str, shared: &Shared) -> Reply {
+    let wire = match parse(line) {
+        Ok(w) => w,
+        Err(e) => {
+            // serde's message quotes the request: the peer's text, escaped and cut.
+            let quoted = crate::core::config::echo(&e);
+            tracing::warn!(
+                operator_refused = "malformed",
+                peer_uid = peer.uid,
+                peer_pid = peer.pid,
+                error = %crate::runtime::human::escape(&quoted),
+                "control socket: malformed request"
+            );
+            return Reply::error(
+                None,
+                ErrorKind::Malformed,
+                format!(
+                    "malformed request ({e}): nothing changed; one JSON object per line, e.g. \
+                     {{\"cmd\":\"setpoint\",\"temperature_k\":450}}"
+                ),
+            );
+        }
+    };
+    shared.submit(wire, &Who::Socket { peer, role }).await
 }
 
 /// Write `reply`; false when it could not be written within `limit` (the connection is then
