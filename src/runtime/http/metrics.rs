@@ -27,8 +27,7 @@ use crate::core::controller::{FailSafeReason, FailSafeReasons};
 use crate::core::model::cstr::Cstr;
 use crate::core::operator::Authority;
 use crate::core::plant::PlantMode;
-use crate::runtime::controller::Tallies;
-use crate::runtime::controller::ctl::Board;
+use crate::runtime::controller::published::{Board, Tallies};
 use crate::runtime::plant::PlantView;
 use crate::runtime::stats::Buckets;
 

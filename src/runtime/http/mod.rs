@@ -41,7 +41,8 @@ use hyper::header::{ALLOW, CACHE_CONTROL, CONNECTION, CONTENT_TYPE, HeaderValue}
 use hyper::{HeaderMap, Method, Request, Response, StatusCode};
 use tokio::sync::mpsc;
 
-use crate::runtime::controller::{ControllerSetup, Published};
+use crate::runtime::controller::config::ControllerSetup;
+use crate::runtime::controller::published::Published;
 use crate::runtime::net::HttpSpec;
 use crate::runtime::plant::{PlantConfig, PlantPublished};
 
