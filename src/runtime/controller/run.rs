@@ -2,24 +2,29 @@
 //! watchdog) until a stop, and finish with the report.
 
 use std::net::UdpSocket;
+use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, Result, anyhow};
 
+use crate::core::alarms::AlarmView;
 use crate::core::config::ConfigError;
-use crate::core::controller::CoreCounters;
+use crate::core::controller::{ControllerCore, CoreCounters};
 use crate::core::faults::TestHooks;
-use crate::runtime::clock::{Faulty, FaultySocket, OsClock};
+use crate::core::model::cstr::Cstr;
+use crate::core::protocol::Key;
 use crate::runtime::os;
+use crate::runtime::service::LogHandle;
 
 use super::config::{ControllerConfig, ControllerSetup, ReloadError};
-use super::drain::drain;
+use super::drain::Drain;
 use super::journal::{log_held, log_restart, log_running};
 use super::published::Publisher;
 use super::recording::{Recording, close_recorder, start_recorder};
-use super::spawn::{LoopEnds, build_loop, spawn_loop};
+use super::rt_loop::LoopExit;
+use super::spawn::{LoopEnds, start_loop};
 use super::stats::{Report, Stats};
 use super::{ctl, operator, peer_log, rt_loop, state};
 
@@ -37,59 +42,55 @@ pub enum Event {
 pub async fn run(
     setup: ControllerSetup,
     socket: UdpSocket,
-    mut events: tokio::sync::mpsc::Receiver<Event>,
+    events: tokio::sync::mpsc::Receiver<Event>,
     log: crate::runtime::service::LogHandle,
     hooks: Option<TestHooks>,
-    mut publisher: Publisher,
+    publisher: Publisher,
 ) -> Result<Report> {
-    let mut setup = setup;
+    let mut running = start(setup, socket, hooks, publisher)?;
+    serve(&mut running, events, &log).await;
+    finish(running).await
+}
+
+/// A started run: the loop's thread and the other ends of its queues, and what serves it.
+struct Running {
+    /// The setup in force (a reload replaces it).
+    setup: ControllerSetup,
+    thread: std::thread::JoinHandle<Option<LoopExit>>,
+    drain: Drain,
+    reconfig: rtrb::Producer<rt_loop::Reconfig>,
+    stop: Arc<AtomicBool>,
+    heartbeat: Arc<AtomicU64>,
+    recording: Option<Recording>,
+    /// The control socket's path, what its connections share, and its server's task.
+    ctl: Option<(PathBuf, Arc<ctl::Shared>, tokio::task::JoinHandle<()>)>,
+    /// `stats_path`, opened at the start.
+    stats_file: Option<std::fs::File>,
+    /// Held until the run is finished, after the loop has stopped.
+    _pm_qos: Option<std::fs::File>,
+}
+
+/// Start the run: the core restored from the state file, every output opened (a path that
+/// cannot be written stops the start, not the end), the recorder, the control socket bound,
+/// the loop's thread running and its first snapshot on the board, then the socket served.
+fn start(
+    setup: ControllerSetup,
+    socket: UdpSocket,
+    hooks: Option<TestHooks>,
+    mut publisher: Publisher,
+) -> Result<Running> {
     let cfg = setup.config();
-    let model = setup.model();
     let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "samples and commands")?;
     let now = os::monotonic_now_ns();
-    let mut core = setup.core(key.clone(), now);
-    // The state saved before a restart (trips, the operator's mode): a restart is not a reset.
-    let state_path = state::resolve(cfg.state_path.as_deref(), state::state_directory().as_deref());
-    let plan = match &state_path {
-        Some(p) => state::plan(&setup, p, state::read(p)).map_err(|e| anyhow!("{e}"))?,
-        None => state::Plan::default(),
-    };
-    if let Some(s) = &plan.state {
-        core.restore(s);
-    }
-    // The restored states are not this run's changes: the journal says them once, below; a
-    // state_unknown trip raised now is a change, logged as any alarm's.
-    let mut seen_alarms = core.alarms().0;
-    if plan.restored.unknown.is_some() {
-        core.raise_state_unknown();
-    }
+    let (core, state_path, plan, seen_alarms) = restore(&setup, key.clone(), now)?;
     let restart = log_restart(state_path.as_deref(), &plan);
     publisher.set_restart(restart.clone());
-    let mut saver = state_path.clone().map(state::Saver::new);
-    let mut seen = CoreCounters::default();
-    let mut peer = peer_log::PeerLog::new();
-    let mut operator = operator::Operator::new(cfg, now);
-    // Every output is opened now: a path that cannot be written stops the start, not the end.
-    let stats_file = match &cfg.stats_path {
-        Some(p) => Some(
-            crate::runtime::files::create_run_output(p)
-                .with_context(|| format!("stats_path {}: cannot create", p.display()))?,
-        ),
-        None => None,
-    };
-    let mut stats = Stats::new(
-        model,
-        &cfg.filter.estimate,
-        cfg.telemetry_path.as_deref().map(|p| (p, cfg.telemetry_decimation)),
-        cfg.period_us as f64,
-        cfg.deadline_us() as f64,
-    )?;
+    let saver = state_path.clone().map(state::Saver::new);
+    let operator = operator::Operator::new(cfg, now);
+    let (stats_file, stats) = open_outputs(cfg, setup.model())?;
     let local = socket.local_addr().ok();
-    let opts = setup.rt_options().clone();
-    // Held until this function returns, after the loop has stopped.
-    let _pm_qos =
+    let pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow!("rt.cpu_dma_latency_us: {e}"))?;
-    let prefault = cfg.rt.prefault_stack_kib * 1024;
     let mut recording = start_recorder(
         cfg,
         key.as_ref(),
@@ -97,57 +98,12 @@ pub async fn run(
         state_path.is_some().then(|| plan.restored.clone()),
         publisher.recorder_bytes.clone(),
     )?;
-    let runtime_dir = std::env::var_os("RUNTIME_DIRECTORY").map(std::path::PathBuf::from);
-    // systemd may list several directories, colon-separated: the first is the unit's own.
-    let runtime_dir = runtime_dir
-        .as_deref()
-        .and_then(|d| d.to_str().and_then(|s| s.split(':').next()).map(std::path::PathBuf::from));
-    let hand_dir = ctl::hand_run_dir();
     let port = local.map_or(0, |a| a.port());
-    let hand_run = cfg.control_socket.path.is_none() && runtime_dir.is_none();
-    let ctl_bound = match cfg.control_socket.resolve(runtime_dir.as_deref(), &hand_dir, port) {
-        Some(path) => {
-            if hand_run {
-                // A controller run by hand: beside its other outputs (or in the user's runtime
-                // directory), where `cstrctl ctl` looks by default.
-                crate::runtime::files::create_private_dir(&hand_dir).with_context(|| {
-                    format!("control socket: cannot create {}", hand_dir.display())
-                })?;
-            }
-            Some(ctl::bind(&cfg.control_socket, &path)?)
-        }
-        None => {
-            tracing::info!("control socket off: control_socket.enabled is false");
-            None
-        }
-    };
+    let ctl_bound = bind_control_socket(cfg, port)?;
     let prefill = hooks.as_ref().map_or(0, |h| h.trend_prefill_points);
-    let (thread, ends, ready_rx) = match hooks {
-        None => {
-            let (mut rt_loop, ends) = build_loop(&setup, OsClock, socket, key, core);
-            rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
-            let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
-            (thread, ends, ready)
-        }
-        Some(h) => {
-            tracing::warn!(hooks = ?h, "{} is set: timing faults injected into the loop (tests only)", TestHooks::ENV);
-            let faults = h.timing(cfg.period_us * 1000);
-            let clock = Faulty::new(OsClock, faults.clone());
-            let socket = FaultySocket::new(socket, OsClock, faults);
-            let (mut rt_loop, ends) = build_loop(&setup, clock, socket, key, core);
-            rt_loop.recorder = recording.as_mut().and_then(|r| r.tx.take());
-            let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
-            (thread, ends, ready)
-        }
-    };
-    let LoopEnds {
-        records: mut rec_rx,
-        snapshots: mut snap_rx,
-        reconfig: mut reconf_tx,
-        operator: operator_tx,
-        stop,
-        heartbeat,
-    } = ends;
+    let recorder = recording.as_mut().and_then(|r| r.tx.take());
+    let (thread, ends, ready_rx) = start_loop(&setup, socket, key, core, hooks, recorder)?;
+    let LoopEnds { records, snapshots, reconfig, operator: operator_tx, stop, heartbeat } = ends;
     match ready_rx.recv() {
         Ok(Ok(applied)) => log_running(setup.config(), local, &applied),
         Ok(Err(e)) => {
@@ -156,22 +112,21 @@ pub async fn run(
         }
         Err(_) => return Err(anyhow!("the real-time thread died during setup")),
     }
-    // The loop's first snapshot (before its first tick) on the board before anyone can ask:
-    // a restarted controller's first status already shows the state it restored.
-    let t0 = std::time::Instant::now();
-    while publisher.board.borrow().snapshot.is_none() && t0.elapsed() < Duration::from_secs(1) {
-        drain(
-            &mut rec_rx,
-            &mut snap_rx,
-            &mut stats,
-            &model,
-            (&mut seen, &mut seen_alarms, &mut peer),
-            &mut operator,
-            &mut publisher,
-            &mut saver,
-        );
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    let (model, seen, peer) = (setup.model(), CoreCounters::default(), peer_log::PeerLog::new());
+    let mut drain = Drain {
+        records,
+        snapshots,
+        stats,
+        model,
+        seen,
+        seen_alarms,
+        peer,
+        operator,
+        publisher,
+        saver,
+    };
+    drain.until_first_snapshot(Duration::from_secs(1));
+    let publisher = &mut drain.publisher;
     let board = publisher.board.clone();
     if cfg.http.listen.is_some() {
         publisher.start_trend(&setup);
@@ -180,40 +135,140 @@ pub async fn run(
             crate::runtime::trend::prefill(&publisher.trend, prefill, now_ms);
         }
     }
-    let ctl_server = ctl_bound.map(|b| {
-        let path = b.path.clone();
-        let how = match (hand_run, hand_dir.is_absolute()) {
-            (true, true) => {
-                " (no control_socket.path: a hand-run controller's, in $XDG_RUNTIME_DIR, which \
-                 `cstrctl ctl` finds without --socket)"
-            }
-            (true, false) => {
-                " (no control_socket.path: a hand-run controller's, beside its other outputs, \
-                 which `cstrctl ctl` run from this working directory finds without --socket)"
-            }
-            _ => "",
-        };
-        tracing::info!(
-            path = %path.display(),
-            mode = format!("{:04o}", b.mode),
-            group = cfg.control_socket.group.as_deref().unwrap_or(""),
-            "control socket listening at {}{how}",
-            path.display()
-        );
-        let shared = Arc::new(ctl::Shared::new(
-            &setup,
-            restart.clone(),
-            operator_tx,
-            board,
-            b.access.clone(),
-        ));
-        let task = tokio::spawn(ctl::serve(b, shared.clone(), cfg.control_socket.max_connections));
-        (path, shared, task)
-    });
+    let ctl =
+        ctl_bound.map(|(b, how)| serve_control_socket(b, how, &setup, restart, operator_tx, board));
+    Ok(Running {
+        setup,
+        thread,
+        drain,
+        reconfig,
+        stop,
+        heartbeat,
+        recording,
+        ctl,
+        stats_file,
+        _pm_qos: pm_qos,
+    })
+}
+
+/// The core for `setup` at monotonic `now`, restored from the state saved before a restart
+/// (trips, the operator's mode: a restart is not a reset); the state file, what it planned,
+/// and the alarms as restored (the journal says them once; a state_unknown trip raised now is
+/// a change, logged as any alarm's).
+fn restore(
+    setup: &ControllerSetup,
+    key: Option<Key>,
+    now: u64,
+) -> Result<(ControllerCore, Option<PathBuf>, state::Plan, AlarmView)> {
+    let cfg = setup.config();
+    let mut core = setup.core(key, now);
+    let state_path = state::resolve(cfg.state_path.as_deref(), state::state_directory().as_deref());
+    let plan = match &state_path {
+        Some(p) => state::plan(setup, p, state::read(p)).map_err(|e| anyhow!("{e}"))?,
+        None => state::Plan::default(),
+    };
+    if let Some(s) = &plan.state {
+        core.restore(s);
+    }
+    let seen_alarms = core.alarms().0;
+    if plan.restored.unknown.is_some() {
+        core.raise_state_unknown();
+    }
+    Ok((core, state_path, plan, seen_alarms))
+}
+
+/// The stats file (`stats_path`, created now) and the stats with their telemetry file.
+fn open_outputs(cfg: &ControllerConfig, model: Cstr) -> Result<(Option<std::fs::File>, Stats)> {
+    let stats_file = match &cfg.stats_path {
+        Some(p) => Some(
+            crate::runtime::files::create_run_output(p)
+                .with_context(|| format!("stats_path {}: cannot create", p.display()))?,
+        ),
+        None => None,
+    };
+    let stats = Stats::new(
+        model,
+        &cfg.filter.estimate,
+        cfg.telemetry_path.as_deref().map(|p| (p, cfg.telemetry_decimation)),
+        cfg.period_us as f64,
+        cfg.deadline_us() as f64,
+    )?;
+    Ok((stats_file, stats))
+}
+
+/// Bind the control socket where `cfg` and systemd say (a controller run by hand on UDP port
+/// `port`: its own beside its other outputs); None: not served. With it, the words the
+/// journal's line adds on where it is.
+fn bind_control_socket(
+    cfg: &ControllerConfig,
+    port: u16,
+) -> Result<Option<(ctl::Bound, &'static str)>> {
+    let runtime_dir = std::env::var_os("RUNTIME_DIRECTORY").map(PathBuf::from);
+    // systemd may list several directories, colon-separated: the first is the unit's own.
+    let runtime_dir = runtime_dir
+        .as_deref()
+        .and_then(|d| d.to_str().and_then(|s| s.split(':').next()).map(PathBuf::from));
+    let hand_dir = ctl::hand_run_dir();
+    let hand_run = cfg.control_socket.path.is_none() && runtime_dir.is_none();
+    let Some(path) = cfg.control_socket.resolve(runtime_dir.as_deref(), &hand_dir, port) else {
+        tracing::info!("control socket off: control_socket.enabled is false");
+        return Ok(None);
+    };
+    if hand_run {
+        // A controller run by hand: beside its other outputs (or in the user's runtime
+        // directory), where `cstrctl ctl` looks by default.
+        crate::runtime::files::create_private_dir(&hand_dir)
+            .with_context(|| format!("control socket: cannot create {}", hand_dir.display()))?;
+    }
+    let how = match (hand_run, hand_dir.is_absolute()) {
+        (true, true) => {
+            " (no control_socket.path: a hand-run controller's, in $XDG_RUNTIME_DIR, which \
+             `cstrctl ctl` finds without --socket)"
+        }
+        (true, false) => {
+            " (no control_socket.path: a hand-run controller's, beside its other outputs, \
+             which `cstrctl ctl` run from this working directory finds without --socket)"
+        }
+        _ => "",
+    };
+    Ok(Some((ctl::bind(&cfg.control_socket, &path)?, how)))
+}
+
+/// Serve the bound socket `b` (`how`: where it is, in words) for the loop `setup` runs,
+/// started from `restart`, its commands to `operator_tx`, its statuses from `board`.
+fn serve_control_socket(
+    b: ctl::Bound,
+    how: &str,
+    setup: &ControllerSetup,
+    restart: ctl::RestartInfo,
+    operator_tx: rtrb::Producer<rt_loop::OperatorCommand>,
+    board: tokio::sync::watch::Receiver<ctl::Board>,
+) -> (PathBuf, Arc<ctl::Shared>, tokio::task::JoinHandle<()>) {
+    let cfg = setup.config();
+    let path = b.path.clone();
+    tracing::info!(
+        path = %path.display(),
+        mode = format!("{:04o}", b.mode),
+        group = cfg.control_socket.group.as_deref().unwrap_or(""),
+        "control socket listening at {}{how}",
+        path.display()
+    );
+    let shared = Arc::new(ctl::Shared::new(setup, restart, operator_tx, board, b.access.clone()));
+    let task = tokio::spawn(ctl::serve(b, shared.clone(), cfg.control_socket.max_connections));
+    (path, shared, task)
+}
+
+/// Serve the run until a stop (`events`: SIGTERM, SIGINT; or the loop's thread ended): the
+/// drain every 20 ms, the reloads (logging's through `log`), the systemd watchdog.
+async fn serve(
+    r: &mut Running,
+    mut events: tokio::sync::mpsc::Receiver<Event>,
+    log: &crate::runtime::service::LogHandle,
+) {
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let wd_interval = crate::runtime::service::watchdog_interval();
-    let mut watchdog = crate::runtime::service::Watchdog::new(heartbeat.clone());
+    let mut watchdog = crate::runtime::service::Watchdog::new(r.heartbeat.clone());
     let mut wd_tick =
         crate::runtime::service::watchdog_polls(wd_interval.unwrap_or(Duration::from_secs(3600)));
     if let Some(d) = wd_interval {
@@ -223,69 +278,77 @@ pub async fn run(
         tokio::select! {
             ev = events.recv() => match ev {
                 None | Some(Event::Shutdown) => break,
-                Some(Event::Reload(r)) => {
-                    let in_force = publisher.board.borrow().snapshot.map(|s| s.operator);
-                    match reload(&setup, *r, in_force.as_ref(), &mut reconf_tx, recording.as_ref(), &log) {
-                        Ok(new) => {
-                            if let Some((_, shared, _)) = &ctl_server {
-                                shared.set_limits(&new);
-                            }
-                            if let Some(t) = &publisher.trend_feed {
-                                t.status.reloaded(&new);
-                            }
-                            setup = new;
-                        }
-                        Err(e) => tracing::error!(error = %e, "SIGHUP: configuration not reloaded, keeping the running one"),
-                    }
-                }
+                Some(Event::Reload(new)) => r.reload(*new, log),
             },
             _ = wd_tick.tick(), if wd_interval.is_some() => watchdog.poll(),
             _ = tick.tick() => {
-                drain(&mut rec_rx, &mut snap_rx, &mut stats, &model, (&mut seen, &mut seen_alarms, &mut peer), &mut operator, &mut publisher, &mut saver);
-                if thread.is_finished() {
+                r.drain.drain();
+                if r.thread.is_finished() {
                     break;
                 }
             }
         }
     }
+}
+
+impl Running {
+    /// A SIGHUP's setup `new` (or why it does not load): in force from here on, or an error
+    /// in the journal and the running one kept.
+    fn reload(&mut self, new: Result<ControllerSetup, ConfigError>, log: &LogHandle) {
+        let in_force = self.drain.publisher.board.borrow().snapshot.map(|s| s.operator);
+        let recording = self.recording.as_ref();
+        match reload(&self.setup, new, in_force.as_ref(), &mut self.reconfig, recording, log) {
+            Ok(new) => {
+                if let Some((_, shared, _)) = &self.ctl {
+                    shared.set_limits(&new);
+                }
+                if let Some(t) = &self.drain.publisher.trend_feed {
+                    t.status.reloaded(&new);
+                }
+                self.setup = new;
+            }
+            Err(e) => tracing::error!(
+                error = %e,
+                "SIGHUP: configuration not reloaded, keeping the running one"
+            ),
+        }
+    }
+}
+
+/// Finish the run: stop serving the socket, stop the loop and join its thread, drain what it
+/// left, close the telemetry and the recorder, and write the report.
+async fn finish(mut r: Running) -> Result<Report> {
     crate::runtime::service::notify(&[
         sd_notify::NotifyState::Stopping,
         sd_notify::NotifyState::Status("stopping"),
     ]);
-    if let Some((path, _, task)) = ctl_server {
+    if let Some((path, _, task)) = r.ctl.take() {
         task.abort();
         let _ = std::fs::remove_file(&path);
     }
-    stop.store(true, Ordering::Relaxed);
+    r.stop.store(true, Ordering::Relaxed);
+    let thread = r.thread;
     let exit = tokio::task::spawn_blocking(move || thread.join())
         .await
         .map_err(|e| anyhow!("joining the real-time thread: {e}"))?
         .map_err(|_| anyhow!("the real-time thread panicked"))?
         .ok_or_else(|| anyhow!("the real-time thread stopped during setup"))?;
-    drain(
-        &mut rec_rx,
-        &mut snap_rx,
-        &mut stats,
-        &model,
-        (&mut seen, &mut seen_alarms, &mut peer),
-        &mut operator,
-        &mut publisher,
-        &mut saver,
-    );
-    log_held(&mut peer, os::monotonic_now_ns(), true);
-    if let Some(e) = stats.close_telemetry() {
+    r.drain.drain();
+    log_held(&mut r.drain.peer, os::monotonic_now_ns(), true);
+    if let Some(e) = r.drain.stats.close_telemetry() {
         tracing::error!(error = %e, "telemetry incomplete");
     }
-    let mut report = stats.report(&exit.snapshot);
-    if let Some(rec) = recording {
+    let mut report = r.drain.stats.report(&exit.snapshot);
+    if let Some(rec) = r.recording {
         let w = close_recorder(rec).await?;
         // The writer's count includes what it drained after the loop's last snapshot.
         report.recorder_events_lost = w.events_lost;
         report.recorder = Some(w);
     }
-    finish(setup.config(), stats_file, &report)?;
+    write_report(r.setup.config(), r.stats_file, &report)?;
     Ok(report)
 }
+
 /// Apply a SIGHUP's configuration `new` to the running loop (its run-time part, through
 /// `reconf_tx`) and to the logging; returns the setup now running. On an error nothing has
 /// changed, but for a log level that did not apply after the loop took the rest.
@@ -295,7 +358,7 @@ fn reload(
     in_force: Option<&crate::core::operator::OperatorView>,
     reconf_tx: &mut rtrb::Producer<rt_loop::Reconfig>,
     recording: Option<&Recording>,
-    log: &crate::runtime::service::LogHandle,
+    log: &LogHandle,
 ) -> Result<ControllerSetup, ReloadError> {
     let new = new?;
     running.check_reload(&new)?;
@@ -329,7 +392,11 @@ fn reload(
 }
 /// Write the final report to `stats_path` (opened at start as `file`) and log its summary,
 /// also when the write fails.
-fn finish(cfg: &ControllerConfig, file: Option<std::fs::File>, report: &Report) -> Result<()> {
+fn write_report(
+    cfg: &ControllerConfig,
+    file: Option<std::fs::File>,
+    report: &Report,
+) -> Result<()> {
     use std::io::Write as _;
     let written = match (&cfg.stats_path, file) {
         (Some(path), Some(mut f)) => {

@@ -8,8 +8,10 @@ use anyhow::{Context, Result};
 
 use crate::core::controller::ControllerCore;
 use crate::core::deadline::{DeadlineTracker, Schedule};
+use crate::core::faults::TestHooks;
 use crate::core::protocol::Key;
 use crate::core::tick::Tick;
+use crate::runtime::clock::{Faulty, FaultySocket, OsClock};
 use crate::runtime::os::{self, RtOptions};
 
 use super::config::ControllerSetup;
@@ -92,7 +94,7 @@ pub(super) type ReadyRx = std::sync::mpsc::Receiver<Result<String, String>>;
 
 /// Start the real-time thread: set it up as `opts` says, then run the loop on it. The receiver
 /// tells how the set-up went.
-pub(super) fn spawn_loop<C, E>(
+fn spawn_loop<C, E>(
     rt_loop: RtLoop<C, E>,
     opts: RtOptions,
     prefault: usize,
@@ -125,4 +127,37 @@ where
         })
         .context("cannot start the real-time thread")?;
     Ok((thread, ready_rx))
+}
+
+/// Build the loop `setup` describes on the OS clock and `socket`, running `core` and signing
+/// with `key`, its recorder's end `recorder`, and start its thread. `hooks`: the timing
+/// faults a real-process test injects (None in production: the bare OS clock and socket).
+pub(super) fn start_loop(
+    setup: &ControllerSetup,
+    socket: std::net::UdpSocket,
+    key: Option<Key>,
+    core: ControllerCore,
+    hooks: Option<TestHooks>,
+    recorder: Option<crate::runtime::recorder::RecorderTx>,
+) -> Result<(std::thread::JoinHandle<Option<LoopExit>>, LoopEnds, ReadyRx)> {
+    let opts = setup.rt_options().clone();
+    let prefault = setup.config().rt.prefault_stack_kib * 1024;
+    match hooks {
+        None => {
+            let (mut rt_loop, ends) = build_loop(setup, OsClock, socket, key, core);
+            rt_loop.recorder = recorder;
+            let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
+            Ok((thread, ends, ready))
+        }
+        Some(h) => {
+            tracing::warn!(hooks = ?h, "{} is set: timing faults injected into the loop (tests only)", TestHooks::ENV);
+            let faults = h.timing(setup.config().period_us * 1000);
+            let clock = Faulty::new(OsClock, faults.clone());
+            let socket = FaultySocket::new(socket, OsClock, faults);
+            let (mut rt_loop, ends) = build_loop(setup, clock, socket, key, core);
+            rt_loop.recorder = recorder;
+            let (thread, ready) = spawn_loop(rt_loop, opts, prefault)?;
+            Ok((thread, ends, ready))
+        }
+    }
 }
