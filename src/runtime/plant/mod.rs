@@ -6,238 +6,29 @@
 //! plant time of its arrival first. Faults (loss, duplication, reordering, delay) can be
 //! injected into the sample stream for tests.
 
-use std::net::{SocketAddr, UdpSocket};
-use std::path::{Path, PathBuf};
+mod record;
+mod setup;
+mod view;
+
+use std::net::UdpSocket;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::core::config::{ConfigError, PlantSpec, Validator, parse_json, require_fields};
 use crate::core::faults::FaultQueue;
-use crate::core::noise::{Noise, NoiseModel};
-use crate::core::protocol::{CommandLimits, Key, MAX_DATAGRAM};
-use crate::runtime::files::read_file;
-use crate::runtime::net::{self, Endpoint};
+use crate::core::protocol::MAX_DATAGRAM;
+use crate::runtime::net;
 use crate::runtime::os;
 use crate::runtime::stats::Percentiles;
 
-use crate::core::plant::{PlantCore, PlantMode, PlantSettings};
+use crate::core::plant::{PlantCore, PlantMode};
 
+pub use self::record::{RecordRow, read_record};
+pub use self::setup::PlantConfig;
+pub use self::view::{PlantPublished, PlantPublisher, PlantView, publisher};
 pub use crate::core::faults::Faults;
-
-/// The plant simulator's configuration file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct PlantConfig {
-    /// The socket to bind: `IP:port` or `fd:N`.
-    pub listen: Endpoint,
-    /// The controller's address: where samples go, the only source of commands accepted.
-    pub controller: SocketAddr,
-    /// The true plant.
-    pub plant: PlantSpec,
-    /// Measurement noise.
-    pub noise: NoiseModel,
-    /// Seed of the noise.
-    pub seed: u64,
-    /// Plant time between samples, s.
-    pub sample_period_s: f64,
-    /// Plant seconds per wall second (1: real time).
-    pub time_scale: f64,
-    /// Plant time to run, s; null: until SIGTERM.
-    pub duration_s: Option<f64>,
-    /// U before the first command.
-    pub initial_u_cal_cm2_s_k: f64,
-    /// No command for this long (wall): hold, then go to the fail-safe U, ms.
-    pub command_timeout_ms: u64,
-    /// U on timeout; default: `u_max_cal_cm2_s_k` (maximum cooling).
-    pub fail_safe_u_cal_cm2_s_k: Option<f64>,
-    /// Smallest U accepted from a command.
-    pub u_min_cal_cm2_s_k: f64,
-    /// Largest U accepted from a command.
-    pub u_max_cal_cm2_s_k: f64,
-    /// Per-sample record (true state, measurement, applied U) as CSV.
-    pub record_path: Option<PathBuf>,
-    /// Summary JSON written on exit.
-    pub summary_path: Option<PathBuf>,
-    /// A line on the plant's state and counters every this many wall seconds.
-    pub stats_interval_s: f64,
-    /// HMAC-SHA256 key file; null: unauthenticated.
-    pub key_file: Option<PathBuf>,
-    /// Faults injected into the sample stream.
-    pub faults: Faults,
-    /// A fault of the actuator or of its read-back, for tests of the controller's read-back
-    /// check (`core::faults::ActuatorFault`; null: none).
-    pub actuator_fault: Option<crate::core::faults::ActuatorFault>,
-    /// The wire protocol: `version` 1, 2 or `"auto"` (docs/PROTOCOL.md).
-    pub protocol: crate::core::protocol::ProtocolSpec,
-    /// Logging.
-    pub log: crate::runtime::service::LogSpec,
-    /// Real-time options of the plant's thread (same fields as the controller's `rt`; the
-    /// plant's own timing drives the sample stream a HIL run measures).
-    pub rt: crate::runtime::os::RtSpec,
-    /// The HTTP endpoint (`/metrics`; `runtime::http`, docs/OPERATING.md); off by default.
-    pub http: crate::runtime::net::HttpSpec,
-}
-
-impl Default for PlantConfig {
-    fn default() -> Self {
-        PlantConfig {
-            listen: Endpoint::Addr(([127, 0, 0, 1], 9101).into()),
-            controller: ([127, 0, 0, 1], 9100).into(),
-            plant: PlantSpec::default(),
-            noise: NoiseModel::ModelI {},
-            seed: 1,
-            sample_period_s: 0.1,
-            time_scale: 1.0,
-            duration_s: None,
-            initial_u_cal_cm2_s_k: 5e-4,
-            command_timeout_ms: 1000,
-            fail_safe_u_cal_cm2_s_k: None,
-            u_min_cal_cm2_s_k: 0.0,
-            u_max_cal_cm2_s_k: 1.5e-3,
-            record_path: None,
-            summary_path: None,
-            stats_interval_s: 10.0,
-            key_file: None,
-            faults: Faults::default(),
-            actuator_fault: None,
-            protocol: crate::core::protocol::ProtocolSpec::default(),
-            log: crate::runtime::service::LogSpec::default(),
-            rt: crate::runtime::os::RtSpec {
-                prefault_stack_kib: 0,
-                ..crate::runtime::os::RtSpec::default()
-            },
-            http: crate::runtime::net::HttpSpec::default(),
-        }
-    }
-}
-
-impl PlantConfig {
-    /// Read, parse and validate a file.
-    pub fn load(path: &Path) -> Result<PlantConfig, ConfigError> {
-        let file = path.display().to_string();
-        let text = read_file(path)?;
-        let cfg = PlantConfig::parse(&file, &text)?;
-        cfg.validate(&file)?;
-        Ok(cfg)
-    }
-
-    /// Parse a file's text (not yet validated). `listen` and `controller` must be given: the
-    /// other fields have defaults, but an empty file is far more likely a mistake than a wish
-    /// for the default addresses.
-    pub fn parse(file: &str, text: &str) -> Result<PlantConfig, ConfigError> {
-        require_fields(
-            file,
-            text,
-            &[
-                ("listen", "\"IP:port\" to bind, or \"fd:N\""),
-                ("controller", "the controller's \"IP:port\""),
-            ],
-        )?;
-        parse_json(file, text)
-    }
-
-    /// Check every field.
-    pub fn validate(&self, file: &str) -> Result<(), ConfigError> {
-        let mut v = Validator::default();
-        self.plant.validate(&mut v, "plant.");
-        match self.noise {
-            NoiseModel::ModelII { sigma } => v.range("noise.sigma", sigma, 0.0, 10.0),
-            NoiseModel::Gaussian { sigma_k } => v.range("noise.sigma_k", sigma_k, 0.0, 1000.0),
-            _ => {}
-        }
-        v.range("sample_period_s", self.sample_period_s, 1e-4, 100.0);
-        v.range("time_scale", self.time_scale, 1e-3, 1e4);
-        // The wall-time sample period, only from two valid values: a bad one is reported once,
-        // as itself, not again as a time_scale derived from it.
-        if !v.failed("sample_period_s")
-            && !v.failed("time_scale")
-            && self.sample_period_s / self.time_scale < 50e-6
-        {
-            v.fail(
-                "time_scale",
-                self.time_scale,
-                format!("at most sample_period_s / 50 µs = {}", self.sample_period_s / 50e-6),
-            );
-        }
-        if let Some(d) = self.duration_s {
-            v.range_open_low("duration_s", d, 0.0, 1e7);
-        }
-        let umax = crate::core::config::U_MAX_CAL_CM2_S_K;
-        v.range("u_min_cal_cm2_s_k", self.u_min_cal_cm2_s_k, 0.0, umax);
-        let u_min = if v.failed("u_min_cal_cm2_s_k") { 0.0 } else { self.u_min_cal_cm2_s_k };
-        v.range("u_max_cal_cm2_s_k", self.u_max_cal_cm2_s_k, u_min, umax);
-        v.range("initial_u_cal_cm2_s_k", self.initial_u_cal_cm2_s_k, 0.0, umax);
-        if let Some(u) = self.fail_safe_u_cal_cm2_s_k {
-            v.range("fail_safe_u_cal_cm2_s_k", u, 0.0, umax);
-        }
-        v.int_range("command_timeout_ms", self.command_timeout_ms, 1, 3_600_000);
-        if let Some(f) = &self.actuator_fault {
-            f.validate(&mut v, "actuator_fault.");
-            if let crate::core::faults::ActuatorFault::Stuck { u_cal_cm2_s_k: u, .. } = f {
-                v.range("actuator_fault.u_cal_cm2_s_k", *u, u_min, self.u_max_cal_cm2_s_k);
-            }
-        }
-        v.path("record_path", self.record_path.as_deref());
-        v.path("summary_path", self.summary_path.as_deref());
-        v.path("key_file", self.key_file.as_deref());
-        // A line of stats every 0.1 s at most: a tiny interval floods the log.
-        v.range("stats_interval_s", self.stats_interval_s, 0.1, 86_400.0);
-        if self.listen == Endpoint::Addr(self.controller) {
-            v.fail(
-                "listen",
-                self.controller,
-                "an address other than `controller`'s: listen is this plant's socket, \
-                 controller the controller's (the plant would sample to itself)",
-            );
-        }
-        self.faults.validate(&mut v, "faults.");
-        self.log.validate(&mut v);
-        self.rt.validate(&mut v);
-        self.http.validate(&mut v);
-        if self.rt.spin_us != 0 {
-            v.fail("rt.spin_us", self.rt.spin_us, "0 (only the controller's loop spins)");
-        }
-        v.finish(file)
-    }
-
-    fn fail_safe_u(&self) -> f64 {
-        self.fail_safe_u_cal_cm2_s_k.unwrap_or(self.u_max_cal_cm2_s_k)
-    }
-
-    /// The settings of the pure core, with `key` for the commands.
-    pub fn core_settings(&self, key: Option<Key>) -> PlantSettings {
-        PlantSettings {
-            controller: self.controller,
-            key,
-            limits: CommandLimits { u_min: self.u_min_cal_cm2_s_k, u_max: self.u_max_cal_cm2_s_k },
-            command_timeout_ns: self.command_timeout_ms * 1_000_000,
-            fail_safe_u_cal_cm2_s_k: self.fail_safe_u(),
-            initial_u_cal_cm2_s_k: self.initial_u_cal_cm2_s_k,
-            max_step_s: self.sample_period_s / f64::from(self.plant.substeps.max(1)),
-            version: self.protocol.version,
-        }
-    }
-
-    /// The plant core this configuration runs, started at monotonic `now_ns`: the true CSTR
-    /// in its initial state, its noise seeded.
-    pub fn core(&self, key: Option<Key>, now_ns: u64) -> PlantCore {
-        let model = self.plant.physical.groups();
-        let x0 = model
-            .to_state(self.plant.initial_concentration_mol_cm3, self.plant.initial_temperature_k);
-        let noise = Noise::new(self.noise, model.psi, model.scales.t0, self.seed);
-        PlantCore::new(self.core_settings(key), model, x0, noise, now_ns)
-            .with_parameter_steps(self.plant.steps())
-            .with_actuator_fault(self.actuator_fault)
-    }
-
-    /// Wall ns between samples.
-    pub fn sample_period_ns(&self) -> u64 {
-        (self.sample_period_s / self.time_scale * 1e9).round() as u64
-    }
-}
 
 /// The plant's run summary (`summary_path`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -285,71 +76,6 @@ pub struct PlantSummary {
     pub final_mode: String,
     /// Plant seconds per wall second.
     pub time_scale: f64,
-}
-
-/// The plant's state and counters for observers off its loop (the HTTP endpoint,
-/// `runtime::http`): `Copy`, pushed once per sample through a wait-free queue.
-#[derive(Debug, Clone, Copy)]
-pub struct PlantView {
-    /// The core's counters.
-    pub counters: crate::core::plant::PlantCounters,
-    /// Samples produced (before faults).
-    pub samples: u64,
-    /// Datagrams sent (after faults).
-    pub datagrams_sent: u64,
-    /// Send errors.
-    pub send_errors: u64,
-    /// Samples sent later than their slot by more than one period.
-    pub late_samples: u64,
-    /// Plant time, s.
-    pub plant_time_s: f64,
-    /// True temperature, K.
-    pub temperature_k: f64,
-    /// True concentration, mol/cm³.
-    pub c_mol_cm3: f64,
-    /// The temperature last sent (with its noise), K.
-    pub measured_temperature_k: f64,
-    /// U in force, cal/(cm² s K).
-    pub u_cal_cm2_s_k: f64,
-    /// Why that U.
-    pub mode: PlantMode,
-    /// Sample sent → first command answering it received.
-    pub round_trip: crate::runtime::stats::Buckets,
-}
-
-/// The plant loop's end of the observers' queue ([`publisher`]).
-#[derive(Debug)]
-pub struct PlantPublisher(rtrb::Producer<PlantView>);
-
-/// The observers' end: the newest [`PlantView`] the plant pushed.
-#[derive(Debug)]
-pub struct PlantPublished(std::sync::Mutex<(rtrb::Consumer<PlantView>, Option<PlantView>)>);
-
-impl PlantPublisher {
-    /// Offer `view` to the observers; a full queue (no observer reading) skips it, never
-    /// waits. (The plant's loop, once per sample; a test, with a view of its own.)
-    pub fn publish(&mut self, view: PlantView) {
-        let _ = self.0.push(view);
-    }
-}
-
-/// A queue from the plant's loop to observers.
-pub fn publisher() -> (PlantPublisher, PlantPublished) {
-    // A few slots: an observer reads only the newest; a full queue skips a push, never waits.
-    let (tx, rx) = rtrb::RingBuffer::new(8);
-    (PlantPublisher(tx), PlantPublished(std::sync::Mutex::new((rx, None))))
-}
-
-impl PlantPublished {
-    /// The newest view (None before the first sample).
-    pub fn newest(&self) -> Option<PlantView> {
-        let mut g = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        let (rx, newest) = &mut *g;
-        while let Ok(v) = rx.pop() {
-            *newest = Some(v);
-        }
-        *newest
-    }
 }
 
 /// One encoded sample (held back or delayed by the fault injector).
@@ -663,40 +389,4 @@ fn status_line(core: &PlantCore, model: &crate::core::model::cstr::Cstr, sent: u
         c.rejected.total(),
         c.timeouts,
     )
-}
-
-/// One row of the plant's record (`record_path`): what the plant wrote, as `hil` and the
-/// tests read it back, by column name.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct RecordRow {
-    /// Plant time of the sample, s.
-    pub t_s: f64,
-    /// True concentration, mol/cm³.
-    pub c_mol_cm3: f64,
-    /// True temperature, K.
-    pub temperature_k: f64,
-    /// The temperature sent (with its noise), K.
-    pub measured_temperature_k: f64,
-    /// U applied, cal/(cm² s K).
-    pub u_cal_cm2_s_k: f64,
-    /// Why that U.
-    pub plant_mode: PlantMode,
-    /// The newest command applied (empty: none yet).
-    pub last_command_seq: Option<u64>,
-    /// 1 when the sample left at once, 0 when the fault injector dropped or held it.
-    pub sent: u8,
-}
-
-/// Read a plant record written by [`run`]. A last row without its line end (a plant killed
-/// while writing it, or a full disk) is left out.
-pub fn read_record(path: &Path) -> Result<Vec<RecordRow>> {
-    let mut bytes =
-        std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let whole = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-    bytes.truncate(whole);
-    let mut r = csv::Reader::from_reader(bytes.as_slice());
-    r.deserialize()
-        .enumerate()
-        .map(|(i, row)| row.with_context(|| format!("{}: row {}", path.display(), i + 1)))
-        .collect()
 }
