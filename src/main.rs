@@ -13,7 +13,7 @@ use cstrctl::offline::scenario::Scenario;
 use cstrctl::offline::{report, sim, sweep};
 use cstrctl::runtime::controller::{ControllerSetup, Event};
 use cstrctl::runtime::net;
-use cstrctl::runtime::plant::PlantConfig;
+use cstrctl::runtime::plant::{PlantConfig, PlantSetup};
 use cstrctl::runtime::service::{LogSpec, LogTarget};
 
 /// Counts allocations per thread: the controller reports its real-time thread's (zero).
@@ -307,7 +307,8 @@ fn command(command: Command) -> Result<ExitCode> {
             println!("written to {}", path.display());
         }
         Command::Plant { config } => {
-            let cfg = PlantConfig::load(&config)?;
+            let setup = PlantSetup::load(&config)?;
+            let cfg = setup.config();
             cstrctl::runtime::os::raise_open_files_limit();
             cstrctl::runtime::service::init_logging(&cfg.log)?;
             let socket = net::open_udp(cfg.listen, 1 << 20)?;
@@ -326,7 +327,7 @@ fn command(command: Command) -> Result<ExitCode> {
                 }
                 None => None,
             };
-            cstrctl::runtime::plant::run(&cfg, socket, stop, publish)?;
+            cstrctl::runtime::plant::run(&setup, socket, stop, publish)?;
         }
         Command::Controller { config } => {
             let setup = ControllerSetup::load(&config)?;

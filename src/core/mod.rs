@@ -28,6 +28,8 @@
 //!   alignment), which the daemon's loop and the closed loop both drive.
 //! - [`time`]: monotonic and Unix instants as distinct types.
 //! - [`plant`]: the plant simulator's core: commands in, samples out.
+//! - [`plant_tick`]: the plant's tick (its core on the sample grid, the fault injector),
+//!   which the plant daemon and the closed loop both drive.
 
 pub mod actuator;
 pub mod alarms;
@@ -47,6 +49,7 @@ pub mod noise;
 pub mod operator;
 pub mod persisted;
 pub mod plant;
+pub mod plant_tick;
 pub mod protocol;
 pub mod recording;
 pub mod session;

@@ -5,28 +5,33 @@
 //! ns resolution) and applies each command on receipt, integrating the plant up to the
 //! plant time of its arrival first. Faults (loss, duplication, reordering, delay) can be
 //! injected into the sample stream for tests.
+//!
+//! What the plant does is [`crate::core::plant_tick::PlantTick`], which the closed loop drives
+//! too; [`run`] only reads the clock, moves datagrams, writes the record and says what
+//! happened in the log.
 
 mod record;
 mod setup;
 mod view;
 
-use std::net::UdpSocket;
+use std::net::{SocketAddr, UdpSocket};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::core::faults::FaultQueue;
+use crate::core::model::cstr::Cstr;
+use crate::core::plant::PlantCore;
+use crate::core::plant_tick::{Applied, Datagram, Made};
 use crate::core::protocol::MAX_DATAGRAM;
+use crate::runtime::clock::{Clock, OsClock};
+use crate::runtime::human::{KeyNotice, Side, Silence, round_to};
 use crate::runtime::net;
-use crate::runtime::os;
 use crate::runtime::stats::Percentiles;
 
-use crate::core::plant::{PlantCore, PlantMode};
-
 pub use self::record::{RecordRow, read_record};
-pub use self::setup::PlantConfig;
+pub use self::setup::{PlantConfig, PlantSetup};
 pub use self::view::{PlantPublished, PlantPublisher, PlantView, publisher};
 pub use crate::core::faults::Faults;
 
@@ -78,43 +83,30 @@ pub struct PlantSummary {
     pub time_scale: f64,
 }
 
-/// One encoded sample (held back or delayed by the fault injector).
-#[derive(Debug, Clone, Copy)]
-struct Pending {
-    len: usize,
-    buf: [u8; MAX_DATAGRAM],
-}
-
 /// Run the plant on a bound socket until the duration is reached or `stop` is set.
 /// `publish`: where observers (the HTTP endpoint) get the plant's state, once per sample.
 pub fn run(
-    cfg: &PlantConfig,
+    setup: &PlantSetup,
     socket: UdpSocket,
     stop: Arc<AtomicBool>,
     mut publish: Option<PlantPublisher>,
 ) -> Result<PlantSummary> {
-    let model = cfg.plant.physical.groups();
+    let cfg = setup.config();
+    let model = setup.model();
     let key = crate::runtime::files::resolve_key(cfg.key_file.as_deref(), "commands and samples")?;
-    let applied = cfg
-        .rt
-        .options()
+    let applied = setup
+        .rt_options()
         .apply_to_current_thread()
         .map_err(|e| anyhow::anyhow!("real-time set-up of the plant failed: {e}"))?;
     // Held until the plant returns.
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow::anyhow!("rt.cpu_dma_latency_us: {e}"))?;
-    let start = os::monotonic_now_ns() + 5_000_000;
-    let mut core = cfg.core(key.clone(), start);
+    let clock = OsClock;
+    let start = clock.monotonic_ns() + 5_000_000;
+    let mut tick = setup.tick(key, start);
     // Both outputs are opened now (a previous run's kept as NAME.1): a path that cannot be
     // written stops the start, not the end.
-    let mut record = match &cfg.record_path {
-        Some(p) => {
-            let f = crate::runtime::files::create_run_output(p)
-                .with_context(|| format!("record_path {}: cannot create", p.display()))?;
-            Some(csv::Writer::from_writer(f))
-        }
-        None => None,
-    };
+    let mut record = cfg.record_path.as_deref().map(record::Writer::create).transpose()?;
     let summary_file = match &cfg.summary_path {
         Some(p) => Some(
             crate::runtime::files::create_run_output(p)
@@ -122,22 +114,11 @@ pub fn run(
         ),
         None => None,
     };
-    let period_ns = cfg.sample_period_ns();
-    let plant_time_at = |now_ns: u64| now_ns.saturating_sub(start) as f64 * 1e-9 * cfg.time_scale;
-    let n_samples = cfg.duration_s.map(|d| (d / cfg.sample_period_s).round() as u64);
     let mut rtt = crate::runtime::stats::latency_histogram();
     let mut rtt_buckets = crate::runtime::stats::Buckets::default();
-    let mut faults = FaultQueue::<Pending>::new(&cfg.faults);
-    let (mut sent, mut send_errors, mut late) = (0u64, 0u64, 0u64);
+    let mut out = Outgoing { socket: &socket, to: cfg.controller, sent: 0, errors: 0 };
     let mut samples_before_peer = 0u64;
     let mut buf = [0u8; MAX_DATAGRAM + 1];
-    let send = |socket: &UdpSocket, b: &[u8], sent: &mut u64, errors: &mut u64| {
-        if socket.send_to(b, cfg.controller).is_ok() {
-            *sent += 1;
-        } else {
-            *errors += 1;
-        }
-    };
     tracing::info!(
         listen = %socket.local_addr().map_or("?".into(), |a| a.to_string()),
         controller = %cfg.controller,
@@ -152,75 +133,207 @@ pub fn run(
         sd_notify::NotifyState::Ready,
         sd_notify::NotifyState::Status("running"),
     ]);
-    let mut key_notice = crate::runtime::human::KeyNotice::new(crate::runtime::human::Side::Plant);
-    let stats_every_ns = (cfg.stats_interval_s * 1e9) as u64;
-    let mut next_stats_ns = start + stats_every_ns;
-    let mut k: u64 = 0;
-    let mut peer_version = None;
-    let mut said_old_session = false;
-    // Whether a command was ever applied: before the first, the fail-safe U after the timeout
-    // is the start-up's (info); after it, a controller that stopped (warning).
-    let mut commanded_before = false;
-    let mut silence = crate::runtime::human::Silence::of("command", cfg.controller, start);
-    loop {
-        if stop.load(Ordering::Relaxed) || n_samples.is_some_and(|n| k > n) {
+    let mut log = PlantLog::new(setup, start);
+    while let Some(deadline) = tick.sample_due() {
+        if stop.load(Ordering::Relaxed) {
             break;
         }
-        let deadline = start + k * period_ns;
         // Wait for the slot, applying commands as they arrive and releasing delayed samples.
         loop {
-            let now = os::monotonic_now_ns();
-            faults
-                .release_due(now, |p| send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors));
+            let now = clock.monotonic_ns();
+            tick.poll_release(now, |b| out.send(b));
             if now >= deadline || stop.load(Ordering::Relaxed) {
                 break;
             }
-            let wake = faults.next_due().map_or(deadline, |d| d.min(deadline));
+            let wake = tick.next_wakeup().unwrap_or(deadline);
             if net::wait_readable_until(&socket, wake.min(now + 100_000_000)) {
                 while let Ok((n, src)) = socket.recv_from(&mut buf) {
-                    let now = os::monotonic_now_ns();
-                    let t = plant_time_at(now).min(k as f64 * cfg.sample_period_s);
-                    let was = core.mode();
-                    let ok_before = core.counters().commands_ok;
-                    if let Ok(Some(r)) = core.handle_datagram(&buf[..n], src, now, t) {
-                        rtt.saturating_record(r.max(1));
-                        rtt_buckets.record(r.max(1));
-                    }
-                    if core.counters().commands_ok > ok_before {
-                        silence.on_sample(now);
-                    }
-                    if was != PlantMode::Commanded && core.mode() == PlantMode::Commanded {
-                        let plant_time_s = crate::runtime::human::round_to(t, 6);
-                        let sessions = core.counters().sessions;
-                        if commanded_before {
-                            tracing::warn!(
-                                u_cal_cm2_s_k = core.u(),
-                                plant_time_s,
-                                controller_sessions = sessions,
-                                "a command again: plant leaves its fail-safe U"
-                            );
-                        } else {
-                            // The start-up: the controller's first command, a normal state.
-                            tracing::info!(
-                                u_cal_cm2_s_k = core.u(),
-                                plant_time_s,
-                                controller_sessions = sessions,
-                                "the controller's first command: plant follows its commands"
-                            );
+                    let now = clock.monotonic_ns();
+                    if let Ok(a) = tick.handle_datagram(&buf[..n], src, now) {
+                        if let Some(r) = a.round_trip_ns {
+                            rtt.saturating_record(r.max(1));
+                            rtt_buckets.record(r.max(1));
                         }
-                        commanded_before = true;
+                        log.applied(&a, now, tick.core());
                     }
                 }
             }
         }
-        let now = os::monotonic_now_ns();
-        if now > deadline + period_ns {
-            late += 1;
+        let now = clock.monotonic_ns();
+        let mut d = Datagram::empty();
+        let made = tick.poll_sample(now, clock.unix_ns(), &mut d);
+        let core = tick.core();
+        log.made(&made, now, core, out.sent);
+        samples_before_peer += u64::from(!core.negotiation().knows_peer());
+        log.peer(core);
+        // The round trip starts when the datagram leaves, not before the plant's own work.
+        tick.mark_sent(made.sample.seq, clock.monotonic_ns());
+        let went = tick.send_sample(now, d, |b| out.send(b)).went();
+        let core = tick.core();
+        let x = core.state();
+        if let Some(w) = &mut record {
+            w.write(&RecordRow {
+                t_s: made.t_s,
+                c_mol_cm3: model.concentration(x[0]),
+                temperature_k: model.temperature(x[1]),
+                measured_temperature_k: made.sample.temperature_k,
+                u_cal_cm2_s_k: core.u(),
+                plant_mode: core.mode(),
+                last_command_seq: core.last_command_seq(),
+                sent: u8::from(went),
+            })?;
         }
-        let t_k = k as f64 * cfg.sample_period_s;
-        if core.poll_timeout(now, t_k.min(plant_time_at(now))) {
-            let plant_time_s = crate::runtime::human::round_to(t_k, 6);
-            if commanded_before {
+        if let Some(p) = &mut publish {
+            p.publish(PlantView {
+                counters: *core.counters(),
+                samples: tick.samples(),
+                datagrams_sent: out.sent,
+                send_errors: out.errors,
+                late_samples: tick.late_samples(),
+                plant_time_s: made.t_s,
+                temperature_k: model.temperature(x[1]),
+                c_mol_cm3: model.concentration(x[0]),
+                measured_temperature_k: made.sample.temperature_k,
+                u_cal_cm2_s_k: core.u(),
+                mode: core.mode(),
+                round_trip: rtt_buckets,
+            });
+        }
+    }
+    crate::runtime::service::notify(&[sd_notify::NotifyState::Stopping]);
+    if let Some(w) = record {
+        w.finish()?;
+    }
+    let core = tick.core();
+    let c = core.counters();
+    let fc = tick.fault_counts();
+    let summary = PlantSummary {
+        samples: tick.samples(),
+        datagrams_sent: out.sent,
+        samples_before_peer,
+        faults_dropped: fc.dropped,
+        faults_duplicated: fc.duplicated,
+        faults_reordered: fc.reordered,
+        faults_delayed: fc.delayed,
+        send_errors: out.errors,
+        commands_ok: c.commands_ok,
+        commands_fail_safe: c.commands_fail_safe,
+        commands_rejected_by_reason: c
+            .rejected
+            .iter()
+            .filter(|(_, n)| *n > 0)
+            .map(|(r, n)| (r.to_string(), n))
+            .collect(),
+        timeouts: c.timeouts,
+        controller_sessions: c.sessions,
+        late_samples: tick.late_samples(),
+        round_trip_us: crate::runtime::stats::percentiles(&rtt),
+        plant_time_s: core.time_s(),
+        final_temperature_k: model.temperature(core.state()[1]),
+        final_u_cal_cm2_s_k: core.u(),
+        final_mode: core.mode().as_str().to_string(),
+        time_scale: cfg.time_scale,
+    };
+    if let (Some(p), Some(mut f)) = (&cfg.summary_path, summary_file) {
+        use std::io::Write as _;
+        f.write_all((serde_json::to_string_pretty(&summary)? + "\n").as_bytes())
+            .with_context(|| format!("cannot write summary {}", p.display()))?;
+    }
+    tracing::info!(
+        samples = summary.samples,
+        commands_ok = summary.commands_ok,
+        timeouts = summary.timeouts,
+        round_trip_p50_us = summary.round_trip_us.p50,
+        final_temperature_k = round_to(summary.final_temperature_k, 4),
+        "plant stopped"
+    );
+    Ok(summary)
+}
+
+/// The socket's sending end and its counts.
+struct Outgoing<'a> {
+    socket: &'a UdpSocket,
+    to: SocketAddr,
+    sent: u64,
+    errors: u64,
+}
+
+impl Outgoing<'_> {
+    fn send(&mut self, b: &[u8]) {
+        if self.socket.send_to(b, self.to).is_ok() {
+            self.sent += 1;
+        } else {
+            self.errors += 1;
+        }
+    }
+}
+
+/// What the plant says in its log, and what decides when: the first command against one
+/// after a silence, a notice said once, the periodic line.
+struct PlantLog<'a> {
+    cfg: &'a PlantConfig,
+    model: Cstr,
+    key_notice: KeyNotice,
+    said_old_session: bool,
+    peer_version: Option<u8>,
+    /// Whether a command was ever applied: before the first, the fail-safe U after the
+    /// timeout is the start-up's (info); after it, a controller that stopped (warning).
+    commanded_before: bool,
+    silence: Silence,
+    stats_every_ns: u64,
+    next_stats_ns: u64,
+}
+
+impl<'a> PlantLog<'a> {
+    fn new(setup: &'a PlantSetup, start: u64) -> Self {
+        let cfg = setup.config();
+        let stats_every_ns = (cfg.stats_interval_s * 1e9) as u64;
+        PlantLog {
+            cfg,
+            model: setup.model(),
+            key_notice: KeyNotice::new(Side::Plant),
+            said_old_session: false,
+            peer_version: None,
+            commanded_before: false,
+            silence: Silence::of("command", cfg.controller, start),
+            stats_every_ns,
+            next_stats_ns: start + stats_every_ns,
+        }
+    }
+
+    /// A command applied at `now`.
+    fn applied(&mut self, a: &Applied, now: u64, core: &PlantCore) {
+        self.silence.on_sample(now);
+        if !a.took_over {
+            return;
+        }
+        let plant_time_s = round_to(a.t_s, 6);
+        let sessions = core.counters().sessions;
+        if self.commanded_before {
+            tracing::warn!(
+                u_cal_cm2_s_k = core.u(),
+                plant_time_s,
+                controller_sessions = sessions,
+                "a command again: plant leaves its fail-safe U"
+            );
+        } else {
+            // The start-up: the controller's first command, a normal state.
+            tracing::info!(
+                u_cal_cm2_s_k = core.u(),
+                plant_time_s,
+                controller_sessions = sessions,
+                "the controller's first command: plant follows its commands"
+            );
+        }
+        self.commanded_before = true;
+    }
+
+    /// The sample `m` made at `now`, `sent` datagrams before it.
+    fn made(&mut self, m: &Made, now: u64, core: &PlantCore, sent: u64) {
+        let cfg = self.cfg;
+        if m.timed_out {
+            let plant_time_s = round_to(m.t_s, 6);
+            if self.commanded_before {
                 tracing::warn!(
                     timeout_ms = cfg.command_timeout_ms,
                     fail_safe_u_cal_cm2_s_k = cfg.fail_safe_u(),
@@ -240,136 +353,46 @@ pub fn run(
                 );
             }
         }
-        if let Some(w) = silence.poll(now) {
+        if let Some(w) = self.silence.poll(now) {
             tracing::warn!(controller = %cfg.controller, "{w}");
         }
-        core.advance_to(t_k);
-        if let Some((reason, w)) =
-            key_notice.check(&core.counters().rejected, core.counters().commands_ok)
-        {
+        let c = core.counters();
+        if let Some((reason, w)) = self.key_notice.check(&c.rejected, c.commands_ok) {
             tracing::warn!(key_mismatch = reason, "{w}");
         }
-        let old_sessions = core.counters().rejected.get(crate::core::protocol::Reject::OldSession);
-        if old_sessions > 0 && !said_old_session {
-            said_old_session = true;
-            let w = crate::runtime::human::old_session_notice(crate::runtime::human::Side::Plant);
+        let old_sessions = c.rejected.get(crate::core::protocol::Reject::OldSession);
+        if old_sessions > 0 && !self.said_old_session {
+            self.said_old_session = true;
+            let w = crate::runtime::human::old_session_notice(Side::Plant);
             tracing::warn!(old_session = old_sessions, "{w}");
         }
-        if now >= next_stats_ns {
-            next_stats_ns = now + stats_every_ns;
-            tracing::info!("{}", status_line(&core, &model, sent));
+        if now >= self.next_stats_ns {
+            self.next_stats_ns = now + self.stats_every_ns;
+            tracing::info!("{}", status_line(core, &self.model, sent));
         }
-        let sample = core.make_sample(now, os::realtime_now_unix_ns());
-        let mut p = Pending { len: 0, buf: [0u8; MAX_DATAGRAM] };
-        p.len = core.encode_sample(&sample, key.as_ref(), &mut p.buf);
-        samples_before_peer += u64::from(!core.negotiation().knows_peer());
-        if let Some(v) = core.peer_version()
-            && Some(v) != peer_version
-        {
-            peer_version = Some(v);
-            let how = if core.negotiation().looked() {
-                format!(
-                    " (it answered none of the first {} samples in version 2: found by \
-                     sending version 1 as well)",
-                    crate::core::protocol::PROBE_AFTER
-                )
-            } else {
-                String::new()
-            };
-            tracing::info!(
-                peer_version = v,
-                protocol_version = cfg.protocol.version.describe(),
-                "the controller speaks protocol version {v}{how}"
-            );
-        }
-        // The round trip starts when the datagram leaves, not before the plant's own work.
-        core.mark_sent(sample.seq, os::monotonic_now_ns());
-        let went = faults
-            .offer(k, now, p, |p| send(&socket, &p.buf[..p.len], &mut sent, &mut send_errors))
-            .went();
-        if let Some(w) = &mut record {
-            let x = core.state();
-            w.serialize(RecordRow {
-                t_s: t_k,
-                c_mol_cm3: model.concentration(x[0]),
-                temperature_k: model.temperature(x[1]),
-                measured_temperature_k: sample.temperature_k,
-                u_cal_cm2_s_k: core.u(),
-                plant_mode: core.mode(),
-                last_command_seq: core.last_command_seq(),
-                sent: u8::from(went),
-            })
-            // Each row goes out whole, in one write, as it is made: a killed plant leaves
-            // every row before it complete.
-            .and_then(|()| w.flush().map_err(csv::Error::from))
-            .context("writing the plant record")?;
-        }
-        if let Some(p) = &mut publish {
-            let x = core.state();
-            p.publish(PlantView {
-                counters: *core.counters(),
-                samples: k + 1,
-                datagrams_sent: sent,
-                send_errors,
-                late_samples: late,
-                plant_time_s: t_k,
-                temperature_k: model.temperature(x[1]),
-                c_mol_cm3: model.concentration(x[0]),
-                measured_temperature_k: sample.temperature_k,
-                u_cal_cm2_s_k: core.u(),
-                mode: core.mode(),
-                round_trip: rtt_buckets,
-            });
-        }
-        k += 1;
     }
-    crate::runtime::service::notify(&[sd_notify::NotifyState::Stopping]);
-    if let Some(mut w) = record {
-        w.flush().context("writing the plant record")?;
+
+    /// The controller's version, said when it is first known or changes.
+    fn peer(&mut self, core: &PlantCore) {
+        let Some(v) = core.peer_version().filter(|&v| Some(v) != self.peer_version) else {
+            return;
+        };
+        self.peer_version = Some(v);
+        let how = if core.negotiation().looked() {
+            format!(
+                " (it answered none of the first {} samples in version 2: found by sending \
+                 version 1 as well)",
+                crate::core::protocol::PROBE_AFTER
+            )
+        } else {
+            String::new()
+        };
+        tracing::info!(
+            peer_version = v,
+            protocol_version = self.cfg.protocol.version.describe(),
+            "the controller speaks protocol version {v}{how}"
+        );
     }
-    let c = core.counters();
-    let fc = faults.counts();
-    let summary = PlantSummary {
-        samples: k,
-        datagrams_sent: sent,
-        samples_before_peer,
-        faults_dropped: fc.dropped,
-        faults_duplicated: fc.duplicated,
-        faults_reordered: fc.reordered,
-        faults_delayed: fc.delayed,
-        send_errors,
-        commands_ok: c.commands_ok,
-        commands_fail_safe: c.commands_fail_safe,
-        commands_rejected_by_reason: c
-            .rejected
-            .iter()
-            .filter(|(_, n)| *n > 0)
-            .map(|(r, n)| (r.to_string(), n))
-            .collect(),
-        timeouts: c.timeouts,
-        controller_sessions: c.sessions,
-        late_samples: late,
-        round_trip_us: crate::runtime::stats::percentiles(&rtt),
-        plant_time_s: core.time_s(),
-        final_temperature_k: model.temperature(core.state()[1]),
-        final_u_cal_cm2_s_k: core.u(),
-        final_mode: core.mode().as_str().to_string(),
-        time_scale: cfg.time_scale,
-    };
-    if let (Some(p), Some(mut f)) = (&cfg.summary_path, summary_file) {
-        use std::io::Write as _;
-        f.write_all((serde_json::to_string_pretty(&summary)? + "\n").as_bytes())
-            .with_context(|| format!("cannot write summary {}", p.display()))?;
-    }
-    tracing::info!(
-        samples = summary.samples,
-        commands_ok = summary.commands_ok,
-        timeouts = summary.timeouts,
-        round_trip_p50_us = summary.round_trip_us.p50,
-        final_temperature_k = crate::runtime::human::round_to(summary.final_temperature_k, 4),
-        "plant stopped"
-    );
-    Ok(summary)
 }
 
 /// The plant's periodic line: its state and counters, rounded for a person.

@@ -42,3 +42,30 @@ pub fn read_record(path: &Path) -> Result<Vec<RecordRow>> {
         .map(|(i, row)| row.with_context(|| format!("{}: row {}", path.display(), i + 1)))
         .collect()
 }
+
+/// The record being written: a CSV file whose every row goes out whole as it is made.
+pub(super) struct Writer(csv::Writer<std::fs::File>);
+
+impl Writer {
+    /// Create the record at `path` (a previous run's kept as NAME.1).
+    pub(super) fn create(path: &Path) -> Result<Writer> {
+        let f = crate::runtime::files::create_run_output(path)
+            .with_context(|| format!("record_path {}: cannot create", path.display()))?;
+        Ok(Writer(csv::Writer::from_writer(f)))
+    }
+
+    /// Write `row`.
+    pub(super) fn write(&mut self, row: &RecordRow) -> Result<()> {
+        let w = &mut self.0;
+        w.serialize(row)
+            // Each row goes out whole, in one write, as it is made: a killed plant leaves
+            // every row before it complete.
+            .and_then(|()| w.flush().map_err(csv::Error::from))
+            .context("writing the plant record")
+    }
+
+    /// Flush what is left.
+    pub(super) fn finish(mut self) -> Result<()> {
+        self.0.flush().context("writing the plant record")
+    }
+}

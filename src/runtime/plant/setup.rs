@@ -1,4 +1,5 @@
-//! The plant's configuration file, [`PlantConfig`], and its validation.
+//! The plant's configuration file, [`PlantConfig`], its validation, and the [`PlantSetup`]
+//! the daemon and the closed loop build their plant from.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -6,11 +7,14 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::core::config::{ConfigError, PlantSpec, Validator, parse_json, require_fields};
+use crate::core::model::cstr::Cstr;
 use crate::core::noise::{Noise, NoiseModel};
 use crate::core::plant::{PlantCore, PlantSettings};
+use crate::core::plant_tick::{PlantClock, PlantTick, SampleGrid};
 use crate::core::protocol::{CommandLimits, Key};
 use crate::runtime::files::read_file;
 use crate::runtime::net::Endpoint;
+use crate::runtime::os::RtOptions;
 
 use super::Faults;
 
@@ -223,5 +227,84 @@ impl PlantConfig {
     /// Wall ns between samples.
     pub fn sample_period_ns(&self) -> u64 {
         (self.sample_period_s / self.time_scale * 1e9).round() as u64
+    }
+}
+
+/// A plant configuration validated once, with what the plant's tick and its driver take from
+/// it in their own units: the sample grid, the plant-time map, the fault injector, the
+/// real-time options (as the controller's `ControllerSetup`).
+#[derive(Debug, Clone)]
+pub struct PlantSetup {
+    config: PlantConfig,
+    model: Cstr,
+    grid: SampleGrid,
+    rt: RtOptions,
+}
+
+impl PlantSetup {
+    /// Read, parse and validate a file.
+    pub fn load(path: &Path) -> Result<PlantSetup, ConfigError> {
+        Ok(PlantSetup::in_process(PlantConfig::load(path)?))
+    }
+
+    /// Validate `config` (`file` names it in the errors).
+    pub fn new(file: &str, config: PlantConfig) -> Result<PlantSetup, ConfigError> {
+        config.validate(file)?;
+        Ok(PlantSetup::in_process(config))
+    }
+
+    /// What `config` describes for a plant run in process (the closed loop of `sim` and the
+    /// tests), not validated: the plant core takes any configuration, and a simulated case
+    /// may set what the daemon refuses.
+    pub fn in_process(config: PlantConfig) -> PlantSetup {
+        let grid = SampleGrid {
+            period_s: config.sample_period_s,
+            period_ns: config.sample_period_ns(),
+            last_sample: config.duration_s.map(|d| (d / config.sample_period_s).round() as u64),
+        };
+        PlantSetup { model: config.plant.physical.groups(), grid, rt: config.rt.options(), config }
+    }
+
+    /// The configuration (defaults filled in).
+    pub fn config(&self) -> &PlantConfig {
+        &self.config
+    }
+
+    /// The true plant's model (its units for the record and the logs).
+    pub fn model(&self) -> Cstr {
+        self.model
+    }
+
+    /// The sample grid: the period in plant seconds and in wall ns, the last sample.
+    pub fn grid(&self) -> SampleGrid {
+        self.grid
+    }
+
+    /// The daemon's plant time: wall time since the start times `time_scale`.
+    pub fn clock(&self) -> PlantClock {
+        PlantClock::Scaled { scale: self.config.time_scale }
+    }
+
+    /// The faults injected into the samples sent.
+    pub fn faults(&self) -> &Faults {
+        &self.config.faults
+    }
+
+    /// The real-time options of the plant's thread.
+    pub fn rt_options(&self) -> &RtOptions {
+        &self.rt
+    }
+
+    /// The plant core, with `key` for the commands, started at monotonic `now_ns`
+    /// ([`PlantConfig::core`]).
+    pub fn core(&self, key: Option<Key>, now_ns: u64) -> PlantCore {
+        self.config.core(key, now_ns)
+    }
+
+    /// The daemon's tick: the core started at `start_ns` (its sample 0), samples and commands
+    /// signed with `key`, on the scaled wall clock, with the configuration's faults.
+    pub fn tick(&self, key: Option<Key>, start_ns: u64) -> PlantTick {
+        let core = self.core(key.clone(), start_ns);
+        PlantTick::new(core, key, start_ns, self.grid, self.clock(), Some(self.faults()))
     }
 }
