@@ -486,7 +486,7 @@ fn lie(rb: ReadBack, f: ActuatorFault, t_s: f64) -> ReadBack {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::core::model::cstr::CstrPhysical;
     use crate::core::noise::NoiseModel;
@@ -494,7 +494,8 @@ mod tests {
 
     const CTRL: ([u8; 4], u16) = ([127, 0, 0, 1], 7000);
 
-    fn plant() -> PlantCore {
+    /// A plant of the design point, V1, no noise, a 1 s command timeout, started at 0.
+    pub(crate) fn plant() -> PlantCore {
         let m = CstrPhysical::default().groups();
         let s = PlantSettings {
             controller: CTRL.into(),

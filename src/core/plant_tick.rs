@@ -257,33 +257,15 @@ impl PlantTick {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::model::cstr::CstrPhysical;
-    use crate::core::noise::{Noise, NoiseModel};
-    use crate::core::plant::PlantSettings;
-    use crate::core::protocol::{
-        Command, CommandLimits, Mode, VersionSetting, decode_frame, encode_command,
-    };
+    use crate::core::protocol::{Command, Mode, decode_frame, encode_command};
 
     const CTRL: ([u8; 4], u16) = ([127, 0, 0, 1], 7000);
     const GRID: SampleGrid =
         SampleGrid { period_s: 0.1, period_ns: 1_000_000, last_sample: Some(3) };
 
     fn tick(start_ns: u64, clock: PlantClock, faults: Option<&Faults>) -> PlantTick {
-        let m = CstrPhysical::default().groups();
-        let s = PlantSettings {
-            controller: CTRL.into(),
-            key: None,
-            limits: CommandLimits { u_min: 0.0, u_max: 1.5e-3 },
-            command_timeout_ns: 10_000_000,
-            fail_safe_u_cal_cm2_s_k: 1.5e-3,
-            initial_u_cal_cm2_s_k: 5e-4,
-            max_step_s: 0.025,
-            version: VersionSetting::V1,
-        };
-        let x0 = m.to_state(3.531e-7, 440.91);
-        let noise = Noise::new(NoiseModel::None {}, m.psi, 350.0, 1);
-        let core = PlantCore::new(s, m, x0, noise, start_ns);
-        PlantTick::new(core, None, start_ns, GRID, clock, faults)
+        // The plant core's own test plant: a 1 s command timeout, started at 0.
+        PlantTick::new(crate::core::plant::tests::plant(), None, start_ns, GRID, clock, faults)
     }
 
     fn command(seq: u64, reply_to: u64, u: f64) -> Datagram {
@@ -315,7 +297,10 @@ mod tests {
             made.push(t.poll_sample(now, 7, &mut d));
         }
         let seen: Vec<_> = made.iter().map(|m| (m.sample.seq, m.t_s, m.late)).collect();
-        assert_eq!(seen, vec![(0, 0.0, false), (1, 0.1, false), (2, 0.2, true), (3, 0.3, false)]);
+        assert_eq!(
+            seen,
+            vec![(0, 0.0, false), (1, 0.1, false), (2, 0.2, true), (3, 3.0 * 0.1, false)]
+        );
         assert_eq!((t.samples(), t.late_samples(), t.last_sample_due()), (4, 1, Some(3_000_000)));
         let f = decode_frame(d.bytes(), None).unwrap();
         assert!(matches!(f.message, crate::core::protocol::Message::Sample(s) if s.seq == 3));
@@ -338,13 +323,10 @@ mod tests {
             t.handle_datagram(command(3, 0, 0.0).bytes(), from, 1).unwrap_err(),
             Reject::Source
         );
-        // No command for the timeout (10 ms after the last): fail-safe, said by the sample.
-        while t.sample_due().is_some() {
-            assert!(!t.poll_sample(1_700_000, 0, &mut d).timed_out);
-        }
-        let mut t2 = tick(0, PlantClock::Grid, None);
-        assert!(t2.poll_sample(10_000_001, 0, &mut d).timed_out);
-        assert_eq!(t2.core().mode(), PlantMode::TimedOut);
+        // No command for the timeout (1 s after the last): fail-safe, said by the sample.
+        assert!(!t.poll_sample(1_001_700_000, 0, &mut d).timed_out);
+        assert!(t.poll_sample(1_001_700_001, 0, &mut d).timed_out);
+        assert_eq!(t.core().mode(), PlantMode::TimedOut);
     }
 
     #[test]

@@ -10,6 +10,10 @@
 //! that are exact, fast and seeded instead of timed with real processes, and what-if runs of
 //! stalls and overruns no real machine produces on demand. The design is quinn-proto's `Pair`.
 //!
+//! The plant's half is the daemon's own [`PlantTick`] (`core::plant_tick`), on the grid's
+//! exact clock and without its fault injector: the uplink's faults stand in for it, so a
+//! fault and an outage count the same datagrams.
+//!
 //! # The clock and the order of events
 //!
 //! One monotonic clock, in ns from 0, read by both sides; the wall clock of the send stamps
@@ -44,28 +48,16 @@ pub use crate::core::faults::{ExecDelay, Stall};
 use crate::core::faults::{Fate, FaultCounts, FaultQueue, Faults, TestHooks, TimingFaults};
 use crate::core::operator::{Authority, OperatorCommand};
 use crate::core::plant::{PlantCore, PlantCounters, PlantMode};
+pub use crate::core::plant_tick::Datagram;
+use crate::core::plant_tick::{Applied, PlantClock, PlantTick, SampleGrid};
 use crate::core::protocol::{Command, Key, MAX_DATAGRAM};
 use crate::core::tick::{Align, Tick, TickCounters, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::controller::{ControllerConfig, ControllerSetup};
-use crate::runtime::plant::PlantConfig;
+use crate::runtime::plant::{PlantConfig, PlantSetup};
 
 /// The virtual wall clock (unix ns) at monotonic 0 (the virtual clock's own).
 pub const UNIX_OFFSET_NS: u64 = crate::runtime::clock::VIRTUAL_UNIX_OFFSET_NS;
-
-/// One datagram on a link.
-#[derive(Debug, Clone, Copy)]
-pub struct Datagram {
-    len: usize,
-    buf: [u8; MAX_DATAGRAM],
-}
-
-impl Datagram {
-    /// Its bytes.
-    pub fn bytes(&self) -> &[u8] {
-        &self.buf[..self.len]
-    }
-}
 
 /// One direction of the network: a fixed latency, the seeded faults of [`FaultQueue`], and
 /// outages (windows of send time in which every datagram is lost).
@@ -251,10 +243,24 @@ impl PairSpec {
         controller: &ControllerConfig,
         key: Option<Key>,
     ) -> PairSpec {
+        PairSpec::of(&PlantSetup::in_process(plant.clone()), controller, key)
+    }
+
+    /// What the two daemons' setups describe (as [`PairSpec::from_configs`]).
+    pub fn from_setups(
+        plant: &PlantSetup,
+        controller: &ControllerSetup,
+        key: Option<Key>,
+    ) -> PairSpec {
+        PairSpec::of(plant, controller.config(), key)
+    }
+
+    fn of(plant: &PlantSetup, controller: &ControllerConfig, key: Option<Key>) -> PairSpec {
+        let grid = plant.grid();
         PairSpec {
-            sample_period_s: plant.sample_period_s,
-            sample_period_ns: plant.sample_period_ns(),
-            last_sample: plant.duration_s.map(|d| (d / plant.sample_period_s).round() as u64),
+            sample_period_s: grid.period_s,
+            sample_period_ns: grid.period_ns,
+            last_sample: grid.last_sample,
             controller_period_ns: controller.period_us * 1000,
             deadline_ns: controller.deadline_us() * 1000,
             first_tick_ns: 0,
@@ -264,10 +270,10 @@ impl PairSpec {
             align: controller.align.enabled.then(|| {
                 Align::from_micros(controller.align.lead_us, controller.align.max_wait_us)
             }),
-            uplink: LinkSpec { faults: plant.faults.clone(), ..LinkSpec::default() },
+            uplink: LinkSpec { faults: plant.faults().clone(), ..LinkSpec::default() },
             downlink: LinkSpec::default(),
             plant_addr: controller.plant,
-            controller_addr: plant.controller,
+            controller_addr: plant.config().controller,
             key,
             plant_stamp: unix_stamp,
         }
@@ -385,9 +391,9 @@ pub struct PlantRestart {
 #[derive(Debug)]
 pub struct Pair {
     spec: PairSpec,
-    plant: PlantCore,
-    /// When the plant in `plant` started (its sample 0), ns: 0 until a restart.
-    plant_start_ns: u64,
+    /// The plant on the exact sample grid from its start (0 until a restart), its faults on
+    /// the uplink.
+    plant: PlantTick,
     restarts: Vec<PlantRestart>,
     tick: Tick,
     /// The controller's stalls and execution delays, on its grid from `first_tick_ns`.
@@ -397,7 +403,6 @@ pub struct Pair {
     uplink: Link,
     downlink: Link,
     now_ns: u64,
-    next_sample: u64,
     samples: Vec<SampleRecord>,
     accepted: Vec<AcceptedRecord>,
     ticks: Vec<TickLog>,
@@ -441,11 +446,9 @@ impl Pair {
             waiting: None,
             uplink: Link::new(&spec.uplink),
             downlink: Link::new(&spec.downlink),
-            plant,
-            plant_start_ns: 0,
+            plant: Pair::plant_tick(&spec, plant, 0),
             restarts: Vec::new(),
             now_ns: 0,
-            next_sample: 0,
             samples: Vec::with_capacity(cap),
             accepted: Vec::with_capacity(cap),
             ticks: Vec::with_capacity(ticks_cap.min(1 << 24)),
@@ -469,21 +472,24 @@ impl Pair {
         Pair::new(plant.core(key, 0), core, spec)
     }
 
+    /// `plant` on the spec's grid from `start_ns`, on the grid's exact clock, its samples
+    /// signed with the spec's key; no fault injector (the uplink's faults stand in for it).
+    fn plant_tick(spec: &PairSpec, plant: PlantCore, start_ns: u64) -> PlantTick {
+        let grid = SampleGrid {
+            period_s: spec.sample_period_s,
+            period_ns: spec.sample_period_ns,
+            last_sample: spec.last_sample,
+        };
+        PlantTick::new(plant, spec.key.clone(), start_ns, grid, PlantClock::Grid, None)
+    }
+
     /// Plant time at monotonic `ns`: exact on the sample grid, linear between its points.
     fn plant_time_at(&self, ns: u64) -> f64 {
-        let ns = ns.saturating_sub(self.plant_start_ns);
-        let p = self.spec.sample_period_ns;
-        let k = ns / p;
-        k as f64 * self.spec.sample_period_s
-            + (ns % p) as f64 * (self.spec.sample_period_s / p as f64)
+        self.plant.plant_time_at(ns)
     }
 
     fn sample_due(&self) -> Option<u64> {
-        let k = self.next_sample;
-        if self.spec.last_sample.is_some_and(|n| k > n) {
-            return None;
-        }
-        Some(self.plant_start_ns.saturating_add(k.saturating_mul(self.spec.sample_period_ns)))
+        self.plant.sample_due()
     }
 
     /// When the tick runs next: the next one's wakeup (its start, or the end of a stall that
@@ -526,9 +532,7 @@ impl Pair {
     /// Run until the last sample has been made and the tick at or after it has run (with no
     /// last sample: return at once; use [`Pair::run_to`]).
     pub fn run_to_end(&mut self) {
-        if let Some(n) = self.spec.last_sample {
-            let last =
-                self.plant_start_ns.saturating_add(n.saturating_mul(self.spec.sample_period_ns));
+        if let Some(last) = self.plant.last_sample_due() {
             while self.sample_due().is_some() || self.tick.next_wakeup().0 <= last {
                 let end = self.tick_due();
                 self.run_to(end);
@@ -537,7 +541,7 @@ impl Pair {
     }
 
     fn deliver_commands(&mut self, t: u64) {
-        if t < self.plant_start_ns {
+        if t < self.plant.start_ns() {
             // No plant runs: nobody reads the port.
             while self.downlink.recv(t).is_some() {
                 if let Some(r) = self.restarts.last_mut() {
@@ -546,11 +550,9 @@ impl Pair {
             }
             return;
         }
-        let cap = self.next_sample as f64 * self.spec.sample_period_s;
-        let t_s = self.plant_time_at(t).min(cap);
         while let Some(d) = self.downlink.recv(t) {
-            if let Ok(Some(rtt)) =
-                self.plant.handle_datagram(d.bytes(), self.spec.controller_addr, t, t_s)
+            if let Ok(Applied { round_trip_ns: Some(rtt), .. }) =
+                self.plant.handle_datagram(d.bytes(), self.spec.controller_addr, t)
             {
                 self.round_trips_ns.push(rtt);
             }
@@ -558,32 +560,27 @@ impl Pair {
     }
 
     fn make_sample(&mut self, t: u64) {
-        let k = self.next_sample;
-        if k == 0
+        if self.plant.samples() == 0
             && let Some(r) = self.restarts.last_mut()
         {
             r.first_accepted = self.accepted.len();
         }
-        let t_k = k as f64 * self.spec.sample_period_s;
-        self.plant.poll_timeout(t, t_k.min(self.plant_time_at(t)));
-        self.plant.advance_to(t_k);
-        let sample = self.plant.make_sample(t, (self.spec.plant_stamp)(t));
-        let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
-        d.len = self.plant.encode_sample(&sample, self.spec.key.as_ref(), &mut d.buf);
-        self.plant.mark_sent(sample.seq, t);
+        let mut d = Datagram::empty();
+        let made = self.plant.poll_sample(t, (self.spec.plant_stamp)(t), &mut d);
+        self.plant.mark_sent(made.sample.seq, t);
         let fate = self.uplink.send(t, d);
-        let x = self.plant.state();
+        let p = self.plant.core();
+        let x = p.state();
         self.samples.push(SampleRecord {
-            seq: sample.seq,
+            seq: made.sample.seq,
             sent_ns: t,
-            t_s: t_k,
+            t_s: made.t_s,
             x: [x[0], x[1]],
-            measured_k: sample.temperature_k,
-            u_cal_cm2_s_k: self.plant.u(),
-            plant_mode: self.plant.mode(),
+            measured_k: made.sample.temperature_k,
+            u_cal_cm2_s_k: p.u(),
+            plant_mode: p.mode(),
             fate,
         });
-        self.next_sample += 1;
     }
 
     /// The tick's part at `t`: its start, or its resumption while it waits for its sample.
@@ -685,17 +682,16 @@ impl Pair {
     /// [`Pair::schedule_operator`] too) its own; [`Pair::restarts`] records this.
     pub fn restart_plant(&mut self, downtime_ns: u64, start: impl FnOnce(u64) -> PlantCore) {
         let started_ns = self.now_ns.saturating_add(downtime_ns);
-        let old = std::mem::replace(&mut self.plant, start(started_ns));
+        let new = Pair::plant_tick(&self.spec, start(started_ns), started_ns);
+        let old = std::mem::replace(&mut self.plant, new);
         self.restarts.push(PlantRestart {
             stopped_ns: self.now_ns,
             started_ns,
             first_sample: self.samples.len(),
             first_accepted: self.accepted.len(),
-            counters: *old.counters(),
+            counters: *old.core().counters(),
             commands_lost: 0,
         });
-        self.plant_start_ns = started_ns;
-        self.next_sample = 0;
         self.uplink.restart_sender(&self.spec.uplink.faults);
     }
 
@@ -711,7 +707,7 @@ impl Pair {
 
     /// The plant.
     pub fn plant(&self) -> &PlantCore {
-        &self.plant
+        self.plant.core()
     }
 
     /// The controller.

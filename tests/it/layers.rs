@@ -3,7 +3,8 @@
 //! 1. the layers `core` < `runtime` < `offline` < `hil` < `main`: a file uses only its own
 //!    layer and the ones below (`crate::…` paths, `cstrctl::…` in main.rs);
 //! 2. the core is pure: no files, sockets, clocks, threads, processes, environment or logging;
-//! 3. the plant (src/core/plant.rs, src/runtime/plant.rs) uses nothing of the controller;
+//! 3. the plant (src/core/plant.rs, src/core/plant_tick.rs, src/runtime/plant/) uses nothing of
+//!    the controller;
 //! 4. no import cycle between modules: the graph of `core::X`, `runtime::X`, `offline::X`,
 //!    `hil` and `main` (X a file or folder below the layer's folder) has no cycle.
 //!
@@ -188,7 +189,8 @@ fn check(root: &Path) -> Graph {
                     LAYERS[layer_of(u)]
                 ));
             }
-            if module.ends_with("::plant") && u.ends_with("::controller") {
+            let plant = module.ends_with("::plant") || module.ends_with("::plant_tick");
+            if plant && u.ends_with("::controller") {
                 g.violations.push(format!("{shown}: the plant uses the controller (`{u}`)"));
             }
             if *u != module {

@@ -171,11 +171,12 @@ pub fn run(
         let went = tick.send_sample(now, d, |b| out.send(b)).went();
         let core = tick.core();
         let x = core.state();
+        let (c_mol_cm3, temperature_k) = (model.concentration(x[0]), model.temperature(x[1]));
         if let Some(w) = &mut record {
             w.write(&RecordRow {
                 t_s: made.t_s,
-                c_mol_cm3: model.concentration(x[0]),
-                temperature_k: model.temperature(x[1]),
+                c_mol_cm3,
+                temperature_k,
                 measured_temperature_k: made.sample.temperature_k,
                 u_cal_cm2_s_k: core.u(),
                 plant_mode: core.mode(),
@@ -191,8 +192,8 @@ pub fn run(
                 send_errors: out.errors,
                 late_samples: tick.late_samples(),
                 plant_time_s: made.t_s,
-                temperature_k: model.temperature(x[1]),
-                c_mol_cm3: model.concentration(x[0]),
+                temperature_k,
+                c_mol_cm3,
                 measured_temperature_k: made.sample.temperature_k,
                 u_cal_cm2_s_k: core.u(),
                 mode: core.mode(),
