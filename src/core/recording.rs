@@ -19,6 +19,7 @@ use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, SocketAddrV4};
 use serde::{Deserialize, Serialize};
 
 use crate::core::protocol::{DATAGRAM_LEN, Key, MAX_DATAGRAM, Sample};
+use crate::core::tick::TickDone;
 
 /// First bytes of every recording file.
 pub const MAGIC: &[u8; 8] = b"CSTRREC\n";
@@ -113,6 +114,24 @@ impl RecEvent {
             len: 0,
             bytes: [0; MAX_BYTES],
         }
+    }
+
+    /// The `Poll` event of the finished tick `done` ([`Tick::finish_tick`]), whose command
+    /// went out as `bytes`.
+    ///
+    /// [`Tick::finish_tick`]: crate::core::tick::Tick::finish_tick
+    pub fn poll(done: &TickDone, bytes: &[u8]) -> Self {
+        let r = &done.record;
+        let mut ev = RecEvent::new(EventKind::Poll, r.tick);
+        ev.now_ns = done.poll.now.0;
+        ev.unix_ns = done.poll.unix.0;
+        ev.consecutive_misses = done.poll.misses_before;
+        let t = r.timing;
+        (ev.scheduled_ns, ev.woke_ns, ev.sent_ns) = (t.scheduled_ns, t.woke_ns, t.sent_ns);
+        (ev.missed, ev.skipped) = (r.outcome.missed, r.skipped);
+        (ev.new_samples, ev.rejected) = (r.new_samples, r.rejected);
+        ev.set_bytes(bytes);
+        ev
     }
 
     /// Copy `b` (at most [`MAX_BYTES`]) into the event.

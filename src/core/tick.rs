@@ -9,18 +9,26 @@
 //! decides):
 //!
 //! 1. sleep until [`Tick::next_wakeup`], then [`Tick::begin`] with the wakeup's reading;
-//! 2. hand every datagram waiting to [`Tick::handle_datagram`];
-//! 3. while [`Tick::alignment_wait`] answers a deadline, wait for the socket until then and, if
-//!    a datagram came, go back to 2 (with alignment off it never answers one);
-//! 4. [`Tick::poll_command`], send the command, and [`Tick::finish_tick`] with the instant it
-//!    left: the tick's [`TickRecord`].
+//! 2. the inputs of the non-real-time side, in this order: a reload
+//!    ([`Tick::handle_reconfig`]), then every operator command waiting
+//!    ([`Tick::handle_operator`]);
+//! 3. hand every datagram waiting to [`Tick::handle_datagram`];
+//! 4. while [`Tick::alignment_wait`] answers a deadline, wait for the socket until then and, if
+//!    a datagram came, go back to 3 (with alignment off it never answers one);
+//! 5. [`Tick::poll_command`] into the send buffer, send it, and [`Tick::finish_tick`] with the
+//!    instant it left: the tick's [`TickDone`] (its [`TickRecord`], and what the flight
+//!    recorder's poll event needs).
+//!
+//! At the end, [`Tick::shutdown`] encodes the final fail-safe command. Which ticks push a
+//! snapshot of the counters is [`SnapshotPolicy`]'s answer, also pure.
 
 use std::net::SocketAddr;
 
-use crate::core::controller::{ControllerCore, LastSample};
+use crate::core::controller::{ControllerCore, LastSample, Reconfig};
 use crate::core::deadline::{DeadlineTracker, Schedule, TickOutcome, TickTiming};
 use crate::core::estimator::Estimate;
-use crate::core::protocol::{Command, Mode, Reject};
+use crate::core::operator::OperatorCommand;
+use crate::core::protocol::{Command, Key, MAX_DATAGRAM, Mode, Reject};
 use crate::core::time::{MonoNs, UnixNs};
 
 /// One tick, as recorded for histograms and telemetry.
@@ -79,6 +87,31 @@ impl TickRecord {
             reasons: core.reasons().bits(),
         }
     }
+}
+
+/// The readings of a tick's [`Tick::poll_command`]: what the flight recorder's poll event
+/// holds beside the tick's record, so that a replay polls the core as the loop did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Polled {
+    /// The monotonic time of the poll.
+    pub now: MonoNs,
+    /// The wall clock then.
+    pub unix: UnixNs,
+    /// The run of deadline misses the command was decided with, read before the poll (the
+    /// tick's own outcome is not known until [`Tick::finish_tick`]).
+    pub misses_before: u64,
+}
+
+/// A finished tick ([`Tick::finish_tick`]): its record, its poll's readings, and whether
+/// operator commands were applied in it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickDone {
+    /// The tick's record.
+    pub record: TickRecord,
+    /// What its poll read.
+    pub poll: Polled,
+    /// Operator commands were applied at its start ([`Tick::handle_operator`]).
+    pub operated: bool,
 }
 
 /// Phase alignment of the ticks to the sample stream (config `align`).
@@ -209,6 +242,9 @@ struct Current {
     /// Calls of `alignment_wait` in this tick: a second one follows a wait that ended on a
     /// datagram.
     asked: u32,
+    operated: bool,
+    /// The command of `poll_command` and its readings, for `finish_tick`.
+    polled: Option<(Command, Polled)>,
 }
 
 /// The controller's tick: core, schedule, deadlines and alignment (see the module docs).
@@ -218,6 +254,8 @@ pub struct Tick {
     schedule: Schedule,
     tracker: DeadlineTracker,
     aligner: Option<PhaseAligner>,
+    /// Signs the commands; None: unauthenticated.
+    key: Option<Key>,
     ticks: u64,
     current: Current,
     counters: TickCounters,
@@ -225,12 +263,13 @@ pub struct Tick {
 
 impl Tick {
     /// A tick running `core` on `schedule`, its deadlines kept by `tracker`, aligned to the
-    /// samples if `align` says so.
+    /// samples if `align` says so, its commands signed with `key`.
     pub fn new(
         core: ControllerCore,
         schedule: Schedule,
         tracker: DeadlineTracker,
         align: Option<Align>,
+        key: Option<Key>,
     ) -> Tick {
         let aligner = align.map(|a| PhaseAligner::new(a, schedule.period_ns()));
         Tick {
@@ -238,6 +277,7 @@ impl Tick {
             schedule,
             tracker,
             aligner,
+            key,
             ticks: 0,
             current: Current::default(),
             counters: TickCounters::default(),
@@ -261,6 +301,20 @@ impl Tick {
             woke_ns: woke.0,
             ..Current::default()
         };
+    }
+
+    /// A reload (SIGHUP) at the start of the tick, before its operator commands: to the core.
+    /// The new ticks between periodic snapshots, for the driver's [`SnapshotPolicy`].
+    pub fn handle_reconfig(&mut self, r: &Reconfig) -> u64 {
+        self.core.reconfigure(r);
+        r.snapshot_every
+    }
+
+    /// An operator's command (validated: `core::operator::validate`) at `now`, at the start of
+    /// the tick, before its datagrams: to the core ([`ControllerCore::operate`]).
+    pub fn handle_operator(&mut self, cmd: &OperatorCommand, now: MonoNs) {
+        self.core.operate(cmd, now);
+        self.current.operated = true;
     }
 
     /// One datagram received at `now`, from `src`: to the core, and counted in the tick.
@@ -312,8 +366,14 @@ impl Tick {
     }
 
     /// The tick's command, decided at `now` (`unix` on the wall clock) with the consecutive
-    /// deadline misses so far.
-    pub fn poll_command(&mut self, now: MonoNs, unix: UnixNs) -> Command {
+    /// deadline misses so far, and encoded (signed with the tick's key) into `out`: the command
+    /// and the datagram's length.
+    pub fn poll_command(
+        &mut self,
+        now: MonoNs,
+        unix: UnixNs,
+        out: &mut [u8; MAX_DATAGRAM],
+    ) -> (Command, usize) {
         if self.current.accepted > 0 {
             let sent = self.sample_sent_mono_ns(now, unix);
             if let (Some(al), Some(sent)) = (self.aligner.as_mut(), sent) {
@@ -322,14 +382,21 @@ impl Tick {
         } else {
             self.counters.stale_ticks += 1;
         }
-        let misses = self.consecutive_misses();
-        self.core.poll_command(now, unix, misses)
+        let misses_before = self.consecutive_misses();
+        let cmd = self.core.poll_command(now, unix, misses_before);
+        let n = self.core.encode_command(&cmd, self.key.as_ref(), out);
+        self.current.polled = Some((cmd, Polled { now, unix, misses_before }));
+        (cmd, n)
     }
 
-    /// The tick's command `cmd` (of [`Self::poll_command`]) left at `sent`: its deadline
-    /// outcome, the grid moved past it (and shifted, if the aligner says so), and its record.
-    pub fn finish_tick(&mut self, cmd: &Command, sent: MonoNs) -> TickRecord {
+    /// The tick's command (of [`Self::poll_command`]) left at `sent`: its deadline outcome,
+    /// the grid moved past it (and shifted, if the aligner says so), and its record.
+    ///
+    /// # Panics
+    /// Without a [`Self::poll_command`] since [`Self::begin`]: a driver's error.
+    pub fn finish_tick(&mut self, sent: MonoNs) -> TickDone {
         let c = self.current;
+        let (cmd, poll) = c.polled.expect("Tick::finish_tick follows Tick::poll_command");
         let timing = TickTiming {
             scheduled_ns: c.scheduled_ns,
             woke_ns: c.woke_ns,
@@ -351,7 +418,7 @@ impl Tick {
         }
         let record = TickRecord::after_command(
             &self.core,
-            cmd,
+            &cmd,
             self.ticks,
             timing,
             outcome,
@@ -359,7 +426,16 @@ impl Tick {
             (c.accepted, c.rejected),
         );
         self.ticks += 1;
-        record
+        TickDone { record, poll, operated: c.operated }
+    }
+
+    /// The final command, on shutdown: fail-safe, so the plant goes safe at once
+    /// ([`ControllerCore::shutdown_command`]), encoded into `out` as [`Self::poll_command`]
+    /// does. The command and the datagram's length.
+    pub fn shutdown(&mut self, out: &mut [u8; MAX_DATAGRAM]) -> (Command, usize) {
+        let cmd = self.core.shutdown_command();
+        let n = self.core.encode_command(&cmd, self.key.as_ref(), out);
+        (cmd, n)
     }
 
     /// The run of deadline misses up to the last finished tick.
@@ -387,11 +463,6 @@ impl Tick {
         &self.core
     }
 
-    /// The core, to reconfigure it between ticks.
-    pub fn core_mut(&mut self) -> &mut ControllerCore {
-        &mut self.core
-    }
-
     /// The deadline bookkeeping.
     pub fn deadlines(&self) -> &DeadlineTracker {
         &self.tracker
@@ -414,6 +485,89 @@ impl Tick {
     /// The core, once the ticks are over.
     pub fn into_core(self) -> ControllerCore {
         self.core
+    }
+}
+
+/// When the real-time loop pushes a snapshot of every counter after a tick, and why: the five
+/// triggers, pure. A trigger's "last seen" values move only once its snapshot is pushed
+/// ([`Self::pushed`]): a snapshot dropped to a full queue is pushed again at the next tick, so
+/// a change of mode, an alarm or an event a peer drove is not lost, only late.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SnapshotPolicy {
+    /// Ticks between periodic snapshots (0: none).
+    every: u64,
+    /// Ticks between status snapshots (0: none).
+    status_every: u64,
+    /// What the last snapshot pushed showed.
+    shown: Shown,
+}
+
+/// The values whose change triggers a snapshot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Shown {
+    reasons: u8,
+    filter_events: u64,
+    alarm_changes: u64,
+}
+
+/// Why a snapshot is due ([`SnapshotPolicy::due`]); at least one is true.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Triggers {
+    /// The periodic report (the interval counters reset with it).
+    pub periodic: bool,
+    /// The fail-safe reasons changed.
+    pub mode_changed: bool,
+    /// The filter failed or its consistency monitor fired, or a peer drove a wire event.
+    pub filter_event: bool,
+    /// A status snapshot: every `status_every` ticks, and after operator commands.
+    pub status: bool,
+    /// An alarm was raised, cleared or acknowledged.
+    pub alarm_event: bool,
+    seen: Shown,
+}
+
+impl SnapshotPolicy {
+    /// Periodic snapshots every `every` ticks and status ones every `status_every` (0: none),
+    /// starting from `core` as it is before the first tick.
+    pub fn new(core: &ControllerCore, every: u64, status_every: u64) -> Self {
+        let shown = Shown { reasons: core.reasons().bits(), filter_events: 0, alarm_changes: 0 };
+        SnapshotPolicy { every, status_every, shown }
+    }
+
+    /// Periodic snapshots every `every` ticks from now on (a reload).
+    pub fn set_every(&mut self, every: u64) {
+        self.every = every;
+    }
+
+    /// After `ticks` ticks, the core being `core` and operator commands applied in the last
+    /// tick if `operated`: the triggers of a snapshot, if one is due.
+    pub fn due(&self, ticks: u64, core: &ControllerCore, operated: bool) -> Option<Triggers> {
+        let c = core.counters();
+        let seen = Shown {
+            reasons: core.reasons().bits(),
+            // Each of these is logged at once (FILTER_EVENT=restart, inflation, command_gap;
+            // the first implausible send stamp, the peer's wire events: `wire_events`).
+            filter_events: c.filter_failures
+                + c.consistency_inflations
+                + c.command_gaps
+                + c.wire_events(),
+            // Each raise, clear and acknowledgement is logged at once (ALARM=).
+            alarm_changes: core.alarms().0.changes(),
+        };
+        let t = Triggers {
+            periodic: self.every > 0 && ticks % self.every == 0,
+            mode_changed: seen.reasons != self.shown.reasons,
+            filter_event: seen.filter_events != self.shown.filter_events,
+            status: operated || (self.status_every > 0 && ticks % self.status_every == 0),
+            alarm_event: seen.alarm_changes != self.shown.alarm_changes,
+            seen,
+        };
+        (t.periodic || t.mode_changed || t.filter_event || t.status || t.alarm_event).then_some(t)
+    }
+
+    /// The snapshot of `t` was pushed: what it showed is the new "last seen".
+    pub fn pushed(&mut self, t: &Triggers) {
+        self.shown = t.seen;
     }
 }
 
@@ -548,15 +702,16 @@ mod tests {
         let core =
             ControllerSetup::new("c.json", ControllerConfig::default()).unwrap().core(None, 0);
         let s = Schedule::new(first_ns, period_ns);
-        Tick::new(core, s, DeadlineTracker::new(period_ns, Some(deadline_ns)), align)
+        Tick::new(core, s, DeadlineTracker::new(period_ns, Some(deadline_ns)), align, None)
     }
 
     /// One tick without datagrams: woken at `woke`, its command sent at `sent`.
     fn run_one(t: &mut Tick, woke: u64, sent: u64) -> TickRecord {
         t.begin(MonoNs(woke));
         assert_eq!(t.alignment_wait(MonoNs(woke), UnixNs(UNIX0 + woke)), None);
-        let cmd = t.poll_command(MonoNs(sent), UnixNs(UNIX0 + sent));
-        t.finish_tick(&cmd, MonoNs(sent))
+        let mut out = [0u8; MAX_DATAGRAM];
+        t.poll_command(MonoNs(sent), UnixNs(UNIX0 + sent), &mut out);
+        t.finish_tick(MonoNs(sent)).record
     }
 
     #[test]
@@ -614,6 +769,7 @@ mod tests {
             let n = protocol::encode_sample(&s, None, &mut buf);
             (at, buf[..n].to_vec())
         };
+        let mut out = [0u8; MAX_DATAGRAM];
         // Sample 0 waits in the socket at tick 0's start (1 ms): the previous period's.
         let (at0, d0) = sample(0);
         let woke = t.next_wakeup().0;
@@ -632,8 +788,8 @@ mod tests {
             }
             t.handle_datagram(&d, plant, MonoNs(at)).unwrap();
             assert_eq!(t.alignment_wait(MonoNs(at), UnixNs(UNIX0 + at)), None, "sample {k}");
-            let cmd = t.poll_command(MonoNs(at), UnixNs(UNIX0 + at));
-            let r = t.finish_tick(&cmd, MonoNs(at));
+            t.poll_command(MonoNs(at), UnixNs(UNIX0 + at), &mut out);
+            let r = t.finish_tick(MonoNs(at)).record;
             assert_eq!(r.sample.unwrap().seq, k);
             // After three samples 250 µs after the starts the grid moved to 50 µs before them.
             let phase = if k < 3 { 0 } else { 250 * US };
@@ -641,6 +797,107 @@ mod tests {
         }
         let c = t.counters();
         assert_eq!((c.realignments, c.waited_for_sample, c.stale_ticks), (1, 39, 0));
+    }
+
+    fn sample_datagram(seq: u64, at: u64, key: Option<&Key>) -> Vec<u8> {
+        let s = Sample {
+            seq,
+            plant_time_s: seq as f64 * 0.1,
+            temperature_k: 460.0,
+            sent_unix_ns: UNIX0 + at,
+        };
+        let mut buf = [0u8; MAX_DATAGRAM];
+        let n = protocol::encode_sample(&s, key, &mut buf);
+        buf[..n].to_vec()
+    }
+
+    /// The command leaves encoded and signed with the tick's key, and the tick's end reports
+    /// what its poll read: the misses *before* it (here 1, of the late tick before), not the
+    /// run after the tick's own outcome (0).
+    #[test]
+    fn the_poll_encodes_the_command_with_the_ticks_key_and_reports_its_readings() {
+        let key = Key::new(b"a 32-byte key for the tests here").unwrap();
+        let setup = ControllerSetup::new("c.json", ControllerConfig::default()).unwrap();
+        let core = setup.core(Some(key.clone()), 0);
+        let tracker = DeadlineTracker::new(20 * MS, Some(15 * MS));
+        let mut t =
+            Tick::new(core, Schedule::new(20 * MS, 20 * MS), tracker, None, Some(key.clone()));
+        let mut out = [0u8; MAX_DATAGRAM];
+        t.begin(MonoNs(20 * MS));
+        let (_, _) = t.poll_command(MonoNs(70 * MS), UnixNs(UNIX0 + 70 * MS), &mut out);
+        assert!(t.finish_tick(MonoNs(70 * MS)).record.outcome.missed);
+        let woke = t.next_wakeup();
+        t.begin(woke);
+        let plant = ControllerConfig::default().plant;
+        t.handle_datagram(&sample_datagram(0, woke.0, Some(&key)), plant, woke).unwrap();
+        let (cmd, n) = t.poll_command(woke, UnixNs(UNIX0 + woke.0), &mut out);
+        assert_eq!(protocol::decode_command(&out[..n], Some(&key)), Ok(cmd));
+        assert_eq!(protocol::decode_command(&out[..n], None), Err(Reject::TagUnexpected), "signed");
+        let done = t.finish_tick(woke);
+        assert_eq!(done.poll, Polled { now: woke, unix: UnixNs(UNIX0 + woke.0), misses_before: 1 });
+        assert_eq!((done.record.tick, done.record.new_samples, done.operated), (1, 1, false));
+        assert_eq!((done.record.u_cal_cm2_s_k, done.record.mode), (cmd.u_cal_cm2_s_k, cmd.mode));
+        assert_eq!(t.consecutive_misses(), 0);
+        // The final command: fail-safe, the next in sequence, encoded alike.
+        let (last, n) = t.shutdown(&mut out);
+        assert_eq!((last.mode, last.seq, last.reply_to), (Mode::FailSafe, cmd.seq + 1, 0));
+        assert_eq!(protocol::decode_command(&out[..n], Some(&key)), Ok(last));
+    }
+
+    /// The inputs of the non-real-time side go to the core, and the tick they came in is
+    /// marked as operated (a status snapshot follows it); the next one is not.
+    #[test]
+    fn operator_commands_and_a_reload_reach_the_core_at_the_start_of_a_tick() {
+        use crate::core::operator::{Action, Authority};
+        let setup = ControllerSetup::new("c.json", ControllerConfig::default()).unwrap();
+        let mut t = tick(MS, MS, MS, None);
+        let mut r = setup.reconfig();
+        r.snapshot_every = 7;
+        t.begin(t.next_wakeup());
+        assert_eq!(t.handle_reconfig(&r), 7);
+        let manual = OperatorCommand { id: 3, action: Action::Manual { u_cal_cm2_s_k: 3e-4 } };
+        t.handle_operator(&manual, MonoNs(MS));
+        let mut out = [0u8; MAX_DATAGRAM];
+        let (cmd, _) = t.poll_command(MonoNs(MS), UnixNs(UNIX0 + MS), &mut out);
+        assert!(t.finish_tick(MonoNs(MS)).operated);
+        let v = t.core().operator_view();
+        assert_eq!((v.authority, v.last_applied_id, v.applied), (Authority::Manual, 3, 1));
+        // Fail-safe (no sample yet) overrides the manual U.
+        assert_eq!(cmd.mode, Mode::FailSafe);
+        t.begin(t.next_wakeup());
+        t.poll_command(MonoNs(2 * MS), UnixNs(UNIX0 + 2 * MS), &mut out);
+        assert!(!t.finish_tick(MonoNs(2 * MS)).operated);
+    }
+
+    #[test]
+    fn a_snapshot_is_due_on_each_trigger_and_one_not_pushed_is_due_again() {
+        let mut t = tick(MS, MS, MS, None);
+        let mut p = SnapshotPolicy::new(t.core(), 10, 4);
+        let due = |p: &SnapshotPolicy, t: &Tick, ticks, operated| {
+            p.due(ticks, t.core(), operated)
+                .map(|g| (g.periodic, g.mode_changed, g.filter_event, g.status, g.alarm_event))
+        };
+        assert_eq!(due(&p, &t, 1, false), None);
+        assert_eq!(due(&p, &t, 4, false), Some((false, false, false, true, false)));
+        assert_eq!(due(&p, &t, 3, true), Some((false, false, false, true, false)));
+        assert_eq!(due(&p, &t, 10, false), Some((true, false, false, false, false)));
+        assert_eq!(due(&p, &t, 20, false), Some((true, false, false, true, false)));
+        p.set_every(0);
+        assert_eq!(due(&p, &t, 10, false), None);
+        // The first sample clears `no_samples`: the mode changed.
+        let woke = t.next_wakeup();
+        t.begin(woke);
+        let plant = ControllerConfig::default().plant;
+        t.handle_datagram(&sample_datagram(0, woke.0, None), plant, woke).unwrap();
+        let mut out = [0u8; MAX_DATAGRAM];
+        t.poll_command(woke, UnixNs(UNIX0 + woke.0), &mut out);
+        t.finish_tick(woke);
+        let g = p.due(1, t.core(), false).unwrap();
+        assert!(g.mode_changed && !g.periodic && !g.status);
+        // Not pushed (a full queue): due again at the next tick, until it is.
+        assert_eq!(p.due(2, t.core(), false), Some(g));
+        p.pushed(&g);
+        assert_eq!(p.due(2, t.core(), false), None);
     }
 
     /// Issue 22, point 1: the aligner read the send stamp unchecked, so a plant stamping its
@@ -671,8 +928,8 @@ mod tests {
                 t.begin(MonoNs(woke));
                 t.handle_datagram(&buf[..n], plant, MonoNs(woke)).unwrap();
                 assert_eq!(t.alignment_wait(MonoNs(woke), UnixNs(UNIX0 + woke)), None);
-                let cmd = t.poll_command(MonoNs(woke), UnixNs(UNIX0 + woke));
-                let r = t.finish_tick(&cmd, MonoNs(woke));
+                t.poll_command(MonoNs(woke), UnixNs(UNIX0 + woke), &mut buf);
+                let r = t.finish_tick(MonoNs(woke)).record;
                 assert_eq!(r.sample.unwrap().seq, k);
             }
             let c = t.counters();

@@ -23,13 +23,14 @@
 //!
 //! # A tick
 //!
-//! The daemon's own tick ([`Tick`], `core::tick`), driven as `RtLoop::run` drives it: wake at
-//! the scheduled start (or at the end of a [`Stall`] covering it, [`TimingFaults`]), drain the
-//! uplink into `handle_datagram`; with alignment on, wait for the tick's own sample (the tick
-//! resumes at the next arrival on the uplink or at the end of its wait, the other events
-//! running meanwhile); add the tick's execution time ([`ExecDelay`]), poll the command, encode
-//! and send it, and finish the tick (deadline, missed cycles, a shift of the grid). The spin
-//! wakeups of the real loop are not modelled.
+//! The daemon's own tick ([`Tick`], `core::tick`), driven in the order its module docs give, as
+//! `RtLoop::run` drives it: wake at the scheduled start (or at the end of a [`Stall`] covering
+//! it, [`TimingFaults`]), hand it the operator's commands due ([`Pair::schedule_operator`]),
+//! drain the uplink into `handle_datagram`; with alignment on, wait for the tick's own sample
+//! (the tick resumes at the next arrival on the uplink or at the end of its wait, the other
+//! events running meanwhile); add the tick's execution time ([`ExecDelay`]), poll the command
+//! (the tick encodes it), send it, and finish the tick (deadline, missed cycles, a shift of the
+//! grid). The spin wakeups of the real loop are not modelled.
 //!
 //! Either daemon can be restarted mid-run ([`Pair::restart_controller`],
 //! [`Pair::restart_plant`]): a new core, as the daemon builds it at its start.
@@ -37,7 +38,7 @@
 use std::collections::VecDeque;
 use std::net::SocketAddr;
 
-use crate::core::controller::{ControllerCore, CoreCounters};
+use crate::core::controller::{ControllerCore, CoreCounters, Reconfig};
 use crate::core::deadline::{DeadlineStats, DeadlineTracker, Schedule};
 use crate::core::estimator::Estimate;
 pub use crate::core::faults::{ExecDelay, Stall};
@@ -436,6 +437,7 @@ impl Pair {
                 Schedule::new(spec.first_tick_ns, spec.controller_period_ns),
                 DeadlineTracker::new(spec.controller_period_ns, Some(spec.deadline_ns)),
                 spec.align,
+                spec.key.clone(),
             ),
             timing: TimingFaults { stalls: spec.stalls.clone(), delays: spec.exec_delays.clone() },
             waiting: None,
@@ -612,9 +614,14 @@ impl Pair {
         let t_s = self.plant_time_at(t);
         while let Some(&(at_s, command)) = self.operator.front().filter(|(at, _)| *at <= t_s) {
             self.operator.pop_front();
-            self.tick.core_mut().operate(&command, MonoNs(t));
-            self.operated.push(OperatedRecord { tick: self.tick.ticks(), t_s: at_s, command });
+            self.operate_at(t, at_s, command);
         }
+    }
+
+    /// `command`, for plant time `t_s`, to the tick at `t`.
+    fn operate_at(&mut self, t: u64, t_s: f64, command: OperatorCommand) {
+        self.tick.handle_operator(&command, MonoNs(t));
+        self.operated.push(OperatedRecord { tick: self.tick.ticks(), t_s, command });
     }
 
     /// Hand every datagram arrived by `t` to the tick.
@@ -646,19 +653,34 @@ impl Pair {
     fn send_command(&mut self, t: u64) {
         let extra = self.timing.delay_ns(self.tick.ticks());
         let sent = t.saturating_add(self.spec.exec_ns).saturating_add(extra);
-        let cmd = self.tick.poll_command(MonoNs(sent), UnixNs(UNIX_OFFSET_NS + sent));
         let mut d = Datagram { len: 0, buf: [0u8; MAX_DATAGRAM] };
-        d.len = self.tick.core().encode_command(&cmd, self.spec.key.as_ref(), &mut d.buf);
+        let (command, n) =
+            self.tick.poll_command(MonoNs(sent), UnixNs(UNIX_OFFSET_NS + sent), &mut d.buf);
+        d.len = n;
         self.downlink.send(sent, d);
-        let record = self.tick.finish_tick(&cmd, MonoNs(sent));
-        self.ticks.push(TickLog { record, command: cmd, counters: *self.tick.core().counters() });
+        let record = self.tick.finish_tick(MonoNs(sent)).record;
+        self.ticks.push(TickLog { record, command, counters: *self.tick.core().counters() });
     }
 
     /// Apply `cmds` ((plant time s, command), in time order) at the first tick at or after
-    /// each one's plant time, through the core's `operate` (the commands validated, as the
-    /// control socket validates a request).
+    /// each one's plant time, through the tick's `handle_operator` (the commands validated, as
+    /// the control socket validates a request).
     pub fn schedule_operator(&mut self, cmds: impl IntoIterator<Item = (f64, OperatorCommand)>) {
         self.operator.extend(cmds);
+    }
+
+    /// Apply `command` (validated) now, between events, as the daemon's loop applies one
+    /// between ticks (an acknowledgement, say); recorded in [`Pair::operated`] at the plant
+    /// time now.
+    pub fn operate(&mut self, command: &OperatorCommand) {
+        let t = self.now_ns;
+        self.operate_at(t, self.plant_time_at(t), *command);
+    }
+
+    /// Apply a reload (SIGHUP: `ControllerSetup::reconfig`, checked by `check_reload`) now,
+    /// between events, as the daemon's loop does at a tick's start.
+    pub fn reconfigure(&mut self, r: &Reconfig) {
+        self.tick.handle_reconfig(r);
     }
 
     /// The operator commands applied so far.
@@ -717,12 +739,6 @@ impl Pair {
     /// The controller.
     pub fn controller(&self) -> &ControllerCore {
         self.tick.core()
-    }
-
-    /// The controller, to act on it between events as the daemon's loop does between ticks
-    /// (an operator's acknowledgement: `ControllerCore::acknowledge`).
-    pub fn controller_mut(&mut self) -> &mut ControllerCore {
-        self.tick.core_mut()
     }
 
     /// The controller's tick counters (stale ticks, waits for a sample, shifts of the grid).

@@ -7,7 +7,7 @@ use crate::support::repo_file;
 use cstrctl::core::alarms::{AlarmId, AlarmState};
 use cstrctl::core::config::ParameterStep;
 use cstrctl::core::control::ControlMode;
-use cstrctl::core::time::MonoNs;
+use cstrctl::core::operator::{Action, OperatorCommand};
 use cstrctl::runtime::closed_loop::Pair;
 use cstrctl::runtime::controller::{ControllerConfig, ControllerSetup};
 use cstrctl::runtime::plant::PlantConfig;
@@ -17,6 +17,9 @@ const SAMPLE_NS: u64 = 1_000_000;
 
 /// The shipped plant and controller configurations, the plant at ×100 for `duration_s` of
 /// plant time with noise seed `seed` (error model I, as shipped).
+/// The operator's acknowledgement, as the control socket hands it to the loop.
+const ACK: OperatorCommand = OperatorCommand { id: 1, action: Action::Ack };
+
 fn shipped(duration_s: f64, seed: u64) -> (PlantConfig, ControllerConfig) {
     let mut p = PlantConfig::load(&repo_file("config/plant.json")).unwrap();
     (p.time_scale, p.duration_s, p.seed) = (100.0, Some(duration_s), seed);
@@ -127,8 +130,7 @@ fn the_trip_holds_the_fouled_reactor_at_the_most_cooling_until_acknowledged_clea
     assert!(hh.value_k > 480.0, "{hh:?}");
     assert!(trip_s > 100.0, "tripped at {trip_s} s, after the fouling");
     // The operator acknowledges at once, while it is still hot: acknowledged, not released.
-    let now = MonoNs(pair.now_ns());
-    pair.controller_mut().acknowledge(now);
+    pair.operate(&ACK);
     assert!(pair.controller().tripped());
     assert_eq!(
         pair.controller().alarms().0.get(AlarmId::EstimateHighHigh).state,
@@ -153,8 +155,8 @@ fn the_trip_holds_the_fouled_reactor_at_the_most_cooling_until_acknowledged_clea
     assert!(hottest < 487.0, "hottest after the trip {hottest} K");
     assert!(now_k < 475.0, "held at {now_k} K");
     // The acknowledgement now, with the temperature clear, releases it: open loop again.
-    let now = MonoNs(pair.now_ns());
-    assert!(pair.controller_mut().acknowledge(now) >= 1);
+    pair.operate(&ACK);
+    assert_eq!(pair.controller().alarms().1, Some(pair.now_ns()), "it changed an alarm");
     assert!(!pair.controller().tripped());
     let released = pair.ticks().len();
     pair.run_to(pair.now_ns() + 10 * SAMPLE_NS);

@@ -14,7 +14,6 @@ use cstrctl::core::alarms::{AlarmId, AlarmState};
 use cstrctl::core::operator::{Request, validate};
 use cstrctl::core::persisted::Persisted;
 use cstrctl::core::protocol::{self, Mode, Sample};
-use cstrctl::core::time::MonoNs;
 use cstrctl::offline::replay::{self, Options};
 use cstrctl::runtime::closed_loop::Pair;
 use cstrctl::runtime::controller::ctl::{self, StatusReport, WireRequest};
@@ -52,6 +51,11 @@ fn tripped_pair() -> (Pair, ControllerSetup) {
         pair.run_to(pair.now_ns() + SAMPLE_NS);
     }
     (pair, setup)
+}
+
+/// The operator's acknowledgement, validated as the control socket validates it.
+fn ack(setup: &ControllerSetup) -> cstrctl::core::operator::OperatorCommand {
+    validate(Request::Ack, &setup.model(), &setup.operator_limits(), 2).unwrap()
 }
 
 /// The core a restarted daemon builds: the configuration's, started from `file` as
@@ -108,12 +112,12 @@ fn a_controller_restarted_while_tripped_is_still_tripped_until_acknowledged() {
     // The operator's way out: auto, then the acknowledgement once the trip is latched.
     let mut restarted = pair;
     let auto = validate(Request::Auto, &setup.model(), &setup.operator_limits(), 1).unwrap();
-    let now = MonoNs(restarted.now_ns());
-    restarted.controller_mut().operate(&auto, now);
+    restarted.operate(&auto);
     let (view, _) = restarted.controller().alarms();
     let st = view.get(AlarmId::EstimateHighHigh).state;
     assert_eq!(st, AlarmState::Latched, "cooled below 475 K for 5 s after the trip at {trip_s} s");
-    assert!(restarted.controller_mut().acknowledge(now) >= 1);
+    restarted.operate(&ack(&setup));
+    assert_eq!(restarted.controller().alarms().1, Some(restarted.now_ns()), "it changed an alarm");
     assert!(!restarted.controller().tripped());
 }
 
@@ -134,8 +138,7 @@ fn a_start_from_an_unreadable_state_file_trips_until_acknowledged() {
     assert_eq!(view.get(AlarmId::StateUnknown).state, AlarmState::Latched);
     let u_max = c.control.u_upper_cal_cm2_s_k;
     assert!(pair.ticks().iter().all(|t| t.command.u_cal_cm2_s_k == u_max));
-    let now = MonoNs(pair.now_ns());
-    pair.controller_mut().acknowledge(now);
+    pair.operate(&ack(&setup));
     assert!(!pair.controller().tripped());
 }
 
@@ -157,7 +160,7 @@ fn sighup_cannot_remove_cooling_while_tripped() {
                     e.contains("control.u_upper_cal_cm2_s_k (0.0015 → 0.0005: the trip's U"),
                     "{e}"
                 );
-                pair.controller_mut().reconfigure(&new.reconfig());
+                pair.reconfigure(&new.reconfig());
             }
         }
     }

@@ -644,13 +644,13 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         clock,
         socket,
         plant: cfg.plant,
-        key,
         // The grid is re-laid by the loop when it starts; absolute from there.
         tick: Tick::new(
             core,
             Schedule::new(now + period_ns, period_ns),
             DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
             setup.align(),
+            key,
         ),
         snapshot_every: setup.reconfig().snapshot_every,
         records: rec_tx,

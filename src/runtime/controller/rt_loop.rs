@@ -1,7 +1,10 @@
-//! The real-time thread: a fixed-period loop on absolute deadlines. Per tick: sleep, receive
-//! (non-blocking), hand the datagrams to the tick ([`Tick`], `core::tick`), send its command,
-//! and push its record to the non-real-time side through a wait-free queue. Every decision of
-//! the tick (deadlines, missed cycles, phase alignment) is the core's; this file does the I/O.
+//! The real-time thread: a fixed-period loop on absolute deadlines. Per tick: sleep, hand the
+//! reload and the operator's commands, then the datagrams received (non-blocking) to the tick
+//! ([`Tick`], `core::tick`), send its command, and push its record (and, when
+//! [`SnapshotPolicy`] says so, a snapshot) to the non-real-time side through wait-free queues.
+//! Every decision of the tick (deadlines, missed cycles, phase alignment, the command and its
+//! encoding, when to snapshot) is the core's; this file does the I/O, in the order the tick's
+//! module docs give.
 //! No allocation, lock, log call or blocking I/O happens in the loop; a full queue drops the
 //! record and counts it.
 //!
@@ -21,7 +24,8 @@ use crate::core::controller::{ControllerCore, CoreCounters, LastSample};
 use crate::core::deadline::DeadlineStats;
 use crate::core::estimator::Estimate;
 pub use crate::core::operator::{OperatorCommand, OperatorView};
-use crate::core::protocol::{Key, MAX_DATAGRAM};
+use crate::core::protocol::MAX_DATAGRAM;
+use crate::core::tick::SnapshotPolicy;
 pub use crate::core::tick::{Tick, TickRecord};
 use crate::core::time::{MonoNs, UnixNs};
 pub use crate::runtime::clock::Clock;
@@ -111,9 +115,8 @@ pub struct RtLoop<C: Clock, E: Datagrams> {
     pub socket: E,
     /// Where commands go.
     pub plant: SocketAddr,
-    /// Key for outgoing commands.
-    pub key: Option<Key>,
-    /// The tick: the core, its grid of starts, deadlines and phase alignment.
+    /// The tick: the core, its grid of starts, deadlines, phase alignment and the key that
+    /// signs the commands.
     pub tick: Tick,
     /// Ticks between periodic snapshots.
     pub snapshot_every: u64,
@@ -215,6 +218,17 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         }
     }
 
+    /// Record an input of the tick's start (a reload, an operator's command: `bytes`), when
+    /// recording.
+    fn record_input(&mut self, kind: EventKind, woke: MonoNs, bytes: &[u8]) {
+        if let Some(rec) = self.recorder.as_mut() {
+            let mut ev = RecEvent::new(kind, self.tick.ticks());
+            ev.now_ns = woke.0;
+            ev.set_bytes(bytes);
+            rec.push(ev);
+        }
+    }
+
     fn now(&self) -> (MonoNs, UnixNs) {
         (MonoNs(self.clock.monotonic_ns()), UnixNs(self.clock.unix_ns()))
     }
@@ -230,9 +244,8 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         let mut buf = [0u8; MAX_DATAGRAM + 1];
         let mut out = [0u8; MAX_DATAGRAM];
         let mut counters = LoopCounters::default();
-        let mut last_reasons = self.tick.core().reasons().bits();
-        let mut last_filter_events = 0u64;
-        let mut last_alarm_changes = 0u64;
+        let mut policy =
+            SnapshotPolicy::new(self.tick.core(), self.snapshot_every, self.status_every);
         let mut allocs_at_first_tick: Option<u64> = None;
         // A status snapshot before the first tick: `status` shows the state the core starts
         // in (a trip restored after a restart) from its first answer.
@@ -248,24 +261,14 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             let woke = MonoNs(self.clock.monotonic_ns());
             self.tick.begin(woke);
             if let Ok(r) = self.reconfig.pop() {
-                self.tick.core_mut().reconfigure(&r);
-                self.snapshot_every = r.snapshot_every;
-                if let Some(rec) = self.recorder.as_mut() {
-                    let mut ev = RecEvent::new(EventKind::Reconfig, self.tick.ticks());
-                    ev.now_ns = woke.0;
-                    rec.push(ev);
-                }
+                policy.set_every(self.tick.handle_reconfig(&r));
+                self.record_input(EventKind::Reconfig, woke, &[]);
             }
             // Every command waiting, in order, before this tick's samples.
-            let mut operated = false;
             while let Ok(cmd) = self.operator.pop() {
-                self.tick.core_mut().operate(&cmd, woke);
-                operated = true;
-                if let Some(rec) = self.recorder.as_mut() {
-                    let mut ev = RecEvent::new(EventKind::Operator, self.tick.ticks());
-                    ev.now_ns = woke.0;
-                    ev.set_bytes(&cmd.to_bytes());
-                    rec.push(ev);
+                self.tick.handle_operator(&cmd, woke);
+                if self.recorder.is_some() {
+                    self.record_input(EventKind::Operator, woke, &cmd.to_bytes());
                 }
             }
             self.drain(&mut buf, woke, &mut counters);
@@ -279,54 +282,27 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                 self.drain(&mut buf, now, &mut counters);
             }
             let (poll, poll_unix) = self.now();
-            let misses = self.tick.consecutive_misses();
-            let cmd = self.tick.poll_command(poll, poll_unix);
-            let n = self.tick.core().encode_command(&cmd, self.key.as_ref(), &mut out);
+            let (_, n) = self.tick.poll_command(poll, poll_unix, &mut out);
             if self.socket.send_to(&out[..n], self.plant).is_err() {
                 counters.send_errors += 1;
             }
-            let record = self.tick.finish_tick(&cmd, MonoNs(self.clock.monotonic_ns()));
-            if self.records.push(record).is_err() {
+            let done = self.tick.finish_tick(MonoNs(self.clock.monotonic_ns()));
+            if self.records.push(done.record).is_err() {
                 counters.records_dropped += 1;
             }
             if let Some(rec) = self.recorder.as_mut() {
-                let mut ev = RecEvent::new(EventKind::Poll, record.tick);
-                ev.now_ns = poll.0;
-                ev.unix_ns = poll_unix.0;
-                ev.consecutive_misses = misses;
-                let t = record.timing;
-                (ev.scheduled_ns, ev.woke_ns, ev.sent_ns) = (t.scheduled_ns, t.woke_ns, t.sent_ns);
-                (ev.missed, ev.skipped) = (record.outcome.missed, record.skipped);
-                (ev.new_samples, ev.rejected) = (record.new_samples, record.rejected);
-                ev.set_bytes(&out[..n]);
-                rec.push(ev);
+                rec.push(RecEvent::poll(&done, &out[..n]));
             }
             let tick = self.tick.ticks();
-            let reasons = self.tick.core().reasons().bits();
-            let periodic = self.snapshot_every > 0 && tick % self.snapshot_every == 0;
-            let mode_changed = reasons != last_reasons;
-            let c = self.tick.core().counters();
-            // Each of these is logged at once (FILTER_EVENT=restart, inflation, command_gap;
-            // the first implausible send stamp, the peer's wire events: `wire_events`).
-            let filter_events =
-                c.filter_failures + c.consistency_inflations + c.command_gaps + c.wire_events();
-            let filter_event = filter_events != last_filter_events;
-            let status = operated || (self.status_every > 0 && tick % self.status_every == 0);
-            // Each raise, clear and acknowledgement is logged at once (ALARM=).
-            let alarm_changes = self.tick.core().alarms().0.changes();
-            let alarm_event = alarm_changes != last_alarm_changes;
-            if periodic || mode_changed || filter_event || status || alarm_event {
-                let mut snap = self.snapshot(periodic, mode_changed, &mut counters);
-                (snap.filter_event, snap.status) = (filter_event, status);
-                snap.alarm_event = alarm_event;
+            if let Some(t) = policy.due(tick, self.tick.core(), done.operated) {
+                let mut snap = self.snapshot(t.periodic, t.mode_changed, &mut counters);
+                (snap.filter_event, snap.status, snap.alarm_event) =
+                    (t.filter_event, t.status, t.alarm_event);
                 if self.snapshots.push(snap).is_err() {
-                    // Pushed again at the next tick: a change of mode, an alarm or an event
-                    // a peer drove is not lost to a full queue, only late.
+                    // Due again at the next tick (`SnapshotPolicy`).
                     counters.snapshots_dropped += 1;
                 } else {
-                    last_reasons = reasons;
-                    last_filter_events = filter_events;
-                    last_alarm_changes = alarm_changes;
+                    policy.pushed(&t);
                 }
             }
             self.heartbeat.store(tick, Ordering::Release);
@@ -337,8 +313,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
                 .and_then(|a0| crate::runtime::alloc_count::thread_allocations().map(|a| a - a0));
         }
         if self.final_fail_safe {
-            let cmd = self.tick.core_mut().shutdown_command();
-            let n = self.tick.core().encode_command(&cmd, self.key.as_ref(), &mut out);
+            let (_, n) = self.tick.shutdown(&mut out);
             if let Some(rec) = self.recorder.as_mut() {
                 let mut ev = RecEvent::new(EventKind::Shutdown, self.tick.ticks());
                 ev.set_bytes(&out[..n]);
