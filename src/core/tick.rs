@@ -63,6 +63,7 @@ pub struct TickRecord {
 impl TickRecord {
     /// The record of tick `tick`, which sent `cmd`: its deadline figures, the (accepted,
     /// rejected) counts of its drain, and the rest read from the core after the command.
+    #[inline]
     pub fn after_command(
         core: &ControllerCore,
         cmd: &Command,
@@ -395,11 +396,12 @@ impl Tick {
     /// # Panics
     /// Without a [`Self::poll_command`] since [`Self::begin`]: a driver's error.
     pub fn finish_tick(&mut self, sent: MonoNs) -> TickDone {
-        let c = self.current;
-        let (cmd, poll) = c.polled.expect("Tick::finish_tick follows Tick::poll_command");
+        let Current { scheduled_ns, woke_ns, accepted, rejected, operated, polled, .. } =
+            self.current;
+        let (cmd, poll) = polled.expect("Tick::finish_tick follows Tick::poll_command");
         let timing = TickTiming {
-            scheduled_ns: c.scheduled_ns,
-            woke_ns: c.woke_ns,
+            scheduled_ns,
+            woke_ns,
             sent_ns: sent.0,
             // The command is the tick's last work: sent and finished are one reading.
             finished_ns: sent.0,
@@ -416,17 +418,22 @@ impl Tick {
             self.schedule.catch_up(sent.0);
             self.counters.realignments += 1;
         }
-        let record = TickRecord::after_command(
-            &self.core,
-            &cmd,
-            self.ticks,
-            timing,
-            outcome,
-            skipped,
-            (c.accepted, c.rejected),
-        );
+        let tick = self.ticks;
         self.ticks += 1;
-        TickDone { record, poll, operated: c.operated }
+        // Built in the caller's slot: a record made apart and moved in cost a memcpy a tick.
+        TickDone {
+            record: TickRecord::after_command(
+                &self.core,
+                &cmd,
+                tick,
+                timing,
+                outcome,
+                skipped,
+                (accepted, rejected),
+            ),
+            poll,
+            operated,
+        }
     }
 
     /// The final command, on shutdown: fail-safe, so the plant goes safe at once

@@ -658,8 +658,9 @@ impl Pair {
             self.tick.poll_command(MonoNs(sent), UnixNs(UNIX_OFFSET_NS + sent), &mut d.buf);
         d.len = n;
         self.downlink.send(sent, d);
-        let record = self.tick.finish_tick(MonoNs(sent)).record;
-        self.ticks.push(TickLog { record, command, counters: *self.tick.core().counters() });
+        let done = self.tick.finish_tick(MonoNs(sent));
+        let counters = *self.tick.core().counters();
+        self.ticks.push(TickLog { record: done.record, command, counters });
     }
 
     /// Apply `cmds` ((plant time s, command), in time order) at the first tick at or after
