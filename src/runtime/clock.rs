@@ -12,6 +12,7 @@ use std::net::SocketAddr;
 use std::rc::Rc;
 
 use crate::core::faults::TimingFaults;
+use crate::core::time::{MonoNs, UnixNs};
 use crate::runtime::net::Datagrams;
 use crate::runtime::os;
 
@@ -20,14 +21,14 @@ use crate::runtime::os;
 /// scripted times. Every method is called on the per-tick path: an implementation must not
 /// allocate, lock or log.
 pub trait Clock {
-    /// Now on the monotonic clock of all deadlines, ns.
-    fn monotonic_ns(&self) -> u64;
-    /// Now on the wall clock (Unix epoch), ns: for send stamps only.
-    fn unix_ns(&self) -> u64;
-    /// Sleep until monotonic `deadline_ns`, waking `spin_ns` early and busy-waiting the rest;
+    /// Now on the monotonic clock of all deadlines.
+    fn monotonic(&self) -> MonoNs;
+    /// Now on the wall clock (Unix epoch): for send stamps only.
+    fn unix(&self) -> UnixNs;
+    /// Sleep until monotonic `deadline`, waking `spin_ns` early and busy-waiting the rest;
     /// false when the early wakeup came at or after the deadline (see
     /// [`os::sleep_until_ns_spinning`]).
-    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool;
+    fn sleep_until(&mut self, deadline: MonoNs, spin_ns: u64) -> bool;
     /// CPU time the loop's thread has used, ns (read for snapshots, not every tick).
     fn thread_cpu_ns(&self) -> u64;
 }
@@ -38,14 +39,14 @@ pub trait Clock {
 pub struct OsClock;
 
 impl Clock for OsClock {
-    fn monotonic_ns(&self) -> u64 {
-        os::monotonic_now_ns()
+    fn monotonic(&self) -> MonoNs {
+        MonoNs(os::monotonic_now_ns())
     }
-    fn unix_ns(&self) -> u64 {
-        os::realtime_now_unix_ns()
+    fn unix(&self) -> UnixNs {
+        UnixNs(os::realtime_now_unix_ns())
     }
-    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool {
-        os::sleep_until_ns_spinning(deadline_ns, spin_ns)
+    fn sleep_until(&mut self, deadline: MonoNs, spin_ns: u64) -> bool {
+        os::sleep_until_ns_spinning(deadline.0, spin_ns)
     }
     fn thread_cpu_ns(&self) -> u64 {
         os::thread_cpu_time_ns()
@@ -79,14 +80,14 @@ impl VirtualClock {
 }
 
 impl Clock for VirtualClock {
-    fn monotonic_ns(&self) -> u64 {
-        self.now.get()
+    fn monotonic(&self) -> MonoNs {
+        MonoNs(self.now.get())
     }
-    fn unix_ns(&self) -> u64 {
-        self.unix_at(self.now.get())
+    fn unix(&self) -> UnixNs {
+        UnixNs(self.unix_at(self.now.get()))
     }
-    fn sleep_until_ns(&mut self, deadline_ns: u64, _spin_ns: u64) -> bool {
-        self.now.set(self.now.get().max(deadline_ns));
+    fn sleep_until(&mut self, deadline: MonoNs, _spin_ns: u64) -> bool {
+        self.now.set(self.now.get().max(deadline.0));
         true
     }
     fn thread_cpu_ns(&self) -> u64 {
@@ -112,19 +113,19 @@ impl<C: Clock> Faulty<C> {
 }
 
 impl<C: Clock> Clock for Faulty<C> {
-    fn monotonic_ns(&self) -> u64 {
-        self.inner.monotonic_ns()
+    fn monotonic(&self) -> MonoNs {
+        self.inner.monotonic()
     }
-    fn unix_ns(&self) -> u64 {
-        self.inner.unix_ns()
+    fn unix(&self) -> UnixNs {
+        self.inner.unix()
     }
-    fn sleep_until_ns(&mut self, deadline_ns: u64, spin_ns: u64) -> bool {
-        let on_time = self.inner.sleep_until_ns(deadline_ns, spin_ns);
-        let origin = *self.origin_ns.get_or_insert(deadline_ns);
-        let woke = self.inner.monotonic_ns().saturating_sub(origin);
+    fn sleep_until(&mut self, deadline: MonoNs, spin_ns: u64) -> bool {
+        let on_time = self.inner.sleep_until(deadline, spin_ns);
+        let origin = *self.origin_ns.get_or_insert(deadline.0);
+        let woke = self.inner.monotonic().0.saturating_sub(origin);
         let wake = self.faults.wake_ns(woke);
         if wake > woke {
-            self.inner.sleep_until_ns(origin.saturating_add(wake), 0);
+            self.inner.sleep_until(MonoNs(origin.saturating_add(wake)), 0);
         }
         on_time
     }
@@ -169,14 +170,14 @@ impl<S: Datagrams, C: Clock> Datagrams for FaultySocket<S, C> {
     fn recv_from(&mut self, buf: &mut [u8]) -> std::io::Result<(usize, SocketAddr)> {
         self.inner.recv_from(buf)
     }
-    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
-        self.inner.wait_readable_until(deadline_ns)
+    fn wait_readable_until(&mut self, deadline: MonoNs) -> bool {
+        self.inner.wait_readable_until(deadline)
     }
     fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> std::io::Result<usize> {
         let delay = self.faults.delay_ns(self.sends);
         if delay > 0 {
-            let until = self.clock.monotonic_ns().saturating_add(delay);
-            self.clock.sleep_until_ns(until, 0);
+            let until = self.clock.monotonic().0.saturating_add(delay);
+            self.clock.sleep_until(MonoNs(until), 0);
         }
         self.sends += 1;
         self.inner.send_to(buf, to)
@@ -192,14 +193,14 @@ mod tests {
     fn a_faulty_clock_holds_a_wakeup_in_a_stall_counted_from_its_first_deadline() {
         let stalls = vec![Stall { from_ns: 100, until_ns: 150 }];
         let mut c = Faulty::new(VirtualClock::at(0), TimingFaults { stalls, delays: vec![] });
-        c.sleep_until_ns(10, 0);
-        c.sleep_until_ns(60, 0);
-        assert_eq!(c.monotonic_ns(), 60);
+        c.sleep_until(MonoNs(10), 0);
+        c.sleep_until(MonoNs(60), 0);
+        assert_eq!(c.monotonic(), MonoNs(60));
         // 100 after the first deadline: held until 150 after it.
-        c.sleep_until_ns(110, 0);
-        assert_eq!(c.monotonic_ns(), 160);
-        c.sleep_until_ns(170, 0);
-        assert_eq!(c.monotonic_ns(), 170);
+        c.sleep_until(MonoNs(110), 0);
+        assert_eq!(c.monotonic(), MonoNs(160));
+        c.sleep_until(MonoNs(170), 0);
+        assert_eq!(c.monotonic(), MonoNs(170));
     }
 
     #[test]
@@ -215,6 +216,6 @@ mod tests {
         }
         let at: Vec<u64> = s.sent().iter().map(|d| d.at_ns).collect();
         assert_eq!(at, vec![7, 7, 14]);
-        assert_eq!(clock.monotonic_ns(), 14);
+        assert_eq!(clock.monotonic(), MonoNs(14));
     }
 }

@@ -10,6 +10,8 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 use socket2::{Domain, Protocol, Socket, Type};
 
+use crate::core::time::MonoNs;
+
 /// Where a daemon's socket comes from (config `listen`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(try_from = "String", into = "String")]
@@ -217,9 +219,9 @@ pub fn wait_readable_until(socket: &UdpSocket, deadline_ns: u64) -> bool {
 pub trait Datagrams {
     /// Receive one datagram without blocking (`WouldBlock` when none is waiting).
     fn recv_from(&mut self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)>;
-    /// Wait until a datagram is waiting or the monotonic clock reaches `deadline_ns`; true
-    /// when one is (false may also be an interruption: callers loop on their clock).
-    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool;
+    /// Wait until a datagram is waiting or the monotonic clock reaches `deadline`; true when
+    /// one is (false may also be an interruption: callers loop on their clock).
+    fn wait_readable_until(&mut self, deadline: MonoNs) -> bool;
     /// Send one datagram to `to`.
     fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> io::Result<usize>;
 }
@@ -228,8 +230,8 @@ impl Datagrams for UdpSocket {
     fn recv_from(&mut self, buf: &mut [u8]) -> io::Result<(usize, SocketAddr)> {
         UdpSocket::recv_from(self, buf)
     }
-    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
-        wait_readable_until(self, deadline_ns)
+    fn wait_readable_until(&mut self, deadline: MonoNs) -> bool {
+        wait_readable_until(self, deadline.0)
     }
     fn send_to(&mut self, buf: &[u8], to: SocketAddr) -> io::Result<usize> {
         UdpSocket::send_to(self, buf, to)

@@ -633,7 +633,7 @@ pub fn build_loop<C: Clock, E: Datagrams>(
 ) -> (RtLoop<C, E>, LoopEnds) {
     let cfg = setup.config();
     let period_ns = cfg.period_us * 1000;
-    let now = clock.monotonic_ns();
+    let now = clock.monotonic().0;
     let (rec_tx, rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
     let (snap_tx, snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
     let (reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);

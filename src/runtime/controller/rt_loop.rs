@@ -163,7 +163,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         counters: &mut LoopCounters,
     ) -> Snapshot {
         counters.cpu_ns = self.clock.thread_cpu_ns().saturating_sub(self.cpu_at_start_ns);
-        counters.running_ns = self.clock.monotonic_ns().saturating_sub(self.started_ns);
+        counters.running_ns = self.clock.monotonic().0.saturating_sub(self.started_ns);
         counters.recorder_events_lost = self.recorder.as_ref().map_or(0, |r| r.lost());
         let t = self.tick.counters();
         (counters.stale_ticks, counters.realignments, counters.waited_for_sample) =
@@ -230,7 +230,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
     }
 
     fn now(&self) -> (MonoNs, UnixNs) {
-        (MonoNs(self.clock.monotonic_ns()), UnixNs(self.clock.unix_ns()))
+        (self.clock.monotonic(), self.clock.unix())
     }
 
     /// Run until `stop` is set. Call on the thread already set up for real time.
@@ -238,7 +238,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
         // The grid starts one period from now, after the thread's set-up (mlockall and the
         // stack prefault can take tens of ms): a grid laid before it would make tick 0 late.
         let period = self.tick.deadlines().period_ns();
-        self.started_ns = self.clock.monotonic_ns();
+        self.started_ns = self.clock.monotonic().0;
         self.cpu_at_start_ns = self.clock.thread_cpu_ns();
         self.tick.lay_grid(MonoNs(self.started_ns + period));
         let mut buf = [0u8; MAX_DATAGRAM + 1];
@@ -255,10 +255,10 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             counters.snapshots_dropped += 1;
         }
         while !self.stop.load(Ordering::Relaxed) {
-            if !self.clock.sleep_until_ns(self.tick.next_wakeup().0, self.spin_ns) {
+            if !self.clock.sleep_until(self.tick.next_wakeup(), self.spin_ns) {
                 counters.spin_overruns += 1;
             }
-            let woke = MonoNs(self.clock.monotonic_ns());
+            let woke = self.clock.monotonic();
             self.tick.begin(woke);
             if let Ok(r) = self.reconfig.pop() {
                 policy.set_every(self.tick.handle_reconfig(&r));
@@ -275,10 +275,10 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             while self.tick.is_aligned() {
                 let (now, unix) = self.now();
                 let Some(until) = self.tick.alignment_wait(now, unix) else { break };
-                if !self.socket.wait_readable_until(until.0) {
+                if !self.socket.wait_readable_until(until) {
                     break;
                 }
-                let now = MonoNs(self.clock.monotonic_ns());
+                let now = self.clock.monotonic();
                 self.drain(&mut buf, now, &mut counters);
             }
             let (poll, poll_unix) = self.now();
@@ -286,7 +286,7 @@ impl<C: Clock, E: Datagrams> RtLoop<C, E> {
             if self.socket.send_to(&out[..n], self.plant).is_err() {
                 counters.send_errors += 1;
             }
-            let done = self.tick.finish_tick(MonoNs(self.clock.monotonic_ns()));
+            let done = self.tick.finish_tick(self.clock.monotonic());
             if self.records.push(done.record).is_err() {
                 counters.records_dropped += 1;
             }

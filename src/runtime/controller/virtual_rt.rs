@@ -15,6 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::core::operator::OperatorCommand;
 use crate::core::protocol::MAX_DATAGRAM;
+use crate::core::time::MonoNs;
 pub use crate::runtime::clock::VirtualClock;
 use crate::runtime::net::Datagrams;
 
@@ -156,7 +157,7 @@ impl Datagrams for VirtualSocket {
         }
     }
 
-    fn wait_readable_until(&mut self, deadline_ns: u64) -> bool {
+    fn wait_readable_until(&mut self, MonoNs(deadline_ns): MonoNs) -> bool {
         let now = self.now.get();
         match self.inbox.front() {
             Some(a) if a.at_ns <= deadline_ns => {
