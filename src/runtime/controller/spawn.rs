@@ -46,7 +46,7 @@ pub fn build_loop<C: Clock, E: Datagrams>(
 ) -> (RtLoop<C, E>, LoopEnds) {
     let cfg = setup.config();
     let period_ns = cfg.period_us * 1000;
-    let now = clock.monotonic_ns();
+    let now = clock.monotonic().0;
     let (rec_tx, rec_rx) = rtrb::RingBuffer::<TickRecord>::new(cfg.queue_capacity);
     let (snap_tx, snap_rx) = rtrb::RingBuffer::<Snapshot>::new(1024);
     let (reconf_tx, reconf_rx) = rtrb::RingBuffer::<rt_loop::Reconfig>::new(8);
@@ -57,13 +57,13 @@ pub fn build_loop<C: Clock, E: Datagrams>(
         clock,
         socket,
         plant: cfg.plant,
-        key,
         // The grid is re-laid by the loop when it starts; absolute from there.
         tick: Tick::new(
             core,
             Schedule::new(now + period_ns, period_ns),
             DeadlineTracker::new(period_ns, Some(cfg.deadline_us() * 1000)),
             setup.align(),
+            key,
         ),
         snapshot_every: setup.reconfig().snapshot_every,
         records: rec_tx,

@@ -102,7 +102,7 @@ pub fn run(
     let _pm_qos =
         cfg.rt.hold_cpu_dma_latency().map_err(|e| anyhow::anyhow!("rt.cpu_dma_latency_us: {e}"))?;
     let clock = OsClock;
-    let start = clock.monotonic_ns() + 5_000_000;
+    let start = clock.monotonic().0 + 5_000_000;
     let mut tick = setup.tick(key, start);
     // Both outputs are opened now (a previous run's kept as NAME.1): a path that cannot be
     // written stops the start, not the end.
@@ -140,7 +140,7 @@ pub fn run(
         }
         // Wait for the slot, applying commands as they arrive and releasing delayed samples.
         loop {
-            let now = clock.monotonic_ns();
+            let now = clock.monotonic().0;
             tick.poll_release(now, |b| out.send(b));
             if now >= deadline || stop.load(Ordering::Relaxed) {
                 break;
@@ -148,7 +148,7 @@ pub fn run(
             let wake = tick.next_wakeup().unwrap_or(deadline);
             if net::wait_readable_until(&socket, wake.min(now + 100_000_000)) {
                 while let Ok((n, src)) = socket.recv_from(&mut buf) {
-                    let now = clock.monotonic_ns();
+                    let now = clock.monotonic().0;
                     if let Ok(a) = tick.handle_datagram(&buf[..n], src, now) {
                         if let Some(r) = a.round_trip_ns {
                             rtt.saturating_record(r.max(1));
@@ -159,15 +159,15 @@ pub fn run(
                 }
             }
         }
-        let now = clock.monotonic_ns();
+        let now = clock.monotonic().0;
         let mut d = Datagram::empty();
-        let made = tick.poll_sample(now, clock.unix_ns(), &mut d);
+        let made = tick.poll_sample(now, clock.unix().0, &mut d);
         let core = tick.core();
         log.made(&made, now, core, out.sent);
         samples_before_peer += u64::from(!core.negotiation().knows_peer());
         log.peer(core);
         // The round trip starts when the datagram leaves, not before the plant's own work.
-        tick.mark_sent(made.sample.seq, clock.monotonic_ns());
+        tick.mark_sent(made.sample.seq, clock.monotonic().0);
         let went = tick.send_sample(now, d, |b| out.send(b)).went();
         let core = tick.core();
         let x = core.state();
