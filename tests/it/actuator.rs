@@ -243,22 +243,50 @@ fn a_stuck_actuator_is_alarmed_within_2_s_and_the_estimate_follows_the_evidence_
     }
 }
 
+/// When the real processes' lie starts, plant s: past the start-up's swing of T̂ (over by
+/// 60 s in 3,000 start-ups, docs/ALARMS.md "Choosing the limits"), the loop at T^d.
+const REAL_FROM_S: f64 = 60.0;
+/// How long the real processes run on past the lie's start, plant s (the must-hold's 10 s
+/// and 30 s more).
+const REAL_AFTER_S: f64 = 40.0;
+
+/// The actuator alarm's raises in a controller's stderr log: each `alarm=actuator` line in
+/// state UNACK, its `alarm_plant_time_s`.
+fn actuator_raises(log: &str) -> Vec<f64> {
+    log.lines()
+        .filter(|l| l.contains("alarm=\"actuator\"") || l.contains("alarm=actuator"))
+        .filter(|l| l.contains("alarm_state=\"UNACK\"") || l.contains("alarm_state=UNACK"))
+        .filter_map(|l| {
+            let v = l.split("alarm_plant_time_s=").nth(1)?.split_whitespace().next()?;
+            v.trim_matches('"').parse().ok()
+        })
+        .collect()
+}
+
 /// The real processes (the fast tier's smoke case): a plant whose read-back reports U in
-/// other units, 1e300 (`actuator_fault`), against a controller with the shipped filter and
-/// alarms, both on protocol version 2 at ×25. `cstrctl ctl status` shows the alarm and the
-/// `actuator` line; the journal's refused read-backs come rate-limited with what was held
-/// back; the final stats count them; the reactor is held (the temperatures were used).
+/// other units, 1e300 (`actuator_fault`), from 60 s of plant time on, against a controller
+/// with the shipped filter and alarms, both on protocol version 2 at ×25, run to 100 s. The
+/// must-hold of issue 32 for a lie, from the processes' own records (the plant's record of
+/// its true T, the controller's telemetry of T̂ at each sample and its journal): the actuator
+/// alarm raised within 5 s of the lie's start and not before it, no trip, |T̂ − T| ≤ 5 K from
+/// 10 s after the lie's start on, T within 2 K of T^d from the lie's start on. `cstrctl ctl
+/// status` shows the alarm and the `actuator` line; the journal's refused read-backs come
+/// rate-limited with what was held back; the final stats count them.
 #[test]
 fn a_real_plant_whose_read_back_is_refused_raises_the_alarm_and_the_lines_are_rate_limited() {
-    use crate::support::{Daemon, EXE, HIL_TIME_SCALE, serial, shipped_controller, write_json};
+    use crate::support::{
+        Daemon, EXE, HIL_TIME_SCALE, T_DESIRED_K, fail_keeping, serial, shipped_controller,
+        write_json,
+    };
     use cstrctl::runtime::controller::ctl::{self, WireRequest};
     use cstrctl::runtime::net::bind_loopback_inheritable;
     use serde_json::json;
+    use std::collections::HashMap;
     use std::time::{Duration, Instant};
 
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
+    let d = dir.path().to_path_buf();
     let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
     let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
     let socket = d.join("control.sock");
@@ -267,7 +295,8 @@ fn a_real_plant_whose_read_back_is_refused_raises_the_alarm_and_the_lines_are_ra
         &json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(),
                  "time_scale": HIL_TIME_SCALE, "protocol": { "version": 2 },
                  "record_path": d.join("plant.csv"),
-                 "actuator_fault": { "kind": "report_scaled", "from_s": 20.0, "factor": 2e303 } }),
+                 "actuator_fault": { "kind": "report_scaled", "from_s": REAL_FROM_S,
+                                     "factor": 2e303 } }),
     );
     let shipped = shipped_controller();
     let ctrl = write_json(
@@ -276,60 +305,127 @@ fn a_real_plant_whose_read_back_is_refused_raises_the_alarm_and_the_lines_are_ra
                  "period_us": (0.1 / HIL_TIME_SCALE * 1e6) as u64, "protocol": { "version": 2 },
                  "filter": shipped["filter"], "control": shipped["control"],
                  "alarms": shipped["alarms"], "stats_interval_s": 1,
-                 "stats_path": d.join("stats.json"), "control_socket": { "path": socket } }),
+                 "stats_path": d.join("stats.json"), "telemetry_path": d.join("telemetry.csv"),
+                 "control_socket": { "path": socket } }),
     );
     let c = Daemon::start("controller", &ctrl, &ctrl_fd, &d.join("controller.log"));
-    let p = Daemon::start("plant", &plant, &plant_fd, &d.join("plant.log"));
     let log = || std::fs::read_to_string(d.join("controller.log")).unwrap_or_default();
-    // Until the alarm stands (a bound for a hang: the lie starts 0.8 s in).
+    let status = || {
+        ctl::call(&socket, &WireRequest::Status, Duration::from_secs(5)).ok()?.status.map(|s| *s)
+    };
+    // The plant once the controller serves: a controller that a loaded host starts a second
+    // late leaves the plant at its start-up fail-safe U (maximum cooling after its 1 s
+    // command timeout, 25 s of plant time at ×25), and T then swings some 20 K off T^d at 60 s
+    // and more, lie or not (the same start on the virtual clock, honest: 22 K after a 1.1 s
+    // late start, 76 K after 2 s).
     let t0 = Instant::now();
-    let status = loop {
-        if let Ok(r) = ctl::call(&socket, &WireRequest::Status, Duration::from_secs(5))
-            && let Some(s) = r.status
+    while status().is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the controller not serving: {}", log());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let p = Daemon::start("plant", &plant, &plant_fd, &d.join("plant.log"));
+    // Until the alarm stands and the run is past its end (bounds for a hang: at ×25 the lie
+    // starts 2.4 s in, the end 4 s in).
+    let alarmed = loop {
+        if let Some(s) = status()
             && s.alarms.iter().any(|a| a.name == "actuator")
         {
-            break *s;
+            break s;
         }
         let plant_log = std::fs::read_to_string(d.join("plant.log")).unwrap_or_default();
         assert!(t0.elapsed() < Duration::from_secs(60), "no actuator alarm: {}{plant_log}", log());
         std::thread::sleep(Duration::from_millis(100));
     };
-    let a = status.actuator.clone().expect("the actuator field");
+    let a = alarmed.actuator.clone().expect("the actuator field");
     assert!(!a.agrees && a.refused > 0, "{a:?}");
     assert_eq!(
         (a.last.as_deref(), a.estimate_integrates.as_str()),
         (Some("implausible"), "commanded")
     );
-    // Two more seconds of the lie at every sample (some 500 refusals).
-    std::thread::sleep(Duration::from_secs(2));
+    let last = loop {
+        if let Some(s) = status()
+            && s.plant_time_s.is_some_and(|t| t >= REAL_FROM_S + REAL_AFTER_S)
+        {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "the run not at its end: {}", log());
+        std::thread::sleep(Duration::from_millis(100));
+    };
     let out = std::process::Command::new(EXE)
         .args(["ctl", "--socket", socket.to_str().unwrap(), "status"])
         .output()
         .unwrap();
     let screen = String::from_utf8_lossy(&out.stdout).into_owned();
     eprintln!("{screen}");
-    assert!(screen.contains("actuator     READ-BACK DISAGREES (implausible"), "{screen}");
-    assert!(screen.contains("actuator UNACK (high)"), "{screen}");
-    let last = ctl::call(&socket, &WireRequest::Status, Duration::from_secs(5)).unwrap();
-    let tripped = last.status.expect("a status").tripped;
     p.stop();
     c.stop();
     let log = log();
-    assert!(log.contains("alarm: actuator: the plant's read-back disagrees"), "{log}");
+    let fail = |msg: String| -> ! { fail_keeping(dir, &format!("{msg}\n{screen}\n{log}")) };
+    if !screen.contains("actuator     READ-BACK DISAGREES (implausible")
+        || !screen.contains("actuator UNACK (high)")
+    {
+        fail("the status screen without the actuator line and alarm".into());
+    }
     let refused = log.lines().filter(|l| l.contains("read-back refused")).count();
     // A burst of five (then one per 10 s), and what was held back said once at the stop.
-    assert!((1..=6).contains(&refused), "{refused} lines:\n{log}");
-    assert!(log.contains("refused read-backs in the last"), "what was held back: {log}");
+    if !(1..=6).contains(&refused) || !log.contains("refused read-backs in the last") {
+        fail(format!("{refused} lines of refused read-backs, or none of what was held back"));
+    }
+    if !log.contains("alarm: actuator: the plant's read-back disagrees") {
+        fail("no alarm line".into());
+    }
     let stats: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("stats.json")).unwrap()).unwrap();
     let n = stats["readback_refused"]["implausible"].as_u64().unwrap_or(0);
-    assert!(n > 200, "{n} refusals counted: {stats}");
-    assert_eq!(stats["estimate_integrates"], "commanded", "{stats}");
-    // No trip: the lie changed nothing the law acts on (how closely T is held is asserted on
-    // the virtual clock, above: a loaded host's late ticks move T here, lie or not).
-    assert!(!tripped, "tripped: {log}");
-    let rec = cstrctl::runtime::plant::read_record(&d.join("plant.csv")).unwrap();
-    assert!(rec.iter().any(|r| r.t_s > 50.0), "the plant ran past 50 s");
+    if n < 200 || stats["estimate_integrates"] != "commanded" {
+        fail(format!("{n} refusals counted, or the estimate not on the commands: {stats}"));
+    }
+
+    // The must-hold, from the records.
+    let record = cstrctl::runtime::plant::read_record(&d.join("plant.csv")).unwrap();
+    let telemetry =
+        cstrctl::runtime::controller::stats::read_telemetry(&d.join("telemetry.csv")).unwrap();
+    let truth: HashMap<u64, f64> =
+        record.iter().map(|r| (r.t_s.to_bits(), r.temperature_k)).collect();
+    let (mut err, mut at, mut n_err) = (0.0f64, 0.0, 0usize);
+    for r in &telemetry {
+        let (Some(t), Some(t_hat)) = (r.plant_time_s, r.temperature_hat_k) else { continue };
+        if t < REAL_FROM_S + 10.0 {
+            continue;
+        }
+        let Some(x) = truth.get(&t.to_bits()) else { continue };
+        n_err += 1;
+        if (t_hat - x).abs() > err {
+            (err, at) = ((t_hat - x).abs(), t);
+        }
+    }
+    let dev = record
+        .iter()
+        .filter(|r| r.t_s >= REAL_FROM_S)
+        .map(|r| (r.temperature_k - T_DESIRED_K).abs())
+        .fold(0.0, f64::max);
+    let raises = actuator_raises(&log);
+    let plant_log = std::fs::read_to_string(d.join("plant.log")).unwrap_or_default();
+    let tripped = last.tripped || log.contains("TRIP:");
+    eprintln!(
+        "real read-back lie from {REAL_FROM_S} s: the alarm at {raises:?} s, max |T̂ − T| from \
+         10 s after {err:.2} K (at {at:.1} s, {n_err} ticks), max |T − T^d| {dev:.2} K, \
+         tripped {tripped}, {} timeouts of the plant",
+        plant_log.matches("no command within the timeout").count()
+    );
+    if raises.len() != 1 || !(REAL_FROM_S..=REAL_FROM_S + 5.0).contains(&raises[0]) {
+        fail(format!("the actuator alarm raised at {raises:?} s of plant time"));
+    }
+    if tripped {
+        fail("tripped".into());
+    }
+    // 300 samples from 10 s after the lie to the end; a tick's telemetry has its newest.
+    if n_err < 150 || err > 5.0 {
+        fail(format!("|T̂ − T| up to {err:.2} K at {at:.1} s ({n_err} ticks)"));
+    }
+    if dev > 2.0 {
+        fail(format!("|T − T^d| up to {dev:.2} K"));
+    }
 }
 
 /// The bank on the real-time path allocates nothing: a stuck actuator under error model II

@@ -3,7 +3,9 @@
 //! (the chart container's data-* attributes) is read twice, seconds apart: more points, a newer
 //! last point, a measured temperature the plant really sent and an estimate near the plant's
 //! true temperature; and each chart's drawn layout (its own data-*: plot area, ranges, ticks),
-//! for the scales and the shared time axis of issue 34. And the must-hold of the endpoint for the page's stream: beside clients that
+//! for the scales and the shared time axis of issue 34; and the status table's rows as the
+//! operator reads them: a plant whose read-back lies shows the `actuator` row and alarm
+//! (issue 32), an honest one a read-back that agrees. And the must-hold of the endpoint for the page's stream: beside clients that
 //! never read their events the loop keeps ticking and the endpoint keeps serving.
 //! Outcomes only: every wait is a bound for something to happen at all.
 //!
@@ -33,24 +35,38 @@ struct Pair {
     dir: PathBuf,
 }
 
+/// `base` with the fields of `extra` (an object) set over it.
+fn with(mut base: Value, extra: &Value) -> Value {
+    for (k, v) in extra.as_object().unwrap() {
+        base[k] = v.clone();
+    }
+    base
+}
+
 impl Pair {
-    fn start(dir: &Path, http: Value) -> Pair {
+    /// `http`: fields of the controller's `http` section; `plant`, `controller`: fields of
+    /// their configs, over the test's own.
+    fn start(dir: &Path, http: Value, plant: Value, controller: Value) -> Pair {
         let (plant_fd, plant_addr) = bind_loopback_inheritable().unwrap();
         let (ctrl_fd, ctrl_addr) = bind_loopback_inheritable().unwrap();
         let plant_cfg = write_json(
             &dir.join("plant.json"),
-            &json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(),
-                     "time_scale": HIL_TIME_SCALE, "record_path": dir.join("plant.csv") }),
+            &with(
+                json!({ "listen": "fd:3", "controller": ctrl_addr.to_string(),
+                        "time_scale": HIL_TIME_SCALE, "record_path": dir.join("plant.csv") }),
+                &plant,
+            ),
         );
-        let mut h = json!({ "listen": "127.0.0.1:0" });
-        for (k, v) in http.as_object().unwrap() {
-            h[k] = v.clone();
-        }
+        let h = with(json!({ "listen": "127.0.0.1:0" }), &http);
         let ctrl_cfg = write_json(
             &dir.join("controller.json"),
-            &json!({ "listen": "fd:3", "plant": plant_addr.to_string(), "stats_interval_s": 1,
-                     "stats_path": dir.join("stats.json"), "http": h,
-                     "telemetry_path": dir.join("telemetry.csv"), "filter": shipped_filter() }),
+            &with(
+                json!({ "listen": "fd:3", "plant": plant_addr.to_string(),
+                        "stats_interval_s": 1, "stats_path": dir.join("stats.json"), "http": h,
+                        "telemetry_path": dir.join("telemetry.csv"),
+                        "filter": shipped_filter() }),
+                &controller,
+            ),
         );
         let log = dir.join("controller.log");
         let ctrl = Daemon::start("controller", &ctrl_cfg, &ctrl_fd, &log);
@@ -113,7 +129,9 @@ fn chromium() -> Option<PathBuf> {
 }
 
 /// Open `url` in headless Chromium (a private profile in `profile`), let the page run, and
-/// give back the data-* attributes of its chart container. The page closes its stream after
+/// give back the data-* attributes of its chart container, each chart's (prefixed with its
+/// id) and the status table's rows (`row.NAME`: the value shown; `row.NAME.bad`: "true"
+/// when it is marked as bad). The page closes its stream after
 /// the events its URL asks for (`?events=N`): a headless browser's virtual time stands still
 /// while a stream is open, and `--dump-dom` waits for it.
 fn dom_read(browser: &Path, url: &str, profile: &Path) -> HashMap<String, String> {
@@ -157,7 +175,38 @@ fn dom_read(browser: &Path, url: &str, profile: &Path) -> HashMap<String, String
         let found = tag_attrs(&dom, &format!("<div id=\"{chart}\""), &prefix);
         attrs.extend(found.unwrap_or_else(|| panic!("no {chart} in:\n{dom}")));
     }
+    for (name, value, bad) in status_rows(&dom) {
+        attrs.insert(format!("row.{name}.bad"), bad.to_string());
+        attrs.insert(format!("row.{name}"), value);
+    }
     attrs
+}
+
+/// The rows of the page's status table in `dom`: (name, value, marked bad). The page's script
+/// fills it with text nodes (`textContent`), which the serialised DOM escapes.
+fn status_rows(dom: &str) -> Vec<(String, String, bool)> {
+    let Some(from) = dom.find("<table id=\"status\">") else { return Vec::new() };
+    let table = &dom[from..from + dom[from..].find("</table>").unwrap_or(0)];
+    let unescape = |t: &str| {
+        t.replace("&lt;", "<")
+            .replace("&gt;", ">")
+            .replace("&nbsp;", "\u{a0}")
+            .replace("&amp;", "&")
+    };
+    table
+        .split("<tr>")
+        .skip(1)
+        .filter_map(|tr| {
+            let mut cells = tr.split("<td").skip(1).map(|td| {
+                let (attrs, rest) = td.split_once('>').unwrap_or(("", ""));
+                let text = rest.split("</td>").next().unwrap_or("");
+                (unescape(text), attrs.contains("class=\"bad\""))
+            });
+            let (name, _) = cells.next()?;
+            let (value, bad) = cells.next()?;
+            Some((name, value, bad))
+        })
+        .collect()
 }
 
 /// The page's charts, top to bottom: T̂ and the set point on their own scale, the
@@ -238,14 +287,14 @@ const ESTIMATE_NEAR_K: f64 = 3.0;
 /// The browser, and the pair of daemons in `dir` past the filter's first 50 s of plant time
 /// (2 s of wall at ×25), where its error is the transient's, not the estimator's; None (said,
 /// or failed on CI) without a browser.
-fn browser_and_pair(dir: &Path) -> Option<(PathBuf, Pair)> {
+fn browser_and_pair(dir: &Path, plant: Value, controller: Value) -> Option<(PathBuf, Pair)> {
     let Some(browser) = chromium() else {
         if cannot_run("trend_page", "no chromium on PATH (apt-get install chromium)") {
             return None;
         }
         unreachable!()
     };
-    let pair = Pair::start(dir, json!({}));
+    let pair = Pair::start(dir, json!({}), plant, controller);
     wait_for("50 s of plant time on the page", Duration::from_secs(60), || {
         let d = pair.data();
         (d["status"]["plant_time_s"].as_f64()? > 50.0).then_some(())
@@ -330,15 +379,33 @@ fn stop_and_read(
     (record, telemetry, stats, log)
 }
 
+/// When the fast tier's lying read-back starts, plant s (the page is read past 50 s).
+const LIE_FROM_S: f64 = 20.0;
+
 /// The fast tier's Chromium read: the page, opened once in a real browser, takes its events
-/// and shows what the plant and the controller did. (Whether the loop held the set point
-/// meanwhile is the full tier's test below and the HIL tests': a host loaded past what the
-/// loop can bear sends it fail-safe, rightly, and the page then shows that.)
+/// and shows what the plant and the controller did; the plant's read-back lies (protocol
+/// version 2, a constant U of 1e-3 from 20 s of plant time on, while the law commands 0, U^d
+/// or u_max: `actuator_fault`), so the status table shows the `actuator` row as the
+/// operator reads it, the read-back disagreeing, the estimate on the commanded U and the
+/// other hypothesis's T̂, marked bad, and the alarm standing. (A lie changes nothing the loop
+/// does: tests/it/actuator.rs. Whether the loop held the set point meanwhile is the full
+/// tier's test below and the HIL tests': a host loaded past what the loop can bear sends it
+/// fail-safe, rightly, and the page then shows that.)
 #[test]
-fn the_page_in_a_browser_shows_the_plant_and_the_estimate() {
+fn the_page_in_a_browser_shows_the_plant_the_estimate_and_a_read_back_that_disagrees() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
-    let Some((browser, pair)) = browser_and_pair(dir.path()) else { return };
+    let plant = json!({ "protocol": { "version": 2 },
+        "actuator_fault": { "kind": "report_constant", "from_s": LIE_FROM_S,
+                            "u_cal_cm2_s_k": 1e-3 } });
+    let controller = json!({ "protocol": { "version": 2 },
+                             "alarms": crate::support::shipped_controller()["alarms"] });
+    let Some((browser, pair)) = browser_and_pair(dir.path(), plant, controller) else { return };
+    // The alarm stands before the page is opened (a bound for a hang).
+    wait_for("the actuator alarm", Duration::from_secs(60), || {
+        let alarms = pair.data()["status"]["alarms"].clone();
+        alarms.as_array()?.iter().any(|a| a["name"] == "actuator").then_some(())
+    });
     let url = format!("http://{}/trend?events=5", pair.http);
     let profile = tempfile::tempdir().unwrap();
     let read = dom_read(&browser, &url, profile.path());
@@ -346,6 +413,19 @@ fn the_page_in_a_browser_shows_the_plant_and_the_estimate() {
     check_read(&read, 5.0, &record, &telemetry, &log);
     check_layout(&read, true);
     assert!(["auto", "fail-safe"].contains(&read["mode"].as_str()), "{read:?}");
+    let row = &read["row.actuator"];
+    let prefix = "read-back disagrees (value); estimate on the commanded U, other T̂ ";
+    let other: f64 = row
+        .strip_prefix(prefix)
+        .and_then(|r| r.strip_suffix(" K"))
+        .and_then(|k| k.parse().ok())
+        .unwrap_or_else(|| panic!("the actuator row: {row:?}: {read:?}"));
+    assert!((300.0..700.0).contains(&other), "the other T̂ {other} K");
+    assert_eq!(read["row.actuator.bad"], "true", "{read:?}");
+    let alarms = &read["row.alarms"];
+    assert!(alarms.split(", ").any(|a| a == "actuator UNACK"), "{alarms:?}: {read:?}");
+    assert_eq!(read["row.alarms.bad"], "true");
+    assert_eq!(stats["estimate_integrates"], "commanded", "{stats}");
     assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
 }
 
@@ -355,7 +435,10 @@ fn the_page_in_a_browser_shows_the_plant_and_the_estimate() {
 fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
     let _s = serial();
     let dir = tempfile::tempdir().unwrap();
-    let Some((browser, pair)) = browser_and_pair(dir.path()) else { return };
+    let honest = json!({ "protocol": { "version": 2 } });
+    let Some((browser, pair)) = browser_and_pair(dir.path(), honest.clone(), honest) else {
+        return;
+    };
     let url = format!("http://{}/trend?events=10", pair.http);
     let profile = tempfile::tempdir().unwrap();
     let first = dom_read(&browser, &url, profile.path());
@@ -374,6 +457,12 @@ fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
     // The second read's last sample is a later one.
     assert!(b > a, "the second read's last sample is later: rows {a} and {b}");
     assert_ne!(first["last-t"], second["last-t"]);
+    // An honest plant's read-back (version 2) agrees, and no actuator alarm stands.
+    for read in [&first, &second] {
+        assert_eq!(read["row.actuator"], "read-back agrees with the commands", "{read:?}");
+        assert_eq!(read["row.actuator.bad"], "false", "{read:?}");
+        assert!(!read["row.alarms"].contains("actuator"), "{read:?}");
+    }
     assert_eq!(stats["rt_thread_allocations"], 0, "{stats}");
 }
 
@@ -382,7 +471,7 @@ fn the_page_in_a_browser_plots_values_that_move_with_the_plant() {
 fn beside_clients_that_never_read_their_events_the_loop_keeps_ticking_and_serving() {
     let _s = beside();
     let dir = tempfile::tempdir().unwrap();
-    let pair = Pair::start(dir.path(), json!({ "max_connections": 16 }));
+    let pair = Pair::start(dir.path(), json!({ "max_connections": 16 }), json!({}), json!({}));
     wait_for("points in the ring", Duration::from_secs(30), || {
         (pair.data()["points"].as_array()?.len() > 20).then_some(())
     });
