@@ -697,8 +697,8 @@ fn trailing_input_after_the_config_is_rejected() {
 
 /// Integer fields at their largest value. The controller's validation computes bounds from
 /// `period_us` (`10 * period_us` for `deadline_us`, `period_us * 9 / 10` for
-/// `align.max_wait_us`, src/runtime/controller/mod.rs `validate`); they must saturate, not
-/// overflow (a debug build would panic).
+/// `align.max_wait_us`, `ControllerConfig::validate` in src/runtime/controller/config.rs); they
+/// must saturate, not overflow (a debug build would panic).
 #[test]
 fn the_largest_integers_are_refused_without_overflow() {
     let max = u64::MAX;
