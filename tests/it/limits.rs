@@ -151,14 +151,17 @@ fn finish(
     }
     let y: Vec<f64> = samples.iter().map(|s| s.measured_k).collect();
     let n = c.alarms.measured_median_samples as usize;
+    // The window kept sorted as it slides (one insert, one removal a sample): the same median
+    // as sorting each window afresh, which cost as much as the simulation itself (n = 255).
+    let mut w: Vec<f64> = Vec::with_capacity(n + 1);
     let median: Vec<f64> = (0..y.len())
         .map(|i| {
-            if i + 1 < n {
-                return f64::NAN;
+            let at = |w: &[f64], x: f64| w.partition_point(|v| v.total_cmp(&x).is_lt());
+            w.insert(at(&w, y[i]), y[i]);
+            if i >= n {
+                w.remove(at(&w, y[i - n]));
             }
-            let mut w = y[i + 1 - n..=i].to_vec();
-            w.sort_by(f64::total_cmp);
-            w[n / 2]
+            if i + 1 < n { f64::NAN } else { w[n / 2] }
         })
         .collect();
     let k0 = samples.iter().position(|s| s.t_s >= from_s).unwrap_or(samples.len());
